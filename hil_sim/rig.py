@@ -1,0 +1,53 @@
+"""The simulated scanner's true geometry (what a perfect calibration would recover).
+
+Two 1280 x 800 IR cameras on a ~60 mm baseline, toed in towards 400 mm, with realistic lens
+distortion; the stripe projector sits between them, slightly above the baseline, with its own
+distortion.  All in mm, left camera optical frame (x right, y down, z forward).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from scanner.calib import ProjectorModel, StereoCalibration
+
+__all__ = ["DEFAULT_IMAGE_SIZE", "default_rig", "rotation_y"]
+
+DEFAULT_IMAGE_SIZE = (1280, 800)
+
+
+def rotation_y(deg: float) -> np.ndarray:
+    a = math.radians(deg)
+    return np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+
+
+def _world_to_cam(center: np.ndarray, R_cam_from_left: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, T such that x_cam = R x_left + T for a camera at ``center`` (left frame)."""
+    return R_cam_from_left, -R_cam_from_left @ center
+
+
+def default_rig(baseline_mm: float = 60.0, toe_in_deg: float = 4.0, serial: str = "SIM00001",
+                projector_size: tuple[int, int] = (1280, 800)) -> StereoCalibration:
+    """The simulator's ground-truth rig calibration (with the projector block)."""
+    w, h = DEFAULT_IMAGE_SIZE
+    K1 = np.array([[1100.0, 0, 643.7], [0, 1100.4, 398.2], [0, 0, 1]])
+    D1 = np.array([-0.085, 0.062, 0.0004, -0.0003, -0.011])
+    K2 = np.array([[1098.2, 0, 636.9], [0, 1098.5, 403.6], [0, 0, 1]])
+    D2 = np.array([-0.079, 0.055, -0.0002, 0.0005, -0.008])
+    # the right camera is rotated towards the left one (toe-in) and slightly rolled
+    rvec = np.array([0.0015, -math.radians(2 * toe_in_deg), 0.002])
+    R, _ = cv2.Rodrigues(rvec)
+    c_right = np.array([baseline_mm, 0.4, -0.6])
+    R, T = _world_to_cam(c_right, R)
+    pw, ph = projector_size
+    KP = np.array([[1350.0 * pw / 1280, 0, pw / 2 - 0.5 + 3.0], [0, 1350.0 * pw / 1280, ph / 2 - 0.5 - 2.0],
+                   [0, 0, 1]])
+    DP = np.array([-0.03, 0.01, 0.0, 0.0, 0.0])
+    RP, _ = cv2.Rodrigues(np.array([0.001, -math.radians(toe_in_deg), 0.0]))
+    RP, TP = _world_to_cam(np.array([baseline_mm / 2, -8.0, 0.0]), RP)
+    proj = ProjectorModel(pw, ph, KP, DP, RP, TP)
+    return StereoCalibration(w, h, K1, D1, K2, D2, R, T, proj,
+                             {"device_serial": serial, "source": "hil_sim ground truth"})

@@ -1,0 +1,1 @@
+"""Sub-commands of the ``scanner`` tool (see scanner.cli)."""

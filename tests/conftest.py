@@ -1,0 +1,8 @@
+"""Shared pytest fixtures: everything runs without hardware."""
+
+from __future__ import annotations
+
+import os
+
+# numba's on-disk cache lives beside the sources; keep threading predictable on CI's 2 cores
+os.environ.setdefault("NUMBA_NUM_THREADS", str(min(2, os.cpu_count() or 1)))
