@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 
-def open(url: str, **kwargs: Any) -> Any:  # noqa: A001 - mirrors serial_for_url / can.Bus
+def open(url: str, **kwargs: Any) -> Any:
     """Open a scanner by URL and return a :class:`scanner.device.Scanner` (context manager)."""
     from scanner.registry import open_url
 

@@ -65,7 +65,9 @@ def _as_distortion(name: str, value: Any) -> np.ndarray:
 
 def _check_intrinsics(name: str, K: np.ndarray) -> None:
     if K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] != 1.0 or K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0:
-        raise CalibrationError(f"calibration key {name!r} is not a camera matrix (fx, fy > 0, last row 0 0 1)")
+        raise CalibrationError(
+            f"calibration key {name!r} is not a camera matrix (fx, fy > 0, last row 0 0 1)"
+        )
 
 
 def _check_rotation(name: str, R: np.ndarray) -> None:
@@ -118,7 +120,9 @@ class StereoCalibration:
         _check_rotation("R", self.R)
         object.__setattr__(self, "T", _as_matrix("T", self.T, (3,)))
         if float(np.linalg.norm(self.T)) < 1.0:
-            raise CalibrationError(f"calibration baseline |T| = {np.linalg.norm(self.T):.3f} mm is implausible")
+            raise CalibrationError(
+                f"calibration baseline |T| = {np.linalg.norm(self.T):.3f} mm is implausible"
+            )
         if self.projector is not None:
             p = self.projector
             K = _as_matrix("projector.K", p.K, (3, 3))
@@ -180,7 +184,9 @@ class StereoCalibration:
         if not isinstance(d, dict):
             raise CalibrationError(f"{source}: not a mapping")
         if d.get("format") != CALIBRATION_FORMAT:
-            raise CalibrationError(f"{source}: format is {d.get('format')!r}, expected {CALIBRATION_FORMAT!r}")
+            raise CalibrationError(
+                f"{source}: format is {d.get('format')!r}, expected {CALIBRATION_FORMAT!r}"
+            )
         if d.get("version") != CALIBRATION_VERSION:
             raise CalibrationError(f"{source}: unsupported version {d.get('version')!r}")
         missing = [k for k in ("image_width", "image_height", "K1", "D1", "K2", "D2", "R", "T") if k not in d]

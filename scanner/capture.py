@@ -97,9 +97,8 @@ def write_capture(out: str | os.PathLike[str], capture: Capture, *, overwrite: b
     import cv2
 
     out = Path(out)
-    if out.exists() and not overwrite:
-        if any(out.iterdir()):
-            raise CaptureFormatError(f"{out}: exists and is not empty (use overwrite)")
+    if out.exists() and not overwrite and any(out.iterdir()):
+        raise CaptureFormatError(f"{out}: exists and is not empty (use overwrite)")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
