@@ -1,0 +1,362 @@
+"""Decode kernels: frames of one camera -> unwrapped phase, modulation, intensity, validity.
+
+Everything the kernels need is read from the :class:`scanner.patterns.Sequence` (see the
+module docstring of :mod:`scanner.patterns` for what each frame encodes):
+
+* **Phase.**  For phase frames ``I_n = A + B cos(phi - d_n)`` with the shifts ``d_n`` taken
+  from the sequence (any N >= 3, any shifts that are not degenerate), ``(A, B cos phi,
+  B sin phi)`` is the least-squares solution of the N equations; for equally spaced shifts
+  over a full cycle it is the classical ``phi = atan2(sum I_n sin d_n, sum I_n cos d_n)``.
+  ``B`` is the modulation (DN), ``A`` the mean level (DN).
+* **Thresholds** for the Gray bits: the bit's inverted frame if the sequence has one, else
+  ``(white + black) / 2`` if both exist, else the phase frames' mean ``A``.
+* **Fringe order** from the first ``gray_bits`` Gray bits: ``k1 = floor(x / P)``; with the
+  complementary bit ``k2 = floor(x / P + 1/2)`` and the tripartite unwrapping
+  ``phi <= pi/2 -> Phi = phi + 2 pi k2``, ``pi/2 < phi < 3 pi/2 -> Phi = phi + 2 pi k1``,
+  ``phi >= 3 pi/2 -> Phi = phi + 2 pi (k2 - 1)``.  The Gray edges are never used where the
+  phase is near its wrap, so blur cannot cause order jumps.  Without the complementary bit
+  ``Phi = phi + 2 pi k1`` and the order is then checked against the neighbours
+  (:func:`fix_order_jumps`).  With no Gray bits at all ``Phi = phi`` (one period).
+* **Validity** (``flags``, a bit set, 0 = valid): ``SHADOW`` (white - black contrast, or
+  ``2 B`` without white/black, below ``min_contrast_dn``), ``LOW_MODULATION`` (``B`` below
+  ``min_modulation_dn`` or below ``min_modulation_ratio * A``), ``SATURATED`` (a phase frame
+  at full scale).
+
+The unwrapped phase ``Phi`` (radians, float32, NaN where invalid) is ``2 pi (x - origin) / P``
+of the projector coordinate ``x`` seen by the pixel.  Kernels run in parallel over image rows,
+release the GIL and are cached on disk (numba ``cache=True``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from scanner.errors import CaptureFormatError, DecodeError, ParameterError
+from scanner.patterns import Sequence
+
+__all__ = [
+    "FLAG_LOW_MODULATION",
+    "FLAG_SATURATED",
+    "FLAG_SHADOW",
+    "DecodePlan",
+    "DecodeResult",
+    "decode_frames",
+    "fix_order_jumps",
+]
+
+log = logging.getLogger("scanner.decode")
+
+FLAG_SHADOW = 1
+FLAG_LOW_MODULATION = 2
+FLAG_SATURATED = 4
+
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class DecodePlan:
+    """What the kernels need from a sequence, as flat arrays (computed once per sequence).
+
+    ``phase_idx``: frame index of each phase step; ``phase_lsq``: (3, N) least-squares rows
+    giving ``A``, ``B cos phi``, ``B sin phi`` from the N phase intensities; ``gray_idx`` /
+    ``gray_inv_idx``: frame index of Gray bit b (0 = MSB) and of its inverted frame (-1: none);
+    ``white_idx`` / ``black_idx``: -1 when absent.
+    """
+
+    n_frames: int
+    period_px: float
+    gray_bits: int
+    complementary: bool
+    phase_idx: np.ndarray
+    phase_lsq: np.ndarray
+    gray_idx: np.ndarray
+    gray_inv_idx: np.ndarray
+    white_idx: int
+    black_idx: int
+
+    @classmethod
+    def from_sequence(cls, seq: Sequence) -> DecodePlan:
+        c = seq.coding
+        steps = int(c["steps"])
+        period = float(c["period_px"])
+        gbits = int(c["gray_bits"])
+        comp = bool(c.get("complementary", False)) and gbits > 0
+        phase_idx = np.full(steps, -1, np.int64)
+        shifts = np.zeros(steps)
+        white = black = -1
+        nbits = gbits + (1 if comp else 0)
+        gidx = np.full(max(nbits, 1), -1, np.int64)
+        ginv = np.full(max(nbits, 1), -1, np.int64)
+        for i, f in enumerate(seq.frames):
+            k = f["kind"]
+            if k == "phase":
+                n = int(f["step"])
+                phase_idx[n] = i
+                shifts[n] = float(f.get("shift_rad", TWO_PI * n / steps))
+            elif k == "white":
+                white = i if white < 0 else white
+            elif k == "black":
+                black = i if black < 0 else black
+            elif k == "gray":
+                b = int(f["bit"])
+                if b >= nbits:
+                    continue  # a complementary bit the coding block does not use
+                if f.get("inverted", False):
+                    ginv[b] = i
+                else:
+                    gidx[b] = i
+        if np.any(phase_idx < 0):
+            raise CaptureFormatError("sequence: missing phase step(s) "
+                                     f"{[n for n in range(steps) if phase_idx[n] < 0]}")
+        if nbits and np.any(gidx[:nbits] < 0):
+            raise CaptureFormatError("sequence: missing Gray bit frame(s)")
+        design = np.stack([np.ones(steps), np.cos(shifts), np.sin(shifts)], axis=1)
+        if np.linalg.matrix_rank(design) < 3:
+            raise CaptureFormatError(
+                f"sequence: phase shifts {np.round(shifts, 4).tolist()} rad cannot resolve the phase "
+                "(need 3 independent shifts)")
+        lsq = np.linalg.pinv(design)  # (3, N)
+        return cls(len(seq), period, gbits, comp, phase_idx, np.ascontiguousarray(lsq),
+                   gidx, ginv, white, black)
+
+
+@dataclass
+class DecodeResult:
+    """Per-pixel decode of one camera (all (H, W)).
+
+    ``phase``: unwrapped phase Phi (rad, float32, NaN where invalid); ``modulation``: B (DN);
+    ``intensity``: white level (or A + B without a white frame) in [0, 1] of full scale;
+    ``flags``: uint8 bit set (``FLAG_*``), 0 = valid.
+    """
+
+    phase: np.ndarray
+    modulation: np.ndarray
+    intensity: np.ndarray
+    flags: np.ndarray
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.flags == 0
+
+
+#: fast-math flags for the decode kernel: re-association and contraction for vectorised sums,
+#: but NaN/Inf semantics kept (the kernel writes NaN for invalid pixels)
+_FASTMATH = {"contract", "arcp", "reassoc", "afn", "nsz"}
+
+#: odd minimax-style polynomial for atan(t), t in [0, 1]: |error| < 1.3e-7 rad
+_ATAN_C = (0.9999997423161261, -0.33331024269168547, 0.1995550477939878, -0.1393532770915827,
+           0.09675385563603231, -0.05600875118249712, 0.021745582452384678, -0.003983798996138444)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def atan2_pos(y, x):  # pragma: no cover - numba
+    """atan2(y, x) mapped to [0, 2 pi) (float64 math, error < 2e-7 rad, branch-light)."""
+    ax = abs(x)
+    ay = abs(y)
+    mx = max(ax, ay)
+    mn = min(ax, ay)
+    t = mn / mx if mx > 0.0 else 0.0
+    t2 = t * t
+    r = ((((((( _ATAN_C[7] * t2 + _ATAN_C[6]) * t2 + _ATAN_C[5]) * t2 + _ATAN_C[4]) * t2
+             + _ATAN_C[3]) * t2 + _ATAN_C[2]) * t2 + _ATAN_C[1]) * t2 + _ATAN_C[0]) * t
+    if ay > ax:
+        r = 0.5 * math.pi - r
+    if x < 0.0:
+        r = math.pi - r
+    if y < 0.0:
+        r = 2.0 * math.pi - r
+    return r
+
+
+NCHUNKS = 8
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _decode_kernel(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, black_idx,
+                   gray_bits, complementary, min_contrast, min_mod, min_mod_ratio, sat_level,
+                   full_scale, phase_out, mod_out, inten_out, flags_out):  # pragma: no cover - numba
+    H = frames.shape[1]
+    for c in prange(NCHUNKS):
+        _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, black_idx,
+                     gray_bits, complementary, min_contrast, min_mod, min_mod_ratio, sat_level,
+                     full_scale, phase_out, mod_out, inten_out, flags_out,
+                     c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, black_idx,
+                 gray_bits, complementary, min_contrast, min_mod, min_mod_ratio, sat_level,
+                 full_scale, phase_out, mod_out, inten_out, flags_out, y0, y1):  # pragma: no cover - numba
+    W = frames.shape[2]
+    N = phase_idx.shape[0]
+    nbits = gray_bits + (1 if complementary else 0)
+    have_wb = white_idx >= 0 and black_idx >= 0
+    inv_scale = np.float32(1.0 / full_scale)
+    two_pi = 2.0 * math.pi
+    a = np.empty(W, np.float32)
+    cc = np.empty(W, np.float32)
+    ss = np.empty(W, np.float32)
+    vmax = np.empty(W, np.uint16)
+    thr = np.empty(W, np.float32)
+    code = np.empty(W, np.int32)
+    prev = np.empty(W, np.int32)
+    k1 = np.zeros(W, np.int32)
+    for y in range(y0, y1):
+        a[:] = 0.0
+        cc[:] = 0.0
+        ss[:] = 0.0
+        vmax[:] = 0
+        code[:] = 0
+        prev[:] = 0
+        for n in range(N):
+            row = frames[phase_idx[n], y]
+            l0 = np.float32(lsq[0, n])
+            l1 = np.float32(lsq[1, n])
+            l2 = np.float32(lsq[2, n])
+            for x in range(W):
+                v = row[x]
+                fv = np.float32(v)
+                a[x] += l0 * fv
+                cc[x] += l1 * fv
+                ss[x] += l2 * fv
+                vmax[x] = max(vmax[x], v)
+        if have_wb:
+            wr = frames[white_idx, y]
+            br = frames[black_idx, y]
+            for x in range(W):
+                thr[x] = np.float32(0.5) * (np.float32(wr[x]) + np.float32(br[x]))
+        else:
+            for x in range(W):
+                thr[x] = a[x]
+        for b in range(nbits):
+            row = frames[gray_idx[b], y]
+            inv = gray_inv_idx[b]
+            if inv >= 0:
+                irow = frames[inv, y]
+                for x in range(W):
+                    prev[x] = prev[x] ^ np.int32(row[x] > irow[x])
+                    code[x] = code[x] * 2 + prev[x]
+            else:
+                for x in range(W):
+                    prev[x] = prev[x] ^ np.int32(np.float32(row[x]) > thr[x])
+                    code[x] = code[x] * 2 + prev[x]
+            if b == gray_bits - 1:
+                for x in range(W):
+                    k1[x] = code[x]
+        for x in range(W):
+            c = np.float64(cc[x])
+            s = np.float64(ss[x])
+            B = math.sqrt(c * c + s * s)
+            A = np.float64(a[x])
+            if have_wb:
+                wv = np.float64(frames[white_idx, y, x])
+                contrast = wv - np.float64(frames[black_idx, y, x])
+                inten_out[y, x] = np.float32(wv) * inv_scale
+            else:
+                contrast = 2.0 * B
+                inten_out[y, x] = np.float32(A + B) * inv_scale
+            f = 0
+            if contrast < min_contrast:
+                f |= 1
+            if B < min_mod or B < min_mod_ratio * A:
+                f |= 2
+            if vmax[x] >= sat_level:
+                f |= 4
+            mod_out[y, x] = np.float32(B)
+            flags_out[y, x] = f
+            phi = atan2_pos(s, c)
+            if nbits == 0:
+                Phi = phi
+            elif complementary:
+                k2 = (code[x] + 1) >> 1
+                if phi <= 0.5 * math.pi:
+                    Phi = phi + two_pi * k2
+                elif phi < 1.5 * math.pi:
+                    Phi = phi + two_pi * k1[x]
+                else:
+                    Phi = phi + two_pi * (k2 - 1)
+            else:
+                Phi = phi + two_pi * k1[x]
+            phase_out[y, x] = np.float32(Phi) if f == 0 else np.float32(np.nan)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _fix_order_kernel(phase, out):  # pragma: no cover - numba
+    """Snap each pixel's order by whole 2 pi steps to the median of its 3x3 valid neighbours."""
+    H, W = phase.shape
+    for y in prange(H):
+        buf = np.empty(9, np.float64)
+        for x in range(W):
+            p = phase[y, x]
+            out[y, x] = p
+            if math.isnan(p):
+                continue
+            n = 0
+            for dy in range(-1, 2):
+                yy = y + dy
+                if yy < 0 or yy >= H:
+                    continue
+                for dx in range(-1, 2):
+                    xx = x + dx
+                    if xx < 0 or xx >= W or (dx == 0 and dy == 0):
+                        continue
+                    q = phase[yy, xx]
+                    if not math.isnan(q):
+                        buf[n] = q
+                        n += 1
+            if n < 3:
+                continue
+            med = np.median(buf[:n])
+            k = round((p - med) / (2.0 * math.pi))
+            if k != 0:
+                out[y, x] = p - 2.0 * math.pi * k
+
+
+def fix_order_jumps(phase: np.ndarray) -> np.ndarray:
+    """Correct whole-period order errors (2 pi jumps) against the 3x3 neighbourhood median.
+
+    Used where no complementary bit exists; ``phase`` is float32 (H, W) with NaN invalid.
+    """
+    if phase.dtype != np.float32 or phase.ndim != 2:
+        raise ParameterError("phase must be a float32 (H, W) array")
+    out = np.empty_like(phase)
+    _fix_order_kernel(np.ascontiguousarray(phase), out)
+    return out
+
+
+def decode_frames(frames: np.ndarray, plan: DecodePlan, *, bit_depth: int = 10,
+                  min_contrast_dn: float = 8.0, min_modulation_dn: float = 4.0,
+                  min_modulation_ratio: float = 0.05, reject_saturated: bool = True) -> DecodeResult:
+    """Decode one camera's frames (uint16 (F, H, W) raw DN) under ``plan``.
+
+    Thresholds are in DN of the ``bit_depth``-bit raw values.  Raises
+    :class:`~scanner.errors.DecodeError` for frames that do not fit the plan.
+    """
+    if not isinstance(frames, np.ndarray) or frames.ndim != 3:
+        raise DecodeError("frames must be a (frames, height, width) array")
+    if frames.dtype != np.uint16:
+        raise DecodeError(f"frames must be uint16 raw values, got {frames.dtype}")
+    if frames.shape[0] != plan.n_frames:
+        raise DecodeError(f"{frames.shape[0]} frames but the sequence has {plan.n_frames}")
+    if not (1 <= bit_depth <= 16):
+        raise ParameterError(f"bit_depth {bit_depth} must be in [1, 16]")
+    frames = np.ascontiguousarray(frames)
+    _, H, W = frames.shape
+    full = float((1 << bit_depth) - 1)
+    sat_level = (1 << bit_depth) - 1 if reject_saturated else (1 << 16)
+    phase = np.empty((H, W), np.float32)
+    mod = np.empty((H, W), np.float32)
+    inten = np.empty((H, W), np.float32)
+    flags = np.empty((H, W), np.uint8)
+    _decode_kernel(frames, plan.phase_idx, plan.phase_lsq, plan.gray_idx, plan.gray_inv_idx,
+                   int(plan.white_idx), int(plan.black_idx), int(plan.gray_bits), bool(plan.complementary),
+                   float(min_contrast_dn), float(min_modulation_dn), float(min_modulation_ratio),
+                   int(sat_level), full, phase, mod, inten, flags)
+    if plan.gray_bits > 0 and not plan.complementary:
+        phase = fix_order_jumps(phase)
+    return DecodeResult(phase, mod, inten, flags)

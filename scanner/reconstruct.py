@@ -1,0 +1,273 @@
+"""Reconstruction: a stereo capture -> a point cloud in the left camera frame (mm).
+
+:class:`Reconstructor` caches everything that depends only on the calibration, the sequence and
+the image size (decode plan, rectification maps, each left pixel's rectified position), so
+``reconstruct(left, right)`` does only per-capture work: decode both cameras (numba), smooth the
+unwrapped phase, rectify the right (and left) phase, match, check left-right consistency,
+triangulate and remove outliers.  See scanner.decode and scanner.stereo for the steps.
+
+Output: a :class:`Reconstruction` with ``.cloud`` (:class:`scanner.pointcloud.PointCloud`,
+points float32 mm in the left camera's optical frame, one per valid left pixel, fields
+``confidence`` float32 [0, 1], ``intensity`` float32 [0, 1], ``pixel`` uint16 (M, 2) left (u, v)),
+``.timings_ms`` (per step) and ``.stats`` (pixel counts per stage).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from scanner import decode as _decode
+from scanner import stereo as _stereo
+from scanner.calib import StereoCalibration
+from scanner.capture import Capture
+from scanner.errors import CalibrationError, DecodeError, ParameterError
+from scanner.patterns import Sequence
+from scanner.pointcloud import PointCloud
+
+__all__ = ["Reconstruction", "ReconstructParams", "Reconstructor", "reconstruct_capture"]
+
+log = logging.getLogger("scanner.reconstruct")
+
+
+@dataclass(frozen=True)
+class ReconstructParams:
+    """Tuning of decode and stereo (defaults measured on the simulator, docs/reconstruction.md).
+
+    Decode thresholds are fractions of full scale (``2**bit_depth - 1``) so they hold at any
+    bit depth:
+
+    ``min_contrast``: white - black (or 2 x modulation) below this is shadow (default 0.01);
+    ``min_modulation``: fringe modulation B below this is unusable (0.006);
+    ``min_modulation_ratio``: B / mean level below this is unusable (0.04);
+    ``reject_saturated``: drop pixels where a phase frame hit full scale (True);
+    ``smooth_radius``: box radius (px) of the phase filter, 0 = off (2: 5 x 5);
+    ``z_min_mm`` / ``z_max_mm``: working range searched (rectified depth, mm; 150 / 1500);
+    ``max_step_proj_px``: largest change of projector coordinate between neighbouring camera
+    pixels accepted as one surface, in projector px (2.5, about three times the nominal slope of
+    the default rig; larger jumps are silhouettes or occlusions and are never interpolated);
+    ``lr_tolerance_px``: left-right disparity disagreement above this drops the point (0.5;
+    0 disables the check);
+    ``projector_tolerance_px``: with a calibrated projector block, a point whose projector
+    coordinate disagrees with its decoded phase by more than this (projector px) is a false
+    match from an occlusion and is dropped (3; 0 disables);
+    ``outlier_radius`` / ``outlier_max_dz_mm`` / ``outlier_min_support``: a point needs at least
+    ``min_support`` neighbours within ``radius`` px whose depth differs by at most ``max_dz`` mm
+    per px of distance (1 / 1.5 / 3; ``min_support`` 0 disables).
+    """
+
+    min_contrast: float = 0.01
+    min_modulation: float = 0.006
+    min_modulation_ratio: float = 0.04
+    reject_saturated: bool = True
+    smooth_radius: int = 2
+    z_min_mm: float = 150.0
+    z_max_mm: float = 1500.0
+    max_step_proj_px: float = 2.5
+    lr_tolerance_px: float = 0.5
+    projector_tolerance_px: float = 3.0
+    outlier_radius: int = 1
+    outlier_max_dz_mm: float = 1.5
+    outlier_min_support: int = 3
+
+    def __post_init__(self) -> None:
+        def need(cond: bool, what: str) -> None:
+            if not cond:
+                raise ParameterError(f"ReconstructParams: {what}")
+
+        for name in ("min_contrast", "min_modulation", "min_modulation_ratio"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v < 1, f"{name}={v!r} must be in [0, 1)")
+        need(isinstance(self.smooth_radius, int) and 0 <= self.smooth_radius <= 8,
+             f"smooth_radius={self.smooth_radius!r} must be an integer in [0, 8] px")
+        need(0 < self.z_min_mm < self.z_max_mm <= 1e5,
+             f"z range [{self.z_min_mm}, {self.z_max_mm}] mm must satisfy 0 < z_min < z_max")
+        need(0 < self.max_step_proj_px <= 64,
+             f"max_step_proj_px={self.max_step_proj_px} must be in (0, 64] projector px")
+        need(0 <= self.lr_tolerance_px <= 10, f"lr_tolerance_px={self.lr_tolerance_px} must be in [0, 10]")
+        need(isinstance(self.outlier_radius, int) and 1 <= self.outlier_radius <= 5,
+             f"outlier_radius={self.outlier_radius!r} must be an integer in [1, 5] px")
+        need(self.outlier_max_dz_mm > 0, f"outlier_max_dz_mm={self.outlier_max_dz_mm} must be > 0")
+        nmax = (2 * self.outlier_radius + 1) ** 2 - 1
+        need(isinstance(self.outlier_min_support, int) and 0 <= self.outlier_min_support <= nmax,
+             f"outlier_min_support={self.outlier_min_support!r} must be in [0, {nmax}]")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ReconstructParams:
+        known = {f.name for f in fields(cls)}
+        bad = sorted(set(d) - known)
+        if bad:
+            raise ParameterError(f"unknown reconstruction parameter(s): {', '.join(bad)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class Reconstruction:
+    """Result of one reconstruction (see module docstring)."""
+
+    cloud: PointCloud
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    stats: dict[str, int] = field(default_factory=dict)
+    #: (H, W, 3) float32 per left pixel, NaN where no point (mm, left frame)
+    point_map: np.ndarray | None = None
+    #: decode of each camera (scanner.decode.DecodeResult)
+    left_decode: Any = None
+    right_decode: Any = None
+
+
+class Reconstructor:
+    """Reconstruct captures of one calibration + sequence + image size (see module docstring)."""
+
+    def __init__(self, calibration: StereoCalibration, sequence: Sequence, bit_depth: int = 10,
+                 params: ReconstructParams | None = None) -> None:
+        if not isinstance(calibration, StereoCalibration):
+            raise CalibrationError("Reconstructor needs a StereoCalibration")
+        if not isinstance(sequence, Sequence):
+            raise ParameterError("Reconstructor needs a scanner.patterns.Sequence")
+        if not isinstance(bit_depth, int) or not (1 <= bit_depth <= 16):
+            raise ParameterError(f"bit_depth={bit_depth!r} must be an integer in [1, 16]")
+        self.calibration = calibration
+        self.sequence = sequence
+        self.bit_depth = bit_depth
+        self.params = params or ReconstructParams()
+        t0 = time.perf_counter()
+        self.plan = _decode.DecodePlan.from_sequence(sequence)
+        self.rect = _stereo.Rectification.from_calibration(calibration)
+        self.setup_ms = (time.perf_counter() - t0) * 1e3
+        period = self.plan.period_px
+        #: largest phase step (rad) between neighbouring pixels of one surface
+        self.gmax = 2.0 * math.pi * self.params.max_step_proj_px / period
+        self.tau = self.gmax
+        self.projector_check = _stereo.ProjectorCheck.from_calibration(
+            calibration, period, float(sequence.coding.get("phase_origin_px", 0.0)),
+            self.params.projector_tolerance_px)
+        self.dmin, self.dmax = self.rect.disparity_range(self.params.z_min_mm, self.params.z_max_mm)
+        log.debug("reconstructor ready in %.0f ms (period %.3g px, %d frames, rectified %s/%s)",
+                  self.setup_ms, period, self.plan.n_frames, self.rect.rect_size_left,
+                  self.rect.rect_size_right)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.calibration.image_size
+
+    def _check_frames(self, name: str, frames: Any) -> np.ndarray:
+        if not isinstance(frames, np.ndarray) or frames.ndim != 3:
+            raise DecodeError(f"{name} frames must be a (frames, height, width) array")
+        if frames.dtype != np.uint16:
+            raise DecodeError(f"{name} frames must be uint16, got {frames.dtype}")
+        W, H = self.image_size
+        if frames.shape[1:] != (H, W):
+            raise DecodeError(f"{name} frames are {frames.shape[2]}x{frames.shape[1]} px, the calibration "
+                              f"is for {W}x{H}")
+        if frames.shape[0] != self.plan.n_frames:
+            raise DecodeError(f"{name}: {frames.shape[0]} frames but the sequence has {self.plan.n_frames}")
+        return np.ascontiguousarray(frames)
+
+    def decode(self, frames: np.ndarray) -> _decode.DecodeResult:
+        p = self.params
+        full = float((1 << self.bit_depth) - 1)
+        return _decode.decode_frames(
+            frames, self.plan, bit_depth=self.bit_depth, min_contrast_dn=p.min_contrast * full,
+            min_modulation_dn=p.min_modulation * full, min_modulation_ratio=p.min_modulation_ratio,
+            reject_saturated=p.reject_saturated)
+
+    def reconstruct(self, left: np.ndarray, right: np.ndarray) -> Reconstruction:
+        """Reconstruct one capture: ``left``/``right`` uint16 (frames, H, W) raw values."""
+        p = self.params
+        left = self._check_frames("left", left)
+        right = self._check_frames("right", right)
+        timings: dict[str, float] = {}
+        t = time.perf_counter()
+
+        def lap(name: str) -> None:
+            nonlocal t
+            now = time.perf_counter()
+            timings[name] = (now - t) * 1e3
+            t = now
+
+        dl = self.decode(left)
+        dr = self.decode(right)
+        lap("decode")
+        phl, phr = dl.phase, dr.phase
+        if self._phase_decreasing(phr):
+            phl, phr = -phl, -phr
+        if p.smooth_radius > 0:
+            phl = _stereo.smooth_phase(phl, p.smooth_radius, self.tau)
+            phr = _stereo.smooth_phase(phr, p.smooth_radius, self.tau)
+        lap("filter")
+        r = self.rect
+        right_rect = _stereo.remap_phase(phr, r.right_map_x, r.right_map_y, 1.5 * self.gmax)
+        left_rect = None
+        if p.lr_tolerance_px > 0:
+            left_rect = _stereo.remap_phase(phl, r.left_map_x, r.left_map_y, 1.5 * self.gmax)
+        lap("rectify")
+        xr = _stereo.match_left(phl, r, right_rect, self.dmin, self.dmax, self.gmax)
+        if left_rect is not None:
+            dR = _stereo.match_rows(right_rect, left_rect, r, self.dmin, self.dmax, self.gmax)
+        else:
+            dR = np.zeros((1, 1), np.float32)
+        lap("match")
+        pts, resid = _stereo.triangulate(xr, r, dR, p.lr_tolerance_px, p.z_min_mm, p.z_max_mm,
+                                         phase=dl.phase, projector=self.projector_check)
+        lap("triangulate")
+        have = ~np.isnan(pts[..., 0])
+        if p.outlier_min_support > 0:
+            keep = _stereo.remove_outliers(pts, p.outlier_radius, p.outlier_max_dz_mm, p.outlier_min_support)
+        else:
+            keep = have
+        vv, uu = np.nonzero(keep)
+        points = pts[vv, uu]
+        full = float((1 << self.bit_depth) - 1)
+        mod = dl.modulation[vv, uu] / np.float32(0.05 * full)
+        res = resid[vv, uu]
+        lr = max(p.lr_tolerance_px, 1e-6)
+        conf = (np.minimum(mod, 1.0) * np.exp(-((res / lr) ** 2))).astype(np.float32)
+        cloud = PointCloud(points, {
+            "confidence": conf,
+            "intensity": np.clip(dl.intensity[vv, uu], 0, 1).astype(np.float32),
+            "pixel": np.stack([uu, vv], axis=1).astype(np.uint16),
+        }, {"units": "mm", "frame": "left_camera_optical",
+            "calibration_id": self.calibration.calibration_id})
+        point_map = pts
+        point_map[~keep] = np.nan
+        lap("outliers")
+        n_valid_l = int(np.count_nonzero(dl.flags == 0))
+        stats = {
+            "pixels": int(left.shape[1] * left.shape[2]),
+            "valid_left": n_valid_l,
+            "valid_right": int(np.count_nonzero(dr.flags == 0)),
+            "matched": int(np.count_nonzero(~np.isnan(xr))),
+            "triangulated": int(np.count_nonzero(have)),
+            "rejected_outliers": int(np.count_nonzero(have & ~keep)),
+            "points": len(cloud),
+        }
+        stats["rejected_lr"] = stats["matched"] - stats["triangulated"]
+        return Reconstruction(cloud, timings, stats, point_map, dl, dr)
+
+    @staticmethod
+    def _phase_decreasing(phase: np.ndarray) -> bool:
+        """True when the projector coordinate decreases along image rows (mirrored set-ups)."""
+        step = max(1, phase.shape[0] // 32)
+        d = np.diff(phase[::step], axis=1)
+        d = d[np.isfinite(d)]
+        return bool(d.size > 0 and np.median(d) < 0)
+
+
+def reconstruct_capture(capture: Capture, params: ReconstructParams | None = None) -> Reconstruction:
+    """Reconstruct a :class:`scanner.capture.Capture` with its own calibration and sequence."""
+    if capture.calibration is None:
+        raise CalibrationError("the capture has no calibration (pass one to read_capture)")
+    rec = Reconstructor(capture.calibration, capture.sequence, bit_depth=int(capture.bit_depth), params=params)
+    t0 = time.perf_counter()
+    out = rec.reconstruct(capture.left, capture.right)
+    out.timings_ms.setdefault("setup", rec.setup_ms)
+    log.debug("reconstructed %d points in %.1f ms", len(out.cloud), (time.perf_counter() - t0) * 1e3)
+    return out

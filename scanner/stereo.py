@@ -1,0 +1,641 @@
+"""Stereo from unwrapped phase: rectification, sub-pixel phase matching, triangulation.
+
+Frames and units.  The calibration maps the left camera to the right one with
+``x_right = R x_left + T`` (mm).  Rectification (``cv2.stereoRectify``) rotates both cameras by
+``R1`` / ``R2`` into a common frame whose rows are epipolar lines; it is used for *searching*
+only.  Points are reported in the LEFT camera's optical frame and for the ORIGINAL (distorted)
+left pixel grid: every valid left pixel (u, v) gets the point on its own viewing ray, so a cloud
+is a per-pixel depth map of the left image, which is what ground truth and consumers index by.
+
+Pipeline (all numba kernels, parallel over rows, GIL released):
+
+1. :func:`smooth_phase` - optional separable box filter of the unwrapped phase that only
+   averages full, jump-free windows (symmetric windows keep it unbiased on linear ramps).
+2. :func:`remap_phase` - the right camera's unwrapped phase resampled onto its rectified grid
+   by bilinear interpolation that never blends across invalid pixels or phase jumps.
+3. :func:`match_left` - for each left pixel, its rectified position ``(ur, vr)`` (exact, through
+   the lens model) and phase ``p``; on the right rectified image at height ``vr`` (bilinear
+   between rows) the sub-pixel ``xr`` where the phase crosses ``p`` is found by walking from
+   the neighbour's disparity (phase is monotonic along a row on smooth surfaces) or, failing
+   that, by a scan over the allowed disparity range that takes the unique crossing.
+4. Left-right consistency: the right rectified pixels are matched back into the left
+   rectified phase (:func:`match_rows`); a left match whose back-match disagrees by more than
+   ``lr_tolerance_px`` is an occlusion or a false match and is dropped.
+5. :func:`triangulate` - depth from disparity in the rectified frame, point along the left
+   pixel's ray in the left camera frame.
+6. :func:`remove_outliers` - points without enough neighbours at a consistent depth go.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from scanner.calib import StereoCalibration
+from scanner.errors import CalibrationError, ParameterError
+
+__all__ = [
+    "ProjectorCheck",
+    "Rectification",
+    "match_left",
+    "match_rows",
+    "remap_phase",
+    "remove_outliers",
+    "smooth_phase",
+    "triangulate",
+]
+
+log = logging.getLogger("scanner.stereo")
+
+_CRIT = (3, 200, 1e-12)
+
+#: kernels run serial, vectorisable loops over row bands; the bands are spread over numba's
+#: threads (coarse grain keeps scheduling overhead low on small shared machines)
+NCHUNKS = 8  # cv2.TERM_CRITERIA_COUNT | EPS
+
+
+def _undistort(pts: np.ndarray, K: np.ndarray, D: np.ndarray, R: np.ndarray | None = None,
+               P: np.ndarray | None = None) -> np.ndarray:
+    import cv2
+
+    src = np.ascontiguousarray(pts.reshape(-1, 1, 2), np.float64)
+    out = cv2.undistortPoints(src, K, D, None, R, P, _CRIT)
+    return out.reshape(pts.shape)
+
+
+@dataclass
+class Rectification:
+    """Rectification of a stereo calibration (computed once per calibration).
+
+    Rectified cameras share focal length ``f`` (px) and row centre ``cy``; ``cx1`` / ``cx2``
+    are chosen so each rectified image holds its whole original image.  Disparity
+    ``d = (u1 - cx1) - (u2 - cx2) = f * baseline / Z_rect``.
+
+    ``left_u`` / ``left_v``: (H, W) float64 rectified position of every original left pixel;
+    ``right_map_x`` / ``right_map_y`` (and ``left_map_*``): float32 maps from the rectified grids
+    to original pixel coordinates (``cv2.initUndistortRectifyMap``); ``R1``: left camera ->
+    rectified frame rotation.
+    """
+
+    image_size: tuple[int, int]
+    R1: np.ndarray
+    R2: np.ndarray
+    f: float
+    cy: float
+    cx1: float
+    cx2: float
+    baseline_mm: float
+    rect_size_left: tuple[int, int]
+    rect_size_right: tuple[int, int]
+    left_u: np.ndarray
+    left_v: np.ndarray
+    left_map_x: np.ndarray
+    left_map_y: np.ndarray
+    right_map_x: np.ndarray
+    right_map_y: np.ndarray
+
+    @classmethod
+    def from_calibration(cls, calib: StereoCalibration, *, margin_px: int = 2) -> Rectification:
+        import cv2
+
+        W, H = calib.image_size
+        R1, R2, P1, P2, _Q, _r1, _r2 = cv2.stereoRectify(
+            calib.K1, calib.D1, calib.K2, calib.D2, (W, H), calib.R, calib.T.reshape(3, 1),
+            flags=0, alpha=-1)
+        f = float(P1[0, 0])
+        if not (math.isfinite(f) and f > 0):
+            raise CalibrationError("stereo rectification failed (focal length not finite)")
+        # rectified frame: right camera centre on the -x... compute baseline from P2
+        tx = float(P2[0, 3]) / float(P2[0, 0])
+        baseline = -tx
+        if abs(abs(baseline) - calib.baseline_mm) > 0.01 * calib.baseline_mm + 1e-6:
+            raise CalibrationError(
+                f"rectification baseline {baseline:.3f} mm disagrees with |T| = {calib.baseline_mm:.3f} mm "
+                "(is the calibration vertical?)")
+        if baseline <= 0:
+            raise CalibrationError("the right camera is not to the right of the left one (T_x >= 0)")
+        # bounding boxes of the originals in rectified coordinates (P with cx = cy = 0)
+        P0 = np.array([[f, 0, 0], [0, f, 0], [0, 0, 1]], np.float64)
+        n = 64
+        us = np.linspace(0, W - 1, n)
+        vs = np.linspace(0, H - 1, n)
+        border = np.concatenate([np.stack([us, np.zeros(n)], 1), np.stack([us, np.full(n, H - 1.0)], 1),
+                                 np.stack([np.zeros(n), vs], 1), np.stack([np.full(n, W - 1.0), vs], 1)])
+        b1 = _undistort(border, calib.K1, calib.D1, R1, P0)
+        b2 = _undistort(border, calib.K2, calib.D2, R2, P0)
+        ymin = math.floor(min(b1[:, 1].min(), b2[:, 1].min())) - margin_px
+        ymax = math.ceil(max(b1[:, 1].max(), b2[:, 1].max())) + margin_px
+        x1min, x1max = math.floor(b1[:, 0].min()) - margin_px, math.ceil(b1[:, 0].max()) + margin_px
+        x2min, x2max = math.floor(b2[:, 0].min()) - margin_px, math.ceil(b2[:, 0].max()) + margin_px
+        cy = -float(ymin)
+        cx1 = -float(x1min)
+        cx2 = -float(x2min)
+        Hr = int(ymax - ymin + 1)
+        W1, W2 = int(x1max - x1min + 1), int(x2max - x2min + 1)
+        if not (0 < Hr <= 4 * H and 0 < W1 <= 4 * W and 0 < W2 <= 4 * W):
+            raise CalibrationError(f"rectified images would be {W1}/{W2}x{Hr} px: calibration implausible")
+        P1n = np.array([[f, 0, cx1, 0], [0, f, cy, 0], [0, 0, 1, 0]], np.float64)
+        P2n = np.array([[f, 0, cx2, 0], [0, f, cy, 0], [0, 0, 1, 0]], np.float64)
+        m1x, m1y = cv2.initUndistortRectifyMap(calib.K1, calib.D1, R1, P1n, (W1, Hr), cv2.CV_32FC1)
+        m2x, m2y = cv2.initUndistortRectifyMap(calib.K2, calib.D2, R2, P2n, (W2, Hr), cv2.CV_32FC1)
+        uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        lr = _undistort(np.stack([uu, vv], -1), calib.K1, calib.D1, R1, P1n[:, :3])
+        return cls((W, H), R1, R2, f, cy, cx1, cx2, baseline, (W1, Hr), (W2, Hr),
+                   np.ascontiguousarray(lr[..., 0]), np.ascontiguousarray(lr[..., 1]),
+                   m1x, m1y, m2x, m2y)
+
+    def disparity_range(self, z_min_mm: float, z_max_mm: float) -> tuple[float, float]:
+        """Disparity (px) for the working range ``[z_min, z_max]`` (mm, rectified depth)."""
+        return self.f * self.baseline_mm / z_max_mm, self.f * self.baseline_mm / z_min_mm
+
+
+# --------------------------------------------------------------------------------------------
+# kernels
+
+
+@njit(cache=True, nogil=True)
+def _smooth_h_rows(phase, r, tau, out, y0, y1):  # pragma: no cover - numba
+    H, W = phase.shape
+    n = 2 * r + 1
+    s = np.empty(W, np.float32)
+    bad = np.empty(W, np.bool_)
+    for y in range(y0, y1):
+        row = phase[y]
+        for x in range(W):
+            s[x] = 0.0
+            bad[x] = x < r or x >= W - r
+        for k in range(-r, r + 1):
+            lim = tau * abs(k)
+            lo = max(0, -k)
+            hi = min(W, W - k)
+            for x in range(lo, hi):
+                q = row[x + k]
+                d = q - row[x]
+                s[x] += q
+                bad[x] |= not (abs(d) <= lim)  # NaN compares false -> bad
+        o = out[y]
+        for x in range(W):
+            o[x] = np.float32(np.nan) if bad[x] else s[x] / n
+
+
+@njit(cache=True, nogil=True)
+def _smooth_v_rows(phase, hs, r, tau, out, y0, y1):  # pragma: no cover - numba
+    H, W = phase.shape
+    n = 2 * r + 1
+    s = np.empty(W, np.float32)
+    bad = np.empty(W, np.bool_)
+    for y in range(y0, y1):
+        edge = y < r or y >= H - r
+        h = hs[y]
+        for x in range(W):
+            s[x] = 0.0
+            bad[x] = edge
+        if not edge:
+            for k in range(-r, r + 1):
+                lim = tau * abs(k)
+                q = hs[y + k]
+                for x in range(W):
+                    s[x] += q[x]
+                    bad[x] |= not (abs(q[x] - h[x]) <= lim)
+        o = out[y]
+        p = phase[y]
+        for x in range(W):
+            # full window -> 2D mean; else the horizontal mean; else the raw value
+            if not bad[x]:
+                o[x] = s[x] / n
+            elif not np.isnan(h[x]):
+                o[x] = h[x]
+            else:
+                o[x] = p[x]
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _smooth_par(phase, r, tau, hs, out, nchunks):  # pragma: no cover - numba
+    H = phase.shape[0]
+    for c in prange(nchunks):
+        _smooth_h_rows(phase, r, tau, hs, c * H // nchunks, (c + 1) * H // nchunks)
+    for c in prange(nchunks):
+        _smooth_v_rows(phase, hs, r, tau, out, c * H // nchunks, (c + 1) * H // nchunks)
+
+
+def smooth_phase(phase: np.ndarray, radius: int, tau_rad: float = 1.5) -> np.ndarray:
+    """Box-filter unwrapped phase over (2r+1)^2 windows that are fully valid and jump-free.
+
+    A pixel whose square window is not clean falls back to its horizontal (2r+1) average, and
+    if that is not clean either to its raw value, so every output is a symmetric average
+    (unbiased on locally linear phase).  ``tau_rad``: largest phase step (rad per pixel of
+    distance) accepted inside a window.  ``phase``: float32 (H, W), NaN = invalid.
+    """
+    _check_map("phase", phase)
+    if radius <= 0:
+        return phase
+    hs = np.empty_like(phase)
+    out = np.empty_like(phase)
+    _smooth_par(phase, int(radius), float(tau_rad), hs, out, NCHUNKS)
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _remap_kernel(src, mx, my, max_step, out):  # pragma: no cover - numba
+    Hr = mx.shape[0]
+    for c in prange(NCHUNKS):
+        _remap_rows(src, mx, my, max_step, out, c * Hr // NCHUNKS, (c + 1) * Hr // NCHUNKS)
+
+
+@njit(cache=True, nogil=True)
+def _remap_rows(src, mx, my, max_step, out, y0, y1):  # pragma: no cover - numba
+    H, W = src.shape
+    Wr = mx.shape[1]
+    for y in range(y0, y1):
+        for x in range(Wr):
+            sx = mx[y, x]
+            sy = my[y, x]
+            out[y, x] = np.nan
+            if not (sx >= 0.0 and sy >= 0.0 and sx <= W - 1 and sy <= H - 1):
+                continue
+            x0 = min(int(sx), W - 2)
+            y0 = min(int(sy), H - 2)
+            fx = sx - x0
+            fy = sy - y0
+            a = src[y0, x0]
+            b = src[y0, x0 + 1]
+            c = src[y0 + 1, x0]
+            d = src[y0 + 1, x0 + 1]
+            if math.isnan(a) or math.isnan(b) or math.isnan(c) or math.isnan(d):
+                continue
+            lo = min(min(a, b), min(c, d))
+            hi = max(max(a, b), max(c, d))
+            if hi - lo > max_step:
+                continue
+            out[y, x] = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+
+
+def remap_phase(phase: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, max_step_rad: float) -> np.ndarray:
+    """Resample ``phase`` (float32 (H, W), NaN invalid) at ``(map_x, map_y)`` (float32 px).
+
+    Bilinear, but only where all four neighbours are valid and span at most ``max_step_rad``;
+    elsewhere NaN (never a blend across an edge or phase jump).
+    """
+    _check_map("phase", phase)
+    if map_x.shape != map_y.shape or map_x.dtype != np.float32 or map_y.dtype != np.float32:
+        raise ParameterError("maps must be float32 arrays of one shape")
+    out = np.empty(map_x.shape, np.float32)
+    _remap_kernel(phase, map_x, map_y, float(max_step_rad), out)
+    return out
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _rowval(Rm, j0, t, x):  # pragma: no cover - numba
+    a = Rm[j0, x]
+    if t == 0.0:
+        return a
+    b = Rm[j0 + 1, x]
+    return a + (b - a) * t
+
+
+@njit(cache=True, nogil=True)
+def _find_crossing(Rm, j0, t, p, xg, xlo, xhi, gmax, max_walk):  # pragma: no cover - numba
+    """Sub-pixel x in [xlo, xhi) where the (row-interpolated) phase crosses p; -1 if none.
+
+    Returns (x, n_candidates_in_scan) ; walks from xg first, then scans the range.
+    """
+    Wr = Rm.shape[1]
+    lo = max(xlo, 0)
+    hi = min(xhi, Wr - 1)
+    if hi <= lo:
+        return -1.0, 0
+    i = int(math.floor(xg))
+    if i < lo:
+        i = lo
+    if i >= hi:
+        i = hi - 1
+    a = _rowval(Rm, j0, t, i)
+    b = _rowval(Rm, j0, t, i + 1)
+    for _ in range(max_walk):
+        if math.isnan(a) or math.isnan(b):
+            break
+        if a <= p and p <= b:
+            if b - a <= gmax and b > a:
+                return i + (p - a) / (b - a), 1
+            break
+        if p < a:
+            if i <= lo:
+                break
+            i -= 1
+            b = a
+            a = _rowval(Rm, j0, t, i)
+        else:
+            if i + 1 >= hi:
+                break
+            i += 1
+            a = b
+            b = _rowval(Rm, j0, t, i + 1)
+    # scan the allowed range: take the crossing nearest the guess, count the candidates
+    best = -1.0
+    bestd = 1e30
+    n = 0
+    a = _rowval(Rm, j0, t, lo)
+    for k in range(lo, hi):
+        b = _rowval(Rm, j0, t, k + 1)
+        if not (math.isnan(a) or math.isnan(b)) and a <= p and p <= b and b > a and b - a <= gmax:
+            xs = k + (p - a) / (b - a)
+            n += 1
+            dd = abs(xs - xg)
+            if dd < bestd:
+                bestd = dd
+                best = xs
+        a = b
+    return best, n
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _match_left_kernel(phase, lu, lv, Rm, dmin, dmax, cxo, gmax, max_walk, xr_out):  # pragma: no cover
+    H = phase.shape[0]
+    for c in prange(NCHUNKS):
+        _match_left_rows(phase, lu, lv, Rm, dmin, dmax, cxo, gmax, max_walk, xr_out,
+                         c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+
+@njit(cache=True, nogil=True)
+def _match_left_rows(phase, lu, lv, Rm, dmin, dmax, cxo, gmax, max_walk, xr_out, y0, y1):  # pragma: no cover
+    W = phase.shape[1]
+    Hr = Rm.shape[0]
+    for y in range(y0, y1):
+        have = False
+        dprev = 0.5 * (dmin + dmax)
+        for x in range(W):
+            xr_out[y, x] = np.nan
+            p = phase[y, x]
+            if math.isnan(p):
+                continue
+            ur = lu[y, x]
+            vr = lv[y, x]
+            j0 = int(math.floor(vr))
+            t = vr - j0
+            if j0 < 0 or j0 + 1 >= Hr:
+                continue
+            # right x = ur - cxo - d, cxo = cx1 - cx2
+            base = ur - cxo
+            xlo = int(math.floor(base - dmax))
+            xhi = int(math.ceil(base - dmin)) + 1
+            xg = base - (dprev if have else 0.5 * (dmin + dmax))
+            xs, n = _find_crossing(Rm, j0, t, p, xg, xlo, xhi, gmax, max_walk if have else 0)
+            if xs < 0.0:
+                continue
+            if not have and n > 1:
+                continue  # ambiguous with no neighbour to prefer one crossing
+            xr_out[y, x] = xs
+            dprev = base - xs
+            have = True
+
+
+def match_left(phase_left: np.ndarray, rect: Rectification, right_rect_phase: np.ndarray,
+               dmin: float, dmax: float, gmax: float, max_walk: int = 24) -> np.ndarray:
+    """Right rectified x (float32 (H, W), NaN where unmatched) for every left pixel."""
+    _check_map("phase_left", phase_left)
+    _check_map("right_rect_phase", right_rect_phase)
+    out = np.empty(phase_left.shape, np.float32)
+    _match_left_kernel(phase_left, rect.left_u, rect.left_v, right_rect_phase, float(dmin), float(dmax),
+                       float(rect.cx1 - rect.cx2), float(gmax), int(max_walk), out)
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _match_rows_kernel(Rm, Lm, dmin, dmax, cxo, gmax, max_walk, d_out):  # pragma: no cover - numba
+    Hr = Rm.shape[0]
+    for c in prange(NCHUNKS):
+        _match_rows_rows(Rm, Lm, dmin, dmax, cxo, gmax, max_walk, d_out,
+                         c * Hr // NCHUNKS, (c + 1) * Hr // NCHUNKS)
+
+
+@njit(cache=True, nogil=True)
+def _match_rows_rows(Rm, Lm, dmin, dmax, cxo, gmax, max_walk, d_out, y0, y1):  # pragma: no cover
+    Wr = Rm.shape[1]
+    for y in range(y0, y1):
+        have = False
+        dprev = 0.0
+        for x in range(Wr):
+            d_out[y, x] = np.nan
+            p = Rm[y, x]
+            if math.isnan(p):
+                continue
+            base = x + cxo  # left rectified x = x + cxo + d
+            xlo = int(math.floor(base + dmin))
+            xhi = int(math.ceil(base + dmax)) + 1
+            xg = base + (dprev if have else 0.5 * (dmin + dmax))
+            xs, n = _find_crossing(Lm, y, 0.0, p, xg, xlo, xhi, gmax, max_walk if have else 0)
+            if xs < 0.0 or (not have and n > 1):
+                continue
+            d_out[y, x] = xs - base
+            dprev = xs - base
+            have = True
+
+
+def match_rows(right_rect: np.ndarray, left_rect: np.ndarray, rect: Rectification, dmin: float,
+               dmax: float, gmax: float, max_walk: int = 24) -> np.ndarray:
+    """Disparity (px, float32 on the right rectified grid, NaN unmatched) right -> left."""
+    _check_map("right_rect", right_rect)
+    _check_map("left_rect", left_rect)
+    out = np.empty(right_rect.shape, np.float32)
+    _match_rows_kernel(right_rect, left_rect, float(dmin), float(dmax), float(rect.cx1 - rect.cx2),
+                       float(gmax), int(max_walk), out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _project_x(px, py, pz, KP, DP, RP, TP):  # pragma: no cover - numba
+    """Projector coordinate x = u + 0.5 (projector px) of a left-frame point (OpenCV model,
+    radial k1 k2 k3 [k4 k5 k6 rational] and tangential p1 p2)."""
+    qx = RP[0, 0] * px + RP[0, 1] * py + RP[0, 2] * pz + TP[0]
+    qy = RP[1, 0] * px + RP[1, 1] * py + RP[1, 2] * pz + TP[1]
+    qz = RP[2, 0] * px + RP[2, 1] * py + RP[2, 2] * pz + TP[2]
+    if qz <= 0.0:
+        return -1e9
+    a = qx / qz
+    b = qy / qz
+    r2 = a * a + b * b
+    num = 1.0 + r2 * (DP[0] + r2 * (DP[1] + r2 * DP[4]))
+    den = 1.0 + r2 * (DP[5] + r2 * (DP[6] + r2 * DP[7]))
+    rad = num / den
+    xd = a * rad + 2.0 * DP[2] * a * b + DP[3] * (r2 + 2.0 * a * a)
+    yd = b * rad + DP[2] * (r2 + 2.0 * b * b) + 2.0 * DP[3] * a * b
+    return KP[0, 0] * xd + KP[0, 1] * yd + KP[0, 2] + 0.5
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _triangulate_kernel(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmin, zmax,
+                        proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid):  # pragma: no cover
+    H = xr.shape[0]
+    for c in prange(NCHUNKS):
+        _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmin, zmax,
+                          proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid,
+                          c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+
+@njit(cache=True, nogil=True)
+def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmin, zmax,
+                      proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid, y0, y1):  # pragma: no cover
+    W = xr.shape[1]
+    Hr, Wr = dR.shape
+    for y in range(y0, y1):
+        for x in range(W):
+            pts[y, x, 0] = np.nan
+            pts[y, x, 1] = np.nan
+            pts[y, x, 2] = np.nan
+            resid[y, x] = np.nan
+            xs = xr[y, x]
+            if math.isnan(xs):
+                continue
+            ur = lu[y, x]
+            vr = lv[y, x]
+            d = (ur - cx1) - (xs - cx2)
+            if lr_tol > 0.0:
+                # back-match at the right position: bilinear-ish, nearest row pair
+                j0 = int(math.floor(vr))
+                i0 = int(math.floor(xs))
+                if j0 < 0 or j0 + 1 >= Hr or i0 < 0 or i0 + 1 >= Wr:
+                    continue
+                fy = vr - j0
+                fx = xs - i0
+                sw = 0.0
+                sd = 0.0
+                for jj in range(2):
+                    wy = fy if jj == 1 else 1.0 - fy
+                    for ii in range(2):
+                        wx = fx if ii == 1 else 1.0 - fx
+                        q = dR[j0 + jj, i0 + ii]
+                        if not math.isnan(q) and wx * wy > 0.0:
+                            sw += wx * wy
+                            sd += wx * wy * q
+                if sw < 0.5:
+                    continue
+                r = abs(sd / sw - d)
+                if r > lr_tol:
+                    continue
+                resid[y, x] = r
+            else:
+                resid[y, x] = 0.0
+            if d <= 0.0:
+                continue
+            Z = f * baseline / d
+            if Z < zmin or Z > zmax:
+                continue
+            X = (ur - cx1) * Z / f
+            Y = (vr - cy) * Z / f
+            # left frame = R1^T * rectified
+            px = R1[0, 0] * X + R1[1, 0] * Y + R1[2, 0] * Z
+            py = R1[0, 1] * X + R1[1, 1] * Y + R1[2, 1] * Z
+            pz = R1[0, 2] * X + R1[1, 2] * Y + R1[2, 2] * Z
+            if proj_tol > 0.0:
+                # trinocular check: the point must lie on the projector stripe its phase names
+                xe = _project_x(px, py, pz, KP, DP, RP, TP)
+                xd = phase[y, x] * pscale + porigin
+                if not (abs(xe - xd) <= proj_tol):
+                    continue
+            pts[y, x, 0] = px
+            pts[y, x, 1] = py
+            pts[y, x, 2] = pz
+
+
+@dataclass(frozen=True)
+class ProjectorCheck:
+    """Trinocular check against a calibrated projector: a point whose projector coordinate
+    (through the projector model) differs from the decoded one by more than ``tolerance_px``
+    projector px is a false match (typically a 'ghost' in an occlusion, where the left pixel
+    and a right pixel that see different surfaces share a phase).  ``phase_scale`` /
+    ``phase_origin`` turn the decoded phase into the projector coordinate x (px)."""
+
+    tolerance_px: float
+    K: np.ndarray
+    D: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+    phase_scale: float
+    phase_origin: float
+
+    @classmethod
+    def from_calibration(cls, calib: StereoCalibration, period_px: float, origin_px: float,
+                         tolerance_px: float) -> ProjectorCheck | None:
+        p = calib.projector
+        if p is None or tolerance_px <= 0 or p.D.size > 8:
+            return None
+        D = np.zeros(8)
+        D[: p.D.size] = p.D
+        return cls(float(tolerance_px), np.ascontiguousarray(p.K, np.float64), D,
+                   np.ascontiguousarray(p.R, np.float64), np.ascontiguousarray(p.T, np.float64),
+                   period_px / (2.0 * math.pi), float(origin_px))
+
+
+def triangulate(xr: np.ndarray, rect: Rectification, dR: np.ndarray, lr_tolerance_px: float,
+                z_min_mm: float, z_max_mm: float, *, phase: np.ndarray | None = None,
+                projector: ProjectorCheck | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Points (H, W, 3) float32 mm in the left camera frame (NaN x = none) and LR residual (px).
+
+    ``projector`` (with the left camera's decoded, unfiltered ``phase``) enables the
+    trinocular check.
+    """
+    H, W = xr.shape
+    pts = np.empty((H, W, 3), np.float32)
+    resid = np.empty((H, W), np.float32)
+    if projector is not None and phase is not None:
+        pc = projector
+        args = (pc.tolerance_px, phase, pc.phase_scale, pc.phase_origin, pc.K, pc.D, pc.R, pc.T)
+    else:
+        z3 = np.zeros((3, 3))
+        args = (0.0, xr, 1.0, 0.0, z3, np.zeros(8), z3, np.zeros(3))
+    _triangulate_kernel(xr, rect.left_u, rect.left_v, dR, float(lr_tolerance_px), rect.f, rect.cx1,
+                        rect.cx2, rect.cy, rect.baseline_mm, np.ascontiguousarray(rect.R1),
+                        float(z_min_mm), float(z_max_mm), *args, pts, resid)
+    return pts, resid
+
+
+@njit(cache=True, nogil=True)
+def _outlier_rows(z, r, max_dz, min_support, keep, y0, y1):  # pragma: no cover - numba
+    H, W = z.shape
+    cnt = np.empty(W, np.int32)
+    for y in range(y0, y1):
+        zc = z[y]
+        for x in range(W):
+            cnt[x] = 0
+        for dy in range(-r, r + 1):
+            yy = y + dy
+            if yy < 0 or yy >= H:
+                continue
+            zn = z[yy]
+            for dx in range(-r, r + 1):
+                if dx == 0 and dy == 0:
+                    continue
+                lim = max_dz * max(abs(dx), abs(dy))
+                lo = max(0, -dx)
+                hi = min(W, W - dx)
+                for x in range(lo, hi):
+                    cnt[x] += np.int32(abs(zn[x + dx] - zc[x]) <= lim)  # NaN -> no support
+        for x in range(W):
+            keep[y, x] = (cnt[x] >= min_support) and not np.isnan(zc[x])
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _outlier_kernel(z, r, max_dz, min_support, keep):  # pragma: no cover - numba
+    H = z.shape[0]
+    for c in prange(NCHUNKS):
+        _outlier_rows(z, r, max_dz, min_support, keep, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+
+def remove_outliers(pts: np.ndarray, radius: int, max_dz_mm: float, min_support: int) -> np.ndarray:
+    """Mask of points with at least ``min_support`` neighbours (within ``radius`` px) whose depth
+    differs by at most ``max_dz_mm`` per pixel of distance."""
+    keep = np.empty(pts.shape[:2], np.bool_)
+    z = np.ascontiguousarray(pts[..., 2])
+    _outlier_kernel(z, int(radius), float(max_dz_mm), int(min_support), keep)
+    return keep
+
+
+def _check_map(name: str, a: np.ndarray) -> None:
+    if not isinstance(a, np.ndarray) or a.ndim != 2 or a.dtype != np.float32:
+        raise ParameterError(f"{name} must be a float32 (H, W) array")
+    if not a.flags.c_contiguous:
+        raise ParameterError(f"{name} must be C-contiguous")
