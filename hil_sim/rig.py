@@ -14,7 +14,7 @@ import numpy as np
 
 from scanner.calib import ProjectorModel, StereoCalibration
 
-__all__ = ["DEFAULT_IMAGE_SIZE", "default_rig", "rotation_y"]
+__all__ = ["DEFAULT_IMAGE_SIZE", "default_rig", "rig_from_params", "rotation_y"]
 
 DEFAULT_IMAGE_SIZE = (1280, 800)
 
@@ -37,8 +37,9 @@ def default_rig(baseline_mm: float = 60.0, toe_in_deg: float = 4.0, serial: str 
     D1 = np.array([-0.085, 0.062, 0.0004, -0.0003, -0.011])
     K2 = np.array([[1098.2, 0, 636.9], [0, 1098.5, 403.6], [0, 0, 1]])
     D2 = np.array([-0.079, 0.055, -0.0002, 0.0005, -0.008])
-    # the right camera is rotated towards the left one (toe-in) and slightly rolled
-    rvec = np.array([0.0015, -math.radians(2 * toe_in_deg), 0.002])
+    # the right camera is rotated towards the left one (toe-in: its optical axis R^T e_z leans
+    # towards -x, crossing the left camera's axis near baseline / tan(2 toe_in)) and slightly rolled
+    rvec = np.array([0.0015, math.radians(2 * toe_in_deg), 0.002])
     R, _ = cv2.Rodrigues(rvec)
     c_right = np.array([baseline_mm, 0.4, -0.6])
     R, T = _world_to_cam(c_right, R)
@@ -46,8 +47,30 @@ def default_rig(baseline_mm: float = 60.0, toe_in_deg: float = 4.0, serial: str 
     KP = np.array([[1350.0 * pw / 1280, 0, pw / 2 - 0.5 + 3.0], [0, 1350.0 * pw / 1280, ph / 2 - 0.5 - 2.0],
                    [0, 0, 1]])
     DP = np.array([-0.03, 0.01, 0.0, 0.0, 0.0])
-    RP, _ = cv2.Rodrigues(np.array([0.001, -math.radians(toe_in_deg), 0.0]))
+    RP, _ = cv2.Rodrigues(np.array([0.001, math.radians(toe_in_deg), 0.0]))  # toed in likewise
     RP, TP = _world_to_cam(np.array([baseline_mm / 2, -8.0, 0.0]), RP)
     proj = ProjectorModel(pw, ph, KP, DP, RP, TP)
     return StereoCalibration(w, h, K1, D1, K2, D2, R, T, proj,
                              {"device_serial": serial, "source": "hil_sim ground truth"})
+
+
+def rig_from_params(params: dict[str, str] | None = None) -> StereoCalibration:
+    """The true rig of a simulated unit described by ``sim://`` URL parameters: ``serial``,
+    ``baseline`` (mm, 20..200) and ``toe_in`` (deg, 0..15); others are ignored (``seed`` is the
+    scene's seed and does not change the unit)."""
+    from scanner.errors import ParameterError
+
+    params = dict(params or {})
+    kw: dict[str, object] = {}
+    if "serial" in params:
+        kw["serial"] = str(params["serial"])
+    for key, arg, lo, hi in (("baseline", "baseline_mm", 20.0, 200.0), ("toe_in", "toe_in_deg", 0.0, 15.0)):
+        if key in params:
+            try:
+                v = float(params[key])
+            except ValueError as exc:
+                raise ParameterError(f"URL parameter {key}={params[key]!r} is not a number") from exc
+            if not (lo <= v <= hi):
+                raise ParameterError(f"URL parameter {key}={v:g} is outside [{lo:g}, {hi:g}]")
+            kw[arg] = v
+    return default_rig(**kw)  # type: ignore[arg-type]

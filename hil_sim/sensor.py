@@ -11,6 +11,15 @@ Signal chain per pixel (EMVA 1288 release 4, linear model):
 
 The renderer produces ``mu_p`` directly in photons per pixel per exposure.  The defaults are
 the issue's floor: 10,000 e- full well over 10 bits, 4 e- read noise - never cleaner.
+
+Noise generation (:meth:`SensorModel.expose`) runs in a numba kernel with a counter-based
+generator keyed by an integer (or drawn from a ``numpy.random.Generator``), so a frame is
+bit-identical for the same key.  Shot noise is exact Poisson below 12 e- and Gaussian with the
+Poisson variance above (indistinguishable there, and 10x faster).  ``noise`` scales the
+temporal noise's standard deviation (shot and read) by that factor: the EMVA prediction is then
+
+    mean DN     = K * mu_e + black_level                          (below saturation)
+    variance DN = K**2 * noise**2 * (sigma_read**2 + mu_e) + 1/12  (quantisation)
 """
 
 from __future__ import annotations
@@ -58,15 +67,38 @@ class SensorModel:
         """Mean electrons for a mean photon count (no noise)."""
         return self.quantum_efficiency * np.asarray(photons, np.float64) + self.dark_current_e
 
-    def expose(self, photons: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """One noisy exposure: mean photons per pixel -> raw uint16 DN."""
+    def mean_dn(self, photons: np.ndarray) -> np.ndarray:
+        """EMVA prediction of the mean raw value (DN) for mean photons, ignoring saturation."""
+        return self.gain_dn_per_e * self.electrons(photons) + self.black_level_dn
+
+    def variance_dn(self, photons: np.ndarray, noise: float = 1.0) -> np.ndarray:
+        """EMVA prediction of the temporal variance (DN^2) below saturation."""
         mu_e = self.electrons(photons)
-        if np.any(~np.isfinite(mu_e)) or np.any(mu_e < 0):
+        return self.gain_dn_per_e**2 * noise**2 * (self.read_noise_e**2 + mu_e) + 1.0 / 12.0
+
+    def photons_for_fraction(self, fraction: float) -> float:
+        """Mean photons per pixel that fill ``fraction`` of the full well."""
+        return (fraction * self.full_well_e - self.dark_current_e) / self.quantum_efficiency
+
+    def expose(self, photons: np.ndarray, key: int | np.random.Generator, noise: float = 1.0) -> np.ndarray:
+        """One noisy exposure: mean photons per pixel (any shape) -> raw uint16 DN, same shape.
+
+        ``key``: integer noise key (bit-identical output for the same key) or a Generator to draw
+        one from; ``noise``: multiplier of the temporal noise's standard deviation (>= 0).
+        """
+        from hil_sim._kernels import expose_kernel
+
+        if isinstance(key, np.random.Generator):
+            key = int(key.integers(0, 2**63))
+        if not (0.0 <= float(noise) <= 100.0):
+            raise ParameterError(f"noise multiplier {noise} must be in [0, 100]")
+        photons = np.asarray(photons)
+        mu_e = np.ascontiguousarray(self.electrons(photons), np.float64).ravel()
+        if not np.all(np.isfinite(mu_e)) or np.any(mu_e < 0):
             raise ParameterError("photon counts must be finite and non-negative")
-        # Poisson of a huge mean would overflow; everything above 4x full well saturates anyway.
-        n = rng.poisson(np.minimum(mu_e, 4 * self.full_well_e)).astype(np.float64)
-        if self.read_noise_e > 0:
-            n += rng.normal(0.0, self.read_noise_e, size=n.shape)
-        n = np.clip(n, 0.0, self.full_well_e)
-        dn = np.rint(n * self.gain_dn_per_e) + self.black_level_dn
-        return np.clip(dn, 0, self.max_dn).astype(np.uint16)
+        np.minimum(mu_e, 4 * self.full_well_e, out=mu_e)  # everything above saturates anyway
+        out = np.empty(mu_e.shape, np.uint16)
+        expose_kernel(mu_e, int(key) & 0x7FFFFFFFFFFFFFFF, float(noise), float(self.read_noise_e),
+                      float(self.full_well_e), float(self.gain_dn_per_e), int(self.black_level_dn),
+                      int(self.max_dn), out)
+        return out.reshape(photons.shape)

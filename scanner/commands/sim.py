@@ -1,0 +1,129 @@
+"""``scanner sim``: the simulator's tools.
+
+``scanner sim capture --scene head --distance 350 --seed 1 --out DIR [--noise X] [--param k=v]
+[pattern options] [--json]``
+    renders a capture folder (capture.json, calibration.yaml = the rig's true calibration,
+    left/, right/) plus ``ground_truth/`` (docs/simulator.md).
+``scanner sim truth [--device URL] --out true.yaml``
+    writes the simulated unit's true rig calibration (for ``sim://`` URLs: ``serial``,
+    ``baseline`` and ``toe_in`` parameters are honoured).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+from scanner.commands.patterns import add_pattern_options, pattern_set_from_args
+from scanner.errors import ParameterError
+
+__all__ = ["register"]
+
+
+def _parse_params(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ParameterError(f"--param {item!r} is not KEY=VALUE")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
+class _Progress:
+    """One-line progress on stderr for the long steps (quiet with --json unless a TTY)."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.t0 = time.perf_counter()
+
+    def __call__(self, step: str, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        el = time.perf_counter() - self.t0
+        if step == "geometry":
+            msg = "casting geometry..." if done == 0 else f"geometry ready ({el:.1f} s)"
+        else:
+            bar = "#" * int(20 * done / max(total, 1))
+            msg = f"rendering frames [{bar:<20}] {done}/{total} ({el:.1f} s)"
+        end = "\n" if (step == "geometry" and done) or (step != "geometry" and done == total) else ""
+        print(f"\r{msg}", end=end, file=sys.stderr, flush=True)
+
+
+def run_capture(args: argparse.Namespace) -> int:
+    from hil_sim.render import simulate_capture, write_sim_capture
+
+    params = _parse_params(args.param)
+    pset = pattern_set_from_args(args)
+    prog = _Progress(not args.quiet)
+    t0 = time.perf_counter()
+    res = simulate_capture(args.scene, args.distance, args.seed, pattern_set=pset, noise=args.noise,
+                           progress=prog, **params)
+    if not args.quiet:
+        print("writing capture folder...", file=sys.stderr, flush=True)
+    write_sim_capture(args.out, res, overwrite=args.overwrite)
+    total = time.perf_counter() - t0
+    gt = res.ground_truth
+    summary = {
+        "ok": True, "out": str(args.out), "scene": args.scene, "distance_mm": args.distance,
+        "seed": args.seed, "noise": args.noise, "frames": len(res.capture.sequence),
+        "valid_pixels": int(gt.left.valid.sum()), "hit_pixels": int(gt.left.hit.sum()),
+        "timings_s": {**{k: round(v, 3) for k, v in res.timings_s.items()}, "total": round(total, 3)},
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"wrote {summary['frames']} frames of scene {args.scene!r} at {args.distance:g} mm to "
+              f"{args.out} ({summary['valid_pixels']} valid left pixels, {total:.1f} s)")
+    return 0
+
+
+def run_truth(args: argparse.Namespace) -> int:
+    from hil_sim.rig import rig_from_params
+    from scanner.calib import save_calibration
+    from scanner.registry import parse_url
+
+    url = args.device or "sim://"
+    parsed = parse_url(url)
+    if parsed.scheme != "sim":
+        raise ParameterError(f"--device {url!r}: only simulated units (sim://) have a known true calibration")
+    rig = rig_from_params(parsed.params)
+    save_calibration(rig, args.out)
+    if args.json:
+        print(json.dumps({"ok": True, "out": str(args.out), "device": url,
+                          "calibration_id": rig.calibration_id, "baseline_mm": rig.baseline_mm}))
+    else:
+        print(f"wrote the true calibration of {url} to {args.out} (baseline {rig.baseline_mm:.3f} mm)")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from hil_sim.scenes import SCENE_NAMES
+
+    p = sub.add_parser("sim", help="simulator tools: render captures, reveal the true calibration")
+    ss = p.add_subparsers(dest="sim_command", metavar="SUBCOMMAND")
+    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+    c = ss.add_parser("capture", help="render a simulated capture folder with ground truth")
+    c.add_argument("--scene", default="head", help=f"scene name ({', '.join(SCENE_NAMES)})")
+    c.add_argument("--distance", type=float, default=350.0, help="distance along the optical axis (mm)")
+    c.add_argument("--seed", type=int, default=1, help="scene and noise seed")
+    c.add_argument("--noise", type=float, default=1.0, help="sensor noise multiplier (1 = physical)")
+    c.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="scene parameter, e.g. tilt_x_deg=20 or radius_mm=25 (repeatable)")
+    c.add_argument("--out", required=True, help="output capture folder")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing non-empty folder")
+    c.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    add_pattern_options(c)
+    c.add_argument("--json", action="store_true", help="print a JSON summary")
+    c.set_defaults(func=run_capture)
+    t = ss.add_parser("truth", help="write the simulated unit's true rig calibration")
+    t.add_argument("--device", default="sim://", help="device URL (sim://?serial=...&baseline=...)")
+    t.add_argument("--out", required=True, help="output calibration YAML")
+    t.add_argument("--json", action="store_true", help="print a JSON summary")
+    t.set_defaults(func=run_truth)
