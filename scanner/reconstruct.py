@@ -47,11 +47,14 @@ class ReconstructParams:
     ``min_modulation_ratio``: B / mean level below this is unusable (0.04);
     ``reject_saturated``: drop pixels where a phase frame hit full scale (True);
     ``smooth_radius``: box radius (px) of the phase filter, 0 = off (2: 5 x 5);
+    ``smooth_max_bias``: the (2r+1) mean is used only where it differs from the 3-mean by at most
+    this many projector px (i.e. where the phase is nearly linear), which bounds the filter's
+    bias on strongly curved parts and silhouettes (0.02);
     ``z_min_mm`` / ``z_max_mm``: working range searched (rectified depth, mm; 150 / 1500);
     ``max_step_proj_px``: largest change of projector coordinate between neighbouring camera
     pixels accepted as one surface, in projector px (2.5, about three times the nominal slope of
     the default rig; larger jumps are silhouettes or occlusions and are never interpolated);
-    ``lr_tolerance_px``: left-right disparity disagreement above this drops the point (0.5;
+    ``lr_tolerance_px``: left-right disparity disagreement above this drops the point (0.3;
     0 disables the check);
     ``projector_tolerance_px``: with a calibrated projector block, a point whose projector
     coordinate disagrees with its decoded phase by more than this (projector px) is a false
@@ -66,13 +69,14 @@ class ReconstructParams:
     min_modulation_ratio: float = 0.04
     reject_saturated: bool = True
     smooth_radius: int = 2
+    smooth_max_bias: float = 0.04
     z_min_mm: float = 150.0
     z_max_mm: float = 1500.0
-    max_step_proj_px: float = 2.5
-    lr_tolerance_px: float = 0.5
+    max_step_proj_px: float = 6.0
+    lr_tolerance_px: float = 0.3
     projector_tolerance_px: float = 3.0
     outlier_radius: int = 1
-    outlier_max_dz_mm: float = 1.5
+    outlier_max_dz_mm: float = 2.5
     outlier_min_support: int = 3
 
     def __post_init__(self) -> None:
@@ -85,6 +89,7 @@ class ReconstructParams:
             need(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v < 1, f"{name}={v!r} must be in [0, 1)")
         need(isinstance(self.smooth_radius, int) and 0 <= self.smooth_radius <= 8,
              f"smooth_radius={self.smooth_radius!r} must be an integer in [0, 8] px")
+        need(self.smooth_max_bias > 0, f"smooth_max_bias={self.smooth_max_bias} must be > 0 projector px")
         need(0 < self.z_min_mm < self.z_max_mm <= 1e5,
              f"z range [{self.z_min_mm}, {self.z_max_mm}] mm must satisfy 0 < z_min < z_max")
         need(0 < self.max_step_proj_px <= 64,
@@ -121,6 +126,8 @@ class Reconstruction:
     #: decode of each camera (scanner.decode.DecodeResult)
     left_decode: Any = None
     right_decode: Any = None
+    #: per-stage (H, W) bool masks of the left pixels: "matched", "triangulated", "kept"
+    masks: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 class Reconstructor:
@@ -200,8 +207,9 @@ class Reconstructor:
         if self._phase_decreasing(phr):
             phl, phr = -phl, -phr
         if p.smooth_radius > 0:
-            phl = _stereo.smooth_phase(phl, p.smooth_radius, self.tau)
-            phr = _stereo.smooth_phase(phr, p.smooth_radius, self.tau)
+            kappa = 2.0 * math.pi * p.smooth_max_bias / self.plan.period_px
+            phl = _stereo.smooth_phase(phl, p.smooth_radius, self.tau, kappa)
+            phr = _stereo.smooth_phase(phr, p.smooth_radius, self.tau, kappa)
         lap("filter")
         r = self.rect
         right_rect = _stereo.remap_phase(phr, r.right_map_x, r.right_map_y, 1.5 * self.gmax)
@@ -250,7 +258,8 @@ class Reconstructor:
             "points": len(cloud),
         }
         stats["rejected_lr"] = stats["matched"] - stats["triangulated"]
-        return Reconstruction(cloud, timings, stats, point_map, dl, dr)
+        masks = {"matched": ~np.isnan(xr), "triangulated": have, "kept": keep}
+        return Reconstruction(cloud, timings, stats, point_map, dl, dr, masks)
 
     @staticmethod
     def _phase_decreasing(phase: np.ndarray) -> bool:

@@ -158,55 +158,81 @@ class Rectification:
 
 
 @njit(cache=True, nogil=True)
-def _smooth_h_rows(phase, r, tau, out, y0, y1):  # pragma: no cover - numba
+def _smooth_h_rows(phase, r, tau, kappa, out, y0, y1):  # pragma: no cover - numba
     H, W = phase.shape
     n = 2 * r + 1
     s = np.empty(W, np.float32)
+    s1 = np.empty(W, np.float32)
     bad = np.empty(W, np.bool_)
+    bad1 = np.empty(W, np.bool_)
     for y in range(y0, y1):
         row = phase[y]
         for x in range(W):
             s[x] = 0.0
+            s1[x] = 0.0
             bad[x] = x < r or x >= W - r
+            bad1[x] = x < 1 or x >= W - 1
         for k in range(-r, r + 1):
             lim = tau * abs(k)
             lo = max(0, -k)
             hi = min(W, W - k)
             for x in range(lo, hi):
                 q = row[x + k]
-                d = q - row[x]
+                b = not (abs(q - row[x]) <= lim)  # NaN compares false -> bad
                 s[x] += q
-                bad[x] |= not (abs(d) <= lim)  # NaN compares false -> bad
+                bad[x] |= b
+                if k >= -1 and k <= 1:
+                    s1[x] += q
+                    bad1[x] |= b
         o = out[y]
         for x in range(W):
-            o[x] = np.float32(np.nan) if bad[x] else s[x] / n
+            m1 = s1[x] / 3.0
+            if not bad[x] and abs(s[x] / n - m1) <= kappa:
+                o[x] = s[x] / n
+            elif not bad1[x]:
+                o[x] = m1
+            else:
+                o[x] = np.nan
 
 
 @njit(cache=True, nogil=True)
-def _smooth_v_rows(phase, hs, r, tau, out, y0, y1):  # pragma: no cover - numba
+def _smooth_v_rows(phase, hs, r, tau, kappa, out, y0, y1):  # pragma: no cover - numba
     H, W = phase.shape
     n = 2 * r + 1
     s = np.empty(W, np.float32)
+    s1 = np.empty(W, np.float32)
     bad = np.empty(W, np.bool_)
+    bad1 = np.empty(W, np.bool_)
     for y in range(y0, y1):
-        edge = y < r or y >= H - r
         h = hs[y]
         for x in range(W):
             s[x] = 0.0
-            bad[x] = edge
-        if not edge:
-            for k in range(-r, r + 1):
-                lim = tau * abs(k)
-                q = hs[y + k]
-                for x in range(W):
-                    s[x] += q[x]
-                    bad[x] |= not (abs(q[x] - h[x]) <= lim)
+            s1[x] = 0.0
+            bad[x] = y < r or y >= H - r
+            bad1[x] = y < 1 or y >= H - 1
+        for k in range(-r, r + 1):
+            yy = y + k
+            if yy < 0 or yy >= H:
+                continue
+            lim = tau * abs(k)
+            q = hs[yy]
+            for x in range(W):
+                b = not (abs(q[x] - h[x]) <= lim)
+                s[x] += q[x]
+                bad[x] |= b
+                if k >= -1 and k <= 1:
+                    s1[x] += q[x]
+                    bad1[x] |= b
         o = out[y]
         p = phase[y]
         for x in range(W):
-            # full window -> 2D mean; else the horizontal mean; else the raw value
-            if not bad[x]:
+            m1 = s1[x] / 3.0
+            # full clean window with little curvature -> 2D mean; else the 3-mean; else the
+            # horizontal mean; else the raw value (every choice is a symmetric average)
+            if not bad[x] and abs(s[x] / n - m1) <= kappa:
                 o[x] = s[x] / n
+            elif not bad1[x]:
+                o[x] = m1
             elif not np.isnan(h[x]):
                 o[x] = h[x]
             else:
@@ -214,28 +240,32 @@ def _smooth_v_rows(phase, hs, r, tau, out, y0, y1):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _smooth_par(phase, r, tau, hs, out, nchunks):  # pragma: no cover - numba
+def _smooth_par(phase, r, tau, kappa, hs, out, nchunks):  # pragma: no cover - numba
     H = phase.shape[0]
     for c in prange(nchunks):
-        _smooth_h_rows(phase, r, tau, hs, c * H // nchunks, (c + 1) * H // nchunks)
+        _smooth_h_rows(phase, r, tau, kappa, hs, c * H // nchunks, (c + 1) * H // nchunks)
     for c in prange(nchunks):
-        _smooth_v_rows(phase, hs, r, tau, out, c * H // nchunks, (c + 1) * H // nchunks)
+        _smooth_v_rows(phase, hs, r, tau, kappa, out, c * H // nchunks, (c + 1) * H // nchunks)
 
 
-def smooth_phase(phase: np.ndarray, radius: int, tau_rad: float = 1.5) -> np.ndarray:
-    """Box-filter unwrapped phase over (2r+1)^2 windows that are fully valid and jump-free.
+def smooth_phase(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
+                 kappa_rad: float = 1e9) -> np.ndarray:
+    """Separable box filter of unwrapped phase over clean (valid, jump-free), nearly linear windows.
 
-    A pixel whose square window is not clean falls back to its horizontal (2r+1) average, and
-    if that is not clean either to its raw value, so every output is a symmetric average
-    (unbiased on locally linear phase).  ``tau_rad``: largest phase step (rad per pixel of
-    distance) accepted inside a window.  ``phase``: float32 (H, W), NaN = invalid.
+    Each pass (horizontal, then vertical) uses the (2r+1) mean where the window is clean and
+    differs from the 3-mean by at most ``kappa_rad`` (i.e. the phase is close to linear there:
+    for a quadratic the difference is (r(r+1) - 2) / 6 times the second difference, so this
+    bounds the filter's bias on curved surfaces and silhouettes), else the 3-mean, else the
+    raw value.  Every output is a symmetric average, unbiased on locally linear phase.
+    ``tau_rad``: largest phase step (rad per pixel of distance) accepted inside a window.
+    ``phase``: float32 (H, W), NaN = invalid.
     """
     _check_map("phase", phase)
     if radius <= 0:
         return phase
     hs = np.empty_like(phase)
     out = np.empty_like(phase)
-    _smooth_par(phase, int(radius), float(tau_rad), hs, out, NCHUNKS)
+    _smooth_par(phase, int(radius), float(tau_rad), float(kappa_rad), hs, out, NCHUNKS)
     return out
 
 

@@ -1,0 +1,143 @@
+"""Benchmark: decode + triangulation of one 1280x800 stereo capture vs OpenCV's GrayCodePattern.
+
+Prints, from one run of this script:
+
+* our reconstruction (decode of both cameras + filter + rectify + match + triangulate +
+  outlier removal), frames already in memory: median / min of ``--runs`` runs after warm-up,
+  per step;
+* ``cv2.structured_light.GrayCodePattern.decode`` on a stereo pair of the same size (its own
+  42-odd pattern images, generated with ``generate`` + ``getImagesForShadowMasks`` and warped
+  by a constant disparity, as its sample does), median of ``--cv-runs`` runs;
+* the ratio, and the peak resident memory of the process (ru_maxrss).
+
+The capture is ``--capture DIR`` or, by default, the synthetic head at 350 mm rendered by
+hil_sim in a child process (so the renderer's memory is not counted).  Usage::
+
+    PYTHONPATH=. python bench/bench_reconstruct.py [--runs 15] [--cv-runs 3] [--threads N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+
+def _capture(path: str | None):
+    """Read a capture folder; without one, render the head in a child process (so the
+    renderer's memory does not count in this process's peak RSS) into a temporary folder."""
+    import subprocess
+    import tempfile
+
+    from scanner.capture import read_capture
+
+    if path:
+        return read_capture(path), path
+    tmp = Path(tempfile.mkdtemp(prefix="bench-capture-")) / "cap"
+    code = ("from hil_sim.render import simulate_capture, write_sim_capture; import sys; "
+            "write_sim_capture(sys.argv[1], simulate_capture('head', distance_mm=350.0, seed=1))")
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root))
+    subprocess.run([sys.executable, "-c", code, str(tmp)], check=True, env=env, cwd=root)
+    return read_capture(tmp), "hil_sim head @ 350 mm (rendered for this run)"
+
+
+def bench_ours(cap, runs: int) -> dict:
+    from scanner.reconstruct import Reconstructor
+
+    t0 = time.perf_counter()
+    rec = Reconstructor(cap.calibration, cap.sequence, bit_depth=cap.bit_depth)
+    setup_ms = (time.perf_counter() - t0) * 1e3
+    t0 = time.perf_counter()
+    r = rec.reconstruct(cap.left, cap.right)  # warm-up (numba compile or cache load)
+    warm_ms = (time.perf_counter() - t0) * 1e3
+    for _ in range(2):
+        rec.reconstruct(cap.left, cap.right)
+    totals, cpu, steps = [], [], []
+    for _ in range(runs):
+        c0 = time.process_time()
+        t0 = time.perf_counter()
+        r = rec.reconstruct(cap.left, cap.right)
+        totals.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
+        steps.append(r.timings_ms)
+    med_steps = {k: statistics.median(s[k] for s in steps) for k in steps[0]}
+    return {"median_ms": statistics.median(totals), "min_ms": min(totals), "cpu_median_ms": statistics.median(cpu),
+            "steps_median_ms": med_steps, "setup_ms": setup_ms, "first_call_ms": warm_ms, "points": len(r.cloud)}
+
+
+def bench_opencv(width: int, height: int, runs: int) -> dict:
+    import cv2
+    import numpy as np
+
+    params = cv2.structured_light.GrayCodePattern_Params()
+    params.width = width
+    params.height = height
+    gc = cv2.structured_light.GrayCodePattern.create(params)
+    ok, patterns = gc.generate()
+    white = np.full((height, width), 255, np.uint8)
+    black = np.zeros((height, width), np.uint8)
+    ok2, white, black = gc.getImagesForShadowMasks(white, black)
+    shift = 40  # a constant disparity: the right camera sees the pattern shifted
+    left = [np.ascontiguousarray(p) for p in patterns]
+    right = [np.ascontiguousarray(np.roll(p, -shift, axis=1)) for p in patterns]
+    blacks = [black, np.roll(black, -shift, axis=1)]
+    whites = [white, np.roll(white, -shift, axis=1)]
+    times = []
+    disp = None
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        ok, disp = gc.decode([left, right], blackImages=blacks, whiteImages=whites,
+                             flags=cv2.structured_light.DECODE_3D_UNDERWORLD)
+        times.append((time.perf_counter() - t0) * 1e3)
+    nd = int(np.count_nonzero(disp)) if disp is not None else 0
+    return {"median_ms": statistics.median(times), "min_ms": min(times), "pattern_images": len(patterns),
+            "disparity_nonzero": nd}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=15)
+    ap.add_argument("--cv-runs", type=int, default=3)
+    ap.add_argument("--capture", default=None, help="capture folder (default: render the head)")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    cap, source = _capture(args.capture)
+    H, W = cap.left.shape[1:]
+    ours = bench_ours(cap, args.runs)
+    cv = bench_opencv(W, H, args.cv_runs)
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    import numba
+
+    out = {
+        "source": source, "image": f"{W}x{H}", "frames_per_camera": int(cap.left.shape[0]),
+        "numba_threads": numba.get_num_threads(), "cpus": os.cpu_count(),
+        "ours": ours, "opencv_graycode_decode": cv,
+        "speedup_median": cv["median_ms"] / ours["median_ms"], "speedup_best": cv["min_ms"] / ours["min_ms"],
+        "peak_rss_mb": peak_mb,
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"capture: {source}, {W}x{H}, {out['frames_per_camera']} frames per camera, "
+          f"{out['numba_threads']} numba threads on {out['cpus']} CPUs")
+    print(f"{'':34s}{'median ms':>12s}{'best ms':>10s}")
+    print(f"{'ours: decode + triangulation':34s}{ours['median_ms']:12.1f}{ours['min_ms']:10.1f}   "
+          f"({ours['points']} points, CPU {ours['cpu_median_ms']:.0f} ms)")
+    for k, v in ours["steps_median_ms"].items():
+        print(f"{'   ' + k:34s}{v:12.1f}")
+    print(f"{'OpenCV GrayCodePattern.decode':34s}{cv['median_ms']:12.1f}{cv['min_ms']:10.1f}   "
+          f"({cv['pattern_images']} pattern images per camera)")
+    print(f"speed-up: {out['speedup_median']:.1f}x (median), {out['speedup_best']:.1f}x (best)")
+    print(f"peak process memory (RSS): {peak_mb:.0f} MB; set-up {ours['setup_ms']:.0f} ms, "
+          f"first call {ours['first_call_ms']:.0f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,119 @@
+"""Stereo building blocks: rectification geometry, edge-aware remap and phase filter."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from scanner.errors import ParameterError
+from scanner.stereo import Rectification, remap_phase, remove_outliers, smooth_phase
+from tests.synth import small_rig
+
+
+@pytest.fixture(scope="module")
+def rect_and_calib():
+    calib = small_rig()
+    return Rectification.from_calibration(calib), calib
+
+
+def test_rectified_positions_follow_the_lens_model(rect_and_calib) -> None:
+    rect, calib = rect_and_calib
+    rng = np.random.default_rng(0)
+    X = np.stack([rng.uniform(-60, 60, 200), rng.uniform(-40, 40, 200), rng.uniform(300, 600, 200)], 1)
+    uv1, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), calib.K1, calib.D1)
+    uv1 = uv1.reshape(-1, 2)
+    W, H = calib.image_size
+    inside = (uv1[:, 0] > 1) & (uv1[:, 0] < W - 2) & (uv1[:, 1] > 1) & (uv1[:, 1] < H - 2)
+    X, uv1 = X[inside], uv1[inside]
+    # rectified coordinates of the 3D point (ideal pinhole after R1)
+    Xr = X @ rect.R1.T
+    ur = rect.f * Xr[:, 0] / Xr[:, 2] + rect.cx1
+    vr = rect.f * Xr[:, 1] / Xr[:, 2] + rect.cy
+    # the table holds integer pixels: compare at the nearest pixel with the local derivative
+    u0 = np.rint(uv1[:, 0]).astype(int)
+    v0 = np.rint(uv1[:, 1]).astype(int)
+    du = rect.left_u[v0, u0 + 1] - rect.left_u[v0, u0]
+    dv = rect.left_v[v0 + 1, u0] - rect.left_v[v0, u0]
+    pred_u = rect.left_u[v0, u0] + du * (uv1[:, 0] - u0)
+    pred_v = rect.left_v[v0, u0] + dv * (uv1[:, 1] - v0)
+    assert np.abs(pred_u - ur).max() < 0.02
+    assert np.abs(pred_v - vr).max() < 0.02
+    # the right camera: the rectified map sends the point's rectified position to its pixel
+    Xr2 = (X @ calib.R.T + calib.T) @ rect.R2.T
+    u2 = rect.f * Xr2[:, 0] / Xr2[:, 2] + rect.cx2
+    v2 = rect.f * Xr2[:, 1] / Xr2[:, 2] + rect.cy
+    np.testing.assert_allclose(v2, vr, atol=1e-6)  # rows are epipolar lines
+    uvr, _ = cv2.projectPoints(X, cv2.Rodrigues(calib.R)[0], calib.T, calib.K2, calib.D2)
+    mx = cv2.remap(rect.right_map_x, u2.astype(np.float32)[None], v2.astype(np.float32)[None], cv2.INTER_LINEAR)
+    my = cv2.remap(rect.right_map_y, u2.astype(np.float32)[None], v2.astype(np.float32)[None], cv2.INTER_LINEAR)
+    assert np.abs(mx[0] - uvr[:, 0, 0]).max() < 0.05
+    assert np.abs(my[0] - uvr[:, 0, 1]).max() < 0.05
+    # disparity gives depth
+    d = (ur - rect.cx1) - (u2 - rect.cx2)
+    np.testing.assert_allclose(rect.f * rect.baseline_mm / d, Xr[:, 2], rtol=1e-9)
+
+
+def test_remap_is_bilinear_and_never_blends_across_jumps() -> None:
+    H, W = 20, 40
+    ph = np.tile(np.arange(W, dtype=np.float32) * 0.3, (H, 1))
+    ph[:, 25:] += 10.0  # an occlusion jump
+    ph[5, 5] = np.nan
+    mx = np.tile(np.arange(W, dtype=np.float32) + 0.25, (H, 1))
+    my = np.tile((np.arange(H, dtype=np.float32) + 0.5)[:, None], (1, W))
+    out = remap_phase(ph, mx, my, max_step_rad=1.0)
+    np.testing.assert_allclose(out[10, 2:20], (np.arange(2, 20) + 0.25) * 0.3, rtol=1e-5)
+    assert np.isnan(out[10, 24])  # the cell across the jump
+    assert np.isnan(out[4, 4]) and np.isnan(out[5, 5]) and np.isnan(out[4, 5])
+    assert not np.isnan(out[10, 26])
+    with pytest.raises(ParameterError):
+        remap_phase(ph.astype(np.float64), mx, my, 1.0)
+
+
+def test_smoothing_is_unbiased_on_ramps_and_cuts_noise() -> None:
+    rng = np.random.default_rng(1)
+    H, W = 60, 80
+    yy, xx = np.mgrid[0:H, 0:W]
+    ramp = (0.31 * xx + 0.02 * yy).astype(np.float32)
+    np.testing.assert_allclose(smooth_phase(ramp, 2, 1.0)[5:-5, 5:-5], ramp[5:-5, 5:-5], atol=1e-4)
+    noisy = (ramp + rng.normal(0, 0.02, ramp.shape)).astype(np.float32)
+    sm = smooth_phase(noisy, 2, 1.0)
+    assert np.std((sm - ramp)[5:-5, 5:-5]) < 0.25 * 0.02
+    # at a jump the window is not clean: values there stay symmetric averages (no blending)
+    step = ramp.copy()
+    step[:, 40:] += 5.0
+    out = smooth_phase(step, 2, 1.0)
+    np.testing.assert_allclose(out[:, 38:42], step[:, 38:42], atol=1e-4)
+
+
+def test_smoothing_bias_is_bounded_on_curved_phase() -> None:
+    H, W = 30, 200
+    x = np.arange(W, dtype=np.float64)
+    curved = np.tile(0.3 * x + 0.004 * (x - 100) ** 2, (H, 1)).astype(np.float32)  # Phi_xx = 0.008
+    box = smooth_phase(curved, 2, 5.0)  # no curvature gate: bias = Phi_xx * var(window) = 0.008 rad
+    gated = smooth_phase(curved, 2, 5.0, kappa_rad=0.002)
+    sl = (slice(5, -5), slice(5, -5))
+    assert np.abs(box - curved)[sl].mean() == pytest.approx(0.008, rel=0.05)
+    assert np.abs(gated - curved)[sl].max() < 0.004  # falls back to the 3-mean (bias 2/3 * 0.004)
+
+
+def test_outlier_removal_drops_isolated_points() -> None:
+    pts = np.full((20, 20, 3), np.nan, np.float32)
+    pts[5:15, 5:15] = (0.0, 0.0, 400.0)
+    pts[10, 10, 2] = 420.0  # a spike
+    pts[2, 2] = (0, 0, 400.0)  # isolated
+    keep = remove_outliers(pts, 1, 1.5, 3)
+    assert not keep[10, 10] and not keep[2, 2]
+    assert keep[6, 6] and keep[5, 5]  # a corner has 3 supporting neighbours
+    assert not keep[0, 0]
+
+
+def test_rectification_rejects_vertical_rigs() -> None:
+    from dataclasses import replace
+
+    calib = small_rig()
+    R = cv2.Rodrigues(np.array([0.0, 0.0, math.pi / 2]))[0] @ calib.R
+    with pytest.raises(Exception, match="right|baseline"):
+        Rectification.from_calibration(replace(calib, R=R, T=np.array([0.0, -60.0, 0.0])))
