@@ -1,0 +1,125 @@
+"""Thin public base classes, one per device role: :class:`Projector` and :class:`StereoCamera`.
+
+They own what every backend shares: lifecycle (context manager, ``close()`` twice is fine,
+use after close raises :class:`DeviceDisconnectedError`), default timeouts, and translation of
+transport errors (``OSError``, ``serial.SerialException``, ``usb.core.USBError``) into the
+scanner's exception tree.  Backends implement the ``_``-prefixed internals.
+"""
+
+from __future__ import annotations
+
+import abc
+import contextlib
+import errno
+import logging
+import threading
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from scanner.errors import DeviceDisconnectedError, DeviceTimeoutError, ScannerError
+
+__all__ = ["DeviceRole", "Projector", "StereoCamera", "translate_errors"]
+
+_DISCONNECT_ERRNOS = {errno.ENODEV, errno.EIO, errno.ENXIO, errno.EBADF, errno.EPIPE, errno.ESHUTDOWN}
+
+
+@contextlib.contextmanager
+def translate_errors(what: str) -> Iterator[None]:
+    """Re-raise transport errors inside the block as ScannerErrors naming ``what``."""
+    try:
+        yield
+    except ScannerError:
+        raise
+    except TimeoutError as exc:
+        raise DeviceTimeoutError(f"{what}: timed out ({exc})") from exc
+    except OSError as exc:
+        name = type(exc).__name__
+        if "Timeout" in name:
+            raise DeviceTimeoutError(f"{what}: timed out ({exc})") from exc
+        if exc.errno is None or exc.errno in _DISCONNECT_ERRNOS or "Serial" in name:
+            raise DeviceDisconnectedError(f"{what}: device vanished ({exc})") from exc
+        raise ScannerError(f"{what}: I/O error ({exc})", code="io") from exc
+
+
+class DeviceRole(abc.ABC):
+    """Lifecycle shared by the role classes."""
+
+    role = "device"
+
+    def __init__(self, name: str, *, timeout_s: float = 1.0) -> None:
+        self.name = name
+        self.timeout_s = float(timeout_s)
+        self._closed = False
+        self._close_lock = threading.Lock()
+        self.log = logging.getLogger(f"scanner.{self.role}")
+
+    def __enter__(self) -> DeviceRole:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Release the device; a second call does nothing."""
+        with self._close_lock:
+            if self._closed:
+                return
+            self._closed = True
+        try:
+            self._close()
+        except Exception:
+            self.log.exception("error while closing %s", self.name)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise DeviceDisconnectedError(f"{self.name}: {self.role} is closed")
+
+    @abc.abstractmethod
+    def _close(self) -> None: ...
+
+
+class Projector(DeviceRole):
+    """The stripe projector: patterns, sequences, laser, safety status."""
+
+    role = "projector"
+
+    def identify(self) -> Any:
+        self._check_open()
+        return self._identify()
+
+    def status(self) -> Any:
+        self._check_open()
+        return self._status()
+
+    def upload_profile(self, slot: int, profile: np.ndarray) -> int:
+        """Store a column profile (uint8, 0 = off, 255 = on) in ``slot``; returns its CRC32."""
+        self._check_open()
+        return self._upload_profile(slot, profile)
+
+    @abc.abstractmethod
+    def _identify(self) -> Any: ...
+
+    @abc.abstractmethod
+    def _status(self) -> Any: ...
+
+    @abc.abstractmethod
+    def _upload_profile(self, slot: int, profile: np.ndarray) -> int: ...
+
+
+class StereoCamera(DeviceRole):
+    """Two synchronised cameras (left = 0, right = 1) delivering raw frames with headers."""
+
+    role = "camera"
+
+    def identify(self) -> Any:
+        self._check_open()
+        return self._identify()
+
+    @abc.abstractmethod
+    def _identify(self) -> Any: ...

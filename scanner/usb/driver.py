@@ -1,0 +1,777 @@
+"""Our scanner over USB: the sensor board (pyusb) plus the projector (pyserial).
+
+:class:`SensorBoard` is the camera role over pyusb (vendor control requests, bulk IN frames);
+:class:`FrameAssembler` reassembles chunked transfers into frames, verifies header and payload
+CRCs and detects drops and duplicates; :func:`pair_frames` pairs left and right frames by
+trigger counter and pattern index.  :class:`UsbScanner` runs a scan: upload the pattern
+profiles (skipping slots whose CRC already matches), configure and start the sequence, collect
+the frames, and - when frames were lost - re-project just the missing patterns (bounded
+attempts), so a lossy link still yields a complete capture.  Counters of everything it
+recovered from travel in :class:`~scanner.device.ScanResult`.
+
+``usb://?serial=SN[&projector=/dev/ttyACM0][&exposure=us][&current=mA][&calibration=FILE]``
+finds the board by USB serial number and the projector's CDC-ACM port by VID/PID and serial.
+The simulator (``sim://``) uses the very same classes with a pty path and a pyusb backend.
+"""
+
+from __future__ import annotations
+
+import array
+import collections
+import errno
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scanner.calib import StereoCalibration, load_calibration
+from scanner.capture import Capture
+from scanner.device import DeviceInfo, Scanner, ScanResult
+from scanner.eeprom import HEADER_SIZE as EEPROM_HEADER
+from scanner.eeprom import blob_length, pack_calibration, unpack_calibration
+from scanner.errors import (
+    CalibrationError,
+    DeviceDisconnectedError,
+    DeviceNotFoundError,
+    DeviceTimeoutError,
+    ParameterError,
+    ProtocolError,
+    ScannerError,
+)
+from scanner.framing import crc32
+from scanner.patterns import Sequence, render_frame
+from scanner.projector import protocol as P
+from scanner.projector.client import SerialProjector, pack_profile
+from scanner.roles import StereoCamera
+from scanner.usb import protocol as U
+
+__all__ = ["FrameAssembler", "RawFrame", "SensorBoard", "UsbScanner", "find_boards", "list_units",
+           "open_usb_scanner", "pair_frames", "sequence_profiles"]
+
+log = logging.getLogger("scanner.usb")
+
+CAMERAS = ("left", "right")
+
+
+@dataclass
+class RawFrame:
+    """One verified camera frame: raw uint16 (H, W) values, device timestamp in us."""
+
+    camera: int
+    counter: int
+    pattern_index: int
+    timestamp_us: int
+    image: np.ndarray
+
+
+class FrameAssembler:
+    """Reassemble bulk transfers into frames; count what was wrong (never raises on data)."""
+
+    def __init__(self) -> None:
+        self.counters: collections.Counter[str] = collections.Counter()
+        self._partial: dict[int, tuple[U.FrameHeader, bytearray, set[int], int]] = {}
+        self._done: dict[int, collections.OrderedDict[int, None]] = {0: collections.OrderedDict(),
+                                                                       1: collections.OrderedDict()}
+        self._last_counter: dict[int, int] = {}
+
+    def feed(self, transfer: bytes | bytearray | memoryview) -> RawFrame | None:
+        try:
+            hdr = U.parse_frame_header(transfer)
+        except ProtocolError as exc:
+            self.counters["usb_bad_transfers"] += 1
+            log.debug("bad bulk transfer: %s", exc)
+            return None
+        cam = hdr.camera
+        if hdr.frame_counter in self._done[cam]:
+            self.counters["usb_duplicates"] += 1
+            return None
+        part = self._partial.get(cam)
+        if part is not None and part[0].frame_counter != hdr.frame_counter:
+            self.counters["usb_incomplete_frames"] += 1  # the rest of the older frame was lost
+            part = None
+            del self._partial[cam]
+        if part is None:
+            part = (hdr, bytearray(hdr.payload_size), set(), 0)
+            self._partial[cam] = part
+        phdr, buf, offsets, got = part
+        if (hdr.payload_size, hdr.payload_crc, hdr.width, hdr.height) != (
+                phdr.payload_size, phdr.payload_crc, phdr.width, phdr.height):
+            self.counters["usb_bad_transfers"] += 1
+            del self._partial[cam]
+            return None
+        if hdr.chunk_offset in offsets:
+            self.counters["usb_duplicates"] += 1
+            return None
+        mv = memoryview(transfer)
+        buf[hdr.chunk_offset:hdr.chunk_offset + hdr.chunk_size] = mv[U.HEADER_SIZE:U.HEADER_SIZE + hdr.chunk_size]
+        offsets.add(hdr.chunk_offset)
+        got += hdr.chunk_size
+        self._partial[cam] = (phdr, buf, offsets, got)
+        if got < phdr.payload_size:
+            return None
+        del self._partial[cam]
+        if crc32(buf) != phdr.payload_crc:
+            self.counters["usb_crc_errors"] += 1
+            return None
+        last = self._last_counter.get(cam)
+        if last is not None and phdr.frame_counter > last + 1:
+            self.counters["usb_counter_gaps"] += phdr.frame_counter - last - 1
+        self._last_counter[cam] = max(phdr.frame_counter, last if last is not None else -1)
+        done = self._done[cam]
+        done[phdr.frame_counter] = None
+        while len(done) > 4096:
+            done.popitem(last=False)
+        img = U.unpack_raw10(buf, phdr.width, phdr.height)
+        return RawFrame(cam, phdr.frame_counter, phdr.pattern_index, phdr.timestamp_us, img)
+
+    def reset(self) -> None:
+        """Forget partial frames and counters seen (a new stream restarts counters at 0)."""
+        self._partial.clear()
+        for d in self._done.values():
+            d.clear()
+        self._last_counter.clear()
+
+
+def pair_frames(frames: list[RawFrame], wanted: set[int]) -> tuple[dict[int, tuple[RawFrame, RawFrame]],
+                                                                    list[tuple[int, int]]]:
+    """Pair left/right frames of the same trigger counter and pattern index.
+
+    Returns ``({pattern_index: (left, right)}, mismatches)`` where ``mismatches`` lists
+    ``(left_pattern_index, right_pattern_index)`` of same-counter pairs that disagree.
+    """
+    by_counter: dict[int, dict[int, RawFrame]] = collections.defaultdict(dict)
+    for f in frames:
+        by_counter[f.counter].setdefault(f.camera, f)
+    pairs: dict[int, tuple[RawFrame, RawFrame]] = {}
+    mismatches: list[tuple[int, int]] = []
+    for counter in sorted(by_counter):
+        d = by_counter[counter]
+        if 0 not in d or 1 not in d:
+            continue
+        left, right = d[0], d[1]
+        if left.pattern_index != right.pattern_index:
+            mismatches.append((left.pattern_index, right.pattern_index))
+            continue
+        if left.pattern_index in wanted and left.pattern_index not in pairs:
+            pairs[left.pattern_index] = (left, right)
+    return pairs, mismatches
+
+
+def sequence_profiles(seq: Sequence) -> list[np.ndarray]:
+    """Column profiles of every sequence frame (the stripe projector shows columns only)."""
+    out = []
+    for i in range(len(seq)):
+        img = render_frame(seq, i)
+        if not np.all(img == img[:1]):
+            raise ParameterError(f"sequence frame {i} is not a vertical-stripe pattern: the stripe "
+                                 "projector can only show column profiles")
+        out.append(np.ascontiguousarray(img[0]))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+class SensorBoard(StereoCamera):
+    """The sensor board on USB (pyusb ``usb.core.Device``)."""
+
+    def __init__(self, dev: Any, *, timeout_s: float = 1.0) -> None:
+        super().__init__(f"sensor-board@{getattr(dev, 'bus', '?')}:{getattr(dev, 'address', '?')}",
+                         timeout_s=timeout_s)
+        self.dev = dev
+        self._buf = array.array("B", bytes(U.HEADER_SIZE + U.MAX_CHUNK))
+        self.counters: collections.Counter[str] = collections.Counter()
+        try:
+            self.dev.set_configuration()
+        except Exception as exc:
+            raise self._translate(exc, "set_configuration") from exc
+        self.identity = self._identify()
+        if self.identity.protocol_version != U.USB_PROTOCOL_VERSION:
+            raise ProtocolError(f"sensor board speaks USB protocol {self.identity.protocol_version}, "
+                                f"the driver {U.USB_PROTOCOL_VERSION}", code="version")
+
+    def _translate(self, exc: BaseException, what: str) -> ScannerError:
+        import usb.core
+
+        if isinstance(exc, ScannerError):
+            return exc
+        if isinstance(exc, usb.core.USBTimeoutError):
+            return DeviceTimeoutError(f"{self.name}: {what} timed out")
+        if isinstance(exc, usb.core.USBError):
+            if exc.errno in (errno.ENODEV, errno.ENOENT, errno.ESHUTDOWN, errno.EIO) or exc.errno is None:
+                return DeviceDisconnectedError(f"{self.name}: sensor board vanished during {what} "
+                                               f"(unplugged?): {exc}")
+            if exc.errno == errno.EPIPE:
+                return ProtocolError(f"{self.name}: {what} stalled (request refused): {exc}", code="stall")
+            return ScannerError(f"{self.name}: USB error in {what}: {exc}", code="usb")
+        if isinstance(exc, (ValueError, NotImplementedError)):
+            return ProtocolError(f"{self.name}: {what} failed: {exc}")
+        return ScannerError(f"{self.name}: {what} failed: {exc}", code="usb")
+
+    def ctrl_in(self, req: U.Req, length: int, wvalue: int = 0, windex: int = 0) -> bytes:
+        self._check_open()
+        try:
+            data = self.dev.ctrl_transfer(U.REQ_IN, int(req), wvalue, windex, length,
+                                          timeout=int(self.timeout_s * 1e3))
+        except Exception as exc:
+            raise self._translate(exc, req.name) from exc
+        return bytes(data)
+
+    def ctrl_out(self, req: U.Req, data: bytes = b"", wvalue: int = 0, windex: int = 0) -> None:
+        self._check_open()
+        try:
+            self.dev.ctrl_transfer(U.REQ_OUT, int(req), wvalue, windex, data or None,
+                                   timeout=int(self.timeout_s * 1e3))
+        except Exception as exc:
+            raise self._translate(exc, req.name) from exc
+
+    def _identify(self) -> U.BoardIdentity:
+        return U.BoardIdentity.unpack(self.ctrl_in(U.Req.IDENTIFY, U.BoardIdentity.STRUCT.size))
+
+    def status(self) -> U.BoardStatus:
+        return U.BoardStatus.unpack(self.ctrl_in(U.Req.GET_STATUS, U.BoardStatus.STRUCT.size))
+
+    def set_exposure(self, us: int, mask: int = 0b11) -> None:
+        if not (10 <= us <= 100_000):
+            raise ParameterError(f"exposure {us} us is outside 10..100000 us")
+        self.ctrl_out(U.Req.SET_EXPOSURE, int(us).to_bytes(4, "little"), wvalue=mask)
+
+    def set_gain(self, gain_x100: int, mask: int = 0b11) -> None:
+        self.ctrl_out(U.Req.SET_GAIN, int(gain_x100).to_bytes(2, "little"), wvalue=mask)
+
+    def set_trigger(self, mode: U.TriggerMode) -> None:
+        self.ctrl_out(U.Req.SET_TRIGGER, wvalue=int(mode))
+
+    def set_fps(self, fps: int) -> None:
+        self.ctrl_out(U.Req.SET_FPS, wvalue=int(fps))
+
+    def stream_start(self) -> None:
+        self.ctrl_out(U.Req.STREAM_START)
+
+    def stream_stop(self) -> None:
+        self.ctrl_out(U.Req.STREAM_STOP)
+
+    def read_transfer(self, timeout_s: float) -> memoryview | None:
+        """One bulk transfer (a view into a reused buffer) or None on timeout.
+
+        A stall is cleared and counted; a vanished board raises DeviceDisconnectedError.
+        """
+        import usb.core
+
+        self._check_open()
+        try:
+            n = self.dev.read(U.BULK_IN, self._buf, timeout=max(1, int(timeout_s * 1e3)))
+        except usb.core.USBTimeoutError:
+            self.counters["usb_timeouts"] += 1
+            return None
+        except usb.core.USBError as exc:
+            if exc.errno == errno.EPIPE:
+                self.counters["usb_stalls"] += 1
+                try:
+                    self.dev.clear_halt(U.BULK_IN)
+                except Exception as exc2:
+                    raise self._translate(exc2, "clear_halt") from exc2
+                return None
+            raise self._translate(exc, "bulk read") from exc
+        except Exception as exc:
+            raise self._translate(exc, "bulk read") from exc
+        return memoryview(self._buf)[:n]
+
+    def eeprom_read(self, offset: int, length: int) -> bytes:
+        size = self.identity.eeprom_size
+        if offset < 0 or length < 0 or offset + length > size:
+            raise ParameterError(f"EEPROM range {offset}+{length} is outside its {size} bytes")
+        out = bytearray()
+        while len(out) < length:
+            n = min(U.EEPROM_PAGE, length - len(out))
+            out += self.ctrl_in(U.Req.EEPROM_READ, n, wvalue=offset + len(out))
+        return bytes(out)
+
+    def eeprom_write(self, offset: int, data: bytes) -> None:
+        size = self.identity.eeprom_size
+        if offset < 0 or offset + len(data) > size:
+            raise ParameterError(f"{len(data)} bytes at {offset} do not fit the {size}-byte EEPROM")
+        for off in range(0, len(data), U.EEPROM_PAGE):
+            self.ctrl_out(U.Req.EEPROM_WRITE, data[off:off + U.EEPROM_PAGE], wvalue=offset + off)
+
+    def read_calibration(self) -> StereoCalibration:
+        head = self.eeprom_read(0, EEPROM_HEADER)
+        total = blob_length(head)
+        if total > self.identity.eeprom_size:
+            raise CalibrationError(f"EEPROM calibration claims {total} bytes, the EEPROM holds "
+                                   f"{self.identity.eeprom_size}")
+        return unpack_calibration(head + self.eeprom_read(EEPROM_HEADER, total - EEPROM_HEADER))
+
+    def write_calibration(self, calib: StereoCalibration) -> None:
+        blob = pack_calibration(calib)
+        if len(blob) > self.identity.eeprom_size:
+            raise CalibrationError(f"calibration blob of {len(blob)} bytes exceeds the EEPROM")
+        self.eeprom_write(0, blob)
+        back = self.eeprom_read(0, len(blob))
+        if back != blob:
+            raise CalibrationError("EEPROM read-back differs from what was written")
+
+    def _close(self) -> None:
+        try:
+            import usb.util
+
+            usb.util.dispose_resources(self.dev)
+        except Exception:
+            pass
+
+
+def find_boards(backend: Any = None, serial: str | None = None) -> list[Any]:
+    """pyusb devices of our sensor board (optionally with this serial number)."""
+    import usb.core
+
+    try:
+        devs = list(usb.core.find(find_all=True, idVendor=U.VID, idProduct=U.PID_SENSOR_BOARD, backend=backend))
+    except usb.core.NoBackendError as exc:
+        from scanner.errors import BackendUnavailableError
+
+        raise BackendUnavailableError(f"no libusb backend for pyusb: {exc}") from exc
+    if serial is None:
+        return devs
+    out = []
+    for d in devs:
+        try:
+            if d.serial_number == serial:
+                out.append(d)
+        except Exception as exc:  # no permission to read strings: udev rules missing
+            log.debug("cannot read serial of %s: %s", d, exc)
+    return out
+
+
+def find_projector_port(serial: str | None) -> str:
+    """The CDC-ACM port of our projector (VID/PID, optionally the serial number)."""
+    from serial.tools import list_ports
+
+    for p in list_ports.comports():
+        if p.vid == U.VID and p.pid == U.PID_PROJECTOR and (serial is None or p.serial_number == serial):
+            return p.device
+    if Path("/dev/scanner-projector").exists():
+        return "/dev/scanner-projector"
+    raise DeviceNotFoundError(f"no projector port found (USB {U.VID:04x}:{U.PID_PROJECTOR:04x}"
+                              f"{', serial ' + serial if serial else ''}); pass projector=/dev/ttyACMx")
+
+
+# ---------------------------------------------------------------------------------------------
+Locator = Callable[[], tuple[str, Any]]
+
+
+@dataclass
+class ScanSettings:
+    """Per-scan settings. exposure in us, laser current in mA, frame rate in fps."""
+
+    exposure_us: int = 4000
+    current_ma: int = 600
+    fps: int | None = None
+    max_attempts: int = 5
+    retry: str = "missing"       # "missing": re-project only lost patterns; "full": whole sequence
+    grace_s: float = 0.3         # wait after the sequence's expected end for stragglers
+
+
+@dataclass
+class _Conn:
+    projector: SerialProjector
+    board: SensorBoard
+    port: str
+    uploaded: dict[int, int] = field(default_factory=dict)
+
+
+class UsbScanner(Scanner):
+    """Projector (serial) + sensor board (USB) as one :class:`~scanner.device.Scanner`.
+
+    ``locate()`` returns ``(projector_port, pyusb_device)`` of the unit - called at open and
+    again to reconnect after the unit vanished.
+    """
+
+    backend = "usb"
+
+    def __init__(self, url: str, locate: Locator, *, settings: ScanSettings | None = None,
+                 calibration: StereoCalibration | None = None, timeout_s: float = 5.0,
+                 sequence: Sequence | None = None, backend_name: str = "usb",
+                 projector_kw: dict[str, Any] | None = None) -> None:
+        self.backend = backend_name
+        super().__init__(url, timeout_s=timeout_s)
+        self._locate = locate
+        self.settings = settings or ScanSettings()
+        self._calib_override = calibration
+        self._calib_cache: StereoCalibration | None = None
+        self._seq = sequence
+        self._projector_kw = dict(projector_kw or {})
+        self._conn: _Conn | None = None
+        self.total_counters: collections.Counter[str] = collections.Counter()
+        self._connect()
+
+    # -- connection --------------------------------------------------------------------------
+    def _connect(self) -> _Conn:
+        port, dev = self._locate()
+        board = SensorBoard(dev, timeout_s=min(self.timeout_s, 1.0))
+        try:
+            proj = SerialProjector(port, **self._projector_kw)
+        except BaseException:
+            board.close()
+            raise
+        self._conn = _Conn(proj, board, port)
+        self.log.info("connected: projector %s on %s, board %s", proj.identity.serial, port, board.identity.serial)
+        return self._conn
+
+    def _drop_connection(self) -> None:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            for part in (conn.projector, conn.board):
+                try:
+                    part.close()
+                except Exception:
+                    pass
+
+    def _ensure(self) -> _Conn:
+        if self._conn is not None:
+            return self._conn
+        try:
+            return self._connect()
+        except (DeviceNotFoundError, DeviceDisconnectedError) as exc:
+            raise DeviceDisconnectedError(
+                f"{self.url}: the unit is still disconnected ({exc.message}); plug it back in and "
+                f"call scan() again, or reopen it with scanner.open({self.url!r})") from exc
+
+    @property
+    def connected(self) -> bool:
+        return self._conn is not None
+
+    @property
+    def projector(self) -> SerialProjector:
+        return self._ensure().projector
+
+    @property
+    def board(self) -> SensorBoard:
+        return self._ensure().board
+
+    # -- Scanner internals ------------------------------------------------------------------
+    def _info(self) -> DeviceInfo:
+        c = self._ensure()
+        pi, bi = c.projector.identity, c.board.identity
+        return DeviceInfo(self.url, self.backend, bi.serial, firmware=f"projector {pi.firmware}, board {bi.firmware}",
+                          hardware_revision=bi.hardware_revision,
+                          extra={"projector_serial": pi.serial, "projector_port": c.port,
+                                 "protocol_version": c.projector.version,
+                                 "image_width": bi.width, "image_height": bi.height,
+                                 "max_fps": bi.max_fps, "limits": pi.limits.__dict__})
+
+    def _sequence(self) -> Sequence:
+        if self._seq is None:
+            from scanner.patterns import default_pattern_set
+
+            c = self._ensure()
+            self._seq = default_pattern_set(c.projector.identity.width, c.projector.identity.height).sequence()
+        return self._seq
+
+    def _calibration(self) -> StereoCalibration:
+        if self._calib_override is not None:
+            return self._calib_override
+        if self._calib_cache is None:
+            self._calib_cache = self._read_calibration()
+        return self._calib_cache
+
+    def _read_calibration(self) -> StereoCalibration:
+        c = self._ensure()
+        try:
+            return self._guard(c.board.read_calibration)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{self.url}: the device's stored calibration is unusable "
+                                   f"({exc.message}); scans refuse it - recalibrate or pass a "
+                                   "calibration file") from exc
+
+    def _write_calibration(self, calib: StereoCalibration) -> None:
+        self._guard(self._ensure().board.write_calibration, calib)
+        self._calib_cache = None
+
+    def _status(self) -> dict[str, Any]:
+        c = self._ensure()
+        st = self._guard(c.projector.status).to_dict()
+        bs = self._guard(c.board.status)
+        return {"url": self.url, "backend": self.backend, "serial": c.board.identity.serial,
+                "projector": st, "board": {"streaming": bs.streaming, "frames_sent": bs.frames_sent,
+                                           "frames_dropped": bs.frames_dropped, "fifo_depth": bs.fifo_depth,
+                                           "device_time_us": bs.device_time_us},
+                "counters": dict(self.total_counters)}
+
+    def _close(self) -> None:
+        self._drop_connection()
+
+    def _guard(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """Run ``fn``; a vanished unit drops the connection (reconnect happens on next use)."""
+        try:
+            return fn(*args)
+        except DeviceDisconnectedError as exc:
+            self._drop_connection()
+            raise DeviceDisconnectedError(
+                f"{self.url}: unit disconnected ({exc.message}); no capture was saved. Plug it back "
+                "in and call scan() again (this Scanner reconnects), or scanner.open(url) anew") from exc
+
+    # -- capture -----------------------------------------------------------------------------
+    def _prepare(self, c: _Conn, profiles: list[np.ndarray]) -> None:
+        proj = c.projector
+        for slot, prof in enumerate(profiles):
+            fmt, data = pack_profile(prof)
+            want = crc32(data)
+            if c.uploaded.get(slot) != want:
+                have = proj.pattern_crc(slot)
+                if have != want:
+                    proj.upload_profile(slot, prof)
+                c.uploaded[slot] = want
+            proj.note_slot(slot, prof)
+
+    def _check_safety_state(self, c: _Conn) -> None:
+        st = c.projector.status()
+        if st.fault_flags:
+            st = c.projector.clear_faults()
+        if st.fault_flags:
+            from scanner.errors import SafetyError
+
+            names = ", ".join(P.Fault(f).name.lower() for f in P.Fault if f and st.fault_flags & f)
+            hint = {"interlock_open": "close the cover interlock", "over_temperature": "let the unit cool down"}
+            tips = "; ".join(hint[n] for n in hint if n in names)
+            raise SafetyError(f"{self.url}: projector laser is held off by fault(s): {names}"
+                              f"{' (' + tips + ')' if tips else ''}")
+
+    def _run_frames(self, c: _Conn, profiles: list[np.ndarray], tags: list[int], slots: list[int],
+                    counters: collections.Counter[str], timeout_s: float) -> list[RawFrame]:
+        """Project ``slots`` once (tagged ``tags``) and return every verified frame received."""
+        s = self.settings
+        fps = s.fps or c.board.identity.max_fps
+        period = int(np.ceil(1e6 / fps))
+        frames = [P.SeqFrame(slot, s.exposure_us, tag) for slot, tag in zip(slots, tags)]
+        proj, board = c.projector, c.board
+        proj.configure_sequence(period, frames)
+        proj.set_laser_current(s.current_ma)
+        board.set_trigger(U.TriggerMode.EXTERNAL)
+        board.set_exposure(s.exposure_us)
+        board.stream_start()
+        asm = FrameAssembler()
+        got: list[RawFrame] = []
+        try:
+            proj.arm()
+            proj.start()
+            t_end = time.monotonic() + len(frames) * period / 1e6 + s.grace_s
+            last_data = time.monotonic()
+            want = 2 * len(frames)
+            while len(got) < want:
+                view = board.read_transfer(min(0.05, timeout_s))
+                now = time.monotonic()
+                if view is None:
+                    if now > t_end and now - last_data > min(0.2, timeout_s):
+                        break
+                    if now - last_data > timeout_s:
+                        break
+                    continue
+                last_data = now
+                f = asm.feed(view)
+                if f is not None:
+                    got.append(f)
+            if len(got) < want:
+                counters["usb_frames_lost"] += want - len(got)
+            for ev in proj.events():
+                if ev.kind == "fault":
+                    counters["projector_fault_events"] += 1
+        finally:
+            for k, v in asm.counters.items():
+                counters[k] += v
+            try:
+                board.stream_stop()
+            except DeviceDisconnectedError:
+                raise
+            except ScannerError as exc:
+                self.log.warning("stream stop failed: %s", exc)
+        if not got:
+            raise DeviceTimeoutError(
+                f"{self.url}: the sensor board delivered no frame within {timeout_s:.1f} s of the "
+                "projector's sequence (trigger cable? projector fault?)")
+        return got
+
+    def _collect(self, profiles: list[np.ndarray], tags_all: list[int],
+                 timeout_s: float) -> tuple[dict[int, tuple[RawFrame, RawFrame]], collections.Counter[str],
+                                            dict[str, Any]]:
+        c = self._ensure()
+        counters: collections.Counter[str] = collections.Counter()
+        before = collections.Counter(c.projector.counters)
+        stats: dict[str, Any] = {"attempts": 0, "device_time_us_first_attempt": None}
+        self._check_safety_state(c)
+        self._prepare(c, profiles)
+        pairs: dict[int, tuple[RawFrame, RawFrame]] = {}
+        mismatches: list[tuple[int, int]] = []
+        slot_of = {t: i for i, t in enumerate(tags_all)}
+        for attempt in range(self.settings.max_attempts):
+            missing = [t for t in tags_all if t not in pairs]
+            if not missing:
+                break
+            if attempt:
+                counters["rescans"] += 1
+                counters["frames_recaptured"] += len(missing)
+                if self.settings.retry == "full":
+                    missing = list(tags_all)
+                    pairs.clear()
+            stats["attempts"] = attempt + 1
+            frames = self._run_frames(c, profiles, missing, [slot_of[t] for t in missing], counters, timeout_s)
+            new, mm = pair_frames(frames, set(missing))
+            if attempt == 0 and new:
+                ts = [lf.timestamp_us for lf, _ in new.values()]
+                stats["device_time_us_first_attempt"] = None if len(new) < len(missing) else (
+                    max(ts) - min(ts) + self.settings.exposure_us)
+            mismatches += mm
+            counters["trigger_mismatches"] += len(mm)
+            pairs.update(new)
+        missing = [t for t in tags_all if t not in pairs]
+        for k, v in (collections.Counter(c.projector.counters) - before).items():
+            counters[k] += v
+        if missing:
+            if mismatches:
+                pos = {t: i for i, t in enumerate(tags_all)}
+                deltas = [pos.get(r, len(tags_all)) - pos.get(lf, 0) for lf, r in mismatches]
+                d = max(set(deltas), key=deltas.count)
+                late = "right" if d > 0 else "left"
+                raise ScannerError(
+                    f"{self.url}: left and right frames of the same trigger carry different pattern "
+                    f"indices ({len(mismatches)} times): the {late} camera's trigger is late by "
+                    f"{abs(d)} frame(s); check the trigger wiring / camera trigger delay",
+                    code="trigger_sync")
+            raise DeviceTimeoutError(
+                f"{self.url}: {len(missing)} of {len(tags_all)} patterns still missing after "
+                f"{self.settings.max_attempts} attempts (frames lost on USB: "
+                f"{dict((k, v) for k, v in counters.items() if k.startswith('usb_'))})")
+        return pairs, counters, stats
+
+    def _capture_full(self, timeout_s: float) -> tuple[Capture, collections.Counter[str], list[int], dict[str, Any]]:
+        seq = self._sequence()
+        calib = self._calibration()
+        profiles = sequence_profiles(seq)
+        tags = list(range(len(seq)))
+        pairs, counters, stats = self._guard(self._collect, profiles, tags, timeout_s)
+        left = np.stack([pairs[t][0].image for t in tags])
+        right = np.stack([pairs[t][1].image for t in tags])
+        ts = [int(pairs[t][0].timestamp_us) for t in tags]
+        c = self._ensure()
+        meta = {"device": {"url": self.url, "serial": c.board.identity.serial, "backend": self.backend,
+                           "projector_serial": c.projector.identity.serial},
+                "device_timestamps_us": {"left": ts, "right": [int(pairs[t][1].timestamp_us) for t in tags]},
+                "exposure_us": self.settings.exposure_us, "laser_current_ma": self.settings.current_ma,
+                "recovered": {k: int(v) for k, v in counters.items() if v}}
+        cap = Capture(seq, left, right, calib, int(c.board.identity.bit_depth), meta)
+        self.total_counters.update(counters)
+        return cap, counters, ts, stats
+
+    def _capture(self, *, timeout_s: float) -> Capture:
+        return self._capture_full(timeout_s)[0]
+
+    def _scan(self, *, timeout_s: float) -> ScanResult:
+        with self._lock:
+            self._check_open()
+            t0 = time.perf_counter()
+            cap, counters, ts, stats = self._capture_full(timeout_s)
+            res = ScanResult(next(self._scan_ids), cap, device_timestamps_us=ts,
+                             counters={k: int(v) for k, v in counters.items() if v})
+            res.timings_ms["capture"] = (time.perf_counter() - t0) * 1e3
+            res.timings_ms["device_sequence"] = (max(ts) - min(ts) + self.settings.exposure_us) / 1e3
+            if stats.get("device_time_us_first_attempt") is not None:
+                res.timings_ms["device_first_attempt"] = stats["device_time_us_first_attempt"] / 1e3
+            res.counters["attempts"] = int(stats["attempts"])
+            return res
+
+    def _capture_flood(self, *, timeout_s: float) -> tuple[np.ndarray, np.ndarray]:
+        c = self._ensure()
+        w = c.projector.identity.width
+        seq_profiles = sequence_profiles(self._sequence())
+        white = np.full(w, 255, np.uint8)
+        profiles = list(seq_profiles)
+        slot = next((i for i, p in enumerate(profiles) if np.all(p == 255)), None)
+        if slot is None:
+            slot = len(profiles)
+            profiles.append(white)
+        tag = 0xFF00
+        tags = [tag]
+
+        def run() -> tuple[np.ndarray, np.ndarray]:
+            counters: collections.Counter[str] = collections.Counter()
+            self._check_safety_state(c)
+            self._prepare(c, profiles)
+            for _ in range(self.settings.max_attempts):
+                frames = self._run_frames(c, profiles, tags, [slot], counters, timeout_s)
+                pairs, _ = pair_frames(frames, {tag})
+                if tag in pairs:
+                    self.total_counters.update(counters)
+                    return pairs[tag][0].image, pairs[tag][1].image
+                counters["rescans"] += 1
+            raise DeviceTimeoutError(f"{self.url}: no complete flood-lit pair after "
+                                     f"{self.settings.max_attempts} attempts")
+
+        return self._guard(run)
+
+
+# ---------------------------------------------------------------------------------------------
+def settings_from_url(parsed: Any) -> ScanSettings:
+    """Scan settings from URL parameters (validated; units in the names)."""
+    s = ScanSettings()
+    s.exposure_us = parsed.get_int("exposure", s.exposure_us, 10, 100_000)
+    s.current_ma = parsed.get_int("current", s.current_ma, 0, 5000)
+    fps = parsed.get_int("fps", 0, 0, 1000)
+    s.fps = fps or None
+    s.max_attempts = parsed.get_int("attempts", s.max_attempts, 1, 50)
+    retry = parsed.params.get("retry", s.retry)
+    if retry not in ("missing", "full"):
+        raise ParameterError(f"URL parameter retry={retry!r} must be 'missing' or 'full'")
+    s.retry = retry
+    return s
+
+
+def calibration_from_url(parsed: Any) -> StereoCalibration | None:
+    path = parsed.params.get("calibration")
+    return load_calibration(path) if path else None
+
+
+USB_KEYS = {"serial", "projector", "exposure", "current", "fps", "attempts", "retry", "calibration", "timeout"}
+
+
+def open_usb_scanner(url: str, parsed: Any, **kwargs: Any) -> UsbScanner:
+    """Open ``usb://?serial=SN[&projector=PORT]...`` (see module docstring)."""
+    parsed.check_keys(USB_KEYS)
+    serial = parsed.params.get("serial") or None
+    settings = settings_from_url(parsed)
+    timeout_s = parsed.get_float("timeout", 5.0, 0.1, 600.0, " s")
+    calib = kwargs.pop("calibration", None) or calibration_from_url(parsed)
+    backend = kwargs.pop("usb_backend", None)
+    port_param = parsed.params.get("projector")
+
+    def locate() -> tuple[str, Any]:
+        devs = find_boards(backend, serial)
+        if not devs:
+            raise DeviceNotFoundError(f"no sensor board found (USB {U.VID:04x}:{U.PID_SENSOR_BOARD:04x}"
+                                      f"{', serial ' + serial if serial else ''}); is it plugged in and "
+                                      "are the udev rules installed (scanner devices)?")
+        if len(devs) > 1 and serial is None:
+            raise ParameterError(f"{len(devs)} sensor boards attached: choose one with ?serial=")
+        port = port_param or find_projector_port(serial)
+        return port, devs[0]
+
+    return UsbScanner(url, locate, settings=settings, calibration=calib, timeout_s=timeout_s, **kwargs)
+
+
+def list_units(backend: Any = None) -> list[dict[str, Any]]:
+    """Attached sensor boards (for ``scanner devices``); never raises for an absent backend."""
+    out: list[dict[str, Any]] = []
+    try:
+        devs = find_boards(backend)
+    except ScannerError as exc:
+        return [{"backend": "usb", "error": exc.message}]
+    for d in devs:
+        entry: dict[str, Any] = {"backend": "usb", "bus": d.bus, "address": d.address,
+                                 "vid_pid": f"{d.idVendor:04x}:{d.idProduct:04x}"}
+        try:
+            entry["serial"] = d.serial_number
+            entry["url"] = f"usb://?serial={d.serial_number}"
+        except Exception as exc:
+            entry["error"] = f"cannot read the serial number ({exc}): udev rules missing?"
+        out.append(entry)
+    return out
