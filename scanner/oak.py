@@ -1,0 +1,386 @@
+"""The ``oak://`` backend: a Luxonis OAK stereo module (two OV9282) plus our projector.
+
+``oak://?mxid=ID&projector=/dev/ttyACM0[&exposure=us][&current=mA][&fps=N][&calibration=FILE]``
+
+* :func:`build_pipeline` builds the device graph for depthai 3.x: two mono cameras on
+  CAM_B (left) / CAM_C (right), 1280 x 800 GRAY8 outputs, manual exposure, frame sync in
+  ``INPUT`` mode (each exposure starts on the projector's trigger pulse).  It needs a device:
+  ``dai.Pipeline()`` without one blocks ~11 s, so unit tests never call it.
+* :func:`calibration_from_handler` converts the module's on-device
+  ``dai.CalibrationHandler`` into our :class:`~scanner.calib.StereoCalibration` (depthai
+  stores translations in **centimetres**; ours are millimetres) and
+  :func:`handler_from_calibration` goes the other way.
+* :class:`FramePairer` pairs left/right frames on the host by device timestamp (both sensors
+  are exposed by the same trigger pulse); the k-th pair of a sequence is sequence frame k.
+  :class:`OakScanner` drives the projector over serial and reads the two output queues; the
+  queues are injectable, so the host side is tested with a fake source.
+
+What only hardware can confirm: that the OV9282 pair really starts exposures on the
+FSIN pulse in INPUT mode at 120 fps with 1280 x 800 GRAY8, the trigger-to-exposure latency,
+that no frame is produced without a pulse, and the on-device calibration's values.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from scanner.calib import StereoCalibration
+from scanner.capture import Capture
+from scanner.device import DeviceInfo, Scanner, ScanResult
+from scanner.errors import (
+    BackendUnavailableError,
+    CalibrationError,
+    DeviceTimeoutError,
+    ParameterError,
+    ScannerError,
+)
+from scanner.patterns import Sequence, default_pattern_set
+from scanner.projector import protocol as P  # noqa: N812
+from scanner.projector.client import SerialProjector
+from scanner.usb.driver import ScanSettings, calibration_from_url, sequence_profiles, settings_from_url
+
+__all__ = ["OAK_SIZE", "FramePairer", "OakFrame", "OakScanner", "build_pipeline",
+           "calibration_from_handler", "handler_from_calibration", "open_oak_scanner"]
+
+log = logging.getLogger("scanner.oak")
+
+OAK_SIZE = (1280, 800)
+CM_TO_MM = 10.0
+
+
+def _dai() -> Any:
+    try:
+        import depthai as dai
+    except ImportError as exc:
+        raise BackendUnavailableError(f"oak:// needs depthai 3.x, which cannot be imported ({exc})") from exc
+    return dai
+
+
+def build_pipeline(pipeline: Any, *, fps: float = 120.0, exposure_us: int = 4000, iso: int = 400,
+                   size: tuple[int, int] = OAK_SIZE) -> tuple[Any, Any]:
+    """Add the two triggered mono cameras to ``pipeline`` (a device pipeline); returns the
+    (left, right) output queues.  Never called by unit tests (it needs a device)."""
+    dai = _dai()
+    queues = []
+    for socket in (dai.CameraBoardSocket.CAM_B, dai.CameraBoardSocket.CAM_C):
+        cam = pipeline.create(dai.node.Camera).build(socket)
+        ctrl = cam.initialControl
+        ctrl.setManualExposure(int(exposure_us), int(iso))
+        ctrl.setFrameSyncMode(dai.CameraControl.FrameSyncMode.INPUT)
+        out = cam.requestOutput(size, dai.ImgFrame.Type.GRAY8, fps=float(fps))
+        queues.append(out.createOutputQueue(maxSize=64, blocking=False))
+    return queues[0], queues[1]
+
+
+def _orthonormal(R: np.ndarray) -> np.ndarray:
+    u, _s, vt = np.linalg.svd(np.asarray(R, np.float64))
+    out = u @ vt
+    if np.linalg.det(out) < 0:
+        raise CalibrationError("OAK extrinsic rotation is a reflection")
+    return out
+
+
+def calibration_from_handler(handler: Any, *, size: tuple[int, int] = OAK_SIZE, serial: str = "") -> StereoCalibration:
+    """Our calibration (mm, left = CAM_B) from a ``dai.CalibrationHandler``."""
+    dai = _dai()
+    S = dai.CameraBoardSocket
+    w, h = size
+    try:
+        K1 = np.array(handler.getCameraIntrinsics(S.CAM_B, w, h), np.float64)
+        K2 = np.array(handler.getCameraIntrinsics(S.CAM_C, w, h), np.float64)
+        D1 = np.array(handler.getDistortionCoefficients(S.CAM_B), np.float64)
+        D2 = np.array(handler.getDistortionCoefficients(S.CAM_C), np.float64)
+        E = np.array(handler.getCameraExtrinsics(S.CAM_B, S.CAM_C), np.float64)
+    except RuntimeError as exc:
+        raise CalibrationError(f"OAK calibration lacks the stereo pair (CAM_B, CAM_C): {exc}") from exc
+    if E.shape != (4, 4):
+        raise CalibrationError(f"OAK extrinsics have shape {E.shape}, expected 4x4")
+    K1[2] = K2[2] = (0.0, 0.0, 1.0)
+    K1[1, 0] = K2[1, 0] = 0.0
+    meta = {"source": "OAK CalibrationHandler"}
+    if serial:
+        meta["device_serial"] = serial
+    return StereoCalibration(w, h, K1, D1, K2, D2, _orthonormal(E[:3, :3]), E[:3, 3] * CM_TO_MM,
+                             metadata=meta)
+
+
+def handler_from_calibration(calib: StereoCalibration) -> Any:
+    """A ``dai.CalibrationHandler`` holding ``calib`` (translation converted to cm)."""
+    dai = _dai()
+    S = dai.CameraBoardSocket
+    h = dai.CalibrationHandler()
+    for sock, K, D in ((S.CAM_B, calib.K1, calib.D1), (S.CAM_C, calib.K2, calib.D2)):
+        h.setCameraIntrinsics(sock, K.tolist(), int(calib.image_width), int(calib.image_height))
+        d14 = np.zeros(14)
+        d14[: min(14, D.size)] = D[:14]
+        h.setDistortionCoefficients(sock, d14.tolist())
+    T_cm = (calib.T / CM_TO_MM).tolist()
+    h.setCameraExtrinsics(S.CAM_B, S.CAM_C, calib.R.tolist(), T_cm, T_cm)
+    h.setStereoLeft(S.CAM_B, np.eye(3).tolist())
+    h.setStereoRight(S.CAM_C, np.eye(3).tolist())
+    return h
+
+
+@dataclass
+class OakFrame:
+    """One frame from an OAK output queue: camera 0/1, device timestamp (us), GRAY8 image."""
+
+    camera: int
+    sequence_num: int
+    timestamp_us: int
+    image: np.ndarray
+
+
+class FrameQueue(Protocol):
+    """What the scanner needs of a depthai output queue (or a fake)."""
+
+    def tryGet(self) -> Any: ...  # noqa: N802 - depthai's name
+
+
+def to_oak_frame(camera: int, msg: Any) -> OakFrame:
+    """An ``ImgFrame`` (or a fake with the same getters) as an :class:`OakFrame`."""
+    ts = msg.getTimestampDevice()
+    us = int(ts.total_seconds() * 1e6) if hasattr(ts, "total_seconds") else int(ts)
+    return OakFrame(camera, int(msg.getSequenceNum()), us, np.asarray(msg.getFrame()))
+
+
+class FramePairer:
+    """Pair left/right frames whose device timestamps differ by less than ``tolerance_us``."""
+
+    def __init__(self, tolerance_us: int) -> None:
+        self.tolerance_us = int(tolerance_us)
+        self._waiting: dict[int, collections.deque[OakFrame]] = {0: collections.deque(), 1: collections.deque()}
+        self.unpaired = 0
+
+    def feed(self, frame: OakFrame) -> tuple[OakFrame, OakFrame] | None:
+        other = self._waiting[1 - frame.camera]
+        while other:
+            o = other[0]
+            dt = frame.timestamp_us - o.timestamp_us
+            if abs(dt) <= self.tolerance_us:
+                other.popleft()
+                return (frame, o) if frame.camera == 0 else (o, frame)
+            if dt > 0:  # the other camera's oldest frame has no partner: drop it
+                other.popleft()
+                self.unpaired += 1
+                continue
+            break
+        self._waiting[frame.camera].append(frame)
+        return None
+
+    def flush(self) -> int:
+        n = sum(len(q) for q in self._waiting.values())
+        self.unpaired += n
+        for q in self._waiting.values():
+            q.clear()
+        return n
+
+
+class OakScanner(Scanner):
+    """OAK cameras + our serial projector.  ``queues``: (left, right) output queues."""
+
+    backend = "oak"
+
+    def __init__(self, url: str, *, projector: SerialProjector, queues: tuple[FrameQueue, FrameQueue],
+                 calibration: StereoCalibration, settings: ScanSettings | None = None,
+                 serial: str = "", timeout_s: float = 5.0, fps: int = 120,
+                 on_close: Callable[[], None] | None = None, sequence: Sequence | None = None) -> None:
+        super().__init__(url, timeout_s=timeout_s)
+        self.projector = projector
+        self.queues = queues
+        self.calib = calibration
+        self.settings = settings or ScanSettings()
+        self.serial = serial
+        self.fps = fps
+        self._on_close = on_close
+        self._seq = sequence
+        self._uploaded: dict[int, bool] = {}
+        self.total_counters: collections.Counter[str] = collections.Counter()
+
+    def _info(self) -> DeviceInfo:
+        pi = self.projector.identity
+        return DeviceInfo(self.url, self.backend, self.serial or pi.serial,
+                          firmware=f"projector {pi.firmware}", hardware_revision=pi.hardware_revision,
+                          extra={"projector_serial": pi.serial, "max_fps": self.fps})
+
+    def _sequence(self) -> Sequence:
+        if self._seq is None:
+            pi = self.projector.identity
+            self._seq = default_pattern_set(pi.width, pi.height).sequence()
+        return self._seq
+
+    def _calibration(self) -> StereoCalibration:
+        return self.calib
+
+    def _status(self) -> dict[str, Any]:
+        return {"url": self.url, "backend": self.backend, "projector": self.projector.status().to_dict(),
+                "counters": dict(self.total_counters)}
+
+    def _drain(self) -> None:
+        for q in self.queues:
+            while q.tryGet() is not None:
+                pass
+
+    def _project(self, profiles: list[np.ndarray], slots: list[int], timeout_s: float,
+                 counters: collections.Counter[str]) -> list[tuple[OakFrame, OakFrame]]:
+        s = self.settings
+        period = int(np.ceil(1e6 / (s.fps or self.fps)))
+        for slot in set(slots):
+            if not self._uploaded.get(slot):
+                self.projector.upload_profile(slot, profiles[slot])
+                self._uploaded[slot] = True
+        frames = [P.SeqFrame(slot, s.exposure_us, i) for i, slot in enumerate(slots)]
+        self.projector.configure_sequence(period, frames)
+        self.projector.set_laser_current(s.current_ma)
+        self._drain()
+        self.projector.arm()
+        self.projector.start()
+        pairer = FramePairer(period // 2)
+        pairs: list[tuple[OakFrame, OakFrame]] = []
+        t_end = time.monotonic() + len(slots) * period / 1e6 + s.grace_s
+        last = time.monotonic()
+        while len(pairs) < len(slots):
+            got = False
+            for cam, q in enumerate(self.queues):
+                msg = q.tryGet()
+                if msg is not None:
+                    got = True
+                    pair = pairer.feed(to_oak_frame(cam, msg))
+                    if pair is not None:
+                        pairs.append(pair)
+            now = time.monotonic()
+            if got:
+                last = now
+            elif (now > t_end and now - last > 0.2) or now - last > timeout_s:
+                break
+            else:
+                time.sleep(0.001)
+        counters["oak_unpaired_frames"] += pairer.unpaired + pairer.flush()
+        return pairs
+
+    def _scan(self, *, timeout_s: float) -> ScanResult:
+        with self._lock:
+            self._check_open()
+            seq = self._sequence()
+            profiles = sequence_profiles(seq)
+            counters: collections.Counter[str] = collections.Counter()
+            before = collections.Counter(self.projector.counters)
+            slots = list(range(len(seq)))
+            for attempt in range(self.settings.max_attempts):
+                if attempt:
+                    counters["rescans"] += 1
+                pairs = self._project(profiles, slots, timeout_s, counters)
+                if len(pairs) == len(slots):
+                    break
+                # without per-frame pattern indices a short sequence cannot be patched: rerun all
+                counters["oak_incomplete_sequences"] += 1
+            else:
+                raise DeviceTimeoutError(f"{self.url}: {len(pairs)} of {len(slots)} frame pairs after "
+                                         f"{self.settings.max_attempts} attempts")
+            for k, v in (collections.Counter(self.projector.counters) - before).items():
+                counters[k] += v
+            left = np.stack([a.image for a, _ in pairs]).astype(np.uint16)
+            right = np.stack([b.image for _, b in pairs]).astype(np.uint16)
+            ts = [a.timestamp_us for a, _ in pairs]
+            meta = {"device": {"url": self.url, "backend": "oak", "serial": self.serial},
+                    "device_timestamps_us": {"left": ts, "right": [b.timestamp_us for _, b in pairs]},
+                    "recovered": {k: int(v) for k, v in counters.items() if v}}
+            cap = Capture(seq, left, right, self.calib, 8, meta)
+            self.total_counters.update(counters)
+            res = ScanResult(next(self._scan_ids), cap, device_timestamps_us=ts,
+                             counters={k: int(v) for k, v in counters.items() if v})
+            res.timings_ms["device_sequence"] = (max(ts) - min(ts) + self.settings.exposure_us) / 1e3
+            return res
+
+    def _capture(self, *, timeout_s: float) -> Capture:
+        return self._scan(timeout_s=timeout_s).capture
+
+    def _capture_flood(self, *, timeout_s: float) -> tuple[np.ndarray, np.ndarray]:
+        with self._lock:
+            w = self.projector.identity.width
+            profiles = [*sequence_profiles(self._sequence()), np.full(w, 255, np.uint8)]
+            slot = len(profiles) - 1
+            counters: collections.Counter[str] = collections.Counter()
+            for _ in range(self.settings.max_attempts):
+                pairs = self._project(profiles, [slot], timeout_s, counters)
+                if pairs:
+                    a, b = pairs[0]
+                    return a.image.astype(np.uint16), b.image.astype(np.uint16)
+            raise DeviceTimeoutError(f"{self.url}: no flood-lit pair from the OAK module")
+
+    def _close(self) -> None:
+        try:
+            self.projector.close()
+        finally:
+            if self._on_close is not None:
+                self._on_close()
+
+
+OAK_KEYS = {"mxid", "projector", "exposure", "current", "fps", "attempts", "retry", "calibration", "timeout"}
+
+
+def open_oak_scanner(url: str, parsed: Any, **kwargs: Any) -> OakScanner:
+    """Open ``oak://?mxid=...&projector=...``; ``queues=``/``calibration=`` keyword arguments
+    replace the device (tests feed a fake source through the same host code)."""
+    parsed.check_keys(OAK_KEYS)
+    settings = settings_from_url(parsed)
+    timeout_s = parsed.get_float("timeout", 5.0, 0.1, 600.0, " s")
+    fps = parsed.get_int("fps", 120, 1, 240)
+    port = parsed.params.get("projector")
+    if not port:
+        raise ParameterError("oak:// needs projector=PORT (the projector's serial port, e.g. /dev/ttyACM0)")
+    calib = kwargs.pop("calibration", None) or calibration_from_url(parsed)
+    queues = kwargs.pop("queues", None)
+    projector_kw = kwargs.pop("projector_kw", {})
+    on_close = None
+    serial = parsed.params.get("mxid", "")
+    if queues is None:  # pragma: no cover - needs an OAK module
+        dai = _dai()
+        infos = dai.Device.getAllAvailableDevices()
+        if serial:
+            infos = [i for i in infos if i.getDeviceId() == serial]
+        if not infos:
+            from scanner.errors import DeviceNotFoundError
+
+            raise DeviceNotFoundError(f"no OAK module{' ' + serial if serial else ''} found")
+        device = dai.Device(infos[0])
+        pipeline = dai.Pipeline(device)
+        queues = build_pipeline(pipeline, fps=fps, exposure_us=settings.exposure_us)
+        if calib is None:
+            calib = calibration_from_handler(device.readCalibration(), serial=serial)
+        pipeline.start()
+
+        def on_close() -> None:
+            pipeline.stop()
+            device.close()
+
+    if calib is None:
+        raise CalibrationError("oak:// without a device calibration needs calibration=FILE")
+    projector = SerialProjector(port, **projector_kw)
+    try:
+        return OakScanner(url, projector=projector, queues=queues, calibration=calib, settings=settings,
+                          serial=serial, timeout_s=timeout_s, fps=fps, on_close=on_close, **kwargs)
+    except BaseException:
+        projector.close()
+        raise
+
+
+def list_units() -> list[dict[str, Any]]:
+    """Attached OAK modules (for ``scanner devices``)."""
+    try:
+        dai = _dai()
+        infos = dai.Device.getAllAvailableDevices()
+    except ScannerError as exc:
+        return [{"backend": "oak", "error": exc.message}]
+    except Exception as exc:
+        return [{"backend": "oak", "error": f"depthai enumeration failed: {exc}"}]
+    return [{"backend": "oak", "mxid": i.getDeviceId(), "name": getattr(i, "name", ""),
+             "state": str(getattr(i, "state", "")), "url": f"oak://?mxid={i.getDeviceId()}&projector=PORT"}
+            for i in infos]
