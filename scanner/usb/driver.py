@@ -553,6 +553,7 @@ class UsbScanner(Scanner):
         board.stream_start()
         asm = FrameAssembler()
         got: list[RawFrame] = []
+        stalls0 = board.counters["usb_stalls"]
         try:
             proj.arm()
             proj.start()
@@ -580,6 +581,7 @@ class UsbScanner(Scanner):
         finally:
             for k, v in asm.counters.items():
                 counters[k] += v
+            counters["usb_stalls"] += board.counters["usb_stalls"] - stalls0
             try:
                 board.stream_stop()
             except DeviceDisconnectedError:
