@@ -56,3 +56,74 @@ def open_test_sim(query: str = "", *, noise: float = 0.0, scale: int = 4, **kw):
     rig = small_rig(scale)
     src = StripeSource(rig.image_width, rig.image_height, noise=noise)
     return scanner.open(f"sim://?scene=testcard{'&' + query if query else ''}", frame_source=src, rig=rig, **kw)
+
+
+# -- a fake OAK module: depthai-like output queues fed by the simulated projector's triggers --
+class FakeImgFrame:
+    """The three ImgFrame getters the OAK host code uses."""
+
+    def __init__(self, seq: int, t_us: int, img: np.ndarray) -> None:
+        import datetime
+
+        self._seq, self._img = seq, img
+        self._ts = datetime.timedelta(microseconds=t_us)
+
+    def getSequenceNum(self) -> int:  # noqa: N802
+        return self._seq
+
+    def getTimestampDevice(self):  # noqa: N802
+        return self._ts
+
+    def getFrame(self) -> np.ndarray:  # noqa: N802
+        return self._img
+
+
+class FakeQueue:
+    def __init__(self) -> None:
+        import collections
+
+        self.q = collections.deque()
+
+    def tryGet(self):  # noqa: N802
+        return self.q.popleft() if self.q else None
+
+
+class FakeOakSink:
+    """Trigger sink standing in for two OV9282 in FSIN INPUT mode (GRAY8 frames)."""
+
+    def __init__(self, source: StripeSource, projector_size: tuple[int, int]) -> None:
+        self.source = source
+        self.queues = (FakeQueue(), FakeQueue())
+        self.psize = projector_size
+        self.seq = [0, 0]
+        self.blind = False
+
+    def trigger(self, tag, profile, exposure_us, current_ma, t_us, mask) -> None:
+        if self.blind:
+            return
+        pw, ph = self.psize
+        prof = profile if profile is not None else np.zeros(pw, np.uint8)
+        left, right = self.source.render(np.broadcast_to(prof, (ph, pw)), self.seq[0])
+        for cam, img in enumerate((left, right)):
+            jitter = 25 if cam else -10  # the two sensors' timestamps differ by a few us
+            self.queues[cam].q.append(FakeImgFrame(self.seq[cam], t_us + jitter, (img >> 2).astype(np.uint8)))
+            self.seq[cam] += 1
+
+    def sequence_end(self, t_us) -> None:
+        pass
+
+
+def open_fake_oak(query: str = ""):
+    """scanner.open('oak://...') on the fake module + the simulated projector firmware on a pty.
+
+    Returns (scanner, sink, pty_firmware); close the pty after the scanner."""
+    import scanner
+    from hil_sim.firmware import ProjectorFirmware, PtyFirmware
+
+    rig = small_rig()
+    sink = FakeOakSink(StripeSource(rig.image_width, rig.image_height), (1280, 800))
+    fw = ProjectorFirmware(serial="OAKPROJ1", sink=sink)
+    pf = PtyFirmware(fw)
+    s = scanner.open(f"oak://?mxid=FAKE01&projector={pf.path}{'&' + query if query else ''}",
+                     queues=sink.queues, calibration=rig)
+    return s, sink, pf
