@@ -66,13 +66,15 @@ class _RendererSource:
         return self.renderer.render_projector_image(img8, frame_index)
 
 
-def _renderer_factory(*, scene: str, distance_mm: float, seed: int, noise: float,
-                      rig: StereoCalibration) -> FrameSource:
+def _renderer_factory(
+    *, scene: str, distance_mm: float, seed: int, noise: float, rig: StereoCalibration
+) -> FrameSource:
     try:
         from hil_sim import render
     except ImportError as exc:
-        raise BackendUnavailableError(f"sim:// scene {scene!r} needs hil_sim.render, which cannot be "
-                                      f"imported ({exc})") from exc
+        raise BackendUnavailableError(
+            f"sim:// scene {scene!r} needs hil_sim.render, which cannot be imported ({exc})"
+        ) from exc
     try:
         sc = render.make_scene(scene, distance_mm, seed)
     except (KeyError, ValueError) as exc:
@@ -80,7 +82,9 @@ def _renderer_factory(*, scene: str, distance_mm: float, seed: int, noise: float
     return _RendererSource(render.Renderer(sc, rig=rig, seed=seed, noise=noise))
 
 
-def frame_source(scene: str, distance_mm: float, seed: int, noise: float, rig: StereoCalibration) -> FrameSource:
+def frame_source(
+    scene: str, distance_mm: float, seed: int, noise: float, rig: StereoCalibration
+) -> FrameSource:
     """The (cached) frame source of a scene."""
     key = (scene, float(distance_mm), int(seed), float(noise), rig.calibration_id)
     with _CACHE_LOCK:
@@ -99,9 +103,17 @@ def frame_source(scene: str, distance_mm: float, seed: int, noise: float, rig: S
 class SimUnit:
     """One simulated scanner: device clock, projector firmware on a pty, sensor board on pyusb."""
 
-    def __init__(self, *, source: FrameSource, rig: StereoCalibration, faults: FaultConfig | None = None,
-                 seed: int = 1, fps: int = 120, serial: str = "SIM00001",
-                 image_size: tuple[int, int] = (1280, 800)) -> None:
+    def __init__(
+        self,
+        *,
+        source: FrameSource,
+        rig: StereoCalibration,
+        faults: FaultConfig | None = None,
+        seed: int = 1,
+        fps: int = 120,
+        serial: str = "SIM00001",
+        image_size: tuple[int, int] = (1280, 800),
+    ) -> None:
         self.rig = rig
         self.serial = serial
         self.clock = SimClock()
@@ -110,9 +122,17 @@ class SimUnit:
         psize = (rig.projector.width, rig.projector.height) if rig.projector is not None else (1280, 800)
         self.projector_size = psize
         blob = pack_calibration(rig)
-        self.board = SimSensorBoard(serial=serial, source=source, clock=self.clock, faults=self.injector,
-                                    projector_size=psize, image_size=image_size, fps=fps, eeprom=blob,
-                                    on_unplug=self.unplug)
+        self.board = SimSensorBoard(
+            serial=serial,
+            source=source,
+            clock=self.clock,
+            faults=self.injector,
+            projector_size=psize,
+            image_size=image_size,
+            fps=fps,
+            eeprom=blob,
+            on_unplug=self.unplug,
+        )
         self.backend = SimUsbBackend()
         self.backend.attach(self.board)
         self.firmware = self._new_firmware()
@@ -121,9 +141,14 @@ class SimUnit:
         self.unplugs = 0
 
     def _new_firmware(self) -> ProjectorFirmware:
-        return ProjectorFirmware(serial=self.serial + "P", width=self.projector_size[0],
-                                 height=self.projector_size[1], clock=self.clock, faults=self.injector,
-                                 sink=self.board)
+        return ProjectorFirmware(
+            serial=self.serial + "P",
+            width=self.projector_size[0],
+            height=self.projector_size[1],
+            clock=self.clock,
+            faults=self.injector,
+            sink=self.board,
+        )
 
     @property
     def plugged(self) -> bool:
@@ -182,8 +207,21 @@ class SimScanner(UsbScanner):
             self.sim.close()
 
 
-SIM_KEYS = {"scene", "distance", "seed", "fps", "noise", "faults", "serial", "exposure", "current",
-            "attempts", "retry", "calibration", "timeout"}
+SIM_KEYS = {
+    "scene",
+    "distance",
+    "seed",
+    "fps",
+    "noise",
+    "faults",
+    "serial",
+    "exposure",
+    "current",
+    "attempts",
+    "retry",
+    "calibration",
+    "timeout",
+}
 
 
 def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
@@ -210,11 +248,17 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
     rig = kwargs.pop("rig", None) or default_rig(serial=serial)
     src = kwargs.pop("frame_source", None) or frame_source(scene, distance, seed, noise, rig)
     calib = kwargs.pop("calibration", None) or calibration_from_url(parsed)
-    unit = SimUnit(source=src, rig=rig, faults=faults, seed=seed, fps=fps, serial=serial,
-                   image_size=(rig.image_width, rig.image_height))
+    unit = SimUnit(
+        source=src,
+        rig=rig,
+        faults=faults,
+        seed=seed,
+        fps=fps,
+        serial=serial,
+        image_size=(rig.image_width, rig.image_height),
+    )
     try:
         return SimScanner(url, unit, settings=settings, calibration=calib, timeout_s=timeout_s, **kwargs)
     except BaseException:
         unit.close()
         raise
-

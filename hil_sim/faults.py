@@ -110,8 +110,11 @@ class FaultConfig:
 
     def active(self) -> dict[str, object]:
         default = FaultConfig()
-        return {f.name: getattr(self, f.name) for f in fields(self)
-                if getattr(self, f.name) != getattr(default, f.name)}
+        return {
+            f.name: getattr(self, f.name)
+            for f in fields(self)
+            if getattr(self, f.name) != getattr(default, f.name)
+        }
 
 
 FAULT_NAMES = tuple(f.name for f in fields(FaultConfig))

@@ -15,6 +15,7 @@ temperature passes ``OVER_TEMP_C`` or no valid host message arrived for the watc
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import pty
@@ -30,7 +31,7 @@ import numpy as np
 from hil_sim.faults import FaultConfig, FaultInjector
 from scanner.errors import ProtocolError
 from scanner.framing import FrameSplitter, cobs_decode, crc32
-from scanner.projector import protocol as P
+from scanner.projector import protocol as P  # noqa: N812
 
 __all__ = ["OVER_TEMP_C", "ProjectorFirmware", "PtyFirmware", "SimClock", "TriggerSink"]
 
@@ -54,8 +55,9 @@ class SimClock:
 class TriggerSink:
     """Where the projector's trigger and pattern-index lines go (the sensor board)."""
 
-    def trigger(self, tag: int, profile: np.ndarray | None, exposure_us: int, current_ma: int,
-                t_us: int, mask: int) -> None: ...
+    def trigger(
+        self, tag: int, profile: np.ndarray | None, exposure_us: int, current_ma: int, t_us: int, mask: int
+    ) -> None: ...
 
     def sequence_end(self, t_us: int) -> None: ...
 
@@ -81,15 +83,26 @@ class _Upload:
 class ProjectorFirmware:
     """Firmware state machine; ``receive(bytes) -> bytes`` and ``tick() -> bytes``."""
 
-    def __init__(self, *, serial: str, width: int = 1280, height: int = 800, clock: SimClock | None = None,
-                 faults: FaultInjector | None = None, sink: TriggerSink | None = None,
-                 slots: int = 64, max_frames: int = 64, limits: P.Limits | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        serial: str,
+        width: int = 1280,
+        height: int = 800,
+        clock: SimClock | None = None,
+        faults: FaultInjector | None = None,
+        sink: TriggerSink | None = None,
+        slots: int = 64,
+        max_frames: int = 64,
+        limits: P.Limits | None = None,
+    ) -> None:
         self.clock = clock or SimClock()
         self.faults = faults or FaultInjector(FaultConfig(), 0)
         self.sink = sink
         self.limits = limits or P.Limits()
-        self.identity = P.Identity(serial, FIRMWARE_VERSION, "sim-b", width, height, slots, max_frames,
-                                   self.limits)
+        self.identity = P.Identity(
+            serial, FIRMWARE_VERSION, "sim-b", width, height, slots, max_frames, self.limits
+        )
         self._split = FrameSplitter(P.MAX_ENCODED)
         self._lock = threading.RLock()
         self.slots: dict[int, _Slot] = {}
@@ -113,6 +126,9 @@ class ProjectorFirmware:
         self._last_reply = b""
         self._outbox = bytearray()
         self.watchdog_trips: list[dict[str, int]] = []
+        self._last_tick_us = 0
+        #: longest gap between two firmware ticks (us): the sim's timing resolution (host scheduling)
+        self.max_tick_gap_us = 0
         self.safety_refusals: list[str] = []
         self.stats: dict[str, int] = {"requests": 0, "bad_frames": 0, "replays": 0}
 
@@ -164,15 +180,26 @@ class ProjectorFirmware:
             self.stats["bad_frames"] += 1
             if exc.code == "version":
                 body = cobs_decode(frame)
-                self._send(P.MsgType.NAK, body[2], body[3],
-                           P.nak_payload(P.ErrorCode.VERSION, max(P.SUPPORTED_VERSIONS),
-                                         f"protocol version {body[0]} not supported"))
+                self._send(
+                    P.MsgType.NAK,
+                    body[2],
+                    body[3],
+                    P.nak_payload(
+                        P.ErrorCode.VERSION,
+                        max(P.SUPPORTED_VERSIONS),
+                        f"protocol version {body[0]} not supported",
+                    ),
+                )
             else:
                 self._send(P.MsgType.NAK, 0, 0, P.nak_payload(P.ErrorCode.FRAMING, 0, str(exc)))
             return
         if msg.type != P.MsgType.REQUEST:
-            self._send(P.MsgType.NAK, msg.seq, msg.cmd,
-                       P.nak_payload(P.ErrorCode.BAD_PARAMETER, 0, "only requests go to the projector"))
+            self._send(
+                P.MsgType.NAK,
+                msg.seq,
+                msg.cmd,
+                P.nak_payload(P.ErrorCode.BAD_PARAMETER, 0, "only requests go to the projector"),
+            )
             return
         self.stats["requests"] += 1
         self.last_host_us = self.clock.now_us()
@@ -197,8 +224,11 @@ class ProjectorFirmware:
             lo, hi = _unpack(P.HELLO, p)
             common = [v for v in P.SUPPORTED_VERSIONS if lo <= v <= hi]
             if not common:
-                raise _Nak(P.ErrorCode.VERSION, max(P.SUPPORTED_VERSIONS),
-                           f"no common protocol version in {lo}..{hi}")
+                raise _Nak(
+                    P.ErrorCode.VERSION,
+                    max(P.SUPPORTED_VERSIONS),
+                    f"no common protocol version in {lo}..{hi}",
+                )
             return P.HELLO_REPLY.pack(max(common), P.MAX_PAYLOAD, 0)
         if c == P.Cmd.IDENTIFY:
             _empty(p)
@@ -212,15 +242,21 @@ class ProjectorFirmware:
         if c == P.Cmd.SET_WATCHDOG:
             (ms,) = _unpack(P.U16, p)
             if not (self.limits.watchdog_min_ms <= ms <= self.limits.watchdog_max_ms):
-                raise _Nak(P.ErrorCode.BAD_PARAMETER, ms, f"watchdog {ms} ms outside "
-                           f"{self.limits.watchdog_min_ms}..{self.limits.watchdog_max_ms}")
+                raise _Nak(
+                    P.ErrorCode.BAD_PARAMETER,
+                    ms,
+                    f"watchdog {ms} ms outside {self.limits.watchdog_min_ms}..{self.limits.watchdog_max_ms}",
+                )
             self.watchdog_ms = ms
             return b""
         if c == P.Cmd.SET_LASER_CURRENT:
             (ma,) = _unpack(P.U16, p)
             if ma > self.limits.max_current_ma:
-                raise _Nak(P.ErrorCode.SAFETY, self.limits.max_current_ma,
-                           f"current {ma} mA above limit {self.limits.max_current_ma} mA")
+                raise _Nak(
+                    P.ErrorCode.SAFETY,
+                    self.limits.max_current_ma,
+                    f"current {ma} mA above limit {self.limits.max_current_ma} mA",
+                )
             self.current_ma = ma
             return b""
         if c == P.Cmd.UPLOAD_BEGIN:
@@ -239,13 +275,13 @@ class ProjectorFirmware:
             if len(p) < P.UPLOAD_CHUNK_HEAD.size:
                 raise _Nak(P.ErrorCode.BAD_LENGTH, len(p), "chunk too short")
             slot, off = P.UPLOAD_CHUNK_HEAD.unpack_from(p, 0)
-            data = p[P.UPLOAD_CHUNK_HEAD.size:]
+            data = p[P.UPLOAD_CHUNK_HEAD.size :]
             up = self._uploads.get(slot)
             if up is None:
                 raise _Nak(P.ErrorCode.STATE, slot, f"no upload open on slot {slot}")
             if off + len(data) > up.length:
                 raise _Nak(P.ErrorCode.BAD_PARAMETER, off, "chunk beyond the announced length")
-            up.buf[off:off + len(data)] = data
+            up.buf[off : off + len(data)] = data
             return b""
         if c == P.Cmd.UPLOAD_END:
             (slot,) = _unpack(P.SLOT, p)
@@ -342,7 +378,11 @@ class ProjectorFirmware:
     def _check_sequence(self, period: int, frames: list[P.SeqFrame]) -> None:
         lim = self.limits
         if not frames or len(frames) > self.identity.max_frames:
-            raise _Nak(P.ErrorCode.BAD_PARAMETER, len(frames), f"{len(frames)} frames (1..{self.identity.max_frames})")
+            raise _Nak(
+                P.ErrorCode.BAD_PARAMETER,
+                len(frames),
+                f"{len(frames)} frames (1..{self.identity.max_frames})",
+            )
         on = 0
         for i, f in enumerate(frames):
             if f.slot not in self.slots:
@@ -353,7 +393,9 @@ class ProjectorFirmware:
                 continue
             need = max(lim.min_off_us, f.exposure_us)
             if period - f.exposure_us < need:
-                raise _Nak(P.ErrorCode.SAFETY, need, f"frame {i}: off-time {period - f.exposure_us} us < {need} us")
+                raise _Nak(
+                    P.ErrorCode.SAFETY, need, f"frame {i}: off-time {period - f.exposure_us} us < {need} us"
+                )
             on += f.exposure_us
         if on > lim.max_on_time_us:
             raise _Nak(P.ErrorCode.SAFETY, lim.max_on_time_us, f"on-time {on} us > {lim.max_on_time_us} us")
@@ -364,10 +406,18 @@ class ProjectorFirmware:
 
     def status(self) -> P.Status:
         now = self.clock.now_us()
-        return P.Status(int(self.state), self.laser_enabled, self.laser_on(now), self.current_ma,
-                        int(round(self.temperature_c * 100)),
-                        not self.faults.config.interlock_open, self.fault_flags, self.frames_done,
-                        now, self._cooldown_left(now))
+        return P.Status(
+            int(self.state),
+            self.laser_enabled,
+            self.laser_on(now),
+            self.current_ma,
+            round(self.temperature_c * 100),
+            not self.faults.config.interlock_open,
+            self.fault_flags,
+            self.frames_done,
+            now,
+            self._cooldown_left(now),
+        )
 
     # -- time --------------------------------------------------------------------------------
     def _latch(self, flag: P.Fault, now: int) -> None:
@@ -383,6 +433,9 @@ class ProjectorFirmware:
         self._event(P.Event.FAULT, P.FAULT_EVENT.pack(int(new), self.fault_flags, now))
 
     def _tick(self, now: int) -> None:
+        if self._last_tick_us:
+            self.max_tick_gap_us = max(self.max_tick_gap_us, now - self._last_tick_us)
+        self._last_tick_us = now
         cfg = self.faults.config
         if cfg.interlock_open:
             self._latch(P.Fault.INTERLOCK_OPEN, now)
@@ -394,9 +447,14 @@ class ProjectorFirmware:
         if self.temperature_c > OVER_TEMP_C:
             self._latch(P.Fault.OVER_TEMPERATURE, now)
         if self.laser_enabled and now - self.last_host_us > self.watchdog_ms * 1000:
-            self.watchdog_trips.append({"trip_us": now, "last_host_us": self.last_host_us,
-                                        "latency_us": now - self.last_host_us,
-                                        "watchdog_us": self.watchdog_ms * 1000})
+            self.watchdog_trips.append(
+                {
+                    "trip_us": now,
+                    "last_host_us": self.last_host_us,
+                    "latency_us": now - self.last_host_us,
+                    "watchdog_us": self.watchdog_ms * 1000,
+                }
+            )
             self._latch(P.Fault.WATCHDOG, now)
         if self.state != P.State.RUNNING:
             return
@@ -411,8 +469,14 @@ class ProjectorFirmware:
             slot = self.slots.get(f.slot)
             if self.sink is not None:
                 try:
-                    self.sink.trigger(f.tag, None if slot is None else slot.profile, f.exposure_us,
-                                      self.current_ma, t, f.trigger_mask)
+                    self.sink.trigger(
+                        f.tag,
+                        None if slot is None else slot.profile,
+                        f.exposure_us,
+                        self.current_ma,
+                        t,
+                        f.trigger_mask,
+                    )
                 except Exception:
                     log.exception("trigger sink failed")
             self._run_next += 1
@@ -433,11 +497,12 @@ class ProjectorFirmware:
             except Exception:
                 log.exception("trigger sink failed")
         if done:
-            self._event(P.Event.SEQUENCE_DONE, P.SEQ_DONE_EVENT.pack(self._run_next, self._run_first,
-                                                                      self._run_last))
+            self._event(
+                P.Event.SEQUENCE_DONE, P.SEQ_DONE_EVENT.pack(self._run_next, self._run_first, self._run_last)
+            )
 
 
-class _Nak(Exception):
+class _Nak(Exception):  # noqa: N818 - a NAK, not an error of ours
     def __init__(self, code: P.ErrorCode, detail: int, text: str) -> None:
         super().__init__(text)
         self.code, self.detail, self.text = code, int(detail), text
@@ -487,8 +552,9 @@ class PtyFirmware:
         self.path = os.ttyname(self._slave)
         os.set_blocking(self._master, False)
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, args=(self._master, self._stop),
-                                        name=f"sim-firmware {self.path}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._run, args=(self._master, self._stop), name=f"sim-firmware {self.path}", daemon=True
+        )
         self._thread.start()
 
     def unplug(self) -> None:
@@ -498,10 +564,8 @@ class PtyFirmware:
         self._thread = None
         for fd in (self._master, self._slave):
             if fd >= 0:
-                try:
+                with contextlib.suppress(OSError):
                     os.close(fd)
-                except OSError:
-                    pass
         self._master = self._slave = -1
 
     close = unplug

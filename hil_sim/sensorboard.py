@@ -33,7 +33,7 @@ import usb.core
 
 from hil_sim.faults import FaultInjector
 from scanner.framing import crc32
-from scanner.usb import protocol as U
+from scanner.usb import protocol as U  # noqa: N812
 
 __all__ = ["FrameSource", "SimSensorBoard", "SimUsbBackend"]
 
@@ -70,11 +70,31 @@ class _Job:
 class SimSensorBoard:
     """Sensor-board firmware (two cameras) for the simulator."""
 
-    def __init__(self, *, serial: str, source: FrameSource, clock: Any, faults: FaultInjector,
-                 projector_size: tuple[int, int], image_size: tuple[int, int] = (1280, 800),
-                 fps: int = 120, eeprom: bytes = b"", on_unplug: Callable[[], None] | None = None) -> None:
-        self.identity = U.BoardIdentity(U.USB_PROTOCOL_VERSION, serial, "sim-board-1.0", "sim-b",
-                                        image_size[0], image_size[1], 10, 2, EEPROM_SIZE, fps)
+    def __init__(
+        self,
+        *,
+        serial: str,
+        source: FrameSource,
+        clock: Any,
+        faults: FaultInjector,
+        projector_size: tuple[int, int],
+        image_size: tuple[int, int] = (1280, 800),
+        fps: int = 120,
+        eeprom: bytes = b"",
+        on_unplug: Callable[[], None] | None = None,
+    ) -> None:
+        self.identity = U.BoardIdentity(
+            U.USB_PROTOCOL_VERSION,
+            serial,
+            "sim-board-1.0",
+            "sim-b",
+            image_size[0],
+            image_size[1],
+            10,
+            2,
+            EEPROM_SIZE,
+            fps,
+        )
         self.source = source
         self.clock = clock
         self.faults = faults
@@ -102,8 +122,9 @@ class SimSensorBoard:
         self._render_index = 0
 
     # -- trigger lines (called by the projector firmware thread) ---------------------------
-    def trigger(self, tag: int, profile: np.ndarray | None, exposure_us: int, current_ma: int,
-                t_us: int, mask: int) -> None:
+    def trigger(
+        self, tag: int, profile: np.ndarray | None, exposure_us: int, current_ma: int, t_us: int, mask: int
+    ) -> None:
         with self._cond:
             if not self.streaming or self.trigger_mode != U.TriggerMode.EXTERNAL:
                 return
@@ -157,13 +178,20 @@ class SimSensorBoard:
             return self.identity.pack()
         if req == U.Req.GET_STATUS:
             with self._cond:
-                st = U.BoardStatus(self.streaming, int(self.trigger_mode), self.frames_sent, self.frames_dropped,
-                                   len(self._jobs), 3500, self.clock.now_us())
+                st = U.BoardStatus(
+                    self.streaming,
+                    int(self.trigger_mode),
+                    self.frames_sent,
+                    self.frames_dropped,
+                    len(self._jobs),
+                    3500,
+                    self.clock.now_us(),
+                )
             return st.pack()
         if req == U.Req.EEPROM_READ:
             if wvalue + length > EEPROM_SIZE or length > U.EEPROM_PAGE:
                 raise _stall()
-            out = bytes(self.eeprom[wvalue:wvalue + length])
+            out = bytes(self.eeprom[wvalue : wvalue + length])
             if cfg.eeprom_corrupt and wvalue <= 40 < wvalue + length:
                 b = bytearray(out)
                 b[40 - wvalue] ^= 0x5A
@@ -173,7 +201,7 @@ class SimSensorBoard:
         if req == U.Req.EEPROM_WRITE:
             if wvalue + len(d) > EEPROM_SIZE or len(d) > U.EEPROM_PAGE:
                 raise _stall()
-            self.eeprom[wvalue:wvalue + len(d)] = d
+            self.eeprom[wvalue : wvalue + len(d)] = d
             return b""
         if req == U.Req.SET_EXPOSURE:
             if len(d) != 4:
@@ -272,9 +300,20 @@ class SimSensorBoard:
             payload = bytes(b)
         out = []
         for off in range(0, len(payload), U.MAX_CHUNK):
-            chunk = payload[off:off + U.MAX_CHUNK]
-            hdr = U.FrameHeader(job.camera, job.counter, job.light.tag, job.t_us, w, h, 10, len(payload),
-                                pcrc, off, len(chunk))
+            chunk = payload[off : off + U.MAX_CHUNK]
+            hdr = U.FrameHeader(
+                job.camera,
+                job.counter,
+                job.light.tag,
+                job.t_us,
+                w,
+                h,
+                10,
+                len(payload),
+                pcrc,
+                off,
+                len(chunk),
+            )
             if self.faults.chance("usb_chunk_drop"):
                 continue
             out.append(hdr.pack() + chunk)
@@ -338,30 +377,73 @@ class SimUsbBackend(usb.backend.IBackend):
         return iter([d for d in self._devs if d.board.plugged])
 
     def get_device_descriptor(self, dev: _SimDev) -> _Desc:
-        return _Desc(bLength=18, bDescriptorType=1, bcdUSB=0x0200, bDeviceClass=0xFF, bDeviceSubClass=0,
-                     bDeviceProtocol=0, bMaxPacketSize0=64, idVendor=U.VID, idProduct=U.PID_SENSOR_BOARD,
-                     bcdDevice=0x0100, iManufacturer=1, iProduct=2, iSerialNumber=3, bNumConfigurations=1,
-                     address=dev.address, bus=dev.bus, port_number=dev.port, port_numbers=(dev.port,),
-                     speed=3)
+        return _Desc(
+            bLength=18,
+            bDescriptorType=1,
+            bcdUSB=0x0200,
+            bDeviceClass=0xFF,
+            bDeviceSubClass=0,
+            bDeviceProtocol=0,
+            bMaxPacketSize0=64,
+            idVendor=U.VID,
+            idProduct=U.PID_SENSOR_BOARD,
+            bcdDevice=0x0100,
+            iManufacturer=1,
+            iProduct=2,
+            iSerialNumber=3,
+            bNumConfigurations=1,
+            address=dev.address,
+            bus=dev.bus,
+            port_number=dev.port,
+            port_numbers=(dev.port,),
+            speed=3,
+        )
 
     def get_configuration_descriptor(self, dev: _SimDev, config: int) -> _Desc:
         if config != 0:
             raise IndexError("configuration index out of range")
-        return _Desc(bLength=9, bDescriptorType=2, wTotalLength=25, bNumInterfaces=1, bConfigurationValue=1,
-                     iConfiguration=0, bmAttributes=0x80, bMaxPower=250, extra_descriptors=[])
+        return _Desc(
+            bLength=9,
+            bDescriptorType=2,
+            wTotalLength=25,
+            bNumInterfaces=1,
+            bConfigurationValue=1,
+            iConfiguration=0,
+            bmAttributes=0x80,
+            bMaxPower=250,
+            extra_descriptors=[],
+        )
 
     def get_interface_descriptor(self, dev: _SimDev, intf: int, alt: int, config: int) -> _Desc:
         if intf != 0 or alt != 0 or config != 0:
             raise IndexError("interface index out of range")
-        return _Desc(bLength=9, bDescriptorType=4, bInterfaceNumber=0, bAlternateSetting=0, bNumEndpoints=1,
-                     bInterfaceClass=0xFF, bInterfaceSubClass=0, bInterfaceProtocol=0, iInterface=0,
-                     extra_descriptors=[])
+        return _Desc(
+            bLength=9,
+            bDescriptorType=4,
+            bInterfaceNumber=0,
+            bAlternateSetting=0,
+            bNumEndpoints=1,
+            bInterfaceClass=0xFF,
+            bInterfaceSubClass=0,
+            bInterfaceProtocol=0,
+            iInterface=0,
+            extra_descriptors=[],
+        )
 
     def get_endpoint_descriptor(self, dev: _SimDev, ep: int, intf: int, alt: int, config: int) -> _Desc:
         if ep != 0 or intf != 0 or alt != 0 or config != 0:
             raise IndexError("endpoint index out of range")
-        return _Desc(bLength=7, bDescriptorType=5, bEndpointAddress=U.BULK_IN, bmAttributes=2,
-                     wMaxPacketSize=512, bInterval=0, bRefresh=0, bSynchAddress=0, extra_descriptors=[])
+        return _Desc(
+            bLength=7,
+            bDescriptorType=5,
+            bEndpointAddress=U.BULK_IN,
+            bmAttributes=2,
+            wMaxPacketSize=512,
+            bInterval=0,
+            bRefresh=0,
+            bSynchAddress=0,
+            extra_descriptors=[],
+        )
 
     # -- handles -----------------------------------------------------------------------------
     def open_device(self, dev: _SimDev) -> _SimDev:
@@ -403,8 +485,16 @@ class SimUsbBackend(usb.backend.IBackend):
         dev_handle.board._check_plugged()
 
     # -- transfers ---------------------------------------------------------------------------
-    def ctrl_transfer(self, dev_handle: _SimDev, bmRequestType: int, bRequest: int, wValue: int, wIndex: int,
-                      data: Any, timeout: int) -> int:
+    def ctrl_transfer(
+        self,
+        dev_handle: _SimDev,
+        bmRequestType: int,
+        bRequest: int,
+        wValue: int,
+        wIndex: int,
+        data: Any,
+        timeout: int,
+    ) -> int:
         board = dev_handle.board
         board._check_plugged()
         is_in = bool(bmRequestType & 0x80)

@@ -29,8 +29,14 @@ from scanner.calib import CALIBRATION_FORMAT, CALIBRATION_VERSION, StereoCalibra
 from scanner.errors import CalibrationError
 from scanner.framing import crc32
 
-__all__ = ["BLOB_MAGIC", "BLOB_VERSION", "HEADER_SIZE", "blob_length", "pack_calibration",
-           "unpack_calibration"]
+__all__ = [
+    "BLOB_MAGIC",
+    "BLOB_VERSION",
+    "HEADER_SIZE",
+    "blob_length",
+    "pack_calibration",
+    "unpack_calibration",
+]
 
 BLOB_MAGIC = b"SLCALIB\x00"
 BLOB_VERSION = 1
@@ -42,15 +48,28 @@ MAX_PAYLOAD = 1 << 20
 
 def _calib_dict(c: StereoCalibration) -> dict[str, Any]:
     d: dict[str, Any] = {
-        "format": CALIBRATION_FORMAT, "version": CALIBRATION_VERSION,
-        "image_width": int(c.image_width), "image_height": int(c.image_height),
-        "K1": c.K1.tolist(), "D1": c.D1.tolist(), "K2": c.K2.tolist(), "D2": c.D2.tolist(),
-        "R": c.R.tolist(), "T": c.T.tolist(), "metadata": dict(c.metadata),
+        "format": CALIBRATION_FORMAT,
+        "version": CALIBRATION_VERSION,
+        "image_width": int(c.image_width),
+        "image_height": int(c.image_height),
+        "K1": c.K1.tolist(),
+        "D1": c.D1.tolist(),
+        "K2": c.K2.tolist(),
+        "D2": c.D2.tolist(),
+        "R": c.R.tolist(),
+        "T": c.T.tolist(),
+        "metadata": dict(c.metadata),
     }
     if c.projector is not None:
         p = c.projector
-        d["projector"] = {"width": int(p.width), "height": int(p.height), "K": p.K.tolist(),
-                          "D": p.D.tolist(), "R": p.R.tolist(), "T": p.T.tolist()}
+        d["projector"] = {
+            "width": int(p.width),
+            "height": int(p.height),
+            "K": p.K.tolist(),
+            "D": p.D.tolist(),
+            "R": p.R.tolist(),
+            "T": p.T.tolist(),
+        }
     return d
 
 
@@ -65,7 +84,7 @@ def blob_length(header: bytes) -> int:
     """Total blob length announced by a 32-byte header (validated)."""
     if len(header) < HEADER_SIZE:
         raise CalibrationError(f"EEPROM header is {len(header)} bytes, expected {HEADER_SIZE}")
-    head = bytes(header[:_HEAD.size])
+    head = bytes(header[: _HEAD.size])
     if head[:8] == b"\xff" * 8:
         raise CalibrationError("EEPROM is erased: no calibration stored on the device")
     magic, ver, hsize, n, _pcrc, _res = _HEAD.unpack(head)
@@ -75,7 +94,9 @@ def blob_length(header: bytes) -> int:
     if crc32(head) != hcrc:
         raise CalibrationError("EEPROM calibration header CRC mismatch (corrupt)")
     if ver != BLOB_VERSION:
-        raise CalibrationError(f"EEPROM calibration blob version {ver} is not supported (have {BLOB_VERSION})")
+        raise CalibrationError(
+            f"EEPROM calibration blob version {ver} is not supported (have {BLOB_VERSION})"
+        )
     if hsize != HEADER_SIZE:
         raise CalibrationError(f"EEPROM calibration header size {hsize} != {HEADER_SIZE}")
     if not (0 < n <= MAX_PAYLOAD):
@@ -89,7 +110,7 @@ def unpack_calibration(blob: bytes | bytearray | memoryview) -> StereoCalibratio
     total = blob_length(blob)
     if len(blob) < total:
         raise CalibrationError(f"EEPROM calibration is truncated: {len(blob)} of {total} bytes")
-    _m, _v, _h, n, pcrc, _r = _HEAD.unpack_from(blob, 0)
+    _m, _v, _h, _n, pcrc, _r = _HEAD.unpack_from(blob, 0)
     payload = blob[HEADER_SIZE:total]
     if crc32(payload) != pcrc:
         raise CalibrationError("EEPROM calibration payload CRC mismatch (corrupt)")

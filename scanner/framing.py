@@ -61,8 +61,9 @@ def cobs_decode(data: bytes | bytearray) -> bytes:
         end = i + code
         if end > n:
             raise ProtocolError(
-                f"COBS block at offset {i} claims {code - 1} bytes, only {n - i - 1} left", code="framing")
-        block = data[i + 1:end]
+                f"COBS block at offset {i} claims {code - 1} bytes, only {n - i - 1} left", code="framing"
+            )
+        block = data[i + 1 : end]
         if 0 in block:
             raise ProtocolError(f"COBS frame holds a 0x00 inside the block at offset {i}", code="framing")
         out += block

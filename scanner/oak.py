@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -46,8 +47,16 @@ from scanner.projector import protocol as P  # noqa: N812
 from scanner.projector.client import SerialProjector
 from scanner.usb.driver import ScanSettings, calibration_from_url, sequence_profiles, settings_from_url
 
-__all__ = ["OAK_SIZE", "FramePairer", "OakFrame", "OakScanner", "build_pipeline",
-           "calibration_from_handler", "handler_from_calibration", "open_oak_scanner"]
+__all__ = [
+    "OAK_SIZE",
+    "FramePairer",
+    "OakFrame",
+    "OakScanner",
+    "build_pipeline",
+    "calibration_from_handler",
+    "handler_from_calibration",
+    "open_oak_scanner",
+]
 
 log = logging.getLogger("scanner.oak")
 
@@ -56,6 +65,9 @@ CM_TO_MM = 10.0
 
 
 def _dai() -> Any:
+    # depthai prints a USB warning on stdout at import when no USB access exists (containers);
+    # keep it quiet unless the user asked for its logs
+    os.environ.setdefault("DEPTHAI_LEVEL", "error")
     try:
         import depthai as dai
     except ImportError as exc:
@@ -63,8 +75,14 @@ def _dai() -> Any:
     return dai
 
 
-def build_pipeline(pipeline: Any, *, fps: float = 120.0, exposure_us: int = 4000, iso: int = 400,
-                   size: tuple[int, int] = OAK_SIZE) -> tuple[Any, Any]:
+def build_pipeline(
+    pipeline: Any,
+    *,
+    fps: float = 120.0,
+    exposure_us: int = 4000,
+    iso: int = 400,
+    size: tuple[int, int] = OAK_SIZE,
+) -> tuple[Any, Any]:
     """Add the two triggered mono cameras to ``pipeline`` (a device pipeline); returns the
     (left, right) output queues.  Never called by unit tests (it needs a device)."""
     dai = _dai()
@@ -87,7 +105,9 @@ def _orthonormal(R: np.ndarray) -> np.ndarray:
     return out
 
 
-def calibration_from_handler(handler: Any, *, size: tuple[int, int] = OAK_SIZE, serial: str = "") -> StereoCalibration:
+def calibration_from_handler(
+    handler: Any, *, size: tuple[int, int] = OAK_SIZE, serial: str = ""
+) -> StereoCalibration:
     """Our calibration (mm, left = CAM_B) from a ``dai.CalibrationHandler``."""
     dai = _dai()
     S = dai.CameraBoardSocket
@@ -107,8 +127,9 @@ def calibration_from_handler(handler: Any, *, size: tuple[int, int] = OAK_SIZE, 
     meta = {"source": "OAK CalibrationHandler"}
     if serial:
         meta["device_serial"] = serial
-    return StereoCalibration(w, h, K1, D1, K2, D2, _orthonormal(E[:3, :3]), E[:3, 3] * CM_TO_MM,
-                             metadata=meta)
+    return StereoCalibration(
+        w, h, K1, D1, K2, D2, _orthonormal(E[:3, :3]), E[:3, 3] * CM_TO_MM, metadata=meta
+    )
 
 
 def handler_from_calibration(calib: StereoCalibration) -> Any:
@@ -141,7 +162,7 @@ class OakFrame:
 class FrameQueue(Protocol):
     """What the scanner needs of a depthai output queue (or a fake)."""
 
-    def tryGet(self) -> Any: ...  # noqa: N802 - depthai's name
+    def tryGet(self) -> Any: ...
 
 
 def to_oak_frame(camera: int, msg: Any) -> OakFrame:
@@ -156,7 +177,10 @@ class FramePairer:
 
     def __init__(self, tolerance_us: int) -> None:
         self.tolerance_us = int(tolerance_us)
-        self._waiting: dict[int, collections.deque[OakFrame]] = {0: collections.deque(), 1: collections.deque()}
+        self._waiting: dict[int, collections.deque[OakFrame]] = {
+            0: collections.deque(),
+            1: collections.deque(),
+        }
         self.unpaired = 0
 
     def feed(self, frame: OakFrame) -> tuple[OakFrame, OakFrame] | None:
@@ -188,10 +212,20 @@ class OakScanner(Scanner):
 
     backend = "oak"
 
-    def __init__(self, url: str, *, projector: SerialProjector, queues: tuple[FrameQueue, FrameQueue],
-                 calibration: StereoCalibration, settings: ScanSettings | None = None,
-                 serial: str = "", timeout_s: float = 5.0, fps: int = 120,
-                 on_close: Callable[[], None] | None = None, sequence: Sequence | None = None) -> None:
+    def __init__(
+        self,
+        url: str,
+        *,
+        projector: SerialProjector,
+        queues: tuple[FrameQueue, FrameQueue],
+        calibration: StereoCalibration,
+        settings: ScanSettings | None = None,
+        serial: str = "",
+        timeout_s: float = 5.0,
+        fps: int = 120,
+        on_close: Callable[[], None] | None = None,
+        sequence: Sequence | None = None,
+    ) -> None:
         super().__init__(url, timeout_s=timeout_s)
         self.projector = projector
         self.queues = queues
@@ -206,9 +240,14 @@ class OakScanner(Scanner):
 
     def _info(self) -> DeviceInfo:
         pi = self.projector.identity
-        return DeviceInfo(self.url, self.backend, self.serial or pi.serial,
-                          firmware=f"projector {pi.firmware}", hardware_revision=pi.hardware_revision,
-                          extra={"projector_serial": pi.serial, "max_fps": self.fps})
+        return DeviceInfo(
+            self.url,
+            self.backend,
+            self.serial or pi.serial,
+            firmware=f"projector {pi.firmware}",
+            hardware_revision=pi.hardware_revision,
+            extra={"projector_serial": pi.serial, "max_fps": self.fps},
+        )
 
     def _sequence(self) -> Sequence:
         if self._seq is None:
@@ -220,16 +259,25 @@ class OakScanner(Scanner):
         return self.calib
 
     def _status(self) -> dict[str, Any]:
-        return {"url": self.url, "backend": self.backend, "projector": self.projector.status().to_dict(),
-                "counters": dict(self.total_counters)}
+        return {
+            "url": self.url,
+            "backend": self.backend,
+            "projector": self.projector.status().to_dict(),
+            "counters": dict(self.total_counters),
+        }
 
     def _drain(self) -> None:
         for q in self.queues:
             while q.tryGet() is not None:
                 pass
 
-    def _project(self, profiles: list[np.ndarray], slots: list[int], timeout_s: float,
-                 counters: collections.Counter[str]) -> list[tuple[OakFrame, OakFrame]]:
+    def _project(
+        self,
+        profiles: list[np.ndarray],
+        slots: list[int],
+        timeout_s: float,
+        counters: collections.Counter[str],
+    ) -> list[tuple[OakFrame, OakFrame]]:
         s = self.settings
         period = int(np.ceil(1e6 / (s.fps or self.fps)))
         for slot in set(slots):
@@ -282,20 +330,28 @@ class OakScanner(Scanner):
                 # without per-frame pattern indices a short sequence cannot be patched: rerun all
                 counters["oak_incomplete_sequences"] += 1
             else:
-                raise DeviceTimeoutError(f"{self.url}: {len(pairs)} of {len(slots)} frame pairs after "
-                                         f"{self.settings.max_attempts} attempts")
+                raise DeviceTimeoutError(
+                    f"{self.url}: {len(pairs)} of {len(slots)} frame pairs after "
+                    f"{self.settings.max_attempts} attempts"
+                )
             for k, v in (collections.Counter(self.projector.counters) - before).items():
                 counters[k] += v
             left = np.stack([a.image for a, _ in pairs]).astype(np.uint16)
             right = np.stack([b.image for _, b in pairs]).astype(np.uint16)
             ts = [a.timestamp_us for a, _ in pairs]
-            meta = {"device": {"url": self.url, "backend": "oak", "serial": self.serial},
-                    "device_timestamps_us": {"left": ts, "right": [b.timestamp_us for _, b in pairs]},
-                    "recovered": {k: int(v) for k, v in counters.items() if v}}
+            meta = {
+                "device": {"url": self.url, "backend": "oak", "serial": self.serial},
+                "device_timestamps_us": {"left": ts, "right": [b.timestamp_us for _, b in pairs]},
+                "recovered": {k: int(v) for k, v in counters.items() if v},
+            }
             cap = Capture(seq, left, right, self.calib, 8, meta)
             self.total_counters.update(counters)
-            res = ScanResult(next(self._scan_ids), cap, device_timestamps_us=ts,
-                             counters={k: int(v) for k, v in counters.items() if v})
+            res = ScanResult(
+                next(self._scan_ids),
+                cap,
+                device_timestamps_us=ts,
+                counters={k: int(v) for k, v in counters.items() if v},
+            )
             res.timings_ms["device_sequence"] = (max(ts) - min(ts) + self.settings.exposure_us) / 1e3
             return res
 
@@ -365,8 +421,18 @@ def open_oak_scanner(url: str, parsed: Any, **kwargs: Any) -> OakScanner:
         raise CalibrationError("oak:// without a device calibration needs calibration=FILE")
     projector = SerialProjector(port, **projector_kw)
     try:
-        return OakScanner(url, projector=projector, queues=queues, calibration=calib, settings=settings,
-                          serial=serial, timeout_s=timeout_s, fps=fps, on_close=on_close, **kwargs)
+        return OakScanner(
+            url,
+            projector=projector,
+            queues=queues,
+            calibration=calib,
+            settings=settings,
+            serial=serial,
+            timeout_s=timeout_s,
+            fps=fps,
+            on_close=on_close,
+            **kwargs,
+        )
     except BaseException:
         projector.close()
         raise
@@ -381,6 +447,13 @@ def list_units() -> list[dict[str, Any]]:
         return [{"backend": "oak", "error": exc.message}]
     except Exception as exc:
         return [{"backend": "oak", "error": f"depthai enumeration failed: {exc}"}]
-    return [{"backend": "oak", "mxid": i.getDeviceId(), "name": getattr(i, "name", ""),
-             "state": str(getattr(i, "state", "")), "url": f"oak://?mxid={i.getDeviceId()}&projector=PORT"}
-            for i in infos]
+    return [
+        {
+            "backend": "oak",
+            "mxid": i.getDeviceId(),
+            "name": getattr(i, "name", ""),
+            "state": str(getattr(i, "state", "")),
+            "url": f"oak://?mxid={i.getDeviceId()}&projector=PORT",
+        }
+        for i in infos
+    ]

@@ -20,13 +20,21 @@ def small_rig(scale: int = 4, serial: str = "SIM00001") -> StereoCalibration:
     """The default rig with cameras shrunk by ``scale`` (projector unchanged)."""
     r = default_rig(serial=serial)
     S = np.diag([1 / scale, 1 / scale, 1.0])
-    return replace(r, image_width=r.image_width // scale, image_height=r.image_height // scale,
-                   K1=S @ r.K1, K2=S @ r.K2)
+    return replace(
+        r, image_width=r.image_width // scale, image_height=r.image_height // scale, K1=S @ r.K1, K2=S @ r.K2
+    )
 
 
 class StripeSource:
-    def __init__(self, width: int, height: int, *, shift_px: tuple[int, int] = (3, -5), noise: float = 0.0,
-                 seed: int = 1) -> None:
+    def __init__(
+        self,
+        width: int,
+        height: int,
+        *,
+        shift_px: tuple[int, int] = (3, -5),
+        noise: float = 0.0,
+        seed: int = 1,
+    ) -> None:
         self.width, self.height = width, height
         self.shift = shift_px
         self.noise = noise
@@ -35,7 +43,7 @@ class StripeSource:
 
     def render(self, img8: np.ndarray, frame_index: int) -> tuple[np.ndarray, np.ndarray]:
         self.calls += 1
-        ph, pw = img8.shape
+        _ph, pw = img8.shape
         prof = img8[0].astype(np.float64)
         out = []
         for cam, sh in enumerate(self.shift):
@@ -55,7 +63,9 @@ def open_test_sim(query: str = "", *, noise: float = 0.0, scale: int = 4, **kw):
 
     rig = small_rig(scale)
     src = StripeSource(rig.image_width, rig.image_height, noise=noise)
-    return scanner.open(f"sim://?scene=testcard{'&' + query if query else ''}", frame_source=src, rig=rig, **kw)
+    return scanner.open(
+        f"sim://?scene=testcard{'&' + query if query else ''}", frame_source=src, rig=rig, **kw
+    )
 
 
 # -- a fake OAK module: depthai-like output queues fed by the simulated projector's triggers --
@@ -68,13 +78,13 @@ class FakeImgFrame:
         self._seq, self._img = seq, img
         self._ts = datetime.timedelta(microseconds=t_us)
 
-    def getSequenceNum(self) -> int:  # noqa: N802
+    def getSequenceNum(self) -> int:
         return self._seq
 
-    def getTimestampDevice(self):  # noqa: N802
+    def getTimestampDevice(self):
         return self._ts
 
-    def getFrame(self) -> np.ndarray:  # noqa: N802
+    def getFrame(self) -> np.ndarray:
         return self._img
 
 
@@ -84,7 +94,7 @@ class FakeQueue:
 
         self.q = collections.deque()
 
-    def tryGet(self):  # noqa: N802
+    def tryGet(self):
         return self.q.popleft() if self.q else None
 
 
@@ -124,6 +134,9 @@ def open_fake_oak(query: str = ""):
     sink = FakeOakSink(StripeSource(rig.image_width, rig.image_height), (1280, 800))
     fw = ProjectorFirmware(serial="OAKPROJ1", sink=sink)
     pf = PtyFirmware(fw)
-    s = scanner.open(f"oak://?mxid=FAKE01&projector={pf.path}{'&' + query if query else ''}",
-                     queues=sink.queues, calibration=rig)
+    s = scanner.open(
+        f"oak://?mxid=FAKE01&projector={pf.path}{'&' + query if query else ''}",
+        queues=sink.queues,
+        calibration=rig,
+    )
     return s, sink, pf

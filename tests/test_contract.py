@@ -4,6 +4,8 @@ the same behaviour, timeouts and error types."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from sim_sources import open_fake_oak, open_test_sim
@@ -65,7 +67,7 @@ def test_scan_contract(backend) -> None:
         assert cap.left.dtype == np.uint16 and int(cap.left.max()) < (1 << cap.bit_depth)
         assert (cap.calibration.image_height, cap.calibration.image_width) == cap.left.shape[1:]
         ts = r.device_timestamps_us
-        assert len(ts) == n and all(b > a for a, b in zip(ts, ts[1:]))
+        assert len(ts) == n and all(b > a for a, b in itertools.pairwise(ts))
         assert r.timings_ms["device_sequence"] <= 200.0  # 120 fps, device clock
         white, black = cap.sequence.indices("white")[0], cap.sequence.indices("black")[0]
         assert cap.left[white].mean() > cap.left[black].mean() + 10

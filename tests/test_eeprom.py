@@ -24,15 +24,26 @@ def test_round_trip_is_exact() -> None:
 
 
 def _reheader(blob: bytes, payload: bytes, version: int = 1) -> bytes:
-    head = struct.pack("<8sHHII8s", b"SLCALIB\x00", version, HEADER_SIZE, len(payload), crc32(payload), b"\0" * 8)
+    head = struct.pack(
+        "<8sHHII8s", b"SLCALIB\x00", version, HEADER_SIZE, len(payload), crc32(payload), b"\0" * 8
+    )
     return head + struct.pack("<I", crc32(head)) + payload
 
 
-@pytest.mark.parametrize("defect,match", [
-    ("erased", "erased"), ("magic", "magic"), ("header_crc", "header CRC"), ("payload_crc", "payload CRC"),
-    ("truncated", "truncated"), ("version", "version"), ("json", "JSON"), ("nonfinite", "non-finite"),
-    ("missing_key", "K2"),
-])
+@pytest.mark.parametrize(
+    "defect,match",
+    [
+        ("erased", "erased"),
+        ("magic", "magic"),
+        ("header_crc", "header CRC"),
+        ("payload_crc", "payload CRC"),
+        ("truncated", "truncated"),
+        ("version", "version"),
+        ("json", "JSON"),
+        ("nonfinite", "non-finite"),
+        ("missing_key", "K2"),
+    ],
+)
 def test_defects(defect: str, match: str) -> None:
     blob = pack_calibration(default_rig())
     payload = blob[HEADER_SIZE:]

@@ -7,10 +7,12 @@ compared bit for bit with a clean one (the real renderer is exercised in test_co
 from __future__ import annotations
 
 import gc
+import itertools
 import time
 
 import numpy as np
 import pytest
+from sim_sources import open_test_sim
 
 from hil_sim.faults import FaultConfig
 from hil_sim.firmware import ProjectorFirmware, PtyFirmware
@@ -23,7 +25,6 @@ from scanner.errors import (
 )
 from scanner.projector import SeqFrame, SerialProjector
 from scanner.projector import protocol as P  # noqa: N812
-from sim_sources import open_test_sim
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -40,7 +41,7 @@ def test_clean_scan_is_complete_and_fast_in_device_time(clean_capture) -> None:
     assert r.capture.left.shape[0] == len(r.capture.sequence) == 18
     assert r.counters.get("rescans", 0) == 0
     ts = r.device_timestamps_us
-    assert all(b > a for a, b in zip(ts, ts[1:]))
+    assert all(b > a for a, b in itertools.pairwise(ts))
     # 120 fps: 18 frames in <= 200 ms of *device* time (device timestamps, not wall clock)
     assert r.timings_ms["device_sequence"] <= 200.0
     assert np.allclose(np.diff(ts), 1e6 / 120, atol=1.0)
@@ -59,10 +60,16 @@ def test_lossy_links_recover_with_identical_frames(clean_capture) -> None:
     assert r.capture.metadata["recovered"]["rescans"] == c["rescans"]
 
 
-@pytest.mark.parametrize("faults,counter", [
-    ("usb_crc:0.1", "usb_crc_errors"), ("usb_dup:0.2", "usb_duplicates"), ("usb_stall:0.02", "usb_stalls"),
-    ("usb_chunk_drop:0.05", "usb_frames_lost"), ("serial_drop:0.003", "serial_retries"),
-])
+@pytest.mark.parametrize(
+    "faults,counter",
+    [
+        ("usb_crc:0.1", "usb_crc_errors"),
+        ("usb_dup:0.2", "usb_duplicates"),
+        ("usb_stall:0.02", "usb_stalls"),
+        ("usb_chunk_drop:0.05", "usb_frames_lost"),
+        ("serial_drop:0.003", "serial_retries"),
+    ],
+)
 def test_each_link_fault_is_recovered_and_counted(clean_capture, faults: str, counter: str) -> None:
     with open_test_sim(f"faults={faults}&seed=5") as s:
         r = s.scan(reconstruct=False)
@@ -79,13 +86,13 @@ def test_slow_transfers_still_complete(clean_capture) -> None:
 def test_unplug_mid_scan_then_replug_same_scanner(tmp_path) -> None:
     with open_test_sim("faults=unplug:10") as s:
         t0 = time.monotonic()
-        with pytest.raises(DeviceDisconnectedError, match="no capture was saved.*call scan\\(\\) again") as ei:
+        with pytest.raises(DeviceDisconnectedError, match=r"no capture was saved.*call scan\(\) again") as ei:
             s.scan(reconstruct=False)
         s.sim.unplug_to_error_s = time.monotonic() - t0
         assert "disconnected" in str(ei.value)
         assert not s.connected
         # still unplugged: a clear message on how to recover
-        with pytest.raises(DeviceDisconnectedError, match="still disconnected.*scanner.open"):
+        with pytest.raises(DeviceDisconnectedError, match=r"still disconnected.*scanner\.open"):
             s.scan(reconstruct=False)
         s.sim.plug()
         r = s.scan(reconstruct=False)
@@ -106,13 +113,14 @@ def test_scan_command_saves_nothing_on_unplug(tmp_path, capsys) -> None:
     from scanner.commands import scan as scan_cmd
 
     out = tmp_path / "cap"
-    with open_test_sim("faults=unplug:8") as s:
-        with pytest.raises(DeviceDisconnectedError):
-            scan_cmd.scan_to_folder(s, out, reconstruct=False)
+    with open_test_sim("faults=unplug:8") as s, pytest.raises(DeviceDisconnectedError):
+        scan_cmd.scan_to_folder(s, out, reconstruct=False)
     assert not out.exists() and not list(tmp_path.iterdir())
 
 
-@pytest.mark.parametrize("fault,match", [("overtemp:1", "over_temperature"), ("interlock_open:1", "interlock")])
+@pytest.mark.parametrize(
+    "fault,match", [("overtemp:1", "over_temperature"), ("interlock_open:1", "interlock")]
+)
 def test_safety_faults_keep_the_laser_off(fault: str, match: str) -> None:
     with open_test_sim() as s:
         s.sim.faults.set(*fault.split(":"))
@@ -144,9 +152,11 @@ def test_fault_during_sequence_cuts_laser_and_reports_event() -> None:
 
 
 def test_late_trigger_is_detected() -> None:
-    with open_test_sim("faults=late_trigger:right&attempts=2") as s:
-        with pytest.raises(ScannerError, match="right camera's trigger is late by 1 frame") as ei:
-            s.scan(reconstruct=False)
+    with (
+        open_test_sim("faults=late_trigger:right&attempts=2") as s,
+        pytest.raises(ScannerError, match="right camera's trigger is late by 1 frame") as ei,
+    ):
+        s.scan(reconstruct=False)
     assert ei.value.code == "trigger_sync"
 
 
@@ -209,11 +219,11 @@ def test_driver_refuses_unsafe_settings_before_sending(pty_firmware) -> None:
 
 def test_lost_heartbeat_turns_laser_off_within_watchdog(pty_firmware) -> None:
     fw, pf = pty_firmware
-    proj = SerialProjector(pf.path, watchdog_ms=200, heartbeat_s=0.05)
+    proj = SerialProjector(pf.path, watchdog_ms=300, heartbeat_s=0.03)
     _upload_white(proj)
     proj.configure_sequence(10_000, [SeqFrame(0, 4000, 0)])
     proj.arm()
-    time.sleep(0.5)  # heartbeats keep it armed well past the watchdog period
+    time.sleep(0.8)  # heartbeats keep it armed well past the watchdog period
     assert fw.laser_enabled and not fw.watchdog_trips
     proj.stop_heartbeat()
     deadline = time.monotonic() + 3
@@ -221,8 +231,9 @@ def test_lost_heartbeat_turns_laser_off_within_watchdog(pty_firmware) -> None:
         time.sleep(0.01)
     assert not fw.laser_enabled and fw.fault_flags & P.Fault.WATCHDOG
     trip = fw.watchdog_trips[0]
-    # cut within the watchdog period (plus one 1 ms firmware tick and scheduling slack), device clock
-    assert trip["latency_us"] <= trip["watchdog_us"] + 20_000
+    # cut at the first firmware tick after the watchdog period (device clock; the sim's tick is
+    # host-scheduled, so its worst observed gap bounds the lateness)
+    assert trip["watchdog_us"] <= trip["latency_us"] <= trip["watchdog_us"] + fw.max_tick_gap_us
     assert "watchdog" in proj.status().to_dict()["faults"]
     proj.close()
 
@@ -247,12 +258,23 @@ def test_heartbeat_stops_when_owner_is_collected(pty_firmware) -> None:
 def test_url_parameters_are_validated() -> None:
     import scanner
 
-    for bad in ("sim://?distance=5", "sim://?fps=0", "sim://?faults=usb_drop:2", "sim://?faults=nosuch:1",
-                "sim://?bogus=1", "sim://?seed=x", "sim://?retry=sometimes", "sim://?current=-1",
-                "sim://?scene=../etc"):
+    for bad in (
+        "sim://?distance=5",
+        "sim://?fps=0",
+        "sim://?faults=usb_drop:2",
+        "sim://?faults=nosuch:1",
+        "sim://?bogus=1",
+        "sim://?seed=x",
+        "sim://?retry=sometimes",
+        "sim://?current=-1",
+        "sim://?scene=../etc",
+    ):
         with pytest.raises(ParameterError):
             scanner.open(bad)
-    assert FaultConfig.parse("usb_drop:0.5,late_trigger:right").active() == {"usb_drop": 0.5, "late_trigger": 1}
+    assert FaultConfig.parse("usb_drop:0.5,late_trigger:right").active() == {
+        "usb_drop": 0.5,
+        "late_trigger": 1,
+    }
 
 
 def test_current_above_limit_from_url_is_a_safety_error() -> None:

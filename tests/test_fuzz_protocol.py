@@ -3,6 +3,7 @@ EEPROM blobs) - never another exception, never a hang."""
 
 from __future__ import annotations
 
+import contextlib
 import struct
 
 from hypothesis import HealthCheck, given, settings
@@ -50,10 +51,8 @@ def test_well_framed_messages_with_any_payload(payload: bytes, mtype: int, cmd: 
     """CRC-valid frames with arbitrary payloads reach the typed payload parsers."""
     msg = P.decode_message(cobs_encode(_valid_body(payload, mtype, cmd)))
     for parse in (P.Status.unpack, P.Identity.unpack, P.unpack_sequence, P.parse_nak):
-        try:
+        with contextlib.suppress(ProtocolError):
             parse(msg.payload)
-        except ProtocolError:
-            pass
 
 
 @FUZZ
@@ -91,10 +90,8 @@ def test_firmware_survives_well_framed_garbage_requests(reqs: list[tuple[int, in
 @FUZZ
 @given(st.binary(max_size=400))
 def test_frame_header_any_bytes(data: bytes) -> None:
-    try:
+    with contextlib.suppress(ProtocolError):
         U.parse_frame_header(data)
-    except ProtocolError:
-        pass
 
 
 @FUZZ
@@ -120,10 +117,8 @@ def test_assembler_any_transfers(transfers: list[bytes]) -> None:
 @FUZZ
 @given(st.binary(max_size=3000))
 def test_eeprom_any_bytes(data: bytes) -> None:
-    try:
+    with contextlib.suppress(CalibrationError):
         unpack_calibration(data)
-    except CalibrationError:
-        pass
 
 
 @settings(max_examples=200, deadline=None)

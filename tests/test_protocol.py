@@ -13,8 +13,10 @@ from scanner.usb import protocol as U  # noqa: N812
 from scanner.usb.driver import FrameAssembler, RawFrame, pair_frames
 
 
-@pytest.mark.parametrize("data", [b"", b"\x00", b"\x00\x00", b"abc", bytes(range(256)) * 3, b"\x01" * 254,
-                                  b"\x01" * 255, b"\x00" * 300])
+@pytest.mark.parametrize(
+    "data",
+    [b"", b"\x00", b"\x00\x00", b"abc", bytes(range(256)) * 3, b"\x01" * 254, b"\x01" * 255, b"\x00" * 300],
+)
 def test_cobs_round_trip(data: bytes) -> None:
     enc = cobs_encode(data)
     assert 0 not in enc
@@ -98,15 +100,22 @@ def test_firmware_refuses_unsafe_raw_requests() -> None:
     assert r.type == P.MsgType.NAK and P.parse_nak(r.payload)[0] == P.ErrorCode.SAFETY
     assert fw.current_ma != 5000
     prof = np.full(1280, 255, np.uint8).tobytes()
-    _req(fw, 2, P.Cmd.UPLOAD_BEGIN, P.UPLOAD_BEGIN.pack(0, P.PatternFormat.PROFILE_8BIT, 1280, 1280, crc32(prof)))
+    _req(
+        fw,
+        2,
+        P.Cmd.UPLOAD_BEGIN,
+        P.UPLOAD_BEGIN.pack(0, P.PatternFormat.PROFILE_8BIT, 1280, 1280, crc32(prof)),
+    )
     for i, off in enumerate(range(0, 1280, 256)):
-        _req(fw, 3 + i, P.Cmd.UPLOAD_CHUNK, P.UPLOAD_CHUNK_HEAD.pack(0, off) + prof[off:off + 256])
+        _req(fw, 3 + i, P.Cmd.UPLOAD_CHUNK, P.UPLOAD_CHUNK_HEAD.pack(0, off) + prof[off : off + 256])
     assert _req(fw, 10, P.Cmd.UPLOAD_END, P.SLOT.pack(0)).type == P.MsgType.RESPONSE
     # duty cycle: 8 ms on in a 10 ms period
     r = _req(fw, 11, P.Cmd.CONFIGURE_SEQUENCE, P.pack_sequence(10_000, [P.SeqFrame(0, 8000, 0)]))
     assert r.type == P.MsgType.NAK and P.parse_nak(r.payload)[0] == P.ErrorCode.SAFETY
     # on-time: 40 x 4 ms = 160 ms > 150 ms
-    r = _req(fw, 12, P.Cmd.CONFIGURE_SEQUENCE, P.pack_sequence(10_000, [P.SeqFrame(0, 4000, i) for i in range(40)]))
+    r = _req(
+        fw, 12, P.Cmd.CONFIGURE_SEQUENCE, P.pack_sequence(10_000, [P.SeqFrame(0, 4000, i) for i in range(40)])
+    )
     assert r.type == P.MsgType.NAK and P.parse_nak(r.payload)[0] == P.ErrorCode.SAFETY
     assert len(fw.safety_refusals) == 3 and not fw.frames
 
@@ -130,9 +139,13 @@ def _transfers(cam: int, counter: int, img: np.ndarray, tag: int, chunk: int) ->
     h, w = img.shape
     out = []
     for off in range(0, len(payload), chunk):
-        c = payload[off:off + chunk]
-        out.append(U.FrameHeader(cam, counter, tag, 1000 * counter, w, h, 10, len(payload), crc32(payload),
-                                 off, len(c)).pack() + c)
+        c = payload[off : off + chunk]
+        out.append(
+            U.FrameHeader(
+                cam, counter, tag, 1000 * counter, w, h, 10, len(payload), crc32(payload), off, len(c)
+            ).pack()
+            + c
+        )
     return out
 
 
@@ -162,7 +175,40 @@ def test_frame_assembler_reassembles_and_detects_faults() -> None:
 
 def test_pairing_by_counter_and_pattern_index() -> None:
     z = np.zeros((2, 4), np.uint16)
-    frames = [RawFrame(0, 0, 0, 0, z), RawFrame(1, 0, 0, 1, z), RawFrame(0, 1, 1, 2, z),
-              RawFrame(1, 2, 2, 3, z), RawFrame(0, 3, 3, 4, z), RawFrame(1, 3, 4, 5, z)]
+    frames = [
+        RawFrame(0, 0, 0, 0, z),
+        RawFrame(1, 0, 0, 1, z),
+        RawFrame(0, 1, 1, 2, z),
+        RawFrame(1, 2, 2, 3, z),
+        RawFrame(0, 3, 3, 4, z),
+        RawFrame(1, 3, 4, 5, z),
+    ]
     pairs, mism = pair_frames(frames, {0, 1, 2, 3, 4})
     assert sorted(pairs) == [0] and mism == [(3, 4)]
+
+
+def test_docs_protocol_md_figures() -> None:
+    """The byte-level figures quoted in docs/protocol.md."""
+    wire = P.encode_message(P.Message(P.MsgType.REQUEST, 1, P.Cmd.STATUS))
+    assert wire == bytes.fromhex("05 01 01 01 40 01 05 13 b1 d8 8f 00")
+    assert crc32(b"123456789") == 0xCBF43926
+    assert P.Identity.STRUCT.size + P.Limits.STRUCT.size == 62 and P.Status.STRUCT.size == 26
+    assert U.BoardIdentity.STRUCT.size == 54 and U.BoardStatus.STRUCT.size == 22 and U.HEADER_SIZE == 48
+    assert P.MAX_ENCODED == 526
+
+
+def _pack_raw10_reference(img: np.ndarray) -> np.ndarray:
+    """Slow pure-numpy reference of the RAW10 layout."""
+    q = img.reshape(-1, 4).astype(np.uint16)
+    out = np.empty((q.shape[0], 5), np.uint8)
+    out[:, :4] = q >> 2
+    lo = q & 3
+    out[:, 4] = lo[:, 0] | (lo[:, 1] << 2) | (lo[:, 2] << 4) | (lo[:, 3] << 6)
+    return out.reshape(-1)
+
+
+def test_raw10_kernels_match_reference() -> None:
+    img = np.random.default_rng(1).integers(0, 1024, (40, 64), dtype=np.uint16)
+    ref = _pack_raw10_reference(img)
+    assert np.array_equal(U.pack_raw10(img), ref)
+    assert np.array_equal(U.unpack_raw10(ref, 64, 40), img)

@@ -21,7 +21,9 @@ __all__ = ["register", "scan_to_folder"]
 log = logging.getLogger("scanner.commands.scan")
 
 
-def scan_to_folder(device: Any, out: Path, *, reconstruct: bool = True, overwrite: bool = False) -> dict[str, Any]:
+def scan_to_folder(
+    device: Any, out: Path, *, reconstruct: bool = True, overwrite: bool = False
+) -> dict[str, Any]:
     """Scan with an open ``device`` and write ``out`` (capture folder + cloud.ply); a summary dict."""
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
@@ -36,8 +38,12 @@ def scan_to_folder(device: Any, out: Path, *, reconstruct: bool = True, overwrit
     result = device.scan(reconstruct=reconstruct)
     write_capture(out, result.capture, overwrite=overwrite)
     summary: dict[str, Any] = {
-        "ok": True, "out": str(out), "scan_id": result.scan_id, "device": device.info.to_dict(),
-        "frames": int(result.capture.left.shape[0]), "counters": result.counters,
+        "ok": True,
+        "out": str(out),
+        "scan_id": result.scan_id,
+        "device": device.info.to_dict(),
+        "frames": int(result.capture.left.shape[0]),
+        "counters": result.counters,
         "device_timestamps_us": result.device_timestamps_us,
         "device_sequence_ms": result.timings_ms.get("device_sequence"),
         "timings_ms": result.timings_ms,
@@ -57,15 +63,18 @@ def run(args: argparse.Namespace) -> int:
     import scanner
 
     with scanner.open(args.device) as dev:
-        summary = scan_to_folder(dev, Path(args.out), reconstruct=not args.no_reconstruct,
-                                 overwrite=args.overwrite)
+        summary = scan_to_folder(
+            dev, Path(args.out), reconstruct=not args.no_reconstruct, overwrite=args.overwrite
+        )
     if args.json:
         print(json.dumps(summary))
     else:
         c = summary["counters"]
         rec = ", ".join(f"{k}={v}" for k, v in c.items() if k != "attempts") or "nothing"
-        print(f"scan {summary['scan_id']}: {summary['frames']} frames in "
-              f"{summary['device_sequence_ms']:.1f} ms device time -> {summary['out']}")
+        print(
+            f"scan {summary['scan_id']}: {summary['frames']} frames in "
+            f"{summary['device_sequence_ms']:.1f} ms device time -> {summary['out']}"
+        )
         if "points" in summary:
             print(f"  cloud.ply: {summary['points']} points")
         print(f"  recovered from: {rec}")

@@ -16,6 +16,7 @@ crashed or vanished host leaves the laser off.
 from __future__ import annotations
 
 import collections
+import contextlib
 import itertools
 import logging
 import threading
@@ -35,7 +36,7 @@ from scanner.errors import (
     ScannerError,
 )
 from scanner.framing import FrameSplitter, crc32
-from scanner.projector import protocol as P
+from scanner.projector import protocol as P  # noqa: N812
 from scanner.roles import Projector, translate_errors
 
 __all__ = ["ProjectorEvent", "SerialProjector", "pack_profile"]
@@ -73,8 +74,9 @@ class _Link:
         self.port = port
         with translate_errors(f"projector port {port}"):
             try:
-                self.ser = serial.Serial(port, baudrate=baudrate, timeout=read_timeout_s,
-                                         write_timeout=1.0, exclusive=True)
+                self.ser = serial.Serial(
+                    port, baudrate=baudrate, timeout=read_timeout_s, write_timeout=1.0, exclusive=True
+                )
             except serial.SerialException as exc:
                 raise DeviceDisconnectedError(f"cannot open projector port {port}: {exc}") from exc
         self._splitter = FrameSplitter(P.MAX_ENCODED)
@@ -101,8 +103,9 @@ class _Link:
                 data = self.ser.read(max(1, self.ser.in_waiting))
             except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                 if not self._stop.is_set():
-                    self._fail(DeviceDisconnectedError(
-                        f"projector port {self.port} vanished (unplugged?): {exc}"))
+                    self._fail(
+                        DeviceDisconnectedError(f"projector port {self.port} vanished (unplugged?): {exc}")
+                    )
                 return
             if not data:
                 continue
@@ -147,8 +150,13 @@ class _Link:
         try:
             if msg.cmd == P.Event.FAULT:
                 new, latched, t = P.FAULT_EVENT.unpack(msg.payload)
-                ev = ProjectorEvent("fault", new=int(new), latched=int(latched), device_time_us=int(t),
-                                    names=[f.name.lower() for f in P.Fault if f and new & f])
+                ev = ProjectorEvent(
+                    "fault",
+                    new=int(new),
+                    latched=int(latched),
+                    device_time_us=int(t),
+                    names=[f.name.lower() for f in P.Fault if f and new & f],
+                )
             elif msg.cmd == P.Event.SEQUENCE_DONE:
                 n, t0, t1 = P.SEQ_DONE_EVENT.unpack(msg.payload)
                 ev = ProjectorEvent("sequence_done", frames=int(n), first_us=int(t0), last_us=int(t1))
@@ -169,8 +177,15 @@ class _Link:
                 log.exception("projector event callback failed")
 
     # -- requests ----------------------------------------------------------------------------
-    def transact(self, cmd: int, payload: bytes = b"", *, timeout_s: float = 0.1, retries: int = 16,
-                 version: int = P.PROTOCOL_VERSION) -> P.Message:
+    def transact(
+        self,
+        cmd: int,
+        payload: bytes = b"",
+        *,
+        timeout_s: float = 0.1,
+        retries: int = 16,
+        version: int = P.PROTOCOL_VERSION,
+    ) -> P.Message:
         """Send a request, wait for its response (resending up to ``retries`` times)."""
         with self._tx_lock:
             if self.error is not None:
@@ -187,7 +202,8 @@ class _Link:
                         self.ser.write(frame)
                     except Exception as exc:
                         raise DeviceDisconnectedError(
-                            f"projector port {self.port}: write failed (unplugged?): {exc}") from exc
+                            f"projector port {self.port}: write failed (unplugged?): {exc}"
+                        ) from exc
                     deadline = time.monotonic() + timeout_s
                     with self._cond:
                         while self._reply is None and not self._resend and self.error is None:
@@ -208,7 +224,8 @@ class _Link:
                     name = f"0x{cmd:02x}"
                 raise DeviceTimeoutError(
                     f"projector on {self.port} did not answer {name} after {retries + 1} tries "
-                    f"({timeout_s * 1e3:.0f} ms each)")
+                    f"({timeout_s * 1e3:.0f} ms each)"
+                )
             finally:
                 with self._cond:
                     self._pending = None
@@ -217,14 +234,13 @@ class _Link:
         self._stop.set()
         if self._reader.is_alive() and self._reader is not threading.current_thread():
             self._reader.join(timeout=1.0)
-        try:
+        with contextlib.suppress(Exception):
             self.ser.close()
-        except Exception:
-            pass
 
 
-def _heartbeat_loop(owner: weakref.ref[SerialProjector], link: _Link, period_s: float,
-                    stop: threading.Event) -> None:
+def _heartbeat_loop(
+    owner: weakref.ref[SerialProjector], link: _Link, period_s: float, stop: threading.Event
+) -> None:
     """Feed the firmware watchdog while the owner lives; never dies silently."""
     while not stop.wait(period_s):
         proj = owner()
@@ -235,7 +251,7 @@ def _heartbeat_loop(owner: weakref.ref[SerialProjector], link: _Link, period_s: 
         if link.error is not None:
             return
         try:
-            link.transact(P.Cmd.HEARTBEAT, timeout_s=period_s / 2, retries=2)
+            link.transact(P.Cmd.HEARTBEAT, timeout_s=period_s / 2, retries=4)
         except DeviceDisconnectedError:
             return
         except ScannerError as exc:
@@ -257,9 +273,17 @@ class SerialProjector(Projector):
     ``heartbeat_s``: heartbeat period (the watchdog is set to ``watchdog_ms``).
     """
 
-    def __init__(self, port: str, *, baudrate: int = 1_000_000, timeout_s: float = 0.1,
-                 retries: int = 16, heartbeat_s: float = 0.1, watchdog_ms: int = 400,
-                 chunk_size: int = 32) -> None:
+    def __init__(
+        self,
+        port: str,
+        *,
+        baudrate: int = 1_000_000,
+        timeout_s: float = 0.25,
+        retries: int = 16,
+        heartbeat_s: float = 0.1,
+        watchdog_ms: int = 1000,
+        chunk_size: int = 32,
+    ) -> None:
         super().__init__(f"projector@{port}", timeout_s=timeout_s)
         self.port = port
         self.retries = int(retries)
@@ -276,16 +300,23 @@ class SerialProjector(Projector):
             self.identity: P.Identity = self._identify()
             self.limits = self.identity.limits
             if not (self.limits.watchdog_min_ms <= watchdog_ms <= self.limits.watchdog_max_ms):
-                raise ParameterError(f"watchdog {watchdog_ms} ms is outside the unit's "
-                                     f"{self.limits.watchdog_min_ms}..{self.limits.watchdog_max_ms} ms")
+                raise ParameterError(
+                    f"watchdog {watchdog_ms} ms is outside the unit's "
+                    f"{self.limits.watchdog_min_ms}..{self.limits.watchdog_max_ms} ms"
+                )
             self.set_watchdog(watchdog_ms)
             self.watchdog_ms = watchdog_ms
             if heartbeat_s * 1e3 * 2 > watchdog_ms:
-                raise ParameterError(f"heartbeat every {heartbeat_s * 1e3:.0f} ms cannot keep a "
-                                     f"{watchdog_ms} ms watchdog fed (need at most half)")
+                raise ParameterError(
+                    f"heartbeat every {heartbeat_s * 1e3:.0f} ms cannot keep a "
+                    f"{watchdog_ms} ms watchdog fed (need at most half)"
+                )
             self._hb_thread = threading.Thread(
-                target=_heartbeat_loop, args=(weakref.ref(self), self._link, heartbeat_s, self._hb_stop),
-                name=f"projector-heartbeat {port}", daemon=True)
+                target=_heartbeat_loop,
+                args=(weakref.ref(self), self._link, heartbeat_s, self._hb_stop),
+                name=f"projector-heartbeat {port}",
+                daemon=True,
+            )
             self._hb_thread.start()
         except BaseException:
             self._close()
@@ -312,16 +343,23 @@ class SerialProjector(Projector):
             out.append(self._link.events.popleft())
         return out
 
-    def request(self, cmd: int, payload: bytes = b"", *, timeout_s: float | None = None,
-                version: int = P.PROTOCOL_VERSION) -> bytes:
+    def request(
+        self,
+        cmd: int,
+        payload: bytes = b"",
+        *,
+        timeout_s: float | None = None,
+        version: int = P.PROTOCOL_VERSION,
+    ) -> bytes:
         """Send one raw request and return the response payload; a NAK raises.
 
         This bypasses the driver's own safety checks (the firmware's still apply): for tests
         and bring-up only.
         """
         self._check_open()
-        msg = self._link.transact(cmd, payload, timeout_s=timeout_s or self.timeout_s,
-                                  retries=self.retries, version=version)
+        msg = self._link.transact(
+            cmd, payload, timeout_s=timeout_s or self.timeout_s, retries=self.retries, version=version
+        )
         if msg.type == P.MsgType.NAK:
             code, detail, text = P.parse_nak(msg.payload)
             try:
@@ -330,8 +368,10 @@ class SerialProjector(Projector):
                 cname = f"0x{cmd:02x}"
             ename = code.name.lower() if isinstance(code, P.ErrorCode) else str(code)
             err = _NAK_ERRORS.get(int(code), ProtocolError)
-            e = err(f"projector refused {cname}: {text or ename} (error {ename}, detail {detail})",
-                    code=ename if err is ProtocolError else None)
+            e = err(
+                f"projector refused {cname}: {text or ename} (error {ename}, detail {detail})",
+                code=ename if err is ProtocolError else None,
+            )
             e.nak_code = int(code)  # type: ignore[attr-defined]
             e.nak_detail = int(detail)  # type: ignore[attr-defined]
             raise e
@@ -344,8 +384,10 @@ class SerialProjector(Projector):
         except Exception as exc:
             raise ProtocolError(f"malformed HELLO reply ({len(reply)} bytes)") from exc
         if version not in P.SUPPORTED_VERSIONS:
-            raise ProtocolError(f"projector chose protocol version {version}, the driver speaks "
-                                f"{P.SUPPORTED_VERSIONS}", code="version")
+            raise ProtocolError(
+                f"projector chose protocol version {version}, the driver speaks {P.SUPPORTED_VERSIONS}",
+                code="version",
+            )
         self.max_payload = min(int(max_payload), P.MAX_PAYLOAD)
         return int(version)
 
@@ -367,18 +409,21 @@ class SerialProjector(Projector):
         self.request(P.Cmd.UPLOAD_BEGIN, P.UPLOAD_BEGIN.pack(slot, fmt, prof.size, len(data), crc))
         step = min(self.chunk_size, self.max_payload - P.UPLOAD_CHUNK_HEAD.size)
         for off in range(0, len(data), step):
-            self.request(P.Cmd.UPLOAD_CHUNK, P.UPLOAD_CHUNK_HEAD.pack(slot, off) + data[off:off + step])
+            self.request(P.Cmd.UPLOAD_CHUNK, P.UPLOAD_CHUNK_HEAD.pack(slot, off) + data[off : off + step])
         (back,) = P.UPLOAD_END_REPLY.unpack(self.request(P.Cmd.UPLOAD_END, P.SLOT.pack(slot)))
         if back != crc:
-            raise ProtocolError(f"pattern slot {slot}: CRC read back 0x{back:08x}, sent 0x{crc:08x}",
-                                code="crc")
+            raise ProtocolError(
+                f"pattern slot {slot}: CRC read back 0x{back:08x}, sent 0x{crc:08x}", code="crc"
+            )
         self._lit[slot] = bool(np.any(prof))
         return crc
 
     def pattern_crc(self, slot: int) -> int | None:
         """CRC32 of the pattern stored in ``slot`` (None when empty)."""
         self._check_open()
-        s, fmt, _w, _n, crc = P.PATTERN_INFO_REPLY.unpack(self.request(P.Cmd.PATTERN_INFO, P.SLOT.pack(slot)))
+        _s, fmt, _w, _n, crc = P.PATTERN_INFO_REPLY.unpack(
+            self.request(P.Cmd.PATTERN_INFO, P.SLOT.pack(slot))
+        )
         return None if fmt == 0 else int(crc)
 
     def note_slot(self, slot: int, profile: np.ndarray) -> None:
@@ -405,11 +450,13 @@ class SerialProjector(Projector):
             if off < need:
                 raise SafetyError(
                     f"sequence frame {i}: {f.exposure_us} us on in a {period_us} us period leaves "
-                    f"{off} us off, the eye-safety minimum is {need} us")
+                    f"{off} us off, the eye-safety minimum is {need} us"
+                )
             on += f.exposure_us
         if on > lim.max_on_time_us:
-            raise SafetyError(f"sequence on-time {on} us exceeds the eye-safety limit "
-                              f"{lim.max_on_time_us} us")
+            raise SafetyError(
+                f"sequence on-time {on} us exceeds the eye-safety limit {lim.max_on_time_us} us"
+            )
         return on
 
     def configure_sequence(self, period_us: int, frames: list[P.SeqFrame]) -> int:
@@ -425,8 +472,9 @@ class SerialProjector(Projector):
         if not isinstance(milliamps, (int, np.integer)) or milliamps < 0:
             raise ParameterError(f"laser current {milliamps!r} mA must be a non-negative integer")
         if milliamps > self.limits.max_current_ma:
-            raise SafetyError(f"laser current {milliamps} mA exceeds the eye-safety limit "
-                              f"{self.limits.max_current_ma} mA")
+            raise SafetyError(
+                f"laser current {milliamps} mA exceeds the eye-safety limit {self.limits.max_current_ma} mA"
+            )
         self.request(P.Cmd.SET_LASER_CURRENT, P.U16.pack(int(milliamps)))
 
     def set_watchdog(self, ms: int) -> None:

@@ -19,6 +19,7 @@ that failed to decode, so its sequence number is unknown) carry seq 0 and comman
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import struct
 from dataclasses import dataclass, field
@@ -94,16 +95,16 @@ class Event(enum.IntEnum):
 
 class ErrorCode(enum.IntEnum):
     OK = 0
-    FRAMING = 1          # link level: frame failed COBS/CRC/length checks (seq unknown)
-    VERSION = 2          # protocol version not supported (detail = highest supported)
+    FRAMING = 1  # link level: frame failed COBS/CRC/length checks (seq unknown)
+    VERSION = 2  # protocol version not supported (detail = highest supported)
     UNKNOWN_COMMAND = 3
     BAD_LENGTH = 4
     BAD_PARAMETER = 5
-    SAFETY = 6           # request would break an eye-safety limit (detail = limit value)
-    STATE = 7            # not allowed in the current state (e.g. START when not armed)
-    FAULT_ACTIVE = 8     # a latched fault blocks the request (detail = fault flags)
-    CRC_MISMATCH = 9     # uploaded pattern's CRC differs from the announced one
-    COOLDOWN = 10        # duty-cycle off-time not yet elapsed (detail = us to wait)
+    SAFETY = 6  # request would break an eye-safety limit (detail = limit value)
+    STATE = 7  # not allowed in the current state (e.g. START when not armed)
+    FAULT_ACTIVE = 8  # a latched fault blocks the request (detail = fault flags)
+    CRC_MISMATCH = 9  # uploaded pattern's CRC differs from the announced one
+    COOLDOWN = 10  # duty-cycle off-time not yet elapsed (detail = us to wait)
     BUSY = 11
 
 
@@ -113,17 +114,17 @@ class Fault(enum.IntFlag):
     NONE = 0
     INTERLOCK_OPEN = 1 << 0
     OVER_TEMPERATURE = 1 << 1
-    WATCHDOG = 1 << 2       # host heartbeat missed
+    WATCHDOG = 1 << 2  # host heartbeat missed
     OVER_CURRENT = 1 << 3
-    ON_TIME = 1 << 4        # a sequence tried to exceed the on-time budget
+    ON_TIME = 1 << 4  # a sequence tried to exceed the on-time budget
     INTERNAL = 1 << 7
 
 
 class PatternFormat(enum.IntEnum):
     """How an uploaded pattern is stored: the stripe projector shows column profiles."""
 
-    PROFILE_1BIT = 1   # width bits, LSB first within each byte: column c on when bit set
-    PROFILE_8BIT = 2   # width bytes, 0 = off .. 255 = full on
+    PROFILE_1BIT = 1  # width bits, LSB first within each byte: column c on when bit set
+    PROFILE_8BIT = 2  # width bytes, 0 = off .. 255 = full on
 
 
 @dataclass(frozen=True)
@@ -140,10 +141,12 @@ class Message:
 def encode_message(msg: Message) -> bytes:
     """The wire bytes of ``msg``: ``COBS(header payload crc) 0x00``."""
     if len(msg.payload) > MAX_PAYLOAD:
-        raise ProtocolError(f"payload of {len(msg.payload)} bytes exceeds MAX_PAYLOAD={MAX_PAYLOAD}",
-                            code="too_large")
-    body = HEADER.pack(msg.version & 0xFF, int(msg.type), msg.seq & 0xFF, int(msg.cmd) & 0xFF,
-                       len(msg.payload)) + bytes(msg.payload)
+        raise ProtocolError(
+            f"payload of {len(msg.payload)} bytes exceeds MAX_PAYLOAD={MAX_PAYLOAD}", code="too_large"
+        )
+    body = HEADER.pack(
+        msg.version & 0xFF, int(msg.type), msg.seq & 0xFF, int(msg.cmd) & 0xFF, len(msg.payload)
+    ) + bytes(msg.payload)
     return cobs_encode(body + _CRC.pack(crc32(body))) + b"\x00"
 
 
@@ -159,8 +162,9 @@ def decode_message(frame: bytes | bytearray) -> Message:
         raise ProtocolError("frame CRC mismatch", code="crc")
     version, mtype, seq, cmd, length = HEADER.unpack_from(body, 0)
     if length != len(body) - HEADER.size - _CRC.size:
-        raise ProtocolError(f"length field {length} disagrees with the frame ({len(body) - 10} bytes)",
-                            code="framing")
+        raise ProtocolError(
+            f"length field {length} disagrees with the frame ({len(body) - 10} bytes)", code="framing"
+        )
     if length > MAX_PAYLOAD:
         raise ProtocolError(f"payload of {length} bytes exceeds MAX_PAYLOAD", code="too_large")
     try:
@@ -168,9 +172,10 @@ def decode_message(frame: bytes | bytearray) -> Message:
     except ValueError:
         raise ProtocolError(f"unknown message type {mtype}", code="framing") from None
     if version not in SUPPORTED_VERSIONS:
-        raise ProtocolError(f"protocol version {version} is not supported (have {SUPPORTED_VERSIONS})",
-                            code="version")
-    return Message(t, seq, cmd, bytes(body[HEADER.size:-4]), version)
+        raise ProtocolError(
+            f"protocol version {version} is not supported (have {SUPPORTED_VERSIONS})", code="version"
+        )
+    return Message(t, seq, cmd, bytes(body[HEADER.size : -4]), version)
 
 
 # -- payloads ------------------------------------------------------------------------------
@@ -187,11 +192,9 @@ def parse_nak(payload: bytes) -> tuple[ErrorCode | int, int, str]:
     if len(payload) < _NAK.size:
         raise ProtocolError(f"NAK payload of {len(payload)} bytes is too short", code="framing")
     code, detail = _NAK.unpack_from(payload, 0)
-    try:
+    with contextlib.suppress(ValueError):
         code = ErrorCode(code)
-    except ValueError:
-        pass
-    return code, detail, payload[_NAK.size:].decode("utf-8", "replace")
+    return code, detail, payload[_NAK.size :].decode("utf-8", "replace")
 
 
 def _unpack(st: struct.Struct, payload: bytes, what: str) -> tuple[Any, ...]:
@@ -220,8 +223,14 @@ class Limits:
     STRUCT = struct.Struct("<HIIHHH")
 
     def pack(self) -> bytes:
-        return self.STRUCT.pack(self.max_current_ma, self.max_on_time_us, self.min_off_us,
-                                self.cooldown_ratio_pct, self.watchdog_min_ms, self.watchdog_max_ms)
+        return self.STRUCT.pack(
+            self.max_current_ma,
+            self.max_on_time_us,
+            self.min_off_us,
+            self.cooldown_ratio_pct,
+            self.watchdog_min_ms,
+            self.watchdog_max_ms,
+        )
 
     @classmethod
     def unpack(cls, data: bytes) -> Limits:
@@ -244,16 +253,26 @@ class Identity:
     STRUCT = struct.Struct("<16s16s8sHHBB")
 
     def pack(self) -> bytes:
-        return self.STRUCT.pack(self.serial.encode()[:16], self.firmware.encode()[:16],
-                                self.hardware_revision.encode()[:8], self.width, self.height,
-                                self.slots, self.max_frames) + self.limits.pack()
+        return (
+            self.STRUCT.pack(
+                self.serial.encode()[:16],
+                self.firmware.encode()[:16],
+                self.hardware_revision.encode()[:8],
+                self.width,
+                self.height,
+                self.slots,
+                self.max_frames,
+            )
+            + self.limits.pack()
+        )
 
     @classmethod
     def unpack(cls, data: bytes) -> Identity:
         n = cls.STRUCT.size
         if len(data) != n + Limits.STRUCT.size:
-            raise ProtocolError(f"IDENTIFY payload is {len(data)} bytes, expected "
-                                f"{n + Limits.STRUCT.size}", code="framing")
+            raise ProtocolError(
+                f"IDENTIFY payload is {len(data)} bytes, expected {n + Limits.STRUCT.size}", code="framing"
+            )
         s, fw, hw, w, h, slots, mf = cls.STRUCT.unpack_from(data, 0)
 
         def txt(b: bytes) -> str:
@@ -287,9 +306,18 @@ class Status:
     STRUCT = struct.Struct("<BBBHhBIHQI")
 
     def pack(self) -> bytes:
-        return self.STRUCT.pack(self.state, int(self.laser_enabled), int(self.laser_on), self.current_ma,
-                                self.temperature_cdeg, int(self.interlock_closed), self.fault_flags,
-                                self.frames_done, self.device_time_us, self.cooldown_left_us)
+        return self.STRUCT.pack(
+            self.state,
+            int(self.laser_enabled),
+            int(self.laser_on),
+            self.current_ma,
+            self.temperature_cdeg,
+            int(self.interlock_closed),
+            self.fault_flags,
+            self.frames_done,
+            self.device_time_us,
+            self.cooldown_left_us,
+        )
 
     @classmethod
     def unpack(cls, data: bytes) -> Status:
@@ -305,12 +333,18 @@ class Status:
             state = State(self.state).name.lower()
         except ValueError:
             state = str(self.state)
-        return {"state": state, "laser_enabled": self.laser_enabled, "laser_on": self.laser_on,
-                "laser_current_ma": self.current_ma, "temperature_c": self.temperature_c,
-                "interlock_closed": self.interlock_closed,
-                "faults": [f.name.lower() for f in Fault if f and self.fault_flags & f],
-                "frames_done": self.frames_done, "device_time_us": self.device_time_us,
-                "cooldown_left_us": self.cooldown_left_us}
+        return {
+            "state": state,
+            "laser_enabled": self.laser_enabled,
+            "laser_on": self.laser_on,
+            "laser_current_ma": self.current_ma,
+            "temperature_c": self.temperature_c,
+            "interlock_closed": self.interlock_closed,
+            "faults": [f.name.lower() for f in Fault if f and self.fault_flags & f],
+            "frames_done": self.frames_done,
+            "device_time_us": self.device_time_us,
+            "cooldown_left_us": self.cooldown_left_us,
+        }
 
 
 @dataclass(frozen=True)
@@ -325,7 +359,7 @@ class SeqFrame:
     trigger_mask: int = 0b11
 
 
-_SEQ_HEAD = struct.Struct("<BI")   # frame count, frame period (us)
+_SEQ_HEAD = struct.Struct("<BI")  # frame count, frame period (us)
 _SEQ_FRAME = struct.Struct("<BIHB")
 
 
@@ -334,8 +368,9 @@ def pack_sequence(period_us: int, frames: list[SeqFrame]) -> bytes:
     for f in frames:
         out += _SEQ_FRAME.pack(f.slot, f.exposure_us, f.tag, f.trigger_mask)
     if len(out) > MAX_PAYLOAD:
-        raise ProtocolError(f"{len(frames)} frames do not fit one CONFIGURE_SEQUENCE message",
-                            code="too_large")
+        raise ProtocolError(
+            f"{len(frames)} frames do not fit one CONFIGURE_SEQUENCE message", code="too_large"
+        )
     return bytes(out)
 
 
@@ -344,22 +379,22 @@ def unpack_sequence(data: bytes) -> tuple[int, list[SeqFrame]]:
         raise ProtocolError("CONFIGURE_SEQUENCE payload too short", code="framing")
     n, period = _SEQ_HEAD.unpack_from(data, 0)
     if len(data) != _SEQ_HEAD.size + n * _SEQ_FRAME.size:
-        raise ProtocolError(f"CONFIGURE_SEQUENCE announces {n} frames but holds {len(data)} bytes",
-                            code="framing")
-    frames = [SeqFrame(*_SEQ_FRAME.unpack_from(data, _SEQ_HEAD.size + i * _SEQ_FRAME.size))
-              for i in range(n)]
+        raise ProtocolError(
+            f"CONFIGURE_SEQUENCE announces {n} frames but holds {len(data)} bytes", code="framing"
+        )
+    frames = [SeqFrame(*_SEQ_FRAME.unpack_from(data, _SEQ_HEAD.size + i * _SEQ_FRAME.size)) for i in range(n)]
     return period, frames
 
 
 # fixed-layout payloads used by client and firmware
-HELLO = struct.Struct("<BB")                 # request: min, max version; response: chosen, 0
-HELLO_REPLY = struct.Struct("<BHH")          # chosen version, max payload, capability bits
-UPLOAD_BEGIN = struct.Struct("<BBHII")       # slot, format, width, length, crc32
-UPLOAD_CHUNK_HEAD = struct.Struct("<BI")     # slot, offset (+ data)
+HELLO = struct.Struct("<BB")  # request: min, max version; response: chosen, 0
+HELLO_REPLY = struct.Struct("<BHH")  # chosen version, max payload, capability bits
+UPLOAD_BEGIN = struct.Struct("<BBHII")  # slot, format, width, length, crc32
+UPLOAD_CHUNK_HEAD = struct.Struct("<BI")  # slot, offset (+ data)
 SLOT = struct.Struct("<B")
-UPLOAD_END_REPLY = struct.Struct("<I")       # crc32 read back from pattern memory
+UPLOAD_END_REPLY = struct.Struct("<I")  # crc32 read back from pattern memory
 PATTERN_INFO_REPLY = struct.Struct("<BBHII")  # slot, format (0 empty), width, length, crc32
 U16 = struct.Struct("<H")
 U32 = struct.Struct("<I")
-FAULT_EVENT = struct.Struct("<IIQ")          # new fault flags, all latched flags, device time us
-SEQ_DONE_EVENT = struct.Struct("<HQQ")       # frames done, first trigger us, last trigger us
+FAULT_EVENT = struct.Struct("<IIQ")  # new fault flags, all latched flags, device time us
+SEQ_DONE_EVENT = struct.Struct("<HQQ")  # frames done, first trigger us, last trigger us

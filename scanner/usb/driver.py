@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import array
 import collections
+import contextlib
 import errno
 import logging
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -44,13 +46,22 @@ from scanner.errors import (
 )
 from scanner.framing import crc32
 from scanner.patterns import Sequence, render_frame
-from scanner.projector import protocol as P
+from scanner.projector import protocol as P  # noqa: N812
 from scanner.projector.client import SerialProjector, pack_profile
 from scanner.roles import StereoCamera
-from scanner.usb import protocol as U
+from scanner.usb import protocol as U  # noqa: N812
 
-__all__ = ["FrameAssembler", "RawFrame", "SensorBoard", "UsbScanner", "find_boards", "list_units",
-           "open_usb_scanner", "pair_frames", "sequence_profiles"]
+__all__ = [
+    "FrameAssembler",
+    "RawFrame",
+    "SensorBoard",
+    "UsbScanner",
+    "find_boards",
+    "list_units",
+    "open_usb_scanner",
+    "pair_frames",
+    "sequence_profiles",
+]
 
 log = logging.getLogger("scanner.usb")
 
@@ -74,8 +85,10 @@ class FrameAssembler:
     def __init__(self) -> None:
         self.counters: collections.Counter[str] = collections.Counter()
         self._partial: dict[int, tuple[U.FrameHeader, bytearray, set[int], int]] = {}
-        self._done: dict[int, collections.OrderedDict[int, None]] = {0: collections.OrderedDict(),
-                                                                       1: collections.OrderedDict()}
+        self._done: dict[int, collections.OrderedDict[int, None]] = {
+            0: collections.OrderedDict(),
+            1: collections.OrderedDict(),
+        }
         self._last_counter: dict[int, int] = {}
 
     def feed(self, transfer: bytes | bytearray | memoryview) -> RawFrame | None:
@@ -99,7 +112,11 @@ class FrameAssembler:
             self._partial[cam] = part
         phdr, buf, offsets, got = part
         if (hdr.payload_size, hdr.payload_crc, hdr.width, hdr.height) != (
-                phdr.payload_size, phdr.payload_crc, phdr.width, phdr.height):
+            phdr.payload_size,
+            phdr.payload_crc,
+            phdr.width,
+            phdr.height,
+        ):
             self.counters["usb_bad_transfers"] += 1
             del self._partial[cam]
             return None
@@ -107,7 +124,9 @@ class FrameAssembler:
             self.counters["usb_duplicates"] += 1
             return None
         mv = memoryview(transfer)
-        buf[hdr.chunk_offset:hdr.chunk_offset + hdr.chunk_size] = mv[U.HEADER_SIZE:U.HEADER_SIZE + hdr.chunk_size]
+        buf[hdr.chunk_offset : hdr.chunk_offset + hdr.chunk_size] = mv[
+            U.HEADER_SIZE : U.HEADER_SIZE + hdr.chunk_size
+        ]
         offsets.add(hdr.chunk_offset)
         got += hdr.chunk_size
         self._partial[cam] = (phdr, buf, offsets, got)
@@ -136,8 +155,9 @@ class FrameAssembler:
         self._last_counter.clear()
 
 
-def pair_frames(frames: list[RawFrame], wanted: set[int]) -> tuple[dict[int, tuple[RawFrame, RawFrame]],
-                                                                    list[tuple[int, int]]]:
+def pair_frames(
+    frames: list[RawFrame], wanted: set[int]
+) -> tuple[dict[int, tuple[RawFrame, RawFrame]], list[tuple[int, int]]]:
     """Pair left/right frames of the same trigger counter and pattern index.
 
     Returns ``({pattern_index: (left, right)}, mismatches)`` where ``mismatches`` lists
@@ -167,8 +187,10 @@ def sequence_profiles(seq: Sequence) -> list[np.ndarray]:
     for i in range(len(seq)):
         img = render_frame(seq, i)
         if not np.all(img == img[:1]):
-            raise ParameterError(f"sequence frame {i} is not a vertical-stripe pattern: the stripe "
-                                 "projector can only show column profiles")
+            raise ParameterError(
+                f"sequence frame {i} is not a vertical-stripe pattern: the stripe "
+                "projector can only show column profiles"
+            )
         out.append(np.ascontiguousarray(img[0]))
     return out
 
@@ -178,8 +200,9 @@ class SensorBoard(StereoCamera):
     """The sensor board on USB (pyusb ``usb.core.Device``)."""
 
     def __init__(self, dev: Any, *, timeout_s: float = 1.0) -> None:
-        super().__init__(f"sensor-board@{getattr(dev, 'bus', '?')}:{getattr(dev, 'address', '?')}",
-                         timeout_s=timeout_s)
+        super().__init__(
+            f"sensor-board@{getattr(dev, 'bus', '?')}:{getattr(dev, 'address', '?')}", timeout_s=timeout_s
+        )
         self.dev = dev
         self._buf = array.array("B", bytes(U.HEADER_SIZE + U.MAX_CHUNK))
         self.counters: collections.Counter[str] = collections.Counter()
@@ -189,8 +212,11 @@ class SensorBoard(StereoCamera):
             raise self._translate(exc, "set_configuration") from exc
         self.identity = self._identify()
         if self.identity.protocol_version != U.USB_PROTOCOL_VERSION:
-            raise ProtocolError(f"sensor board speaks USB protocol {self.identity.protocol_version}, "
-                                f"the driver {U.USB_PROTOCOL_VERSION}", code="version")
+            raise ProtocolError(
+                f"sensor board speaks USB protocol {self.identity.protocol_version}, "
+                f"the driver {U.USB_PROTOCOL_VERSION}",
+                code="version",
+            )
 
     def _translate(self, exc: BaseException, what: str) -> ScannerError:
         import usb.core
@@ -201,8 +227,9 @@ class SensorBoard(StereoCamera):
             return DeviceTimeoutError(f"{self.name}: {what} timed out")
         if isinstance(exc, usb.core.USBError):
             if exc.errno in (errno.ENODEV, errno.ENOENT, errno.ESHUTDOWN, errno.EIO) or exc.errno is None:
-                return DeviceDisconnectedError(f"{self.name}: sensor board vanished during {what} "
-                                               f"(unplugged?): {exc}")
+                return DeviceDisconnectedError(
+                    f"{self.name}: sensor board vanished during {what} (unplugged?): {exc}"
+                )
             if exc.errno == errno.EPIPE:
                 return ProtocolError(f"{self.name}: {what} stalled (request refused): {exc}", code="stall")
             return ScannerError(f"{self.name}: USB error in {what}: {exc}", code="usb")
@@ -213,8 +240,9 @@ class SensorBoard(StereoCamera):
     def ctrl_in(self, req: U.Req, length: int, wvalue: int = 0, windex: int = 0) -> bytes:
         self._check_open()
         try:
-            data = self.dev.ctrl_transfer(U.REQ_IN, int(req), wvalue, windex, length,
-                                          timeout=int(self.timeout_s * 1e3))
+            data = self.dev.ctrl_transfer(
+                U.REQ_IN, int(req), wvalue, windex, length, timeout=int(self.timeout_s * 1e3)
+            )
         except Exception as exc:
             raise self._translate(exc, req.name) from exc
         return bytes(data)
@@ -222,8 +250,9 @@ class SensorBoard(StereoCamera):
     def ctrl_out(self, req: U.Req, data: bytes = b"", wvalue: int = 0, windex: int = 0) -> None:
         self._check_open()
         try:
-            self.dev.ctrl_transfer(U.REQ_OUT, int(req), wvalue, windex, data or None,
-                                   timeout=int(self.timeout_s * 1e3))
+            self.dev.ctrl_transfer(
+                U.REQ_OUT, int(req), wvalue, windex, data or None, timeout=int(self.timeout_s * 1e3)
+            )
         except Exception as exc:
             raise self._translate(exc, req.name) from exc
 
@@ -294,14 +323,15 @@ class SensorBoard(StereoCamera):
         if offset < 0 or offset + len(data) > size:
             raise ParameterError(f"{len(data)} bytes at {offset} do not fit the {size}-byte EEPROM")
         for off in range(0, len(data), U.EEPROM_PAGE):
-            self.ctrl_out(U.Req.EEPROM_WRITE, data[off:off + U.EEPROM_PAGE], wvalue=offset + off)
+            self.ctrl_out(U.Req.EEPROM_WRITE, data[off : off + U.EEPROM_PAGE], wvalue=offset + off)
 
     def read_calibration(self) -> StereoCalibration:
         head = self.eeprom_read(0, EEPROM_HEADER)
         total = blob_length(head)
         if total > self.identity.eeprom_size:
-            raise CalibrationError(f"EEPROM calibration claims {total} bytes, the EEPROM holds "
-                                   f"{self.identity.eeprom_size}")
+            raise CalibrationError(
+                f"EEPROM calibration claims {total} bytes, the EEPROM holds {self.identity.eeprom_size}"
+            )
         return unpack_calibration(head + self.eeprom_read(EEPROM_HEADER, total - EEPROM_HEADER))
 
     def write_calibration(self, calib: StereoCalibration) -> None:
@@ -327,7 +357,9 @@ def find_boards(backend: Any = None, serial: str | None = None) -> list[Any]:
     import usb.core
 
     try:
-        devs = list(usb.core.find(find_all=True, idVendor=U.VID, idProduct=U.PID_SENSOR_BOARD, backend=backend))
+        devs = list(
+            usb.core.find(find_all=True, idVendor=U.VID, idProduct=U.PID_SENSOR_BOARD, backend=backend)
+        )
     except usb.core.NoBackendError as exc:
         from scanner.errors import BackendUnavailableError
 
@@ -353,8 +385,10 @@ def find_projector_port(serial: str | None) -> str:
             return p.device
     if Path("/dev/scanner-projector").exists():
         return "/dev/scanner-projector"
-    raise DeviceNotFoundError(f"no projector port found (USB {U.VID:04x}:{U.PID_PROJECTOR:04x}"
-                              f"{', serial ' + serial if serial else ''}); pass projector=/dev/ttyACMx")
+    raise DeviceNotFoundError(
+        f"no projector port found (USB {U.VID:04x}:{U.PID_PROJECTOR:04x}"
+        f"{', serial ' + serial if serial else ''}); pass projector=/dev/ttyACMx"
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -369,8 +403,8 @@ class ScanSettings:
     current_ma: int = 600
     fps: int | None = None
     max_attempts: int = 5
-    retry: str = "missing"       # "missing": re-project only lost patterns; "full": whole sequence
-    grace_s: float = 0.3         # wait after the sequence's expected end for stragglers
+    retry: str = "missing"  # "missing": re-project only lost patterns; "full": whole sequence
+    grace_s: float = 0.3  # wait after the sequence's expected end for stragglers
 
 
 @dataclass
@@ -390,10 +424,18 @@ class UsbScanner(Scanner):
 
     backend = "usb"
 
-    def __init__(self, url: str, locate: Locator, *, settings: ScanSettings | None = None,
-                 calibration: StereoCalibration | None = None, timeout_s: float = 5.0,
-                 sequence: Sequence | None = None, backend_name: str = "usb",
-                 projector_kw: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        url: str,
+        locate: Locator,
+        *,
+        settings: ScanSettings | None = None,
+        calibration: StereoCalibration | None = None,
+        timeout_s: float = 5.0,
+        sequence: Sequence | None = None,
+        backend_name: str = "usb",
+        projector_kw: dict[str, Any] | None = None,
+    ) -> None:
         self.backend = backend_name
         super().__init__(url, timeout_s=timeout_s)
         self._locate = locate
@@ -416,17 +458,17 @@ class UsbScanner(Scanner):
             board.close()
             raise
         self._conn = _Conn(proj, board, port)
-        self.log.info("connected: projector %s on %s, board %s", proj.identity.serial, port, board.identity.serial)
+        self.log.info(
+            "connected: projector %s on %s, board %s", proj.identity.serial, port, board.identity.serial
+        )
         return self._conn
 
     def _drop_connection(self) -> None:
         conn, self._conn = self._conn, None
         if conn is not None:
             for part in (conn.projector, conn.board):
-                try:
+                with contextlib.suppress(Exception):
                     part.close()
-                except Exception:
-                    pass
 
     def _ensure(self) -> _Conn:
         if self._conn is not None:
@@ -436,7 +478,8 @@ class UsbScanner(Scanner):
         except (DeviceNotFoundError, DeviceDisconnectedError) as exc:
             raise DeviceDisconnectedError(
                 f"{self.url}: the unit is still disconnected ({exc.message}); plug it back in and "
-                f"call scan() again, or reopen it with scanner.open({self.url!r})") from exc
+                f"call scan() again, or reopen it with scanner.open({self.url!r})"
+            ) from exc
 
     @property
     def connected(self) -> bool:
@@ -454,19 +497,31 @@ class UsbScanner(Scanner):
     def _info(self) -> DeviceInfo:
         c = self._ensure()
         pi, bi = c.projector.identity, c.board.identity
-        return DeviceInfo(self.url, self.backend, bi.serial, firmware=f"projector {pi.firmware}, board {bi.firmware}",
-                          hardware_revision=bi.hardware_revision,
-                          extra={"projector_serial": pi.serial, "projector_port": c.port,
-                                 "protocol_version": c.projector.version,
-                                 "image_width": bi.width, "image_height": bi.height,
-                                 "max_fps": bi.max_fps, "limits": pi.limits.__dict__})
+        return DeviceInfo(
+            self.url,
+            self.backend,
+            bi.serial,
+            firmware=f"projector {pi.firmware}, board {bi.firmware}",
+            hardware_revision=bi.hardware_revision,
+            extra={
+                "projector_serial": pi.serial,
+                "projector_port": c.port,
+                "protocol_version": c.projector.version,
+                "image_width": bi.width,
+                "image_height": bi.height,
+                "max_fps": bi.max_fps,
+                "limits": pi.limits.__dict__,
+            },
+        )
 
     def _sequence(self) -> Sequence:
         if self._seq is None:
             from scanner.patterns import default_pattern_set
 
             c = self._ensure()
-            self._seq = default_pattern_set(c.projector.identity.width, c.projector.identity.height).sequence()
+            self._seq = default_pattern_set(
+                c.projector.identity.width, c.projector.identity.height
+            ).sequence()
         return self._seq
 
     def _calibration(self) -> StereoCalibration:
@@ -481,9 +536,11 @@ class UsbScanner(Scanner):
         try:
             return self._guard(c.board.read_calibration)
         except CalibrationError as exc:
-            raise CalibrationError(f"{self.url}: the device's stored calibration is unusable "
-                                   f"({exc.message}); scans refuse it - recalibrate or pass a "
-                                   "calibration file") from exc
+            raise CalibrationError(
+                f"{self.url}: the device's stored calibration is unusable "
+                f"({exc.message}); scans refuse it - recalibrate or pass a "
+                "calibration file"
+            ) from exc
 
     def _write_calibration(self, calib: StereoCalibration) -> None:
         self._guard(self._ensure().board.write_calibration, calib)
@@ -493,11 +550,20 @@ class UsbScanner(Scanner):
         c = self._ensure()
         st = self._guard(c.projector.status).to_dict()
         bs = self._guard(c.board.status)
-        return {"url": self.url, "backend": self.backend, "serial": c.board.identity.serial,
-                "projector": st, "board": {"streaming": bs.streaming, "frames_sent": bs.frames_sent,
-                                           "frames_dropped": bs.frames_dropped, "fifo_depth": bs.fifo_depth,
-                                           "device_time_us": bs.device_time_us},
-                "counters": dict(self.total_counters)}
+        return {
+            "url": self.url,
+            "backend": self.backend,
+            "serial": c.board.identity.serial,
+            "projector": st,
+            "board": {
+                "streaming": bs.streaming,
+                "frames_sent": bs.frames_sent,
+                "frames_dropped": bs.frames_dropped,
+                "fifo_depth": bs.fifo_depth,
+                "device_time_us": bs.device_time_us,
+            },
+            "counters": dict(self.total_counters),
+        }
 
     def _close(self) -> None:
         self._drop_connection()
@@ -510,13 +576,14 @@ class UsbScanner(Scanner):
             self._drop_connection()
             raise DeviceDisconnectedError(
                 f"{self.url}: unit disconnected ({exc.message}); no capture was saved. Plug it back "
-                "in and call scan() again (this Scanner reconnects), or scanner.open(url) anew") from exc
+                "in and call scan() again (this Scanner reconnects), or scanner.open(url) anew"
+            ) from exc
 
     # -- capture -----------------------------------------------------------------------------
     def _prepare(self, c: _Conn, profiles: list[np.ndarray]) -> None:
         proj = c.projector
         for slot, prof in enumerate(profiles):
-            fmt, data = pack_profile(prof)
+            _fmt, data = pack_profile(prof)
             want = crc32(data)
             if c.uploaded.get(slot) != want:
                 have = proj.pattern_crc(slot)
@@ -533,13 +600,25 @@ class UsbScanner(Scanner):
             from scanner.errors import SafetyError
 
             names = ", ".join(P.Fault(f).name.lower() for f in P.Fault if f and st.fault_flags & f)
-            hint = {"interlock_open": "close the cover interlock", "over_temperature": "let the unit cool down"}
+            hint = {
+                "interlock_open": "close the cover interlock",
+                "over_temperature": "let the unit cool down",
+            }
             tips = "; ".join(hint[n] for n in hint if n in names)
-            raise SafetyError(f"{self.url}: projector laser is held off by fault(s): {names}"
-                              f"{' (' + tips + ')' if tips else ''}")
+            raise SafetyError(
+                f"{self.url}: projector laser is held off by fault(s): {names}"
+                f"{' (' + tips + ')' if tips else ''}"
+            )
 
-    def _run_frames(self, c: _Conn, profiles: list[np.ndarray], tags: list[int], slots: list[int],
-                    counters: collections.Counter[str], timeout_s: float) -> list[RawFrame]:
+    def _run_frames(
+        self,
+        c: _Conn,
+        profiles: list[np.ndarray],
+        tags: list[int],
+        slots: list[int],
+        counters: collections.Counter[str],
+        timeout_s: float,
+    ) -> list[RawFrame]:
         """Project ``slots`` once (tagged ``tags``) and return every verified frame received."""
         s = self.settings
         fps = s.fps or c.board.identity.max_fps
@@ -582,25 +661,29 @@ class UsbScanner(Scanner):
             for k, v in asm.counters.items():
                 counters[k] += v
             counters["usb_stalls"] += board.counters["usb_stalls"] - stalls0
+            failing = sys.exc_info()[1] is not None
             try:
+                proj.disarm()  # the laser driver stays off between runs
                 board.stream_stop()
-            except DeviceDisconnectedError:
-                raise
             except ScannerError as exc:
-                self.log.warning("stream stop failed: %s", exc)
+                if not failing:  # never mask the error that is already on its way out
+                    if isinstance(exc, DeviceDisconnectedError):
+                        raise
+                    self.log.warning("stream stop failed: %s", exc)
         if not got:
             raise DeviceTimeoutError(
                 f"{self.url}: the sensor board delivered no frame within {timeout_s:.1f} s of the "
-                "projector's sequence (trigger cable? projector fault?)")
+                "projector's sequence (trigger cable? projector fault?)"
+            )
         return got
 
-    def _collect(self, profiles: list[np.ndarray], tags_all: list[int],
-                 timeout_s: float) -> tuple[dict[int, tuple[RawFrame, RawFrame]], collections.Counter[str],
-                                            dict[str, Any]]:
+    def _collect(
+        self, profiles: list[np.ndarray], tags_all: list[int], timeout_s: float
+    ) -> tuple[dict[int, tuple[RawFrame, RawFrame]], collections.Counter[str], dict[str, Any]]:
         c = self._ensure()
         counters: collections.Counter[str] = collections.Counter()
         before = collections.Counter(c.projector.counters)
-        stats: dict[str, Any] = {"attempts": 0, "device_time_us_first_attempt": None}
+        stats: dict[str, Any] = {"attempts": 0}
         self._check_safety_state(c)
         self._prepare(c, profiles)
         pairs: dict[int, tuple[RawFrame, RawFrame]] = {}
@@ -617,12 +700,13 @@ class UsbScanner(Scanner):
                     missing = list(tags_all)
                     pairs.clear()
             stats["attempts"] = attempt + 1
-            frames = self._run_frames(c, profiles, missing, [slot_of[t] for t in missing], counters, timeout_s)
+            frames = self._run_frames(
+                c, profiles, missing, [slot_of[t] for t in missing], counters, timeout_s
+            )
             new, mm = pair_frames(frames, set(missing))
-            if attempt == 0 and new:
-                ts = [lf.timestamp_us for lf, _ in new.values()]
-                stats["device_time_us_first_attempt"] = None if len(new) < len(missing) else (
-                    max(ts) - min(ts) + self.settings.exposure_us)
+            ts = [f.timestamp_us for f in frames]
+            span = max(ts) - min(ts) + self.settings.exposure_us
+            stats.setdefault("attempt_spans_us", []).append(int(span))
             mismatches += mm
             counters["trigger_mismatches"] += len(mm)
             pairs.update(new)
@@ -639,14 +723,18 @@ class UsbScanner(Scanner):
                     f"{self.url}: left and right frames of the same trigger carry different pattern "
                     f"indices ({len(mismatches)} times): the {late} camera's trigger is late by "
                     f"{abs(d)} frame(s); check the trigger wiring / camera trigger delay",
-                    code="trigger_sync")
+                    code="trigger_sync",
+                )
             raise DeviceTimeoutError(
                 f"{self.url}: {len(missing)} of {len(tags_all)} patterns still missing after "
                 f"{self.settings.max_attempts} attempts (frames lost on USB: "
-                f"{dict((k, v) for k, v in counters.items() if k.startswith('usb_'))})")
+                f"{dict((k, v) for k, v in counters.items() if k.startswith('usb_'))})"
+            )
         return pairs, counters, stats
 
-    def _capture_full(self, timeout_s: float) -> tuple[Capture, collections.Counter[str], list[int], dict[str, Any]]:
+    def _capture_full(
+        self, timeout_s: float
+    ) -> tuple[Capture, collections.Counter[str], list[int], dict[str, Any]]:
         seq = self._sequence()
         calib = self._calibration()
         profiles = sequence_profiles(seq)
@@ -656,11 +744,18 @@ class UsbScanner(Scanner):
         right = np.stack([pairs[t][1].image for t in tags])
         ts = [int(pairs[t][0].timestamp_us) for t in tags]
         c = self._ensure()
-        meta = {"device": {"url": self.url, "serial": c.board.identity.serial, "backend": self.backend,
-                           "projector_serial": c.projector.identity.serial},
-                "device_timestamps_us": {"left": ts, "right": [int(pairs[t][1].timestamp_us) for t in tags]},
-                "exposure_us": self.settings.exposure_us, "laser_current_ma": self.settings.current_ma,
-                "recovered": {k: int(v) for k, v in counters.items() if v}}
+        meta = {
+            "device": {
+                "url": self.url,
+                "serial": c.board.identity.serial,
+                "backend": self.backend,
+                "projector_serial": c.projector.identity.serial,
+            },
+            "device_timestamps_us": {"left": ts, "right": [int(pairs[t][1].timestamp_us) for t in tags]},
+            "exposure_us": self.settings.exposure_us,
+            "laser_current_ma": self.settings.current_ma,
+            "recovered": {k: int(v) for k, v in counters.items() if v},
+        }
         cap = Capture(seq, left, right, calib, int(c.board.identity.bit_depth), meta)
         self.total_counters.update(counters)
         return cap, counters, ts, stats
@@ -673,12 +768,17 @@ class UsbScanner(Scanner):
             self._check_open()
             t0 = time.perf_counter()
             cap, counters, ts, stats = self._capture_full(timeout_s)
-            res = ScanResult(next(self._scan_ids), cap, device_timestamps_us=ts,
-                             counters={k: int(v) for k, v in counters.items() if v})
+            res = ScanResult(
+                next(self._scan_ids),
+                cap,
+                device_timestamps_us=ts,
+                counters={k: int(v) for k, v in counters.items() if v},
+            )
             res.timings_ms["capture"] = (time.perf_counter() - t0) * 1e3
-            res.timings_ms["device_sequence"] = (max(ts) - min(ts) + self.settings.exposure_us) / 1e3
-            if stats.get("device_time_us_first_attempt") is not None:
-                res.timings_ms["device_first_attempt"] = stats["device_time_us_first_attempt"] / 1e3
+            spans = stats.get("attempt_spans_us", [])
+            # device time of one full run of the sequence, and of all runs incl. re-projections
+            res.timings_ms["device_sequence"] = spans[0] / 1e3 if spans else 0.0
+            res.timings_ms["device_total"] = sum(spans) / 1e3
             res.counters["attempts"] = int(stats["attempts"])
             return res
 
@@ -706,8 +806,9 @@ class UsbScanner(Scanner):
                     self.total_counters.update(counters)
                     return pairs[tag][0].image, pairs[tag][1].image
                 counters["rescans"] += 1
-            raise DeviceTimeoutError(f"{self.url}: no complete flood-lit pair after "
-                                     f"{self.settings.max_attempts} attempts")
+            raise DeviceTimeoutError(
+                f"{self.url}: no complete flood-lit pair after {self.settings.max_attempts} attempts"
+            )
 
         return self._guard(run)
 
@@ -733,7 +834,17 @@ def calibration_from_url(parsed: Any) -> StereoCalibration | None:
     return load_calibration(path) if path else None
 
 
-USB_KEYS = {"serial", "projector", "exposure", "current", "fps", "attempts", "retry", "calibration", "timeout"}
+USB_KEYS = {
+    "serial",
+    "projector",
+    "exposure",
+    "current",
+    "fps",
+    "attempts",
+    "retry",
+    "calibration",
+    "timeout",
+}
 
 
 def open_usb_scanner(url: str, parsed: Any, **kwargs: Any) -> UsbScanner:
@@ -749,9 +860,11 @@ def open_usb_scanner(url: str, parsed: Any, **kwargs: Any) -> UsbScanner:
     def locate() -> tuple[str, Any]:
         devs = find_boards(backend, serial)
         if not devs:
-            raise DeviceNotFoundError(f"no sensor board found (USB {U.VID:04x}:{U.PID_SENSOR_BOARD:04x}"
-                                      f"{', serial ' + serial if serial else ''}); is it plugged in and "
-                                      "are the udev rules installed (scanner devices)?")
+            raise DeviceNotFoundError(
+                f"no sensor board found (USB {U.VID:04x}:{U.PID_SENSOR_BOARD:04x}"
+                f"{', serial ' + serial if serial else ''}); is it plugged in and "
+                "are the udev rules installed (scanner devices)?"
+            )
         if len(devs) > 1 and serial is None:
             raise ParameterError(f"{len(devs)} sensor boards attached: choose one with ?serial=")
         port = port_param or find_projector_port(serial)
@@ -768,8 +881,12 @@ def list_units(backend: Any = None) -> list[dict[str, Any]]:
     except ScannerError as exc:
         return [{"backend": "usb", "error": exc.message}]
     for d in devs:
-        entry: dict[str, Any] = {"backend": "usb", "bus": d.bus, "address": d.address,
-                                 "vid_pid": f"{d.idVendor:04x}:{d.idProduct:04x}"}
+        entry: dict[str, Any] = {
+            "backend": "usb",
+            "bus": d.bus,
+            "address": d.address,
+            "vid_pid": f"{d.idVendor:04x}:{d.idProduct:04x}",
+        }
         try:
             entry["serial"] = d.serial_number
             entry["url"] = f"usb://?serial={d.serial_number}"

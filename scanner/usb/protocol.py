@@ -16,6 +16,7 @@ import struct
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from scanner.errors import ParameterError, ProtocolError
 from scanner.framing import crc32
@@ -54,16 +55,16 @@ MAX_CHUNK = 256 * 1024
 
 
 class Req(enum.IntEnum):
-    IDENTIFY = 0x01        # IN, BoardIdentity
-    SET_EXPOSURE = 0x02    # OUT, wValue camera mask, data u32 exposure (us)
-    SET_GAIN = 0x03        # OUT, wValue camera mask, data u16 gain (1/100 dB... x100)
-    SET_TRIGGER = 0x04     # OUT, wValue TriggerMode
-    STREAM_START = 0x05    # OUT, no data; flushes the frame FIFO
-    STREAM_STOP = 0x06     # OUT, no data
-    GET_STATUS = 0x07      # IN, BoardStatus
-    EEPROM_READ = 0x08     # IN, wValue offset, wLength <= EEPROM_PAGE
-    EEPROM_WRITE = 0x09    # OUT, wValue offset, data <= EEPROM_PAGE
-    SET_FPS = 0x0A         # OUT, wValue frames per second (free-run rate, max trigger rate)
+    IDENTIFY = 0x01  # IN, BoardIdentity
+    SET_EXPOSURE = 0x02  # OUT, wValue camera mask, data u32 exposure (us)
+    SET_GAIN = 0x03  # OUT, wValue camera mask, data u16 gain (1/100 dB... x100)
+    SET_TRIGGER = 0x04  # OUT, wValue TriggerMode
+    STREAM_START = 0x05  # OUT, no data; flushes the frame FIFO
+    STREAM_STOP = 0x06  # OUT, no data
+    GET_STATUS = 0x07  # IN, BoardStatus
+    EEPROM_READ = 0x08  # IN, wValue offset, wLength <= EEPROM_PAGE
+    EEPROM_WRITE = 0x09  # OUT, wValue offset, data <= EEPROM_PAGE
+    SET_FPS = 0x0A  # OUT, wValue frames per second (free-run rate, max trigger rate)
 
 
 class TriggerMode(enum.IntEnum):
@@ -87,9 +88,18 @@ class BoardIdentity:
     STRUCT = struct.Struct("<H16s16s8sHHBBIH")
 
     def pack(self) -> bytes:
-        return self.STRUCT.pack(self.protocol_version, self.serial.encode()[:16], self.firmware.encode()[:16],
-                                self.hardware_revision.encode()[:8], self.width, self.height, self.bit_depth,
-                                self.cameras, self.eeprom_size, self.max_fps)
+        return self.STRUCT.pack(
+            self.protocol_version,
+            self.serial.encode()[:16],
+            self.firmware.encode()[:16],
+            self.hardware_revision.encode()[:8],
+            self.width,
+            self.height,
+            self.bit_depth,
+            self.cameras,
+            self.eeprom_size,
+            self.max_fps,
+        )
 
     @classmethod
     def unpack(cls, data: bytes) -> BoardIdentity:
@@ -116,8 +126,15 @@ class BoardStatus:
     STRUCT = struct.Struct("<BBIIHhQ")
 
     def pack(self) -> bytes:
-        return self.STRUCT.pack(int(self.streaming), self.trigger_mode, self.frames_sent, self.frames_dropped,
-                                self.fifo_depth, self.temperature_cdeg, self.device_time_us)
+        return self.STRUCT.pack(
+            int(self.streaming),
+            self.trigger_mode,
+            self.frames_sent,
+            self.frames_dropped,
+            self.fifo_depth,
+            self.temperature_cdeg,
+            self.device_time_us,
+        )
 
     @classmethod
     def unpack(cls, data: bytes) -> BoardStatus:
@@ -158,9 +175,23 @@ class FrameHeader:
     version: int = USB_PROTOCOL_VERSION
 
     def pack(self) -> bytes:
-        head = _HDR.pack(FRAME_MAGIC, self.version, self.camera, self.bit_depth, self.flags,
-                         self.frame_counter, self.pattern_index, 0, self.timestamp_us, self.width,
-                         self.height, self.payload_size, self.payload_crc, self.chunk_offset, self.chunk_size)
+        head = _HDR.pack(
+            FRAME_MAGIC,
+            self.version,
+            self.camera,
+            self.bit_depth,
+            self.flags,
+            self.frame_counter,
+            self.pattern_index,
+            0,
+            self.timestamp_us,
+            self.width,
+            self.height,
+            self.payload_size,
+            self.payload_crc,
+            self.chunk_offset,
+            self.chunk_size,
+        )
         return head + _HDR_CRC.pack(crc32(head))
 
 
@@ -171,9 +202,11 @@ def raw10_size(width: int, height: int) -> int:
 def parse_frame_header(data: bytes | bytearray | memoryview) -> FrameHeader:
     """Parse and check a transfer's header (any defect raises ProtocolError)."""
     if len(data) < HEADER_SIZE:
-        raise ProtocolError(f"bulk transfer of {len(data)} bytes is shorter than the {HEADER_SIZE}-byte header",
-                            code="framing")
-    head = bytes(data[:_HDR.size])
+        raise ProtocolError(
+            f"bulk transfer of {len(data)} bytes is shorter than the {HEADER_SIZE}-byte header",
+            code="framing",
+        )
+    head = bytes(data[: _HDR.size])
     (crc,) = _HDR_CRC.unpack_from(data, _HDR.size)
     if crc32(head) != crc:
         raise ProtocolError("frame header CRC mismatch", code="crc")
@@ -193,9 +226,33 @@ def parse_frame_header(data: bytes | bytearray | memoryview) -> FrameHeader:
     if off + csize > size or csize > MAX_CHUNK:
         raise ProtocolError(f"chunk {off}+{csize} lies outside the {size}-byte payload", code="framing")
     if len(data) != HEADER_SIZE + csize:
-        raise ProtocolError(f"transfer holds {len(data) - HEADER_SIZE} payload bytes, header says {csize}",
-                            code="framing")
+        raise ProtocolError(
+            f"transfer holds {len(data) - HEADER_SIZE} payload bytes, header says {csize}", code="framing"
+        )
     return FrameHeader(cam, counter, pidx, ts, w, h, bd, size, pcrc, off, csize, flags, ver)
+
+
+@njit(cache=True, nogil=True)
+def _pack_raw10_kernel(flat: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - numba
+    for g in range(flat.size // 4):
+        p0, p1, p2, p3 = flat[4 * g], flat[4 * g + 1], flat[4 * g + 2], flat[4 * g + 3]
+        o = 5 * g
+        out[o] = p0 >> 2
+        out[o + 1] = p1 >> 2
+        out[o + 2] = p2 >> 2
+        out[o + 3] = p3 >> 2
+        out[o + 4] = (p0 & 3) | ((p1 & 3) << 2) | ((p2 & 3) << 4) | ((p3 & 3) << 6)
+
+
+@njit(cache=True, nogil=True)
+def _unpack_raw10_kernel(b: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - numba
+    for g in range(out.size // 4):
+        o = 5 * g
+        lo = np.uint16(b[o + 4])
+        out[4 * g] = (np.uint16(b[o]) << 2) | (lo & 3)
+        out[4 * g + 1] = (np.uint16(b[o + 1]) << 2) | ((lo >> 2) & 3)
+        out[4 * g + 2] = (np.uint16(b[o + 2]) << 2) | ((lo >> 4) & 3)
+        out[4 * g + 3] = (np.uint16(b[o + 3]) << 2) | ((lo >> 6) & 3)
 
 
 def pack_raw10(img: np.ndarray) -> np.ndarray:
@@ -207,24 +264,16 @@ def pack_raw10(img: np.ndarray) -> np.ndarray:
         raise ParameterError(f"RAW10 packs uint16 values, got {a.dtype}")
     if a.size and int(a.max()) > 1023:
         raise ParameterError("RAW10 values must be below 1024")
-    q = a.reshape(-1, 4)
-    out = np.empty((q.shape[0], 5), np.uint8)
-    out[:, :4] = (q >> 2).astype(np.uint8)
-    lo = (q & 3).astype(np.uint8)
-    out[:, 4] = lo[:, 0] | (lo[:, 1] << 2) | (lo[:, 2] << 4) | (lo[:, 3] << 6)
-    return out.reshape(-1)
+    out = np.empty(a.size * 5 // 4, np.uint8)
+    _pack_raw10_kernel(np.ascontiguousarray(a).reshape(-1), out)
+    return out
 
 
 def unpack_raw10(data: bytes | bytearray | memoryview | np.ndarray, width: int, height: int) -> np.ndarray:
     """Unpack RAW10 bytes into a uint16 (height, width) image."""
     b = np.frombuffer(data, np.uint8) if not isinstance(data, np.ndarray) else data.reshape(-1)
-    if width % 4 or b.size != raw10_size(width, height):
+    if width % 4 or width <= 0 or height <= 0 or b.size != raw10_size(width, height):
         raise ProtocolError(f"{b.size} RAW10 bytes do not hold a {width}x{height} image", code="framing")
-    g = b.reshape(-1, 5)
-    out = g[:, :4].astype(np.uint16) << 2
-    lo = g[:, 4]
-    out[:, 0] |= lo & 3
-    out[:, 1] |= (lo >> 2) & 3
-    out[:, 2] |= (lo >> 4) & 3
-    out[:, 3] |= (lo >> 6) & 3
+    out = np.empty(width * height, np.uint16)
+    _unpack_raw10_kernel(np.ascontiguousarray(b, dtype=np.uint8), out)
     return out.reshape(height, width)

@@ -1,0 +1,103 @@
+"""``scanner devices [--json]``: attached units of every backend, and a udev-rules check.
+
+Like librealsense's ``rs-enumerate-devices``, it warns when our udev rules are not installed
+(without them the sensor board's strings cannot be read and the projector port belongs to
+root or to ModemManager).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+__all__ = ["RULES_NAME", "list_devices", "register", "udev_rules_installed"]
+
+RULES_NAME = "60-sl-scanner.rules"
+RULES_DIRS = ("/etc/udev/rules.d", "/lib/udev/rules.d", "/usr/lib/udev/rules.d")
+
+
+def udev_rules_installed(dirs: tuple[str, ...] = RULES_DIRS) -> str | None:
+    """Path of our installed rules file, or None."""
+    for d in dirs:
+        p = Path(d) / RULES_NAME
+        if p.is_file():
+            return str(p)
+    return None
+
+
+def _projector_ports() -> list[dict[str, Any]]:
+    from serial.tools import list_ports
+
+    from scanner.usb import protocol as U  # noqa: N812
+
+    return [
+        {
+            "backend": "usb-projector",
+            "port": p.device,
+            "serial": p.serial_number,
+            "vid_pid": f"{p.vid:04x}:{p.pid:04x}",
+        }
+        for p in list_ports.comports()
+        if p.vid == U.VID and p.pid == U.PID_PROJECTOR
+    ]
+
+
+def list_devices(*, include_sim: bool = True) -> dict[str, Any]:
+    """Units of every backend plus warnings (never raises for a missing backend)."""
+    from scanner.oak import list_units as oak_units
+    from scanner.usb.driver import list_units as usb_units
+
+    units: list[dict[str, Any]] = []
+    warnings: list[str] = []
+    for fn in (usb_units, _projector_ports, oak_units):
+        try:
+            found = fn()
+        except Exception as exc:  # a broken backend must not hide the others
+            found = [{"backend": fn.__module__, "error": str(exc)}]
+        for u in found:
+            if "error" in u:
+                warnings.append(f"{u['backend']}: {u['error']}")
+            else:
+                units.append(u)
+    if include_sim:
+        units.append(
+            {
+                "backend": "sim",
+                "url": "sim://?scene=head",
+                "serial": "SIM00001",
+                "note": "simulated unit (always available)",
+            }
+        )
+    rules = udev_rules_installed()
+    if rules is None:
+        warnings.append(
+            f"udev rules {RULES_NAME} are not installed: USB units may be inaccessible to "
+            f"non-root users; install with: sudo cp udev/{RULES_NAME} /etc/udev/rules.d/ && "
+            "sudo udevadm control --reload && sudo udevadm trigger"
+        )
+    return {"ok": True, "units": units, "udev_rules": rules, "warnings": warnings}
+
+
+def run(args: argparse.Namespace) -> int:
+    d = list_devices(include_sim=not args.no_sim)
+    if args.json:
+        print(json.dumps(d))
+        return 0
+    if not d["units"]:
+        print("no units found")
+    for u in d["units"]:
+        ident = u.get("serial") or u.get("mxid") or u.get("port") or ""
+        extra = ", ".join(f"{k}={v}" for k, v in u.items() if k not in ("backend", "url", "serial", "mxid"))
+        print(f"{u['backend']:14s} {ident:16s} {u.get('url', '')}  {extra}")
+    for w in d["warnings"]:
+        print(f"warning: {w}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("devices", help="list attached units of every backend")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--no-sim", action="store_true", help="leave the simulator out")
+    p.set_defaults(func=run)
