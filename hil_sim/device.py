@@ -65,6 +65,9 @@ class _RendererSource:
     def render(self, img8: np.ndarray, frame_index: int) -> tuple[np.ndarray, np.ndarray]:
         return self.renderer.render_projector_image(img8, frame_index)
 
+    def ground_truth(self) -> Any:
+        return self.renderer.ground_truth
+
 
 def _renderer_factory(
     *, scene: str, distance_mm: float, seed: int, noise: float, rig: StereoCalibration
@@ -153,6 +156,13 @@ class SimUnit:
     @property
     def plugged(self) -> bool:
         return self.board.plugged
+
+    def ground_truth(self) -> Any:
+        """The frame source's ground truth (renderer scenes), or ParameterError."""
+        gt = getattr(self.board.source, "ground_truth", None)
+        if gt is None:
+            raise ParameterError("this frame source has no ground truth")
+        return gt()
 
     def unplug(self) -> None:
         """The whole unit vanishes (USB cable pulled): board and projector port disappear."""
