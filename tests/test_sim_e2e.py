@@ -22,7 +22,8 @@ def test_lossy_scan_has_clean_accuracy_and_reports_recoveries(tmp_path, capsys) 
         truth = s.sim.ground_truth()
     acc_clean = evaluate(clean.reconstruction, truth)
     out = tmp_path / "scan"
-    rc = main(["scan", "--device", URL + "&faults=serial_corrupt:0.01,usb_drop:0.05", "--out", str(out), "--json"])
+    lossy = URL + "&faults=serial_corrupt:0.01,usb_drop:0.05"
+    rc = main(["scan", "--device", lossy, "--out", str(out), "--json"])
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     c = summary["counters"]
