@@ -18,6 +18,8 @@ unplug             N frames   the whole unit vanishes after sending N more frame
 replug             seconds    ... and comes back this long after unplugging (0 = never)
 overtemp           0/1        the laser heats past its limit (over-temperature fault)
 interlock_open     0/1        the cover interlock is open (laser cannot turn on)
+interlock_stuck    0/1        the interlock switch is stuck closed: the firmware never sees it open
+current_error      percent    the laser driver delivers (and STATUS reports) this much more current
 late_trigger       camera     that camera (``left``/``right`` or 0/1) exposes one frame late
 eeprom_corrupt     0/1        the calibration EEPROM holds a corrupt blob
 =================  =========  ===============================================================
@@ -37,7 +39,7 @@ from scanner.errors import ParameterError
 __all__ = ["FAULT_NAMES", "FaultConfig", "FaultInjector"]
 
 _PROB = ("serial_corrupt", "serial_drop", "usb_drop", "usb_chunk_drop", "usb_crc", "usb_dup", "usb_stall")
-_FLAGS = ("overtemp", "interlock_open", "eeprom_corrupt")
+_FLAGS = ("overtemp", "interlock_open", "interlock_stuck", "eeprom_corrupt")
 
 
 @dataclass
@@ -54,6 +56,8 @@ class FaultConfig:
     replug: float = 0.0
     overtemp: bool = False
     interlock_open: bool = False
+    interlock_stuck: bool = False
+    current_error: float = 0.0
     late_trigger: int = -1
     eeprom_corrupt: bool = False
 
@@ -88,6 +92,10 @@ class FaultConfig:
                 v = float(text)
                 if not (0.0 <= float(v) <= 2000.0):  # type: ignore[arg-type]
                     raise ParameterError(f"fault usb_slow={text} ms must be in [0, 2000]")
+            elif name == "current_error":
+                v = float(text)
+                if not (-100.0 <= float(v) <= 100.0):  # type: ignore[arg-type]
+                    raise ParameterError(f"fault current_error={text} % must be in [-100, 100]")
             elif name == "replug":
                 v = float(text)
                 if not (0.0 <= float(v) <= 60.0):  # type: ignore[arg-type]

@@ -145,6 +145,12 @@ class ProjectorFirmware:
         t = self._run_start + i * self.period_us
         return t <= now < t + self.frames[i].exposure_us and self._lit(self.frames[i].slot)
 
+    @property
+    def interlock_open(self) -> bool:
+        """What the firmware's interlock input reads (a stuck switch always reads closed)."""
+        cfg = self.faults.config
+        return bool(cfg.interlock_open and not cfg.interlock_stuck)
+
     def _lit(self, slot: int) -> bool:
         s = self.slots.get(slot)
         return s is not None and bool(np.any(s.profile))
@@ -356,7 +362,7 @@ class ProjectorFirmware:
         if c == P.Cmd.CLEAR_FAULTS:
             (mask,) = _unpack(P.U32, p)
             keep = 0
-            if self.faults.config.interlock_open:
+            if self.interlock_open:
                 keep |= P.Fault.INTERLOCK_OPEN
             if self.temperature_c > OVER_TEMP_C - 5 or self.faults.config.overtemp:
                 keep |= P.Fault.OVER_TEMPERATURE
@@ -406,13 +412,15 @@ class ProjectorFirmware:
 
     def status(self) -> P.Status:
         now = self.clock.now_us()
+        # the current the driver measures (a faulty driver delivers more or less than set)
+        measured = round(self.current_ma * (1.0 + self.faults.config.current_error / 100.0))
         return P.Status(
             int(self.state),
             self.laser_enabled,
             self.laser_on(now),
-            self.current_ma,
+            max(0, min(measured, 65535)),
             round(self.temperature_c * 100),
-            not self.faults.config.interlock_open,
+            not self.interlock_open,
             self.fault_flags,
             self.frames_done,
             now,
@@ -437,7 +445,7 @@ class ProjectorFirmware:
             self.max_tick_gap_us = max(self.max_tick_gap_us, now - self._last_tick_us)
         self._last_tick_us = now
         cfg = self.faults.config
-        if cfg.interlock_open:
+        if self.interlock_open:
             self._latch(P.Fault.INTERLOCK_OPEN, now)
         if cfg.overtemp:
             self.temperature_c = min(self.temperature_c + 2.0, 75.0)

@@ -282,3 +282,13 @@ def test_current_above_limit_from_url_is_a_safety_error() -> None:
         with pytest.raises(SafetyError, match="1500 mA"):
             s.scan(reconstruct=False)
         assert s.sim.firmware.current_ma <= 1000
+
+
+def test_stuck_interlock_and_current_error_are_visible_in_status() -> None:
+    with open_test_sim("faults=interlock_stuck:1,current_error:20") as s:
+        s.sim.faults.set("interlock_open", 1)  # the cover opens, but the switch is stuck closed
+        time.sleep(0.05)
+        st = s.status()["projector"]
+        assert st["interlock_closed"] and not st["faults"]
+        s.projector.set_laser_current(500)
+        assert s.status()["projector"]["laser_current_ma"] == 600
