@@ -341,7 +341,8 @@ class OakScanner(Scanner):
             ts = [a.timestamp_us for a, _ in pairs]
             meta = {
                 "device": {"url": self.url, "backend": "oak", "serial": self.serial},
-                "device_timestamps_us": {"left": ts, "right": [b.timestamp_us for _, b in pairs]},
+                "device_timestamps_us": ts,
+                "device_timestamps_right_us": [b.timestamp_us for _, b in pairs],
                 "recovered": {k: int(v) for k, v in counters.items() if v},
             }
             cap = Capture(seq, left, right, self.calib, 8, meta)

@@ -31,6 +31,6 @@ def test_scan_to_folder_writes_a_readable_capture_with_recovery_counters(tmp_pat
     assert cap.left.shape[0] == summary["frames"] == 18
     assert summary["counters"]["rescans"] >= 1
     assert cap.metadata["recovered"]["rescans"] == summary["counters"]["rescans"]
-    assert len(cap.metadata["device_timestamps_us"]["left"]) == 18
+    assert len(cap.metadata["device_timestamps_us"]) == 18 == len(cap.metadata["device_timestamps_right_us"])
     assert summary["device_sequence_ms"] <= 200
     json.dumps(summary)  # the --json output is serialisable
