@@ -56,15 +56,12 @@ def unplug_latency(renderer: bool) -> None:
         with _open("", renderer) as s:
             s.scan(reconstruct=False)
             s.sim.faults.set("unplug", n)
-            t0 = time.perf_counter()
             try:
                 s.scan(reconstruct=False)
             except DeviceDisconnectedError:
-                lat.append((time.perf_counter() - t0) * 1e3)
-    print(
-        f"unplug mid-scan -> DeviceDisconnectedError: max {max(lat):.0f} ms over {len(lat)} cases "
-        "(from scan start, so it includes the frames read before the unplug)"
-    )
+                lat.append((time.monotonic() - s.sim.unplugged_at) * 1e3)
+    print(f"unplug mid-scan -> DeviceDisconnectedError raised {max(lat):.1f} ms after the unplug "
+          f"(worst of {len(lat)}: after 5, 17, 30 frames)")
 
 
 def main() -> None:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import collections
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -142,6 +143,7 @@ class SimUnit:
         self.pty = PtyFirmware(self.firmware)
         self._replug_timer: threading.Timer | None = None
         self.unplugs = 0
+        self.unplugged_at: float | None = None
 
     def _new_firmware(self) -> ProjectorFirmware:
         return ProjectorFirmware(
@@ -169,6 +171,7 @@ class SimUnit:
         if not self.board.plugged:
             return
         self.unplugs += 1
+        self.unplugged_at = time.monotonic()  # host clock, for latency figures (bench)
         self.board.plugged = False
         self.backend.detach(self.board)
         self.pty.unplug()

@@ -140,3 +140,16 @@ def open_fake_oak(query: str = ""):
         calibration=rig,
     )
     return s, sink, pf
+
+
+def open_usb_on_sim(query: str = ""):
+    """The real ``usb://`` opener (find by serial, projector port from the URL) driving a
+    simulated unit: returns (scanner, unit); close the unit after the scanner."""
+    import scanner
+    from hil_sim.device import SimUnit
+
+    rig = small_rig(serial="USBSIM01")
+    unit = SimUnit(source=StripeSource(rig.image_width, rig.image_height), rig=rig, serial="USBSIM01",
+                   image_size=(rig.image_width, rig.image_height))
+    url = f"usb://?serial=USBSIM01&projector={unit.pty.path}{'&' + query if query else ''}"
+    return scanner.open(url, usb_backend=unit.backend), unit

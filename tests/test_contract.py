@@ -1,5 +1,6 @@
 """One contract suite, parametrized over every backend this machine can run: the simulator
-(through pyserial + pyusb) and the OAK backend's host side fed by a fake module.  Each must show
+(through pyserial + pyusb), the real ``usb://`` opener (device found by serial number on a
+pyusb backend) driving a simulated unit, and the OAK backend's host side fed by a fake module.  Each must show
 the same behaviour, timeouts and error types."""
 
 from __future__ import annotations
@@ -8,7 +9,7 @@ import itertools
 
 import numpy as np
 import pytest
-from sim_sources import open_fake_oak, open_test_sim
+from sim_sources import open_fake_oak, open_test_sim, open_usb_on_sim
 
 from scanner.calib import StereoCalibration
 from scanner.errors import DeviceDisconnectedError, DeviceTimeoutError, SafetyError
@@ -21,10 +22,14 @@ class Backend:
         self.name = name
         self._pty = None
         self._sink = None
+        self._unit = None
 
     def open(self, query: str = ""):
         if self.name == "sim":
             return open_test_sim(query)
+        if self.name == "usb":
+            s, self._unit = open_usb_on_sim(query)
+            return s
         s, self._sink, self._pty = open_fake_oak(query)
         return s
 
@@ -32,18 +37,24 @@ class Backend:
         """Cameras stop delivering frames."""
         if self.name == "sim":
             s.sim.faults.set("usb_drop", 1.0)
+        elif self.name == "usb":
+            self._unit.faults.set("usb_drop", 1.0)
         else:
             self._sink.blind = True
 
     def firmware(self, s):
-        return s.sim.firmware if self.name == "sim" else self._pty.firmware
+        if self.name == "sim":
+            return s.sim.firmware
+        return self._unit.firmware if self.name == "usb" else self._pty.firmware
 
     def cleanup(self) -> None:
         if self._pty is not None:
             self._pty.close()
+        if self._unit is not None:
+            self._unit.close()
 
 
-@pytest.fixture(params=["sim", "oak"])
+@pytest.fixture(params=["sim", "usb", "oak"])
 def backend(request):
     b = Backend(request.param)
     yield b
