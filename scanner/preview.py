@@ -42,7 +42,8 @@ def shaded_view(grid: np.ndarray, light: tuple[float, float, float] = (-0.4, -0.
         n = n / norm
     L = np.asarray(light, np.float64)
     L = L / np.linalg.norm(L)
-    shade = np.clip(n @ L, 0.0, 1.0)
+    # cross(d/du, d/dv) points away from the camera (x right, y down); face it towards it
+    shade = np.clip(-(n @ L), 0.0, 1.0)
     return 0.12 + 0.88 * shade
 
 
