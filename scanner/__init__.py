@@ -7,7 +7,12 @@ optical frame.
 
 from __future__ import annotations
 
+import os
 from typing import Any
+
+# numba: prefer the OpenMP threading layer (thread-safe, so the daemon may run kernels from
+# several threads); asking for TBB first only prints a version warning on most systems.
+os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp tbb workqueue")
 
 from scanner.errors import (
     BackendUnavailableError,
