@@ -13,7 +13,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["expose_kernel", "ndtr", "sample_pattern_1d", "sample_pattern_2d"]
+__all__ = ["expose_kernel", "ndtr", "project_points", "sample_pattern_1d", "sample_pattern_2d"]
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -139,52 +139,47 @@ def sample_pattern_1d(levels, px, yfd, yfs, kd, fd, ks, fs, g1, g2, pix, base, o
 def expose_kernel(mu_e, key, noise, read_e, full_well, gain, black, max_dn, out):
     """EMVA 1288 exposure of mean electrons ``mu_e`` (flat float64) into DN ``out`` (uint16).
 
-    Shot noise: exact Poisson (inversion) below 12 e-, above it Gaussian with the Poisson
-    variance (merged with the read noise into one Gaussian of variance mu + read^2); read noise
-    Gaussian; the deviation from the mean is scaled by ``noise``; saturation at ``full_well``;
-    ``DN = round(gain * e) + black`` clipped to [0, max_dn].  Pixels 2j and 2j+1 share one
-    Box-Muller pair (cos and sin branch: independent normals).
+    Charge: shot noise exact Poisson (inversion) below 12 e-, Gaussian with the Poisson variance
+    above, its deviation scaled by ``noise``, clipped to [0, full_well] (saturation of the well).
+    Read noise: Gaussian ``read_e`` (scaled by ``noise``) added to the charge, so dark pixels
+    may read below the black level.  ADC: ``DN = round(gain * e) + black`` clipped to
+    [0, max_dn].  One Box-Muller pair per pixel (cos: shot, sin: read).
     """
     n = mu_e.shape[0]
     k = np.uint64(key)
     k2 = _mix(k ^ np.uint64(0xA5A5A5A5A5A5A5A5))
-    npairs = (n + 1) // 2
-    for j in prange(npairs):
-        c = np.uint64(j) * np.uint64(2)
+    for i in prange(n):
+        c = np.uint64(i) * np.uint64(2)
         u1 = _uniform(k, c)
         u2 = _uniform(k, c + np.uint64(1))
         rad = math.sqrt(-2.0 * math.log(u1))
         ang = 2.0 * math.pi * u2
-        for h in range(2):
-            i = 2 * j + h
-            if i >= n:
-                break
-            z = rad * math.cos(ang) if h == 0 else rad * math.sin(ang)
-            mu = mu_e[i]
-            if mu < 12.0:
-                # exact Poisson by inversion of the CDF with one uniform, plus read noise
-                uu = _uniform(k2, np.uint64(i))
-                p = math.exp(-mu)
-                s = p
-                x = 0
-                while uu > s and x < 400:
-                    x += 1
-                    p *= mu / x
-                    s += p
-                dev = (x - mu) + read_e * z
-            else:
-                dev = math.sqrt(mu + read_e * read_e) * z
-            e = mu + noise * dev
-            if e < 0.0:
-                e = 0.0
-            if e > full_well:
-                e = full_well
-            dn = math.floor(e * gain + 0.5) + black
-            if dn < 0:
-                dn = 0
-            if dn > max_dn:
-                dn = max_dn
-            out[i] = np.uint16(dn)
+        mu = mu_e[i]
+        if mu < 12.0:
+            # exact Poisson by inversion of the CDF with one uniform
+            uu = _uniform(k2, np.uint64(i))
+            p = math.exp(-mu)
+            s = p
+            x = 0
+            while uu > s and x < 400:
+                x += 1
+                p *= mu / x
+                s += p
+            shot = x - mu
+        else:
+            shot = math.sqrt(mu) * rad * math.cos(ang)
+        q = mu + noise * shot
+        if q < 0.0:
+            q = 0.0
+        if q > full_well:
+            q = full_well
+        e = q + noise * read_e * rad * math.sin(ang)
+        dn = math.floor(e * gain + 0.5) + black
+        if dn < 0:
+            dn = 0
+        if dn > max_dn:
+            dn = max_dn
+        out[i] = np.uint16(dn)
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -192,3 +187,32 @@ def ndtr(x, out):
     """Standard normal CDF of float64 ``x`` into ``out`` (same shape, flat)."""
     for i in prange(x.shape[0]):
         out[i] = 0.5 * math.erfc(-x[i] / math.sqrt(2.0))
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def project_points(X, R, T, K, D, uv, z):
+    """OpenCV pinhole + distortion projection of left-frame points ``X`` (N, 3) into a camera
+    with ``x_cam = R X + T``: pixel coordinates ``uv`` (N, 2) and depth ``z`` (N,).
+
+    ``D``: 14 coefficients (k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4, tau_x = tau_y = 0; shorter
+    OpenCV vectors zero-padded by the caller).  Same formulas as ``cv2.projectPoints``.
+    """
+    n = X.shape[0]
+    k1, k2, p1, p2, k3, k4, k5, k6 = D[0], D[1], D[2], D[3], D[4], D[5], D[6], D[7]
+    s1, s2, s3, s4 = D[8], D[9], D[10], D[11]
+    for i in prange(n):
+        xc = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + T[0]
+        yc = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + T[1]
+        zc = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + T[2]
+        z[i] = zc
+        iz = 1.0 / zc if zc != 0.0 else 1.0
+        x = xc * iz
+        y = yc * iz
+        r2 = x * x + y * y
+        r4 = r2 * r2
+        r6 = r4 * r2
+        cdist = (1.0 + k1 * r2 + k2 * r4 + k3 * r6) / (1.0 + k4 * r2 + k5 * r4 + k6 * r6)
+        xd = x * cdist + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) + s1 * r2 + s2 * r4
+        yd = y * cdist + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y + s3 * r2 + s4 * r4
+        uv[i, 0] = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+        uv[i, 1] = K[1, 1] * yd + K[1, 2]

@@ -9,8 +9,9 @@ Optical model (parameters in :class:`OpticsParams`, documented in docs/simulator
 1. Camera rays: each pixel's ray is its pixel centre (integer coordinates, OpenCV convention)
    undistorted through K, D (iterated to < 1e-6 px), so ground-truth points reproject onto their
    own pixel centres.
-2. Projector: a hit point X maps to projector pixel coordinates with ``cv2.projectPoints`` (K_P,
-   D_P, R_P, T_P), OpenCV convention (pixel centre of column c at u = c, i.e. pattern coordinate
+2. Projector: a hit point X maps to projector pixel coordinates through the projector's OpenCV
+   model (K_P, D_P, R_P, T_P; the formulas of ``cv2.projectPoints``, checked against it in the
+   tests), OpenCV convention (pixel centre of column c at u = c, i.e. pattern coordinate
    ``x = u + 0.5`` of :mod:`scanner.patterns`).  The point is lit when it faces the projector, lies
    inside the projected field and the segment to the projector centre is free (shadowing).
 3. Projector blur: each projector pixel is a uniformly lit square; the projected pattern is the
@@ -68,7 +69,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from hil_sim._kernels import ndtr, sample_pattern_1d, sample_pattern_2d
+from hil_sim._kernels import ndtr, project_points, sample_pattern_1d, sample_pattern_2d
 from hil_sim.rig import default_rig
 from hil_sim.scenes import Scene, make_scene
 from hil_sim.sensor import SensorModel
@@ -157,11 +158,24 @@ def _optics(optics: OpticsParams | dict[str, Any] | None) -> OpticsParams:
 _RAY_CACHE: dict[bytes, np.ndarray] = {}
 
 
-def _project(X: np.ndarray, R: np.ndarray, T: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
-    rvec, _ = cv2.Rodrigues(np.asarray(R, np.float64))
-    uv, _ = cv2.projectPoints(np.ascontiguousarray(X, np.float64).reshape(-1, 1, 3), rvec,
-                              np.asarray(T, np.float64).reshape(3, 1), K, D)
-    return uv.reshape(-1, 2)
+def _project(X: np.ndarray, R: np.ndarray, T: np.ndarray, K: np.ndarray, D: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (N, 2) and depths (N,) of left-frame points in a camera ``x = R X + T``
+    (OpenCV model; a numba kernel, cv2.projectPoints for the tilted-sensor model)."""
+    X = np.ascontiguousarray(X, np.float64).reshape(-1, 3)
+    R = np.ascontiguousarray(R, np.float64)
+    T = np.ascontiguousarray(T, np.float64).reshape(3)
+    D = np.ravel(np.asarray(D, np.float64))
+    if len(D) > 12 and np.any(D[12:] != 0):
+        rvec, _ = cv2.Rodrigues(R)
+        uv, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, T.reshape(3, 1), K, D)
+        return uv.reshape(-1, 2), X @ R[2] + T[2]
+    D14 = np.zeros(14)
+    D14[:len(D)] = D
+    uv = np.empty((len(X), 2))
+    z = np.empty(len(X))
+    project_points(X, R, T, np.ascontiguousarray(K, np.float64), D14, uv, z)
+    return uv, z
 
 
 def _undistort(uv: np.ndarray, K: np.ndarray, D: np.ndarray, tol_px: float = 1e-7) -> np.ndarray:
@@ -170,11 +184,10 @@ def _undistort(uv: np.ndarray, K: np.ndarray, D: np.ndarray, tol_px: float = 1e-
     uv = np.ascontiguousarray(uv, np.float64).reshape(-1, 1, 2)
     xy = cv2.undistortPoints(uv, K, D).reshape(-1, 2)
     f = np.array([K[0, 0], K[1, 1]])
-    zero = np.zeros(3)
     for _ in range(30):
         X = np.column_stack([xy, np.ones(len(xy))])
-        proj, _ = cv2.projectPoints(X.reshape(-1, 1, 3), zero, zero, K, D)
-        err = uv.reshape(-1, 2) - proj.reshape(-1, 2)
+        proj, _ = _project(X, np.eye(3), np.zeros(3), K, D)
+        err = uv.reshape(-1, 2) - proj
         if float(np.abs(err).max()) < tol_px:
             break
         xy = xy + err / f
@@ -216,13 +229,13 @@ def _field_limits(K: np.ndarray, D: np.ndarray, width: int, height: int) -> tupl
 def _in_view(X: np.ndarray, R: np.ndarray, T: np.ndarray, K: np.ndarray, D: np.ndarray, width: int,
              height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(inside mask, pixel coordinates uv, depth z) of left-frame points X in a camera/projector."""
-    Xc = X @ np.asarray(R).T + np.asarray(T).reshape(3)
-    z = Xc[:, 2]
-    uv = _project(X, R, T, K, D) if len(X) else np.zeros((0, 2))
+    uv, z = _project(X, R, T, K, D)
+    Xc0 = X @ np.asarray(R)[0] + np.asarray(T).reshape(3)[0]
+    Xc1 = X @ np.asarray(R)[1] + np.asarray(T).reshape(3)[1]
     x0, x1, y0, y1 = _field_limits(K, D, width, height)
     with np.errstate(divide="ignore", invalid="ignore"):
-        xn = Xc[:, 0] / z
-        yn = Xc[:, 1] / z
+        xn = Xc0 / z
+        yn = Xc1 / z
     inside = ((z > 1.0) & (xn >= x0) & (xn <= x1) & (yn >= y0) & (yn <= y1)
               & (uv[:, 0] >= -0.5) & (uv[:, 0] <= width - 0.5) & (uv[:, 1] >= -0.5)
               & (uv[:, 1] <= height - 0.5))

@@ -12,8 +12,9 @@ camera is toed in towards the left axis):
 ``sphere``    sphere front pole at (0, 0, distance), centre at distance + radius
 ``ball_bar``  two spheres, centres ``spacing_mm`` apart along x (optionally tilted), front poles
               at z = distance
-``step``      a near plane (x < 0) at z = distance and a far plane (x > 0) ``height_mm`` behind
-              it, joined by a riser
+``step``      a near plane (x > 0) at z = distance and a far plane (x < 0) ``height_mm`` behind
+              it, joined by a riser at x = 0 (the near plane shadows and hides a band of the
+              far one from the projector and the right camera)
 
 Scene API (what the renderer uses)
 ----------------------------------
@@ -120,6 +121,10 @@ class Primitive:
         """
         raise NotImplementedError
 
+    def intersect_t(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Only the hit distances of :meth:`intersect` (used by shadow and visibility rays)."""
+        return self.intersect(o, d)[0]
+
     def geometry(self) -> dict[str, Any]:
         raise NotImplementedError
 
@@ -136,19 +141,23 @@ class Sphere(Primitive):
         self.albedo = float(albedo)
         self.skin = bool(skin)
 
-    def intersect(self, o, d, pixel_angle=0.0):
-        oc = o - self.center
-        b = np.einsum("ij,ij->i", oc, d)
-        c = np.einsum("ij,ij->i", oc, oc) - self.radius**2
+    def intersect_t(self, o, d):
+        oc0 = o[:, 0] - self.center[0]
+        oc1 = o[:, 1] - self.center[1]
+        oc2 = o[:, 2] - self.center[2]
+        b = oc0 * d[:, 0] + oc1 * d[:, 1] + oc2 * d[:, 2]
+        c = oc0 * oc0 + oc1 * oc1 + oc2 * oc2 - self.radius**2
         disc = b * b - c
-        t = np.full(len(o), np.inf)
-        ok = disc >= 0
-        sq = np.sqrt(np.where(ok, disc, 0.0))
+        sq = np.sqrt(np.maximum(disc, 0.0))
         t0 = -b - sq
         t1 = -b + sq
         eps = 1e-9
-        tt = np.where(t0 > eps, t0, np.where(t1 > eps, t1, np.inf))
-        t[ok] = tt[ok]
+        t = np.where(t0 > eps, t0, np.where(t1 > eps, t1, np.inf))
+        t[disc < 0] = np.inf
+        return t
+
+    def intersect(self, o, d, pixel_angle=0.0):
+        t = self.intersect_t(o, d)
         p = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
         n = (p - self.center) / self.radius
         return t, n, np.full(len(o), self.albedo, np.float32)
@@ -183,22 +192,34 @@ class Rect(Primitive):
 
     def local(self, p: np.ndarray) -> np.ndarray:
         """In-plane coordinates (u, v) in mm of points ``p`` relative to the centre."""
-        return (p - self.center) @ self.axes[:, :2]
+        q = [p[:, k] - self.center[k] for k in range(3)]
+        a = self.axes
+        return np.column_stack([q[0] * a[0, 0] + q[1] * a[1, 0] + q[2] * a[2, 0],
+                                q[0] * a[0, 1] + q[1] * a[1, 1] + q[2] * a[2, 1]])
 
     def _albedo(self, uv: np.ndarray, footprint_mm: np.ndarray) -> np.ndarray:
         return np.full(len(uv), self.albedo_value, np.float32)
 
-    def intersect(self, o, d, pixel_angle=0.0):
+    def _hit(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = self.normal
-        dn = d @ n
+        dn = d[:, 0] * n[0] + d[:, 1] * n[1] + d[:, 2] * n[2]
+        on = o[:, 0] * n[0] + o[:, 1] * n[1] + o[:, 2] * n[2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = (self.offset_mm - o @ n) / dn
+            t = (self.offset_mm - on) / dn
         t = np.where((np.abs(dn) > 1e-12) & (t > 1e-9), t, np.inf)
-        p = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
+        tt = np.where(np.isfinite(t), t, 0.0)
+        p = o + tt[:, None] * d
         uv = self.local(p)
         inside = (np.abs(uv[:, 0]) <= self.size[0] / 2) & (np.abs(uv[:, 1]) <= self.size[1] / 2)
-        t = np.where(inside, t, np.inf)
-        normal = np.broadcast_to(n, (len(o), 3)).copy()
+        t[~inside] = np.inf
+        return t, dn, uv
+
+    def intersect_t(self, o, d):
+        return self._hit(o, d)[0]
+
+    def intersect(self, o, d, pixel_angle=0.0):
+        t, dn, uv = self._hit(o, d)
+        normal = np.broadcast_to(self.normal, (len(o), 3)).copy()
         cos = np.maximum(np.abs(dn), 1e-3)
         fp = np.where(np.isfinite(t), t, 0.0) * np.asarray(pixel_angle, np.float64) / cos
         return t, normal, self._albedo(uv, fp)
@@ -293,6 +314,16 @@ class MeshPrimitive(Primitive):
         self._scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
                                   o3d.core.Tensor(self.triangles.astype(np.uint32)))
 
+    def intersect_t(self, o, d):
+        import open3d as o3d
+
+        rays = np.empty((len(o), 6), np.float32)
+        rays[:, :3] = o
+        rays[:, 3:] = d
+        t = self._scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+        t[~np.isfinite(t)] = np.inf
+        return t
+
     def intersect(self, o, d, pixel_angle=0.0):
         import open3d as o3d
 
@@ -382,8 +413,7 @@ class Scene:
         o = np.broadcast_to(np.asarray(o, np.float64), d.shape)
         occ = np.zeros(len(d), bool)
         for prim in self.primitives:
-            t, _, _ = prim.intersect(o, d)
-            occ |= t < tmax
+            occ |= prim.intersect_t(o, d) < tmax
         return occ
 
     def to_dict(self) -> dict[str, Any]:
@@ -618,33 +648,41 @@ def _pos(name: str, v: float, lo: float, hi: float, unit: str = "mm") -> float:
     return v
 
 
+def _material(material: str) -> bool:
+    if material not in ("matte", "skin"):
+        raise ParameterError(f"material {material!r} must be 'matte' or 'skin'")
+    return material == "skin"
+
+
 def make_plane(distance_mm: float, seed: int = 1, tilt_x_deg: float = 0.0, tilt_y_deg: float = 0.0,
-               width_mm: float = 700.0, height_mm: float = 500.0, albedo: float = MATTE_ALBEDO) -> Scene:
-    """A matte plane centred on the optical axis at ``distance_mm``, tilted about x then y."""
+               width_mm: float = 700.0, height_mm: float = 500.0, albedo: float = MATTE_ALBEDO,
+               material: str = "matte") -> Scene:
+    """A plane (matte by default; ``material="skin"`` for subsurface scattering) centred on the
+    optical axis at ``distance_mm``, tilted about x then y."""
     _pos("tilt_x_deg", tilt_x_deg, -75, 75, "deg")
     _pos("tilt_y_deg", tilt_y_deg, -75, 75, "deg")
     _pos("width_mm", width_mm, 1, 5000)
     _pos("height_mm", height_mm, 1, 5000)
     _pos("albedo", albedo, 0.01, 1.0, "")
     axes = rotation_xyz(tilt_x_deg, tilt_y_deg, 0.0)
-    rect = Rect(np.array([0.0, 0.0, distance_mm]), axes, (width_mm, height_mm), albedo)
+    rect = Rect(np.array([0.0, 0.0, distance_mm]), axes, (width_mm, height_mm), albedo, _material(material))
     g = {"type": "plane", "normal": rect.normal.tolist(), "offset_mm": rect.offset_mm,
          "center_mm": rect.center.tolist(), "size_mm": [width_mm, height_mm]}
     return Scene("plane", [rect], {"distance_mm": distance_mm, "seed": seed, "tilt_x_deg": tilt_x_deg,
                                    "tilt_y_deg": tilt_y_deg, "width_mm": width_mm,
-                                   "height_mm": height_mm, "albedo": albedo}, g)
+                                   "height_mm": height_mm, "albedo": albedo, "material": material}, g)
 
 
 def make_sphere(distance_mm: float, seed: int = 1, radius_mm: float = 20.0, albedo: float = MATTE_ALBEDO,
-                offset_x_mm: float = 0.0, offset_y_mm: float = 0.0) -> Scene:
+                offset_x_mm: float = 0.0, offset_y_mm: float = 0.0, material: str = "matte") -> Scene:
     """A matte sphere whose front pole is at ``distance_mm`` on the axis (shifted by offsets)."""
     _pos("radius_mm", radius_mm, 1, 300)
     _pos("albedo", albedo, 0.01, 1.0, "")
     c = np.array([offset_x_mm, offset_y_mm, distance_mm + radius_mm])
-    s = Sphere(c, radius_mm, albedo)
+    s = Sphere(c, radius_mm, albedo, _material(material))
     return Scene("sphere", [s], {"distance_mm": distance_mm, "seed": seed, "radius_mm": radius_mm,
                                  "albedo": albedo, "offset_x_mm": offset_x_mm,
-                                 "offset_y_mm": offset_y_mm}, s.geometry())
+                                 "offset_y_mm": offset_y_mm, "material": material}, s.geometry())
 
 
 def make_ball_bar(distance_mm: float, seed: int = 1, radius_mm: float = 15.0, spacing_mm: float = 120.0,
@@ -672,14 +710,14 @@ def make_ball_bar(distance_mm: float, seed: int = 1, radius_mm: float = 15.0, sp
 
 def make_step(distance_mm: float, seed: int = 1, height_mm: float = 20.0, width_mm: float = 700.0,
               tall_mm: float = 500.0, albedo: float = MATTE_ALBEDO) -> Scene:
-    """Two parallel fronto-parallel planes: near (x < 0) at ``distance_mm``, far (x > 0) at
+    """Two parallel fronto-parallel planes: near (x > 0) at ``distance_mm``, far (x < 0) at
     ``distance_mm + height_mm``, joined by a riser in the plane x = 0."""
     _pos("height_mm", height_mm, 0.1, 300)
     I = np.eye(3)
     w2 = width_mm / 2
-    near = Rect(np.array([-w2 / 2, 0, distance_mm]), I, (w2, tall_mm), albedo)
-    far = Rect(np.array([w2 / 2, 0, distance_mm + height_mm]), I, (w2, tall_mm), albedo)
-    riser_axes = np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], np.float64).T  # u=z, v=y, n=-x
+    near = Rect(np.array([w2 / 2, 0, distance_mm]), I, (w2, tall_mm), albedo)
+    far = Rect(np.array([-w2 / 2, 0, distance_mm + height_mm]), I, (w2, tall_mm), albedo)
+    riser_axes = np.array([[0, 0, -1], [0, 1, 0], [-1, 0, 0]], np.float64).T  # u=-z, v=y, n=-x
     riser = Rect(np.array([0, 0, distance_mm + height_mm / 2]), riser_axes, (height_mm, tall_mm), albedo)
     g = {"type": "step", "height_mm": height_mm, "normal": [0.0, 0.0, 1.0],
          "near_offset_mm": distance_mm, "far_offset_mm": distance_mm + height_mm,

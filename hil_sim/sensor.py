@@ -4,8 +4,8 @@ Signal chain per pixel (EMVA 1288 release 4, linear model):
 
     mu_e   = eta * mu_p + mu_dark           mean electrons (quantum efficiency eta, dark signal)
     n_e    ~ Poisson(mu_e)                   photon + dark-current shot noise
-    n_e   += Normal(0, sigma_read)           read noise (electrons)
-    n_e    = min(n_e, full_well)             saturation of the pixel
+    n_e    = min(n_e, full_well)             saturation of the pixel (the well's charge)
+    n_e   += Normal(0, sigma_read)           read noise (electrons; may go below zero)
     DN     = round(K * n_e) + black_level    system gain K = (2**bits - 1 - black_level) / full_well
     DN     = clip(DN, 0, 2**bits - 1)        ADC range
 
@@ -93,6 +93,8 @@ class SensorModel:
         if not (0.0 <= float(noise) <= 100.0):
             raise ParameterError(f"noise multiplier {noise} must be in [0, 100]")
         photons = np.asarray(photons)
+        if photons.size and not (np.all(np.isfinite(photons)) and float(photons.min()) >= 0):
+            raise ParameterError("photon counts must be finite and non-negative")
         mu_e = np.ascontiguousarray(self.electrons(photons), np.float64).ravel()
         if not np.all(np.isfinite(mu_e)) or np.any(mu_e < 0):
             raise ParameterError("photon counts must be finite and non-negative")
