@@ -304,7 +304,7 @@ def test_simulate_write_and_load(tmp_path):
     with pytest.raises(CaptureFormatError, match="not empty"):
         write_sim_capture(tmp_path / "cap", res)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cap"]
-    with pytest.raises(CaptureFormatError, match="scene.json"):
+    with pytest.raises(CaptureFormatError, match=r"scene\.json"):
         load_ground_truth(tmp_path)
 
 

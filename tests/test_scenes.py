@@ -55,7 +55,7 @@ def test_head_seeds_vary_and_repeat():
     diff = np.abs(r1 - r2)
     assert diff.max() > 5.0 and np.median(diff) > 1.0  # visibly different heads
     for r, a in ((r1, a1), (r2, a2)):
-        assert 60 < r.min() and r.max() < 160
+        assert r.min() > 60 and r.max() < 160
         skin = a[d[:, 2] < -0.8]  # the face
         assert 0.42 < np.median(skin) < 0.58
         assert a.min() < np.median(skin) - 0.08  # darker brows / lips exist
@@ -80,7 +80,7 @@ def test_head_placement_size_and_features(head: Scene):
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     hits = head.cast(o, d)
     assert np.isfinite(hits.t[:2]).all() and not np.isfinite(hits.t[2])
-    assert hits.skin[:2].all() and (0.3 < hits.albedo[:2]).all() and (hits.albedo[:2] < 0.6).all()
+    assert hits.skin[:2].all() and (hits.albedo[:2] > 0.3).all() and (hits.albedo[:2] < 0.6).all()
     assert (np.einsum("ij,ij->i", hits.normal[:2], d[:2]) < 0).all()  # normals face the camera
     json.dumps(head.to_dict())
 
