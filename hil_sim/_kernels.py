@@ -135,9 +135,10 @@ def sample_pattern_1d(levels, px, yfd, yfs, kd, fd, ks, fs, g1, g2, pix, base, o
         out[pix[i]] = base[pix[i]] + acc
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def expose_kernel(mu_e, key, noise, read_e, full_well, gain, black, max_dn, out):
-    """EMVA 1288 exposure of mean electrons ``mu_e`` (flat float64) into DN ``out`` (uint16).
+@njit(cache=True, nogil=True, parallel=True, fastmath=True)
+def expose_kernel(photons, qe, dark_e, key, noise, read_e, full_well, gain, black, max_dn, out):
+    """EMVA 1288 exposure of mean ``photons`` (flat float32/64) into DN ``out`` (uint16); the mean
+    electrons are ``mu_e = min(qe * photons + dark_e, 4 * full_well)``.
 
     Charge: shot noise exact Poisson (inversion) below 12 e-, Gaussian with the Poisson variance
     above, its deviation scaled by ``noise``, clipped to [0, full_well] (saturation of the well).
@@ -145,7 +146,7 @@ def expose_kernel(mu_e, key, noise, read_e, full_well, gain, black, max_dn, out)
     may read below the black level.  ADC: ``DN = round(gain * e) + black`` clipped to
     [0, max_dn].  One Box-Muller pair per pixel (cos: shot, sin: read).
     """
-    n = mu_e.shape[0]
+    n = photons.shape[0]
     k = np.uint64(key)
     k2 = _mix(k ^ np.uint64(0xA5A5A5A5A5A5A5A5))
     for i in prange(n):
@@ -154,7 +155,7 @@ def expose_kernel(mu_e, key, noise, read_e, full_well, gain, black, max_dn, out)
         u2 = _uniform(k, c + np.uint64(1))
         rad = math.sqrt(-2.0 * math.log(u1))
         ang = 2.0 * math.pi * u2
-        mu = mu_e[i]
+        mu = min(qe * photons[i] + dark_e, 4.0 * full_well)
         if mu < 12.0:
             # exact Poisson by inversion of the CDF with one uniform
             uu = _uniform(k2, np.uint64(i))

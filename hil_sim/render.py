@@ -86,6 +86,7 @@ __all__ = [
     "Renderer",
     "SimResult",
     "load_ground_truth",
+    "make_scene",
     "pixel_rays",
     "simulate_capture",
     "write_sim_capture",
@@ -381,6 +382,9 @@ class Renderer:
             raise ParameterError(f"noise multiplier {noise} must be in [0, 100]")
         if isinstance(scene, str):
             scene = make_scene(scene, distance_mm, int(seed), **scene_params)
+        elif scene_params:
+            raise ParameterError(f"scene parameters {sorted(scene_params)} given with a ready Scene object; "
+                                 "pass a scene name or build the scene with them")
         self.scene = scene
         if not isinstance(self.scene, Scene):
             raise ParameterError(f"scene must be a Scene or a scene name, not {type(scene).__name__}")

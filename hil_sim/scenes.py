@@ -608,8 +608,28 @@ def _latlong_mesh(n_lon: int, n_lat: int) -> tuple[np.ndarray, np.ndarray]:
     return d, np.vstack(tris).astype(np.int32)
 
 
+_HEAD_CACHE: dict[Any, Scene] = {}
+
+
 def make_head(distance_mm: float, seed: int = 1, resolution: int = 1024, **params: Any) -> Scene:
-    """The procedural synthetic head (see module docstring for placement)."""
+    """The procedural synthetic head (see module docstring for placement).  The last two heads
+    built are kept (their mesh and ray-casting structure are the costly part)."""
+    try:
+        key = (float(distance_mm), int(seed), int(resolution), tuple(sorted(params.items())))
+        hash(key)
+    except TypeError:
+        key = None
+    if key is not None and key in _HEAD_CACHE:
+        return _HEAD_CACHE[key]
+    scene = _make_head(distance_mm, seed, resolution, **params)
+    if key is not None:
+        if len(_HEAD_CACHE) >= 2:
+            _HEAD_CACHE.pop(next(iter(_HEAD_CACHE)))
+        _HEAD_CACHE[key] = scene
+    return scene
+
+
+def _make_head(distance_mm: float, seed: int, resolution: int, **params: Any) -> Scene:
     if not (128 <= int(resolution) <= 4096):
         raise ParameterError(f"head mesh resolution {resolution} must be in [128, 4096]")
     hp = head_params(seed, **params)

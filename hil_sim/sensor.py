@@ -93,14 +93,14 @@ class SensorModel:
         if not (0.0 <= float(noise) <= 100.0):
             raise ParameterError(f"noise multiplier {noise} must be in [0, 100]")
         photons = np.asarray(photons)
-        if photons.size and not (np.all(np.isfinite(photons)) and float(photons.min()) >= 0):
+        flat = np.ascontiguousarray(photons.ravel())
+        if flat.dtype not in (np.float32, np.float64):
+            flat = flat.astype(np.float64)
+        if flat.size and not (np.isfinite(flat.min()) and np.isfinite(flat.max()) and float(flat.min()) >= 0):
             raise ParameterError("photon counts must be finite and non-negative")
-        mu_e = np.ascontiguousarray(self.electrons(photons), np.float64).ravel()
-        if not np.all(np.isfinite(mu_e)) or np.any(mu_e < 0):
-            raise ParameterError("photon counts must be finite and non-negative")
-        np.minimum(mu_e, 4 * self.full_well_e, out=mu_e)  # everything above saturates anyway
-        out = np.empty(mu_e.shape, np.uint16)
-        expose_kernel(mu_e, int(key) & 0x7FFFFFFFFFFFFFFF, float(noise), float(self.read_noise_e),
+        out = np.empty(flat.shape, np.uint16)
+        expose_kernel(flat, float(self.quantum_efficiency), float(self.dark_current_e),
+                      int(key) & 0x7FFFFFFFFFFFFFFF, float(noise), float(self.read_noise_e),
                       float(self.full_well_e), float(self.gain_dn_per_e), int(self.black_level_dn),
                       int(self.max_dn), out)
         return out.reshape(photons.shape)
