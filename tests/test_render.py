@@ -340,3 +340,22 @@ def test_sim_capture_command_head(tmp_path, capsys):
     black = cap.left[SEQ.indices("black")[0]]
     m = gt.left.valid
     assert np.median(white[m].astype(int) - black[m]) > 250  # a lit face
+
+
+def test_rendered_fringe_phase_matches_projector_coordinates():
+    """Noise-free 8-step binary fringes decode to the true projector coordinate (x = u + 0.5 of
+    scanner.patterns) within 0.01 projector px away from the field's border: no half-pixel
+    shift, no aliasing, harmonics cancelled (camera PSF off: it legitimately mixes neighbours)."""
+    r = Renderer(make_scene("plane", 400, tilt_y_deg=20, tilt_x_deg=-10, material="skin"), rig=RIG,
+                 optics={"camera_psf_sigma_px": 0.0})
+    idx = SEQ.indices("phase")
+    d = np.array([SEQ.frames[i]["shift_rad"] for i in idx])
+    ims = np.stack([r.render_photons(render_frame(SEQ, i))[0] for i in idx]).astype(np.float64)
+    phi = np.arctan2(np.tensordot(np.sin(d), ims, 1), np.tensordot(np.cos(d), ims, 1)).ravel()
+    c = r._cams[0]
+    u, v = c.px - r._pad, c.py - r._pad
+    period = SEQ.coding["period_px"]
+    keep = r.ground_truth.left.lit.ravel()[c.pix] & (u > 12) & (u < 1267) & (v > 12) & (v < 787)
+    err = np.angle(np.exp(1j * (phi[c.pix] - 2 * np.pi * (u + 0.5) / period)))[keep] * period / (2 * np.pi)
+    assert keep.sum() > 1000
+    assert abs(err.mean()) < 0.002 and np.abs(err).max() < 0.01
