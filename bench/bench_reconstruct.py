@@ -75,14 +75,11 @@ def bench_opencv(width: int, height: int, runs: int) -> dict:
     import cv2
     import numpy as np
 
-    params = cv2.structured_light.GrayCodePattern_Params()
-    params.width = width
-    params.height = height
-    gc = cv2.structured_light.GrayCodePattern.create(params)
+    gc = cv2.structured_light.GrayCodePattern_create(width, height)
     ok, patterns = gc.generate()
-    white = np.full((height, width), 255, np.uint8)
     black = np.zeros((height, width), np.uint8)
-    ok2, white, black = gc.getImagesForShadowMasks(white, black)
+    white = np.full((height, width), 255, np.uint8)
+    black, white = gc.getImagesForShadowMasks(black, white)
     shift = 40  # a constant disparity: the right camera sees the pattern shifted
     left = [np.ascontiguousarray(p) for p in patterns]
     right = [np.ascontiguousarray(np.roll(p, -shift, axis=1)) for p in patterns]
@@ -92,8 +89,7 @@ def bench_opencv(width: int, height: int, runs: int) -> dict:
     disp = None
     for _ in range(runs):
         t0 = time.perf_counter()
-        ok, disp = gc.decode([left, right], blackImages=blacks, whiteImages=whites,
-                             flags=cv2.structured_light.DECODE_3D_UNDERWORLD)
+        ok, disp = gc.decode([left, right], None, blacks, whites, cv2.structured_light.DECODE_3D_UNDERWORLD)
         times.append((time.perf_counter() - t0) * 1e3)
     nd = int(np.count_nonzero(disp)) if disp is not None else 0
     return {"median_ms": statistics.median(times), "min_ms": min(times), "pattern_images": len(patterns),

@@ -59,6 +59,9 @@ class ReconstructParams:
     ``projector_tolerance_px``: with a calibrated projector block, a point whose projector
     coordinate disagrees with its decoded phase by more than this (projector px) is a false
     match from an occlusion and is dropped (3; 0 disables);
+    ``min_view_cos``: a point whose surface normal makes a cosine below this with the left or
+    the right viewing ray (grazing view: huge footprint, blurred phase) is dropped (0.06, about
+    86 degrees; 0 disables);
     ``outlier_radius`` / ``outlier_max_dz_mm`` / ``outlier_min_support``: a point needs at least
     ``min_support`` neighbours within ``radius`` px whose depth differs by at most ``max_dz`` mm
     per px of distance (1 / 1.5 / 3; ``min_support`` 0 disables).
@@ -75,6 +78,7 @@ class ReconstructParams:
     max_step_proj_px: float = 6.0
     lr_tolerance_px: float = 0.3
     projector_tolerance_px: float = 3.0
+    min_view_cos: float = 0.06
     outlier_radius: int = 1
     outlier_max_dz_mm: float = 2.5
     outlier_min_support: int = 3
@@ -95,6 +99,7 @@ class ReconstructParams:
         need(0 < self.max_step_proj_px <= 64,
              f"max_step_proj_px={self.max_step_proj_px} must be in (0, 64] projector px")
         need(0 <= self.lr_tolerance_px <= 10, f"lr_tolerance_px={self.lr_tolerance_px} must be in [0, 10]")
+        need(0 <= self.min_view_cos < 1, f"min_view_cos={self.min_view_cos} must be in [0, 1)")
         need(isinstance(self.outlier_radius, int) and 1 <= self.outlier_radius <= 5,
              f"outlier_radius={self.outlier_radius!r} must be an integer in [1, 5] px")
         need(self.outlier_max_dz_mm > 0, f"outlier_max_dz_mm={self.outlier_max_dz_mm} must be > 0")
@@ -156,6 +161,8 @@ class Reconstructor:
         self.projector_check = _stereo.ProjectorCheck.from_calibration(
             calibration, period, float(sequence.coding.get("phase_origin_px", 0.0)),
             self.params.projector_tolerance_px)
+        #: right camera centre in the left frame (mm)
+        self.right_centre = -calibration.R.T @ calibration.T
         self.dmin, self.dmax = self.rect.disparity_range(self.params.z_min_mm, self.params.z_max_mm)
         log.debug("reconstructor ready in %.0f ms (period %.3g px, %d frames, rectified %s/%s)",
                   self.setup_ms, period, self.plan.n_frames, self.rect.rect_size_left,
@@ -230,22 +237,16 @@ class Reconstructor:
         if p.outlier_min_support > 0:
             keep = _stereo.remove_outliers(pts, p.outlier_radius, p.outlier_max_dz_mm, p.outlier_min_support)
         else:
-            keep = have
-        vv, uu = np.nonzero(keep)
-        points = pts[vv, uu]
+            keep = have.copy()
+        n_kept = int(np.count_nonzero(keep))
+        vcos = _stereo.reject_grazing(pts, keep, self.right_centre, p.min_view_cos)
         full = float((1 << self.bit_depth) - 1)
-        mod = dl.modulation[vv, uu] / np.float32(0.05 * full)
-        res = resid[vv, uu]
-        lr = max(p.lr_tolerance_px, 1e-6)
-        conf = (np.minimum(mod, 1.0) * np.exp(-((res / lr) ** 2))).astype(np.float32)
-        cloud = PointCloud(points, {
-            "confidence": conf,
-            "intensity": np.clip(dl.intensity[vv, uu], 0, 1).astype(np.float32),
-            "pixel": np.stack([uu, vv], axis=1).astype(np.uint16),
-        }, {"units": "mm", "frame": "left_camera_optical",
-            "calibration_id": self.calibration.calibration_id})
+        points, conf, inten, pix = _stereo.compact(pts, keep, dl.modulation, 0.05 * full, resid,
+                                                   p.lr_tolerance_px, dl.intensity, vcos)
+        cloud = PointCloud(points, {"confidence": conf, "intensity": inten, "pixel": pix},
+                           {"units": "mm", "frame": "left_camera_optical",
+                            "calibration_id": self.calibration.calibration_id})
         point_map = pts
-        point_map[~keep] = np.nan
         lap("outliers")
         n_valid_l = int(np.count_nonzero(dl.flags == 0))
         stats = {
@@ -254,7 +255,8 @@ class Reconstructor:
             "valid_right": int(np.count_nonzero(dr.flags == 0)),
             "matched": int(np.count_nonzero(~np.isnan(xr))),
             "triangulated": int(np.count_nonzero(have)),
-            "rejected_outliers": int(np.count_nonzero(have & ~keep)),
+            "rejected_outliers": int(np.count_nonzero(have)) - n_kept,
+            "rejected_grazing": n_kept - len(cloud),
             "points": len(cloud),
         }
         stats["rejected_lr"] = stats["matched"] - stats["triangulated"]

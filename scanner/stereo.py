@@ -40,6 +40,8 @@ from scanner.errors import CalibrationError, ParameterError
 
 __all__ = [
     "ProjectorCheck",
+    "compact",
+    "reject_grazing",
     "Rectification",
     "match_left",
     "match_rows",
@@ -328,17 +330,8 @@ def _rowval(Rm, j0, t, x):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _find_crossing(Rm, j0, t, p, xg, xlo, xhi, gmax, max_walk):  # pragma: no cover - numba
-    """Sub-pixel x in [xlo, xhi) where the (row-interpolated) phase crosses p; -1 if none.
-
-    Returns (x, n_candidates_in_scan) ; walks from xg first, then scans the range.
-    """
-    Wr = Rm.shape[1]
-    lo = max(xlo, 0)
-    hi = min(xhi, Wr - 1)
-    if hi <= lo:
-        return -1.0, 0
-    i = int(math.floor(xg))
+def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk):  # pragma: no cover - numba
+    """Walk from column i along the (row-interpolated) phase to the bracket holding p."""
     if i < lo:
         i = lo
     if i >= hi:
@@ -347,51 +340,111 @@ def _find_crossing(Rm, j0, t, p, xg, xlo, xhi, gmax, max_walk):  # pragma: no co
     b = _rowval(Rm, j0, t, i + 1)
     for _ in range(max_walk):
         if math.isnan(a) or math.isnan(b):
-            break
+            return -1.0
         if a <= p and p <= b:
             if b - a <= gmax and b > a:
-                return i + (p - a) / (b - a), 1
-            break
+                return i + (p - a) / (b - a)
+            return -1.0
         if p < a:
             if i <= lo:
-                break
+                return -1.0
             i -= 1
             b = a
             a = _rowval(Rm, j0, t, i)
         else:
             if i + 1 >= hi:
-                break
+                return -1.0
             i += 1
             a = b
             b = _rowval(Rm, j0, t, i + 1)
-    # scan the allowed range: take the crossing nearest the guess, count the candidates
-    best = -1.0
-    bestd = 1e30
-    n = 0
-    a = _rowval(Rm, j0, t, lo)
-    for k in range(lo, hi):
-        b = _rowval(Rm, j0, t, k + 1)
-        if not (math.isnan(a) or math.isnan(b)) and a <= p and p <= b and b > a and b - a <= gmax:
-            xs = k + (p - a) / (b - a)
-            n += 1
-            dd = abs(xs - xg)
-            if dd < bestd:
-                bestd = dd
-                best = xs
-        a = b
-    return best, n
+    return -1.0
+
+
+@njit(cache=True, nogil=True)
+def _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk):  # pragma: no cover
+    """Sub-pixel x in [xlo, xhi) where the (row-interpolated) phase crosses p; -1 if none.
+
+    First a short walk from the guess ``xg`` (the neighbour's disparity; skipped when
+    ``max_walk`` is 0), then a walk from the row's phase index ``T`` (first column of a
+    monotonic bracket covering each phase bin of width ``binw`` above ``p0``)."""
+    Wr = Rm.shape[1]
+    lo = max(xlo, 0)
+    hi = min(xhi, Wr - 1)
+    if hi <= lo:
+        return -1.0
+    if max_walk > 0:
+        xs = _walk(Rm, j0, t, p, int(math.floor(xg)), lo, hi, gmax, max_walk)
+        if xs >= 0.0:
+            return xs
+    nb = T.shape[1]
+    kb = int((p - p0) / binw)
+    if kb < 0 or kb >= nb:
+        return -1.0
+    start = T[j0, kb]
+    if start < 0 and kb + 1 < nb:
+        start = T[j0, kb + 1]
+    if start < 0:
+        return -1.0
+    if start < lo or start >= hi:
+        return -1.0
+    return _walk(Rm, j0, t, p, start, lo, hi, gmax, 12)
+
+
+@njit(cache=True, nogil=True)
+def _table_rows(Rm, p0, binw, gmax, T, y0, y1):  # pragma: no cover - numba
+    Wr = Rm.shape[1]
+    nb = T.shape[1]
+    for y in range(y0, y1):
+        for k in range(nb):
+            T[y, k] = -1
+        row = Rm[y]
+        for x in range(Wr - 1):
+            a = row[x]
+            b = row[x + 1]
+            if not (b > a and b - a <= gmax):  # NaN -> false
+                continue
+            k0 = max(int(math.ceil((a - p0) / binw)), 0)
+            k1 = min(int(math.floor((b - p0) / binw)), nb - 1)
+            for k in range(k0, k1 + 1):
+                if T[y, k] < 0:
+                    T[y, k] = x
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _match_left_kernel(phase, lu, lv, Rm, dmin, dmax, cxo, gmax, max_walk, xr_out):  # pragma: no cover
+def _table_kernel(Rm, p0, binw, gmax, T):  # pragma: no cover - numba
+    H = Rm.shape[0]
+    for c in prange(NCHUNKS):
+        _table_rows(Rm, p0, binw, gmax, T, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+
+def phase_index(rect_phase: np.ndarray, gmax: float, binw: float) -> tuple[np.ndarray, float]:
+    """Per rectified row, the first column of a monotonic bracket covering each phase bin.
+
+    Returns (table int32 (rows, bins), phase of bin 0).  Lets the matcher jump straight to a
+    phase instead of scanning the row (O(1) per pixel, also for pixels with no match).
+    """
+    finite = rect_phase[np.isfinite(rect_phase)]
+    if finite.size == 0:
+        return np.full((rect_phase.shape[0], 1), -1, np.int32), 0.0
+    p0 = float(finite.min())
+    nb = int((float(finite.max()) - p0) / binw) + 2
+    T = np.empty((rect_phase.shape[0], nb), np.int32)
+    _table_kernel(rect_phase, p0, float(binw), float(gmax), T)
+    return T, p0
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _match_left_kernel(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk,
+                       xr_out):  # pragma: no cover
     H = phase.shape[0]
     for c in prange(NCHUNKS):
-        _match_left_rows(phase, lu, lv, Rm, dmin, dmax, cxo, gmax, max_walk, xr_out,
+        _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, xr_out,
                          c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
 
 
 @njit(cache=True, nogil=True)
-def _match_left_rows(phase, lu, lv, Rm, dmin, dmax, cxo, gmax, max_walk, xr_out, y0, y1):  # pragma: no cover
+def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, xr_out,
+                     y0, y1):  # pragma: no cover
     W = phase.shape[1]
     Hr = Rm.shape[0]
     for y in range(y0, y1):
@@ -412,38 +465,39 @@ def _match_left_rows(phase, lu, lv, Rm, dmin, dmax, cxo, gmax, max_walk, xr_out,
             base = ur - cxo
             xlo = int(math.floor(base - dmax))
             xhi = int(math.ceil(base - dmin)) + 1
-            xg = base - (dprev if have else 0.5 * (dmin + dmax))
-            xs, n = _find_crossing(Rm, j0, t, p, xg, xlo, xhi, gmax, max_walk if have else 0)
+            xg = base - dprev
+            xs = _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk if have else 0)
             if xs < 0.0:
+                have = False
                 continue
-            if not have and n > 1:
-                continue  # ambiguous with no neighbour to prefer one crossing
             xr_out[y, x] = xs
             dprev = base - xs
             have = True
 
 
 def match_left(phase_left: np.ndarray, rect: Rectification, right_rect_phase: np.ndarray,
-               dmin: float, dmax: float, gmax: float, max_walk: int = 24) -> np.ndarray:
+               dmin: float, dmax: float, gmax: float, max_walk: int = 6) -> np.ndarray:
     """Right rectified x (float32 (H, W), NaN where unmatched) for every left pixel."""
     _check_map("phase_left", phase_left)
     _check_map("right_rect_phase", right_rect_phase)
     out = np.empty(phase_left.shape, np.float32)
-    _match_left_kernel(phase_left, rect.left_u, rect.left_v, right_rect_phase, float(dmin), float(dmax),
-                       float(rect.cx1 - rect.cx2), float(gmax), int(max_walk), out)
+    binw = 0.5 * gmax
+    T, p0 = phase_index(right_rect_phase, gmax, binw)
+    _match_left_kernel(phase_left, rect.left_u, rect.left_v, right_rect_phase, T, p0, binw, float(dmin),
+                       float(dmax), float(rect.cx1 - rect.cx2), float(gmax), int(max_walk), out)
     return out
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _match_rows_kernel(Rm, Lm, dmin, dmax, cxo, gmax, max_walk, d_out):  # pragma: no cover - numba
+def _match_rows_kernel(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out):  # pragma: no cover
     Hr = Rm.shape[0]
     for c in prange(NCHUNKS):
-        _match_rows_rows(Rm, Lm, dmin, dmax, cxo, gmax, max_walk, d_out,
+        _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out,
                          c * Hr // NCHUNKS, (c + 1) * Hr // NCHUNKS)
 
 
 @njit(cache=True, nogil=True)
-def _match_rows_rows(Rm, Lm, dmin, dmax, cxo, gmax, max_walk, d_out, y0, y1):  # pragma: no cover
+def _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out, y0, y1):  # pragma: no cover
     Wr = Rm.shape[1]
     for y in range(y0, y1):
         have = False
@@ -456,9 +510,10 @@ def _match_rows_rows(Rm, Lm, dmin, dmax, cxo, gmax, max_walk, d_out, y0, y1):  #
             base = x + cxo  # left rectified x = x + cxo + d
             xlo = int(math.floor(base + dmin))
             xhi = int(math.ceil(base + dmax)) + 1
-            xg = base + (dprev if have else 0.5 * (dmin + dmax))
-            xs, n = _find_crossing(Lm, y, 0.0, p, xg, xlo, xhi, gmax, max_walk if have else 0)
-            if xs < 0.0 or (not have and n > 1):
+            xg = base + dprev
+            xs = _find_crossing(Lm, T, p0, binw, y, 0.0, p, xg, xlo, xhi, gmax, max_walk if have else 0)
+            if xs < 0.0:
+                have = False
                 continue
             d_out[y, x] = xs - base
             dprev = xs - base
@@ -466,12 +521,14 @@ def _match_rows_rows(Rm, Lm, dmin, dmax, cxo, gmax, max_walk, d_out, y0, y1):  #
 
 
 def match_rows(right_rect: np.ndarray, left_rect: np.ndarray, rect: Rectification, dmin: float,
-               dmax: float, gmax: float, max_walk: int = 24) -> np.ndarray:
+               dmax: float, gmax: float, max_walk: int = 6) -> np.ndarray:
     """Disparity (px, float32 on the right rectified grid, NaN unmatched) right -> left."""
     _check_map("right_rect", right_rect)
     _check_map("left_rect", left_rect)
     out = np.empty(right_rect.shape, np.float32)
-    _match_rows_kernel(right_rect, left_rect, float(dmin), float(dmax), float(rect.cx1 - rect.cx2),
+    binw = 0.5 * gmax
+    T, p0 = phase_index(left_rect, gmax, binw)
+    _match_rows_kernel(right_rect, left_rect, T, p0, binw, float(dmin), float(dmax), float(rect.cx1 - rect.cx2),
                        float(gmax), int(max_walk), out)
     return out
 
@@ -648,11 +705,153 @@ def _outlier_rows(z, r, max_dz, min_support, keep, y0, y1):  # pragma: no cover 
             keep[y, x] = (cnt[x] >= min_support) and not np.isnan(zc[x])
 
 
+@njit(cache=True, nogil=True)
+def _outlier_rows_r1(z, max_dz, min_support, keep, y0, y1):  # pragma: no cover - numba
+    """3 x 3 special case (constant loops vectorise)."""
+    H, W = z.shape
+    for y in range(y0, y1):
+        for x in range(W):
+            keep[y, x] = False
+        if y < 1 or y >= H - 1:
+            continue
+        for x in range(1, W - 1):
+            c = z[y, x]
+            n = 0
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    n += np.int32(abs(z[y + dy, x + dx] - c) <= max_dz)
+            keep[y, x] = (n - 1) >= min_support  # the centre itself always agrees (if not NaN)
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def _outlier_kernel(z, r, max_dz, min_support, keep):  # pragma: no cover - numba
     H = z.shape[0]
     for c in prange(NCHUNKS):
-        _outlier_rows(z, r, max_dz, min_support, keep, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+        if r == 1:
+            _outlier_rows_r1(z, max_dz, min_support, keep, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+        else:
+            _outlier_rows(z, r, max_dz, min_support, keep, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _diff(pts, y0, x0, y1, x1, y2, x2, out):  # pragma: no cover - numba
+    """out = p(y1, x1) - p(y2, x2) with fallbacks to the centre (y0, x0); False if impossible."""
+    H, W = pts.shape[0], pts.shape[1]
+    a_ok = 0 <= y1 < H and 0 <= x1 < W and not math.isnan(pts[y1, x1, 2])
+    b_ok = 0 <= y2 < H and 0 <= x2 < W and not math.isnan(pts[y2, x2, 2])
+    if a_ok and b_ok:
+        for k in range(3):
+            out[k] = pts[y1, x1, k] - pts[y2, x2, k]
+    elif a_ok:
+        for k in range(3):
+            out[k] = pts[y1, x1, k] - pts[y0, x0, k]
+    elif b_ok:
+        for k in range(3):
+            out[k] = pts[y0, x0, k] - pts[y2, x2, k]
+    else:
+        return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _grazing_rows(pts, keep, cr, min_cos, cos_out, y0, y1):  # pragma: no cover - numba
+    W = pts.shape[1]
+    du = np.empty(3)
+    dv = np.empty(3)
+    for y in range(y0, y1):
+        for x in range(W):
+            cos_out[y, x] = 1.0
+            if not keep[y, x]:
+                continue
+            if not (_diff(pts, y, x, y, x + 1, y, x - 1, du) and _diff(pts, y, x, y + 1, x, y - 1, x, dv)):
+                continue
+            nx = du[1] * dv[2] - du[2] * dv[1]
+            ny = du[2] * dv[0] - du[0] * dv[2]
+            nz = du[0] * dv[1] - du[1] * dv[0]
+            nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+            if nn == 0.0:
+                continue
+            px = pts[y, x, 0]
+            py = pts[y, x, 1]
+            pz = pts[y, x, 2]
+            lp = math.sqrt(px * px + py * py + pz * pz)
+            c1 = abs(nx * px + ny * py + nz * pz) / (nn * lp)
+            qx = px - cr[0]
+            qy = py - cr[1]
+            qz = pz - cr[2]
+            lq = math.sqrt(qx * qx + qy * qy + qz * qz)
+            c2 = abs(nx * qx + ny * qy + nz * qz) / (nn * lq)
+            c = min(c1, c2)
+            cos_out[y, x] = c
+            if c < min_cos:
+                keep[y, x] = False
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _grazing_kernel(pts, keep, cr, min_cos, cos_out):  # pragma: no cover - numba
+    H = pts.shape[0]
+    for c in prange(NCHUNKS):
+        _grazing_rows(pts, keep, cr, min_cos, cos_out, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+
+def reject_grazing(pts: np.ndarray, keep: np.ndarray, right_centre_mm: np.ndarray, min_cos: float) -> np.ndarray:
+    """Drop (in ``keep``, in place) points seen at grazing angles by either camera.
+
+    The surface normal comes from the point map's central differences (one-sided next to
+    holes); a point whose normal makes a cosine below ``min_cos`` with the viewing ray of the
+    left camera or of the right camera (centre ``right_centre_mm``, left frame) is dropped:
+    there the pixel footprint is huge and blur mixes phases, so errors are large.
+    Returns the smaller cosine per pixel (1 where not computed).
+    """
+    cos_out = np.empty(keep.shape, np.float32)
+    _grazing_kernel(pts, keep, np.ascontiguousarray(right_centre_mm, np.float64), float(min_cos), cos_out)
+    return cos_out
+
+
+@njit(cache=True, nogil=True)
+def _compact_kernel(pts, keep, mod, mod_scale, resid, lr_tol, inten, vcos, cos_scale, out_pts, out_conf,
+                    out_int, out_pix):  # pragma: no cover - numba
+    H, W = keep.shape
+    m = 0
+    for y in range(H):
+        for x in range(W):
+            if not keep[y, x]:
+                pts[y, x, 0] = np.nan
+                pts[y, x, 1] = np.nan
+                pts[y, x, 2] = np.nan
+                continue
+            out_pts[m, 0] = pts[y, x, 0]
+            out_pts[m, 1] = pts[y, x, 1]
+            out_pts[m, 2] = pts[y, x, 2]
+            q = min(mod[y, x] / mod_scale, 1.0)
+            rr = resid[y, x] / lr_tol
+            g = min(vcos[y, x] / cos_scale, 1.0)
+            out_conf[m] = q * g * math.exp(-rr * rr)
+            out_int[m] = min(max(inten[y, x], 0.0), 1.0)
+            out_pix[m, 0] = x
+            out_pix[m, 1] = y
+            m += 1
+    return m
+
+
+def compact(pts: np.ndarray, keep: np.ndarray, modulation: np.ndarray, mod_scale: float,
+            resid: np.ndarray, lr_tol: float, intensity: np.ndarray, view_cos: np.ndarray,
+            cos_scale: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Kept points in row-major pixel order: (points (M, 3), confidence, intensity, pixel (M, 2)).
+
+    Confidence = min(1, modulation / mod_scale) * min(1, view_cos / cos_scale)
+    * exp(-(LR residual / lr_tol)^2).  ``pts`` is
+    updated in place to NaN where not kept (so it is the cloud's per-pixel map).
+    """
+    n = int(np.count_nonzero(keep))
+    P = np.empty((n, 3), np.float32)
+    C = np.empty(n, np.float32)
+    I = np.empty(n, np.float32)
+    X = np.empty((n, 2), np.uint16)
+    m = _compact_kernel(pts, keep, modulation, float(mod_scale), resid, float(max(lr_tol, 1e-6)),
+                        intensity, view_cos, float(cos_scale), P, C, I, X)
+    assert m == n
+    return P, C, I, X
 
 
 def remove_outliers(pts: np.ndarray, radius: int, max_dz_mm: float, min_support: int) -> np.ndarray:
