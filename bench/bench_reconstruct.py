@@ -67,8 +67,9 @@ def bench_ours(cap, runs: int) -> dict:
         cpu.append((time.process_time() - c0) * 1e3)
         steps.append(r.timings_ms)
     med_steps = {k: statistics.median(s[k] for s in steps) for k in steps[0]}
-    return {"median_ms": statistics.median(totals), "min_ms": min(totals), "cpu_median_ms": statistics.median(cpu),
-            "steps_median_ms": med_steps, "setup_ms": setup_ms, "first_call_ms": warm_ms, "points": len(r.cloud)}
+    return {"median_ms": statistics.median(totals), "min_ms": min(totals),
+            "cpu_median_ms": statistics.median(cpu), "steps_median_ms": med_steps, "setup_ms": setup_ms,
+            "first_call_ms": warm_ms, "points": len(r.cloud)}
 
 
 def bench_opencv(width: int, height: int, runs: int) -> dict:
@@ -76,7 +77,7 @@ def bench_opencv(width: int, height: int, runs: int) -> dict:
     import numpy as np
 
     gc = cv2.structured_light.GrayCodePattern_create(width, height)
-    ok, patterns = gc.generate()
+    _ok, patterns = gc.generate()
     black = np.zeros((height, width), np.uint8)
     white = np.full((height, width), 255, np.uint8)
     black, white = gc.getImagesForShadowMasks(black, white)
@@ -89,7 +90,7 @@ def bench_opencv(width: int, height: int, runs: int) -> dict:
     disp = None
     for _ in range(runs):
         t0 = time.perf_counter()
-        ok, disp = gc.decode([left, right], None, blacks, whites, cv2.structured_light.DECODE_3D_UNDERWORLD)
+        _ok, disp = gc.decode([left, right], None, blacks, whites, cv2.structured_light.DECODE_3D_UNDERWORLD)
         times.append((time.perf_counter() - t0) * 1e3)
     nd = int(np.count_nonzero(disp)) if disp is not None else 0
     return {"median_ms": statistics.median(times), "min_ms": min(times), "pattern_images": len(patterns),

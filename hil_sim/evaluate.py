@@ -23,7 +23,7 @@ import numpy as np
 
 from scanner.errors import ParameterError
 
-__all__ = ["Accuracy", "evaluate", "error_map_image"]
+__all__ = ["Accuracy", "error_map_image", "evaluate"]
 
 
 @dataclass
@@ -90,7 +90,8 @@ def evaluate(result: Any, truth: Any, *, outlier_mm: float = 1.0) -> Accuracy:
         rms_mm=float(np.sqrt(np.mean(err ** 2))) if n else float("nan"),
         median_mm=float(np.median(err)) if n else float("nan"),
         p99_mm=float(np.percentile(err, 99)) if n else float("nan"),
-        bias_mm=float(np.mean(pts[np.isfinite(err), 2] - ref[np.isfinite(err), 2])) if fin.size else float("nan"),
+        bias_mm=(float(np.mean(pts[np.isfinite(err), 2] - ref[np.isfinite(err), 2])) if fin.size
+                 else float("nan")),
         completeness_pct=100.0 * float(np.count_nonzero(covered & valid)) / max(nvalid, 1),
         outliers_pct=100.0 * float(np.count_nonzero(err > outlier_mm)) / max(n, 1),
         outlier_mm=float(outlier_mm),

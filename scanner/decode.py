@@ -263,7 +263,7 @@ def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, blac
             f = 0
             if contrast < min_contrast:
                 f |= 1
-            if B < min_mod or B < min_mod_ratio * A:
+            if min_mod > B or min_mod_ratio * A > B:
                 f |= 2
             if vmax[x] >= sat_level:
                 f |= 4

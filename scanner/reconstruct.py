@@ -30,7 +30,7 @@ from scanner.errors import CalibrationError, DecodeError, ParameterError
 from scanner.patterns import Sequence
 from scanner.pointcloud import PointCloud
 
-__all__ = ["Reconstruction", "ReconstructParams", "Reconstructor", "reconstruct_capture"]
+__all__ = ["ReconstructParams", "Reconstruction", "Reconstructor", "reconstruct_capture"]
 
 log = logging.getLogger("scanner.reconstruct")
 
@@ -90,7 +90,8 @@ class ReconstructParams:
 
         for name in ("min_contrast", "min_modulation", "min_modulation_ratio"):
             v = getattr(self, name)
-            need(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v < 1, f"{name}={v!r} must be in [0, 1)")
+            need(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v < 1,
+                 f"{name}={v!r} must be in [0, 1)")
         need(isinstance(self.smooth_radius, int) and 0 <= self.smooth_radius <= 8,
              f"smooth_radius={self.smooth_radius!r} must be an integer in [0, 8] px")
         need(self.smooth_max_bias > 0, f"smooth_max_bias={self.smooth_max_bias} must be > 0 projector px")
@@ -276,7 +277,8 @@ def reconstruct_capture(capture: Capture, params: ReconstructParams | None = Non
     """Reconstruct a :class:`scanner.capture.Capture` with its own calibration and sequence."""
     if capture.calibration is None:
         raise CalibrationError("the capture has no calibration (pass one to read_capture)")
-    rec = Reconstructor(capture.calibration, capture.sequence, bit_depth=int(capture.bit_depth), params=params)
+    rec = Reconstructor(capture.calibration, capture.sequence, bit_depth=int(capture.bit_depth),
+                        params=params)
     t0 = time.perf_counter()
     out = rec.reconstruct(capture.left, capture.right)
     out.timings_ms.setdefault("setup", rec.setup_ms)

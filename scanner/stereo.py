@@ -40,11 +40,11 @@ from scanner.errors import CalibrationError, ParameterError
 
 __all__ = [
     "ProjectorCheck",
-    "compact",
-    "reject_grazing",
     "Rectification",
+    "compact",
     "match_left",
     "match_rows",
+    "reject_grazing",
     "remap_phase",
     "remove_outliers",
     "smooth_phase",
@@ -161,7 +161,7 @@ class Rectification:
 
 @njit(cache=True, nogil=True)
 def _smooth_h_rows(phase, r, tau, kappa, out, y0, y1):  # pragma: no cover - numba
-    H, W = phase.shape
+    _H, W = phase.shape
     n = 2 * r + 1
     s = np.empty(W, np.float32)
     s1 = np.empty(W, np.float32)
@@ -373,7 +373,7 @@ def _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk):  # 
     if hi <= lo:
         return -1.0
     if max_walk > 0:
-        xs = _walk(Rm, j0, t, p, int(math.floor(xg)), lo, hi, gmax, max_walk)
+        xs = _walk(Rm, j0, t, p, math.floor(xg), lo, hi, gmax, max_walk)
         if xs >= 0.0:
             return xs
     nb = T.shape[1]
@@ -403,8 +403,8 @@ def _table_rows(Rm, p0, binw, gmax, T, y0, y1):  # pragma: no cover - numba
             b = row[x + 1]
             if not (b > a and b - a <= gmax):  # NaN -> false
                 continue
-            k0 = max(int(math.ceil((a - p0) / binw)), 0)
-            k1 = min(int(math.floor((b - p0) / binw)), nb - 1)
+            k0 = max(math.ceil((a - p0) / binw), 0)
+            k1 = min(math.floor((b - p0) / binw), nb - 1)
             for k in range(k0, k1 + 1):
                 if T[y, k] < 0:
                     T[y, k] = x
@@ -457,14 +457,14 @@ def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_
                 continue
             ur = lu[y, x]
             vr = lv[y, x]
-            j0 = int(math.floor(vr))
+            j0 = math.floor(vr)
             t = vr - j0
             if j0 < 0 or j0 + 1 >= Hr:
                 continue
             # right x = ur - cxo - d, cxo = cx1 - cx2
             base = ur - cxo
-            xlo = int(math.floor(base - dmax))
-            xhi = int(math.ceil(base - dmin)) + 1
+            xlo = math.floor(base - dmax)
+            xhi = math.ceil(base - dmin) + 1
             xg = base - dprev
             xs = _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk if have else 0)
             if xs < 0.0:
@@ -508,8 +508,8 @@ def _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out
             if math.isnan(p):
                 continue
             base = x + cxo  # left rectified x = x + cxo + d
-            xlo = int(math.floor(base + dmin))
-            xhi = int(math.ceil(base + dmax)) + 1
+            xlo = math.floor(base + dmin)
+            xhi = math.ceil(base + dmax) + 1
             xg = base + dprev
             xs = _find_crossing(Lm, T, p0, binw, y, 0.0, p, xg, xlo, xhi, gmax, max_walk if have else 0)
             if xs < 0.0:
@@ -528,7 +528,8 @@ def match_rows(right_rect: np.ndarray, left_rect: np.ndarray, rect: Rectificatio
     out = np.empty(right_rect.shape, np.float32)
     binw = 0.5 * gmax
     T, p0 = phase_index(left_rect, gmax, binw)
-    _match_rows_kernel(right_rect, left_rect, T, p0, binw, float(dmin), float(dmax), float(rect.cx1 - rect.cx2),
+    _match_rows_kernel(right_rect, left_rect, T, p0, binw, float(dmin), float(dmax),
+                       float(rect.cx1 - rect.cx2),
                        float(gmax), int(max_walk), out)
     return out
 
@@ -565,7 +566,8 @@ def _triangulate_kernel(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, z
 
 @njit(cache=True, nogil=True)
 def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmin, zmax,
-                      proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid, y0, y1):  # pragma: no cover
+                      proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid,
+                      y0, y1):  # pragma: no cover
     W = xr.shape[1]
     Hr, Wr = dR.shape
     for y in range(y0, y1):
@@ -582,8 +584,8 @@ def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmi
             d = (ur - cx1) - (xs - cx2)
             if lr_tol > 0.0:
                 # back-match at the right position: bilinear-ish, nearest row pair
-                j0 = int(math.floor(vr))
-                i0 = int(math.floor(xs))
+                j0 = math.floor(vr)
+                i0 = math.floor(xs)
                 if j0 < 0 or j0 + 1 >= Hr or i0 < 0 or i0 + 1 >= Wr:
                     continue
                 fy = vr - j0
@@ -609,7 +611,7 @@ def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmi
             if d <= 0.0:
                 continue
             Z = f * baseline / d
-            if Z < zmin or Z > zmax:
+            if zmin > Z or zmax < Z:
                 continue
             X = (ur - cx1) * Z / f
             Y = (vr - cy) * Z / f
@@ -794,7 +796,8 @@ def _grazing_kernel(pts, keep, cr, min_cos, cos_out):  # pragma: no cover - numb
         _grazing_rows(pts, keep, cr, min_cos, cos_out, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
 
 
-def reject_grazing(pts: np.ndarray, keep: np.ndarray, right_centre_mm: np.ndarray, min_cos: float) -> np.ndarray:
+def reject_grazing(pts: np.ndarray, keep: np.ndarray, right_centre_mm: np.ndarray,
+                   min_cos: float) -> np.ndarray:
     """Drop (in ``keep``, in place) points seen at grazing angles by either camera.
 
     The surface normal comes from the point map's central differences (one-sided next to

@@ -49,7 +49,8 @@ def _hit_sphere(o: np.ndarray, d: np.ndarray, c: np.ndarray, r: float) -> np.nda
 
 def _scene_hit(o: np.ndarray, d: np.ndarray, sc: np.ndarray, sr: float, plane_z: float) -> tuple:
     ts = _hit_sphere(o, d, sc, sr)
-    tp = (plane_z - o[..., 2] if np.ndim(o) > 1 else plane_z - o[2]) / np.where(d[..., 2] > 1e-9, d[..., 2], np.nan)
+    dz = np.where(d[..., 2] > 1e-9, d[..., 2], np.nan)
+    tp = (plane_z - o[..., 2] if np.ndim(o) > 1 else plane_z - o[2]) / dz
     tp = np.where(np.isfinite(tp) & (tp > 0), tp, np.inf)
     t = np.minimum(ts, tp)
     on_sphere = ts <= tp
@@ -157,7 +158,8 @@ def render_sphere_scene(calib: StereoCalibration, seq: Sequence, *, distance_mm:
         if cam == "left":
             seen_r = hit & ~_blocked(X, Cr, sc, radius_mm)
             # right camera sees the point only inside its image
-            uvr, _ = cv2.projectPoints(X.reshape(-1, 1, 3), cv2.Rodrigues(calib.R)[0], calib.T, calib.K2, calib.D2)
+            rvec = cv2.Rodrigues(calib.R)[0]
+            uvr, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, calib.T, calib.K2, calib.D2)
             uvr = uvr.reshape(H, W, 2)
             inside = (uvr[..., 0] > 1) & (uvr[..., 0] < W - 2) & (uvr[..., 1] > 1) & (uvr[..., 1] < H - 2)
             pts = np.where(hit[..., None], X, np.nan).astype(np.float64)

@@ -73,7 +73,7 @@ def reference_decode(frames: np.ndarray, seq: Sequence, *, bit_depth: int, min_c
         Phi = phi + 2 * math.pi * binv
     flags = np.zeros(I.shape[1:], np.uint8)
     flags[contrast < min_contrast] |= FLAG_SHADOW
-    flags[(B < min_mod) | (B < min_ratio * A)] |= FLAG_LOW_MODULATION
+    flags[(min_mod > B) | (min_ratio * A > B)] |= FLAG_LOW_MODULATION
     flags[I[idx].max(0) >= (1 << bit_depth) - 1] |= FLAG_SATURATED
     return np.where(flags == 0, Phi, np.nan), B, flags
 
@@ -87,12 +87,14 @@ def projector_field(H: int, W: int, width: int, seed: int) -> np.ndarray:
     u = np.arange(W)[None, :]
     v = np.arange(H)[:, None]
     a = rng.uniform(0.7, 1.1)
-    x = 5.0 + a * u * (width - 12) / W + 3.0 * np.sin(v / 17.0 + rng.uniform(0, 6)) + 0.002 * (u - W / 2) ** 2 / 10
+    x = (5.0 + a * u * (width - 12) / W + 3.0 * np.sin(v / 17.0 + rng.uniform(0, 6))
+         + 0.002 * (u - W / 2) ** 2 / 10)
     return x.astype(np.float64)
 
 
 def render(seq: Sequence, x: np.ndarray, *, bit_depth: int = 10, blur: float = 0.8, noise: float = 2.0,
-           amp: float = 500.0, offset: float = 40.0, seed: int = 0, shadow: np.ndarray | None = None) -> np.ndarray:
+           amp: float = 500.0, offset: float = 40.0, seed: int = 0,
+           shadow: np.ndarray | None = None) -> np.ndarray:
     """Frames (uint16) of the sequence at projector coordinates ``x`` (blurred binary/sine)."""
     rng = np.random.default_rng(seed)
     c = seq.coding

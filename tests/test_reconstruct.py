@@ -18,7 +18,7 @@ from scanner.capture import Capture, write_capture
 from scanner.errors import DecodeError, ParameterError
 from scanner.patterns import PatternSet
 from scanner.pointcloud import read_ply
-from scanner.reconstruct import ReconstructParams, Reconstructor, reconstruct_capture
+from scanner.reconstruct import Reconstructor, ReconstructParams, reconstruct_capture
 from tests.synth import render_sphere_scene, small_rig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,8 +47,8 @@ def test_sphere_scene_accuracy(rig, scene) -> None:
     c = r.cloud
     assert c.points.dtype == np.float32 and c.fields["pixel"].dtype == np.uint16
     assert set(c.fields) == {"confidence", "intensity", "pixel"}
-    assert 0 <= c.fields["confidence"].min() and c.fields["confidence"].max() <= 1
-    assert 0 <= c.fields["intensity"].min() and c.fields["intensity"].max() <= 1
+    assert c.fields["confidence"].min() >= 0 and c.fields["confidence"].max() <= 1
+    assert c.fields["intensity"].min() >= 0 and c.fields["intensity"].max() <= 1
     assert set(r.timings_ms) >= {"decode", "match", "triangulate"}
     assert r.stats["points"] == len(c)
     # the cloud is on the left pixel grid: pixel (u, v) -> the point lies on that pixel's ray

@@ -47,8 +47,9 @@ def test_rectified_positions_follow_the_lens_model(rect_and_calib) -> None:
     v2 = rect.f * Xr2[:, 1] / Xr2[:, 2] + rect.cy
     np.testing.assert_allclose(v2, vr, atol=1e-6)  # rows are epipolar lines
     uvr, _ = cv2.projectPoints(X, cv2.Rodrigues(calib.R)[0], calib.T, calib.K2, calib.D2)
-    mx = cv2.remap(rect.right_map_x, u2.astype(np.float32)[None], v2.astype(np.float32)[None], cv2.INTER_LINEAR)
-    my = cv2.remap(rect.right_map_y, u2.astype(np.float32)[None], v2.astype(np.float32)[None], cv2.INTER_LINEAR)
+    qx, qy = u2.astype(np.float32)[None], v2.astype(np.float32)[None]
+    mx = cv2.remap(rect.right_map_x, qx, qy, cv2.INTER_LINEAR)
+    my = cv2.remap(rect.right_map_y, qx, qy, cv2.INTER_LINEAR)
     assert np.abs(mx[0] - uvr[:, 0, 0]).max() < 0.05
     assert np.abs(my[0] - uvr[:, 0, 1]).max() < 0.05
     # disparity gives depth
@@ -115,5 +116,5 @@ def test_rectification_rejects_vertical_rigs() -> None:
 
     calib = small_rig()
     R = cv2.Rodrigues(np.array([0.0, 0.0, math.pi / 2]))[0] @ calib.R
-    with pytest.raises(Exception, match="right|baseline"):
+    with pytest.raises(Exception, match=r"right|baseline"):
         Rectification.from_calibration(replace(calib, R=R, T=np.array([0.0, -60.0, 0.0])))

@@ -51,8 +51,8 @@ def run(args: argparse.Namespace) -> int:
     t_read = (time.perf_counter() - t0) * 1e3
     rec = reconstruct_capture(cap, params)
     t1 = time.perf_counter()
-    write_ply(out, rec.cloud, comments=[f"source {Path(args.capture).name}",
-                                        f"calibration_id {cap.calibration.calibration_id if cap.calibration else ''}"])
+    cid = cap.calibration.calibration_id if cap.calibration else ""
+    write_ply(out, rec.cloud, comments=[f"source {Path(args.capture).name}", f"calibration_id {cid}"])
     t_write = (time.perf_counter() - t1) * 1e3
     timings = {"read": round(t_read, 2), **{k: round(v, 2) for k, v in rec.timings_ms.items()},
                "write": round(t_write, 2)}
@@ -68,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reconstruct", help="reconstruct a capture folder into a PLY point cloud")
     p.add_argument("capture", help="capture folder (capture.json, calibration.yaml, left/, right/)")
-    p.add_argument("--out", required=True, help="output .ply file (binary little-endian, mm, left camera frame)")
+    p.add_argument("--out", required=True,
+                   help="output .ply file (binary little-endian, mm, left camera frame)")
     p.add_argument("--calibration", default=None,
                    help="calibration YAML to use instead of the capture's calibration.yaml")
     p.add_argument("--params", default=None,
