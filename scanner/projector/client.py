@@ -239,9 +239,12 @@ class _Link:
 
 
 def _heartbeat_loop(
-    owner: weakref.ref[SerialProjector], link: _Link, period_s: float, stop: threading.Event
+    owner: weakref.ref[SerialProjector], link: _Link, period_s: float, stop: threading.Event,
+    timeout_s: float, watchdog_s: float,
 ) -> None:
     """Feed the firmware watchdog while the owner lives; never dies silently."""
+    # resends of one heartbeat must fit well inside the watchdog period
+    retries = max(1, int(watchdog_s / 2 / timeout_s))
     while not stop.wait(period_s):
         proj = owner()
         if proj is None or proj.closed:
@@ -251,7 +254,7 @@ def _heartbeat_loop(
         if link.error is not None:
             return
         try:
-            link.transact(P.Cmd.HEARTBEAT, timeout_s=period_s / 2, retries=4)
+            link.transact(P.Cmd.HEARTBEAT, timeout_s=timeout_s, retries=retries)
         except DeviceDisconnectedError:
             return
         except ScannerError as exc:
@@ -313,7 +316,8 @@ class SerialProjector(Projector):
                 )
             self._hb_thread = threading.Thread(
                 target=_heartbeat_loop,
-                args=(weakref.ref(self), self._link, heartbeat_s, self._hb_stop),
+                args=(weakref.ref(self), self._link, heartbeat_s, self._hb_stop,
+                      min(self.timeout_s, watchdog_ms / 4e3), watchdog_ms / 1e3),
                 name=f"projector-heartbeat {port}",
                 daemon=True,
             )
