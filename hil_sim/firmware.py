@@ -109,6 +109,7 @@ class ProjectorFirmware:
         self._uploads: dict[int, _Upload] = {}
         self.period_us = 0
         self.frames: list[P.SeqFrame] = []
+        self._pending_seq: tuple[int, int, list[P.SeqFrame]] | None = None
         self.state = P.State.IDLE
         self.current_ma = 500
         self.watchdog_ms = 400
@@ -314,13 +315,28 @@ class ProjectorFirmware:
             return P.PATTERN_INFO_REPLY.pack(slot, s.fmt, s.width, len(s.data), s.crc)
         if c == P.Cmd.CONFIGURE_SEQUENCE:
             try:
-                period, frames = P.unpack_sequence(p)
+                total, first, period, frames = P.unpack_sequence(p)
             except ProtocolError as exc:
+                self._pending_seq = None
                 raise _Nak(P.ErrorCode.BAD_LENGTH, len(p), str(exc)) from None
             if self.state == P.State.RUNNING:
                 raise _Nak(P.ErrorCode.STATE, 0, "cannot configure while a sequence runs")
-            self._check_sequence(period, frames)
-            self.period_us, self.frames = period, frames
+            if first == 0:
+                self._pending_seq = (total, period, [])
+            pend = self._pending_seq
+            if pend is None or pend[0] != total or pend[1] != period or len(pend[2]) != first:
+                self._pending_seq = None
+                raise _Nak(
+                    P.ErrorCode.BAD_PARAMETER,
+                    first,
+                    f"sequence part at frame {first} does not continue the one being configured",
+                )
+            pend[2].extend(frames)
+            if len(pend[2]) < total:
+                return b""
+            self._pending_seq = None
+            self._check_sequence(period, pend[2])  # the whole sequence, once complete
+            self.period_us, self.frames = period, pend[2]
             if self.state == P.State.ARMED:
                 self.state = P.State.IDLE
             return b""

@@ -212,3 +212,38 @@ def test_raw10_kernels_match_reference() -> None:
     ref = _pack_raw10_reference(img)
     assert np.array_equal(U.pack_raw10(img), ref)
     assert np.array_equal(U.unpack_raw10(ref, 64, 40), img)
+
+
+def test_sequence_in_parts_is_checked_whole_and_must_be_contiguous() -> None:
+    fw = _firmware()
+    prof = np.full(1280, 255, np.uint8).tobytes()
+    _req(
+        fw,
+        1,
+        P.Cmd.UPLOAD_BEGIN,
+        P.UPLOAD_BEGIN.pack(0, P.PatternFormat.PROFILE_8BIT, 1280, 1280, crc32(prof)),
+    )
+    for i, off in enumerate(range(0, 1280, 256)):
+        _req(fw, 2 + i, P.Cmd.UPLOAD_CHUNK, P.UPLOAD_CHUNK_HEAD.pack(0, off) + prof[off : off + 256])
+    _req(fw, 9, P.Cmd.UPLOAD_END, P.SLOT.pack(0))
+    frames = [P.SeqFrame(0, 4000, i) for i in range(10)]
+    for k, first in enumerate(range(0, 10, 4)):
+        r = _req(
+            fw,
+            10 + k,
+            P.Cmd.CONFIGURE_SEQUENCE,
+            P.pack_sequence(10_000, frames[first : first + 4], first=first, total=10),
+        )
+        assert r.type == P.MsgType.RESPONSE
+        assert (fw.frames == frames) == (first == 8)
+    r = _req(fw, 20, P.Cmd.CONFIGURE_SEQUENCE, P.pack_sequence(10_000, frames[4:8], first=4, total=10))
+    assert r.type == P.MsgType.NAK and P.parse_nak(r.payload)[0] == P.ErrorCode.BAD_PARAMETER
+    # 40 frames in parts: refused as a whole when the last part arrives (on-time limit)
+    many = [P.SeqFrame(0, 4000, i) for i in range(40)]
+    codes = [
+        _req(
+            fw, 30 + k, P.Cmd.CONFIGURE_SEQUENCE, P.pack_sequence(10_000, many[f : f + 8], first=f, total=40)
+        ).type
+        for k, f in enumerate(range(0, 40, 8))
+    ]
+    assert codes[:-1] == [P.MsgType.RESPONSE] * 4 and codes[-1] == P.MsgType.NAK and fw.frames == frames

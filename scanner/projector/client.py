@@ -293,6 +293,7 @@ class SerialProjector(Projector):
         if not (8 <= chunk_size <= P.MAX_PAYLOAD - P.UPLOAD_CHUNK_HEAD.size):
             raise ParameterError(f"upload chunk size {chunk_size} bytes is out of range")
         self.chunk_size = int(chunk_size)
+        self.frames_per_message = max(1, self.chunk_size // 7)
         self._link = _Link(port, baudrate=baudrate)
         self._finalizer = weakref.finalize(self, _Link.close, self._link)
         self._hb_stop = threading.Event()
@@ -467,7 +468,11 @@ class SerialProjector(Projector):
         """Load a sequence (checked against the limits first); returns its on-time in us."""
         self._check_open()
         on = self.check_sequence(period_us, frames)
-        self.request(P.Cmd.CONFIGURE_SEQUENCE, P.pack_sequence(period_us, frames))
+        # short messages survive a noisy line far better than one long one
+        for first in range(0, len(frames), self.frames_per_message):
+            part = frames[first:first + self.frames_per_message]
+            self.request(P.Cmd.CONFIGURE_SEQUENCE,
+                         P.pack_sequence(period_us, part, first=first, total=len(frames)))
         return on
 
     def set_laser_current(self, milliamps: int) -> None:

@@ -359,12 +359,17 @@ class SeqFrame:
     trigger_mask: int = 0b11
 
 
-_SEQ_HEAD = struct.Struct("<BI")  # frame count, frame period (us)
+_SEQ_HEAD = struct.Struct("<BBI")  # total frames n, index of this message's first frame, period (us)
 _SEQ_FRAME = struct.Struct("<BIHB")
 
 
-def pack_sequence(period_us: int, frames: list[SeqFrame]) -> bytes:
-    out = bytearray(_SEQ_HEAD.pack(len(frames), period_us))
+def pack_sequence(
+    period_us: int, frames: list[SeqFrame], *, first: int = 0, total: int | None = None
+) -> bytes:
+    """One CONFIGURE_SEQUENCE payload: ``frames`` are frames ``first ..`` of a ``total``-frame
+    sequence (default: the whole sequence in one message)."""
+    total = len(frames) if total is None else total
+    out = bytearray(_SEQ_HEAD.pack(total, first, period_us))
     for f in frames:
         out += _SEQ_FRAME.pack(f.slot, f.exposure_us, f.tag, f.trigger_mask)
     if len(out) > MAX_PAYLOAD:
@@ -374,16 +379,24 @@ def pack_sequence(period_us: int, frames: list[SeqFrame]) -> bytes:
     return bytes(out)
 
 
-def unpack_sequence(data: bytes) -> tuple[int, list[SeqFrame]]:
+def unpack_sequence(data: bytes) -> tuple[int, int, int, list[SeqFrame]]:
+    """(total frames, first index, period us, frames) of a CONFIGURE_SEQUENCE payload."""
     if len(data) < _SEQ_HEAD.size:
         raise ProtocolError("CONFIGURE_SEQUENCE payload too short", code="framing")
-    n, period = _SEQ_HEAD.unpack_from(data, 0)
-    if len(data) != _SEQ_HEAD.size + n * _SEQ_FRAME.size:
+    total, first, period = _SEQ_HEAD.unpack_from(data, 0)
+    body = len(data) - _SEQ_HEAD.size
+    if body % _SEQ_FRAME.size or body == 0:
         raise ProtocolError(
-            f"CONFIGURE_SEQUENCE announces {n} frames but holds {len(data)} bytes", code="framing"
+            f"CONFIGURE_SEQUENCE holds {body} frame bytes, not a positive multiple of {_SEQ_FRAME.size}",
+            code="framing",
         )
-    frames = [SeqFrame(*_SEQ_FRAME.unpack_from(data, _SEQ_HEAD.size + i * _SEQ_FRAME.size)) for i in range(n)]
-    return period, frames
+    k = body // _SEQ_FRAME.size
+    if first + k > total:
+        raise ProtocolError(
+            f"CONFIGURE_SEQUENCE frames {first}..{first + k - 1} exceed its {total} frames", code="framing"
+        )
+    frames = [SeqFrame(*_SEQ_FRAME.unpack_from(data, _SEQ_HEAD.size + i * _SEQ_FRAME.size)) for i in range(k)]
+    return total, first, period, frames
 
 
 # fixed-layout payloads used by client and firmware
