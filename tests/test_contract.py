@@ -117,3 +117,18 @@ def test_blind_cameras_time_out(backend) -> None:
         backend.make_blind(s)
         with pytest.raises(DeviceTimeoutError):
             s.scan(reconstruct=False)
+
+
+def test_close_joins_every_thread(backend) -> None:
+    import threading
+
+    before = {t.ident for t in threading.enumerate()}
+    s = backend.open()
+    s.scan(reconstruct=False)
+    started = [t for t in threading.enumerate() if t.ident not in before]
+    assert started and all(t.daemon for t in started)
+    s.close()
+    backend.cleanup()
+    for t in started:
+        t.join(timeout=2)
+    assert not [t.name for t in started if t.is_alive()]
