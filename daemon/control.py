@@ -1,0 +1,141 @@
+"""Control-API request parsing and parameter validation (transport-independent).
+
+Requests are UTF-8 JSON objects ``{"id": ..., "cmd": "...", "args": {...}}``; responses are
+``{"id": ..., "ok": true, "result": ...}`` or ``{"id": ..., "ok": false, "error": {"code",
+"message"}}``.  Everything here is pure: it never touches the daemon's state, so a malformed
+request cannot change anything.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from scanner.errors import ParameterError, ScannerError
+
+__all__ = ["COMMANDS", "PARAMS", "ControlError", "Request", "error_response", "ok_response",
+           "parse_request", "validate_params"]
+
+#: commands the daemon answers (docs/stream.md describes each)
+COMMANDS = ("status", "scan", "stop", "get_calibration", "set_params", "get_params", "shutdown",
+            "selftest", "ping")
+
+#: settable parameters: name -> (type, low, high, unit)
+PARAMS: dict[str, tuple[type, float, float, str]] = {
+    "rate_hz": (float, 0.0, 120.0, "Hz"),
+    "capture_timeout_s": (float, 0.05, 120.0, "s"),
+    "publish_raw": (bool, 0, 1, ""),
+    "backoff_max_s": (float, 0.01, 600.0, "s"),
+}
+
+
+class ControlError(ScannerError):
+    """A request the daemon refuses (code: bad_request, unknown_command, too_large, busy ...)."""
+
+    code = "bad_request"
+
+
+@dataclass(frozen=True)
+class Request:
+    id: Any
+    cmd: str
+    args: dict[str, Any]
+
+
+def _json_id(v: Any) -> Any:
+    return v if v is None or isinstance(v, (str, int, float, bool)) else None
+
+
+def parse_request(body: bytes, *, max_bytes: int) -> Request:
+    """Parse and check one request body; raises :class:`ControlError` (with ``.request_id``)."""
+    if len(body) > max_bytes:
+        raise ControlError(f"request is {len(body)} bytes, the limit is {max_bytes}", code="too_large")
+    try:
+        doc = json.loads(body.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ControlError(f"request is not UTF-8 ({exc.reason} at byte {exc.start})") from exc
+    except json.JSONDecodeError as exc:
+        raise ControlError(f"request is not JSON ({exc.msg} at character {exc.pos})") from exc
+    except RecursionError as exc:
+        raise ControlError("request JSON is nested too deeply") from exc
+    if not isinstance(doc, dict):
+        raise ControlError(f"request must be a JSON object, not {type(doc).__name__}")
+    rid = doc.get("id")
+    cmd = doc.get("cmd")
+    args = doc.get("args", {})
+    err: ControlError | None = None
+    if not isinstance(cmd, str):
+        err = ControlError("request needs a string 'cmd'")
+    elif cmd not in COMMANDS:
+        err = ControlError(f"unknown command {cmd[:64]!r} (known: {', '.join(COMMANDS)})",
+                           code="unknown_command")
+    elif args is None:
+        args = {}
+    elif not isinstance(args, dict):
+        err = ControlError(f"'args' must be a JSON object, not {type(args).__name__}")
+    extra = sorted(set(doc) - {"id", "cmd", "args"})
+    if err is None and extra:
+        err = ControlError(f"unknown request key(s): {', '.join(k[:32] for k in extra[:5])}")
+    if err is not None:
+        err.request_id = _json_id(rid)  # type: ignore[attr-defined]
+        raise err
+    return Request(_json_id(rid), cmd, args)
+
+
+def _check_keys(args: dict[str, Any], allowed: set[str], cmd: str) -> None:
+    extra = sorted(set(args) - allowed)
+    if extra:
+        raise ParameterError(f"{cmd}: unknown argument(s) {', '.join(k[:32] for k in extra[:5])} "
+                             f"(known: {', '.join(sorted(allowed)) or 'none'})")
+
+
+def get_number(args: dict[str, Any], key: str, default: float, lo: float, hi: float, unit: str,
+               *, integer: bool = False) -> float:
+    v = args.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not isinstance(v, int)):
+        raise ParameterError(f"{key} must be {'an integer' if integer else 'a number'}, not {v!r}"[:200])
+    if not math.isfinite(v) or not (lo <= v <= hi):
+        raise ParameterError(f"{key} = {v}{unit} is outside [{lo:g}, {hi:g}]{unit}")
+    return v
+
+
+def validate_scan_args(args: dict[str, Any], default_rate: float) -> tuple[bool, int, float]:
+    """(continuous, count, rate_hz) from ``scan`` arguments."""
+    _check_keys(args, {"count", "continuous", "rate_hz"}, "scan")
+    cont = args.get("continuous", False)
+    if not isinstance(cont, bool):
+        raise ParameterError(f"continuous must be true or false, not {cont!r}"[:200])
+    count = int(get_number(args, "count", 1, 1, 10000, "", integer=True))
+    rate = float(get_number(args, "rate_hz", default_rate, 0.0, 120.0, " Hz"))
+    if cont and "count" in args:
+        raise ParameterError("scan: give either continuous or count, not both")
+    return cont, count, rate
+
+
+def validate_params(args: dict[str, Any]) -> dict[str, Any]:
+    """Check every ``set_params`` value against :data:`PARAMS`; all or nothing."""
+    if not args:
+        raise ParameterError(f"set_params needs at least one of {', '.join(PARAMS)}")
+    _check_keys(args, set(PARAMS), "set_params")
+    out: dict[str, Any] = {}
+    for k, v in args.items():
+        typ, lo, hi, unit = PARAMS[k]
+        if typ is bool:
+            if not isinstance(v, bool):
+                raise ParameterError(f"{k} must be true or false, not {v!r}"[:200])
+            out[k] = v
+        else:
+            out[k] = float(get_number(args, k, 0, lo, hi, unit and f" {unit}"))
+    return out
+
+
+def ok_response(rid: Any, result: Any) -> bytes:
+    return json.dumps({"id": rid, "ok": True, "result": result}, separators=(",", ":"),
+                      default=str).encode("utf-8")
+
+
+def error_response(rid: Any, code: str, message: str) -> bytes:
+    return json.dumps({"id": rid, "ok": False, "error": {"code": code, "message": message[:1000]}},
+                      separators=(",", ":")).encode("utf-8")
