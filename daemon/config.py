@@ -142,13 +142,15 @@ class DaemonConfig:
         if not (0.0 <= self.rate_hz <= 120.0):
             raise ParameterError(f"scan.rate_hz {self.rate_hz:g} Hz is outside [0, 120] Hz")
         if not (0.05 <= self.capture_timeout_s <= 120.0):
-            raise ParameterError(f"scan.capture_timeout_s {self.capture_timeout_s:g} s is outside [0.05, 120] s")
+            raise ParameterError(
+                f"scan.capture_timeout_s {self.capture_timeout_s:g} s is outside [0.05, 120] s")
         if not (1 <= self.sndhwm <= 1000):
             raise ParameterError(f"stream.sndhwm {self.sndhwm} is outside [1, 1000] messages")
         if not (0.001 <= self.backoff_initial_s <= self.backoff_max_s <= 600.0):
             raise ParameterError("recovery: need 0.001 s <= backoff_initial_s <= backoff_max_s <= 600 s")
         if not (256 <= self.max_request_bytes <= 16 << 20):
-            raise ParameterError(f"control.max_request_bytes {self.max_request_bytes} is outside [256, 16 MiB]")
+            raise ParameterError(
+                f"control.max_request_bytes {self.max_request_bytes} is outside [256, 16 MiB]")
         for name in ("control", "stream"):
             ep = getattr(self, name)
             if not ep.startswith(("tcp://", "ipc://", "inproc://")):

@@ -60,7 +60,7 @@ log = logging.getLogger("scanner.daemon")
 Processor = Callable[[Any, Capture], Any]
 
 
-class State(str, enum.Enum):
+class State(enum.StrEnum):
     CONNECTING = "connecting"
     IDLE = "idle"
     SCANNING = "scanning"
@@ -128,7 +128,7 @@ class _Counters:
         return out
 
 
-class _EndOfReplay(Exception):
+class _EndOfReplayError(Exception):
     pass
 
 
@@ -156,8 +156,9 @@ class Daemon:
         self.notify_env = notify_env
         self.session = secrets.token_hex(8)
         self.counters = _Counters()
-        self.params: dict[str, Any] = {"rate_hz": config.rate_hz, "capture_timeout_s": config.capture_timeout_s,
-                                       "publish_raw": config.publish_raw, "backoff_max_s": config.backoff_max_s}
+        self.params: dict[str, Any] = {
+            "rate_hz": config.rate_hz, "capture_timeout_s": config.capture_timeout_s,
+            "publish_raw": config.publish_raw, "backoff_max_s": config.backoff_max_s}
         self._state = State.CONNECTING
         self._state_since = time.monotonic()
         self._state_lock = threading.Lock()
@@ -333,7 +334,8 @@ class Daemon:
     def _healthy(self) -> bool:
         """True while the capture loop iterates and processing is not stuck."""
         now = time.monotonic()
-        stale = now - self._capture_beat > self.params["capture_timeout_s"] + 5.0
+        # a capture may take its timeout; beyond 1.5x that (+1 s) the driver is hung
+        stale = now - self._capture_beat > 1.5 * self.params["capture_timeout_s"] + 1.0
         stuck = self._proc_busy and now - self._proc_started > 60.0
         return not (stale or stuck or self._shutdown.is_set())
 
@@ -483,7 +485,7 @@ class Daemon:
             self._set_state(State.SCANNING, f"request {request}")
             try:
                 item = self._capture_one(request)
-            except _EndOfReplay as exc:
+            except _EndOfReplayError as exc:
                 with self._jobs_lock:
                     self._continuous = None
                     self._jobs.clear()
@@ -502,7 +504,7 @@ class Daemon:
             cap = scanner.capture(timeout_s=self.params["capture_timeout_s"])
         except ScannerError as exc:
             if exc.code == "end_of_replay":
-                raise _EndOfReplay(str(exc)) from exc
+                raise _EndOfReplayError(str(exc)) from exc
             raise
         end = now_us()
         if not isinstance(cap, Capture):
@@ -582,15 +584,17 @@ class Daemon:
                         message=str(exc)[:500], stage="processing")
             return
         assert self.publisher is not None
+        lat = (now_us() - item.end_us) / 1e3
+        # counted first: a client may ask for status right after receiving the cloud
+        self.counters.scans_published += 1
+        self.counters.latency_ms.append(lat)
+        self.counters.process_ms.append(pms)
         if not self.publisher.send(frames):
+            self.counters.scans_published -= 1
             self.counters.scans_failed += 1
             self._event("scan_failed", request=item.request, scan_id=item.scan_id, code="publish",
                         message="publisher queue full", stage="publish")
             return
-        self.counters.scans_published += 1
-        lat = (now_us() - item.end_us) / 1e3
-        self.counters.latency_ms.append(lat)
-        self.counters.process_ms.append(pms)
         self._event("timing", scan_id=item.scan_id, request=item.request, points=len(cloud),
                     capture_ms=round(item.capture_ms, 3), processing_ms=round(pms, 3),
                     daemon_latency_ms=round(lat, 3))
@@ -669,7 +673,8 @@ class Daemon:
     @staticmethod
     def _no_args(args: dict[str, Any], cmd: str) -> None:
         if args:
-            raise ParameterError(f"{cmd} takes no arguments (got {', '.join(k[:32] for k in list(args)[:5])})")
+            names = ", ".join(k[:32] for k in list(args)[:5])
+            raise ParameterError(f"{cmd} takes no arguments (got {names})")
 
     def _cmd_ping(self, args: dict[str, Any]) -> dict[str, Any]:
         self._no_args(args, "ping")

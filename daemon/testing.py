@@ -24,7 +24,7 @@ from scanner.errors import DeviceDisconnectedError
 from scanner.patterns import Sequence, default_pattern_set
 from scanner.pointcloud import PointCloud
 
-__all__ = ["FakeDevice", "FakeScanner", "marker_processor"]
+__all__ = ["FakeDevice", "FakeScanner", "ipc_config", "marker_processor"]
 
 
 def _calibration(serial: str) -> StereoCalibration:
@@ -107,7 +107,7 @@ class FakeScanner(Scanner):
         return Capture(self._seq, frames, frames.copy(), d.calibration, 10, meta)
 
 
-def marker_processor(points: int = 1000, delay_s: float = 0.0):  # noqa: ANN201
+def marker_processor(points: int = 1000, delay_s: float = 0.0):
     """A processor making ``points`` points whose x, y, z all equal the capture's marker."""
 
     def process(scanner: Any, capture: Capture) -> tuple[PointCloud, dict[str, Any]]:
@@ -120,3 +120,13 @@ def marker_processor(points: int = 1000, delay_s: float = 0.0):  # noqa: ANN201
         return PointCloud(pts, {"confidence": conf, "pixel": pix}), {"marker": int(marker)}
 
     return process
+
+
+def ipc_config(tmp_dir: Any, **overrides: Any) -> Any:
+    """A :class:`~daemon.config.DaemonConfig` on ipc endpoints inside ``tmp_dir`` (no ports)."""
+    from daemon.config import DaemonConfig
+
+    cfg = DaemonConfig(device="fake://", control=f"ipc://{tmp_dir}/control", stream=f"ipc://{tmp_dir}/stream",
+                       backoff_initial_s=0.02, backoff_max_s=0.1)
+    cfg.update(overrides)
+    return cfg

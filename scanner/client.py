@@ -21,7 +21,6 @@ import itertools
 import json
 import logging
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,7 +37,7 @@ from scanner.stream import (
     decode_message,
 )
 
-__all__ = ["DEFAULT_ENDPOINT", "ClientKeys", "DaemonError", "ScannerClient"]
+__all__ = ["DEFAULT_ENDPOINT", "ClientKeys", "DaemonError", "ScannerClient", "Subscription"]
 
 log = logging.getLogger("scanner.client")
 
@@ -115,10 +114,8 @@ class ScannerClient:
         if self._closed:
             return
         self._closed = True
-        for s in (self._ctl, self._sub):
-            if s is not None:
-                s.close(linger=0)
-        self.ctx.term()
+        # closes every socket of this client, open subscriptions included (term() would block)
+        self.ctx.destroy(linger=0)
 
     def _socket(self, kind: int) -> zmq.Socket[Any]:
         if self._closed:
@@ -228,7 +225,7 @@ class ScannerClient:
             frames = s.recv_multipart(copy=False)
             if bytes(frames[0].buffer) == TOPIC_EVENT:
                 try:
-                    kind, ev = decode_message(frames)
+                    _kind, ev = decode_message(frames)
                 except ProtocolError:
                     continue
                 if ev.get("type") == "hello":
@@ -264,36 +261,69 @@ class ScannerClient:
 
     def subscribe(self, *, clouds: bool = True, events: bool = False, frames: bool = False,
                   timeout_s: float | None = None, max_messages: int | None = None,
-                  ready_timeout_s: float | None = None) -> Iterator[Any]:
-        """Iterate over stream messages: :class:`~scanner.stream.CloudMessage` for clouds,
-        ``dict`` for events (if ``events``), :class:`~scanner.stream.FramesMessage` (if ``frames``).
+                  ready_timeout_s: float | None = None) -> Subscription:
+        """Subscribe to the stream; returns once the daemon has acknowledged the subscription.
 
-        ``timeout_s``: stop (StopIteration) after this long without a message (None = wait for
-        ever); ``max_messages``: stop after this many yielded messages.  Gaps in scan ids are
-        counted in :attr:`dropped`.
+        The returned :class:`Subscription` iterates over :class:`~scanner.stream.CloudMessage`
+        for clouds, ``dict`` for events (if ``events``) and
+        :class:`~scanner.stream.FramesMessage` (if ``frames``).  ``timeout_s``: the iteration
+        ends after this long without a message (None = wait for ever); ``max_messages``: it
+        ends after this many messages.  Gaps in scan ids are counted in :attr:`dropped`.
         """
         topics = ([TOPIC_CLOUD] if clouds else []) + ([TOPIC_FRAMES] if frames else [])
         pending: collections.deque[list[Any]] = collections.deque()
         sock = self._open_sub(topics, ready_timeout_s or self.timeout_s, pending)
-        n = 0
-        try:
-            while max_messages is None or n < max_messages:
-                if pending:
-                    raw = pending.popleft()
-                else:
-                    if not sock.poll(None if timeout_s is None else int(timeout_s * 1000) + 1):
-                        return
-                    raw = sock.recv_multipart(copy=False)
-                try:
-                    kind, msg = decode_message(raw)
-                except ProtocolError as exc:
-                    log.warning("skipping an undecodable stream message: %s", exc)
-                    continue
-                if kind == "cloud":
-                    self._track(msg)
-                elif kind == "event" and (not events or msg.get("type") == "hello"):
-                    continue
-                n += 1
-                yield msg
-        finally:
-            sock.close(linger=0)
+        return Subscription(self, sock, pending, events=events, timeout_s=timeout_s,
+                            max_messages=max_messages)
+
+
+class Subscription:
+    """An open stream subscription (iterator; close it or use it as a context manager)."""
+
+    def __init__(self, client: ScannerClient, sock: zmq.Socket[Any], pending: collections.deque[list[Any]],
+                 *, events: bool, timeout_s: float | None, max_messages: int | None) -> None:
+        self.client = client
+        self.sock = sock
+        self.pending = pending
+        self.events = events
+        self.timeout_s = timeout_s
+        self.max_messages = max_messages
+        self.count = 0
+
+    def __iter__(self) -> Subscription:
+        return self
+
+    def __enter__(self) -> Subscription:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if not self.sock.closed:
+            self.sock.close(linger=0)
+
+    def __next__(self) -> Any:
+        while True:
+            if self.sock.closed or (self.max_messages is not None and self.count >= self.max_messages):
+                self.close()
+                raise StopIteration
+            if self.pending:
+                raw = self.pending.popleft()
+            else:
+                wait = None if self.timeout_s is None else int(self.timeout_s * 1000) + 1
+                if not self.sock.poll(wait):
+                    self.close()
+                    raise StopIteration
+                raw = self.sock.recv_multipart(copy=False)
+            try:
+                kind, msg = decode_message(raw)
+            except ProtocolError as exc:
+                log.warning("skipping an undecodable stream message: %s", exc)
+                continue
+            if kind == "cloud":
+                self.client._track(msg)
+            elif kind == "event" and (not self.events or msg.get("type") == "hello"):
+                continue
+            self.count += 1
+            return msg

@@ -17,7 +17,7 @@ docs/stream.md defines every frame byte for byte.  Summary:
 
 Decoding validates everything (schema, version, sizes, dtypes, frame count) and raises
 :class:`~scanner.errors.ProtocolError` naming what was wrong; it never returns half a cloud.
-Arrays returned by :func:`decode_cloud` are zero-copy read-only views of the received frames.
+Arrays returned by :func:`decode_cloud` are zero-copy views of the received frames (no copy made).
 """
 
 from __future__ import annotations

@@ -1,0 +1,124 @@
+"""``replay://CAPTURE_DIR[,CAPTURE_DIR...]?rate=HZ&loop=1``: recorded captures played back.
+
+Like librealsense's playback device: the capture folders (docs/formats.md) are read once at
+open and each :meth:`~scanner.device.Scanner.capture` returns the next one, paced at device
+speed (``rate`` = sensor frame rate in frames/s, default 120; a 14-frame capture then takes
+14/120 s = 117 ms; ``rate=0`` plays as fast as possible), so the daemon and the benchmarks run
+the same pipeline as with hardware.  ``loop=1`` (default) starts again after the last folder;
+with ``loop=0`` the capture after the last raises a ScannerError with code ``end_of_replay``.
+``calibration=PATH`` overrides the folders' calibration.yaml.  Device timestamps are
+synthesised from the host clock at the replay rate (us).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from scanner.calib import StereoCalibration, load_calibration
+from scanner.capture import Capture, read_capture
+from scanner.device import DeviceInfo, Scanner
+from scanner.errors import CalibrationError, CaptureFormatError, ParameterError, ScannerError
+from scanner.patterns import Sequence
+from scanner.registry import DeviceURL
+
+__all__ = ["ReplayScanner", "open_replay_scanner"]
+
+log = logging.getLogger("scanner.device.replay")
+
+
+class ReplayScanner(Scanner):
+    """Plays capture folders back (see module docstring)."""
+
+    backend = "replay"
+
+    def __init__(self, url: str, folders: list[Path], *, rate_hz: float = 120.0, loop: bool = True,
+                 calibration: StereoCalibration | None = None, timeout_s: float = 5.0) -> None:
+        super().__init__(url, timeout_s=timeout_s)
+        if not folders:
+            raise ParameterError(f"{url}: replay:// needs at least one capture folder")
+        self.rate_hz = float(rate_hz)
+        self.loop = bool(loop)
+        self.captures: list[Capture] = []
+        for f in folders:
+            cap = read_capture(f, calibration=calibration)
+            for arr in (cap.left, cap.right):
+                arr.flags.writeable = False  # shared by every replayed scan: nobody may edit it
+            self.captures.append(cap)
+        first = self.captures[0]
+        for f, cap in zip(folders[1:], self.captures[1:]):
+            if cap.image_size != first.image_size:
+                raise CaptureFormatError(f"{f}: image size {cap.image_size} differs from {folders[0]}'s "
+                                         f"{first.image_size}")
+        self.folders = folders
+        self._index = 0
+        self._next_start = 0.0
+        self.played = 0
+        calib = first.calibration
+        serial = (calib.metadata.get("device_serial") if calib is not None else None) or \
+            str(first.metadata.get("device_serial", "REPLAY"))
+        self._serial = serial
+
+    def _info(self) -> DeviceInfo:
+        return DeviceInfo(self.url, self.backend, self._serial, firmware="replay",
+                          extra={"folders": [str(f) for f in self.folders], "rate_hz": self.rate_hz,
+                                 "loop": self.loop})
+
+    def _calibration(self) -> StereoCalibration:
+        calib = self.captures[0].calibration
+        if calib is None:
+            raise CalibrationError(f"{self.url}: the capture has no calibration.yaml (pass calibration=)")
+        return calib
+
+    def _sequence(self) -> Sequence:
+        return self.captures[0].sequence
+
+    def _capture(self, *, timeout_s: float) -> Capture:
+        if self._index >= len(self.captures):
+            if not self.loop:
+                raise ScannerError(f"{self.url}: end of the recording ({len(self.captures)} capture(s))",
+                                   code="end_of_replay")
+            self._index = 0
+        src = self.captures[self._index]
+        self._index += 1
+        n = src.left.shape[0]
+        duration = n / self.rate_hz if self.rate_hz > 0 else 0.0
+        if duration > timeout_s:
+            from scanner.errors import DeviceTimeoutError
+
+            raise DeviceTimeoutError(f"{self.url}: a {n}-frame capture at {self.rate_hz:g} fps takes "
+                                     f"{duration:.3f} s, beyond the {timeout_s:g} s timeout")
+        # the sensor cannot start before the previous sequence ended
+        start = max(time.monotonic(), self._next_start)
+        t0_us = time.time_ns() // 1000 + int((start - time.monotonic()) * 1e6)
+        end = start + duration
+        delay = end - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        self._next_start = end
+        self.played += 1
+        meta: dict[str, Any] = dict(src.metadata)
+        period_us = 1e6 / self.rate_hz if self.rate_hz > 0 else 0.0
+        meta.update({"replay_source": str(self.folders[self._index - 1]), "replay_count": self.played,
+                     "device_timestamps_us": [t0_us + int(round(i * period_us)) for i in range(n)]})
+        return Capture(src.sequence, src.left, src.right, src.calibration, src.bit_depth, meta)
+
+    def _status(self) -> dict[str, Any]:
+        return {"url": self.url, "backend": self.backend, "played": self.played,
+                "captures": len(self.captures), "rate_hz": self.rate_hz}
+
+
+def open_replay_scanner(url: str, parsed: DeviceURL, **kwargs: Any) -> ReplayScanner:
+    """Registry opener for ``replay://`` (see module docstring for the parameters)."""
+    parsed.check_keys({"rate", "loop", "calibration"})
+    folders = [Path(p) for p in parsed.location.split(",") if p.strip()]
+    if not folders:
+        raise ParameterError(f"{url}: name at least one capture folder: replay://DIR[,DIR...]")
+    rate = parsed.get_float("rate", 120.0, 0.0, 100000.0, " fps")
+    loop = parsed.get_bool("loop", True)
+    calib = None
+    if "calibration" in parsed.params:
+        calib = load_calibration(parsed.params["calibration"])
+    return ReplayScanner(url, folders, rate_hz=rate, loop=loop, calibration=calib, **kwargs)
