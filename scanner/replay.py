@@ -102,7 +102,7 @@ class ReplayScanner(Scanner):
         meta: dict[str, Any] = dict(src.metadata)
         period_us = 1e6 / self.rate_hz if self.rate_hz > 0 else 0.0
         meta.update({"replay_source": str(self.folders[self._index - 1]), "replay_count": self.played,
-                     "device_timestamps_us": [t0_us + int(round(i * period_us)) for i in range(n)]})
+                     "device_timestamps_us": [t0_us + round(i * period_us) for i in range(n)]})
         return Capture(src.sequence, src.left, src.right, src.calibration, src.bit_depth, meta)
 
     def _status(self) -> dict[str, Any]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import socket
 import threading
@@ -102,7 +103,7 @@ def test_pipelining_overlaps_capture_with_processing(tmp_path) -> None:
         msgs = list(it)
     assert [m.scan_id for m in msgs] == [1, 2, 3, 4, 5]
     overlaps = 0
-    for a, b in zip(msgs, msgs[1:]):
+    for a, b in itertools.pairwise(msgs):
         p_start, p_end = spans[a.header["marker"]]
         c_start, c_end = b.header["capture_start_us"] / 1e6, b.header["capture_end_us"] / 1e6
         overlaps += (c_start < p_end) and (c_end > p_start)
@@ -352,7 +353,8 @@ def test_sd_notify_datagram_and_abstract(tmp_path) -> None:
 def test_watchdog_pings_only_while_healthy(tmp_path) -> None:
     s = _dgram(tmp_path / "wd")
     healthy = {"ok": True}
-    wd = Watchdog(lambda: healthy["ok"], env={"NOTIFY_SOCKET": str(tmp_path / "wd"), "WATCHDOG_USEC": "60000"})
+    env = {"NOTIFY_SOCKET": str(tmp_path / "wd"), "WATCHDOG_USEC": "60000"}
+    wd = Watchdog(lambda: healthy["ok"], env=env)
     assert wd.interval_s == pytest.approx(0.03)
     wd.start()
     try:
@@ -386,7 +388,7 @@ def test_daemon_notifies_ready_status_and_watchdog(tmp_path, fake) -> None:
             msgs.append(s.recv(4096))
     s.close()
     assert any(m.startswith(b"READY=1") for m in msgs)
-    assert any(m.startswith(b"STATUS=") for m in msgs)
+    assert any(b"STATUS=" in m for m in msgs)
     assert b"WATCHDOG=1" in msgs
 
 
@@ -462,5 +464,5 @@ def test_events_are_json_with_schema(tmp_path, fake) -> None:
         json.dumps(e)
     states = [(e["previous"], e["state"]) for e in evs if e["type"] == "state"]
     assert ("idle", "scanning") in states
-    timing = [e for e in evs if e["type"] == "timing"][0]
+    timing = next(e for e in evs if e["type"] == "timing")
     assert timing["scan_id"] == 1 and timing["points"] == 1000

@@ -25,7 +25,9 @@ from scanner.stream import (
 
 def _cloud(n: int = 50, seed: int = 0) -> PointCloud:
     rng = np.random.default_rng(seed)
-    return PointCloud(rng.normal(0, 100, (n, 3)).astype(np.float32) + [0, 0, 400],
+    pts = rng.normal(0, 100, (n, 3)).astype(np.float32)
+    pts[:, 2] += 400
+    return PointCloud(pts,
                       {"confidence": rng.random(n).astype(np.float32),
                        "pixel": rng.integers(0, 1280, (n, 2)).astype(np.uint16)})
 
