@@ -24,6 +24,9 @@ __all__ = ["CurveServer", "generate_keypair", "load_keypair", "load_public_key"]
 
 log = logging.getLogger("scanner.daemon.auth")
 
+#: the ZAP domain of the daemon's sockets (the allow-list is configured for it)
+ZAP_DOMAIN = "scanner"
+
 
 def generate_keypair(out_dir: str | Path, name: str) -> tuple[Path, Path]:
     """Write ``NAME.key`` (public) and ``NAME.key_secret`` (secret, mode 0600) into ``out_dir``."""
@@ -75,20 +78,20 @@ class CurveServer:
                         self.allowed_clients)
         self._auth = ThreadAuthenticator(ctx, log=logging.getLogger("scanner.daemon.zap"))
         self._auth.start()
-        self._auth.configure_curve(domain="*", location=str(self.allowed_clients))
+        self._auth.configure_curve(domain=ZAP_DOMAIN, location=str(self.allowed_clients))
         log.info("CURVE enabled: %d allowed client key(s) in %s", len(keys), self.allowed_clients)
 
     def reload(self) -> None:
         """Re-read the allow-list folder (after adding or revoking a client key)."""
         if self._auth is not None:
-            self._auth.configure_curve(domain="*", location=str(self.allowed_clients))
+            self._auth.configure_curve(domain=ZAP_DOMAIN, location=str(self.allowed_clients))
 
     def apply(self, sock: zmq.Socket[Any]) -> None:
         """Make ``sock`` a CURVE server (call before bind)."""
         sock.curve_secretkey = self.secret
         sock.curve_publickey = self.public
         sock.curve_server = True
-        sock.zap_domain = b"scanner"
+        sock.zap_domain = ZAP_DOMAIN.encode()
 
     def stop(self) -> None:
         if self._auth is not None:

@@ -160,7 +160,7 @@ class DaemonConfig:
                     f"{name} endpoint {ep} is not loopback: binding beyond loopback needs CURVE "
                     "encryption (auth.curve = true with server_secret_key and allowed_clients)"
                 )
-        if self.control == self.stream:
+        if self.control == self.stream and not self.control.endswith(":*"):
             raise ParameterError(f"control and stream endpoints are both {self.control}")
         if self.curve:
             if not self.server_secret_key or not Path(self.server_secret_key).is_file():
