@@ -67,7 +67,8 @@ def test_random_bytes(daemon, dealer, body) -> None:
 
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=20),
-    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4),
+    lambda children: (st.lists(children, max_size=4)
+                      | st.dictionaries(st.text(max_size=8), children, max_size=4)),
     max_leaves=12,
 )
 
@@ -96,13 +97,18 @@ def test_wrong_types(daemon, dealer, cmd, args, rid) -> None:
 def test_wrong_shapes_and_values(daemon, dealer) -> None:
     before = _snapshot(daemon)
     cases = [
-        b"", b"null", b"[]", b'"scan"', b"42", b"{", b'{"cmd": 5}', b'{"id": 1}', b'{"cmd": "scan", "args": []}',
+        b"", b"null", b"[]", b'"scan"', b"42", b"{", b'{"cmd": 5}', b'{"id": 1}',
+        b'{"cmd": "scan", "args": []}',
         b'{"cmd": "scan", "args": {"count": 0}}', b'{"cmd": "scan", "args": {"count": 1e9}}',
-        b'{"cmd": "scan", "args": {"count": "3"}}', b'{"cmd": "scan", "args": {"rate_hz": -1, "continuous": true}}',
+        b'{"cmd": "scan", "args": {"count": "3"}}',
+        b'{"cmd": "scan", "args": {"rate_hz": -1, "continuous": true}}',
         b'{"cmd": "scan", "args": {"continuous": "yes"}}', b'{"cmd": "scan", "args": {"frobnicate": 1}}',
-        b'{"cmd": "scan", "extra": 1}', b'{"cmd": "status", "args": {"x": 1}}', b'{"cmd": "shutdown", "args": {"now": 1}}',
-        b'{"cmd": "set_params", "args": {"rate_hz": Infinity}}', b'{"cmd": "set_params", "args": {"rate_hz": NaN}}',
-        b"\xff\xfe\x00", b"[" * 100000, b'{"cmd": "' + b"x" * 3000 + b'"}', "{\"cmd\": \"\u00e9\"}".encode(),
+        b'{"cmd": "scan", "extra": 1}', b'{"cmd": "status", "args": {"x": 1}}',
+        b'{"cmd": "shutdown", "args": {"now": 1}}',
+        b'{"cmd": "set_params", "args": {"rate_hz": Infinity}}',
+        b'{"cmd": "set_params", "args": {"rate_hz": NaN}}',
+        b"\xff\xfe\x00", b"[" * 100000, b'{"cmd": "' + b"x" * 3000 + b'"}',
+        "{\"cmd\": \"\u00e9\"}".encode(),
     ]
     for body in cases:
         r = _ask(dealer, [body])
