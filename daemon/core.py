@@ -178,6 +178,8 @@ class Daemon:
         self._proc_q: queue.Queue[_Captured] = queue.Queue(maxsize=1)
         self._proc_busy = False
         self._proc_started = 0.0
+        self._in_flight = 0  # captures handed over and not yet processed
+        self._in_flight_lock = threading.Lock()
         self._shutdown = threading.Event()
         self._capture_beat = time.monotonic()
         self._threads: list[threading.Thread] = []
@@ -477,7 +479,7 @@ class Daemon:
             self._run_tasks()
             request, wait = self._next_job()
             if request is None:
-                busy = self._proc_busy or not self._proc_q.empty()
+                busy = self._in_flight > 0
                 self._set_state(State.PROCESSING if busy else State.IDLE,
                                 "processing" if busy else "waiting for requests")
                 self._wait(wait if wait > 0 else 0.25)
@@ -489,12 +491,20 @@ class Daemon:
                 with self._jobs_lock:
                     self._continuous = None
                     self._jobs.clear()
+                self._drain_processing()  # the event comes after the recording's last cloud
                 self._event("end_of_stream", message=str(exc)[:500])
                 continue
             except Exception as exc:
                 self._fault(exc, request)
                 continue
             self._hand_over(item)
+
+    def _drain_processing(self, timeout_s: float = 60.0) -> None:
+        end = time.monotonic() + timeout_s
+        while self._in_flight > 0 and time.monotonic() < end \
+                and not self._shutdown.is_set():
+            self._capture_beat = time.monotonic()
+            time.sleep(0.005)
 
     def _capture_one(self, request: int) -> _Captured:
         scanner = self._scanner
@@ -521,6 +531,8 @@ class Daemon:
                 self.publisher.send(encode_frames(item.capture.left, item.capture.right, meta))  # type: ignore[union-attr]
             except ScannerError as exc:
                 log.error("cannot publish raw frames of scan %d: %s", item.scan_id, exc)
+        with self._in_flight_lock:
+            self._in_flight += 1
         while not self._shutdown.is_set():
             self._capture_beat = time.monotonic()
             try:
@@ -557,6 +569,8 @@ class Daemon:
                 self._process_one(item)
             finally:
                 self._proc_busy = False
+                with self._in_flight_lock:
+                    self._in_flight -= 1
                 self._wake.set()
 
     def _process_one(self, item: _Captured) -> None:
