@@ -47,7 +47,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
     ap.add_argument("--device", help="device URL for the daemon")
     ap.add_argument("--duration", type=float, default=30.0, help="measured seconds after warm-up")
-    ap.add_argument("--warmup", type=float, default=10.0, help="seconds before measuring (JIT, caches)")
+    ap.add_argument("--warmup", type=float, default=10.0,
+                    help="seconds from the first cloud before measuring (caches, allocator)")
     ap.add_argument("--rate", type=float, default=0.0, help="continuous rate in Hz (0 = device speed)")
     ap.add_argument("--make-capture", help="render a capture folder here and exit")
     ap.add_argument("--frames", type=int, default=14)
@@ -76,9 +77,9 @@ def main() -> None:
                 if time.monotonic() > end or proc.poll() is not None:
                     raise SystemExit(f"daemon did not come up; log in {tmp}/daemon.log")
                 time.sleep(0.5)
-            sub = c.subscribe(events=True, timeout_s=30)
+            sub = c.subscribe(events=True, timeout_s=900)  # the first scan JIT-compiles the decoder
             c.start_continuous(a.rate)
-            t_start = time.monotonic()
+            t_start = None
             measuring = False
             lat, ids, faults, failed = [], [], 0, 0
             rss_warm = rss_peak = 0
@@ -87,6 +88,10 @@ def main() -> None:
             rss_samples = []
             for m in sub:
                 now = time.monotonic()
+                if t_start is None:
+                    if not isinstance(m, CloudMessage):
+                        continue
+                    t_start = now  # warm-up counts from the first cloud
                 if not measuring and now - t_start >= a.warmup:
                     measuring, t_meas = True, now
                     cpu0 = pp.cpu_times()

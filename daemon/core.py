@@ -338,7 +338,8 @@ class Daemon:
         now = time.monotonic()
         # a capture may take its timeout; beyond 1.5x that (+1 s) the driver is hung
         stale = now - self._capture_beat > 1.5 * self.params["capture_timeout_s"] + 1.0
-        stuck = self._proc_busy and now - self._proc_started > 60.0
+        # the first reconstruction JIT-compiles the numba kernels (minutes on a loaded board)
+        stuck = self._proc_busy and now - self._proc_started > 600.0
         return not (stale or stuck or self._shutdown.is_set())
 
     # -- scan plan (shared by control and capture threads) --------------------------------------
