@@ -52,7 +52,7 @@ def test_daemon_process_ready_status_shutdown(tmp_path) -> None:
             st = c.status()
             assert st["device"]["url"].startswith("replay://") and st["stream_endpoint"].endswith("/s")
             assert c.shutdown()["shutting_down"]
-        out, err = p.communicate(timeout=60)
+        _out, err = p.communicate(timeout=60)
         assert p.returncode == 0, err[-2000:]
         assert '"logger":"scanner.daemon"' in err  # structured (JSON) log lines
     finally:
