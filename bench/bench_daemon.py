@@ -81,7 +81,7 @@ def main() -> None:
             c.start_continuous(a.rate)
             t_start = None
             measuring = False
-            lat, ids, faults, failed = [], [], 0, 0
+            lat, over, ids, faults, failed = [], [], [], 0, 0
             rss_warm = rss_peak = 0
             cpu0 = None
             t_meas = 0.0
@@ -102,6 +102,8 @@ def main() -> None:
                 if isinstance(m, CloudMessage):
                     if measuring:
                         lat.append((m.received_us - m.header["capture_end_us"]) / 1e3)
+                        over.append((m.received_us - m.header["capture_end_us"]) / 1e3
+                                    - float(m.header.get("processing_ms", 0.0)))
                         ids.append(m.scan_id)
                         if len(ids) % 10 == 0:
                             rss = pp.memory_info().rss
@@ -133,6 +135,9 @@ def main() -> None:
           f"failed {failed}")
     print(f"latency last frame -> client (ms): p50 {np.median(L):.1f}  p95 {np.percentile(L, 95):.1f}  "
           f"p99 {np.percentile(L, 99):.1f}  max {L.max():.1f}")
+    O = np.asarray(over)
+    print(f"  of which not processing (queueing + daemon + transport + client decode): p50 "
+          f"{np.median(O):.1f} ms, p95 {np.percentile(O, 95):.1f} ms")
     print(f"daemon CPU {cpu:.0f} % of one core ({cpu / psutil.cpu_count():.0f} % of {psutil.cpu_count()} "
           f"cores); daemon-side p50 capture {st['counters']['capture_ms'].get('p50')} ms, "
           f"processing {st['counters']['process_ms'].get('p50')} ms")

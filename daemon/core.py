@@ -485,6 +485,7 @@ class Daemon:
                                 "processing" if busy else "waiting for requests")
                 self._wait(wait if wait > 0 else 0.25)
                 continue
+            self._pace_pipeline()
             self._set_state(State.SCANNING, f"request {request}")
             try:
                 item = self._capture_one(request)
@@ -499,6 +500,34 @@ class Daemon:
                 self._fault(exc, request)
                 continue
             self._hand_over(item)
+
+    def _pace_pipeline(self) -> None:
+        """Start the next capture just in time to finish when the current processing does.
+
+        Capturing earlier would only make the capture wait in the queue (latency) without
+        raising the rate; starting later would leave the processor idle.  With nothing in
+        flight, or no timing history yet, the capture starts at once.
+        """
+        while not self._shutdown.is_set():
+            self._capture_beat = time.monotonic()
+            n = self._in_flight
+            if n == 0:
+                return
+            if n == 1 and self._proc_busy and len(self.counters.process_ms) >= 2 \
+                    and len(self.counters.capture_ms) >= 2:
+                p_est = float(np.median(list(self.counters.process_ms)[-8:])) / 1e3
+                c_est = float(np.median(list(self.counters.capture_ms)[-8:])) / 1e3
+                start_at = self._proc_started + 0.9 * p_est - c_est
+                left = start_at - time.monotonic()
+                if left <= 0:
+                    return
+                time.sleep(min(left, 0.05))
+            elif n == 1 and not self._proc_busy and self._proc_q.empty():
+                return  # processing just finished
+            elif n == 1 and len(self.counters.process_ms) < 2:
+                return  # no history yet: overlap fully
+            else:
+                time.sleep(0.002)
 
     def _drain_processing(self, timeout_s: float = 60.0) -> None:
         end = time.monotonic() + timeout_s
