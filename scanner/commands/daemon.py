@@ -29,7 +29,18 @@ def run(args: argparse.Namespace) -> int:
         overrides.update({"curve": True, "server_secret_key": args.curve_secret,
                           "allowed_clients": args.allowed_clients})
     cfg = load_config(args.config, **overrides)
-    d = Daemon(cfg)
+    hook = None
+    if args.selftest_hook:
+        import importlib
+
+        from scanner.errors import ParameterError
+
+        mod_name, _, func = args.selftest_hook.partition(":")
+        try:
+            hook = getattr(importlib.import_module(mod_name), func)
+        except (ImportError, AttributeError, ValueError) as exc:
+            raise ParameterError(f"--selftest-hook {args.selftest_hook!r}: {exc}") from exc
+    d = Daemon(cfg, selftest=hook)
 
     def on_signal(signum: int, _frame: object) -> None:
         logging.getLogger("scanner.daemon").info("signal %d: shutting down", signum)
@@ -53,5 +64,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--publish-raw", action="store_true", help="also publish raw frames (topic frames)")
     p.add_argument("--curve-secret", default=None, help="server .key_secret file (enables CURVE)")
     p.add_argument("--allowed-clients", default=None, help="folder of allowed client .key files")
+    p.add_argument("--selftest-hook", default=None, metavar="MODULE:FUNC",
+                   help="callable(scanner, args) -> dict run by the selftest command")
     p.add_argument("--log-format", choices=("text", "json"), default="text", help="log line format")
     p.set_defaults(func=run)
