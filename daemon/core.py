@@ -52,7 +52,7 @@ from scanner.errors import ParameterError, ScannerError
 from scanner.pointcloud import PointCloud
 from scanner.stream import encode_cloud, encode_frames, now_us
 
-__all__ = ["Daemon", "Processor", "State", "default_processor"]
+__all__ = ["Daemon", "Processor", "State", "default_processor", "factory_selftest"]
 
 log = logging.getLogger("scanner.daemon")
 
@@ -80,6 +80,23 @@ def default_processor(scanner: Any, capture: Capture) -> tuple[PointCloud, dict[
     if isinstance(stats, dict):
         info["stats"] = {k: v for k, v in stats.items() if isinstance(v, (int, float, str, bool))}
     return rec.cloud, info
+
+
+def factory_selftest(scanner: Any, args: dict[str, Any]) -> dict[str, Any]:
+    """The ``selftest`` hook: :func:`scanner.selftest.checks.run_selftest` on the open scanner.
+
+    Control clients may pass only ``operator`` and ``station`` (strings); limits, database and
+    report locations are the daemon operator's business, not a network peer's.
+    """
+    try:
+        from scanner.selftest.checks import run_selftest
+    except ImportError as exc:
+        raise ScannerError(f"the factory self-test is not installed ({exc})", code="unsupported") from exc
+    extra = sorted(set(args) - {"operator", "station"})
+    if extra or not all(isinstance(args.get(k, ""), str) for k in ("operator", "station")):
+        raise ParameterError("selftest takes only 'operator' and 'station' (strings)")
+    result = run_selftest(scanner, operator=args.get("operator", ""), station=args.get("station"))
+    return result.to_dict()
 
 
 @dataclass

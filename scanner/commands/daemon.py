@@ -18,7 +18,7 @@ __all__ = ["register", "run"]
 def run(args: argparse.Namespace) -> int:
     # the command lives in scanner.commands but the daemon package is imported only here, lazily
     from daemon.config import load_config
-    from daemon.core import Daemon
+    from daemon.core import Daemon, factory_selftest
     from daemon.logs import configure_logging
 
     configure_logging(args.log_format, logging.DEBUG if args.verbose else logging.INFO)
@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
         overrides.update({"curve": True, "server_secret_key": args.curve_secret,
                           "allowed_clients": args.allowed_clients})
     cfg = load_config(args.config, **overrides)
-    hook = None
+    hook = factory_selftest  # answers "unsupported" while scanner.selftest is not installed
     if args.selftest_hook:
         import importlib
 
