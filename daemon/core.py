@@ -88,13 +88,13 @@ def factory_selftest(scanner: Any, args: dict[str, Any]) -> dict[str, Any]:
     Control clients may pass only ``operator`` and ``station`` (strings); limits, database and
     report locations are the daemon operator's business, not a network peer's.
     """
+    extra = sorted(set(args) - {"operator", "station"})
+    if extra or not all(isinstance(args.get(k, ""), str) for k in ("operator", "station")):
+        raise ParameterError("selftest takes only 'operator' and 'station' (strings)")
     try:
         from scanner.selftest.checks import run_selftest
     except ImportError as exc:
         raise ScannerError(f"the factory self-test is not installed ({exc})", code="unsupported") from exc
-    extra = sorted(set(args) - {"operator", "station"})
-    if extra or not all(isinstance(args.get(k, ""), str) for k in ("operator", "station")):
-        raise ParameterError("selftest takes only 'operator' and 'station' (strings)")
     result = run_selftest(scanner, operator=args.get("operator", ""), station=args.get("station"))
     return result.to_dict()
 

@@ -466,3 +466,11 @@ def test_events_are_json_with_schema(tmp_path, fake) -> None:
     assert ("idle", "scanning") in states
     timing = next(e for e in evs if e["type"] == "timing")
     assert timing["scan_id"] == 1 and timing["points"] == 1000
+
+
+def test_factory_selftest_hook_refuses_network_supplied_paths() -> None:
+    from daemon.core import factory_selftest
+
+    for bad in ({"db_url": "sqlite:////etc/x"}, {"report_dir": "/"}, {"operator": 5}):
+        with pytest.raises(ParameterError):
+            factory_selftest(None, bad)
