@@ -24,6 +24,7 @@ from __future__ import annotations
 import collections
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -64,6 +65,9 @@ class _RendererSource:
 
     def render(self, img8: np.ndarray, frame_index: int) -> tuple[np.ndarray, np.ndarray]:
         return self.renderer.render_projector_image(img8, frame_index)
+
+    def ground_truth(self) -> Any:
+        return self.renderer.ground_truth
 
 
 def _renderer_factory(
@@ -139,6 +143,7 @@ class SimUnit:
         self.pty = PtyFirmware(self.firmware)
         self._replug_timer: threading.Timer | None = None
         self.unplugs = 0
+        self.unplugged_at: float | None = None
 
     def _new_firmware(self) -> ProjectorFirmware:
         return ProjectorFirmware(
@@ -154,11 +159,19 @@ class SimUnit:
     def plugged(self) -> bool:
         return self.board.plugged
 
+    def ground_truth(self) -> Any:
+        """The frame source's ground truth (renderer scenes), or ParameterError."""
+        gt = getattr(self.board.source, "ground_truth", None)
+        if gt is None:
+            raise ParameterError("this frame source has no ground truth")
+        return gt()
+
     def unplug(self) -> None:
         """The whole unit vanishes (USB cable pulled): board and projector port disappear."""
         if not self.board.plugged:
             return
         self.unplugs += 1
+        self.unplugged_at = time.monotonic()  # host clock, for latency figures (bench)
         self.board.plugged = False
         self.backend.detach(self.board)
         self.pty.unplug()

@@ -239,9 +239,12 @@ class _Link:
 
 
 def _heartbeat_loop(
-    owner: weakref.ref[SerialProjector], link: _Link, period_s: float, stop: threading.Event
+    owner: weakref.ref[SerialProjector], link: _Link, period_s: float, stop: threading.Event,
+    timeout_s: float, watchdog_s: float,
 ) -> None:
     """Feed the firmware watchdog while the owner lives; never dies silently."""
+    # resends of one heartbeat must fit well inside the watchdog period
+    retries = max(1, int(watchdog_s / 2 / timeout_s))
     while not stop.wait(period_s):
         proj = owner()
         if proj is None or proj.closed:
@@ -251,7 +254,7 @@ def _heartbeat_loop(
         if link.error is not None:
             return
         try:
-            link.transact(P.Cmd.HEARTBEAT, timeout_s=period_s / 2, retries=4)
+            link.transact(P.Cmd.HEARTBEAT, timeout_s=timeout_s, retries=retries)
         except DeviceDisconnectedError:
             return
         except ScannerError as exc:
@@ -290,6 +293,7 @@ class SerialProjector(Projector):
         if not (8 <= chunk_size <= P.MAX_PAYLOAD - P.UPLOAD_CHUNK_HEAD.size):
             raise ParameterError(f"upload chunk size {chunk_size} bytes is out of range")
         self.chunk_size = int(chunk_size)
+        self.frames_per_message = max(1, self.chunk_size // 7)
         self._link = _Link(port, baudrate=baudrate)
         self._finalizer = weakref.finalize(self, _Link.close, self._link)
         self._hb_stop = threading.Event()
@@ -313,7 +317,8 @@ class SerialProjector(Projector):
                 )
             self._hb_thread = threading.Thread(
                 target=_heartbeat_loop,
-                args=(weakref.ref(self), self._link, heartbeat_s, self._hb_stop),
+                args=(weakref.ref(self), self._link, heartbeat_s, self._hb_stop,
+                      min(self.timeout_s, watchdog_ms / 4e3), watchdog_ms / 1e3),
                 name=f"projector-heartbeat {port}",
                 daemon=True,
             )
@@ -463,7 +468,11 @@ class SerialProjector(Projector):
         """Load a sequence (checked against the limits first); returns its on-time in us."""
         self._check_open()
         on = self.check_sequence(period_us, frames)
-        self.request(P.Cmd.CONFIGURE_SEQUENCE, P.pack_sequence(period_us, frames))
+        # short messages survive a noisy line far better than one long one
+        for first in range(0, len(frames), self.frames_per_message):
+            part = frames[first:first + self.frames_per_message]
+            self.request(P.Cmd.CONFIGURE_SEQUENCE,
+                         P.pack_sequence(period_us, part, first=first, total=len(frames)))
         return on
 
     def set_laser_current(self, milliamps: int) -> None:
