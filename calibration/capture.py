@@ -1,0 +1,380 @@
+"""Guided capture of calibration views: quality gates, coverage feedback, saved view folders.
+
+A view is a flood-lit (projector all-on) frame pair.  Each candidate goes through, in order:
+
+* image size (must match the expected camera size: a wrong size is an error, not a rejection),
+* board found in both images, enough corners seen by both cameras,
+* sharpness (normalised edge gradient at the corners; motion blur lowers it),
+* detection consistency (corners, undistorted with the nominal calibration when one is known,
+  must fit the board's homography; single bad corners are dropped, many reject the view),
+* duplicates (the board where an accepted view already had it, within ``duplicate_px``).
+
+Coverage feedback: a grid of image cells per camera (which cells hold corners yet) and tilt
+directions (left / right / up / down, from a PnP pose), printed as "still missing" hints.
+
+Saved view folder (``scanner calibrate --save-dir`` writes it, ``--from-dir`` reads it)::
+
+    views.json      {"format": "sl-calib-views", "version": 1, "board": {...},
+                     "image_width": W, "image_height": H, "bit_depth": B, "views": ["000", ...]}
+    left/000.png    16-bit (or 8-bit) grayscale, raw values
+    right/000.png
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import cv2
+import numpy as np
+
+from calibration.charuco import DEFAULT_BOARD, BoardSpec, Detection, detect
+from calibration.solve import StereoView
+from scanner.calib import StereoCalibration
+from scanner.errors import CalibrationError
+
+__all__ = [
+    "VIEWS_FORMAT",
+    "CaptureOptions",
+    "Coverage",
+    "ViewGate",
+    "guided_capture",
+    "load_view_dir",
+    "save_view_dir",
+]
+
+log = logging.getLogger("scanner.calibration.capture")
+
+VIEWS_FORMAT = "sl-calib-views"
+
+
+@dataclass(frozen=True)
+class CaptureOptions:
+    """Gate thresholds: corners (count), sharpness (edge gradient / contrast, 1/px), px."""
+
+    min_corners: int = 12
+    min_sharpness: float = 0.18
+    homography_tol_px: float = 2.0
+    max_bad_fraction: float = 0.2
+    duplicate_px: float = 12.0
+    grid: tuple[int, int] = (4, 6)  # rows, cols of the coverage grid
+    max_attempts_factor: int = 4
+
+
+def _sharpness(img: np.ndarray, pts: np.ndarray, half: int = 5) -> float:
+    """Median over corners of max |gradient| / local contrast (1/px): ~0.5 for a sharp edge,
+    ~0.1 for 4 px of motion blur."""
+    f = img.astype(np.float32)
+    gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    g = np.hypot(gx, gy)
+    h, w = f.shape
+    vals = []
+    for x, y in pts:
+        xi, yi = round(x), round(y)
+        if half <= xi < w - half and half <= yi < h - half:
+            patch = f[yi - half:yi + half + 1, xi - half:xi + half + 1]
+            lo, hi = np.percentile(patch, (5, 95))
+            if hi - lo > 1e-3:
+                vals.append(float(g[yi - half:yi + half + 1, xi - half:xi + half + 1].max() / (hi - lo)))
+    return float(np.median(vals)) if vals else 0.0
+
+
+class Coverage:
+    """Which image cells (per camera) and tilt directions the accepted views cover."""
+
+    TILTS = ("left", "right", "up", "down")
+
+    def __init__(self, image_size: tuple[int, int], grid: tuple[int, int] = (4, 6)) -> None:
+        self.size = image_size
+        self.grid = grid
+        self.cells = [np.zeros(grid, int), np.zeros(grid, int)]
+        self.tilts = dict.fromkeys(self.TILTS, 0)
+        self.points: list[list[np.ndarray]] = [[], []]
+
+    def _cell_counts(self, pts: np.ndarray) -> np.ndarray:
+        w, h = self.size
+        r, c = self.grid
+        H, _, _ = np.histogram2d(pts[:, 1], pts[:, 0], bins=[r, c], range=[[0, h], [0, w]])
+        return H.astype(int)
+
+    def add(self, view: StereoView, tilt: tuple[float, float] | None) -> None:
+        for cam, det in enumerate((view.left, view.right)):
+            if det.count:
+                self.cells[cam] += self._cell_counts(det.corners)
+                self.points[cam].append(det.corners)
+        if tilt is not None:
+            tx, ty = tilt  # degrees of rotation about the image y (left/right) and x (up/down) axes
+            if tx >= 10:
+                self.tilts["right"] += 1
+            elif tx <= -10:
+                self.tilts["left"] += 1
+            if ty >= 10:
+                self.tilts["down"] += 1
+            elif ty <= -10:
+                self.tilts["up"] += 1
+
+    @property
+    def fraction(self) -> float:
+        """Fraction of grid cells holding corners in both cameras."""
+        both = (self.cells[0] > 0) & (self.cells[1] > 0)
+        return float(both.mean())
+
+    def missing(self) -> list[str]:
+        """Human hints: image regions without corners and tilt directions not yet seen."""
+        r, c = self.grid
+        names = []
+        empty = (self.cells[0] == 0) | (self.cells[1] == 0)
+        for i in range(r):
+            for j in range(c):
+                if empty[i, j]:
+                    vert = "top" if i == 0 else "bottom" if i == r - 1 else "middle"
+                    hor = "left" if j == 0 else "right" if j == c - 1 else "centre"
+                    names.append(f"{vert}-{hor}")
+        hints = []
+        if names:
+            uniq = list(dict.fromkeys(names))
+            hints.append("image regions: " + ", ".join(uniq[:6]) + (" ..." if len(uniq) > 6 else ""))
+        tl = [t for t in self.TILTS if self.tilts[t] < 2]
+        if tl:
+            hints.append("tilts: " + ", ".join(tl))
+        return hints
+
+    def heatmap(self, cam: int, bins: tuple[int, int] = (20, 32)) -> np.ndarray:
+        """Corner counts on a finer grid (rows, cols) for the report."""
+        w, h = self.size
+        if not self.points[cam]:
+            return np.zeros(bins)
+        pts = np.concatenate(self.points[cam])
+        H, _, _ = np.histogram2d(pts[:, 1], pts[:, 0], bins=list(bins), range=[[0, h], [0, w]])
+        return H
+
+
+@dataclass
+class ViewGate:
+    """The quality gates applied to each candidate view (see the module docstring)."""
+
+    board: BoardSpec = DEFAULT_BOARD
+    image_size: tuple[int, int] = (1280, 800)
+    nominal: StereoCalibration | None = None
+    options: CaptureOptions = field(default_factory=CaptureOptions)
+    accepted: list[StereoView] = field(default_factory=list)
+
+    def check_size(self, img: np.ndarray, what: str) -> None:
+        w, h = self.image_size
+        if img.ndim != 2 or img.shape != (h, w):
+            raise CalibrationError(
+                f"{what} is {img.shape[1] if img.ndim >= 2 else '?'}x{img.shape[0]}"
+                f"{'' if img.ndim == 2 else ' (not single-channel)'}, expected {w}x{h} "
+                f"(the calibrated cameras' size)", code="wrong_image_size")
+
+    def _consistent(self, det: Detection, cam: int) -> tuple[Detection, str]:
+        obj = self.board.object_points()[det.ids][:, :2]
+        pts = det.corners
+        tol = self.options.homography_tol_px
+        if self.nominal is not None:
+            K, D = (self.nominal.K1, self.nominal.D1) if cam == 0 else (self.nominal.K2, self.nominal.D2)
+            pts = cv2.undistortPoints(pts.reshape(-1, 1, 2), K, D, P=K).reshape(-1, 2)
+        else:
+            tol = 4 * tol
+        if len(obj) < 4:
+            return det, "too few corners"
+        _H, mask = cv2.findHomography(obj, pts, cv2.RANSAC, tol)
+        if mask is None:
+            return det, "corners do not fit the board's geometry"
+        good = mask.ravel().astype(bool)
+        if (~good).mean() > self.options.max_bad_fraction:
+            return det, f"{int((~good).sum())} of {good.size} corners inconsistent with the board (bad detection)"
+        return Detection(det.ids[good], det.corners[good], det.markers), ""
+
+    def tilt(self, view: StereoView) -> tuple[float, float] | None:
+        """(about-y, about-x) tilt in degrees of the board in the left camera (PnP, nominal K)."""
+        ids = view.common()
+        if ids.size < 6:
+            return None
+        obj = self.board.object_points()[ids]
+        K = self.nominal.K1 if self.nominal is not None else np.array(
+            [[0.9 * self.image_size[0], 0, self.image_size[0] / 2], [0, 0.9 * self.image_size[0],
+                                                                      self.image_size[1] / 2], [0, 0, 1]])
+        D = self.nominal.D1 if self.nominal is not None else None
+        ok, rvec, _ = cv2.solvePnP(obj, view.left.subset(ids), K, D, flags=cv2.SOLVEPNP_IPPE)
+        if not ok:
+            return None
+        n = cv2.Rodrigues(rvec)[0][:, 2]  # board normal (into the board) in the camera frame
+        return math.degrees(math.atan2(n[0], n[2])), math.degrees(math.atan2(n[1], n[2]))
+
+    def assess(self, left: np.ndarray, right: np.ndarray, name: str) -> tuple[StereoView | None, str]:
+        """The view if it passes every gate, else (None, reason).  Wrong sizes raise."""
+        self.check_size(np.asarray(left), f"view {name}: left image")
+        self.check_size(np.asarray(right), f"view {name}: right image")
+        dl, dr = detect(left, self.board), detect(right, self.board)
+        if dl.count == 0 or dr.count == 0:
+            where = ("both images" if dl.count == 0 and dr.count == 0 else
+                     "the left image" if dl.count == 0 else "the right image")
+            return None, f"board not found in {where}"
+        for cam, (img, det) in enumerate(((left, dl), (right, dr))):
+            s = _sharpness(img, det.corners)
+            if s < self.options.min_sharpness:
+                return None, (f"blurred ({'left' if cam == 0 else 'right'} sharpness {s:.2f} < "
+                              f"{self.options.min_sharpness:.2f}): hold the board still")
+        dl, why = self._consistent(dl, 0)
+        if why:
+            return None, f"left: {why}"
+        dr, why = self._consistent(dr, 1)
+        if why:
+            return None, f"right: {why}"
+        view = StereoView(name, dl, dr)
+        n = view.common().size
+        if n < self.options.min_corners:
+            return None, f"only {n} corners seen by both cameras (need {self.options.min_corners})"
+        for prev in self.accepted:
+            ids = np.intersect1d(prev.left.ids, dl.ids)
+            if ids.size >= 0.8 * min(prev.left.count, dl.count):
+                d = np.linalg.norm(prev.left.subset(ids) - dl.subset(ids), axis=1).mean()
+                if d < self.options.duplicate_px:
+                    return None, f"duplicate of view {prev.name} (board moved {d:.1f} px): move or tilt it"
+        return view, ""
+
+
+ProgressFn = Callable[[int, int, str], None]
+
+
+def _bar(done: int, total: int, width: int = 30) -> str:
+    k = int(round(width * done / max(total, 1)))
+    return "[" + "#" * k + "." * (width - k) + "]"
+
+
+def guided_capture(grab: Callable[[], tuple[np.ndarray, np.ndarray]], n_views: int, gate: ViewGate, *,
+                   save_dir: str | os.PathLike[str] | None = None, bit_depth: int = 10,
+                   stream: TextIO | None = sys.stderr, max_attempts: int | None = None,
+                   ) -> tuple[list[StereoView], Coverage, list[dict[str, Any]]]:
+    """Grab candidate views with ``grab()`` until ``n_views`` pass the gates.
+
+    Shows a progress bar with coverage and the regions / tilts still missing on ``stream``
+    (None: silent), keeps each accepted frame pair in ``save_dir`` (a view folder, see module
+    docstring) and returns (accepted views, coverage, log of every attempt).  Gives up with
+    ``CalibrationError`` (too few views) after ``max_attempts`` candidates.
+    """
+    if n_views < 1:
+        raise CalibrationError(f"number of views {n_views} must be >= 1", code="too_few_views")
+    max_attempts = max_attempts or gate.options.max_attempts_factor * n_views
+    cov = Coverage(gate.image_size, gate.options.grid)
+    attempts: list[dict[str, Any]] = []
+    frames: list[tuple[str, np.ndarray, np.ndarray]] = []
+    k = 0
+    while len(gate.accepted) < n_views:
+        if k >= max_attempts:
+            reasons = {}
+            for a in attempts:
+                if not a["accepted"]:
+                    key = a["reason"].split(":")[0].split(" (")[0]
+                    reasons[key] = reasons.get(key, 0) + 1
+            raise CalibrationError(
+                f"too few views: {len(gate.accepted)} of {n_views} accepted after {k} attempts "
+                f"(rejections: {', '.join(f'{r} x{n}' for r, n in reasons.items()) or 'none'})",
+                code="too_few_views")
+        name = f"{len(gate.accepted):03d}"
+        left, right = grab()
+        view, why = gate.assess(np.asarray(left), np.asarray(right), name)
+        k += 1
+        rec = {"attempt": k, "accepted": view is not None, "reason": why, "name": name if view else None}
+        attempts.append(rec)
+        if view is not None:
+            gate.accepted.append(view)
+            cov.add(view, gate.tilt(view))
+            frames.append((name, np.asarray(left), np.asarray(right)))
+            if save_dir is not None:
+                _save_pair(Path(save_dir), name, left, right)
+        if stream is not None:
+            status = "ok" if view is not None else f"rejected: {why}"
+            hints = "; ".join(cov.missing()) or "coverage complete"
+            stream.write(f"\r{_bar(len(gate.accepted), n_views)} {len(gate.accepted)}/{n_views} views, "
+                         f"coverage {cov.fraction:.0%} | {status} | still missing: {hints}\n")
+            stream.flush()
+    if save_dir is not None:
+        _write_index(Path(save_dir), gate.board, gate.image_size, bit_depth, [f[0] for f in frames])
+    return gate.accepted, cov, attempts
+
+
+def _save_pair(d: Path, name: str, left: np.ndarray, right: np.ndarray) -> None:
+    for cam, img in (("left", left), ("right", right)):
+        (d / cam).mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(d / cam / f"{name}.png"), np.asarray(img)):
+            raise CalibrationError(f"cannot write {d / cam / f'{name}.png'}")
+
+
+def _write_index(d: Path, board: BoardSpec, size: tuple[int, int], bit_depth: int, names: list[str]) -> None:
+    doc = {"format": VIEWS_FORMAT, "version": 1, "board": board.to_dict(), "image_width": size[0],
+           "image_height": size[1], "bit_depth": bit_depth, "views": names}
+    tmp = d / ".views.json.tmp"
+    tmp.write_text(json.dumps(doc, indent=2))
+    os.replace(tmp, d / "views.json")
+
+
+def save_view_dir(d: str | os.PathLike[str], pairs: list[tuple[np.ndarray, np.ndarray]],
+                  board: BoardSpec = DEFAULT_BOARD, bit_depth: int = 10) -> Path:
+    """Write frame pairs as a view folder (names 000, 001, ...)."""
+    d = Path(d)
+    names = []
+    for i, (left, right) in enumerate(pairs):
+        names.append(f"{i:03d}")
+        _save_pair(d, names[-1], left, right)
+    h, w = np.asarray(pairs[0][0]).shape[:2]
+    _write_index(d, board, (w, h), bit_depth, names)
+    return d
+
+
+def load_view_dir(d: str | os.PathLike[str], board: BoardSpec | None = None
+                  ) -> tuple[list[tuple[str, np.ndarray, np.ndarray]], BoardSpec, tuple[int, int] | None]:
+    """Read a view folder: ([(name, left, right)], board, image size from views.json or None).
+
+    Without ``views.json`` the pairs are the PNG names present in both ``left/`` and ``right/``
+    and the board is ``board`` (or the default).  Raises CalibrationError naming the file for
+    a missing folder, an unpaired or unreadable image.
+    """
+    d = Path(d)
+    if not d.is_dir():
+        raise CalibrationError(f"{d}: view folder not found")
+    index = d / "views.json"
+    size = None
+    if index.is_file():
+        try:
+            doc = json.loads(index.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CalibrationError(f"{index}: not valid JSON ({exc})") from exc
+        if doc.get("format") != VIEWS_FORMAT:
+            raise CalibrationError(f"{index}: format is {doc.get('format')!r}, expected {VIEWS_FORMAT!r}")
+        names = [str(n) for n in doc.get("views", [])]
+        if board is None and doc.get("board"):
+            board = BoardSpec.from_dict(doc["board"])
+        if "image_width" in doc and "image_height" in doc:
+            size = (int(doc["image_width"]), int(doc["image_height"]))
+    else:
+        if not (d / "left").is_dir() or not (d / "right").is_dir():
+            raise CalibrationError(f"{d}: expected left/ and right/ image folders (or views.json)")
+        ln = {p.stem for p in (d / "left").glob("*.png")}
+        rn = {p.stem for p in (d / "right").glob("*.png")}
+        unpaired = sorted(ln ^ rn)
+        if unpaired:
+            raise CalibrationError(f"{d}: image(s) without a partner in the other camera: {', '.join(unpaired[:5])}")
+        names = sorted(ln)
+    if not names:
+        raise CalibrationError(f"{d}: no calibration views found", code="too_few_views")
+    out = []
+    for n in names:
+        pair = []
+        for cam in ("left", "right"):
+            p = d / cam / f"{n}.png"
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED) if p.is_file() else None
+            if img is None:
+                raise CalibrationError(f"{p}: missing or unreadable image")
+            pair.append(img)
+        out.append((n, pair[0], pair[1]))
+    return out, board or DEFAULT_BOARD, size

@@ -1,0 +1,442 @@
+"""Stereo calibration from ChArUco detections: intrinsics, extrinsics, outlier views, rectification.
+
+Units: mm for geometry (board squares, ``T``), px for image errors; frames as in
+:mod:`scanner.calib` (``x_right = R @ x_left + T``).
+
+Pipeline (:func:`solve`):
+
+1. Per view, intersect the corner ids seen by *both* cameras (``cv2.stereoCalibrate`` needs the
+   same object points in both images); views with fewer than ``min_corners`` common corners,
+   or whose corners are collinear, are dropped.
+2. Refuse inputs that cannot determine a calibration: fewer than ``min_views`` usable views
+   (``too few views``), or poses without enough tilt (fronto-parallel views leave the focal
+   length unobservable: ``degenerate poses``).
+3. Mono ``cv2.calibrateCameraExtended`` per camera (initial intrinsics and their standard
+   deviations: a focal length uncertain by more than ``max_focal_std`` is refused as
+   degenerate), then ``cv2.stereoCalibrateExtended`` refining everything jointly.
+4. Per-view outlier rejection: a view whose RMS error (worse camera) exceeds
+   ``outlier_factor`` x the median and ``outlier_floor_px`` is removed and the solve repeated.
+5. ``cv2.stereoRectify`` (R1, R2, P1, P2, Q) and the residual epipolar error of the corners
+   after rectification (row difference, px).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from calibration.charuco import DEFAULT_BOARD, BoardSpec, Detection
+from scanner.calib import ProjectorModel, StereoCalibration
+from scanner.errors import CalibrationError
+
+__all__ = [
+    "CalibrationResult",
+    "Rectification",
+    "SolveOptions",
+    "StereoView",
+    "compare_to_truth",
+    "distortion_difference_px",
+    "model_difference_px",
+    "model_difference_rotation_free_px",
+    "solve",
+    "view_tilt_deg",
+]
+
+log = logging.getLogger("scanner.calibration.solve")
+
+
+@dataclass
+class StereoView:
+    """One view: the board detected in the left and the right image (``name`` for reports)."""
+
+    name: str
+    left: Detection
+    right: Detection
+
+    def common(self) -> np.ndarray:
+        """Corner ids found in both images, sorted."""
+        return np.intersect1d(self.left.ids, self.right.ids)
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """Solver settings (errors in px, angles in degrees)."""
+
+    min_views: int = 8
+    min_corners: int = 8
+    min_tilted_views: int = 3
+    min_tilt_deg: float = 10.0
+    outlier_factor: float = 3.0
+    outlier_floor_px: float = 0.3
+    max_rejected_fraction: float = 0.3
+    max_focal_std: float = 0.005
+    #: corners whose residual exceeds this many sigma (robust, from the median) are dropped
+    #: once and the solve repeated; 0 disables
+    corner_outlier_sigma: float = 5.0
+    rational_model: bool = False
+    #: "mono_all": intrinsics from each camera's own calibration over every corner it saw
+    #: (more data: corners seen by one camera only count too), then fixed in the stereo solve;
+    #: "joint": refined jointly by stereoCalibrate over the common corners only.
+    intrinsics: str = "mono_all"
+
+
+@dataclass
+class Rectification:
+    """``cv2.stereoRectify`` output (alpha = 0) for the solved calibration."""
+
+    R1: np.ndarray
+    R2: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    Q: np.ndarray
+
+    def maps(self, calib: StereoCalibration) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+        """Remap tables (x, y float32) for the left and the right image."""
+        size = calib.image_size
+        m1 = cv2.initUndistortRectifyMap(calib.K1, calib.D1, self.R1, self.P1, size, cv2.CV_32FC1)
+        m2 = cv2.initUndistortRectifyMap(calib.K2, calib.D2, self.R2, self.P2, size, cv2.CV_32FC1)
+        return m1, m2
+
+
+@dataclass
+class CalibrationResult:
+    """A solved calibration with its diagnostics.
+
+    ``per_view``: one dict per input view: ``name``, ``used`` (bool), ``reason`` (why not),
+    ``corners`` (common corners), ``rms_left_px`` / ``rms_right_px`` (final model, NaN if the
+    view was never solvable), ``tilt_deg``.  ``rms_px``: stereo RMS reprojection error over the
+    used views; ``epipolar_rms_px``: row difference of matching corners after rectification.
+    """
+
+    calibration: StereoCalibration
+    rms_px: float
+    per_view: list[dict[str, Any]]
+    rectification: Rectification
+    epipolar_rms_px: float
+    focal_std: tuple[float, float]
+    views_used: list[StereoView] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        c = self.calibration
+        return {
+            "rms_px": self.rms_px,
+            "epipolar_rms_px": self.epipolar_rms_px,
+            "views_used": sum(1 for v in self.per_view if v["used"]),
+            "views_rejected": [{"name": v["name"], "reason": v["reason"]} for v in self.per_view
+                               if not v["used"]],
+            "fx1": float(c.K1[0, 0]), "fy1": float(c.K1[1, 1]),
+            "fx2": float(c.K2[0, 0]), "fy2": float(c.K2[1, 1]),
+            "baseline_mm": c.baseline_mm,
+            "focal_rel_std": list(self.focal_std),
+            "calibration_id": c.calibration_id,
+        }
+
+
+def _guess_K(size: tuple[int, int]) -> np.ndarray:
+    w, h = size
+    f = 0.9 * w
+    return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+
+
+def view_tilt_deg(obj: np.ndarray, img: np.ndarray, size: tuple[int, int], K: np.ndarray | None = None) -> float:
+    """Board tilt against the optical axis (degrees) from a PnP solve with rough intrinsics
+    (focal 0.9 x width unless ``K`` is given): only needs to tell square-on from tilted views."""
+    K = _guess_K(size) if K is None else K
+    ok, rvec, _ = cv2.solvePnP(obj.astype(np.float64), img.astype(np.float64), K, None,
+                               flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
+        return float("nan")
+    R, _ = cv2.Rodrigues(rvec)
+    return math.degrees(math.acos(min(1.0, abs(float(R[2, 2])))))
+
+
+def _collinear(obj: np.ndarray) -> bool:
+    p = obj[:, :2] - obj[:, :2].mean(0)
+    s = np.linalg.svd(p, compute_uv=False)
+    return bool(s[-1] < 1e-6 * max(s[0], 1e-12) or s[-1] < 5.0)
+
+
+def _view_rms(obj, img, rvec, tvec, K, D) -> float:
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, D)
+    return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img.reshape(-1, 2)) ** 2, axis=1))))
+
+
+def _prune_corners(usable: list, mono_pts: list, active: list[int], rvecs: Any, tvecs: Any,
+                   K1: np.ndarray, D1: np.ndarray, K2: np.ndarray, D2: np.ndarray, R: np.ndarray,
+                   T: np.ndarray, objp_all: np.ndarray, opt: SolveOptions, per_view: list[dict[str, Any]]) -> int:
+    """Drop corners with a residual above ``opt.corner_outlier_sigma`` robust sigmas (in either
+    camera) from the stereo and mono point lists, in place; returns how many were dropped."""
+    res = []
+    for j, k in enumerate(active):
+        _i, _v, o, a, b = usable[k]
+        Rl, _ = cv2.Rodrigues(np.asarray(rvecs[j]))
+        tl = np.asarray(tvecs[j]).ravel()
+        pa, _ = cv2.projectPoints(o, rvecs[j], tl, K1, D1)
+        rv2, _ = cv2.Rodrigues(R @ Rl)
+        pb, _ = cv2.projectPoints(o, rv2, R @ tl + np.asarray(T).ravel(), K2, D2)
+        ea = np.linalg.norm(pa.reshape(-1, 2) - a.reshape(-1, 2), axis=1)
+        eb = np.linalg.norm(pb.reshape(-1, 2) - b.reshape(-1, 2), axis=1)
+        res.append(np.maximum(ea, eb))
+    sigma = float(np.median(np.concatenate(res))) / 1.1774  # Rayleigh median -> sigma
+    thr = opt.corner_outlier_sigma * max(sigma, 1e-3)
+    dropped = 0
+    for j, k in enumerate(active):
+        keep = res[j] <= thr
+        if keep.all() or keep.sum() < opt.min_corners:
+            continue
+        i, v, o, a, b = usable[k]
+        ids = v.common()
+        bad_ids = set(ids[~keep].tolist()) if ids.size == keep.size else set()
+        usable[k] = (i, v, o[keep], a[keep], b[keep])
+        per_view[i]["corners_dropped"] = int((~keep).sum())
+        dropped += int((~keep).sum())
+        if bad_ids:
+            new = []
+            for det in (v.left, v.right):
+                m = np.array([int(x) not in bad_ids for x in det.ids], bool)
+                new.append((objp_all[det.ids[m]].astype(np.float32), det.corners[m].astype(np.float32)))
+            mono_pts[k] = (new[0], new[1])
+    log.info("dropped %d outlier corners (> %.3f px)", dropped, thr)
+    return dropped
+
+
+def solve(views: list[StereoView], image_size: tuple[int, int], board: BoardSpec = DEFAULT_BOARD,
+          options: SolveOptions | None = None, *, projector: ProjectorModel | None = None,
+          metadata: dict[str, str] | None = None) -> CalibrationResult:
+    """Calibrate the stereo pair from ``views`` (see the module docstring).
+
+    ``image_size`` is (width, height) px; ``projector`` (kept as given) and ``metadata`` are
+    copied into the result.  Raises :class:`CalibrationError` naming the problem when the views
+    cannot give a trustworthy calibration.
+    """
+    opt = options or SolveOptions()
+    size = (int(image_size[0]), int(image_size[1]))
+    objp_all = board.object_points()
+    per_view: list[dict[str, Any]] = []
+    usable: list[tuple[int, StereoView, np.ndarray, np.ndarray, np.ndarray]] = []
+    mono_pts: list[tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]] = []
+    for v in views:
+        ids = v.common()
+        rec: dict[str, Any] = {"name": v.name, "used": False, "reason": "", "corners": int(ids.size),
+                               "left_corners": v.left.count, "right_corners": v.right.count,
+                               "rms_left_px": float("nan"), "rms_right_px": float("nan"),
+                               "tilt_deg": float("nan"), "corners_dropped": 0}
+        per_view.append(rec)
+        if ids.size < opt.min_corners:
+            rec["reason"] = (f"only {ids.size} corners seen by both cameras (need {opt.min_corners})"
+                             if v.left.count and v.right.count else
+                             "board not found in " + ("both images" if not v.left.count and not v.right.count
+                                                      else "the left image" if not v.left.count
+                                                      else "the right image"))
+            continue
+        obj = objp_all[ids].astype(np.float32)
+        if _collinear(obj.astype(np.float64)):
+            rec["reason"] = "corners are (nearly) collinear"
+            continue
+        il = v.left.subset(ids).astype(np.float32)
+        ir = v.right.subset(ids).astype(np.float32)
+        rec["tilt_deg"] = view_tilt_deg(obj, il, size)
+        usable.append((len(per_view) - 1, v, obj, il, ir))
+        mono_pts.append(((objp_all[v.left.ids].astype(np.float32), v.left.corners.astype(np.float32)),
+                         (objp_all[v.right.ids].astype(np.float32), v.right.corners.astype(np.float32))))
+
+    if len(usable) < opt.min_views:
+        raise CalibrationError(
+            f"too few views: {len(usable)} usable stereo view(s) of the board out of {len(views)}, "
+            f"need at least {opt.min_views} (each with >= {opt.min_corners} corners seen by both cameras)",
+            code="too_few_views")
+    tilts = np.array([per_view[i]["tilt_deg"] for i, *_ in usable])
+    n_tilted = int(np.sum(tilts >= opt.min_tilt_deg))
+    if n_tilted < opt.min_tilted_views:
+        raise CalibrationError(
+            f"degenerate poses: only {n_tilted} view(s) tilt the board by >= {opt.min_tilt_deg:.0f} deg "
+            f"(max tilt {np.nanmax(tilts):.1f} deg); fronto-parallel views cannot determine the focal "
+            f"length: tilt the board 20-45 deg in different directions", code="degenerate_poses")
+
+    flags = cv2.CALIB_RATIONAL_MODEL if opt.rational_model else 0
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    active = list(range(len(usable)))
+    max_reject = int(opt.max_rejected_fraction * len(usable))
+    rejected: dict[int, str] = {}
+    pruned = False
+    while True:
+        obj = [usable[k][2] for k in active]
+        il = [usable[k][3] for k in active]
+        ir = [usable[k][4] for k in active]
+        stds = []
+        mono = []
+        for cam, pts in enumerate((il, ir)):
+            if opt.intrinsics == "mono_all":
+                mo = [mono_pts[k][cam][0] for k in active]
+                mp = [mono_pts[k][cam][1] for k in active]
+            else:
+                mo, mp = obj, pts
+            try:
+                rms, K, D, _rv, _tv, std_in, _se, _pve = cv2.calibrateCameraExtended(
+                    mo, mp, size, None, None, flags=flags, criteria=crit)
+            except cv2.error as exc:
+                raise CalibrationError(f"mono calibration failed: {exc.err}") from exc
+            std_in = np.asarray(std_in).ravel()
+            stds.append(max(std_in[0] / K[0, 0], std_in[1] / K[1, 1]))
+            mono.append((K, D))
+        if max(stds) > opt.max_focal_std or not all(np.all(np.isfinite(m[0])) for m in mono):
+            raise CalibrationError(
+                f"degenerate poses: the focal length is undetermined (relative std "
+                f"{max(stds):.2%}); add views with the board tilted in different directions",
+                code="degenerate_poses")
+        try:
+            (rms, K1, D1, K2, D2, R, T, _E, _F, rvecs, tvecs, pve) = cv2.stereoCalibrateExtended(
+                obj, il, ir, mono[0][0], mono[0][1], mono[1][0], mono[1][1], size, None, None,
+                flags=flags | (cv2.CALIB_FIX_INTRINSIC if opt.intrinsics == "mono_all"
+                               else cv2.CALIB_USE_INTRINSIC_GUESS), criteria=crit)
+        except cv2.error as exc:
+            raise CalibrationError(f"stereo calibration failed: {exc.err}") from exc
+        pve = np.asarray(pve).reshape(-1, 2)
+        worst = pve.max(axis=1)
+        med = float(np.median(worst))
+        limit = max(opt.outlier_factor * med, opt.outlier_floor_px)
+        bad = [active[j] for j in np.argsort(-worst) if worst[j] > limit]
+        if not bad or len(rejected) >= max_reject or len(active) - 1 < opt.min_views:
+            if pruned or opt.corner_outlier_sigma <= 0:
+                break
+            pruned = True
+            n_drop = _prune_corners(usable, mono_pts, active, rvecs, tvecs, K1, D1, K2, D2, R, T,
+                                    objp_all, opt, per_view)
+            if n_drop == 0:
+                break
+            continue
+        k = bad[0]  # drop the single worst view and solve again
+        rejected[k] = f"outlier: {worst[active.index(k)]:.3f} px > {limit:.3f} px (3x median)"
+        log.info("rejecting view %s: %s", usable[k][1].name, rejected[k])
+        active.remove(k)
+
+    if not (np.all(np.isfinite(K1)) and np.all(np.isfinite(T)) and np.isfinite(rms)):
+        raise CalibrationError("stereo calibration diverged (non-finite result)")
+    for j, k in enumerate(active):
+        rec = per_view[usable[k][0]]
+        rec["used"] = True
+        rec["rms_left_px"], rec["rms_right_px"] = float(pve[j, 0]), float(pve[j, 1])
+    R2w = np.asarray(R)
+    for k, why in rejected.items():
+        i, v, o, a, b = usable[k]
+        rec = per_view[i]
+        rec["reason"] = why
+        # errors of the rejected view under the final model (pose from the left camera)
+        ok, rv, tv = cv2.solvePnP(o, a, K1, D1)
+        if ok:
+            rec["rms_left_px"] = _view_rms(o, a, rv, tv, K1, D1)
+            Rl, _ = cv2.Rodrigues(rv)
+            rv2, _ = cv2.Rodrigues(R2w @ Rl)
+            rec["rms_right_px"] = _view_rms(o, b, rv2, R2w @ tv.ravel() + np.asarray(T).ravel(), K2, D2)
+
+    meta = {"date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "rms_px": f"{rms:.4f}", "views": str(len(active)),
+            "board": f"{board.squares_x}x{board.squares_y} {board.square_mm}mm/{board.marker_mm}mm "
+                     f"{board.dictionary}{' legacy' if board.legacy else ''}",
+            "source": "scanner calibrate (ChArUco)"}
+    meta.update(metadata or {})
+    calib = StereoCalibration(size[0], size[1], K1, np.asarray(D1).ravel(), K2, np.asarray(D2).ravel(),
+                              R, np.asarray(T).ravel(), projector, meta)
+    R1, R2r, P1, P2, Q, _r1, _r2 = cv2.stereoRectify(calib.K1, calib.D1, calib.K2, calib.D2, size,
+                                                      calib.R, calib.T.reshape(3, 1), alpha=0)
+    rect = Rectification(R1, R2r, P1, P2, Q)
+    dys = []
+    for k in active:
+        _, _, _o, a, b = usable[k]
+        ua = cv2.undistortPoints(a.reshape(-1, 1, 2), calib.K1, calib.D1, R=R1, P=P1).reshape(-1, 2)
+        ub = cv2.undistortPoints(b.reshape(-1, 1, 2), calib.K2, calib.D2, R=R2r, P=P2).reshape(-1, 2)
+        dys.append(ua[:, 1] - ub[:, 1])
+    epi = float(np.sqrt(np.mean(np.concatenate(dys) ** 2)))
+    return CalibrationResult(calib, float(rms), per_view, rect, epi, (float(stds[0]), float(stds[1])),
+                             [usable[k][1] for k in active])
+
+
+def _grid(size: tuple[int, int], step: int) -> np.ndarray:
+    w, h = size
+    us = np.unique(np.r_[np.arange(0, w, step), w - 1]).astype(np.float64)
+    vs = np.unique(np.r_[np.arange(0, h, step), h - 1]).astype(np.float64)
+    u, v = np.meshgrid(us, vs)
+    return np.stack([u.ravel(), v.ravel()], axis=1)
+
+
+def model_difference_px(K_true: np.ndarray, D_true: np.ndarray, K_est: np.ndarray, D_est: np.ndarray,
+                        size: tuple[int, int], step: int = 8) -> np.ndarray:
+    """Pixel distance between where the true and the estimated lens model image the same ray,
+    on a dense grid (every ``step`` px, image border included) over the whole image.  Returns
+    the (n,) distances in px (ray through each grid pixel under the true model, re-imaged with
+    the estimate)."""
+    pts = _grid(size, step)
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    rays = cv2.undistortPoints(pts.reshape(-1, 1, 2), K_true, D_true, criteria=crit).reshape(-1, 2)
+    obj = np.concatenate([rays, np.ones((len(rays), 1))], axis=1)
+    est, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), K_est, D_est)
+    return np.linalg.norm(est.reshape(-1, 2) - pts, axis=1)
+
+
+def _rays(pts: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    xy = cv2.undistortPoints(pts.reshape(-1, 1, 2), K, D, criteria=crit).reshape(-1, 2)
+    return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+
+
+def distortion_difference_px(K_true: np.ndarray, D_true: np.ndarray, K_est: np.ndarray, D_est: np.ndarray,
+                             size: tuple[int, int], step: int = 8) -> np.ndarray:
+    """Difference of the two lens-distortion corrections, in px, on a dense grid over the whole
+    image: at each pixel p, ``|(p - K_e undist_e(p)) - (p - K_t undist_t(p))|``, the displacement
+    each model's distortion applies there (the pinhole part is taken out of each model)."""
+    pts = _grid(size, step)
+    ide = _rays(pts, K_est, D_est) @ K_est.T
+    idt = _rays(pts, K_true, D_true) @ K_true.T
+    return np.linalg.norm(ide[:, :2] - idt[:, :2], axis=1)
+
+
+def model_difference_rotation_free_px(K_true: np.ndarray, D_true: np.ndarray, K_est: np.ndarray,
+                                      D_est: np.ndarray, size: tuple[int, int], step: int = 8) -> np.ndarray:
+    """Like :func:`model_difference_px` after the best rotation of the camera frame (Kabsch on the
+    rays): a principal-point error traded against the camera's orientation (a near gauge freedom
+    that the extrinsics absorb) is taken out, lens errors are not."""
+    pts = _grid(size, step)
+    rt = _rays(pts, K_true, D_true)
+    re_ = _rays(pts, K_est, D_est)
+    a = rt / np.linalg.norm(rt, axis=1, keepdims=True)
+    b = re_ / np.linalg.norm(re_, axis=1, keepdims=True)
+    U, _, Vt = np.linalg.svd(a.T @ b)
+    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    Rb = (U @ S @ Vt).T
+    est, _ = cv2.projectPoints(rt @ Rb.T, np.zeros(3), np.zeros(3), K_est, D_est)
+    return np.linalg.norm(est.reshape(-1, 2) - pts, axis=1)
+
+
+def compare_to_truth(est: StereoCalibration, truth: StereoCalibration, step: int = 8) -> dict[str, float]:
+    """Errors of ``est`` against the simulator's true rig, on a dense grid (``step`` px) over the
+    whole image: relative focal errors, baseline error, rotation error (deg), principal point
+    errors (px), the distortion difference (px, :func:`distortion_difference_px`), the full
+    lens-model difference (px, :func:`model_difference_px`) and the same up to a camera
+    rotation (:func:`model_difference_rotation_free_px`)."""
+    size = truth.image_size
+    out: dict[str, float] = {}
+    rel = []
+    for tag, Kt, Dt, Ke, De in (("left", truth.K1, truth.D1, est.K1, est.D1),
+                                ("right", truth.K2, truth.D2, est.K2, est.D2)):
+        rel += [abs(Ke[0, 0] / Kt[0, 0] - 1), abs(Ke[1, 1] / Kt[1, 1] - 1)]
+        out[f"principal_point_error_{tag}_px"] = float(np.hypot(*(Ke[:2, 2] - Kt[:2, 2])))
+        out[f"distortion_diff_max_{tag}_px"] = float(distortion_difference_px(Kt, Dt, Ke, De, size, step).max())
+        out[f"model_diff_max_{tag}_px"] = float(model_difference_px(Kt, Dt, Ke, De, size, step).max())
+        out[f"model_diff_rotfree_max_{tag}_px"] = float(
+            model_difference_rotation_free_px(Kt, Dt, Ke, De, size, step).max())
+    dR = est.R @ truth.R.T
+    ang = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(dR) - 1) / 2))))
+    out.update({
+        "focal_rel_error_max": float(max(rel)),
+        "baseline_rel_error": float(abs(est.baseline_mm / truth.baseline_mm - 1)),
+        "baseline_mm": est.baseline_mm, "baseline_true_mm": truth.baseline_mm,
+        "T_error_mm": float(np.linalg.norm(est.T - truth.T)),
+        "rotation_error_deg": ang,
+    })
+    return out

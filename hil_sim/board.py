@@ -1,0 +1,368 @@
+"""A ChArUco calibration board scene: a printed plane at an arbitrary pose, flood-lit by the
+projector (all-on), seen through the rig's camera models and the scans' sensor noise.
+
+Geometry (mm): a board pose ``(R, t)`` maps board coordinates (see
+:mod:`calibration.charuco`) into the left camera frame, ``x_left = R @ x_board + t``.  Each
+camera pixel (OpenCV centres on integers) is supersampled ``S x S`` times over its footprint:
+the ray through each sub-sample is undistorted exactly (``cv2.undistortPoints`` iterated to
+convergence at pixel centres, first-order Taylor expansion across the pixel), intersected with
+the board plane and the printed texture sampled bilinearly there, so corners are integrated
+over the pixel area rather than point-sampled (no aliasing bias in the corner positions).
+
+Photometry: Lambertian print (white reflectance 0.85, black 0.05), irradiance from the
+projector treated as a point source with its own frustum (pixels outside it get only ambient),
+``cos(incidence) / r^2`` falloff, ambient IR, a Gaussian camera blur, then
+:class:`hil_sim.sensor.SensorModel` (shot noise, read noise, ADC).  Everything is
+deterministic under the seed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numba import njit, prange
+
+from calibration.charuco import DEFAULT_BOARD, BoardSpec
+from hil_sim.sensor import SensorModel
+from scanner.calib import StereoCalibration
+from scanner.errors import ParameterError
+
+__all__ = [
+    "BoardFrameSource",
+    "BoardPose",
+    "BoardScene",
+    "random_poses",
+]
+
+log = logging.getLogger("hil_sim.board")
+
+WHITE = 0.85
+BLACK = 0.05
+
+
+@dataclass(frozen=True)
+class BoardPose:
+    """Board-to-left-camera transform: ``x_left = R @ x_board + t`` (t in mm)."""
+
+    R: np.ndarray
+    t: np.ndarray
+
+    def in_camera(self, R_cam: np.ndarray, T_cam: np.ndarray) -> BoardPose:
+        """The same pose in a camera with ``x_cam = R_cam @ x_left + T_cam``."""
+        return BoardPose(R_cam @ self.R, R_cam @ self.t + T_cam)
+
+    @property
+    def tilt_deg(self) -> float:
+        """Angle between the board normal and the left optical axis (degrees)."""
+        return math.degrees(math.acos(min(1.0, abs(float(self.R[2, 2])))))
+
+
+def _undistorted_grid(K: np.ndarray, D: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, ...]:
+    """Normalised ray coordinates (x, y) at every pixel centre and their pixel Jacobian."""
+    w, h = size
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-9)
+    und = cv2.undistortPoints(pts, K, D, criteria=crit).reshape(h, w, 2)
+    # check the inversion: re-project a sparse subset, must land on the pixel centres
+    sub = und[::37, ::41].reshape(-1, 2)
+    obj = np.concatenate([sub, np.ones((len(sub), 1))], axis=1)
+    back, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), K, D)
+    err = np.abs(back.reshape(-1, 2) - np.stack([u[::37, ::41].ravel(), v[::37, ::41].ravel()], 1)).max()
+    if err > 1e-3:
+        raise ParameterError(f"lens model cannot be inverted over the image (residual {err:.2g} px)")
+    x, y = und[..., 0].copy(), und[..., 1].copy()
+    jac = np.empty((h, w, 4))
+    jac[..., 0] = np.gradient(x, axis=1)  # dx/du
+    jac[..., 1] = np.gradient(x, axis=0)  # dx/dv
+    jac[..., 2] = np.gradient(y, axis=1)  # dy/du
+    jac[..., 3] = np.gradient(y, axis=0)  # dy/dv
+    return x, y, jac
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _render_plane(xn, yn, jac, R, t, tex, px_per_mm, margin_mm, proj_R, proj_t, proj_c, proj_f,
+                  proj_pp, proj_size, flood, ambient, background, ss, out):  # pragma: no cover - numba
+    h, w = xn.shape
+    n0, n1, n2 = R[0, 2], R[1, 2], R[2, 2]
+    nt = n0 * t[0] + n1 * t[1] + n2 * t[2]
+    th, tw = tex.shape
+    inv = 1.0 / (ss * ss)
+    for v in prange(h):
+        for u in range(w):
+            acc = 0.0
+            for a in range(ss):
+                dv = (a + 0.5) / ss - 0.5
+                for b in range(ss):
+                    du = (b + 0.5) / ss - 0.5
+                    x = xn[v, u] + jac[v, u, 0] * du + jac[v, u, 1] * dv
+                    y = yn[v, u] + jac[v, u, 2] * du + jac[v, u, 3] * dv
+                    den = n0 * x + n1 * y + n2
+                    if abs(den) < 1e-12:
+                        acc += background
+                        continue
+                    s = nt / den
+                    if s <= 0.0:
+                        acc += background
+                        continue
+                    px, py, pz = s * x, s * y, s
+                    q0, q1, q2 = px - t[0], py - t[1], pz - t[2]
+                    bx = R[0, 0] * q0 + R[1, 0] * q1 + R[2, 0] * q2
+                    by = R[0, 1] * q0 + R[1, 1] * q1 + R[2, 1] * q2
+                    fu = (bx + margin_mm) * px_per_mm - 0.5
+                    fv = (by + margin_mm) * px_per_mm - 0.5
+                    if fu < 0.0 or fv < 0.0 or fu >= tw - 1 or fv >= th - 1:
+                        acc += background
+                        continue
+                    iu, iv = int(fu), int(fv)
+                    au, av = fu - iu, fv - iv
+                    g = ((1 - av) * ((1 - au) * tex[iv, iu] + au * tex[iv, iu + 1])
+                         + av * ((1 - au) * tex[iv + 1, iu] + au * tex[iv + 1, iu + 1]))
+                    # projector irradiance: point source at proj_c (this camera's frame)
+                    lx, ly, lz = proj_c[0] - px, proj_c[1] - py, proj_c[2] - pz
+                    r2 = lx * lx + ly * ly + lz * lz
+                    r = math.sqrt(r2)
+                    cosi = abs(n0 * lx + n1 * ly + n2 * lz) / r
+                    # inside the projector's frustum?
+                    xp = proj_R[0, 0] * px + proj_R[0, 1] * py + proj_R[0, 2] * pz + proj_t[0]
+                    yp = proj_R[1, 0] * px + proj_R[1, 1] * py + proj_R[1, 2] * pz + proj_t[1]
+                    zp = proj_R[2, 0] * px + proj_R[2, 1] * py + proj_R[2, 2] * pz + proj_t[2]
+                    lit = 0.0
+                    if zp > 0:
+                        up = proj_f[0] * xp / zp + proj_pp[0]
+                        vp = proj_f[1] * yp / zp + proj_pp[1]
+                        # distance inside the projector's field, soft edge (vignetting) over
+                        # 5% of its width
+                        e = min(up + 0.5, proj_size[0] - 0.5 - up, vp + 0.5, proj_size[1] - 0.5 - vp)
+                        e /= 0.05 * proj_size[0]
+                        if e >= 1.0:
+                            lit = 1.0
+                        elif e > 0.0:
+                            lit = e * e * (3.0 - 2.0 * e)
+                    acc += g * (flood * lit * cosi * (400.0 * 400.0) / r2 + ambient)
+            out[v, u] = acc * inv
+
+
+class BoardScene:
+    """Renders the board at given poses for both cameras of ``rig``.
+
+    ``flood_photons``: photons per pixel per exposure from a white (reflectance 1) surface
+    facing the projector at 400 mm (its field has a soft, vignetted edge); ``ambient_photons``:
+    room light on a white surface (calibration is done in a lit room: it keeps the parts of
+    the image outside the projector's narrower field usable, as on the real unit);
+    ``blur_sigma_px``: camera blur (Gaussian sigma, px); ``supersample``: sub-samples per pixel
+    side.  The default exposure puts a frontal white square at 300 mm just below full well.
+    """
+
+    def __init__(self, rig: StereoCalibration, board: BoardSpec = DEFAULT_BOARD, *,
+                 sensor: SensorModel | None = None, flood_photons: float | None = None,
+                 ambient_photons: float = 5000.0, background_photons: float = 600.0,
+                 blur_sigma_px: float = 0.6, supersample: int = 5, texture_px_per_mm: float = 10.0,
+                 noise: float = 1.0) -> None:
+        if not (1 <= supersample <= 16):
+            raise ParameterError(f"supersample {supersample} must be in [1, 16]")
+        if rig.projector is None:
+            raise ParameterError("the board scene needs a rig with a projector block (flood light)")
+        self.rig = rig
+        self.board = board
+        self.sensor = sensor or SensorModel()
+        if noise != 1.0:
+            s = self.sensor
+            self.sensor = SensorModel(s.full_well_e, s.read_noise_e * noise, s.quantum_efficiency,
+                                      s.dark_current_e, s.bit_depth, s.black_level_dn)
+        if flood_photons is None:
+            full = 0.92 * self.sensor.full_well_e / self.sensor.quantum_efficiency / WHITE
+            flood_photons = (full - ambient_photons) * (300.0 / 400.0) ** 2
+        self.flood = float(flood_photons)
+        self.ambient = float(ambient_photons)
+        self.background = float(background_photons)
+        self.blur = float(blur_sigma_px)
+        self.ss = int(supersample)
+        img, margin = board.texture(texture_px_per_mm)
+        self.texture = (BLACK + (WHITE - BLACK) * img.astype(np.float32) / 255.0).astype(np.float32)
+        self.tex_ppm = float(texture_px_per_mm)
+        self.margin_mm = float(margin)
+        self.object_points = board.object_points()
+        self._grids: dict[int, tuple[np.ndarray, ...]] = {}
+
+    # camera 0 = left, 1 = right
+    def _camera(self, cam: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(K, D, R_cam_from_left, T_cam_from_left)."""
+        r = self.rig
+        if cam == 0:
+            return r.K1, r.D1, np.eye(3), np.zeros(3)
+        return r.K2, r.D2, r.R, r.T
+
+    def _grid(self, cam: int) -> tuple[np.ndarray, ...]:
+        if cam not in self._grids:
+            K, D, _, _ = self._camera(cam)
+            self._grids[cam] = _undistorted_grid(K, D, self.rig.image_size)
+        return self._grids[cam]
+
+    def photons(self, pose: BoardPose, cam: int) -> np.ndarray:
+        """Mean photons per pixel (float64, H x W) for camera ``cam`` (0 left, 1 right)."""
+        _, _, Rc, Tc = self._camera(cam)
+        p = pose.in_camera(Rc, Tc)
+        proj = self.rig.projector
+        assert proj is not None
+        # projector frame from this camera's frame: x_p = RP R_c^T (x_c - T_c) + TP
+        proj_R = proj.R @ Rc.T
+        proj_t = proj.T - proj_R @ Tc
+        proj_c = -proj_R.T @ proj_t
+        xn, yn, jac = self._grid(cam)
+        out = np.empty(xn.shape)
+        _render_plane(xn, yn, jac, np.ascontiguousarray(p.R), np.ascontiguousarray(p.t), self.texture,
+                      self.tex_ppm, self.margin_mm, np.ascontiguousarray(proj_R), proj_t, proj_c,
+                      np.array([proj.K[0, 0], proj.K[1, 1]]), np.array([proj.K[0, 2], proj.K[1, 2]]),
+                      np.array([float(proj.width), float(proj.height)]), self.flood, self.ambient,
+                      self.background, self.ss, out)
+        if self.blur > 0:
+            out = cv2.GaussianBlur(out, (0, 0), self.blur)
+        return out
+
+    def render(self, pose: BoardPose, rng: np.random.Generator | int) -> tuple[np.ndarray, np.ndarray]:
+        """One flood-lit frame per camera: (left, right) raw uint16 (H x W)."""
+        if not isinstance(rng, np.random.Generator):
+            rng = np.random.default_rng(rng)
+        return (self.sensor.expose(self.photons(pose, 0), rng),
+                self.sensor.expose(self.photons(pose, 1), rng))
+
+    def true_corners(self, pose: BoardPose, cam: int, margin_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(ids, pixels) of the board corners in front of camera ``cam`` and inside the image."""
+        K, D, Rc, Tc = self._camera(cam)
+        p = pose.in_camera(Rc, Tc)
+        Xc = self.object_points @ p.R.T + p.t
+        rvec, _ = cv2.Rodrigues(p.R)
+        uv, _ = cv2.projectPoints(self.object_points, rvec, p.t, K, D)
+        uv = uv.reshape(-1, 2)
+        w, h = self.rig.image_size
+        ok = ((Xc[:, 2] > 1.0) & (uv[:, 0] >= margin_px) & (uv[:, 1] >= margin_px)
+              & (uv[:, 0] <= w - 1 - margin_px) & (uv[:, 1] <= h - 1 - margin_px))
+        return np.nonzero(ok)[0].astype(np.int32), uv[ok]
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    R, _ = cv2.Rodrigues(np.asarray(axis, np.float64) / np.linalg.norm(axis) * angle)
+    return R
+
+
+def _edge_biased(f: float, power: float) -> float:
+    """Map a uniform fraction in [0, 1] so that values crowd towards 0 and 1 (power < 1)."""
+    z = 2.0 * f - 1.0
+    return 0.5 + 0.5 * math.copysign(abs(z) ** power, z)
+
+
+def random_poses(scene: BoardScene, n: int, seed: int = 0, *, distance_mm: tuple[float, float] = (300.0, 600.0),
+                 tilt_deg: tuple[float, float] = (15.0, 50.0), roll_deg: float = 30.0,
+                 fronto_parallel: bool = False, min_common: int = 20, edge_bias: float = 0.6,
+                 anchor_reach: float = 0.9) -> list[BoardPose]:
+    """``n`` varied hand-held board poses, deterministic under ``seed``.
+
+    A point of the board (near its edge on the side of the image edge the target is near) is
+    aimed at stratified targets over the whole left image (a shuffled grid, so corners and
+    edges are covered), at stratified distances in ``distance_mm``, tilted by an
+    angle in ``tilt_deg`` about a random in-plane axis and rolled by up to ``roll_deg``.  Poses
+    where fewer than ``min_common`` corners are visible to both cameras, or the board is seen
+    too obliquely (over 65 degrees from either camera), are redrawn.  ``fronto_parallel`` gives
+    the degenerate set (board square to the optical axis, no tilt), for testing rejection.
+    """
+    if n < 1:
+        raise ParameterError(f"number of poses {n} must be >= 1")
+    rng = np.random.default_rng(seed)
+    w, h = scene.rig.image_size
+    bw, bh = scene.board.size_mm
+    centre = np.array([bw / 2, bh / 2, 0.0])
+    g = max(2, math.ceil(math.sqrt(n)))
+    cells = [(i, j) for i in range(g) for j in range(g)]
+    poses: list[BoardPose] = []
+    k = 0
+    attempts = 0
+    while len(poses) < n:
+        attempts += 1
+        if attempts > 200 * n:
+            raise ParameterError("cannot place the board: working volume and image too small for it")
+        if k % len(cells) == 0:
+            rng.shuffle(cells)
+        ci, cj = cells[k % len(cells)]
+        frac = (len(poses) + rng.uniform()) / n
+        dist = distance_mm[0] + (distance_mm[1] - distance_mm[0]) * ((frac * 7.31) % 1.0)
+        fu = _edge_biased((cj + rng.uniform()) / g, edge_bias)
+        fv = _edge_biased((ci + rng.uniform()) / g, edge_bias)
+        tu, tv = fu * (w - 1), fv * (h - 1)
+        # anchor the board at a point towards its own edge on the side of the image edge the
+        # target is near, so views near the image border still put corners into the border
+        anchor = np.array([bw * (0.5 + anchor_reach * (fu - 0.5)), bh * (0.5 + anchor_reach * (fv - 0.5)), 0.0])
+        # aim alternately through the left and the right camera so both images' borders fill
+        Ka, Da, Ra, Ta = scene._camera(k % 2)
+        ray = cv2.undistortPoints(np.array([[[tu, tv]]]), Ka, Da).reshape(2)
+        C = Ra.T @ (np.array([ray[0], ray[1], 1.0]) * dist - Ta)
+        roll = math.radians(rng.uniform(-roll_deg, roll_deg))
+        R = _rotation(np.array([0.0, 0.0, 1.0]), roll) if roll != 0 else np.eye(3)
+        if not fronto_parallel:
+            phi = rng.uniform(0, 2 * math.pi)
+            tilt = math.radians(rng.uniform(*tilt_deg))
+            R = _rotation(np.array([math.cos(phi), math.sin(phi), 0.0]), tilt) @ R
+        t = C - R @ anchor
+        pose = BoardPose(R, t)
+        ok = True
+        common = None
+        for cam in (0, 1):
+            _, _, Rc, Tc = scene._camera(cam)
+            pc = pose.in_camera(Rc, Tc)
+            view = pc.R @ centre + pc.t
+            cos_view = abs(float(pc.R[:, 2] @ view)) / float(np.linalg.norm(view))
+            if cos_view < math.cos(math.radians(65.0)):
+                ok = False
+                break
+            ids, _ = scene.true_corners(pose, cam, margin_px=8.0)
+            common = set(ids.tolist()) if common is None else common & set(ids.tolist())
+        k += 1
+        if not ok or common is None or len(common) < min_common:
+            continue
+        poses.append(pose)
+    return poses
+
+
+class BoardFrameSource:
+    """A person holding the board in front of the simulated unit: every flood-lit frame pair
+    shows the board at the next pose of :func:`random_poses` (seeded).
+
+    ``next_pair()`` renders the next view; ``render(img8, frame_index)`` is the sensor board's
+    frame-source hook (projector image in, both cameras out): the projector image's mean level
+    scales the flood (all-on = full flood, all-off = room light only).  ``poses`` grows as views
+    are drawn (ground truth for tests).
+    """
+
+    def __init__(self, rig: StereoCalibration, seed: int = 0, board: BoardSpec = DEFAULT_BOARD, *,
+                 noise: float = 1.0, fronto_parallel: bool = False, batch: int = 64, **scene_kw: object) -> None:
+        self.scene = BoardScene(rig, board, noise=noise, **scene_kw)  # type: ignore[arg-type]
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(self.seed + 7919)
+        self.fronto_parallel = fronto_parallel
+        self._all = random_poses(self.scene, batch, seed=self.seed, fronto_parallel=fronto_parallel)
+        self.poses: list[BoardPose] = []
+
+    def next_pose(self) -> BoardPose:
+        if len(self.poses) == len(self._all):
+            more = random_poses(self.scene, len(self._all), seed=self.seed + len(self._all),
+                                fronto_parallel=self.fronto_parallel)
+            self._all += more
+        p = self._all[len(self.poses)]
+        self.poses.append(p)
+        return p
+
+    def next_pair(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.scene.render(self.next_pose(), self.rng)
+
+    def render(self, img8: np.ndarray, frame_index: int) -> tuple[np.ndarray, np.ndarray]:
+        level = float(np.asarray(img8, np.float64).mean()) / 255.0
+        flood = self.scene.flood
+        try:
+            self.scene.flood = flood * level
+            return self.next_pair()
+        finally:
+            self.scene.flood = flood
