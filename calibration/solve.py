@@ -13,7 +13,9 @@ Pipeline (:func:`solve`):
    length unobservable: ``degenerate poses``).
 3. Mono ``cv2.calibrateCameraExtended`` per camera (initial intrinsics and their standard
    deviations: a focal length uncertain by more than ``max_focal_std`` is refused as
-   degenerate), then ``cv2.stereoCalibrateExtended`` refining everything jointly.
+   degenerate), then ``cv2.stereoCalibrateExtended`` refining everything jointly.  Single
+   corners with a residual over ``corner_outlier_sigma`` robust sigmas are dropped once and
+   the solve repeated.
 4. Per-view outlier rejection: a view whose RMS error (worse camera) exceeds
    ``outlier_factor`` x the median and ``outlier_floor_px`` is removed and the solve repeated.
 5. ``cv2.stereoRectify`` (R1, R2, P1, P2, Q) and the residual epipolar error of the corners
@@ -80,10 +82,11 @@ class SolveOptions:
     #: once and the solve repeated; 0 disables
     corner_outlier_sigma: float = 5.0
     rational_model: bool = False
-    #: "mono_all": intrinsics from each camera's own calibration over every corner it saw
-    #: (more data: corners seen by one camera only count too), then fixed in the stereo solve;
-    #: "joint": refined jointly by stereoCalibrate over the common corners only.
-    intrinsics: str = "mono_all"
+    #: "joint" (default): mono calibrations start stereoCalibrate, which refines intrinsics
+    #: and extrinsics together over the common corners (measured best on the simulator);
+    #: "mono_all": intrinsics from each camera's calibration over every corner it saw, then
+    #: fixed in the stereo solve.
+    intrinsics: str = "joint"
 
 
 @dataclass
@@ -301,16 +304,15 @@ def solve(views: list[StereoView], image_size: tuple[int, int], board: BoardSpec
         worst = pve.max(axis=1)
         med = float(np.median(worst))
         limit = max(opt.outlier_factor * med, opt.outlier_floor_px)
+        if not pruned and opt.corner_outlier_sigma > 0:
+            # single bad corners first (a view is not thrown away for one corner), then views
+            pruned = True
+            if _prune_corners(usable, mono_pts, active, rvecs, tvecs, K1, D1, K2, D2, R, T,
+                              objp_all, opt, per_view):
+                continue
         bad = [active[j] for j in np.argsort(-worst) if worst[j] > limit]
         if not bad or len(rejected) >= max_reject or len(active) - 1 < opt.min_views:
-            if pruned or opt.corner_outlier_sigma <= 0:
-                break
-            pruned = True
-            n_drop = _prune_corners(usable, mono_pts, active, rvecs, tvecs, K1, D1, K2, D2, R, T,
-                                    objp_all, opt, per_view)
-            if n_drop == 0:
-                break
-            continue
+            break
         k = bad[0]  # drop the single worst view and solve again
         rejected[k] = f"outlier: {worst[active.index(k)]:.3f} px > {limit:.3f} px (3x median)"
         log.info("rejecting view %s: %s", usable[k][1].name, rejected[k])
