@@ -36,6 +36,8 @@ __all__ = [
     "BoardPose",
     "BoardScene",
     "random_poses",
+    "register_sim_scenes",
+    "sim_frame_source",
 ]
 
 log = logging.getLogger("hil_sim.board")
@@ -366,3 +368,19 @@ class BoardFrameSource:
             return self.next_pair()
         finally:
             self.scene.flood = flood
+
+
+def sim_frame_source(*, scene: str, distance_mm: float, seed: int, noise: float,
+                     rig: StereoCalibration) -> BoardFrameSource:
+    """``sim://`` frame-source factory: ``scene=charuco`` (hand-held board, varied poses) or
+    ``scene=charuco_flat`` (board always square to the camera: a degenerate set)."""
+    return BoardFrameSource(rig, seed=seed, noise=noise, fronto_parallel=scene == "charuco_flat")
+
+
+def register_sim_scenes() -> None:
+    """Make ``sim://?scene=charuco`` (and ``charuco_flat``) serve the board (idempotent)."""
+    from hil_sim import device
+
+    for name in ("charuco", "charuco_flat"):
+        if device.FRAME_SOURCES.get(name) is not sim_frame_source:
+            device.register_frame_source(name, sim_frame_source)

@@ -56,6 +56,14 @@ def board_from_args(args: argparse.Namespace) -> Any:
                      args.dictionary or DEFAULT_BOARD.dictionary, bool(args.legacy_board))
 
 
+def prepare_device_url(url: str) -> None:
+    """The simulator's board scenes (``sim://?scene=charuco``) are plugged in on demand."""
+    if url.startswith("sim://") and "scene=charuco" in url:
+        from hil_sim.board import register_sim_scenes
+
+        register_sim_scenes()
+
+
 def _json_default(o: Any) -> Any:
     if isinstance(o, np.generic):
         return o.item()
@@ -101,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
         if args.device:
             import scanner
 
+            prepare_device_url(args.device)
             scanner_dev = scanner.open(args.device)
             try:
                 nominal = scanner_dev.calibration
