@@ -80,10 +80,10 @@ def _sharpness(img: np.ndarray, pts: np.ndarray, half: int = 5) -> float:
     for x, y in pts:
         xi, yi = round(x), round(y)
         if half <= xi < w - half and half <= yi < h - half:
-            patch = f[yi - half:yi + half + 1, xi - half:xi + half + 1]
+            patch = f[yi - half : yi + half + 1, xi - half : xi + half + 1]
             lo, hi = np.percentile(patch, (5, 95))
             if hi - lo > 1e-3:
-                vals.append(float(g[yi - half:yi + half + 1, xi - half:xi + half + 1].max() / (hi - lo)))
+                vals.append(float(g[yi - half : yi + half + 1, xi - half : xi + half + 1].max() / (hi - lo)))
     return float(np.median(vals)) if vals else 0.0
 
 
@@ -166,6 +166,8 @@ class ViewGate:
     nominal: StereoCalibration | None = None
     options: CaptureOptions = field(default_factory=CaptureOptions)
     accepted: list[StereoView] = field(default_factory=list)
+    #: the raw frames of the first accepted view (for the report's rectified pair)
+    first_pair: tuple[np.ndarray, np.ndarray] | None = None
 
     def check_size(self, img: np.ndarray, what: str) -> None:
         w, h = self.image_size
@@ -173,7 +175,9 @@ class ViewGate:
             raise CalibrationError(
                 f"{what} is {img.shape[1] if img.ndim >= 2 else '?'}x{img.shape[0]}"
                 f"{'' if img.ndim == 2 else ' (not single-channel)'}, expected {w}x{h} "
-                f"(the calibrated cameras' size)", code="wrong_image_size")
+                f"(the calibrated cameras' size)",
+                code="wrong_image_size",
+            )
 
     def _consistent(self, det: Detection, cam: int) -> tuple[Detection, str]:
         obj = self.board.object_points()[det.ids][:, :2]
@@ -191,7 +195,10 @@ class ViewGate:
             return det, "corners do not fit the board's geometry"
         good = mask.ravel().astype(bool)
         if (~good).mean() > self.options.max_bad_fraction:
-            return det, f"{int((~good).sum())} of {good.size} corners inconsistent with the board (bad detection)"
+            return (
+                det,
+                f"{int((~good).sum())} of {good.size} corners inconsistent with the board (bad detection)",
+            )
         return Detection(det.ids[good], det.corners[good], det.markers), ""
 
     def tilt(self, view: StereoView) -> tuple[float, float] | None:
@@ -200,9 +207,17 @@ class ViewGate:
         if ids.size < 6:
             return None
         obj = self.board.object_points()[ids]
-        K = self.nominal.K1 if self.nominal is not None else np.array(
-            [[0.9 * self.image_size[0], 0, self.image_size[0] / 2], [0, 0.9 * self.image_size[0],
-                                                                      self.image_size[1] / 2], [0, 0, 1]])
+        K = (
+            self.nominal.K1
+            if self.nominal is not None
+            else np.array(
+                [
+                    [0.9 * self.image_size[0], 0, self.image_size[0] / 2],
+                    [0, 0.9 * self.image_size[0], self.image_size[1] / 2],
+                    [0, 0, 1],
+                ]
+            )
+        )
         D = self.nominal.D1 if self.nominal is not None else None
         ok, rvec, _ = cv2.solvePnP(obj, view.left.subset(ids), K, D, flags=cv2.SOLVEPNP_IPPE)
         if not ok:
@@ -216,14 +231,21 @@ class ViewGate:
         self.check_size(np.asarray(right), f"view {name}: right image")
         dl, dr = detect(left, self.board), detect(right, self.board)
         if dl.count == 0 or dr.count == 0:
-            where = ("both images" if dl.count == 0 and dr.count == 0 else
-                     "the left image" if dl.count == 0 else "the right image")
+            where = (
+                "both images"
+                if dl.count == 0 and dr.count == 0
+                else "the left image"
+                if dl.count == 0
+                else "the right image"
+            )
             return None, f"board not found in {where}"
         for cam, (img, det) in enumerate(((left, dl), (right, dr))):
             s = _sharpness(img, det.corners)
             if s < self.options.min_sharpness:
-                return None, (f"blurred ({'left' if cam == 0 else 'right'} sharpness {s:.2f} < "
-                              f"{self.options.min_sharpness:.2f}): hold the board still")
+                return None, (
+                    f"blurred ({'left' if cam == 0 else 'right'} sharpness {s:.2f} < "
+                    f"{self.options.min_sharpness:.2f}): hold the board still"
+                )
         dl, why = self._consistent(dl, 0)
         if why:
             return None, f"left: {why}"
@@ -247,14 +269,20 @@ ProgressFn = Callable[[int, int, str], None]
 
 
 def _bar(done: int, total: int, width: int = 30) -> str:
-    k = int(round(width * done / max(total, 1)))
+    k = round(width * done / max(total, 1))
     return "[" + "#" * k + "." * (width - k) + "]"
 
 
-def guided_capture(grab: Callable[[], tuple[np.ndarray, np.ndarray]], n_views: int, gate: ViewGate, *,
-                   save_dir: str | os.PathLike[str] | None = None, bit_depth: int = 10,
-                   stream: TextIO | None = sys.stderr, max_attempts: int | None = None,
-                   ) -> tuple[list[StereoView], Coverage, list[dict[str, Any]]]:
+def guided_capture(
+    grab: Callable[[], tuple[np.ndarray, np.ndarray]],
+    n_views: int,
+    gate: ViewGate,
+    *,
+    save_dir: str | os.PathLike[str] | None = None,
+    bit_depth: int = 10,
+    stream: TextIO | None = sys.stderr,
+    max_attempts: int | None = None,
+) -> tuple[list[StereoView], Coverage, list[dict[str, Any]]]:
     """Grab candidate views with ``grab()`` until ``n_views`` pass the gates.
 
     Shows a progress bar with coverage and the regions / tilts still missing on ``stream``
@@ -279,7 +307,8 @@ def guided_capture(grab: Callable[[], tuple[np.ndarray, np.ndarray]], n_views: i
             raise CalibrationError(
                 f"too few views: {len(gate.accepted)} of {n_views} accepted after {k} attempts "
                 f"(rejections: {', '.join(f'{r} x{n}' for r, n in reasons.items()) or 'none'})",
-                code="too_few_views")
+                code="too_few_views",
+            )
         name = f"{len(gate.accepted):03d}"
         left, right = grab()
         view, why = gate.assess(np.asarray(left), np.asarray(right), name)
@@ -288,6 +317,8 @@ def guided_capture(grab: Callable[[], tuple[np.ndarray, np.ndarray]], n_views: i
         attempts.append(rec)
         if view is not None:
             gate.accepted.append(view)
+            if gate.first_pair is None:
+                gate.first_pair = (np.asarray(left), np.asarray(right))
             cov.add(view, gate.tilt(view))
             frames.append((name, np.asarray(left), np.asarray(right)))
             if save_dir is not None:
@@ -295,8 +326,10 @@ def guided_capture(grab: Callable[[], tuple[np.ndarray, np.ndarray]], n_views: i
         if stream is not None:
             status = "ok" if view is not None else f"rejected: {why}"
             hints = "; ".join(cov.missing()) or "coverage complete"
-            stream.write(f"\r{_bar(len(gate.accepted), n_views)} {len(gate.accepted)}/{n_views} views, "
-                         f"coverage {cov.fraction:.0%} | {status} | still missing: {hints}\n")
+            stream.write(
+                f"\r{_bar(len(gate.accepted), n_views)} {len(gate.accepted)}/{n_views} views, "
+                f"coverage {cov.fraction:.0%} | {status} | still missing: {hints}\n"
+            )
             stream.flush()
     if save_dir is not None:
         _write_index(Path(save_dir), gate.board, gate.image_size, bit_depth, [f[0] for f in frames])
@@ -311,15 +344,26 @@ def _save_pair(d: Path, name: str, left: np.ndarray, right: np.ndarray) -> None:
 
 
 def _write_index(d: Path, board: BoardSpec, size: tuple[int, int], bit_depth: int, names: list[str]) -> None:
-    doc = {"format": VIEWS_FORMAT, "version": 1, "board": board.to_dict(), "image_width": size[0],
-           "image_height": size[1], "bit_depth": bit_depth, "views": names}
+    doc = {
+        "format": VIEWS_FORMAT,
+        "version": 1,
+        "board": board.to_dict(),
+        "image_width": size[0],
+        "image_height": size[1],
+        "bit_depth": bit_depth,
+        "views": names,
+    }
     tmp = d / ".views.json.tmp"
     tmp.write_text(json.dumps(doc, indent=2))
     os.replace(tmp, d / "views.json")
 
 
-def save_view_dir(d: str | os.PathLike[str], pairs: list[tuple[np.ndarray, np.ndarray]],
-                  board: BoardSpec = DEFAULT_BOARD, bit_depth: int = 10) -> Path:
+def save_view_dir(
+    d: str | os.PathLike[str],
+    pairs: list[tuple[np.ndarray, np.ndarray]],
+    board: BoardSpec = DEFAULT_BOARD,
+    bit_depth: int = 10,
+) -> Path:
     """Write frame pairs as a view folder (names 000, 001, ...)."""
     d = Path(d)
     names = []
@@ -331,8 +375,9 @@ def save_view_dir(d: str | os.PathLike[str], pairs: list[tuple[np.ndarray, np.nd
     return d
 
 
-def load_view_dir(d: str | os.PathLike[str], board: BoardSpec | None = None
-                  ) -> tuple[list[tuple[str, np.ndarray, np.ndarray]], BoardSpec, tuple[int, int] | None]:
+def load_view_dir(
+    d: str | os.PathLike[str], board: BoardSpec | None = None
+) -> tuple[list[tuple[str, np.ndarray, np.ndarray]], BoardSpec, tuple[int, int] | None]:
     """Read a view folder: ([(name, left, right)], board, image size from views.json or None).
 
     Without ``views.json`` the pairs are the PNG names present in both ``left/`` and ``right/``
@@ -363,7 +408,9 @@ def load_view_dir(d: str | os.PathLike[str], board: BoardSpec | None = None
         rn = {p.stem for p in (d / "right").glob("*.png")}
         unpaired = sorted(ln ^ rn)
         if unpaired:
-            raise CalibrationError(f"{d}: image(s) without a partner in the other camera: {', '.join(unpaired[:5])}")
+            raise CalibrationError(
+                f"{d}: image(s) without a partner in the other camera: {', '.join(unpaired[:5])}"
+            )
         names = sorted(ln)
     if not names:
         raise CalibrationError(f"{d}: no calibration views found", code="too_few_views")

@@ -70,8 +70,9 @@ class BoardSpec:
     def board(self) -> Any:
         """A new ``cv2.aruco.CharucoBoard`` for this spec."""
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
-        b = cv2.aruco.CharucoBoard((self.squares_x, self.squares_y), float(self.square_mm),
-                                   float(self.marker_mm), d)
+        b = cv2.aruco.CharucoBoard(
+            (self.squares_x, self.squares_y), float(self.square_mm), float(self.marker_mm), d
+        )
         if self.legacy:
             b.setLegacyPattern(True)
         n_markers = (self.squares_x * self.squares_y) // 2
@@ -91,9 +92,14 @@ class BoardSpec:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> BoardSpec:
         try:
-            return cls(int(d["squares_x"]), int(d["squares_y"]), float(d["square_mm"]),
-                       float(d["marker_mm"]), str(d.get("dictionary", "DICT_5X5_100")),
-                       bool(d.get("legacy", False)))
+            return cls(
+                int(d["squares_x"]),
+                int(d["squares_y"]),
+                float(d["square_mm"]),
+                float(d["marker_mm"]),
+                str(d.get("dictionary", "DICT_5X5_100")),
+                bool(d.get("legacy", False)),
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise ParameterError(f"board definition {d!r} is incomplete or malformed ({exc})") from exc
 
@@ -176,7 +182,9 @@ class _DetectorCache:
 _cache = _DetectorCache()
 
 
-def detect(image: np.ndarray, spec: BoardSpec = DEFAULT_BOARD, *, refine_window: int | None = None) -> Detection:
+def detect(
+    image: np.ndarray, spec: BoardSpec = DEFAULT_BOARD, *, refine_window: int | None = None
+) -> Detection:
     """Find the board's ChArUco corners in ``image`` (raw uint8/uint16 frame).
 
     Markers are decoded on a contrast-stretched 8-bit copy; every corner is then refined with
@@ -189,7 +197,7 @@ def detect(image: np.ndarray, spec: BoardSpec = DEFAULT_BOARD, *, refine_window:
     """
     img8 = to_8bit(image)
     det = _cache.get(spec)
-    ch_corners, ch_ids, marker_corners, marker_ids = det.detectBoard(img8)
+    ch_corners, ch_ids, _marker_corners, marker_ids = det.detectBoard(img8)
     n_markers = 0 if marker_ids is None else len(marker_ids)
     if ch_ids is None or len(ch_ids) == 0:
         return Detection(np.zeros(0, np.int32), np.zeros((0, 2)), n_markers)
@@ -209,12 +217,15 @@ def detect(image: np.ndarray, spec: BoardSpec = DEFAULT_BOARD, *, refine_window:
         wins = np.clip((0.6 * gap * np.sqrt(d2.min(axis=1))).astype(int), 2, 8)
     else:
         wins = np.full(len(xy), 3)
-    inside = ((xy[:, 0] > wins + 1) & (xy[:, 0] < w - wins - 2)
-              & (xy[:, 1] > wins + 1) & (xy[:, 1] < h - wins - 2))
+    inside = (
+        (xy[:, 0] > wins + 1) & (xy[:, 0] < w - wins - 2) & (xy[:, 1] > wins + 1) & (xy[:, 1] < h - wins - 2)
+    )
     pts, start, ids, wins = pts[inside], start[inside], ids[inside], wins[inside]
     for win in np.unique(wins):
         sel = wins == win
-        pts[sel] = cv2.cornerSubPix(fimg, np.ascontiguousarray(pts[sel]), (int(win), int(win)), (-1, -1), crit)
+        pts[sel] = cv2.cornerSubPix(
+            fimg, np.ascontiguousarray(pts[sel]), (int(win), int(win)), (-1, -1), crit
+        )
     if ids.size:
         moved = np.linalg.norm((pts - start).reshape(-1, 2), axis=1)
         keep = moved < 1.5

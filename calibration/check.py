@@ -27,8 +27,16 @@ from calibration.charuco import DEFAULT_BOARD, BoardSpec, detect
 from scanner.calib import StereoCalibration
 from scanner.errors import CalibrationError
 
-__all__ = ["CheckLimits", "CheckReport", "board_check", "fit_plane", "fit_sphere", "plane_check",
-           "run_check", "sphere_check"]
+__all__ = [
+    "CheckLimits",
+    "CheckReport",
+    "board_check",
+    "fit_plane",
+    "fit_sphere",
+    "plane_check",
+    "run_check",
+    "sphere_check",
+]
 
 log = logging.getLogger("scanner.calibration.check")
 
@@ -55,37 +63,62 @@ class CheckReport:
 
     def add(self, name: str, value: float, limit: float, unit: str, good: str, bad: str) -> None:
         passed = bool(np.isfinite(value) and abs(value) <= limit)
-        self.checks.append({"name": name, "value": float(value), "limit": float(limit), "unit": unit,
-                            "pass": passed, "reason": good if passed else bad})
+        self.checks.append(
+            {
+                "name": name,
+                "value": float(value),
+                "limit": float(limit),
+                "unit": unit,
+                "pass": passed,
+                "reason": good if passed else bad,
+            }
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return {"ok": self.ok, "checks": self.checks}
 
 
-def board_check(left: np.ndarray, right: np.ndarray, calib: StereoCalibration,
-                board: BoardSpec = DEFAULT_BOARD, limits: CheckLimits | None = None,
-                report: CheckReport | None = None) -> CheckReport:
+def board_check(
+    left: np.ndarray,
+    right: np.ndarray,
+    calib: StereoCalibration,
+    board: BoardSpec = DEFAULT_BOARD,
+    limits: CheckLimits | None = None,
+    report: CheckReport | None = None,
+) -> CheckReport:
     """Epipolar and scale checks from one flood-lit view of the board (see module docstring)."""
     lim = limits or CheckLimits()
     rep = report if report is not None else CheckReport()
     for img, what in ((left, "left"), (right, "right")):
         if np.asarray(img).shape != (calib.image_height, calib.image_width):
-            raise CalibrationError(f"{what} image is {np.asarray(img).shape[::-1]}, calibration is for "
-                                   f"{calib.image_width}x{calib.image_height}", code="wrong_image_size")
+            raise CalibrationError(
+                f"{what} image is {np.asarray(img).shape[::-1]}, calibration is for "
+                f"{calib.image_width}x{calib.image_height}",
+                code="wrong_image_size",
+            )
     dl, dr = detect(left, board), detect(right, board)
     ids = np.intersect1d(dl.ids, dr.ids)
     if ids.size < lim.min_board_corners:
-        raise CalibrationError(f"board check: only {ids.size} corners seen by both cameras "
-                               f"(need {lim.min_board_corners}); hold the board in view", code="no_board")
+        raise CalibrationError(
+            f"board check: only {ids.size} corners seen by both cameras "
+            f"(need {lim.min_board_corners}); hold the board in view",
+            code="no_board",
+        )
     size = calib.image_size
-    R1, R2, P1, P2, _Q, _a, _b = cv2.stereoRectify(calib.K1, calib.D1, calib.K2, calib.D2, size, calib.R,
-                                                   calib.T.reshape(3, 1), alpha=0)
+    R1, R2, P1, P2, _Q, _a, _b = cv2.stereoRectify(
+        calib.K1, calib.D1, calib.K2, calib.D2, size, calib.R, calib.T.reshape(3, 1), alpha=0
+    )
     pl = cv2.undistortPoints(dl.subset(ids).reshape(-1, 1, 2), calib.K1, calib.D1, R=R1, P=P1).reshape(-1, 2)
     pr = cv2.undistortPoints(dr.subset(ids).reshape(-1, 1, 2), calib.K2, calib.D2, R=R2, P=P2).reshape(-1, 2)
     epi = float(np.sqrt(np.mean((pl[:, 1] - pr[:, 1]) ** 2)))
-    rep.add("epipolar_rms", epi, lim.epipolar_rms_px, "px",
-            "matching corners lie on the same rectified rows",
-            "corners are off their epipolar lines: a camera has moved or the calibration is wrong; recalibrate")
+    rep.add(
+        "epipolar_rms",
+        epi,
+        lim.epipolar_rms_px,
+        "px",
+        "matching corners lie on the same rectified rows",
+        "corners are off their epipolar lines: a camera has moved or the calibration is wrong; recalibrate",
+    )
     # triangulate in the left camera frame
     nl = cv2.undistortPoints(dl.subset(ids).reshape(-1, 1, 2), calib.K1, calib.D1).reshape(-1, 2)
     nr = cv2.undistortPoints(dr.subset(ids).reshape(-1, 1, 2), calib.K2, calib.D2).reshape(-1, 2)
@@ -104,9 +137,14 @@ def board_check(left: np.ndarray, right: np.ndarray, calib: StereoCalibration,
     if not ratios:
         raise CalibrationError("board check: no neighbouring corners to measure the scale", code="no_board")
     scale = (float(np.median(ratios)) - 1.0) * 100.0
-    rep.add("scale_error", scale, lim.scale_error_pct, "%",
-            "triangulated square size matches the printed board",
-            "triangulated board is the wrong size: baseline or focal length drifted; recalibrate")
+    rep.add(
+        "scale_error",
+        scale,
+        lim.scale_error_pct,
+        "%",
+        "triangulated square size matches the printed board",
+        "triangulated board is the wrong size: baseline or focal length drifted; recalibrate",
+    )
     return rep
 
 
@@ -150,36 +188,64 @@ def _trim(res: np.ndarray, frac: float = 0.003) -> np.ndarray:
     return np.sort(np.abs(res))[:k]
 
 
-def sphere_check(points: np.ndarray, diameter_mm: float, limits: CheckLimits | None = None,
-                 report: CheckReport | None = None) -> CheckReport:
+def sphere_check(
+    points: np.ndarray,
+    diameter_mm: float,
+    limits: CheckLimits | None = None,
+    report: CheckReport | None = None,
+) -> CheckReport:
     lim = limits or CheckLimits()
     rep = report if report is not None else CheckReport()
     _c, r, res = fit_sphere(points)
     keep = np.abs(res) <= _trim(res).max()
     _c, r, res = fit_sphere(np.asarray(points).reshape(-1, 3)[keep])
-    rep.add("sphere_size_error", 2 * r - diameter_mm, lim.sphere_size_error_mm, "mm",
-            "sphere diameter matches the artefact",
-            "scanned sphere has the wrong size: the calibration's scale drifted; recalibrate")
-    rep.add("sphere_form_rms", float(np.sqrt(np.mean(res**2))), lim.sphere_form_rms_mm, "mm",
-            "sphere is round", "scanned sphere is distorted: lens or extrinsic calibration drifted")
+    rep.add(
+        "sphere_size_error",
+        2 * r - diameter_mm,
+        lim.sphere_size_error_mm,
+        "mm",
+        "sphere diameter matches the artefact",
+        "scanned sphere has the wrong size: the calibration's scale drifted; recalibrate",
+    )
+    rep.add(
+        "sphere_form_rms",
+        float(np.sqrt(np.mean(res**2))),
+        lim.sphere_form_rms_mm,
+        "mm",
+        "sphere is round",
+        "scanned sphere is distorted: lens or extrinsic calibration drifted",
+    )
     return rep
 
 
-def plane_check(points: np.ndarray, limits: CheckLimits | None = None,
-                report: CheckReport | None = None) -> CheckReport:
+def plane_check(
+    points: np.ndarray, limits: CheckLimits | None = None, report: CheckReport | None = None
+) -> CheckReport:
     lim = limits or CheckLimits()
     rep = report if report is not None else CheckReport()
     _c, _n, res = fit_plane(points)
     keep = np.abs(res) <= _trim(res).max()
     _c, _n, res = fit_plane(np.asarray(points).reshape(-1, 3)[keep])
-    rep.add("plane_flatness_rms", float(np.sqrt(np.mean(res**2))), lim.plane_flatness_rms_mm, "mm",
-            "plane is flat", "scanned plane is bent: lens distortion calibration drifted; recalibrate")
+    rep.add(
+        "plane_flatness_rms",
+        float(np.sqrt(np.mean(res**2))),
+        lim.plane_flatness_rms_mm,
+        "mm",
+        "plane is flat",
+        "scanned plane is bent: lens distortion calibration drifted; recalibrate",
+    )
     return rep
 
 
-def run_check(scanner: Any, *, board: BoardSpec = DEFAULT_BOARD, artefact: str = "auto",
-              sphere_diameter_mm: float = 40.0, calibration: StereoCalibration | None = None,
-              limits: CheckLimits | None = None) -> CheckReport:
+def run_check(
+    scanner: Any,
+    *,
+    board: BoardSpec = DEFAULT_BOARD,
+    artefact: str = "auto",
+    sphere_diameter_mm: float = 40.0,
+    calibration: StereoCalibration | None = None,
+    limits: CheckLimits | None = None,
+) -> CheckReport:
     """Check ``scanner``'s calibration (or ``calibration``) against what it sees.
 
     ``artefact``: ``"board"`` (flood frame with the ChArUco board), ``"sphere"`` / ``"plane"``

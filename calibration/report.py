@@ -28,9 +28,14 @@ def _heat(views: list, cam: int, size: tuple[int, int], bins: tuple[int, int] = 
     return H
 
 
-def write_report(path: str | os.PathLike[str], result: CalibrationResult,
-                 pair: tuple[np.ndarray, np.ndarray] | None = None, *, title: str = "Stereo calibration",
-                 truth_figures: dict[str, float] | None = None) -> Path:
+def write_report(
+    path: str | os.PathLike[str],
+    result: CalibrationResult,
+    pair: tuple[np.ndarray, np.ndarray] | None = None,
+    *,
+    title: str = "Stereo calibration",
+    truth_figures: dict[str, float] | None = None,
+) -> Path:
     """Write the report PNG (atomically) and return its path.
 
     ``pair``: one raw (left, right) view to show rectified with epipolar lines (every 40 rows)
@@ -68,8 +73,10 @@ def write_report(path: str | os.PathLike[str], result: CalibrationResult,
         a = fig.add_subplot(gs[1, cam])
         H = _heat(result.views_used, cam, size)
         im = a.imshow(H, extent=(0, size[0], size[1], 0), cmap="viridis", aspect="equal")
-        a.set_title(f"Coverage: corners used, {'left' if cam == 0 else 'right'} camera "
-                    f"({int((H > 0).mean() * 100)}% of cells)")
+        a.set_title(
+            f"Coverage: corners used, {'left' if cam == 0 else 'right'} camera "
+            f"({int((H > 0).mean() * 100)}% of cells)"
+        )
         fig.colorbar(im, ax=a, fraction=0.03)
 
     a = fig.add_subplot(gs[2, :])
@@ -91,24 +98,33 @@ def write_report(path: str | os.PathLike[str], result: CalibrationResult,
     if result.views_used:
         v = result.views_used[0]
         ids = v.common()
-        pl = cv2.undistortPoints(v.left.subset(ids).reshape(-1, 1, 2), calib.K1, calib.D1,
-                                 R=rect.R1, P=rect.P1).reshape(-1, 2)
-        pr = cv2.undistortPoints(v.right.subset(ids).reshape(-1, 1, 2), calib.K2, calib.D2,
-                                 R=rect.R2, P=rect.P2).reshape(-1, 2)
+        pl = cv2.undistortPoints(
+            v.left.subset(ids).reshape(-1, 1, 2), calib.K1, calib.D1, R=rect.R1, P=rect.P1
+        ).reshape(-1, 2)
+        pr = cv2.undistortPoints(
+            v.right.subset(ids).reshape(-1, 1, 2), calib.K2, calib.D2, R=rect.R2, P=rect.P2
+        ).reshape(-1, 2)
         a.plot(pl[:, 0], pl[:, 1], "r+", ms=4)
         a.plot(pr[:, 0] + size[0], pr[:, 1], "r+", ms=4)
-    a.set_title(f"Rectified pair with epipolar lines (corner row difference RMS "
-                f"{result.epipolar_rms_px:.3f} px over all used views)")
+    a.set_title(
+        f"Rectified pair with epipolar lines (corner row difference RMS "
+        f"{result.epipolar_rms_px:.3f} px over all used views)"
+    )
     a.set_axis_off()
 
     s = result.summary()
-    head = (f"{title}: {s['views_used']} views used, {len(s['views_rejected'])} rejected; RMS "
-            f"{s['rms_px']:.3f} px; fx {s['fx1']:.2f}/{s['fx2']:.2f} px; baseline {s['baseline_mm']:.3f} mm; "
-            f"calibration id {s['calibration_id']}")
+    head = (
+        f"{title}: {s['views_used']} views used, {len(s['views_rejected'])} rejected; RMS "
+        f"{s['rms_px']:.3f} px; fx {s['fx1']:.2f}/{s['fx2']:.2f} px; baseline {s['baseline_mm']:.3f} mm; "
+        f"calibration id {s['calibration_id']}"
+    )
     if truth_figures:
-        head += (f"\nvs truth: focal {truth_figures['focal_rel_error_max'] * 100:.4f}%, baseline "
-                 f"{truth_figures['baseline_rel_error'] * 100:.4f}%, distortion diff max "
-                 f"{max(truth_figures['distortion_diff_max_left_px'], truth_figures['distortion_diff_max_right_px']):.3f} px")
+        _dd = max(truth_figures["distortion_diff_max_left_px"], truth_figures["distortion_diff_max_right_px"])
+        head += (
+            f"\nvs truth: focal {truth_figures['focal_rel_error_max'] * 100:.4f}%, baseline "
+            f"{truth_figures['baseline_rel_error'] * 100:.4f}%, distortion diff max "
+            f"{_dd:.3f} px"
+        )
     fig.suptitle(head, fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.95))
     path = Path(path)

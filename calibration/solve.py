@@ -99,7 +99,9 @@ class Rectification:
     P2: np.ndarray
     Q: np.ndarray
 
-    def maps(self, calib: StereoCalibration) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    def maps(
+        self, calib: StereoCalibration
+    ) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
         """Remap tables (x, y float32) for the left and the right image."""
         size = calib.image_size
         m1 = cv2.initUndistortRectifyMap(calib.K1, calib.D1, self.R1, self.P1, size, cv2.CV_32FC1)
@@ -131,10 +133,13 @@ class CalibrationResult:
             "rms_px": self.rms_px,
             "epipolar_rms_px": self.epipolar_rms_px,
             "views_used": sum(1 for v in self.per_view if v["used"]),
-            "views_rejected": [{"name": v["name"], "reason": v["reason"]} for v in self.per_view
-                               if not v["used"]],
-            "fx1": float(c.K1[0, 0]), "fy1": float(c.K1[1, 1]),
-            "fx2": float(c.K2[0, 0]), "fy2": float(c.K2[1, 1]),
+            "views_rejected": [
+                {"name": v["name"], "reason": v["reason"]} for v in self.per_view if not v["used"]
+            ],
+            "fx1": float(c.K1[0, 0]),
+            "fy1": float(c.K1[1, 1]),
+            "fx2": float(c.K2[0, 0]),
+            "fy2": float(c.K2[1, 1]),
             "baseline_mm": c.baseline_mm,
             "focal_rel_std": list(self.focal_std),
             "calibration_id": c.calibration_id,
@@ -147,12 +152,15 @@ def _guess_K(size: tuple[int, int]) -> np.ndarray:
     return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
 
 
-def view_tilt_deg(obj: np.ndarray, img: np.ndarray, size: tuple[int, int], K: np.ndarray | None = None) -> float:
+def view_tilt_deg(
+    obj: np.ndarray, img: np.ndarray, size: tuple[int, int], K: np.ndarray | None = None
+) -> float:
     """Board tilt against the optical axis (degrees) from a PnP solve with rough intrinsics
     (focal 0.9 x width unless ``K`` is given): only needs to tell square-on from tilted views."""
     K = _guess_K(size) if K is None else K
-    ok, rvec, _ = cv2.solvePnP(obj.astype(np.float64), img.astype(np.float64), K, None,
-                               flags=cv2.SOLVEPNP_IPPE)
+    ok, rvec, _ = cv2.solvePnP(
+        obj.astype(np.float64), img.astype(np.float64), K, None, flags=cv2.SOLVEPNP_IPPE
+    )
     if not ok:
         return float("nan")
     R, _ = cv2.Rodrigues(rvec)
@@ -170,9 +178,22 @@ def _view_rms(obj, img, rvec, tvec, K, D) -> float:
     return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img.reshape(-1, 2)) ** 2, axis=1))))
 
 
-def _prune_corners(usable: list, mono_pts: list, active: list[int], rvecs: Any, tvecs: Any,
-                   K1: np.ndarray, D1: np.ndarray, K2: np.ndarray, D2: np.ndarray, R: np.ndarray,
-                   T: np.ndarray, objp_all: np.ndarray, opt: SolveOptions, per_view: list[dict[str, Any]]) -> int:
+def _prune_corners(
+    usable: list,
+    mono_pts: list,
+    active: list[int],
+    rvecs: Any,
+    tvecs: Any,
+    K1: np.ndarray,
+    D1: np.ndarray,
+    K2: np.ndarray,
+    D2: np.ndarray,
+    R: np.ndarray,
+    T: np.ndarray,
+    objp_all: np.ndarray,
+    opt: SolveOptions,
+    per_view: list[dict[str, Any]],
+) -> int:
     """Drop corners with a residual above ``opt.corner_outlier_sigma`` robust sigmas (in either
     camera) from the stereo and mono point lists, in place; returns how many were dropped."""
     res = []
@@ -209,9 +230,15 @@ def _prune_corners(usable: list, mono_pts: list, active: list[int], rvecs: Any, 
     return dropped
 
 
-def solve(views: list[StereoView], image_size: tuple[int, int], board: BoardSpec = DEFAULT_BOARD,
-          options: SolveOptions | None = None, *, projector: ProjectorModel | None = None,
-          metadata: dict[str, str] | None = None) -> CalibrationResult:
+def solve(
+    views: list[StereoView],
+    image_size: tuple[int, int],
+    board: BoardSpec = DEFAULT_BOARD,
+    options: SolveOptions | None = None,
+    *,
+    projector: ProjectorModel | None = None,
+    metadata: dict[str, str] | None = None,
+) -> CalibrationResult:
     """Calibrate the stereo pair from ``views`` (see the module docstring).
 
     ``image_size`` is (width, height) px; ``projector`` (kept as given) and ``metadata`` are
@@ -226,17 +253,32 @@ def solve(views: list[StereoView], image_size: tuple[int, int], board: BoardSpec
     mono_pts: list[tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]] = []
     for v in views:
         ids = v.common()
-        rec: dict[str, Any] = {"name": v.name, "used": False, "reason": "", "corners": int(ids.size),
-                               "left_corners": v.left.count, "right_corners": v.right.count,
-                               "rms_left_px": float("nan"), "rms_right_px": float("nan"),
-                               "tilt_deg": float("nan"), "corners_dropped": 0}
+        rec: dict[str, Any] = {
+            "name": v.name,
+            "used": False,
+            "reason": "",
+            "corners": int(ids.size),
+            "left_corners": v.left.count,
+            "right_corners": v.right.count,
+            "rms_left_px": float("nan"),
+            "rms_right_px": float("nan"),
+            "tilt_deg": float("nan"),
+            "corners_dropped": 0,
+        }
         per_view.append(rec)
         if ids.size < opt.min_corners:
-            rec["reason"] = (f"only {ids.size} corners seen by both cameras (need {opt.min_corners})"
-                             if v.left.count and v.right.count else
-                             "board not found in " + ("both images" if not v.left.count and not v.right.count
-                                                      else "the left image" if not v.left.count
-                                                      else "the right image"))
+            rec["reason"] = (
+                f"only {ids.size} corners seen by both cameras (need {opt.min_corners})"
+                if v.left.count and v.right.count
+                else "board not found in "
+                + (
+                    "both images"
+                    if not v.left.count and not v.right.count
+                    else "the left image"
+                    if not v.left.count
+                    else "the right image"
+                )
+            )
             continue
         obj = objp_all[ids].astype(np.float32)
         if _collinear(obj.astype(np.float64)):
@@ -246,21 +288,28 @@ def solve(views: list[StereoView], image_size: tuple[int, int], board: BoardSpec
         ir = v.right.subset(ids).astype(np.float32)
         rec["tilt_deg"] = view_tilt_deg(obj, il, size)
         usable.append((len(per_view) - 1, v, obj, il, ir))
-        mono_pts.append(((objp_all[v.left.ids].astype(np.float32), v.left.corners.astype(np.float32)),
-                         (objp_all[v.right.ids].astype(np.float32), v.right.corners.astype(np.float32))))
+        mono_pts.append(
+            (
+                (objp_all[v.left.ids].astype(np.float32), v.left.corners.astype(np.float32)),
+                (objp_all[v.right.ids].astype(np.float32), v.right.corners.astype(np.float32)),
+            )
+        )
 
     if len(usable) < opt.min_views:
         raise CalibrationError(
             f"too few views: {len(usable)} usable stereo view(s) of the board out of {len(views)}, "
             f"need at least {opt.min_views} (each with >= {opt.min_corners} corners seen by both cameras)",
-            code="too_few_views")
+            code="too_few_views",
+        )
     tilts = np.array([per_view[i]["tilt_deg"] for i, *_ in usable])
     n_tilted = int(np.sum(tilts >= opt.min_tilt_deg))
     if n_tilted < opt.min_tilted_views:
         raise CalibrationError(
             f"degenerate poses: only {n_tilted} view(s) tilt the board by >= {opt.min_tilt_deg:.0f} deg "
             f"(max tilt {np.nanmax(tilts):.1f} deg); fronto-parallel views cannot determine the focal "
-            f"length: tilt the board 20-45 deg in different directions", code="degenerate_poses")
+            f"length: tilt the board 20-45 deg in different directions",
+            code="degenerate_poses",
+        )
 
     flags = cv2.CALIB_RATIONAL_MODEL if opt.rational_model else 0
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
@@ -282,7 +331,8 @@ def solve(views: list[StereoView], image_size: tuple[int, int], board: BoardSpec
                 mo, mp = obj, pts
             try:
                 rms, K, D, _rv, _tv, std_in, _se, _pve = cv2.calibrateCameraExtended(
-                    mo, mp, size, None, None, flags=flags, criteria=crit)
+                    mo, mp, size, None, None, flags=flags, criteria=crit
+                )
             except cv2.error as exc:
                 raise CalibrationError(f"mono calibration failed: {exc.err}") from exc
             std_in = np.asarray(std_in).ravel()
@@ -292,12 +342,26 @@ def solve(views: list[StereoView], image_size: tuple[int, int], board: BoardSpec
             raise CalibrationError(
                 f"degenerate poses: the focal length is undetermined (relative std "
                 f"{max(stds):.2%}); add views with the board tilted in different directions",
-                code="degenerate_poses")
+                code="degenerate_poses",
+            )
         try:
             (rms, K1, D1, K2, D2, R, T, _E, _F, rvecs, tvecs, pve) = cv2.stereoCalibrateExtended(
-                obj, il, ir, mono[0][0], mono[0][1], mono[1][0], mono[1][1], size, None, None,
-                flags=flags | (cv2.CALIB_FIX_INTRINSIC if opt.intrinsics == "mono_all"
-                               else cv2.CALIB_USE_INTRINSIC_GUESS), criteria=crit)
+                obj,
+                il,
+                ir,
+                mono[0][0],
+                mono[0][1],
+                mono[1][0],
+                mono[1][1],
+                size,
+                None,
+                None,
+                flags=flags
+                | (
+                    cv2.CALIB_FIX_INTRINSIC if opt.intrinsics == "mono_all" else cv2.CALIB_USE_INTRINSIC_GUESS
+                ),
+                criteria=crit,
+            )
         except cv2.error as exc:
             raise CalibrationError(f"stereo calibration failed: {exc.err}") from exc
         pve = np.asarray(pve).reshape(-1, 2)
@@ -307,8 +371,9 @@ def solve(views: list[StereoView], image_size: tuple[int, int], board: BoardSpec
         if not pruned and opt.corner_outlier_sigma > 0:
             # single bad corners first (a view is not thrown away for one corner), then views
             pruned = True
-            if _prune_corners(usable, mono_pts, active, rvecs, tvecs, K1, D1, K2, D2, R, T,
-                              objp_all, opt, per_view):
+            if _prune_corners(
+                usable, mono_pts, active, rvecs, tvecs, K1, D1, K2, D2, R, T, objp_all, opt, per_view
+            ):
                 continue
         bad = [active[j] for j in np.argsort(-worst) if worst[j] > limit]
         if not bad or len(rejected) >= max_reject or len(active) - 1 < opt.min_views:
@@ -337,16 +402,30 @@ def solve(views: list[StereoView], image_size: tuple[int, int], board: BoardSpec
             rv2, _ = cv2.Rodrigues(R2w @ Rl)
             rec["rms_right_px"] = _view_rms(o, b, rv2, R2w @ tv.ravel() + np.asarray(T).ravel(), K2, D2)
 
-    meta = {"date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-            "rms_px": f"{rms:.4f}", "views": str(len(active)),
-            "board": f"{board.squares_x}x{board.squares_y} {board.square_mm}mm/{board.marker_mm}mm "
-                     f"{board.dictionary}{' legacy' if board.legacy else ''}",
-            "source": "scanner calibrate (ChArUco)"}
+    meta = {
+        "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "rms_px": f"{rms:.4f}",
+        "views": str(len(active)),
+        "board": f"{board.squares_x}x{board.squares_y} {board.square_mm}mm/{board.marker_mm}mm "
+        f"{board.dictionary}{' legacy' if board.legacy else ''}",
+        "source": "scanner calibrate (ChArUco)",
+    }
     meta.update(metadata or {})
-    calib = StereoCalibration(size[0], size[1], K1, np.asarray(D1).ravel(), K2, np.asarray(D2).ravel(),
-                              R, np.asarray(T).ravel(), projector, meta)
-    R1, R2r, P1, P2, Q, _r1, _r2 = cv2.stereoRectify(calib.K1, calib.D1, calib.K2, calib.D2, size,
-                                                      calib.R, calib.T.reshape(3, 1), alpha=0)
+    calib = StereoCalibration(
+        size[0],
+        size[1],
+        K1,
+        np.asarray(D1).ravel(),
+        K2,
+        np.asarray(D2).ravel(),
+        R,
+        np.asarray(T).ravel(),
+        projector,
+        meta,
+    )
+    R1, R2r, P1, P2, Q, _r1, _r2 = cv2.stereoRectify(
+        calib.K1, calib.D1, calib.K2, calib.D2, size, calib.R, calib.T.reshape(3, 1), alpha=0
+    )
     rect = Rectification(R1, R2r, P1, P2, Q)
     dys = []
     for k in active:
@@ -355,8 +434,15 @@ def solve(views: list[StereoView], image_size: tuple[int, int], board: BoardSpec
         ub = cv2.undistortPoints(b.reshape(-1, 1, 2), calib.K2, calib.D2, R=R2r, P=P2).reshape(-1, 2)
         dys.append(ua[:, 1] - ub[:, 1])
     epi = float(np.sqrt(np.mean(np.concatenate(dys) ** 2)))
-    return CalibrationResult(calib, float(rms), per_view, rect, epi, (float(stds[0]), float(stds[1])),
-                             [usable[k][1] for k in active])
+    return CalibrationResult(
+        calib,
+        float(rms),
+        per_view,
+        rect,
+        epi,
+        (float(stds[0]), float(stds[1])),
+        [usable[k][1] for k in active],
+    )
 
 
 def _grid(size: tuple[int, int], step: int) -> np.ndarray:
@@ -367,8 +453,14 @@ def _grid(size: tuple[int, int], step: int) -> np.ndarray:
     return np.stack([u.ravel(), v.ravel()], axis=1)
 
 
-def model_difference_px(K_true: np.ndarray, D_true: np.ndarray, K_est: np.ndarray, D_est: np.ndarray,
-                        size: tuple[int, int], step: int = 8) -> np.ndarray:
+def model_difference_px(
+    K_true: np.ndarray,
+    D_true: np.ndarray,
+    K_est: np.ndarray,
+    D_est: np.ndarray,
+    size: tuple[int, int],
+    step: int = 8,
+) -> np.ndarray:
     """Pixel distance between where the true and the estimated lens model image the same ray,
     on a dense grid (every ``step`` px, image border included) over the whole image.  Returns
     the (n,) distances in px (ray through each grid pixel under the true model, re-imaged with
@@ -387,8 +479,14 @@ def _rays(pts: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
     return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
 
 
-def distortion_difference_px(K_true: np.ndarray, D_true: np.ndarray, K_est: np.ndarray, D_est: np.ndarray,
-                             size: tuple[int, int], step: int = 8) -> np.ndarray:
+def distortion_difference_px(
+    K_true: np.ndarray,
+    D_true: np.ndarray,
+    K_est: np.ndarray,
+    D_est: np.ndarray,
+    size: tuple[int, int],
+    step: int = 8,
+) -> np.ndarray:
     """Difference of the two lens-distortion corrections, in px, on a dense grid over the whole
     image: at each pixel p, ``|(p - K_e undist_e(p)) - (p - K_t undist_t(p))|``, the displacement
     each model's distortion applies there (the pinhole part is taken out of each model)."""
@@ -398,8 +496,14 @@ def distortion_difference_px(K_true: np.ndarray, D_true: np.ndarray, K_est: np.n
     return np.linalg.norm(ide[:, :2] - idt[:, :2], axis=1)
 
 
-def model_difference_rotation_free_px(K_true: np.ndarray, D_true: np.ndarray, K_est: np.ndarray,
-                                      D_est: np.ndarray, size: tuple[int, int], step: int = 8) -> np.ndarray:
+def model_difference_rotation_free_px(
+    K_true: np.ndarray,
+    D_true: np.ndarray,
+    K_est: np.ndarray,
+    D_est: np.ndarray,
+    size: tuple[int, int],
+    step: int = 8,
+) -> np.ndarray:
     """Like :func:`model_difference_px` after the best rotation of the camera frame (Kabsch on the
     rays): a principal-point error traded against the camera's orientation (a near gauge freedom
     that the extrinsics absorb) is taken out, lens errors are not."""
@@ -424,21 +528,29 @@ def compare_to_truth(est: StereoCalibration, truth: StereoCalibration, step: int
     size = truth.image_size
     out: dict[str, float] = {}
     rel = []
-    for tag, Kt, Dt, Ke, De in (("left", truth.K1, truth.D1, est.K1, est.D1),
-                                ("right", truth.K2, truth.D2, est.K2, est.D2)):
+    for tag, Kt, Dt, Ke, De in (
+        ("left", truth.K1, truth.D1, est.K1, est.D1),
+        ("right", truth.K2, truth.D2, est.K2, est.D2),
+    ):
         rel += [abs(Ke[0, 0] / Kt[0, 0] - 1), abs(Ke[1, 1] / Kt[1, 1] - 1)]
         out[f"principal_point_error_{tag}_px"] = float(np.hypot(*(Ke[:2, 2] - Kt[:2, 2])))
-        out[f"distortion_diff_max_{tag}_px"] = float(distortion_difference_px(Kt, Dt, Ke, De, size, step).max())
+        out[f"distortion_diff_max_{tag}_px"] = float(
+            distortion_difference_px(Kt, Dt, Ke, De, size, step).max()
+        )
         out[f"model_diff_max_{tag}_px"] = float(model_difference_px(Kt, Dt, Ke, De, size, step).max())
         out[f"model_diff_rotfree_max_{tag}_px"] = float(
-            model_difference_rotation_free_px(Kt, Dt, Ke, De, size, step).max())
+            model_difference_rotation_free_px(Kt, Dt, Ke, De, size, step).max()
+        )
     dR = est.R @ truth.R.T
     ang = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(dR) - 1) / 2))))
-    out.update({
-        "focal_rel_error_max": float(max(rel)),
-        "baseline_rel_error": float(abs(est.baseline_mm / truth.baseline_mm - 1)),
-        "baseline_mm": est.baseline_mm, "baseline_true_mm": truth.baseline_mm,
-        "T_error_mm": float(np.linalg.norm(est.T - truth.T)),
-        "rotation_error_deg": ang,
-    })
+    out.update(
+        {
+            "focal_rel_error_max": float(max(rel)),
+            "baseline_rel_error": float(abs(est.baseline_mm / truth.baseline_mm - 1)),
+            "baseline_mm": est.baseline_mm,
+            "baseline_true_mm": truth.baseline_mm,
+            "T_error_mm": float(np.linalg.norm(est.T - truth.T)),
+            "rotation_error_deg": ang,
+        }
+    )
     return out

@@ -32,6 +32,7 @@ def write_to_device(scanner: Any, calib: StereoCalibration) -> StereoCalibration
     if back.calibration_id != calib.calibration_id or back.image_size != calib.image_size:
         raise CalibrationError(
             f"device calibration read-back differs from what was written "
-            f"(id {back.calibration_id} != {calib.calibration_id})")
+            f"(id {back.calibration_id} != {calib.calibration_id})"
+        )
     log.info("wrote calibration %s to %s", calib.calibration_id, getattr(scanner, "url", "device"))
     return back

@@ -87,8 +87,27 @@ def _undistorted_grid(K: np.ndarray, D: np.ndarray, size: tuple[int, int]) -> tu
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _render_plane(xn, yn, jac, R, t, tex, px_per_mm, margin_mm, proj_R, proj_t, proj_c, proj_f,
-                  proj_pp, proj_size, flood, ambient, background, ss, out):  # pragma: no cover - numba
+def _render_plane(
+    xn,
+    yn,
+    jac,
+    R,
+    t,
+    tex,
+    px_per_mm,
+    margin_mm,
+    proj_R,
+    proj_t,
+    proj_c,
+    proj_f,
+    proj_pp,
+    proj_size,
+    flood,
+    ambient,
+    background,
+    ss,
+    out,
+):  # pragma: no cover - numba
     h, w = xn.shape
     n0, n1, n2 = R[0, 2], R[1, 2], R[2, 2]
     nt = n0 * t[0] + n1 * t[1] + n2 * t[2]
@@ -122,8 +141,9 @@ def _render_plane(xn, yn, jac, R, t, tex, px_per_mm, margin_mm, proj_R, proj_t, 
                         continue
                     iu, iv = int(fu), int(fv)
                     au, av = fu - iu, fv - iv
-                    g = ((1 - av) * ((1 - au) * tex[iv, iu] + au * tex[iv, iu + 1])
-                         + av * ((1 - au) * tex[iv + 1, iu] + au * tex[iv + 1, iu + 1]))
+                    g = (1 - av) * ((1 - au) * tex[iv, iu] + au * tex[iv, iu + 1]) + av * (
+                        (1 - au) * tex[iv + 1, iu] + au * tex[iv + 1, iu + 1]
+                    )
                     # projector irradiance: point source at proj_c (this camera's frame)
                     lx, ly, lz = proj_c[0] - px, proj_c[1] - py, proj_c[2] - pz
                     r2 = lx * lx + ly * ly + lz * lz
@@ -160,11 +180,20 @@ class BoardScene:
     side.  The default exposure puts a frontal white square at 300 mm just below full well.
     """
 
-    def __init__(self, rig: StereoCalibration, board: BoardSpec = DEFAULT_BOARD, *,
-                 sensor: SensorModel | None = None, flood_photons: float | None = None,
-                 ambient_photons: float = 5000.0, background_photons: float = 600.0,
-                 blur_sigma_px: float = 0.6, supersample: int = 5, texture_px_per_mm: float = 10.0,
-                 noise: float = 1.0) -> None:
+    def __init__(
+        self,
+        rig: StereoCalibration,
+        board: BoardSpec = DEFAULT_BOARD,
+        *,
+        sensor: SensorModel | None = None,
+        flood_photons: float | None = None,
+        ambient_photons: float = 5000.0,
+        background_photons: float = 600.0,
+        blur_sigma_px: float = 0.6,
+        supersample: int = 5,
+        texture_px_per_mm: float = 10.0,
+        noise: float = 1.0,
+    ) -> None:
         if not (1 <= supersample <= 16):
             raise ParameterError(f"supersample {supersample} must be in [1, 16]")
         if rig.projector is None:
@@ -174,8 +203,14 @@ class BoardScene:
         self.sensor = sensor or SensorModel()
         if noise != 1.0:
             s = self.sensor
-            self.sensor = SensorModel(s.full_well_e, s.read_noise_e * noise, s.quantum_efficiency,
-                                      s.dark_current_e, s.bit_depth, s.black_level_dn)
+            self.sensor = SensorModel(
+                s.full_well_e,
+                s.read_noise_e * noise,
+                s.quantum_efficiency,
+                s.dark_current_e,
+                s.bit_depth,
+                s.black_level_dn,
+            )
         if flood_photons is None:
             full = 0.92 * self.sensor.full_well_e / self.sensor.quantum_efficiency / WHITE
             flood_photons = (full - ambient_photons) * (300.0 / 400.0) ** 2
@@ -217,11 +252,27 @@ class BoardScene:
         proj_c = -proj_R.T @ proj_t
         xn, yn, jac = self._grid(cam)
         out = np.empty(xn.shape)
-        _render_plane(xn, yn, jac, np.ascontiguousarray(p.R), np.ascontiguousarray(p.t), self.texture,
-                      self.tex_ppm, self.margin_mm, np.ascontiguousarray(proj_R), proj_t, proj_c,
-                      np.array([proj.K[0, 0], proj.K[1, 1]]), np.array([proj.K[0, 2], proj.K[1, 2]]),
-                      np.array([float(proj.width), float(proj.height)]), self.flood, self.ambient,
-                      self.background, self.ss, out)
+        _render_plane(
+            xn,
+            yn,
+            jac,
+            np.ascontiguousarray(p.R),
+            np.ascontiguousarray(p.t),
+            self.texture,
+            self.tex_ppm,
+            self.margin_mm,
+            np.ascontiguousarray(proj_R),
+            proj_t,
+            proj_c,
+            np.array([proj.K[0, 0], proj.K[1, 1]]),
+            np.array([proj.K[0, 2], proj.K[1, 2]]),
+            np.array([float(proj.width), float(proj.height)]),
+            self.flood,
+            self.ambient,
+            self.background,
+            self.ss,
+            out,
+        )
         if self.blur > 0:
             out = cv2.GaussianBlur(out, (0, 0), self.blur)
         return out
@@ -230,10 +281,14 @@ class BoardScene:
         """One flood-lit frame per camera: (left, right) raw uint16 (H x W)."""
         if not isinstance(rng, np.random.Generator):
             rng = np.random.default_rng(rng)
-        return (self.sensor.expose(self.photons(pose, 0), rng),
-                self.sensor.expose(self.photons(pose, 1), rng))
+        return (
+            self.sensor.expose(self.photons(pose, 0), rng),
+            self.sensor.expose(self.photons(pose, 1), rng),
+        )
 
-    def true_corners(self, pose: BoardPose, cam: int, margin_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    def true_corners(
+        self, pose: BoardPose, cam: int, margin_px: float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(ids, pixels) of the board corners in front of camera ``cam`` and inside the image."""
         K, D, Rc, Tc = self._camera(cam)
         p = pose.in_camera(Rc, Tc)
@@ -242,8 +297,13 @@ class BoardScene:
         uv, _ = cv2.projectPoints(self.object_points, rvec, p.t, K, D)
         uv = uv.reshape(-1, 2)
         w, h = self.rig.image_size
-        ok = ((Xc[:, 2] > 1.0) & (uv[:, 0] >= margin_px) & (uv[:, 1] >= margin_px)
-              & (uv[:, 0] <= w - 1 - margin_px) & (uv[:, 1] <= h - 1 - margin_px))
+        ok = (
+            (Xc[:, 2] > 1.0)
+            & (uv[:, 0] >= margin_px)
+            & (uv[:, 1] >= margin_px)
+            & (uv[:, 0] <= w - 1 - margin_px)
+            & (uv[:, 1] <= h - 1 - margin_px)
+        )
         return np.nonzero(ok)[0].astype(np.int32), uv[ok]
 
 
@@ -258,10 +318,19 @@ def _edge_biased(f: float, power: float) -> float:
     return 0.5 + 0.5 * math.copysign(abs(z) ** power, z)
 
 
-def random_poses(scene: BoardScene, n: int, seed: int = 0, *, distance_mm: tuple[float, float] = (300.0, 600.0),
-                 tilt_deg: tuple[float, float] = (15.0, 50.0), roll_deg: float = 30.0,
-                 fronto_parallel: bool = False, min_common: int = 20, edge_bias: float = 0.6,
-                 anchor_reach: float = 0.9) -> list[BoardPose]:
+def random_poses(
+    scene: BoardScene,
+    n: int,
+    seed: int = 0,
+    *,
+    distance_mm: tuple[float, float] = (300.0, 600.0),
+    tilt_deg: tuple[float, float] = (15.0, 50.0),
+    roll_deg: float = 30.0,
+    fronto_parallel: bool = False,
+    min_common: int = 20,
+    edge_bias: float = 0.6,
+    anchor_reach: float = 0.9,
+) -> list[BoardPose]:
     """``n`` varied hand-held board poses, deterministic under ``seed``.
 
     A point of the board (near its edge on the side of the image edge the target is near) is
@@ -297,7 +366,9 @@ def random_poses(scene: BoardScene, n: int, seed: int = 0, *, distance_mm: tuple
         tu, tv = fu * (w - 1), fv * (h - 1)
         # anchor the board at a point towards its own edge on the side of the image edge the
         # target is near, so views near the image border still put corners into the border
-        anchor = np.array([bw * (0.5 + anchor_reach * (fu - 0.5)), bh * (0.5 + anchor_reach * (fv - 0.5)), 0.0])
+        anchor = np.array(
+            [bw * (0.5 + anchor_reach * (fu - 0.5)), bh * (0.5 + anchor_reach * (fv - 0.5)), 0.0]
+        )
         # aim alternately through the left and the right camera so both images' borders fill
         Ka, Da, Ra, Ta = scene._camera(k % 2)
         ray = cv2.undistortPoints(np.array([[[tu, tv]]]), Ka, Da).reshape(2)
@@ -339,8 +410,17 @@ class BoardFrameSource:
     are drawn (ground truth for tests).
     """
 
-    def __init__(self, rig: StereoCalibration, seed: int = 0, board: BoardSpec = DEFAULT_BOARD, *,
-                 noise: float = 1.0, fronto_parallel: bool = False, batch: int = 64, **scene_kw: object) -> None:
+    def __init__(
+        self,
+        rig: StereoCalibration,
+        seed: int = 0,
+        board: BoardSpec = DEFAULT_BOARD,
+        *,
+        noise: float = 1.0,
+        fronto_parallel: bool = False,
+        batch: int = 64,
+        **scene_kw: object,
+    ) -> None:
         self.scene = BoardScene(rig, board, noise=noise, **scene_kw)  # type: ignore[arg-type]
         self.seed = int(seed)
         self.rng = np.random.default_rng(self.seed + 7919)
@@ -350,8 +430,12 @@ class BoardFrameSource:
 
     def next_pose(self) -> BoardPose:
         if len(self.poses) == len(self._all):
-            more = random_poses(self.scene, len(self._all), seed=self.seed + len(self._all),
-                                fronto_parallel=self.fronto_parallel)
+            more = random_poses(
+                self.scene,
+                len(self._all),
+                seed=self.seed + len(self._all),
+                fronto_parallel=self.fronto_parallel,
+            )
             self._all += more
         p = self._all[len(self.poses)]
         self.poses.append(p)
@@ -370,8 +454,9 @@ class BoardFrameSource:
             self.scene.flood = flood
 
 
-def sim_frame_source(*, scene: str, distance_mm: float, seed: int, noise: float,
-                     rig: StereoCalibration) -> BoardFrameSource:
+def sim_frame_source(
+    *, scene: str, distance_mm: float, seed: int, noise: float, rig: StereoCalibration
+) -> BoardFrameSource:
     """``sim://`` frame-source factory: ``scene=charuco`` (hand-held board, varied poses) or
     ``scene=charuco_flat`` (board always square to the camera: a degenerate set)."""
     return BoardFrameSource(rig, seed=seed, noise=noise, fronto_parallel=scene == "charuco_flat")

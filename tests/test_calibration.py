@@ -158,7 +158,9 @@ def test_report_png_is_written(tmp_path, scene, rig):
     res.per_view[0]["used"] = False
     res.per_view[0]["reason"] = "test"
     left, right = scene.render(random_poses(scene, 1, seed=1)[0], 0)
-    p = write_report(tmp_path / "r.png", res, (left, right), truth_figures=compare_to_truth(res.calibration, rig))
+    p = write_report(
+        tmp_path / "r.png", res, (left, right), truth_figures=compare_to_truth(res.calibration, rig)
+    )
     import cv2
 
     img = cv2.imread(str(p))
@@ -192,7 +194,7 @@ def test_sphere_and_plane_fits():
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     d = d[d[:, 2] < -0.2]  # the cap a scanner sees
     pts = np.array([5.0, -3.0, 420.0]) + 20.0 * d + rng.normal(0, 0.02, d.shape)
-    c, r, res = fit_sphere(pts)
+    c, r, _res = fit_sphere(pts)
     assert abs(r - 20.0) < 0.01 and np.linalg.norm(c - [5, -3, 420]) < 0.05
     assert sphere_check(pts, 40.0).ok
     assert not sphere_check(pts * 1.01, 40.0).ok

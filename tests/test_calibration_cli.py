@@ -77,7 +77,7 @@ def test_wrong_image_size_writes_nothing(tmp_path, capsys):
 def test_view_folder_round_trip_and_missing_partner(tmp_path):
     a = np.arange(800 * 1280, dtype=np.uint16).reshape(800, 1280) % 1024
     d = save_view_dir(tmp_path / "v", [(a, a[::-1].copy())])
-    pairs, board, size = load_view_dir(d)
+    pairs, _board, size = load_view_dir(d)
     assert size == (1280, 800) and np.array_equal(pairs[0][1], a) and np.array_equal(pairs[0][2], a[::-1])
     (d / "views.json").unlink()
     (d / "right" / "000.png").unlink()
@@ -114,9 +114,24 @@ def test_calibrate_25_views_through_sim_meets_the_acceptance(tmp_path, capsys):
     save_calibration(default_rig(), truth)
     out = tmp_path / "calib.yaml"
     register_sim_scenes()
-    rc, doc = _run(["calibrate", "--device", "sim://?scene=charuco&seed=1", "--views", "25", "--out",
-                    str(out), "--truth", str(truth), "--save-dir", str(tmp_path / "views"),
-                    "--write-device", "--json"], capsys)
+    rc, doc = _run(
+        [
+            "calibrate",
+            "--device",
+            "sim://?scene=charuco&seed=1",
+            "--views",
+            "25",
+            "--out",
+            str(out),
+            "--truth",
+            str(truth),
+            "--save-dir",
+            str(tmp_path / "views"),
+            "--write-device",
+            "--json",
+        ],
+        capsys,
+    )
     assert rc == 0, doc
     t = doc["truth"]
     assert doc["rms_px"] <= 0.15
@@ -129,6 +144,26 @@ def test_calibrate_25_views_through_sim_meets_the_acceptance(tmp_path, capsys):
     assert (tmp_path / "calib.report.png").stat().st_size > 50_000
     # the offline path over the saved views gives the same calibration
     out2 = tmp_path / "calib2.yaml"
-    rc, doc2 = _run(["calibrate", "--from-dir", str(tmp_path / "views"), "--out", str(out2), "--json"], capsys)
+    rc, doc2 = _run(
+        ["calibrate", "--from-dir", str(tmp_path / "views"), "--out", str(out2), "--json"], capsys
+    )
     assert rc == 0 and abs(doc2["rms_px"] - doc["rms_px"]) < 0.02
     assert abs(doc2["baseline_mm"] - doc["baseline_mm"]) < 0.02
+
+
+def test_calibration_check_passes_and_catches_drift(tmp_path, capsys):
+    from dataclasses import replace
+
+    from scanner.calib import save_calibration
+
+    url = "sim://?scene=charuco&seed=5"
+    rc, doc = _run(["calibration", "check", "--device", url, "--json"], capsys)
+    assert rc == 0 and doc["ok"] is True, doc
+    assert {c["name"] for c in doc["checks"]} == {"epipolar_rms", "scale_error"}
+    rig = default_rig()
+    drifted = tmp_path / "drifted.yaml"
+    save_calibration(replace(rig, T=rig.T * 1.005), drifted)  # baseline off by 0.5%
+    rc, doc = _run(["calibration", "check", "--device", url, "--calibration", str(drifted), "--json"], capsys)
+    assert rc == CalibrationError.exit_status and doc["ok"] is False
+    bad = [c for c in doc["checks"] if not c["pass"]]
+    assert [c["name"] for c in bad] == ["scale_error"] and "baseline" in bad[0]["reason"]

@@ -31,14 +31,19 @@ log = logging.getLogger("scanner.commands.calibrate")
 def add_board_options(p: argparse.ArgumentParser) -> None:
     from calibration.charuco import DEFAULT_BOARD as B
 
-    p.add_argument("--board", default=None,
-                   help=f"board squares WxH (default {B.squares_x}x{B.squares_y}; a view folder's "
-                        "views.json wins)")
+    p.add_argument(
+        "--board",
+        default=None,
+        help=f"board squares WxH (default {B.squares_x}x{B.squares_y}; a view folder's views.json wins)",
+    )
     p.add_argument("--square-mm", type=float, default=None, help=f"square size, mm (default {B.square_mm})")
     p.add_argument("--marker-mm", type=float, default=None, help=f"marker size, mm (default {B.marker_mm})")
     p.add_argument("--dictionary", default=None, help=f"ArUco dictionary (default {B.dictionary})")
-    p.add_argument("--legacy-board", action="store_true",
-                   help="board printed with OpenCV < 4.6 (legacy layout, matters for even row counts)")
+    p.add_argument(
+        "--legacy-board",
+        action="store_true",
+        help="board printed with OpenCV < 4.6 (legacy layout, matters for even row counts)",
+    )
 
 
 def board_from_args(args: argparse.Namespace) -> Any:
@@ -52,8 +57,14 @@ def board_from_args(args: argparse.Namespace) -> Any:
             sx, sy = (int(v) for v in args.board.lower().split("x"))
         except ValueError as exc:
             raise ParameterError(f"--board {args.board!r} is not WxH (squares)") from exc
-    return BoardSpec(sx, sy, args.square_mm or DEFAULT_BOARD.square_mm, args.marker_mm or DEFAULT_BOARD.marker_mm,
-                     args.dictionary or DEFAULT_BOARD.dictionary, bool(args.legacy_board))
+    return BoardSpec(
+        sx,
+        sy,
+        args.square_mm or DEFAULT_BOARD.square_mm,
+        args.marker_mm or DEFAULT_BOARD.marker_mm,
+        args.dictionary or DEFAULT_BOARD.dictionary,
+        bool(args.legacy_board),
+    )
 
 
 def prepare_device_url(url: str) -> None:
@@ -150,16 +161,17 @@ def run(args: argparse.Namespace) -> int:
                 size = (left0.shape[1], left0.shape[0])
             gate = ViewGate(board, size, nominal, CaptureOptions())
             n = args.views or 25
-            views, _cov, attempts = guided_capture(scanner_dev.capture_flood, n, gate, save_dir=args.save_dir,
-                                                   stream=stream)
-            first_pair = None
-            if args.save_dir:
-                first_pair = load_view_dir(args.save_dir)[0][0][1:]
+            views, _cov, attempts = guided_capture(
+                scanner_dev.capture_flood, n, gate, save_dir=args.save_dir, stream=stream
+            )
+            first_pair = gate.first_pair
             source = args.device
         if not views:
             reasons = sorted({a["reason"] for a in attempts if not a["accepted"]})
-            raise CalibrationError(f"no board found: none of {len(attempts)} view(s) passed "
-                                   f"({'; '.join(reasons[:4])})", code="no_board")
+            raise CalibrationError(
+                f"no board found: none of {len(attempts)} view(s) passed ({'; '.join(reasons[:4])})",
+                code="no_board",
+            )
         meta["source"] = f"scanner calibrate from {source}"
         opts = SolveOptions(min_views=args.min_views)
         result = solve(views, size, board, opts, projector=projector, metadata=meta)
@@ -179,31 +191,45 @@ def run(args: argparse.Namespace) -> int:
             scanner_dev.close()
 
     summary = result.summary()
-    doc = {"ok": True, "out": str(out), "report": str(report_path), "written_to_device": written_device,
-           **summary, "attempts": len(attempts),
-           "rejected_candidates": [a for a in attempts if not a["accepted"]],
-           "per_view": result.per_view, "calibration": result.calibration.to_dict()}
+    doc = {
+        "ok": True,
+        "out": str(out),
+        "report": str(report_path),
+        "written_to_device": written_device,
+        **summary,
+        "attempts": len(attempts),
+        "rejected_candidates": [a for a in attempts if not a["accepted"]],
+        "per_view": result.per_view,
+        "calibration": result.calibration.to_dict(),
+    }
     if truth_fig is not None:
         doc["truth"] = truth_fig
     if args.json:
         print(json.dumps(_clean(doc), default=_json_default))
     else:
-        print(f"calibrated from {summary['views_used']} views: RMS {summary['rms_px']:.3f} px, "
-              f"epipolar {summary['epipolar_rms_px']:.3f} px, baseline {summary['baseline_mm']:.3f} mm, "
-              f"fx {summary['fx1']:.2f} / {summary['fx2']:.2f} px")
+        print(
+            f"calibrated from {summary['views_used']} views: RMS {summary['rms_px']:.3f} px, "
+            f"epipolar {summary['epipolar_rms_px']:.3f} px, baseline {summary['baseline_mm']:.3f} mm, "
+            f"fx {summary['fx1']:.2f} / {summary['fx2']:.2f} px"
+        )
         for v in summary["views_rejected"]:
             print(f"  view {v['name']} not used: {v['reason']}")
         if truth_fig:
-            print(f"  vs truth: focal {truth_fig['focal_rel_error_max'] * 100:.4f}%, baseline "
-                  f"{truth_fig['baseline_rel_error'] * 100:.4f}%, distortion diff max "
-                  f"{max(truth_fig['distortion_diff_max_left_px'], truth_fig['distortion_diff_max_right_px']):.3f} px")
+            _dd = max(truth_fig["distortion_diff_max_left_px"], truth_fig["distortion_diff_max_right_px"])
+            print(
+                f"  vs truth: focal {truth_fig['focal_rel_error_max'] * 100:.4f}%, baseline "
+                f"{truth_fig['baseline_rel_error'] * 100:.4f}%, distortion diff max "
+                f"{_dd:.3f} px"
+            )
         print(f"wrote {out} and {report_path}" + (" and the device EEPROM" if written_device else ""))
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate", help="ChArUco stereo calibration (live or --from-dir)")
-    p.add_argument("--device", help="device URL (live capture; with --from-dir: nominal model + --write-device)")
+    p.add_argument(
+        "--device", help="device URL (live capture; with --from-dir: nominal model + --write-device)"
+    )
     p.add_argument("--from-dir", help="calibrate offline from a saved view folder")
     p.add_argument("--views", type=int, default=None, help="views to capture (default 25)")
     p.add_argument("--out", required=True, help="calibration YAML to write")

@@ -25,8 +25,14 @@ def run_check_cmd(args: argparse.Namespace) -> int:
     limits = CheckLimits(epipolar_rms_px=args.max_epipolar_px, scale_error_pct=args.max_scale_pct)
     prepare_device_url(args.device)
     with scanner.open(args.device) as dev:
-        rep = run_check(dev, board=board, artefact=args.artefact, sphere_diameter_mm=args.sphere_diameter,
-                        calibration=calib, limits=limits)
+        rep = run_check(
+            dev,
+            board=board,
+            artefact=args.artefact,
+            sphere_diameter_mm=args.sphere_diameter,
+            calibration=calib,
+            limits=limits,
+        )
         calib_id = (calib or dev.calibration).calibration_id
     doc = {"ok": rep.ok, "device": args.device, "calibration_id": calib_id, "checks": rep.checks}
     if args.json:
