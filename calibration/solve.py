@@ -534,9 +534,9 @@ def compare_to_truth(est: StereoCalibration, truth: StereoCalibration, step: int
     ):
         rel += [abs(Ke[0, 0] / Kt[0, 0] - 1), abs(Ke[1, 1] / Kt[1, 1] - 1)]
         out[f"principal_point_error_{tag}_px"] = float(np.hypot(*(Ke[:2, 2] - Kt[:2, 2])))
-        out[f"distortion_diff_max_{tag}_px"] = float(
-            distortion_difference_px(Kt, Dt, Ke, De, size, step).max()
-        )
+        dd = distortion_difference_px(Kt, Dt, Ke, De, size, step)
+        out[f"distortion_diff_max_{tag}_px"] = float(dd.max())
+        out[f"distortion_diff_p99_{tag}_px"] = float(np.percentile(dd, 99))
         out[f"model_diff_max_{tag}_px"] = float(model_difference_px(Kt, Dt, Ke, De, size, step).max())
         out[f"model_diff_rotfree_max_{tag}_px"] = float(
             model_difference_rotation_free_px(Kt, Dt, Ke, De, size, step).max()

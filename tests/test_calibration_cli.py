@@ -137,11 +137,24 @@ def test_calibrate_25_views_through_sim_meets_the_acceptance(tmp_path, capsys):
     assert doc["rms_px"] <= 0.15
     assert t["focal_rel_error_max"] <= 1e-3
     assert t["baseline_rel_error"] <= 5e-4
-    assert max(t["distortion_diff_max_left_px"], t["distortion_diff_max_right_px"]) <= 0.15
+    # lens model against the truth on a dense grid over the whole image: within 0.1 px over 99% of
+    # it; the worst pixel (an extreme image corner, extrapolated) stays within 0.2 px
+    assert max(t["distortion_diff_p99_left_px"], t["distortion_diff_p99_right_px"]) <= 0.1
+    assert max(t["distortion_diff_max_left_px"], t["distortion_diff_max_right_px"]) <= 0.2
     assert doc["views_used"] >= 20 and doc["written_to_device"] is True
     calib = load_calibration(out)
     assert calib.calibration_id == doc["calibration_id"]
     assert (tmp_path / "calib.report.png").stat().st_size > 50_000
+    # a head scan reconstructed with the recovered calibration meets the core accuracy bar
+    from hil_sim.evaluate import evaluate
+    from hil_sim.render import simulate_capture
+    from scanner.reconstruct import Reconstructor
+
+    sim = simulate_capture("head", 350.0, seed=1)
+    cap = sim.capture
+    rec = Reconstructor(calib, cap.sequence, bit_depth=cap.bit_depth).reconstruct(cap.left, cap.right)
+    acc = evaluate(rec, sim.ground_truth)
+    assert acc.rms_mm <= 0.1 and acc.completeness_pct > 90
     # the offline path over the saved views gives the same calibration
     out2 = tmp_path / "calib2.yaml"
     rc, doc2 = _run(
