@@ -180,3 +180,23 @@ def test_calibration_check_passes_and_catches_drift(tmp_path, capsys):
     assert rc == CalibrationError.exit_status and doc["ok"] is False
     bad = [c for c in doc["checks"] if not c["pass"]]
     assert [c["name"] for c in bad] == ["scale_error"] and "baseline" in bad[0]["reason"]
+
+
+def test_sphere_scan_check_catches_a_scaled_baseline(tmp_path, capsys):
+    from dataclasses import replace
+
+    from scanner.calib import save_calibration
+
+    url = "sim://?scene=sphere&distance=400"
+    rc, doc = _run(["calibration", "check", "--device", url, "--artefact", "sphere", "--json"], capsys)
+    assert rc == 0 and doc["ok"], doc
+    size = next(c for c in doc["checks"] if c["name"] == "sphere_size_error")
+    assert abs(size["value"]) < 0.1
+    rig = default_rig()
+    drifted = tmp_path / "drifted.yaml"
+    save_calibration(replace(rig, T=rig.T * 1.01), drifted)
+    rc, doc = _run(["calibration", "check", "--device", url, "--artefact", "sphere", "--calibration",
+                    str(drifted), "--json"], capsys)
+    assert rc == CalibrationError.exit_status
+    size = next(c for c in doc["checks"] if c["name"] == "sphere_size_error")
+    assert not size["pass"] and 0.2 < size["value"] < 0.6  # 1% of 40 mm
