@@ -1,0 +1,788 @@
+"""The self-test checks and the run orchestration (:func:`run_selftest`).
+
+A run goes: identity -> interlock test -> health scan of a plane (trigger sync, fringe
+modulation, projector uniformity, decode coverage) -> laser current and temperature (read
+while the laser has been working) -> spheres at several distances (PF, PS, epipolar error) ->
+ball bar at several distances (SD) -> planes at several distances (F) -> frame drops over
+the whole run.  Each check gives a :class:`~scanner.selftest.result.CheckResult` with value,
+limit, verdict and a reason a technician understands; a check that cannot be measured is an
+``error`` and fails the run (a unit is never passed on a check that did not run).
+
+What the device must offer (duck-typed, see :class:`DeviceProbe`): ``info`` (serial, model,
+firmware, hardware revision), ``status()`` (laser current, temperature, interlock, counters),
+``scan()`` -> :class:`~scanner.device.ScanResult` with capture + reconstruction, and for the
+interlock test either ``interlock_test(timeout_s)`` or the simulator's interlock actuator.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import platform
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+
+from scanner.errors import ScannerError
+from scanner.selftest import analysis as an
+from scanner.selftest import metrology as met
+from scanner.selftest.limits import Limit, Limits, load_limits
+from scanner.selftest.result import CheckResult, SelftestResult
+from scanner.selftest.stage import Artefact, ArtefactStage, default_stage
+
+__all__ = ["CHECK_NAMES", "DeviceProbe", "Progress", "RunContext", "run_selftest"]
+
+log = logging.getLogger("scanner.selftest")
+
+Progress = Callable[[str, float], None]
+
+#: check id -> (display name, group)
+CHECK_NAMES: dict[str, tuple[str, str]] = {
+    "identity": ("Identity and firmware", "device"),
+    "laser_current": ("Laser current", "device"),
+    "temperature": ("Projector temperature", "device"),
+    "interlock": ("Interlock cuts the laser", "safety"),
+    "trigger_sync": ("Pattern/trigger synchronisation", "device"),
+    "frame_drops": ("Frame drop rate", "device"),
+    "fringe_modulation": ("Fringe modulation", "optics"),
+    "projector_uniformity": ("Projector uniformity (dead stripes)", "optics"),
+    "decode_coverage": ("Decode coverage", "optics"),
+    "epipolar_error": ("Calibration plausibility (epipolar error)", "calibration"),
+    "probing_form": ("Probing error form PF", "metrology"),
+    "probing_size": ("Probing error size PS", "metrology"),
+    "sphere_spacing": ("Sphere-spacing error SD", "metrology"),
+    "flatness": ("Flatness measurement error F", "metrology"),
+}
+
+
+def _now() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
+
+
+def _version_tuple(text: str) -> tuple[int, ...]:
+    parts = []
+    for p in str(text).strip().lstrip("vV").split("."):
+        digits = "".join(ch for ch in p if ch.isdigit())
+        if not digits:
+            break
+        parts.append(int(digits))
+    return tuple(parts)
+
+
+def _first(d: dict[str, Any], *names: str) -> Any:
+    for n in names:
+        cur: Any = d
+        for part in n.split("."):
+            if isinstance(cur, dict) and part in cur:
+                cur = cur[part]
+            else:
+                cur = None
+                break
+        if cur is not None:
+            return cur
+    return None
+
+
+# ----------------------------------------------------------------------------------------------
+# the device boundary
+# ----------------------------------------------------------------------------------------------
+class DeviceProbe:
+    """Reads what the checks need from a :class:`~scanner.device.Scanner` (any backend).
+
+    Subclass to adapt a backend whose status keys differ; the defaults understand the names
+    listed in each method.
+    """
+
+    def __init__(self, scanner: Any) -> None:
+        self.scanner = scanner
+
+    def identity(self) -> dict[str, Any]:
+        info = self.scanner.info
+        d = info.to_dict() if hasattr(info, "to_dict") else dict(info)
+        return {"serial": str(d.get("serial", "")), "model": str(d.get("model", "")),
+                "firmware": str(d.get("firmware", "")),
+                "hardware_revision": str(d.get("hardware_revision", "")),
+                "backend": str(d.get("backend", "")), "url": str(d.get("url", ""))}
+
+    def status(self) -> dict[str, Any]:
+        """Normalised status: ``laser_current_ma``, ``temperature_c``, ``interlock_closed``,
+        ``laser_on``, ``faults`` (list) plus the raw status under ``raw``."""
+        raw = self.scanner.status()
+        cur = _first(raw, "laser_current_ma", "laser.current_ma", "projector.laser_current_ma",
+                     "laser_current_measured_ma", "projector.laser.current_ma")
+        temp = _first(raw, "temperature_c", "laser_temperature_c", "projector.temperature_c",
+                      "laser.temperature_c", "projector.laser_temperature_c")
+        inter = _first(raw, "interlock_closed", "projector.interlock_closed", "interlock",
+                       "projector.interlock")
+        if isinstance(inter, str):
+            inter = inter.lower() in ("closed", "ok", "1", "true")
+        laser_on = _first(raw, "laser_on", "projector.laser_on", "laser.on")
+        faults = _first(raw, "faults", "projector.faults", "fault_flags") or []
+        return {"laser_current_ma": None if cur is None else float(cur),
+                "temperature_c": None if temp is None else float(temp),
+                "interlock_closed": None if inter is None else bool(inter),
+                "laser_on": None if laser_on is None else bool(laser_on),
+                "faults": list(faults) if isinstance(faults, (list, tuple)) else [str(faults)],
+                "raw": raw}
+
+    def interlock_test(self, timeout_s: float = 0.5) -> dict[str, Any]:
+        """Open the interlock with the laser on and time the cut-off.
+
+        Returns ``laser_was_on``, ``cut_off`` (bool), ``cutoff_ms`` (None if never),
+        ``interlock_seen_open`` and ``method``.  Uses the backend's ``interlock_test`` when it
+        has one (the firmware's own self-test), else the simulator's interlock actuator.
+        """
+        fn = getattr(self.scanner, "interlock_test", None)
+        if callable(fn):
+            r = dict(fn(timeout_s=timeout_s))
+            r.setdefault("method", "device interlock_test")
+            return r
+        raise ScannerError(
+            f"{getattr(self.scanner, 'url', '?')}: the backend offers no interlock test "
+            "(needs Scanner.interlock_test(timeout_s))", code="unsupported")
+
+    def scan(self) -> Any:
+        return self.scanner.scan(reconstruct=True)
+
+    @staticmethod
+    def header_pattern_indices(capture: Any) -> dict[str, list[int]] | None:
+        """Per camera, the pattern index each frame's header carried (None if not recorded)."""
+        md = getattr(capture, "metadata", {}) or {}
+        for key in ("pattern_indices", "frame_pattern_indices"):
+            v = md.get(key)
+            if isinstance(v, dict) and "left" in v and "right" in v:
+                return {"left": [int(x) for x in v["left"]], "right": [int(x) for x in v["right"]]}
+        headers = md.get("frame_headers") or md.get("frames_meta")
+        if isinstance(headers, dict) and "left" in headers:
+            return {cam: [int(h.get("pattern_index", h.get("pattern", -1))) for h in headers[cam]]
+                    for cam in ("left", "right")}
+        return None
+
+    @staticmethod
+    def frame_counts(scan: Any) -> tuple[int, int]:
+        """(dropped or re-sent frames, frames delivered) of one scan."""
+        c = dict(getattr(scan, "counters", {}) or {})
+        dropped = 0
+        for k, v in c.items():
+            bad_word = any(w in k for w in ("drop", "lost", "missing", "crc", "duplicate"))
+            if bad_word and isinstance(v, (int, float)):
+                dropped += int(v)
+        cap = scan.capture
+        delivered = int(cap.left.shape[0] + cap.right.shape[0])
+        return dropped, delivered
+
+
+# ----------------------------------------------------------------------------------------------
+# run context
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class RunContext:
+    """State of one run: limits, results so far, scans, report artifacts."""
+
+    limits: Limits
+    progress: Progress | None = None
+    results: list[CheckResult] = field(default_factory=list)
+    artifacts: dict[str, Any] = field(default_factory=dict)
+    frames_dropped: int = 0
+    frames_delivered: int = 0
+    scans: int = 0
+
+    def say(self, msg: str, frac: float) -> None:
+        log.info("selftest: %s", msg)
+        if self.progress is not None:
+            try:
+                self.progress(msg, max(0.0, min(1.0, frac)))
+            except Exception:  # a broken progress callback must not break the test
+                log.exception("progress callback failed")
+
+    def add(self, check_id: str, status: str, value: Any, reason: str, *, limit: Limit | None = None,
+            details: dict[str, Any] | None = None, t0: float | None = None,
+            unit: str | None = None) -> CheckResult:
+        name, group = CHECK_NAMES[check_id]
+        lim = limit if limit is not None else self.limits.limit(check_id)
+        c = CheckResult(check_id, name, group, status, value, unit if unit is not None else lim.unit,
+                        lim.to_dict(), reason, details or {},
+                        0.0 if t0 is None else time.perf_counter() - t0)
+        self.results.append(c)
+        log.log(logging.INFO if c.passed else logging.WARNING, "check %s: %s - %s", check_id, status, reason)
+        return c
+
+    def judge(self, check_id: str, value: float | None, ok_reason: str, bad_reason: str, *,
+              details: dict[str, Any] | None = None, t0: float | None = None) -> CheckResult:
+        lim = self.limits.limit(check_id)
+        if value is None or not math.isfinite(float(value)):
+            return self.add(check_id, "error", None, bad_reason, details=details, t0=t0)
+        ok = lim.passes(value)
+        return self.add(check_id, "pass" if ok else "fail", float(value), ok_reason if ok else bad_reason,
+                        details=details, t0=t0)
+
+    def error(self, check_id: str, reason: str, t0: float | None = None,
+              details: dict[str, Any] | None = None) -> CheckResult:
+        return self.add(check_id, "error", None, reason, details=details, t0=t0)
+
+    def count_frames(self, probe: DeviceProbe, scan: Any) -> None:
+        d, n = probe.frame_counts(scan)
+        self.frames_dropped += d
+        self.frames_delivered += n
+        self.scans += 1
+
+
+def _fmt(v: float, nd: int = 3) -> str:
+    return f"{v:.{nd}f}"
+
+
+# ----------------------------------------------------------------------------------------------
+# device checks
+# ----------------------------------------------------------------------------------------------
+def check_identity(ctx: RunContext, probe: DeviceProbe) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    try:
+        ident = probe.identity()
+    except ScannerError as exc:
+        ctx.error("identity", f"the unit did not identify itself: {exc.message}", t0)
+        return {}
+    cfg = ctx.limits.section("identity")
+    models = list(cfg.get("models", []))
+    min_fw = str(cfg.get("min_firmware", "0"))
+    problems = []
+    if not ident["serial"]:
+        problems.append("it reports no serial number (EEPROM not programmed?)")
+    if models and ident["model"] not in models:
+        problems.append(f"model {ident['model']!r} is not one this test is for ({', '.join(models)})")
+    fw = ident["firmware"]
+    if not fw:
+        problems.append("it reports no firmware version")
+    elif _version_tuple(fw) < _version_tuple(min_fw):
+        problems.append(f"firmware {fw} is older than the required {min_fw}: update the firmware first")
+    desc = (f"unit {ident['serial'] or '?'} ({ident['model'] or '?'}, firmware {fw or '?'}, "
+            f"hardware rev {ident['hardware_revision'] or '?'})")
+    limit = Limit("identity", unit="", description=f"model in {models}, firmware >= {min_fw}")
+    if problems:
+        ctx.add("identity", "fail", fw or None, f"{desc}: " + "; ".join(problems), limit=limit,
+                details=ident, t0=t0)
+    else:
+        ctx.add("identity", "pass", fw, f"{desc} identified", limit=limit, details=ident, t0=t0)
+    return ident
+
+
+def check_interlock(ctx: RunContext, probe: DeviceProbe) -> None:
+    t0 = time.perf_counter()
+    lim = ctx.limits.limit("interlock")
+    timeout_s = max(0.2, 5.0 * float(lim.max or 100.0) / 1000.0)
+    try:
+        r = probe.interlock_test(timeout_s=timeout_s)
+    except ScannerError as exc:
+        ctx.error("interlock", f"the interlock test could not run: {exc.message}. The unit's laser "
+                  "cut-off is unproven - do not ship it", t0)
+        return
+    details = {k: v for k, v in r.items() if isinstance(v, (bool, int, float, str, type(None)))}
+    if not r.get("laser_was_on", True):
+        ctx.add("interlock", "error", None, "the laser did not turn on for the interlock test, so the "
+                "cut-off could not be proven; check the projector", details=details, t0=t0)
+        return
+    cutoff = r.get("cutoff_ms")
+    if not r.get("cut_off") or cutoff is None:
+        seen = r.get("interlock_seen_open")
+        why = ("the unit never saw the interlock open: the interlock switch is stuck closed or its "
+               "wiring is shorted" if seen is False else "the laser stayed on although the interlock "
+               "opened: the cut-off path is broken")
+        ctx.add("interlock", "fail", None, f"opening the interlock did not cut the laser within "
+                f"{timeout_s * 1000:.0f} ms - {why}. NOT eye-safe: do not ship", details=details, t0=t0)
+        return
+    ok = lim.passes(cutoff)
+    ctx.add("interlock", "pass" if ok else "fail", float(cutoff),
+            f"opening the interlock cut the laser after {cutoff:.1f} ms (limit {lim.text()})" if ok else
+            f"the laser went off only {cutoff:.1f} ms after the interlock opened (limit {lim.text()}): "
+            "the cut-off is too slow - NOT eye-safe, do not ship", details=details, t0=t0)
+
+
+def check_laser_and_temperature(ctx: RunContext, probe: DeviceProbe) -> None:
+    t0 = time.perf_counter()
+    try:
+        st = probe.status()
+    except ScannerError as exc:
+        ctx.error("laser_current", f"the unit's status could not be read: {exc.message}", t0)
+        ctx.error("temperature", f"the unit's status could not be read: {exc.message}", t0)
+        return
+    ctx.artifacts["status"] = {k: v for k, v in st.items() if k != "raw"}
+    lim = ctx.limits.limit("laser_current")
+    cur = st["laser_current_ma"]
+    if cur is None:
+        ctx.error("laser_current", "the unit's status reports no laser current", t0)
+    else:
+        if lim.passes(cur):
+            why = f"laser current {cur:.0f} mA is within {lim.text()}"
+        elif lim.max is not None and cur > lim.max:
+            why = (f"laser current {cur:.0f} mA is above the {lim.max:g} mA limit: the laser driver runs "
+                   "too hot (current sense or driver fault) - eye-safety margin lost, do not ship")
+        else:
+            why = (f"laser current {cur:.0f} mA is below the {lim.min:g} mA limit: weak or failing laser "
+                   "or driver (dim patterns, poor scans)")
+        ctx.judge("laser_current", cur, why, why, details={"laser_current_ma": cur}, t0=t0)
+    lim = ctx.limits.limit("temperature")
+    temp = st["temperature_c"]
+    if temp is None:
+        ctx.error("temperature", "the unit's status reports no temperature", t0)
+    else:
+        if lim.passes(temp):
+            why = f"projector temperature {temp:.1f} degC is within {lim.text()}"
+        elif lim.max is not None and temp > lim.max:
+            why = (f"projector temperature {temp:.1f} degC is above {lim.max:g} degC: cooling or "
+                   "thermal contact of the laser is faulty")
+        else:
+            why = f"projector temperature {temp:.1f} degC is below {lim.min:g} degC: sensor faulty?"
+        ctx.judge("temperature", temp, why, why, details={"temperature_c": temp,
+                                                          "faults": st.get("faults", [])}, t0=t0)
+
+
+# ----------------------------------------------------------------------------------------------
+# image checks (health scan of the plane)
+# ----------------------------------------------------------------------------------------------
+def check_trigger_sync(ctx: RunContext, probe: DeviceProbe, capture: Any) -> None:
+    t0 = time.perf_counter()
+    seq = capture.sequence
+    n = len(seq)
+    headers = probe.header_pattern_indices(capture)
+    per_cam: dict[str, Any] = {}
+    problems: list[str] = []
+    bad_frames = 0
+    for cam in ("left", "right"):
+        frames = getattr(capture, cam)
+        img = an.sync_from_images(frames, seq, cam)
+        hdr = an.sync_from_headers(headers[cam] if headers else None, cam, n)
+        per_cam[cam] = {"image_lag_frames": img.lag_frames, "image_mismatched": img.mismatched,
+                        "levels": [round(v, 3) for v in img.levels],
+                        "expected": [round(v, 3) for v in img.expected],
+                        "header_mismatched": None if hdr is None else hdr.mismatched,
+                        "header_lag_frames": None if hdr is None else hdr.lag_frames}
+        cam_bad = set(img.mismatched)
+        if img.lag_frames != 0 or img.mismatched:
+            problems.append(img.detail)
+        if hdr is not None and hdr.mismatched:
+            problems.append(hdr.detail)
+            cam_bad |= set(hdr.mismatched)
+        bad_frames += len(cam_bad)
+    ctx.artifacts["sync"] = per_cam
+    src = "frame headers and image content" if headers else "image content (no frame headers recorded)"
+    ok_reason = f"all {2 * n} frames were exposed under their own pattern (checked by {src})"
+    bad_reason = ("pattern and camera trigger are out of step: " + "; ".join(problems)
+                  + ". Check the trigger cable and the sensor board's trigger delay")
+    ctx.judge("trigger_sync", float(bad_frames), ok_reason, bad_reason,
+              details={"cameras": per_cam, "headers_checked": headers is not None}, t0=t0)
+
+
+def check_modulation(ctx: RunContext, capture: Any) -> dict[str, an.ModulationMaps]:
+    t0 = time.perf_counter()
+    maps = {cam: an.modulation_maps(getattr(capture, cam), capture.sequence, capture.bit_depth)
+            for cam in ("left", "right")}
+    ctx.artifacts["modulation"] = maps
+    med = {cam: m.median_contrast() for cam, m in maps.items()}
+    tiles = {cam: m.tile_contrast() for cam, m in maps.items()}
+    worst_tile = {cam: float(np.nanmin(t)) if np.isfinite(t).any() else 0.0 for cam, t in tiles.items()}
+    value = min(med.values())
+    lim = ctx.limits.limit("fringe_modulation")
+    weak = min(med, key=lambda c: med[c])
+    ok = (f"fringe contrast {value:.2f} (median over the lit field; left {med['left']:.2f}, right "
+          f"{med['right']:.2f}) is within {lim.text()}")
+    bad = (f"fringe contrast only {value:.2f} in the {weak} camera (limit {lim.text()}; left "
+           f"{med['left']:.2f}, right {med['right']:.2f}): the projected stripes are washed out - "
+           "projector out of focus, dirty or misted optics, or stray light")
+    ctx.judge("fringe_modulation", value, ok, bad, t0=t0,
+              details={"median_contrast": med, "worst_tile_contrast": worst_tile,
+                       "tiles": {c: np.round(t, 3).tolist() for c, t in tiles.items()}})
+    return maps
+
+
+def check_uniformity(ctx: RunContext, maps: dict[str, an.ModulationMaps]) -> None:
+    t0 = time.perf_counter()
+    zones = {cam: an.find_dead_zones(m.signal, m.lit) for cam, m in maps.items()}
+    ctx.artifacts["dead_zones"] = zones
+    frac = max(z.fraction for z in zones.values())
+    lim = ctx.limits.limit("projector_uniformity")
+    regions = {cam: z.regions[:5] for cam, z in zones.items()}
+    worst_cam = max(zones, key=lambda c: zones[c].area_px)
+    z = zones[worst_cam]
+    if z.regions:
+        r = z.regions[0]
+        shape = "vertical stripe" if r["height_px"] >= 3 * r["width_px"] else "patch"
+        where = (f"a dark {shape} of {r['width_px']} x {r['height_px']} px at "
+                 f"u={r['u0']}..{r['u0'] + r['width_px'] - 1}, "
+                 f"v={r['v0']}..{r['v0'] + r['height_px'] - 1} in the {worst_cam} image gets only "
+                 f"{100 * r['min_ratio']:.0f}% of the light around it")
+    else:
+        where = "no dark spot or stripe in the projected field"
+    ok = f"{where}; {100 * frac:.3f}% of the field is dim (limit {lim.text()})"
+    bad = (f"{where} ({len(z.regions)} dim region(s), {100 * frac:.3f}% of the field; limit {lim.text()}): "
+           "a projector stripe segment is dead or dim (VCSEL emitter or mask defect), or the window is "
+           "dirty")
+    ctx.judge("projector_uniformity", frac, ok, bad, t0=t0,
+              details={"regions": regions, "dim_area_px": {c: zz.area_px for c, zz in zones.items()}})
+
+
+def check_coverage(ctx: RunContext, scan: Any, maps: dict[str, an.ModulationMaps], artefact: Artefact,
+                   calib: Any) -> None:
+    t0 = time.perf_counter()
+    rec = scan.reconstruction
+    if rec is None:
+        raise ScannerError("the scan was not reconstructed", code="decode_failed")
+    cloud = rec.cloud
+    pixels = cloud.fields.get("pixel")
+    if pixels is None:
+        ctx.error("decode_coverage", "the reconstruction gives no left-pixel field, coverage unknown", t0)
+        return
+    pts = np.asarray(cloud.points, np.float64)
+    g = artefact.geometry
+    idx = met.segment_plane(pts, g["normal"], g["offset_mm"], band_mm=5.0)
+    if len(idx) < 100:
+        ctx.add("decode_coverage", "fail", 0.0, f"only {len(idx)} points decoded on the plane at "
+                f"{artefact.distance_mm:g} mm: the unit barely decodes (projector, cameras or sync)",
+                details={"points": len(cloud)}, t0=t0)
+        return
+    fit = met.fit_plane(pts[idx], exclude_fraction=0.0)
+    cov, missing = an.decode_coverage(pixels, maps["left"].lit, maps["right"].lit, calib, fit.normal,
+                                      fit.offset)
+    ctx.artifacts["coverage_missing"] = missing
+    lim = ctx.limits.limit("decode_coverage")
+    n_missing = int(missing.sum())
+    ok = (f"{100 * cov:.2f}% of the plane seen by both cameras decoded (limit {lim.text()})")
+    bad = (f"only {100 * cov:.2f}% of the plane seen by both cameras decoded ({n_missing} pixels "
+           f"missing; limit {lim.text()}): weak or wrong stripes (focus, dead segments, trigger) or "
+           "a camera problem")
+    ctx.judge("decode_coverage", cov, ok, bad, t0=t0,
+              details={"missing_px": n_missing, "points": len(cloud), "distance_mm": artefact.distance_mm})
+
+
+def scan_calibration(scan: Any, scanner: Any) -> Any:
+    """The calibration a scan was reconstructed with (the capture's, else the device's)."""
+    calib = getattr(scan.capture, "calibration", None)
+    return calib if calib is not None else scanner.calibration
+
+
+def epipolar_measure(scan: Any, calib: Any) -> dict[str, Any]:
+    cap = scan.capture
+    seq = cap.sequence
+    w, b = seq.indices("white"), seq.indices("black")
+    if w and b:
+        sl = cap.left[w[0]].astype(np.float32) - cap.left[b[0]]
+        sr = cap.right[w[0]].astype(np.float32) - cap.right[b[0]]
+    else:
+        ph = seq.indices("phase")
+        sl = cap.left[ph].astype(np.float32).mean(axis=0)
+        sr = cap.right[ph].astype(np.float32).mean(axis=0)
+    return an.rectified_row_shift(sl, sr, calib)
+
+
+def check_epipolar(ctx: RunContext, measures: list[dict[str, Any]]) -> None:
+    t0 = time.perf_counter()
+    valid = [m for m in measures if m["valid"]]
+    lim = ctx.limits.limit("epipolar_error")
+    if not valid:
+        ctx.error("epipolar_error", "no scan with horizontal edges (sphere or ball bar) was usable to "
+                  "measure the epipolar error", t0)
+        return
+    shifts = [abs(m["row_shift_px"]) for m in valid]
+    value = max(shifts)
+    ctx.artifacts["epipolar"] = valid[int(np.argmax(shifts))]
+    ok = (f"scene rows agree between the rectified images within {value:.2f} px (limit {lim.text()}): "
+          "the calibration still fits the cameras")
+    bad = (f"the rectified images disagree by {value:.2f} px vertically (limit {lim.text()}): the cameras "
+           "have moved against each other since calibration (knock, loose mount, thermal) or the "
+           "stored calibration is not this unit's - recalibrate")
+    ctx.judge("epipolar_error", value, ok, bad, t0=t0,
+              details={"row_shifts_px": [m["row_shift_px"] for m in valid],
+                       "distances_mm": [m.get("distance_mm") for m in valid]})
+
+
+# ----------------------------------------------------------------------------------------------
+# metrology
+# ----------------------------------------------------------------------------------------------
+def _cloud_points(scan: Any) -> np.ndarray:
+    if scan.reconstruction is None:
+        raise ScannerError("the scan was not reconstructed", code="decode_failed")
+    return np.asarray(scan.reconstruction.cloud.points, np.float64)
+
+
+def measure_sphere(ctx: RunContext, scan: Any, art: Artefact) -> met.PositionResult:
+    m = ctx.limits.metrology
+    band = float(m.get("segment_band_mm", 1.5))
+    pts = _cloud_points(scan)
+    g = art.geometry
+    r = g["diameter_mm"] / 2
+    search = r + (4 * band if art.exact else max(4 * band, 0.5 * r + 15.0))
+    idx = met.segment_sphere(pts, g["center_mm"], r, band_mm=band, search_mm=search)
+    _need_points(ctx, len(idx), art)
+    return met.evaluate_sphere(pts[idx], g["diameter_mm"],
+                               exclude_fraction=float(m.get("exclude_fraction", 0.003)),
+                               position={"distance_mm": art.distance_mm})
+
+
+def measure_ball_bar(ctx: RunContext, scan: Any, art: Artefact) -> met.PositionResult:
+    m = ctx.limits.metrology
+    band = float(m.get("segment_band_mm", 1.5))
+    pts = _cloud_points(scan)
+    g = art.geometry
+    r = g["diameter_mm"] / 2
+    c = np.asarray(g["centers_mm"], np.float64)
+    axis = c[1] - c[0]
+    sets = []
+    for k in (0, 1):
+        idx = met.segment_sphere(pts, c[k], r, band_mm=band, search_mm=r + 4 * band,
+                                 exclude_axis=axis if k == 0 else -axis,
+                                 exclude_half_angle_deg=float(g.get("rod_half_angle_deg", 0.0)))
+        _need_points(ctx, len(idx), art)
+        sets.append(pts[idx])
+    return met.evaluate_ball_bar(sets[0], sets[1], g["center_distance_mm"],
+                                 exclude_fraction=float(m.get("exclude_fraction", 0.003)),
+                                 position={"distance_mm": art.distance_mm})
+
+
+def measure_plane(ctx: RunContext, scan: Any, art: Artefact) -> met.PositionResult:
+    m = ctx.limits.metrology
+    band = float(m.get("segment_band_mm", 1.5))
+    pts = _cloud_points(scan)
+    g = art.geometry
+    idx = met.segment_plane(pts, g["normal"], g["offset_mm"], band_mm=band)
+    _need_points(ctx, len(idx), art)
+    return met.evaluate_plane(pts[idx], exclude_fraction=float(m.get("exclude_fraction", 0.003)),
+                              position={"distance_mm": art.distance_mm})
+
+
+def _need_points(ctx: RunContext, n: int, art: Artefact) -> None:
+    need = int(ctx.limits.metrology.get("min_points", 2000))
+    if n < need:
+        raise ScannerError(f"only {n} points on the {art.kind.replace('_', ' ')} at {art.distance_mm:g} mm "
+                           f"(at least {need} needed): artefact not seen or not decoded", code="artefact")
+
+
+def _positions_text(res: list[met.PositionResult], key: str, unit: str = "mm") -> str:
+    return ", ".join(f"{r.figures[key]:+.3f} {unit} at {r.position['distance_mm']:g} mm" for r in res)
+
+
+def judge_metrology(ctx: RunContext, kind: str, results: list[met.PositionResult],
+                    errors: list[str], t0: float) -> None:
+    ids = {"sphere": ("probing_form", "probing_size"), "ball_bar": ("sphere_spacing",),
+           "plane": ("flatness",)}[kind]
+    if errors or not results:
+        why = "; ".join(errors) if errors else "no position was measured"
+        for cid in ids:
+            ctx.error(cid, f"not measured at every position: {why}", t0)
+        return
+    per_pos = [r.to_dict() for r in results]
+    ctx.artifacts.setdefault("metrology", {})[kind] = results
+    if kind == "sphere":
+        pf = [r.figures["PF"] for r in results]
+        k = int(np.argmax(pf))
+        lim = ctx.limits.limit("probing_form")
+        at = results[k].position["distance_mm"]
+        ctx.judge("probing_form", pf[k],
+                  f"PF = {pf[k]:.3f} mm (worst of {len(pf)} positions, at {at:g} mm) is within {lim.text()}",
+                  f"PF = {pf[k]:.3f} mm at {at:g} mm exceeds {lim.text()}: the sphere is measured out of "
+                  "round - noisy or distorted points (focus, calibration distortion, stray light)",
+                  details={"positions": per_pos, "PF_mm": pf}, t0=t0)
+        ps = [r.figures["PS"] for r in results]
+        k = int(np.argmax(np.abs(ps)))
+        lim = ctx.limits.limit("probing_size")
+        at = results[k].position["distance_mm"]
+        word = "large" if ps[k] > 0 else "small"
+        ctx.judge("probing_size", ps[k],
+                  f"PS = {ps[k]:+.3f} mm (worst of {len(ps)} positions: {_positions_text(results, 'PS')}) "
+                  f"is within {lim.text()}",
+                  f"the sphere is measured {abs(ps[k]):.3f} mm too {word} at {at:g} mm "
+                  f"(PS limit {lim.text()}; "
+                  f"{_positions_text(results, 'PS')}): the unit's scale is off - recalibrate",
+                  details={"positions": per_pos, "PS_mm": ps}, t0=t0)
+    elif kind == "ball_bar":
+        sd = [r.figures["SD"] for r in results]
+        k = int(np.argmax(np.abs(sd)))
+        lim = ctx.limits.limit("sphere_spacing")
+        at = results[k].position["distance_mm"]
+        L = results[k].fit["calibrated_distance_mm"]
+        scale = 100.0 * sd[k] / L
+        word = "long" if sd[k] > 0 else "short"
+        ctx.judge("sphere_spacing", sd[k],
+                  f"SD = {sd[k]:+.3f} mm (worst of {len(sd)} positions) is within {lim.text()}",
+                  f"the ball bar is measured {abs(sd[k]):.3f} mm too {word} at {at:g} mm (SD limit "
+                  f"{lim.text()}; {_positions_text(results, 'SD')}): a length-scale error of {scale:+.2f}% - "
+                  "the stereo baseline (or focal length) in the calibration is wrong; recalibrate the unit",
+                  details={"positions": per_pos, "SD_mm": sd, "scale_error_percent": scale}, t0=t0)
+    else:
+        f = [r.figures["F"] for r in results]
+        k = int(np.argmax(f))
+        lim = ctx.limits.limit("flatness")
+        at = results[k].position["distance_mm"]
+        ctx.judge("flatness", f[k],
+                  f"F = {f[k]:.3f} mm (worst of {len(f)} positions, at {at:g} mm) is within {lim.text()}",
+                  f"the plane is measured {f[k]:.3f} mm out of flat at {at:g} mm (F limit {lim.text()}): "
+                  "noisy or bent surfaces - lens distortion calibration, focus or stray light",
+                  details={"positions": per_pos, "F_mm": f}, t0=t0)
+
+
+def check_frame_drops(ctx: RunContext) -> None:
+    n, d = ctx.frames_delivered, ctx.frames_dropped
+    if n == 0:
+        ctx.error("frame_drops", "no frames were captured during the run")
+        return
+    rate = d / n
+    lim = ctx.limits.limit("frame_drops")
+    ctx.judge("frame_drops", rate,
+              f"{d} of {n} frames dropped or corrupted over {ctx.scans} scans ({100 * rate:.2f}%, limit "
+              f"{lim.text()})",
+              f"{d} of {n} frames ({100 * rate:.2f}%) were dropped or corrupted over {ctx.scans} scans "
+              f"(limit {100 * float(lim.max or 0):.2f}%): bad USB cable, hub or sensor board",
+              details={"dropped": d, "delivered": n, "scans": ctx.scans})
+
+
+# ----------------------------------------------------------------------------------------------
+# orchestration
+# ----------------------------------------------------------------------------------------------
+def _scan(ctx: RunContext, probe: DeviceProbe) -> Any:
+    scan = probe.scan()
+    ctx.count_frames(probe, scan)
+    return scan
+
+
+def run_checks(scanner: Any, limits: Limits, *, stage: ArtefactStage | None = None,
+               progress: Progress | None = None, probe_factory: Callable[[Any], DeviceProbe] = DeviceProbe,
+               ) -> RunContext:
+    """Run every check against ``scanner``; returns the context with results and artifacts."""
+    ctx = RunContext(limits, progress)
+    plan = limits.plan
+    stage = stage or default_stage(scanner, limits.artefacts)
+    probe = probe_factory(scanner)
+    sph = [float(v) for v in plan.get("sphere_positions_mm", [])]
+    bar = [float(v) for v in plan.get("ball_bar_positions_mm", [])]
+    pla = [float(v) for v in plan.get("plane_positions_mm", [])]
+    health_z = float(plan.get("health_plane_mm", 400.0))
+    total = 4 + len(sph) + len(bar) + len(pla)
+    step = [0]
+
+    def say(msg: str) -> None:
+        ctx.say(msg, step[0] / total)
+        step[0] += 1
+
+    say("identity")
+    ident = check_identity(ctx, probe)
+    ctx.artifacts["identity"] = ident
+    say("interlock test")
+    check_interlock(ctx, probe)
+
+    # health scan of the plane
+    say(f"health scan: plane at {health_z:g} mm")
+    t0 = time.perf_counter()
+    plane_results: dict[float, met.PositionResult] = {}
+    plane_errors: list[str] = []
+    health_ids = ("trigger_sync", "fringe_modulation", "projector_uniformity", "decode_coverage")
+    sc = None
+    try:
+        sc, art = stage.place(scanner, "plane", health_z)
+        hprobe = probe if sc is scanner else probe_factory(sc)
+        scan = _scan(ctx, hprobe)
+        ctx.artifacts["health_capture"] = scan.capture
+        check_trigger_sync(ctx, hprobe, scan.capture)
+        maps = check_modulation(ctx, scan.capture)
+        check_uniformity(ctx, maps)
+        try:
+            check_coverage(ctx, scan, maps, art, scan_calibration(scan, sc))
+        except ScannerError as exc:
+            ctx.error("decode_coverage", f"decode coverage not measurable: {exc.message}", t0)
+        if health_z in pla:
+            try:
+                plane_results[health_z] = measure_plane(ctx, scan, art)
+            except ScannerError as exc:
+                plane_errors.append(exc.message)
+        # laser current and temperature are read right after the laser has worked
+        check_laser_and_temperature(ctx, hprobe)
+    except ScannerError as exc:
+        done = {c.id for c in ctx.results}
+        for cid in health_ids:
+            if cid not in done:
+                ctx.error(cid, f"the health scan failed: {exc.message}", t0)
+        if "laser_current" not in done:
+            check_laser_and_temperature(ctx, probe)
+    finally:
+        if sc is not None and sc is not scanner:
+            stage.release(sc)
+
+    epi: list[dict[str, Any]] = []
+    for kind, dists in (("sphere", sph), ("ball_bar", bar), ("plane", pla)):
+        t0 = time.perf_counter()
+        results: list[met.PositionResult] = []
+        errors: list[str] = list(plane_errors) if kind == "plane" else []
+        for z in dists:
+            if kind == "plane" and z in plane_results:
+                results.append(plane_results[z])
+                continue
+            say(f"{kind.replace('_', ' ')} at {z:g} mm")
+            sc = None
+            try:
+                sc, art = stage.place(scanner, kind, z)
+                p = probe if sc is scanner else probe_factory(sc)
+                scan = _scan(ctx, p)
+                if kind == "sphere":
+                    results.append(measure_sphere(ctx, scan, art))
+                elif kind == "ball_bar":
+                    results.append(measure_ball_bar(ctx, scan, art))
+                else:
+                    results.append(measure_plane(ctx, scan, art))
+                if kind in ("sphere", "ball_bar"):
+                    try:
+                        e = epipolar_measure(scan, scan_calibration(scan, sc))
+                        e["distance_mm"] = z
+                        epi.append(e)
+                    except (ScannerError, ValueError) as exc:
+                        log.warning("epipolar measurement failed at %s mm: %s", z, exc)
+            except ScannerError as exc:
+                errors.append(f"{kind} at {z:g} mm: {exc.message}")
+            finally:
+                if sc is not None and sc is not scanner:
+                    stage.release(sc)
+        judge_metrology(ctx, kind, results, errors, t0)
+        if kind == "ball_bar":
+            check_epipolar(ctx, epi)
+    check_frame_drops(ctx)
+    stage.close()
+    ctx.say("done", 1.0)
+    order = {cid: i for i, cid in enumerate(CHECK_NAMES)}
+    ctx.results.sort(key=lambda c: order.get(c.id, 99))
+    return ctx
+
+
+def run_selftest(scanner: Any, limits: Limits | str | None = None, db_url: str | None = None,
+                 report_dir: str | None = None, progress: Progress | None = None, *,
+                 stage: ArtefactStage | None = None, station: str | None = None, operator: str = "",
+                 probe_factory: Callable[[Any], DeviceProbe] = DeviceProbe) -> SelftestResult:
+    """Run the factory self-test on an open scanner; the daemon's ``selftest`` command calls this.
+
+    ``limits``: a :class:`Limits`, a path, or None for the shipped ``limits-v1.toml``;
+    ``db_url``: SQLAlchemy URL of the results database (None: not recorded); ``report_dir``:
+    where the HTML report goes (None: no report); ``progress(message, fraction)``.
+    Returns the :class:`SelftestResult` (``passed``, ``to_dict()``).
+    """
+    from scanner import __version__
+
+    lim = limits if isinstance(limits, Limits) else load_limits(limits)
+    started = _now()
+    ctx = run_checks(scanner, lim, stage=stage, progress=progress, probe_factory=probe_factory)
+    ident = ctx.artifacts.get("identity") or {}
+    result = SelftestResult(
+        run_id=str(uuid.uuid4()), started_at=started, finished_at=_now(),
+        device_url=str(getattr(scanner, "url", "")),
+        unit={k: ident.get(k, "") for k in ("serial", "model", "firmware", "hardware_revision")},
+        limits=lim.to_dict(), checks=ctx.results, station=station or platform.node(), operator=operator,
+        software={"version": __version__, "python": platform.python_version()}, artifacts=ctx.artifacts)
+    if report_dir is not None:
+        from scanner.selftest.report import write_report
+
+        result.report_path = str(write_report(result, report_dir))
+    if db_url is not None:
+        from scanner.selftest.db import ResultsDB
+
+        with ResultsDB(db_url) as db:
+            db.record_run(result)
+    log.info("selftest %s: %s", result.run_id, result.summary())
+    return result
