@@ -316,7 +316,7 @@ def check_laser_and_temperature(ctx: RunContext, probe: DeviceProbe) -> None:
         ctx.error("laser_current", "the unit's status reports no laser current", t0)
     else:
         if lim.passes(cur):
-            why = f"laser current {cur:.0f} mA is within {lim.text()}"
+            why = f"laser current {cur:.0f} mA meets the limit {lim.text()}"
         elif lim.max is not None and cur > lim.max:
             why = (f"laser current {cur:.0f} mA is above the {lim.max:g} mA limit: the laser driver runs "
                    "too hot (current sense or driver fault) - eye-safety margin lost, do not ship")
@@ -330,7 +330,7 @@ def check_laser_and_temperature(ctx: RunContext, probe: DeviceProbe) -> None:
         ctx.error("temperature", "the unit's status reports no temperature", t0)
     else:
         if lim.passes(temp):
-            why = f"projector temperature {temp:.1f} degC is within {lim.text()}"
+            why = f"projector temperature {temp:.1f} degC meets the limit {lim.text()}"
         elif lim.max is not None and temp > lim.max:
             why = (f"projector temperature {temp:.1f} degC is above {lim.max:g} degC: cooling or "
                    "thermal contact of the laser is faulty")
@@ -388,7 +388,7 @@ def check_modulation(ctx: RunContext, capture: Any) -> dict[str, an.ModulationMa
     lim = ctx.limits.limit("fringe_modulation")
     weak = min(med, key=lambda c: med[c])
     ok = (f"fringe contrast {value:.2f} (median over the lit field; left {med['left']:.2f}, right "
-          f"{med['right']:.2f}) is within {lim.text()}")
+          f"{med['right']:.2f}) meets the limit {lim.text()}")
     bad = (f"fringe contrast only {value:.2f} in the {weak} camera (limit {lim.text()}; left "
            f"{med['left']:.2f}, right {med['right']:.2f}): the projected stripes are washed out - "
            "projector out of focus, dirty or misted optics, or stray light")
@@ -402,26 +402,26 @@ def check_uniformity(ctx: RunContext, maps: dict[str, an.ModulationMaps]) -> Non
     t0 = time.perf_counter()
     zones = {cam: an.find_dead_zones(m.signal, m.lit) for cam, m in maps.items()}
     ctx.artifacts["dead_zones"] = zones
-    frac = max(z.fraction for z in zones.values())
+    largest = {cam: (z.regions[0]["area_px"] if z.regions else 0) for cam, z in zones.items()}
+    worst_cam = max(largest, key=lambda c: largest[c])
+    value = float(largest[worst_cam])
     lim = ctx.limits.limit("projector_uniformity")
     regions = {cam: z.regions[:5] for cam, z in zones.items()}
-    worst_cam = max(zones, key=lambda c: zones[c].area_px)
     z = zones[worst_cam]
     if z.regions:
         r = z.regions[0]
         shape = "vertical stripe" if r["height_px"] >= 3 * r["width_px"] else "patch"
-        where = (f"a dark {shape} of {r['width_px']} x {r['height_px']} px at "
-                 f"u={r['u0']}..{r['u0'] + r['width_px'] - 1}, "
-                 f"v={r['v0']}..{r['v0'] + r['height_px'] - 1} in the {worst_cam} image gets only "
-                 f"{100 * r['min_ratio']:.0f}% of the light around it")
+        where = (f"a dark {shape} of {r['width_px']} x {r['height_px']} px ({r['area_px']} px) at "
+                 f"u={r['u0']}..{r['u0'] + r['width_px'] - 1}, v={r['v0']}..{r['v0'] + r['height_px'] - 1} "
+                 f"in the {worst_cam} image gets only {100 * r['min_ratio']:.0f}% of the light around it")
     else:
         where = "no dark spot or stripe in the projected field"
-    ok = f"{where}; {100 * frac:.3f}% of the field is dim (limit {lim.text()})"
-    bad = (f"{where} ({len(z.regions)} dim region(s), {100 * frac:.3f}% of the field; limit {lim.text()}): "
-           "a projector stripe segment is dead or dim (VCSEL emitter or mask defect), or the window is "
-           "dirty")
-    ctx.judge("projector_uniformity", frac, ok, bad, t0=t0,
-              details={"regions": regions, "dim_area_px": {c: zz.area_px for c, zz in zones.items()}})
+    ok = f"{where} (largest dim region {value:.0f} px, limit {lim.text()})"
+    bad = (f"{where} ({len(z.regions)} dim region(s) in that image; limit {lim.text()}): a projector "
+           "stripe segment is dead or dim (VCSEL emitter or mask defect), or the window is dirty there")
+    ctx.judge("projector_uniformity", value, ok, bad, t0=t0,
+              details={"regions": regions, "dim_area_px": {c: zz.area_px for c, zz in zones.items()},
+                       "dim_fraction": {c: zz.fraction for c, zz in zones.items()}})
 
 
 def check_coverage(ctx: RunContext, scan: Any, maps: dict[str, an.ModulationMaps], artefact: Artefact,
@@ -449,6 +449,10 @@ def check_coverage(ctx: RunContext, scan: Any, maps: dict[str, an.ModulationMaps
     ctx.artifacts["coverage_missing"] = missing
     lim = ctx.limits.limit("decode_coverage")
     n_missing = int(missing.sum())
+    if not missing.any() and cov == 0.0:
+        ctx.add("decode_coverage", "fail", 0.0, "no pixel of the plane is lit in both cameras: the "
+                "projector or a camera delivers no usable light", details={"points": len(cloud)}, t0=t0)
+        return
     ok = (f"{100 * cov:.2f}% of the plane seen by both cameras decoded (limit {lim.text()})")
     bad = (f"only {100 * cov:.2f}% of the plane seen by both cameras decoded ({n_missing} pixels "
            f"missing; limit {lim.text()}): weak or wrong stripes (focus, dead segments, trigger) or "
@@ -580,7 +584,7 @@ def judge_metrology(ctx: RunContext, kind: str, results: list[met.PositionResult
         lim = ctx.limits.limit("probing_form")
         at = results[k].position["distance_mm"]
         ctx.judge("probing_form", pf[k],
-                  f"PF = {pf[k]:.3f} mm (worst of {len(pf)} positions, at {at:g} mm) is within {lim.text()}",
+                  f"PF = {pf[k]:.3f} mm (worst of {len(pf)} positions, at {at:g} mm) meets the limit {lim.text()}",
                   f"PF = {pf[k]:.3f} mm at {at:g} mm exceeds {lim.text()}: the sphere is measured out of "
                   "round - noisy or distorted points (focus, calibration distortion, stray light)",
                   details={"positions": per_pos, "PF_mm": pf}, t0=t0)
@@ -591,7 +595,7 @@ def judge_metrology(ctx: RunContext, kind: str, results: list[met.PositionResult
         word = "large" if ps[k] > 0 else "small"
         ctx.judge("probing_size", ps[k],
                   f"PS = {ps[k]:+.3f} mm (worst of {len(ps)} positions: {_positions_text(results, 'PS')}) "
-                  f"is within {lim.text()}",
+                  f"meets the limit {lim.text()}",
                   f"the sphere is measured {abs(ps[k]):.3f} mm too {word} at {at:g} mm "
                   f"(PS limit {lim.text()}; "
                   f"{_positions_text(results, 'PS')}): the unit's scale is off - recalibrate",
@@ -605,7 +609,7 @@ def judge_metrology(ctx: RunContext, kind: str, results: list[met.PositionResult
         scale = 100.0 * sd[k] / L
         word = "long" if sd[k] > 0 else "short"
         ctx.judge("sphere_spacing", sd[k],
-                  f"SD = {sd[k]:+.3f} mm (worst of {len(sd)} positions) is within {lim.text()}",
+                  f"SD = {sd[k]:+.3f} mm (worst of {len(sd)} positions) meets the limit {lim.text()}",
                   f"the ball bar is measured {abs(sd[k]):.3f} mm too {word} at {at:g} mm (SD limit "
                   f"{lim.text()}; {_positions_text(results, 'SD')}): a length-scale error of {scale:+.2f}% - "
                   "the stereo baseline (or focal length) in the calibration is wrong; recalibrate the unit",
@@ -616,7 +620,7 @@ def judge_metrology(ctx: RunContext, kind: str, results: list[met.PositionResult
         lim = ctx.limits.limit("flatness")
         at = results[k].position["distance_mm"]
         ctx.judge("flatness", f[k],
-                  f"F = {f[k]:.3f} mm (worst of {len(f)} positions, at {at:g} mm) is within {lim.text()}",
+                  f"F = {f[k]:.3f} mm (worst of {len(f)} positions, at {at:g} mm) meets the limit {lim.text()}",
                   f"the plane is measured {f[k]:.3f} mm out of flat at {at:g} mm (F limit {lim.text()}): "
                   "noisy or bent surfaces - lens distortion calibration, focus or stray light",
                   details={"positions": per_pos, "F_mm": f}, t0=t0)

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from scanner.errors import ParameterError
+from scanner.errors import ParameterError, ScannerError
 
 __all__ = ["Artefact", "ArtefactStage", "OperatorStage", "SimStage", "default_stage"]
 
@@ -94,25 +94,37 @@ class OperatorStage(ArtefactStage):
 
     def place(self, scanner: Any, kind: str, distance_mm: float) -> tuple[Any, Artefact]:
         geo = _nominal(kind, distance_mm, self.artefacts)
-        self.prompt(f"place the {kind.replace('_', ' ')} centred in front of the unit at {distance_mm:g} mm")
+        msg = f"place the {kind.replace('_', ' ')} centred in front of the unit at {distance_mm:g} mm"
+        try:
+            self.prompt(msg)
+        except EOFError as exc:
+            raise ScannerError(f"nobody to {msg} (no operator input)", code="artefact") from exc
         return scanner, Artefact(kind, distance_mm, geo, exact=False)
 
 
+def convert_scene_geometry(kind: str, g: dict[str, Any]) -> dict[str, Any]:
+    """A simulator scene's ``geometry`` dict (hil_sim.scenes) in the stage's key convention."""
+    try:
+        if kind == "sphere":
+            return {"center_mm": [float(v) for v in g["center_mm"]], "diameter_mm": float(g["diameter_mm"])}
+        if kind == "ball_bar":
+            c = np.asarray(g["centers_mm"], np.float64).reshape(2, 3)
+            return {"centers_mm": c.tolist(), "diameter_mm": float(g["diameter_mm"]),
+                    "center_distance_mm": float(np.linalg.norm(c[1] - c[0]))}
+        if kind == "plane":
+            return {"normal": [float(v) for v in g["normal"]], "offset_mm": float(g["offset_mm"]),
+                    "center_mm": [float(v) for v in g["center_mm"]],
+                    "size_mm": [float(v) for v in g.get("size_mm", [0.0, 0.0])]}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ParameterError(f"simulator {kind} geometry lacks {exc}: {g!r}") from exc
+    raise ParameterError(f"unknown artefact {kind!r} (known: {', '.join(ARTEFACTS)})")
+
+
 def sim_geometry(kind: str, distance_mm: float, seed: int = 1, **params: Any) -> dict[str, Any]:
-    """Exact geometry of the simulator's artefact scene, in the stage's key convention."""
+    """Exact geometry of the simulator's artefact scene (built with ``hil_sim.scenes``)."""
     from hil_sim.scenes import make_scene
 
-    g = make_scene(kind, float(distance_mm), seed, **params).geometry
-    if kind == "sphere":
-        return {"center_mm": list(g["center_mm"]), "diameter_mm": float(g["diameter_mm"])}
-    if kind == "ball_bar":
-        c = np.asarray(g["centers_mm"], np.float64)
-        return {"centers_mm": c.tolist(), "diameter_mm": float(g["diameter_mm"]),
-                "center_distance_mm": float(np.linalg.norm(c[1] - c[0]))}
-    if kind == "plane":
-        return {"normal": list(g["normal"]), "offset_mm": float(g["offset_mm"]),
-                "center_mm": list(g["center_mm"]), "size_mm": list(g["size_mm"])}
-    raise ParameterError(f"unknown artefact {kind!r} (known: {', '.join(ARTEFACTS)})")
+    return convert_scene_geometry(kind, make_scene(kind, float(distance_mm), seed, **params).geometry)
 
 
 def _with_params(url: str, **updates: Any) -> str:
@@ -147,11 +159,14 @@ class SimStage(ArtefactStage):
     def place(self, scanner: Any, kind: str, distance_mm: float) -> tuple[Any, Artefact]:
         params = dict(self.scene_params.get(kind, {}))
         seed = self._seed(scanner)
-        geo = sim_geometry(kind, distance_mm, seed, **params)
         setter = getattr(scanner, "set_scene", None)
         if callable(setter):
             setter(kind, distance_mm=float(distance_mm), **params)
+            getter = getattr(scanner, "scene_geometry", None)
+            geo = (convert_scene_geometry(kind, getter()) if callable(getter)
+                   else sim_geometry(kind, distance_mm, seed, **params))
             return scanner, Artefact(kind, distance_mm, geo, exact=True, extra={"scene_params": params})
+        geo = sim_geometry(kind, distance_mm, seed, **params)
         url = _with_params(scanner.url, scene=kind, distance=f"{float(distance_mm):g}",
                            **{k: v for k, v in params.items()})
         if self.opener is None:
@@ -179,6 +194,6 @@ def default_stage(scanner: Any, artefacts: dict[str, Any],
                   prompt: Callable[[str], None] | None = None) -> ArtefactStage:
     """:class:`SimStage` for ``sim://`` units, else :class:`OperatorStage`."""
     url = str(getattr(scanner, "url", ""))
-    if url.startswith("sim://"):
+    if url.startswith("sim://") or callable(getattr(scanner, "set_scene", None)):
         return SimStage()
     return OperatorStage(artefacts, prompt)
