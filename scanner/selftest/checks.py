@@ -584,7 +584,8 @@ def judge_metrology(ctx: RunContext, kind: str, results: list[met.PositionResult
         lim = ctx.limits.limit("probing_form")
         at = results[k].position["distance_mm"]
         ctx.judge("probing_form", pf[k],
-                  f"PF = {pf[k]:.3f} mm (worst of {len(pf)} positions, at {at:g} mm) meets the limit {lim.text()}",
+                  f"PF = {pf[k]:.3f} mm (worst of {len(pf)} positions, at {at:g} mm) meets the limit "
+                  f"{lim.text()}",
                   f"PF = {pf[k]:.3f} mm at {at:g} mm exceeds {lim.text()}: the sphere is measured out of "
                   "round - noisy or distorted points (focus, calibration distortion, stray light)",
                   details={"positions": per_pos, "PF_mm": pf}, t0=t0)
@@ -620,7 +621,8 @@ def judge_metrology(ctx: RunContext, kind: str, results: list[met.PositionResult
         lim = ctx.limits.limit("flatness")
         at = results[k].position["distance_mm"]
         ctx.judge("flatness", f[k],
-                  f"F = {f[k]:.3f} mm (worst of {len(f)} positions, at {at:g} mm) meets the limit {lim.text()}",
+                  f"F = {f[k]:.3f} mm (worst of {len(f)} positions, at {at:g} mm) meets the limit "
+                  f"{lim.text()}",
                   f"the plane is measured {f[k]:.3f} mm out of flat at {at:g} mm (F limit {lim.text()}): "
                   "noisy or bent surfaces - lens distortion calibration, focus or stray light",
                   details={"positions": per_pos, "F_mm": f}, t0=t0)
