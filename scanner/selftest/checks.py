@@ -1,8 +1,8 @@
 """The self-test checks and the run orchestration (:func:`run_selftest`).
 
-A run goes: identity -> interlock test -> health scan of a plane (trigger sync, fringe
-modulation, projector uniformity, decode coverage) -> laser current and temperature (read
-while the laser has been working) -> spheres at several distances (PF, PS, epipolar error) ->
+A run goes: identity -> health scan of a plane (trigger sync, fringe modulation, projector
+uniformity, decode coverage) -> laser current and temperature (read while the laser has been
+working) -> interlock test -> spheres at several distances (PF, PS, epipolar error) ->
 ball bar at several distances (SD) -> planes at several distances (F) -> frame drops over
 the whole run.  Each check gives a :class:`~scanner.selftest.result.CheckResult` with value,
 limit, verdict and a reason a technician understands; a check that cannot be measured is an
@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import math
 import platform
+import re
 import time
 import uuid
 from collections.abc import Callable
@@ -65,13 +66,14 @@ def _now() -> str:
 
 
 def _version_tuple(text: str) -> tuple[int, ...]:
-    parts = []
-    for p in str(text).strip().lstrip("vV").split("."):
-        digits = "".join(ch for ch in p if ch.isdigit())
-        if not digits:
-            break
-        parts.append(int(digits))
-    return tuple(parts)
+    """The first dotted number in ``text`` as a tuple (``"projector sim-1.0.2"`` -> (1, 0, 2))."""
+    m = re.search(r"\d+(?:\.\d+)*", str(text))
+    return tuple(int(p) for p in m.group(0).split(".")) if m else ()
+
+
+def _firmware_versions(text: str) -> list[tuple[int, ...]]:
+    """Every dotted version in a firmware string (one per component, e.g. projector and board)."""
+    return [tuple(int(p) for p in m.split(".")) for m in re.findall(r"\d+(?:\.\d+)+", str(text))]
 
 
 def _first(d: dict[str, Any], *names: str) -> Any:
@@ -142,6 +144,10 @@ class DeviceProbe:
             r = dict(fn(timeout_s=timeout_s))
             r.setdefault("method", "device interlock_test")
             return r
+        if getattr(getattr(self.scanner, "sim", None), "faults", None) is not None:
+            from scanner.selftest.stage import SimInterlockFixture
+
+            return SimInterlockFixture(self.scanner).run(timeout_s=timeout_s)
         raise ScannerError(
             f"{getattr(self.scanner, 'url', '?')}: the backend offers no interlock test "
             "(needs Scanner.interlock_test(timeout_s))", code="unsupported")
@@ -255,9 +261,10 @@ def check_identity(ctx: RunContext, probe: DeviceProbe) -> dict[str, Any]:
     if models and ident["model"] not in models:
         problems.append(f"model {ident['model']!r} is not one this test is for ({', '.join(models)})")
     fw = ident["firmware"]
-    if not fw:
-        problems.append("it reports no firmware version")
-    elif _version_tuple(fw) < _version_tuple(min_fw):
+    versions = _firmware_versions(fw)
+    if not fw or not versions:
+        problems.append(f"it reports no firmware version ({fw!r})")
+    elif min(versions) < _version_tuple(min_fw):
         problems.append(f"firmware {fw} is older than the required {min_fw}: update the firmware first")
     desc = (f"unit {ident['serial'] or '?'} ({ident['model'] or '?'}, firmware {fw or '?'}, "
             f"hardware rev {ident['hardware_revision'] or '?'})")
@@ -343,7 +350,8 @@ def check_laser_and_temperature(ctx: RunContext, probe: DeviceProbe) -> None:
 # ----------------------------------------------------------------------------------------------
 # image checks (health scan of the plane)
 # ----------------------------------------------------------------------------------------------
-def check_trigger_sync(ctx: RunContext, probe: DeviceProbe, capture: Any) -> None:
+def check_trigger_sync(ctx: RunContext, probe: DeviceProbe, capture: Any,
+                       scan_counters: dict[str, Any] | None = None) -> None:
     t0 = time.perf_counter()
     seq = capture.sequence
     n = len(seq)
@@ -367,13 +375,19 @@ def check_trigger_sync(ctx: RunContext, probe: DeviceProbe, capture: Any) -> Non
             problems.append(hdr.detail)
             cam_bad |= set(hdr.mismatched)
         bad_frames += len(cam_bad)
+    recovered = int(scan_counters.get("trigger_mismatches", 0)) if scan_counters else 0
+    if recovered:
+        problems.append(f"the driver saw {recovered} left/right frame pair(s) with different pattern "
+                        "indices and had to capture them again")
+        bad_frames += recovered
     ctx.artifacts["sync"] = per_cam
     src = "frame headers and image content" if headers else "image content (no frame headers recorded)"
     ok_reason = f"all {2 * n} frames were exposed under their own pattern (checked by {src})"
     bad_reason = ("pattern and camera trigger are out of step: " + "; ".join(problems)
                   + ". Check the trigger cable and the sensor board's trigger delay")
     ctx.judge("trigger_sync", float(bad_frames), ok_reason, bad_reason,
-              details={"cameras": per_cam, "headers_checked": headers is not None}, t0=t0)
+              details={"cameras": per_cam, "headers_checked": headers is not None,
+                       "recovered_mismatches": recovered}, t0=t0)
 
 
 def check_modulation(ctx: RunContext, capture: Any) -> dict[str, an.ModulationMaps]:
@@ -674,8 +688,6 @@ def run_checks(scanner: Any, limits: Limits, *, stage: ArtefactStage | None = No
     say("identity")
     ident = check_identity(ctx, probe)
     ctx.artifacts["identity"] = ident
-    say("interlock test")
-    check_interlock(ctx, probe)
 
     # health scan of the plane
     say(f"health scan: plane at {health_z:g} mm")
@@ -684,12 +696,13 @@ def run_checks(scanner: Any, limits: Limits, *, stage: ArtefactStage | None = No
     plane_errors: list[str] = []
     health_ids = ("trigger_sync", "fringe_modulation", "projector_uniformity", "decode_coverage")
     sc = None
+    unit_cannot_scan: str | None = None
     try:
         sc, art = stage.place(scanner, "plane", health_z)
         hprobe = probe if sc is scanner else probe_factory(sc)
         scan = _scan(ctx, hprobe)
         ctx.artifacts["health_capture"] = scan.capture
-        check_trigger_sync(ctx, hprobe, scan.capture)
+        check_trigger_sync(ctx, hprobe, scan.capture, scan.counters)
         maps = check_modulation(ctx, scan.capture)
         check_uniformity(ctx, maps)
         try:
@@ -704,15 +717,24 @@ def run_checks(scanner: Any, limits: Limits, *, stage: ArtefactStage | None = No
         # laser current and temperature are read right after the laser has worked
         check_laser_and_temperature(ctx, hprobe)
     except ScannerError as exc:
+        unit_cannot_scan = exc.message
         done = {c.id for c in ctx.results}
+        if exc.code == "trigger_sync" and "trigger_sync" not in done:
+            ctx.add("trigger_sync", "fail", None,
+                    f"the unit cannot deliver a synchronised scan: {exc.message}",
+                    details={"error": exc.to_dict()}, t0=t0)
+            done.add("trigger_sync")
         for cid in health_ids:
             if cid not in done:
-                ctx.error(cid, f"the health scan failed: {exc.message}", t0)
+                ctx.error(cid, f"not measured, the health scan failed: {exc.message}", t0)
         if "laser_current" not in done:
             check_laser_and_temperature(ctx, probe)
     finally:
         if sc is not None and sc is not scanner:
             stage.release(sc)
+
+    say("interlock test")
+    check_interlock(ctx, probe)
 
     epi: list[dict[str, Any]] = []
     for kind, dists in (("sphere", sph), ("ball_bar", bar), ("plane", pla)):
@@ -723,6 +745,9 @@ def run_checks(scanner: Any, limits: Limits, *, stage: ArtefactStage | None = No
             if kind == "plane" and z in plane_results:
                 results.append(plane_results[z])
                 continue
+            if unit_cannot_scan is not None:
+                errors.append(f"not scanned, the health scan already failed ({unit_cannot_scan})")
+                break
             say(f"{kind.replace('_', ' ')} at {z:g} mm")
             sc = None
             try:

@@ -17,6 +17,7 @@ sizes are.  The orchestrator then scans it through the same :class:`~scanner.dev
 from __future__ import annotations
 
 import abc
+import contextlib
 import logging
 import urllib.parse
 from collections.abc import Callable
@@ -27,7 +28,17 @@ import numpy as np
 
 from scanner.errors import ParameterError, ScannerError
 
-__all__ = ["Artefact", "ArtefactStage", "OperatorStage", "SimStage", "default_stage"]
+__all__ = [
+    "Artefact",
+    "ArtefactStage",
+    "OperatorStage",
+    "SimInterlockFixture",
+    "SimStage",
+    "convert_scene_geometry",
+    "default_stage",
+    "sim_geometry",
+    "switch_sim_scene",
+]
 
 log = logging.getLogger("scanner.selftest.stage")
 
@@ -138,14 +149,17 @@ def _with_params(url: str, **updates: Any) -> str:
 class SimStage(ArtefactStage):
     """The simulator's stage (``sim://`` URLs); ``scene_params`` per artefact kind (e.g. radii).
 
-    ``opener(url)`` opens a scanner (default :func:`scanner.open`); used only when the running
-    simulator cannot switch scenes itself.
+    The running unit's scene is switched (:func:`switch_sim_scene`, ``source_factory`` passed on)
+    or, for a backend with ``set_scene``, set through it; otherwise ``opener(url)`` (default
+    :func:`scanner.open`) reopens the unit with the artefact's scene in its URL.
     """
 
     def __init__(self, scene_params: dict[str, dict[str, Any]] | None = None,
-                 opener: Callable[[str], Any] | None = None) -> None:
+                 opener: Callable[[str], Any] | None = None,
+                 source_factory: Callable[..., Any] | None = None) -> None:
         self.scene_params = scene_params or {}
         self.opener = opener
+        self.source_factory = source_factory
         self._opened: list[Any] = []
 
     def _seed(self, scanner: Any) -> int:
@@ -159,6 +173,9 @@ class SimStage(ArtefactStage):
     def place(self, scanner: Any, kind: str, distance_mm: float) -> tuple[Any, Artefact]:
         params = dict(self.scene_params.get(kind, {}))
         seed = self._seed(scanner)
+        if switch_sim_scene(scanner, kind, distance_mm, source_factory=self.source_factory, **params):
+            geo = sim_geometry(kind, distance_mm, seed, **params)
+            return scanner, Artefact(kind, distance_mm, geo, exact=True, extra={"scene_params": params})
         setter = getattr(scanner, "set_scene", None)
         if callable(setter):
             setter(kind, distance_mm=float(distance_mm), **params)
@@ -197,3 +214,111 @@ def default_stage(scanner: Any, artefacts: dict[str, Any],
     if url.startswith("sim://") or callable(getattr(scanner, "set_scene", None)):
         return SimStage()
     return OperatorStage(artefacts, prompt)
+
+
+# ----------------------------------------------------------------------------------------------
+# simulator fixtures
+# ----------------------------------------------------------------------------------------------
+def switch_sim_scene(scanner: Any, kind: str, distance_mm: float, *,
+                     source_factory: Callable[..., Any] | None = None, **params: Any) -> bool:
+    """Point a running ``sim://`` unit's cameras at another scene (True if it could).
+
+    The simulated sensor board renders from ``scanner.sim.board.source``; the source is swapped
+    between scans (the board drops its render cache at every stream start), so faults, the
+    interlock, counters and the stored calibration of the unit stay as they are.
+    ``source_factory(scene=, distance_mm=, seed=, noise=, rig=)`` builds the source (default:
+    the simulator's cached renderer) - tests use it to inject optical defects.
+    """
+    sim = getattr(scanner, "sim", None)
+    board = getattr(sim, "board", None)
+    if board is None or not hasattr(board, "source"):
+        return False
+    q = dict(urllib.parse.parse_qsl(str(getattr(scanner, "url", "")).partition("?")[2]))
+    seed = int(q.get("seed", 1))
+    noise = float(q.get("noise", 1.0))
+    if source_factory is None:
+        from hil_sim.device import frame_source
+
+        src = frame_source(kind, float(distance_mm), seed, noise, sim.rig)
+    else:
+        src = source_factory(scene=kind, distance_mm=float(distance_mm), seed=seed, noise=noise, rig=sim.rig)
+    board.source = src
+    return True
+
+
+class SimInterlockFixture:
+    """The factory fixture's interlock actuator, simulated: it opens the unit's cover.
+
+    Opening sets the simulator's ``interlock_open`` (what the cover switch reports to the
+    projector firmware) unless the unit's switch is stuck closed (``interlock_stuck`` on the
+    simulator's fault configuration): then the firmware never learns that the cover opened.
+    The opening time is taken from the unit's device clock so the cut-off time is measured on
+    the device's time base, not the (loaded) host's.
+    """
+
+    def __init__(self, scanner: Any) -> None:
+        self.scanner = scanner
+        self.sim = scanner.sim
+
+    def stuck(self) -> bool:
+        return bool(getattr(self.sim.faults, "interlock_stuck", False))
+
+    def run(self, timeout_s: float = 0.5, exposure_us: int = 4000, frames: int = 30) -> dict[str, Any]:
+        from scanner.projector import protocol as proto
+
+        sc = self.scanner
+        proj = sc.projector
+        if not proj_has_patterns(sc):
+            sc.capture_flood()  # uploads the pattern slots
+        proj.events()  # drop old events
+        st = proj.clear_faults()
+        period = max(int(1e6 / 120), 2 * exposure_us + proj.limits.min_off_us)
+        n = max(1, min(frames, proj.limits.max_on_time_us // exposure_us - 1))
+        proj.configure_sequence(period, [proto.SeqFrame(0, exposure_us, 0xFE00 + i, 0) for i in range(n)])
+        proj.set_laser_current(int(getattr(getattr(sc, "settings", None), "current_ma", 600)))
+        proj.arm()
+        proj.start()
+        st = proj.status()
+        laser_was_on = bool(st.laser_enabled)
+        t_open = int(self.sim.clock.now_us())
+        stuck = self.stuck()
+        if not stuck:
+            self.sim.faults.interlock_open = True
+        cut_us = None
+        seen_open = False
+        deadline = time_monotonic() + timeout_s
+        try:
+            while time_monotonic() < deadline and cut_us is None:
+                for ev in proj.events():
+                    if ev.kind == "fault" and "interlock_open" in ev.fields.get("names", []):
+                        cut_us = int(ev.fields["device_time_us"])
+                        seen_open = True
+                if cut_us is None:
+                    st = proj.status()
+                    if not st.interlock_closed:
+                        seen_open = True
+                    if not st.laser_enabled and seen_open:
+                        cut_us = int(st.device_time_us)
+            st_after = proj.status()
+        finally:
+            self.sim.faults.interlock_open = False
+            with contextlib.suppress(ScannerError):
+                proj.disarm()
+            proj.clear_faults()
+        return {"laser_was_on": laser_was_on, "cut_off": cut_us is not None,
+                "cutoff_ms": None if cut_us is None else max(0.0, (cut_us - t_open) / 1000.0),
+                "interlock_seen_open": seen_open, "laser_enabled_after": bool(st_after.laser_enabled),
+                "method": "simulated fixture opens the cover; cut-off timed on the device clock"}
+
+
+def proj_has_patterns(scanner: Any) -> bool:
+    try:
+        return bool(scanner._ensure().uploaded)  # driver internals, sim only
+    except Exception:
+        return False
+
+
+def time_monotonic() -> float:
+    import time
+
+    return time.monotonic()
