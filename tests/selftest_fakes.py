@@ -63,18 +63,31 @@ def _rotate_about_x(calib, mrad: float):
     return replace(calib, R=R_extra @ calib.R, T=R_extra @ calib.T)
 
 
+def scaled_rig(scale: float):
+    """The simulator's rig with images (and projector) scaled by ``scale`` (fast fakes)."""
+    from dataclasses import replace
+
+    rig = default_rig()
+    S = np.diag([scale, scale, 1.0])
+    w, h = round(1280 * scale), round(800 * scale)
+    p = rig.projector
+    proj = replace(p, width=w, height=h, K=S @ p.K)
+    return replace(rig, image_width=w, image_height=h, K1=S @ rig.K1, K2=S @ rig.K2, projector=proj)
+
+
 class FakeScanner:
     """Duck-typed Scanner: ``defects`` from {"defocus", "dead_stripe", "late_right",
     "interlock_stuck", "laser_high", "scale", "epipolar", "drops"}."""
 
-    def __init__(self, defects=(), *, seed: int = 0, noise_mm: float = 0.005) -> None:
+    def __init__(self, defects=(), *, seed: int = 0, noise_mm: float = 0.005, scale: float = 0.25) -> None:
         self.url = "fake://unit"
         self.defects = set(defects)
         self.rng = np.random.default_rng(seed)
         self.noise_mm = noise_mm
-        self.true_calib = default_rig()
+        self.true_calib = scaled_rig(scale)
+        self.w, self.h = self.true_calib.image_size
         self._calib = _rotate_about_x(self.true_calib, 3.0) if "epipolar" in self.defects else self.true_calib
-        self.seq = default_pattern_set(1280, 800).sequence()
+        self.seq = default_pattern_set(self.w, self.h).sequence()
         self.scene = ("plane", 400.0)
         self.scans = 0
         self._closed = False
@@ -106,6 +119,12 @@ class FakeScanner:
     def close(self):
         self._closed = True
 
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
     def scan(self, reconstruct=True):
         from scanner.selftest.stage import convert_scene_geometry
 
@@ -127,12 +146,13 @@ class FakeScanner:
         for i in range(len(self.seq)):
             img = render_frame(self.seq, i).astype(np.float32) / 255.0
             if "dead_stripe" in self.defects:
-                img[300:460, 640:642] = 0.0
+                c0 = self.w // 2
+                img[int(0.375 * self.h):int(0.575 * self.h), c0:c0 + max(2, self.w // 640)] = 0.0
             out.append(cv2.GaussianBlur(img, (0, 0), sigma))
         return np.stack(out)
 
     def _silhouette(self, kind, geo, cam):
-        h, w = 800, 1280
+        h, w = self.h, self.w
         if kind == "plane":
             return np.ones((h, w), np.float32)
         c = self.true_calib
@@ -166,7 +186,7 @@ class FakeScanner:
     def _images(self, kind, geo):
         pat = self._pattern_stack()
         cams = {}
-        for cam, shift in (("left", 0), ("right", 40)):
+        for cam, shift in (("left", 0), ("right", self.w // 32)):
             sil = self._silhouette(kind, geo, cam)
             p = np.roll(pat, shift, axis=2)
             dn = 20.0 + 600.0 * p * sil[None]
@@ -182,7 +202,7 @@ class FakeScanner:
     def _cloud(self, kind, geo):
         s = 1.003 if "scale" in self.defects else 1.0
         if kind == "plane":
-            uu, vv = np.meshgrid(np.arange(1280), np.arange(800))
+            uu, vv = np.meshgrid(np.arange(self.w), np.arange(self.h))
             uv = np.column_stack([uu.ravel(), vv.ravel()]).astype(np.float64)
             c = self.true_calib
             rays = cv2.undistortPoints(uv.reshape(-1, 1, 2), c.K1, c.D1).reshape(-1, 2)
@@ -196,7 +216,7 @@ class FakeScanner:
         r = geo["diameter_mm"] / 2
         parts = []
         for ctr in centres:
-            n = 20000
+            n = 8000
             u = self.rng.uniform(np.cos(np.radians(75)), 1.0, n)
             phi = self.rng.uniform(0, 2 * np.pi, n)
             q = np.sqrt(1 - u * u)
@@ -205,3 +225,13 @@ class FakeScanner:
             parts.append(np.asarray(ctr) + d * rad[:, None])
         pts = np.vstack(parts) * s
         return PointCloud(pts, {"pixel": np.zeros((len(pts), 2), np.uint16)})
+
+
+def open_fake(url, parsed, **kwargs):
+    """Registry opener for ``fake://?defects=a,b`` (tests register it as a backend)."""
+    defects = [d for d in parsed.params.get("defects", "").split(",") if d]
+    return FakeScanner(defects)
+
+
+QUICK_PLAN = {"sphere_positions_mm": [300.0, 600.0], "ball_bar_positions_mm": [450.0],
+              "plane_positions_mm": [400.0, 550.0], "health_plane_mm": 400.0}

@@ -10,8 +10,6 @@ import argparse
 import json
 import sys
 
-from scanner.errors import ScannerError
-
 __all__ = ["register", "run"]
 
 
@@ -27,11 +25,7 @@ def run(args: argparse.Namespace) -> int:
     from scanner.selftest import load_limits, run_selftest
 
     limits = load_limits(args.limits)
-    try:
-        dev = scanner.open(args.device)
-    except ScannerError:
-        raise
-    with dev:
+    with scanner.open(args.device) as dev:
         result = run_selftest(dev, limits, db_url=args.db, report_dir=args.report,
                               progress=_progress_printer(not args.json and not args.quiet),
                               station=args.station, operator=args.operator or "")

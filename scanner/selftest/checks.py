@@ -71,6 +71,10 @@ def _version_tuple(text: str) -> tuple[int, ...]:
     return tuple(int(p) for p in m.group(0).split(".")) if m else ()
 
 
+def _pad(v: tuple[int, ...], n: int = 4) -> tuple[int, ...]:
+    return tuple(v) + (0,) * max(0, n - len(v))
+
+
 def _firmware_versions(text: str) -> list[tuple[int, ...]]:
     """Every dotted version in a firmware string (one per component, e.g. projector and board)."""
     return [tuple(int(p) for p in m.split(".")) for m in re.findall(r"\d+(?:\.\d+)+", str(text))]
@@ -264,7 +268,7 @@ def check_identity(ctx: RunContext, probe: DeviceProbe) -> dict[str, Any]:
     versions = _firmware_versions(fw)
     if not fw or not versions:
         problems.append(f"it reports no firmware version ({fw!r})")
-    elif min(versions) < _version_tuple(min_fw):
+    elif min(_pad(v) for v in versions) < _pad(_version_tuple(min_fw)):
         problems.append(f"firmware {fw} is older than the required {min_fw}: update the firmware first")
     desc = (f"unit {ident['serial'] or '?'} ({ident['model'] or '?'}, firmware {fw or '?'}, "
             f"hardware rev {ident['hardware_revision'] or '?'})")
