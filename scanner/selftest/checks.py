@@ -568,7 +568,11 @@ def measure_plane(ctx: RunContext, scan: Any, art: Artefact) -> met.PositionResu
     band = float(m.get("segment_band_mm", 1.5))
     pts = _cloud_points(scan)
     g = art.geometry
-    idx = met.segment_plane(pts, g["normal"], g["offset_mm"], band_mm=band)
+    margin = float(m.get("plane_edge_margin_mm", 5.0))
+    size = g.get("size_mm") or [0.0, 0.0]
+    half = [size[0] / 2 - margin, size[1] / 2 - margin] if min(size) > 4 * margin else None
+    idx = met.segment_plane(pts, g["normal"], g["offset_mm"], band_mm=band, center=g.get("center_mm"),
+                            half_size_mm=half)
     _need_points(ctx, len(idx), art)
     return met.evaluate_plane(pts[idx], exclude_fraction=float(m.get("exclude_fraction", 0.003)),
                               position={"distance_mm": art.distance_mm})

@@ -22,7 +22,7 @@ import logging
 import urllib.parse
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -32,17 +32,24 @@ __all__ = [
     "Artefact",
     "ArtefactStage",
     "OperatorStage",
+    "ProjectorDefect",
     "SimInterlockFixture",
+    "SimSource",
     "SimStage",
     "convert_scene_geometry",
     "default_stage",
     "sim_geometry",
+    "sim_source_factory",
     "switch_sim_scene",
 ]
 
 log = logging.getLogger("scanner.selftest.stage")
 
 ARTEFACTS = ("sphere", "ball_bar", "plane")
+
+#: the simulator's artefacts: a finite plane artefact (300 x 200 mm), like the physical one,
+#: rather than the scene's default wall that fills the whole view
+DEFAULT_SIM_SCENE_PARAMS: dict[str, dict[str, Any]] = {"plane": {"width_mm": 300.0, "height_mm": 200.0}}
 
 
 @dataclass
@@ -157,9 +164,9 @@ class SimStage(ArtefactStage):
     def __init__(self, scene_params: dict[str, dict[str, Any]] | None = None,
                  opener: Callable[[str], Any] | None = None,
                  source_factory: Callable[..., Any] | None = None) -> None:
-        self.scene_params = scene_params or {}
+        self.scene_params = DEFAULT_SIM_SCENE_PARAMS if scene_params is None else scene_params
         self.opener = opener
-        self.source_factory = source_factory
+        self.source_factory = source_factory if source_factory is not None else sim_source_factory()
         self._opened: list[Any] = []
 
     def _seed(self, scanner: Any) -> int:
@@ -236,12 +243,14 @@ def switch_sim_scene(scanner: Any, kind: str, distance_mm: float, *,
     q = dict(urllib.parse.parse_qsl(str(getattr(scanner, "url", "")).partition("?")[2]))
     seed = int(q.get("seed", 1))
     noise = float(q.get("noise", 1.0))
-    if source_factory is None:
+    if source_factory is None and not params:
         from hil_sim.device import frame_source
 
         src = frame_source(kind, float(distance_mm), seed, noise, sim.rig)
     else:
-        src = source_factory(scene=kind, distance_mm=float(distance_mm), seed=seed, noise=noise, rig=sim.rig)
+        factory = source_factory or sim_source_factory()
+        src = factory(scene=kind, distance_mm=float(distance_mm), seed=seed, noise=noise, rig=sim.rig,
+                      **params)
     board.source = src
     return True
 
@@ -322,3 +331,65 @@ def time_monotonic() -> float:
     import time
 
     return time.monotonic()
+
+
+class ProjectorDefect:
+    """A defect of the projector itself: pixels that never light (``dead``: (row0, row1, col0,
+    col1), projector pixels, end exclusive).  Applied to every image the projector shows."""
+
+    def __init__(self, dead: tuple[int, int, int, int] | None = None) -> None:
+        self.dead = dead
+
+    def apply(self, img8: np.ndarray) -> np.ndarray:
+        if self.dead is None:
+            return img8
+        r0, r1, c0, c1 = self.dead
+        out = np.array(img8, copy=True)
+        out[r0:r1, c0:c1] = 0
+        return out
+
+
+class SimSource:
+    """The simulator's renderer as a sensor-board frame source, with optional defects.
+
+    ``optics``: :class:`hil_sim.render.OpticsParams` fields (``defocus_scale`` > 1 defocuses the
+    projector); ``projector``: a :class:`ProjectorDefect`; ``scene_params`` go to the scene
+    (e.g. the plane artefact's ``width_mm``/``height_mm``).
+    """
+
+    _cache: ClassVar[dict[tuple[Any, ...], Any]] = {}
+
+    def __init__(self, *, scene: str, distance_mm: float, seed: int, noise: float, rig: Any,
+                 optics: dict[str, Any] | None = None, projector: ProjectorDefect | None = None,
+                 **scene_params: Any) -> None:
+        from hil_sim.render import Renderer
+
+        key = (scene, float(distance_mm), int(seed), float(noise), rig.calibration_id,
+               tuple(sorted((optics or {}).items())), tuple(sorted(scene_params.items())))
+        r = SimSource._cache.get(key)
+        if r is None:
+            r = Renderer(scene, rig=rig, seed=seed, noise=noise, optics=optics, distance_mm=distance_mm,
+                         **scene_params)
+            while len(SimSource._cache) >= 4:
+                SimSource._cache.pop(next(iter(SimSource._cache)))
+            SimSource._cache[key] = r
+        self.renderer = r
+        self.projector = projector
+
+    def render(self, img8: np.ndarray, frame_index: int) -> tuple[np.ndarray, np.ndarray]:
+        if self.projector is not None:
+            img8 = self.projector.apply(img8)
+        return self.renderer.render_projector_image(img8, frame_index)
+
+
+def sim_source_factory(*, optics: dict[str, Any] | None = None, projector: ProjectorDefect | None = None,
+                       scene_params: dict[str, dict[str, Any]] | None = None) -> Callable[..., Any]:
+    """A ``source_factory`` for :func:`switch_sim_scene` / :class:`SimStage` with defects."""
+    per_scene = scene_params or {}
+
+    def make(*, scene: str, distance_mm: float, seed: int, noise: float, rig: Any, **params: Any) -> Any:
+        prm = {**per_scene.get(scene, {}), **params}
+        return SimSource(scene=scene, distance_mm=distance_mm, seed=seed, noise=noise, rig=rig,
+                         optics=optics, projector=projector, **prm)
+
+    return make
