@@ -30,6 +30,7 @@ All randomness comes from a generator seeded by the URL's ``seed``, so a run is 
 from __future__ import annotations
 
 import threading
+import zlib
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -133,16 +134,26 @@ class FaultInjector:
 
     def __init__(self, config: FaultConfig, seed: int) -> None:
         self.config = config
-        self._rng = np.random.default_rng([int(seed), 0xFA017])
+        self._seed = int(seed)
+        self._rngs: dict[str, np.random.Generator] = {}
         self._lock = threading.Lock()
         self.injected: dict[str, int] = {}
+
+    def _rng(self, stream: str) -> np.random.Generator:
+        """One generator per fault point, so e.g. the amount of serial traffic (heartbeats depend
+        on wall time) never shifts which USB frames are dropped.  Call with the lock held."""
+        rng = self._rngs.get(stream)
+        if rng is None:
+            rng = np.random.default_rng([self._seed, 0xFA017, zlib.crc32(stream.encode())])
+            self._rngs[stream] = rng
+        return rng
 
     def chance(self, name: str) -> bool:
         p = float(getattr(self.config, name))
         if p <= 0.0:
             return False
         with self._lock:
-            hit = bool(self._rng.random() < p)
+            hit = bool(self._rng(name).random() < p)
         if hit:
             self.injected[name] = self.injected.get(name, 0) + 1
         return hit
@@ -155,17 +166,18 @@ class FaultInjector:
         arr = np.frombuffer(data, np.uint8).copy()
         with self._lock:
             if pc > 0:
-                hit = self._rng.random(arr.size) < pc
+                rng = self._rng("serial_corrupt")
+                hit = rng.random(arr.size) < pc
                 if hit.any():
-                    bits = self._rng.integers(0, 8, int(hit.sum()))
+                    bits = rng.integers(0, 8, int(hit.sum()))
                     arr[hit] ^= (1 << bits).astype(np.uint8)
                     self.injected["serial_corrupt"] = self.injected.get("serial_corrupt", 0) + int(hit.sum())
             keep = np.ones(arr.size, bool)
             if pd > 0:
-                keep = self._rng.random(arr.size) >= pd
+                keep = self._rng("serial_drop").random(arr.size) >= pd
                 self.injected["serial_drop"] = self.injected.get("serial_drop", 0) + int((~keep).sum())
         return arr[keep].tobytes()
 
     def integers(self, lo: int, hi: int) -> int:
         with self._lock:
-            return int(self._rng.integers(lo, hi))
+            return int(self._rng("integers").integers(lo, hi))
