@@ -135,7 +135,48 @@ def sample_pattern_1d(levels, px, yfd, yfs, kd, fd, ks, fs, g1, g2, pix, base, o
         out[pix[i]] = base[pix[i]] + acc
 
 
-@njit(cache=True, nogil=True, parallel=True, fastmath=True)
+@njit(cache=True, nogil=True, inline="always")
+def _normal(key, counter):
+    """One standard normal from (key, counter) (Box-Muller, cosine branch)."""
+    u1 = _uniform(key, counter * np.uint64(2))
+    u2 = _uniform(key, counter * np.uint64(2) + np.uint64(1))
+    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _expose_one(mu, z, key2, key3, i, noise, read_e, full_well, gain, black, max_dn):
+    if mu < 12.0:
+        # exact Poisson by inversion of the CDF with one uniform; z is the read noise
+        uu = _uniform(key2, np.uint64(i))
+        p = math.exp(-mu)
+        s = p
+        x = 0
+        while uu > s and x < 400:
+            x += 1
+            p *= mu / x
+            s += p
+        q = mu + noise * (x - mu)
+        if q < 0.0:
+            q = 0.0
+        e = q + noise * read_e * z
+    elif mu + 7.0 * math.sqrt(mu) < full_well:
+        # far from saturation: shot + read noise are one Gaussian of variance mu + read^2
+        e = mu + noise * math.sqrt(mu + read_e * read_e) * z
+    else:
+        # near saturation: the well clips the charge before the read noise is added
+        q = mu + noise * math.sqrt(mu) * z
+        if q > full_well:
+            q = full_well
+        e = q + noise * read_e * _normal(key3, np.uint64(i))
+    dn = math.floor(e * gain + 0.5) + black
+    if dn < 0:
+        dn = 0
+    if dn > max_dn:
+        dn = max_dn
+    return dn
+
+
+@njit(cache=True, nogil=True, parallel=True)
 def expose_kernel(photons, qe, dark_e, key, noise, read_e, full_well, gain, black, max_dn, out):
     """EMVA 1288 exposure of mean ``photons`` (flat float32/64) into DN ``out`` (uint16); the mean
     electrons are ``mu_e = min(qe * photons + dark_e, 4 * full_well)``.
@@ -143,44 +184,29 @@ def expose_kernel(photons, qe, dark_e, key, noise, read_e, full_well, gain, blac
     Charge: shot noise exact Poisson (inversion) below 12 e-, Gaussian with the Poisson variance
     above, its deviation scaled by ``noise``, clipped to [0, full_well] (saturation of the well).
     Read noise: Gaussian ``read_e`` (scaled by ``noise``) added to the charge, so dark pixels
-    may read below the black level.  ADC: ``DN = round(gain * e) + black`` clipped to
-    [0, max_dn].  One Box-Muller pair per pixel (cos: shot, sin: read).
+    may read below the black level (far from saturation shot and read noise are drawn as one
+    Gaussian of the summed variance).  ADC: ``DN = round(gain * e) + black`` clipped to
+    [0, max_dn].  Pixels 2j and 2j+1 share one Box-Muller pair (cos and sin branches).
     """
     n = photons.shape[0]
     k = np.uint64(key)
     k2 = _mix(k ^ np.uint64(0xA5A5A5A5A5A5A5A5))
-    for i in prange(n):
-        c = np.uint64(i) * np.uint64(2)
+    k3 = _mix(k ^ np.uint64(0x5A5A5A5A5A5A5A5A))
+    npairs = (n + 1) // 2
+    for j in prange(npairs):
+        c = np.uint64(j) * np.uint64(2)
         u1 = _uniform(k, c)
         u2 = _uniform(k, c + np.uint64(1))
         rad = math.sqrt(-2.0 * math.log(u1))
         ang = 2.0 * math.pi * u2
+        i = 2 * j
         mu = min(qe * photons[i] + dark_e, 4.0 * full_well)
-        if mu < 12.0:
-            # exact Poisson by inversion of the CDF with one uniform
-            uu = _uniform(k2, np.uint64(i))
-            p = math.exp(-mu)
-            s = p
-            x = 0
-            while uu > s and x < 400:
-                x += 1
-                p *= mu / x
-                s += p
-            shot = x - mu
-        else:
-            shot = math.sqrt(mu) * rad * math.cos(ang)
-        q = mu + noise * shot
-        if q < 0.0:
-            q = 0.0
-        if q > full_well:
-            q = full_well
-        e = q + noise * read_e * rad * math.sin(ang)
-        dn = math.floor(e * gain + 0.5) + black
-        if dn < 0:
-            dn = 0
-        if dn > max_dn:
-            dn = max_dn
-        out[i] = np.uint16(dn)
+        out[i] = np.uint16(_expose_one(mu, rad * math.cos(ang), k2, k3, i, noise, read_e, full_well,
+                                       gain, black, max_dn))
+        if i + 1 < n:
+            mu = min(qe * photons[i + 1] + dark_e, 4.0 * full_well)
+            out[i + 1] = np.uint16(_expose_one(mu, rad * math.sin(ang), k2, k3, i + 1, noise, read_e,
+                                               full_well, gain, black, max_dn))
 
 
 @njit(cache=True, nogil=True, parallel=True)

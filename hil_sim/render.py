@@ -97,6 +97,7 @@ log = logging.getLogger("hil_sim.render")
 GROUND_TRUTH_FORMAT = "sl-sim-ground-truth"
 GROUND_TRUTH_VERSION = 1
 _EPS_MM = 0.02  # start offset of shadow / visibility rays
+MAX_SIGMA_PX = 24.0  # projector blur cap (points nearly touching the projector)
 
 
 @dataclass(frozen=True)
@@ -476,7 +477,11 @@ class Renderer:
             self._cams.append(_CamGeom(name, pix.astype(np.int64), uvp[:, 0].copy(), uvp[:, 1].copy(),
                                        sig_d, sig_s, g * (1 - mix), g * mix, base, truth))
         # the sigma ladder shared by both cameras
-        sig = [c.sig_d for c in self._cams] + [c.sig_s[c.g2 > 0] for c in self._cams]
+        # (only lit points matter; blur beyond MAX_SIGMA_PX leaves a uniform field anyway)
+        for c in self._cams:
+            c.sig_d = np.minimum(c.sig_d, MAX_SIGMA_PX)
+            c.sig_s = np.minimum(c.sig_s, MAX_SIGMA_PX)
+        sig = [c.sig_d[c.g1 + c.g2 > 0] for c in self._cams] + [c.sig_s[c.g2 > 0] for c in self._cams]
         sig_all = np.concatenate([s for s in sig if len(s)] or [np.array([1.0])])
         lo = max(0.3, float(sig_all.min()) * 0.999)
         hi = max(float(sig_all.max()) * 1.001, lo * opt.sigma_ladder_ratio)
