@@ -119,6 +119,7 @@ class OpticsParams:
     background_fraction: float = 0.004
     vignetting_power: float = 3.0
     sigma_ladder_ratio: float = 1.08
+    exposure_scale: float = 1.0
 
     def __post_init__(self) -> None:
         checks = {
@@ -128,6 +129,7 @@ class OpticsParams:
             "camera_psf_sigma_px": (0, 10), "white_level": (0.01, 2.0), "white_reference_mm": (50, 5000),
             "white_reference_albedo": (0.01, 1), "ambient_fraction": (0, 10),
             "background_fraction": (0, 1), "vignetting_power": (0, 8), "sigma_ladder_ratio": (1.01, 1.5),
+            "exposure_scale": (0.01, 100),
         }
         for name, (lo, hi) in checks.items():
             v = float(getattr(self, name))
@@ -400,6 +402,7 @@ class Renderer:
         proj = self.rig.projector
         self.projector_size = (int(proj.width), int(proj.height))
         self._build()
+        self._exposure = float(self.optics.exposure_scale)
         self.setup_s = time.perf_counter() - t0
         log.info("renderer set up in %.2f s (%s, %d + %d surface pixels)", self.setup_s,
                  self.scene.name, len(self._cams[0].pix), len(self._cams[1].pix))
@@ -526,6 +529,7 @@ class Renderer:
             "seed": self.seed,
             "noise": self.noise,
             "optics": asdict(self.optics),
+            "exposure_scale": self.exposure_scale,
             "sensor": asdict(self.sensor),
             "image_width": self.width,
             "image_height": self.height,
@@ -565,6 +569,41 @@ class Renderer:
         ss = np.random.SeedSequence([self.seed, int(frame_index), cam, 0x5E45])
         return int(ss.generate_state(1, np.uint64)[0])
 
+    @property
+    def exposure_scale(self) -> float:
+        """Relative exposure (1 = the calibrated exposure of :class:`OpticsParams`): multiplies
+        every photon count (projector, ambient, background), like the sensor's exposure time."""
+        return self._exposure
+
+    @exposure_scale.setter
+    def exposure_scale(self, value: float) -> None:
+        v = float(value)
+        if not (math.isfinite(v) and 0.01 <= v <= 100):
+            raise ParameterError(f"exposure scale {value} must be in [0.01, 100]")
+        self._exposure = v
+
+    def auto_exposure(self, target_fraction: float = 0.75, percentile: float = 99.0) -> float:
+        """Set (and return) the exposure scale so that the white frame's ``percentile`` over the
+        lit left pixels reaches ``target_fraction`` of full scale, as an auto-exposure would
+        (bright matte artefacts near the scanner saturate at the skin-calibrated exposure)."""
+        if not (0.05 <= target_fraction <= 1.0):
+            raise ParameterError(f"target fraction {target_fraction} must be in [0.05, 1]")
+        lit = self._cams[0].truth.lit
+        if not lit.any():
+            return self._exposure
+        old = self._exposure
+        self._exposure = 1.0
+        try:
+            ph = self.render_photons(np.full(self.projector_size[::-1], 255, np.uint8))[0]
+        finally:
+            self._exposure = old
+        mu = self.sensor.electrons(np.percentile(ph[lit], percentile))
+        want = target_fraction * self.sensor.full_well_e
+        signal = max(float(mu) - self.sensor.dark_current_e, 1e-9)
+        scale = float(np.clip((want - self.sensor.dark_current_e) / signal, 0.01, 100))
+        self.exposure_scale = scale
+        return scale
+
     def render_photons(self, img8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Noise-free mean photons per pixel (H, W) float32 of both cameras for a projector image."""
         img = self._check_image(img8)
@@ -577,6 +616,8 @@ class Renderer:
                                   c.base, o)
             else:
                 sample_pattern_2d(lev, c.px, c.py, c.kd, c.fd, c.ks, c.fs, c.g1, c.g2, c.pix, c.base, o)
+            if self._exposure != 1.0:
+                o *= np.float32(self._exposure)
             im = o.reshape(self.height, self.width)
             s = self.optics.camera_psf_sigma_px
             if s > 0:
@@ -635,15 +676,19 @@ def simulate_capture(scene: str | Scene = "head", distance_mm: float = 350.0, se
                      noise: float = 1.0, optics: OpticsParams | dict[str, Any] | None = None,
                      sensor: SensorModel | None = None,
                      progress: Callable[[str, int, int], None] | None = None,
-                     **scene_params: Any) -> SimResult:
+                     auto_exposure: bool = False, **scene_params: Any) -> SimResult:
     """Render a full capture of ``scene`` at ``distance_mm`` (mm) under ``pattern_set`` (default:
     the default set for the rig's projector).  ``progress(step, done, total)`` is called for
-    the set-up ("geometry") and per frame ("frames")."""
+    the set-up ("geometry") and per frame ("frames").  ``auto_exposure``: scale the exposure so
+    the white frame's 99th percentile on lit pixels is 75% of full scale (see
+    :meth:`Renderer.auto_exposure`); otherwise the calibrated exposure (skin at 350 mm)."""
     rig = rig if rig is not None else default_rig()
     t0 = time.perf_counter()
     if progress is not None:
         progress("geometry", 0, 1)
     r = Renderer(scene, rig, sensor, seed, noise, optics, distance_mm=distance_mm, **scene_params)
+    if auto_exposure:
+        r.auto_exposure()
     if progress is not None:
         progress("geometry", 1, 1)
     t1 = time.perf_counter()
@@ -658,7 +703,8 @@ def simulate_capture(scene: str | Scene = "head", distance_mm: float = 350.0, se
         "device_serial": rig.metadata.get("device_serial", "SIM"),
         "simulated": True,
         "simulator": {"scene": r.scene.name, "distance_mm": float(distance_mm), "seed": int(seed),
-                      "noise": float(noise), "optics": asdict(r.optics)},
+                      "noise": float(noise), "exposure_scale": r.exposure_scale,
+                      "optics": asdict(r.optics)},
     }
     cap = Capture(seq, left, right, rig, r.sensor.bit_depth, meta)
     return SimResult(cap, r.ground_truth, {"geometry": t1 - t0, "frames": t2 - t1})

@@ -359,3 +359,19 @@ def test_rendered_fringe_phase_matches_projector_coordinates():
     err = np.angle(np.exp(1j * (phi[c.pix] - 2 * np.pi * (u + 0.5) / period)))[keep] * period / (2 * np.pi)
     assert keep.sum() > 1000
     assert abs(err.mean()) < 0.002 and np.abs(err).max() < 0.01
+
+
+def test_auto_exposure_tames_bright_artefacts():
+    r = Renderer(make_scene("plane", 300), rig=RIG, seed=1)  # albedo 0.8 at 300 mm: saturates
+    white = np.full((800, 1280), 255, np.uint8)
+    lit = r.ground_truth.left.lit
+    before, _ = r.render_projector_image(white, 0)
+    assert (before[lit] == r.sensor.max_dn).mean() > 0.2
+    scale = r.auto_exposure(0.75)
+    assert 0.2 < scale < 0.9 and r.exposure_scale == scale
+    after, _ = r.render_projector_image(white, 0)
+    p99 = np.percentile(after[lit], 99) / r.sensor.max_dn
+    assert abs(p99 - 0.75) < 0.03 and (after[lit] == r.sensor.max_dn).mean() < 0.001
+    assert r.ground_truth.info["exposure_scale"] == scale
+    with pytest.raises(ParameterError, match="exposure"):
+        r.exposure_scale = 0

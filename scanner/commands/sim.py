@@ -63,8 +63,9 @@ def run_capture(args: argparse.Namespace) -> int:
     pset = pattern_set_from_args(args)
     prog = _Progress(not args.quiet)
     t0 = time.perf_counter()
+    optics = {"exposure_scale": args.exposure} if args.exposure is not None else None
     res = simulate_capture(args.scene, args.distance, args.seed, pattern_set=pset, noise=args.noise,
-                           progress=prog, **params)
+                           progress=prog, optics=optics, auto_exposure=args.auto_exposure, **params)
     if not args.quiet:
         print("writing capture folder...", file=sys.stderr, flush=True)
     write_sim_capture(args.out, res, overwrite=args.overwrite)
@@ -114,6 +115,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--distance", type=float, default=350.0, help="distance along the optical axis (mm)")
     c.add_argument("--seed", type=int, default=1, help="scene and noise seed")
     c.add_argument("--noise", type=float, default=1.0, help="sensor noise multiplier (1 = physical)")
+    c.add_argument("--exposure", type=float, default=None,
+                   help="relative exposure (1 = calibrated for skin at 350 mm)")
+    c.add_argument("--auto-exposure", action="store_true",
+                   help="expose the white frame's 99th percentile to 75%% of full scale")
     c.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="scene parameter, e.g. tilt_x_deg=20 or radius_mm=25 (repeatable)")
     c.add_argument("--out", required=True, help="output capture folder")
