@@ -139,3 +139,30 @@ def test_textured_rect_extension_point():
     h = sc.cast(np.zeros(3), d, pixel_angle=1 / 1100)
     assert h.albedo[0] < 0.05 and h.albedo[1] > 0.95 and not h.hit[2]
     assert isinstance(rect, Rect)
+
+
+def test_charuco_board_renders_with_subpixel_corner_truth():
+    """The extension point end to end: a ChArUco texture on a tilted TexturedRect, rendered
+    under flood light at full resolution, is detected by OpenCV at its true corners."""
+    import cv2
+
+    from hil_sim.render import Renderer
+
+    aruco = cv2.aruco
+    board = aruco.CharucoBoard((11, 8), 0.020, 0.015, aruco.getPredefinedDictionary(aruco.DICT_5X5_100))
+    texel = 0.25
+    img = board.generateImage((int(220 / texel), int(160 / texel)), marginSize=0)
+    tex = 0.05 + 0.8 * img.astype(np.float32) / 255
+    R = rotation_xyz(15, -20, 5)
+    size = (tex.shape[1] * texel, tex.shape[0] * texel)
+    rect = TexturedRect(np.array([0, 0, 400.0]), R, size, tex, texel)
+    r = Renderer(Scene("charuco", [rect], {}, rect.geometry()), seed=1)
+    left, _ = r.render_projector_image(np.full((800, 1280), 255, np.uint8), 0)
+    corners, ids, _, _ = aruco.CharucoDetector(board).detectBoard((left >> 2).astype(np.uint8))
+    assert corners is not None and len(corners) >= 60
+    obj = board.getChessboardCorners()[ids.ravel()] * 1000.0  # mm from the board's top-left
+    uv = obj[:, :2] - np.array(size) / 2
+    X = rect.center + uv[:, :1] * R[:, 0] + uv[:, 1:2] * R[:, 1]
+    truth, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), r.rig.K1, r.rig.D1)
+    err = corners.reshape(-1, 2) - truth.reshape(-1, 2)
+    assert np.sqrt((err**2).sum(1).mean()) < 0.15 and np.abs(err.mean(0)).max() < 0.05
