@@ -42,9 +42,12 @@ API
 ``Renderer(scene, rig=None, sensor=None, seed=1, noise=1.0, optics=None)``
     ``.render_projector_image(img8, frame_index) -> (left_u16, right_u16)`` (H, W) each, for any
     8-bit projector image of the projector's size; ``.render_sequence(seq) -> (left, right)``
-    (F, H, W) uint16; ``.ground_truth`` (:class:`GroundTruth`).
+    (F, H, W) uint16; ``.ground_truth`` (:class:`GroundTruth`); ``.render_photons(img8)``
+    (noise-free photons); ``.exposure_scale`` (settable between frames) and
+    ``.auto_exposure(target_fraction)``.
 ``simulate_capture(scene="head", distance_mm=350, seed=1, rig=None, pattern_set=None,
-noise=1.0, optics=None, sensor=None, progress=None, **scene_params) -> SimResult``
+noise=1.0, optics=None, sensor=None, progress=None, auto_exposure=False, **scene_params)
+-> SimResult``
     ``.capture`` (:class:`scanner.capture.Capture` with the rig's true calibration) and
     ``.ground_truth``.
 ``write_sim_capture(out, result)`` / ``load_ground_truth(capture_dir)``
