@@ -310,30 +310,49 @@ class MeshPrimitive(Primitive):
         self.vertex_albedo = np.ascontiguousarray(vertex_albedo, np.float32)
         self.skin = bool(skin)
         self.vertex_normals = _vertex_normals(self.vertices, self.triangles)
+        lo, hi = self.vertices.min(axis=0), self.vertices.max(axis=0)
+        self._bcentre = (lo + hi) / 2
+        self._bradius = float(np.linalg.norm(hi - lo) / 2) + 1e-3
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
                                   o3d.core.Tensor(self.triangles.astype(np.uint32)))
 
-    def intersect_t(self, o, d):
+    def _candidates(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Indices of the rays that meet the mesh's bounding sphere (the others miss)."""
+        oc = [o[:, k] - self._bcentre[k] for k in range(3)]
+        b = oc[0] * d[:, 0] + oc[1] * d[:, 1] + oc[2] * d[:, 2]
+        c = oc[0] * oc[0] + oc[1] * oc[1] + oc[2] * oc[2] - self._bradius**2
+        return np.flatnonzero((b * b - c >= 0) & ((b < 0) | (c < 0)))
+
+    def _cast(self, o: np.ndarray, d: np.ndarray, idx: np.ndarray) -> dict[str, np.ndarray]:
         import open3d as o3d
 
-        rays = np.empty((len(o), 6), np.float32)
-        rays[:, :3] = o
-        rays[:, 3:] = d
-        t = self._scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
-        t[~np.isfinite(t)] = np.inf
+        rays = np.empty((len(idx), 6), np.float32)
+        rays[:, :3] = o[idx]
+        rays[:, 3:] = d[idx]
+        r = self._scene.cast_rays(o3d.core.Tensor(rays))
+        return {k: r[k].numpy() for k in ("t_hit", "primitive_ids", "primitive_uvs")}
+
+    def intersect_t(self, o, d):
+        t = np.full(len(o), np.inf)
+        idx = self._candidates(o, d)
+        if len(idx):
+            th = self._cast(o, d, idx)["t_hit"].astype(np.float64)
+            th[~np.isfinite(th)] = np.inf
+            t[idx] = th
         return t
 
     def intersect(self, o, d, pixel_angle=0.0):
-        import open3d as o3d
-
-        rays = np.empty((len(o), 6), np.float32)
-        rays[:, :3] = o
-        rays[:, 3:] = d
-        r = self._scene.cast_rays(o3d.core.Tensor(rays))
-        t = r["t_hit"].numpy().astype(np.float64)
-        prim = r["primitive_ids"].numpy().astype(np.int64)
-        bary = r["primitive_uvs"].numpy().astype(np.float64)
+        n = len(o)
+        t = np.full(n, np.inf)
+        prim = np.zeros(n, np.int64)
+        bary = np.zeros((n, 2))
+        idx = self._candidates(o, d)
+        if len(idx):
+            r = self._cast(o, d, idx)
+            t[idx] = r["t_hit"]
+            prim[idx] = r["primitive_ids"]
+            bary[idx] = r["primitive_uvs"]
         hit = np.isfinite(t)
         normal = np.zeros((len(o), 3))
         albedo = np.zeros(len(o), np.float32)
