@@ -63,8 +63,11 @@ def run_capture(args: argparse.Namespace) -> int:
     pset = pattern_set_from_args(args)
     prog = _Progress(not args.quiet)
     t0 = time.perf_counter()
+    from hil_sim.rig import default_rig
+
     optics = {"exposure_scale": args.exposure} if args.exposure is not None else None
-    res = simulate_capture(args.scene, args.distance, args.seed, pattern_set=pset, noise=args.noise,
+    rig = default_rig(projector_size=(int(pset.width), int(pset.height)))  # projector of that size
+    res = simulate_capture(args.scene, args.distance, args.seed, rig=rig, pattern_set=pset, noise=args.noise,
                            progress=prog, optics=optics, auto_exposure=args.auto_exposure, **params)
     if not args.quiet:
         print("writing capture folder...", file=sys.stderr, flush=True)
@@ -75,6 +78,7 @@ def run_capture(args: argparse.Namespace) -> int:
         "ok": True, "out": str(args.out), "scene": args.scene, "distance_mm": args.distance,
         "seed": args.seed, "noise": args.noise, "frames": len(res.capture.sequence),
         "valid_pixels": int(gt.left.valid.sum()), "hit_pixels": int(gt.left.hit.sum()),
+        "exposure_scale": gt.info.get("exposure_scale", 1.0),
         "timings_s": {**{k: round(v, 3) for k, v in res.timings_s.items()}, "total": round(total, 3)},
     }
     if args.json:
