@@ -65,7 +65,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from collections.abc import Sequence as SeqABC
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -727,6 +727,3 @@ def write_sim_capture(out: str | os.PathLike[str], result: SimResult, *, overwri
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
-
-def _replace_optics(o: OpticsParams, **kw: Any) -> OpticsParams:  # pragma: no cover - convenience
-    return replace(o, **kw)
