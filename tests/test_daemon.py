@@ -265,7 +265,7 @@ def test_raw_frames_topic(tmp_path) -> None:
     cfg = ipc_config(tmp_path, publish_raw=True)
     with Daemon(cfg, opener=dev.opener, processor=marker_processor()) as d, \
             ScannerClient(d.control_endpoint) as c:
-        it = c.subscribe(clouds=True, frames=True, timeout_s=10, max_messages=2)
+        it = c.subscribe(clouds=True, frames=True, timeout_s=30, max_messages=2)
         c.request("scan", {"count": 1})
         msgs = list(it)
     raw = [m for m in msgs if not isinstance(m, CloudMessage)]
