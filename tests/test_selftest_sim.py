@@ -27,7 +27,7 @@ from scanner.selftest.stage import (
 pytestmark = pytest.mark.slow
 
 #: one position per artefact (the health plane doubles as the flatness position)
-QUICK = {"sphere_positions_mm": [450.0], "ball_bar_positions_mm": [450.0], "plane_positions_mm": [400.0],
+QUICK = {"sphere_positions_mm": [400.0], "ball_bar_positions_mm": [400.0], "plane_positions_mm": [400.0],
          "health_plane_mm": 400.0}
 URL = "sim://?scene=plane&distance=400&seed=3"
 
@@ -77,7 +77,7 @@ CASES = {
         optics={"defocus_scale": 4.0}, scene_params=DEFAULT_SIM_SCENE_PARAMS))},
         "fringe_modulation", ["washed out", "focus"]),
     "dead_stripe": (URL, {"stage": SimStage(source_factory=sim_source_factory(
-        projector=ProjectorDefect(dead=(300, 460, 640, 642)), scene_params=DEFAULT_SIM_SCENE_PARAMS))},
+        projector=ProjectorDefect(dead=(300, 460, 640, 644)), scene_params=DEFAULT_SIM_SCENE_PARAMS))},
         "projector_uniformity", ["dark vertical stripe", "dead"]),
     "late_trigger": (URL + "&faults=late_trigger:right", {}, "trigger_sync", ["right camera", "late"]),
     "interlock_stuck": (URL, {"prepare": _stick_interlock}, "interlock", ["stuck closed", "NOT eye-safe"]),

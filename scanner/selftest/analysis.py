@@ -28,6 +28,7 @@ __all__ = [
     "find_dead_zones",
     "frame_levels",
     "modulation_maps",
+    "predictable_frames",
     "rectified_row_shift",
     "sequence_frame_levels",
     "sync_from_headers",
@@ -133,7 +134,7 @@ class DeadZones:
         return self.area_px / max(1, self.considered_px)
 
 
-def find_dead_zones(signal: np.ndarray, lit: np.ndarray, *, ratio_threshold: float = 0.6,
+def find_dead_zones(signal: np.ndarray, lit: np.ndarray, *, ratio_threshold: float = 0.8,
                     window_px: int = 31, min_area_px: int = 12, edge_margin_px: int = 6) -> DeadZones:
     """Regions where the projected light falls well below its surroundings.
 
@@ -187,6 +188,24 @@ def sequence_frame_levels(seq: Sequence) -> np.ndarray:
     return np.array([float(render_frame(seq, i)[0].mean()) / 255.0 for i in range(len(seq))])
 
 
+def predictable_frames(seq: Sequence) -> np.ndarray:
+    """Frames whose mean brightness does not depend on which part of the projector is in view:
+    white, black, phase frames and Gray bits with stripes narrower than 1/16 of the projector
+    (coarse Gray bits can be all on or all off over a small artefact)."""
+    w, _ = seq.projector_size
+    c = seq.coding
+    period, gbits = float(c["period_px"]), int(c["gray_bits"])
+    out = []
+    for f in seq.frames:
+        if f["kind"] in ("white", "black", "phase"):
+            out.append(True)
+        else:
+            b = int(f["bit"])
+            stripe = period * 2.0 ** (gbits - 1 - b) if b < gbits else period / 2.0
+            out.append(stripe <= w / 16.0)
+    return np.array(out, bool)
+
+
 def frame_levels(frames: np.ndarray, region: np.ndarray | None = None) -> np.ndarray:
     """Measured brightness of each frame (mean DN over ``region``), scaled to [0, 1]."""
     f = _frames(frames, "sync")
@@ -208,17 +227,19 @@ def sync_from_images(frames: np.ndarray, seq: Sequence, camera: str, *,
     """
     expected = sequence_frame_levels(seq)
     levels = frame_levels(frames, region)
+    pred = predictable_frames(seq)
     n = len(expected)
     errs = {}
     for lag in (-1, 0, 1):
         idx = np.arange(n)
         src = idx - lag
         ok = (src >= 0) & (src < n)
-        errs[lag] = float(np.mean(np.abs(levels[idx[ok]] - expected[src[ok]])))
+        ok[ok] &= pred[idx[ok]] & pred[src[ok]]
+        errs[lag] = float(np.mean(np.abs(levels[idx[ok]] - expected[src[ok]]))) if ok.any() else 1.0
     best = min(errs, key=lambda k: errs[k])
     if errs[0] <= errs[best] + 0.02:
         best = 0
-    mismatched = [int(i) for i in np.flatnonzero(np.abs(levels - expected) > tolerance)]
+    mismatched = [int(i) for i in np.flatnonzero(pred & (np.abs(levels - expected) > tolerance))]
     if best != 0:
         word = "late" if best > 0 else "early"
         detail = (f"{camera} camera: its frames match the pattern sequence shifted by {best:+d} frame "

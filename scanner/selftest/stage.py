@@ -47,9 +47,9 @@ log = logging.getLogger("scanner.selftest.stage")
 
 ARTEFACTS = ("sphere", "ball_bar", "plane")
 
-#: the simulator's artefacts: a finite plane artefact (300 x 200 mm), like the physical one,
-#: rather than the scene's default wall that fills the whole view
-DEFAULT_SIM_SCENE_PARAMS: dict[str, dict[str, Any]] = {"plane": {"width_mm": 300.0, "height_mm": 200.0}}
+#: the simulator's artefacts: a finite plane artefact (200 x 150 mm, inside the projected field
+#: at 300 mm), like the physical one, rather than the scene's default wall filling the view
+DEFAULT_SIM_SCENE_PARAMS: dict[str, dict[str, Any]] = {"plane": {"width_mm": 200.0, "height_mm": 150.0}}
 
 
 @dataclass
