@@ -241,13 +241,75 @@ def _smooth_v_rows(phase, hs, r, tau, kappa, out, y0, y1):  # pragma: no cover -
                 o[x] = p[x]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _pick5(q0, q1, c, q3, q4, tau, kappa, nanv):  # pragma: no cover - numba
+    """5-tap clean-window choice of the r = 2 filter (see :func:`smooth_phase`)."""
+    ok1 = abs(q1 - c) <= tau and abs(q3 - c) <= tau
+    ok2 = ok1 and abs(q0 - c) <= 2 * tau and abs(q4 - c) <= 2 * tau
+    m1 = (q1 + c + q3) * np.float32(1.0 / 3.0)
+    m2 = (q0 + q1 + c + q3 + q4) * np.float32(0.2)
+    if ok2 and abs(m2 - m1) <= kappa:
+        return m2
+    if ok1:
+        return m1
+    return nanv
+
+
+@njit(cache=True, nogil=True)
+def _smooth_h_rows_r2(phase, tau, kappa, out, y0, y1):  # pragma: no cover - numba
+    W = phase.shape[1]
+    nan = np.float32(np.nan)
+    for y in range(y0, y1):
+        row = phase[y]
+        o = out[y]
+        o[0] = nan
+        o[1] = nan
+        o[W - 2] = nan
+        o[W - 1] = nan
+        for x in range(2, W - 2):
+            c = row[x]
+            if c != c:
+                o[x] = nan
+                continue
+            o[x] = _pick5(row[x - 2], row[x - 1], c, row[x + 1], row[x + 2], tau, kappa, nan)
+
+
+@njit(cache=True, nogil=True)
+def _smooth_v_rows_r2(phase, hs, tau, kappa, out, y0, y1):  # pragma: no cover - numba
+    H, W = phase.shape
+    for y in range(y0, y1):
+        o = out[y]
+        p = phase[y]
+        h = hs[y]
+        if y < 2 or y >= H - 2:
+            for x in range(W):
+                o[x] = h[x] if h[x] == h[x] else p[x]
+            continue
+        a = hs[y - 2]
+        b = hs[y - 1]
+        d = hs[y + 1]
+        e = hs[y + 2]
+        for x in range(W):
+            c = h[x]
+            if c != c:
+                o[x] = p[x]  # horizontal window not clean: raw value (NaN stays NaN)
+                continue
+            o[x] = _pick5(a[x], b[x], c, d[x], e[x], tau, kappa, c)
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def _smooth_par(phase, r, tau, kappa, hs, out, nchunks):  # pragma: no cover - numba
     H = phase.shape[0]
     for c in prange(nchunks):
-        _smooth_h_rows(phase, r, tau, kappa, hs, c * H // nchunks, (c + 1) * H // nchunks)
+        if r == 2:
+            _smooth_h_rows_r2(phase, tau, kappa, hs, c * H // nchunks, (c + 1) * H // nchunks)
+        else:
+            _smooth_h_rows(phase, r, tau, kappa, hs, c * H // nchunks, (c + 1) * H // nchunks)
     for c in prange(nchunks):
-        _smooth_v_rows(phase, hs, r, tau, kappa, out, c * H // nchunks, (c + 1) * H // nchunks)
+        if r == 2:
+            _smooth_v_rows_r2(phase, hs, tau, kappa, out, c * H // nchunks, (c + 1) * H // nchunks)
+        else:
+            _smooth_v_rows(phase, hs, r, tau, kappa, out, c * H // nchunks, (c + 1) * H // nchunks)
 
 
 def smooth_phase(phase: np.ndarray, radius: int, tau_rad: float = 1.5,

@@ -41,13 +41,13 @@ def test_head_350mm_meets_the_bar() -> None:
 
 def _hand_written_sequence() -> Sequence:
     """An SLMaster-like set described by hand, as a user of another projector would: 12-step
-    sine fringes of period 64 px with a phase origin, 4 + complementary Gray bits with inverse
+    sine fringes of period 64 px with a phase origin, 5 + complementary Gray bits with inverse
     frames, no white/black, its own file names and a frame order of its own."""
     frames = []
     for n in (0, 6, 3, 9, 1, 7, 4, 10, 2, 8, 5, 11):  # interleaved shifts
         frames.append({"image": f"fringe_{n:02d}.png", "kind": "phase", "step": n, "steps": 12,
                        "shift_rad": 2 * math.pi * n / 12})
-    for b in range(5):
+    for b in range(6):
         frames.append({"image": f"gc{b}_pos.png", "kind": "gray", "bit": b, "inverted": False})
         frames.append({"image": f"gc{b}_neg.png", "kind": "gray", "bit": b, "inverted": True})
     doc = {
