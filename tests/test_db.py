@@ -7,9 +7,9 @@ import threading
 
 import pytest
 import sqlalchemy as sa
-from selftest_fakes import make_result
 
 from scanner.selftest.db import SCHEMA_VERSION, ResultsDB, ResultsDBError
+from tests.selftest_fakes import make_result
 
 
 def _compare(row: dict, d: dict) -> None:

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from selftest_fakes import scaled_rig
 
 from scanner.patterns import default_pattern_set, render_frame
 from scanner.selftest import analysis as an
+from tests.selftest_fakes import scaled_rig
 
 
 def _frames(seq, w, h, sigma=1.2, view=None, lag=0):

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 
 import pytest
-from selftest_fakes import QUICK_PLAN, FakeScanner
 
 from scanner.errors import ParameterError
 from scanner.selftest import CHECK_NAMES, load_limits, run_selftest
@@ -17,6 +16,7 @@ from scanner.selftest.db import ResultsDB
 from scanner.selftest.limits import from_dict
 from scanner.selftest.report import read_report
 from scanner.selftest.result import SelftestResult
+from tests.selftest_fakes import QUICK_PLAN, FakeScanner
 
 
 @pytest.fixture(scope="module")
@@ -150,7 +150,7 @@ def test_command_line_json_and_exit_status(tmp_path, capsys, quick_limits):
     text = text.replace("ball_bar_positions_mm = [350.0, 500.0]", "ball_bar_positions_mm = [450.0]")
     text = text.replace("plane_positions_mm = [300.0, 450.0, 600.0]", "plane_positions_mm = [400.0]")
     lim_file.write_text(text)
-    register_backend("fake", "selftest_fakes:open_fake")
+    register_backend("fake", "tests.selftest_fakes:open_fake")
     try:
         db = f"sqlite:///{tmp_path / 'cli.sqlite'}"
         rc = cli.main(["selftest", "--device", "fake://?defects=", "--db", db, "--limits", str(lim_file),

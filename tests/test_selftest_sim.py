@@ -67,10 +67,6 @@ def _miscalibrate(s):
     s.write_calibration(replace(cal, T=cal.T * 1.003))  # the unit's stored baseline is 0.3 % long
 
 
-def _stick_interlock(s):
-    s.sim.faults.interlock_stuck = True  # the cover switch never reports "open"
-
-
 CASES = {
     "baseline_0p3pct": (URL, {"prepare": _miscalibrate}, "sphere_spacing", ["too long", "baseline"]),
     "defocus": (URL, {"stage": SimStage(source_factory=sim_source_factory(
@@ -80,8 +76,10 @@ CASES = {
         projector=ProjectorDefect(dead=(300, 460, 640, 644)), scene_params=DEFAULT_SIM_SCENE_PARAMS))},
         "projector_uniformity", ["dark vertical stripe", "dead"]),
     "late_trigger": (URL + "&faults=late_trigger:right", {}, "trigger_sync", ["right camera", "late"]),
-    "interlock_stuck": (URL, {"prepare": _stick_interlock}, "interlock", ["stuck closed", "NOT eye-safe"]),
-    "laser_current": (URL + "&current=950", {}, "laser_current", ["950 mA", "above"]),
+    "interlock_stuck": (URL + "&faults=interlock_stuck:1", {}, "interlock", ["stuck closed", "NOT eye-safe"]),
+    # the laser driver delivers (and reports) 60 % more than the 600 mA it is set to
+    "laser_current": (URL + "&faults=current_error:60", {}, "laser_current", ["960 mA", "above"]),
+    "laser_setting": (URL + "&current=950", {}, "laser_current", ["950 mA", "above"]),
 }
 
 

@@ -258,9 +258,9 @@ def switch_sim_scene(scanner: Any, kind: str, distance_mm: float, *,
 class SimInterlockFixture:
     """The factory fixture's interlock actuator, simulated: it opens the unit's cover.
 
-    Opening sets the simulator's ``interlock_open`` (what the cover switch reports to the
-    projector firmware) unless the unit's switch is stuck closed (``interlock_stuck`` on the
-    simulator's fault configuration): then the firmware never learns that the cover opened.
+    Opening sets the simulator's ``interlock_open`` (the cover is open).  A unit whose switch is
+    stuck closed (``faults=interlock_stuck:1``) never reports it to its firmware; the simulated
+    firmware models that itself (older simulators without the fault: the fixture does).
     The opening time is taken from the unit's device clock so the cut-off time is measured on
     the device's time base, not the (loaded) host's.
     """
@@ -270,7 +270,11 @@ class SimInterlockFixture:
         self.sim = scanner.sim
 
     def stuck(self) -> bool:
-        return bool(getattr(self.sim.faults, "interlock_stuck", False))
+        """True when the fixture must model a stuck switch itself (the simulator cannot)."""
+        from dataclasses import fields
+
+        modelled = "interlock_stuck" in {f.name for f in fields(self.sim.faults)}
+        return not modelled and bool(getattr(self.sim.faults, "interlock_stuck", False))
 
     def run(self, timeout_s: float = 0.5, exposure_us: int = 4000, frames: int = 30) -> dict[str, Any]:
         from scanner.projector import protocol as proto
