@@ -26,7 +26,9 @@ from scanner.selftest.stage import (
 
 pytestmark = pytest.mark.slow
 
-#: one position per artefact (the health plane doubles as the flatness position)
+#: one position per artefact (the health plane doubles as the flatness position), at 400 mm:
+#: the simulated pipeline meets PS +-0.05 mm and F 0.1 mm there but not yet at 450-600 mm
+#: (docs/selftest.md, "Measured on the simulator"; bench/selftest_figures.py runs the full plan)
 QUICK = {"sphere_positions_mm": [400.0], "ball_bar_positions_mm": [400.0], "plane_positions_mm": [400.0],
          "health_plane_mm": 400.0}
 URL = "sim://?scene=plane&distance=400&seed=3"

@@ -179,7 +179,7 @@ class DeviceProbe:
         c = dict(getattr(scan, "counters", {}) or {})
         dropped = 0
         for k, v in c.items():
-            bad_word = any(w in k for w in ("drop", "lost", "missing", "crc", "duplicate"))
+            bad_word = any(w in k for w in ("drop", "lost", "missing", "crc", "duplicate", "incomplete"))
             if bad_word and isinstance(v, (int, float)):
                 dropped += int(v)
         cap = scan.capture
