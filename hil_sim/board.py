@@ -42,6 +42,9 @@ __all__ = [
 
 log = logging.getLogger("hil_sim.board")
 
+#: per-lens ray grids (read-only), shared by scenes of the same rig: (K, D, size) -> grids
+_GRID_CACHE: dict[tuple[bytes, bytes, tuple[int, int]], tuple[np.ndarray, ...]] = {}
+
 WHITE = 0.85
 BLACK = 0.05
 
@@ -237,7 +240,12 @@ class BoardScene:
     def _grid(self, cam: int) -> tuple[np.ndarray, ...]:
         if cam not in self._grids:
             K, D, _, _ = self._camera(cam)
-            self._grids[cam] = _undistorted_grid(K, D, self.rig.image_size)
+            key = (K.tobytes(), D.tobytes(), self.rig.image_size)
+            if key not in _GRID_CACHE:
+                if len(_GRID_CACHE) >= 4:
+                    _GRID_CACHE.pop(next(iter(_GRID_CACHE)))
+                _GRID_CACHE[key] = _undistorted_grid(K, D, self.rig.image_size)
+            self._grids[cam] = _GRID_CACHE[key]
         return self._grids[cam]
 
     def photons(self, pose: BoardPose, cam: int) -> np.ndarray:
