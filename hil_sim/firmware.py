@@ -109,6 +109,7 @@ class ProjectorFirmware:
         self._uploads: dict[int, _Upload] = {}
         self.period_us = 0
         self.frames: list[P.SeqFrame] = []
+        self._pending_seq: tuple[int, int, list[P.SeqFrame]] | None = None
         self.state = P.State.IDLE
         self.current_ma = 500
         self.watchdog_ms = 400
@@ -144,6 +145,12 @@ class ProjectorFirmware:
         i = self._run_next - 1
         t = self._run_start + i * self.period_us
         return t <= now < t + self.frames[i].exposure_us and self._lit(self.frames[i].slot)
+
+    @property
+    def interlock_open(self) -> bool:
+        """What the firmware's interlock input reads (a stuck switch always reads closed)."""
+        cfg = self.faults.config
+        return bool(cfg.interlock_open and not cfg.interlock_stuck)
 
     def _lit(self, slot: int) -> bool:
         s = self.slots.get(slot)
@@ -308,13 +315,28 @@ class ProjectorFirmware:
             return P.PATTERN_INFO_REPLY.pack(slot, s.fmt, s.width, len(s.data), s.crc)
         if c == P.Cmd.CONFIGURE_SEQUENCE:
             try:
-                period, frames = P.unpack_sequence(p)
+                total, first, period, frames = P.unpack_sequence(p)
             except ProtocolError as exc:
+                self._pending_seq = None
                 raise _Nak(P.ErrorCode.BAD_LENGTH, len(p), str(exc)) from None
             if self.state == P.State.RUNNING:
                 raise _Nak(P.ErrorCode.STATE, 0, "cannot configure while a sequence runs")
-            self._check_sequence(period, frames)
-            self.period_us, self.frames = period, frames
+            if first == 0:
+                self._pending_seq = (total, period, [])
+            pend = self._pending_seq
+            if pend is None or pend[0] != total or pend[1] != period or len(pend[2]) != first:
+                self._pending_seq = None
+                raise _Nak(
+                    P.ErrorCode.BAD_PARAMETER,
+                    first,
+                    f"sequence part at frame {first} does not continue the one being configured",
+                )
+            pend[2].extend(frames)
+            if len(pend[2]) < total:
+                return b""
+            self._pending_seq = None
+            self._check_sequence(period, pend[2])  # the whole sequence, once complete
+            self.period_us, self.frames = period, pend[2]
             if self.state == P.State.ARMED:
                 self.state = P.State.IDLE
             return b""
@@ -356,7 +378,7 @@ class ProjectorFirmware:
         if c == P.Cmd.CLEAR_FAULTS:
             (mask,) = _unpack(P.U32, p)
             keep = 0
-            if self.faults.config.interlock_open:
+            if self.interlock_open:
                 keep |= P.Fault.INTERLOCK_OPEN
             if self.temperature_c > OVER_TEMP_C - 5 or self.faults.config.overtemp:
                 keep |= P.Fault.OVER_TEMPERATURE
@@ -406,13 +428,15 @@ class ProjectorFirmware:
 
     def status(self) -> P.Status:
         now = self.clock.now_us()
+        # the current the driver measures (a faulty driver delivers more or less than set)
+        measured = round(self.current_ma * (1.0 + self.faults.config.current_error / 100.0))
         return P.Status(
             int(self.state),
             self.laser_enabled,
             self.laser_on(now),
-            self.current_ma,
+            max(0, min(measured, 65535)),
             round(self.temperature_c * 100),
-            not self.faults.config.interlock_open,
+            not self.interlock_open,
             self.fault_flags,
             self.frames_done,
             now,
@@ -437,7 +461,7 @@ class ProjectorFirmware:
             self.max_tick_gap_us = max(self.max_tick_gap_us, now - self._last_tick_us)
         self._last_tick_us = now
         cfg = self.faults.config
-        if cfg.interlock_open:
+        if self.interlock_open:
             self._latch(P.Fault.INTERLOCK_OPEN, now)
         if cfg.overtemp:
             self.temperature_c = min(self.temperature_c + 2.0, 75.0)
