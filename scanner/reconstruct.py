@@ -30,7 +30,7 @@ from scanner.errors import CalibrationError, DecodeError, ParameterError
 from scanner.patterns import Sequence
 from scanner.pointcloud import PointCloud
 
-__all__ = ["Reconstruction", "ReconstructParams", "Reconstructor", "reconstruct_capture"]
+__all__ = ["ReconstructParams", "Reconstruction", "Reconstructor", "reconstruct_capture"]
 
 log = logging.getLogger("scanner.reconstruct")
 
@@ -47,15 +47,21 @@ class ReconstructParams:
     ``min_modulation_ratio``: B / mean level below this is unusable (0.04);
     ``reject_saturated``: drop pixels where a phase frame hit full scale (True);
     ``smooth_radius``: box radius (px) of the phase filter, 0 = off (2: 5 x 5);
+    ``smooth_max_bias``: the (2r+1) mean is used only where it differs from the 3-mean by at most
+    this many projector px (i.e. where the phase is nearly linear), which bounds the filter's
+    bias on strongly curved parts and silhouettes (0.02);
     ``z_min_mm`` / ``z_max_mm``: working range searched (rectified depth, mm; 150 / 1500);
     ``max_step_proj_px``: largest change of projector coordinate between neighbouring camera
     pixels accepted as one surface, in projector px (2.5, about three times the nominal slope of
     the default rig; larger jumps are silhouettes or occlusions and are never interpolated);
-    ``lr_tolerance_px``: left-right disparity disagreement above this drops the point (0.5;
+    ``lr_tolerance_px``: left-right disparity disagreement above this drops the point (0.3;
     0 disables the check);
     ``projector_tolerance_px``: with a calibrated projector block, a point whose projector
     coordinate disagrees with its decoded phase by more than this (projector px) is a false
     match from an occlusion and is dropped (3; 0 disables);
+    ``min_view_cos``: a point whose surface normal makes a cosine below this with the left or
+    the right viewing ray (grazing view: huge footprint, blurred phase) is dropped (0.06, about
+    86 degrees; 0 disables);
     ``outlier_radius`` / ``outlier_max_dz_mm`` / ``outlier_min_support``: a point needs at least
     ``min_support`` neighbours within ``radius`` px whose depth differs by at most ``max_dz`` mm
     per px of distance (1 / 1.5 / 3; ``min_support`` 0 disables).
@@ -66,13 +72,15 @@ class ReconstructParams:
     min_modulation_ratio: float = 0.04
     reject_saturated: bool = True
     smooth_radius: int = 2
+    smooth_max_bias: float = 0.04
     z_min_mm: float = 150.0
     z_max_mm: float = 1500.0
-    max_step_proj_px: float = 2.5
-    lr_tolerance_px: float = 0.5
+    max_step_proj_px: float = 6.0
+    lr_tolerance_px: float = 0.3
     projector_tolerance_px: float = 3.0
+    min_view_cos: float = 0.06
     outlier_radius: int = 1
-    outlier_max_dz_mm: float = 1.5
+    outlier_max_dz_mm: float = 2.5
     outlier_min_support: int = 3
 
     def __post_init__(self) -> None:
@@ -82,14 +90,17 @@ class ReconstructParams:
 
         for name in ("min_contrast", "min_modulation", "min_modulation_ratio"):
             v = getattr(self, name)
-            need(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v < 1, f"{name}={v!r} must be in [0, 1)")
+            need(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v < 1,
+                 f"{name}={v!r} must be in [0, 1)")
         need(isinstance(self.smooth_radius, int) and 0 <= self.smooth_radius <= 8,
              f"smooth_radius={self.smooth_radius!r} must be an integer in [0, 8] px")
+        need(self.smooth_max_bias > 0, f"smooth_max_bias={self.smooth_max_bias} must be > 0 projector px")
         need(0 < self.z_min_mm < self.z_max_mm <= 1e5,
              f"z range [{self.z_min_mm}, {self.z_max_mm}] mm must satisfy 0 < z_min < z_max")
         need(0 < self.max_step_proj_px <= 64,
              f"max_step_proj_px={self.max_step_proj_px} must be in (0, 64] projector px")
         need(0 <= self.lr_tolerance_px <= 10, f"lr_tolerance_px={self.lr_tolerance_px} must be in [0, 10]")
+        need(0 <= self.min_view_cos < 1, f"min_view_cos={self.min_view_cos} must be in [0, 1)")
         need(isinstance(self.outlier_radius, int) and 1 <= self.outlier_radius <= 5,
              f"outlier_radius={self.outlier_radius!r} must be an integer in [1, 5] px")
         need(self.outlier_max_dz_mm > 0, f"outlier_max_dz_mm={self.outlier_max_dz_mm} must be > 0")
@@ -121,6 +132,8 @@ class Reconstruction:
     #: decode of each camera (scanner.decode.DecodeResult)
     left_decode: Any = None
     right_decode: Any = None
+    #: per-stage (H, W) bool masks of the left pixels: "matched", "triangulated", "kept"
+    masks: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 class Reconstructor:
@@ -149,6 +162,8 @@ class Reconstructor:
         self.projector_check = _stereo.ProjectorCheck.from_calibration(
             calibration, period, float(sequence.coding.get("phase_origin_px", 0.0)),
             self.params.projector_tolerance_px)
+        #: right camera centre in the left frame (mm)
+        self.right_centre = -calibration.R.T @ calibration.T
         self.dmin, self.dmax = self.rect.disparity_range(self.params.z_min_mm, self.params.z_max_mm)
         log.debug("reconstructor ready in %.0f ms (period %.3g px, %d frames, rectified %s/%s)",
                   self.setup_ms, period, self.plan.n_frames, self.rect.rect_size_left,
@@ -200,8 +215,9 @@ class Reconstructor:
         if self._phase_decreasing(phr):
             phl, phr = -phl, -phr
         if p.smooth_radius > 0:
-            phl = _stereo.smooth_phase(phl, p.smooth_radius, self.tau)
-            phr = _stereo.smooth_phase(phr, p.smooth_radius, self.tau)
+            kappa = 2.0 * math.pi * p.smooth_max_bias / self.plan.period_px
+            phl = _stereo.smooth_phase(phl, p.smooth_radius, self.tau, kappa)
+            phr = _stereo.smooth_phase(phr, p.smooth_radius, self.tau, kappa)
         lap("filter")
         r = self.rect
         right_rect = _stereo.remap_phase(phr, r.right_map_x, r.right_map_y, 1.5 * self.gmax)
@@ -222,22 +238,16 @@ class Reconstructor:
         if p.outlier_min_support > 0:
             keep = _stereo.remove_outliers(pts, p.outlier_radius, p.outlier_max_dz_mm, p.outlier_min_support)
         else:
-            keep = have
-        vv, uu = np.nonzero(keep)
-        points = pts[vv, uu]
+            keep = have.copy()
+        n_kept = int(np.count_nonzero(keep))
+        vcos = _stereo.reject_grazing(pts, keep, self.right_centre, p.min_view_cos)
         full = float((1 << self.bit_depth) - 1)
-        mod = dl.modulation[vv, uu] / np.float32(0.05 * full)
-        res = resid[vv, uu]
-        lr = max(p.lr_tolerance_px, 1e-6)
-        conf = (np.minimum(mod, 1.0) * np.exp(-((res / lr) ** 2))).astype(np.float32)
-        cloud = PointCloud(points, {
-            "confidence": conf,
-            "intensity": np.clip(dl.intensity[vv, uu], 0, 1).astype(np.float32),
-            "pixel": np.stack([uu, vv], axis=1).astype(np.uint16),
-        }, {"units": "mm", "frame": "left_camera_optical",
-            "calibration_id": self.calibration.calibration_id})
+        points, conf, inten, pix = _stereo.compact(pts, keep, dl.modulation, 0.05 * full, resid,
+                                                   p.lr_tolerance_px, dl.intensity, vcos)
+        cloud = PointCloud(points, {"confidence": conf, "intensity": inten, "pixel": pix},
+                           {"units": "mm", "frame": "left_camera_optical",
+                            "calibration_id": self.calibration.calibration_id})
         point_map = pts
-        point_map[~keep] = np.nan
         lap("outliers")
         n_valid_l = int(np.count_nonzero(dl.flags == 0))
         stats = {
@@ -246,11 +256,13 @@ class Reconstructor:
             "valid_right": int(np.count_nonzero(dr.flags == 0)),
             "matched": int(np.count_nonzero(~np.isnan(xr))),
             "triangulated": int(np.count_nonzero(have)),
-            "rejected_outliers": int(np.count_nonzero(have & ~keep)),
+            "rejected_outliers": int(np.count_nonzero(have)) - n_kept,
+            "rejected_grazing": n_kept - len(cloud),
             "points": len(cloud),
         }
         stats["rejected_lr"] = stats["matched"] - stats["triangulated"]
-        return Reconstruction(cloud, timings, stats, point_map, dl, dr)
+        masks = {"matched": ~np.isnan(xr), "triangulated": have, "kept": keep}
+        return Reconstruction(cloud, timings, stats, point_map, dl, dr, masks)
 
     @staticmethod
     def _phase_decreasing(phase: np.ndarray) -> bool:
@@ -265,7 +277,8 @@ def reconstruct_capture(capture: Capture, params: ReconstructParams | None = Non
     """Reconstruct a :class:`scanner.capture.Capture` with its own calibration and sequence."""
     if capture.calibration is None:
         raise CalibrationError("the capture has no calibration (pass one to read_capture)")
-    rec = Reconstructor(capture.calibration, capture.sequence, bit_depth=int(capture.bit_depth), params=params)
+    rec = Reconstructor(capture.calibration, capture.sequence, bit_depth=int(capture.bit_depth),
+                        params=params)
     t0 = time.perf_counter()
     out = rec.reconstruct(capture.left, capture.right)
     out.timings_ms.setdefault("setup", rec.setup_ms)

@@ -49,7 +49,8 @@ def _hit_sphere(o: np.ndarray, d: np.ndarray, c: np.ndarray, r: float) -> np.nda
 
 def _scene_hit(o: np.ndarray, d: np.ndarray, sc: np.ndarray, sr: float, plane_z: float) -> tuple:
     ts = _hit_sphere(o, d, sc, sr)
-    tp = (plane_z - o[..., 2] if np.ndim(o) > 1 else plane_z - o[2]) / np.where(d[..., 2] > 1e-9, d[..., 2], np.nan)
+    dz = np.where(d[..., 2] > 1e-9, d[..., 2], np.nan)
+    tp = (plane_z - o[..., 2] if np.ndim(o) > 1 else plane_z - o[2]) / dz
     tp = np.where(np.isfinite(tp) & (tp > 0), tp, np.inf)
     t = np.minimum(ts, tp)
     on_sphere = ts <= tp
@@ -157,10 +158,31 @@ def render_sphere_scene(calib: StereoCalibration, seq: Sequence, *, distance_mm:
         if cam == "left":
             seen_r = hit & ~_blocked(X, Cr, sc, radius_mm)
             # right camera sees the point only inside its image
-            uvr, _ = cv2.projectPoints(X.reshape(-1, 1, 3), cv2.Rodrigues(calib.R)[0], calib.T, calib.K2, calib.D2)
+            rvec = cv2.Rodrigues(calib.R)[0]
+            uvr, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, calib.T, calib.K2, calib.D2)
             uvr = uvr.reshape(H, W, 2)
             inside = (uvr[..., 0] > 1) & (uvr[..., 0] < W - 2) & (uvr[..., 1] > 1) & (uvr[..., 1] < H - 2)
             pts = np.where(hit[..., None], X, np.nan).astype(np.float64)
             gt = (pts, lit & seen_r & inside)
     assert gt is not None
     return SynthResult(out["left"], out["right"], gt[0], gt[1])
+
+
+def small_rig(scale: float = 0.5) -> StereoCalibration:
+    """hil_sim's default rig with both cameras scaled to ``scale`` x the resolution (same optics)."""
+    from dataclasses import replace
+
+    from hil_sim.rig import default_rig
+
+    rig = default_rig()
+
+    def k(K: np.ndarray) -> np.ndarray:
+        K = K.copy()
+        K[0, 0] *= scale
+        K[1, 1] *= scale
+        K[0, 2] = (K[0, 2] + 0.5) * scale - 0.5
+        K[1, 2] = (K[1, 2] + 0.5) * scale - 0.5
+        return K
+
+    return replace(rig, image_width=int(rig.image_width * scale), image_height=int(rig.image_height * scale),
+                   K1=k(rig.K1), K2=k(rig.K2))
