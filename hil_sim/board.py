@@ -180,7 +180,8 @@ class BoardScene:
     room light on a white surface (calibration is done in a lit room: it keeps the parts of
     the image outside the projector's narrower field usable, as on the real unit);
     ``blur_sigma_px``: camera blur (Gaussian sigma, px); ``supersample``: sub-samples per pixel
-    side.  The default exposure puts a frontal white square at 300 mm just below full well.
+    side; ``noise``: temporal noise multiplier (1 = the sensor model, as in scans).  The default
+    exposure puts a frontal white square at 300 mm just below full well.
     """
 
     def __init__(
@@ -204,16 +205,9 @@ class BoardScene:
         self.rig = rig
         self.board = board
         self.sensor = sensor or SensorModel()
-        if noise != 1.0:
-            s = self.sensor
-            self.sensor = SensorModel(
-                s.full_well_e,
-                s.read_noise_e * noise,
-                s.quantum_efficiency,
-                s.dark_current_e,
-                s.bit_depth,
-                s.black_level_dn,
-            )
+        if not (0.0 <= float(noise) <= 100.0):
+            raise ParameterError(f"noise multiplier {noise} must be in [0, 100]")
+        self.noise = float(noise)  # temporal noise multiplier, as in the scans' renderer
         if flood_photons is None:
             full = 0.92 * self.sensor.full_well_e / self.sensor.quantum_efficiency / WHITE
             flood_photons = (full - ambient_photons) * (300.0 / 400.0) ** 2
@@ -290,8 +284,8 @@ class BoardScene:
         if not isinstance(rng, np.random.Generator):
             rng = np.random.default_rng(rng)
         return (
-            self.sensor.expose(self.photons(pose, 0), rng),
-            self.sensor.expose(self.photons(pose, 1), rng),
+            self.sensor.expose(self.photons(pose, 0), rng, self.noise),
+            self.sensor.expose(self.photons(pose, 1), rng, self.noise),
         )
 
     def true_corners(
