@@ -13,8 +13,9 @@ Frame sources are pluggable per scene name (:func:`register_frame_source`): the 
 every scene is :class:`hil_sim.render.Renderer`, cached per (scene, distance, seed, noise) so
 repeated opens and scans reuse its geometry.
 
-URL parameters (all validated): ``scene``, ``distance`` (mm, 150..2000), ``seed``, ``fps``
-(1..1000, the cameras' rate), ``noise`` (0..10, sensor noise scale), ``faults`` (see
+URL parameters (all validated): ``scene``, ``distance`` (mm, 150..1500), ``baseline`` (mm),
+``toe_in`` (deg), ``seed``, ``fps`` (1..1000, the cameras' rate), ``noise`` (0..10, sensor
+noise scale), ``faults`` (see
 :mod:`hil_sim.faults`), ``serial``, plus the driver's ``exposure`` (us), ``current`` (mA),
 ``attempts``, ``retry``, ``calibration`` (file), ``timeout`` (s).
 """
@@ -234,13 +235,15 @@ SIM_KEYS = {
     "retry",
     "calibration",
     "timeout",
+    "baseline",
+    "toe_in",
 }
 
 
 def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
     """Open ``sim://?...`` (see module docstring). Keyword overrides: ``frame_source``, ``rig``,
     ``faults`` (FaultConfig), ``calibration``, ``projector_kw``."""
-    from hil_sim.rig import default_rig
+    from hil_sim.rig import rig_from_params
 
     parsed.check_keys(SIM_KEYS)
     if parsed.location not in ("", "/"):
@@ -248,7 +251,7 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
     scene = parsed.params.get("scene", "head")
     if not scene.replace("_", "").replace("-", "").isalnum():
         raise ParameterError(f"URL parameter scene={scene!r} is not a scene name")
-    distance = parsed.get_float("distance", 350.0, 150.0, 2000.0, " mm")
+    distance = parsed.get_float("distance", 350.0, 150.0, 1500.0, " mm")
     seed = parsed.get_int("seed", 1, 0, 2**31 - 1)
     fps = parsed.get_int("fps", 120, 1, 1000)
     noise = parsed.get_float("noise", 1.0, 0.0, 10.0)
@@ -258,7 +261,8 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
     faults = kwargs.pop("faults", None) or FaultConfig.parse(parsed.params.get("faults", ""))
     settings = settings_from_url(parsed)
     timeout_s = parsed.get_float("timeout", 5.0, 0.1, 600.0, " s")
-    rig = kwargs.pop("rig", None) or default_rig(serial=serial)
+    # the same true rig `scanner sim truth --device URL` reports for this URL
+    rig = kwargs.pop("rig", None) or rig_from_params({**parsed.params, "serial": serial})
     src = kwargs.pop("frame_source", None) or frame_source(scene, distance, seed, noise, rig)
     calib = kwargs.pop("calibration", None) or calibration_from_url(parsed)
     unit = SimUnit(

@@ -85,7 +85,7 @@ def test_daemon_refuses_public_bind_without_curve(tmp_path) -> None:
 def test_systemd_unit_has_notify_watchdog_restart_and_hardening() -> None:
     cp = configparser.ConfigParser(strict=False, interpolation=None)
     cp.optionxform = str  # keep key case
-    cp.read(ROOT / "udev" / "scanner-daemon.service")
+    cp.read(ROOT / "udev" / "sl-scanner-daemon.service")
     svc = cp["Service"]
     assert svc["Type"] == "notify" and svc["Restart"] == "on-failure"
     assert svc["WatchdogSec"].rstrip("s").isdigit()
