@@ -48,7 +48,7 @@ def test_cloud_round_trip_exact() -> None:
 
 
 def test_cloud_byte_layout_matches_docs() -> None:
-    """Frame 2 is x0 y0 z0 x1 ... as little-endian float32, as docs/stream.md says."""
+    """Frame 2 is x0 y0 z0 x1 ... as little-endian float32, as docs/formats.md says."""
     c = _cloud(3)
     frames = _bytes(encode_cloud(c, {"scan_id": 1}))
     assert frames[0] == TOPIC_CLOUD
