@@ -87,6 +87,16 @@ def _renderer_factory(
     return _RendererSource(render.Renderer(sc, rig=rig, seed=seed, noise=noise))
 
 
+def _board_factory(**kw: Any) -> FrameSource:
+    from hil_sim.board import sim_frame_source
+
+    return sim_frame_source(**kw)
+
+
+#: scenes served by something other than the renderer's make_scene, imported lazily
+_BUILTIN_SOURCES: dict[str, FrameSourceFactory] = {"charuco": _board_factory, "charuco_flat": _board_factory}
+
+
 def frame_source(
     scene: str, distance_mm: float, seed: int, noise: float, rig: StereoCalibration
 ) -> FrameSource:
@@ -96,7 +106,7 @@ def frame_source(
         if key in _CACHE:
             _CACHE.move_to_end(key)
             return _CACHE[key]
-    factory = FRAME_SOURCES.get(scene, _renderer_factory)
+    factory = FRAME_SOURCES.get(scene) or _BUILTIN_SOURCES.get(scene, _renderer_factory)
     src = factory(scene=scene, distance_mm=distance_mm, seed=seed, noise=noise, rig=rig)
     with _CACHE_LOCK:
         _CACHE[key] = src
