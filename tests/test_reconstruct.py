@@ -64,7 +64,7 @@ def test_sphere_scene_accuracy(rig, scene) -> None:
 ])
 def test_sequence_variants(rig, variant) -> None:
     seq = PatternSet(**variant).sequence()
-    sr = render_sphere_scene(rig, seq, seed=5, blur_px=1.0)
+    sr = render_sphere_scene(rig, seq, seed=5, blur_px=2.5)  # a defocused projector: weak harmonics
     r = Reconstructor(rig, seq).reconstruct(sr.left, sr.right)
     acc = evaluate(r, (sr.points, sr.mask))
     assert acc.completeness_pct > 90.0, acc.to_dict()
