@@ -9,8 +9,9 @@ Optical model (parameters in :class:`OpticsParams`, documented in docs/simulator
 1. Camera rays: each pixel's ray is its pixel centre (integer coordinates, OpenCV convention)
    undistorted through K, D (iterated to < 1e-6 px), so ground-truth points reproject onto their
    own pixel centres.
-2. Projector: a hit point X maps to projector pixel coordinates with ``cv2.projectPoints`` (K_P,
-   D_P, R_P, T_P), OpenCV convention (pixel centre of column c at u = c, i.e. pattern coordinate
+2. Projector: a hit point X maps to projector pixel coordinates through the projector's OpenCV
+   model (K_P, D_P, R_P, T_P; the formulas of ``cv2.projectPoints``, checked against it in the
+   tests), OpenCV convention (pixel centre of column c at u = c, i.e. pattern coordinate
    ``x = u + 0.5`` of :mod:`scanner.patterns`).  The point is lit when it faces the projector, lies
    inside the projected field and the segment to the projector centre is free (shadowing).
 3. Projector blur: each projector pixel is a uniformly lit square; the projected pattern is the
@@ -41,9 +42,12 @@ API
 ``Renderer(scene, rig=None, sensor=None, seed=1, noise=1.0, optics=None)``
     ``.render_projector_image(img8, frame_index) -> (left_u16, right_u16)`` (H, W) each, for any
     8-bit projector image of the projector's size; ``.render_sequence(seq) -> (left, right)``
-    (F, H, W) uint16; ``.ground_truth`` (:class:`GroundTruth`).
+    (F, H, W) uint16; ``.ground_truth`` (:class:`GroundTruth`); ``.render_photons(img8)``
+    (noise-free photons); ``.exposure_scale`` (settable between frames) and
+    ``.auto_exposure(target_fraction)``.
 ``simulate_capture(scene="head", distance_mm=350, seed=1, rig=None, pattern_set=None,
-noise=1.0, optics=None, sensor=None, progress=None, **scene_params) -> SimResult``
+noise=1.0, optics=None, sensor=None, progress=None, auto_exposure=False, **scene_params)
+-> SimResult``
     ``.capture`` (:class:`scanner.capture.Capture` with the rig's true calibration) and
     ``.ground_truth``.
 ``write_sim_capture(out, result)`` / ``load_ground_truth(capture_dir)``
@@ -68,7 +72,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from hil_sim._kernels import ndtr, sample_pattern_1d, sample_pattern_2d
+from hil_sim._kernels import ndtr, project_points, sample_pattern_1d, sample_pattern_2d
 from hil_sim.rig import default_rig
 from hil_sim.scenes import Scene, make_scene
 from hil_sim.sensor import SensorModel
@@ -85,6 +89,7 @@ __all__ = [
     "Renderer",
     "SimResult",
     "load_ground_truth",
+    "make_scene",
     "pixel_rays",
     "simulate_capture",
     "write_sim_capture",
@@ -95,6 +100,7 @@ log = logging.getLogger("hil_sim.render")
 GROUND_TRUTH_FORMAT = "sl-sim-ground-truth"
 GROUND_TRUTH_VERSION = 1
 _EPS_MM = 0.02  # start offset of shadow / visibility rays
+MAX_SIGMA_PX = 24.0  # projector blur cap (points nearly touching the projector)
 
 
 @dataclass(frozen=True)
@@ -116,6 +122,7 @@ class OpticsParams:
     background_fraction: float = 0.004
     vignetting_power: float = 3.0
     sigma_ladder_ratio: float = 1.08
+    exposure_scale: float = 1.0
 
     def __post_init__(self) -> None:
         checks = {
@@ -125,6 +132,7 @@ class OpticsParams:
             "camera_psf_sigma_px": (0, 10), "white_level": (0.01, 2.0), "white_reference_mm": (50, 5000),
             "white_reference_albedo": (0.01, 1), "ambient_fraction": (0, 10),
             "background_fraction": (0, 1), "vignetting_power": (0, 8), "sigma_ladder_ratio": (1.01, 1.5),
+            "exposure_scale": (0.01, 100),
         }
         for name, (lo, hi) in checks.items():
             v = float(getattr(self, name))
@@ -157,11 +165,24 @@ def _optics(optics: OpticsParams | dict[str, Any] | None) -> OpticsParams:
 _RAY_CACHE: dict[bytes, np.ndarray] = {}
 
 
-def _project(X: np.ndarray, R: np.ndarray, T: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
-    rvec, _ = cv2.Rodrigues(np.asarray(R, np.float64))
-    uv, _ = cv2.projectPoints(np.ascontiguousarray(X, np.float64).reshape(-1, 1, 3), rvec,
-                              np.asarray(T, np.float64).reshape(3, 1), K, D)
-    return uv.reshape(-1, 2)
+def _project(X: np.ndarray, R: np.ndarray, T: np.ndarray, K: np.ndarray, D: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (N, 2) and depths (N,) of left-frame points in a camera ``x = R X + T``
+    (OpenCV model; a numba kernel, cv2.projectPoints for the tilted-sensor model)."""
+    X = np.ascontiguousarray(X, np.float64).reshape(-1, 3)
+    R = np.ascontiguousarray(R, np.float64)
+    T = np.ascontiguousarray(T, np.float64).reshape(3)
+    D = np.ravel(np.asarray(D, np.float64))
+    if len(D) > 12 and np.any(D[12:] != 0):
+        rvec, _ = cv2.Rodrigues(R)
+        uv, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, T.reshape(3, 1), K, D)
+        return uv.reshape(-1, 2), X @ R[2] + T[2]
+    D14 = np.zeros(14)
+    D14[:len(D)] = D
+    uv = np.empty((len(X), 2))
+    z = np.empty(len(X))
+    project_points(X, R, T, np.ascontiguousarray(K, np.float64), D14, uv, z)
+    return uv, z
 
 
 def _undistort(uv: np.ndarray, K: np.ndarray, D: np.ndarray, tol_px: float = 1e-7) -> np.ndarray:
@@ -170,11 +191,10 @@ def _undistort(uv: np.ndarray, K: np.ndarray, D: np.ndarray, tol_px: float = 1e-
     uv = np.ascontiguousarray(uv, np.float64).reshape(-1, 1, 2)
     xy = cv2.undistortPoints(uv, K, D).reshape(-1, 2)
     f = np.array([K[0, 0], K[1, 1]])
-    zero = np.zeros(3)
     for _ in range(30):
         X = np.column_stack([xy, np.ones(len(xy))])
-        proj, _ = cv2.projectPoints(X.reshape(-1, 1, 3), zero, zero, K, D)
-        err = uv.reshape(-1, 2) - proj.reshape(-1, 2)
+        proj, _ = _project(X, np.eye(3), np.zeros(3), K, D)
+        err = uv.reshape(-1, 2) - proj
         if float(np.abs(err).max()) < tol_px:
             break
         xy = xy + err / f
@@ -216,13 +236,13 @@ def _field_limits(K: np.ndarray, D: np.ndarray, width: int, height: int) -> tupl
 def _in_view(X: np.ndarray, R: np.ndarray, T: np.ndarray, K: np.ndarray, D: np.ndarray, width: int,
              height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(inside mask, pixel coordinates uv, depth z) of left-frame points X in a camera/projector."""
-    Xc = X @ np.asarray(R).T + np.asarray(T).reshape(3)
-    z = Xc[:, 2]
-    uv = _project(X, R, T, K, D) if len(X) else np.zeros((0, 2))
+    uv, z = _project(X, R, T, K, D)
+    Xc0 = X @ np.asarray(R)[0] + np.asarray(T).reshape(3)[0]
+    Xc1 = X @ np.asarray(R)[1] + np.asarray(T).reshape(3)[1]
     x0, x1, y0, y1 = _field_limits(K, D, width, height)
     with np.errstate(divide="ignore", invalid="ignore"):
-        xn = Xc[:, 0] / z
-        yn = Xc[:, 1] / z
+        xn = Xc0 / z
+        yn = Xc1 / z
     inside = ((z > 1.0) & (xn >= x0) & (xn <= x1) & (yn >= y0) & (yn <= y1)
               & (uv[:, 0] >= -0.5) & (uv[:, 0] <= width - 0.5) & (uv[:, 1] >= -0.5)
               & (uv[:, 1] <= height - 0.5))
@@ -368,6 +388,9 @@ class Renderer:
             raise ParameterError(f"noise multiplier {noise} must be in [0, 100]")
         if isinstance(scene, str):
             scene = make_scene(scene, distance_mm, int(seed), **scene_params)
+        elif scene_params:
+            raise ParameterError(f"scene parameters {sorted(scene_params)} given with a ready Scene object; "
+                                 "pass a scene name or build the scene with them")
         self.scene = scene
         if not isinstance(self.scene, Scene):
             raise ParameterError(f"scene must be a Scene or a scene name, not {type(scene).__name__}")
@@ -382,6 +405,7 @@ class Renderer:
         proj = self.rig.projector
         self.projector_size = (int(proj.width), int(proj.height))
         self._build()
+        self._exposure = float(self.optics.exposure_scale)
         self.setup_s = time.perf_counter() - t0
         log.info("renderer set up in %.2f s (%s, %d + %d surface pixels)", self.setup_s,
                  self.scene.name, len(self._cams[0].pix), len(self._cams[1].pix))
@@ -459,7 +483,11 @@ class Renderer:
             self._cams.append(_CamGeom(name, pix.astype(np.int64), uvp[:, 0].copy(), uvp[:, 1].copy(),
                                        sig_d, sig_s, g * (1 - mix), g * mix, base, truth))
         # the sigma ladder shared by both cameras
-        sig = [c.sig_d for c in self._cams] + [c.sig_s[c.g2 > 0] for c in self._cams]
+        # (only lit points matter; blur beyond MAX_SIGMA_PX leaves a uniform field anyway)
+        for c in self._cams:
+            c.sig_d = np.minimum(c.sig_d, MAX_SIGMA_PX)
+            c.sig_s = np.minimum(c.sig_s, MAX_SIGMA_PX)
+        sig = [c.sig_d[c.g1 + c.g2 > 0] for c in self._cams] + [c.sig_s[c.g2 > 0] for c in self._cams]
         sig_all = np.concatenate([s for s in sig if len(s)] or [np.array([1.0])])
         lo = max(0.3, float(sig_all.min()) * 0.999)
         hi = max(float(sig_all.max()) * 1.001, lo * opt.sigma_ladder_ratio)
@@ -504,6 +532,7 @@ class Renderer:
             "seed": self.seed,
             "noise": self.noise,
             "optics": asdict(self.optics),
+            "exposure_scale": self.exposure_scale,
             "sensor": asdict(self.sensor),
             "image_width": self.width,
             "image_height": self.height,
@@ -543,6 +572,41 @@ class Renderer:
         ss = np.random.SeedSequence([self.seed, int(frame_index), cam, 0x5E45])
         return int(ss.generate_state(1, np.uint64)[0])
 
+    @property
+    def exposure_scale(self) -> float:
+        """Relative exposure (1 = the calibrated exposure of :class:`OpticsParams`): multiplies
+        every photon count (projector, ambient, background), like the sensor's exposure time."""
+        return self._exposure
+
+    @exposure_scale.setter
+    def exposure_scale(self, value: float) -> None:
+        v = float(value)
+        if not (math.isfinite(v) and 0.01 <= v <= 100):
+            raise ParameterError(f"exposure scale {value} must be in [0.01, 100]")
+        self._exposure = v
+
+    def auto_exposure(self, target_fraction: float = 0.75, percentile: float = 99.0) -> float:
+        """Set (and return) the exposure scale so that the white frame's ``percentile`` over the
+        lit left pixels reaches ``target_fraction`` of full scale, as an auto-exposure would
+        (bright matte artefacts near the scanner saturate at the skin-calibrated exposure)."""
+        if not (0.05 <= target_fraction <= 1.0):
+            raise ParameterError(f"target fraction {target_fraction} must be in [0.05, 1]")
+        lit = self._cams[0].truth.lit
+        if not lit.any():
+            return self._exposure
+        old = self._exposure
+        self._exposure = 1.0
+        try:
+            ph = self.render_photons(np.full(self.projector_size[::-1], 255, np.uint8))[0]
+        finally:
+            self._exposure = old
+        mu = self.sensor.electrons(np.percentile(ph[lit], percentile))
+        want = target_fraction * self.sensor.full_well_e
+        signal = max(float(mu) - self.sensor.dark_current_e, 1e-9)
+        scale = float(np.clip((want - self.sensor.dark_current_e) / signal, 0.01, 100))
+        self.exposure_scale = scale
+        return scale
+
     def render_photons(self, img8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Noise-free mean photons per pixel (H, W) float32 of both cameras for a projector image."""
         img = self._check_image(img8)
@@ -555,6 +619,8 @@ class Renderer:
                                   c.base, o)
             else:
                 sample_pattern_2d(lev, c.px, c.py, c.kd, c.fd, c.ks, c.fs, c.g1, c.g2, c.pix, c.base, o)
+            if self._exposure != 1.0:
+                o *= np.float32(self._exposure)
             im = o.reshape(self.height, self.width)
             s = self.optics.camera_psf_sigma_px
             if s > 0:
@@ -613,15 +679,19 @@ def simulate_capture(scene: str | Scene = "head", distance_mm: float = 350.0, se
                      noise: float = 1.0, optics: OpticsParams | dict[str, Any] | None = None,
                      sensor: SensorModel | None = None,
                      progress: Callable[[str, int, int], None] | None = None,
-                     **scene_params: Any) -> SimResult:
+                     auto_exposure: bool = False, **scene_params: Any) -> SimResult:
     """Render a full capture of ``scene`` at ``distance_mm`` (mm) under ``pattern_set`` (default:
     the default set for the rig's projector).  ``progress(step, done, total)`` is called for
-    the set-up ("geometry") and per frame ("frames")."""
+    the set-up ("geometry") and per frame ("frames").  ``auto_exposure``: scale the exposure so
+    the white frame's 99th percentile on lit pixels is 75% of full scale (see
+    :meth:`Renderer.auto_exposure`); otherwise the calibrated exposure (skin at 350 mm)."""
     rig = rig if rig is not None else default_rig()
     t0 = time.perf_counter()
     if progress is not None:
         progress("geometry", 0, 1)
     r = Renderer(scene, rig, sensor, seed, noise, optics, distance_mm=distance_mm, **scene_params)
+    if auto_exposure:
+        r.auto_exposure()
     if progress is not None:
         progress("geometry", 1, 1)
     t1 = time.perf_counter()
@@ -636,7 +706,8 @@ def simulate_capture(scene: str | Scene = "head", distance_mm: float = 350.0, se
         "device_serial": rig.metadata.get("device_serial", "SIM"),
         "simulated": True,
         "simulator": {"scene": r.scene.name, "distance_mm": float(distance_mm), "seed": int(seed),
-                      "noise": float(noise), "optics": asdict(r.optics)},
+                      "noise": float(noise), "exposure_scale": r.exposure_scale,
+                      "optics": asdict(r.optics)},
     }
     cap = Capture(seq, left, right, rig, r.sensor.bit_depth, meta)
     return SimResult(cap, r.ground_truth, {"geometry": t1 - t0, "frames": t2 - t1})
