@@ -10,7 +10,9 @@ Error of a point = Euclidean distance (mm) to the ground-truth point of the same
                       ``valid``) that got a point;
 ``outliers_pct``      share of reconstructed points more than ``outlier_mm`` (1 mm) off;
 ``extra_points``      points at pixels the ground truth does not call valid (counted in the
-                      error figures, since a consumer cannot tell them apart);
+                      error figures, since a consumer cannot tell them apart; where the pixel's
+                      centre ray misses the surface, the error is the distance to the nearest
+                      ground-truth point of its 5 x 5 neighbourhood, infinite if there is none);
 ``error_map``         (H, W) float32 error per left pixel, NaN where there is no point.
 """
 
@@ -76,8 +78,20 @@ def evaluate(result: Any, truth: Any, *, outlier_mm: float = 1.0) -> Accuracy:
     pts = cloud.points.astype(np.float64)
     ref = gpts[v, u]
     err = np.linalg.norm(pts - ref, axis=1)
-    nohit = ~np.isfinite(err)
-    err = np.where(nohit, np.inf, err)  # a point where nothing exists is infinitely wrong
+    nohit = np.nonzero(~np.isfinite(err))[0]
+    # a pixel whose centre ray misses the surface (a silhouette pixel the surface covers only
+    # partly): the error is the distance to the nearest ground-truth point of the 5 x 5
+    # neighbourhood; with none there, the point is infinitely wrong
+    for i in nohit:
+        y0, y1, x0, x1 = max(v[i] - 2, 0), min(v[i] + 3, H), max(u[i] - 2, 0), min(u[i] + 3, W)
+        nb = gpts[y0:y1, x0:x1].reshape(-1, 3)
+        nb = nb[np.isfinite(nb[:, 0])]
+        if len(nb):
+            j = int(np.argmin(np.linalg.norm(nb - pts[i], axis=1)))
+            err[i] = float(np.linalg.norm(nb[j] - pts[i]))
+            ref[i] = nb[j]
+        else:
+            err[i] = np.inf
     emap = np.full((H, W), np.nan, np.float32)
     emap[v, u] = np.where(np.isfinite(err), err, 1e6).astype(np.float32)
     n = len(err)

@@ -60,8 +60,8 @@ class ReconstructParams:
     coordinate disagrees with its decoded phase by more than this (projector px) is a false
     match from an occlusion and is dropped (3; 0 disables);
     ``min_view_cos``: a point whose surface normal makes a cosine below this with the left or
-    the right viewing ray (grazing view: huge footprint, blurred phase) is dropped (0.06, about
-    86 degrees; 0 disables);
+    the right viewing ray (grazing view: huge footprint, blurred phase) is dropped (0.1, about
+    84 degrees; 0 disables);
     ``outlier_radius`` / ``outlier_max_dz_mm`` / ``outlier_min_support``: a point needs at least
     ``min_support`` neighbours within ``radius`` px whose depth differs by at most ``max_dz`` mm
     per px of distance (1 / 1.5 / 3; ``min_support`` 0 disables).
@@ -78,7 +78,7 @@ class ReconstructParams:
     max_step_proj_px: float = 6.0
     lr_tolerance_px: float = 0.3
     projector_tolerance_px: float = 3.0
-    min_view_cos: float = 0.06
+    min_view_cos: float = 0.1
     outlier_radius: int = 1
     outlier_max_dz_mm: float = 2.5
     outlier_min_support: int = 3

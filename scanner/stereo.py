@@ -53,11 +53,14 @@ __all__ = [
 
 log = logging.getLogger("scanner.stereo")
 
-_CRIT = (3, 200, 1e-12)
+_CRIT = (3, 200, 1e-12)  # cv2.TERM_CRITERIA_COUNT | EPS
 
 #: kernels run serial, vectorisable loops over row bands; the bands are spread over numba's
 #: threads (coarse grain keeps scheduling overhead low on small shared machines)
-NCHUNKS = 8  # cv2.TERM_CRITERIA_COUNT | EPS
+NCHUNKS = 8
+
+#: how far (px) the matcher may extrapolate the phase past the last valid sample of a row
+EDGE_PX = 1.0
 
 
 def _undistort(pts: np.ndarray, K: np.ndarray, D: np.ndarray, R: np.ndarray | None = None,
@@ -392,6 +395,28 @@ def _rowval(Rm, j0, t, x):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
+def _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax):  # pragma: no cover - numba
+    """At the edge of valid data (one of a = R[i], b = R[i+1] is NaN) extrapolate the phase
+    linearly by at most EDGE_PX from the last two valid samples (silhouettes: the outermost
+    right pixels are lost to the 2 x 2 remap, and a grazing strip of the left image maps there)."""
+    if not math.isnan(a) and math.isnan(b) and p > a and i - 1 >= lo:
+        a0 = _rowval(Rm, j0, t, i - 1)
+        g = a - a0
+        if g > 0.0 and g <= gmax:
+            f = (p - a) / g
+            if f <= EDGE_PX:
+                return i + f
+    elif math.isnan(a) and not math.isnan(b) and p < b and i + 2 <= hi:
+        b1 = _rowval(Rm, j0, t, i + 2)
+        g = b1 - b
+        if g > 0.0 and g <= gmax:
+            f = (b - p) / g
+            if f <= EDGE_PX:
+                return i + 1 - f
+    return -1.0
+
+
+@njit(cache=True, nogil=True)
 def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk):  # pragma: no cover - numba
     """Walk from column i along the (row-interpolated) phase to the bracket holding p."""
     if i < lo:
@@ -402,7 +427,7 @@ def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk):  # pragma: no cover - numba
     b = _rowval(Rm, j0, t, i + 1)
     for _ in range(max_walk):
         if math.isnan(a) or math.isnan(b):
-            return -1.0
+            return _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax)
         if a <= p and p <= b:
             if b - a <= gmax and b > a:
                 return i + (p - a) / (b - a)
