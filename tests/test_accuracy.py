@@ -105,7 +105,7 @@ def test_hand_written_capture_through_the_cli(tmp_path: Path) -> None:
     acc = evaluate(PointCloud(cloud.points, {"pixel": pix}), truth)
     d = acc.to_dict()
     # a 64 px period turns the same phase noise into 4x the position noise of the default 16 px
-    # set (measured: RMS 0.18 mm, median 0.07 mm, completeness 96.2 %, 0.39 % > 1 mm at 400 mm)
+    # set (measured: RMS 0.18 mm, median 0.07 mm, completeness 96.2 %, 0.27 % > 1 mm at 400 mm)
     assert acc.completeness_pct >= 95.0, d
     assert acc.median_mm <= 0.1, d
     assert acc.rms_mm <= 0.25, d
