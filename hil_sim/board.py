@@ -26,8 +26,8 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
-from calibration.charuco import DEFAULT_BOARD, BoardSpec
 from hil_sim.sensor import SensorModel
+from scanner.board import DEFAULT_BOARD, BoardSpec
 from scanner.calib import StereoCalibration
 from scanner.errors import ParameterError
 
