@@ -16,14 +16,26 @@ repeated opens and scans reuse its geometry.
 URL parameters (all validated): ``scene``, ``distance`` (mm, 150..1500), ``baseline`` (mm),
 ``toe_in`` (deg), ``seed``, ``fps`` (1..1000, the cameras' rate), ``noise`` (0..10, sensor
 noise scale), ``faults`` (see
-:mod:`hil_sim.faults`), ``serial``, plus the driver's ``exposure`` (us), ``current`` (mA),
-``attempts``, ``retry``, ``calibration`` (file), ``timeout`` (s).
+:mod:`hil_sim.faults`), ``serial``, the optical defects ``defocus`` (projector defocus scale,
+0.2..20, 1 = a good unit; rendered scenes only) and ``dead_stripe`` (``C0:C1[,R0:R1]``:
+projector columns C0..C1-1, optionally only rows R0..R1-1, never light), plus the driver's
+``exposure`` (us), ``current`` (mA), ``attempts``, ``retry``, ``calibration`` (file),
+``timeout`` (s).
+
+Exposure: a rendered scene's brightness follows the exposure the camera integrates (its
+shutter time, capped by the projector's on-time) relative to :data:`REFERENCE_EXPOSURE_US`,
+at which the renderer's radiometry is calibrated (``OpticsParams.white_level``: skin at
+350 mm) - long exposures saturate, short ones are dark, as on hardware.
+
+A running unit's scene can be changed with :meth:`SimScanner.set_scene` (the factory stage
+moving artefacts in front of it); faults, defects, counters and the stored calibration stay.
 """
 
 from __future__ import annotations
 
 import collections
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -39,7 +51,16 @@ from scanner.eeprom import pack_calibration
 from scanner.errors import BackendUnavailableError, DeviceNotFoundError, ParameterError
 from scanner.usb.driver import UsbScanner, calibration_from_url, find_boards, settings_from_url
 
-__all__ = ["FRAME_SOURCES", "SimScanner", "SimUnit", "open_sim_scanner", "register_frame_source"]
+__all__ = [
+    "FRAME_SOURCES",
+    "REFERENCE_EXPOSURE_US",
+    "OpticalDefects",
+    "SimScanner",
+    "SimUnit",
+    "frame_source",
+    "open_sim_scanner",
+    "register_frame_source",
+]
 
 log = logging.getLogger("hil_sim.device")
 
@@ -58,21 +79,49 @@ def register_frame_source(scene: str, factory: FrameSourceFactory) -> None:
             del _CACHE[k]
 
 
+#: exposure (us) at which the renderer's radiometry is calibrated: the driver's default exposure
+REFERENCE_EXPOSURE_US = 4000
+_EXPOSURE_SCALE_RANGE = (0.01, 100.0)  # what hil_sim.render.Renderer.exposure_scale accepts
+
+
 class _RendererSource:
-    """Adapter: :class:`hil_sim.render.Renderer` as a frame source."""
+    """Adapter: :class:`hil_sim.render.Renderer` as a frame source that models exposure."""
 
     def __init__(self, renderer: Any) -> None:
         self.renderer = renderer
+        self._lock = threading.Lock()  # the exposure scale is renderer state, shared via the cache
 
     def render(self, img8: np.ndarray, frame_index: int) -> tuple[np.ndarray, np.ndarray]:
-        return self.renderer.render_projector_image(img8, frame_index)
+        return self.render_exposed(img8, frame_index, REFERENCE_EXPOSURE_US)
+
+    def render_exposed(
+        self, img8: np.ndarray, frame_index: int, exposure_us: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Both cameras' raw frames for ``exposure_us`` of integrated light (us)."""
+        r = self.renderer
+        lo, hi = _EXPOSURE_SCALE_RANGE
+        scale = float(np.clip(r.optics.exposure_scale * exposure_us / REFERENCE_EXPOSURE_US, lo, hi))
+        with self._lock:
+            old = r.exposure_scale
+            r.exposure_scale = scale
+            try:
+                return r.render_projector_image(img8, frame_index)
+            finally:
+                r.exposure_scale = old
 
     def ground_truth(self) -> Any:
         return self.renderer.ground_truth
 
 
 def _renderer_factory(
-    *, scene: str, distance_mm: float, seed: int, noise: float, rig: StereoCalibration
+    *,
+    scene: str,
+    distance_mm: float,
+    seed: int,
+    noise: float,
+    rig: StereoCalibration,
+    optics: dict[str, Any] | None = None,
+    **scene_params: Any,
 ) -> FrameSource:
     try:
         from hil_sim import render
@@ -81,10 +130,12 @@ def _renderer_factory(
             f"sim:// scene {scene!r} needs hil_sim.render, which cannot be imported ({exc})"
         ) from exc
     try:
-        sc = render.make_scene(scene, distance_mm, seed)
-    except (KeyError, ValueError) as exc:
-        raise ParameterError(f"sim:// scene {scene!r} is unknown ({exc})") from exc
-    return _RendererSource(render.Renderer(sc, rig=rig, seed=seed, noise=noise))
+        sc = render.make_scene(scene, distance_mm, seed, **scene_params)
+    except (KeyError, ValueError, TypeError) as exc:
+        raise ParameterError(
+            f"sim:// scene {scene!r} with parameters {scene_params or '{}'} is unknown or invalid ({exc})"
+        ) from exc
+    return _RendererSource(render.Renderer(sc, rig=rig, seed=seed, noise=noise, optics=optics))
 
 
 def _board_factory(**kw: Any) -> FrameSource:
@@ -98,16 +149,47 @@ _BUILTIN_SOURCES: dict[str, FrameSourceFactory] = {"charuco": _board_factory, "c
 
 
 def frame_source(
-    scene: str, distance_mm: float, seed: int, noise: float, rig: StereoCalibration
+    scene: str,
+    distance_mm: float,
+    seed: int,
+    noise: float,
+    rig: StereoCalibration,
+    *,
+    optics: dict[str, Any] | None = None,
+    **scene_params: Any,
 ) -> FrameSource:
-    """The (cached) frame source of a scene."""
-    key = (scene, float(distance_mm), int(seed), float(noise), rig.calibration_id)
+    """The (cached) frame source of a scene.
+
+    ``optics``: :class:`hil_sim.render.OpticsParams` fields (rendered scenes only);
+    ``scene_params``: the scene's own parameters (e.g. the plane artefact's ``width_mm``).
+    """
+    optics = {k: v for k, v in (optics or {}).items()}
+    key = (
+        scene,
+        float(distance_mm),
+        int(seed),
+        float(noise),
+        rig.calibration_id,
+        tuple(sorted(optics.items())),
+        tuple(sorted(scene_params.items())),
+    )
     with _CACHE_LOCK:
         if key in _CACHE:
             _CACHE.move_to_end(key)
             return _CACHE[key]
     factory = FRAME_SOURCES.get(scene) or _BUILTIN_SOURCES.get(scene, _renderer_factory)
-    src = factory(scene=scene, distance_mm=distance_mm, seed=seed, noise=noise, rig=rig)
+    extra: dict[str, Any] = dict(scene_params)
+    if optics:
+        extra["optics"] = optics
+    try:
+        src = factory(scene=scene, distance_mm=distance_mm, seed=seed, noise=noise, rig=rig, **extra)
+    except TypeError as exc:
+        if not extra:
+            raise
+        raise ParameterError(
+            f"sim:// scene {scene!r} does not take {', '.join(sorted(extra))} ({exc}); "
+            "optical defects like defocus need a rendered scene"
+        ) from exc
     with _CACHE_LOCK:
         _CACHE[key] = src
         while len(_CACHE) > 4:
@@ -115,8 +197,103 @@ def frame_source(
     return src
 
 
+class OpticalDefects:
+    """Defects of the simulated unit's optics (URL ``defocus``, ``dead_stripe``).
+
+    ``defocus_scale``: projector defocus multiplier (:class:`hil_sim.render.OpticsParams`,
+    1 = a good unit); ``dead``: projector regions that never light, each ``(col0, col1, row0,
+    row1)`` in projector px, end exclusive.
+    """
+
+    def __init__(
+        self, defocus_scale: float = 1.0, dead: tuple[tuple[int, int, int, int], ...] = ()
+    ) -> None:
+        if not (math.isfinite(defocus_scale) and 0.2 <= defocus_scale <= 20.0):
+            raise ParameterError(f"defocus scale {defocus_scale} must be in 0.2..20 (1 = in focus)")
+        self.defocus_scale = float(defocus_scale)
+        self.dead = tuple(tuple(int(v) for v in d) for d in dead)
+
+    @property
+    def optics(self) -> dict[str, Any]:
+        """The renderer optics overrides these defects need ({} for none)."""
+        return {} if self.defocus_scale == 1.0 else {"defocus_scale": self.defocus_scale}
+
+    def __bool__(self) -> bool:
+        return bool(self.optics or self.dead)
+
+    def apply(self, img8: np.ndarray) -> np.ndarray:
+        """The projector image as the defective projector emits it."""
+        if not self.dead:
+            return img8
+        out = np.array(img8, copy=True)
+        for c0, c1, r0, r1 in self.dead:
+            out[r0:r1, c0:c1] = 0
+        return out
+
+    @staticmethod
+    def parse_dead_stripe(text: str, projector_size: tuple[int, int]) -> tuple[int, int, int, int]:
+        """``C0:C1[,R0:R1]`` -> (col0, col1, row0, row1); projector px, end exclusive."""
+        pw, ph = projector_size
+        parts = text.split(",")
+        if len(parts) not in (1, 2):
+            raise ParameterError(
+                f"URL parameter dead_stripe={text!r} must be C0:C1 or C0:C1,R0:R1 "
+                "(projector columns, optionally rows; end exclusive)"
+            )
+        out: list[int] = []
+        for part, what, size in zip(parts + [f"0:{ph}"] * (2 - len(parts)), ("columns", "rows"), (pw, ph)):
+            a, sep, b = part.partition(":")
+            try:
+                lo, hi = int(a), int(b)
+            except ValueError:
+                raise ParameterError(
+                    f"URL parameter dead_stripe={text!r}: {what} {part!r} must be START:END "
+                    "(whole projector pixels, end exclusive)"
+                ) from None
+            if not sep or not (0 <= lo < hi <= size):
+                raise ParameterError(
+                    f"URL parameter dead_stripe={text!r}: {what} {part!r} must satisfy "
+                    f"0 <= START < END <= {size} (the projector is {pw} x {ph} px)"
+                )
+            out += [lo, hi]
+        return out[0], out[1], out[2], out[3]
+
+    @classmethod
+    def from_url(cls, parsed: Any, projector_size: tuple[int, int]) -> OpticalDefects:
+        defocus = parsed.get_float("defocus", 1.0, 0.2, 20.0)
+        text = parsed.params.get("dead_stripe", "")
+        dead = (cls.parse_dead_stripe(text, projector_size),) if text else ()
+        return cls(defocus, dead)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"defocus_scale": self.defocus_scale, "dead": [list(d) for d in self.dead]}
+
+
+class _UnitSource:
+    """What the board renders from: the scene's frame source behind the unit's projector defects."""
+
+    def __init__(self, inner: FrameSource, defects: OpticalDefects) -> None:
+        self.inner = inner
+        self.defects = defects
+
+    def render(self, img8: np.ndarray, frame_index: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.inner.render(self.defects.apply(img8), frame_index)
+
+    def render_exposed(
+        self, img8: np.ndarray, frame_index: int, exposure_us: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        fn = getattr(self.inner, "render_exposed", None)
+        if callable(fn):
+            return fn(self.defects.apply(img8), frame_index, exposure_us)  # type: ignore[no-any-return]
+        return self.render(img8, frame_index)
+
+
 class SimUnit:
-    """One simulated scanner: device clock, projector firmware on a pty, sensor board on pyusb."""
+    """One simulated scanner: device clock, projector firmware on a pty, sensor board on pyusb.
+
+    ``seed`` and ``noise`` are those of its scenes (:meth:`SimScanner.set_scene` keeps them);
+    ``defects``: :class:`OpticalDefects` of the projector (applied to every scene).
+    """
 
     def __init__(
         self,
@@ -128,9 +305,17 @@ class SimUnit:
         fps: int = 120,
         serial: str = "SIM00001",
         image_size: tuple[int, int] = (1280, 800),
+        noise: float = 1.0,
+        defects: OpticalDefects | None = None,
     ) -> None:
         self.rig = rig
         self.serial = serial
+        self.seed = int(seed)
+        self.noise = float(noise)
+        self.defects = defects or OpticalDefects()
+        self.source = source
+        #: (scene name, distance mm, scene params) of the scene in view, None if unknown
+        self.scene: tuple[str, float, dict[str, Any]] | None = None
         self.clock = SimClock()
         self.faults = faults or FaultConfig()
         self.injector = FaultInjector(self.faults, seed)
@@ -139,7 +324,7 @@ class SimUnit:
         blob = pack_calibration(rig)
         self.board = SimSensorBoard(
             serial=serial,
-            source=source,
+            source=_UnitSource(source, self.defects),
             clock=self.clock,
             faults=self.injector,
             projector_size=psize,
@@ -170,9 +355,14 @@ class SimUnit:
     def plugged(self) -> bool:
         return self.board.plugged
 
+    def set_source(self, source: FrameSource) -> None:
+        """Render from another frame source (the unit's defects still apply); between scans."""
+        self.source = source
+        self.board.set_source(_UnitSource(source, self.defects))
+
     def ground_truth(self) -> Any:
         """The frame source's ground truth (renderer scenes), or ParameterError."""
-        gt = getattr(self.board.source, "ground_truth", None)
+        gt = getattr(self.source, "ground_truth", None)
         if gt is None:
             raise ParameterError("this frame source has no ground truth")
         return gt()
@@ -224,6 +414,33 @@ class SimScanner(UsbScanner):
         self.sim = unit
         super().__init__(url, unit.locate, backend_name="sim", **kw)
 
+    def set_scene(self, scene: str, distance_mm: float | None = None, **params: Any) -> None:
+        """Put another scene in front of the running unit (the factory stage moving artefacts).
+
+        ``scene``: a scene name as in the URL; ``distance_mm``: 150..1500 mm (default: the
+        current scene's); ``params``: the scene's own parameters (e.g. ``width_mm`` of the
+        plane).  The unit's seed, noise and optical defects are kept, as are its faults,
+        counters, uploaded patterns and stored calibration.  Call it between scans.
+        """
+        if not isinstance(scene, str) or not scene.replace("_", "").replace("-", "").isalnum():
+            raise ParameterError(f"scene {scene!r} is not a scene name")
+        if distance_mm is None:
+            distance_mm = self.sim.scene[1] if self.sim.scene is not None else 350.0
+        d = float(distance_mm)
+        if not (math.isfinite(d) and 150.0 <= d <= 1500.0):
+            raise ParameterError(f"scene distance {distance_mm} mm is outside 150..1500 mm")
+        src = frame_source(
+            scene, d, self.sim.seed, self.sim.noise, self.sim.rig, optics=self.sim.defects.optics, **params
+        )
+        with self._lock:
+            self.sim.set_source(src)
+            self.sim.scene = (scene, d, dict(params))
+        self.log.info("scene set to %s at %g mm %s", scene, d, params or "")
+
+    def scene_geometry(self) -> dict[str, Any]:
+        """Exact geometry of the scene in view (mm, left camera frame; ``hil_sim.scenes``)."""
+        return dict(self.sim.ground_truth().geometry)
+
     def _close(self) -> None:
         try:
             super()._close()
@@ -247,6 +464,8 @@ SIM_KEYS = {
     "timeout",
     "baseline",
     "toe_in",
+    "defocus",
+    "dead_stripe",
 }
 
 
@@ -273,7 +492,12 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
     timeout_s = parsed.get_float("timeout", 5.0, 0.1, 600.0, " s")
     # the same true rig `scanner sim truth --device URL` reports for this URL
     rig = kwargs.pop("rig", None) or rig_from_params({**parsed.params, "serial": serial})
-    src = kwargs.pop("frame_source", None) or frame_source(scene, distance, seed, noise, rig)
+    psize = (rig.projector.width, rig.projector.height) if rig.projector is not None else (1280, 800)
+    defects = OpticalDefects.from_url(parsed, psize)
+    given = kwargs.pop("frame_source", None)
+    if given is not None and defects.optics:
+        raise ParameterError("URL parameter defocus needs the simulator's renderer, not a given frame_source")
+    src = given or frame_source(scene, distance, seed, noise, rig, optics=defects.optics)
     calib = kwargs.pop("calibration", None) or calibration_from_url(parsed)
     unit = SimUnit(
         source=src,
@@ -283,7 +507,10 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
         fps=fps,
         serial=serial,
         image_size=(rig.image_width, rig.image_height),
+        noise=noise,
+        defects=defects,
     )
+    unit.scene = (scene, distance, {})
     try:
         return SimScanner(url, unit, settings=settings, calibration=calib, timeout_s=timeout_s, **kwargs)
     except BaseException:

@@ -43,7 +43,12 @@ EEPROM_SIZE = 16 * 1024
 
 
 class FrameSource(Protocol):
-    """Renders both cameras for one projector image (uint8 H x W) -> two uint16 (h, w)."""
+    """Renders both cameras for one projector image (uint8 H x W) -> two uint16 (h, w).
+
+    A source that models exposure also has ``render_exposed(img8, frame_index, exposure_us)``
+    (``exposure_us``: the light the camera integrated, us); the board calls that one when it
+    exists, else ``render`` (which then ignores the exposure setting).
+    """
 
     def render(self, img8: np.ndarray, frame_index: int) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -112,7 +117,7 @@ class SimSensorBoard:
         self._counter = 0
         self._light_key = 0
         self._late: list[_Job] = []
-        self._render_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._render_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._dark_key = -1
         self.frames_sent = 0
         self.frames_dropped = 0
@@ -120,6 +125,12 @@ class SimSensorBoard:
         self.plugged = True
         self.on_unplug = on_unplug
         self._render_index = 0
+
+    def set_source(self, source: FrameSource) -> None:
+        """Point the cameras at another frame source (a new scene); takes effect at once."""
+        with self._cond:
+            self.source = source
+            self._render_cache.clear()
 
     # -- trigger lines (called by the projector firmware thread) ---------------------------
     def trigger(
@@ -322,16 +333,28 @@ class SimSensorBoard:
             for _ in range(reps):
                 self._transfers.extend(out)
 
+    def integrated_us(self, camera: int, light_on_us: int) -> int:
+        """Exposure a camera integrates (us): its shutter time, the projector's on-time inside
+        it when the projector showed something (a dark frame: the shutter time)."""
+        shutter = int(self.exposure_us[camera])
+        return min(shutter, int(light_on_us)) if light_on_us > 0 else shutter
+
     def _render(self, job: _Job) -> np.ndarray:
         light = job.light
-        key = light.key if light.profile is not None else self._dark_key
+        exp = self.integrated_us(job.camera, light.exposure_us if light.profile is not None else 0)
+        key = (light.key if light.profile is not None else self._dark_key, exp)
         pair = self._render_cache.get(key)
         if pair is None:
             pw, ph = self.projector_size
             prof = light.profile if light.profile is not None else np.zeros(pw, np.uint8)
             img8 = np.ascontiguousarray(np.broadcast_to(prof, (ph, pw)))
             self._render_index += 1
-            left, right = self.source.render(img8, self._render_index)
+            src = self.source
+            exposed = getattr(src, "render_exposed", None)
+            if callable(exposed):
+                left, right = exposed(img8, self._render_index, exp)
+            else:
+                left, right = src.render(img8, self._render_index)
             pair = (np.asarray(left, np.uint16), np.asarray(right, np.uint16))
             if len(self._render_cache) > 8:
                 self._render_cache.pop(next(iter(self._render_cache)))

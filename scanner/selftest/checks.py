@@ -394,6 +394,17 @@ def check_trigger_sync(ctx: RunContext, probe: DeviceProbe, capture: Any,
                        "recovered_mismatches": recovered}, t0=t0)
 
 
+def header_disagreement(headers: dict[str, list[int]]) -> dict[str, Any]:
+    """Frames (in trigger order) whose left and right headers carry different pattern indices,
+    and the most common right-minus-left offset in sequence positions (+1: right one late)."""
+    left, right = list(headers.get("left", [])), list(headers.get("right", []))
+    pos = {v: i for i, v in enumerate(left)}
+    bad = [i for i in range(min(len(left), len(right))) if left[i] != right[i]]
+    offs = [pos[right[i]] - i for i in bad if right[i] in pos]
+    lag = max(set(offs), key=offs.count) if offs else 0
+    return {"frames": bad, "right_minus_left_frames": int(lag)}
+
+
 def check_modulation(ctx: RunContext, capture: Any) -> dict[str, an.ModulationMaps]:
     t0 = time.perf_counter()
     maps = {cam: an.modulation_maps(getattr(capture, cam), capture.sequence, capture.bit_depth)
@@ -728,9 +739,16 @@ def run_checks(scanner: Any, limits: Limits, *, stage: ArtefactStage | None = No
         unit_cannot_scan = exc.message
         done = {c.id for c in ctx.results}
         if exc.code == "trigger_sync" and "trigger_sync" not in done:
+            details: dict[str, Any] = {"error": exc.to_dict()}
+            headers = getattr(exc, "pattern_indices", None)
+            if isinstance(headers, dict):
+                # what the frame headers said in the driver's last attempt (trigger order)
+                details["pattern_indices"] = headers
+                details["projected_indices"] = list(getattr(exc, "projected_indices", []))
+                details["header_mismatched"] = header_disagreement(headers)
             ctx.add("trigger_sync", "fail", None,
                     f"the unit cannot deliver a synchronised scan: {exc.message}",
-                    details={"error": exc.to_dict()}, t0=t0)
+                    details=details, t0=t0)
             done.add("trigger_sync")
         for cid in health_ids:
             if cid not in done:

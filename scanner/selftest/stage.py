@@ -19,6 +19,7 @@ from __future__ import annotations
 import abc
 import contextlib
 import logging
+import threading
 import urllib.parse
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -156,9 +157,12 @@ def _with_params(url: str, **updates: Any) -> str:
 class SimStage(ArtefactStage):
     """The simulator's stage (``sim://`` URLs); ``scene_params`` per artefact kind (e.g. radii).
 
-    The running unit's scene is switched (:func:`switch_sim_scene`, ``source_factory`` passed on)
-    or, for a backend with ``set_scene``, set through it; otherwise ``opener(url)`` (default
-    :func:`scanner.open`) reopens the unit with the artefact's scene in its URL.
+    The running unit's scene is switched through its public ``set_scene`` (or, with a
+    ``source_factory`` - tests building their own frame sources - through the unit's
+    ``sim.set_source``; see :func:`switch_sim_scene`); a backend without either is reopened
+    with ``opener(url)`` (default :func:`scanner.open`) and the artefact's scene in its URL.
+    Optical defects belong in the unit's URL (``defocus=``, ``dead_stripe=``): they stay with
+    the unit whatever scene is in front of it.
     """
 
     def __init__(self, scene_params: dict[str, dict[str, Any]] | None = None,
@@ -166,7 +170,7 @@ class SimStage(ArtefactStage):
                  source_factory: Callable[..., Any] | None = None) -> None:
         self.scene_params = DEFAULT_SIM_SCENE_PARAMS if scene_params is None else scene_params
         self.opener = opener
-        self.source_factory = source_factory if source_factory is not None else sim_source_factory()
+        self.source_factory = source_factory
         self._opened: list[Any] = []
 
     def _seed(self, scanner: Any) -> int:
@@ -181,13 +185,8 @@ class SimStage(ArtefactStage):
         params = dict(self.scene_params.get(kind, {}))
         seed = self._seed(scanner)
         if switch_sim_scene(scanner, kind, distance_mm, source_factory=self.source_factory, **params):
-            geo = sim_geometry(kind, distance_mm, seed, **params)
-            return scanner, Artefact(kind, distance_mm, geo, exact=True, extra={"scene_params": params})
-        setter = getattr(scanner, "set_scene", None)
-        if callable(setter):
-            setter(kind, distance_mm=float(distance_mm), **params)
             getter = getattr(scanner, "scene_geometry", None)
-            geo = (convert_scene_geometry(kind, getter()) if callable(getter)
+            geo = (convert_scene_geometry(kind, getter()) if callable(getter) and self.source_factory is None
                    else sim_geometry(kind, distance_mm, seed, **params))
             return scanner, Artefact(kind, distance_mm, geo, exact=True, extra={"scene_params": params})
         geo = sim_geometry(kind, distance_mm, seed, **params)
@@ -228,30 +227,27 @@ def default_stage(scanner: Any, artefacts: dict[str, Any],
 # ----------------------------------------------------------------------------------------------
 def switch_sim_scene(scanner: Any, kind: str, distance_mm: float, *,
                      source_factory: Callable[..., Any] | None = None, **params: Any) -> bool:
-    """Point a running ``sim://`` unit's cameras at another scene (True if it could).
+    """Point a running simulated unit's cameras at another scene (True if it could).
 
-    The simulated sensor board renders from ``scanner.sim.board.source``; the source is swapped
-    between scans (the board drops its render cache at every stream start), so faults, the
-    interlock, counters and the stored calibration of the unit stay as they are.
-    ``source_factory(scene=, distance_mm=, seed=, noise=, rig=)`` builds the source (default:
-    the simulator's cached renderer) - tests use it to inject optical defects.
+    Without ``source_factory`` this is the unit's public ``set_scene(kind, distance_mm,
+    **params)`` (``hil_sim.device.SimScanner``: faults, optical defects, counters, uploaded
+    patterns and the stored calibration stay).  With one, ``source_factory(scene=,
+    distance_mm=, seed=, noise=, rig=, **params)`` builds the frame source and the unit's public
+    ``sim.set_source`` installs it (tests injecting sources of their own).
     """
+    if source_factory is None:
+        setter = getattr(scanner, "set_scene", None)
+        if not callable(setter):
+            return False
+        setter(kind, float(distance_mm), **params)
+        return True
     sim = getattr(scanner, "sim", None)
-    board = getattr(sim, "board", None)
-    if board is None or not hasattr(board, "source"):
+    install = getattr(sim, "set_source", None)
+    if not callable(install):
         return False
-    q = dict(urllib.parse.parse_qsl(str(getattr(scanner, "url", "")).partition("?")[2]))
-    seed = int(q.get("seed", 1))
-    noise = float(q.get("noise", 1.0))
-    if source_factory is None and not params:
-        from hil_sim.device import frame_source
-
-        src = frame_source(kind, float(distance_mm), seed, noise, sim.rig)
-    else:
-        factory = source_factory or sim_source_factory()
-        src = factory(scene=kind, distance_mm=float(distance_mm), seed=seed, noise=noise, rig=sim.rig,
-                      **params)
-    board.source = src
+    src = source_factory(scene=kind, distance_mm=float(distance_mm), seed=int(getattr(sim, "seed", 1)),
+                         noise=float(getattr(sim, "noise", 1.0)), rig=sim.rig, **params)
+    install(src)
     return True
 
 
@@ -280,15 +276,16 @@ class SimInterlockFixture:
         from scanner.projector import protocol as proto
 
         sc = self.scanner
-        proj = sc.projector
         if not proj_has_patterns(sc):
             sc.capture_flood()  # uploads the pattern slots
+        proj = sc.projector
+        limits = sc.projector_limits
         proj.events()  # drop old events
         st = proj.clear_faults()
-        period = max(int(1e6 / 120), 2 * exposure_us + proj.limits.min_off_us)
-        n = max(1, min(frames, proj.limits.max_on_time_us // exposure_us - 1))
+        period = max(int(1e6 / 120), 2 * exposure_us + limits.min_off_us)
+        n = max(1, min(frames, limits.max_on_time_us // exposure_us - 1))
         proj.configure_sequence(period, [proto.SeqFrame(0, exposure_us, 0xFE00 + i, 0) for i in range(n)])
-        proj.set_laser_current(int(getattr(getattr(sc, "settings", None), "current_ma", 600)))
+        proj.set_laser_current(int(getattr(sc, "laser_current_ma", 600)))
         proj.arm()
         proj.start()
         st = proj.status()
@@ -325,10 +322,8 @@ class SimInterlockFixture:
 
 
 def proj_has_patterns(scanner: Any) -> bool:
-    try:
-        return bool(scanner._ensure().uploaded)  # driver internals, sim only
-    except Exception:
-        return False
+    """True when the driver has uploaded the scan's pattern slots on this connection."""
+    return bool(getattr(scanner, "patterns_uploaded", False))
 
 
 def time_monotonic() -> float:
@@ -362,6 +357,7 @@ class SimSource:
     """
 
     _cache: ClassVar[dict[tuple[Any, ...], Any]] = {}
+    _lock: ClassVar[threading.Lock] = threading.Lock()  # renderers are shared through the cache
 
     def __init__(self, *, scene: str, distance_mm: float, seed: int, noise: float, rig: Any,
                  optics: dict[str, Any] | None = None, projector: ProjectorDefect | None = None,
@@ -384,6 +380,22 @@ class SimSource:
         if self.projector is not None:
             img8 = self.projector.apply(img8)
         return self.renderer.render_projector_image(img8, frame_index)
+
+    def render_exposed(self, img8: np.ndarray, frame_index: int,
+                       exposure_us: int) -> tuple[np.ndarray, np.ndarray]:
+        """As :meth:`render`, with the camera's integrated exposure (us) scaling the light as
+        the ``sim://`` unit's own sources do (``hil_sim.device.REFERENCE_EXPOSURE_US`` = 1)."""
+        from hil_sim.device import REFERENCE_EXPOSURE_US
+
+        r = self.renderer
+        scale = float(np.clip(r.optics.exposure_scale * exposure_us / REFERENCE_EXPOSURE_US, 0.01, 100.0))
+        with SimSource._lock:
+            old = r.exposure_scale
+            r.exposure_scale = scale
+            try:
+                return self.render(img8, frame_index)
+            finally:
+                r.exposure_scale = old
 
 
 def sim_source_factory(*, optics: dict[str, Any] | None = None, projector: ProjectorDefect | None = None,

@@ -181,6 +181,15 @@ def pair_frames(
     return pairs, mismatches
 
 
+def _header_indices(frames: list[RawFrame]) -> dict[str, list[int]]:
+    """Per camera, the header pattern index of each frame, in trigger-counter order."""
+    out: dict[str, list[int]] = {}
+    for cam, name in enumerate(CAMERAS):
+        fs = sorted((f for f in frames if f.camera == cam), key=lambda f: f.counter)
+        out[name] = [int(f.pattern_index) for f in fs]
+    return out
+
+
 def sequence_profiles(seq: Sequence) -> list[np.ndarray]:
     """Column profiles of every sequence frame (the stripe projector shows columns only)."""
     out = []
@@ -493,6 +502,48 @@ class UsbScanner(Scanner):
     def board(self) -> SensorBoard:
         return self._ensure().board
 
+    @property
+    def patterns_uploaded(self) -> bool:
+        """True once this connection has put the scan's pattern profiles into the projector's
+        slots (a reconnect or power cycle clears it: the projector's RAM is empty then)."""
+        c = self._conn
+        return c is not None and bool(c.uploaded)
+
+    @property
+    def uploaded_slots(self) -> list[int]:
+        """Projector pattern slots known to hold what this driver uploaded (this connection)."""
+        c = self._conn
+        return sorted(c.uploaded) if c is not None else []
+
+    @property
+    def projector_limits(self) -> P.Limits:
+        """The projector's eye-safety limits (on-time per frame, duty, current; us, mA)."""
+        return self._ensure().projector.limits
+
+    @property
+    def exposure_us(self) -> int:
+        """Camera exposure and projector on-time per frame of the next scans (us, 10..100000)."""
+        return self.settings.exposure_us
+
+    @exposure_us.setter
+    def exposure_us(self, us: int) -> None:
+        v = int(us)
+        if v != us or not (10 <= v <= 100_000):
+            raise ParameterError(f"exposure {us!r} us must be a whole number in 10..100000 us")
+        self.settings.exposure_us = v
+
+    @property
+    def laser_current_ma(self) -> int:
+        """Laser current set for the next scans (mA, 0..5000; the projector enforces its limit)."""
+        return self.settings.current_ma
+
+    @laser_current_ma.setter
+    def laser_current_ma(self, ma: int) -> None:
+        v = int(ma)
+        if v != ma or not (0 <= v <= 5000):
+            raise ParameterError(f"laser current {ma!r} mA must be a whole number in 0..5000 mA")
+        self.settings.current_ma = v
+
     # -- Scanner internals ------------------------------------------------------------------
     def _info(self) -> DeviceInfo:
         c = self._ensure()
@@ -688,6 +739,7 @@ class UsbScanner(Scanner):
         self._prepare(c, profiles)
         pairs: dict[int, tuple[RawFrame, RawFrame]] = {}
         mismatches: list[tuple[int, int]] = []
+        last_headers: dict[str, list[int]] = {"left": [], "right": []}
         slot_of = {t: i for i, t in enumerate(tags_all)}
         for attempt in range(self.settings.max_attempts):
             missing = [t for t in tags_all if t not in pairs]
@@ -704,6 +756,7 @@ class UsbScanner(Scanner):
                 c, profiles, missing, [slot_of[t] for t in missing], counters, timeout_s
             )
             new, mm = pair_frames(frames, set(missing))
+            last_headers = _header_indices(frames)
             ts = [f.timestamp_us for f in frames]
             span = max(ts) - min(ts) + self.settings.exposure_us
             stats.setdefault("attempt_spans_us", []).append(int(span))
@@ -719,12 +772,16 @@ class UsbScanner(Scanner):
                 deltas = [pos.get(r, len(tags_all)) - pos.get(lf, 0) for lf, r in mismatches]
                 d = max(set(deltas), key=deltas.count)
                 late = "right" if d > 0 else "left"
-                raise ScannerError(
+                err = ScannerError(
                     f"{self.url}: left and right frames of the same trigger carry different pattern "
                     f"indices ({len(mismatches)} times): the {late} camera's trigger is late by "
                     f"{abs(d)} frame(s); check the trigger wiring / camera trigger delay",
                     code="trigger_sync",
                 )
+                # what the frame headers of the last run said, in trigger order (self-test)
+                err.pattern_indices = last_headers  # type: ignore[attr-defined]
+                err.projected_indices = list(missing)  # type: ignore[attr-defined]
+                raise err
             raise DeviceTimeoutError(
                 f"{self.url}: {len(missing)} of {len(tags_all)} patterns still missing after "
                 f"{self.settings.max_attempts} attempts (frames lost on USB: "
@@ -753,6 +810,11 @@ class UsbScanner(Scanner):
             },
             "device_timestamps_us": ts,
             "device_timestamps_right_us": [int(pairs[t][1].timestamp_us) for t in tags],
+            # the pattern index each stored frame's sensor-board header carried, per camera
+            "pattern_indices": {
+                "left": [int(pairs[t][0].pattern_index) for t in tags],
+                "right": [int(pairs[t][1].pattern_index) for t in tags],
+            },
             "exposure_us": self.settings.exposure_us,
             "laser_current_ma": self.settings.current_ma,
             "recovered": {k: int(v) for k, v in counters.items() if v},
