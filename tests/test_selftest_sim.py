@@ -17,12 +17,6 @@ import scanner
 from scanner.selftest import load_limits, run_selftest
 from scanner.selftest.db import ResultsDB
 from scanner.selftest.report import read_report
-from scanner.selftest.stage import (
-    DEFAULT_SIM_SCENE_PARAMS,
-    ProjectorDefect,
-    SimStage,
-    sim_source_factory,
-)
 
 pytestmark = pytest.mark.slow
 
@@ -71,12 +65,10 @@ def _miscalibrate(s):
 
 CASES = {
     "baseline_0p3pct": (URL, {"prepare": _miscalibrate}, "sphere_spacing", ["too long", "baseline"]),
-    "defocus": (URL, {"stage": SimStage(source_factory=sim_source_factory(
-        optics={"defocus_scale": 4.0}, scene_params=DEFAULT_SIM_SCENE_PARAMS))},
-        "fringe_modulation", ["washed out", "focus"]),
-    "dead_stripe": (URL, {"stage": SimStage(source_factory=sim_source_factory(
-        projector=ProjectorDefect(dead=(300, 460, 640, 644)), scene_params=DEFAULT_SIM_SCENE_PARAMS))},
-        "projector_uniformity", ["dark vertical stripe", "dead"]),
+    # optical defects as a technician reproduces them: in the unit's URL
+    "defocus": (URL + "&defocus=4", {}, "fringe_modulation", ["washed out", "focus"]),
+    "dead_stripe": (URL + "&dead_stripe=640:644,300:460", {}, "projector_uniformity",
+                    ["dark vertical stripe", "dead"]),
     "late_trigger": (URL + "&faults=late_trigger:right", {}, "trigger_sync", ["right camera", "late"]),
     "interlock_stuck": (URL + "&faults=interlock_stuck:1", {}, "interlock", ["stuck closed", "NOT eye-safe"]),
     # the laser driver delivers (and reports) 60 % more than the 600 mA it is set to
@@ -94,6 +86,10 @@ def test_injected_defect_is_caught(case, quick):
     for w in words:
         assert w in c.reason, (w, c.reason)
     assert not res.passed
+    if case == "late_trigger":  # what the sensor board's frame headers said is in the result
+        d = c.details
+        assert d["header_mismatched"]["right_minus_left_frames"] == 1
+        assert d["pattern_indices"]["left"] == d["projected_indices"]
     if case == "baseline_0p3pct":
         assert c.value == pytest.approx(0.003 * 120.0, abs=0.1)
         assert res.check("epipolar_error").passed  # a pure scale error keeps the epipolar geometry

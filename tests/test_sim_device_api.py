@@ -186,3 +186,26 @@ def test_exposure_is_ignored_by_sources_without_exposure() -> None:
         s.exposure_us = 1000
         b = s.capture_flood()[0]
     assert np.array_equal(a, b)
+
+
+def test_selftest_chooses_an_exposure_per_position() -> None:
+    """The matte plane saturates at 300 mm with the skin exposure: the self-test lowers it for
+    that position (public exposure setting) and leaves it at 450 mm, where nothing clips."""
+    from scanner.selftest.checks import choose_exposure
+
+    ctx = RunContext(load_limits())
+    with _open_rendered("scene=plane&distance=300&noise=0") as s:
+        s.set_scene("plane", 300.0, width_mm=200.0, height_mm=150.0)
+        e300 = choose_exposure(ctx, s, "plane at 300 mm")
+        lit = s.sim.ground_truth().left.lit
+        v = s.capture_flood()[0].astype(np.float64)[lit]
+        s.exposure_us = 4000
+        s.set_scene("plane", 450.0, width_mm=200.0, height_mm=150.0)
+        e450 = choose_exposure(ctx, s, "plane at 450 mm")
+    assert 1500 <= e300 <= 3000, e300
+    assert (v >= 1023).mean() < 0.005 and 0.7 * 1023 < np.percentile(v, 99) < 0.95 * 1023
+    assert e450 == 4000
+    steps = ctx.artifacts["exposures"][0]["steps"]
+    assert steps[0]["exposure_us"] == 4000 and steps[0]["saturated_fraction"] > 0.5
+    assert choose_exposure(RunContext(load_limits().with_overrides(plan={"auto_exposure": False})), s,
+                           "off") is None

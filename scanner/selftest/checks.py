@@ -677,8 +677,69 @@ def check_frame_drops(ctx: RunContext) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
+# exposure per position
+# ----------------------------------------------------------------------------------------------
+def choose_exposure(ctx: RunContext, scanner: Any, where: str) -> int | None:
+    """Lower the unit's exposure (us) until a flood-lit frame no longer saturates, as a factory
+    auto-exposure does: matte artefacts near the unit are brighter than skin, for which the
+    default exposure is set, and saturated pixels drop out of the decode.
+
+    Needs a settable ``scanner.exposure_us`` and ``capture_flood()`` (else: None, nothing
+    changed).  "Lit" pixels are those above 10 % of full scale in either camera's flood frame;
+    while more than ``plan.exposure_max_saturated`` (default 0.5 %) of them sit at full scale
+    the exposure is halved (at most 4 times), then set so the 99th percentile lands at
+    ``plan.exposure_target_fraction`` (default 0.85) of full scale - never above the unit's
+    own setting.  Returns the exposure chosen; the caller restores the setting.
+    """
+    plan = ctx.limits.plan
+    if not plan.get("auto_exposure", True) or not hasattr(scanner, "exposure_us"):
+        return None
+    flood = getattr(scanner, "capture_flood", None)
+    if not callable(flood):
+        return None
+    base = int(scanner.exposure_us)
+    target = float(plan.get("exposure_target_fraction", 0.85))
+    max_sat = float(plan.get("exposure_max_saturated", 0.005))
+    bits = getattr(getattr(getattr(scanner, "board", None), "identity", None), "bit_depth", None) or 10
+    full = float(2 ** int(bits) - 1)
+    e = base
+    steps: list[dict[str, Any]] = []
+    for _ in range(5):
+        try:
+            imgs = [np.asarray(im, np.float64) for im in flood()]
+        except ScannerError as exc:  # the scan itself will report what is wrong
+            log.warning("%s: no flood frame for the exposure (%s); keeping %d us", where, exc.message, e)
+            break
+        vals = np.concatenate([im[im > 0.1 * full] for im in imgs])
+        if vals.size == 0:
+            break
+        sat = float((vals >= full).mean())
+        p99 = float(np.percentile(vals, 99))
+        steps.append({"exposure_us": e, "saturated_fraction": sat, "p99_dn": p99})
+        if sat > max_sat and e > 20:
+            e = max(10, e // 2)
+            scanner.exposure_us = e
+            continue
+        if sat > max_sat:
+            break
+        if e != base or sat > 0:
+            e = int(min(base, max(10, round(e * target * full / max(p99, 1.0)))))
+            scanner.exposure_us = e
+        break
+    ctx.artifacts.setdefault("exposures", []).append({"where": where, "exposure_us": e, "steps": steps})
+    if e != base:
+        log.info("%s: exposure %d us (the unit's setting %d us saturates)", where, e, base)
+    return e
+
+
+# ----------------------------------------------------------------------------------------------
 # orchestration
 # ----------------------------------------------------------------------------------------------
+def chosen_set(scanner: Any, base_exposure: Any) -> bool:
+    """True when ``scanner``'s exposure differs from ``base_exposure`` and must be put back."""
+    return base_exposure is not None and getattr(scanner, "exposure_us", base_exposure) != base_exposure
+
+
 def _scan(ctx: RunContext, probe: DeviceProbe) -> Any:
     scan = probe.scan()
     ctx.count_frames(probe, scan)
@@ -715,11 +776,19 @@ def run_checks(scanner: Any, limits: Limits, *, stage: ArtefactStage | None = No
     plane_errors: list[str] = []
     health_ids = ("trigger_sync", "fringe_modulation", "projector_uniformity", "decode_coverage")
     sc = None
+    chosen: int | None = None
     unit_cannot_scan: str | None = None
     try:
         sc, art = stage.place(scanner, "plane", health_z)
         hprobe = probe if sc is scanner else probe_factory(sc)
-        scan = _scan(ctx, hprobe)
+        base_exposure = getattr(sc, "exposure_us", None)
+        try:
+            chosen = choose_exposure(ctx, sc, f"health plane at {health_z:g} mm")
+            scan = _scan(ctx, hprobe)
+        finally:
+            if chosen_set(sc, base_exposure):
+                sc.exposure_us = base_exposure
+        ctx.artifacts["health_exposure_us"] = chosen
         ctx.artifacts["health_capture"] = scan.capture
         check_trigger_sync(ctx, hprobe, scan.capture, scan.counters)
         maps = check_modulation(ctx, scan.capture)
@@ -779,13 +848,21 @@ def run_checks(scanner: Any, limits: Limits, *, stage: ArtefactStage | None = No
             try:
                 sc, art = stage.place(scanner, kind, z)
                 p = probe if sc is scanner else probe_factory(sc)
-                scan = _scan(ctx, p)
+                base_exposure = getattr(sc, "exposure_us", None)
+                try:
+                    chosen = choose_exposure(ctx, sc, f"{kind} at {z:g} mm")
+                    scan = _scan(ctx, p)
+                finally:
+                    if chosen_set(sc, base_exposure):
+                        sc.exposure_us = base_exposure
                 if kind == "sphere":
                     results.append(measure_sphere(ctx, scan, art))
                 elif kind == "ball_bar":
                     results.append(measure_ball_bar(ctx, scan, art))
                 else:
                     results.append(measure_plane(ctx, scan, art))
+                if chosen is not None:
+                    results[-1].position["exposure_us"] = int(chosen)
                 if kind in ("sphere", "ball_bar"):
                     try:
                         e = epipolar_measure(scan, scan_calibration(scan, sc))
