@@ -704,7 +704,7 @@ def choose_exposure(ctx: RunContext, scanner: Any, where: str) -> int | None:
     full = float(2 ** int(bits) - 1)
     e = base
     steps: list[dict[str, Any]] = []
-    for _ in range(5):
+    for attempt in range(5):
         try:
             imgs = [np.asarray(im, np.float64) for im in flood()]
         except ScannerError as exc:  # the scan itself will report what is wrong
@@ -716,7 +716,7 @@ def choose_exposure(ctx: RunContext, scanner: Any, where: str) -> int | None:
         sat = float((vals >= full).mean())
         p99 = float(np.percentile(vals, 99))
         steps.append({"exposure_us": e, "saturated_fraction": sat, "p99_dn": p99})
-        if sat > max_sat and e > 20:
+        if sat > max_sat and e > 20 and attempt < 4:
             e = max(10, e // 2)
             scanner.exposure_us = e
             continue
