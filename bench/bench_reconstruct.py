@@ -13,7 +13,7 @@ Prints, from one run of this script:
 The capture is ``--capture DIR`` or, by default, the synthetic head at 350 mm rendered by
 hil_sim in a child process (so the renderer's memory is not counted).  Usage::
 
-    PYTHONPATH=. python bench/bench_reconstruct.py [--runs 15] [--cv-runs 3] [--threads N]
+    PYTHONPATH=. python bench/bench_reconstruct.py [--runs 15] [--cv-runs 3] [--params JSON]
 """
 
 from __future__ import annotations
@@ -47,11 +47,12 @@ def _capture(path: str | None):
     return read_capture(tmp), "hil_sim head @ 350 mm (rendered for this run)"
 
 
-def bench_ours(cap, runs: int) -> dict:
-    from scanner.reconstruct import Reconstructor
+def bench_ours(cap, runs: int, params: dict | None = None) -> dict:
+    from scanner.reconstruct import Reconstructor, ReconstructParams
 
     t0 = time.perf_counter()
-    rec = Reconstructor(cap.calibration, cap.sequence, bit_depth=cap.bit_depth)
+    rec = Reconstructor(cap.calibration, cap.sequence, bit_depth=cap.bit_depth,
+                        params=ReconstructParams(**(params or {})))
     setup_ms = (time.perf_counter() - t0) * 1e3
     t0 = time.perf_counter()
     r = rec.reconstruct(cap.left, cap.right)  # warm-up (numba compile or cache load)
@@ -103,10 +104,13 @@ def main() -> int:
     ap.add_argument("--cv-runs", type=int, default=3)
     ap.add_argument("--capture", default=None, help="capture folder (default: render the head)")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--params", default=None,
+                    help="ReconstructParams overrides as JSON, e.g. the former filter: "
+                         '\'{"smooth_filter": "box", "smooth_radius": 2}\'')
     args = ap.parse_args()
     cap, source = _capture(args.capture)
     H, W = cap.left.shape[1:]
-    ours = bench_ours(cap, args.runs)
+    ours = bench_ours(cap, args.runs, json.loads(args.params) if args.params else None)
     cv = bench_opencv(W, H, args.cv_runs)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     import numba

@@ -46,10 +46,15 @@ class ReconstructParams:
     ``min_modulation``: fringe modulation B below this is unusable (0.006);
     ``min_modulation_ratio``: B / mean level below this is unusable (0.04);
     ``reject_saturated``: drop pixels where a phase frame hit full scale (True);
-    ``smooth_radius``: box radius (px) of the phase filter, 0 = off (2: 5 x 5);
-    ``smooth_max_bias``: the (2r+1) mean is used only where it differs from the 3-mean by at most
-    this many projector px (i.e. where the phase is nearly linear), which bounds the filter's
-    bias on strongly curved parts and silhouettes (0.02);
+    ``smooth_filter``: ``"sg"`` (default): separable quadratic Savitzky-Golay fit over the
+    largest clean symmetric window of at most ``2 smooth_radius + 1`` taps, exact on curved
+    (locally cubic) phase, so spheres are not pulled inward; ``"box"``: the former box mean
+    (biased by ``Phi_xx r (r + 1) / 6`` on curved phase; kept for comparison);
+    ``smooth_radius``: half-width (px) of the phase filter window, 0 = off (8: up to 17 x 17 for
+    ``sg``; use 2 for ``box``);
+    ``smooth_max_bias``: kink gate, projector px: ``sg`` falls back to the 3-mean where its value
+    differs from the 3-mean by more than this (a crease or a mixed silhouette strip, not a smooth
+    curve); ``box`` uses its (2r+1) mean only where it is this close to the 3-mean (0.04);
     ``z_min_mm`` / ``z_max_mm``: working range searched (rectified depth, mm; 150 / 1500);
     ``max_step_proj_px``: largest change of projector coordinate between neighbouring camera
     pixels accepted as one surface, in projector px (2.5, about three times the nominal slope of
@@ -71,8 +76,9 @@ class ReconstructParams:
     min_modulation: float = 0.006
     min_modulation_ratio: float = 0.04
     reject_saturated: bool = True
-    smooth_radius: int = 2
+    smooth_radius: int = 8
     smooth_max_bias: float = 0.04
+    smooth_filter: str = "sg"
     z_min_mm: float = 150.0
     z_max_mm: float = 1500.0
     max_step_proj_px: float = 6.0
@@ -92,8 +98,10 @@ class ReconstructParams:
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v < 1,
                  f"{name}={v!r} must be in [0, 1)")
-        need(isinstance(self.smooth_radius, int) and 0 <= self.smooth_radius <= 8,
-             f"smooth_radius={self.smooth_radius!r} must be an integer in [0, 8] px")
+        need(isinstance(self.smooth_radius, int) and 0 <= self.smooth_radius <= 12,
+             f"smooth_radius={self.smooth_radius!r} must be an integer in [0, 12] px")
+        need(self.smooth_filter in ("sg", "box"),
+             f"smooth_filter={self.smooth_filter!r} must be 'sg' or 'box'")
         need(self.smooth_max_bias > 0, f"smooth_max_bias={self.smooth_max_bias} must be > 0 projector px")
         need(0 < self.z_min_mm < self.z_max_mm <= 1e5,
              f"z range [{self.z_min_mm}, {self.z_max_mm}] mm must satisfy 0 < z_min < z_max")
@@ -214,7 +222,11 @@ class Reconstructor:
         phl, phr = dl.phase, dr.phase
         if self._phase_decreasing(phr):
             phl, phr = -phl, -phr
-        if p.smooth_radius > 0:
+        if p.smooth_radius > 0 and p.smooth_filter == "sg":
+            kappa = 2.0 * math.pi * p.smooth_max_bias / self.plan.period_px
+            phl = _stereo.smooth_phase_sg(phl, p.smooth_radius, self.tau, kappa)
+            phr = _stereo.smooth_phase_sg(phr, p.smooth_radius, self.tau, kappa)
+        elif p.smooth_radius > 0:
             kappa = 2.0 * math.pi * p.smooth_max_bias / self.plan.period_px
             phl = _stereo.smooth_phase(phl, p.smooth_radius, self.tau, kappa)
             phr = _stereo.smooth_phase(phr, p.smooth_radius, self.tau, kappa)

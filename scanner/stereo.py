@@ -47,7 +47,9 @@ __all__ = [
     "reject_grazing",
     "remap_phase",
     "remove_outliers",
+    "sg_coefficients",
     "smooth_phase",
+    "smooth_phase_sg",
     "triangulate",
 ]
 
@@ -333,6 +335,144 @@ def smooth_phase(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     hs = np.empty_like(phase)
     out = np.empty_like(phase)
     _smooth_par(phase, int(radius), float(tau_rad), float(kappa_rad), hs, out, NCHUNKS)
+    return out
+
+
+def sg_coefficients(max_radius: int) -> np.ndarray:
+    """Quadratic (= cubic, the window being symmetric) Savitzky-Golay smoothing weights.
+
+    Row ``m`` holds the weights of the taps ``k = 0..m`` of the (2m+1)-tap least-squares
+    quadratic fit evaluated at its centre (``w_-k = w_k``); row 1 is the 3-mean (a quadratic
+    through 3 points would be the identity), row 0 the identity.  float32 (R+1, R+1).
+    """
+    R = int(max_radius)
+    c = np.zeros((R + 1, R + 1), np.float64)
+    c[0, 0] = 1.0
+    if R >= 1:
+        c[1, :2] = 1.0 / 3.0
+    for m in range(2, R + 1):
+        k = np.arange(m + 1, dtype=np.float64)
+        den = (2 * m + 1) * (4 * m * m + 4 * m - 3)
+        c[m, : m + 1] = (3.0 * (3 * m * m + 3 * m - 1) - 15.0 * k * k) / den
+    return c.astype(np.float32)
+
+
+def _sg_ab(max_radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """``A_m, B_m`` (float32, m = 0..R) with the SG tap weight ``w_k = A_m - B_m k^2`` (k >= 1)."""
+    R = int(max_radius)
+    A = np.zeros(R + 1, np.float32)
+    B = np.zeros(R + 1, np.float32)
+    if R >= 1:
+        A[1] = 1.0 / 3.0
+    for m in range(2, R + 1):
+        den = (2 * m + 1) * (4 * m * m + 4 * m - 3)
+        A[m] = 3.0 * (3 * m * m + 3 * m - 1) / den
+        B[m] = 15.0 / den
+    return A, B
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sg_value(acc1, acc, m, kappa):  # pragma: no cover - numba
+    """The SG offset ``acc`` unless the window is >= 5 taps and it differs from the 3-mean
+    offset ``acc1 / 3`` by more than ``kappa`` (a kink, not a smooth curve), then the 3-mean."""
+    m3 = acc1 * np.float32(1.0 / 3.0)
+    if m >= 2 and abs(acc - m3) > kappa:
+        return m3
+    return acc
+
+
+@njit(cache=True, nogil=True)
+def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numba
+    """Horizontal SG pass (see :func:`smooth_phase_sg`): the window grows one tap per side
+    while both new steps are <= tau (NaN fails); weights ``A_m - B_m k^2`` (k >= 1)."""
+    W = phase.shape[1]
+    for y in range(y0, y1):
+        row = phase[y]
+        o = out[y]
+        for x in range(W):
+            c = row[x]
+            if c != c:
+                o[x] = c
+                continue
+            m = 0
+            s0 = np.float32(0.0)
+            s2 = np.float32(0.0)
+            acc1 = np.float32(0.0)
+            while m < R and x - m - 1 >= 0 and x + m + 1 < W:
+                a = row[x - m - 1]
+                b = row[x + m + 1]
+                if not (abs(a - row[x - m]) <= tau and abs(b - row[x + m]) <= tau):
+                    break
+                m += 1
+                d = (a - c) + (b - c)
+                s0 += d
+                s2 += np.float32(m * m) * d
+                if m == 1:
+                    acc1 = d
+            o[x] = c + _sg_value(acc1, A[m] * s0 - B[m] * s2, m, kappa)
+
+
+@njit(cache=True, nogil=True)
+def _sg_v_rows(hs, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numba
+    """Vertical SG pass over the horizontal result ``hs`` (same rules)."""
+    H, W = hs.shape
+    for y in range(y0, y1):
+        o = out[y]
+        h = hs[y]
+        for x in range(W):
+            c = h[x]
+            if c != c:
+                o[x] = c
+                continue
+            m = 0
+            s0 = np.float32(0.0)
+            s2 = np.float32(0.0)
+            acc1 = np.float32(0.0)
+            while m < R and y - m - 1 >= 0 and y + m + 1 < H:
+                a = hs[y - m - 1, x]
+                b = hs[y + m + 1, x]
+                if not (abs(a - hs[y - m, x]) <= tau and abs(b - hs[y + m, x]) <= tau):
+                    break
+                m += 1
+                d = (a - c) + (b - c)
+                s0 += d
+                s2 += np.float32(m * m) * d
+                if m == 1:
+                    acc1 = d
+            o[x] = c + _sg_value(acc1, A[m] * s0 - B[m] * s2, m, kappa)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _sg_par(phase, R, tau, kappa, A, B, hs, out, nchunks):  # pragma: no cover - numba
+    H = phase.shape[0]
+    for c in prange(nchunks):
+        _sg_h_rows(phase, R, tau, kappa, A, B, hs, c * H // nchunks, (c + 1) * H // nchunks)
+    for c in prange(nchunks):
+        _sg_v_rows(hs, R, tau, kappa, A, B, out, c * H // nchunks, (c + 1) * H // nchunks)
+
+
+def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
+                    kappa_rad: float = 1e9) -> np.ndarray:
+    """Separable quadratic Savitzky-Golay filter of unwrapped phase over clean windows.
+
+    Each pass (horizontal, then vertical) fits a quadratic by least squares to the largest
+    symmetric window of at most ``2 radius + 1`` taps that is valid and jump-free (every step
+    between neighbours <= ``tau_rad``) and takes its centre value; a 3-tap window gives the
+    3-mean, none the raw value.  Exact on phase that is locally a cubic in each axis, so a
+    curved surface is not pulled inward or outward (a box mean is biased by
+    ``Phi_xx * r (r + 1) / 6``).  Noise (std per axis): an 11-tap fit passes 0.46 of white
+    noise (a 5-tap box 0.45), 17 taps 0.35, so 17 x 17 is 1.6x quieter than the 5 x 5 box
+    without its curvature bias.  Kink gate: where a (>= 5-tap) fit differs from the 3-mean by
+    more than ``kappa_rad`` (a crease or a mixed-pixel strip at a silhouette, where a smooth fit
+    would spread the error), the 3-mean is used.  ``phase``: float32 (H, W), NaN = invalid.
+    """
+    _check_map("phase", phase)
+    if radius <= 0:
+        return phase
+    A, B = _sg_ab(int(radius))
+    hs = np.empty_like(phase)
+    out = np.empty_like(phase)
+    _sg_par(phase, int(radius), float(tau_rad), float(kappa_rad), A, B, hs, out, NCHUNKS)
     return out
 
 

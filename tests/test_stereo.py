@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from scanner.errors import ParameterError
-from scanner.stereo import Rectification, remap_phase, remove_outliers, smooth_phase
+from scanner.stereo import (
+    Rectification,
+    remap_phase,
+    remove_outliers,
+    sg_coefficients,
+    smooth_phase,
+    smooth_phase_sg,
+)
 from tests.synth import small_rig
 
 
@@ -98,6 +105,52 @@ def test_smoothing_bias_is_bounded_on_curved_phase() -> None:
     sl = (slice(5, -5), slice(5, -5))
     assert np.abs(box - curved)[sl].mean() == pytest.approx(0.008, rel=0.05)
     assert np.abs(gated - curved)[sl].max() < 0.004  # falls back to the 3-mean (bias 2/3 * 0.004)
+
+
+def test_sg_filter_is_exact_on_curved_phase_and_matches_a_numpy_convolution() -> None:
+    rng = np.random.default_rng(3)
+    H, W = 60, 90
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    # a convex surface's phase: quadratic + cubic terms and a cross term (exact for the SG fit)
+    f = (0.3 * xx + 0.2 * yy + 0.004 * (xx - 45) ** 2 + 0.003 * (yy - 30) ** 2
+         + 0.002 * (xx - 45) * (yy - 30) + 1e-5 * (xx - 45) ** 3).astype(np.float32)
+    out = smooth_phase_sg(f, 6, 1.5)
+    sl = (slice(6, -6), slice(6, -6))
+    assert np.abs(out - f)[sl].max() < 2e-5  # the 5 x 5 box is off by Phi_xx + Phi_yy = 0.014 rad here
+    assert np.abs(smooth_phase(f, 2, 1.5) - f)[sl].mean() > 0.01
+    # numpy reference on noisy data in the clean interior: separable convolution with the weights
+    noisy = (f + rng.normal(0, 0.02, f.shape)).astype(np.float32)
+    c = sg_coefficients(6)[6]
+    w = np.r_[c[:0:-1], c]
+    ref = np.apply_along_axis(lambda r: np.convolve(r, w, "same"), 1, noisy.astype(np.float64))
+    ref = np.apply_along_axis(lambda r: np.convolve(r, w, "same"), 0, ref)
+    sm = smooth_phase_sg(noisy, 6, 1.5)
+    inner = (slice(12, -12), slice(12, -12))
+    np.testing.assert_allclose(sm[inner], ref[inner], atol=2e-4)
+    # noise: a 13-tap fit passes 0.175 of the white-noise variance per axis: 2-D std 0.175 sigma
+    assert np.std((sm - f)[inner]) < 0.2 * 0.02
+
+
+def test_sg_filter_never_blends_across_jumps_or_kinks() -> None:
+    H, W = 20, 120
+    x = np.arange(W, dtype=np.float64)
+    ramp = np.tile(0.3 * x, (H, 1)).astype(np.float32)
+    step = ramp.copy()
+    step[:, 60:] += 5.0  # a jump larger than tau: windows stop at it
+    out = smooth_phase_sg(step, 8, 1.0)
+    np.testing.assert_allclose(out[:, 50:70], step[:, 50:70], atol=1e-4)
+    # a kink (two slopes, like a mixed silhouette pixel strip): the gate falls back to the 3-mean
+    kink = np.tile(np.where(x < 60, 0.3 * x, 18.0 + 0.9 * (x - 60)), (H, 1)).astype(np.float32)
+    free = smooth_phase_sg(kink, 8, 5.0)
+    gated = smooth_phase_sg(kink, 8, 5.0, kappa_rad=0.01)
+    assert np.abs(free - kink)[:, 55:65].max() > 0.1
+    assert np.abs(gated - kink)[:, 52:68].max() <= 0.6 / 3 + 1e-4  # 3-mean at the corner only
+    # NaN stays NaN and invalid neighbours shrink the window instead of poisoning it
+    holes = ramp.copy()
+    holes[10, 30] = np.nan
+    o = smooth_phase_sg(holes, 8, 1.0)
+    assert np.isnan(o[10, 30])
+    np.testing.assert_allclose(o[10, 25:30], ramp[10, 25:30], atol=1e-4)
 
 
 def test_outlier_removal_drops_isolated_points() -> None:
