@@ -461,7 +461,7 @@ def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     3-mean, none the raw value.  Exact on phase that is locally a cubic in each axis, so a
     curved surface is not pulled inward or outward (a box mean is biased by
     ``Phi_xx * r (r + 1) / 6``).  Noise (std per axis): an 11-tap fit passes 0.46 of white
-    noise (a 5-tap box 0.45), 17 taps 0.35, so 17 x 17 is 1.6x quieter than the 5 x 5 box
+    noise (a 5-tap box 0.45), 17 taps 0.36, so 17 x 17 is 1.5x quieter than the 5 x 5 box
     without its curvature bias.  Kink gate: where a (>= 5-tap) fit differs from the 3-mean by
     more than ``kappa_rad`` (a crease or a mixed-pixel strip at a silhouette, where a smooth fit
     would spread the error), the 3-mean is used.  ``phase``: float32 (H, W), NaN = invalid.
