@@ -55,6 +55,9 @@ class ReconstructParams:
     ``smooth_max_bias``: kink gate, projector px: ``sg`` falls back to the 3-mean where its value
     differs from the 3-mean by more than this (a crease or a mixed silhouette strip, not a smooth
     curve); ``box`` uses its (2r+1) mean only where it is this close to the 3-mean (0.04);
+    ``edge_extrapolation_px``: how far (px) the matcher extrapolates the right phase past the
+    last valid sample at a silhouette (1.0: +0.5 % completeness on heads; 0 for metrology on
+    spheres: the extrapolated rim points read up to 0.1 mm outward, docs/reconstruction.md);
     ``z_min_mm`` / ``z_max_mm``: working range searched (rectified depth, mm; 150 / 1500);
     ``max_step_proj_px``: largest change of projector coordinate between neighbouring camera
     pixels accepted as one surface, in projector px (2.5, about three times the nominal slope of
@@ -79,6 +82,7 @@ class ReconstructParams:
     smooth_radius: int = 8
     smooth_max_bias: float = 0.04
     smooth_filter: str = "sg"
+    edge_extrapolation_px: float = 1.0
     z_min_mm: float = 150.0
     z_max_mm: float = 1500.0
     max_step_proj_px: float = 6.0
@@ -100,6 +104,8 @@ class ReconstructParams:
                  f"{name}={v!r} must be in [0, 1)")
         need(isinstance(self.smooth_radius, int) and 0 <= self.smooth_radius <= 12,
              f"smooth_radius={self.smooth_radius!r} must be an integer in [0, 12] px")
+        need(0 <= self.edge_extrapolation_px <= 2,
+             f"edge_extrapolation_px={self.edge_extrapolation_px} must be in [0, 2] px")
         need(self.smooth_filter in ("sg", "box"),
              f"smooth_filter={self.smooth_filter!r} must be 'sg' or 'box'")
         need(self.smooth_max_bias > 0, f"smooth_max_bias={self.smooth_max_bias} must be > 0 projector px")
@@ -237,9 +243,11 @@ class Reconstructor:
         if p.lr_tolerance_px > 0:
             left_rect = _stereo.remap_phase(phl, r.left_map_x, r.left_map_y, 1.5 * self.gmax)
         lap("rectify")
-        xr = _stereo.match_left(phl, r, right_rect, self.dmin, self.dmax, self.gmax)
+        xr = _stereo.match_left(phl, r, right_rect, self.dmin, self.dmax, self.gmax,
+                                edge_px=p.edge_extrapolation_px)
         if left_rect is not None:
-            dR = _stereo.match_rows(right_rect, left_rect, r, self.dmin, self.dmax, self.gmax)
+            dR = _stereo.match_rows(right_rect, left_rect, r, self.dmin, self.dmax, self.gmax,
+                                    edge_px=p.edge_extrapolation_px)
         else:
             dR = np.zeros((1, 1), np.float32)
         lap("match")

@@ -535,29 +535,30 @@ def _rowval(Rm, j0, t, x):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax):  # pragma: no cover - numba
+def _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax, edge):  # pragma: no cover - numba
     """At the edge of valid data (one of a = R[i], b = R[i+1] is NaN) extrapolate the phase
-    linearly by at most EDGE_PX from the last two valid samples (silhouettes: the outermost
-    right pixels are lost to the 2 x 2 remap, and a grazing strip of the left image maps there)."""
+    linearly by at most ``edge`` px (default EDGE_PX) from the last two valid samples
+    (silhouettes: the outermost right pixels are lost to the 2 x 2 remap, and a grazing strip
+    of the left image maps there)."""
     if not math.isnan(a) and math.isnan(b) and p > a and i - 1 >= lo:
         a0 = _rowval(Rm, j0, t, i - 1)
         g = a - a0
         if g > 0.0 and g <= gmax:
             f = (p - a) / g
-            if f <= EDGE_PX:
+            if f <= edge:
                 return i + f
     elif math.isnan(a) and not math.isnan(b) and p < b and i + 2 <= hi:
         b1 = _rowval(Rm, j0, t, i + 2)
         g = b1 - b
         if g > 0.0 and g <= gmax:
             f = (b - p) / g
-            if f <= EDGE_PX:
+            if f <= edge:
                 return i + 1 - f
     return -1.0
 
 
 @njit(cache=True, nogil=True)
-def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk):  # pragma: no cover - numba
+def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk, edge):  # pragma: no cover - numba
     """Walk from column i along the (row-interpolated) phase to the bracket holding p."""
     if i < lo:
         i = lo
@@ -567,7 +568,7 @@ def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk):  # pragma: no cover - numba
     b = _rowval(Rm, j0, t, i + 1)
     for _ in range(max_walk):
         if math.isnan(a) or math.isnan(b):
-            return _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax)
+            return _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax, edge)
         if a <= p and p <= b:
             if b - a <= gmax and b > a:
                 return i + (p - a) / (b - a)
@@ -588,7 +589,7 @@ def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk):  # pragma: no cover
+def _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk, edge):  # pragma: no cover
     """Sub-pixel x in [xlo, xhi) where the (row-interpolated) phase crosses p; -1 if none.
 
     First a short walk from the guess ``xg`` (the neighbour's disparity; skipped when
@@ -600,7 +601,7 @@ def _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk):  # 
     if hi <= lo:
         return -1.0
     if max_walk > 0:
-        xs = _walk(Rm, j0, t, p, math.floor(xg), lo, hi, gmax, max_walk)
+        xs = _walk(Rm, j0, t, p, math.floor(xg), lo, hi, gmax, max_walk, edge)
         if xs >= 0.0:
             return xs
     nb = T.shape[1]
@@ -614,7 +615,7 @@ def _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk):  # 
         return -1.0
     if start < lo or start >= hi:
         return -1.0
-    return _walk(Rm, j0, t, p, start, lo, hi, gmax, 12)
+    return _walk(Rm, j0, t, p, start, lo, hi, gmax, 12, edge)
 
 
 @njit(cache=True, nogil=True)
@@ -661,16 +662,16 @@ def phase_index(rect_phase: np.ndarray, gmax: float, binw: float) -> tuple[np.nd
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _match_left_kernel(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk,
+def _match_left_kernel(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge,
                        xr_out):  # pragma: no cover
     H = phase.shape[0]
     for c in prange(NCHUNKS):
-        _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, xr_out,
+        _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, xr_out,
                          c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
 
 
 @njit(cache=True, nogil=True)
-def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, xr_out,
+def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, xr_out,
                      y0, y1):  # pragma: no cover
     W = phase.shape[1]
     Hr = Rm.shape[0]
@@ -693,7 +694,7 @@ def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_
             xlo = math.floor(base - dmax)
             xhi = math.ceil(base - dmin) + 1
             xg = base - dprev
-            xs = _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk if have else 0)
+            xs = _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk if have else 0, edge)
             if xs < 0.0:
                 have = False
                 continue
@@ -703,28 +704,33 @@ def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_
 
 
 def match_left(phase_left: np.ndarray, rect: Rectification, right_rect_phase: np.ndarray,
-               dmin: float, dmax: float, gmax: float, max_walk: int = 6) -> np.ndarray:
-    """Right rectified x (float32 (H, W), NaN where unmatched) for every left pixel."""
+               dmin: float, dmax: float, gmax: float, max_walk: int = 6,
+               edge_px: float = EDGE_PX) -> np.ndarray:
+    """Right rectified x (float32 (H, W), NaN where unmatched) for every left pixel.
+
+    ``edge_px``: how far (px) the phase may be extrapolated past the last valid right sample."""
     _check_map("phase_left", phase_left)
     _check_map("right_rect_phase", right_rect_phase)
     out = np.empty(phase_left.shape, np.float32)
     binw = 0.5 * gmax
     T, p0 = phase_index(right_rect_phase, gmax, binw)
     _match_left_kernel(phase_left, rect.left_u, rect.left_v, right_rect_phase, T, p0, binw, float(dmin),
-                       float(dmax), float(rect.cx1 - rect.cx2), float(gmax), int(max_walk), out)
+                       float(dmax), float(rect.cx1 - rect.cx2), float(gmax), int(max_walk),
+                       float(edge_px), out)
     return out
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _match_rows_kernel(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out):  # pragma: no cover
+def _match_rows_kernel(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, d_out):  # pragma: no cover
     Hr = Rm.shape[0]
     for c in prange(NCHUNKS):
-        _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out,
+        _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, d_out,
                          c * Hr // NCHUNKS, (c + 1) * Hr // NCHUNKS)
 
 
 @njit(cache=True, nogil=True)
-def _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out, y0, y1):  # pragma: no cover
+def _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, d_out, y0,
+                     y1):  # pragma: no cover
     Wr = Rm.shape[1]
     for y in range(y0, y1):
         have = False
@@ -738,7 +744,7 @@ def _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out
             xlo = math.floor(base + dmin)
             xhi = math.ceil(base + dmax) + 1
             xg = base + dprev
-            xs = _find_crossing(Lm, T, p0, binw, y, 0.0, p, xg, xlo, xhi, gmax, max_walk if have else 0)
+            xs = _find_crossing(Lm, T, p0, binw, y, 0.0, p, xg, xlo, xhi, gmax, max_walk if have else 0, edge)
             if xs < 0.0:
                 have = False
                 continue
@@ -748,7 +754,7 @@ def _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out
 
 
 def match_rows(right_rect: np.ndarray, left_rect: np.ndarray, rect: Rectification, dmin: float,
-               dmax: float, gmax: float, max_walk: int = 6) -> np.ndarray:
+               dmax: float, gmax: float, max_walk: int = 6, edge_px: float = EDGE_PX) -> np.ndarray:
     """Disparity (px, float32 on the right rectified grid, NaN unmatched) right -> left."""
     _check_map("right_rect", right_rect)
     _check_map("left_rect", left_rect)
@@ -757,7 +763,7 @@ def match_rows(right_rect: np.ndarray, left_rect: np.ndarray, rect: Rectificatio
     T, p0 = phase_index(left_rect, gmax, binw)
     _match_rows_kernel(right_rect, left_rect, T, p0, binw, float(dmin), float(dmax),
                        float(rect.cx1 - rect.cx2),
-                       float(gmax), int(max_walk), out)
+                       float(gmax), int(max_walk), float(edge_px), out)
     return out
 
 

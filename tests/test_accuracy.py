@@ -53,18 +53,22 @@ def test_sphere_is_not_pulled_inward() -> None:
     centre = np.array(g["center_mm"], np.float64)
     radius = float(g["radius_mm"])
 
-    def radial(params: ReconstructParams | None) -> float:
+    def radial(params: ReconstructParams | None, lo: float = 0.0, hi: float = 50.0) -> float:
         p = reconstruct_capture(res.capture, params).cloud.points.astype(np.float64)
         v = p - centre
         rr = np.linalg.norm(v, axis=1) - radius
         polar = np.degrees(np.arccos(np.clip(-v[:, 2] / np.linalg.norm(v, axis=1), -1, 1)))
-        sel = (np.abs(rr) < 1.0) & (polar < 50)
-        assert sel.sum() > 1500
+        sel = (np.abs(rr) < 1.0) & (polar >= lo) & (polar < hi)
+        assert sel.sum() > (1500 if hi <= 50 else 100)
         return float(rr[sel].mean())
 
     assert abs(radial(None)) < 0.015
     # the former 5 x 5 box filter sat 0.04 mm inside (so the check can fail)
     assert radial(ReconstructParams(smooth_filter="box", smooth_radius=2)) < -0.03
+    # the rim (60-85 deg) reads outward, mostly from the silhouette extrapolation; without it
+    # much less (measured at 600 mm: +0.036 / +0.016 mm)
+    rim = radial(None, 60, 85)
+    assert 0.0 < radial(ReconstructParams(edge_extrapolation_px=0.0), 60, 85) < rim
 
 
 def _hand_written_sequence() -> Sequence:

@@ -97,6 +97,10 @@ def test_input_validation(rig, scene) -> None:
         rec.reconstruct(sr.left[:, :-1], sr.right[:, :-1])
     with pytest.raises(ParameterError):
         ReconstructParams(smooth_radius=-1)
+    with pytest.raises(ParameterError, match="smooth_filter"):
+        ReconstructParams(smooth_filter="gauss")
+    with pytest.raises(ParameterError, match="edge_extrapolation_px"):
+        ReconstructParams(edge_extrapolation_px=-0.5)
     with pytest.raises(ParameterError):
         ReconstructParams(z_min_mm=500, z_max_mm=400)
     with pytest.raises(ParameterError, match="unknown"):
