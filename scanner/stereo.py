@@ -47,7 +47,9 @@ __all__ = [
     "reject_grazing",
     "remap_phase",
     "remove_outliers",
+    "sg_coefficients",
     "smooth_phase",
+    "smooth_phase_sg",
     "triangulate",
 ]
 
@@ -336,6 +338,144 @@ def smooth_phase(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     return out
 
 
+def sg_coefficients(max_radius: int) -> np.ndarray:
+    """Quadratic (= cubic, the window being symmetric) Savitzky-Golay smoothing weights.
+
+    Row ``m`` holds the weights of the taps ``k = 0..m`` of the (2m+1)-tap least-squares
+    quadratic fit evaluated at its centre (``w_-k = w_k``); row 1 is the 3-mean (a quadratic
+    through 3 points would be the identity), row 0 the identity.  float32 (R+1, R+1).
+    """
+    R = int(max_radius)
+    c = np.zeros((R + 1, R + 1), np.float64)
+    c[0, 0] = 1.0
+    if R >= 1:
+        c[1, :2] = 1.0 / 3.0
+    for m in range(2, R + 1):
+        k = np.arange(m + 1, dtype=np.float64)
+        den = (2 * m + 1) * (4 * m * m + 4 * m - 3)
+        c[m, : m + 1] = (3.0 * (3 * m * m + 3 * m - 1) - 15.0 * k * k) / den
+    return c.astype(np.float32)
+
+
+def _sg_ab(max_radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """``A_m, B_m`` (float32, m = 0..R) with the SG tap weight ``w_k = A_m - B_m k^2`` (k >= 1)."""
+    R = int(max_radius)
+    A = np.zeros(R + 1, np.float32)
+    B = np.zeros(R + 1, np.float32)
+    if R >= 1:
+        A[1] = 1.0 / 3.0
+    for m in range(2, R + 1):
+        den = (2 * m + 1) * (4 * m * m + 4 * m - 3)
+        A[m] = 3.0 * (3 * m * m + 3 * m - 1) / den
+        B[m] = 15.0 / den
+    return A, B
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sg_value(acc1, acc, m, kappa):  # pragma: no cover - numba
+    """The SG offset ``acc`` unless the window is >= 5 taps and it differs from the 3-mean
+    offset ``acc1 / 3`` by more than ``kappa`` (a kink, not a smooth curve), then the 3-mean."""
+    m3 = acc1 * np.float32(1.0 / 3.0)
+    if m >= 2 and abs(acc - m3) > kappa:
+        return m3
+    return acc
+
+
+@njit(cache=True, nogil=True)
+def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numba
+    """Horizontal SG pass (see :func:`smooth_phase_sg`): the window grows one tap per side
+    while both new steps are <= tau (NaN fails); weights ``A_m - B_m k^2`` (k >= 1)."""
+    W = phase.shape[1]
+    for y in range(y0, y1):
+        row = phase[y]
+        o = out[y]
+        for x in range(W):
+            c = row[x]
+            if c != c:
+                o[x] = c
+                continue
+            m = 0
+            s0 = np.float32(0.0)
+            s2 = np.float32(0.0)
+            acc1 = np.float32(0.0)
+            while m < R and x - m - 1 >= 0 and x + m + 1 < W:
+                a = row[x - m - 1]
+                b = row[x + m + 1]
+                if not (abs(a - row[x - m]) <= tau and abs(b - row[x + m]) <= tau):
+                    break
+                m += 1
+                d = (a - c) + (b - c)
+                s0 += d
+                s2 += np.float32(m * m) * d
+                if m == 1:
+                    acc1 = d
+            o[x] = c + _sg_value(acc1, A[m] * s0 - B[m] * s2, m, kappa)
+
+
+@njit(cache=True, nogil=True)
+def _sg_v_rows(hs, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numba
+    """Vertical SG pass over the horizontal result ``hs`` (same rules)."""
+    H, W = hs.shape
+    for y in range(y0, y1):
+        o = out[y]
+        h = hs[y]
+        for x in range(W):
+            c = h[x]
+            if c != c:
+                o[x] = c
+                continue
+            m = 0
+            s0 = np.float32(0.0)
+            s2 = np.float32(0.0)
+            acc1 = np.float32(0.0)
+            while m < R and y - m - 1 >= 0 and y + m + 1 < H:
+                a = hs[y - m - 1, x]
+                b = hs[y + m + 1, x]
+                if not (abs(a - hs[y - m, x]) <= tau and abs(b - hs[y + m, x]) <= tau):
+                    break
+                m += 1
+                d = (a - c) + (b - c)
+                s0 += d
+                s2 += np.float32(m * m) * d
+                if m == 1:
+                    acc1 = d
+            o[x] = c + _sg_value(acc1, A[m] * s0 - B[m] * s2, m, kappa)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _sg_par(phase, R, tau, kappa, A, B, hs, out, nchunks):  # pragma: no cover - numba
+    H = phase.shape[0]
+    for c in prange(nchunks):
+        _sg_h_rows(phase, R, tau, kappa, A, B, hs, c * H // nchunks, (c + 1) * H // nchunks)
+    for c in prange(nchunks):
+        _sg_v_rows(hs, R, tau, kappa, A, B, out, c * H // nchunks, (c + 1) * H // nchunks)
+
+
+def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
+                    kappa_rad: float = 1e9) -> np.ndarray:
+    """Separable quadratic Savitzky-Golay filter of unwrapped phase over clean windows.
+
+    Each pass (horizontal, then vertical) fits a quadratic by least squares to the largest
+    symmetric window of at most ``2 radius + 1`` taps that is valid and jump-free (every step
+    between neighbours <= ``tau_rad``) and takes its centre value; a 3-tap window gives the
+    3-mean, none the raw value.  Exact on phase that is locally a cubic in each axis, so a
+    curved surface is not pulled inward or outward (a box mean is biased by
+    ``Phi_xx * r (r + 1) / 6``).  Noise (std per axis): an 11-tap fit passes 0.46 of white
+    noise (a 5-tap box 0.45), 17 taps 0.36, so 17 x 17 is 1.5x quieter than the 5 x 5 box
+    without its curvature bias.  Kink gate: where a (>= 5-tap) fit differs from the 3-mean by
+    more than ``kappa_rad`` (a crease or a mixed-pixel strip at a silhouette, where a smooth fit
+    would spread the error), the 3-mean is used.  ``phase``: float32 (H, W), NaN = invalid.
+    """
+    _check_map("phase", phase)
+    if radius <= 0:
+        return phase
+    A, B = _sg_ab(int(radius))
+    hs = np.empty_like(phase)
+    out = np.empty_like(phase)
+    _sg_par(phase, int(radius), float(tau_rad), float(kappa_rad), A, B, hs, out, NCHUNKS)
+    return out
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def _remap_kernel(src, mx, my, max_step, out):  # pragma: no cover - numba
     Hr = mx.shape[0]
@@ -395,29 +535,30 @@ def _rowval(Rm, j0, t, x):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax):  # pragma: no cover - numba
+def _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax, edge):  # pragma: no cover - numba
     """At the edge of valid data (one of a = R[i], b = R[i+1] is NaN) extrapolate the phase
-    linearly by at most EDGE_PX from the last two valid samples (silhouettes: the outermost
-    right pixels are lost to the 2 x 2 remap, and a grazing strip of the left image maps there)."""
+    linearly by at most ``edge`` px (default EDGE_PX) from the last two valid samples
+    (silhouettes: the outermost right pixels are lost to the 2 x 2 remap, and a grazing strip
+    of the left image maps there)."""
     if not math.isnan(a) and math.isnan(b) and p > a and i - 1 >= lo:
         a0 = _rowval(Rm, j0, t, i - 1)
         g = a - a0
         if g > 0.0 and g <= gmax:
             f = (p - a) / g
-            if f <= EDGE_PX:
+            if f <= edge:
                 return i + f
     elif math.isnan(a) and not math.isnan(b) and p < b and i + 2 <= hi:
         b1 = _rowval(Rm, j0, t, i + 2)
         g = b1 - b
         if g > 0.0 and g <= gmax:
             f = (b - p) / g
-            if f <= EDGE_PX:
+            if f <= edge:
                 return i + 1 - f
     return -1.0
 
 
 @njit(cache=True, nogil=True)
-def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk):  # pragma: no cover - numba
+def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk, edge):  # pragma: no cover - numba
     """Walk from column i along the (row-interpolated) phase to the bracket holding p."""
     if i < lo:
         i = lo
@@ -427,7 +568,7 @@ def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk):  # pragma: no cover - numba
     b = _rowval(Rm, j0, t, i + 1)
     for _ in range(max_walk):
         if math.isnan(a) or math.isnan(b):
-            return _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax)
+            return _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax, edge)
         if a <= p and p <= b:
             if b - a <= gmax and b > a:
                 return i + (p - a) / (b - a)
@@ -448,7 +589,7 @@ def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk):  # pragma: no cover
+def _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk, edge):  # pragma: no cover
     """Sub-pixel x in [xlo, xhi) where the (row-interpolated) phase crosses p; -1 if none.
 
     First a short walk from the guess ``xg`` (the neighbour's disparity; skipped when
@@ -460,7 +601,7 @@ def _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk):  # 
     if hi <= lo:
         return -1.0
     if max_walk > 0:
-        xs = _walk(Rm, j0, t, p, math.floor(xg), lo, hi, gmax, max_walk)
+        xs = _walk(Rm, j0, t, p, math.floor(xg), lo, hi, gmax, max_walk, edge)
         if xs >= 0.0:
             return xs
     nb = T.shape[1]
@@ -474,7 +615,7 @@ def _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk):  # 
         return -1.0
     if start < lo or start >= hi:
         return -1.0
-    return _walk(Rm, j0, t, p, start, lo, hi, gmax, 12)
+    return _walk(Rm, j0, t, p, start, lo, hi, gmax, 12, edge)
 
 
 @njit(cache=True, nogil=True)
@@ -521,16 +662,16 @@ def phase_index(rect_phase: np.ndarray, gmax: float, binw: float) -> tuple[np.nd
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _match_left_kernel(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk,
+def _match_left_kernel(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge,
                        xr_out):  # pragma: no cover
     H = phase.shape[0]
     for c in prange(NCHUNKS):
-        _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, xr_out,
+        _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, xr_out,
                          c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
 
 
 @njit(cache=True, nogil=True)
-def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, xr_out,
+def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, xr_out,
                      y0, y1):  # pragma: no cover
     W = phase.shape[1]
     Hr = Rm.shape[0]
@@ -553,7 +694,7 @@ def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_
             xlo = math.floor(base - dmax)
             xhi = math.ceil(base - dmin) + 1
             xg = base - dprev
-            xs = _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk if have else 0)
+            xs = _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk if have else 0, edge)
             if xs < 0.0:
                 have = False
                 continue
@@ -563,28 +704,33 @@ def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_
 
 
 def match_left(phase_left: np.ndarray, rect: Rectification, right_rect_phase: np.ndarray,
-               dmin: float, dmax: float, gmax: float, max_walk: int = 6) -> np.ndarray:
-    """Right rectified x (float32 (H, W), NaN where unmatched) for every left pixel."""
+               dmin: float, dmax: float, gmax: float, max_walk: int = 6,
+               edge_px: float = EDGE_PX) -> np.ndarray:
+    """Right rectified x (float32 (H, W), NaN where unmatched) for every left pixel.
+
+    ``edge_px``: how far (px) the phase may be extrapolated past the last valid right sample."""
     _check_map("phase_left", phase_left)
     _check_map("right_rect_phase", right_rect_phase)
     out = np.empty(phase_left.shape, np.float32)
     binw = 0.5 * gmax
     T, p0 = phase_index(right_rect_phase, gmax, binw)
     _match_left_kernel(phase_left, rect.left_u, rect.left_v, right_rect_phase, T, p0, binw, float(dmin),
-                       float(dmax), float(rect.cx1 - rect.cx2), float(gmax), int(max_walk), out)
+                       float(dmax), float(rect.cx1 - rect.cx2), float(gmax), int(max_walk),
+                       float(edge_px), out)
     return out
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _match_rows_kernel(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out):  # pragma: no cover
+def _match_rows_kernel(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, d_out):  # pragma: no cover
     Hr = Rm.shape[0]
     for c in prange(NCHUNKS):
-        _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out,
+        _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, d_out,
                          c * Hr // NCHUNKS, (c + 1) * Hr // NCHUNKS)
 
 
 @njit(cache=True, nogil=True)
-def _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out, y0, y1):  # pragma: no cover
+def _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, d_out, y0,
+                     y1):  # pragma: no cover
     Wr = Rm.shape[1]
     for y in range(y0, y1):
         have = False
@@ -598,7 +744,7 @@ def _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out
             xlo = math.floor(base + dmin)
             xhi = math.ceil(base + dmax) + 1
             xg = base + dprev
-            xs = _find_crossing(Lm, T, p0, binw, y, 0.0, p, xg, xlo, xhi, gmax, max_walk if have else 0)
+            xs = _find_crossing(Lm, T, p0, binw, y, 0.0, p, xg, xlo, xhi, gmax, max_walk if have else 0, edge)
             if xs < 0.0:
                 have = False
                 continue
@@ -608,7 +754,7 @@ def _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, d_out
 
 
 def match_rows(right_rect: np.ndarray, left_rect: np.ndarray, rect: Rectification, dmin: float,
-               dmax: float, gmax: float, max_walk: int = 6) -> np.ndarray:
+               dmax: float, gmax: float, max_walk: int = 6, edge_px: float = EDGE_PX) -> np.ndarray:
     """Disparity (px, float32 on the right rectified grid, NaN unmatched) right -> left."""
     _check_map("right_rect", right_rect)
     _check_map("left_rect", left_rect)
@@ -617,7 +763,7 @@ def match_rows(right_rect: np.ndarray, left_rect: np.ndarray, rect: Rectificatio
     T, p0 = phase_index(left_rect, gmax, binw)
     _match_rows_kernel(right_rect, left_rect, T, p0, binw, float(dmin), float(dmax),
                        float(rect.cx1 - rect.cx2),
-                       float(gmax), int(max_walk), out)
+                       float(gmax), int(max_walk), float(edge_px), out)
     return out
 
 
