@@ -26,6 +26,7 @@ import numpy as np
 from calibration.charuco import DEFAULT_BOARD, BoardSpec, detect
 from scanner.calib import StereoCalibration
 from scanner.errors import CalibrationError
+from scanner.reconstruct import metrology_params
 
 __all__ = [
     "CheckLimits",
@@ -264,7 +265,8 @@ def run_check(
                 raise
     if artefact in ("sphere", "plane", "auto"):
         scan = scanner.scan(reconstruct=False)
-        rec = scanner.reconstructor(calib, scan.capture.sequence, scan.capture.bit_depth)
+        rec = scanner.reconstructor(calib, scan.capture.sequence, scan.capture.bit_depth,
+                                    metrology_params())
         cloud = rec.reconstruct(scan.capture.left, scan.capture.right).cloud
         pts = np.asarray(cloud.points if hasattr(cloud, "points") else cloud.xyz)
         if artefact == "sphere":

@@ -140,25 +140,32 @@ class Scanner(abc.ABC):
             self._check_open()
             return self._capture_flood(timeout_s=self.timeout_s if timeout_s is None else timeout_s)
 
-    def scan(self, *, reconstruct: bool = True, timeout_s: float | None = None) -> ScanResult:
-        """Capture, then (optionally) reconstruct with the device calibration."""
+    def scan(self, *, reconstruct: bool = True, timeout_s: float | None = None,
+             params: Any = None) -> ScanResult:
+        """Capture, then (optionally) reconstruct with the device calibration.
+
+        ``params``: :class:`scanner.reconstruct.ReconstructParams` (None: the defaults; the
+        factory self-test passes :func:`scanner.reconstruct.metrology_params`)."""
         t0 = time.perf_counter()
         result = self._scan(timeout_s=self.timeout_s if timeout_s is None else timeout_s)
         result.timings_ms.setdefault("capture", (time.perf_counter() - t0) * 1e3)
         if reconstruct:
             calib = result.capture.calibration or self.calibration
-            rec = self.reconstructor(calib, result.capture.sequence, result.capture.bit_depth)
+            rec = self.reconstructor(calib, result.capture.sequence, result.capture.bit_depth, params)
             result.reconstruction = rec.reconstruct(result.capture.left, result.capture.right)
             result.timings_ms["reconstruct"] = float(sum(result.reconstruction.timings_ms.values()))
         return result
 
-    def reconstructor(self, calib: StereoCalibration, sequence: Sequence, bit_depth: int) -> Any:
-        """A cached :class:`scanner.reconstruct.Reconstructor` for this calibration + sequence."""
+    def reconstructor(self, calib: StereoCalibration, sequence: Sequence, bit_depth: int,
+                      params: Any = None) -> Any:
+        """A cached :class:`scanner.reconstruct.Reconstructor` for this calibration + sequence
+        (+ ``params``, a ReconstructParams or None for the defaults)."""
         from scanner.reconstruct import Reconstructor
 
-        key = (calib.calibration_id + repr(sequence.coding) + str(len(sequence)), bit_depth)
+        key = (calib.calibration_id + repr(sequence.coding) + str(len(sequence)) + repr(params),
+               bit_depth)
         if self._reconstructor is None or self._reconstructor_key != key:
-            self._reconstructor = Reconstructor(calib, sequence, bit_depth=bit_depth)
+            self._reconstructor = Reconstructor(calib, sequence, bit_depth=bit_depth, params=params)
             self._reconstructor_key = key
         return self._reconstructor
 

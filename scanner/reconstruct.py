@@ -30,7 +30,7 @@ from scanner.errors import CalibrationError, DecodeError, ParameterError
 from scanner.patterns import Sequence
 from scanner.pointcloud import PointCloud
 
-__all__ = ["ReconstructParams", "Reconstruction", "Reconstructor", "reconstruct_capture"]
+__all__ = ["ReconstructParams", "Reconstruction", "Reconstructor", "metrology_params", "reconstruct_capture"]
 
 log = logging.getLogger("scanner.reconstruct")
 
@@ -291,6 +291,13 @@ class Reconstructor:
         d = np.diff(phase[::step], axis=1)
         d = d[np.isfinite(d)]
         return bool(d.size > 0 and np.median(d) < 0)
+
+
+def metrology_params(**overrides: Any) -> ReconstructParams:
+    """The parameter set for measuring artefacts (factory self-test, calibration check): no
+    extrapolation of the phase past silhouettes, whose blurred rim reads outward and biases a
+    fitted sphere's size (docs/reconstruction.md, "rim"); everything else as the defaults."""
+    return ReconstructParams(**{"edge_extrapolation_px": 0.0, **overrides})
 
 
 def reconstruct_capture(capture: Capture, params: ReconstructParams | None = None) -> Reconstruction:

@@ -157,7 +157,9 @@ class DeviceProbe:
             "(needs Scanner.interlock_test(timeout_s))", code="unsupported")
 
     def scan(self) -> Any:
-        return self.scanner.scan(reconstruct=True)
+        from scanner.reconstruct import metrology_params
+
+        return self.scanner.scan(reconstruct=True, params=metrology_params())
 
     @staticmethod
     def header_pattern_indices(capture: Any) -> dict[str, list[int]] | None:
