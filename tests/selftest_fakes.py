@@ -125,7 +125,7 @@ class FakeScanner:
     def __exit__(self, *exc):
         self.close()
 
-    def scan(self, reconstruct=True):
+    def scan(self, reconstruct=True, params=None):  # params: ReconstructParams (unused here)
         from scanner.selftest.stage import convert_scene_geometry
 
         self.scans += 1

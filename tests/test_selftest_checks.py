@@ -97,7 +97,7 @@ def test_defects_do_not_fail_unrelated_device_checks(quick_limits):
 
 
 class _BrokenScanner(FakeScanner):
-    def scan(self, reconstruct=True):
+    def scan(self, reconstruct=True, params=None):
         from scanner.errors import DeviceTimeoutError
 
         raise DeviceTimeoutError("fake://unit: the sensor board delivered no frame")
