@@ -466,10 +466,7 @@ def model_difference_px(
     the (n,) distances in px (ray through each grid pixel under the true model, re-imaged with
     the estimate)."""
     pts = _grid(size, step)
-    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    rays = cv2.undistortPoints(pts.reshape(-1, 1, 2), K_true, D_true, criteria=crit).reshape(-1, 2)
-    obj = np.concatenate([rays, np.ones((len(rays), 1))], axis=1)
-    est, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), K_est, D_est)
+    est, _ = cv2.projectPoints(_rays(pts, K_true, D_true), np.zeros(3), np.zeros(3), K_est, D_est)
     return np.linalg.norm(est.reshape(-1, 2) - pts, axis=1)
 
 

@@ -74,3 +74,21 @@ def rig_from_params(params: dict[str, str] | None = None) -> StereoCalibration:
                 raise ParameterError(f"URL parameter {key}={v:g} is outside [{lo:g}, {hi:g}]")
             kw[arg] = v
     return default_rig(**kw)  # type: ignore[arg-type]
+
+
+def scaled_rig(rig: StereoCalibration, scale: float) -> StereoCalibration:
+    """``rig`` with both cameras at ``scale`` x the resolution and the same field of view (for
+    fast tests).  Pixel centres stay on integers: ``c' = (c + 0.5) * scale - 0.5``; the projector
+    and the extrinsics are unchanged."""
+    from dataclasses import replace
+
+    def k(K: np.ndarray) -> np.ndarray:
+        K = K.copy()
+        K[0, 0] *= scale
+        K[1, 1] *= scale
+        K[0, 2] = (K[0, 2] + 0.5) * scale - 0.5
+        K[1, 2] = (K[1, 2] + 0.5) * scale - 0.5
+        return K
+
+    return replace(rig, image_width=int(rig.image_width * scale),
+                   image_height=int(rig.image_height * scale), K1=k(rig.K1), K2=k(rig.K2))

@@ -6,6 +6,7 @@ import os
 
 # numba's on-disk cache lives beside the sources; keep threading predictable on CI's 2 cores
 os.environ.setdefault("NUMBA_NUM_THREADS", str(min(2, os.cpu_count() or 1)))
+os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp tbb workqueue")  # as scanner sets it
 
 import sys
 from pathlib import Path

@@ -170,19 +170,6 @@ def render_sphere_scene(calib: StereoCalibration, seq: Sequence, *, distance_mm:
 
 def small_rig(scale: float = 0.5) -> StereoCalibration:
     """hil_sim's default rig with both cameras scaled to ``scale`` x the resolution (same optics)."""
-    from dataclasses import replace
+    from hil_sim.rig import default_rig, scaled_rig
 
-    from hil_sim.rig import default_rig
-
-    rig = default_rig()
-
-    def k(K: np.ndarray) -> np.ndarray:
-        K = K.copy()
-        K[0, 0] *= scale
-        K[1, 1] *= scale
-        K[0, 2] = (K[0, 2] + 0.5) * scale - 0.5
-        K[1, 2] = (K[1, 2] + 0.5) * scale - 0.5
-        return K
-
-    return replace(rig, image_width=int(rig.image_width * scale), image_height=int(rig.image_height * scale),
-                   K1=k(rig.K1), K2=k(rig.K2))
+    return scaled_rig(default_rig(), scale)

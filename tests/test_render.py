@@ -17,7 +17,7 @@ from hil_sim.render import (
     simulate_capture,
     write_sim_capture,
 )
-from hil_sim.rig import default_rig, rig_from_params
+from hil_sim.rig import default_rig, rig_from_params, scaled_rig
 from hil_sim.scenes import make_scene
 from hil_sim.sensor import SensorModel
 from scanner.calib import StereoCalibration, load_calibration
@@ -28,18 +28,7 @@ from scanner.patterns import PatternSet, default_pattern_set, render_frame
 
 def small_rig(scale: float = 0.25) -> StereoCalibration:
     """The default rig with cameras of scale x the resolution (same field of view): fast tests."""
-    r = default_rig()
-
-    def k(K: np.ndarray) -> np.ndarray:
-        K = K.copy()
-        K[0, 0] *= scale
-        K[1, 1] *= scale
-        K[0, 2] = (K[0, 2] + 0.5) * scale - 0.5
-        K[1, 2] = (K[1, 2] + 0.5) * scale - 0.5
-        return K
-
-    return StereoCalibration(int(r.image_width * scale), int(r.image_height * scale), k(r.K1), r.D1,
-                             k(r.K2), r.D2, r.R, r.T, r.projector, dict(r.metadata))
+    return scaled_rig(default_rig(), scale)
 
 
 RIG = small_rig()
