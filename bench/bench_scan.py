@@ -11,11 +11,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 import scanner
 from scanner.errors import DeviceDisconnectedError
@@ -24,7 +20,7 @@ from scanner.errors import DeviceDisconnectedError
 def _open(query: str, renderer: bool):
     if renderer:
         return scanner.open(f"sim://?scene=head&distance=350{'&' + query if query else ''}")
-    from sim_sources import open_test_sim
+    from hil_sim.stripes import open_test_sim
 
     return open_test_sim(query, scale=1)
 

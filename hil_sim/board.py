@@ -38,7 +38,6 @@ __all__ = [
     "BoardScene",
     "corner_pose",
     "random_poses",
-    "register_sim_scenes",
     "sim_frame_source",
 ]
 
@@ -625,12 +624,3 @@ def sim_frame_source(
     """``sim://`` frame-source factory: ``scene=charuco`` (hand-held board, varied poses) or
     ``scene=charuco_flat`` (board always square to the camera: a degenerate set)."""
     return BoardFrameSource(rig, seed=seed, noise=noise, fronto_parallel=scene == "charuco_flat")
-
-
-def register_sim_scenes() -> None:
-    """Make ``sim://?scene=charuco`` (and ``charuco_flat``) serve the board (idempotent)."""
-    from hil_sim import device
-
-    for name in ("charuco", "charuco_flat"):
-        if device.FRAME_SOURCES.get(name) is not sim_frame_source:
-            device.register_frame_source(name, sim_frame_source)

@@ -4,7 +4,7 @@
 
 :class:`SimUnit` wires the simulated projector firmware (on a pty), the simulated sensor board
 (a pyusb backend) and a frame source (the renderer) together; :func:`open_sim_scanner` returns
-the very :class:`~scanner.usb.driver.UsbScanner` that drives hardware, given the pty path and the
+the very :class:`~scanner.backends.usb.UsbScanner` that drives hardware, given the pty path and the
 pyusb backend, so serial and USB traffic go through pyserial and pyusb for real.  The returned
 scanner has a ``sim`` attribute (the :class:`SimUnit`: ``faults``, ``unplug()``, ``plug()``,
 ``firmware``, ``board``, ``rig``) for tests.
@@ -46,10 +46,12 @@ import numpy as np
 from hil_sim.faults import FaultConfig, FaultInjector
 from hil_sim.firmware import ProjectorFirmware, PtyFirmware, SimClock
 from hil_sim.sensorboard import FrameSource, SimSensorBoard, SimUsbBackend
+from scanner.backends.common import calibration_from_url, settings_from_url
+from scanner.backends.usb import UsbScanner, find_boards
 from scanner.calib import StereoCalibration
+from scanner.capabilities import GuidedOperator, InterlockTest, SceneControl
 from scanner.eeprom import pack_calibration
 from scanner.errors import BackendUnavailableError, DeviceNotFoundError, ParameterError
-from scanner.usb.driver import UsbScanner, calibration_from_url, find_boards, settings_from_url
 
 __all__ = [
     "FRAME_SOURCES",
@@ -58,6 +60,7 @@ __all__ = [
     "SimScanner",
     "SimUnit",
     "frame_source",
+    "list_units",
     "open_sim_scanner",
     "register_frame_source",
 ]
@@ -407,8 +410,12 @@ class SimUnit:
         self.pty.close()
 
 
-class SimScanner(UsbScanner):
-    """The USB driver, running against a :class:`SimUnit` (``self.sim``)."""
+class SimScanner(UsbScanner, SceneControl, InterlockTest, GuidedOperator):
+    """The USB driver, running against a :class:`SimUnit` (``self.sim``).
+
+    Beyond the USB driver's capabilities it declares scene control (the factory stage), the
+    interlock test (a simulated fixture) and a guided-calibration operator (the simulated person
+    holding the board, on the board scenes)."""
 
     def __init__(self, url: str, unit: SimUnit, **kw: Any) -> None:
         self.sim = unit
@@ -447,6 +454,11 @@ class SimScanner(UsbScanner):
         from hil_sim.interlock import SimInterlockFixture
 
         return SimInterlockFixture(self).run(timeout_s=timeout_s)
+
+    def calibration_operator(self) -> Callable[[object], None] | None:
+        """The simulated person's ``follow(guidance)`` when the scene is the hand-held board."""
+        follow = getattr(self.sim.source, "follow", None)  # the board scene's frame source only
+        return follow if callable(follow) else None
 
     def _close(self) -> None:
         try:
@@ -523,3 +535,9 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
     except BaseException:
         unit.close()
         raise
+
+
+def list_units() -> list[dict[str, Any]]:
+    """The simulated unit, always available (for ``scanner devices``)."""
+    return [{"backend": "sim", "url": "sim://?scene=head", "serial": "SIM00001",
+             "note": "simulated unit (always available)"}]

@@ -3,8 +3,12 @@
 Like pyserial's ``serial_for_url`` and python-can's interface registry.  Each backend is a
 ``"module:function"`` string; the function is called as ``opener(url, parsed, **kwargs)`` with
 the original URL string and its :class:`DeviceURL` and returns a :class:`scanner.device.Scanner`.
-Third-party backends can be added with :func:`register_backend` or the ``sl_scanner.backends``
-entry-point group.
+The backends shipped in ``scanner/backends/`` are listed in :data:`BACKENDS`; every other one -
+the simulator (``sim://``, in ``hil_sim``) included - registers through the ``sl_scanner.backends``
+entry-point group (``scheme = "module:opener"`` in its package metadata) or at run time with
+:func:`register_backend`.  A backend module may also define ``list_units() -> list[dict]``
+(attached units, for ``scanner devices``; each dict has at least ``backend`` and, when it can
+be opened, ``url``; a problem is reported as an ``error`` entry, never raised).
 """
 
 from __future__ import annotations
@@ -18,16 +22,19 @@ from typing import Any
 
 from scanner.errors import BackendUnavailableError, ParameterError, ScannerError, UnknownSchemeError
 
-__all__ = ["BACKENDS", "DeviceURL", "open_url", "parse_url", "register_backend"]
+__all__ = ["BACKENDS", "ENTRY_POINT_GROUP", "DeviceURL", "backend_targets", "list_units", "open_url",
+           "parse_url", "register_backend"]
 
 log = logging.getLogger("scanner.registry")
 
-#: built-in backends (scheme -> "module:function")
+#: the entry-point group other packages (and the simulator) register their backends in
+ENTRY_POINT_GROUP = "sl_scanner.backends"
+
+#: backends shipped in scanner/backends/ and those added by register_backend (scheme -> "module:function")
 BACKENDS: dict[str, str] = {
-    "sim": "hil_sim.device:open_sim_scanner",
-    "usb": "scanner.usb.driver:open_usb_scanner",
-    "oak": "scanner.oak:open_oak_scanner",
-    "replay": "scanner.replay:open_replay_scanner",
+    "usb": "scanner.backends.usb:open_usb_scanner",
+    "oak": "scanner.backends.oak:open_oak_scanner",
+    "replay": "scanner.backends.replay:open_replay_scanner",
 }
 
 
@@ -104,29 +111,64 @@ def register_backend(scheme: str, target: str) -> None:
     BACKENDS[scheme.lower()] = target
 
 
+def backend_targets() -> dict[str, str]:
+    """Every registered backend, scheme -> ``"module:function"`` (entry points, then the built-in
+    and run-time registered ones, which win on a clash)."""
+    out: dict[str, str] = {}
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        out[ep.name.lower()] = ep.value
+    out.update(BACKENDS)
+    return out
+
+
 def _lookup(scheme: str) -> str:
-    if scheme in BACKENDS:
-        return BACKENDS[scheme]
-    for ep in entry_points(group="sl_scanner.backends"):
-        if ep.name == scheme:
-            return ep.value
+    targets = backend_targets()
+    if scheme in targets:
+        return targets[scheme]
     raise UnknownSchemeError(
-        f"no backend for scheme {scheme!r}:// (known: {', '.join(sorted(BACKENDS))})"
+        f"no backend for scheme {scheme!r}:// (known: {', '.join(sorted(targets))})"
     )
+
+
+def _backend_module(scheme: str, target: str) -> Any:
+    mod_name = target.split(":", 1)[0]
+    try:
+        return importlib.import_module(mod_name)
+    except ImportError as exc:
+        raise BackendUnavailableError(
+            f"backend {scheme}:// needs {exc.name or mod_name!r}, which cannot be imported: {exc}"
+        ) from exc
+
+
+def list_units(schemes: list[str] | None = None) -> list[dict[str, Any]]:
+    """Attached units of every registered backend (or of ``schemes``), in scheme order.
+
+    Calls each backend module's ``list_units()``; a backend that cannot be imported or whose
+    enumeration fails contributes one ``{"backend": scheme, "error": ...}`` entry instead, so a
+    broken backend never hides the others."""
+    targets = backend_targets()
+    out: list[dict[str, Any]] = []
+    for scheme in sorted(targets) if schemes is None else schemes:
+        if scheme not in targets:
+            _lookup(scheme)  # raises UnknownSchemeError naming the known schemes
+        try:
+            fn = getattr(_backend_module(scheme, targets[scheme]), "list_units", None)
+            found = [] if fn is None else list(fn())
+        except Exception as exc:  # a broken backend must not hide the others
+            msg = exc.message if isinstance(exc, ScannerError) else f"{type(exc).__name__}: {exc}"
+            found = [{"backend": scheme, "error": msg}]
+        for u in found:
+            out.append({"backend": scheme, **u})
+    return out
 
 
 def open_url(url: str, **kwargs: Any) -> Any:
     """Open the device named by ``url``; see :func:`scanner.open`."""
     parsed = parse_url(url)
     target = _lookup(parsed.scheme)
-    mod_name, func_name = target.split(":", 1)
-    try:
-        mod = importlib.import_module(mod_name)
-    except ImportError as exc:
-        raise BackendUnavailableError(
-            f"backend {parsed.scheme}:// needs {exc.name or mod_name!r}, which cannot be imported: {exc}"
-        ) from exc
-    opener = getattr(mod, func_name, None)
+    mod_name, _, func_name = target.partition(":")
+    mod = _backend_module(parsed.scheme, target)
+    opener = getattr(mod, func_name or "open_scanner", None)
     if opener is None:
         raise BackendUnavailableError(f"backend module {mod_name} has no {func_name}()")
     log.debug("opening %s with %s", url, target)

@@ -18,11 +18,35 @@ from typing import Any
 
 import numpy as np
 
-from scanner.errors import DeviceDisconnectedError, DeviceTimeoutError, ScannerError
+from scanner.errors import DeviceDisconnectedError, DeviceTimeoutError, ProtocolError, ScannerError
 
-__all__ = ["DeviceRole", "Projector", "StereoCamera", "translate_errors"]
+__all__ = ["DeviceRole", "Projector", "StereoCamera", "translate_error", "translate_errors"]
 
-_DISCONNECT_ERRNOS = {errno.ENODEV, errno.EIO, errno.ENXIO, errno.EBADF, errno.EPIPE, errno.ESHUTDOWN}
+_DISCONNECT_ERRNOS = {errno.ENODEV, errno.ENOENT, errno.EIO, errno.ENXIO, errno.EBADF, errno.EPIPE,
+                      errno.ESHUTDOWN}
+
+
+def translate_error(exc: BaseException, what: str, *, usb: bool = False) -> ScannerError:
+    """The one translation of transport errors (pyserial, pyusb, OS) into the error tree.
+
+    ``what`` names the device and the operation (``"sensor-board@1:4: bulk read"``).  With
+    ``usb=True`` a stall (EPIPE) is a refused request (:class:`ProtocolError` ``stall``) rather
+    than a vanished device, and pyusb's ``ValueError`` / ``NotImplementedError`` (a malformed
+    request, a backend without that call) are protocol errors."""
+    if isinstance(exc, ScannerError):
+        return exc
+    name = type(exc).__name__
+    if isinstance(exc, TimeoutError) or "Timeout" in name:
+        return DeviceTimeoutError(f"{what}: timed out ({exc})")
+    if isinstance(exc, OSError):
+        if usb and exc.errno == errno.EPIPE:
+            return ProtocolError(f"{what}: stalled (request refused): {exc}", code="stall")
+        if exc.errno is None or exc.errno in _DISCONNECT_ERRNOS or "Serial" in name:
+            return DeviceDisconnectedError(f"{what}: device vanished (unplugged?): {exc}")
+        return ScannerError(f"{what}: {'USB' if usb else 'I/O'} error: {exc}", code="usb" if usb else "io")
+    if usb and isinstance(exc, (ValueError, NotImplementedError)):
+        return ProtocolError(f"{what}: failed: {exc}")
+    return ScannerError(f"{what}: failed: {exc}", code="usb" if usb else "io")
 
 
 @contextlib.contextmanager
@@ -32,15 +56,8 @@ def translate_errors(what: str) -> Iterator[None]:
         yield
     except ScannerError:
         raise
-    except TimeoutError as exc:
-        raise DeviceTimeoutError(f"{what}: timed out ({exc})") from exc
-    except OSError as exc:
-        name = type(exc).__name__
-        if "Timeout" in name:
-            raise DeviceTimeoutError(f"{what}: timed out ({exc})") from exc
-        if exc.errno is None or exc.errno in _DISCONNECT_ERRNOS or "Serial" in name:
-            raise DeviceDisconnectedError(f"{what}: device vanished ({exc})") from exc
-        raise ScannerError(f"{what}: I/O error ({exc})", code="io") from exc
+    except (OSError, TimeoutError) as exc:
+        raise translate_error(exc, what) from exc
 
 
 class DeviceRole(abc.ABC):

@@ -13,7 +13,7 @@ import pytest
 
 from calibration.capture import load_view_dir, save_view_dir
 from calibration.storage import read_from_device, write_to_device
-from hil_sim.board import BoardScene, random_poses, register_sim_scenes
+from hil_sim.board import BoardScene, random_poses
 from hil_sim.rig import default_rig
 from scanner.calib import load_calibration
 from scanner.cli import main
@@ -113,7 +113,6 @@ def test_calibrate_25_views_through_sim_meets_the_acceptance(tmp_path, capsys):
 
     save_calibration(default_rig(), truth)
     out = tmp_path / "calib.yaml"
-    register_sim_scenes()
     rc, doc = _run(
         [
             "calibrate",

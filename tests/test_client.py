@@ -10,11 +10,11 @@ import pytest
 import zmq
 
 from daemon import Daemon
-from daemon.testing import FakeDevice, ipc_config, marker_processor
 from scanner.client import ClientKeys, DaemonError, ScannerClient
 from scanner.errors import DeviceTimeoutError, ParameterError
 from scanner.pointcloud import PointCloud, read_ply
 from scanner.stream import CloudMessage, decode_cloud, encode_cloud
+from tests.daemon_fakes import FakeDevice, ipc_config, marker_processor
 
 pytestmark = pytest.mark.timeout(120)
 

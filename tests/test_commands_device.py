@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import json
 
-from sim_sources import open_test_sim
-
+from hil_sim.stripes import open_test_sim
 from scanner.capture import read_capture
 from scanner.cli import main
 from scanner.commands.devices import list_devices, udev_rules_installed

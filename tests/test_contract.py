@@ -9,10 +9,11 @@ import itertools
 
 import numpy as np
 import pytest
-from sim_sources import open_fake_oak, open_test_sim, open_usb_on_sim
 
+from hil_sim.stripes import open_test_sim
 from scanner.calib import StereoCalibration
 from scanner.errors import DeviceDisconnectedError, DeviceTimeoutError, SafetyError
+from tests.sim_sources import open_fake_oak, open_usb_on_sim
 
 pytestmark = pytest.mark.timeout(120)
 

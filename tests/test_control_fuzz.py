@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from daemon import Daemon
 from daemon.control import ControlError, parse_request
-from daemon.testing import FakeDevice, ipc_config, marker_processor
+from tests.daemon_fakes import FakeDevice, ipc_config, marker_processor
 
 pytestmark = pytest.mark.timeout(180)
 

@@ -15,10 +15,10 @@ import zmq
 
 from daemon import Daemon, DaemonConfig, State, load_config
 from daemon.notify import Watchdog, sd_notify, watchdog_interval_s
-from daemon.testing import FakeDevice, ipc_config, marker_processor
 from scanner.client import DaemonError, ScannerClient
 from scanner.errors import ParameterError, ScannerError
 from scanner.stream import CloudMessage, decode_message
+from tests.daemon_fakes import FakeDevice, ipc_config, marker_processor
 
 pytestmark = pytest.mark.timeout(120)
 

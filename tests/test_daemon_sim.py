@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from daemon import Daemon
-from daemon.testing import ipc_config
+from hil_sim.stripes import open_test_sim
 from scanner.client import ScannerClient
 from scanner.errors import DeviceDisconnectedError
 from scanner.pointcloud import PointCloud
 from scanner.stream import CloudMessage
-from tests.sim_sources import open_test_sim
+from tests.daemon_fakes import ipc_config
 
 pytestmark = pytest.mark.timeout(240)
 

@@ -12,10 +12,10 @@ import time
 
 import numpy as np
 import pytest
-from sim_sources import open_test_sim
 
 from hil_sim.faults import FaultConfig
 from hil_sim.firmware import ProjectorFirmware, PtyFirmware
+from hil_sim.stripes import open_test_sim
 from scanner.errors import (
     CalibrationError,
     DeviceDisconnectedError,

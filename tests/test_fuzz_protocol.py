@@ -10,12 +10,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hil_sim.firmware import ProjectorFirmware
+from scanner.backends.usb import FrameAssembler
 from scanner.eeprom import pack_calibration, unpack_calibration
 from scanner.errors import CalibrationError, ProtocolError
 from scanner.framing import FrameSplitter, cobs_decode, cobs_encode, crc32
 from scanner.projector import protocol as P  # noqa: N812
 from scanner.usb import protocol as U  # noqa: N812
-from scanner.usb.driver import FrameAssembler
 
 FUZZ = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

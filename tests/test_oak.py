@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from hil_sim.rig import default_rig
+from scanner.backends.oak import FramePairer, OakFrame, calibration_from_handler, handler_from_calibration
 from scanner.errors import CalibrationError
-from scanner.oak import FramePairer, OakFrame, calibration_from_handler, handler_from_calibration
 
 dai = pytest.importorskip("depthai")
 

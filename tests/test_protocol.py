@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from hil_sim.firmware import ProjectorFirmware
+from scanner.backends.usb import FrameAssembler, RawFrame, pair_frames
 from scanner.errors import ProtocolError
 from scanner.framing import FrameSplitter, cobs_decode, cobs_encode, crc32
 from scanner.projector import protocol as P  # noqa: N812
 from scanner.usb import protocol as U  # noqa: N812
-from scanner.usb.driver import FrameAssembler, RawFrame, pair_frames
 
 
 @pytest.mark.parametrize(

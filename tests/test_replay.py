@@ -9,13 +9,13 @@ import pytest
 
 import scanner
 from daemon import Daemon
-from daemon.testing import ipc_config
 from scanner.calib import StereoCalibration
 from scanner.capture import Capture, write_capture
 from scanner.client import ScannerClient
 from scanner.errors import CaptureFormatError, ParameterError, ScannerError
 from scanner.patterns import default_pattern_set
 from scanner.pointcloud import PointCloud
+from tests.daemon_fakes import ipc_config
 
 pytestmark = pytest.mark.timeout(300)
 

@@ -10,9 +10,9 @@ from zmq.utils.monitor import recv_monitor_message
 
 from daemon import Daemon
 from daemon.auth import generate_keypair
-from daemon.testing import FakeDevice, ipc_config, marker_processor
 from scanner.client import ClientKeys, ScannerClient
 from scanner.errors import DeviceTimeoutError
+from tests.daemon_fakes import FakeDevice, ipc_config, marker_processor
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -15,11 +15,11 @@ import pytest
 
 import scanner
 from hil_sim.interlock import SimInterlockFixture
+from hil_sim.stripes import open_test_sim, small_rig
 from scanner.errors import ParameterError, ScannerError
 from scanner.selftest.checks import DeviceProbe, RunContext, check_trigger_sync, header_disagreement
 from scanner.selftest.limits import load_limits
 from scanner.selftest.stage import SceneStage
-from tests.sim_sources import open_test_sim, small_rig
 
 
 def _open_rendered(query: str, **kw):

@@ -67,14 +67,6 @@ def board_from_args(args: argparse.Namespace) -> Any:
     )
 
 
-def prepare_device_url(url: str) -> None:
-    """The simulator's board scenes (``sim://?scene=charuco``) are plugged in on demand."""
-    if url.startswith("sim://") and "scene=charuco" in url:
-        from hil_sim.board import register_sim_scenes
-
-        register_sim_scenes()
-
-
 def _json_default(o: Any) -> Any:
     if isinstance(o, np.generic):
         return o.item()
@@ -94,11 +86,11 @@ def _clean(d: Any) -> Any:
 
 
 def sim_operator(dev: Any) -> Any:
-    """The simulated person holding the board, when ``dev`` is a simulated unit whose scene is
-    the hand-held board (it follows the capture's hints like a person reading the screen);
-    None for real devices, where a person reads the printed hints."""
-    fn = getattr(getattr(getattr(dev, "sim", None), "source", None), "follow", None)
-    return fn if callable(fn) else None
+    """Whoever follows the guided capture's hints on this unit (the simulator's hand-held board
+    comes with a simulated person); None for real devices, where a person reads the printed hints."""
+    from scanner.capabilities import GuidedOperator
+
+    return dev.calibration_operator() if isinstance(dev, GuidedOperator) else None
 
 
 def _coverage_doc(cov: Any) -> dict[str, Any]:
@@ -142,7 +134,6 @@ def run(args: argparse.Namespace) -> int:
         if args.device:
             import scanner
 
-            prepare_device_url(args.device)
             scanner_dev = scanner.open(args.device)
             try:
                 nominal = scanner_dev.calibration

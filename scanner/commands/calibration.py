@@ -18,12 +18,11 @@ def run_check_cmd(args: argparse.Namespace) -> int:
     from calibration.charuco import DEFAULT_BOARD
     from calibration.check import CheckLimits, run_check
     from scanner.calib import load_calibration
-    from scanner.commands.calibrate import board_from_args, prepare_device_url
+    from scanner.commands.calibrate import board_from_args
 
     board = board_from_args(args) or DEFAULT_BOARD
     calib = load_calibration(args.calibration) if args.calibration else None
     limits = CheckLimits(epipolar_rms_px=args.max_epipolar_px, scale_error_pct=args.max_scale_pct)
-    prepare_device_url(args.device)
     with scanner.open(args.device) as dev:
         rep = run_check(
             dev,

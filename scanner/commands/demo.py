@@ -57,7 +57,6 @@ def signed_error_map(cloud: Any, truth_points: np.ndarray) -> np.ndarray:
 def run(args: argparse.Namespace) -> int:
     from hil_sim.evaluate import evaluate
     from hil_sim.render import simulate_capture, write_sim_capture
-
     from scanner.pointcloud import write_ply
     from scanner.preview import save_preview
 

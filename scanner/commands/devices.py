@@ -27,49 +27,22 @@ def udev_rules_installed(dirs: tuple[str, ...] = RULES_DIRS) -> str | None:
     return None
 
 
-def _projector_ports() -> list[dict[str, Any]]:
-    from serial.tools import list_ports
-
-    from scanner.usb import protocol as U  # noqa: N812
-
-    return [
-        {
-            "backend": "usb-projector",
-            "port": p.device,
-            "serial": p.serial_number,
-            "vid_pid": f"{p.vid:04x}:{p.pid:04x}",
-        }
-        for p in list_ports.comports()
-        if p.vid == U.VID and p.pid == U.PID_PROJECTOR
-    ]
-
-
 def list_devices(*, include_sim: bool = True) -> dict[str, Any]:
-    """Units of every backend plus warnings (never raises for a missing backend)."""
-    from scanner.oak import list_units as oak_units
-    from scanner.usb.driver import list_units as usb_units
+    """Units of every registered backend plus warnings (never raises for a missing backend).
 
+    Loops over the registry (:func:`scanner.registry.list_units`): the built-in backends, the
+    simulator and any backend another package registers through the entry-point group."""
+    from scanner.registry import backend_targets
+    from scanner.registry import list_units as registry_units
+
+    schemes = [s for s in sorted(backend_targets()) if include_sim or s != "sim"]
     units: list[dict[str, Any]] = []
     warnings: list[str] = []
-    for fn in (usb_units, _projector_ports, oak_units):
-        try:
-            found = fn()
-        except Exception as exc:  # a broken backend must not hide the others
-            found = [{"backend": fn.__module__, "error": str(exc)}]
-        for u in found:
-            if "error" in u:
-                warnings.append(f"{u['backend']}: {u['error']}")
-            else:
-                units.append(u)
-    if include_sim:
-        units.append(
-            {
-                "backend": "sim",
-                "url": "sim://?scene=head",
-                "serial": "SIM00001",
-                "note": "simulated unit (always available)",
-            }
-        )
+    for u in registry_units(schemes):
+        if "error" in u:
+            warnings.append(f"{u['backend']}: {u['error']}")
+        else:
+            units.append(u)
     rules = udev_rules_installed()
     if rules is None:
         warnings.append(

@@ -32,6 +32,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from scanner.backends.common import ScanSettings, calibration_from_url, sequence_profiles, settings_from_url
 from scanner.calib import StereoCalibration
 from scanner.capture import Capture
 from scanner.device import DeviceInfo, Scanner, ScanResult
@@ -45,7 +46,6 @@ from scanner.errors import (
 from scanner.patterns import Sequence, default_pattern_set
 from scanner.projector import protocol as P  # noqa: N812
 from scanner.projector.client import SerialProjector
-from scanner.usb.driver import ScanSettings, calibration_from_url, sequence_profiles, settings_from_url
 
 __all__ = [
     "OAK_SIZE",
@@ -58,7 +58,7 @@ __all__ = [
     "open_oak_scanner",
 ]
 
-log = logging.getLogger("scanner.oak")
+log = logging.getLogger("scanner.backends.oak")
 
 OAK_SIZE = (1280, 800)
 CM_TO_MM = 10.0

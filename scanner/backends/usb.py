@@ -30,7 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from scanner.calib import StereoCalibration, load_calibration
+from scanner.backends.common import ScanSettings, calibration_from_url, sequence_profiles, settings_from_url
+from scanner.calib import StereoCalibration
+from scanner.capabilities import ExposureControl, LaserControl, SensorIdentity, SensorInfo
 from scanner.capture import Capture
 from scanner.device import DeviceInfo, Scanner, ScanResult
 from scanner.eeprom import HEADER_SIZE as EEPROM_HEADER
@@ -45,10 +47,10 @@ from scanner.errors import (
     ScannerError,
 )
 from scanner.framing import crc32
-from scanner.patterns import Sequence, render_frame
+from scanner.patterns import Sequence
 from scanner.projector import protocol as P  # noqa: N812
 from scanner.projector.client import SerialProjector, pack_profile
-from scanner.roles import StereoCamera
+from scanner.roles import StereoCamera, translate_error
 from scanner.usb import protocol as U  # noqa: N812
 
 __all__ = [
@@ -60,7 +62,6 @@ __all__ = [
     "list_units",
     "open_usb_scanner",
     "pair_frames",
-    "sequence_profiles",
 ]
 
 log = logging.getLogger("scanner.usb")
@@ -190,20 +191,6 @@ def _header_indices(frames: list[RawFrame]) -> dict[str, list[int]]:
     return out
 
 
-def sequence_profiles(seq: Sequence) -> list[np.ndarray]:
-    """Column profiles of every sequence frame (the stripe projector shows columns only)."""
-    out = []
-    for i in range(len(seq)):
-        img = render_frame(seq, i)
-        if not np.all(img == img[:1]):
-            raise ParameterError(
-                f"sequence frame {i} is not a vertical-stripe pattern: the stripe "
-                "projector can only show column profiles"
-            )
-        out.append(np.ascontiguousarray(img[0]))
-    return out
-
-
 # ---------------------------------------------------------------------------------------------
 class SensorBoard(StereoCamera):
     """The sensor board on USB (pyusb ``usb.core.Device``)."""
@@ -228,23 +215,7 @@ class SensorBoard(StereoCamera):
             )
 
     def _translate(self, exc: BaseException, what: str) -> ScannerError:
-        import usb.core
-
-        if isinstance(exc, ScannerError):
-            return exc
-        if isinstance(exc, usb.core.USBTimeoutError):
-            return DeviceTimeoutError(f"{self.name}: {what} timed out")
-        if isinstance(exc, usb.core.USBError):
-            if exc.errno in (errno.ENODEV, errno.ENOENT, errno.ESHUTDOWN, errno.EIO) or exc.errno is None:
-                return DeviceDisconnectedError(
-                    f"{self.name}: sensor board vanished during {what} (unplugged?): {exc}"
-                )
-            if exc.errno == errno.EPIPE:
-                return ProtocolError(f"{self.name}: {what} stalled (request refused): {exc}", code="stall")
-            return ScannerError(f"{self.name}: USB error in {what}: {exc}", code="usb")
-        if isinstance(exc, (ValueError, NotImplementedError)):
-            return ProtocolError(f"{self.name}: {what} failed: {exc}")
-        return ScannerError(f"{self.name}: {what} failed: {exc}", code="usb")
+        return translate_error(exc, f"{self.name}: {what}", usb=True)
 
     def ctrl_in(self, req: U.Req, length: int, wvalue: int = 0, windex: int = 0) -> bytes:
         self._check_open()
@@ -405,18 +376,6 @@ Locator = Callable[[], tuple[str, Any]]
 
 
 @dataclass
-class ScanSettings:
-    """Per-scan settings. exposure in us, laser current in mA, frame rate in fps."""
-
-    exposure_us: int = 4000
-    current_ma: int = 600
-    fps: int | None = None
-    max_attempts: int = 5
-    retry: str = "missing"  # "missing": re-project only lost patterns; "full": whole sequence
-    grace_s: float = 0.3  # wait after the sequence's expected end for stragglers
-
-
-@dataclass
 class _Conn:
     projector: SerialProjector
     board: SensorBoard
@@ -424,7 +383,7 @@ class _Conn:
     uploaded: dict[int, int] = field(default_factory=dict)
 
 
-class UsbScanner(Scanner):
+class UsbScanner(Scanner, ExposureControl, LaserControl, SensorIdentity):
     """Projector (serial) + sensor board (USB) as one :class:`~scanner.device.Scanner`.
 
     ``locate()`` returns ``(projector_port, pyusb_device)`` of the unit - called at open and
@@ -543,6 +502,12 @@ class UsbScanner(Scanner):
         if v != ma or not (0 <= v <= 5000):
             raise ParameterError(f"laser current {ma!r} mA must be a whole number in 0..5000 mA")
         self.settings.current_ma = v
+
+    def sensor_identity(self) -> SensorInfo:
+        """The sensor board's own identity block (bit depth of the raw values, image size)."""
+        bi = self._ensure().board.identity
+        return SensorInfo(bit_depth=int(bi.bit_depth), width=int(bi.width), height=int(bi.height),
+                          model="sl-sensor-board", serial=bi.serial, firmware=bi.firmware)
 
     # -- Scanner internals ------------------------------------------------------------------
     def _info(self) -> DeviceInfo:
@@ -877,26 +842,6 @@ class UsbScanner(Scanner):
 
 
 # ---------------------------------------------------------------------------------------------
-def settings_from_url(parsed: Any) -> ScanSettings:
-    """Scan settings from URL parameters (validated; units in the names)."""
-    s = ScanSettings()
-    s.exposure_us = parsed.get_int("exposure", s.exposure_us, 10, 100_000)
-    s.current_ma = parsed.get_int("current", s.current_ma, 0, 5000)
-    fps = parsed.get_int("fps", 0, 0, 1000)
-    s.fps = fps or None
-    s.max_attempts = parsed.get_int("attempts", s.max_attempts, 1, 50)
-    retry = parsed.params.get("retry", s.retry)
-    if retry not in ("missing", "full"):
-        raise ParameterError(f"URL parameter retry={retry!r} must be 'missing' or 'full'")
-    s.retry = retry
-    return s
-
-
-def calibration_from_url(parsed: Any) -> StereoCalibration | None:
-    path = parsed.params.get("calibration")
-    return load_calibration(path) if path else None
-
-
 USB_KEYS = {
     "serial",
     "projector",
@@ -936,13 +881,29 @@ def open_usb_scanner(url: str, parsed: Any, **kwargs: Any) -> UsbScanner:
     return UsbScanner(url, locate, settings=settings, calibration=calib, timeout_s=timeout_s, **kwargs)
 
 
+def _projector_ports() -> list[dict[str, Any]]:
+    from serial.tools import list_ports
+
+    return [
+        {
+            "backend": "usb-projector",
+            "port": p.device,
+            "serial": p.serial_number,
+            "vid_pid": f"{p.vid:04x}:{p.pid:04x}",
+        }
+        for p in list_ports.comports()
+        if p.vid == U.VID and p.pid == U.PID_PROJECTOR
+    ]
+
+
 def list_units(backend: Any = None) -> list[dict[str, Any]]:
-    """Attached sensor boards (for ``scanner devices``); never raises for an absent backend."""
+    """Attached sensor boards and projector ports (for ``scanner devices``); never raises for an
+    absent backend."""
     out: list[dict[str, Any]] = []
     try:
         devs = find_boards(backend)
     except ScannerError as exc:
-        return [{"backend": "usb", "error": exc.message}]
+        return [{"backend": "usb", "error": exc.message}, *_projector_ports()]
     for d in devs:
         entry: dict[str, Any] = {
             "backend": "usb",
@@ -956,4 +917,4 @@ def list_units(backend: Any = None) -> list[dict[str, Any]]:
         except Exception as exc:
             entry["error"] = f"cannot read the serial number ({exc}): udev rules missing?"
         out.append(entry)
-    return out
+    return out + _projector_ports()
