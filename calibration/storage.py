@@ -34,5 +34,5 @@ def write_to_device(scanner: Any, calib: StereoCalibration) -> StereoCalibration
             f"device calibration read-back differs from what was written "
             f"(id {back.calibration_id} != {calib.calibration_id})"
         )
-    log.info("wrote calibration %s to %s", calib.calibration_id, getattr(scanner, "url", "device"))
+    log.info("wrote calibration %s to %s", calib.calibration_id, scanner.url)
     return back

@@ -6,7 +6,8 @@ speed (``rate`` = sensor frame rate in frames/s, default 120; a 14-frame capture
 14/120 s = 117 ms; ``rate=0`` plays as fast as possible), so the daemon and the benchmarks run
 the same pipeline as with hardware.  ``loop=1`` (default) starts again after the last folder;
 with ``loop=0`` the capture after the last raises a ScannerError with code ``end_of_replay``.
-``calibration=PATH`` overrides the folders' calibration.yaml.  Device timestamps are
+``calibration=PATH`` overrides the folders' calibration.yaml; ``timeout=S`` (s, default 5) bounds
+a capture as on hardware.  Device timestamps are
 synthesised from the host clock at the replay rate (us).
 """
 
@@ -19,7 +20,7 @@ from typing import Any
 
 from scanner.calib import StereoCalibration, load_calibration
 from scanner.capture import Capture, read_capture
-from scanner.device import DeviceInfo, Scanner
+from scanner.device import DeviceInfo, Scanner, ScanResult
 from scanner.errors import CalibrationError, CaptureFormatError, ParameterError, ScannerError
 from scanner.patterns import Sequence
 from scanner.registry import DeviceURL
@@ -105,6 +106,15 @@ class ReplayScanner(Scanner):
                      "device_timestamps_us": [t0_us + round(i * period_us) for i in range(n)]})
         return Capture(src.sequence, src.left, src.right, src.calibration, src.bit_depth, meta)
 
+    def _scan(self, *, timeout_s: float) -> ScanResult:
+        """As every backend: the device timestamps (us) and the sequence's device duration (ms)."""
+        result = super()._scan(timeout_s=timeout_s)
+        ts = [int(t) for t in result.capture.metadata.get("device_timestamps_us", [])]
+        result.device_timestamps_us = ts
+        if ts and self.rate_hz > 0:
+            result.timings_ms["device_sequence"] = (ts[-1] - ts[0]) / 1e3 + 1e3 / self.rate_hz
+        return result
+
     def _status(self) -> dict[str, Any]:
         return {"url": self.url, "backend": self.backend, "played": self.played,
                 "captures": len(self.captures), "rate_hz": self.rate_hz}
@@ -112,12 +122,13 @@ class ReplayScanner(Scanner):
 
 def open_replay_scanner(url: str, parsed: DeviceURL, **kwargs: Any) -> ReplayScanner:
     """Registry opener for ``replay://`` (see module docstring for the parameters)."""
-    parsed.check_keys({"rate", "loop", "calibration"})
+    parsed.check_keys({"rate", "loop", "calibration", "timeout"})
     folders = [Path(p) for p in parsed.location.split(",") if p.strip()]
     if not folders:
         raise ParameterError(f"{url}: name at least one capture folder: replay://DIR[,DIR...]")
     rate = parsed.get_float("rate", 120.0, 0.0, 100000.0, " fps")
     loop = parsed.get_bool("loop", True)
+    kwargs.setdefault("timeout_s", parsed.get_float("timeout", 5.0, 0.1, 600.0, " s"))
     calib = None
     if "calibration" in parsed.params:
         calib = load_calibration(parsed.params["calibration"])
