@@ -1,0 +1,205 @@
+"""Cleanup of a triangulated point map: outliers, grazing views, compaction to a cloud.
+
+Frames and units.  Point maps are float32 (H, W, 3) in mm in the LEFT camera's optical frame,
+indexed by the ORIGINAL left pixel (NaN = no point); ``keep`` masks are bool (H, W).
+Neighbourhood radii are in px, depth tolerances in mm per pixel of distance, view angles as
+cosines.  :func:`compact` emits kept points in row-major pixel order with their pixel
+(u, v) as uint16 px.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from scanner.stereo._common import NCHUNKS
+
+__all__ = ["compact", "reject_grazing", "remove_outliers"]
+
+log = logging.getLogger(__name__)
+
+@njit(cache=True, nogil=True)
+def _outlier_rows(z, r, max_dz, min_support, keep, y0, y1):  # pragma: no cover - numba
+    H, W = z.shape
+    cnt = np.empty(W, np.int32)
+    for y in range(y0, y1):
+        zc = z[y]
+        for x in range(W):
+            cnt[x] = 0
+        for dy in range(-r, r + 1):
+            yy = y + dy
+            if yy < 0 or yy >= H:
+                continue
+            zn = z[yy]
+            for dx in range(-r, r + 1):
+                if dx == 0 and dy == 0:
+                    continue
+                lim = max_dz * max(abs(dx), abs(dy))
+                lo = max(0, -dx)
+                hi = min(W, W - dx)
+                for x in range(lo, hi):
+                    cnt[x] += np.int32(abs(zn[x + dx] - zc[x]) <= lim)  # NaN -> no support
+        for x in range(W):
+            keep[y, x] = (cnt[x] >= min_support) and not np.isnan(zc[x])
+
+
+@njit(cache=True, nogil=True)
+def _outlier_rows_r1(z, max_dz, min_support, keep, y0, y1):  # pragma: no cover - numba
+    """3 x 3 special case (constant loops vectorise)."""
+    H, W = z.shape
+    for y in range(y0, y1):
+        for x in range(W):
+            keep[y, x] = False
+        if y < 1 or y >= H - 1:
+            continue
+        for x in range(1, W - 1):
+            c = z[y, x]
+            n = 0
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    n += np.int32(abs(z[y + dy, x + dx] - c) <= max_dz)
+            keep[y, x] = (n - 1) >= min_support  # the centre itself always agrees (if not NaN)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _outlier_kernel(z, r, max_dz, min_support, keep):  # pragma: no cover - numba
+    H = z.shape[0]
+    for c in prange(NCHUNKS):
+        if r == 1:
+            _outlier_rows_r1(z, max_dz, min_support, keep, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+        else:
+            _outlier_rows(z, r, max_dz, min_support, keep, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _diff(pts, y0, x0, y1, x1, y2, x2, out):  # pragma: no cover - numba
+    """out = p(y1, x1) - p(y2, x2) with fallbacks to the centre (y0, x0); False if impossible."""
+    H, W = pts.shape[0], pts.shape[1]
+    a_ok = 0 <= y1 < H and 0 <= x1 < W and not math.isnan(pts[y1, x1, 2])
+    b_ok = 0 <= y2 < H and 0 <= x2 < W and not math.isnan(pts[y2, x2, 2])
+    if a_ok and b_ok:
+        for k in range(3):
+            out[k] = pts[y1, x1, k] - pts[y2, x2, k]
+    elif a_ok:
+        for k in range(3):
+            out[k] = pts[y1, x1, k] - pts[y0, x0, k]
+    elif b_ok:
+        for k in range(3):
+            out[k] = pts[y0, x0, k] - pts[y2, x2, k]
+    else:
+        return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _grazing_rows(pts, keep, cr, min_cos, cos_out, y0, y1):  # pragma: no cover - numba
+    W = pts.shape[1]
+    du = np.empty(3)
+    dv = np.empty(3)
+    for y in range(y0, y1):
+        for x in range(W):
+            cos_out[y, x] = 1.0
+            if not keep[y, x]:
+                continue
+            if not (_diff(pts, y, x, y, x + 1, y, x - 1, du) and _diff(pts, y, x, y + 1, x, y - 1, x, dv)):
+                continue
+            nx = du[1] * dv[2] - du[2] * dv[1]
+            ny = du[2] * dv[0] - du[0] * dv[2]
+            nz = du[0] * dv[1] - du[1] * dv[0]
+            nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+            if nn == 0.0:
+                continue
+            px = pts[y, x, 0]
+            py = pts[y, x, 1]
+            pz = pts[y, x, 2]
+            lp = math.sqrt(px * px + py * py + pz * pz)
+            c1 = abs(nx * px + ny * py + nz * pz) / (nn * lp)
+            qx = px - cr[0]
+            qy = py - cr[1]
+            qz = pz - cr[2]
+            lq = math.sqrt(qx * qx + qy * qy + qz * qz)
+            c2 = abs(nx * qx + ny * qy + nz * qz) / (nn * lq)
+            c = min(c1, c2)
+            cos_out[y, x] = c
+            if c < min_cos:
+                keep[y, x] = False
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _grazing_kernel(pts, keep, cr, min_cos, cos_out):  # pragma: no cover - numba
+    H = pts.shape[0]
+    for c in prange(NCHUNKS):
+        _grazing_rows(pts, keep, cr, min_cos, cos_out, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+
+def reject_grazing(pts: np.ndarray, keep: np.ndarray, right_centre_mm: np.ndarray,
+                   min_cos: float) -> np.ndarray:
+    """Drop (in ``keep``, in place) points seen at grazing angles by either camera.
+
+    The surface normal comes from the point map's central differences (one-sided next to
+    holes); a point whose normal makes a cosine below ``min_cos`` with the viewing ray of the
+    left camera or of the right camera (centre ``right_centre_mm``, left frame) is dropped:
+    there the pixel footprint is huge and blur mixes phases, so errors are large.
+    Returns the smaller cosine per pixel (1 where not computed).
+    """
+    cos_out = np.empty(keep.shape, np.float32)
+    _grazing_kernel(pts, keep, np.ascontiguousarray(right_centre_mm, np.float64), float(min_cos), cos_out)
+    return cos_out
+
+
+@njit(cache=True, nogil=True)
+def _compact_kernel(pts, keep, mod, mod_scale, resid, lr_tol, inten, vcos, cos_scale, out_pts, out_conf,
+                    out_int, out_pix):  # pragma: no cover - numba
+    H, W = keep.shape
+    m = 0
+    for y in range(H):
+        for x in range(W):
+            if not keep[y, x]:
+                pts[y, x, 0] = np.nan
+                pts[y, x, 1] = np.nan
+                pts[y, x, 2] = np.nan
+                continue
+            out_pts[m, 0] = pts[y, x, 0]
+            out_pts[m, 1] = pts[y, x, 1]
+            out_pts[m, 2] = pts[y, x, 2]
+            q = min(mod[y, x] / mod_scale, 1.0)
+            rr = resid[y, x] / lr_tol
+            g = min(vcos[y, x] / cos_scale, 1.0)
+            out_conf[m] = q * g * math.exp(-rr * rr)
+            out_int[m] = min(max(inten[y, x], 0.0), 1.0)
+            out_pix[m, 0] = x
+            out_pix[m, 1] = y
+            m += 1
+    return m
+
+
+def compact(pts: np.ndarray, keep: np.ndarray, modulation: np.ndarray, mod_scale: float,
+            resid: np.ndarray, lr_tol: float, intensity: np.ndarray, view_cos: np.ndarray,
+            cos_scale: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Kept points in row-major pixel order: (points (M, 3), confidence, intensity, pixel (M, 2)).
+
+    Confidence = min(1, modulation / mod_scale) * min(1, view_cos / cos_scale)
+    * exp(-(LR residual / lr_tol)^2).  ``pts`` is
+    updated in place to NaN where not kept (so it is the cloud's per-pixel map).
+    """
+    n = int(np.count_nonzero(keep))
+    P = np.empty((n, 3), np.float32)
+    C = np.empty(n, np.float32)
+    I = np.empty(n, np.float32)
+    X = np.empty((n, 2), np.uint16)
+    m = _compact_kernel(pts, keep, modulation, float(mod_scale), resid, float(max(lr_tol, 1e-6)),
+                        intensity, view_cos, float(cos_scale), P, C, I, X)
+    assert m == n
+    return P, C, I, X
+
+
+def remove_outliers(pts: np.ndarray, radius: int, max_dz_mm: float, min_support: int) -> np.ndarray:
+    """Mask of points with at least ``min_support`` neighbours (within ``radius`` px) whose depth
+    differs by at most ``max_dz_mm`` per pixel of distance."""
+    keep = np.empty(pts.shape[:2], np.bool_)
+    z = np.ascontiguousarray(pts[..., 2])
+    _outlier_kernel(z, int(radius), float(max_dz_mm), int(min_support), keep)
+    return keep

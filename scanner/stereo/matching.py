@@ -1,0 +1,276 @@
+"""Sub-pixel phase matching along rectified rows (left -> right and right -> left).
+
+Frames and units.  Left pixels are indexed on the ORIGINAL (distorted) left grid; each has an
+exact rectified position ``(ur, vr)`` (px, :attr:`Rectification.left_u` / ``left_v``).  The
+right (and, for the consistency check, the left) unwrapped phase (rad, float32, NaN = invalid)
+is given on its rectified grid (:func:`scanner.stereo.rectify.remap_phase`).  Disparity
+``d = (u1 - cx1) - (u2 - cx2)`` (px, rectified frame); ``dmin`` / ``dmax`` bound it, ``gmax``
+(rad per px) is the largest phase step accepted between neighbouring samples.
+
+:func:`match_left` - for each left pixel, on the right rectified image at height ``vr``
+(bilinear between rows) the sub-pixel ``xr`` where the phase crosses the left phase, found by
+walking from the neighbour's disparity (phase is monotonic along a row on smooth surfaces) or,
+failing that, through the row's phase index (:func:`phase_index`).  :func:`match_rows` - the
+right rectified pixels matched back into the left rectified phase (disparity per right pixel),
+for the left-right consistency check in :func:`scanner.stereo.triangulate.triangulate`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from scanner.stereo._common import NCHUNKS, _check_map
+from scanner.stereo.rectify import Rectification
+
+__all__ = ["EDGE_PX", "match_left", "match_rows", "phase_index"]
+
+log = logging.getLogger(__name__)
+
+#: how far (px) the matcher may extrapolate the phase past the last valid sample of a row
+EDGE_PX = 1.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _rowval(Rm, j0, t, x):  # pragma: no cover - numba
+    a = Rm[j0, x]
+    if t == 0.0:
+        return a
+    b = Rm[j0 + 1, x]
+    return a + (b - a) * t
+
+
+@njit(cache=True, nogil=True)
+def _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax, edge):  # pragma: no cover - numba
+    """At the edge of valid data (one of a = R[i], b = R[i+1] is NaN) extrapolate the phase
+    linearly by at most ``edge`` px (default EDGE_PX) from the last two valid samples
+    (silhouettes: the outermost right pixels are lost to the 2 x 2 remap, and a grazing strip
+    of the left image maps there)."""
+    if not math.isnan(a) and math.isnan(b) and p > a and i - 1 >= lo:
+        a0 = _rowval(Rm, j0, t, i - 1)
+        g = a - a0
+        if g > 0.0 and g <= gmax:
+            f = (p - a) / g
+            if f <= edge:
+                return i + f
+    elif math.isnan(a) and not math.isnan(b) and p < b and i + 2 <= hi:
+        b1 = _rowval(Rm, j0, t, i + 2)
+        g = b1 - b
+        if g > 0.0 and g <= gmax:
+            f = (b - p) / g
+            if f <= edge:
+                return i + 1 - f
+    return -1.0
+
+
+@njit(cache=True, nogil=True)
+def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk, edge):  # pragma: no cover - numba
+    """Walk from column i along the (row-interpolated) phase to the bracket holding p."""
+    if i < lo:
+        i = lo
+    if i >= hi:
+        i = hi - 1
+    a = _rowval(Rm, j0, t, i)
+    b = _rowval(Rm, j0, t, i + 1)
+    for _ in range(max_walk):
+        if math.isnan(a) or math.isnan(b):
+            return _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax, edge)
+        if a <= p and p <= b:
+            if b - a <= gmax and b > a:
+                return i + (p - a) / (b - a)
+            return -1.0
+        if p < a:
+            if i <= lo:
+                return -1.0
+            i -= 1
+            b = a
+            a = _rowval(Rm, j0, t, i)
+        else:
+            if i + 1 >= hi:
+                return -1.0
+            i += 1
+            a = b
+            b = _rowval(Rm, j0, t, i + 1)
+    return -1.0
+
+
+@njit(cache=True, nogil=True)
+def _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk, edge):  # pragma: no cover
+    """Sub-pixel x in [xlo, xhi) where the (row-interpolated) phase crosses p; -1 if none.
+
+    First a short walk from the guess ``xg`` (the neighbour's disparity; skipped when
+    ``max_walk`` is 0), then a walk from the row's phase index ``T`` (first column of a
+    monotonic bracket covering each phase bin of width ``binw`` above ``p0``)."""
+    Wr = Rm.shape[1]
+    lo = max(xlo, 0)
+    hi = min(xhi, Wr - 1)
+    if hi <= lo:
+        return -1.0
+    if max_walk > 0:
+        xs = _walk(Rm, j0, t, p, math.floor(xg), lo, hi, gmax, max_walk, edge)
+        if xs >= 0.0:
+            return xs
+    nb = T.shape[1]
+    kb = int((p - p0) / binw)
+    if kb < 0 or kb >= nb:
+        return -1.0
+    start = T[j0, kb]
+    if start < 0 and kb + 1 < nb:
+        start = T[j0, kb + 1]
+    if start < 0:
+        return -1.0
+    if start < lo or start >= hi:
+        return -1.0
+    return _walk(Rm, j0, t, p, start, lo, hi, gmax, 12, edge)
+
+
+@njit(cache=True, nogil=True)
+def _table_rows(Rm, p0, binw, gmax, T, y0, y1):  # pragma: no cover - numba
+    Wr = Rm.shape[1]
+    nb = T.shape[1]
+    for y in range(y0, y1):
+        for k in range(nb):
+            T[y, k] = -1
+        row = Rm[y]
+        for x in range(Wr - 1):
+            a = row[x]
+            b = row[x + 1]
+            if not (b > a and b - a <= gmax):  # NaN -> false
+                continue
+            k0 = max(math.ceil((a - p0) / binw), 0)
+            k1 = min(math.floor((b - p0) / binw), nb - 1)
+            for k in range(k0, k1 + 1):
+                if T[y, k] < 0:
+                    T[y, k] = x
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _table_kernel(Rm, p0, binw, gmax, T):  # pragma: no cover - numba
+    H = Rm.shape[0]
+    for c in prange(NCHUNKS):
+        _table_rows(Rm, p0, binw, gmax, T, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+
+def phase_index(rect_phase: np.ndarray, gmax: float, binw: float) -> tuple[np.ndarray, float]:
+    """Per rectified row, the first column of a monotonic bracket covering each phase bin.
+
+    Returns (table int32 (rows, bins), phase of bin 0).  Lets the matcher jump straight to a
+    phase instead of scanning the row (O(1) per pixel, also for pixels with no match).
+    """
+    finite = rect_phase[np.isfinite(rect_phase)]
+    if finite.size == 0:
+        return np.full((rect_phase.shape[0], 1), -1, np.int32), 0.0
+    p0 = float(finite.min())
+    nb = int((float(finite.max()) - p0) / binw) + 2
+    T = np.empty((rect_phase.shape[0], nb), np.int32)
+    _table_kernel(rect_phase, p0, float(binw), float(gmax), T)
+    return T, p0
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _match_left_kernel(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge,
+                       xr_out):  # pragma: no cover
+    H = phase.shape[0]
+    for c in prange(NCHUNKS):
+        _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, xr_out,
+                         c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+
+@njit(cache=True, nogil=True)
+def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, xr_out,
+                     y0, y1):  # pragma: no cover
+    W = phase.shape[1]
+    Hr = Rm.shape[0]
+    for y in range(y0, y1):
+        have = False
+        dprev = 0.5 * (dmin + dmax)
+        for x in range(W):
+            xr_out[y, x] = np.nan
+            p = phase[y, x]
+            if math.isnan(p):
+                continue
+            ur = lu[y, x]
+            vr = lv[y, x]
+            j0 = math.floor(vr)
+            t = vr - j0
+            if j0 < 0 or j0 + 1 >= Hr:
+                continue
+            # right x = ur - cxo - d, cxo = cx1 - cx2
+            base = ur - cxo
+            xlo = math.floor(base - dmax)
+            xhi = math.ceil(base - dmin) + 1
+            xg = base - dprev
+            xs = _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk if have else 0, edge)
+            if xs < 0.0:
+                have = False
+                continue
+            xr_out[y, x] = xs
+            dprev = base - xs
+            have = True
+
+
+def match_left(phase_left: np.ndarray, rect: Rectification, right_rect_phase: np.ndarray,
+               dmin: float, dmax: float, gmax: float, max_walk: int = 6,
+               edge_px: float = EDGE_PX) -> np.ndarray:
+    """Right rectified x (float32 (H, W), NaN where unmatched) for every left pixel.
+
+    ``edge_px``: how far (px) the phase may be extrapolated past the last valid right sample."""
+    _check_map("phase_left", phase_left)
+    _check_map("right_rect_phase", right_rect_phase)
+    out = np.empty(phase_left.shape, np.float32)
+    binw = 0.5 * gmax
+    T, p0 = phase_index(right_rect_phase, gmax, binw)
+    _match_left_kernel(phase_left, rect.left_u, rect.left_v, right_rect_phase, T, p0, binw, float(dmin),
+                       float(dmax), float(rect.cx1 - rect.cx2), float(gmax), int(max_walk),
+                       float(edge_px), out)
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _match_rows_kernel(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, d_out):  # pragma: no cover
+    Hr = Rm.shape[0]
+    for c in prange(NCHUNKS):
+        _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, d_out,
+                         c * Hr // NCHUNKS, (c + 1) * Hr // NCHUNKS)
+
+
+@njit(cache=True, nogil=True)
+def _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, d_out, y0,
+                     y1):  # pragma: no cover
+    Wr = Rm.shape[1]
+    for y in range(y0, y1):
+        have = False
+        dprev = 0.0
+        for x in range(Wr):
+            d_out[y, x] = np.nan
+            p = Rm[y, x]
+            if math.isnan(p):
+                continue
+            base = x + cxo  # left rectified x = x + cxo + d
+            xlo = math.floor(base + dmin)
+            xhi = math.ceil(base + dmax) + 1
+            xg = base + dprev
+            xs = _find_crossing(Lm, T, p0, binw, y, 0.0, p, xg, xlo, xhi, gmax, max_walk if have else 0, edge)
+            if xs < 0.0:
+                have = False
+                continue
+            d_out[y, x] = xs - base
+            dprev = xs - base
+            have = True
+
+
+def match_rows(right_rect: np.ndarray, left_rect: np.ndarray, rect: Rectification, dmin: float,
+               dmax: float, gmax: float, max_walk: int = 6, edge_px: float = EDGE_PX) -> np.ndarray:
+    """Disparity (px, float32 on the right rectified grid, NaN unmatched) right -> left."""
+    _check_map("right_rect", right_rect)
+    _check_map("left_rect", left_rect)
+    out = np.empty(right_rect.shape, np.float32)
+    binw = 0.5 * gmax
+    T, p0 = phase_index(left_rect, gmax, binw)
+    _match_rows_kernel(right_rect, left_rect, T, p0, binw, float(dmin), float(dmax),
+                       float(rect.cx1 - rect.cx2),
+                       float(gmax), int(max_walk), float(edge_px), out)
+    return out

@@ -1,0 +1,338 @@
+"""Edge-aware smoothing of unwrapped phase in the pixel domain, before matching.
+
+Units and frames.  Input and output are unwrapped phase maps in rad, float32 (H, W) on a
+camera's ORIGINAL (distorted) pixel grid, NaN = invalid; the filters never average across an
+invalid pixel or a phase jump.  Radii and window sizes are in px (taps); ``tau_rad`` is the
+largest accepted phase step in rad per pixel of distance, ``kappa_rad`` the curvature / kink
+gate in rad.
+
+* :func:`smooth_phase_sg` (default, ``smooth_filter="sg"``) - separable quadratic
+  Savitzky-Golay fit over the largest clean symmetric window; exact on locally cubic phase, so
+  curved surfaces are not biased.  :func:`sg_coefficients` gives its tap weights.
+* :func:`smooth_phase` (``smooth_filter="box"``) - the former separable box filter that only
+  averages full, jump-free windows (symmetric windows keep it unbiased on linear ramps).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from numba import njit, prange
+
+from scanner.stereo._common import NCHUNKS, _check_map
+
+__all__ = ["sg_coefficients", "smooth_phase", "smooth_phase_sg"]
+
+log = logging.getLogger(__name__)
+
+@njit(cache=True, nogil=True)
+def _smooth_h_rows(phase, r, tau, kappa, out, y0, y1):  # pragma: no cover - numba
+    _H, W = phase.shape
+    n = 2 * r + 1
+    s = np.empty(W, np.float32)
+    s1 = np.empty(W, np.float32)
+    bad = np.empty(W, np.bool_)
+    bad1 = np.empty(W, np.bool_)
+    for y in range(y0, y1):
+        row = phase[y]
+        for x in range(W):
+            s[x] = 0.0
+            s1[x] = 0.0
+            bad[x] = x < r or x >= W - r
+            bad1[x] = x < 1 or x >= W - 1
+        for k in range(-r, r + 1):
+            lim = tau * abs(k)
+            lo = max(0, -k)
+            hi = min(W, W - k)
+            for x in range(lo, hi):
+                q = row[x + k]
+                b = not (abs(q - row[x]) <= lim)  # NaN compares false -> bad
+                s[x] += q
+                bad[x] |= b
+                if k >= -1 and k <= 1:
+                    s1[x] += q
+                    bad1[x] |= b
+        o = out[y]
+        for x in range(W):
+            m1 = s1[x] / 3.0
+            if not bad[x] and abs(s[x] / n - m1) <= kappa:
+                o[x] = s[x] / n
+            elif not bad1[x]:
+                o[x] = m1
+            else:
+                o[x] = np.nan
+
+
+@njit(cache=True, nogil=True)
+def _smooth_v_rows(phase, hs, r, tau, kappa, out, y0, y1):  # pragma: no cover - numba
+    H, W = phase.shape
+    n = 2 * r + 1
+    s = np.empty(W, np.float32)
+    s1 = np.empty(W, np.float32)
+    bad = np.empty(W, np.bool_)
+    bad1 = np.empty(W, np.bool_)
+    for y in range(y0, y1):
+        h = hs[y]
+        for x in range(W):
+            s[x] = 0.0
+            s1[x] = 0.0
+            bad[x] = y < r or y >= H - r
+            bad1[x] = y < 1 or y >= H - 1
+        for k in range(-r, r + 1):
+            yy = y + k
+            if yy < 0 or yy >= H:
+                continue
+            lim = tau * abs(k)
+            q = hs[yy]
+            for x in range(W):
+                b = not (abs(q[x] - h[x]) <= lim)
+                s[x] += q[x]
+                bad[x] |= b
+                if k >= -1 and k <= 1:
+                    s1[x] += q[x]
+                    bad1[x] |= b
+        o = out[y]
+        p = phase[y]
+        for x in range(W):
+            m1 = s1[x] / 3.0
+            # full clean window with little curvature -> 2D mean; else the 3-mean; else the
+            # horizontal mean; else the raw value (every choice is a symmetric average)
+            if not bad[x] and abs(s[x] / n - m1) <= kappa:
+                o[x] = s[x] / n
+            elif not bad1[x]:
+                o[x] = m1
+            elif not np.isnan(h[x]):
+                o[x] = h[x]
+            else:
+                o[x] = p[x]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pick5(q0, q1, c, q3, q4, tau, kappa, nanv):  # pragma: no cover - numba
+    """5-tap clean-window choice of the r = 2 filter (see :func:`smooth_phase`)."""
+    ok1 = abs(q1 - c) <= tau and abs(q3 - c) <= tau
+    ok2 = ok1 and abs(q0 - c) <= 2 * tau and abs(q4 - c) <= 2 * tau
+    m1 = (q1 + c + q3) * np.float32(1.0 / 3.0)
+    m2 = (q0 + q1 + c + q3 + q4) * np.float32(0.2)
+    if ok2 and abs(m2 - m1) <= kappa:
+        return m2
+    if ok1:
+        return m1
+    return nanv
+
+
+@njit(cache=True, nogil=True)
+def _smooth_h_rows_r2(phase, tau, kappa, out, y0, y1):  # pragma: no cover - numba
+    W = phase.shape[1]
+    nan = np.float32(np.nan)
+    for y in range(y0, y1):
+        row = phase[y]
+        o = out[y]
+        o[0] = nan
+        o[1] = nan
+        o[W - 2] = nan
+        o[W - 1] = nan
+        for x in range(2, W - 2):
+            c = row[x]
+            if c != c:
+                o[x] = nan
+                continue
+            o[x] = _pick5(row[x - 2], row[x - 1], c, row[x + 1], row[x + 2], tau, kappa, nan)
+
+
+@njit(cache=True, nogil=True)
+def _smooth_v_rows_r2(phase, hs, tau, kappa, out, y0, y1):  # pragma: no cover - numba
+    H, W = phase.shape
+    for y in range(y0, y1):
+        o = out[y]
+        p = phase[y]
+        h = hs[y]
+        if y < 2 or y >= H - 2:
+            for x in range(W):
+                o[x] = h[x] if h[x] == h[x] else p[x]
+            continue
+        a = hs[y - 2]
+        b = hs[y - 1]
+        d = hs[y + 1]
+        e = hs[y + 2]
+        for x in range(W):
+            c = h[x]
+            if c != c:
+                o[x] = p[x]  # horizontal window not clean: raw value (NaN stays NaN)
+                continue
+            o[x] = _pick5(a[x], b[x], c, d[x], e[x], tau, kappa, c)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _smooth_par(phase, r, tau, kappa, hs, out, nchunks):  # pragma: no cover - numba
+    H = phase.shape[0]
+    for c in prange(nchunks):
+        if r == 2:
+            _smooth_h_rows_r2(phase, tau, kappa, hs, c * H // nchunks, (c + 1) * H // nchunks)
+        else:
+            _smooth_h_rows(phase, r, tau, kappa, hs, c * H // nchunks, (c + 1) * H // nchunks)
+    for c in prange(nchunks):
+        if r == 2:
+            _smooth_v_rows_r2(phase, hs, tau, kappa, out, c * H // nchunks, (c + 1) * H // nchunks)
+        else:
+            _smooth_v_rows(phase, hs, r, tau, kappa, out, c * H // nchunks, (c + 1) * H // nchunks)
+
+
+def smooth_phase(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
+                 kappa_rad: float = 1e9) -> np.ndarray:
+    """Separable box filter of unwrapped phase over clean (valid, jump-free), nearly linear windows.
+
+    Each pass (horizontal, then vertical) uses the (2r+1) mean where the window is clean and
+    differs from the 3-mean by at most ``kappa_rad`` (i.e. the phase is close to linear there:
+    for a quadratic the difference is (r(r+1) - 2) / 6 times the second difference, so this
+    bounds the filter's bias on curved surfaces and silhouettes), else the 3-mean, else the
+    raw value.  Every output is a symmetric average, unbiased on locally linear phase.
+    ``tau_rad``: largest phase step (rad per pixel of distance) accepted inside a window.
+    ``phase``: float32 (H, W), NaN = invalid.
+    """
+    _check_map("phase", phase)
+    if radius <= 0:
+        return phase
+    hs = np.empty_like(phase)
+    out = np.empty_like(phase)
+    _smooth_par(phase, int(radius), float(tau_rad), float(kappa_rad), hs, out, NCHUNKS)
+    return out
+
+
+def sg_coefficients(max_radius: int) -> np.ndarray:
+    """Quadratic (= cubic, the window being symmetric) Savitzky-Golay smoothing weights.
+
+    Row ``m`` holds the weights of the taps ``k = 0..m`` of the (2m+1)-tap least-squares
+    quadratic fit evaluated at its centre (``w_-k = w_k``); row 1 is the 3-mean (a quadratic
+    through 3 points would be the identity), row 0 the identity.  float32 (R+1, R+1).
+    """
+    R = int(max_radius)
+    c = np.zeros((R + 1, R + 1), np.float64)
+    c[0, 0] = 1.0
+    if R >= 1:
+        c[1, :2] = 1.0 / 3.0
+    for m in range(2, R + 1):
+        k = np.arange(m + 1, dtype=np.float64)
+        den = (2 * m + 1) * (4 * m * m + 4 * m - 3)
+        c[m, : m + 1] = (3.0 * (3 * m * m + 3 * m - 1) - 15.0 * k * k) / den
+    return c.astype(np.float32)
+
+
+def _sg_ab(max_radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """``A_m, B_m`` (float32, m = 0..R) with the SG tap weight ``w_k = A_m - B_m k^2`` (k >= 1)."""
+    R = int(max_radius)
+    A = np.zeros(R + 1, np.float32)
+    B = np.zeros(R + 1, np.float32)
+    if R >= 1:
+        A[1] = 1.0 / 3.0
+    for m in range(2, R + 1):
+        den = (2 * m + 1) * (4 * m * m + 4 * m - 3)
+        A[m] = 3.0 * (3 * m * m + 3 * m - 1) / den
+        B[m] = 15.0 / den
+    return A, B
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sg_value(acc1, acc, m, kappa):  # pragma: no cover - numba
+    """The SG offset ``acc`` unless the window is >= 5 taps and it differs from the 3-mean
+    offset ``acc1 / 3`` by more than ``kappa`` (a kink, not a smooth curve), then the 3-mean."""
+    m3 = acc1 * np.float32(1.0 / 3.0)
+    if m >= 2 and abs(acc - m3) > kappa:
+        return m3
+    return acc
+
+
+@njit(cache=True, nogil=True)
+def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numba
+    """Horizontal SG pass (see :func:`smooth_phase_sg`): the window grows one tap per side
+    while both new steps are <= tau (NaN fails); weights ``A_m - B_m k^2`` (k >= 1)."""
+    W = phase.shape[1]
+    for y in range(y0, y1):
+        row = phase[y]
+        o = out[y]
+        for x in range(W):
+            c = row[x]
+            if c != c:
+                o[x] = c
+                continue
+            m = 0
+            s0 = np.float32(0.0)
+            s2 = np.float32(0.0)
+            acc1 = np.float32(0.0)
+            while m < R and x - m - 1 >= 0 and x + m + 1 < W:
+                a = row[x - m - 1]
+                b = row[x + m + 1]
+                if not (abs(a - row[x - m]) <= tau and abs(b - row[x + m]) <= tau):
+                    break
+                m += 1
+                d = (a - c) + (b - c)
+                s0 += d
+                s2 += np.float32(m * m) * d
+                if m == 1:
+                    acc1 = d
+            o[x] = c + _sg_value(acc1, A[m] * s0 - B[m] * s2, m, kappa)
+
+
+@njit(cache=True, nogil=True)
+def _sg_v_rows(hs, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numba
+    """Vertical SG pass over the horizontal result ``hs`` (same rules)."""
+    H, W = hs.shape
+    for y in range(y0, y1):
+        o = out[y]
+        h = hs[y]
+        for x in range(W):
+            c = h[x]
+            if c != c:
+                o[x] = c
+                continue
+            m = 0
+            s0 = np.float32(0.0)
+            s2 = np.float32(0.0)
+            acc1 = np.float32(0.0)
+            while m < R and y - m - 1 >= 0 and y + m + 1 < H:
+                a = hs[y - m - 1, x]
+                b = hs[y + m + 1, x]
+                if not (abs(a - hs[y - m, x]) <= tau and abs(b - hs[y + m, x]) <= tau):
+                    break
+                m += 1
+                d = (a - c) + (b - c)
+                s0 += d
+                s2 += np.float32(m * m) * d
+                if m == 1:
+                    acc1 = d
+            o[x] = c + _sg_value(acc1, A[m] * s0 - B[m] * s2, m, kappa)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _sg_par(phase, R, tau, kappa, A, B, hs, out, nchunks):  # pragma: no cover - numba
+    H = phase.shape[0]
+    for c in prange(nchunks):
+        _sg_h_rows(phase, R, tau, kappa, A, B, hs, c * H // nchunks, (c + 1) * H // nchunks)
+    for c in prange(nchunks):
+        _sg_v_rows(hs, R, tau, kappa, A, B, out, c * H // nchunks, (c + 1) * H // nchunks)
+
+
+def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
+                    kappa_rad: float = 1e9) -> np.ndarray:
+    """Separable quadratic Savitzky-Golay filter of unwrapped phase over clean windows.
+
+    Each pass (horizontal, then vertical) fits a quadratic by least squares to the largest
+    symmetric window of at most ``2 radius + 1`` taps that is valid and jump-free (every step
+    between neighbours <= ``tau_rad``) and takes its centre value; a 3-tap window gives the
+    3-mean, none the raw value.  Exact on phase that is locally a cubic in each axis, so a
+    curved surface is not pulled inward or outward (a box mean is biased by
+    ``Phi_xx * r (r + 1) / 6``).  Noise (std per axis): an 11-tap fit passes 0.46 of white
+    noise (a 5-tap box 0.45), 17 taps 0.36, so 17 x 17 is 1.5x quieter than the 5 x 5 box
+    without its curvature bias.  Kink gate: where a (>= 5-tap) fit differs from the 3-mean by
+    more than ``kappa_rad`` (a crease or a mixed-pixel strip at a silhouette, where a smooth fit
+    would spread the error), the 3-mean is used.  ``phase``: float32 (H, W), NaN = invalid.
+    """
+    _check_map("phase", phase)
+    if radius <= 0:
+        return phase
+    A, B = _sg_ab(int(radius))
+    hs = np.empty_like(phase)
+    out = np.empty_like(phase)
+    _sg_par(phase, int(radius), float(tau_rad), float(kappa_rad), A, B, hs, out, NCHUNKS)
+    return out

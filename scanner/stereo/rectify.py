@@ -1,0 +1,176 @@
+"""Stereo rectification geometry and the edge-aware resampling of phase onto rectified grids.
+
+Frames and units.  The calibration maps the left camera to the right one with
+``x_right = R x_left + T`` (mm).  :class:`Rectification` rotates the left camera by ``R1``
+(left optical frame -> rectified frame) and the right one by ``R2`` into a common frame whose
+rows are epipolar lines; it is used for *searching* only.  Rectified pixel coordinates (px)
+are those of ideal pinhole cameras with shared focal length ``f`` (px) and row centre ``cy``
+(px); ``cx1`` / ``cx2`` (px) are the two column centres.  Original pixel coordinates are the
+distorted camera pixels (OpenCV convention: pixel centres at integers).
+:func:`remap_phase` resamples unwrapped phase (rad, float32, NaN = invalid) from original
+pixels onto a rectified grid.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from scanner.calib import StereoCalibration
+from scanner.errors import CalibrationError, ParameterError
+from scanner.stereo._common import NCHUNKS, _check_map
+
+__all__ = ["Rectification", "remap_phase"]
+
+log = logging.getLogger(__name__)
+
+_CRIT = (3, 200, 1e-12)  # cv2.TERM_CRITERIA_COUNT | EPS
+
+
+def _undistort(pts: np.ndarray, K: np.ndarray, D: np.ndarray, R: np.ndarray | None = None,
+               P: np.ndarray | None = None) -> np.ndarray:
+    """``cv2.undistortPoints`` of (..., 2) pixel coordinates (px), same shape out (float64)."""
+    import cv2
+
+    src = np.ascontiguousarray(pts.reshape(-1, 1, 2), np.float64)
+    out = cv2.undistortPoints(src, K, D, None, R, P, _CRIT)
+    return out.reshape(pts.shape)
+
+
+@dataclass
+class Rectification:
+    """Rectification of a stereo calibration (computed once per calibration).
+
+    Rectified cameras share focal length ``f`` (px) and row centre ``cy``; ``cx1`` / ``cx2``
+    are chosen so each rectified image holds its whole original image.  Disparity
+    ``d = (u1 - cx1) - (u2 - cx2) = f * baseline / Z_rect``.
+
+    ``left_u`` / ``left_v``: (H, W) float64 rectified position of every original left pixel;
+    ``right_map_x`` / ``right_map_y`` (and ``left_map_*``): float32 maps from the rectified grids
+    to original pixel coordinates (``cv2.initUndistortRectifyMap``); ``R1``: left camera ->
+    rectified frame rotation.
+    """
+
+    image_size: tuple[int, int]
+    R1: np.ndarray
+    R2: np.ndarray
+    f: float
+    cy: float
+    cx1: float
+    cx2: float
+    baseline_mm: float
+    rect_size_left: tuple[int, int]
+    rect_size_right: tuple[int, int]
+    left_u: np.ndarray
+    left_v: np.ndarray
+    left_map_x: np.ndarray
+    left_map_y: np.ndarray
+    right_map_x: np.ndarray
+    right_map_y: np.ndarray
+
+    @classmethod
+    def from_calibration(cls, calib: StereoCalibration, *, margin_px: int = 2) -> Rectification:
+        import cv2
+
+        W, H = calib.image_size
+        R1, R2, P1, P2, _Q, _r1, _r2 = cv2.stereoRectify(
+            calib.K1, calib.D1, calib.K2, calib.D2, (W, H), calib.R, calib.T.reshape(3, 1),
+            flags=0, alpha=-1)
+        f = float(P1[0, 0])
+        if not (math.isfinite(f) and f > 0):
+            raise CalibrationError("stereo rectification failed (focal length not finite)")
+        # rectified frame: right camera centre on the -x... compute baseline from P2
+        tx = float(P2[0, 3]) / float(P2[0, 0])
+        baseline = -tx
+        if abs(abs(baseline) - calib.baseline_mm) > 0.01 * calib.baseline_mm + 1e-6:
+            raise CalibrationError(
+                f"rectification baseline {baseline:.3f} mm disagrees with |T| = {calib.baseline_mm:.3f} mm "
+                "(is the calibration vertical?)")
+        if baseline <= 0:
+            raise CalibrationError("the right camera is not to the right of the left one (T_x >= 0)")
+        # bounding boxes of the originals in rectified coordinates (P with cx = cy = 0)
+        P0 = np.array([[f, 0, 0], [0, f, 0], [0, 0, 1]], np.float64)
+        n = 64
+        us = np.linspace(0, W - 1, n)
+        vs = np.linspace(0, H - 1, n)
+        border = np.concatenate([np.stack([us, np.zeros(n)], 1), np.stack([us, np.full(n, H - 1.0)], 1),
+                                 np.stack([np.zeros(n), vs], 1), np.stack([np.full(n, W - 1.0), vs], 1)])
+        b1 = _undistort(border, calib.K1, calib.D1, R1, P0)
+        b2 = _undistort(border, calib.K2, calib.D2, R2, P0)
+        ymin = math.floor(min(b1[:, 1].min(), b2[:, 1].min())) - margin_px
+        ymax = math.ceil(max(b1[:, 1].max(), b2[:, 1].max())) + margin_px
+        x1min, x1max = math.floor(b1[:, 0].min()) - margin_px, math.ceil(b1[:, 0].max()) + margin_px
+        x2min, x2max = math.floor(b2[:, 0].min()) - margin_px, math.ceil(b2[:, 0].max()) + margin_px
+        cy = -float(ymin)
+        cx1 = -float(x1min)
+        cx2 = -float(x2min)
+        Hr = int(ymax - ymin + 1)
+        W1, W2 = int(x1max - x1min + 1), int(x2max - x2min + 1)
+        if not (0 < Hr <= 4 * H and 0 < W1 <= 4 * W and 0 < W2 <= 4 * W):
+            raise CalibrationError(f"rectified images would be {W1}/{W2}x{Hr} px: calibration implausible")
+        P1n = np.array([[f, 0, cx1, 0], [0, f, cy, 0], [0, 0, 1, 0]], np.float64)
+        P2n = np.array([[f, 0, cx2, 0], [0, f, cy, 0], [0, 0, 1, 0]], np.float64)
+        m1x, m1y = cv2.initUndistortRectifyMap(calib.K1, calib.D1, R1, P1n, (W1, Hr), cv2.CV_32FC1)
+        m2x, m2y = cv2.initUndistortRectifyMap(calib.K2, calib.D2, R2, P2n, (W2, Hr), cv2.CV_32FC1)
+        uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        lr = _undistort(np.stack([uu, vv], -1), calib.K1, calib.D1, R1, P1n[:, :3])
+        return cls((W, H), R1, R2, f, cy, cx1, cx2, baseline, (W1, Hr), (W2, Hr),
+                   np.ascontiguousarray(lr[..., 0]), np.ascontiguousarray(lr[..., 1]),
+                   m1x, m1y, m2x, m2y)
+
+    def disparity_range(self, z_min_mm: float, z_max_mm: float) -> tuple[float, float]:
+        """Disparity (px) for the working range ``[z_min, z_max]`` (mm, rectified depth)."""
+        return self.f * self.baseline_mm / z_max_mm, self.f * self.baseline_mm / z_min_mm
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _remap_kernel(src, mx, my, max_step, out):  # pragma: no cover - numba
+    Hr = mx.shape[0]
+    for c in prange(NCHUNKS):
+        _remap_rows(src, mx, my, max_step, out, c * Hr // NCHUNKS, (c + 1) * Hr // NCHUNKS)
+
+
+@njit(cache=True, nogil=True)
+def _remap_rows(src, mx, my, max_step, out, y0, y1):  # pragma: no cover - numba
+    H, W = src.shape
+    Wr = mx.shape[1]
+    for y in range(y0, y1):
+        for x in range(Wr):
+            sx = mx[y, x]
+            sy = my[y, x]
+            out[y, x] = np.nan
+            if not (sx >= 0.0 and sy >= 0.0 and sx <= W - 1 and sy <= H - 1):
+                continue
+            x0 = min(int(sx), W - 2)
+            y0 = min(int(sy), H - 2)
+            fx = sx - x0
+            fy = sy - y0
+            a = src[y0, x0]
+            b = src[y0, x0 + 1]
+            c = src[y0 + 1, x0]
+            d = src[y0 + 1, x0 + 1]
+            if math.isnan(a) or math.isnan(b) or math.isnan(c) or math.isnan(d):
+                continue
+            lo = min(min(a, b), min(c, d))
+            hi = max(max(a, b), max(c, d))
+            if hi - lo > max_step:
+                continue
+            out[y, x] = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+
+
+def remap_phase(phase: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, max_step_rad: float) -> np.ndarray:
+    """Resample ``phase`` (float32 (H, W), NaN invalid) at ``(map_x, map_y)`` (float32 px).
+
+    Bilinear, but only where all four neighbours are valid and span at most ``max_step_rad``;
+    elsewhere NaN (never a blend across an edge or phase jump).
+    """
+    _check_map("phase", phase)
+    if map_x.shape != map_y.shape or map_x.dtype != np.float32 or map_y.dtype != np.float32:
+        raise ParameterError("maps must be float32 arrays of one shape")
+    out = np.empty(map_x.shape, np.float32)
+    _remap_kernel(phase, map_x, map_y, float(max_step_rad), out)
+    return out

@@ -1,0 +1,174 @@
+"""Triangulation of matched pixels, with the left-right and trinocular (projector) checks.
+
+Frames and units.  Depth comes from disparity (px) in the rectified frame,
+``Z = f * baseline_mm / d`` (mm); the point is put on the left pixel's own viewing ray and
+rotated back into the LEFT camera's optical frame (``R1^T``), in mm, float32.  The output is a
+per-pixel map on the ORIGINAL (distorted) left grid (NaN = no point).  LR residuals are in
+rectified px.  :class:`ProjectorCheck` projects left-frame points (mm) into the projector
+(``x_proj = R x_left + T``, OpenCV lens model) and compares the projector column (projector px,
+``u + 0.5``) with the one the decoded phase (rad) names.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from scanner.calib import StereoCalibration
+from scanner.stereo._common import NCHUNKS
+from scanner.stereo.rectify import Rectification
+
+__all__ = ["ProjectorCheck", "triangulate"]
+
+log = logging.getLogger(__name__)
+
+@njit(cache=True, nogil=True)
+def _project_x(px, py, pz, KP, DP, RP, TP):  # pragma: no cover - numba
+    """Projector coordinate x = u + 0.5 (projector px) of a left-frame point (OpenCV model,
+    radial k1 k2 k3 [k4 k5 k6 rational] and tangential p1 p2)."""
+    qx = RP[0, 0] * px + RP[0, 1] * py + RP[0, 2] * pz + TP[0]
+    qy = RP[1, 0] * px + RP[1, 1] * py + RP[1, 2] * pz + TP[1]
+    qz = RP[2, 0] * px + RP[2, 1] * py + RP[2, 2] * pz + TP[2]
+    if qz <= 0.0:
+        return -1e9
+    a = qx / qz
+    b = qy / qz
+    r2 = a * a + b * b
+    num = 1.0 + r2 * (DP[0] + r2 * (DP[1] + r2 * DP[4]))
+    den = 1.0 + r2 * (DP[5] + r2 * (DP[6] + r2 * DP[7]))
+    rad = num / den
+    xd = a * rad + 2.0 * DP[2] * a * b + DP[3] * (r2 + 2.0 * a * a)
+    yd = b * rad + DP[2] * (r2 + 2.0 * b * b) + 2.0 * DP[3] * a * b
+    return KP[0, 0] * xd + KP[0, 1] * yd + KP[0, 2] + 0.5
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _triangulate_kernel(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmin, zmax,
+                        proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid):  # pragma: no cover
+    H = xr.shape[0]
+    for c in prange(NCHUNKS):
+        _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmin, zmax,
+                          proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid,
+                          c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+
+@njit(cache=True, nogil=True)
+def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmin, zmax,
+                      proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid,
+                      y0, y1):  # pragma: no cover
+    W = xr.shape[1]
+    Hr, Wr = dR.shape
+    for y in range(y0, y1):
+        for x in range(W):
+            pts[y, x, 0] = np.nan
+            pts[y, x, 1] = np.nan
+            pts[y, x, 2] = np.nan
+            resid[y, x] = np.nan
+            xs = xr[y, x]
+            if math.isnan(xs):
+                continue
+            ur = lu[y, x]
+            vr = lv[y, x]
+            d = (ur - cx1) - (xs - cx2)
+            if lr_tol > 0.0:
+                # back-match at the right position: bilinear-ish, nearest row pair
+                j0 = math.floor(vr)
+                i0 = math.floor(xs)
+                if j0 < 0 or j0 + 1 >= Hr or i0 < 0 or i0 + 1 >= Wr:
+                    continue
+                fy = vr - j0
+                fx = xs - i0
+                sw = 0.0
+                sd = 0.0
+                for jj in range(2):
+                    wy = fy if jj == 1 else 1.0 - fy
+                    for ii in range(2):
+                        wx = fx if ii == 1 else 1.0 - fx
+                        q = dR[j0 + jj, i0 + ii]
+                        if not math.isnan(q) and wx * wy > 0.0:
+                            sw += wx * wy
+                            sd += wx * wy * q
+                if sw < 0.5:
+                    continue
+                r = abs(sd / sw - d)
+                if r > lr_tol:
+                    continue
+                resid[y, x] = r
+            else:
+                resid[y, x] = 0.0
+            if d <= 0.0:
+                continue
+            Z = f * baseline / d
+            if zmin > Z or zmax < Z:
+                continue
+            X = (ur - cx1) * Z / f
+            Y = (vr - cy) * Z / f
+            # left frame = R1^T * rectified
+            px = R1[0, 0] * X + R1[1, 0] * Y + R1[2, 0] * Z
+            py = R1[0, 1] * X + R1[1, 1] * Y + R1[2, 1] * Z
+            pz = R1[0, 2] * X + R1[1, 2] * Y + R1[2, 2] * Z
+            if proj_tol > 0.0:
+                # trinocular check: the point must lie on the projector stripe its phase names
+                xe = _project_x(px, py, pz, KP, DP, RP, TP)
+                xd = phase[y, x] * pscale + porigin
+                if not (abs(xe - xd) <= proj_tol):
+                    continue
+            pts[y, x, 0] = px
+            pts[y, x, 1] = py
+            pts[y, x, 2] = pz
+
+
+@dataclass(frozen=True)
+class ProjectorCheck:
+    """Trinocular check against a calibrated projector: a point whose projector coordinate
+    (through the projector model) differs from the decoded one by more than ``tolerance_px``
+    projector px is a false match (typically a 'ghost' in an occlusion, where the left pixel
+    and a right pixel that see different surfaces share a phase).  ``phase_scale`` /
+    ``phase_origin`` turn the decoded phase into the projector coordinate x (px)."""
+
+    tolerance_px: float
+    K: np.ndarray
+    D: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+    phase_scale: float
+    phase_origin: float
+
+    @classmethod
+    def from_calibration(cls, calib: StereoCalibration, period_px: float, origin_px: float,
+                         tolerance_px: float) -> ProjectorCheck | None:
+        p = calib.projector
+        if p is None or tolerance_px <= 0 or p.D.size > 8:
+            return None
+        D = np.zeros(8)
+        D[: p.D.size] = p.D
+        return cls(float(tolerance_px), np.ascontiguousarray(p.K, np.float64), D,
+                   np.ascontiguousarray(p.R, np.float64), np.ascontiguousarray(p.T, np.float64),
+                   period_px / (2.0 * math.pi), float(origin_px))
+
+
+def triangulate(xr: np.ndarray, rect: Rectification, dR: np.ndarray, lr_tolerance_px: float,
+                z_min_mm: float, z_max_mm: float, *, phase: np.ndarray | None = None,
+                projector: ProjectorCheck | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Points (H, W, 3) float32 mm in the left camera frame (NaN x = none) and LR residual (px).
+
+    ``projector`` (with the left camera's decoded, unfiltered ``phase``) enables the
+    trinocular check.
+    """
+    H, W = xr.shape
+    pts = np.empty((H, W, 3), np.float32)
+    resid = np.empty((H, W), np.float32)
+    if projector is not None and phase is not None:
+        pc = projector
+        args = (pc.tolerance_px, phase, pc.phase_scale, pc.phase_origin, pc.K, pc.D, pc.R, pc.T)
+    else:
+        z3 = np.zeros((3, 3))
+        args = (0.0, xr, 1.0, 0.0, z3, np.zeros(8), z3, np.zeros(3))
+    _triangulate_kernel(xr, rect.left_u, rect.left_v, dR, float(lr_tolerance_px), rect.f, rect.cx1,
+                        rect.cx2, rect.cy, rect.baseline_mm, np.ascontiguousarray(rect.R1),
+                        float(z_min_mm), float(z_max_mm), *args, pts, resid)
+    return pts, resid
