@@ -23,6 +23,7 @@ import select
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -226,167 +227,186 @@ class ProjectorFirmware:
 
     # -- commands ----------------------------------------------------------------------------
     def _execute(self, msg: P.Message) -> bytes:
-        c, p = msg.cmd, msg.payload
-        if c == P.Cmd.HELLO:
-            lo, hi = _unpack(P.HELLO, p)
-            common = [v for v in P.SUPPORTED_VERSIONS if lo <= v <= hi]
-            if not common:
-                raise _Nak(
-                    P.ErrorCode.VERSION,
-                    max(P.SUPPORTED_VERSIONS),
-                    f"no common protocol version in {lo}..{hi}",
-                )
-            return P.HELLO_REPLY.pack(max(common), P.MAX_PAYLOAD, 0)
-        if c == P.Cmd.IDENTIFY:
-            _empty(p)
-            return self.identity.pack()
-        if c == P.Cmd.STATUS:
-            _empty(p)
-            return self.status().pack()
-        if c == P.Cmd.HEARTBEAT:
-            _empty(p)
-            return b""
-        if c == P.Cmd.SET_WATCHDOG:
-            (ms,) = _unpack(P.U16, p)
-            if not (self.limits.watchdog_min_ms <= ms <= self.limits.watchdog_max_ms):
-                raise _Nak(
-                    P.ErrorCode.BAD_PARAMETER,
-                    ms,
-                    f"watchdog {ms} ms outside {self.limits.watchdog_min_ms}..{self.limits.watchdog_max_ms}",
-                )
-            self.watchdog_ms = ms
-            return b""
-        if c == P.Cmd.SET_LASER_CURRENT:
-            (ma,) = _unpack(P.U16, p)
-            if ma > self.limits.max_current_ma:
-                raise _Nak(
-                    P.ErrorCode.SAFETY,
-                    self.limits.max_current_ma,
-                    f"current {ma} mA above limit {self.limits.max_current_ma} mA",
-                )
-            self.current_ma = ma
-            return b""
-        if c == P.Cmd.UPLOAD_BEGIN:
-            slot, fmt, width, length, crc = _unpack(P.UPLOAD_BEGIN, p)
-            self._check_slot(slot)
-            if self.state == P.State.RUNNING:
-                raise _Nak(P.ErrorCode.STATE, 0, "cannot upload while a sequence runs")
-            if width != self.identity.width:
-                raise _Nak(P.ErrorCode.BAD_PARAMETER, width, f"width {width} != {self.identity.width}")
-            need = {P.PatternFormat.PROFILE_1BIT: (width + 7) // 8, P.PatternFormat.PROFILE_8BIT: width}
-            if fmt not in need or length != need[fmt]:
-                raise _Nak(P.ErrorCode.BAD_PARAMETER, length, f"format {fmt} / length {length} invalid")
-            self._uploads[slot] = _Upload(fmt, width, length, crc, bytearray(length))
-            return b""
-        if c == P.Cmd.UPLOAD_CHUNK:
-            if len(p) < P.UPLOAD_CHUNK_HEAD.size:
-                raise _Nak(P.ErrorCode.BAD_LENGTH, len(p), "chunk too short")
-            slot, off = P.UPLOAD_CHUNK_HEAD.unpack_from(p, 0)
-            data = p[P.UPLOAD_CHUNK_HEAD.size :]
-            up = self._uploads.get(slot)
-            if up is None:
-                raise _Nak(P.ErrorCode.STATE, slot, f"no upload open on slot {slot}")
-            if off + len(data) > up.length:
-                raise _Nak(P.ErrorCode.BAD_PARAMETER, off, "chunk beyond the announced length")
-            up.buf[off : off + len(data)] = data
-            return b""
-        if c == P.Cmd.UPLOAD_END:
-            (slot,) = _unpack(P.SLOT, p)
-            up = self._uploads.pop(slot, None)
-            if up is None:
-                raise _Nak(P.ErrorCode.STATE, slot, f"no upload open on slot {slot}")
-            data = bytes(up.buf)
-            back = crc32(data)
-            if back != up.crc:
-                raise _Nak(P.ErrorCode.CRC_MISMATCH, back, f"slot {slot} CRC 0x{back:08x} != 0x{up.crc:08x}")
-            if up.fmt == P.PatternFormat.PROFILE_1BIT:
-                bits = np.unpackbits(np.frombuffer(data, np.uint8), bitorder="little")[: up.width]
-                prof = (bits * 255).astype(np.uint8)
-            else:
-                prof = np.frombuffer(data, np.uint8).copy()
-            self.slots[slot] = _Slot(up.fmt, up.width, data, back, prof)
-            return P.UPLOAD_END_REPLY.pack(back)
-        if c == P.Cmd.PATTERN_INFO:
-            (slot,) = _unpack(P.SLOT, p)
-            self._check_slot(slot)
-            s = self.slots.get(slot)
-            if s is None:
-                return P.PATTERN_INFO_REPLY.pack(slot, 0, 0, 0, 0)
-            return P.PATTERN_INFO_REPLY.pack(slot, s.fmt, s.width, len(s.data), s.crc)
-        if c == P.Cmd.CONFIGURE_SEQUENCE:
-            try:
-                total, first, period, frames = P.unpack_sequence(p)
-            except ProtocolError as exc:
-                self._pending_seq = None
-                raise _Nak(P.ErrorCode.BAD_LENGTH, len(p), str(exc)) from None
-            if self.state == P.State.RUNNING:
-                raise _Nak(P.ErrorCode.STATE, 0, "cannot configure while a sequence runs")
-            if first == 0:
-                self._pending_seq = (total, period, [])
-            pend = self._pending_seq
-            if pend is None or pend[0] != total or pend[1] != period or len(pend[2]) != first:
-                self._pending_seq = None
-                raise _Nak(
-                    P.ErrorCode.BAD_PARAMETER,
-                    first,
-                    f"sequence part at frame {first} does not continue the one being configured",
-                )
-            pend[2].extend(frames)
-            if len(pend[2]) < total:
-                return b""
+        """Run one request through :data:`_COMMANDS`; returns the RESPONSE payload or raises a NAK."""
+        handler = _COMMANDS.get(msg.cmd)
+        if handler is None:
+            raise _Nak(P.ErrorCode.UNKNOWN_COMMAND, msg.cmd, f"unknown command 0x{msg.cmd:02x}")
+        return handler(self, msg.payload)
+
+    def _cmd_hello(self, p: bytes) -> bytes:
+        lo, hi = _unpack(P.HELLO, p)
+        common = [v for v in P.SUPPORTED_VERSIONS if lo <= v <= hi]
+        if not common:
+            raise _Nak(
+                P.ErrorCode.VERSION,
+                max(P.SUPPORTED_VERSIONS),
+                f"no common protocol version in {lo}..{hi}",
+            )
+        return P.HELLO_REPLY.pack(max(common), P.MAX_PAYLOAD, 0)
+
+    def _cmd_identify(self, p: bytes) -> bytes:
+        _empty(p)
+        return self.identity.pack()
+
+    def _cmd_status(self, p: bytes) -> bytes:
+        _empty(p)
+        return self.status().pack()
+
+    def _cmd_heartbeat(self, p: bytes) -> bytes:
+        _empty(p)
+        return b""
+
+    def _cmd_set_watchdog(self, p: bytes) -> bytes:
+        (ms,) = _unpack(P.U16, p)
+        if not (self.limits.watchdog_min_ms <= ms <= self.limits.watchdog_max_ms):
+            raise _Nak(
+                P.ErrorCode.BAD_PARAMETER,
+                ms,
+                f"watchdog {ms} ms outside {self.limits.watchdog_min_ms}..{self.limits.watchdog_max_ms}",
+            )
+        self.watchdog_ms = ms
+        return b""
+
+    def _cmd_set_laser_current(self, p: bytes) -> bytes:
+        (ma,) = _unpack(P.U16, p)
+        if ma > self.limits.max_current_ma:
+            raise _Nak(
+                P.ErrorCode.SAFETY,
+                self.limits.max_current_ma,
+                f"current {ma} mA above limit {self.limits.max_current_ma} mA",
+            )
+        self.current_ma = ma
+        return b""
+
+    def _cmd_upload_begin(self, p: bytes) -> bytes:
+        slot, fmt, width, length, crc = _unpack(P.UPLOAD_BEGIN, p)
+        self._check_slot(slot)
+        if self.state == P.State.RUNNING:
+            raise _Nak(P.ErrorCode.STATE, 0, "cannot upload while a sequence runs")
+        if width != self.identity.width:
+            raise _Nak(P.ErrorCode.BAD_PARAMETER, width, f"width {width} != {self.identity.width}")
+        need = {P.PatternFormat.PROFILE_1BIT: (width + 7) // 8, P.PatternFormat.PROFILE_8BIT: width}
+        if fmt not in need or length != need[fmt]:
+            raise _Nak(P.ErrorCode.BAD_PARAMETER, length, f"format {fmt} / length {length} invalid")
+        self._uploads[slot] = _Upload(fmt, width, length, crc, bytearray(length))
+        return b""
+
+    def _cmd_upload_chunk(self, p: bytes) -> bytes:
+        if len(p) < P.UPLOAD_CHUNK_HEAD.size:
+            raise _Nak(P.ErrorCode.BAD_LENGTH, len(p), "chunk too short")
+        slot, off = P.UPLOAD_CHUNK_HEAD.unpack_from(p, 0)
+        data = p[P.UPLOAD_CHUNK_HEAD.size :]
+        up = self._uploads.get(slot)
+        if up is None:
+            raise _Nak(P.ErrorCode.STATE, slot, f"no upload open on slot {slot}")
+        if off + len(data) > up.length:
+            raise _Nak(P.ErrorCode.BAD_PARAMETER, off, "chunk beyond the announced length")
+        up.buf[off : off + len(data)] = data
+        return b""
+
+    def _cmd_upload_end(self, p: bytes) -> bytes:
+        (slot,) = _unpack(P.SLOT, p)
+        up = self._uploads.pop(slot, None)
+        if up is None:
+            raise _Nak(P.ErrorCode.STATE, slot, f"no upload open on slot {slot}")
+        data = bytes(up.buf)
+        back = crc32(data)
+        if back != up.crc:
+            raise _Nak(P.ErrorCode.CRC_MISMATCH, back, f"slot {slot} CRC 0x{back:08x} != 0x{up.crc:08x}")
+        if up.fmt == P.PatternFormat.PROFILE_1BIT:
+            bits = np.unpackbits(np.frombuffer(data, np.uint8), bitorder="little")[: up.width]
+            prof = (bits * 255).astype(np.uint8)
+        else:
+            prof = np.frombuffer(data, np.uint8).copy()
+        self.slots[slot] = _Slot(up.fmt, up.width, data, back, prof)
+        return P.UPLOAD_END_REPLY.pack(back)
+
+    def _cmd_pattern_info(self, p: bytes) -> bytes:
+        (slot,) = _unpack(P.SLOT, p)
+        self._check_slot(slot)
+        s = self.slots.get(slot)
+        if s is None:
+            return P.PATTERN_INFO_REPLY.pack(slot, 0, 0, 0, 0)
+        return P.PATTERN_INFO_REPLY.pack(slot, s.fmt, s.width, len(s.data), s.crc)
+
+    def _cmd_configure_sequence(self, p: bytes) -> bytes:
+        """One part of a (possibly multi-part) sequence; checked whole once the last part is in."""
+        try:
+            total, first, period, frames = P.unpack_sequence(p)
+        except ProtocolError as exc:
             self._pending_seq = None
-            self._check_sequence(period, pend[2])  # the whole sequence, once complete
-            self.period_us, self.frames = period, pend[2]
-            if self.state == P.State.ARMED:
-                self.state = P.State.IDLE
+            raise _Nak(P.ErrorCode.BAD_LENGTH, len(p), str(exc)) from None
+        if self.state == P.State.RUNNING:
+            raise _Nak(P.ErrorCode.STATE, 0, "cannot configure while a sequence runs")
+        if first == 0:
+            self._pending_seq = (total, period, [])
+        pend = self._pending_seq
+        if pend is None or pend[0] != total or pend[1] != period or len(pend[2]) != first:
+            self._pending_seq = None
+            raise _Nak(
+                P.ErrorCode.BAD_PARAMETER,
+                first,
+                f"sequence part at frame {first} does not continue the one being configured",
+            )
+        pend[2].extend(frames)
+        if len(pend[2]) < total:
             return b""
-        if c == P.Cmd.ARM:
-            _empty(p)
-            self._check_faults()
-            if not self.frames:
-                raise _Nak(P.ErrorCode.STATE, 0, "no sequence configured")
-            if self.state == P.State.RUNNING:
-                raise _Nak(P.ErrorCode.STATE, 0, "a sequence is running")
-            self.state = P.State.ARMED
-            return b""
-        if c == P.Cmd.START:
-            _empty(p)
-            self._check_faults()
-            if self.state != P.State.ARMED:
-                raise _Nak(P.ErrorCode.STATE, int(self.state), "START needs the ARMED state")
-            now = self.clock.now_us()
-            left = self._cooldown_left(now)
-            if left > 0:
-                raise _Nak(P.ErrorCode.COOLDOWN, left, f"duty-cycle off-time: {left} us to wait")
-            self.state = P.State.RUNNING
-            self._run_start = now + 1000
-            self._run_next = 0
-            self.frames_done = 0
-            return b""
-        if c == P.Cmd.STOP:
-            _empty(p)
-            if self.state == P.State.RUNNING:
-                self._end_run(self.clock.now_us(), done=False)
-            return b""
-        if c == P.Cmd.DISARM:
-            _empty(p)
-            if self.state == P.State.RUNNING:
-                self._end_run(self.clock.now_us(), done=False)
-            if self.state == P.State.ARMED:
-                self.state = P.State.IDLE
-            return b""
-        if c == P.Cmd.CLEAR_FAULTS:
-            (mask,) = _unpack(P.U32, p)
-            keep = 0
-            if self.interlock_open:
-                keep |= P.Fault.INTERLOCK_OPEN
-            if self.temperature_c > OVER_TEMP_C - 5 or self.faults.config.overtemp:
-                keep |= P.Fault.OVER_TEMPERATURE
-            self.fault_flags &= ~(mask & ~keep) & 0xFFFFFFFF
-            if self.state == P.State.FAULT and not self.fault_flags:
-                self.state = P.State.IDLE
-            return b""
-        raise _Nak(P.ErrorCode.UNKNOWN_COMMAND, c, f"unknown command 0x{c:02x}")
+        self._pending_seq = None
+        self._check_sequence(period, pend[2])  # the whole sequence, once complete
+        self.period_us, self.frames = period, pend[2]
+        if self.state == P.State.ARMED:
+            self.state = P.State.IDLE
+        return b""
+
+    def _cmd_arm(self, p: bytes) -> bytes:
+        _empty(p)
+        self._check_faults()
+        if not self.frames:
+            raise _Nak(P.ErrorCode.STATE, 0, "no sequence configured")
+        if self.state == P.State.RUNNING:
+            raise _Nak(P.ErrorCode.STATE, 0, "a sequence is running")
+        self.state = P.State.ARMED
+        return b""
+
+    def _cmd_start(self, p: bytes) -> bytes:
+        _empty(p)
+        self._check_faults()
+        if self.state != P.State.ARMED:
+            raise _Nak(P.ErrorCode.STATE, int(self.state), "START needs the ARMED state")
+        now = self.clock.now_us()
+        left = self._cooldown_left(now)
+        if left > 0:
+            raise _Nak(P.ErrorCode.COOLDOWN, left, f"duty-cycle off-time: {left} us to wait")
+        self.state = P.State.RUNNING
+        self._run_start = now + 1000
+        self._run_next = 0
+        self.frames_done = 0
+        return b""
+
+    def _cmd_stop(self, p: bytes) -> bytes:
+        _empty(p)
+        if self.state == P.State.RUNNING:
+            self._end_run(self.clock.now_us(), done=False)
+        return b""
+
+    def _cmd_disarm(self, p: bytes) -> bytes:
+        self._cmd_stop(p)
+        if self.state == P.State.ARMED:
+            self.state = P.State.IDLE
+        return b""
+
+    def _cmd_clear_faults(self, p: bytes) -> bytes:
+        """Clear the faults in the mask whose cause has gone (an open interlock or heat stays)."""
+        (mask,) = _unpack(P.U32, p)
+        keep = 0
+        if self.interlock_open:
+            keep |= P.Fault.INTERLOCK_OPEN
+        if self.temperature_c > OVER_TEMP_C - 5 or self.faults.config.overtemp:
+            keep |= P.Fault.OVER_TEMPERATURE
+        self.fault_flags &= ~(mask & ~keep) & 0xFFFFFFFF
+        if self.state == P.State.FAULT and not self.fault_flags:
+            self.state = P.State.IDLE
+        return b""
 
     def _check_slot(self, slot: int) -> None:
         if not (0 <= slot < self.identity.slots):
@@ -524,6 +544,27 @@ class ProjectorFirmware:
             self._event(
                 P.Event.SEQUENCE_DONE, P.SEQ_DONE_EVENT.pack(self._run_next, self._run_first, self._run_last)
             )
+
+
+#: request command -> handler(firmware, payload) -> RESPONSE payload (raises :class:`_Nak`)
+_COMMANDS: dict[int, Callable[[ProjectorFirmware, bytes], bytes]] = {
+    P.Cmd.HELLO: ProjectorFirmware._cmd_hello,
+    P.Cmd.IDENTIFY: ProjectorFirmware._cmd_identify,
+    P.Cmd.STATUS: ProjectorFirmware._cmd_status,
+    P.Cmd.HEARTBEAT: ProjectorFirmware._cmd_heartbeat,
+    P.Cmd.SET_WATCHDOG: ProjectorFirmware._cmd_set_watchdog,
+    P.Cmd.SET_LASER_CURRENT: ProjectorFirmware._cmd_set_laser_current,
+    P.Cmd.UPLOAD_BEGIN: ProjectorFirmware._cmd_upload_begin,
+    P.Cmd.UPLOAD_CHUNK: ProjectorFirmware._cmd_upload_chunk,
+    P.Cmd.UPLOAD_END: ProjectorFirmware._cmd_upload_end,
+    P.Cmd.PATTERN_INFO: ProjectorFirmware._cmd_pattern_info,
+    P.Cmd.CONFIGURE_SEQUENCE: ProjectorFirmware._cmd_configure_sequence,
+    P.Cmd.ARM: ProjectorFirmware._cmd_arm,
+    P.Cmd.START: ProjectorFirmware._cmd_start,
+    P.Cmd.STOP: ProjectorFirmware._cmd_stop,
+    P.Cmd.DISARM: ProjectorFirmware._cmd_disarm,
+    P.Cmd.CLEAR_FAULTS: ProjectorFirmware._cmd_clear_faults,
+}
 
 
 class _Nak(Exception):  # noqa: N818 - a NAK, not an error of ours
