@@ -1,0 +1,240 @@
+"""The daemon's control API: the ROUTER loop and the command handlers (a table name -> handler).
+
+Requests are parsed and checked by daemon.control (pure); here they are answered.  Commands in
+:attr:`ControlAPI.commands` answer at once from their arguments; those in
+:attr:`ControlAPI.deferred_commands` (``selftest``) answer later from the capture thread, their
+reply queued for the control thread to send.  docs/stream.md describes each command.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import zmq
+
+from daemon.control import (
+    COMMANDS,
+    ControlError,
+    Request,
+    error_response,
+    ok_response,
+    parse_request,
+    validate_params,
+    validate_scan_args,
+)
+from scanner.errors import ParameterError, ScannerError
+from scanner.stream import now_us
+
+if TYPE_CHECKING:
+    from daemon.core import Daemon
+
+__all__ = ["DEFERRED", "ControlAPI"]
+
+log = logging.getLogger("scanner.daemon")
+
+#: what a deferred handler returns: its reply is sent later, from :attr:`ControlAPI.deferred`
+DEFERRED = object()
+
+
+def _no_args(args: dict[str, Any], cmd: str) -> None:
+    if args:
+        names = ", ".join(k[:32] for k in list(args)[:5])
+        raise ParameterError(f"{cmd} takes no arguments (got {names})")
+
+
+class ControlAPI:
+    """Serves the control socket of ``daemon`` (a :class:`daemon.core.Daemon`)."""
+
+    def __init__(self, daemon: Daemon) -> None:
+        self._d = daemon
+        self._rt = daemon.runtime
+        self._router: zmq.Socket[Any] | None = None
+        #: replies of deferred commands: (envelope, body), sent by the control thread
+        self.deferred: queue.Queue[tuple[list[bytes], bytes]] = queue.Queue()
+        #: commands answered at once: name -> handler(args) -> result
+        self.commands: dict[str, Callable[[dict[str, Any]], Any]] = {
+            "ping": self.cmd_ping, "status": self.cmd_status, "scan": self.cmd_scan,
+            "stop": self.cmd_stop, "get_calibration": self.cmd_get_calibration,
+            "get_params": self.cmd_get_params, "set_params": self.cmd_set_params,
+            "shutdown": self.cmd_shutdown}
+        #: commands answered later: name -> handler(request, envelope) -> DEFERRED
+        self.deferred_commands: dict[str, Callable[[Request, list[bytes]], Any]] = {
+            "selftest": self.cmd_selftest}
+        missing = set(COMMANDS) ^ (set(self.commands) | set(self.deferred_commands))
+        if missing:
+            raise RuntimeError(f"control commands without a handler or not known: {sorted(missing)}")
+
+    # -- transport ------------------------------------------------------------------------------
+    def serve(self, router: zmq.Socket[Any]) -> None:
+        """The control loop: answer requests on ``router`` until shutdown (or the context ends)."""
+        self._router = router
+        poller = zmq.Poller()
+        poller.register(router, zmq.POLLIN)
+        while not self._rt.shutdown.is_set():
+            try:
+                ready = dict(poller.poll(50))
+                while True:
+                    try:
+                        env, body = self.deferred.get_nowait()
+                    except queue.Empty:
+                        break
+                    router.send_multipart([*env, body])
+                if router in ready:
+                    for _ in range(32):
+                        try:
+                            frames = router.recv_multipart(zmq.NOBLOCK)
+                        except zmq.Again:
+                            break
+                        self.handle_frames(frames)
+            except zmq.ContextTerminated:
+                break
+            except Exception as exc:  # never die silently
+                self._rt.counters.loop_errors += 1
+                log.exception("control loop error (continuing)")
+                self._rt.event("error", where="control", code="internal", message=repr(exc)[:500])
+
+    def handle_frames(self, frames: list[bytes]) -> None:
+        """Answer one ROUTER message ``[identity, (b""), body]``; every request gets a reply."""
+        router = self._router
+        assert router is not None
+        counters = self._rt.counters
+        counters.control_requests += 1
+        ident = frames[0]
+        rest = frames[1:]
+        if len(rest) == 2 and rest[0] == b"":
+            env, body = [ident, b""], rest[1]
+        elif len(rest) == 1:
+            env, body = [ident], rest[0]
+        else:
+            counters.control_errors += 1
+            env = [ident, b""] if rest and rest[0] == b"" else [ident]
+            router.send_multipart([*env, error_response(
+                None, "bad_request", f"request must be one frame (got {len(rest)})")])
+            return
+        try:
+            req = parse_request(body, max_bytes=self._rt.config.max_request_bytes)
+        except ControlError as exc:
+            counters.control_errors += 1
+            router.send_multipart([*env, error_response(getattr(exc, "request_id", None),
+                                                        exc.code, exc.message)])
+            return
+        try:
+            result = self.dispatch(req, env)
+        except ScannerError as exc:
+            counters.control_errors += 1
+            reply = error_response(req.id, exc.code, exc.message)
+        except Exception as exc:
+            counters.control_errors += 1
+            log.exception("command %s raised", req.cmd)
+            reply = error_response(req.id, "internal", f"{type(exc).__name__}: {exc}")
+        else:
+            if result is DEFERRED:
+                return
+            reply = ok_response(req.id, result)
+        router.send_multipart([*env, reply])
+
+    def dispatch(self, req: Request, env: list[bytes]) -> Any:
+        """Run the handler of ``req.cmd`` (a parsed request, so a known command)."""
+        deferred = self.deferred_commands.get(req.cmd)
+        if deferred is not None:
+            return deferred(req, env)
+        return self.commands[req.cmd](req.args)
+
+    # -- commands -------------------------------------------------------------------------------
+    def cmd_ping(self, args: dict[str, Any]) -> dict[str, Any]:
+        _no_args(args, "ping")
+        return {"pong": True, "session": self._rt.session, "time_us": now_us()}
+
+    def cmd_status(self, args: dict[str, Any]) -> dict[str, Any]:
+        """Everything a client may want to know: state, device, plan, counters, endpoints."""
+        _no_args(args, "status")
+        d, rt = self._d, self._rt
+        cont, pending = d.plan.snapshot()
+        dev = d.device
+        pub = rt.publisher
+        return {
+            "state": rt.state.value,
+            "state_for_s": round(time.monotonic() - rt.state_since, 3),
+            "session": rt.session,
+            "uptime_s": round(time.monotonic() - rt.t0, 3),
+            "device": {"url": rt.config.device, "connected": dev.scanner is not None,
+                       **{k: v for k, v in dev.info.items() if k != "url"}},
+            "calibration_id": dev.calibration.calibration_id if dev.calibration is not None else None,
+            "continuous": cont, "pending_scans": pending,
+            "processing": d.processing.busy, "params": dict(rt.params),
+            "counters": rt.counters.to_dict(),
+            "last_fault": dev.last_fault,
+            "control_endpoint": d.control_endpoint, "stream_endpoint": d.stream_endpoint,
+            "curve": rt.config.curve, "healthy": d.healthy(),
+            "stream": {"messages": pub.messages if pub else 0,
+                       "subscriptions": pub.subscriptions if pub else 0,
+                       "sndhwm": rt.config.sndhwm},
+        }
+
+    def cmd_scan(self, args: dict[str, Any]) -> dict[str, Any]:
+        cont, count, rate = validate_scan_args(args, self._rt.params["rate_hz"])
+        if cont:
+            rid = self._d.plan.start_continuous(rate)
+            return {"request": rid, "mode": "continuous", "rate_hz": rate}
+        rid = self._d.plan.add_scans(count)
+        return {"request": rid, "mode": "single", "count": count}
+
+    def cmd_stop(self, args: dict[str, Any]) -> dict[str, Any]:
+        _no_args(args, "stop")
+        was, cancelled = self._d.plan.stop()
+        return {"stopped_continuous": was, "cancelled_scans": cancelled}
+
+    def cmd_get_calibration(self, args: dict[str, Any]) -> dict[str, Any]:
+        _no_args(args, "get_calibration")
+        calib = self._d.device.calibration
+        if calib is None:
+            raise ScannerError("no calibration known (device not connected yet or uncalibrated)",
+                               code="not_connected")
+        return {"calibration_id": calib.calibration_id, "calibration": calib.to_dict()}
+
+    def cmd_get_params(self, args: dict[str, Any]) -> dict[str, Any]:
+        _no_args(args, "get_params")
+        return dict(self._rt.params)
+
+    def cmd_set_params(self, args: dict[str, Any]) -> dict[str, Any]:
+        rt = self._rt
+        values = validate_params(args)  # all checked before any is applied
+        rt.params.update(values)
+        if "rate_hz" in values:
+            self._d.plan.set_rate(values["rate_hz"])
+        rt.event("params", params=dict(rt.params))
+        rt.wake.set()
+        return dict(rt.params)
+
+    def cmd_shutdown(self, args: dict[str, Any]) -> dict[str, Any]:
+        _no_args(args, "shutdown")
+        log.info("shutdown requested over the control API")
+        self._rt.shutdown.set()
+        self._rt.wake.set()
+        return {"shutting_down": True}
+
+    def cmd_selftest(self, req: Request, env: list[bytes]) -> Any:
+        """Run the daemon's self-test hook on the capture thread between scans; replies later."""
+        hook = self._d.selftest_hook
+        if hook is None:
+            raise ScannerError("this daemon has no self-test installed", code="unsupported")
+        if self._d.device.scanner is None:
+            raise ScannerError("device not connected", code="not_connected")
+        args = req.args
+
+        def done(res: Any, exc: BaseException | None) -> None:
+            if exc is None:
+                body = ok_response(req.id, res)
+            elif isinstance(exc, ScannerError):
+                body = error_response(req.id, exc.code, exc.message)
+            else:
+                log.error("selftest raised", exc_info=exc)
+                body = error_response(req.id, "internal", f"{type(exc).__name__}: {exc}")
+            self.deferred.put((env, body))
+
+        self._d.capture.submit(lambda scanner: hook(scanner, args), done)
+        return DEFERRED
