@@ -28,7 +28,7 @@ import datetime as _dt
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -187,24 +187,42 @@ def _view_rms(obj, img, rvec, tvec, K, D) -> float:
     return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img.reshape(-1, 2)) ** 2, axis=1))))
 
 
+#: one usable view: (index into ``per_view``, the view, object points of the corners both cameras
+#: saw (mm), their left and right image points (px))
+_Usable = tuple[int, StereoView, np.ndarray, np.ndarray, np.ndarray]
+#: per camera (object points mm, image points px) of every corner that camera saw
+_MonoPts = tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+#: per view, per camera (object points mm, image points px) as the bundle adjustment takes them
+_Obs = list[tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]]
+
+
+class _StereoModel(NamedTuple):
+    """The rig's parameters during the solve: per camera the intrinsics ``K`` (px) and the
+    distortion ``D``, and the extrinsics ``x_right = R @ x_left + T`` (``T`` in mm)."""
+
+    K1: np.ndarray
+    D1: np.ndarray
+    K2: np.ndarray
+    D2: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+
+
 def _prune_corners(
-    usable: list,
-    mono_pts: list,
+    usable: list[_Usable],
+    mono_pts: list[_MonoPts],
     active: list[int],
     rvecs: Any,
     tvecs: Any,
-    K1: np.ndarray,
-    D1: np.ndarray,
-    K2: np.ndarray,
-    D2: np.ndarray,
-    R: np.ndarray,
-    T: np.ndarray,
+    model: _StereoModel,
     objp_all: np.ndarray,
     opt: SolveOptions,
     per_view: list[dict[str, Any]],
 ) -> int:
     """Drop corners with a residual above ``opt.corner_outlier_sigma`` robust sigmas (in either
-    camera) from the stereo and mono point lists, in place; returns how many were dropped."""
+    camera) from the stereo and mono point lists, in place; returns how many were dropped.
+    ``rvecs`` / ``tvecs``: the left-camera pose of each active view under ``model``."""
+    K1, D1, K2, D2, R, T = model
     res = []
     for j, k in enumerate(active):
         _i, _v, o, a, b = usable[k]
@@ -263,27 +281,11 @@ def _noise_weights(
     return w, (math.sqrt(k2), math.sqrt(b2))
 
 
-def _refine_all(
-    active: list[int],
-    mono_pts: list,
-    per_view: list[dict[str, Any]],
-    usable: list,
-    rvecs: Any,
-    tvecs: Any,
-    K1: np.ndarray,
-    D1: np.ndarray,
-    K2: np.ndarray,
-    D2: np.ndarray,
-    R: np.ndarray,
-    T: np.ndarray,
-    opt: SolveOptions,
-    objp_all: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
-    """The stereo solution refined over every corner each camera saw (:func:`_bundle_adjust`),
-    corners over ``corner_outlier_sigma`` robust sigmas dropped once, then (when the detections
-    carry their contrast and ``opt.weight_by_contrast``) solved again with each corner weighted
-    by its noise (:func:`_noise_weights`); returns the new (K1, D1, K2, D2, R, T, RMS px,
-    per-view RMS (n, 2) px)."""
+def _ba_observations(
+    active: list[int], mono_pts: list[_MonoPts], usable: list[_Usable], objp_all: np.ndarray
+) -> tuple[_Obs, list[tuple[Any, Any]]]:
+    """Every corner each camera saw in the active views, as :func:`_bundle_adjust` takes them
+    (float64), and each corner's local contrast per camera (None where the detection has none)."""
     key = {(round(float(p[0]), 3), round(float(p[1]), 3)): i for i, p in enumerate(objp_all)}
     obs, con = [], []
     for k in active:
@@ -300,38 +302,44 @@ def _refine_all(
             ids = np.array([key[(round(float(q[0]), 3), round(float(q[1]), 3))] for q in o], np.int32)
             cc.append(det.contrast_of(ids) if ids.size else np.zeros(0))
         con.append(tuple(cc))
-    have_contrast = opt.weight_by_contrast and all(c is not None for pair in con for c in pair)
-    x0 = np.concatenate(
-        [_intr(K1, D1), _intr(K2, D2), cv2.Rodrigues(np.asarray(R))[0].ravel(), np.asarray(T).ravel()]
-        + [np.r_[np.asarray(rvecs[j]).ravel(), np.asarray(tvecs[j]).ravel()] for j in range(len(active))]
-    )
-    x, _ = _bundle_adjust(x0, obs)
-    if opt.corner_outlier_sigma > 0:
-        r, _ = _ba_residuals(x, obs, False)
-        e = np.linalg.norm(r.reshape(-1, 2), axis=1)
-        thr = opt.corner_outlier_sigma * max(float(np.median(e)) / 1.1774, 1e-3)
-        if (e > thr).any():
-            pos = 0
-            pruned, pcon = [], []
-            for j, ((o1, p1), (o2, p2)) in enumerate(obs):
-                k1 = e[pos : pos + len(o1)] <= thr
-                pos += len(o1)
-                k2 = e[pos : pos + len(o2)] <= thr
-                pos += len(o2)
-                pruned.append(((o1[k1], p1[k1]), (o2[k2], p2[k2])))
-                if have_contrast:
-                    pcon.append((con[j][0][k1], con[j][1][k2]))
-                per_view[usable[active[j]][0]]["corners_dropped"] += int((~k1).sum() + (~k2).sum())
-            log.info("all-corner refinement: dropped %d corners over %.3f px", int((e > thr).sum()), thr)
-            obs = pruned
-            if have_contrast:
-                con = pcon
-            x, _ = _bundle_adjust(x, obs)
-    if have_contrast:
-        r, _ = _ba_residuals(x, obs, False)
-        w, (kk, bb) = _noise_weights(r, con)
-        log.info("corner noise model: sigma^2 = (%.1f DN px / contrast)^2 + (%.3f px)^2", kk, bb)
-        x, _ = _bundle_adjust(x, obs, weights=w)
+    return obs, con
+
+
+def _drop_ba_outliers(
+    x: np.ndarray,
+    obs: _Obs,
+    con: list[tuple[Any, Any]],
+    have_contrast: bool,
+    active: list[int],
+    usable: list[_Usable],
+    per_view: list[dict[str, Any]],
+    opt: SolveOptions,
+) -> tuple[_Obs, list[tuple[Any, Any]]] | None:
+    """The observations (and, with ``have_contrast``, the contrasts) without the corners whose
+    residual under ``x`` exceeds ``opt.corner_outlier_sigma`` robust sigmas, counted into
+    ``per_view``; None when no corner is over."""
+    r, _ = _ba_residuals(x, obs, False)
+    e = np.linalg.norm(r.reshape(-1, 2), axis=1)
+    thr = opt.corner_outlier_sigma * max(float(np.median(e)) / 1.1774, 1e-3)
+    if not (e > thr).any():
+        return None
+    pos = 0
+    pruned, pcon = [], []
+    for j, ((o1, p1), (o2, p2)) in enumerate(obs):
+        k1 = e[pos : pos + len(o1)] <= thr
+        pos += len(o1)
+        k2 = e[pos : pos + len(o2)] <= thr
+        pos += len(o2)
+        pruned.append(((o1[k1], p1[k1]), (o2[k2], p2[k2])))
+        if have_contrast:
+            pcon.append((con[j][0][k1], con[j][1][k2]))
+        per_view[usable[active[j]][0]]["corners_dropped"] += int((~k1).sum() + (~k2).sum())
+    log.info("all-corner refinement: dropped %d corners over %.3f px", int((e > thr).sum()), thr)
+    return pruned, pcon
+
+
+def _ba_view_rms(x: np.ndarray, obs: _Obs) -> tuple[float, np.ndarray]:
+    """RMS reprojection error (px) under ``x`` over every corner, and per view and camera (n, 2)."""
     r, _ = _ba_residuals(x, obs, False)
     e2 = np.sum(r.reshape(-1, 2) ** 2, axis=1)
     pve = np.zeros((len(obs), 2))
@@ -341,11 +349,51 @@ def _refine_all(
         pos += len(o1)
         pve[j, 1] = math.sqrt(float(e2[pos : pos + len(o2)].mean())) if len(o2) else float("nan")
         pos += len(o2)
+    return float(math.sqrt(e2.mean())), pve
+
+
+def _refine_all(
+    active: list[int],
+    mono_pts: list[_MonoPts],
+    per_view: list[dict[str, Any]],
+    usable: list[_Usable],
+    rvecs: Any,
+    tvecs: Any,
+    model: _StereoModel,
+    opt: SolveOptions,
+    objp_all: np.ndarray,
+) -> tuple[_StereoModel, float, np.ndarray]:
+    """The stereo solution refined over every corner each camera saw (:func:`_bundle_adjust`),
+    corners over ``corner_outlier_sigma`` robust sigmas dropped once, then (when the detections
+    carry their contrast and ``opt.weight_by_contrast``) solved again with each corner weighted
+    by its noise (:func:`_noise_weights`); returns the new model, its RMS (px) and the per-view
+    RMS (n, 2) px."""
+    K1, D1, K2, D2, R, T = model
+    obs, con = _ba_observations(active, mono_pts, usable, objp_all)
+    have_contrast = opt.weight_by_contrast and all(c is not None for pair in con for c in pair)
+    x0 = np.concatenate(
+        [_intr(K1, D1), _intr(K2, D2), cv2.Rodrigues(np.asarray(R))[0].ravel(), np.asarray(T).ravel()]
+        + [np.r_[np.asarray(rvecs[j]).ravel(), np.asarray(tvecs[j]).ravel()] for j in range(len(active))]
+    )
+    x, _ = _bundle_adjust(x0, obs)
+    if opt.corner_outlier_sigma > 0:
+        pruned = _drop_ba_outliers(x, obs, con, have_contrast, active, usable, per_view, opt)
+        if pruned is not None:
+            obs, pcon = pruned
+            if have_contrast:
+                con = pcon
+            x, _ = _bundle_adjust(x, obs)
+    if have_contrast:
+        r, _ = _ba_residuals(x, obs, False)
+        w, (kk, bb) = _noise_weights(r, con)
+        log.info("corner noise model: sigma^2 = (%.1f DN px / contrast)^2 + (%.3f px)^2", kk, bb)
+        x, _ = _bundle_adjust(x, obs, weights=w)
+    rms, pve = _ba_view_rms(x, obs)
     K1n, D1n = _KD(x[:_NI])
     K2n, D2n = _KD(x[_NI : 2 * _NI])
     Rn = cv2.Rodrigues(x[2 * _NI : 2 * _NI + 3])[0]
     Tn = x[2 * _NI + 3 : 2 * _NI + 6].reshape(3, 1)
-    return K1n, D1n.reshape(1, -1), K2n, D2n.reshape(1, -1), Rn, Tn, float(math.sqrt(e2.mean())), pve
+    return _StereoModel(K1n, D1n.reshape(1, -1), K2n, D2n.reshape(1, -1), Rn, Tn), rms, pve
 
 
 _NI = 9  # intrinsics per camera: fx, fy, cx, cy, k1, k2, p1, p2, k3
@@ -456,55 +504,50 @@ def _bundle_adjust(
     return x, float(np.sqrt(np.mean(np.sum(r.reshape(-1, 2) ** 2, axis=1))))
 
 
-def solve(
-    views: list[StereoView],
-    image_size: tuple[int, int],
-    board: BoardSpec = DEFAULT_BOARD,
-    options: SolveOptions | None = None,
-    *,
-    projector: ProjectorModel | None = None,
-    metadata: dict[str, str] | None = None,
-) -> CalibrationResult:
-    """Calibrate the stereo pair from ``views`` (see the module docstring).
+def _view_record(v: StereoView, ids: np.ndarray) -> dict[str, Any]:
+    """The ``per_view`` entry of a view before the solve (see :class:`CalibrationResult`)."""
+    return {
+        "name": v.name,
+        "used": False,
+        "reason": "",
+        "corners": int(ids.size),
+        "left_corners": v.left.count,
+        "right_corners": v.right.count,
+        "rms_left_px": float("nan"),
+        "rms_right_px": float("nan"),
+        "tilt_deg": float("nan"),
+        "corners_dropped": 0,
+    }
 
-    ``image_size`` is (width, height) px; ``projector`` (kept as given) and ``metadata`` are
-    copied into the result.  Raises :class:`CalibrationError` naming the problem when the views
-    cannot give a trustworthy calibration.
-    """
-    opt = options or SolveOptions()
-    size = (int(image_size[0]), int(image_size[1]))
-    objp_all = board.object_points()
+
+def _too_few_corners_reason(v: StereoView, ids: np.ndarray, opt: SolveOptions) -> str:
+    """Why a view with fewer than ``opt.min_corners`` common corners is not used."""
+    if v.left.count and v.right.count:
+        return f"only {ids.size} corners seen by both cameras (need {opt.min_corners})"
+    return "board not found in " + (
+        "both images"
+        if not v.left.count and not v.right.count
+        else "the left image"
+        if not v.left.count
+        else "the right image"
+    )
+
+
+def _collect_views(
+    views: list[StereoView], size: tuple[int, int], objp_all: np.ndarray, opt: SolveOptions
+) -> tuple[list[dict[str, Any]], list[_Usable], list[_MonoPts]]:
+    """Step 1: one ``per_view`` record per view (the reason filled in for those dropped), the
+    usable views (enough non-collinear common corners; their tilt recorded) and, per usable
+    view, every corner each camera saw."""
     per_view: list[dict[str, Any]] = []
-    usable: list[tuple[int, StereoView, np.ndarray, np.ndarray, np.ndarray]] = []
-    mono_pts: list[tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]] = []
+    usable: list[_Usable] = []
+    mono_pts: list[_MonoPts] = []
     for v in views:
         ids = v.common()
-        rec: dict[str, Any] = {
-            "name": v.name,
-            "used": False,
-            "reason": "",
-            "corners": int(ids.size),
-            "left_corners": v.left.count,
-            "right_corners": v.right.count,
-            "rms_left_px": float("nan"),
-            "rms_right_px": float("nan"),
-            "tilt_deg": float("nan"),
-            "corners_dropped": 0,
-        }
+        rec = _view_record(v, ids)
         per_view.append(rec)
         if ids.size < opt.min_corners:
-            rec["reason"] = (
-                f"only {ids.size} corners seen by both cameras (need {opt.min_corners})"
-                if v.left.count and v.right.count
-                else "board not found in "
-                + (
-                    "both images"
-                    if not v.left.count and not v.right.count
-                    else "the left image"
-                    if not v.left.count
-                    else "the right image"
-                )
-            )
+            rec["reason"] = _too_few_corners_reason(v, ids, opt)
             continue
         obj = objp_all[ids].astype(np.float32)
         if _collinear(obj.astype(np.float64)):
@@ -520,10 +563,17 @@ def solve(
                 (objp_all[v.right.ids].astype(np.float32), v.right.corners.astype(np.float32)),
             )
         )
+    return per_view, usable, mono_pts
 
+
+def _check_determinable(
+    usable: list[_Usable], per_view: list[dict[str, Any]], n_views: int, opt: SolveOptions
+) -> None:
+    """Step 2: CalibrationError (``too_few_views`` / ``degenerate_poses``) when the usable views
+    cannot determine a calibration (fewer than ``opt.min_views``, too few tilted poses)."""
     if len(usable) < opt.min_views:
         raise CalibrationError(
-            f"too few views: {len(usable)} usable stereo view(s) of the board out of {len(views)}, "
+            f"too few views: {len(usable)} usable stereo view(s) of the board out of {n_views}, "
             f"need at least {opt.min_views} (each with >= {opt.min_corners} corners seen by both cameras)",
             code="too_few_views",
         )
@@ -537,6 +587,111 @@ def solve(
             code="degenerate_poses",
         )
 
+
+def _mono_intrinsics(
+    active: list[int],
+    usable: list[_Usable],
+    mono_pts: list[_MonoPts],
+    size: tuple[int, int],
+    opt: SolveOptions,
+    flags: int,
+    crit: tuple[int, int, float],
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[float]]:
+    """Step 3a: each camera's mono calibration over the active views (the common corners, or
+    with ``intrinsics="mono_all"`` every corner it saw): its (K, D) and its focal length's
+    relative standard deviation; CalibrationError when the focal length is undetermined."""
+    obj = [usable[k][2] for k in active]
+    il = [usable[k][3] for k in active]
+    ir = [usable[k][4] for k in active]
+    stds = []
+    mono = []
+    for cam, pts in enumerate((il, ir)):
+        if opt.intrinsics == "mono_all":
+            mo = [mono_pts[k][cam][0] for k in active]
+            mp = [mono_pts[k][cam][1] for k in active]
+        else:
+            mo, mp = obj, pts
+        try:
+            _rms, K, D, _rv, _tv, std_in, _se, _pve = cv2.calibrateCameraExtended(
+                mo, mp, size, None, None, flags=flags, criteria=crit
+            )
+        except cv2.error as exc:
+            raise CalibrationError(f"mono calibration failed: {exc.err}") from exc
+        std_in = np.asarray(std_in).ravel()
+        stds.append(max(std_in[0] / K[0, 0], std_in[1] / K[1, 1]))
+        mono.append((K, D))
+    if max(stds) > opt.max_focal_std or not all(np.all(np.isfinite(m[0])) for m in mono):
+        raise CalibrationError(
+            f"degenerate poses: the focal length is undetermined (relative std "
+            f"{max(stds):.2%}); add views with the board tilted in different directions",
+            code="degenerate_poses",
+        )
+    return mono, stds
+
+
+def _stereo_calibrate(
+    active: list[int],
+    usable: list[_Usable],
+    mono: list[tuple[np.ndarray, np.ndarray]],
+    size: tuple[int, int],
+    opt: SolveOptions,
+    flags: int,
+    crit: tuple[int, int, float],
+) -> tuple[float, _StereoModel, Any, Any, np.ndarray]:
+    """Step 3b: ``cv2.stereoCalibrateExtended`` over the active views' common corners, started
+    from (or, with ``intrinsics="mono_all"``, fixed to) the mono intrinsics; returns the RMS
+    (px), the model, each view's left-camera pose (rvecs, tvecs) and the per-view RMS (n, 2) px."""
+    obj = [usable[k][2] for k in active]
+    il = [usable[k][3] for k in active]
+    ir = [usable[k][4] for k in active]
+    try:
+        (rms, K1, D1, K2, D2, R, T, _E, _F, rvecs, tvecs, pve) = cv2.stereoCalibrateExtended(
+            obj,
+            il,
+            ir,
+            mono[0][0],
+            mono[0][1],
+            mono[1][0],
+            mono[1][1],
+            size,
+            None,
+            None,
+            flags=flags
+            | (cv2.CALIB_FIX_INTRINSIC if opt.intrinsics == "mono_all" else cv2.CALIB_USE_INTRINSIC_GUESS),
+            criteria=crit,
+        )
+    except cv2.error as exc:
+        raise CalibrationError(f"stereo calibration failed: {exc.err}") from exc
+    return rms, _StereoModel(K1, D1, K2, D2, R, T), rvecs, tvecs, np.asarray(pve).reshape(-1, 2)
+
+
+@dataclass
+class _Solution:
+    """The stereo solve after outlier rejection: the views kept (``active``, indices into the
+    usable views) and those rejected with the reason, the RMS (px), the model, the kept views'
+    left-camera poses, their RMS (n, 2) px and the focal lengths' relative std per camera."""
+
+    active: list[int]
+    rejected: dict[int, str]
+    rms: float
+    model: _StereoModel
+    rvecs: Any
+    tvecs: Any
+    pve: np.ndarray
+    stds: list[float]
+
+
+def _solve_rejecting_outliers(
+    usable: list[_Usable],
+    mono_pts: list[_MonoPts],
+    per_view: list[dict[str, Any]],
+    size: tuple[int, int],
+    opt: SolveOptions,
+    objp_all: np.ndarray,
+) -> _Solution:
+    """Steps 3-4: mono then stereo solve, repeated once after dropping outlier corners
+    (:func:`_prune_corners`) and then after dropping the single worst outlier view, until no view
+    is over the limit, ``max_rejected_fraction`` are rejected or ``min_views`` would be undercut."""
     flags = cv2.CALIB_RATIONAL_MODEL if opt.rational_model else 0
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     active = list(range(len(usable)))
@@ -544,62 +699,15 @@ def solve(
     rejected: dict[int, str] = {}
     pruned = False
     while True:
-        obj = [usable[k][2] for k in active]
-        il = [usable[k][3] for k in active]
-        ir = [usable[k][4] for k in active]
-        stds = []
-        mono = []
-        for cam, pts in enumerate((il, ir)):
-            if opt.intrinsics == "mono_all":
-                mo = [mono_pts[k][cam][0] for k in active]
-                mp = [mono_pts[k][cam][1] for k in active]
-            else:
-                mo, mp = obj, pts
-            try:
-                rms, K, D, _rv, _tv, std_in, _se, _pve = cv2.calibrateCameraExtended(
-                    mo, mp, size, None, None, flags=flags, criteria=crit
-                )
-            except cv2.error as exc:
-                raise CalibrationError(f"mono calibration failed: {exc.err}") from exc
-            std_in = np.asarray(std_in).ravel()
-            stds.append(max(std_in[0] / K[0, 0], std_in[1] / K[1, 1]))
-            mono.append((K, D))
-        if max(stds) > opt.max_focal_std or not all(np.all(np.isfinite(m[0])) for m in mono):
-            raise CalibrationError(
-                f"degenerate poses: the focal length is undetermined (relative std "
-                f"{max(stds):.2%}); add views with the board tilted in different directions",
-                code="degenerate_poses",
-            )
-        try:
-            (rms, K1, D1, K2, D2, R, T, _E, _F, rvecs, tvecs, pve) = cv2.stereoCalibrateExtended(
-                obj,
-                il,
-                ir,
-                mono[0][0],
-                mono[0][1],
-                mono[1][0],
-                mono[1][1],
-                size,
-                None,
-                None,
-                flags=flags
-                | (
-                    cv2.CALIB_FIX_INTRINSIC if opt.intrinsics == "mono_all" else cv2.CALIB_USE_INTRINSIC_GUESS
-                ),
-                criteria=crit,
-            )
-        except cv2.error as exc:
-            raise CalibrationError(f"stereo calibration failed: {exc.err}") from exc
-        pve = np.asarray(pve).reshape(-1, 2)
+        mono, stds = _mono_intrinsics(active, usable, mono_pts, size, opt, flags, crit)
+        rms, model, rvecs, tvecs, pve = _stereo_calibrate(active, usable, mono, size, opt, flags, crit)
         worst = pve.max(axis=1)
         med = float(np.median(worst))
         limit = max(opt.outlier_factor * med, opt.outlier_floor_px)
         if not pruned and opt.corner_outlier_sigma > 0:
             # single bad corners first (a view is not thrown away for one corner), then views
             pruned = True
-            if _prune_corners(
-                usable, mono_pts, active, rvecs, tvecs, K1, D1, K2, D2, R, T, objp_all, opt, per_view
-            ):
+            if _prune_corners(usable, mono_pts, active, rvecs, tvecs, model, objp_all, opt, per_view):
                 continue
         bad = [active[j] for j in np.argsort(-worst) if worst[j] > limit]
         if not bad or len(rejected) >= max_reject or len(active) - 1 < opt.min_views:
@@ -608,20 +716,28 @@ def solve(
         rejected[k] = f"outlier: {worst[active.index(k)]:.3f} px > {limit:.3f} px (3x median)"
         log.info("rejecting view %s: %s", usable[k][1].name, rejected[k])
         active.remove(k)
-
-    if not (np.all(np.isfinite(K1)) and np.all(np.isfinite(T)) and np.isfinite(rms)):
+    if not (np.all(np.isfinite(model.K1)) and np.all(np.isfinite(model.T)) and np.isfinite(rms)):
         raise CalibrationError("stereo calibration diverged (non-finite result)")
-    if opt.refine_all_corners and not opt.rational_model:
-        K1, D1, K2, D2, R, T, rms, pve = _refine_all(
-            active, mono_pts, per_view, usable, rvecs, tvecs, K1, D1, K2, D2, R, T, opt, objp_all
-        )
-    for j, k in enumerate(active):
+    return _Solution(active, rejected, rms, model, rvecs, tvecs, pve, stds)
+
+
+def _record_view_errors(
+    per_view: list[dict[str, Any]],
+    usable: list[_Usable],
+    sol: _Solution,
+    model: _StereoModel,
+    pve: np.ndarray,
+) -> None:
+    """Fill in ``per_view``: the used views with their RMS ``pve`` (n, 2) px, the rejected ones
+    with the reason and their errors under the final ``model``."""
+    K1, D1, K2, D2, R, T = model
+    for j, k in enumerate(sol.active):
         rec = per_view[usable[k][0]]
         rec["used"] = True
         rec["rms_left_px"], rec["rms_right_px"] = float(pve[j, 0]), float(pve[j, 1])
     R2w = np.asarray(R)
-    for k, why in rejected.items():
-        i, v, o, a, b = usable[k]
+    for k, why in sol.rejected.items():
+        i, _v, o, a, b = usable[k]
         rec = per_view[i]
         rec["reason"] = why
         # errors of the rejected view under the final model (pose from the left camera)
@@ -632,31 +748,50 @@ def solve(
             rv2, _ = cv2.Rodrigues(R2w @ Rl)
             rec["rms_right_px"] = _view_rms(o, b, rv2, R2w @ tv.ravel() + np.asarray(T).ravel(), K2, D2)
 
+
+def _make_calibration(
+    size: tuple[int, int],
+    model: _StereoModel,
+    rms: float,
+    n_views: int,
+    board: BoardSpec,
+    projector: ProjectorModel | None,
+    metadata: dict[str, str] | None,
+) -> StereoCalibration:
+    """The :class:`StereoCalibration` of ``model`` with its metadata (date, RMS px, views, board,
+    source; ``metadata`` wins)."""
     meta = {
         "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "rms_px": f"{rms:.4f}",
-        "views": str(len(active)),
+        "views": str(n_views),
         "board": f"{board.squares_x}x{board.squares_y} {board.square_mm}mm/{board.marker_mm}mm "
         f"{board.dictionary}{' legacy' if board.legacy else ''}",
         "source": "scanner calibrate (ChArUco)",
     }
     meta.update(metadata or {})
-    calib = StereoCalibration(
+    return StereoCalibration(
         size[0],
         size[1],
-        K1,
-        np.asarray(D1).ravel(),
-        K2,
-        np.asarray(D2).ravel(),
-        R,
-        np.asarray(T).ravel(),
+        model.K1,
+        np.asarray(model.D1).ravel(),
+        model.K2,
+        np.asarray(model.D2).ravel(),
+        model.R,
+        np.asarray(model.T).ravel(),
         projector,
         meta,
     )
+
+
+def _rectify(
+    calib: StereoCalibration, usable: list[_Usable], active: list[int]
+) -> tuple[Rectification, float]:
+    """Step 5: ``cv2.stereoRectify`` (alpha = 0) and the epipolar RMS (px): the row difference of
+    the active views' common corners after rectification."""
+    size = calib.image_size
     R1, R2r, P1, P2, Q, _r1, _r2 = cv2.stereoRectify(
         calib.K1, calib.D1, calib.K2, calib.D2, size, calib.R, calib.T.reshape(3, 1), alpha=0
     )
-    rect = Rectification(R1, R2r, P1, P2, Q)
     dys = []
     for k in active:
         _, _, _o, a, b = usable[k]
@@ -664,14 +799,46 @@ def solve(
         ub = cv2.undistortPoints(b.reshape(-1, 1, 2), calib.K2, calib.D2, R=R2r, P=P2).reshape(-1, 2)
         dys.append(ua[:, 1] - ub[:, 1])
     epi = float(np.sqrt(np.mean(np.concatenate(dys) ** 2)))
+    return Rectification(R1, R2r, P1, P2, Q), epi
+
+
+def solve(
+    views: list[StereoView],
+    image_size: tuple[int, int],
+    board: BoardSpec = DEFAULT_BOARD,
+    options: SolveOptions | None = None,
+    *,
+    projector: ProjectorModel | None = None,
+    metadata: dict[str, str] | None = None,
+) -> CalibrationResult:
+    """Calibrate the stereo pair from ``views`` (see the module docstring for the steps).
+
+    ``image_size`` is (width, height) px; ``projector`` (kept as given) and ``metadata`` are
+    copied into the result.  Raises :class:`CalibrationError` naming the problem when the views
+    cannot give a trustworthy calibration.
+    """
+    opt = options or SolveOptions()
+    size = (int(image_size[0]), int(image_size[1]))
+    objp_all = board.object_points()
+    per_view, usable, mono_pts = _collect_views(views, size, objp_all, opt)
+    _check_determinable(usable, per_view, len(views), opt)
+    sol = _solve_rejecting_outliers(usable, mono_pts, per_view, size, opt, objp_all)
+    model, rms, pve = sol.model, sol.rms, sol.pve
+    if opt.refine_all_corners and not opt.rational_model:
+        model, rms, pve = _refine_all(
+            sol.active, mono_pts, per_view, usable, sol.rvecs, sol.tvecs, model, opt, objp_all
+        )
+    _record_view_errors(per_view, usable, sol, model, pve)
+    calib = _make_calibration(size, model, rms, len(sol.active), board, projector, metadata)
+    rect, epi = _rectify(calib, usable, sol.active)
     return CalibrationResult(
         calib,
         float(rms),
         per_view,
         rect,
         epi,
-        (float(stds[0]), float(stds[1])),
-        [usable[k][1] for k in active],
+        (float(sol.stds[0]), float(sol.stds[1])),
+        [usable[k][1] for k in sol.active],
     )
 
 
