@@ -10,6 +10,9 @@ is written only when the solve succeeded (atomically); every failure is a Calibr
 with the reason and a non-zero exit status.  The report PNG goes beside the YAML
 (``--report`` to choose).  ``--truth FILE`` compares the result against a known calibration
 (``scanner sim truth`` writes the simulator's).
+
+The workflow itself is :func:`calibration.workflow.run_calibration`; this command turns the
+arguments into its :class:`~calibration.workflow.CalibrationJob` and prints the result.
 """
 
 from __future__ import annotations
@@ -18,12 +21,13 @@ import argparse
 import json
 import logging
 import sys
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from scanner.errors import CalibrationError, ParameterError
+from scanner.errors import ParameterError
+
+__all__ = ["add_board_options", "board_from_args", "register", "run"]
 
 log = logging.getLogger("scanner.commands.calibrate")
 
@@ -85,35 +89,10 @@ def _clean(d: Any) -> Any:
     return d
 
 
-def sim_operator(dev: Any) -> Any:
-    """Whoever follows the guided capture's hints on this unit (the simulator's hand-held board
-    comes with a simulated person); None for real devices, where a person reads the printed hints."""
-    from scanner.capabilities import GuidedOperator
-
-    return dev.calibration_operator() if isinstance(dev, GuidedOperator) else None
-
-
-def _coverage_doc(cov: Any) -> dict[str, Any]:
-    from calibration.capture import CAMERAS, CORNERS
-
-    return {
-        "corners_complete": cov.corners_complete,
-        "corner_zone_px": list(cov.zone_px),
-        "corner_need": cov.corner_need,
-        "corner_counts": {
-            CAMERAS[c]: {n: int(cov.corners[c, j]) for j, n in enumerate(CORNERS)} for c in (0, 1)
-        },
-        "cells_fraction": cov.fraction,
-    }
-
-
-def run(args: argparse.Namespace) -> int:
-    from calibration.capture import CaptureOptions, Coverage, ViewGate, guided_capture, load_view_dir
-    from calibration.charuco import DEFAULT_BOARD
-    from calibration.report import write_report
-    from calibration.solve import SolveOptions, compare_to_truth, solve
-    from calibration.storage import write_to_device
-    from scanner.calib import load_calibration, save_calibration
+def _job_from_args(args: argparse.Namespace) -> Any:
+    """The :class:`calibration.workflow.CalibrationJob` the arguments describe (ParameterError
+    naming the option when they are inconsistent)."""
+    from calibration.workflow import CalibrationJob
 
     if not args.device and not args.from_dir:
         raise ParameterError("give --device URL (live capture) or --from-dir DIR (saved views)")
@@ -121,132 +100,59 @@ def run(args: argparse.Namespace) -> int:
         raise ParameterError("--write-device needs --device URL")
     if args.views is not None and args.views < 1:
         raise ParameterError(f"--views {args.views} must be >= 1")
-    board = board_from_args(args)
-    out = Path(args.out)
-    report_path = Path(args.report) if args.report else out.with_suffix(".report.png")
-    quiet = args.json or args.quiet
-    stream = None if quiet else sys.stderr
-    scanner_dev = None
-    try:
-        nominal = None
-        projector = None
-        meta: dict[str, str] = {}
-        if args.device:
-            import scanner
+    return CalibrationJob(
+        out=args.out,
+        device=args.device,
+        from_dir=args.from_dir,
+        views=args.views,
+        report=args.report,
+        save_dir=args.save_dir,
+        write_device=bool(args.write_device),
+        truth=args.truth,
+        min_views=args.min_views,
+        allow_incomplete_coverage=bool(args.allow_incomplete_coverage),
+        board=board_from_args(args),
+    )
 
-            scanner_dev = scanner.open(args.device)
-            try:
-                nominal = scanner_dev.calibration
-                projector = nominal.projector
-            except CalibrationError as exc:
-                log.warning("device calibration unusable (%s); capturing without a nominal model", exc)
-            info = scanner_dev.info
-            meta["device_serial"] = info.serial
-        if args.from_dir:
-            pairs, board_dir, size_dir = load_view_dir(args.from_dir, board)
-            board = board_dir
-            if nominal is not None:
-                size = nominal.image_size
-            elif size_dir is not None:
-                size = size_dir
-            else:
-                h, w = pairs[0][1].shape[:2]
-                size = (w, h)
-            copts = CaptureOptions()
-            gate = ViewGate(board, size, nominal, copts)
-            views = []
-            attempts = []
-            cov = Coverage(size, copts.grid, copts.corner_zone, copts.corner_need)
-            for name, left, right in pairs:
-                view, why = gate.assess(left, right, name)
-                attempts.append({"name": name, "accepted": view is not None, "reason": why})
-                if view is not None:
-                    gate.accepted.append(view)
-                    views.append(view)
-                    cov.add(view, gate.tilt(view))
-                elif stream:
-                    stream.write(f"view {name}: rejected: {why}\n")
-            if not cov.corners_complete:
-                log.warning("saved views leave image corners uncovered: %s", "; ".join(cov.missing()))
-            first_pair = (pairs[0][1], pairs[0][2])
-            source = str(args.from_dir)
-        else:
-            assert scanner_dev is not None
-            board = board or DEFAULT_BOARD
-            size = nominal.image_size if nominal is not None else None
-            if size is None:
-                left0, _ = scanner_dev.capture_flood()
-                size = (left0.shape[1], left0.shape[0])
-            copts = CaptureOptions(require_corners=not args.allow_incomplete_coverage)
-            gate = ViewGate(board, size, nominal, copts)
-            n = args.views or 25
-            views, cov, attempts = guided_capture(
-                scanner_dev.capture_flood,
-                n,
-                gate,
-                save_dir=args.save_dir,
-                stream=stream,
-                operator=sim_operator(scanner_dev),
-            )
-            first_pair = gate.first_pair
-            source = args.device
-        if not views:
-            reasons = sorted({a["reason"] for a in attempts if not a["accepted"]})
-            raise CalibrationError(
-                f"no board found: none of {len(attempts)} view(s) passed ({'; '.join(reasons[:4])})",
-                code="no_board",
-            )
-        meta["source"] = f"scanner calibrate from {source}"
-        opts = SolveOptions(min_views=args.min_views)
-        result = solve(views, size, board, opts, projector=projector, metadata=meta)
-        truth_fig = None
-        if args.truth:
-            truth_fig = compare_to_truth(result.calibration, load_calibration(args.truth))
-        # everything succeeded: write outputs
-        save_calibration(result.calibration, out)
-        write_report(report_path, result, first_pair, truth_figures=truth_fig)
-        written_device = False
-        if args.write_device:
-            assert scanner_dev is not None
-            write_to_device(scanner_dev, result.calibration)
-            written_device = True
-    finally:
-        if scanner_dev is not None:
-            scanner_dev.close()
 
-    summary = result.summary()
-    doc = {
-        "ok": True,
-        "out": str(out),
-        "report": str(report_path),
-        "written_to_device": written_device,
-        **summary,
-        "attempts": len(attempts),
-        "coverage": _coverage_doc(cov),
-        "rejected_candidates": [a for a in attempts if not a["accepted"]],
-        "per_view": result.per_view,
-        "calibration": result.calibration.to_dict(),
-    }
-    if truth_fig is not None:
-        doc["truth"] = truth_fig
-    if args.json:
-        print(json.dumps(_clean(doc), default=_json_default))
-    else:
+def _stderr_progress(text: str) -> None:
+    sys.stderr.write(text)
+    sys.stderr.flush()
+
+
+def _print_summary(run: Any) -> None:
+    """The human-readable lines of a finished :class:`calibration.workflow.CalibrationRun`."""
+    summary = run.result.summary()
+    truth_fig = run.truth
+    print(
+        f"calibrated from {summary['views_used']} views: RMS {summary['rms_px']:.3f} px, "
+        f"epipolar {summary['epipolar_rms_px']:.3f} px, baseline {summary['baseline_mm']:.3f} mm, "
+        f"fx {summary['fx1']:.2f} / {summary['fx2']:.2f} px"
+    )
+    for v in summary["views_rejected"]:
+        print(f"  view {v['name']} not used: {v['reason']}")
+    if truth_fig:
+        _dd = max(truth_fig["distortion_diff_max_left_px"], truth_fig["distortion_diff_max_right_px"])
         print(
-            f"calibrated from {summary['views_used']} views: RMS {summary['rms_px']:.3f} px, "
-            f"epipolar {summary['epipolar_rms_px']:.3f} px, baseline {summary['baseline_mm']:.3f} mm, "
-            f"fx {summary['fx1']:.2f} / {summary['fx2']:.2f} px"
+            f"  vs truth: focal {truth_fig['focal_rel_error_max'] * 100:.4f}%, baseline "
+            f"{truth_fig['baseline_rel_error'] * 100:.4f}%, distortion diff max "
+            f"{_dd:.3f} px"
         )
-        for v in summary["views_rejected"]:
-            print(f"  view {v['name']} not used: {v['reason']}")
-        if truth_fig:
-            _dd = max(truth_fig["distortion_diff_max_left_px"], truth_fig["distortion_diff_max_right_px"])
-            print(
-                f"  vs truth: focal {truth_fig['focal_rel_error_max'] * 100:.4f}%, baseline "
-                f"{truth_fig['baseline_rel_error'] * 100:.4f}%, distortion diff max "
-                f"{_dd:.3f} px"
-            )
-        print(f"wrote {out} and {report_path}" + (" and the device EEPROM" if written_device else ""))
+    print(f"wrote {run.out} and {run.report}" + (" and the device EEPROM" if run.written_to_device else ""))
+
+
+def run(args: argparse.Namespace) -> int:
+    """``scanner calibrate``: the workflow (:func:`calibration.workflow.run_calibration`) with
+    the arguments' options, progress on stderr unless ``--quiet`` / ``--json``, then the figures."""
+    from calibration.workflow import run_calibration
+
+    job = _job_from_args(args)
+    quiet = args.json or args.quiet
+    done = run_calibration(job, None if quiet else _stderr_progress)
+    if args.json:
+        print(json.dumps(_clean(done.to_dict()), default=_json_default))
+    else:
+        _print_summary(done)
     return 0
 
 
