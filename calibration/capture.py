@@ -230,15 +230,6 @@ class Coverage:
             hints.append("tilts: " + ", ".join(g.tilts))
         return hints
 
-    def heatmap(self, cam: int, bins: tuple[int, int] = (20, 32)) -> np.ndarray:
-        """Corner counts on a finer grid (rows, cols) for the report."""
-        w, h = self.size
-        if not self.points[cam]:
-            return np.zeros(bins)
-        pts = np.concatenate(self.points[cam])
-        H, _, _ = np.histogram2d(pts[:, 1], pts[:, 0], bins=list(bins), range=[[0, h], [0, w]])
-        return H
-
 
 @dataclass
 class ViewGate:

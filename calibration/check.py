@@ -268,7 +268,7 @@ def run_check(
         rec = scanner.reconstructor(calib, scan.capture.sequence, scan.capture.bit_depth,
                                     metrology_params())
         cloud = rec.reconstruct(scan.capture.left, scan.capture.right).cloud
-        pts = np.asarray(cloud.points if hasattr(cloud, "points") else cloud.xyz)
+        pts = np.asarray(cloud.points)
         if artefact == "sphere":
             sphere_check(pts, sphere_diameter_mm, limits, rep)
         else:
