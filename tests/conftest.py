@@ -15,3 +15,47 @@ from pathlib import Path
 _here = str(Path(__file__).resolve().parent)
 if _here not in sys.path:
     sys.path.insert(0, _here)
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def rig():
+    """The simulated unit's true calibration (``hil_sim.rig.default_rig``; full 1280x800 cameras).
+    Modules that need another rig (a shrunk one) override this fixture."""
+    from hil_sim.rig import default_rig
+
+    return default_rig()
+
+
+@pytest.fixture(scope="session")
+def board_scene(rig):
+    """The ChArUco board under flood light in front of the true rig (2x supersampled)."""
+    from hil_sim.board import BoardScene
+
+    return BoardScene(rig, supersample=2)
+
+
+@pytest.fixture
+def make_daemon(tmp_path):
+    """Start daemons on ipc:// endpoints in ``tmp_path`` with a fake unit; stopped at teardown.
+
+    ``make_daemon(device=None, processor=None, **config)``: ``device`` a
+    :class:`tests.daemon_fakes.FakeDevice` (default: a new one), ``processor`` (default:
+    ``marker_processor()``), ``config``: :func:`tests.daemon_fakes.ipc_config` overrides."""
+    from daemon.core import Daemon
+    from tests.daemon_fakes import FakeDevice, ipc_config, marker_processor
+
+    started = []
+
+    def make(device=None, *, processor=None, **config):
+        dev = device if device is not None else FakeDevice()
+        d = Daemon(ipc_config(tmp_path, **config), opener=dev.opener,
+                   processor=processor if processor is not None else marker_processor())
+        d.start()
+        started.append(d)
+        return d
+
+    yield make
+    for d in reversed(started):
+        d.stop()

@@ -11,36 +11,24 @@ from calibration.check import CheckReport, board_check, fit_plane, fit_sphere, p
 from calibration.report import write_report
 from calibration.solve import SolveOptions, StereoView, compare_to_truth, solve
 from hil_sim.board import BoardScene, random_poses
-from hil_sim.rig import default_rig
-from scanner.calib import StereoCalibration
 from scanner.errors import CalibrationError
 
 
-@pytest.fixture(scope="module")
-def rig() -> StereoCalibration:
-    return default_rig()
-
-
-@pytest.fixture(scope="module")
-def scene(rig) -> BoardScene:
-    return BoardScene(rig, supersample=2)
-
-
-def synthetic_views(scene: BoardScene, n: int, seed: int, sigma: float = 0.05, **pose_kw) -> list[StereoView]:
+def synthetic_views(board_scene: BoardScene, n: int, seed: int, sigma: float = 0.05, **pose_kw) -> list[StereoView]:
     """Views from the true corner projections plus Gaussian detection noise (no rendering)."""
     rng = np.random.default_rng(seed)
     views = []
-    for i, pose in enumerate(random_poses(scene, n, seed=seed, **pose_kw)):
+    for i, pose in enumerate(random_poses(board_scene, n, seed=seed, **pose_kw)):
         dets = []
         for cam in (0, 1):
-            ids, uv = scene.true_corners(pose, cam, margin_px=3)
+            ids, uv = board_scene.true_corners(pose, cam, margin_px=3)
             dets.append(Detection(ids, uv + rng.normal(0, sigma, uv.shape), 10))
         views.append(StereoView(f"{i:03d}", *dets))
     return views
 
 
-def test_solver_recovers_the_true_rig(scene, rig):
-    res = solve(synthetic_views(scene, 15, seed=3), rig.image_size)
+def test_solver_recovers_the_true_rig(board_scene, rig):
+    res = solve(synthetic_views(board_scene, 15, seed=3), rig.image_size)
     t = compare_to_truth(res.calibration, rig)
     assert res.rms_px < 0.1
     assert t["focal_rel_error_max"] < 1e-3
@@ -54,8 +42,8 @@ def test_solver_recovers_the_true_rig(scene, rig):
     assert c.metadata["views"] == "15" and c.image_size == rig.image_size
 
 
-def test_solver_uses_only_corners_seen_by_both_cameras(scene, rig):
-    views = synthetic_views(scene, 12, seed=4)
+def test_solver_uses_only_corners_seen_by_both_cameras(board_scene, rig):
+    views = synthetic_views(board_scene, 12, seed=4)
     # give the right camera extra ids the left never saw, and drop some from the left
     for v in views:
         v.left = Detection(v.left.ids[3:], v.left.corners[3:], 10)
@@ -64,8 +52,8 @@ def test_solver_uses_only_corners_seen_by_both_cameras(scene, rig):
     assert compare_to_truth(res.calibration, rig)["baseline_rel_error"] < 5e-4
 
 
-def test_outlier_view_is_rejected(scene, rig):
-    views = synthetic_views(scene, 14, seed=5)
+def test_outlier_view_is_rejected(board_scene, rig):
+    views = synthetic_views(board_scene, 14, seed=5)
     bad = views[6]
     rng = np.random.default_rng(0)
     bad.left = Detection(bad.left.ids, bad.left.corners + rng.normal(0, 1.5, bad.left.corners.shape), 10)
@@ -77,8 +65,8 @@ def test_outlier_view_is_rejected(scene, rig):
     assert compare_to_truth(res.calibration, rig)["focal_rel_error_max"] < 1e-3
 
 
-def test_single_bad_corners_are_dropped(scene, rig):
-    views = synthetic_views(scene, 12, seed=6)
+def test_single_bad_corners_are_dropped(board_scene, rig):
+    views = synthetic_views(board_scene, 12, seed=6)
     v = views[2]
     c = v.left.corners.copy()
     c[5] += (2.0, -1.5)
@@ -88,22 +76,22 @@ def test_single_bad_corners_are_dropped(scene, rig):
     assert res.rms_px < 0.1
 
 
-def test_too_few_views_is_refused(scene, rig):
+def test_too_few_views_is_refused(board_scene, rig):
     with pytest.raises(CalibrationError, match="too few views") as ei:
-        solve(synthetic_views(scene, 5, seed=7), rig.image_size)
+        solve(synthetic_views(board_scene, 5, seed=7), rig.image_size)
     assert ei.value.code == "too_few_views"
 
 
-def test_views_without_the_board_in_both_images_do_not_count(scene, rig):
-    views = synthetic_views(scene, 10, seed=8)
+def test_views_without_the_board_in_both_images_do_not_count(board_scene, rig):
+    views = synthetic_views(board_scene, 10, seed=8)
     for v in views[:4]:
         v.right = Detection(np.zeros(0, np.int32), np.zeros((0, 2)), 0)
     with pytest.raises(CalibrationError, match="too few views: 6 usable"):
         solve(views, rig.image_size)
 
 
-def test_fronto_parallel_poses_are_refused_as_degenerate(scene, rig):
-    views = synthetic_views(scene, 12, seed=9, fronto_parallel=True, roll_deg=30.0)
+def test_fronto_parallel_poses_are_refused_as_degenerate(board_scene, rig):
+    views = synthetic_views(board_scene, 12, seed=9, fronto_parallel=True, roll_deg=30.0)
     with pytest.raises(CalibrationError, match="degenerate poses") as ei:
         solve(views, rig.image_size)
     assert ei.value.code == "degenerate_poses"
@@ -143,9 +131,9 @@ def test_guided_capture_gives_up_with_too_few_views(rig):
         guided_capture(lambda: next(it), 2, gate, stream=None)
 
 
-def test_coverage_names_missing_regions_and_tilts(scene, rig):
+def test_coverage_names_missing_regions_and_tilts(board_scene, rig):
     cov = Coverage(rig.image_size, (4, 6))
-    views = synthetic_views(scene, 2, seed=13)
+    views = synthetic_views(board_scene, 2, seed=13)
     cov.add(views[0], (20.0, 0.0))
     hints = cov.missing()
     assert any(h.startswith("image regions:") for h in hints)
@@ -153,11 +141,11 @@ def test_coverage_names_missing_regions_and_tilts(scene, rig):
     assert 0 < cov.fraction < 1
 
 
-def test_report_png_is_written(tmp_path, scene, rig):
-    res = solve(synthetic_views(scene, 10, seed=14), rig.image_size)
+def test_report_png_is_written(tmp_path, board_scene, rig):
+    res = solve(synthetic_views(board_scene, 10, seed=14), rig.image_size)
     res.per_view[0]["used"] = False
     res.per_view[0]["reason"] = "test"
-    left, right = scene.render(random_poses(scene, 1, seed=1)[0], 0)
+    left, right = board_scene.render(random_poses(board_scene, 1, seed=1)[0], 0)
     p = write_report(
         tmp_path / "r.png", res, (left, right), truth_figures=compare_to_truth(res.calibration, rig)
     )
@@ -209,6 +197,6 @@ def test_sphere_and_plane_fits():
     assert CheckReport().ok is False  # no evidence is no pass
 
 
-def test_solve_options_joint_refinement_also_works(scene, rig):
-    res = solve(synthetic_views(scene, 12, seed=15), rig.image_size, options=SolveOptions(intrinsics="joint"))
+def test_solve_options_joint_refinement_also_works(board_scene, rig):
+    res = solve(synthetic_views(board_scene, 12, seed=15), rig.image_size, options=SolveOptions(intrinsics="joint"))
     assert compare_to_truth(res.calibration, rig)["focal_rel_error_max"] < 1e-3

@@ -13,16 +13,11 @@ import pytest
 
 from calibration.capture import load_view_dir, save_view_dir
 from calibration.storage import read_from_device, write_to_device
-from hil_sim.board import BoardScene, random_poses
+from hil_sim.board import random_poses
 from hil_sim.rig import default_rig
 from scanner.calib import load_calibration
 from scanner.cli import main
 from scanner.errors import CalibrationError
-
-
-@pytest.fixture(scope="module")
-def scene() -> BoardScene:
-    return BoardScene(default_rig(), supersample=2)
 
 
 def _run(argv: list[str], capsys) -> tuple[int, dict]:
@@ -41,8 +36,8 @@ def test_no_board_found_writes_nothing(tmp_path, capsys):
     assert not out.exists() and not list(tmp_path.glob("*.png"))
 
 
-def test_too_few_views_writes_nothing(tmp_path, capsys, scene):
-    pairs = [scene.render(p, i) for i, p in enumerate(random_poses(scene, 3, seed=31))]
+def test_too_few_views_writes_nothing(tmp_path, capsys, board_scene):
+    pairs = [board_scene.render(p, i) for i, p in enumerate(random_poses(board_scene, 3, seed=31))]
     views = save_view_dir(tmp_path / "v", pairs)
     out = tmp_path / "c.yaml"
     rc, doc = _run(["calibrate", "--from-dir", str(views), "--out", str(out), "--json"], capsys)
@@ -51,9 +46,9 @@ def test_too_few_views_writes_nothing(tmp_path, capsys, scene):
     assert not out.exists()
 
 
-def test_degenerate_fronto_parallel_views_write_nothing(tmp_path, capsys, scene):
-    poses = random_poses(scene, 9, seed=32, fronto_parallel=True)
-    views = save_view_dir(tmp_path / "v", [scene.render(p, i) for i, p in enumerate(poses)])
+def test_degenerate_fronto_parallel_views_write_nothing(tmp_path, capsys, board_scene):
+    poses = random_poses(board_scene, 9, seed=32, fronto_parallel=True)
+    views = save_view_dir(tmp_path / "v", [board_scene.render(p, i) for i, p in enumerate(poses)])
     out = tmp_path / "c.yaml"
     rc, doc = _run(["calibrate", "--from-dir", str(views), "--out", str(out), "--json"], capsys)
     assert rc == CalibrationError.exit_status

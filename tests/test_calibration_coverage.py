@@ -17,20 +17,8 @@ from calibration.solve import (
     compare_to_truth,
     rig_model_difference_px,
 )
-from hil_sim.board import BoardFrameSource, BoardScene, corner_pose, random_poses
-from hil_sim.rig import default_rig
-from scanner.calib import StereoCalibration
+from hil_sim.board import BoardFrameSource, corner_pose, random_poses
 from scanner.errors import CalibrationError
-
-
-@pytest.fixture(scope="module")
-def rig() -> StereoCalibration:
-    return default_rig()
-
-
-@pytest.fixture(scope="module")
-def scene(rig) -> BoardScene:
-    return BoardScene(rig, supersample=2)
 
 
 def _det(pts: np.ndarray) -> Detection:
@@ -106,31 +94,31 @@ def test_capture_that_ignores_the_corner_hints_gives_up_with_incomplete_coverage
     assert len(views) == 12 and not cov.corners_complete
 
 
-def test_corner_pose_puts_board_corners_into_the_named_image_corner(scene):
+def test_corner_pose_puts_board_corners_into_the_named_image_corner(board_scene):
     rng = np.random.default_rng(2)
-    w, h = scene.rig.image_size
+    w, h = board_scene.rig.image_size
     for cam in (0, 1):
         for name in CORNERS:
-            pose = corner_pose(scene, cam, name, rng, zone_px=(128, 80), need=4)
+            pose = corner_pose(board_scene, cam, name, rng, zone_px=(128, 80), need=4)
             assert pose is not None, (cam, name)
-            _, uv = scene.detectable_corners(pose, cam, min_markers=1)
+            _, uv = board_scene.detectable_corners(pose, cam, min_markers=1)
             du = uv[:, 0] if "left" in name else w - 1 - uv[:, 0]
             dv = uv[:, 1] if "top" in name else h - 1 - uv[:, 1]
             assert np.sum((du < 128) & (dv < 80)) >= 4
     with pytest.raises(Exception, match="unknown image corner"):
-        corner_pose(scene, 0, "middle", rng)
+        corner_pose(board_scene, 0, "middle", rng)
 
 
-def test_corners_with_markers_cut_by_the_border_are_added_accurately(scene):
+def test_corners_with_markers_cut_by_the_border_are_added_accurately(board_scene):
     rng = np.random.default_rng(5)
-    pose = corner_pose(scene, 0, "top-left", rng, zone_px=(128, 80), need=2, distance_mm=(400, 450))
+    pose = corner_pose(board_scene, 0, "top-left", rng, zone_px=(128, 80), need=2, distance_mm=(400, 450))
     assert pose is not None
-    left, _ = scene.render(pose, 3)
+    left, _ = board_scene.render(pose, 3)
     plain = detect(left, extend=False)
     ext = detect(left)
     new = np.setdiff1d(ext.ids, plain.ids)
     assert new.size >= 3 and np.isin(plain.ids, ext.ids).all()
-    ids, uv = scene.true_corners(pose, 0)
+    ids, uv = board_scene.true_corners(pose, 0)
     truth = dict(zip(ids.tolist(), uv))
     err = np.array([np.linalg.norm(ext.subset(np.array([i]))[0] - truth[int(i)]) for i in new])
     assert err.max() < 0.4 and np.sqrt(np.mean(err**2)) < 0.15
@@ -147,13 +135,13 @@ def test_corners_with_markers_cut_by_the_border_are_added_accurately(scene):
     assert not np.isin(new, again.ids).any()
 
 
-def test_all_corner_bundle_adjustment_recovers_the_rig_from_a_perturbed_start(scene, rig):
-    obj_all = scene.board.object_points()
+def test_all_corner_bundle_adjustment_recovers_the_rig_from_a_perturbed_start(board_scene, rig):
+    obj_all = board_scene.board.object_points()
     obs, poses_x = [], []
-    for pose in random_poses(scene, 8, seed=9):
+    for pose in random_poses(board_scene, 8, seed=9):
         per_cam = []
         for cam in (0, 1):
-            ids, uv = scene.true_corners(pose, cam, margin_px=3)
+            ids, uv = board_scene.true_corners(pose, cam, margin_px=3)
             per_cam.append((obj_all[ids], uv))
         obs.append(tuple(per_cam))
         poses_x.append(np.r_[cv2.Rodrigues(pose.R)[0].ravel(), pose.t])
@@ -197,15 +185,15 @@ def test_rig_difference_absorbs_a_rotation_of_the_whole_rig_only(rig):
     assert max(left.max(), right.max()) > 0.2
 
 
-def test_contrast_weighted_refinement_stays_accurate(scene, rig):
+def test_contrast_weighted_refinement_stays_accurate(board_scene, rig):
     from calibration.solve import SolveOptions, solve
 
     rng = np.random.default_rng(11)
     views = []
-    for i, pose in enumerate(random_poses(scene, 12, seed=11)):
+    for i, pose in enumerate(random_poses(board_scene, 12, seed=11)):
         dets = []
         for cam in (0, 1):
-            ids, uv = scene.true_corners(pose, cam, margin_px=3)
+            ids, uv = board_scene.true_corners(pose, cam, margin_px=3)
             # dim corners (low contrast) get more noise, as outside the projector's flood
             c = np.where(np.hypot(uv[:, 0] - 640, uv[:, 1] - 400) > 350, 150.0, 600.0)
             sig = np.hypot(6.0 / c, 0.02)[:, None]

@@ -9,21 +9,18 @@ import numpy as np
 import pytest
 import zmq
 
-from daemon import Daemon
 from scanner.client import ClientKeys, DaemonError, ScannerClient
 from scanner.errors import DeviceTimeoutError, ParameterError
 from scanner.pointcloud import PointCloud, read_ply
 from scanner.stream import CloudMessage, decode_cloud, encode_cloud
-from tests.daemon_fakes import FakeDevice, ipc_config, marker_processor
+from tests.daemon_fakes import FakeDevice, marker_processor
 
 pytestmark = pytest.mark.timeout(120)
 
 
 @pytest.fixture
-def daemon(tmp_path):
-    dev = FakeDevice(fps=600.0)
-    with Daemon(ipc_config(tmp_path), opener=dev.opener, processor=marker_processor(points=300)) as d:
-        yield d
+def daemon(make_daemon):
+    return make_daemon(FakeDevice(fps=600.0), processor=marker_processor(points=300))
 
 
 def test_no_daemon_times_out(tmp_path) -> None:

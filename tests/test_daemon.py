@@ -44,11 +44,8 @@ def fake() -> FakeDevice:
 
 
 @pytest.fixture
-def daemon(tmp_path, fake):
-    d = Daemon(ipc_config(tmp_path), opener=fake.opener, processor=marker_processor())
-    d.start()
-    yield d
-    d.stop()
+def daemon(make_daemon, fake):
+    return make_daemon(fake)
 
 
 def test_single_scan_status_and_calibration(daemon, fake) -> None:
