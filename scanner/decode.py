@@ -1,7 +1,9 @@
 """Decode kernels: frames of one camera -> unwrapped phase, modulation, intensity, validity.
 
-Everything the kernels need is read from the :class:`scanner.patterns.Sequence` (see the
-module docstring of :mod:`scanner.patterns` for what each frame encodes):
+Everything the kernels need is read from the :class:`scanner.patterns.Sequence` by the
+``phase-shift+gray`` codec (:mod:`scanner.codecs.phase_gray`, which builds the
+:class:`DecodePlan`; see the module docstring of :mod:`scanner.patterns` for what each frame
+encodes):
 
 * **Phase.**  For phase frames ``I_n = A + B cos(phi - d_n)`` with the shifts ``d_n`` taken
   from the sequence (any N >= 3, any shifts that are not degenerate), ``(A, B cos phi,
@@ -32,12 +34,15 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numba import njit, prange
 
-from scanner.errors import CaptureFormatError, DecodeError, ParameterError
-from scanner.patterns import Sequence
+from scanner.errors import DecodeError, ParameterError
+
+if TYPE_CHECKING:  # pragma: no cover - typing only (scanner.codecs.phase_gray builds the plan)
+    from scanner.patterns import Sequence
 
 __all__ = [
     "FLAG_LOW_MODULATION",
@@ -79,50 +84,16 @@ class DecodePlan:
     white_idx: int
     black_idx: int
 
+    #: projector coordinate (px) where the phase is 0 (``coding.phase_origin_px``)
+    phase_origin_px: float = 0.0
+
     @classmethod
     def from_sequence(cls, seq: Sequence) -> DecodePlan:
-        c = seq.coding
-        steps = int(c["steps"])
-        period = float(c["period_px"])
-        gbits = int(c["gray_bits"])
-        comp = bool(c.get("complementary", False)) and gbits > 0
-        phase_idx = np.full(steps, -1, np.int64)
-        shifts = np.zeros(steps)
-        white = black = -1
-        nbits = gbits + (1 if comp else 0)
-        gidx = np.full(max(nbits, 1), -1, np.int64)
-        ginv = np.full(max(nbits, 1), -1, np.int64)
-        for i, f in enumerate(seq.frames):
-            k = f["kind"]
-            if k == "phase":
-                n = int(f["step"])
-                phase_idx[n] = i
-                shifts[n] = float(f.get("shift_rad", TWO_PI * n / steps))
-            elif k == "white":
-                white = i if white < 0 else white
-            elif k == "black":
-                black = i if black < 0 else black
-            elif k == "gray":
-                b = int(f["bit"])
-                if b >= nbits:
-                    continue  # a complementary bit the coding block does not use
-                if f.get("inverted", False):
-                    ginv[b] = i
-                else:
-                    gidx[b] = i
-        if np.any(phase_idx < 0):
-            raise CaptureFormatError("sequence: missing phase step(s) "
-                                     f"{[n for n in range(steps) if phase_idx[n] < 0]}")
-        if nbits and np.any(gidx[:nbits] < 0):
-            raise CaptureFormatError("sequence: missing Gray bit frame(s)")
-        design = np.stack([np.ones(steps), np.cos(shifts), np.sin(shifts)], axis=1)
-        if np.linalg.matrix_rank(design) < 3:
-            raise CaptureFormatError(
-                f"sequence: phase shifts {np.round(shifts, 4).tolist()} rad cannot resolve the phase "
-                "(need 3 independent shifts)")
-        lsq = np.linalg.pinv(design)  # (3, N)
-        return cls(len(seq), period, gbits, comp, phase_idx, np.ascontiguousarray(lsq),
-                   gidx, ginv, white, black)
+        """The plan of a ``phase-shift+gray`` sequence (built by :mod:`scanner.codecs.phase_gray`,
+        which owns that coding; other codings: ``seq.codec.plan(seq)``)."""
+        from scanner.codecs.phase_gray import build_plan
+
+        return build_plan(seq)
 
 
 @dataclass

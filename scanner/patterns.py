@@ -24,6 +24,11 @@ column 0).  Meaning of the frame kinds (all are described in ``sequence.json``):
     ``phi = atan2(sum I_n sin d_n, sum I_n cos d_n) = 2 pi (x - origin) / P mod 2 pi``.
 
 Together: absolute phase ``Phi = 2 pi (x - origin) / P`` in [0, 2 pi * 2**gray_bits).
+
+That is the ``phase-shift+gray`` coding, the default; :class:`PatternSet` builds its
+sequences.  Everything coding-specific - the ``coding`` block's and the frames' checks in
+:meth:`Sequence.from_dict`, :func:`render_frame`, the decode plan - is done by the codec that
+``coding.type`` names (:mod:`scanner.codecs`; this one is :mod:`scanner.codecs.phase_gray`).
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from scanner.codecs import DEFAULT_CODING_TYPE, Codec, codec_for
 from scanner.errors import CaptureFormatError, ParameterError
 
 __all__ = [
@@ -53,16 +59,12 @@ __all__ = [
 SEQUENCE_FORMAT = "sl-sequence"
 SEQUENCE_VERSION = 1
 FRAME_KINDS = ("white", "black", "gray", "phase")
-CODING_TYPE = "phase-shift+gray"
+CODING_TYPE = DEFAULT_CODING_TYPE
 
 #: defaults chosen by measurement, see docs/patterns.md
 DEFAULT_PROJECTOR = (1280, 800)
 DEFAULT_PERIOD_PX = 16.0
 DEFAULT_STEPS = 8
-
-
-def _gray(v: np.ndarray) -> np.ndarray:
-    return v ^ (v >> 1)
 
 
 @dataclass(frozen=True)
@@ -162,6 +164,11 @@ class Sequence:
         return self.doc["coding"]
 
     @property
+    def codec(self) -> Codec:
+        """The codec of this sequence's ``coding.type`` (:func:`scanner.codecs.codec_for`)."""
+        return codec_for(self.coding.get("type", CODING_TYPE))
+
+    @property
     def projector_size(self) -> tuple[int, int]:
         p = self.doc["projector"]
         return int(p["width"]), int(p["height"])
@@ -197,61 +204,11 @@ class Sequence:
         coding = doc.get("coding")
         if not isinstance(coding, dict):
             raise fail("missing 'coding' block")
-        if coding.get("type", CODING_TYPE) != CODING_TYPE:
-            raise fail(f"coding.type {coding.get('type')!r} is not supported (only {CODING_TYPE!r})")
-        if coding.get("axis", "x") != "x":
-            raise fail("coding.axis must be 'x' (vertical stripes along the baseline)")
         try:
-            period = float(coding["period_px"])
-            steps = int(coding["steps"])
-            gbits = int(coding["gray_bits"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise fail(f"coding needs numeric period_px, steps and gray_bits ({exc})") from exc
-        if not (math.isfinite(period) and period > 2):
-            raise fail(f"coding.period_px={period} must be > 2")
-        if not (3 <= steps <= 64):
-            raise fail(f"coding.steps={steps} must be in [3, 64]")
-        if not (0 <= gbits <= 16):
-            raise fail(f"coding.gray_bits={gbits} must be in [0, 16]")
-        comp = bool(coding.get("complementary", False))
-        frames = doc.get("frames")
-        if not isinstance(frames, list) or not frames:
-            raise fail("'frames' must be a non-empty list")
-        seen_steps: set[int] = set()
-        seen_bits: set[tuple[int, bool]] = set()
-        for i, f in enumerate(frames):
-            if not isinstance(f, dict):
-                raise fail(f"frames[{i}] is not an object")
-            kind = f.get("kind")
-            if kind not in FRAME_KINDS:
-                raise fail(f"frames[{i}].kind {kind!r} is unknown (known: {', '.join(FRAME_KINDS)})")
-            if not isinstance(f.get("image"), str) or not f["image"]:
-                raise fail(f"frames[{i}].image must be a file name")
-            if kind == "gray":
-                b = f.get("bit")
-                if not isinstance(b, int) or not (0 <= b < gbits + (1 if comp else 0)):
-                    raise fail(f"frames[{i}].bit {b!r} is outside the {gbits}-bit code")
-                key = (b, bool(f.get("inverted", False)))
-                if key in seen_bits:
-                    raise fail(f"frames[{i}] repeats gray bit {b}")
-                seen_bits.add(key)
-            elif kind == "phase":
-                n = f.get("step")
-                if not isinstance(n, int) or not (0 <= n < steps):
-                    raise fail(f"frames[{i}].step {n!r} is outside 0..{steps - 1}")
-                if int(f.get("steps", steps)) != steps:
-                    raise fail(f"frames[{i}].steps disagrees with coding.steps")
-                if n in seen_steps:
-                    raise fail(f"frames[{i}] repeats phase step {n}")
-                seen_steps.add(n)
-                shift = f.get("shift_rad", 2 * math.pi * n / steps)
-                if not isinstance(shift, (int, float)) or not math.isfinite(shift):
-                    raise fail(f"frames[{i}].shift_rad must be a finite number")
-        if len(seen_steps) != steps:
-            raise fail(f"{len(seen_steps)} phase frames for coding.steps={steps}")
-        for b in range(gbits + (1 if comp else 0)):
-            if (b, False) not in seen_bits:
-                raise fail(f"gray bit {b} has no (non-inverted) frame")
+            codec = codec_for(coding.get("type", CODING_TYPE))
+        except CaptureFormatError as exc:
+            raise fail(exc.message) from None
+        codec.validate(doc, fail)
         return cls(json.loads(json.dumps(doc)))
 
     @classmethod
@@ -267,49 +224,21 @@ class Sequence:
 
 
 def render_frame(seq: Sequence, index: int) -> np.ndarray:
-    """The 8-bit projector image (height x width) of frame ``index`` (0 = off, 255 = on)."""
-    w, h = seq.projector_size
-    c = seq.coding
-    f = seq.frames[index]
-    x = np.arange(w, dtype=np.float64) + 0.5 - float(c.get("phase_origin_px", 0.0))
-    period = float(c["period_px"])
-    kind = f["kind"]
-    if kind == "white":
-        row = np.full(w, 255, np.uint8)
-    elif kind == "black":
-        row = np.zeros(w, np.uint8)
-    elif kind == "gray":
-        gbits = int(c["gray_bits"])
-        b = int(f["bit"])
-        if b < gbits:
-            v = np.floor(x / period).astype(np.int64)
-            code = _gray(np.clip(v, 0, None))
-            bit = (code >> (gbits - 1 - b)) & 1
-        else:  # complementary bit: LSB of the (gray_bits+1)-bit Gray code of floor(2x/P)
-            v = np.floor(2.0 * x / period).astype(np.int64)
-            bit = _gray(np.clip(v, 0, None)) & 1
-        row = (bit * 255).astype(np.uint8)
-        if f.get("inverted", False):
-            row = 255 - row
-    elif kind == "phase":
-        n = int(f["step"])
-        shift = float(f.get("shift_rad", 2 * math.pi * n / int(c["steps"])))
-        arg = 2.0 * math.pi * x / period - shift
-        if c.get("fringe", "binary") == "sine":
-            row = np.clip(np.round(127.5 + 127.5 * np.cos(arg)), 0, 255).astype(np.uint8)
-        else:
-            row = np.where(np.cos(arg) > 0, 255, 0).astype(np.uint8)
-    else:  # pragma: no cover - validated in Sequence.from_dict
-        raise CaptureFormatError(f"unknown frame kind {kind!r}")
-    return np.ascontiguousarray(np.broadcast_to(row, (h, w)))
+    """The 8-bit projector image (height x width) of frame ``index`` (0 = off, 255 = on),
+    rendered by the sequence's codec (:attr:`Sequence.codec`)."""
+    return seq.codec.render_frame(seq, index)
 
 
-def write_pattern_set(out: str | os.PathLike[str], pattern_set: PatternSet | None = None) -> Sequence:
-    """Write one PNG per projected frame and ``sequence.json`` into ``out``."""
+def write_pattern_set(out: str | os.PathLike[str],
+                      pattern_set: PatternSet | Sequence | None = None) -> Sequence:
+    """Write one PNG per projected frame and ``sequence.json`` into ``out``.
+
+    ``pattern_set``: a :class:`PatternSet` (default: :func:`default_pattern_set`) or a ready
+    :class:`Sequence` of any registered coding (:mod:`scanner.codecs`)."""
     import cv2
 
     pattern_set = pattern_set or default_pattern_set()
-    seq = pattern_set.sequence()
+    seq = pattern_set if isinstance(pattern_set, Sequence) else pattern_set.sequence()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     for i, f in enumerate(seq.frames):

@@ -2,9 +2,11 @@
 
 :class:`Reconstructor` caches everything that depends only on the calibration, the sequence and
 the image size (decode plan, rectification maps, each left pixel's rectified position), so
-``reconstruct(left, right)`` does only per-capture work: decode both cameras (numba), smooth the
+``reconstruct(left, right)`` does only per-capture work: decode both cameras (through the
+sequence's codec, :mod:`scanner.codecs`; numba kernels for the default one), smooth the
 unwrapped phase, rectify the right (and left) phase, match, check left-right consistency,
-triangulate and remove outliers.  See scanner.decode and scanner.stereo for the steps.
+triangulate and remove outliers.  See scanner.codecs, scanner.decode and scanner.stereo for the
+steps.
 
 Output: a :class:`Reconstruction` with ``.cloud`` (:class:`scanner.pointcloud.PointCloud`,
 points float32 mm in the left camera's optical frame, one per valid left pixel, fields
@@ -178,7 +180,9 @@ class Reconstructor:
         self.bit_depth = bit_depth
         self.params = params or ReconstructParams()
         t0 = time.perf_counter()
-        self.plan = _decode.DecodePlan.from_sequence(sequence)
+        #: the sequence's codec (scanner.codecs) and its decode plan
+        self.codec = sequence.codec
+        self.plan = self.codec.plan(sequence)
         self.rect = _stereo.Rectification.from_calibration(calibration)
         self.setup_ms = (time.perf_counter() - t0) * 1e3
         period = self.plan.period_px
@@ -186,7 +190,7 @@ class Reconstructor:
         self.gmax = 2.0 * math.pi * self.params.max_step_proj_px / period
         self.tau = self.gmax
         self.projector_check = _stereo.ProjectorCheck.from_calibration(
-            calibration, period, float(sequence.coding.get("phase_origin_px", 0.0)),
+            calibration, period, float(self.plan.phase_origin_px),
             self.params.projector_tolerance_px)
         #: right camera centre in the left frame (mm)
         self.right_centre = -calibration.R.T @ calibration.T
@@ -215,7 +219,7 @@ class Reconstructor:
     def decode(self, frames: np.ndarray) -> _decode.DecodeResult:
         p = self.params
         full = float((1 << self.bit_depth) - 1)
-        return _decode.decode_frames(
+        return self.codec.decode(
             frames, self.plan, bit_depth=self.bit_depth, min_contrast_dn=p.min_contrast * full,
             min_modulation_dn=p.min_modulation * full, min_modulation_ratio=p.min_modulation_ratio,
             reject_saturated=p.reject_saturated)

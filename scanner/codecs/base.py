@@ -1,0 +1,106 @@
+"""The :class:`Codec` interface: one pattern coding = schema checks + rendering + decode plan.
+
+A codec is selected by the sequence's ``coding.type`` (see :mod:`scanner.codecs`).  It owns
+
+* :meth:`Codec.validate`: the checks of its ``coding`` block and of its frames (the generic
+  document checks - format, version, projector - are done by
+  :meth:`scanner.patterns.Sequence.from_dict` before it is called);
+* :meth:`Codec.render_frame`: the 8-bit projector image of one frame;
+* :meth:`Codec.plan` / :meth:`Codec.decode`: the per-sequence decode plan and the per-camera
+  decode into what the stereo matcher consumes, a :class:`scanner.decode.DecodeResult`:
+  unwrapped phase ``Phi = 2 pi (x - phase_origin_px) / period_px`` (rad, float32, NaN where
+  invalid) of the projector coordinate ``x`` (projector px, ``column + 0.5``), modulation (DN),
+  intensity ([0, 1] of full scale) and validity flags (0 = valid).
+
+Codecs hold no state; the registry keeps one instance per class.
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+import numpy as np
+
+from scanner.errors import CaptureFormatError
+
+if TYPE_CHECKING:  # pragma: no cover - typing only (scanner.patterns imports this package)
+    from scanner.decode import DecodeResult
+    from scanner.patterns import Sequence
+
+__all__ = ["Codec", "DecodePlanLike", "Fail", "check_frame_list"]
+
+log = logging.getLogger("scanner.codecs")
+
+#: builds the error for a defect, prefixed with the document's source (file name or "sequence")
+Fail = Callable[[str], CaptureFormatError]
+
+
+class DecodePlanLike(Protocol):
+    """What :class:`scanner.reconstruct.Reconstructor` reads from a codec's decode plan."""
+
+    #: frames per camera the plan expects
+    n_frames: int
+    #: projector px per 2 pi of decoded phase
+    period_px: float
+    #: projector coordinate (px) where the decoded phase is 0
+    phase_origin_px: float
+
+
+def check_frame_list(doc: dict[str, Any], kinds: tuple[str, ...], fail: Fail) -> list[dict[str, Any]]:
+    """The generic frame checks every codec shares: ``frames`` is a non-empty list of objects,
+    each with a ``kind`` out of ``kinds`` and an ``image`` file name; returns the list."""
+    frames = doc.get("frames")
+    if not isinstance(frames, list) or not frames:
+        raise fail("'frames' must be a non-empty list")
+    for i, f in enumerate(frames):
+        check_frame(i, f, kinds, fail)
+    return frames
+
+
+def check_frame(i: int, f: Any, kinds: tuple[str, ...], fail: Fail) -> None:
+    """Frame ``i`` is an object with a known ``kind`` and an ``image`` file name."""
+    if not isinstance(f, dict):
+        raise fail(f"frames[{i}] is not an object")
+    kind = f.get("kind")
+    if kind not in kinds:
+        raise fail(f"frames[{i}].kind {kind!r} is unknown (known: {', '.join(kinds)})")
+    if not isinstance(f.get("image"), str) or not f["image"]:
+        raise fail(f"frames[{i}].image must be a file name")
+
+
+class Codec(abc.ABC):
+    """One pattern coding (see module docstring); subclasses set :attr:`type` and
+    :attr:`frame_kinds` and implement the four abstract methods."""
+
+    #: the ``coding.type`` this codec handles
+    type: ClassVar[str] = ""
+    #: the frame kinds its sequences may hold
+    frame_kinds: ClassVar[tuple[str, ...]] = ()
+
+    @abc.abstractmethod
+    def validate(self, doc: dict[str, Any], fail: Fail) -> Any:
+        """Check ``doc['coding']`` and ``doc['frames']``; raise ``fail(msg)`` naming the key of
+        the first defect.  Returns the parsed coding (codec-specific)."""
+
+    @abc.abstractmethod
+    def render_frame(self, seq: Sequence, index: int) -> np.ndarray:
+        """The 8-bit projector image (height x width, uint8; 0 = off, 255 = on) of frame ``index``."""
+
+    @abc.abstractmethod
+    def plan(self, seq: Sequence) -> DecodePlanLike:
+        """The decode plan of ``seq`` (computed once per sequence; see :class:`DecodePlanLike`)."""
+
+    @abc.abstractmethod
+    def decode(self, frames: np.ndarray, plan: Any, *, bit_depth: int = 10, min_contrast_dn: float = 8.0,
+               min_modulation_dn: float = 4.0, min_modulation_ratio: float = 0.05,
+               reject_saturated: bool = True) -> DecodeResult:
+        """Decode one camera's frames (uint16 (F, H, W) raw DN) under ``plan``; thresholds in DN
+        of the ``bit_depth``-bit raw values (ratio: modulation / mean level)."""
+
+    def frames(self, seq: Sequence) -> Iterator[np.ndarray]:
+        """Every projector image of ``seq`` in order (see :meth:`render_frame`)."""
+        for i in range(len(seq)):
+            yield self.render_frame(seq, i)
