@@ -14,7 +14,8 @@ from hil_sim.board import BoardScene, random_poses
 from scanner.errors import CalibrationError
 
 
-def synthetic_views(board_scene: BoardScene, n: int, seed: int, sigma: float = 0.05, **pose_kw) -> list[StereoView]:
+def synthetic_views(board_scene: BoardScene, n: int, seed: int, sigma: float = 0.05,
+                    **pose_kw) -> list[StereoView]:
     """Views from the true corner projections plus Gaussian detection noise (no rendering)."""
     rng = np.random.default_rng(seed)
     views = []
@@ -198,5 +199,6 @@ def test_sphere_and_plane_fits():
 
 
 def test_solve_options_joint_refinement_also_works(board_scene, rig):
-    res = solve(synthetic_views(board_scene, 12, seed=15), rig.image_size, options=SolveOptions(intrinsics="joint"))
+    res = solve(synthetic_views(board_scene, 12, seed=15), rig.image_size,
+                options=SolveOptions(intrinsics="joint"))
     assert compare_to_truth(res.calibration, rig)["focal_rel_error_max"] < 1e-3
