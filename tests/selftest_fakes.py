@@ -35,6 +35,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hil_sim.rig import default_rig  # noqa: E402
+from scanner.capabilities import InterlockTest, SceneControl  # noqa: E402
 from scanner.capture import Capture  # noqa: E402
 from scanner.device import DeviceInfo, ScanResult  # noqa: E402
 from scanner.patterns import default_pattern_set, render_frame  # noqa: E402
@@ -75,9 +76,10 @@ def scaled_rig(scale: float):
     return replace(rig, image_width=w, image_height=h, K1=S @ rig.K1, K2=S @ rig.K2, projector=proj)
 
 
-class FakeScanner:
-    """Duck-typed Scanner: ``defects`` from {"defocus", "dead_stripe", "late_right",
-    "interlock_stuck", "laser_high", "scale", "epipolar", "drops"}."""
+class FakeScanner(SceneControl, InterlockTest):
+    """Duck-typed Scanner that declares the capabilities it offers (scene control for the
+    artefact stage, the interlock test): ``defects`` from {"defocus", "dead_stripe",
+    "late_right", "interlock_stuck", "laser_high", "scale", "epipolar", "drops"}."""
 
     def __init__(self, defects=(), *, seed: int = 0, noise_mm: float = 0.005, scale: float = 0.25) -> None:
         self.url = "fake://unit"

@@ -7,6 +7,7 @@ logic is exercised in seconds; tests/test_selftest_sim.py runs the real simulato
 from __future__ import annotations
 
 import json
+import logging
 
 import pytest
 
@@ -112,7 +113,7 @@ def test_unmeasurable_checks_are_errors_and_fail_the_run(quick_limits):
     assert res.check("identity").passed and res.check("laser_current").passed
 
 
-def test_limits_loader_rejects_bad_files(tmp_path):
+def test_limits_loader_rejects_bad_files(tmp_path, caplog):
     lim = load_limits()
     assert lim.revision == "v1" and len(lim.sha256) == 64
     assert lim.limit("probing_size").text() == "within +-0.05 mm"
@@ -126,9 +127,16 @@ def test_limits_loader_rejects_bad_files(tmp_path):
     doc["metrology"]["exclude_fraction"] = 0.01
     with pytest.raises(ParameterError, match=r"0\.3 %"):
         from_dict(doc)
+    # a file without a registered check's section gets its shipped default, with a warning
     doc = json.loads(json.dumps(lim.doc))
     del doc["limits"]["interlock"]
-    with pytest.raises(ParameterError, match="interlock"):
+    with caplog.at_level(logging.WARNING, logger="scanner.selftest.limits"):
+        filled = from_dict(doc)
+    assert filled.limit("interlock") == lim.limit("interlock")
+    assert "[limits.interlock]" in caplog.text
+    # a check nobody registered stays an error
+    doc["limits"]["no_such_check"] = {"max": 1.0}
+    with pytest.raises(ParameterError, match=r"unknown check.*no_such_check"):
         from_dict(doc)
     bad = tmp_path / "bad.toml"
     bad.write_text("format = [")

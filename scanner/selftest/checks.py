@@ -8,10 +8,18 @@ the whole run.  Each check gives a :class:`~scanner.selftest.result.CheckResult`
 limit, verdict and a reason a technician understands; a check that cannot be measured is an
 ``error`` and fails the run (a unit is never passed on a check that did not run).
 
-What the device must offer (duck-typed, see :class:`DeviceProbe`): ``info`` (serial, model,
-firmware, hardware revision), ``status()`` (laser current, temperature, interlock, counters),
-``scan()`` -> :class:`~scanner.device.ScanResult` with capture + reconstruction, and for the
-interlock test ``interlock_test(timeout_s)`` (the simulator's runs its simulated fixture).
+Every check here is registered with :func:`scanner.selftest.registry.register_check` (id,
+display name, group, phase, shipped limit); :func:`run_checks` runs the registered checks of
+each phase after that phase's scans, so a new check is one registered function.  The
+functions below are defined in report order (the registration order).
+
+What the device must offer (see :class:`DeviceProbe`): ``info`` (serial, model, firmware,
+hardware revision), ``status()`` (laser current, temperature, interlock, counters), ``scan()``
+-> :class:`~scanner.device.ScanResult` with capture + reconstruction; optional capabilities
+(:mod:`scanner.capabilities`, tested with ``isinstance``): :class:`InterlockTest` for the
+interlock check (the simulator's runs its simulated fixture), :class:`ExposureControl`
+(+ ``capture_flood()``, :class:`SensorIdentity` for the bit depth) for the per-position
+exposure, :class:`SceneControl` for the simulator's artefact stage.
 """
 
 from __future__ import annotations
@@ -29,36 +37,40 @@ from typing import Any
 
 import numpy as np
 
-from scanner.errors import ScannerError
+from scanner.capabilities import ExposureControl, InterlockTest, SensorIdentity
+from scanner.errors import ParameterError, ScannerError
 from scanner.selftest import analysis as an
 from scanner.selftest import metrology as met
 from scanner.selftest.limits import Limit, Limits, load_limits
+from scanner.selftest.registry import (
+    CHECK_NAMES,
+    check_ids,
+    checks_in_phase,
+    get_check,
+    register_check,
+    registered_checks,
+)
 from scanner.selftest.result import CheckResult, SelftestResult
 from scanner.selftest.stage import Artefact, ArtefactStage, default_stage
 
-__all__ = ["CHECK_NAMES", "DeviceProbe", "Progress", "RunContext", "run_selftest"]
+__all__ = [
+    "CHECK_NAMES",
+    "DeviceProbe",
+    "HealthScan",
+    "PositionSet",
+    "Progress",
+    "RunContext",
+    "StatusReading",
+    "run_checks",
+    "run_selftest",
+]
 
 log = logging.getLogger("scanner.selftest")
 
 Progress = Callable[[str, float], None]
 
-#: check id -> (display name, group)
-CHECK_NAMES: dict[str, tuple[str, str]] = {
-    "identity": ("Identity and firmware", "device"),
-    "laser_current": ("Laser current", "device"),
-    "temperature": ("Projector temperature", "device"),
-    "interlock": ("Interlock cuts the laser", "safety"),
-    "trigger_sync": ("Pattern/trigger synchronisation", "device"),
-    "frame_drops": ("Frame drop rate", "device"),
-    "fringe_modulation": ("Fringe modulation", "optics"),
-    "projector_uniformity": ("Projector uniformity (dead stripes)", "optics"),
-    "decode_coverage": ("Decode coverage", "optics"),
-    "epipolar_error": ("Calibration plausibility (epipolar error)", "calibration"),
-    "probing_form": ("Probing error form PF", "metrology"),
-    "probing_size": ("Probing error size PS", "metrology"),
-    "sphere_spacing": ("Sphere-spacing error SD", "metrology"),
-    "flatness": ("Flatness measurement error F", "metrology"),
-}
+#: the artefacts measured after the interlock test, in run order (also their phase names)
+METROLOGY_KINDS = ("sphere", "ball_bar", "plane")
 
 
 def _now() -> str:
@@ -141,11 +153,11 @@ class DeviceProbe:
 
         Returns ``laser_was_on``, ``cut_off`` (bool), ``cutoff_ms`` (None if never),
         ``interlock_seen_open`` and ``method``, from the backend's ``interlock_test`` (the
-        factory fixture's actuator; ``sim://`` units simulate it).
+        factory fixture's actuator; ``sim://`` units simulate it), which a backend declares
+        by inheriting :class:`~scanner.capabilities.InterlockTest`.
         """
-        fn = getattr(self.scanner, "interlock_test", None)
-        if callable(fn):
-            r = dict(fn(timeout_s=timeout_s))
+        if isinstance(self.scanner, InterlockTest):
+            r = dict(self.scanner.interlock_test(timeout_s=timeout_s))
             r.setdefault("method", "device interlock_test")
             return r
         raise ScannerError(
@@ -189,8 +201,44 @@ class DeviceProbe:
 # run context
 # ----------------------------------------------------------------------------------------------
 @dataclass
+class HealthScan:
+    """The health scan of the plane: the unit that scanned it (``scanner``, ``probe``), the
+    :class:`~scanner.device.ScanResult`, the placed plane ``artefact``, ``t0`` (perf-counter
+    time the health step began, s) and the modulation ``maps`` (set by the fringe check)."""
+
+    scanner: Any
+    probe: DeviceProbe
+    scan: Any
+    artefact: Artefact
+    t0: float
+    maps: dict[str, an.ModulationMaps] | None = None
+
+
+@dataclass
+class StatusReading:
+    """The unit's status read once after the health scan: ``values`` (:meth:`DeviceProbe.status`)
+    or ``error`` (why it could not be read), ``t0`` (perf-counter time before the read, s)."""
+
+    values: dict[str, Any] | None
+    error: str | None
+    t0: float
+
+
+@dataclass
+class PositionSet:
+    """Every position of one artefact kind: ``results``, ``errors`` (positions not measured)
+    and ``t0`` (perf-counter time the kind's scans began, s)."""
+
+    t0: float
+    results: list[met.PositionResult] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+
+
+@dataclass
 class RunContext:
-    """State of one run: limits, results so far, scans, report artifacts."""
+    """State of one run: limits, results so far, scans, report artifacts, and what the phases
+    measured for the checks to judge (``probe``, ``health``, ``status``, ``positions``,
+    ``epipolar``)."""
 
     limits: Limits
     progress: Progress | None = None
@@ -199,6 +247,18 @@ class RunContext:
     frames_dropped: int = 0
     frames_delivered: int = 0
     scans: int = 0
+    probe: DeviceProbe | None = None
+    health: HealthScan | None = None
+    status: StatusReading | None = None
+    positions: dict[str, PositionSet] = field(default_factory=dict)
+    epipolar: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def device(self) -> DeviceProbe:
+        """The probe of the unit under test (ParameterError when the run has none)."""
+        if self.probe is None:
+            raise ParameterError("the self-test run has no device probe")
+        return self.probe
 
     def say(self, msg: str, frac: float) -> None:
         log.info("selftest: %s", msg)
@@ -211,10 +271,10 @@ class RunContext:
     def add(self, check_id: str, status: str, value: Any, reason: str, *, limit: Limit | None = None,
             details: dict[str, Any] | None = None, t0: float | None = None,
             unit: str | None = None) -> CheckResult:
-        name, group = CHECK_NAMES[check_id]
+        check = get_check(check_id)
         lim = limit if limit is not None else self.limits.limit(check_id)
-        c = CheckResult(check_id, name, group, status, value, unit if unit is not None else lim.unit,
-                        lim.to_dict(), reason, details or {},
+        c = CheckResult(check_id, check.name, check.group, status, value,
+                        unit if unit is not None else lim.unit, lim.to_dict(), reason, details or {},
                         0.0 if t0 is None else time.perf_counter() - t0)
         self.results.append(c)
         log.log(logging.INFO if c.passed else logging.WARNING, "check %s: %s - %s", check_id, status, reason)
@@ -244,16 +304,29 @@ def _fmt(v: float, nd: int = 3) -> str:
     return f"{v:.{nd}f}"
 
 
+def _health(ctx: RunContext) -> HealthScan:
+    if ctx.health is None:
+        raise ScannerError("no health scan was taken", code="selftest")
+    return ctx.health
+
+
 # ----------------------------------------------------------------------------------------------
 # device checks
 # ----------------------------------------------------------------------------------------------
-def check_identity(ctx: RunContext, probe: DeviceProbe) -> dict[str, Any]:
+@register_check("identity", name="Identity and firmware", group="device", phase="identity",
+                default_limit={"description": "unit answers with a known model, a serial number and "
+                               "firmware >= min_firmware"})
+def check_identity(ctx: RunContext) -> None:
+    """The unit's serial, model and firmware against ``[identity]`` of the limits (also kept
+    as the ``identity`` artifact, ``{}`` when the unit did not answer)."""
     t0 = time.perf_counter()
     try:
-        ident = probe.identity()
+        ident = ctx.device.identity()
     except ScannerError as exc:
         ctx.error("identity", f"the unit did not identify itself: {exc.message}", t0)
-        return {}
+        ctx.artifacts["identity"] = {}
+        return
+    ctx.artifacts["identity"] = ident
     cfg = ctx.limits.section("identity")
     models = list(cfg.get("models", []))
     min_fw = str(cfg.get("min_firmware", "0"))
@@ -276,15 +349,69 @@ def check_identity(ctx: RunContext, probe: DeviceProbe) -> dict[str, Any]:
                 details=ident, t0=t0)
     else:
         ctx.add("identity", "pass", fw, f"{desc} identified", limit=limit, details=ident, t0=t0)
-    return ident
 
 
-def check_interlock(ctx: RunContext, probe: DeviceProbe) -> None:
+def _status(ctx: RunContext, check_id: str, key: str, what: str) -> tuple[float | None, float]:
+    """(``key`` of the status reading, t0); None after recording the error of ``check_id``."""
+    st = ctx.status
+    if st is None:
+        st = StatusReading(None, "it was not read", time.perf_counter())
+    if st.values is None:
+        ctx.error(check_id, f"the unit's status could not be read: {st.error}", st.t0)
+        return None, st.t0
+    v = st.values[key]
+    if v is None:
+        ctx.error(check_id, f"the unit's status reports no {what}", st.t0)
+    return v, st.t0
+
+
+@register_check("laser_current", name="Laser current", group="device", phase="status",
+                default_limit={"min": 300.0, "max": 900.0, "unit": "mA"})
+def check_laser_current(ctx: RunContext) -> None:
+    """Laser current (mA) of the status read right after the health scan."""
+    cur, t0 = _status(ctx, "laser_current", "laser_current_ma", "laser current")
+    if cur is None:
+        return
+    lim = ctx.limits.limit("laser_current")
+    if lim.passes(cur):
+        why = f"laser current {cur:.0f} mA meets the limit {lim.text()}"
+    elif lim.max is not None and cur > lim.max:
+        why = (f"laser current {cur:.0f} mA is above the {lim.max:g} mA limit: the laser driver runs "
+               "too hot (current sense or driver fault) - eye-safety margin lost, do not ship")
+    else:
+        why = (f"laser current {cur:.0f} mA is below the {lim.min:g} mA limit: weak or failing laser "
+               "or driver (dim patterns, poor scans)")
+    ctx.judge("laser_current", cur, why, why, details={"laser_current_ma": cur}, t0=t0)
+
+
+@register_check("temperature", name="Projector temperature", group="device", phase="status",
+                default_limit={"min": 10.0, "max": 55.0, "unit": "degC"})
+def check_temperature(ctx: RunContext) -> None:
+    """Projector temperature (degC) of the status read right after the health scan."""
+    temp, t0 = _status(ctx, "temperature", "temperature_c", "temperature")
+    if temp is None:
+        return
+    lim = ctx.limits.limit("temperature")
+    if lim.passes(temp):
+        why = f"projector temperature {temp:.1f} degC meets the limit {lim.text()}"
+    elif lim.max is not None and temp > lim.max:
+        why = (f"projector temperature {temp:.1f} degC is above {lim.max:g} degC: cooling or "
+               "thermal contact of the laser is faulty")
+    else:
+        why = f"projector temperature {temp:.1f} degC is below {lim.min:g} degC: sensor faulty?"
+    faults = ctx.status.values.get("faults", []) if ctx.status and ctx.status.values else []
+    ctx.judge("temperature", temp, why, why, details={"temperature_c": temp, "faults": faults}, t0=t0)
+
+
+@register_check("interlock", name="Interlock cuts the laser", group="safety", phase="interlock",
+                default_limit={"max": 100.0, "unit": "ms"})
+def check_interlock(ctx: RunContext) -> None:
+    """Opening the interlock with the laser on must cut it within the limit (ms)."""
     t0 = time.perf_counter()
     lim = ctx.limits.limit("interlock")
     timeout_s = max(0.2, 5.0 * float(lim.max or 100.0) / 1000.0)
     try:
-        r = probe.interlock_test(timeout_s=timeout_s)
+        r = ctx.device.interlock_test(timeout_s=timeout_s)
     except ScannerError as exc:
         ctx.error("interlock", f"the interlock test could not run: {exc.message}. The unit's laser "
                   "cut-off is unproven - do not ship it", t0)
@@ -310,50 +437,21 @@ def check_interlock(ctx: RunContext, probe: DeviceProbe) -> None:
             "the cut-off is too slow - NOT eye-safe, do not ship", details=details, t0=t0)
 
 
-def check_laser_and_temperature(ctx: RunContext, probe: DeviceProbe) -> None:
-    t0 = time.perf_counter()
-    try:
-        st = probe.status()
-    except ScannerError as exc:
-        ctx.error("laser_current", f"the unit's status could not be read: {exc.message}", t0)
-        ctx.error("temperature", f"the unit's status could not be read: {exc.message}", t0)
-        return
-    ctx.artifacts["status"] = {k: v for k, v in st.items() if k != "raw"}
-    lim = ctx.limits.limit("laser_current")
-    cur = st["laser_current_ma"]
-    if cur is None:
-        ctx.error("laser_current", "the unit's status reports no laser current", t0)
-    else:
-        if lim.passes(cur):
-            why = f"laser current {cur:.0f} mA meets the limit {lim.text()}"
-        elif lim.max is not None and cur > lim.max:
-            why = (f"laser current {cur:.0f} mA is above the {lim.max:g} mA limit: the laser driver runs "
-                   "too hot (current sense or driver fault) - eye-safety margin lost, do not ship")
-        else:
-            why = (f"laser current {cur:.0f} mA is below the {lim.min:g} mA limit: weak or failing laser "
-                   "or driver (dim patterns, poor scans)")
-        ctx.judge("laser_current", cur, why, why, details={"laser_current_ma": cur}, t0=t0)
-    lim = ctx.limits.limit("temperature")
-    temp = st["temperature_c"]
-    if temp is None:
-        ctx.error("temperature", "the unit's status reports no temperature", t0)
-    else:
-        if lim.passes(temp):
-            why = f"projector temperature {temp:.1f} degC meets the limit {lim.text()}"
-        elif lim.max is not None and temp > lim.max:
-            why = (f"projector temperature {temp:.1f} degC is above {lim.max:g} degC: cooling or "
-                   "thermal contact of the laser is faulty")
-        else:
-            why = f"projector temperature {temp:.1f} degC is below {lim.min:g} degC: sensor faulty?"
-        ctx.judge("temperature", temp, why, why, details={"temperature_c": temp,
-                                                          "faults": st.get("faults", [])}, t0=t0)
-
-
 # ----------------------------------------------------------------------------------------------
 # image checks (health scan of the plane)
 # ----------------------------------------------------------------------------------------------
+@register_check("trigger_sync", name="Pattern/trigger synchronisation", group="device", phase="health",
+                default_limit={"max": 0, "unit": "frames"})
+def check_health_trigger_sync(ctx: RunContext) -> None:
+    """:func:`check_trigger_sync` on the health scan."""
+    h = _health(ctx)
+    check_trigger_sync(ctx, h.probe, h.scan.capture, h.scan.counters)
+
+
 def check_trigger_sync(ctx: RunContext, probe: DeviceProbe, capture: Any,
                        scan_counters: dict[str, Any] | None = None) -> None:
+    """Frames of ``capture`` exposed under the wrong pattern (image content and frame headers)
+    plus the pairs the driver re-captured (``scan_counters``), judged as ``trigger_sync``."""
     t0 = time.perf_counter()
     seq = capture.sequence
     n = len(seq)
@@ -403,8 +501,34 @@ def header_disagreement(headers: dict[str, list[int]]) -> dict[str, Any]:
     return {"frames": bad, "right_minus_left_frames": int(lag)}
 
 
-def check_modulation(ctx: RunContext, capture: Any) -> dict[str, an.ModulationMaps]:
+
+
+@register_check("frame_drops", name="Frame drop rate", group="device", phase="end",
+                default_limit={"max": 0.01, "unit": "fraction"})
+def check_frame_drops(ctx: RunContext) -> None:
+    """Dropped or corrupted frames / frames delivered over the whole run."""
+    n, d = ctx.frames_delivered, ctx.frames_dropped
+    if n == 0:
+        ctx.error("frame_drops", "no frames were captured during the run")
+        return
+    rate = d / n
+    lim = ctx.limits.limit("frame_drops")
+    ctx.judge("frame_drops", rate,
+              f"{d} of {n} frames dropped or corrupted over {ctx.scans} scans ({100 * rate:.2f}%, limit "
+              f"{lim.text()})",
+              f"{d} of {n} frames ({100 * rate:.2f}%) were dropped or corrupted over {ctx.scans} scans "
+              f"(limit {100 * float(lim.max or 0):.2f}%): bad USB cable, hub or sensor board",
+              details={"dropped": d, "delivered": n, "scans": ctx.scans})
+
+
+
+@register_check("fringe_modulation", name="Fringe modulation", group="optics", phase="health",
+                default_limit={"min": 0.30, "unit": "ratio"})
+def check_modulation(ctx: RunContext) -> None:
+    """Median fringe contrast of the health scan (its maps are kept for the checks after it)."""
     t0 = time.perf_counter()
+    h = _health(ctx)
+    capture = h.scan.capture
     maps = {cam: an.modulation_maps(getattr(capture, cam), capture.sequence, capture.bit_depth)
             for cam in ("left", "right")}
     ctx.artifacts["modulation"] = maps
@@ -422,11 +546,22 @@ def check_modulation(ctx: RunContext, capture: Any) -> dict[str, an.ModulationMa
     ctx.judge("fringe_modulation", value, ok, bad, t0=t0,
               details={"median_contrast": med, "worst_tile_contrast": worst_tile,
                        "tiles": {c: np.round(t, 3).tolist() for c, t in tiles.items()}})
+    h.maps = maps
+
+
+def _maps(ctx: RunContext) -> dict[str, an.ModulationMaps]:
+    maps = _health(ctx).maps
+    if maps is None:
+        raise ScannerError("the fringe modulation of the health scan was not measured", code="selftest")
     return maps
 
 
-def check_uniformity(ctx: RunContext, maps: dict[str, an.ModulationMaps]) -> None:
+@register_check("projector_uniformity", name="Projector uniformity (dead stripes)", group="optics",
+                phase="health", default_limit={"max": 20, "unit": "px"})
+def check_uniformity(ctx: RunContext) -> None:
+    """Largest dim region (px) of the health scan's lit field (dead or dim projector stripes)."""
     t0 = time.perf_counter()
+    maps = _maps(ctx)
     zones = {cam: an.find_dead_zones(m.signal, m.lit) for cam, m in maps.items()}
     ctx.artifacts["dead_zones"] = zones
     largest = {cam: (z.regions[0]["area_px"] if z.regions else 0) for cam, z in zones.items()}
@@ -451,8 +586,19 @@ def check_uniformity(ctx: RunContext, maps: dict[str, an.ModulationMaps]) -> Non
                        "dim_fraction": {c: zz.fraction for c, zz in zones.items()}})
 
 
-def check_coverage(ctx: RunContext, scan: Any, maps: dict[str, an.ModulationMaps], artefact: Artefact,
-                   calib: Any) -> None:
+@register_check("decode_coverage", name="Decode coverage", group="optics", phase="health",
+                default_limit={"min": 0.97, "unit": "fraction"})
+def check_coverage(ctx: RunContext) -> None:
+    """Decoded points / pixels of the health plane that both cameras see lit."""
+    h = _health(ctx)
+    try:
+        _decode_coverage(ctx, h.scan, _maps(ctx), h.artefact, scan_calibration(h.scan, h.scanner))
+    except ScannerError as exc:
+        ctx.error("decode_coverage", f"decode coverage not measurable: {exc.message}", h.t0)
+
+
+def _decode_coverage(ctx: RunContext, scan: Any, maps: dict[str, an.ModulationMaps], artefact: Artefact,
+                     calib: Any) -> None:
     t0 = time.perf_counter()
     rec = scan.reconstruction
     if rec is None:
@@ -508,9 +654,12 @@ def epipolar_measure(scan: Any, calib: Any) -> dict[str, Any]:
     return an.rectified_row_shift(sl, sr, calib)
 
 
-def check_epipolar(ctx: RunContext, measures: list[dict[str, Any]]) -> None:
+@register_check("epipolar_error", name="Calibration plausibility (epipolar error)", group="calibration",
+                phase="ball_bar", default_limit={"max": 0.3, "unit": "px"})
+def check_epipolar(ctx: RunContext) -> None:
+    """Largest vertical disparity (px) between the rectified images of the sphere and ball-bar scans."""
     t0 = time.perf_counter()
-    valid = [m for m in measures if m["valid"]]
+    valid = [m for m in ctx.epipolar if m["valid"]]
     lim = ctx.limits.limit("epipolar_error")
     if not valid:
         ctx.error("epipolar_error", "no scan with horizontal edges (sphere or ball bar) was usable to "
@@ -598,82 +747,106 @@ def _positions_text(res: list[met.PositionResult], key: str, unit: str = "mm") -
     return ", ".join(f"{r.figures[key]:+.3f} {unit} at {r.position['distance_mm']:g} mm" for r in res)
 
 
-def judge_metrology(ctx: RunContext, kind: str, results: list[met.PositionResult],
-                    errors: list[str], t0: float) -> None:
-    ids = {"sphere": ("probing_form", "probing_size"), "ball_bar": ("sphere_spacing",),
-           "plane": ("flatness",)}[kind]
-    if errors or not results:
-        why = "; ".join(errors) if errors else "no position was measured"
-        for cid in ids:
-            ctx.error(cid, f"not measured at every position: {why}", t0)
+
+def _measured(ctx: RunContext, kind: str, check_id: str) -> PositionSet | None:
+    """The positions of ``kind``, or None after recording ``check_id`` as not measured."""
+    ps = ctx.positions.get(kind)
+    if ps is None:
+        ps = PositionSet(time.perf_counter(), errors=[f"the {kind.replace('_', ' ')} was not scanned"])
+    if ps.errors or not ps.results:
+        why = "; ".join(ps.errors) if ps.errors else "no position was measured"
+        ctx.error(check_id, f"not measured at every position: {why}", ps.t0)
+        return None
+    return ps
+
+
+@register_check("probing_form", name="Probing error form PF", group="metrology", phase="sphere",
+                default_limit={"max": 0.45, "unit": "mm"})
+def check_probing_form(ctx: RunContext) -> None:
+    """PF (mm, VDI/VDE 2634-2): the worst sphere form error over the sphere positions."""
+    ps = _measured(ctx, "sphere", "probing_form")
+    if ps is None:
         return
+    results, t0 = ps.results, ps.t0
     per_pos = [r.to_dict() for r in results]
-    ctx.artifacts.setdefault("metrology", {})[kind] = results
-    if kind == "sphere":
-        pf = [r.figures["PF"] for r in results]
-        k = int(np.argmax(pf))
-        lim = ctx.limits.limit("probing_form")
-        at = results[k].position["distance_mm"]
-        ctx.judge("probing_form", pf[k],
-                  f"PF = {pf[k]:.3f} mm (worst of {len(pf)} positions, at {at:g} mm) meets the limit "
-                  f"{lim.text()}",
-                  f"PF = {pf[k]:.3f} mm at {at:g} mm exceeds {lim.text()}: the sphere is measured out of "
-                  "round - noisy or distorted points (focus, calibration distortion, stray light)",
-                  details={"positions": per_pos, "PF_mm": pf}, t0=t0)
-        ps = [r.figures["PS"] for r in results]
-        k = int(np.argmax(np.abs(ps)))
-        lim = ctx.limits.limit("probing_size")
-        at = results[k].position["distance_mm"]
-        word = "large" if ps[k] > 0 else "small"
-        ctx.judge("probing_size", ps[k],
-                  f"PS = {ps[k]:+.3f} mm (worst of {len(ps)} positions: {_positions_text(results, 'PS')}) "
-                  f"meets the limit {lim.text()}",
-                  f"the sphere is measured {abs(ps[k]):.3f} mm too {word} at {at:g} mm "
-                  f"(PS limit {lim.text()}; "
-                  f"{_positions_text(results, 'PS')}): the unit's scale is off - recalibrate",
-                  details={"positions": per_pos, "PS_mm": ps}, t0=t0)
-    elif kind == "ball_bar":
-        sd = [r.figures["SD"] for r in results]
-        k = int(np.argmax(np.abs(sd)))
-        lim = ctx.limits.limit("sphere_spacing")
-        at = results[k].position["distance_mm"]
-        L = results[k].fit["calibrated_distance_mm"]
-        scale = 100.0 * sd[k] / L
-        word = "long" if sd[k] > 0 else "short"
-        ctx.judge("sphere_spacing", sd[k],
-                  f"SD = {sd[k]:+.3f} mm (worst of {len(sd)} positions) meets the limit {lim.text()}",
-                  f"the ball bar is measured {abs(sd[k]):.3f} mm too {word} at {at:g} mm (SD limit "
-                  f"{lim.text()}; {_positions_text(results, 'SD')}): a length-scale error of {scale:+.2f}% - "
-                  "the stereo baseline (or focal length) in the calibration is wrong; recalibrate the unit",
-                  details={"positions": per_pos, "SD_mm": sd, "scale_error_percent": scale}, t0=t0)
-    else:
-        f = [r.figures["F"] for r in results]
-        k = int(np.argmax(f))
-        lim = ctx.limits.limit("flatness")
-        at = results[k].position["distance_mm"]
-        ctx.judge("flatness", f[k],
-                  f"F = {f[k]:.3f} mm (worst of {len(f)} positions, at {at:g} mm) meets the limit "
-                  f"{lim.text()}",
-                  f"the plane is measured {f[k]:.3f} mm out of flat at {at:g} mm (F limit {lim.text()}): "
-                  "noisy or bent surfaces - lens distortion calibration, focus or stray light",
-                  details={"positions": per_pos, "F_mm": f}, t0=t0)
+    pf = [r.figures["PF"] for r in results]
+    k = int(np.argmax(pf))
+    lim = ctx.limits.limit("probing_form")
+    at = results[k].position["distance_mm"]
+    ctx.judge("probing_form", pf[k],
+              f"PF = {pf[k]:.3f} mm (worst of {len(pf)} positions, at {at:g} mm) meets the limit "
+              f"{lim.text()}",
+              f"PF = {pf[k]:.3f} mm at {at:g} mm exceeds {lim.text()}: the sphere is measured out of "
+              "round - noisy or distorted points (focus, calibration distortion, stray light)",
+              details={"positions": per_pos, "PF_mm": pf}, t0=t0)
 
 
-def check_frame_drops(ctx: RunContext) -> None:
-    n, d = ctx.frames_delivered, ctx.frames_dropped
-    if n == 0:
-        ctx.error("frame_drops", "no frames were captured during the run")
+@register_check("probing_size", name="Probing error size PS", group="metrology", phase="sphere",
+                default_limit={"min": -0.05, "max": 0.05, "unit": "mm"})
+def check_probing_size(ctx: RunContext) -> None:
+    """PS (mm): the largest sphere diameter error (signed) over the sphere positions."""
+    ps_set = _measured(ctx, "sphere", "probing_size")
+    if ps_set is None:
         return
-    rate = d / n
-    lim = ctx.limits.limit("frame_drops")
-    ctx.judge("frame_drops", rate,
-              f"{d} of {n} frames dropped or corrupted over {ctx.scans} scans ({100 * rate:.2f}%, limit "
-              f"{lim.text()})",
-              f"{d} of {n} frames ({100 * rate:.2f}%) were dropped or corrupted over {ctx.scans} scans "
-              f"(limit {100 * float(lim.max or 0):.2f}%): bad USB cable, hub or sensor board",
-              details={"dropped": d, "delivered": n, "scans": ctx.scans})
+    results, t0 = ps_set.results, ps_set.t0
+    per_pos = [r.to_dict() for r in results]
+    ps = [r.figures["PS"] for r in results]
+    k = int(np.argmax(np.abs(ps)))
+    lim = ctx.limits.limit("probing_size")
+    at = results[k].position["distance_mm"]
+    word = "large" if ps[k] > 0 else "small"
+    ctx.judge("probing_size", ps[k],
+              f"PS = {ps[k]:+.3f} mm (worst of {len(ps)} positions: {_positions_text(results, 'PS')}) "
+              f"meets the limit {lim.text()}",
+              f"the sphere is measured {abs(ps[k]):.3f} mm too {word} at {at:g} mm "
+              f"(PS limit {lim.text()}; "
+              f"{_positions_text(results, 'PS')}): the unit's scale is off - recalibrate",
+              details={"positions": per_pos, "PS_mm": ps}, t0=t0)
 
 
+@register_check("sphere_spacing", name="Sphere-spacing error SD", group="metrology", phase="ball_bar",
+                default_limit={"min": -0.15, "max": 0.15, "unit": "mm"})
+def check_sphere_spacing(ctx: RunContext) -> None:
+    """SD (mm): the largest ball-bar length error (signed) over the ball-bar positions."""
+    ps = _measured(ctx, "ball_bar", "sphere_spacing")
+    if ps is None:
+        return
+    results, t0 = ps.results, ps.t0
+    per_pos = [r.to_dict() for r in results]
+    sd = [r.figures["SD"] for r in results]
+    k = int(np.argmax(np.abs(sd)))
+    lim = ctx.limits.limit("sphere_spacing")
+    at = results[k].position["distance_mm"]
+    L = results[k].fit["calibrated_distance_mm"]
+    scale = 100.0 * sd[k] / L
+    word = "long" if sd[k] > 0 else "short"
+    ctx.judge("sphere_spacing", sd[k],
+              f"SD = {sd[k]:+.3f} mm (worst of {len(sd)} positions) meets the limit {lim.text()}",
+              f"the ball bar is measured {abs(sd[k]):.3f} mm too {word} at {at:g} mm (SD limit "
+              f"{lim.text()}; {_positions_text(results, 'SD')}): a length-scale error of {scale:+.2f}% - "
+              "the stereo baseline (or focal length) in the calibration is wrong; recalibrate the unit",
+              details={"positions": per_pos, "SD_mm": sd, "scale_error_percent": scale}, t0=t0)
+
+
+@register_check("flatness", name="Flatness measurement error F", group="metrology", phase="plane",
+                default_limit={"max": 0.10, "unit": "mm"})
+def check_flatness(ctx: RunContext) -> None:
+    """F (mm): the worst plane form error over the plane positions."""
+    ps = _measured(ctx, "plane", "flatness")
+    if ps is None:
+        return
+    results, t0 = ps.results, ps.t0
+    per_pos = [r.to_dict() for r in results]
+    f = [r.figures["F"] for r in results]
+    k = int(np.argmax(f))
+    lim = ctx.limits.limit("flatness")
+    at = results[k].position["distance_mm"]
+    ctx.judge("flatness", f[k],
+              f"F = {f[k]:.3f} mm (worst of {len(f)} positions, at {at:g} mm) meets the limit "
+              f"{lim.text()}",
+              f"the plane is measured {f[k]:.3f} mm out of flat at {at:g} mm (F limit {lim.text()}): "
+              "noisy or bent surfaces - lens distortion calibration, focus or stray light",
+              details={"positions": per_pos, "F_mm": f}, t0=t0)
 # ----------------------------------------------------------------------------------------------
 # exposure per position
 # ----------------------------------------------------------------------------------------------
@@ -682,30 +855,30 @@ def choose_exposure(ctx: RunContext, scanner: Any, where: str) -> int | None:
     auto-exposure does: matte artefacts near the unit are brighter than skin, for which the
     default exposure is set, and saturated pixels drop out of the decode.
 
-    Needs a settable ``scanner.exposure_us`` and ``capture_flood()`` (else: None, nothing
-    changed).  "Lit" pixels are those above 10 % of full scale in either camera's flood frame;
+    Needs :class:`~scanner.capabilities.ExposureControl` and ``capture_flood()`` (else: None,
+    nothing changed); the full scale comes from :class:`~scanner.capabilities.SensorIdentity`
+    (10 bits without it).  "Lit" pixels are those above 10 % of full scale in either camera's flood frame;
     while more than ``plan.exposure_max_saturated`` (default 0.5 %) of them sit at full scale
     the exposure is halved (at most 4 times), then set so the 99th percentile lands at
     ``plan.exposure_target_fraction`` (default 0.85) of full scale - never above the unit's
     own setting.  Returns the exposure chosen; the caller restores the setting.
     """
     plan = ctx.limits.plan
-    if not plan.get("auto_exposure", True) or not hasattr(scanner, "exposure_us"):
-        return None
-    flood = getattr(scanner, "capture_flood", None)
-    if not callable(flood):
+    if not plan.get("auto_exposure", True) or not isinstance(scanner, ExposureControl):
         return None
     base = int(scanner.exposure_us)
     target = float(plan.get("exposure_target_fraction", 0.85))
     max_sat = float(plan.get("exposure_max_saturated", 0.005))
-    bits = getattr(getattr(getattr(scanner, "board", None), "identity", None), "bit_depth", None) or 10
+    bits = (scanner.sensor_identity().bit_depth if isinstance(scanner, SensorIdentity) else None) or 10
     full = float(2 ** int(bits) - 1)
     e = base
     steps: list[dict[str, Any]] = []
     for attempt in range(5):
         try:
-            imgs = [np.asarray(im, np.float64) for im in flood()]
+            imgs = [np.asarray(im, np.float64) for im in scanner.capture_flood()]
         except ScannerError as exc:  # the scan itself will report what is wrong
+            if exc.code == "unsupported" and attempt == 0:
+                return None  # the backend has no flood frame: nothing changed
             log.warning("%s: no flood frame for the exposure (%s); keeping %d us", where, exc.message, e)
             break
         vals = np.concatenate([im[im > 0.1 * full] for im in imgs])
@@ -735,7 +908,8 @@ def choose_exposure(ctx: RunContext, scanner: Any, where: str) -> int | None:
 # ----------------------------------------------------------------------------------------------
 def chosen_set(scanner: Any, base_exposure: Any) -> bool:
     """True when ``scanner``'s exposure differs from ``base_exposure`` and must be put back."""
-    return base_exposure is not None and getattr(scanner, "exposure_us", base_exposure) != base_exposure
+    return (base_exposure is not None and isinstance(scanner, ExposureControl)
+            and scanner.exposure_us != base_exposure)
 
 
 def _scan(ctx: RunContext, probe: DeviceProbe) -> Any:
@@ -744,143 +918,197 @@ def _scan(ctx: RunContext, probe: DeviceProbe) -> Any:
     return scan
 
 
+def _scan_with_exposure(ctx: RunContext, sc: Any, probe: DeviceProbe, where: str) -> tuple[Any, int | None]:
+    """Scan with the exposure :func:`choose_exposure` picks for ``where``, then put the unit's
+    own exposure back; returns (scan, exposure chosen in us or None)."""
+    base_exposure = sc.exposure_us if isinstance(sc, ExposureControl) else None
+    try:
+        chosen = choose_exposure(ctx, sc, where)
+        scan = _scan(ctx, probe)
+    finally:
+        if chosen_set(sc, base_exposure):
+            sc.exposure_us = base_exposure
+    return scan, chosen
+
+
+def run_phase(ctx: RunContext, phase: str) -> None:
+    """Run every check registered for ``phase`` (registration order)."""
+    for check in checks_in_phase(phase):
+        check.run(ctx)
+
+
+@dataclass
+class _Run:
+    """What the steps of one :func:`run_checks` share."""
+
+    ctx: RunContext
+    scanner: Any
+    stage: ArtefactStage
+    probe_factory: Callable[[Any], DeviceProbe]
+    total: int
+    step: int = 0
+    unit_cannot_scan: str | None = None
+    plane_results: dict[float, met.PositionResult] = field(default_factory=dict)
+    plane_errors: list[str] = field(default_factory=list)
+
+    def say(self, msg: str) -> None:
+        self.ctx.say(msg, self.step / self.total)
+        self.step += 1
+
+    def probe_for(self, sc: Any) -> DeviceProbe:
+        """The probe of the unit the stage put in front of the artefact."""
+        return self.ctx.device if sc is self.scanner else self.probe_factory(sc)
+
+    def release(self, sc: Any) -> None:
+        if sc is not None and sc is not self.scanner:
+            self.stage.release(sc)
+
+
+def _status_step(ctx: RunContext, probe: DeviceProbe) -> None:
+    """Read the unit's status once (right after the laser worked) and run the status checks."""
+    t0 = time.perf_counter()
+    try:
+        st = probe.status()
+    except ScannerError as exc:
+        ctx.status = StatusReading(None, exc.message, t0)
+    else:
+        ctx.status = StatusReading(st, None, t0)
+        ctx.artifacts["status"] = {k: v for k, v in st.items() if k != "raw"}
+    run_phase(ctx, "status")
+
+
+def _health_step(run: _Run, z: float, also_flatness: bool) -> None:
+    """The health scan of the plane at ``z`` mm: the health checks, the plane's flatness
+    position when ``also_flatness``, then the status checks."""
+    ctx = run.ctx
+    run.say(f"health scan: plane at {z:g} mm")
+    t0 = time.perf_counter()
+    sc = None
+    try:
+        sc, art = run.stage.place(run.scanner, "plane", z)
+        probe = run.probe_for(sc)
+        scan, chosen = _scan_with_exposure(ctx, sc, probe, f"health plane at {z:g} mm")
+        ctx.artifacts["health_exposure_us"] = chosen
+        ctx.artifacts["health_capture"] = scan.capture
+        ctx.health = HealthScan(sc, probe, scan, art, t0)
+        run_phase(ctx, "health")
+        if also_flatness:
+            try:
+                run.plane_results[z] = measure_plane(ctx, scan, art)
+            except ScannerError as exc:
+                run.plane_errors.append(exc.message)
+        # laser current and temperature are read right after the laser has worked
+        _status_step(ctx, probe)
+    except ScannerError as exc:
+        run.unit_cannot_scan = exc.message
+        _health_failed(ctx, exc, t0)
+    finally:
+        run.release(sc)
+
+
+def _health_failed(ctx: RunContext, exc: ScannerError, t0: float) -> None:
+    """The health scan failed: trigger sync fails when that was why, every other health check
+    not yet judged is an error, and the status is read (unless already)."""
+    done = {c.id for c in ctx.results}
+    if exc.code == "trigger_sync" and "trigger_sync" not in done:
+        details: dict[str, Any] = {"error": exc.to_dict()}
+        headers = getattr(exc, "pattern_indices", None)
+        if isinstance(headers, dict):
+            # what the frame headers said in the driver's last attempt (trigger order)
+            details["pattern_indices"] = headers
+            details["projected_indices"] = list(getattr(exc, "projected_indices", []))
+            details["header_mismatched"] = header_disagreement(headers)
+        ctx.add("trigger_sync", "fail", None, f"the unit cannot deliver a synchronised scan: {exc.message}",
+                details=details, t0=t0)
+        done.add("trigger_sync")
+    for check in checks_in_phase("health"):
+        if check.id not in done:
+            ctx.error(check.id, f"not measured, the health scan failed: {exc.message}", t0)
+    if not any(check.id in done for check in checks_in_phase("status")):
+        _status_step(ctx, ctx.device)
+
+
+def _measure_position(run: _Run, kind: str, z: float, ps: PositionSet) -> None:
+    """Place ``kind`` at ``z`` mm, scan it and add its figures (or why not) to ``ps``; sphere
+    and ball-bar scans also give an epipolar measurement."""
+    ctx = run.ctx
+    run.say(f"{kind.replace('_', ' ')} at {z:g} mm")
+    sc = None
+    try:
+        sc, art = run.stage.place(run.scanner, kind, z)
+        scan, chosen = _scan_with_exposure(ctx, sc, run.probe_for(sc), f"{kind} at {z:g} mm")
+        result = _MEASURE[kind](ctx, scan, art)
+        ps.results.append(result)
+        if chosen is not None:
+            result.position["exposure_us"] = int(chosen)
+        if kind in ("sphere", "ball_bar"):
+            try:
+                e = epipolar_measure(scan, scan_calibration(scan, sc))
+                e["distance_mm"] = z
+                ctx.epipolar.append(e)
+            except (ScannerError, ValueError) as exc:
+                log.warning("epipolar measurement failed at %s mm: %s", z, exc)
+    except ScannerError as exc:
+        ps.errors.append(f"{kind} at {z:g} mm: {exc.message}")
+    finally:
+        run.release(sc)
+
+
+_MEASURE: dict[str, Callable[[RunContext, Any, Artefact], met.PositionResult]] = {
+    "sphere": measure_sphere, "ball_bar": measure_ball_bar, "plane": measure_plane}
+
+
+def _metrology_step(run: _Run, kind: str, distances: list[float]) -> None:
+    """Every position of ``kind`` (mm), then the checks of that phase."""
+    ctx = run.ctx
+    ps = PositionSet(time.perf_counter(), errors=list(run.plane_errors) if kind == "plane" else [])
+    for z in distances:
+        if kind == "plane" and z in run.plane_results:
+            ps.results.append(run.plane_results[z])
+            continue
+        if run.unit_cannot_scan is not None:
+            ps.errors.append(f"not scanned, the health scan already failed ({run.unit_cannot_scan})")
+            break
+        _measure_position(run, kind, z, ps)
+    ctx.positions[kind] = ps
+    if ps.results and not ps.errors:
+        ctx.artifacts.setdefault("metrology", {})[kind] = ps.results
+    run_phase(ctx, kind)
+
+
+def _finish(ctx: RunContext) -> None:
+    """A registered check that recorded nothing is an error; results in report order."""
+    done = {c.id for c in ctx.results}
+    for check in registered_checks():
+        if check.id not in done:
+            ctx.error(check.id, "the check recorded no result, so it did not run")
+    order = {cid: i for i, cid in enumerate(check_ids())}
+    ctx.results.sort(key=lambda c: order.get(c.id, len(order)))
+
+
 def run_checks(scanner: Any, limits: Limits, *, stage: ArtefactStage | None = None,
                progress: Progress | None = None, probe_factory: Callable[[Any], DeviceProbe] = DeviceProbe,
                ) -> RunContext:
-    """Run every check against ``scanner``; returns the context with results and artifacts."""
+    """Run every registered check against ``scanner``, phase by phase (registry.PHASES);
+    returns the context with results (report order) and artifacts."""
     ctx = RunContext(limits, progress)
     plan = limits.plan
     stage = stage or default_stage(scanner, limits.artefacts)
-    probe = probe_factory(scanner)
-    sph = [float(v) for v in plan.get("sphere_positions_mm", [])]
-    bar = [float(v) for v in plan.get("ball_bar_positions_mm", [])]
-    pla = [float(v) for v in plan.get("plane_positions_mm", [])]
+    ctx.probe = probe_factory(scanner)
+    positions = {kind: [float(v) for v in plan.get(f"{kind}_positions_mm", [])] for kind in METROLOGY_KINDS}
     health_z = float(plan.get("health_plane_mm", 400.0))
-    total = 4 + len(sph) + len(bar) + len(pla)
-    step = [0]
-
-    def say(msg: str) -> None:
-        ctx.say(msg, step[0] / total)
-        step[0] += 1
-
-    say("identity")
-    ident = check_identity(ctx, probe)
-    ctx.artifacts["identity"] = ident
-
-    # health scan of the plane
-    say(f"health scan: plane at {health_z:g} mm")
-    t0 = time.perf_counter()
-    plane_results: dict[float, met.PositionResult] = {}
-    plane_errors: list[str] = []
-    health_ids = ("trigger_sync", "fringe_modulation", "projector_uniformity", "decode_coverage")
-    sc = None
-    chosen: int | None = None
-    unit_cannot_scan: str | None = None
-    try:
-        sc, art = stage.place(scanner, "plane", health_z)
-        hprobe = probe if sc is scanner else probe_factory(sc)
-        base_exposure = getattr(sc, "exposure_us", None)
-        try:
-            chosen = choose_exposure(ctx, sc, f"health plane at {health_z:g} mm")
-            scan = _scan(ctx, hprobe)
-        finally:
-            if chosen_set(sc, base_exposure):
-                sc.exposure_us = base_exposure
-        ctx.artifacts["health_exposure_us"] = chosen
-        ctx.artifacts["health_capture"] = scan.capture
-        check_trigger_sync(ctx, hprobe, scan.capture, scan.counters)
-        maps = check_modulation(ctx, scan.capture)
-        check_uniformity(ctx, maps)
-        try:
-            check_coverage(ctx, scan, maps, art, scan_calibration(scan, sc))
-        except ScannerError as exc:
-            ctx.error("decode_coverage", f"decode coverage not measurable: {exc.message}", t0)
-        if health_z in pla:
-            try:
-                plane_results[health_z] = measure_plane(ctx, scan, art)
-            except ScannerError as exc:
-                plane_errors.append(exc.message)
-        # laser current and temperature are read right after the laser has worked
-        check_laser_and_temperature(ctx, hprobe)
-    except ScannerError as exc:
-        unit_cannot_scan = exc.message
-        done = {c.id for c in ctx.results}
-        if exc.code == "trigger_sync" and "trigger_sync" not in done:
-            details: dict[str, Any] = {"error": exc.to_dict()}
-            headers = getattr(exc, "pattern_indices", None)
-            if isinstance(headers, dict):
-                # what the frame headers said in the driver's last attempt (trigger order)
-                details["pattern_indices"] = headers
-                details["projected_indices"] = list(getattr(exc, "projected_indices", []))
-                details["header_mismatched"] = header_disagreement(headers)
-            ctx.add("trigger_sync", "fail", None,
-                    f"the unit cannot deliver a synchronised scan: {exc.message}",
-                    details=details, t0=t0)
-            done.add("trigger_sync")
-        for cid in health_ids:
-            if cid not in done:
-                ctx.error(cid, f"not measured, the health scan failed: {exc.message}", t0)
-        if "laser_current" not in done:
-            check_laser_and_temperature(ctx, probe)
-    finally:
-        if sc is not None and sc is not scanner:
-            stage.release(sc)
-
-    say("interlock test")
-    check_interlock(ctx, probe)
-
-    epi: list[dict[str, Any]] = []
-    for kind, dists in (("sphere", sph), ("ball_bar", bar), ("plane", pla)):
-        t0 = time.perf_counter()
-        results: list[met.PositionResult] = []
-        errors: list[str] = list(plane_errors) if kind == "plane" else []
-        for z in dists:
-            if kind == "plane" and z in plane_results:
-                results.append(plane_results[z])
-                continue
-            if unit_cannot_scan is not None:
-                errors.append(f"not scanned, the health scan already failed ({unit_cannot_scan})")
-                break
-            say(f"{kind.replace('_', ' ')} at {z:g} mm")
-            sc = None
-            try:
-                sc, art = stage.place(scanner, kind, z)
-                p = probe if sc is scanner else probe_factory(sc)
-                base_exposure = getattr(sc, "exposure_us", None)
-                try:
-                    chosen = choose_exposure(ctx, sc, f"{kind} at {z:g} mm")
-                    scan = _scan(ctx, p)
-                finally:
-                    if chosen_set(sc, base_exposure):
-                        sc.exposure_us = base_exposure
-                if kind == "sphere":
-                    results.append(measure_sphere(ctx, scan, art))
-                elif kind == "ball_bar":
-                    results.append(measure_ball_bar(ctx, scan, art))
-                else:
-                    results.append(measure_plane(ctx, scan, art))
-                if chosen is not None:
-                    results[-1].position["exposure_us"] = int(chosen)
-                if kind in ("sphere", "ball_bar"):
-                    try:
-                        e = epipolar_measure(scan, scan_calibration(scan, sc))
-                        e["distance_mm"] = z
-                        epi.append(e)
-                    except (ScannerError, ValueError) as exc:
-                        log.warning("epipolar measurement failed at %s mm: %s", z, exc)
-            except ScannerError as exc:
-                errors.append(f"{kind} at {z:g} mm: {exc.message}")
-            finally:
-                if sc is not None and sc is not scanner:
-                    stage.release(sc)
-        judge_metrology(ctx, kind, results, errors, t0)
-        if kind == "ball_bar":
-            check_epipolar(ctx, epi)
-    check_frame_drops(ctx)
+    run = _Run(ctx, scanner, stage, probe_factory, total=4 + sum(len(v) for v in positions.values()))
+    run.say("identity")
+    run_phase(ctx, "identity")
+    _health_step(run, health_z, health_z in positions["plane"])
+    run.say("interlock test")
+    run_phase(ctx, "interlock")
+    for kind in METROLOGY_KINDS:
+        _metrology_step(run, kind, positions[kind])
+    run_phase(ctx, "end")
     stage.close()
     ctx.say("done", 1.0)
-    order = {cid: i for i, cid in enumerate(CHECK_NAMES)}
-    ctx.results.sort(key=lambda c: order.get(c.id, 99))
+    _finish(ctx)
     return ctx
 
 

@@ -4,12 +4,17 @@ The default set ships as ``scanner/selftest/limits-v1.toml``; a factory passes i
 ``scanner selftest --limits FILE``.  Every run records the file's ``revision`` and SHA-256 so a
 result is traceable to the limits it was judged against.  Units are named in the file (mm, mA,
 degrees C, ms, px, fractions).
+
+The checks a file may name come from :mod:`scanner.selftest.registry`; a file that has no
+``[limits.<id>]`` for a registered check gets that check's shipped default (with a logged
+warning), a file naming an unregistered check is rejected.
 """
 
 from __future__ import annotations
 
 import copy
 import hashlib
+import logging
 import math
 import os
 import tomllib
@@ -18,9 +23,9 @@ from pathlib import Path
 from typing import Any
 
 from scanner.errors import ParameterError
+from scanner.selftest.registry import check_ids, registered_checks
 
 __all__ = [
-    "CHECK_IDS",
     "DEFAULT_LIMITS_PATH",
     "LIMITS_FORMAT",
     "LIMITS_VERSION",
@@ -33,12 +38,7 @@ LIMITS_FORMAT = "sl-selftest-limits"
 LIMITS_VERSION = 1
 DEFAULT_LIMITS_PATH = Path(__file__).with_name("limits-v1.toml")
 
-#: every check the self-test knows, in run order (docs/selftest.md)
-CHECK_IDS = (
-    "identity", "laser_current", "temperature", "interlock", "trigger_sync", "frame_drops",
-    "fringe_modulation", "projector_uniformity", "decode_coverage", "epipolar_error",
-    "probing_form", "probing_size", "sphere_spacing", "flatness",
-)
+log = logging.getLogger("scanner.selftest.limits")
 
 
 @dataclass(frozen=True)
@@ -153,14 +153,13 @@ def from_dict(doc: dict[str, Any], *, source: str = "limits") -> Limits:
     lim = doc.get("limits")
     if not isinstance(lim, dict):
         raise ParameterError(f"{source}: missing [limits] sections")
-    unknown = sorted(set(lim) - set(CHECK_IDS))
+    known = check_ids()
+    unknown = sorted(set(lim) - set(known))
     if unknown:
         raise ParameterError(f"{source}: unknown check(s) {', '.join(unknown)} "
-                             f"(known: {', '.join(CHECK_IDS)})")
-    missing = [c for c in CHECK_IDS if c not in lim]
-    if missing:
-        raise ParameterError(f"{source}: no limits for check(s) {', '.join(missing)}")
-    for check, d in lim.items():
+                             f"(known: {', '.join(known)})")
+    doc = _with_default_limits(doc, source)
+    for check, d in doc["limits"].items():
         if not isinstance(d, dict):
             raise ParameterError(f"{source}: [limits.{check}] is not a table")
         bad = sorted(set(d) - {"min", "max", "unit", "description"})
@@ -185,6 +184,26 @@ def from_dict(doc: dict[str, Any], *, source: str = "limits") -> Limits:
                 raise ParameterError(f"{source}: plan.{key} holds {v} mm, outside 100..2000 mm")
     canon = repr(sorted(_flatten(doc))).encode()
     return Limits(copy.deepcopy(doc), source, hashlib.sha256(canon).hexdigest())
+
+
+def _with_default_limits(doc: dict[str, Any], source: str) -> dict[str, Any]:
+    """``doc`` (a copy, when anything is added) with the shipped default ``[limits.<id>]`` of
+    every registered check it lacks; each one added is logged as a warning."""
+    lim = doc["limits"]
+    missing = [c for c in registered_checks() if c.id not in lim]
+    if not missing:
+        return doc
+    doc = copy.deepcopy(doc)
+    for c in missing:
+        doc["limits"][c.id] = copy.deepcopy(dict(c.default_limit))
+        log.warning("%s: no [limits.%s] section; using the shipped default %s for %r", source, c.id,
+                    _table_text(c.default_limit), c.name)
+    return doc
+
+
+def _table_text(d: Any) -> str:
+    parts = [f"{k} = {d[k]!r}" for k in ("min", "max", "unit") if k in d]
+    return "{" + ", ".join(parts) + "}" if parts else "(no numeric limit)"
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> list[tuple[str, str]]:

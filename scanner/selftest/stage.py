@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from scanner.capabilities import SceneControl
 from scanner.errors import ParameterError, ScannerError
 
 __all__ = [
@@ -131,7 +132,8 @@ def convert_scene_geometry(kind: str, g: dict[str, Any]) -> dict[str, Any]:
 class SceneStage(ArtefactStage):
     """A unit that can put any artefact in front of itself: a simulator (``sim://``).
 
-    The backend offers ``set_scene(kind, distance_mm, **params)`` (called between scans; the
+    The backend declares :class:`~scanner.capabilities.SceneControl`:
+    ``set_scene(kind, distance_mm, **params)`` (called between scans; the
     unit keeps its faults, optical defects, counters and calibration) and ``scene_geometry()``
     (the exact geometry of the scene now in front of it, in the key convention of
     ``hil_sim.scenes``), so the calibrated sizes are the scene's true ones.  ``scene_params``:
@@ -143,8 +145,9 @@ class SceneStage(ArtefactStage):
 
     @staticmethod
     def supports(scanner: Any) -> bool:
-        """True when ``scanner`` can switch scenes and report their geometry."""
-        return all(callable(getattr(scanner, name, None)) for name in ("set_scene", "scene_geometry"))
+        """True when ``scanner`` can switch scenes and report their geometry (it declares
+        :class:`~scanner.capabilities.SceneControl`)."""
+        return isinstance(scanner, SceneControl)
 
     def place(self, scanner: Any, kind: str, distance_mm: float) -> tuple[Any, Artefact]:
         if not self.supports(scanner):
