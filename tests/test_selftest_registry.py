@@ -129,6 +129,8 @@ def test_toy_check_is_an_error_when_the_health_scan_fails(toy_check):
 class _DuckScene:
     """Has the scene methods but does not declare SceneControl."""
 
+    url = "duck://unit"
+
     def set_scene(self, *a, **k):  # pragma: no cover - must not be called
         raise AssertionError
 

@@ -161,7 +161,7 @@ class DeviceProbe:
             r.setdefault("method", "device interlock_test")
             return r
         raise ScannerError(
-            f"{getattr(self.scanner, 'url', '?')}: the backend offers no interlock test "
+            f"{self.scanner.url}: the backend offers no interlock test "
             "(needs Scanner.interlock_test(timeout_s))", code="unsupported")
 
     def scan(self) -> Any:
@@ -1131,7 +1131,7 @@ def run_selftest(scanner: Any, limits: Limits | str | None = None, db_url: str |
     ident = ctx.artifacts.get("identity") or {}
     result = SelftestResult(
         run_id=str(uuid.uuid4()), started_at=started, finished_at=_now(),
-        device_url=str(getattr(scanner, "url", "")),
+        device_url=str(scanner.url),
         unit={k: ident.get(k, "") for k in ("serial", "model", "firmware", "hardware_revision")},
         limits=lim.to_dict(), checks=ctx.results, station=station or platform.node(), operator=operator,
         software={"version": __version__, "python": platform.python_version()}, artifacts=ctx.artifacts)

@@ -151,7 +151,7 @@ class SceneStage(ArtefactStage):
 
     def place(self, scanner: Any, kind: str, distance_mm: float) -> tuple[Any, Artefact]:
         if not self.supports(scanner):
-            raise ScannerError(f"{getattr(scanner, 'url', '?')}: the unit cannot switch scenes "
+            raise ScannerError(f"{scanner.url}: the unit cannot switch scenes "
                                "(needs set_scene() and scene_geometry())", code="unsupported")
         params = dict(self.scene_params.get(kind, {}))
         scanner.set_scene(kind, float(distance_mm), **params)
