@@ -7,11 +7,17 @@ import logging
 import os
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from calibration.solve import CalibrationResult
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+    from matplotlib.gridspec import GridSpec
 
 __all__ = ["write_report"]
 
@@ -28,31 +34,8 @@ def _heat(views: list, cam: int, size: tuple[int, int], bins: tuple[int, int] = 
     return H
 
 
-def write_report(
-    path: str | os.PathLike[str],
-    result: CalibrationResult,
-    pair: tuple[np.ndarray, np.ndarray] | None = None,
-    *,
-    title: str = "Stereo calibration",
-    truth_figures: dict[str, float] | None = None,
-) -> Path:
-    """Write the report PNG (atomically) and return its path.
-
-    ``pair``: one raw (left, right) view to show rectified with epipolar lines (every 40 rows)
-    and the matched corners of that view; without it the panel shows corner rows only.
-    ``truth_figures``: optional errors against a known calibration, printed in the header.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    calib = result.calibration
-    size = calib.image_size
-    fig = plt.figure(figsize=(16, 11), dpi=90)
-    gs = fig.add_gridspec(3, 2, height_ratios=[1.0, 1.0, 1.3])
-
-    ax = fig.add_subplot(gs[0, :])
+def _error_panel(ax: Axes, result: CalibrationResult) -> None:
+    """Top panel: per-view RMS reprojection error (px) of both cameras, rejected views in red."""
     names = [v["name"] for v in result.per_view]
     x = np.arange(len(names))
     el = np.array([v["rms_left_px"] for v in result.per_view], float)
@@ -69,6 +52,9 @@ def write_report(
     ax.set_title("Per-view reprojection error (red: rejected view)")
     ax.legend(fontsize=8, loc="upper right")
 
+
+def _coverage_panels(fig: Figure, gs: GridSpec, result: CalibrationResult, size: tuple[int, int]) -> None:
+    """Middle row: heatmap of the used corners over each camera's image (``size``: (w, h) px)."""
     for cam in (0, 1):
         a = fig.add_subplot(gs[1, cam])
         H = _heat(result.views_used, cam, size)
@@ -79,7 +65,12 @@ def write_report(
         )
         fig.colorbar(im, ax=a, fraction=0.03)
 
-    a = fig.add_subplot(gs[2, :])
+
+def _rectified_panel(a: Axes, result: CalibrationResult, pair: tuple[np.ndarray, np.ndarray] | None) -> None:
+    """Bottom panel: the rectified ``pair`` side by side (contrast-stretched), epipolar lines every
+    40 rows and the first used view's corners mapped into the rectified images (px)."""
+    calib = result.calibration
+    size = calib.image_size
     rect = result.rectification
     (m1x, m1y), (m2x, m2y) = rect.maps(calib)
     if pair is not None:
@@ -112,6 +103,10 @@ def write_report(
     )
     a.set_axis_off()
 
+
+def _header(result: CalibrationResult, title: str, truth_figures: dict[str, float] | None) -> str:
+    """The figure title: views, RMS (px), focal lengths (px), baseline (mm), calibration id and,
+    with ``truth_figures``, the errors against the known calibration."""
     s = result.summary()
     head = (
         f"{title}: {s['views_used']} views used, {len(s['views_rejected'])} rejected; RMS "
@@ -125,7 +120,35 @@ def write_report(
             f"{truth_figures['baseline_rel_error'] * 100:.4f}%, distortion diff max "
             f"{_dd:.3f} px"
         )
-    fig.suptitle(head, fontsize=11)
+    return head
+
+
+def write_report(
+    path: str | os.PathLike[str],
+    result: CalibrationResult,
+    pair: tuple[np.ndarray, np.ndarray] | None = None,
+    *,
+    title: str = "Stereo calibration",
+    truth_figures: dict[str, float] | None = None,
+) -> Path:
+    """Write the report PNG (atomically) and return its path.
+
+    ``pair``: one raw (left, right) view to show rectified with epipolar lines (every 40 rows)
+    and the matched corners of that view; without it the panel shows corner rows only.
+    ``truth_figures``: optional errors against a known calibration, printed in the header.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    size = result.calibration.image_size
+    fig = plt.figure(figsize=(16, 11), dpi=90)
+    gs = fig.add_gridspec(3, 2, height_ratios=[1.0, 1.0, 1.3])
+    _error_panel(fig.add_subplot(gs[0, :]), result)
+    _coverage_panels(fig, gs, result, size)
+    _rectified_panel(fig.add_subplot(gs[2, :]), result, pair)
+    fig.suptitle(_header(result, title, truth_figures), fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.95))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
