@@ -399,54 +399,85 @@ def guided_capture(
         return len(gate.accepted) >= n_views and (not opts.require_corners or cov.corners_complete)
 
     while not done():
-        short = len(gate.accepted) < n_views
-        if short and k >= max_attempts:
-            raise CalibrationError(
-                f"too few views: {len(gate.accepted)} of {n_views} accepted after {k} attempts "
-                f"(rejections: {_reason_counts(attempts)})",
-                code="too_few_views",
-            )
-        if not short and (k >= 2 * max_attempts or len(gate.accepted) >= n_views + opts.max_extra_views):
-            g = cov.guidance()
-            zones = "; ".join(
-                f"{CAMERAS[c]} {n} ({cov.corners[c, CORNERS.index(n)]} of {g.need})" for c, n in g.corners
-            )
-            raise CalibrationError(
-                f"incomplete coverage: after {len(gate.accepted)} views ({k} attempts) these image "
-                f"corners still lack board corners: {zones}; hold a board corner right into each "
-                f"named image corner (within {g.zone_px[0]:.0f} x {g.zone_px[1]:.0f} px), tilted "
-                f"(the lens model is extrapolated there otherwise)",
-                code="incomplete_coverage",
-            )
+        _check_give_up(gate, cov, n_views, k, max_attempts, attempts)
         if operator is not None:
             operator(cov.guidance())
-        name = f"{len(gate.accepted):03d}"
-        left, right = grab()
-        view, why = gate.assess(np.asarray(left), np.asarray(right), name)
         k += 1
-        rec = {"attempt": k, "accepted": view is not None, "reason": why, "name": name if view else None}
-        attempts.append(rec)
-        if view is not None:
-            gate.accepted.append(view)
-            if gate.first_pair is None:
-                gate.first_pair = (np.asarray(left), np.asarray(right))
-            cov.add(view, gate.tilt(view))
-            frames.append((name, np.asarray(left), np.asarray(right)))
-            if save_dir is not None:
-                _save_pair(Path(save_dir), name, left, right)
+        view, why = _attempt(grab, gate, cov, k, attempts, frames, save_dir)
         if stream is not None:
-            status = "ok" if view is not None else f"rejected: {why}"
-            hints = "; ".join(cov.missing()) or "coverage complete"
-            stream.write(
-                f"\r{_bar(len(gate.accepted), n_views)} {len(gate.accepted)}/{n_views} views, "
-                f"coverage {cov.fraction:.0%} | {status} | still missing: {hints}\n"
-            )
-            stream.flush()
+            _show_progress(stream, gate, cov, n_views, view, why)
     if operator is not None:
         operator(cov.guidance())  # the final state: nothing (or only hints) left to act on
     if save_dir is not None:
         _write_index(Path(save_dir), gate.board, gate.image_size, bit_depth, [f[0] for f in frames])
     return gate.accepted, cov, attempts
+
+
+def _check_give_up(
+    gate: ViewGate, cov: Coverage, n_views: int, k: int, max_attempts: int, attempts: list[dict[str, Any]]
+) -> None:
+    """Raise :func:`guided_capture`'s ``CalibrationError`` when it should stop trying after ``k``
+    attempts: ``too_few_views`` or ``incomplete_coverage`` (naming the short corner zones)."""
+    opts = gate.options
+    short = len(gate.accepted) < n_views
+    if short and k >= max_attempts:
+        raise CalibrationError(
+            f"too few views: {len(gate.accepted)} of {n_views} accepted after {k} attempts "
+            f"(rejections: {_reason_counts(attempts)})",
+            code="too_few_views",
+        )
+    if not short and (k >= 2 * max_attempts or len(gate.accepted) >= n_views + opts.max_extra_views):
+        g = cov.guidance()
+        zones = "; ".join(
+            f"{CAMERAS[c]} {n} ({cov.corners[c, CORNERS.index(n)]} of {g.need})" for c, n in g.corners
+        )
+        raise CalibrationError(
+            f"incomplete coverage: after {len(gate.accepted)} views ({k} attempts) these image "
+            f"corners still lack board corners: {zones}; hold a board corner right into each "
+            f"named image corner (within {g.zone_px[0]:.0f} x {g.zone_px[1]:.0f} px), tilted "
+            f"(the lens model is extrapolated there otherwise)",
+            code="incomplete_coverage",
+        )
+
+
+def _attempt(
+    grab: Callable[[], tuple[np.ndarray, np.ndarray]],
+    gate: ViewGate,
+    cov: Coverage,
+    k: int,
+    attempts: list[dict[str, Any]],
+    frames: list[tuple[str, np.ndarray, np.ndarray]],
+    save_dir: str | os.PathLike[str] | None,
+) -> tuple[StereoView | None, str]:
+    """Grab and assess candidate number ``k``; log it in ``attempts`` and, when the gates pass,
+    keep it (``gate.accepted``, coverage, ``frames``, ``save_dir``).  Returns (view or None, reason)."""
+    name = f"{len(gate.accepted):03d}"
+    left, right = grab()
+    view, why = gate.assess(np.asarray(left), np.asarray(right), name)
+    rec = {"attempt": k, "accepted": view is not None, "reason": why, "name": name if view else None}
+    attempts.append(rec)
+    if view is not None:
+        gate.accepted.append(view)
+        if gate.first_pair is None:
+            gate.first_pair = (np.asarray(left), np.asarray(right))
+        cov.add(view, gate.tilt(view))
+        frames.append((name, np.asarray(left), np.asarray(right)))
+        if save_dir is not None:
+            _save_pair(Path(save_dir), name, left, right)
+    return view, why
+
+
+def _show_progress(
+    stream: TextIO, gate: ViewGate, cov: Coverage, n_views: int, view: StereoView | None, why: str
+) -> None:
+    """One progress line on ``stream``: bar, accepted views, coverage, this attempt, hints."""
+    status = "ok" if view is not None else f"rejected: {why}"
+    hints = "; ".join(cov.missing()) or "coverage complete"
+    stream.write(
+        f"\r{_bar(len(gate.accepted), n_views)} {len(gate.accepted)}/{n_views} views, "
+        f"coverage {cov.fraction:.0%} | {status} | still missing: {hints}\n"
+    )
+    stream.flush()
 
 
 def _save_pair(d: Path, name: str, left: np.ndarray, right: np.ndarray) -> None:
