@@ -135,6 +135,90 @@ def _layout(spec: BoardSpec) -> tuple[np.ndarray, tuple[int, int]]:
     return _LAYOUT[spec]
 
 
+def _apply_h(H: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Board points ``b`` (n, 2) mm mapped through the homography ``H`` to image px (n, 2)."""
+    q = np.c_[b, np.ones(len(b))] @ H.T
+    return q[:, :2] / q[:, 2:3]
+
+
+def _local_homography(cid: int, have: dict[int, np.ndarray], obj: np.ndarray, gc: int) -> np.ndarray | None:
+    """Board (mm) -> image (px) homography from the found corners within two squares of corner
+    ``cid``; None unless one is adjacent and at least 5 span two rows and two columns."""
+    c, r = cid % gc, cid // gc
+    near = [k for k in have if abs(k % gc - c) <= 2 and abs(k // gc - r) <= 2]
+    if not any(abs(k % gc - c) <= 1 and abs(k // gc - r) <= 1 for k in near):
+        return None
+    if len(near) < 5 or len({k % gc for k in near}) < 2 or len({k // gc for k in near}) < 2:
+        return None
+    src = obj[near].astype(np.float64)
+    dst = np.array([have[k] for k in near])
+    H, _ = cv2.findHomography(src, dst, 0)
+    return H
+
+
+def _checker_ok(
+    fimg: np.ndarray,
+    white: np.ndarray,
+    cid: int,
+    gc: int,
+    here: np.ndarray,
+    H: np.ndarray,
+    pred: np.ndarray,
+    ref: np.ndarray,
+    g: float,
+) -> bool:
+    """Whether the image around the refined corner ``ref`` (px) shows the board's checker
+    pattern: samples ``g`` mm diagonally into the squares (c..c+1, r..r+1) must give two dark
+    and two bright values at least 0.3 apart (contrast-normalised image)."""
+    h, w = fimg.shape
+    c, r = cid % gc, cid // gc
+    dark, bright = [], []
+    for di, dj in ((0, 0), (1, 0), (0, 1), (1, 1)):
+        i, j = c + di, r + dj  # square column, row
+        off = np.array([(g if di else -g), (g if dj else -g)])
+        u, v = _apply_h(H, (here + off)[None])[0] - pred + ref
+        if not (0 <= u < w - 1 and 0 <= v < h - 1):
+            break
+        val = float(cv2.getRectSubPix(fimg, (1, 1), (float(u), float(v)))[0, 0])
+        (bright if white[j, i] else dark).append(val)
+    return not (len(dark) != 2 or len(bright) != 2 or min(bright) - max(dark) < 0.3)
+
+
+def _grow_corner(
+    fimg: np.ndarray,
+    cid: int,
+    have: dict[int, np.ndarray],
+    obj: np.ndarray,
+    white: np.ndarray,
+    gc: int,
+    spec: BoardSpec,
+    crit: tuple[int, int, float],
+) -> np.ndarray | None:
+    """The refined image position (px, float64) of missing corner ``cid`` predicted from its
+    found neighbours ``have``, or None when it cannot be predicted or fails the checks."""
+    sq = spec.square_mm
+    gap = 0.5 * (spec.square_mm - spec.marker_mm)
+    h, w = fimg.shape
+    H = _local_homography(cid, have, obj, gc)
+    if H is None:
+        return None
+    here = obj[cid]
+    pred, px, py = _apply_h(H, here + np.array([[0.0, 0.0], [sq, 0.0], [0.0, sq]]))
+    local = float(min(np.linalg.norm(px - pred), np.linalg.norm(py - pred)))
+    win = int(np.clip(0.6 * gap / sq * local, 2, 8))
+    if not (win + 2 < pred[0] < w - win - 3 and win + 2 < pred[1] < h - win - 3):
+        return None
+    ref = cv2.cornerSubPix(
+        fimg, pred.reshape(1, 1, 2).astype(np.float32), (win, win), (-1, -1), crit
+    ).reshape(2)
+    if np.linalg.norm(ref - pred) > 0.2 * local:
+        return None
+    # the checker pattern around the corner: squares (c..c+1, r..r+1) of the board
+    if not _checker_ok(fimg, white, cid, gc, here, H, pred, ref, 0.5 * gap):
+        return None
+    return ref.astype(np.float64)
+
+
 def _extend(
     fimg: np.ndarray,
     ids: np.ndarray,
@@ -156,9 +240,6 @@ def _extend(
     (ids, corners (n, 2)) of the added corners."""
     white, (gc, gr) = _layout(spec)
     obj = spec.object_points()[:, :2]
-    sq = spec.square_mm
-    gap = 0.5 * (spec.square_mm - spec.marker_mm)
-    h, w = fimg.shape
     have = {int(i): np.asarray(p, np.float64) for i, p in zip(ids, pts.reshape(-1, 2))}
     added_ids: list[int] = []
     added_pts: list[np.ndarray] = []
@@ -167,47 +248,9 @@ def _extend(
         for cid in range(gc * gr):
             if cid in have:
                 continue
-            c, r = cid % gc, cid // gc
-            near = [k for k in have if abs(k % gc - c) <= 2 and abs(k // gc - r) <= 2]
-            if not any(abs(k % gc - c) <= 1 and abs(k // gc - r) <= 1 for k in near):
-                continue
-            if len(near) < 5 or len({k % gc for k in near}) < 2 or len({k // gc for k in near}) < 2:
-                continue
-            src = obj[near].astype(np.float64)
-            dst = np.array([have[k] for k in near])
-            H, _ = cv2.findHomography(src, dst, 0)
-            if H is None:
-                continue
-
-            def img_of(b: np.ndarray, H: np.ndarray = H) -> np.ndarray:
-                q = np.c_[b, np.ones(len(b))] @ H.T
-                return q[:, :2] / q[:, 2:3]
-
-            here = obj[cid]
-            pred, px, py = img_of(here + np.array([[0.0, 0.0], [sq, 0.0], [0.0, sq]]))
-            local = float(min(np.linalg.norm(px - pred), np.linalg.norm(py - pred)))
-            win = int(np.clip(0.6 * gap / sq * local, 2, 8))
-            if not (win + 2 < pred[0] < w - win - 3 and win + 2 < pred[1] < h - win - 3):
-                continue
-            ref = cv2.cornerSubPix(
-                fimg, pred.reshape(1, 1, 2).astype(np.float32), (win, win), (-1, -1), crit
-            ).reshape(2)
-            if np.linalg.norm(ref - pred) > 0.2 * local:
-                continue
-            # the checker pattern around the corner: squares (c..c+1, r..r+1) of the board
-            g = 0.5 * gap
-            dark, bright = [], []
-            for di, dj in ((0, 0), (1, 0), (0, 1), (1, 1)):
-                i, j = c + di, r + dj  # square column, row
-                off = np.array([(g if di else -g), (g if dj else -g)])
-                u, v = img_of((here + off)[None])[0] - pred + ref
-                if not (0 <= u < w - 1 and 0 <= v < h - 1):
-                    break
-                val = float(cv2.getRectSubPix(fimg, (1, 1), (float(u), float(v)))[0, 0])
-                (bright if white[j, i] else dark).append(val)
-            if len(dark) != 2 or len(bright) != 2 or min(bright) - max(dark) < 0.3:
-                continue
-            grow.append((cid, ref.astype(np.float64)))
+            ref = _grow_corner(fimg, cid, have, obj, white, gc, spec, crit)
+            if ref is not None:
+                grow.append((cid, ref))
         if not grow:
             break
         for cid, p in grow:
