@@ -366,6 +366,28 @@ def _ndtr(x: np.ndarray) -> np.ndarray:
     return out
 
 
+_CamPose = tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""(name, R, T, K, D) of one camera: pose (left-camera frame -> this camera, mm), intrinsics."""
+
+
+def _camera_truth(X: np.ndarray, pix: np.ndarray, hit: np.ndarray, lit: np.ndarray, vis: np.ndarray,
+                  R: np.ndarray, T: np.ndarray, W: int, H: int) -> CameraTruth:
+    """The truth images of one camera from its surface points ``X`` (mm, left frame) at flat
+    pixel indices ``pix``, with pose ``R``, ``T`` and ``lit``/``vis`` flags per point."""
+    pts = np.full((H * W, 3), np.nan, np.float32)
+    pts[pix] = X
+    Xc = X @ np.asarray(R).T + np.asarray(T)
+    depth = np.full(H * W, np.nan, np.float32)
+    depth[pix] = Xc[:, 2]
+    m_hit = hit.reshape(H, W)
+    m_lit = np.zeros(H * W, bool)
+    m_lit[pix] = lit
+    m_val = np.zeros(H * W, bool)
+    m_val[pix] = lit & vis
+    return CameraTruth(pts.reshape(H, W, 3), depth.reshape(H, W), m_hit, m_lit.reshape(H, W),
+                       m_val.reshape(H, W))
+
+
 class Renderer:
     """Renders stereo frames of ``scene`` seen by ``rig`` under arbitrary projector images.
 
@@ -412,76 +434,91 @@ class Renderer:
 
     # -- geometry, once --------------------------------------------------------------------------
     def _build(self) -> None:
+        """Per-camera geometry, lighting, truth and radiometry (:class:`_CamGeom`), then the
+        sigma ladder shared by both cameras."""
         rig, opt, P = self.rig, self.optics, self.rig.projector
         assert P is not None
-        W, H = self.width, self.height
-        cams = [("left", np.eye(3), np.zeros(3), rig.K1, rig.D1), ("right", rig.R, rig.T, rig.K2, rig.D2)]
+        cams: list[_CamPose] = [("left", np.eye(3), np.zeros(3), rig.K1, rig.D1),
+                                ("right", rig.R, rig.T, rig.K2, rig.D2)]
         centres = [-R.T @ T for (_, R, T, _, _) in cams]
-        cP = -P.R.T @ P.T
         sensor = self.sensor
         white_ph = sensor.photons_for_fraction(opt.white_level) / (1.0 + opt.ambient_fraction)
         e0 = white_ph * opt.white_reference_mm**2 / opt.white_reference_albedo
         amb = opt.ambient_fraction * white_ph / opt.white_reference_albedo
         bg = max(sensor.photons_for_fraction(opt.background_fraction), 0.0)
-        fP = float(P.K[0, 0])
         self._cams: list[_CamGeom] = []
-        for ci, (name, R, T, K, D) in enumerate(cams):
-            d_cam = pixel_rays(K, D, W, H)
-            d = d_cam @ R  # rotate to the left frame (R^T d as row vectors)
-            o = centres[ci]
-            hits = self.scene.cast(o, d, pixel_angle=1.0 / float(K[0, 0]))
-            hit = hits.hit
-            pix = np.flatnonzero(hit)
-            X = o + hits.t[pix, None] * d[pix]
-            n = hits.normal[pix]
-            # projector
-            inside_p, uvp, zp = _in_view(X, P.R, P.T, P.K, P.D, P.width, P.height)
-            toP = cP - X
-            rP = np.linalg.norm(toP, axis=1)
-            Lp = toP / rP[:, None]
-            cos_i = np.einsum("ij,ij->i", n, Lp)
-            facing = cos_i > 1e-4
-            shadow = np.zeros(len(pix), bool)
-            q = np.flatnonzero(facing)
-            shadow[q] = self.scene.occluded(X[q] + _EPS_MM * Lp[q], Lp[q], rP[q] - 2 * _EPS_MM)
-            lit_direct = facing & ~shadow
-            lit = lit_direct & inside_p
-            # visibility in the other camera
-            oi = 1 - ci
-            _, Ro, To, Ko, Do = cams[oi]
-            inside_o, _, _ = _in_view(X, Ro, To, Ko, Do, W, H)
-            toO = centres[oi] - X
-            rO = np.linalg.norm(toO, axis=1)
-            Lo = toO / rO[:, None]
-            vis = inside_o & (np.einsum("ij,ij->i", n, Lo) > 1e-4)
-            q = np.flatnonzero(vis)
-            vis[q] &= ~self.scene.occluded(X[q] + _EPS_MM * Lo[q], Lo[q], rO[q] - 2 * _EPS_MM)
-            # truth images
-            pts = np.full((H * W, 3), np.nan, np.float32)
-            pts[pix] = X
-            Xc = X @ np.asarray(R).T + np.asarray(T)
-            depth = np.full(H * W, np.nan, np.float32)
-            depth[pix] = Xc[:, 2]
-            m_hit = hit.reshape(H, W)
-            m_lit = np.zeros(H * W, bool)
-            m_lit[pix] = lit
-            m_val = np.zeros(H * W, bool)
-            m_val[pix] = lit & vis
-            truth = CameraTruth(pts.reshape(H, W, 3), depth.reshape(H, W), m_hit, m_lit.reshape(H, W),
-                                m_val.reshape(H, W))
-            # radiometry
-            vig = np.clip(d_cam[:, 2], 0, 1) ** opt.vignetting_power
-            alb = hits.albedo[pix].astype(np.float64)
-            g = e0 * alb * np.clip(cos_i, 0, None) / rP**2 * lit_direct * vig[pix]
-            mix = np.where(hits.skin[pix], opt.sss_fraction, 0.0)
-            base = (bg * vig).astype(np.float32)
-            base[pix] = (amb * alb * vig[pix]).astype(np.float32)
-            # projector blur per point (projector px)
-            sig_d = opt.projector_sigma_px(zp)
-            sss_px = opt.sss_sigma_mm * fP / np.maximum(zp, 1.0)
-            sig_s = np.sqrt(sig_d**2 + sss_px**2)
-            self._cams.append(_CamGeom(name, pix.astype(np.int64), uvp[:, 0].copy(), uvp[:, 1].copy(),
-                                       sig_d, sig_s, g * (1 - mix), g * mix, base, truth))
+        for ci in range(len(cams)):
+            self._cams.append(self._cam_geom(ci, cams, centres, e0, amb, bg))
+        self._build_ladder()
+
+    def _cam_geom(self, ci: int, cams: list[_CamPose], centres: list[np.ndarray],
+                  e0: float, amb: float, bg: float) -> _CamGeom:
+        """Geometry of camera ``ci`` of ``cams``: the surface point of each pixel, its projector
+        pixel and lighting, its visibility in the other camera, the truth images and the
+        per-point gains (``e0``: direct irradiance scale, ``amb``: ambient, ``bg``: background,
+        photons) and projector blur sigmas (projector px)."""
+        opt, P = self.optics, self.rig.projector
+        assert P is not None
+        W, H = self.width, self.height
+        cP = -P.R.T @ P.T
+        fP = float(P.K[0, 0])
+        name, R, T, K, D = cams[ci]
+        d_cam = pixel_rays(K, D, W, H)
+        d = d_cam @ R  # rotate to the left frame (R^T d as row vectors)
+        o = centres[ci]
+        hits = self.scene.cast(o, d, pixel_angle=1.0 / float(K[0, 0]))
+        hit = hits.hit
+        pix = np.flatnonzero(hit)
+        X = o + hits.t[pix, None] * d[pix]
+        n = hits.normal[pix]
+        # projector
+        inside_p, uvp, zp = _in_view(X, P.R, P.T, P.K, P.D, P.width, P.height)
+        toP = cP - X
+        rP = np.linalg.norm(toP, axis=1)
+        Lp = toP / rP[:, None]
+        cos_i = np.einsum("ij,ij->i", n, Lp)
+        facing = cos_i > 1e-4
+        shadow = np.zeros(len(pix), bool)
+        q = np.flatnonzero(facing)
+        shadow[q] = self.scene.occluded(X[q] + _EPS_MM * Lp[q], Lp[q], rP[q] - 2 * _EPS_MM)
+        lit_direct = facing & ~shadow
+        lit = lit_direct & inside_p
+        # visibility in the other camera
+        oi = 1 - ci
+        vis = self._seen_by(X, n, cams[oi], centres[oi])
+        truth = _camera_truth(X, pix, hit, lit, vis, R, T, W, H)
+        # radiometry
+        vig = np.clip(d_cam[:, 2], 0, 1) ** opt.vignetting_power
+        alb = hits.albedo[pix].astype(np.float64)
+        g = e0 * alb * np.clip(cos_i, 0, None) / rP**2 * lit_direct * vig[pix]
+        mix = np.where(hits.skin[pix], opt.sss_fraction, 0.0)
+        base = (bg * vig).astype(np.float32)
+        base[pix] = (amb * alb * vig[pix]).astype(np.float32)
+        # projector blur per point (projector px)
+        sig_d = opt.projector_sigma_px(zp)
+        sss_px = opt.sss_sigma_mm * fP / np.maximum(zp, 1.0)
+        sig_s = np.sqrt(sig_d**2 + sss_px**2)
+        return _CamGeom(name, pix.astype(np.int64), uvp[:, 0].copy(), uvp[:, 1].copy(),
+                        sig_d, sig_s, g * (1 - mix), g * mix, base, truth)
+
+    def _seen_by(self, X: np.ndarray, n: np.ndarray, cam: _CamPose, centre: np.ndarray) -> np.ndarray:
+        """Which surface points ``X`` (mm, normals ``n``) camera ``cam`` (optical centre
+        ``centre``, mm) sees: inside its image, facing it and not occluded."""
+        W, H = self.width, self.height
+        _, Ro, To, Ko, Do = cam
+        inside_o, _, _ = _in_view(X, Ro, To, Ko, Do, W, H)
+        toO = centre - X
+        rO = np.linalg.norm(toO, axis=1)
+        Lo = toO / rO[:, None]
+        vis = inside_o & (np.einsum("ij,ij->i", n, Lo) > 1e-4)
+        q = np.flatnonzero(vis)
+        vis[q] &= ~self.scene.occluded(X[q] + _EPS_MM * Lo[q], Lo[q], rO[q] - 2 * _EPS_MM)
+        return vis
+
+    def _build_ladder(self) -> None:
+        """The sigma ladder shared by both cameras and each point's place on it, plus the
+        padded projector coordinates and vertical edge fall-off used per frame."""
+        opt = self.optics
         # the sigma ladder shared by both cameras
         # (only lit points matter; blur beyond MAX_SIGMA_PX leaves a uniform field anyway)
         for c in self._cams:
