@@ -163,6 +163,11 @@ def _decode_kernel(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, bl
 def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, black_idx,
                  gray_bits, complementary, min_contrast, min_mod, min_mod_ratio, sat_level,
                  full_scale, phase_out, mod_out, inten_out, flags_out, y0, y1):  # pragma: no cover - numba
+    """Decode rows ``y0``..``y1`` of ``frames`` into the phase, modulation, intensity and flag outputs.
+
+    Kept as one long function on purpose: it is a fused single-pass numba kernel (phase sums,
+    Gray code, flags and unwrapping in one pass over the rows, into scratch vectors allocated once
+    per call), and splitting it would add calls and intermediate arrays in the hot loop."""
     W = frames.shape[2]
     N = phase_idx.shape[0]
     nbits = gray_bits + (1 if complementary else 0)

@@ -109,7 +109,10 @@ def _solve6(A, b, x):  # pragma: no cover - numba
 def _fit_point(pts, valid, y, x, h, gate, nbr, frame, coef):  # pragma: no cover - numba
     """Tangent frame (``frame`` rows: origin, e1, e2, normal) and quadric ``coef`` of the
     neighbourhood of pixel (y, x); returns the number of neighbours used (0: too few).
-    ``nbr``: (>= (2h+1)^2, 3) scratch for the neighbours' offsets from the point (mm)."""
+    ``nbr``: (>= (2h+1)^2, 3) scratch for the neighbours' offsets from the point (mm).
+    Kept as one long function on purpose: it is the per-point numba kernel (gather, PCA frame,
+    quadric fit in one pass over the caller's ``nbr`` scratch, only fixed 3x3/6x6 temporaries
+    allocated), and splitting it would add calls and array passing per pixel."""
     H, W = valid.shape
     p0x = pts[y, x, 0]
     p0y = pts[y, x, 1]
