@@ -45,13 +45,14 @@ import numpy as np
 
 from hil_sim.faults import FaultConfig, FaultInjector
 from hil_sim.firmware import ProjectorFirmware, PtyFirmware, SimClock
-from hil_sim.sensorboard import FrameSource, SimSensorBoard, SimUsbBackend
+from hil_sim.sensorboard import EEPROM_SIZE, FrameSource, SimSensorBoard, SimUsbBackend
 from scanner.backends.common import calibration_from_url, settings_from_url
 from scanner.backends.usb import UsbScanner, find_boards
 from scanner.calib import StereoCalibration
 from scanner.capabilities import GuidedOperator, InterlockTest, SceneControl
 from scanner.eeprom import pack_calibration
 from scanner.errors import BackendUnavailableError, DeviceNotFoundError, ParameterError
+from scanner.usb.pairing import PairRecord, pairing_offset
 
 __all__ = [
     "FRAME_SOURCES",
@@ -336,6 +337,10 @@ class SimUnit:
             eeprom=blob,
             on_unplug=self.unplug,
         )
+        # factory provisioning: the board's EEPROM names its projector (docs/protocol.md part 3)
+        rec = PairRecord(serial, self.projector_serial).pack()
+        off = pairing_offset(EEPROM_SIZE)
+        self.board.eeprom[off : off + len(rec)] = rec
         self.backend = SimUsbBackend()
         self.backend.attach(self.board)
         self.firmware = self._new_firmware()
@@ -346,13 +351,18 @@ class SimUnit:
 
     def _new_firmware(self) -> ProjectorFirmware:
         return ProjectorFirmware(
-            serial=self.serial + "P",
+            serial=self.projector_serial,
             width=self.projector_size[0],
             height=self.projector_size[1],
             clock=self.clock,
             faults=self.injector,
             sink=self.board,
         )
+
+    @property
+    def projector_serial(self) -> str:
+        """The serial number of this unit's projector (what the board's pairing names)."""
+        return self.serial + "P"
 
     @property
     def plugged(self) -> bool:

@@ -13,7 +13,9 @@ rendering may be slower, which shows in wall time but not in device timestamps).
 ``Device.ctrl_transfer`` / ``Device.read`` reach it.  As pyusb requires, ``bulk_read`` fills
 the caller's array and returns a count, and device descriptors carry bus/address/port fields.
 Faults raise what libusb would: ``USBTimeoutError``, ``USBError(errno=EPIPE)`` for a stall,
-``USBError(errno=ENODEV)`` once unplugged.
+``USBError(errno=ENODEV)`` once unplugged.  Each attached board has a
+:class:`~hil_sim.usblink.UsbLink` (packets of ``wMaxPacketSize``, ZLP or not, partial reads on
+timeout, link speed and bandwidth, EACCES/EBUSY at open, the active configuration).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import usb.backend
 import usb.core
 
 from hil_sim.faults import FaultInjector
+from hil_sim.usblink import UsbLink
 from scanner.framing import crc32
 from scanner.usb import protocol as U  # noqa: N812
 
@@ -125,6 +128,9 @@ class SimSensorBoard:
         self.plugged = True
         self.on_unplug = on_unplug
         self._render_index = 0
+        #: payload bytes per bulk transfer (<= U.MAX_CHUNK; a multiple of 1024 minus the header
+        #: makes every full transfer a whole number of packets, so the ZLP matters)
+        self.chunk_size = U.MAX_CHUNK
 
     def set_source(self, source: FrameSource) -> None:
         """Point the cameras at another frame source (a new scene); takes effect at once."""
@@ -310,8 +316,9 @@ class SimSensorBoard:
             b[self.faults.integers(0, len(b))] ^= 0x10
             payload = bytes(b)
         out = []
-        for off in range(0, len(payload), U.MAX_CHUNK):
-            chunk = payload[off : off + U.MAX_CHUNK]
+        step = max(1, min(int(self.chunk_size), U.MAX_CHUNK))
+        for off in range(0, len(payload), step):
+            chunk = payload[off : off + step]
             hdr = U.FrameHeader(
                 job.camera,
                 job.counter,
@@ -377,6 +384,7 @@ class _SimDev:
     bus: int
     address: int
     port: int
+    link: UsbLink
 
 
 class SimUsbBackend(usb.backend.IBackend):
@@ -387,10 +395,23 @@ class SimUsbBackend(usb.backend.IBackend):
         self._devs: list[_SimDev] = []
         self._next_address = 5
 
-    def attach(self, board: SimSensorBoard, *, bus: int = 1, port: int = 3) -> None:
+    def attach(
+        self, board: SimSensorBoard, *, bus: int = 1, port: int = 3, link: UsbLink | None = None
+    ) -> None:
+        """Plug ``board`` in (again); ``link``: its USB link (default: SuperSpeed, ZLPs sent;
+        a re-plug keeps the previous link, unconfigured as after any plug-in)."""
+        old = next((d for d in self._devs if d.board is board), None)
+        if link is None:
+            link = old.link if old is not None else UsbLink()
+        link.configured = 0
+        link.flush()
         self._devs = [d for d in self._devs if d.board is not board]
-        self._devs.append(_SimDev(board, bus, self._next_address, port))
+        self._devs.append(_SimDev(board, bus, self._next_address, port, link))
         self._next_address += 1
+
+    def link(self, board: SimSensorBoard) -> UsbLink:
+        """The USB link of an attached board."""
+        return next(d.link for d in self._devs if d.board is board)
 
     def detach(self, board: SimSensorBoard) -> None:
         self._devs = [d for d in self._devs if d.board is not board]
@@ -403,7 +424,7 @@ class SimUsbBackend(usb.backend.IBackend):
         return _Desc(
             bLength=18,
             bDescriptorType=1,
-            bcdUSB=0x0200,
+            bcdUSB=0x0320 if dev.link.speed >= 4 else 0x0200,
             bDeviceClass=0xFF,
             bDeviceSubClass=0,
             bDeviceProtocol=0,
@@ -419,7 +440,7 @@ class SimUsbBackend(usb.backend.IBackend):
             bus=dev.bus,
             port_number=dev.port,
             port_numbers=(dev.port,),
-            speed=3,
+            speed=dev.link.speed,
         )
 
     def get_configuration_descriptor(self, dev: _SimDev, config: int) -> _Desc:
@@ -461,7 +482,7 @@ class SimUsbBackend(usb.backend.IBackend):
             bDescriptorType=5,
             bEndpointAddress=U.BULK_IN,
             bmAttributes=2,
-            wMaxPacketSize=512,
+            wMaxPacketSize=dev.link.max_packet,
             bInterval=0,
             bRefresh=0,
             bSynchAddress=0,
@@ -471,6 +492,7 @@ class SimUsbBackend(usb.backend.IBackend):
     # -- handles -----------------------------------------------------------------------------
     def open_device(self, dev: _SimDev) -> _SimDev:
         dev.board._check_plugged()
+        dev.link.check_open("open")
         return dev
 
     def close_device(self, dev_handle: _SimDev) -> None:
@@ -478,16 +500,21 @@ class SimUsbBackend(usb.backend.IBackend):
 
     def set_configuration(self, dev_handle: _SimDev, config_value: int) -> None:
         dev_handle.board._check_plugged()
+        dev_handle.link.check_open("set_configuration")
+        dev_handle.link.set_configuration_calls += 1
+        dev_handle.link.configured = int(config_value)
+        dev_handle.link.flush()  # SET_CONFIGURATION resets the endpoints
 
     def get_configuration(self, dev_handle: _SimDev) -> int:
         dev_handle.board._check_plugged()
-        return 1
+        return dev_handle.link.configured
 
     def set_interface_altsetting(self, dev_handle: _SimDev, intf: int, altsetting: int) -> None:
         dev_handle.board._check_plugged()
 
     def claim_interface(self, dev_handle: _SimDev, intf: int) -> None:
         dev_handle.board._check_plugged()
+        dev_handle.link.check_open("claim")
 
     def release_interface(self, dev_handle: _SimDev, intf: int) -> None:
         pass
@@ -540,18 +567,16 @@ class SimUsbBackend(usb.backend.IBackend):
             out = board.control(bmRequestType, bRequest, wValue, wIndex, None, len(data))
             return _fill(data, out)
         payload = bytes(data) if data is not None else b""
+        if bRequest in (U.Req.STREAM_START, U.Req.STREAM_STOP):
+            dev_handle.link.flush()  # the firmware flushes its FIFO and the endpoint
         board.control(bmRequestType, bRequest, wValue, wIndex, payload, len(payload))
         return len(payload)
 
     def bulk_read(self, dev_handle: _SimDev, ep: int, intf: int, buff: Any, timeout: int) -> int:
         if ep != U.BULK_IN:
             raise _stall()
-        t = dev_handle.board.read_transfer(timeout)
-        mv = memoryview(buff).cast("B")
-        if len(t) > len(mv):
-            raise usb.core.USBError("Overflow", errno=errno.EOVERFLOW)
-        mv[: len(t)] = t
-        return len(t)
+        dev_handle.board._check_plugged()
+        return dev_handle.link.read_into(memoryview(buff).cast("B"), dev_handle.board.read_transfer, timeout)
 
 
 def _fill(buff: Any, data: bytes) -> int:

@@ -20,7 +20,13 @@ import numpy as np
 
 from scanner.errors import DeviceDisconnectedError, DeviceTimeoutError, ProtocolError, ScannerError
 
-__all__ = ["DeviceRole", "Projector", "StereoCamera", "translate_error", "translate_errors"]
+__all__ = ["UDEV_FIX", "DeviceRole", "Projector", "StereoCamera", "translate_error", "translate_errors"]
+
+#: the command that installs our udev rules (from the repository root)
+UDEV_FIX = (
+    "sudo cp udev/60-sl-scanner.rules /etc/udev/rules.d/ && sudo udevadm control --reload "
+    "&& sudo udevadm trigger"
+)
 
 _DISCONNECT_ERRNOS = {errno.ENODEV, errno.ENOENT, errno.EIO, errno.ENXIO, errno.EBADF, errno.EPIPE,
                       errno.ESHUTDOWN}
@@ -39,6 +45,20 @@ def translate_error(exc: BaseException, what: str, *, usb: bool = False) -> Scan
     if isinstance(exc, TimeoutError) or "Timeout" in name:
         return DeviceTimeoutError(f"{what}: timed out ({exc})")
     if isinstance(exc, OSError):
+        if exc.errno == errno.EACCES:
+            return ScannerError(
+                f"{what}: permission denied (EACCES): this user may not open the device - the "
+                f"udev rules are not installed or do not match it. Fix: {UDEV_FIX}, then unplug "
+                "and replug the unit (check with: scanner doctor)",
+                code="permission",
+            )
+        if exc.errno == errno.EBUSY:
+            return ScannerError(
+                f"{what}: device busy (EBUSY): another process holds it (a running scanner "
+                "daemon, another scanner command, or a kernel driver). Fix: stop that process "
+                "(find it with: sudo fuser -v /dev/bus/usb/*/* /dev/ttyACM*), then retry",
+                code="busy",
+            )
         if usb and exc.errno == errno.EPIPE:
             return ProtocolError(f"{what}: stalled (request refused): {exc}", code="stall")
         if exc.errno is None or exc.errno in _DISCONNECT_ERRNOS or "Serial" in name:
@@ -46,6 +66,16 @@ def translate_error(exc: BaseException, what: str, *, usb: bool = False) -> Scan
         return ScannerError(f"{what}: {'USB' if usb else 'I/O'} error: {exc}", code="usb" if usb else "io")
     if usb and isinstance(exc, (ValueError, NotImplementedError)):
         return ProtocolError(f"{what}: failed: {exc}")
+    if isinstance(exc, RuntimeError) or name == "QueueException":
+        # depthai (OAK) reports XLink and pipeline failures as RuntimeError, closed queues as
+        # MessageQueue.QueueException
+        text = str(exc)
+        if "X_LINK" in text or name == "QueueException":
+            return DeviceDisconnectedError(
+                f"{what}: the OAK module's link failed ({name}: {text}): check the USB 3 cable "
+                "and the module's power (a Y-cable or powered hub), then reopen it"
+            )
+        return ScannerError(f"{what}: depthai failed ({name}: {text})", code="oak")
     return ScannerError(f"{what}: failed: {exc}", code="usb" if usb else "io")
 
 

@@ -25,7 +25,6 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -52,13 +51,24 @@ from scanner.projector import protocol as P  # noqa: N812
 from scanner.projector.client import SerialProjector, pack_profile
 from scanner.roles import StereoCamera, translate_error
 from scanner.usb import protocol as U  # noqa: N812
+from scanner.usb.bulk import (
+    MAX_TRANSFER,
+    USB_SPEEDS,
+    BulkStream,
+    link_max_fps,
+    read_buffer_size,
+    stream_bytes_per_s,
+)
+from scanner.usb.pairing import PairRecord, pairing_offset
 
 __all__ = [
     "FrameAssembler",
     "RawFrame",
     "SensorBoard",
     "UsbScanner",
+    "check_pairing",
     "find_boards",
+    "find_projector_port",
     "list_units",
     "open_usb_scanner",
     "pair_frames",
@@ -200,12 +210,15 @@ class SensorBoard(StereoCamera):
             f"sensor-board@{getattr(dev, 'bus', '?')}:{getattr(dev, 'address', '?')}", timeout_s=timeout_s
         )
         self.dev = dev
-        self._buf = array.array("B", bytes(U.HEADER_SIZE + U.MAX_CHUNK))
         self.counters: collections.Counter[str] = collections.Counter()
-        try:
-            self.dev.set_configuration()
-        except Exception as exc:
-            raise self._translate(exc, "set_configuration") from exc
+        self._open_device()
+        self.max_packet = self._bulk_max_packet()
+        #: read buffer: whole packets, room for the longest transfer (docs/protocol.md)
+        self._buf = array.array("B", bytes(read_buffer_size(self.max_packet)))
+        self.stream = BulkStream()
+        self._ready: collections.deque[bytes] = collections.deque()
+        #: libusb speed code of the link (3 USB 2 high speed, 4 USB 3 SuperSpeed; None unknown)
+        self.link_speed: int | None = getattr(dev, "speed", None)
         self.identity = self._identify()
         if self.identity.protocol_version != U.USB_PROTOCOL_VERSION:
             raise ProtocolError(
@@ -213,6 +226,37 @@ class SensorBoard(StereoCamera):
                 f"the driver {U.USB_PROTOCOL_VERSION}",
                 code="version",
             )
+
+    def _open_device(self) -> None:
+        """Select the configuration only when the device has none (SET_CONFIGURATION on a
+        configured device is a light reset, and fails with EBUSY while another process holds
+        it), then claim interface 0 so a busy device is reported at open, not at first read."""
+        import usb.core
+        import usb.util
+
+        try:
+            try:
+                self.dev.get_active_configuration()
+            except usb.core.USBError as exc:
+                if exc.errno is not None:
+                    raise  # EACCES / ENODEV / ...: not "configuration not set"
+                self.dev.set_configuration()
+            usb.util.claim_interface(self.dev, 0)
+        except Exception as exc:
+            with contextlib.suppress(Exception):
+                usb.util.dispose_resources(self.dev)
+            raise self._translate(exc, "open") from exc
+
+    def _bulk_max_packet(self) -> int:
+        """wMaxPacketSize of the bulk IN endpoint (512 on USB 2, 1024 on USB 3)."""
+        try:
+            intf = self.dev.get_active_configuration()[(0, 0)]
+            for ep in intf:
+                if ep.bEndpointAddress == U.BULK_IN:
+                    return int(ep.wMaxPacketSize) & 0x7FF
+        except Exception as exc:
+            log.debug("no endpoint descriptor (%s); assuming 1024-byte packets", exc)
+        return 1024
 
     def _translate(self, exc: BaseException, what: str) -> ScannerError:
         return translate_error(exc, f"{self.name}: {what}", usb=True)
@@ -257,36 +301,66 @@ class SensorBoard(StereoCamera):
         self.ctrl_out(U.Req.SET_FPS, wvalue=int(fps))
 
     def stream_start(self) -> None:
+        self._reset_stream()
         self.ctrl_out(U.Req.STREAM_START)
 
     def stream_stop(self) -> None:
         self.ctrl_out(U.Req.STREAM_STOP)
+        self._reset_stream()
 
-    def read_transfer(self, timeout_s: float) -> memoryview | None:
-        """One bulk transfer (a view into a reused buffer) or None on timeout.
+    def _reset_stream(self) -> None:
+        self.stream.reset()
+        self._ready.clear()
 
-        A stall is cleared and counted; a vanished board raises DeviceDisconnectedError.
+    def read_transfer(self, timeout_s: float) -> bytes | None:
+        """The next whole device transfer (header + chunk), or None when none completed within
+        ``timeout_s``.
+
+        Reads go into a buffer of whole packets and through :class:`BulkStream`, so a read that
+        holds part of a transfer (a timeout mid-transfer) or several (no ZLP) loses nothing.  A
+        stall is cleared and counted; a vanished board raises DeviceDisconnectedError.
         """
         import usb.core
 
         self._check_open()
-        try:
-            n = self.dev.read(U.BULK_IN, self._buf, timeout=max(1, int(timeout_s * 1e3)))
-        except usb.core.USBTimeoutError:
-            self.counters["usb_timeouts"] += 1
-            return None
-        except usb.core.USBError as exc:
-            if exc.errno == errno.EPIPE:
-                self.counters["usb_stalls"] += 1
-                try:
-                    self.dev.clear_halt(U.BULK_IN)
-                except Exception as exc2:
-                    raise self._translate(exc2, "clear_halt") from exc2
+        if self._ready:
+            return self._ready.popleft()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                n = self.dev.read(U.BULK_IN, self._buf, timeout=max(1, int(left * 1e3)))
+            except usb.core.USBTimeoutError:
+                self.counters["usb_timeouts"] += 1
                 return None
-            raise self._translate(exc, "bulk read") from exc
-        except Exception as exc:
-            raise self._translate(exc, "bulk read") from exc
-        return memoryview(self._buf)[:n]
+            except usb.core.USBError as exc:
+                if exc.errno == errno.EPIPE:
+                    self.counters["usb_stalls"] += 1
+                    self.stream.reset()  # a transfer cut by the stall is gone
+                    try:
+                        self.dev.clear_halt(U.BULK_IN)
+                    except Exception as exc2:
+                        raise self._translate(exc2, "clear_halt") from exc2
+                    return None
+                if exc.errno == errno.EOVERFLOW:
+                    self.counters["usb_overflows"] += 1
+                    self.stream.reset()
+                    raise ProtocolError(
+                        f"{self.name}: bulk read overflowed its {len(self._buf)}-byte buffer "
+                        f"({self.max_packet}-byte packets): the board sent a transfer longer than "
+                        f"docs/protocol.md allows ({MAX_TRANSFER} bytes); update its firmware",
+                        code="framing",
+                    ) from exc
+                raise self._translate(exc, "bulk read") from exc
+            except Exception as exc:
+                raise self._translate(exc, "bulk read") from exc
+            self._ready.extend(self.stream.feed(memoryview(self._buf)[:n]))
+            if self._ready:
+                return self._ready.popleft()
+            if time.monotonic() >= deadline:
+                if self.stream.buffered:
+                    self.counters["usb_partial_reads"] += 1
+                return None
 
     def eeprom_read(self, offset: int, length: int) -> bytes:
         size = self.identity.eeprom_size
@@ -305,6 +379,22 @@ class SensorBoard(StereoCamera):
         for off in range(0, len(data), U.EEPROM_PAGE):
             self.ctrl_out(U.Req.EEPROM_WRITE, data[off : off + U.EEPROM_PAGE], wvalue=offset + off)
 
+    def read_pairing(self) -> PairRecord | None:
+        """The pairing record (which projector belongs to this board); None if never paired."""
+        return PairRecord.unpack(
+            self.eeprom_read(pairing_offset(self.identity.eeprom_size), PairRecord.SIZE)
+        )
+
+    def write_pairing(self, projector_serial: str) -> PairRecord:
+        """Record ``projector_serial`` as this board's projector (read back and checked)."""
+        rec = PairRecord(self.identity.serial, projector_serial)
+        off = pairing_offset(self.identity.eeprom_size)
+        self.eeprom_write(off, rec.pack())
+        if self.read_pairing() != rec:
+            raise ProtocolError("EEPROM pairing record read-back differs from what was written",
+                                code="pairing")
+        return rec
+
     def read_calibration(self) -> StereoCalibration:
         head = self.eeprom_read(0, EEPROM_HEADER)
         total = blob_length(head)
@@ -316,8 +406,12 @@ class SensorBoard(StereoCamera):
 
     def write_calibration(self, calib: StereoCalibration) -> None:
         blob = pack_calibration(calib)
-        if len(blob) > self.identity.eeprom_size:
-            raise CalibrationError(f"calibration blob of {len(blob)} bytes exceeds the EEPROM")
+        room = pairing_offset(self.identity.eeprom_size)
+        if len(blob) > room:
+            raise CalibrationError(
+                f"calibration blob of {len(blob)} bytes exceeds the EEPROM's {room} bytes before "
+                "the pairing record"
+            )
         self.eeprom_write(0, blob)
         back = self.eeprom_read(0, len(blob))
         if back != blob:
@@ -327,6 +421,8 @@ class SensorBoard(StereoCamera):
         try:
             import usb.util
 
+            with contextlib.suppress(Exception):
+                usb.util.release_interface(self.dev, 0)
             usb.util.dispose_resources(self.dev)
         except Exception:
             pass
@@ -356,23 +452,68 @@ def find_boards(backend: Any = None, serial: str | None = None) -> list[Any]:
     return out
 
 
-def find_projector_port(serial: str | None) -> str:
-    """The CDC-ACM port of our projector (VID/PID, optionally the serial number)."""
-    from serial.tools import list_ports
+def find_projector_port(partner: str | None, ports: list[Any] | None = None) -> str:
+    """The CDC-ACM port of this unit's projector.
 
-    for p in list_ports.comports():
-        if p.vid == U.VID and p.pid == U.PID_PROJECTOR and (serial is None or p.serial_number == serial):
-            return p.device
-    if Path("/dev/scanner-projector").exists():
-        return "/dev/scanner-projector"
-    raise DeviceNotFoundError(
-        f"no projector port found (USB {U.VID:04x}:{U.PID_PROJECTOR:04x}"
-        f"{', serial ' + serial if serial else ''}); pass projector=/dev/ttyACMx"
+    ``partner``: the projector serial the sensor board's pairing record names (None: the board
+    was never paired).  With a partner only the port with that USB serial number is accepted;
+    without one, only a single attached projector is - with two units attached, a guess could
+    drive the other unit's laser.  ``ports``: ``serial.tools.list_ports.comports()`` (tests)."""
+    if ports is None:
+        from serial.tools import list_ports
+
+        ports = list(list_ports.comports())
+    ours = [p for p in ports if p.vid == U.VID and p.pid == U.PID_PROJECTOR]
+    seen = ", ".join(f"{p.device} (serial {p.serial_number})" for p in ours) or "none"
+    if partner:
+        for p in ours:
+            if p.serial_number == partner:
+                return str(p.device)
+        raise DeviceNotFoundError(
+            f"the sensor board is paired with projector {partner}, which is not attached "
+            f"(projectors seen: {seen}); plug it in, or pass projector=/dev/ttyACMx"
+        )
+    if len(ours) == 1:
+        log.warning("sensor board has no pairing record; using the only projector, %s", ours[0].device)
+        return str(ours[0].device)
+    if not ours:
+        raise DeviceNotFoundError(
+            f"no projector port found (USB {U.VID:04x}:{U.PID_PROJECTOR:04x}); is it plugged in and "
+            "are the udev rules installed (scanner doctor)? Or pass projector=/dev/ttyACMx"
+        )
+    raise ParameterError(
+        f"{len(ours)} projectors attached ({seen}) and the sensor board has no pairing record: "
+        "pass projector=PORT, and pair the unit with: scanner doctor --device URL --pair"
     )
 
 
+def check_pairing(board: SensorBoard, projector_serial: str, pairing: PairRecord | None, port: str) -> None:
+    """Refuse a projector that is not the one the board's pairing record names."""
+    if pairing is None:
+        log.warning(
+            "sensor board %s has no pairing record: cannot verify that projector %s on %s belongs "
+            "to it (pair it: scanner doctor --device URL --pair)",
+            board.identity.serial, projector_serial, port,
+        )
+        return
+    if pairing.board_serial != board.identity.serial:
+        raise ScannerError(
+            f"the pairing record in sensor board {board.identity.serial}'s EEPROM was written for "
+            f"board {pairing.board_serial} (EEPROM copied?); re-pair: scanner doctor --device URL --pair",
+            code="pairing",
+        )
+    if projector_serial != pairing.projector_serial:
+        raise ScannerError(
+            f"projector on {port} is {projector_serial}, but sensor board {board.identity.serial} is "
+            f"paired with projector {pairing.projector_serial}: refusing to drive another unit's "
+            "laser. Pass the paired projector's port (or none: it is found by serial), or, if the "
+            "projector was replaced, re-pair: scanner doctor --device URL --pair",
+            code="pairing",
+        )
+
+
 # ---------------------------------------------------------------------------------------------
-Locator = Callable[[], tuple[str, Any]]
+Locator = Callable[[], tuple[str | None, Any]]
 
 
 @dataclass
@@ -380,6 +521,8 @@ class _Conn:
     projector: SerialProjector
     board: SensorBoard
     port: str
+    fps: int = 0  # trigger rate of the scans (link-limited), frames per second
+    pairing: PairRecord | None = None
     uploaded: dict[int, int] = field(default_factory=dict)
 
 
@@ -387,7 +530,10 @@ class UsbScanner(Scanner, ExposureControl, LaserControl, SensorIdentity):
     """Projector (serial) + sensor board (USB) as one :class:`~scanner.device.Scanner`.
 
     ``locate()`` returns ``(projector_port, pyusb_device)`` of the unit - called at open and
-    again to reconnect after the unit vanished.
+    again to reconnect after the unit vanished; a port of None means "the projector the
+    board's pairing record names".  At every connect the projector's serial is checked
+    against the pairing record (a mismatch is refused) and the trigger rate against what the
+    USB link carries.
     """
 
     backend = "usb"
@@ -421,15 +567,49 @@ class UsbScanner(Scanner, ExposureControl, LaserControl, SensorIdentity):
         port, dev = self._locate()
         board = SensorBoard(dev, timeout_s=min(self.timeout_s, 1.0))
         try:
+            fps = self._link_fps(board)
+            pairing = board.read_pairing()
+            if port is None:
+                port = find_projector_port(pairing.projector_serial if pairing else None)
             proj = SerialProjector(port, **self._projector_kw)
         except BaseException:
             board.close()
             raise
-        self._conn = _Conn(proj, board, port)
+        try:
+            check_pairing(board, proj.identity.serial, pairing, port)
+        except BaseException:
+            proj.close()
+            board.close()
+            raise
+        self._conn = _Conn(proj, board, port, fps, pairing)
         self.log.info(
-            "connected: projector %s on %s, board %s", proj.identity.serial, port, board.identity.serial
+            "connected: projector %s on %s, board %s (%s fps)", proj.identity.serial, port,
+            board.identity.serial, fps,
         )
         return self._conn
+
+    def _link_fps(self, board: SensorBoard) -> int:
+        """The trigger rate the scans use: the asked (or the board's maximum) rate, reduced to
+        what the board's USB link carries; an explicit ``fps=`` above it is refused."""
+        bi = board.identity
+        want = int(self.settings.fps or bi.max_fps)
+        cap = link_max_fps(board.link_speed, bi.width, bi.height)
+        if cap is None or want <= cap:
+            return want
+        name, carries = USB_SPEEDS[int(board.link_speed or 0)]
+        need = stream_bytes_per_s(bi.width, bi.height, want) / 1e6
+        fix = (
+            f"plug the board into a USB 3 port (SS, usually blue) with a USB 3 cable, or pass "
+            f"fps={int(cap)} or less"
+        )
+        msg = (
+            f"sensor board {bi.serial} is on a {name} link carrying ~{carries / 1e6:.0f} MB/s; "
+            f"{want} fps x 2 cameras of RAW10 {bi.width}x{bi.height} need {need:.0f} MB/s"
+        )
+        if self.settings.fps or int(cap) < 1:
+            raise ScannerError(f"{msg}: {fix}", code="link_speed")
+        self.log.warning("%s: scanning at %d fps instead (%s)", msg, int(cap), fix)
+        return int(cap)
 
     def _drop_connection(self) -> None:
         conn, self._conn = self._conn, None
@@ -637,8 +817,7 @@ class UsbScanner(Scanner, ExposureControl, LaserControl, SensorIdentity):
     ) -> list[RawFrame]:
         """Project ``slots`` once (tagged ``tags``) and return every verified frame received."""
         s = self.settings
-        fps = s.fps or c.board.identity.max_fps
-        period = int(np.ceil(1e6 / fps))
+        period = int(np.ceil(1e6 / c.fps))
         frames = [P.SeqFrame(slot, s.exposure_us, tag) for slot, tag in zip(slots, tags)]
         proj, board = c.projector, c.board
         proj.configure_sequence(period, frames)
@@ -875,8 +1054,7 @@ def open_usb_scanner(url: str, parsed: Any, **kwargs: Any) -> UsbScanner:
             )
         if len(devs) > 1 and serial is None:
             raise ParameterError(f"{len(devs)} sensor boards attached: choose one with ?serial=")
-        port = port_param or find_projector_port(serial)
-        return port, devs[0]
+        return port_param or None, devs[0]  # None: the projector the board's pairing names
 
     return UsbScanner(url, locate, settings=settings, calibration=calib, timeout_s=timeout_s, **kwargs)
 
