@@ -84,14 +84,35 @@ def open_fake_oak(query: str = ""):
     return s, sink, pf
 
 
-def open_usb_on_sim(query: str = ""):
-    """The real ``usb://`` opener (find by serial, projector port from the URL) driving a
-    simulated unit: returns (scanner, unit); close the unit after the scanner."""
-    import scanner
+def make_usb_unit(serial: str = "USBSIM01", *, link=None, chunk_size: int | None = None,
+                  image_size: tuple[int, int] | None = None):
+    """A simulated unit on a pyusb backend; ``link``: a :class:`hil_sim.usblink.UsbLink` (the
+    packetizing fake: max packet, ZLP, partial reads, speed, open errors); ``chunk_size``: the
+    board's payload bytes per bulk transfer."""
     from hil_sim.device import SimUnit
 
-    rig = small_rig(serial="USBSIM01")
-    unit = SimUnit(source=StripeSource(rig.image_width, rig.image_height), rig=rig, serial="USBSIM01",
-                   image_size=(rig.image_width, rig.image_height))
-    url = f"usb://?serial=USBSIM01&projector={unit.pty.path}{'&' + query if query else ''}"
-    return scanner.open(url, usb_backend=unit.backend), unit
+    rig = small_rig(serial=serial)
+    size = image_size or (rig.image_width, rig.image_height)
+    unit = SimUnit(source=StripeSource(rig.image_width, rig.image_height), rig=rig, serial=serial,
+                   image_size=size)
+    if link is not None:
+        unit.backend.attach(unit.board, link=link)
+    if chunk_size is not None:
+        unit.board.chunk_size = chunk_size
+    return unit
+
+
+def open_usb_on_sim(query: str = "", *, projector: str | None = "", unit=None, **unit_kw):
+    """The real ``usb://`` opener (find by serial, projector port from the URL) driving a
+    simulated unit: returns (scanner, unit); close the unit after the scanner.  ``projector``:
+    the port to put in the URL ("" = the unit's own pty, None = leave it out)."""
+    import scanner
+
+    unit = unit or make_usb_unit(**unit_kw)
+    port = unit.pty.path if projector == "" else projector
+    parts = [f"serial={unit.serial}"] + ([f"projector={port}"] if port else []) + ([query] if query else [])
+    try:
+        return scanner.open("usb://?" + "&".join(parts), usb_backend=unit.backend), unit
+    except BaseException:
+        unit.close()
+        raise

@@ -443,12 +443,26 @@ def find_boards(backend: Any = None, serial: str | None = None) -> list[Any]:
     if serial is None:
         return devs
     out = []
+    denied: list[tuple[Any, BaseException]] = []
     for d in devs:
         try:
             if d.serial_number == serial:
                 out.append(d)
         except Exception as exc:  # no permission to read strings: udev rules missing
             log.debug("cannot read serial of %s: %s", d, exc)
+            denied.append((d, exc))
+    if not out and denied:
+        # a board is there but cannot be opened: say why rather than "not found"
+        d, exc = denied[0]
+        try:  # pyusb hides the open error behind "no langid" (a ValueError): surface it
+            d.get_active_configuration()
+        except usb.core.USBError as open_exc:
+            exc = open_exc
+        except Exception:
+            pass
+        raise translate_error(
+            exc, f"sensor board at USB {d.bus}:{d.address}: reading its serial number", usb=True
+        ) from exc
     return out
 
 
