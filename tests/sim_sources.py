@@ -41,7 +41,12 @@ class FakeQueue:
 
 
 class FakeOakSink:
-    """Trigger sink standing in for two OV9282 in FSIN INPUT mode (GRAY8 frames)."""
+    """Trigger sink standing in for two OV9282 exposed by the projector's FSIN pulse (GRAY8).
+
+    Like the hardware can, and unlike a perfect fake: ``stray_after`` (pulse numbers, counted
+    from 0 over the sink's life) makes both sensors emit one extra frame ``stray_delay_us``
+    after that pulse without a pulse of its own (a sensor in a streaming sync mode, a glitch
+    on FSIN); ``drop_pulses`` makes both sensors miss those pulses.  ``blind``: no frames."""
 
     def __init__(self, source: StripeSource, projector_size: tuple[int, int]) -> None:
         self.source = source
@@ -49,10 +54,12 @@ class FakeOakSink:
         self.psize = projector_size
         self.seq = [0, 0]
         self.blind = False
+        self.pulses = 0
+        self.stray_after: set[int] = set()
+        self.drop_pulses: set[int] = set()
+        self.stray_delay_us = 4000
 
-    def trigger(self, tag, profile, exposure_us, current_ma, t_us, mask) -> None:
-        if self.blind:
-            return
+    def _emit(self, profile, t_us) -> None:
         pw, ph = self.psize
         prof = profile if profile is not None else np.zeros(pw, np.uint8)
         left, right = self.source.render(np.broadcast_to(prof, (ph, pw)), self.seq[0])
@@ -60,6 +67,15 @@ class FakeOakSink:
             jitter = 25 if cam else -10  # the two sensors' timestamps differ by a few us
             self.queues[cam].q.append(FakeImgFrame(self.seq[cam], t_us + jitter, (img >> 2).astype(np.uint8)))
             self.seq[cam] += 1
+
+    def trigger(self, tag, profile, exposure_us, current_ma, t_us, mask) -> None:
+        k = self.pulses
+        self.pulses += 1
+        if self.blind or k in self.drop_pulses:
+            return
+        self._emit(profile, t_us)
+        if k in self.stray_after:
+            self._emit(None, t_us + self.stray_delay_us)  # no pulse: the projector is dark
 
     def sequence_end(self, t_us) -> None:
         pass

@@ -3,28 +3,38 @@
 ``oak://?mxid=ID&projector=/dev/ttyACM0[&exposure=us][&current=mA][&fps=N][&calibration=FILE]``
 
 * :func:`build_pipeline` builds the device graph for depthai 3.x: two mono cameras on
-  CAM_B (left) / CAM_C (right), 1280 x 800 GRAY8 outputs, manual exposure, frame sync in
-  ``INPUT`` mode (each exposure starts on the projector's trigger pulse).  It needs a device:
+  CAM_B (left) / CAM_C (right), 1280 x 800 GRAY8 outputs, manual exposure, external-trigger
+  *snapshot* mode (``setExternalTrigger(1, 0)``: one frame per FSIN pulse, none without one;
+  ``FrameSyncMode.INPUT`` is for continuous streaming at a trigger cadence matching the sensor
+  FPS, where a frame made without a pulse would silently shift every pattern).  It needs a device:
   ``dai.Pipeline()`` without one blocks ~11 s, so unit tests never call it.
 * :func:`calibration_from_handler` converts the module's on-device
   ``dai.CalibrationHandler`` into our :class:`~scanner.calib.StereoCalibration` (depthai
   stores translations in **centimetres**; ours are millimetres) and
   :func:`handler_from_calibration` goes the other way.
 * :class:`FramePairer` pairs left/right frames on the host by device timestamp (both sensors
-  are exposed by the same trigger pulse); the k-th pair of a sequence is sequence frame k.
-  :class:`OakScanner` drives the projector over serial and reads the two output queues; the
-  queues are injectable, so the host side is tested with a fake source.
+  are exposed by the same trigger pulse).  OAK frames carry no pattern index, so the k-th
+  pair is taken as sequence frame k only after :func:`check_sequence` has confirmed it: every
+  pair on the projector's pulse grid (a stray frame lies off it, a dropped pulse leaves a
+  gap), consecutive sequence numbers, and the sequence's white frame brighter than its black
+  one (the marker pair).  A sequence that fails is rescanned, never reconstructed.
+  :class:`OakScanner` drives the projector over serial (DISARM after every run, also when it
+  fails) and reads the two output queues; the queues are injectable, so the host side is
+  tested with a fake source.
 
 What only hardware can confirm: that the OV9282 pair really starts exposures on the
-FSIN pulse in INPUT mode at 120 fps with 1280 x 800 GRAY8, the trigger-to-exposure latency,
+FSIN pulse in snapshot mode at 120 fps with 1280 x 800 GRAY8, the trigger-to-exposure latency,
 that no frame is produced without a pulse, and the on-device calibration's values.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
+import itertools
 import logging
 import os
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -46,6 +56,8 @@ from scanner.errors import (
 from scanner.patterns import Sequence, default_pattern_set
 from scanner.projector import protocol as P  # noqa: N812
 from scanner.projector.client import SerialProjector
+from scanner.roles import translate_error
+from scanner.usb.bulk import USB_SPEEDS
 
 __all__ = [
     "OAK_SIZE",
@@ -54,6 +66,8 @@ __all__ = [
     "OakScanner",
     "build_pipeline",
     "calibration_from_handler",
+    "check_oak_usb_speed",
+    "check_sequence",
     "handler_from_calibration",
     "open_oak_scanner",
 ]
@@ -91,7 +105,8 @@ def build_pipeline(
         cam = pipeline.create(dai.node.Camera).build(socket)
         ctrl = cam.initialControl
         ctrl.setManualExposure(int(exposure_us), int(iso))
-        ctrl.setFrameSyncMode(dai.CameraControl.FrameSyncMode.INPUT)
+        # snapshot mode: one frame per rising edge on FSIN, no frame without a pulse
+        ctrl.setExternalTrigger(1, 0)
         out = cam.requestOutput(size, dai.ImgFrame.Type.GRAY8, fps=float(fps))
         queues.append(out.createOutputQueue(maxSize=64, blocking=False))
     return queues[0], queues[1]
@@ -118,10 +133,18 @@ def calibration_from_handler(
         D1 = np.array(handler.getDistortionCoefficients(S.CAM_B), np.float64)
         D2 = np.array(handler.getDistortionCoefficients(S.CAM_C), np.float64)
         E = np.array(handler.getCameraExtrinsics(S.CAM_B, S.CAM_C), np.float64)
+        models = [handler.getDistortionModel(sock) for sock in (S.CAM_B, S.CAM_C)]
     except RuntimeError as exc:
         raise CalibrationError(f"OAK calibration lacks the stereo pair (CAM_B, CAM_C): {exc}") from exc
     if E.shape != (4, 4):
         raise CalibrationError(f"OAK extrinsics have shape {E.shape}, expected 4x4")
+    for name, m in zip(("CAM_B (left)", "CAM_C (right)"), models):
+        if m != dai.CameraModel.Perspective:
+            raise CalibrationError(
+                f"OAK calibration of {name} uses the {getattr(m, 'name', m)} distortion model; only "
+                "Perspective (OpenCV rational/tangential) is read correctly - recalibrate the module "
+                "with our board (scanner calibrate) or pass calibration=FILE"
+            )
     K1[2] = K2[2] = (0.0, 0.0, 1.0)
     K1[1, 0] = K2[1, 0] = 0.0
     meta = {"source": "OAK CalibrationHandler"}
@@ -207,6 +230,60 @@ class FramePairer:
         return n
 
 
+def _markers(seq: Sequence) -> tuple[int, int] | None:
+    """(white, black) frame positions of the sequence: the pattern-identifying marker pair."""
+    try:
+        white, black = seq.indices("white"), seq.indices("black")
+    except Exception:
+        return None
+    return (int(white[0]), int(black[0])) if white and black else None
+
+
+def check_sequence(
+    pairs: list[tuple[OakFrame, OakFrame]],
+    period_us: int,
+    expected: int,
+    markers: tuple[int, int] | None = None,
+    *,
+    marker_contrast: float = 5.0,
+) -> str | None:
+    """Why the frame pairs of one run cannot be taken as sequence frames 0..expected-1 (None
+    when they can): a count that differs from the pulses sent, a pair off the projector's
+    pulse grid of ``period_us`` (a stray frame, or a dropped pulse shifting the rest), a jump in
+    a camera's sequence numbers (a frame lost in the queue), or marker frames out of place
+    (``markers``: positions of the white and the black frame, whose mean must differ by
+    ``marker_contrast`` grey levels in both cameras)."""
+    if len(pairs) != expected:
+        return f"{len(pairs)} frame pairs for {expected} trigger pulses"
+    if not pairs:
+        return None
+    t0 = pairs[0][0].timestamp_us
+    for k, (a, _b) in enumerate(pairs):
+        off = a.timestamp_us - t0 - k * period_us
+        if abs(off) > period_us / 4:
+            return (
+                f"frame pair {k} lies {off:+d} us off the {period_us} us pulse grid (a frame made "
+                "without a pulse, or a dropped pulse)"
+            )
+    for cam in (0, 1):
+        nums = [p[cam].sequence_num for p in pairs]
+        jumps = [b - a for a, b in itertools.pairwise(nums) if b - a != 1]
+        if jumps:
+            return f"camera {cam} sequence numbers jump by {jumps[0]} (frames lost or extra)"
+    if markers is not None:
+        w, b = markers
+        if max(w, b) < expected:
+            for cam in (0, 1):
+                mw = float(np.mean(pairs[w][cam].image))
+                mb = float(np.mean(pairs[b][cam].image))
+                if mw < mb + marker_contrast:
+                    return (
+                        f"camera {cam}: the white marker frame ({w}, mean {mw:.1f}) is not brighter "
+                        f"than the black one ({b}, mean {mb:.1f}): frames do not match patterns"
+                    )
+    return None
+
+
 class OakScanner(Scanner):
     """OAK cameras + our serial projector.  ``queues``: (left, right) output queues."""
 
@@ -271,6 +348,16 @@ class OakScanner(Scanner):
             while q.tryGet() is not None:
                 pass
 
+    def _period_us(self) -> int:
+        """Trigger period of the projector's sequence (us)."""
+        return int(np.ceil(1e6 / (self.settings.fps or self.fps)))
+
+    def _get(self, q: FrameQueue) -> Any:
+        try:
+            return q.tryGet()
+        except Exception as exc:  # depthai: RuntimeError / MessageQueue.QueueException
+            raise translate_error(exc, f"{self.url}: OAK frame queue") from exc
+
     def _project(
         self,
         profiles: list[np.ndarray],
@@ -279,7 +366,7 @@ class OakScanner(Scanner):
         counters: collections.Counter[str],
     ) -> list[tuple[OakFrame, OakFrame]]:
         s = self.settings
-        period = int(np.ceil(1e6 / (s.fps or self.fps)))
+        period = self._period_us()
         for slot in set(slots):
             if not self._uploaded.get(slot):
                 self.projector.upload_profile(slot, profiles[slot])
@@ -287,29 +374,42 @@ class OakScanner(Scanner):
         frames = [P.SeqFrame(slot, s.exposure_us, i) for i, slot in enumerate(slots)]
         self.projector.configure_sequence(period, frames)
         self.projector.set_laser_current(s.current_ma)
-        self._drain()
-        self.projector.arm()
-        self.projector.start()
+        for q in self.queues:
+            while self._get(q) is not None:
+                pass
         pairer = FramePairer(period // 2)
         pairs: list[tuple[OakFrame, OakFrame]] = []
-        t_end = time.monotonic() + len(slots) * period / 1e6 + s.grace_s
-        last = time.monotonic()
-        while len(pairs) < len(slots):
-            got = False
-            for cam, q in enumerate(self.queues):
-                msg = q.tryGet()
-                if msg is not None:
-                    got = True
-                    pair = pairer.feed(to_oak_frame(cam, msg))
-                    if pair is not None:
-                        pairs.append(pair)
-            now = time.monotonic()
-            if got:
-                last = now
-            elif (now > t_end and now - last > 0.2) or now - last > timeout_s:
-                break
-            else:
-                time.sleep(0.001)
+        try:
+            self.projector.arm()
+            self.projector.start()
+            t_end = time.monotonic() + len(slots) * period / 1e6 + s.grace_s
+            last = time.monotonic()
+            while len(pairs) < len(slots):
+                got = False
+                for cam, q in enumerate(self.queues):
+                    msg = self._get(q)
+                    if msg is not None:
+                        got = True
+                        pair = pairer.feed(to_oak_frame(cam, msg))
+                        if pair is not None:
+                            pairs.append(pair)
+                now = time.monotonic()
+                if got:
+                    last = now
+                elif (now > t_end and now - last > 0.2) or now - last > timeout_s:
+                    break
+                else:
+                    time.sleep(0.001)
+        finally:
+            # docs/protocol.md: after each run the driver sends DISARM (the laser driver stays
+            # off between runs), on the exception path too - without masking that exception
+            failing = sys.exc_info()[1] is not None
+            try:
+                self.projector.disarm()
+            except ScannerError as exc:
+                if not failing:
+                    raise
+                self.log.warning("DISARM after a failed run failed too: %s", exc)
         counters["oak_unpaired_frames"] += pairer.unpaired + pairer.flush()
         return pairs
 
@@ -321,18 +421,30 @@ class OakScanner(Scanner):
             counters: collections.Counter[str] = collections.Counter()
             before = collections.Counter(self.projector.counters)
             slots = list(range(len(seq)))
+            markers = _markers(seq)
+            why = ""
             for attempt in range(self.settings.max_attempts):
                 if attempt:
                     counters["rescans"] += 1
                 pairs = self._project(profiles, slots, timeout_s, counters)
-                if len(pairs) == len(slots):
+                bad = check_sequence(pairs, self._period_us(), len(slots), markers)
+                if bad is None:
                     break
-                # without per-frame pattern indices a short sequence cannot be patched: rerun all
-                counters["oak_incomplete_sequences"] += 1
+                # without per-frame pattern indices a suspect sequence cannot be patched: rerun all
+                why = bad
+                counters["oak_short_sequences" if len(pairs) < len(slots) else "oak_shifted_sequences"] += 1
+                self.log.warning("%s: sequence rejected (%s); rescanning", self.url, bad)
             else:
-                raise DeviceTimeoutError(
-                    f"{self.url}: {len(pairs)} of {len(slots)} frame pairs after "
-                    f"{self.settings.max_attempts} attempts"
+                if len(pairs) < len(slots):
+                    raise DeviceTimeoutError(
+                        f"{self.url}: {len(pairs)} of {len(slots)} frame pairs after "
+                        f"{self.settings.max_attempts} attempts ({why})"
+                    )
+                raise ScannerError(
+                    f"{self.url}: no sequence whose frames match the projector's pulses after "
+                    f"{self.settings.max_attempts} attempts ({why}); check that the cameras run in "
+                    "external-trigger snapshot mode and the FSIN wiring",
+                    code="trigger_sync",
                 )
             for k, v in (collections.Counter(self.projector.counters) - before).items():
                 counters[k] += v
@@ -354,6 +466,7 @@ class OakScanner(Scanner):
                 counters={k: int(v) for k, v in counters.items() if v},
             )
             res.timings_ms["device_sequence"] = (max(ts) - min(ts) + self.settings.exposure_us) / 1e3
+            res.counters["attempts"] = attempt + 1
             return res
 
     def _capture(self, *, timeout_s: float) -> Capture:
@@ -407,12 +520,22 @@ def open_oak_scanner(url: str, parsed: Any, **kwargs: Any) -> OakScanner:
             from scanner.errors import DeviceNotFoundError
 
             raise DeviceNotFoundError(f"no OAK module{' ' + serial if serial else ''} found")
-        device = dai.Device(infos[0])
-        pipeline = dai.Pipeline(device)
-        queues = build_pipeline(pipeline, fps=fps, exposure_us=settings.exposure_us)
-        if calib is None:
-            calib = calibration_from_handler(device.readCalibration(), serial=serial)
-        pipeline.start()
+        device = None
+        try:
+            device = dai.Device(infos[0])
+            check_oak_usb_speed(str(getattr(device.getUsbSpeed(), "name", "UNKNOWN")), fps)
+            pipeline = dai.Pipeline(device)
+            queues = build_pipeline(pipeline, fps=fps, exposure_us=settings.exposure_us)
+            if calib is None:
+                calib = calibration_from_handler(device.readCalibration(), serial=serial)
+            pipeline.start()
+        except BaseException as exc:
+            if device is not None:  # a failed build/start must not leave the module open
+                with contextlib.suppress(Exception):
+                    device.close()
+            if isinstance(exc, Exception):
+                raise translate_error(exc, f"{url}: opening the OAK module") from exc
+            raise
 
         def on_close() -> None:
             pipeline.stop()
@@ -437,6 +560,28 @@ def open_oak_scanner(url: str, parsed: Any, **kwargs: Any) -> OakScanner:
     except BaseException:
         projector.close()
         raise
+
+
+#: depthai UsbSpeed name -> the libusb speed code scanner.usb.bulk.USB_SPEEDS uses
+_OAK_SPEEDS = {"LOW": 1, "FULL": 2, "HIGH": 3, "SUPER": 4, "SUPER_PLUS": 5}
+
+
+def check_oak_usb_speed(speed: str, fps: float, size: tuple[int, int] = OAK_SIZE) -> None:
+    """Refuse an OAK module whose USB link cannot carry two GRAY8 streams at ``fps``
+    (``speed``: the name of ``dai.UsbSpeed``, from ``Device.getUsbSpeed()``)."""
+    code = _OAK_SPEEDS.get(speed)
+    if code is None:
+        log.warning("OAK module reports USB speed %s; the link rate is not checked", speed)
+        return
+    name, carries = USB_SPEEDS[code]
+    need = 2 * size[0] * size[1] * fps  # GRAY8: one byte per pixel
+    if need > carries:
+        raise ScannerError(
+            f"the OAK module is on a {name} link carrying ~{carries / 1e6:.0f} MB/s; two GRAY8 "
+            f"{size[0]}x{size[1]} streams at {fps:g} fps need {need / 1e6:.0f} MB/s: plug it into a "
+            f"USB 3 port with a USB 3 cable, or pass fps={int(carries / (2 * size[0] * size[1]))}",
+            code="link_speed",
+        )
 
 
 def list_units() -> list[dict[str, Any]]:
