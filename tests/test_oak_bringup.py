@@ -14,7 +14,6 @@ from hil_sim.rig import default_rig
 from scanner.backends.oak import (
     build_pipeline,
     calibration_from_handler,
-    check_oak_usb_speed,
     handler_from_calibration,
 )
 from scanner.errors import CalibrationError, DeviceDisconnectedError, ScannerError
@@ -171,6 +170,8 @@ def test_fisheye_calibration_is_refused() -> None:
 
 
 def test_oak_usb2_link_is_refused_at_full_rate() -> None:
+    from scanner.backends.oak import check_oak_usb_speed
+
     check_oak_usb_speed("SUPER", 120)
     with pytest.raises(ScannerError) as ei:
         check_oak_usb_speed("HIGH", 120)
