@@ -159,6 +159,20 @@ class TestUsb(BackendContract):
         return self._unit.firmware
 
 
+class TestUsbHardwareLink(TestUsb):
+    """usb:// over the packetizing fake as a USB 2 port shows it: 512-byte packets, firmware
+    without ZLPs, whole-packet transfers, reads that time out mid-transfer, ~40 MB/s."""
+
+    def open(self, query: str = ""):
+        from hil_sim.usblink import usb2_link
+
+        link = usb2_link(zlp=False, timeout_split=0.3, seed=1)
+        s, unit = open_usb_on_sim(query, link=link, chunk_size=8192 - 48)
+        self._cleanups.append(unit)
+        self._unit = unit
+        return s
+
+
 class TestOak(BackendContract):
     name = "oak"
     flood_min_mean = 25.0
@@ -176,6 +190,16 @@ class TestOak(BackendContract):
 
     def firmware(self, s):
         return self._pty.firmware
+
+
+class TestOakMisbehaving(TestOak):
+    """oak:// on a fake module that emits a stray frame and drops a pulse in the first run."""
+
+    def open(self, query: str = ""):
+        s = super().open(query)
+        self._sink.stray_after = {4}
+        self._sink.drop_pulses = {9}
+        return s
 
 
 class TestReplay(BackendContract):

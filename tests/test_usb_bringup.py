@@ -59,9 +59,9 @@ def test_no_zlp_whole_packet_transfers_reassemble(units, max_packet) -> None:
     link = UsbLink(speed=4, max_packet=max_packet, zlp=False)
     s, _ = _open(units, link=link, chunk_size=WHOLE_PACKETS_CHUNK)
     with s:
+        _assert_clean_scan(s)
         assert len(s.board._buf) % max_packet == 0
         assert s.board.max_packet == max_packet
-        _assert_clean_scan(s)
 
 
 def test_partial_reads_on_timeout_lose_nothing(units) -> None:
