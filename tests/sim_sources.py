@@ -41,7 +41,12 @@ class FakeQueue:
 
 
 class FakeOakSink:
-    """Trigger sink standing in for two OV9282 in FSIN INPUT mode (GRAY8 frames)."""
+    """Trigger sink standing in for two OV9282 exposed by the projector's FSIN pulse (GRAY8).
+
+    Like the hardware can, and unlike a perfect fake: ``stray_after`` (pulse numbers, counted
+    from 0 over the sink's life) makes both sensors emit one extra frame ``stray_delay_us``
+    after that pulse without a pulse of its own (a sensor in a streaming sync mode, a glitch
+    on FSIN); ``drop_pulses`` makes both sensors miss those pulses.  ``blind``: no frames."""
 
     def __init__(self, source: StripeSource, projector_size: tuple[int, int]) -> None:
         self.source = source
@@ -49,10 +54,12 @@ class FakeOakSink:
         self.psize = projector_size
         self.seq = [0, 0]
         self.blind = False
+        self.pulses = 0
+        self.stray_after: set[int] = set()
+        self.drop_pulses: set[int] = set()
+        self.stray_delay_us = 4000
 
-    def trigger(self, tag, profile, exposure_us, current_ma, t_us, mask) -> None:
-        if self.blind:
-            return
+    def _emit(self, profile, t_us) -> None:
         pw, ph = self.psize
         prof = profile if profile is not None else np.zeros(pw, np.uint8)
         left, right = self.source.render(np.broadcast_to(prof, (ph, pw)), self.seq[0])
@@ -60,6 +67,15 @@ class FakeOakSink:
             jitter = 25 if cam else -10  # the two sensors' timestamps differ by a few us
             self.queues[cam].q.append(FakeImgFrame(self.seq[cam], t_us + jitter, (img >> 2).astype(np.uint8)))
             self.seq[cam] += 1
+
+    def trigger(self, tag, profile, exposure_us, current_ma, t_us, mask) -> None:
+        k = self.pulses
+        self.pulses += 1
+        if self.blind or k in self.drop_pulses:
+            return
+        self._emit(profile, t_us)
+        if k in self.stray_after:
+            self._emit(None, t_us + self.stray_delay_us)  # no pulse: the projector is dark
 
     def sequence_end(self, t_us) -> None:
         pass
@@ -84,14 +100,35 @@ def open_fake_oak(query: str = ""):
     return s, sink, pf
 
 
-def open_usb_on_sim(query: str = ""):
-    """The real ``usb://`` opener (find by serial, projector port from the URL) driving a
-    simulated unit: returns (scanner, unit); close the unit after the scanner."""
-    import scanner
+def make_usb_unit(serial: str = "USBSIM01", *, link=None, chunk_size: int | None = None,
+                  image_size: tuple[int, int] | None = None):
+    """A simulated unit on a pyusb backend; ``link``: a :class:`hil_sim.usblink.UsbLink` (the
+    packetizing fake: max packet, ZLP, partial reads, speed, open errors); ``chunk_size``: the
+    board's payload bytes per bulk transfer."""
     from hil_sim.device import SimUnit
 
-    rig = small_rig(serial="USBSIM01")
-    unit = SimUnit(source=StripeSource(rig.image_width, rig.image_height), rig=rig, serial="USBSIM01",
-                   image_size=(rig.image_width, rig.image_height))
-    url = f"usb://?serial=USBSIM01&projector={unit.pty.path}{'&' + query if query else ''}"
-    return scanner.open(url, usb_backend=unit.backend), unit
+    rig = small_rig(serial=serial)
+    size = image_size or (rig.image_width, rig.image_height)
+    unit = SimUnit(source=StripeSource(rig.image_width, rig.image_height), rig=rig, serial=serial,
+                   image_size=size)
+    if link is not None:
+        unit.backend.attach(unit.board, link=link)
+    if chunk_size is not None:
+        unit.board.chunk_size = chunk_size
+    return unit
+
+
+def open_usb_on_sim(query: str = "", *, projector: str | None = "", unit=None, **unit_kw):
+    """The real ``usb://`` opener (find by serial, projector port from the URL) driving a
+    simulated unit: returns (scanner, unit); close the unit after the scanner.  ``projector``:
+    the port to put in the URL ("" = the unit's own pty, None = leave it out)."""
+    import scanner
+
+    unit = unit or make_usb_unit(**unit_kw)
+    port = unit.pty.path if projector == "" else projector
+    parts = [f"serial={unit.serial}"] + ([f"projector={port}"] if port else []) + ([query] if query else [])
+    try:
+        return scanner.open("usb://?" + "&".join(parts), usb_backend=unit.backend), unit
+    except BaseException:
+        unit.close()
+        raise
