@@ -29,8 +29,11 @@ release the GIL and are cached on disk (numba ``cache=True``).
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,6 +83,23 @@ class DecodePlan:
     black_idx: int
 
     @classmethod
+    def cached(cls, seq: Sequence) -> DecodePlan:
+        """:meth:`from_sequence` once per sequence document (keyed by its canonical JSON),
+        then the same (frozen) plan; the 16 most recent sequences are kept.  Thread-safe."""
+        key = json.dumps(seq.doc, sort_keys=True, separators=(",", ":"))
+        with _plan_lock:
+            hit = _plan_cache.get(key)
+            if hit is not None:
+                _plan_cache.move_to_end(key)
+                return hit
+        plan = cls.from_sequence(seq)
+        with _plan_lock:
+            _plan_cache[key] = plan
+            while len(_plan_cache) > 16:
+                _plan_cache.popitem(last=False)
+        return plan
+
+    @classmethod
     def from_sequence(cls, seq: Sequence) -> DecodePlan:
         c = seq.coding
         steps = int(c["steps"])
@@ -123,6 +143,10 @@ class DecodePlan:
         lsq = np.linalg.pinv(design)  # (3, N)
         return cls(len(seq), period, gbits, comp, phase_idx, np.ascontiguousarray(lsq),
                    gidx, ginv, white, black)
+
+
+_plan_cache: OrderedDict[str, DecodePlan] = OrderedDict()
+_plan_lock = threading.Lock()
 
 
 @dataclass

@@ -178,8 +178,9 @@ class Reconstructor:
         self.bit_depth = bit_depth
         self.params = params or ReconstructParams()
         t0 = time.perf_counter()
-        self.plan = _decode.DecodePlan.from_sequence(sequence)
-        self.rect = _stereo.Rectification.from_calibration(calibration)
+        # cached per sequence / per rig: a second reconstructor of the same rig does no set-up
+        self.plan = _decode.DecodePlan.cached(sequence)
+        self.rect = _stereo.Rectification.cached(calibration)
         self.setup_ms = (time.perf_counter() - t0) * 1e3
         period = self.plan.period_px
         #: largest phase step (rad) between neighbouring pixels of one surface

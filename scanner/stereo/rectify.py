@@ -13,8 +13,11 @@ pixels onto a rectified grid.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,11 +27,28 @@ from scanner.calib import StereoCalibration
 from scanner.errors import CalibrationError, ParameterError
 from scanner.stereo._common import NCHUNKS, _check_map
 
-__all__ = ["Rectification", "remap_phase"]
+__all__ = ["RECTIFICATION_CACHE_SIZE", "Rectification", "remap_phase", "rig_key"]
 
 log = logging.getLogger(__name__)
 
 _CRIT = (3, 200, 1e-12)  # cv2.TERM_CRITERIA_COUNT | EPS
+
+#: how many rigs' rectifications :meth:`Rectification.cached` keeps (about 45 MB each at
+#: 1280x1024: the float64 left ray table and four float32 maps)
+RECTIFICATION_CACHE_SIZE = 4
+_cache: OrderedDict[str, Rectification] = OrderedDict()
+_cache_lock = threading.Lock()
+
+
+def rig_key(calib: StereoCalibration) -> str:
+    """Fingerprint of what the rectification depends on: image size, K1 D1 K2 D2 R T (exact
+    float64 bytes, so a recalibrated rig never reuses a stale entry; metadata and the
+    projector block do not enter)."""
+    h = hashlib.sha1(f"{calib.image_width}x{calib.image_height}".encode())
+    for a in (calib.K1, calib.D1, calib.K2, calib.D2, calib.R, calib.T):
+        h.update(np.ascontiguousarray(a, np.float64).tobytes())
+        h.update(b"|")
+    return h.hexdigest()
 
 
 def _undistort(pts: np.ndarray, K: np.ndarray, D: np.ndarray, R: np.ndarray | None = None,
@@ -71,6 +91,37 @@ class Rectification:
     left_map_y: np.ndarray
     right_map_x: np.ndarray
     right_map_y: np.ndarray
+
+    @classmethod
+    def cached(cls, calib: StereoCalibration) -> Rectification:
+        """:meth:`from_calibration` once per rig (:func:`rig_key`), then the same object.
+
+        Shared by every reconstructor of the process (``reconstruct_capture``, the daemon, the
+        CLI's batch mode): the set-up (about 0.6 s at 1280x800: one ``undistortPoints`` per
+        left pixel and two rectification maps) is paid once.  The arrays are shared: treat
+        them as read-only.  Least recently used entries beyond
+        :data:`RECTIFICATION_CACHE_SIZE` are dropped.  Thread-safe.
+        """
+        key = rig_key(calib)
+        with _cache_lock:
+            hit = _cache.get(key)
+            if hit is not None:
+                _cache.move_to_end(key)
+                return hit
+        rect = cls.from_calibration(calib)  # outside the lock: other rigs are not held up
+        with _cache_lock:
+            _cache[key] = rect
+            _cache.move_to_end(key)
+            while len(_cache) > RECTIFICATION_CACHE_SIZE:
+                _cache.popitem(last=False)
+        log.debug("rectification of rig %s computed and cached", key[:12])
+        return rect
+
+    @staticmethod
+    def clear_cache() -> None:
+        """Forget every cached rectification (tests; memory)."""
+        with _cache_lock:
+            _cache.clear()
 
     @classmethod
     def from_calibration(cls, calib: StereoCalibration, *, margin_px: int = 2) -> Rectification:
