@@ -74,6 +74,11 @@ class ReconstructParams:
     ``outlier_radius`` / ``outlier_max_dz_mm`` / ``outlier_min_support``: a point needs at least
     ``min_support`` neighbours within ``radius`` px whose depth differs by at most ``max_dz`` mm
     per px of distance (1 / 1.5 / 3; ``min_support`` 0 disables);
+    ``edge_tolerance_mm``: flying-pixel rejection at depth and shadow edges
+    (:func:`scanner.stereo.reject_edge_pixels`): a point next to a hole or a depth jump must
+    continue the surface on its other side within this (mm, plus a quarter of the local depth
+    step); 0.4: 0.091 % -> 0.048 % of points > 1 mm off on a sphere before a plane, 0.1 % of the
+    head's pixels lost (0 disables);
     ``surface_tolerance_mm``: > 0 fits the surface in 3D after triangulation
     (:func:`scanner.surface.fit_surface`, curvature-adaptive local quadrics, windows up to
     ``surface_max_px`` px; each point moves along its own ray): unbiased on small curved
@@ -98,6 +103,7 @@ class ReconstructParams:
     outlier_radius: int = 1
     outlier_max_dz_mm: float = 2.5
     outlier_min_support: int = 3
+    edge_tolerance_mm: float = 0.4
     surface_tolerance_mm: float = 0.0
     surface_max_px: int = 16
 
@@ -123,6 +129,8 @@ class ReconstructParams:
              f"max_step_proj_px={self.max_step_proj_px} must be in (0, 64] projector px")
         need(0 <= self.lr_tolerance_px <= 10, f"lr_tolerance_px={self.lr_tolerance_px} must be in [0, 10]")
         need(0 <= self.min_view_cos < 1, f"min_view_cos={self.min_view_cos} must be in [0, 1)")
+        need(isinstance(self.edge_tolerance_mm, (int, float)) and 0 <= self.edge_tolerance_mm <= 10,
+             f"edge_tolerance_mm={self.edge_tolerance_mm!r} must be in [0, 10] mm (0 = off)")
         need(isinstance(self.surface_tolerance_mm, (int, float)) and 0 <= self.surface_tolerance_mm <= 1,
              f"surface_tolerance_mm={self.surface_tolerance_mm!r} must be in [0, 1] mm (0 = off)")
         need(isinstance(self.surface_max_px, int) and 3 <= self.surface_max_px <= 32,
@@ -272,6 +280,8 @@ class Reconstructor:
             keep = _stereo.remove_outliers(pts, p.outlier_radius, p.outlier_max_dz_mm, p.outlier_min_support)
         else:
             keep = have.copy()
+        n_support = int(np.count_nonzero(keep))
+        keep = _stereo.reject_edge_pixels(pts, keep, p.edge_tolerance_mm)
         n_kept = int(np.count_nonzero(keep))
         if p.surface_tolerance_mm > 0:
             lap("outliers")
@@ -296,7 +306,8 @@ class Reconstructor:
             "valid_right": int(np.count_nonzero(dr.flags == 0)),
             "matched": int(np.count_nonzero(~np.isnan(xr))),
             "triangulated": int(np.count_nonzero(have)),
-            "rejected_outliers": int(np.count_nonzero(have)) - n_kept,
+            "rejected_outliers": int(np.count_nonzero(have)) - n_support,
+            "rejected_edges": n_support - n_kept,
             "rejected_surface": n_kept - n_fitted,
             "rejected_grazing": n_fitted - len(cloud),
             "points": len(cloud),

@@ -27,7 +27,8 @@ Pipeline (all numba kernels, parallel over row bands, GIL released), one module 
    point along the left pixel's ray in the left camera frame; optional trinocular
    :class:`ProjectorCheck`.
 6. :mod:`.cleanup` - :func:`remove_outliers` (points without enough neighbours at a consistent
-   depth go), :func:`reject_grazing`, :func:`compact` (map -> cloud arrays).
+   depth go), :func:`reject_grazing`, :func:`compact` (map -> cloud arrays);
+   :mod:`.edges` - :func:`reject_edge_pixels` (flying pixels at depth and shadow edges).
 
 The names are re-exported here, so ``from scanner.stereo import X`` / ``stereo.X`` keep working.
 """
@@ -35,6 +36,7 @@ The names are re-exported here, so ``from scanner.stereo import X`` / ``stereo.X
 from __future__ import annotations
 
 from scanner.stereo.cleanup import compact, reject_grazing, remove_outliers
+from scanner.stereo.edges import reject_edge_pixels
 from scanner.stereo.matching import EDGE_PX, match_left, match_rows, phase_index
 from scanner.stereo.phase_filter import sg_coefficients, smooth_phase, smooth_phase_sg
 from scanner.stereo.rectify import Rectification, remap_phase
@@ -48,6 +50,7 @@ __all__ = [
     "match_left",
     "match_rows",
     "phase_index",
+    "reject_edge_pixels",
     "reject_grazing",
     "remap_phase",
     "remove_outliers",
