@@ -121,3 +121,43 @@ def test_no_flying_pixels_on_a_sphere_before_a_plane() -> None:
     assert off.outliers_pct > 0.07, off.to_dict()  # the scene does make flying pixels
     assert on.completeness_pct >= off.completeness_pct - 0.1, (on.to_dict(), off.to_dict())
     assert on.rms_mm <= off.rms_mm, (on.to_dict(), off.to_dict())
+
+
+def test_cli_batch_reconstructs_many_captures_in_one_process(rig, scene, tmp_path) -> None:
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from scanner.capture import write_capture
+    from scanner.pointcloud import read_ply
+
+    root = Path(__file__).resolve().parents[1]
+    seq, sr = scene
+    caps = []
+    for name in ("a", "b", "c"):
+        write_capture(tmp_path / name, Capture(seq, sr.left, sr.right, rig, 10))
+        caps.append(str(tmp_path / name))
+
+    def scanner(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "scanner.cli", *args], cwd=root, capture_output=True,
+                              text=True, env={"PYTHONPATH": str(root), "PATH": "/usr/bin:/bin"}, timeout=600)
+
+    out = tmp_path / "clouds"
+    p = scanner("reconstruct", *caps, "--out-dir", str(out), "--json")
+    assert p.returncode == 0, p.stderr
+    docs = [json.loads(line) for line in p.stdout.splitlines()]
+    assert [Path(d["capture"]).name for d in docs] == ["a", "b", "c"]
+    assert sorted(x.name for x in out.iterdir()) == ["a.ply", "b.ply", "c.ply"]
+    assert len(read_ply(out / "b.ply")) == docs[1]["points"] > 10000
+    # progress on stderr, one line per capture (not a terminal)
+    assert [ln.split("] ")[1].split(" ")[0] for ln in p.stderr.splitlines() if ln.startswith("[")] == \
+        ["1/3", "2/3", "3/3"]
+    # two captures named alike would overwrite each other: refused before anything is read
+    (tmp_path / "x").mkdir()
+    write_capture(tmp_path / "x" / "a", Capture(seq, sr.left, sr.right, rig, 10))
+    p = scanner("reconstruct", caps[0], str(tmp_path / "x" / "a"), "--out-dir", str(tmp_path / "o2"))
+    assert p.returncode != 0 and "a.ply" in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "o2").exists()
+    p = scanner("reconstruct", *caps[:2], "--out", str(tmp_path / "one.ply"))
+    assert p.returncode != 0 and "--out-dir" in p.stderr
