@@ -14,6 +14,13 @@ The capture is ``--capture DIR`` or, by default, the synthetic head at 350 mm re
 hil_sim in a child process (so the renderer's memory is not counted).  Usage::
 
     PYTHONPATH=. python bench/bench_reconstruct.py [--runs 15] [--cv-runs 3] [--params JSON]
+
+``--scene plane --fractions 10,25,50,100`` renders a plane that fills the frame (2 x 2 m at
+``--distance`` mm) and reports cost against the share of valid pixels: outside a centred
+rectangle of the given share of the frame both cameras' frames are zeroed (shadow), so the
+same surface is measured at each share; the table gives the measured valid-pixel share of the
+left camera, per-stage median ms and ns per valid left pixel.  Run it twice, in a quiet and a
+loaded window; the OpenCV ratio is robust to load, absolute ms are not.
 """
 
 from __future__ import annotations
@@ -26,6 +33,51 @@ import statistics
 import sys
 import time
 from pathlib import Path
+
+
+def _plane_capture(distance_mm: float):
+    """A 2 x 2 m plane at ``distance_mm`` (fills the frame), rendered in a child process."""
+    import subprocess
+    import tempfile
+
+    from scanner.capture import read_capture
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-plane-")) / "cap"
+    code = ("from hil_sim.render import simulate_capture, write_sim_capture; import sys; "
+            "write_sim_capture(sys.argv[1], simulate_capture('plane', distance_mm=float(sys.argv[2]), "
+            "seed=1, width_mm=2000.0, height_mm=2000.0))")
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root))
+    subprocess.run([sys.executable, "-c", code, str(tmp), str(distance_mm)], check=True, env=env, cwd=root)
+    return read_capture(tmp), f"hil_sim plane 2 x 2 m @ {distance_mm:g} mm (rendered for this run)"
+
+
+def _masked(cap, fraction: float):
+    """A copy of ``cap`` with both cameras' frames zeroed outside a centred rectangle holding
+    ``fraction`` of the frame (the aspect ratio kept)."""
+    import dataclasses
+
+    import numpy as np
+
+    _F, H, W = cap.left.shape
+    s = fraction ** 0.5
+    h, w = round(H * s), round(W * s)
+    y0, x0 = (H - h) // 2, (W - w) // 2
+    sides = []
+    for a in (cap.left, cap.right):
+        b = np.zeros_like(a)
+        b[:, y0:y0 + h, x0:x0 + w] = a[:, y0:y0 + h, x0:x0 + w]
+        sides.append(b)
+    return dataclasses.replace(cap, left=sides[0], right=sides[1])
+
+
+def bench_fractions(cap, fractions: list[float], runs: int, params: dict | None) -> list[dict]:
+    rows = []
+    for f in fractions:
+        c = cap if f >= 1.0 else _masked(cap, f)
+        r = bench_ours(c, runs, params)
+        rows.append({"fraction": f, **r})
+    return rows
 
 
 def _capture(path: str | None):
@@ -69,6 +121,7 @@ def bench_ours(cap, runs: int, params: dict | None = None) -> dict:
         steps.append(r.timings_ms)
     med_steps = {k: statistics.median(s[k] for s in steps) for k in steps[0]}
     return {"median_ms": statistics.median(totals), "min_ms": min(totals),
+            "valid_left": r.stats["valid_left"], "pixels": r.stats["pixels"],
             "cpu_median_ms": statistics.median(cpu), "steps_median_ms": med_steps, "setup_ms": setup_ms,
             "first_call_ms": warm_ms, "points": len(r.cloud)}
 
@@ -107,8 +160,18 @@ def main() -> int:
     ap.add_argument("--params", default=None,
                     help="ReconstructParams overrides as JSON, e.g. the former filter: "
                          '\'{"smooth_filter": "box", "smooth_radius": 2}\'')
+    ap.add_argument("--scene", choices=("head", "plane"), default="head",
+                    help="rendered scene when no --capture is given (plane: fills the frame)")
+    ap.add_argument("--distance", type=float, default=350.0, help="plane distance (mm)")
+    ap.add_argument("--fractions", default=None,
+                    help="comma-separated valid-pixel shares in %% (e.g. 10,25,50,100): cost table")
     args = ap.parse_args()
-    cap, source = _capture(args.capture)
+    if args.capture is None and args.scene == "plane":
+        cap, source = _plane_capture(args.distance)
+    else:
+        cap, source = _capture(args.capture)
+    if args.fractions:
+        return _fraction_report(cap, source, args)
     H, W = cap.left.shape[1:]
     ours = bench_ours(cap, args.runs, json.loads(args.params) if args.params else None)
     cv = bench_opencv(W, H, args.cv_runs)
@@ -137,6 +200,30 @@ def main() -> int:
     print(f"speed-up: {out['speedup_median']:.1f}x (median), {out['speedup_best']:.1f}x (best)")
     print(f"peak process memory (RSS): {peak_mb:.0f} MB; set-up {ours['setup_ms']:.0f} ms, "
           f"first call {ours['first_call_ms']:.0f} ms")
+    return 0
+
+
+def _fraction_report(cap, source: str, args: argparse.Namespace) -> int:
+    import numba
+
+    H, W = cap.left.shape[1:]
+    fr = [float(x) / 100.0 for x in args.fractions.split(",")]
+    rows = bench_fractions(cap, fr, args.runs, json.loads(args.params) if args.params else None)
+    cv = bench_opencv(W, H, args.cv_runs)
+    if args.json:
+        print(json.dumps({"source": source, "rows": rows, "opencv_graycode_decode": cv}, indent=2))
+        return 0
+    print(f"capture: {source}, {W}x{H}, {cap.left.shape[0]} frames per camera, "
+          f"{numba.get_num_threads()} numba threads on {os.cpu_count()} CPUs, warm, compute only")
+    stages = list(rows[0]["steps_median_ms"])
+    print(f"{'share':>6s}{'valid':>7s}{'total ms':>10s}" + "".join(f"{k[:9]:>10s}" for k in stages)
+          + f"{'ns/valid':>10s}{'x OpenCV':>10s}")
+    for r in rows:
+        nv = max(r["valid_left"], 1)
+        print(f"{100 * r['fraction']:5.0f}%{100 * nv / r['pixels']:6.1f}%{r['median_ms']:10.1f}"
+              + "".join(f"{r['steps_median_ms'][k]:10.1f}" for k in stages)
+              + f"{r['median_ms'] * 1e6 / nv:10.0f}{cv['median_ms'] / r['median_ms']:10.1f}")
+    print(f"OpenCV GrayCodePattern.decode (same run): {cv['median_ms']:.1f} ms median")
     return 0
 
 
