@@ -96,6 +96,8 @@ class DecodePlan:
         return build_plan(seq)
 
 
+
+
 @dataclass
 class DecodeResult:
     """Per-pixel decode of one camera (all (H, W)).

@@ -14,9 +14,15 @@ Shipped: ``phase-shift+gray`` (:mod:`scanner.codecs.phase_gray`, the default).
 from __future__ import annotations
 
 import importlib
+import json
 import logging
+import threading
+from collections import OrderedDict
 from importlib.metadata import entry_points
-from typing import TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
+
+if TYPE_CHECKING:  # pragma: no cover
+    from scanner.patterns import Sequence
 
 from scanner.codecs.base import Codec, DecodePlanLike, Fail, check_frame, check_frame_list
 from scanner.errors import CaptureFormatError, ParameterError
@@ -25,11 +31,14 @@ __all__ = [
     "CODECS",
     "DEFAULT_CODING_TYPE",
     "ENTRY_POINT_GROUP",
+    "PLAN_CACHE_SIZE",
     "Codec",
     "DecodePlanLike",
     "Fail",
+    "cached_plan",
     "check_frame",
     "check_frame_list",
+    "clear_plan_cache",
     "codec_for",
     "codec_types",
     "register_codec",
@@ -104,3 +113,33 @@ def codec_for(coding_type: str) -> Codec:
     if inst is None:
         inst = _INSTANCES[cls] = cls()
     return inst
+
+
+_plan_cache: OrderedDict[str, Any] = OrderedDict()
+_plan_lock = threading.Lock()
+#: decode plans kept (one per sequence document)
+PLAN_CACHE_SIZE = 16
+
+
+def cached_plan(seq: Sequence) -> Any:
+    """``seq.codec.plan(seq)`` once per sequence document (keyed by its coding type and canonical
+    JSON), then the same plan; the :data:`PLAN_CACHE_SIZE` most recent are kept.  Thread-safe;
+    plans are immutable, so every reconstructor of that sequence shares one."""
+    key = json.dumps(seq.doc, sort_keys=True, separators=(",", ":"))
+    with _plan_lock:
+        hit = _plan_cache.get(key)
+        if hit is not None:
+            _plan_cache.move_to_end(key)
+            return hit
+    plan = seq.codec.plan(seq)
+    with _plan_lock:
+        _plan_cache[key] = plan
+        while len(_plan_cache) > PLAN_CACHE_SIZE:
+            _plan_cache.popitem(last=False)
+    return plan
+
+
+def clear_plan_cache() -> None:
+    """Forget every cached decode plan (tests; a codec re-registered under the same type)."""
+    with _plan_lock:
+        _plan_cache.clear()
