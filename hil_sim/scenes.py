@@ -632,7 +632,13 @@ _HEAD_CACHE: dict[Any, Scene] = {}
 
 def make_head(distance_mm: float, seed: int = 1, resolution: int = 1024, **params: Any) -> Scene:
     """The procedural synthetic head (see module docstring for placement).  The last two heads
-    built are kept (their mesh and ray-casting structure are the costly part)."""
+    built are kept (their mesh and ray-casting structure are the costly part).  A pose
+    (``yaw``, ``pitch``, ``shift``, ``backdrop``: :mod:`hil_sim.session`) turns the head about
+    its neck in front of a static backdrop."""
+    if any(k in params for k in ("yaw", "pitch", "shift", "backdrop")):
+        from hil_sim.session import posed_head
+
+        return posed_head(distance_mm, seed, resolution, **params)
     try:
         key = (float(distance_mm), int(seed), int(resolution), tuple(sorted(params.items())))
         hash(key)

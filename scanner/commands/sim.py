@@ -4,6 +4,8 @@
 [pattern options] [--json]``
     renders a capture folder (capture.json, calibration.yaml = the rig's true calibration,
     left/, right/) plus ``ground_truth/`` (docs/simulator.md).
+``scanner sim session --scene head --yaws -60,-30,0,30,60 [--sway MM] [--pitch DEG] --out DIR``
+    renders one capture folder per head pose plus ``truth/`` (hil_sim.session).
 ``scanner sim truth [--device URL] --out true.yaml``
     writes the simulated unit's true rig calibration (for ``sim://`` URLs: ``serial``,
     ``baseline`` and ``toe_in`` parameters are honoured).
@@ -108,6 +110,40 @@ def run_truth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _floats(text: str, name: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError as exc:
+        raise ParameterError(f"{name} {text!r} must be comma-separated numbers") from exc
+
+
+def run_session(args: argparse.Namespace) -> int:
+    from hil_sim.session import write_session
+
+    if args.scene != "head":
+        raise ParameterError(f"--scene {args.scene!r}: sessions turn the head only (--scene head)")
+    yaws = _floats(args.yaws, "--yaws")
+    params = _parse_params(args.param)
+    t0 = time.perf_counter()
+
+    def prog(k: int, n: int) -> None:
+        if not args.quiet:
+            print(f"\rrendering view {k + 1}/{n} ({time.perf_counter() - t0:.0f} s)", end="",
+                  file=sys.stderr, flush=True)
+
+    summary = write_session(args.out, yaws, args.distance, args.seed, args.sway, args.pitch, args.noise,
+                            args.backdrop, overwrite=args.overwrite, progress=prog, **params)
+    if not args.quiet:
+        print(file=sys.stderr)
+    if args.json:
+        print(json.dumps({"ok": True, "out": str(args.out), "views": len(summary["views"]),
+                          "total_s": round(time.perf_counter() - t0, 2)}))
+    else:
+        print(f"wrote {len(summary['views'])} views and truth/ to {args.out} "
+              f"({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from hil_sim.scenes import SCENE_NAMES
 
@@ -131,6 +167,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_pattern_options(c)
     c.add_argument("--json", action="store_true", help="print a JSON summary")
     c.set_defaults(func=run_capture)
+    se = ss.add_parser("session", help="render a person turning: one capture folder per pose + truth/")
+    se.add_argument("--scene", default="head", help="the scene (head)")
+    se.add_argument("--yaws", default="-60,-30,0,30,60", help="head yaw per view (deg, comma-separated)")
+    se.add_argument("--sway", type=float, default=0.0, help="random sway per view within +-MM on each axis")
+    se.add_argument("--pitch", type=float, default=0.0, help="random pitch per view within +-DEG")
+    se.add_argument("--distance", type=float, default=350.0, help="rest pose front point distance (mm)")
+    se.add_argument("--backdrop", type=float, default=650.0, help="static backdrop distance (mm, 0 = none)")
+    se.add_argument("--seed", type=int, default=1, help="head, sway and noise seed")
+    se.add_argument("--noise", type=float, default=1.0, help="sensor noise multiplier (1 = physical)")
+    se.add_argument("--param", action="append", default=[], metavar="KEY=VALUE", help="head parameter")
+    se.add_argument("--out", required=True, help="output session folder")
+    se.add_argument("--overwrite", action="store_true", help="replace an existing non-empty folder")
+    se.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    se.add_argument("--json", action="store_true", help="print a JSON summary")
+    se.set_defaults(func=run_session)
     t = ss.add_parser("truth", help="write the simulated unit's true rig calibration")
     t.add_argument("--device", default="sim://", help="device URL (sim://?serial=...&baseline=...)")
     t.add_argument("--out", required=True, help="output calibration YAML")

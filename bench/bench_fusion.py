@@ -1,0 +1,133 @@
+"""Fusion accuracy and speed on a simulated session (docs/fusion.md).
+
+    python bench/bench_fusion.py SESSION_DIR [--clouds v0.ply v1.ply ...]
+
+SESSION_DIR is what ``scanner sim session`` writes (view_XX/ capture folders + truth/).  The
+views are reconstructed once into SESSION_DIR/cloud_XX.ply (not timed); the fusion is timed from
+the cloud PLYs.  Prints, against the truth: per view the pose error (RMS displacement of the
+truth mesh's vertices under estimated^-1 * true, mm, and the rotation angle, deg; view 0 is the
+gauge), the mesh's RMS distance to the truth surface (mesh vertices within 1 mm of it), the
+coverage (truth area seen by some view, i.e. within 0.5 mm of a registered input point, that
+the mesh covers within 0.5 mm), the spurious area (mesh area > 1 mm from the truth) and whether
+backdrop points reached the mesh; then the stage timings.  The machine is shared and loaded
+(2 cores): timings are indicative.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _dist(query: np.ndarray, mesh_or_pts) -> np.ndarray:
+    import open3d as o3d
+
+    if isinstance(mesh_or_pts, np.ndarray):
+        nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(mesh_or_pts.astype(np.float32)))
+        nns.knn_index()
+        _, d2 = nns.knn_search(o3d.core.Tensor(query.astype(np.float32)), 1)
+        return np.sqrt(d2.numpy()[:, 0])
+    sc = o3d.t.geometry.RaycastingScene()
+    sc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh_or_pts))
+    return sc.compute_distance(o3d.core.Tensor(query.astype(np.float32))).numpy()
+
+
+def _tri_area(mesh) -> np.ndarray:
+    v = np.asarray(mesh.vertices)
+    t = np.asarray(mesh.triangles)
+    return 0.5 * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1)
+
+
+def main() -> int:
+    import open3d as o3d
+
+    from scanner.fusion import FuseParams, fuse, load_view, write_mesh
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("session")
+    ap.add_argument("--out", default=None, help="write the mesh here")
+    a = ap.parse_args()
+    ses = Path(a.session)
+    truth = json.loads((ses / "truth" / "poses.json").read_text())
+    clouds = []
+    for k, vw in enumerate(truth["views"]):
+        c = ses / f"cloud_{k:02d}.ply"
+        if not c.exists():
+            from scanner.capture import read_capture
+            from scanner.pointcloud import write_ply
+            from scanner.reconstruct import reconstruct_capture
+
+            write_ply(c, reconstruct_capture(read_capture(ses / vw["folder"])).cloud)
+        clouds.append(c)
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    views = [load_view(c) for c in clouds]
+    t_load = (time.perf_counter() - t0) * 1e3
+    res = fuse(views, FuseParams())
+    total = (time.perf_counter() - t0) * 1e3
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    if a.out:
+        write_mesh(a.out, res.mesh)
+    tm = o3d.io.read_triangle_mesh(str(ses / "truth" / "head.ply"))
+    tv = np.asarray(tm.vertices)
+    print(f"views: {len(views)}, points per view: {[len(v.points) for v in views]}, "
+          f"subject points: {[int(v.subject.sum()) for v in views]}")
+    perr, aerr = [], []
+    seen_pts = []
+    for k, (vw, rv) in enumerate(zip(truth["views"], res.views)):
+        Tt = np.array(vw["view_to_first"])
+        if rv["pose"] is None:
+            print(f"  view {k}: LEFT OUT ({rv['note']})")
+            continue
+        Te = np.array(rv["pose"])
+        E = np.linalg.inv(Te) @ Tt  # identity when exact; acts on view k's frame
+        src = tv @ np.linalg.inv(Tt)[:3, :3].T + np.linalg.inv(Tt)[:3, 3]  # truth in view k's frame
+        d = src @ E[:3, :3].T + E[:3, 3] - src
+        rms = float(np.sqrt(np.mean(np.sum(d * d, 1))))
+        ang = float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+        if k:
+            perr.append(rms)
+            aerr.append(ang)
+        v = views[k]
+        seen_pts.append(v.points[v.subject] @ Tt[:3, :3].T + Tt[:3, 3])
+        print(f"  view {k}: fitness {rv['fitness']:.3f} residual {rv['residual_mm']} mm, "
+              f"pose error {rms:.4f} mm / {ang:.4f} deg")
+    if perr:
+        print(f"pose error RMS (views 1..): {np.sqrt(np.mean(np.square(perr))):.4f} mm, "
+              f"{np.sqrt(np.mean(np.square(aerr))):.4f} deg")
+    mv = np.asarray(res.mesh.vertices)
+    dmesh = _dist(mv, tm)
+    near = dmesh < 1.0
+    print(f"mesh: {len(mv)} vertices, {len(res.mesh.triangles)} triangles; RMS to truth "
+          f"{np.sqrt(np.mean(dmesh[near] ** 2)):.4f} mm over {near.mean() * 100:.2f} % of vertices")
+    allseen = np.vstack(seen_pts)
+    seen = _dist(tv, allseen) < 0.5
+    covered = _dist(tv[seen], mv) < 0.5
+    tri = np.asarray(res.mesh.triangles)
+    area = _tri_area(res.mesh)
+    cent = mv[tri].mean(axis=1)
+    spur = _dist(cent, tm) > 1.0
+    print(f"coverage: {covered.mean() * 100:.2f} % of the {seen.sum()} truth vertices some view saw; "
+          f"spurious area {area[spur].sum() / area.sum() * 100:.3f} % ({area[spur].sum():.1f} mm2)")
+    bd = truth.get("backdrop_mm", 0)
+    if bd:
+        far = float(mv[:, 2].max())
+        print(f"backdrop: deepest mesh vertex z = {far:.1f} mm (backdrop at {bd} mm)")
+    tms = {"load": round(t_load), **{k: round(v) for k, v in res.timings_ms.items()},
+           "end_to_end": round(total)}
+    print("timings_ms (from cloud PLYs):", tms)
+    print(f"peak Python-heap memory (tracemalloc, excludes open3d's C++ heap): {peak / 1e6:.0f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

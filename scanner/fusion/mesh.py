@@ -1,0 +1,138 @@
+"""Weighted fusion of the registered views and a watertight, trimmed triangle mesh.
+
+* every subject point gets a normal (PCA over its 20 neighbours, towards its camera) and a
+  weight ``confidence * cos^2(viewing angle)`` (angle between the normal and the ray to the
+  camera that saw it): grazing and low-confidence points count less;
+* the points of all views, in view 0's frame, are averaged on a ``fuse_voxel_mm`` grid (weighted
+  mean of position and normal per voxel; a voxel this small holds a flat patch, so averaging
+  lowers noise without blurring shape);
+* screened Poisson reconstruction (open3d) at the octree depth that gives cells of about
+  ``poisson_cell_mm`` makes a closed surface; its vertices farther than ``trim_mm`` from every
+  fused point (the surface no view saw) are removed unless ``keep_closed``; vertex normals.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scanner.errors import ParameterError
+
+__all__ = ["fuse_points", "mesh_from_points", "point_normals", "write_mesh"]
+
+log = logging.getLogger("scanner.fusion.mesh")
+
+
+def point_normals(points: np.ndarray, camera: np.ndarray | None = None, knn: int = 20) -> np.ndarray:
+    """Unit normals (N, 3) oriented towards ``camera`` (default: the origin of the points' frame)."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn))
+    pc.orient_normals_towards_camera_location(np.zeros(3) if camera is None else camera)
+    return np.asarray(pc.normals).copy()
+
+
+def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], voxel_mm: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted voxel average of ``(points (N,3) in view frame, confidence (N,), pose 4x4)`` per view.
+
+    Returns fused points (M, 3) and unit normals (M, 3) in the common frame, and the number of
+    views that saw each fused point (M,)."""
+    P, N, W, V = [], [], [], []
+    for k, (pts, conf, T) in enumerate(views):
+        n = point_normals(pts)
+        ray = -pts / np.linalg.norm(pts, axis=1, keepdims=True)
+        cos = np.clip(np.einsum("ij,ij->i", n, ray), 0.0, 1.0)
+        w = conf * cos**2
+        ok = w > 1e-3
+        R, t = T[:3, :3], T[:3, 3]
+        P.append(pts[ok] @ R.T + t)
+        N.append(n[ok] @ R.T)
+        W.append(w[ok])
+        V.append(np.full(int(ok.sum()), k))
+    pts = np.vstack(P)
+    nrm = np.vstack(N)
+    w = np.concatenate(W)
+    vid = np.concatenate(V)
+    q = np.floor(pts / voxel_mm).astype(np.int64)
+    q -= q.min(axis=0)
+    dims = q.max(axis=0) + 1
+    lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    _, inv = np.unique(lin, return_inverse=True)
+    m = int(inv.max()) + 1
+    ws = np.bincount(inv, weights=w, minlength=m)
+    fp = np.stack([np.bincount(inv, weights=w * pts[:, c], minlength=m) for c in range(3)], 1) / ws[:, None]
+    fn = np.stack([np.bincount(inv, weights=w * nrm[:, c], minlength=m) for c in range(3)], 1)
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+    seen = np.zeros((m, len(views)), bool)
+    seen[inv, vid] = True
+    return fp, fn, seen.sum(axis=1)
+
+
+def mesh_from_points(points: np.ndarray, normals: np.ndarray, cell_mm: float = 0.6, trim_mm: float = 1.0,
+                     keep_closed: bool = False, threads: int = 0) -> tuple[Any, dict[str, Any]]:
+    """Screened Poisson surface of oriented points; trimmed (module docstring). Returns the open3d
+    mesh and facts (depth, closed vertex count, trimmed vertices)."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pc.normals = o3d.utility.Vector3dVector(normals)
+    extent = float(np.ptp(points, axis=0).max()) * 1.1
+    depth = int(min(12, max(6, math.ceil(math.log2(extent / cell_mm)))))
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh, _dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            pc, depth=depth, scale=1.1, linear_fit=False, n_threads=threads)
+    facts: dict[str, Any] = {"poisson_depth": depth, "closed_vertices": len(mesh.vertices)}
+    if not keep_closed:
+        import open3d as o3d
+
+        v = np.asarray(mesh.vertices)
+        nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points.astype(np.float32)))
+        nns.knn_index()
+        _, d2 = nns.knn_search(o3d.core.Tensor(v.astype(np.float32)), 1)
+        far = np.sqrt(d2.numpy()[:, 0]) > trim_mm
+        mesh.remove_vertices_by_mask(far)
+        mesh.remove_unreferenced_vertices()
+        # drop small islands the trimming leaves behind
+        tri_cl, _, areas = mesh.cluster_connected_triangles()
+        tri_cl = np.asarray(tri_cl)
+        areas = np.asarray(areas)
+        if len(areas) > 1:
+            mesh.remove_triangles_by_mask(areas[tri_cl] < 0.01 * areas.max())
+            mesh.remove_unreferenced_vertices()
+        facts["trimmed_vertices"] = int(far.sum())
+    mesh.compute_vertex_normals()
+    return mesh, facts
+
+
+def write_mesh(path: str | Path, mesh: Any) -> Path:
+    """Write a mesh atomically: binary PLY (mm), or OBJ / STL by the extension."""
+    import open3d as o3d
+
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in (".ply", ".obj", ".stl"):
+        raise ParameterError(f"--out {path}: the mesh must be .ply, .obj or .stl")
+    if path.is_dir():
+        raise ParameterError(f"--out {path}: is a folder, expected a mesh file path")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=ext, dir=path.parent)
+    os.close(fd)
+    try:
+        if ext == ".stl":
+            mesh.compute_triangle_normals()
+        ok = o3d.io.write_triangle_mesh(tmp, mesh, write_ascii=False, write_vertex_normals=True)
+        if not ok:
+            raise OSError(f"open3d could not write {path}")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path

@@ -1,0 +1,269 @@
+"""Registration of the subject clouds: coarse without a prior, fine ICP, one pose graph.
+
+For every pair of views (i, j):
+
+* coarse: FPFH features on a ``coarse_voxel_mm`` grid, RANSAC on feature matches (mutual
+  filter, edge-length and distance checkers) *and* Fast Global Registration, each refined by
+  point-to-plane ICP at ``coarse_voxel_mm`` / 2 - two independent solutions.  If both reach a
+  good overlap but disagree (> ``ambiguity_mm`` RMS over the cloud), the pair is *ambiguous*
+  and not used;
+* fine: point-to-plane ICP (Tukey kernel) at ``fine_voxel_mm`` then on the full-resolution
+  subject with a correspondence distance of ``fine_dist_mm``;
+* the pair is accepted when its fitness (share of the source's points with a partner within
+  ``fine_dist_mm``) is at least ``min_fitness``.
+
+A pose graph (views = nodes, view 0 fixed, accepted pairs = edges with their ICP information
+matrices) is optimised with open3d's Levenberg-Marquardt ``global_optimization`` so every
+overlap constrains the solution (no drifting chain).  Views not connected to view 0 through
+accepted pairs are left out and reported.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["PairResult", "RegisterParams", "register_views"]
+
+log = logging.getLogger("scanner.fusion.register")
+
+
+@dataclass(frozen=True)
+class RegisterParams:
+    """Registration parameters (mm).  Defaults suit faces/heads at 250-600 mm."""
+
+    coarse_voxel_mm: float = 3.0
+    fine_voxel_mm: float = 1.0
+    fine_dist_mm: float = 0.5
+    full_max_points: int = 60000
+    min_fitness: float = 0.3
+    ambiguity_mm: float = 2.0
+    ransac_iterations: int = 20000
+    consistency_mm: float = 0.5
+    seed: int = 1
+
+
+@dataclass
+class PairResult:
+    """One pair: ``T`` maps view ``j``'s points into view ``i``'s frame; ``fitness``: share of
+    j's points (``fine_voxel_mm`` grid) with a partner within 1.5 voxels; ``rmse_mm``: RMS
+    point-to-plane residual of the full-resolution overlap."""
+
+    i: int
+    j: int
+    T: np.ndarray
+    fitness: float
+    rmse_mm: float
+    information: np.ndarray
+    accepted: bool
+    note: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _o3d_cloud(points: np.ndarray, normals_towards: np.ndarray | None = None, radius: float = 2.0) -> Any:
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
+    pc.orient_normals_towards_camera_location(np.zeros(3) if normals_towards is None else normals_towards)
+    return pc
+
+
+class _Levels:
+    """The subject of one view at the registration resolutions."""
+
+    def __init__(self, points: np.ndarray, p: RegisterParams, rng: np.random.Generator) -> None:
+        import open3d as o3d
+
+        full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        self.coarse = full.voxel_down_sample(p.coarse_voxel_mm)
+        hyb = o3d.geometry.KDTreeSearchParamHybrid
+        self.coarse.estimate_normals(hyb(radius=2 * p.coarse_voxel_mm, max_nn=30))
+        self.coarse.orient_normals_towards_camera_location(np.zeros(3))
+        self.fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+            self.coarse, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * p.coarse_voxel_mm, max_nn=100))
+        self.fine = full.voxel_down_sample(p.fine_voxel_mm)
+        self.fine.estimate_normals(hyb(radius=3 * p.fine_voxel_mm, max_nn=30))
+        self.fine.orient_normals_towards_camera_location(np.zeros(3))
+        idx = np.arange(len(points))
+        if len(idx) > p.full_max_points:
+            idx = np.sort(rng.choice(len(points), p.full_max_points, replace=False))
+        self.full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[idx]))
+        self.full.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+        self.full.orient_normals_towards_camera_location(np.zeros(3))
+        self.extent = float(np.linalg.norm(np.ptp(points, axis=0)))
+
+
+def _icp(src: Any, dst: Any, T: np.ndarray, dist: float, iters: int = 30) -> Any:
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist))
+    return reg.registration_icp(src, dst, dist, T, est, reg.ICPConvergenceCriteria(1e-7, 1e-7, iters))
+
+
+def _rms_between(points: np.ndarray, A: np.ndarray, B: np.ndarray) -> float:
+    d = points @ (A[:3, :3] - B[:3, :3]).T + (A[:3, 3] - B[:3, 3])
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+def register_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> PairResult:
+    """Register view j (source) onto view i (target) without a prior (module docstring)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    v = p.coarse_voxel_mm
+    o3d.utility.random.seed(p.seed + 7919 * i + j)
+    ransac = reg.registration_ransac_based_on_feature_matching(
+        b.coarse, a.coarse, b.fpfh, a.fpfh, True, 1.5 * v,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * v)],
+        reg.RANSACConvergenceCriteria(p.ransac_iterations, 0.999))
+    fgr = reg.registration_fgr_based_on_feature_matching(
+        b.coarse, a.coarse, b.fpfh, a.fpfh,
+        reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * v))
+    cands = []
+    for name, r in (("ransac", ransac), ("fgr", fgr)):
+        r2 = _icp(b.coarse, a.coarse, r.transformation, 1.5 * v)
+        r3 = _icp(b.fine, a.fine, r2.transformation, 1.5 * p.fine_voxel_mm)
+        cands.append((name, r3))
+    cands.sort(key=lambda c: -c[1].fitness)
+    best_name, best = cands[0]
+    other_name, other = cands[1]
+    pts = np.asarray(b.fine.points)
+    disagree = _rms_between(pts, best.transformation, other.transformation)
+    note = ""
+    ambiguous = (other.fitness > 0.8 * best.fitness and best.fitness >= p.min_fitness
+                 and disagree > p.ambiguity_mm)
+    T = best.transformation
+    extra = {"coarse": best_name, "coarse_disagreement_mm": round(disagree, 3)}
+    if best.fitness < p.min_fitness:
+        return PairResult(i, j, np.asarray(T), float(best.fitness), float(best.inlier_rmse), np.eye(6), False,
+                          f"overlap {best.fitness:.3f} below min_fitness {p.min_fitness}", extra)
+    fine = _icp(b.full, a.full, T, p.fine_dist_mm, 60)
+    ev = reg.evaluate_registration(b.fine, a.fine, 1.5 * p.fine_voxel_mm, fine.transformation)
+    info = reg.get_information_matrix_from_point_clouds(b.full, a.full, p.fine_dist_mm, fine.transformation)
+    res = reg.evaluate_registration(b.full, a.full, p.fine_dist_mm, fine.transformation)
+    accepted = ev.fitness >= p.min_fitness and not ambiguous
+    if ambiguous:
+        note = (f"ambiguous: {best_name} and {other_name} solutions both overlap "
+                f"({best.fitness:.2f}, {other.fitness:.2f}) but differ by {disagree:.1f} mm")
+    elif not accepted:
+        note = f"overlap {ev.fitness:.3f} below min_fitness {p.min_fitness}"
+    extra["point_rms_mm"] = round(float(res.inlier_rmse), 4)
+    p2p = _p2plane_rms(b.full, a.full, fine.transformation, p.fine_dist_mm)
+    return PairResult(i, j, np.asarray(fine.transformation), float(ev.fitness), p2p,
+                      np.asarray(info), accepted, note, extra)
+
+
+def _p2plane_rms(src: Any, dst: Any, T: np.ndarray, dist: float) -> float:
+    """RMS point-to-plane distance (mm) of the source's points with a target partner within dist."""
+    import open3d as o3d
+
+    s = np.asarray(src.points) @ T[:3, :3].T + T[:3, 3]
+    d = np.asarray(dst.points)
+    nrm = np.asarray(dst.normals)
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(d.astype(np.float32)))
+    nns.knn_index()
+    idx, d2 = nns.knn_search(o3d.core.Tensor(s.astype(np.float32)), 1)
+    idx = idx.numpy()[:, 0]
+    ok = np.sqrt(d2.numpy()[:, 0]) < dist
+    if not np.any(ok):
+        return float("nan")
+    r = np.einsum("ij,ij->i", s[ok] - d[idx[ok]], nrm[idx[ok]])
+    return float(np.sqrt(np.mean(r * r)))
+
+
+def register_views(subjects: list[np.ndarray], p: RegisterParams | None = None
+                   ) -> tuple[list[np.ndarray | None], list[PairResult], dict[str, float]]:
+    """Poses (4x4, view k -> view 0 frame; None = left out), every pair's result and timings."""
+    import time
+
+    p = p or RegisterParams()
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(p.seed)
+    levels = [_Levels(s, p, rng) for s in subjects]
+    t1 = time.perf_counter()
+    n = len(subjects)
+    pairs = [register_pair(levels[i], levels[j], i, j, p) for i in range(n) for j in range(i + 1, n)]
+    t2 = time.perf_counter()
+    good = [q for q in pairs if q.accepted]
+    poses = _optimise(good, subjects, p)
+    t3 = time.perf_counter()
+    timings = {"register_prepare": (t1 - t0) * 1e3, "register_pairs": (t2 - t1) * 1e3,
+               "pose_graph": (t3 - t2) * 1e3}
+    return poses, pairs, timings
+
+
+def _spanning(n: int, good: list[PairResult]) -> list[np.ndarray | None]:
+    init: list[np.ndarray | None] = [None] * n
+    init[0] = np.eye(4)
+    changed = True
+    while changed:
+        changed = False
+        for q in sorted(good, key=lambda q: -q.fitness):
+            if init[q.i] is not None and init[q.j] is None:
+                init[q.j] = init[q.i] @ q.T
+                changed = True
+            elif init[q.j] is not None and init[q.i] is None:
+                init[q.i] = init[q.j] @ np.linalg.inv(q.T)
+                changed = True
+    return init
+
+
+def _optimise(good: list[PairResult], subjects: list[np.ndarray],
+              p: RegisterParams) -> list[np.ndarray | None]:
+    """Pose graph over the accepted pairs; a pair that disagrees with the optimised solution by
+    more than ``consistency_mm`` (RMS over its source cloud) is rejected and the graph re-solved."""
+    n = len(subjects)
+    while True:
+        poses = _graph(_spanning(n, good), good, p)
+        worst, wq = 0.0, None
+        for q in good:
+            if poses[q.i] is None or poses[q.j] is None:
+                continue
+            rel = np.linalg.inv(poses[q.i]) @ poses[q.j]
+            sub = subjects[q.j][:: max(1, len(subjects[q.j]) // 5000)]
+            d = _rms_between(sub, rel, q.T)
+            q.extra["graph_disagreement_mm"] = round(d, 4)
+            if d > worst:
+                worst, wq = d, q
+        if wq is None or worst <= p.consistency_mm:
+            return poses
+        wq.accepted = False
+        wq.note = f"inconsistent with the other views ({worst:.2f} mm from the pose graph's solution)"
+        log.warning("pair %d-%d rejected: %s", wq.i, wq.j, wq.note)
+        good = [q for q in good if q is not wq]
+
+
+def _graph(init: list[np.ndarray | None], good: list[PairResult], p: RegisterParams
+           ) -> list[np.ndarray | None]:
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    n = len(init)
+    nodes = [k for k in range(n) if init[k] is not None]
+    poses: list[np.ndarray | None] = [None] * n
+    if len(nodes) > 1:
+        pg = reg.PoseGraph()
+        slot = {k: s for s, k in enumerate(nodes)}
+        for k in nodes:
+            pg.nodes.append(reg.PoseGraphNode(init[k]))
+        for q in good:
+            if q.i in slot and q.j in slot:
+                # edge source=j, target=i: T maps j's frame into i's frame
+                pg.edges.append(reg.PoseGraphEdge(slot[q.j], slot[q.i], q.T, q.information, uncertain=False))
+        opt = reg.GlobalOptimizationOption(max_correspondence_distance=p.fine_dist_mm,
+                                           edge_prune_threshold=0.25, reference_node=0)
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            reg.global_optimization(pg, reg.GlobalOptimizationLevenbergMarquardt(),
+                                    reg.GlobalOptimizationConvergenceCriteria(), opt)
+        ref = np.linalg.inv(np.asarray(pg.nodes[0].pose))
+        for k in nodes:
+            poses[k] = ref @ np.asarray(pg.nodes[slot[k]].pose)
+    else:
+        poses[0] = np.eye(4)
+    return poses

@@ -1,0 +1,169 @@
+"""Loading views and separating the subject from the static background and stray points.
+
+A *view* is one point cloud in its own left camera optical frame (mm): a PLY written by
+``scanner reconstruct`` / ``scan`` / ``record`` or a capture folder (reconstructed here).
+
+Segmentation (:func:`segment_views`), general, no depth tuned to a scene:
+
+1. each view is binned on a ``cluster_voxel_mm`` grid and the occupied voxels are clustered by
+   connectivity (DBSCAN, eps = 2.5 voxels): a subject in front of a room is separated from it
+   by the depth gap along the rays;
+2. a cluster is *background* if it stays put across views: most of its voxels have a point of
+   another view within ``static_tol_mm`` in the raw camera frame (the subject moved, the room
+   did not).  With a single view, a cluster is background if it is a plane (RMS to its
+   least-squares plane < 1 % of its extent) lying behind every other cluster;
+3. the subject is the largest remaining cluster; every other cluster (strays, other objects) is
+   dropped.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scanner.errors import CaptureFormatError, ParameterError
+from scanner.pointcloud import PointCloud, read_ply
+
+__all__ = ["View", "load_view", "segment_views", "voxel_keys"]
+
+log = logging.getLogger("scanner.fusion.views")
+
+
+@dataclass
+class View:
+    """One input: ``points`` (N, 3) float64 mm in its own camera frame, ``confidence`` (N,) in
+    [0, 1], and after segmentation ``subject`` (N,) bool."""
+
+    name: str
+    points: np.ndarray
+    confidence: np.ndarray
+    pixels: np.ndarray | None = None
+    subject: np.ndarray | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def load_view(path: str | Path) -> View:
+    """Read a cloud PLY or reconstruct a capture folder; errors name the input."""
+    p = Path(path)
+    if p.is_dir():
+        from scanner.capture import read_capture
+        from scanner.reconstruct import reconstruct_capture
+
+        try:
+            cloud = reconstruct_capture(read_capture(p)).cloud
+        except (OSError, ValueError) as exc:
+            raise CaptureFormatError(f"{p}: cannot read the capture folder ({exc})") from exc
+    elif p.is_file():
+        try:
+            cloud = read_ply(p)
+        except (OSError, ValueError, KeyError) as exc:
+            raise CaptureFormatError(f"{p}: not a readable point cloud PLY ({exc})") from exc
+    else:
+        raise ParameterError(f"{p}: no such cloud PLY or capture folder")
+    return view_from_cloud(p.name if p.is_file() else str(p), cloud)
+
+
+def view_from_cloud(name: str, cloud: PointCloud) -> View:
+    pts = np.asarray(cloud.points, np.float64)
+    ok = np.all(np.isfinite(pts), axis=1)
+    if not np.any(ok):
+        raise CaptureFormatError(f"{name}: the cloud is empty (no finite points)")
+    conf = cloud.fields.get("confidence")
+    conf = np.ones(len(pts)) if conf is None else np.clip(np.asarray(conf, np.float64), 0, 1)
+    pix = None
+    if "pixel_0" in cloud.fields and "pixel_1" in cloud.fields:
+        pix = np.stack([cloud.fields["pixel_0"], cloud.fields["pixel_1"]], 1)[ok]
+    if ok.sum() < 1000:
+        raise CaptureFormatError(f"{name}: only {int(ok.sum())} points, too few to register (>= 1000)")
+    return View(name, pts[ok], conf[ok], pix)
+
+
+def voxel_keys(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """(unique voxel index per point (N,), centroid of each occupied voxel (M, 3))."""
+    q = np.floor(points / voxel_mm).astype(np.int64)
+    q -= q.min(axis=0)
+    dims = q.max(axis=0) + 1
+    lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    _, inv, counts = np.unique(lin, return_inverse=True, return_counts=True)
+    cent = np.zeros((len(counts), 3))
+    for c in range(3):
+        cent[:, c] = np.bincount(inv, weights=points[:, c], minlength=len(counts)) / counts
+    return inv, cent
+
+
+def _nn_dist(query: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    import open3d as o3d
+
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(ref.astype(np.float32)))
+    nns.knn_index()
+    _, d2 = nns.knn_search(o3d.core.Tensor(query.astype(np.float32)), 1)
+    return np.sqrt(d2.numpy()[:, 0].astype(np.float64))
+
+
+def _clusters(cent: np.ndarray, voxel_mm: float) -> np.ndarray:
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cent))
+    return np.asarray(pc.cluster_dbscan(eps=2.5 * voxel_mm, min_points=4, print_progress=False))
+
+
+def _is_far_plane(c: np.ndarray, others: list[np.ndarray]) -> bool:
+    mu = c.mean(axis=0)
+    _, s, _ = np.linalg.svd(c - mu, full_matrices=False)
+    extent = float(np.ptp(c, axis=0).max())
+    rms = float(s[-1] / np.sqrt(len(c)))
+    behind = all(float(np.median(np.linalg.norm(c, axis=1))) > float(np.median(np.linalg.norm(o, axis=1)))
+                 for o in others)
+    return rms < 0.01 * extent and behind and len(others) > 0
+
+
+def segment_views(views: list[View], cluster_voxel_mm: float = 3.0, static_tol_mm: float = 1.5,
+                  static_share: float = 0.6) -> None:
+    """Set ``view.subject`` of every view (module docstring); ``view.info["segmentation"]``."""
+    cents, labels, invs = [], [], []
+    for v in views:
+        inv, cent = voxel_keys(v.points, cluster_voxel_mm)
+        cents.append(cent)
+        invs.append(inv)
+        labels.append(_clusters(cent, cluster_voxel_mm))
+    for i, v in enumerate(views):
+        lab = labels[i]
+        ids = [k for k in np.unique(lab) if k >= 0]
+        if not ids:
+            raise CaptureFormatError(f"{v.name}: no connected surface found (only scattered points)")
+        others = [cents[j] for j in range(len(views)) if j != i]
+        static_ids: list[int] = []
+        if others:
+            near = np.zeros(len(cents[i]), int)
+            for o in others:
+                near += _nn_dist(cents[i], o) < static_tol_mm
+            still = near >= max(1, int(np.ceil(0.5 * len(others))))
+            for k in ids:
+                if float(still[lab == k].mean()) > static_share:
+                    static_ids.append(k)
+        if len(views) == 1 or len(static_ids) == len(ids):
+            static_ids = []
+            sizes = {k: int((lab == k).sum()) for k in ids}
+            for k in ids:
+                rest = [cents[i][lab == m] for m in ids if m != k and sizes[m] > 0.05 * sizes[k]]
+                if sizes[k] > 50 and _is_far_plane(cents[i][lab == k], rest):
+                    static_ids.append(k)
+        live = [k for k in ids if k not in static_ids]
+        if not live:
+            raise CaptureFormatError(f"{v.name}: only static background, no subject")
+        sizes = {k: int((lab == k).sum()) for k in live}
+        best = max(live, key=lambda k: sizes[k])
+        keep = [k for k in live if k == best]  # strays and other objects dropped
+        vox_subject = np.isin(lab, keep)
+        v.subject = vox_subject[invs[i]]
+        v.info["segmentation"] = {
+            "clusters": len(ids), "background_clusters": len(static_ids),
+            "dropped_clusters": len(live) - len(keep),
+            "subject_points": int(v.subject.sum()), "points": len(v.points),
+        }
+        log.info("%s: %d clusters, %d background, subject %d of %d points", v.name, len(ids),
+                 len(static_ids), int(v.subject.sum()), len(v.points))
