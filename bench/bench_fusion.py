@@ -49,6 +49,9 @@ def _tri_area(mesh) -> np.ndarray:
 def main() -> int:
     import open3d as o3d
 
+    global cv2
+    import cv2
+
     from scanner.fusion import FuseParams, fuse, load_view, write_mesh
 
     ap = argparse.ArgumentParser()
@@ -93,7 +96,7 @@ def main() -> int:
         src = tv @ np.linalg.inv(Tt)[:3, :3].T + np.linalg.inv(Tt)[:3, 3]  # truth in view k's frame
         d = src @ E[:3, :3].T + E[:3, 3] - src
         rms = float(np.sqrt(np.mean(np.sum(d * d, 1))))
-        ang = float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+        ang = float(np.degrees(np.linalg.norm(cv2.Rodrigues(E[:3, :3])[0])))
         if k:
             perr.append(rms)
             aerr.append(ang)

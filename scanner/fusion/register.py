@@ -127,16 +127,15 @@ def register_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> 
         reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * v))
     cands = []
     for name, r in (("ransac", ransac), ("fgr", fgr)):
-        r2 = _icp(b.coarse, a.coarse, r.transformation, 1.5 * v)
-        r3 = _icp(b.fine, a.fine, r2.transformation, 1.5 * p.fine_voxel_mm)
-        cands.append((name, r3))
+        cands.append((name, _icp(b.coarse, a.coarse, r.transformation, 1.5 * v)))
     cands.sort(key=lambda c: -c[1].fitness)
-    best_name, best = cands[0]
     other_name, other = cands[1]
+    best_name = cands[0][0]
+    best = _icp(b.fine, a.fine, cands[0][1].transformation, 1.5 * p.fine_voxel_mm)
     pts = np.asarray(b.fine.points)
     disagree = _rms_between(pts, best.transformation, other.transformation)
     note = ""
-    ambiguous = (other.fitness > 0.8 * best.fitness and best.fitness >= p.min_fitness
+    ambiguous = (other.fitness > 0.8 * cands[0][1].fitness and best.fitness >= p.min_fitness
                  and disagree > p.ambiguity_mm)
     T = best.transformation
     extra = {"coarse": best_name, "coarse_disagreement_mm": round(disagree, 3)}
@@ -219,6 +218,19 @@ def _optimise(good: list[PairResult], subjects: list[np.ndarray],
     """Pose graph over the accepted pairs; a pair that disagrees with the optimised solution by
     more than ``consistency_mm`` (RMS over its source cloud) is rejected and the graph re-solved."""
     n = len(subjects)
+    # loop closures first checked against the best-fitness spanning tree: a wrong match that
+    # slipped through the overlap test must not pull the whole graph
+    tree = _spanning(n, good)
+    for q in list(good):
+        if tree[q.i] is None or tree[q.j] is None:
+            continue
+        rel = np.linalg.inv(tree[q.i]) @ tree[q.j]
+        d = _rms_between(subjects[q.j][:: max(1, len(subjects[q.j]) // 5000)], rel, q.T)
+        if d > 10 * p.consistency_mm:
+            q.accepted = False
+            q.note = f"inconsistent with the other views ({d:.1f} mm from the chain of better overlaps)"
+            log.warning("pair %d-%d rejected: %s", q.i, q.j, q.note)
+            good.remove(q)
     while True:
         poses = _graph(_spanning(n, good), good, p)
         worst, wq = 0.0, None
