@@ -48,9 +48,9 @@ class RegisterParams:
 
 @dataclass
 class PairResult:
-    """One pair: ``T`` maps view ``j``'s points into view ``i``'s frame; ``fitness``: share of
-    j's points (``fine_voxel_mm`` grid) with a partner within 1.5 voxels; ``rmse_mm``: RMS
-    point-to-plane residual of the full-resolution overlap."""
+    """One pair: ``T`` maps view ``j``'s points into view ``i``'s frame; ``fitness``: the smaller
+    of the shares of j's and i's points (``fine_voxel_mm`` grid) with a partner within 1.5
+    voxels; ``rmse_mm``: RMS point-to-plane residual of the full-resolution overlap."""
 
     i: int
     j: int
@@ -144,6 +144,9 @@ def register_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> 
                           f"overlap {best.fitness:.3f} below min_fitness {p.min_fitness}", extra)
     fine = _icp(b.full, a.full, T, p.fine_dist_mm, 60)
     ev = reg.evaluate_registration(b.fine, a.fine, 1.5 * p.fine_voxel_mm, fine.transformation)
+    inv = np.linalg.inv(fine.transformation)
+    back = reg.evaluate_registration(a.fine, b.fine, 1.5 * p.fine_voxel_mm, inv)
+    ev.fitness = min(ev.fitness, back.fitness)  # both clouds must overlap (not a patch slid onto a surface)
     info = reg.get_information_matrix_from_point_clouds(b.full, a.full, p.fine_dist_mm, fine.transformation)
     res = reg.evaluate_registration(b.full, a.full, p.fine_dist_mm, fine.transformation)
     accepted = ev.fitness >= p.min_fitness and not ambiguous
