@@ -15,12 +15,18 @@ from typing import Any
 
 from scanner.errors import ParameterError, ScannerError
 
-__all__ = ["COMMANDS", "PARAMS", "ControlError", "Request", "error_response", "ok_response",
-           "parse_request", "validate_params"]
+__all__ = ["COMMANDS", "DEFAULT_LEASE_S", "LEASE_RANGE_S", "PARAMS", "ControlError", "Request",
+           "error_response", "ok_response", "parse_request", "validate_params", "validate_scan_args"]
 
 #: commands the daemon answers (docs/stream.md describes each)
 COMMANDS = ("status", "scan", "stop", "get_calibration", "set_params", "get_params", "shutdown",
-            "selftest", "ping")
+            "selftest", "ping", "keepalive")
+
+#: continuous scanning asked for over the control API stops this long (s) after the last request
+#: of the client that asked (``keepalive`` or any other request), unless ``scan`` names ``lease_s``
+DEFAULT_LEASE_S = 10.0
+#: the ``lease_s`` a ``scan`` may ask for (s)
+LEASE_RANGE_S = (0.1, 3600.0)
 
 #: settable parameters: name -> (type, low, high, unit)
 PARAMS: dict[str, tuple[type, float, float, str]] = {
@@ -45,7 +51,22 @@ class Request:
 
 
 def _json_id(v: Any) -> Any:
-    return v if v is None or isinstance(v, (str, int, float, bool)) else None
+    """``v`` if it is an id we can echo (a JSON scalar, finite), else None."""
+    if v is None or isinstance(v, (str, int, bool)):
+        return v
+    if isinstance(v, float) and math.isfinite(v):
+        return v
+    return None
+
+
+def _id_error(v: Any) -> ControlError | None:
+    """Why ``v`` cannot be a request id (None if it can): structured or non-finite ids."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return ControlError(f"request 'id' must be finite, not {v}")
+    if not (v is None or isinstance(v, (str, int, float, bool))):
+        return ControlError(f"request 'id' must be a JSON scalar (string, number, true, false or null), "
+                            f"not {'an object' if isinstance(v, dict) else 'an array'}")
+    return None
 
 
 def parse_request(body: bytes, *, max_bytes: int) -> Request:
@@ -65,8 +86,10 @@ def parse_request(body: bytes, *, max_bytes: int) -> Request:
     rid = doc.get("id")
     cmd = doc.get("cmd")
     args = doc.get("args", {})
-    err: ControlError | None = None
-    if not isinstance(cmd, str):
+    err: ControlError | None = _id_error(rid)
+    if err is not None:
+        pass
+    elif not isinstance(cmd, str):
         err = ControlError("request needs a string 'cmd'")
     elif cmd not in COMMANDS:
         err = ControlError(f"unknown command {cmd[:64]!r} (known: {', '.join(COMMANDS)})",
@@ -101,17 +124,20 @@ def get_number(args: dict[str, Any], key: str, default: float, lo: float, hi: fl
     return v
 
 
-def validate_scan_args(args: dict[str, Any], default_rate: float) -> tuple[bool, int, float]:
-    """(continuous, count, rate_hz) from ``scan`` arguments."""
-    _check_keys(args, {"count", "continuous", "rate_hz"}, "scan")
+def validate_scan_args(args: dict[str, Any], default_rate: float) -> tuple[bool, int, float, float]:
+    """(continuous, count, rate_hz, lease_s) from ``scan`` arguments (lease: s, continuous only)."""
+    _check_keys(args, {"count", "continuous", "rate_hz", "lease_s"}, "scan")
     cont = args.get("continuous", False)
     if not isinstance(cont, bool):
         raise ParameterError(f"continuous must be true or false, not {cont!r}"[:200])
     count = int(get_number(args, "count", 1, 1, 10000, "", integer=True))
     rate = float(get_number(args, "rate_hz", default_rate, 0.0, 120.0, " Hz"))
+    lease = float(get_number(args, "lease_s", DEFAULT_LEASE_S, *LEASE_RANGE_S, " s"))
     if cont and "count" in args:
         raise ParameterError("scan: give either continuous or count, not both")
-    return cont, count, rate
+    if not cont and "lease_s" in args:
+        raise ParameterError("scan: lease_s applies to continuous scanning only")
+    return cont, count, rate, lease
 
 
 def validate_params(args: dict[str, Any]) -> dict[str, Any]:

@@ -46,6 +46,18 @@ def _no_args(args: dict[str, Any], cmd: str) -> None:
         raise ParameterError(f"{cmd} takes no arguments (got {names})")
 
 
+def _request_arg(args: dict[str, Any], cmd: str) -> int | None:
+    """The optional integer ``request`` argument of ``stop`` / ``keepalive``."""
+    extra = sorted(set(args) - {"request"})
+    if extra:
+        raise ParameterError(f"{cmd}: unknown argument(s) {', '.join(k[:32] for k in extra[:5])} "
+                             "(known: request)")
+    rid = args.get("request")
+    if rid is not None and (isinstance(rid, bool) or not isinstance(rid, int)):
+        raise ParameterError(f"{cmd}: request must be an integer request id, not {rid!r}"[:200])
+    return rid
+
+
 class ControlAPI:
     """Serves the control socket of ``daemon`` (a :class:`daemon.core.Daemon`)."""
 
@@ -53,6 +65,8 @@ class ControlAPI:
         self._d = daemon
         self._rt = daemon.runtime
         self._router: zmq.Socket[Any] | None = None
+        #: routing id of the peer whose request is being answered (control thread only)
+        self._peer = b""
         #: replies of deferred commands: (envelope, body), sent by the control thread
         self.deferred: queue.Queue[tuple[list[bytes], bytes]] = queue.Queue()
         #: commands answered at once: name -> handler(args) -> result
@@ -60,7 +74,7 @@ class ControlAPI:
             "ping": self.cmd_ping, "status": self.cmd_status, "scan": self.cmd_scan,
             "stop": self.cmd_stop, "get_calibration": self.cmd_get_calibration,
             "get_params": self.cmd_get_params, "set_params": self.cmd_set_params,
-            "shutdown": self.cmd_shutdown}
+            "shutdown": self.cmd_shutdown, "keepalive": self.cmd_keepalive}
         #: commands answered later: name -> handler(request, envelope) -> DEFERRED
         self.deferred_commands: dict[str, Callable[[Request, list[bytes]], Any]] = {
             "selftest": self.cmd_selftest}
@@ -77,6 +91,7 @@ class ControlAPI:
         while not self._rt.shutdown.is_set():
             try:
                 ready = dict(poller.poll(50))
+                self.expire_lease()
                 while True:
                     try:
                         env, body = self.deferred.get_nowait()
@@ -139,10 +154,21 @@ class ControlAPI:
 
     def dispatch(self, req: Request, env: list[bytes]) -> Any:
         """Run the handler of ``req.cmd`` (a parsed request, so a known command)."""
+        self._peer = env[0]
+        self._d.plan.touch(self._peer)  # any request of the client that asked renews its lease
         deferred = self.deferred_commands.get(req.cmd)
         if deferred is not None:
             return deferred(req, env)
         return self.commands[req.cmd](req.args)
+
+    def expire_lease(self) -> None:
+        """End continuous scanning whose lease lapsed, with a ``lease_expired`` event."""
+        lapsed = self._d.plan.expire()
+        if lapsed is not None:
+            log.warning("continuous request %d: no word from its client for %.1f s (lease %.1f s): "
+                        "stopping", lapsed["request"], lapsed["idle_s"], lapsed["lease_s"])
+            self._rt.event("lease_expired", **lapsed)
+            self._rt.wake.set()
 
     # -- commands -------------------------------------------------------------------------------
     def cmd_ping(self, args: dict[str, Any]) -> dict[str, Any]:
@@ -176,17 +202,21 @@ class ControlAPI:
         }
 
     def cmd_scan(self, args: dict[str, Any]) -> dict[str, Any]:
-        cont, count, rate = validate_scan_args(args, self._rt.params["rate_hz"])
+        cont, count, rate, lease = validate_scan_args(args, self._rt.params["rate_hz"])
         if cont:
-            rid = self._d.plan.start_continuous(rate)
-            return {"request": rid, "mode": "continuous", "rate_hz": rate}
+            rid = self._d.plan.start_continuous(rate, lease_s=lease, owner=self._peer)
+            return {"request": rid, "mode": "continuous", "rate_hz": rate, "lease_s": lease}
         rid = self._d.plan.add_scans(count)
         return {"request": rid, "mode": "single", "count": count}
 
     def cmd_stop(self, args: dict[str, Any]) -> dict[str, Any]:
-        _no_args(args, "stop")
-        was, cancelled = self._d.plan.stop()
+        """Stop continuous mode and pending scans; with ``request``, only that continuous request."""
+        was, cancelled = self._d.plan.stop(_request_arg(args, "stop"))
         return {"stopped_continuous": was, "cancelled_scans": cancelled}
+
+    def cmd_keepalive(self, args: dict[str, Any]) -> dict[str, Any]:
+        """Renew a continuous lease: the one this peer asked for, or ``request``'s."""
+        return self._d.plan.keepalive(self._peer, _request_arg(args, "keepalive"))
 
     def cmd_get_calibration(self, args: dict[str, Any]) -> dict[str, Any]:
         _no_args(args, "get_calibration")

@@ -39,7 +39,7 @@ from daemon.control_api import ControlAPI
 from daemon.notify import Watchdog
 from daemon.plan import ScanPlan
 from daemon.processing import Processing, Processor, default_processor
-from daemon.publisher import Publisher
+from daemon.publisher import BindError, Publisher, bind_or_raise
 from daemon.runtime import Counters, Runtime, State
 from scanner.errors import ParameterError, ScannerError
 
@@ -125,11 +125,13 @@ class Daemon:
             self._curve = CurveServer(cfg.server_secret_key, cfg.allowed_clients)
             self._curve.start(self.ctx)
             secure = self._curve.apply
-        publisher = Publisher(self.ctx, cfg.stream, sndhwm=cfg.sndhwm, secure=secure)
+        publisher = Publisher(self.ctx, cfg.stream, sndhwm=cfg.sndhwm, secure=secure,
+                              session=self.runtime.session)
         self.runtime.publisher = publisher
         self.stream_endpoint = publisher.bound_endpoint
         r = self.ctx.socket(zmq.ROUTER)
         r.linger = 0
+        self._router = r  # closed by _close_sockets whatever happens next
         r.rcvhwm = 64
         r.sndhwm = 64
         # libzmq drops a peer whose message is beyond this; below it, over-long requests get a
@@ -137,13 +139,20 @@ class Daemon:
         r.maxmsgsize = max(4 * cfg.max_request_bytes, 1 << 20)
         if secure is not None:
             secure(r)
-        r.bind(cfg.control)
-        self._router = r
+        bind_or_raise(r, cfg.control, "control")
         self.control_endpoint = r.getsockopt_string(zmq.LAST_ENDPOINT)
 
     def start(self, timeout_s: float = 10.0) -> Daemon:
         """Run the daemon in a background thread; returns once the sockets are bound."""
-        self._run_thread = threading.Thread(target=self.run, name="daemon-control", daemon=True)
+        def run() -> None:
+            try:
+                self.run()
+            except BaseException:
+                if self._start_error is None:
+                    raise
+                # a start failure is raised to start()'s caller, not printed by the thread
+
+        self._run_thread = threading.Thread(target=run, name="daemon-control", daemon=True)
         self._run_thread.start()
         if not self._started.wait(timeout_s):
             raise ScannerError(f"daemon did not start within {timeout_s} s")
@@ -156,9 +165,13 @@ class Daemon:
         try:
             self._bind()
         except BaseException as exc:
+            self._close_sockets()
+            if isinstance(exc, BindError):
+                log.error("%s", exc.message)
+                # Type=notify: systemd sees why the start failed (and the non-zero exit)
+                self.runtime.notify(f"STATUS={exc.message}\nERRNO={exc.errno}")
             self._start_error = exc
             self._started.set()
-            self._close_sockets()
             raise
         assert self.publisher is not None and self._router is not None
         self.publisher.start()
@@ -209,6 +222,7 @@ class Daemon:
         log.info("daemon stopped")
 
     def _close_sockets(self) -> None:
+        """Close every socket (linger 0), then the context: term() blocks while one is open."""
         if self.publisher is not None:
             self.publisher.close()
         if self._router is not None:
@@ -216,7 +230,7 @@ class Daemon:
         if self._curve is not None:
             self._curve.stop()
         if self.ctx is not None:
-            self.ctx.term()
+            self.ctx.destroy(linger=0)
 
     def _guard(self, target: Callable[[], None], name: str) -> Callable[[], None]:
         """``target`` restarted (after an ``error`` event) whenever it raises, until shutdown."""

@@ -1,7 +1,13 @@
 """The scan plan: the pending single scans and continuous mode.
 
-The control thread changes it (``scan``, ``stop``, ``set_params``); the capture thread takes the
-next scan from it (:meth:`ScanPlan.next_job`).  Every access holds the plan's lock.
+The control thread changes it (``scan``, ``stop``, ``set_params``, ``keepalive``); the capture
+thread takes the next scan from it (:meth:`ScanPlan.next_job`).  Every access holds the plan's lock.
+
+Continuous scanning asked for by a control client runs on a **lease** (s): every request of the
+peer that asked (its ZeroMQ routing id), or a ``keepalive`` naming the request, renews it; once
+it lapses the capture thread ends continuous mode (:meth:`ScanPlan.expire`) and says so, so a
+client that died cannot leave the projector pulsing.  Continuous mode started by the daemon's
+own configuration has no lease.
 """
 
 from __future__ import annotations
@@ -39,16 +45,71 @@ class ScanPlan:
         self._requests = itertools.count(1)
         self._jobs: collections.deque[Job] = collections.deque()
         self._continuous: dict[str, Any] | None = None
+        self._owner: bytes | None = None
+        self._renewed = 0.0
         self._lock = threading.Lock()
 
-    def start_continuous(self, rate_hz: float) -> int:
-        """Scan at ``rate_hz`` (Hz; 0 = back to back) until stopped; drops pending singles."""
+    def start_continuous(self, rate_hz: float, *, lease_s: float | None = None,
+                         owner: bytes | None = None) -> int:
+        """Scan at ``rate_hz`` (Hz; 0 = back to back) until stopped; drops pending singles.
+
+        ``lease_s``: stop by itself this long (s) after the last renewal (None: no lease);
+        ``owner``: the control peer whose requests renew it (see :meth:`touch`).
+        """
         rid = next(self._requests)
+        now = time.monotonic()
         with self._lock:
             self._jobs.clear()
-            self._continuous = {"request": rid, "rate_hz": float(rate_hz), "next": time.monotonic()}
+            self._continuous = {"request": rid, "rate_hz": float(rate_hz), "next": now,
+                                "lease_s": None if lease_s is None else float(lease_s)}
+            self._owner = owner
+            self._renewed = now
         self._wake.set()
         return rid
+
+    def _lease_left(self, now: float) -> float | None:
+        c = self._continuous
+        if c is None or c["lease_s"] is None:
+            return None
+        return self._renewed + c["lease_s"] - now
+
+    def touch(self, peer: bytes) -> None:
+        """A request from control peer ``peer``: renews the lease if that peer asked for it."""
+        with self._lock:
+            if self._continuous is not None and self._owner is not None and peer == self._owner:
+                self._renewed = time.monotonic()
+
+    def keepalive(self, peer: bytes, request: int | None) -> dict[str, Any]:
+        """Renew the lease of continuous request ``request`` (None: the one ``peer`` asked for).
+
+        Returns ``{renewed, request, lease_s, lease_left_s}`` (``renewed`` false, the others
+        null, when no such continuous request runs any more).
+        """
+        now = time.monotonic()
+        with self._lock:
+            c = self._continuous
+            ok = c is not None and (c["request"] == request if request is not None
+                                    else self._owner is not None and peer == self._owner)
+            if not ok:
+                return {"renewed": False, "request": None, "lease_s": None, "lease_left_s": None}
+            assert c is not None
+            self._renewed = now
+            left = self._lease_left(now)
+            return {"renewed": True, "request": c["request"], "lease_s": c["lease_s"],
+                    "lease_left_s": None if left is None else round(left, 3)}
+
+    def expire(self) -> dict[str, Any] | None:
+        """End continuous mode if its lease has lapsed: ``{request, lease_s, idle_s}`` or None."""
+        now = time.monotonic()
+        with self._lock:
+            left = self._lease_left(now)
+            if left is None or left > 0:
+                return None
+            c = self._continuous
+            assert c is not None
+            self._continuous = None
+            self._owner = None
+            return {"request": c["request"], "lease_s": c["lease_s"], "idle_s": round(now - self._renewed, 3)}
 
     def add_scans(self, count: int) -> int:
         """Queue ``count`` single scans as one request; returns its id (``busy`` if refused)."""
@@ -63,9 +124,15 @@ class ScanPlan:
         self._wake.set()
         return rid
 
-    def stop(self) -> tuple[bool, int]:
-        """End continuous mode and cancel pending scans: (continuous was on, scans cancelled)."""
+    def stop(self, request: int | None = None) -> tuple[bool, int]:
+        """End continuous mode and cancel pending scans: (continuous was on, scans cancelled).
+
+        With ``request``, only if that is the continuous request running (nothing else changes
+        otherwise): a client stopping what it started leaves another client's scanning alone.
+        """
         with self._lock:
+            if request is not None and (self._continuous is None or self._continuous["request"] != request):
+                return False, 0
             was = self._continuous is not None
             cancelled = sum(j.remaining for j in self._jobs)
             self._continuous = None
@@ -86,12 +153,14 @@ class ScanPlan:
                 self._continuous["rate_hz"] = rate_hz
 
     def snapshot(self) -> tuple[dict[str, Any] | None, int]:
-        """(continuous mode ``{request, rate_hz}`` or None, single scans pending) for ``status``."""
+        """(continuous ``{request, rate_hz, lease_s, lease_left_s}`` or None, singles pending)."""
         with self._lock:
             cont = dict(self._continuous) if self._continuous else None
+            left = self._lease_left(time.monotonic())
             pending = sum(j.remaining for j in self._jobs)
         if cont:
             cont.pop("next", None)
+            cont["lease_left_s"] = None if left is None else round(max(left, 0.0), 3)
         return cont, pending
 
     def next_job(self) -> tuple[int | None, float]:
@@ -105,7 +174,9 @@ class ScanPlan:
                 c = self._continuous
                 now = time.monotonic()
                 if now < c["next"]:
-                    return None, c["next"] - now
+                    left = self._lease_left(now)  # wake up in time to end a lapsing lease
+                    wait = c["next"] - now if left is None else min(c["next"] - now, max(left, 0.0) + 0.001)
+                    return None, wait
                 period = 1.0 / c["rate_hz"] if c["rate_hz"] > 0 else 0.0
                 if period and now - c["next"] > period:
                     missed = int((now - c["next"]) / period)

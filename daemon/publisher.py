@@ -14,6 +14,7 @@ stays bounded.  Each subscriber has its own queue, so the others are not affecte
 
 from __future__ import annotations
 
+import errno
 import itertools
 import logging
 import threading
@@ -22,34 +23,66 @@ from typing import Any
 
 import zmq
 
+from scanner.errors import ScannerError
 from scanner.stream import TOPIC_EVENT, encode_event
 
-__all__ = ["Publisher"]
+__all__ = ["BindError", "Publisher", "bind_or_raise"]
 
 log = logging.getLogger("scanner.daemon.publisher")
 
 _ids = itertools.count(1)
 
 
+class BindError(ScannerError):
+    """A daemon socket could not bind its endpoint (``errno``: the OS / libzmq error number)."""
+
+    code = "bind_failed"
+    exit_status = 13
+
+    def __init__(self, message: str, *, errno: int = 0) -> None:
+        super().__init__(message)
+        self.errno = errno
+
+
+def bind_or_raise(sock: zmq.Socket[Any], endpoint: str, role: str) -> None:
+    """``sock.bind(endpoint)``; a failure becomes a :class:`BindError` naming both and the reason."""
+    try:
+        sock.bind(endpoint)
+    except zmq.ZMQError as exc:
+        hint = {errno.EADDRINUSE: " (another process, or another daemon, holds it)",
+                errno.EADDRNOTAVAIL: " (no such local address on this host)",
+                errno.EACCES: " (permission denied: a privileged port or a protected folder)"}
+        raise BindError(f"cannot bind the {role} endpoint {endpoint}: {exc.strerror}"
+                        f"{hint.get(exc.errno, '')}", errno=exc.errno or 0) from exc
+
+
 class Publisher:
     """Owns the stream socket; :meth:`send` is safe from any thread."""
 
     def __init__(self, ctx: zmq.Context[Any], endpoint: str, *, sndhwm: int = 4,
-                 secure: Callable[[zmq.Socket[Any]], None] | None = None) -> None:
+                 secure: Callable[[zmq.Socket[Any]], None] | None = None, session: str | None = None) -> None:
         self.ctx = ctx
         self.endpoint = endpoint
+        #: the daemon session named in ``hello`` events (docs/stream.md)
+        self.session = session
         self._inproc = f"inproc://scanner-daemon-publisher-{id(self)}-{next(_ids)}"
         self._pull = ctx.socket(zmq.PULL)
         self._pull.linger = 0
         self._pull.rcvhwm = 256
-        self._pull.bind(self._inproc)
         self._xpub = ctx.socket(zmq.XPUB)
         self._xpub.linger = 0
-        self._xpub.sndhwm = int(sndhwm)
-        self._xpub.setsockopt(zmq.XPUB_VERBOSE, 1)
-        if secure is not None:
-            secure(self._xpub)
-        self._xpub.bind(endpoint)
+        try:
+            self._pull.bind(self._inproc)
+            self._xpub.sndhwm = int(sndhwm)
+            self._xpub.setsockopt(zmq.XPUB_VERBOSE, 1)
+            if secure is not None:
+                secure(self._xpub)
+            bind_or_raise(self._xpub, endpoint, "stream")
+        except BaseException:
+            # an open socket would make the context's termination block for ever
+            self._pull.close(linger=0)
+            self._xpub.close(linger=0)
+            raise
         self.bound_endpoint = self._xpub.getsockopt_string(zmq.LAST_ENDPOINT)
         self._local = threading.local()
         self._pushes: list[zmq.Socket[Any]] = []
@@ -132,7 +165,8 @@ class Publisher:
             # answer so the new subscriber knows its subscription is active; only subscribers
             # of the event topic (or of everything) can see it
             if topic == b"" or TOPIC_EVENT.startswith(topic):
-                frames = encode_event("hello", topic=topic.decode("utf-8", "replace"))
+                extra = {} if self.session is None else {"session": self.session}
+                frames = encode_event("hello", topic=topic.decode("utf-8", "replace"), **extra)
                 self._xpub.send_multipart(frames)
 
     def close(self) -> None:

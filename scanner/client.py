@@ -101,6 +101,8 @@ class ScannerClient:
         self.dropped = 0
         self.received = 0
         self._closed = False
+        #: the continuous request this client started and keeps alive: [request, lease_s, renewed]
+        self._lease: list[Any] | None = None
 
     # -- lifecycle ----------------------------------------------------------------------------
     def __enter__(self) -> ScannerClient:
@@ -167,8 +169,42 @@ class ScannerClient:
     def ping(self) -> dict[str, Any]:
         return self.request("ping")
 
-    def stop(self) -> dict[str, Any]:
-        return self.request("stop")
+    def stop(self, request: int | None = None) -> dict[str, Any]:
+        """Stop continuous scanning and pending scans (with ``request``: only that request)."""
+        res = self.request("stop", {} if request is None else {"request": int(request)})
+        if self._lease is not None and (request is None or request == self._lease[0]):
+            self._lease = None
+        return res
+
+    def keepalive(self, request: int | None = None) -> dict[str, Any]:
+        """Renew the lease of continuous ``request`` (default: the one this client started)."""
+        if request is None and self._lease is not None:
+            request = self._lease[0]
+        res = self.request("keepalive", {} if request is None else {"request": int(request)})
+        if self._lease is not None and request == self._lease[0]:
+            if res.get("renewed"):
+                self._lease[2] = time.monotonic()
+            else:
+                self._lease = None
+        return res
+
+    @property
+    def continuous_request(self) -> int | None:
+        """The continuous request this client started whose lease it still holds, or None."""
+        return None if self._lease is None else int(self._lease[0])
+
+    def _renew_lease(self) -> None:
+        """Send a keepalive when a third of the lease has passed (called while streaming)."""
+        lease = self._lease
+        if lease is None or lease[1] is None or time.monotonic() - lease[2] < lease[1] / 3:
+            return
+        try:
+            res = self.keepalive(lease[0])
+        except ScannerError as exc:
+            log.warning("cannot renew the lease of continuous request %s: %s", lease[0], exc)
+            return
+        if not res.get("renewed"):
+            log.warning("continuous request %s has ended (lease lapsed or stopped elsewhere)", lease[0])
 
     def shutdown(self) -> dict[str, Any]:
         return self.request("shutdown")
@@ -183,11 +219,21 @@ class ScannerClient:
         res = self.request("get_calibration")
         return StereoCalibration.from_dict(res["calibration"], source="daemon get_calibration")
 
-    def start_continuous(self, rate_hz: float | None = None) -> dict[str, Any]:
+    def start_continuous(self, rate_hz: float | None = None, lease_s: float | None = None) -> dict[str, Any]:
+        """Start continuous scanning (Hz; None: the daemon's rate) on a lease (s; None: default).
+
+        The daemon stops by itself once ``lease_s`` passes without a request from this client;
+        iterating a :class:`Subscription` of this client renews it (``keepalive``) as it goes.
+        """
         args: dict[str, Any] = {"continuous": True}
         if rate_hz is not None:
             args["rate_hz"] = float(rate_hz)
-        return self.request("scan", args)
+        if lease_s is not None:
+            args["lease_s"] = float(lease_s)
+        res = self.request("scan", args)
+        lease = res.get("lease_s") if isinstance(res, dict) else None
+        self._lease = [res["request"], float(lease) if lease else None, time.monotonic()]
+        return res
 
     def selftest(self, timeout_s: float = 120.0, **args: Any) -> Any:
         return self.request("selftest", args, timeout_s=timeout_s)
@@ -303,6 +349,19 @@ class Subscription:
         if not self.sock.closed:
             self.sock.close(linger=0)
 
+    def _wait(self) -> list[Any] | None:
+        """The next raw message, or None after ``timeout_s`` of silence; keeps the lease alive."""
+        end = None if self.timeout_s is None else time.monotonic() + self.timeout_s
+        while True:
+            self.client._renew_lease()
+            lease = self.client._lease
+            step = 1.0 if lease is None or not lease[1] else max(lease[1] / 6, 0.02)
+            left = step if end is None else min(step, end - time.monotonic())
+            if self.sock.poll(max(int(left * 1000), 0) + 1):
+                return self.sock.recv_multipart(copy=False)
+            if end is not None and time.monotonic() >= end:
+                return None
+
     def __next__(self) -> Any:
         while True:
             if self.sock.closed or (self.max_messages is not None and self.count >= self.max_messages):
@@ -311,11 +370,10 @@ class Subscription:
             if self.pending:
                 raw = self.pending.popleft()
             else:
-                wait = None if self.timeout_s is None else int(self.timeout_s * 1000) + 1
-                if not self.sock.poll(wait):
+                raw = self._wait()
+                if raw is None:
                     self.close()
                     raise StopIteration
-                raw = self.sock.recv_multipart(copy=False)
             try:
                 kind, msg = decode_message(raw)
             except ProtocolError as exc:
