@@ -140,9 +140,8 @@ def test_bad_lease_refused(daemon, lease) -> None:
 def test_config_continuous_runs_without_lease(tmp_path) -> None:
     d = Daemon(ipc_config(tmp_path, continuous=True, rate_hz=50.0), opener=FakeDevice(fps=2000.0).opener,
                processor=marker_processor(10))
-    with d:
-        with ScannerClient(d.control_endpoint) as c:
-            assert c.status()["continuous"]["lease_s"] is None
+    with d, ScannerClient(d.control_endpoint) as c:
+        assert c.status()["continuous"]["lease_s"] is None
 
 
 # -- 2. bind failure ------------------------------------------------------------------------------
