@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from scanner.errors import CaptureFormatError
+from scanner.fsutil import apply_umask
 
 __all__ = ["PointCloud", "read_ply", "write_ply"]
 
@@ -102,6 +103,7 @@ def write_ply(path: str | os.PathLike[str], cloud: PointCloud, *, comments: list
             fh.write(rec.tobytes())
             fh.flush()
             os.fsync(fh.fileno())
+        apply_umask(tmp)  # mkstemp makes 0600; the final file gets the user's mode
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -9,53 +9,120 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import re
+import signal
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
-from scanner.errors import ParameterError
+from scanner.errors import ParameterError, ScannerError
 
-__all__ = ["record", "register", "run"]
+__all__ = ["SESSION_RE", "record", "register", "run", "safe_stem"]
+
+log = logging.getLogger("scanner.record")
+
+#: a daemon session as docs/formats.md defines it: 16 lower-case hex digits
+SESSION_RE = re.compile(r"[0-9a-f]{16}")
 
 
-def record(client, out: Path, *, count: int | None, duration_s: float | None, request: str | None,
-           rate_hz: float | None = None, quiet: bool = False) -> dict:
-    """Write clouds from ``client``'s stream into ``out``; returns a summary dict."""
+def safe_stem(header: dict[str, Any]) -> str | None:
+    """``scan_<session>_<scan id>`` from a cloud header, or None if a name is not as documented.
+
+    The names come from the wire, so they are checked before they become a file name: the
+    session must be 16 lower-case hex digits and the scan id a non-negative integer.
+    """
+    session, sid = header.get("session"), header.get("scan_id")
+    if not isinstance(session, str) or not SESSION_RE.fullmatch(session):
+        return None
+    if isinstance(sid, bool) or not isinstance(sid, int) or not 0 <= sid < 10**12:
+        return None
+    return f"scan_{session}_{sid:06d}"
+
+
+def record(client: Any, out: Path, *, count: int | None, duration_s: float | None, request: str | None,
+           rate_hz: float | None = None, quiet: bool = False) -> dict[str, Any]:
+    """Write clouds from ``client``'s stream into ``out``; returns a summary dict.
+
+    Each cloud's PLY and header JSON are written atomically (PLY first: a header means its
+    cloud is complete); ``events.jsonl`` is flushed after every line.  Continuous scanning
+    started here (``request="continuous"``) is stopped on every way out (Ctrl-C, SIGTERM once
+    :func:`run` maps it, errors); if even that fails, the daemon's lease ends it.
+    """
+    from scanner.fsutil import atomic_write_text, sweep_stale
     from scanner.pointcloud import write_ply
     from scanner.stream import CloudMessage
 
     out.mkdir(parents=True, exist_ok=True)
+    sweep_stale(out, ".scan_")  # temporaries of a recorder killed earlier
+    saved, failed, rejected = 0, 0, 0
+    interrupted = False
+    started: int | None = None
     sub = client.subscribe(events=True, timeout_s=1.0)
-    if request == "count":
-        client.request("scan", {"count": int(count or 1)})
-    elif request == "continuous":
-        client.start_continuous(rate_hz)
-    end = None if duration_s is None else time.monotonic() + duration_s
-    saved, failed = 0, 0
-    with sub, open(out / "events.jsonl", "a", encoding="utf-8") as ev_file:
-        while (count is None or saved < count) and (end is None or time.monotonic() < end):
+    try:
+        if request == "count":
+            client.request("scan", {"count": int(count or 1)})
+        elif request == "continuous":
+            started = int(client.start_continuous(rate_hz)["request"])
+        end = None if duration_s is None else time.monotonic() + duration_s
+        # line-buffered and flushed per event: a kill loses at most the line being written
+        with open(out / "events.jsonl", "a", encoding="utf-8", buffering=1) as ev_file:
+            while (count is None or saved < count) and (end is None or time.monotonic() < end):
+                if started is not None and client.continuous_request is None:
+                    log.warning("continuous request %d has ended on the daemon: recording stops", started)
+                    started = None
+                    break
+                try:
+                    msg = next(sub)
+                except StopIteration:  # a quiet second: open a new one and go on
+                    sub.close()
+                    sub = client.subscribe(events=True, timeout_s=1.0)
+                    continue
+                if isinstance(msg, CloudMessage):
+                    h = msg.header
+                    stem = safe_stem(h)
+                    if stem is None:
+                        rejected += 1
+                        log.warning("dropped a cloud whose session %r / scan id %r is not as documented "
+                                    "(16 hex digits / integer)", str(h.get("session"))[:40],
+                                    str(h.get("scan_id"))[:20])
+                        continue
+                    write_ply(out / f"{stem}.ply", msg.cloud,
+                              comments=[f"scan_id {msg.scan_id}",
+                                        f"device_serial {h.get('device_serial', '')}",
+                                        f"calibration_id {h.get('calibration_id', '')}"])
+                    atomic_write_text(out / f"{stem}.json", json.dumps(h, indent=2) + "\n")
+                    saved += 1
+                    if not quiet:
+                        print(f"scan {msg.scan_id}: {len(msg.cloud)} points -> {stem}.ply", file=sys.stderr)
+                else:
+                    ev_file.write(json.dumps(msg) + "\n")
+                    ev_file.flush()
+                    failed += msg.get("type") == "scan_failed"
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        sub.close()
+        if started is not None:
             try:
-                msg = next(sub)
-            except StopIteration:  # a quiet second: open a new one and go on
-                sub.close()
-                sub = client.subscribe(events=True, timeout_s=1.0)
-                continue
-            if isinstance(msg, CloudMessage):
-                h = msg.header
-                stem = f"scan_{h.get('session', 'x')}_{msg.scan_id:06d}"
-                write_ply(out / f"{stem}.ply", msg.cloud,
-                          comments=[f"scan_id {msg.scan_id}", f"device_serial {h.get('device_serial', '')}",
-                                    f"calibration_id {h.get('calibration_id', '')}"])
-                (out / f"{stem}.json").write_text(json.dumps(h, indent=2) + "\n")
-                saved += 1
-                if not quiet:
-                    print(f"scan {msg.scan_id}: {len(msg.cloud)} points -> {stem}.ply", file=sys.stderr)
-            else:
-                ev_file.write(json.dumps(msg) + "\n")
-                failed += msg.get("type") == "scan_failed"
-    if request == "continuous":
-        client.stop()
-    return {"ok": True, "saved": saved, "failed": failed, "dropped": client.dropped, "out": str(out)}
+                client.stop(request=started)
+            except (ScannerError, OSError) as exc:
+                log.warning("could not stop continuous request %d (%s): the daemon ends it when its "
+                            "lease lapses", started, exc)
+    summary = {"ok": True, "saved": saved, "failed": failed, "rejected": rejected,
+               "dropped": client.dropped, "out": str(out)}
+    if interrupted:
+        summary["interrupted"] = True
+    return summary
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM / SIGHUP, raised in the main thread so ``record`` winds down as on Ctrl-C."""
+
+
+def _on_signal(signum: int, _frame: object) -> None:
+    raise _Terminated(f"signal {signum}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -69,11 +136,16 @@ def run(args: argparse.Namespace) -> int:
     request = "count" if args.scan else ("continuous" if args.continuous else None)
     if args.scan and args.count is None:
         args.count = 1
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, _on_signal)
     with ScannerClient(args.endpoint, args.stream, keys=keys) as c:
         try:
             summary = record(c, Path(args.out), count=args.count, duration_s=args.duration,
                              request=request, rate_hz=args.rate, quiet=args.json)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt:  # before recording began
             summary = {"ok": True, "interrupted": True, "dropped": c.dropped}
     if args.json:
         print(json.dumps(summary))

@@ -1,0 +1,95 @@
+"""File-system helpers shared by the writers: atomic files, the user's umask, stale temporaries.
+
+Every file the tools write appears complete or not at all: it is written under a hidden
+temporary name in the destination folder, fsync'ed and renamed over the final name
+(:func:`atomic_write_bytes`).  Temporaries made by :mod:`tempfile` are mode 0600 / 0700;
+:func:`apply_umask` gives the final file or folder the mode any other tool would (0666 / 0777
+less the process umask).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+__all__ = ["apply_umask", "atomic_write_bytes", "atomic_write_text", "current_umask", "sweep_stale"]
+
+log = logging.getLogger("scanner.fsutil")
+
+
+def current_umask() -> int:
+    """The process umask (read from /proc where possible: os.umask() must set it to read it)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+def apply_umask(path: str | os.PathLike[str]) -> None:
+    """Give ``path`` (file or folder, recursively for folders) the mode the umask asks for."""
+    mask = current_umask()
+    p = Path(path)
+    if p.is_dir():
+        p.chmod(0o777 & ~mask)
+        for sub in p.rglob("*"):
+            sub.chmod((0o777 if sub.is_dir() else 0o666) & ~mask)
+    else:
+        p.chmod(0o666 & ~mask)
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (hidden temporary, fsync, rename); umask mode."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        apply_umask(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
+    """:func:`atomic_write_bytes` of UTF-8 ``text``."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def sweep_stale(folder: str | os.PathLike[str], prefix: str, *, older_than_s: float = 600.0) -> int:
+    """Remove hidden temporaries ``folder/<prefix>*`` left by a killed writer; returns how many.
+
+    Only entries not modified for ``older_than_s`` seconds are removed, so a writer running
+    right now in the same folder keeps its temporary.
+    """
+    n = 0
+    now = time.time()
+    try:
+        entries = list(Path(folder).glob(f"{prefix}*"))
+    except OSError:
+        return 0
+    for p in entries:
+        try:
+            if now - p.lstat().st_mtime < older_than_s:
+                continue
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            n += 1
+            log.info("removed a stale temporary %s (left by an interrupted writer)", p)
+        except OSError as exc:
+            log.warning("cannot remove stale temporary %s: %s", p, exc)
+    return n
