@@ -10,12 +10,13 @@ generate``).  Peers whose key is not in the folder fail the handshake
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import zmq
 import zmq.auth
+import zmq.utils.z85
 from zmq.auth.thread import ThreadAuthenticator
 
 from scanner.errors import ParameterError
@@ -69,22 +70,48 @@ class CurveServer:
     secret_key_file: str
     allowed_clients: str
     _auth: ThreadAuthenticator | None = None
+    _keys: dict[bytes, str] = field(default_factory=dict)
+    allowed: list[str] = field(default_factory=list)
 
     def start(self, ctx: zmq.Context[Any]) -> None:
         self.public, self.secret = load_keypair(self.secret_key_file)
-        keys = sorted(Path(self.allowed_clients).glob("*.key"))
-        if not keys:
-            log.warning("CURVE allow-list %s holds no *.key files: no client can connect",
-                        self.allowed_clients)
+        self._load_allow_list()
         self._auth = ThreadAuthenticator(ctx, log=logging.getLogger("scanner.daemon.zap"))
         self._auth.start()
-        self._auth.configure_curve(domain=ZAP_DOMAIN, location=str(self.allowed_clients))
-        log.info("CURVE enabled: %d allowed client key(s) in %s", len(keys), self.allowed_clients)
+        self._auth.configure_curve_callback(domain=ZAP_DOMAIN, credentials_provider=self)
+        log.info("CURVE enabled: %d allowed client key(s) in %s", len(self.allowed), self.allowed_clients)
+
+    def _load_allow_list(self) -> None:
+        """Read every ``*.key`` of the allow-list folder; a file holding no valid key is refused.
+
+        Each is parsed on its own (pyzmq's folder loader gives up on the whole folder at the
+        first bad file), so a junk file admits nobody and is not counted.
+        """
+        keys: dict[bytes, str] = {}
+        for f in sorted(Path(self.allowed_clients).glob("*.key")):
+            try:
+                pub, _ = zmq.auth.load_certificate(str(f))
+                if not pub or len(pub) != 40:
+                    raise ValueError("no 40-character Z85 public key")
+                zmq.utils.z85.decode(pub)
+            except (OSError, ValueError) as exc:
+                log.warning("CURVE allow-list: %s refused, not a client public key file (%s)", f, exc)
+                continue
+            keys[pub] = f.stem
+        if not keys:
+            log.warning("CURVE allow-list %s holds no valid *.key files: no client can connect",
+                        self.allowed_clients)
+        self._keys = keys
+        #: names (file stems) of the allowed client keys
+        self.allowed = sorted(keys.values())
+
+    def callback(self, domain: str, key: bytes) -> bool:
+        """ZAP credentials check (pyzmq calls it with the client's Z85 public key)."""
+        return domain == ZAP_DOMAIN and key in self._keys
 
     def reload(self) -> None:
         """Re-read the allow-list folder (after adding or revoking a client key)."""
-        if self._auth is not None:
-            self._auth.configure_curve(domain=ZAP_DOMAIN, location=str(self.allowed_clients))
+        self._load_allow_list()
 
     def apply(self, sock: zmq.Socket[Any]) -> None:
         """Make ``sock`` a CURVE server (call before bind)."""

@@ -37,7 +37,7 @@ class BindError(ScannerError):
     """A daemon socket could not bind its endpoint (``errno``: the OS / libzmq error number)."""
 
     code = "bind_failed"
-    exit_status = 13
+    exit_status = 15
 
     def __init__(self, message: str, *, errno: int = 0) -> None:
         super().__init__(message)

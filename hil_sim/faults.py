@@ -113,6 +113,8 @@ class FaultConfig:
                 if text not in ("0", "1", "true", "false", "on", "off"):
                     raise ParameterError(f"fault {name}={text} must be 0 or 1")
                 v = text in ("1", "true", "on")
+        except ParameterError:
+            raise  # a range error (ParameterError is a ValueError too): keep its message
         except ValueError as exc:
             raise ParameterError(f"fault {name}={value!r} is not a number") from exc
         setattr(self, name, v)

@@ -287,15 +287,20 @@ def load_calibration(path: str | os.PathLike[str]) -> StereoCalibration:
         raise CalibrationError(f"{path}: cannot read ({exc})") from exc
     if not text.strip():
         raise CalibrationError(f"{path}: calibration file is empty")
+    # cv2.FileStorage's parser errors surface as cv2.error or, from the bindings, as a
+    # SystemError ("returned a result with an exception set") wrapping one
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        raise CalibrationError(f"{path}: not a readable OpenCV FileStorage file ({exc.err})") from exc
+    except (cv2.error, SystemError) as exc:
+        why = getattr(exc, "err", None) or getattr(exc.__cause__, "err", None) or "parse error"
+        raise CalibrationError(f"{path}: not a readable OpenCV FileStorage YAML file ({why})") from exc
     try:
         if not fs.isOpened():
             raise CalibrationError(f"{path}: not a readable OpenCV FileStorage file")
         root = fs.root()
         d = {k: _node_value(root.getNode(k)) for k in root.keys()}
+    except (cv2.error, SystemError) as exc:
+        raise CalibrationError(f"{path}: not a readable OpenCV FileStorage YAML file ({exc})"[:500]) from exc
     finally:
         fs.release()
     return StereoCalibration.from_dict(d, source=str(path))

@@ -27,6 +27,7 @@ import numpy as np
 
 from scanner.calib import StereoCalibration, load_calibration, save_calibration
 from scanner.errors import CalibrationError, CaptureFormatError
+from scanner.fsutil import apply_umask, sweep_dead_writers
 from scanner.patterns import Sequence
 
 __all__ = ["CAPTURE_FORMAT", "CAPTURE_VERSION", "Capture", "read_capture", "write_capture"]
@@ -100,7 +101,11 @@ def write_capture(out: str | os.PathLike[str], capture: Capture, *, overwrite: b
     if out.exists() and not overwrite and any(out.iterdir()):
         raise CaptureFormatError(f"{out}: exists and is not empty (use overwrite)")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    for f in capture.sequence.frames:
+        _plain_name(f["image"], "sequence")
+    # the temporary is named after this process, so the next writer can tell it from a live one
+    sweep_dead_writers(out.parent, f".{out.name}.")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.{os.getpid()}.", dir=out.parent))
     try:
         depth16 = capture.bit_depth > 8
         for cam in CAMERAS:
@@ -118,6 +123,7 @@ def write_capture(out: str | os.PathLike[str], capture: Capture, *, overwrite: b
         for name, src in (extra_dirs or {}).items():
             shutil.move(str(src), str(tmp / name))
         (tmp / "capture.json").write_text(json.dumps(capture.header(), indent=2) + "\n")
+        apply_umask(tmp)  # mkdtemp makes 0700: the folder gets the user's mode like any tool's
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)
@@ -125,6 +131,34 @@ def write_capture(out: str | os.PathLike[str], capture: Capture, *, overwrite: b
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+
+
+def _plain_name(name: object, where: str) -> str:
+    """``name`` if it is a plain file name inside the camera folder, else CaptureFormatError."""
+    if (not isinstance(name, str) or not name or name != Path(name).name or "\\" in name
+            or name.startswith(".") or "\x00" in name):
+        raise CaptureFormatError(f"{where}: frame image {str(name)[:80]!r} must be a plain file name "
+                                 "inside the camera folder (no folders, no leading dot)")
+    return name
+
+
+def _check_png_complete(fp: Path) -> None:
+    """A PNG must start with the signature and end with the IEND chunk (else: truncated)."""
+    try:
+        with open(fp, "rb") as fh:
+            head = fh.read(8)
+            fh.seek(max(fp.stat().st_size - 12, 0))
+            tail = fh.read(12)
+    except OSError as exc:
+        raise CaptureFormatError(f"{fp}: cannot read ({exc.strerror})") from exc
+    if head != _PNG_SIGNATURE:
+        raise CaptureFormatError(f"{fp}: not a PNG file")
+    if tail != _PNG_END:
+        raise CaptureFormatError(f"{fp}: truncated PNG (no IEND chunk at the end)")
 
 
 def read_capture(path: str | os.PathLike[str], *, calibration: StereoCalibration | None = None,
@@ -166,17 +200,22 @@ def read_capture(path: str | os.PathLike[str], *, calibration: StereoCalibration
         folder = path / cam
         if not folder.is_dir():
             raise CaptureFormatError(f"{folder}: camera folder missing")
-        names = {f["image"] for f in seq.frames}
+        names = {_plain_name(f["image"], str(cj)) for f in seq.frames}
         extra = sorted(p.name for p in folder.glob("*.png") if p.name not in names)
+        missing = [(i, f["image"]) for i, f in enumerate(seq.frames) if not (folder / f["image"]).is_file()]
+        if missing:
+            i, name = missing[0]
+            more = f" ({len(missing)} frames missing)" if len(missing) > 1 else ""
+            also = f"; frames not in the sequence: {', '.join(extra[:5])}" if extra else ""
+            raise CaptureFormatError(f"{folder / name}: frame {i} missing{more}{also}")
         if extra:
             raise CaptureFormatError(f"{folder}: frames not in the sequence: {', '.join(extra[:5])}")
         stack: np.ndarray | None = None
         for i, f in enumerate(seq.frames):
             fp = folder / f["image"]
-            if not fp.is_file():
-                raise CaptureFormatError(f"{fp}: frame {i} missing")
             if fp.stat().st_size == 0:
                 raise CaptureFormatError(f"{fp}: empty file")
+            _check_png_complete(fp)  # before libpng, which prints its own line on a truncated file
             img = cv2.imread(str(fp), cv2.IMREAD_UNCHANGED)
             if img is None:
                 raise CaptureFormatError(f"{fp}: not a readable PNG")

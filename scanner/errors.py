@@ -17,6 +17,7 @@ __all__ = [
     "DeviceDisconnectedError",
     "DeviceNotFoundError",
     "DeviceTimeoutError",
+    "FileAccessError",
     "ParameterError",
     "ProtocolError",
     "SafetyError",
@@ -124,3 +125,19 @@ class UnknownSchemeError(ScannerError, LookupError):
 
     code = "unknown_scheme"
     exit_status = 12
+
+
+class FileAccessError(ScannerError):
+    """A file or folder cannot be read or written (the OS's reason and the path in the message)."""
+
+    code = "io_error"
+    exit_status = 14
+
+    @classmethod
+    def from_os_error(cls, exc: OSError, what: str = "") -> FileAccessError:
+        """The error for ``exc`` (``what``: e.g. ``"--out cloud.ply"``), naming path and reason."""
+        where = what or (str(exc.filename) if exc.filename else "")
+        reason = exc.strerror or str(exc)
+        if exc.filename and what and str(exc.filename) not in what:
+            reason = f"{reason}: {exc.filename}"
+        return cls(f"{where}: {reason}" if where else reason)

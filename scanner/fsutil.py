@@ -16,7 +16,16 @@ import tempfile
 import time
 from pathlib import Path
 
-__all__ = ["apply_umask", "atomic_write_bytes", "atomic_write_text", "current_umask", "sweep_stale"]
+__all__ = [
+    "apply_umask",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "check_writable_file",
+    "current_umask",
+    "pid_alive",
+    "sweep_dead_writers",
+    "sweep_stale",
+]
 
 log = logging.getLogger("scanner.fsutil")
 
@@ -44,6 +53,31 @@ def apply_umask(path: str | os.PathLike[str]) -> None:
             sub.chmod((0o777 if sub.is_dir() else 0o666) & ~mask)
     else:
         p.chmod(0o666 & ~mask)
+
+
+def check_writable_file(path: str | os.PathLike[str], what: str = "") -> Path:
+    """Make sure ``path`` can be written (its folder made if missing), before any long work.
+
+    Creates and removes a hidden probe file next to it, so a parent that is a file, a
+    read-only or virtual file system or a missing permission shows up now, as a
+    :class:`~scanner.errors.FileAccessError` naming the path and the reason.
+    """
+    from scanner.errors import FileAccessError
+
+    path = Path(path)
+    label = what or str(path)
+    if path.is_dir():
+        raise FileAccessError(f"{label}: is a folder, expected a file path")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
+        os.close(fd)
+        os.unlink(probe)
+    except FileExistsError as exc:
+        raise FileAccessError(f"{label}: a part of the folder path is a file ({exc.filename})") from exc
+    except OSError as exc:
+        raise FileAccessError.from_os_error(exc, f"{label}: cannot write in {path.parent}") from exc
+    return path
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
@@ -90,6 +124,47 @@ def sweep_stale(folder: str | os.PathLike[str], prefix: str, *, older_than_s: fl
                 p.unlink()
             n += 1
             log.info("removed a stale temporary %s (left by an interrupted writer)", p)
+        except OSError as exc:
+            log.warning("cannot remove stale temporary %s: %s", p, exc)
+    return n
+
+
+def pid_alive(pid: int) -> bool:
+    """True if a process ``pid`` exists (on this host)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process
+    return True
+
+
+def sweep_dead_writers(folder: str | os.PathLike[str], prefix: str) -> int:
+    """Remove temporaries ``folder/<prefix><pid>.*`` whose writing process is gone.
+
+    Writers name their temporary ``<prefix><pid>.<random>`` (:func:`write_capture`), so one
+    killed mid-write (SIGKILL, power loss) is recognised and swept by the next writer at once,
+    while a writer still running keeps its own.
+    """
+    n = 0
+    try:
+        entries = list(Path(folder).glob(f"{prefix}*"))
+    except OSError:
+        return 0
+    for p in entries:
+        pid_text = p.name[len(prefix):].split(".", 1)[0]
+        if not pid_text.isdigit() or pid_alive(int(pid_text)):
+            continue
+        try:
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            n += 1
+            log.warning("removed %s, left by an interrupted writer (process %s)", p, pid_text)
         except OSError as exc:
             log.warning("cannot remove stale temporary %s: %s", p, exc)
     return n

@@ -36,6 +36,8 @@ def _params(text: str | None):  # -> ReconstructParams | None
 def run(args: argparse.Namespace) -> int:
     from scanner.calib import load_calibration
     from scanner.capture import read_capture
+    from scanner.errors import FileAccessError
+    from scanner.fsutil import check_writable_file
     from scanner.pointcloud import write_ply
     from scanner.reconstruct import reconstruct_capture
 
@@ -44,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
         raise ParameterError(f"--out {out}: is a folder, expected a .ply file path")
     if out.suffix.lower() != ".ply":
         raise ParameterError(f"--out {out}: expected a .ply file name")
+    check_writable_file(out, f"--out {out}")  # now, not after the whole reconstruction
     params = _params(args.params)
     t0 = time.perf_counter()
     calib = load_calibration(args.calibration) if args.calibration else None
@@ -52,7 +55,10 @@ def run(args: argparse.Namespace) -> int:
     rec = reconstruct_capture(cap, params)
     t1 = time.perf_counter()
     cid = cap.calibration.calibration_id if cap.calibration else ""
-    write_ply(out, rec.cloud, comments=[f"source {Path(args.capture).name}", f"calibration_id {cid}"])
+    try:
+        write_ply(out, rec.cloud, comments=[f"source {Path(args.capture).name}", f"calibration_id {cid}"])
+    except OSError as exc:  # full disk, quota, the medium gone since the check
+        raise FileAccessError.from_os_error(exc, f"--out {out}") from exc
     t_write = (time.perf_counter() - t1) * 1e3
     timings = {"read": round(t_read, 2), **{k: round(v, 2) for k, v in rec.timings_ms.items()},
                "write": round(t_write, 2)}
