@@ -26,6 +26,7 @@ from daemon.control import (
     validate_params,
     validate_scan_args,
 )
+from daemon.selftest_guard import run_selftest_guarded
 from scanner.errors import ParameterError, ScannerError
 from scanner.stream import now_us
 
@@ -266,5 +267,6 @@ class ControlAPI:
                 body = error_response(req.id, "internal", f"{type(exc).__name__}: {exc}")
             self.deferred.put((env, body))
 
-        self._d.capture.submit(lambda scanner: hook(scanner, args), done)
+        rt = self._rt
+        self._d.capture.submit(lambda scanner: run_selftest_guarded(rt, hook, scanner, args), done)
         return DEFERRED

@@ -34,6 +34,7 @@ class State(enum.StrEnum):
     IDLE = "idle"
     SCANNING = "scanning"
     PROCESSING = "processing"
+    SELFTEST = "selftest"
     FAULT = "fault"
     RECOVERING = "recovering"
     STOPPED = "stopped"

@@ -49,7 +49,7 @@ from hil_sim.sensorboard import FrameSource, SimSensorBoard, SimUsbBackend
 from scanner.backends.common import calibration_from_url, settings_from_url
 from scanner.backends.usb import UsbScanner, find_boards
 from scanner.calib import StereoCalibration
-from scanner.capabilities import GuidedOperator, InterlockTest, SceneControl
+from scanner.capabilities import GuidedOperator, InterlockTest, SceneControl, SceneRestore
 from scanner.eeprom import pack_calibration
 from scanner.errors import BackendUnavailableError, DeviceNotFoundError, ParameterError
 
@@ -410,7 +410,7 @@ class SimUnit:
         self.pty.close()
 
 
-class SimScanner(UsbScanner, SceneControl, InterlockTest, GuidedOperator):
+class SimScanner(UsbScanner, SceneControl, SceneRestore, InterlockTest, GuidedOperator):
     """The USB driver, running against a :class:`SimUnit` (``self.sim``).
 
     Beyond the USB driver's capabilities it declares scene control (the factory stage), the
@@ -443,6 +443,19 @@ class SimScanner(UsbScanner, SceneControl, InterlockTest, GuidedOperator):
             self.sim.set_source(src)
             self.sim.scene = (scene, d, dict(params))
         self.log.info("scene set to %s at %g mm %s", scene, d, params or "")
+
+    def scene_snapshot(self) -> object:
+        """The frame source and scene description in view now (for :meth:`restore_scene`)."""
+        with self._lock:
+            return (self.sim.source, self.sim.scene)
+
+    def restore_scene(self, snapshot: object) -> None:
+        """Put back the scene saved by :meth:`scene_snapshot` (the same frame source object)."""
+        source, scene = snapshot  # type: ignore[misc]
+        with self._lock:
+            self.sim.set_source(source)
+            self.sim.scene = scene
+        self.log.info("scene restored to %s", scene[0] if scene else "the URL's scene")
 
     def scene_geometry(self) -> dict[str, Any]:
         """Exact geometry of the scene in view (mm, left camera frame; ``hil_sim.scenes``)."""

@@ -39,6 +39,7 @@ __all__ = [
     "InterlockTest",
     "LaserControl",
     "SceneControl",
+    "SceneRestore",
     "SensorIdentity",
     "SensorInfo",
     "capabilities",
@@ -105,6 +106,18 @@ class SceneControl(abc.ABC):
         """Exact geometry of the scene in view (mm, left camera frame)."""
 
 
+class SceneRestore(abc.ABC):
+    """A unit whose current scene can be saved and put back (so a self-test leaves it as found)."""
+
+    @abc.abstractmethod
+    def scene_snapshot(self) -> object:
+        """An opaque token for the scene in view now."""
+
+    @abc.abstractmethod
+    def restore_scene(self, snapshot: object) -> None:
+        """Put back the scene of ``snapshot`` (from :meth:`scene_snapshot` of this unit)."""
+
+
 class InterlockTest(abc.ABC):
     """The factory interlock / laser cut-off test."""
 
@@ -133,6 +146,7 @@ CAPABILITIES: dict[str, type] = {
     "laser": LaserControl,
     "sensor_identity": SensorIdentity,
     "scene_control": SceneControl,
+    "scene_restore": SceneRestore,
     "interlock_test": InterlockTest,
     "guided_operator": GuidedOperator,
 }

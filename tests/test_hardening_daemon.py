@@ -243,3 +243,60 @@ def test_hello_event_carries_session(daemon) -> None:
         assert ev["session"] == daemon.session
     finally:
         ctx.destroy(linger=0)
+
+
+# -- 6. self-test through the daemon leaves the unit as it found it -------------------------------
+def test_selftest_restores_unit_and_reports_state(tmp_path) -> None:
+    import threading
+
+    from scanner.capabilities import ExposureControl, SceneRestore
+    from tests.daemon_fakes import FakeScanner
+
+    class Unit(FakeScanner, ExposureControl, SceneRestore):
+        scene = "head"
+        _exp = 4000
+
+        @property
+        def exposure_us(self) -> int:
+            return self._exp
+
+        @exposure_us.setter
+        def exposure_us(self, us: int) -> None:
+            type(self)._exp = int(us)
+
+        def scene_snapshot(self):
+            return type(self).scene
+
+        def restore_scene(self, snap) -> None:
+            type(self).scene = snap
+
+    fake = FakeDevice(fps=2000.0)
+    seen: dict = {}
+    go = threading.Event()
+
+    def hook(scanner, args):
+        type(scanner).scene = "plane600"
+        scanner.exposure_us = 900
+        go.wait(10)
+        raise RuntimeError("the self-test crashed half way")
+
+    d = Daemon(ipc_config(tmp_path), opener=lambda url: Unit(url, fake), processor=marker_processor(10),
+               selftest=hook)
+    with d, ScannerClient(d.control_endpoint) as c:
+        assert _wait_for(lambda: c.status()["device"]["connected"])
+        t = threading.Thread(target=lambda: seen.setdefault("r", _try(lambda: c.selftest(timeout_s=30))))
+        t.start()
+        with ScannerClient(d.control_endpoint) as watcher:
+            assert _wait_for(lambda: watcher.status()["state"] == "selftest", 10)
+            go.set()
+            t.join(30)
+            assert isinstance(seen["r"], ScannerError)
+            assert Unit.scene == "head" and Unit._exp == 4000
+            assert _wait_for(lambda: watcher.status()["state"] == "idle", 10)
+
+
+def _try(fn):
+    try:
+        return fn()
+    except ScannerError as exc:
+        return exc

@@ -149,6 +149,7 @@ def test_capabilities_are_declared() -> None:
         assert isinstance(s, ExposureControl) and isinstance(s, SceneControl)
         assert isinstance(s, SensorIdentity) and s.sensor_identity().bit_depth == 10
         assert capabilities(s) == ["exposure", "guided_operator", "interlock_test", "laser", "scene_control",
+                                   "scene_restore",
                                    "sensor_identity"]
 
 
