@@ -1,0 +1,142 @@
+"""Soak with faults: continuous ``sim://`` with serial/USB faults and unplugs, two subscribers
+(one slow), one ``scanner record``; prints lost / duplicated scan ids, recoveries, RSS growth.
+
+    python bench/soak_faults.py --duration 1800      # the 30-min soak of issue 15
+    python bench/soak_faults.py --duration 180       # a short run
+
+The daemon runs as its own process (``scanner daemon`` on ipc endpoints).  Faults:
+``serial_corrupt:0.01,usb_drop:0.05,unplug:N,replug:S`` (the unit vanishes after N more
+frames and comes back S seconds later).  Scan ids lost are counted per subscriber from gaps in
+the ids it received, excluding ids the daemon reported as ``scan_failed`` (a capture cut by a
+fault: never published, by design); duplicated ids are ids received twice.  RSS is the daemon's
+after a warm-up of ``--warmup`` s and at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import psutil
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from scanner.client import ScannerClient  # noqa: E402
+from scanner.stream import CloudMessage  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=1800.0, help="soak length (s)")
+    ap.add_argument("--warmup", type=float, default=30.0, help="RSS baseline after this long (s)")
+    ap.add_argument("--unplug-frames", type=int, default=600, help="frames until the unit vanishes")
+    ap.add_argument("--replug-s", type=float, default=5.0, help="seconds until it comes back")
+    ap.add_argument("--slow-s", type=float, default=1.0, help="the slow subscriber's time per message")
+    a = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="soak-"))
+    faults = f"serial_corrupt:0.01,usb_drop:0.05,unplug:{a.unplug_frames},replug:{a.replug_s:g}"
+    url = f"sim://?seed=1&faults={faults}"
+    ctl, stream = f"ipc://{tmp}/c", f"ipc://{tmp}/s"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    log_file = open(tmp / "daemon.log", "w")  # noqa: SIM115 (open for the daemon's lifetime)
+    daemon = subprocess.Popen([sys.executable, "-m", "scanner.cli", "daemon", "--device", url,
+                               "--control", ctl, "--stream", stream, "--log-format", "json"],
+                              env=env, cwd=ROOT,
+                              stdout=subprocess.DEVNULL, stderr=log_file)
+    stop = threading.Event()
+    got: dict[str, list[int]] = {"fast": [], "slow": []}
+    events: list[dict] = []
+
+    def reader(name: str, delay: float) -> None:
+        with ScannerClient(ctl, timeout_s=30) as c:
+            sub = c.subscribe(events=name == "fast", timeout_s=30.0)
+            while not stop.is_set():
+                for msg in sub:
+                    if isinstance(msg, CloudMessage):
+                        got[name].append(msg.scan_id)
+                        if delay:
+                            time.sleep(delay)
+                    else:
+                        events.append(msg)
+                    if stop.is_set():
+                        break
+                sub = c.subscribe(events=name == "fast", timeout_s=30.0)
+            sub.close()
+
+    rec = None
+    try:
+        with ScannerClient(ctl, timeout_s=120) as c:
+            c.ping()
+            threads = [threading.Thread(target=reader, args=("fast", 0.0)),
+                       threading.Thread(target=reader, args=("slow", a.slow_s))]
+            for t in threads:
+                t.start()
+            time.sleep(2.0)
+            rec = subprocess.Popen([sys.executable, "-m", "scanner.cli", "record", "--endpoint", ctl,
+                                    "--out", str(tmp / "rec"), "--continuous", "--rate", "0", "--json"],
+                                   env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                   text=True)
+            proc = psutil.Process(daemon.pid)
+            t0 = time.monotonic()
+            rss0 = None
+            while time.monotonic() - t0 < a.duration:
+                time.sleep(1.0)
+                if rss0 is None and time.monotonic() - t0 >= a.warmup:
+                    rss0 = proc.memory_info().rss
+            rss1 = proc.memory_info().rss
+            rec.send_signal(signal.SIGTERM)
+            rec_out = rec.communicate(timeout=60)[0]
+            time.sleep(1.0)
+            status = c.status()
+            stop.set()
+            for t in threads:
+                t.join(30)
+    finally:
+        stop.set()
+        if rec is not None and rec.poll() is None:
+            rec.kill()
+        daemon.send_signal(signal.SIGTERM)
+        try:
+            daemon.wait(60)
+        except subprocess.TimeoutExpired:
+            daemon.kill()
+    failed = {e.get("scan_id") for e in events if e.get("type") == "scan_failed"}
+    kinds = collections.Counter(e.get("type") for e in events)
+    print(f"soak_faults: {a.duration:.0f} s of continuous {url} on this loaded 2-core machine")
+    print(f"  continuous after record's SIGTERM: {status['continuous']}")
+    cnt = status["counters"]
+    print(f"  daemon: published {cnt['scans_published']}, failed {cnt['scans_failed']}, "
+          f"faults {cnt['faults']}, recoveries {cnt['recoveries']}; events seen: {dict(kinds)}")
+    for name, ids in got.items():
+        dup = len(ids) - len(set(ids))
+        s = sorted(set(ids))
+        gaps = [i for lo, hi in itertools.pairwise(s) for i in range(lo + 1, hi) if i not in failed]
+        print(f"  {name} subscriber: {len(ids)} clouds, ids {s[:1]}..{s[-1:]}, duplicated {dup}, "
+              f"missing (not reported failed) {len(gaps)}")
+    try:
+        summ = json.loads(rec_out.strip().splitlines()[-1])
+        print(f"  record: saved {summ.get('saved')}, dropped {summ.get('dropped')}, "
+              f"rejected {summ.get('rejected')}")
+    except (ValueError, IndexError):
+        print(f"  record: no summary ({rec_out[-200:]!r})")
+    if rss0:
+        print(f"  daemon RSS {rss0 / 2**20:.0f} MB after {a.warmup:.0f} s -> {rss1 / 2**20:.0f} MB "
+              f"({100 * (rss1 - rss0) / rss0:+.1f} %)")
+    log_file.close()
+    print(f"  logs and recording in {tmp}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
