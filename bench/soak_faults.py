@@ -71,7 +71,8 @@ def main() -> int:
                         events.append(msg)
                     if stop.is_set():
                         break
-                sub = c.subscribe(events=name == "fast", timeout_s=30.0)
+                if not stop.is_set():
+                    sub = c.subscribe(events=name == "fast", timeout_s=30.0)
             sub.close()
 
     rec = None
@@ -101,7 +102,7 @@ def main() -> int:
             status = c.status()
             stop.set()
             for t in threads:
-                t.join(30)
+                t.join(45)
     finally:
         stop.set()
         if rec is not None and rec.poll() is None:
