@@ -44,7 +44,10 @@ def _params(text: str | None):  # -> ReconstructParams | None
 
 
 def _outputs(args: argparse.Namespace) -> list[tuple[str, Path]]:
-    """(capture folder, output .ply) pairs, validated before anything is read."""
+    """(capture folder, output .ply) pairs, validated (and checked writable) before anything is read."""
+    from scanner.errors import FileAccessError
+    from scanner.fsutil import check_writable_file
+
     caps = list(args.capture)
     if (args.out is None) == (args.out_dir is None):
         raise ParameterError("give exactly one of --out FILE.ply (one capture) or --out-dir DIR")
@@ -56,6 +59,7 @@ def _outputs(args: argparse.Namespace) -> list[tuple[str, Path]]:
             raise ParameterError(f"--out {out}: is a folder, expected a .ply file path")
         if out.suffix.lower() != ".ply":
             raise ParameterError(f"--out {out}: expected a .ply file name")
+        check_writable_file(out, f"--out {out}")  # now, not after the whole reconstruction
         return [(caps[0], out)]
     d = Path(args.out_dir)
     if d.exists() and not d.is_dir():
@@ -69,7 +73,12 @@ def _outputs(args: argparse.Namespace) -> list[tuple[str, Path]]:
                                  f"{d / (name + '.ply')}")
         seen[name] = c
         pairs.append((c, d / f"{name}.ply"))
-    d.mkdir(parents=True, exist_ok=True)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise FileAccessError.from_os_error(exc, f"--out-dir {d}") from exc
+    for _c, out in pairs:
+        check_writable_file(out, f"--out-dir {d}: {out.name}")
     return pairs
 
 
@@ -97,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
 def _one(args: argparse.Namespace, capture: str, out: Path, params) -> None:
     from scanner.calib import load_calibration
     from scanner.capture import read_capture
+    from scanner.errors import FileAccessError
+    from scanner.fsutil import check_writable_file
     from scanner.pointcloud import write_ply
     from scanner.reconstruct import reconstruct_capture
 
@@ -107,7 +118,10 @@ def _one(args: argparse.Namespace, capture: str, out: Path, params) -> None:
     rec = reconstruct_capture(cap, params)
     t1 = time.perf_counter()
     cid = cap.calibration.calibration_id if cap.calibration else ""
-    write_ply(out, rec.cloud, comments=[f"source {Path(capture).name}", f"calibration_id {cid}"])
+    try:
+        write_ply(out, rec.cloud, comments=[f"source {Path(capture).name}", f"calibration_id {cid}"])
+    except OSError as exc:  # full disk, quota, the medium gone since the check
+        raise FileAccessError.from_os_error(exc, f"--out {out}") from exc
     t_write = (time.perf_counter() - t1) * 1e3
     timings = {"read": round(t_read, 2), **{k: round(v, 2) for k, v in rec.timings_ms.items()},
                "write": round(t_write, 2)}
