@@ -107,7 +107,6 @@ def _one(args: argparse.Namespace, capture: str, out: Path, params) -> None:
     from scanner.calib import load_calibration
     from scanner.capture import read_capture
     from scanner.errors import FileAccessError
-    from scanner.fsutil import check_writable_file
     from scanner.pointcloud import write_ply
     from scanner.reconstruct import reconstruct_capture
 
