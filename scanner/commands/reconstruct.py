@@ -4,7 +4,9 @@ Options: ``[--json] [--calibration FILE] [--params JSON]``.
 
 Reads a capture folder (docs/formats.md: the sequence comes from capture.json, never from a
 default), reconstructs it and writes a binary little-endian PLY (x, y, z float mm in the left
-camera frame, then confidence, intensity, pixel_0/pixel_1), atomically.  ``--json`` prints one
+camera frame, then confidence, intensity, pixel_0/pixel_1), atomically; ``--out x.pcd`` writes
+PCL's PCD (binary) with the same fields, ``--out x.mcap`` a ROS 2 MCAP file (PointCloud2 +
+CameraInfo, docs/formats.md).  ``--json`` prints one
 JSON object: ``points``, ``timings_ms``, ``stats``, ``out``.  Bad input ends with a one-line
 error naming the file or key and a non-zero exit; nothing is written then.
 
@@ -43,6 +45,9 @@ def _params(text: str | None):  # -> ReconstructParams | None
     return ReconstructParams.from_dict(d)
 
 
+_OUT_SUFFIXES = (".ply", ".pcd")
+
+
 def _outputs(args: argparse.Namespace) -> list[tuple[str, Path]]:
     """(capture folder, output .ply) pairs, validated before anything is read."""
     caps = list(args.capture)
@@ -54,8 +59,9 @@ def _outputs(args: argparse.Namespace) -> list[tuple[str, Path]]:
         out = Path(args.out)
         if out.is_dir():
             raise ParameterError(f"--out {out}: is a folder, expected a .ply file path")
-        if out.suffix.lower() != ".ply":
-            raise ParameterError(f"--out {out}: expected a .ply file name")
+        if out.suffix.lower() not in _OUT_SUFFIXES:
+            raise ParameterError(f"--out {out}: expected a file name ending in "
+                                 f"{', '.join(_OUT_SUFFIXES)}")
         return [(caps[0], out)]
     d = Path(args.out_dir)
     if d.exists() and not d.is_dir():
@@ -97,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
 def _one(args: argparse.Namespace, capture: str, out: Path, params) -> None:
     from scanner.calib import load_calibration
     from scanner.capture import read_capture
-    from scanner.pointcloud import write_ply
+    from scanner.pointcloud import write_cloud
     from scanner.reconstruct import reconstruct_capture
 
     t0 = time.perf_counter()
@@ -107,7 +113,12 @@ def _one(args: argparse.Namespace, capture: str, out: Path, params) -> None:
     rec = reconstruct_capture(cap, params)
     t1 = time.perf_counter()
     cid = cap.calibration.calibration_id if cap.calibration else ""
-    write_ply(out, rec.cloud, comments=[f"source {Path(capture).name}", f"calibration_id {cid}"])
+    if out.suffix.lower() == ".mcap":
+        from scanner.mcap_io import write_capture_mcap
+
+        write_capture_mcap(out, rec.cloud, cap, source=Path(capture).name)
+    else:
+        write_cloud(out, rec.cloud, comments=[f"source {Path(capture).name}", f"calibration_id {cid}"])
     t_write = (time.perf_counter() - t1) * 1e3
     timings = {"read": round(t_read, 2), **{k: round(v, 2) for k, v in rec.timings_ms.items()},
                "write": round(t_write, 2)}
@@ -125,7 +136,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("capture", nargs="+",
                    help="capture folder(s) (capture.json, calibration.yaml, left/, right/)")
     p.add_argument("--out", default=None,
-                   help="output .ply file for one capture (binary little-endian, mm, left camera frame)")
+                   help="output file for one capture: .ply (binary little-endian), .pcd (PCL binary) or "
+                        ".mcap (ROS 2 PointCloud2); mm, left camera frame")
     p.add_argument("--out-dir", default=None,
                    help="output folder for many captures: DIR/NAME.ply per capture folder NAME, "
                         "one process (kernels and per-rig set-up loaded once), progress on stderr")
