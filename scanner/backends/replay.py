@@ -1,5 +1,9 @@
 """``replay://CAPTURE_DIR[,CAPTURE_DIR...]?rate=HZ&loop=1``: recorded captures played back.
 
+A ``.mcap`` path (a ROS 2 MCAP recording with raw frames, scanner/mcap_io.py) stands for every
+scan in it; its sequence and calibration come from the file's attachments unless
+``sequence=FILE.json`` / ``calibration=FILE`` are given.
+
 Like librealsense's playback device: the capture folders (docs/formats.md) are read once at
 open and each :meth:`~scanner.device.Scanner.capture` returns the next one, paced at device
 speed (``rate`` = sensor frame rate in frames/s, default 120; a 14-frame capture then takes
@@ -36,24 +40,34 @@ class ReplayScanner(Scanner):
     backend = "replay"
 
     def __init__(self, url: str, folders: list[Path], *, rate_hz: float = 120.0, loop: bool = True,
-                 calibration: StereoCalibration | None = None, timeout_s: float = 5.0) -> None:
+                 calibration: StereoCalibration | None = None, timeout_s: float = 5.0,
+                 sequence: Sequence | None = None) -> None:
         super().__init__(url, timeout_s=timeout_s)
         if not folders:
             raise ParameterError(f"{url}: replay:// needs at least one capture folder")
         self.rate_hz = float(rate_hz)
         self.loop = bool(loop)
         self.captures: list[Capture] = []
+        sources: list[Path] = []
         for f in folders:
-            cap = read_capture(f, calibration=calibration)
-            for arr in (cap.left, cap.right):
-                arr.flags.writeable = False  # shared by every replayed scan: nobody may edit it
-            self.captures.append(cap)
+            if f.suffix.lower() == ".mcap":  # an MCAP recording with raw frames: every scan in it
+                from scanner.mcap_io import mcap_captures
+
+                caps = mcap_captures(f, calibration=calibration, sequence=sequence)
+            else:
+                caps = [read_capture(f, calibration=calibration)]
+            for cap in caps:
+                for arr in (cap.left, cap.right):
+                    arr.flags.writeable = False  # shared by every replayed scan: nobody may edit it
+                self.captures.append(cap)
+                sources.append(f)
         first = self.captures[0]
-        for f, cap in zip(folders[1:], self.captures[1:]):
+        for f, cap in zip(sources[1:], self.captures[1:]):
             if cap.image_size != first.image_size:
                 raise CaptureFormatError(f"{f}: image size {cap.image_size} differs from {folders[0]}'s "
                                          f"{first.image_size}")
         self.folders = folders
+        self._sources = sources
         self._index = 0
         self._next_start = 0.0
         self.played = 0
@@ -102,7 +116,7 @@ class ReplayScanner(Scanner):
         self.played += 1
         meta: dict[str, Any] = dict(src.metadata)
         period_us = 1e6 / self.rate_hz if self.rate_hz > 0 else 0.0
-        meta.update({"replay_source": str(self.folders[self._index - 1]), "replay_count": self.played,
+        meta.update({"replay_source": str(self._sources[self._index - 1]), "replay_count": self.played,
                      "device_timestamps_us": [t0_us + round(i * period_us) for i in range(n)]})
         return Capture(src.sequence, src.left, src.right, src.calibration, src.bit_depth, meta)
 
@@ -122,7 +136,7 @@ class ReplayScanner(Scanner):
 
 def open_replay_scanner(url: str, parsed: DeviceURL, **kwargs: Any) -> ReplayScanner:
     """Registry opener for ``replay://`` (see module docstring for the parameters)."""
-    parsed.check_keys({"rate", "loop", "calibration", "timeout"})
+    parsed.check_keys({"rate", "loop", "calibration", "timeout", "sequence"})
     folders = [Path(p) for p in parsed.location.split(",") if p.strip()]
     if not folders:
         raise ParameterError(f"{url}: name at least one capture folder: replay://DIR[,DIR...]")
@@ -132,4 +146,13 @@ def open_replay_scanner(url: str, parsed: DeviceURL, **kwargs: Any) -> ReplaySca
     calib = None
     if "calibration" in parsed.params:
         calib = load_calibration(parsed.params["calibration"])
-    return ReplayScanner(url, folders, rate_hz=rate, loop=loop, calibration=calib, **kwargs)
+    seq = None
+    if "sequence" in parsed.params:
+        import json
+
+        try:
+            seq = Sequence.from_dict(json.loads(Path(parsed.params["sequence"]).read_text()),
+                                     source=parsed.params["sequence"])
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CaptureFormatError(f"{url}: sequence={parsed.params['sequence']}: {exc}") from exc
+    return ReplayScanner(url, folders, rate_hz=rate, loop=loop, calibration=calib, sequence=seq, **kwargs)

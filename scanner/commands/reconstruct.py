@@ -45,7 +45,7 @@ def _params(text: str | None):  # -> ReconstructParams | None
     return ReconstructParams.from_dict(d)
 
 
-_OUT_SUFFIXES = (".ply", ".pcd")
+_OUT_SUFFIXES = (".ply", ".pcd", ".mcap")
 
 
 def _outputs(args: argparse.Namespace) -> list[tuple[str, Path]]:
