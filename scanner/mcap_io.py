@@ -167,6 +167,12 @@ class McapRecorder:
                                    json.dumps(sequence.to_dict()).encode())
         self._closed = False
 
+    def set_calibration(self, calib: Any) -> None:
+        """Known only now (a daemon reports it once the unit is open): attach it, add CameraInfo."""
+        if self.calibration is None and calib is not None:
+            self.calibration = calib
+            self._attach_calibration(calib)
+
     def _attach_calibration(self, calib: Any) -> None:
         from scanner.calib import save_calibration
 

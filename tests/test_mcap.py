@@ -152,3 +152,23 @@ def test_capture_mcap_and_errors(tmp_path):
         r.write_cloud(_cloud(), _header(1, 10))
     with pytest.raises(CaptureFormatError, match=r"sequence\.json"):
         mcap_captures(tmp_path / "nof.mcap")
+
+
+@pytest.mark.timeout(120)
+def test_record_format_mcap_from_a_daemon(make_daemon, tmp_path):
+    from scanner.cli import main
+    from tests.daemon_fakes import FakeDevice, marker_processor
+
+    d = make_daemon(FakeDevice(fps=600.0), processor=marker_processor(points=300), publish_raw=True)
+    out = tmp_path / "rec.mcap"
+    rc = main(["record", "--endpoint", d.control_endpoint, "--out", str(out), "--format", "mcap", "--frames",
+               "--scan", "--count", "3", "--json"])
+    assert rc == 0 and out.is_file() and not list(tmp_path.glob(".rec.mcap.*"))
+    rec = read_mcap(out)
+    assert [h["scan_id"] for h, _ in rec.clouds] == [1, 2, 3]
+    for h, c in rec.clouds:
+        assert len(c) == 300 and h["device_serial"] == "FAKE0001"
+        np.testing.assert_allclose(c.points, h["marker"], rtol=1e-6)  # the fake's marker value, mm
+    assert rec.events and all(e["schema"] == "sl-event" for e in rec.events)
+    assert len(rec.frames["left"]) >= 3 and len(rec.frames["left"]) == len(rec.frames["right"])
+    assert "calibration.yaml" in rec.attachments

@@ -3,6 +3,7 @@
 Each cloud becomes ``DIR/scan_<session>_<scan id>.ply`` plus ``.json`` holding the stream
 header (timestamps, calibration id, layout); ``DIR/events.jsonl`` collects the events.  Stops
 after ``--count`` clouds, ``--duration`` seconds or Ctrl-C; ``--scan`` asks for the scans too.
+``--format mcap`` writes one ROS 2 MCAP file instead (scanner/commands/record_mcap.py).
 """
 
 from __future__ import annotations
@@ -71,8 +72,14 @@ def run(args: argparse.Namespace) -> int:
         args.count = 1
     with ScannerClient(args.endpoint, args.stream, keys=keys) as c:
         try:
-            summary = record(c, Path(args.out), count=args.count, duration_s=args.duration,
-                             request=request, rate_hz=args.rate, quiet=args.json)
+            if args.format == "mcap":
+                from scanner.commands.record_mcap import record_mcap
+
+                summary = record_mcap(c, Path(args.out), count=args.count, duration_s=args.duration,
+                                      request=request, rate_hz=args.rate, quiet=args.json, frames=args.frames)
+            else:
+                summary = record(c, Path(args.out), count=args.count, duration_s=args.duration,
+                                 request=request, rate_hz=args.rate, quiet=args.json)
         except KeyboardInterrupt:
             summary = {"ok": True, "interrupted": True, "dropped": c.dropped}
     if args.json:
@@ -87,7 +94,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("record", help="save the daemon's cloud stream (PLY + header JSON per scan)")
     p.add_argument("--endpoint", default="tcp://127.0.0.1:5560", help="daemon control endpoint")
     p.add_argument("--stream", default=None, help="stream endpoint (default: asked from the daemon)")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, help="output folder (--format mcap: FILE.mcap or a folder)")
+    p.add_argument("--format", choices=("ply", "mcap"), default="ply",
+                   help="ply: PLY + header JSON per scan; mcap: one ROS 2 MCAP file (PointCloud2, "
+                        "CameraInfo, events; docs/formats.md)")
+    p.add_argument("--frames", action="store_true",
+                   help="--format mcap: also record raw frames as Images (the daemon must publish_raw)")
     p.add_argument("--count", type=int, default=None, help="stop after this many clouds")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--scan", action="store_true", help="request --count scans (default 1) from the daemon")
