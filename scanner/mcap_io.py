@@ -147,6 +147,9 @@ class McapRecorder:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", dir=self.path.parent)
+        from scanner.pointcloud import file_mode
+
+        os.fchmod(fd, file_mode())  # readable as any file the user writes, not mkstemp's 0o600
         self._fh = os.fdopen(fd, "wb")
         self._w = Writer(self._fh, compression=Compression.ZSTD if compress else Compression.NONE)
         self._w.start(profile="ros2", library="sl-scanner")

@@ -25,8 +25,17 @@ import numpy as np
 
 from scanner.errors import CaptureFormatError, ParameterError
 
-__all__ = ["CLOUD_SUFFIXES", "PointCloud", "read_cloud", "read_pcd", "read_ply", "write_cloud", "write_pcd",
-           "write_ply"]
+__all__ = [
+    "CLOUD_SUFFIXES",
+    "PointCloud",
+    "file_mode",
+    "read_cloud",
+    "read_pcd",
+    "read_ply",
+    "write_cloud",
+    "write_pcd",
+    "write_ply",
+]
 
 _PLY_TYPES = {
     np.dtype("float32"): "float", np.dtype("float64"): "double",
@@ -123,10 +132,18 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
+def file_mode() -> int:
+    """The mode a plain ``open()`` would give a new file (0o666 less the umask); mkstemp gives 0o600."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def _write_atomic(path: Path, head: bytes, rec: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
+        os.fchmod(fd, file_mode())
         with os.fdopen(fd, "wb") as fh:
             fh.write(head)
             fh.write(rec.tobytes())

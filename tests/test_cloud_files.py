@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -112,3 +113,12 @@ def test_errors_name_the_problem(tmp_path):
     (tmp_path / "n.pcd").write_text("hello\n")
     with pytest.raises(CaptureFormatError, match="DATA"):
         read_pcd(tmp_path / "n.pcd")
+
+
+def test_files_get_the_umask_mode_not_mkstemps(tmp_path):
+    old = os.umask(0o022)
+    try:
+        for suffix in (".ply", ".pcd"):
+            assert (write_cloud(tmp_path / f"m{suffix}", _cloud(3)).stat().st_mode & 0o777) == 0o644
+    finally:
+        os.umask(old)
