@@ -13,7 +13,8 @@ buffer.  :class:`UsbLink` models that and the other things the host meets on a n
 * ``timeout_split``: the chance that a read times out part-way through a transfer; pyusb then
   returns the partial count (the rest arrives with the next read), as libusb does;
 * ``speed`` (libusb speed code: 3 high speed / USB 2, 4 SuperSpeed / USB 3) and
-  ``bandwidth_Bps``: bytes per second the link carries (wall clock; 0 = unlimited);
+  ``bandwidth_Bps``: bytes per second the link carries while a read is posted (wall clock;
+  0 = unlimited; the copy into the host buffer, standing in for DMA, overlaps the wire time);
 * ``open_errno``: ``EACCES`` (no udev rule: the device node is root's) or ``EBUSY`` (another
   process claimed the interface) raised where libusb raises them;
 * ``configured``: the device's active configuration value (0 = unconfigured, as after plug-in);
@@ -24,7 +25,9 @@ from __future__ import annotations
 
 import collections
 import errno
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,9 +54,18 @@ class UsbLink:
     configured: int = 0
     seed: int = 0
     set_configuration_calls: int = 0
-    _packets: collections.deque[memoryview] = field(default_factory=collections.deque, repr=False)
+    #: device transfers queued on the endpoint (a ZLP is an empty entry); ``_pos``: bytes of the
+    #: front entry already delivered (always a whole number of packets)
+    _xfers: collections.deque[memoryview] = field(default_factory=collections.deque, repr=False)
+    _pos: int = field(default=0, repr=False)
     _t_free: float = field(default=0.0, repr=False)
     _rng: np.random.Generator | None = field(default=None, repr=False)
+    #: one bulk read at a time; flush() (STREAM_START/STOP, SET_CONFIGURATION) waits for it
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    #: bulk reads served (every call of read_into, whatever it returned)
+    reads: int = 0
+    #: optional hook called after each read with the running read count (tests)
+    on_read: Callable[[int], None] | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
@@ -69,27 +81,33 @@ class UsbLink:
     # -- packets -----------------------------------------------------------------------------
     @property
     def pending(self) -> int:
-        return len(self._packets)
+        """Packets queued on the endpoint (ZLPs included)."""
+        mp = self.max_packet
+        total = 0
+        for i, x in enumerate(self._xfers):
+            left = len(x) - (self._pos if i == 0 else 0)
+            total += -(-left // mp) if len(x) else 1
+        return total
 
     def load(self, transfer: bytes) -> None:
-        """Split one device transfer into packets (plus a ZLP when the firmware sends one)."""
-        mv = memoryview(transfer)
-        mp = self.max_packet
-        for off in range(0, len(mv), mp):
-            self._packets.append(mv[off : off + mp])
-        if self.zlp and len(mv) % mp == 0:
-            self._packets.append(memoryview(b""))
+        """Queue one device transfer: its packets, plus a ZLP when the firmware sends one."""
+        mv = memoryview(transfer).cast("B")
+        if len(mv):
+            self._xfers.append(mv)
+        if self.zlp and len(mv) % self.max_packet == 0:
+            self._xfers.append(memoryview(b""))
 
     def flush(self) -> None:
-        self._packets.clear()
+        with self._lock:
+            self._xfers.clear()
+            self._pos = 0
 
     def _wait_bandwidth(self, nbytes: int, deadline: float) -> bool:
         """Hold the caller until the link has carried ``nbytes``; False if past ``deadline``."""
         if self.bandwidth_Bps <= 0:
             return True
         now = time.monotonic()
-        start = max(now, self._t_free)
-        t_done = start + nbytes / self.bandwidth_Bps
+        t_done = max(now, self._t_free) + nbytes / self.bandwidth_Bps
         if t_done > deadline:
             return False
         self._t_free = t_done
@@ -97,17 +115,45 @@ class UsbLink:
             time.sleep(t_done - now)
         return True
 
-    def read_into(self, mv: memoryview, next_transfer, timeout_ms: int) -> int:
+    def _packets_by(self, deadline: float) -> int:
+        """Whole packets the link can still carry before ``deadline`` (unlimited: a large number)."""
+        if self.bandwidth_Bps <= 0:
+            return 1 << 30
+        start = max(time.monotonic(), self._t_free)
+        return max(0, int((deadline - start) * self.bandwidth_Bps / self.max_packet))
+
+    def _reserve(self, nbytes: int) -> float:
+        """Book the wire for ``nbytes`` now; the monotonic time they have arrived by."""
+        if self.bandwidth_Bps <= 0:
+            return 0.0
+        self._t_free = max(time.monotonic(), self._t_free) + nbytes / self.bandwidth_Bps
+        return self._t_free
+
+    def read_into(self, mv: memoryview, next_transfer: Callable[[int], bytes], timeout_ms: int) -> int:
         """Fill ``mv`` as one synchronous libusb bulk read would; ``next_transfer(ms)`` gets the
-        firmware's next transfer (raising USBTimeoutError when none comes in time)."""
+        firmware's next transfer (raising USBTimeoutError when none comes in time).
+
+        Packet by packet in effect: the read ends on a short packet, a ZLP, a full buffer, the
+        timeout (partial count) or a drawn mid-transfer timeout; a packet larger than the room
+        left raises EOVERFLOW.  Runs of full packets are copied (and paced) in one step."""
+        with self._lock:
+            try:
+                return self._read_into(mv, next_transfer, timeout_ms)
+            finally:
+                self.reads += 1
+                if self.on_read is not None:
+                    self.on_read(self.reads)
+
+    def _read_into(self, mv: memoryview, next_transfer: Callable[[int], bytes], timeout_ms: int) -> int:
         deadline = time.monotonic() + max(timeout_ms, 1) / 1e3
         cap = len(mv)
+        mp = self.max_packet
         n = 0
         split = self._rng is not None and self.timeout_split > 0 and self._rng.random() < self.timeout_split
         packets_this_read = 0
         split_at = 1 << 30
         while True:
-            if not self._packets:
+            if not self._xfers:
                 left_ms = int((deadline - time.monotonic()) * 1e3)
                 try:
                     t = next_transfer(max(left_ms, 1))
@@ -119,24 +165,52 @@ class UsbLink:
                 if split:
                     assert self._rng is not None
                     # time out after a random number of the transfer's packets
-                    split_at = int(self._rng.integers(1, max(2, len(self._packets))))
-            pkt = self._packets[0]
-            if len(pkt) > cap - n:
+                    split_at = int(self._rng.integers(1, max(2, self.pending)))
+            cur = self._xfers[0]
+            left = len(cur) - self._pos
+            # a run of full packets, as far as the buffer, the drawn split and the link allow
+            k = min(left // mp, (cap - n) // mp, self._packets_by(deadline))
+            if split:
+                k = min(k, max(1, split_at - packets_this_read))
+            if k > 0:
+                nb = k * mp
+                t_done = self._reserve(nb)
+                mv[n : n + nb] = cur[self._pos : self._pos + nb]  # the DMA, during the wire time
+                self._advance(nb)
+                wait = t_done - time.monotonic()
+                if wait > 200e-6:
+                    time.sleep(wait)
+                n += nb
+                packets_this_read += k
                 if n == cap:
                     return n  # buffer full: the transfer completes
+                if split and packets_this_read >= split_at:
+                    return n  # timed out part-way: the rest comes with the next read
+                continue
+            # one packet: a short one, a ZLP, one that does not fit, or the link is out of time
+            plen = min(mp, left)
+            if plen > cap - n:
+                if n == cap:
+                    return n
                 raise usb.core.USBError("Overflow", errno=errno.EOVERFLOW)
-            if not self._wait_bandwidth(len(pkt), deadline):
+            if not self._wait_bandwidth(plen, deadline):
                 if n:
                     return n
                 raise usb.core.USBTimeoutError("Operation timed out", errno=errno.ETIMEDOUT)
-            self._packets.popleft()
-            mv[n : n + len(pkt)] = pkt
-            n += len(pkt)
+            mv[n : n + plen] = cur[self._pos : self._pos + plen]
+            self._advance(plen)
+            n += plen
             packets_this_read += 1
-            if len(pkt) < self.max_packet or n == cap:
+            if plen < mp or n == cap:
                 return n  # short packet / ZLP / full buffer end the transfer
             if split and packets_this_read >= split_at:
-                return n  # timed out part-way: the rest comes with the next read
+                return n
+
+    def _advance(self, nbytes: int) -> None:
+        self._pos += nbytes
+        if self._pos >= len(self._xfers[0]):
+            self._xfers.popleft()
+            self._pos = 0
 
 
 def usb3_link(**kw: object) -> UsbLink:
