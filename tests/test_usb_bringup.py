@@ -60,7 +60,9 @@ def test_no_zlp_whole_packet_transfers_reassemble(units, max_packet) -> None:
     s, _ = _open(units, link=link, chunk_size=WHOLE_PACKETS_CHUNK)
     with s:
         _assert_clean_scan(s)
-        assert len(s.board._buf) % max_packet == 0
+        # the reader thread's ring buffers, which the scan's reads went into
+        assert s.board.read_size % max_packet == 0
+        assert s.board.last_reader is not None and s.board.last_reader.buffer_size == s.board.read_size
         assert s.board.max_packet == max_packet
 
 

@@ -60,6 +60,7 @@ from scanner.usb.bulk import (
     stream_bytes_per_s,
 )
 from scanner.usb.pairing import PairRecord, pairing_offset
+from scanner.usb.reader import BulkReader, ReadResult
 
 __all__ = [
     "FrameAssembler",
@@ -77,6 +78,12 @@ __all__ = [
 log = logging.getLogger("scanner.usb")
 
 CAMERAS = ("left", "right")
+
+#: read buffers in the reader thread's ring (each holds the longest transfer: ~263 KB); 16
+#: buffers are ~4.2 MB, 3 camera frames of 1280x800 RAW10 - slack for a consumer that lags
+READER_BUFFERS = 16
+#: timeout of each read on the reader thread (s): how soon a stop takes effect
+READER_POLL_S = 0.02
 
 
 @dataclass
@@ -213,10 +220,14 @@ class SensorBoard(StereoCamera):
         self.counters: collections.Counter[str] = collections.Counter()
         self._open_device()
         self.max_packet = self._bulk_max_packet()
-        #: read buffer: whole packets, room for the longest transfer (docs/protocol.md)
-        self._buf = array.array("B", bytes(read_buffer_size(self.max_packet)))
+        #: bytes per read buffer: whole packets, room for the longest transfer (docs/protocol.md)
+        self.read_size = read_buffer_size(self.max_packet)
         self.stream = BulkStream()
         self._ready: collections.deque[bytes] = collections.deque()
+        #: the reader thread of the current stream (started by the first read_transfer)
+        self._reader: BulkReader | None = None
+        #: the reader of the last stream, stopped (its ``stats``: reads, bytes, ring_full)
+        self.last_reader: BulkReader | None = None
         #: libusb speed code of the link (3 USB 2 high speed, 4 USB 3 SuperSpeed; None unknown)
         self.link_speed: int | None = getattr(dev, "speed", None)
         self.identity = self._identify()
@@ -305,62 +316,113 @@ class SensorBoard(StereoCamera):
         self.ctrl_out(U.Req.STREAM_START)
 
     def stream_stop(self) -> None:
+        self._stop_reader()  # no read in flight while the board flushes its FIFO
         self.ctrl_out(U.Req.STREAM_STOP)
         self._reset_stream()
 
     def _reset_stream(self) -> None:
+        self._stop_reader()
         self.stream.reset()
         self._ready.clear()
+
+    def _stop_reader(self) -> None:
+        reader, self._reader = self._reader, None
+        if reader is not None:
+            reader.stop()
+            self.last_reader = reader
+
+    def _ensure_reader(self) -> BulkReader:
+        """The reader thread, started on first use and again after it stopped on an error (so
+        each later call meets the device's state anew, as a synchronous read would)."""
+        r = self._reader
+        if r is not None and (r.alive or r.pending()):
+            return r
+        if r is not None:
+            self._stop_reader()
+        import usb.core
+
+        def read(buf: array.array, timeout_ms: int) -> int:
+            return int(self.dev.read(U.BULK_IN, buf, timeout=timeout_ms))
+
+        def recover(exc: BaseException) -> bool:
+            if isinstance(exc, usb.core.USBError) and exc.errno == errno.EPIPE:
+                self.dev.clear_halt(U.BULK_IN)  # a stall: clear it and read on
+                return True
+            return False
+
+        self._reader = BulkReader(
+            read,
+            buffer_size=self.read_size,
+            buffers=READER_BUFFERS,
+            poll_s=READER_POLL_S,
+            is_timeout=lambda e: isinstance(e, usb.core.USBTimeoutError),
+            recover=recover,
+            recover_what="clear_halt",
+            name=f"usb-reader-{self.identity.serial}",
+        ).start()
+        return self._reader
 
     def read_transfer(self, timeout_s: float) -> bytes | None:
         """The next whole device transfer (header + chunk), or None when none completed within
         ``timeout_s``.
 
-        Reads go into a buffer of whole packets and through :class:`BulkStream`, so a read that
-        holds part of a transfer (a timeout mid-transfer) or several (no ZLP) loses nothing.  A
-        stall is cleared and counted; a vanished board raises DeviceDisconnectedError.
+        A reader thread (:class:`~scanner.usb.reader.BulkReader`) keeps a read in flight into
+        a ring of whole-packet buffers while the caller works; this thread cuts the bytes into
+        transfers with :class:`BulkStream`, so a read that holds part of a transfer (a timeout
+        mid-transfer) or several (no ZLP) loses nothing.  A stall is cleared (by the reader) and
+        counted here; a vanished board raises DeviceDisconnectedError; errors arrive in stream
+        order, after the bytes read before them.
         """
-        import usb.core
-
         self._check_open()
         if self._ready:
             return self._ready.popleft()
+        reader = self._ensure_reader()
         deadline = time.monotonic() + timeout_s
         while True:
-            left = deadline - time.monotonic()
-            try:
-                n = self.dev.read(U.BULK_IN, self._buf, timeout=max(1, int(left * 1e3)))
-            except usb.core.USBTimeoutError:
+            res = reader.get(deadline - time.monotonic())
+            while res is None and reader.overrunning():
+                res = reader.get(READER_POLL_S)  # a read blocked past its timeout: wait, as before
+            if res is None:
                 self.counters["usb_timeouts"] += 1
                 return None
-            except usb.core.USBError as exc:
-                if exc.errno == errno.EPIPE:
-                    self.counters["usb_stalls"] += 1
-                    self.stream.reset()  # a transfer cut by the stall is gone
-                    try:
-                        self.dev.clear_halt(U.BULK_IN)
-                    except Exception as exc2:
-                        raise self._translate(exc2, "clear_halt") from exc2
-                    return None
-                if exc.errno == errno.EOVERFLOW:
-                    self.counters["usb_overflows"] += 1
-                    self.stream.reset()
-                    raise ProtocolError(
-                        f"{self.name}: bulk read overflowed its {len(self._buf)}-byte buffer "
-                        f"({self.max_packet}-byte packets): the board sent a transfer longer than "
-                        f"docs/protocol.md allows ({MAX_TRANSFER} bytes); update its firmware",
-                        code="framing",
-                    ) from exc
-                raise self._translate(exc, "bulk read") from exc
-            except Exception as exc:
-                raise self._translate(exc, "bulk read") from exc
-            self._ready.extend(self.stream.feed(memoryview(self._buf)[:n]))
+            if res.error is not None:
+                self._read_failed(res)
+                return None
+            try:
+                assert res.view is not None
+                self._ready.extend(self.stream.feed(res.view))
+            finally:
+                reader.release(res)
             if self._ready:
                 return self._ready.popleft()
             if time.monotonic() >= deadline:
                 if self.stream.buffered:
                     self.counters["usb_partial_reads"] += 1
                 return None
+
+    def _read_failed(self, res: ReadResult) -> None:
+        """Count and raise what a failed read means (returns only for a cleared stall)."""
+        import usb.core
+
+        exc = res.error if res.cause is None else res.cause
+        if isinstance(exc, usb.core.USBError) and exc.errno == errno.EPIPE:
+            self.counters["usb_stalls"] += 1
+            self.stream.reset()  # a transfer cut by the stall is gone
+            if res.cause is not None:  # clearing the halt failed
+                assert res.error is not None
+                raise self._translate(res.error, res.what) from res.error
+            return
+        assert exc is not None
+        if isinstance(exc, usb.core.USBError) and exc.errno == errno.EOVERFLOW:
+            self.counters["usb_overflows"] += 1
+            self.stream.reset()
+            raise ProtocolError(
+                f"{self.name}: bulk read overflowed its {self.read_size}-byte buffer "
+                f"({self.max_packet}-byte packets): the board sent a transfer longer than "
+                f"docs/protocol.md allows ({MAX_TRANSFER} bytes); update its firmware",
+                code="framing",
+            ) from exc
+        raise self._translate(exc, "bulk read") from exc
 
     def eeprom_read(self, offset: int, length: int) -> bytes:
         size = self.identity.eeprom_size
@@ -418,6 +480,7 @@ class SensorBoard(StereoCamera):
             raise CalibrationError("EEPROM read-back differs from what was written")
 
     def _close(self) -> None:
+        self._stop_reader()  # joined before the interface goes
         try:
             import usb.util
 
