@@ -1,18 +1,21 @@
 """USB bulk throughput of the driver through the packetizing fake (hil_sim.usblink).
 
-    PYTHONPATH=. /work/main/.venv/bin/python bench/bench_usb.py [--frames 480] [--no-zlp]
+    PYTHONPATH=. /work/main/.venv/bin/python bench/bench_usb.py [--frames 480] [--no-zlp] [--repeat 3]
 
 What is timed: the host side of a scan's frame collection - ``SensorBoard.read_transfer``
-(pyusb reads into a whole-packet buffer, :class:`scanner.usb.bulk.BulkStream` reassembly) and
-``FrameAssembler.feed`` (header checks, chunk reassembly, payload CRC-32, RAW10 unpacking) -
-for 1280 x 800 RAW10 frames from two cameras, through a ``UsbLink`` that packetizes by
-``wMaxPacketSize`` and, with ``--link usb3``, limits the link to ~400 MB/s of bulk data.  The
-firmware side replays one pre-packed frame (fresh headers and counters per frame), so rendering
-is not timed.  Target: 2 x 120 fps RAW10 = 307.2 MB/s of payload (plus 48-byte headers).
+(pyusb reads on the reader thread into a ring of whole-packet buffers,
+:class:`scanner.usb.bulk.BulkStream` reassembly) and ``FrameAssembler.feed`` (header checks,
+chunk reassembly, payload CRC-32, RAW10 unpacking) - for 1280 x 800 RAW10 frames from two
+cameras, through a ``UsbLink`` that packetizes by ``wMaxPacketSize``, once limited to ~400 MB/s
+of bulk data (USB 3 link model) and once uncapped.  Each is run with the reader thread and with
+the driver's former path (one synchronous read at a time in the consuming thread).  The
+firmware side replays one prebuilt frame (headers rewritten per frame), so neither rendering
+nor packing is timed.  Target: 2 x 120 fps RAW10 = 307.2 MB/s of payload (plus 48-byte headers).
 
-The fake's link runs on the host's wall clock in the same thread as the driver (one synchronous
-read in flight, as pyusb allows); a real host controller keeps filling its buffers while Python
-works, so this is the driver's ceiling on this machine, not a measurement of USB hardware.
+"gap between reads": time with no read posted between consecutive reads (what a real link idles,
+besides the wake-up inside each read).  The fake's link only moves data while a read is posted,
+so the thread's wake-up latency after each read is idle link time, as with one URB in flight on
+real hardware; the machine is shared - the load average is printed.
 """
 
 from __future__ import annotations
@@ -33,70 +36,147 @@ W, H = 1280, 800
 
 
 def _replayer(frames: int):
+    """The firmware side at no host cost to speak of: one frame's transfers, prebuilt once in
+    their own buffers; per camera frame only the 48-byte headers are rewritten in place (the
+    link has handed each buffer on before it is reused)."""
     rng = np.random.default_rng(0)
     payload = U.pack_raw10(rng.integers(0, 1024, (H, W), dtype=np.uint16)).tobytes()
     pcrc = crc32(payload)
-    state = {"i": 0}
-    chunks = [(off, payload[off : off + U.MAX_CHUNK]) for off in range(0, len(payload), U.MAX_CHUNK)]
-    queue: list[bytes] = []
+    bufs = [
+        (off, bytearray(U.HEADER_SIZE) + payload[off : off + U.MAX_CHUNK])
+        for off in range(0, len(payload), U.MAX_CHUNK)
+    ]
+    state = {"i": 0, "k": len(bufs)}
 
-    def read_transfer(timeout_ms: int) -> bytes:
-        if not queue:
+    def read_transfer(timeout_ms: int) -> bytearray:
+        if state["k"] == len(bufs):
             i = state["i"]
             if i >= frames:
                 import usb.core
 
                 raise usb.core.USBTimeoutError("Operation timed out")
-            state["i"] += 1
+            state["i"], state["k"] = i + 1, 0
             cam, counter = i % 2, i // 2
-            for off, ch in chunks:
-                hdr = U.FrameHeader(
-                    cam, counter, counter % 20, counter * 8333, W, H, 10, len(payload), pcrc, off, len(ch)
-                )
-                queue.append(hdr.pack() + ch)
-        return queue.pop(0)
+            for off, b in bufs:
+                b[: U.HEADER_SIZE] = U.FrameHeader(
+                    cam, counter, counter % 20, counter * 8333, W, H, 10, len(payload), pcrc, off,
+                    len(b) - U.HEADER_SIZE,
+                ).pack()
+        k = state["k"]
+        state["k"] = k + 1
+        return bufs[k][1]
 
     return read_transfer, len(payload)
 
 
-def run(frames: int, link: UsbLink, label: str) -> None:
+def _sync_reader(board: SensorBoard):
+    """The driver's read path before the reader thread: one synchronous pyusb read at a time,
+    in the consuming thread, into one whole-packet buffer (error handling left out)."""
+    import array
+
+    import usb.core
+
+    buf = array.array("B", bytes(board.read_size))
+    ready: list[bytes] = []
+
+    def read_transfer(timeout_s: float) -> bytes | None:
+        deadline = time.monotonic() + timeout_s
+        while not ready:
+            left = deadline - time.monotonic()
+            try:
+                n = board.dev.read(U.BULK_IN, buf, timeout=max(1, int(left * 1e3)))
+            except usb.core.USBTimeoutError:
+                return None
+            ready.extend(board.stream.feed(memoryview(buf)[:n]))
+        return ready.pop(0)
+
+    return read_transfer
+
+
+def _time_reads(board: SensorBoard) -> list[tuple[float, float]]:
+    """Record (call, return) times of every pyusb read the driver makes."""
+    spans: list[tuple[float, float]] = []
+    inner = board.dev.read
+
+    def timed(*a, **kw):
+        t0 = time.perf_counter()
+        try:
+            return inner(*a, **kw)
+        finally:
+            spans.append((t0, time.perf_counter()))
+
+    board.dev.read = timed
+    return spans
+
+
+def _gaps(spans: list[tuple[float, float]]) -> str:
+    """Time with no read in flight between consecutive reads (us): what a real link would idle."""
+    g = np.diff(np.array(spans).ravel())[1::2] * 1e6 if len(spans) > 1 else np.zeros(1)
+    return (
+        f"gap between reads median {np.median(g):.0f} us, p99 {np.percentile(g, 99):.0f} us, "
+        f"max {g.max():.0f} us"
+    )
+
+
+def run(frames: int, link: UsbLink, label: str, *, threaded: bool = True) -> float:
     unit = make_usb_unit("BENCH01", link=link, image_size=(W, H))
     try:
         board = SensorBoard(find_boards(unit.backend, "BENCH01")[0])
         unit.board.read_transfer, fbytes = _replayer(frames)
+        read_transfer = board.read_transfer if threaded else _sync_reader(board)
+        spans = _time_reads(board)
         asm = FrameAssembler()
         got = 0
         t0 = time.perf_counter()
         while True:
-            t = board.read_transfer(0.2)
+            t = read_transfer(0.2)
             if t is None:
                 break
             if asm.feed(t) is not None:
                 got += 1
         dt = time.perf_counter() - t0
+        board.stream_stop()  # joins the reader thread
+        ring = dict(board.last_reader.stats) if board.last_reader is not None else {}
         board.close()
     finally:
         unit.close()
     mbps = got * fbytes / dt / 1e6
     print(
-        f"{label:34s} {got}/{frames} frames in {dt:.3f} s: {mbps:6.1f} MB/s payload = "
-        f"{got / dt / 2:6.1f} fps per camera (target 120 fps, 307.2 MB/s); counters {dict(asm.counters)}"
+        f"{label:44s} {got}/{frames} frames in {dt:.3f} s: {mbps:6.1f} MB/s payload = "
+        f"{got / dt / 2:6.1f} fps per camera; {_gaps(spans)}"
+        + (f"; ring full {ring.get('ring_full', 0)}x" if threaded else "")
+        + (f"; counters {dict(asm.counters)}" if asm.counters else "")
     )
+    return mbps
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=480, help="camera frames (both cameras together)")
     ap.add_argument("--no-zlp", action="store_true", help="firmware without zero-length packets")
+    ap.add_argument("--repeat", type=int, default=1, help="runs of each mode (best and all printed)")
     a = ap.parse_args()
     zlp = not a.no_zlp
     print(
         f"1280x800 RAW10, {a.frames} frames, warm (numba kernels compiled by a first run), "
-        f"ZLP {'on' if zlp else 'off'}, loadavg {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs (shared)"
+        f"ZLP {'on' if zlp else 'off'}, loadavg {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs (shared); "
+        "target 2 x 120 fps = 307.2 MB/s payload"
     )
     run(16, UsbLink(zlp=zlp), "warm-up")
-    run(a.frames, usb3_link(zlp=zlp), "USB 3 link (~400 MB/s cap)")
-    run(a.frames, UsbLink(speed=4, zlp=zlp), "USB 3 packets, no bandwidth cap")
+    modes = [
+        ("USB 3 link (~400 MB/s), synchronous read", usb3_link, False),
+        ("USB 3 link (~400 MB/s), reader thread", usb3_link, True),
+        ("USB 3 packets, no cap, synchronous read", lambda **kw: UsbLink(speed=4, **kw), False),
+        ("USB 3 packets, no cap, reader thread", lambda **kw: UsbLink(speed=4, **kw), True),
+    ]
+    best: dict[str, list[float]] = {}
+    for _ in range(a.repeat):
+        for label, mk, threaded in modes:
+            best.setdefault(label, []).append(run(a.frames, mk(zlp=zlp), label, threaded=threaded))
+    if a.repeat > 1:
+        for label, v in best.items():
+            print(f"{label:44s} best {max(v):6.1f} MB/s of {', '.join(f'{x:.0f}' for x in v)}")
+    print(f"loadavg after {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":
