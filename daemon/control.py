@@ -20,7 +20,7 @@ __all__ = ["COMMANDS", "PARAMS", "ControlError", "Request", "error_response", "o
 
 #: commands the daemon answers (docs/stream.md describes each)
 COMMANDS = ("status", "scan", "stop", "get_calibration", "set_params", "get_params", "shutdown",
-            "selftest", "ping")
+            "selftest", "ping", "device_status")
 
 #: settable parameters: name -> (type, low, high, unit)
 PARAMS: dict[str, tuple[type, float, float, str]] = {
@@ -28,6 +28,7 @@ PARAMS: dict[str, tuple[type, float, float, str]] = {
     "capture_timeout_s": (float, 0.05, 120.0, "s"),
     "publish_raw": (bool, 0, 1, ""),
     "backoff_max_s": (float, 0.01, 600.0, "s"),
+    "preview_frame": (int, 0, 255, ""),
 }
 
 
@@ -126,6 +127,8 @@ def validate_params(args: dict[str, Any]) -> dict[str, Any]:
             if not isinstance(v, bool):
                 raise ParameterError(f"{k} must be true or false, not {v!r}"[:200])
             out[k] = v
+        elif typ is int:
+            out[k] = int(get_number(args, k, 0, lo, hi, unit, integer=True))
         else:
             out[k] = float(get_number(args, k, 0, lo, hi, unit and f" {unit}"))
     return out

@@ -63,7 +63,7 @@ class ControlAPI:
             "shutdown": self.cmd_shutdown}
         #: commands answered later: name -> handler(request, envelope) -> DEFERRED
         self.deferred_commands: dict[str, Callable[[Request, list[bytes]], Any]] = {
-            "selftest": self.cmd_selftest}
+            "selftest": self.cmd_selftest, "device_status": self.cmd_device_status}
         missing = set(COMMANDS) ^ (set(self.commands) | set(self.deferred_commands))
         if missing:
             raise RuntimeError(f"control commands without a handler or not known: {sorted(missing)}")
@@ -237,4 +237,24 @@ class ControlAPI:
             self.deferred.put((env, body))
 
         self._d.capture.submit(lambda scanner: hook(scanner, args), done)
+        return DEFERRED
+
+    def cmd_device_status(self, req: Request, env: list[bytes]) -> Any:
+        """The open device's health figures (``Scanner.status()``: temperature, laser, interlock,
+        counters; backend-specific keys), read on the capture thread between scans."""
+        _no_args(req.args, "device_status")
+        if self._d.device.scanner is None:
+            raise ScannerError("device not connected", code="not_connected")
+
+        def done(res: Any, exc: BaseException | None) -> None:
+            if exc is None:
+                body = ok_response(req.id, res)
+            elif isinstance(exc, ScannerError):
+                body = error_response(req.id, exc.code, exc.message)
+            else:
+                log.error("device_status raised", exc_info=exc)
+                body = error_response(req.id, "internal", f"{type(exc).__name__}: {exc}")
+            self.deferred.put((env, body))
+
+        self._d.capture.submit(lambda scanner: scanner.status(), done)
         return DEFERRED

@@ -16,17 +16,20 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from daemon.preview import preview_images
 from daemon.runtime import Runtime
 from scanner.capture import Capture
 from scanner.errors import ScannerError
 from scanner.pointcloud import PointCloud
-from scanner.stream import encode_cloud, now_us
+from scanner.stream import TOPIC_PREVIEW, encode_cloud, encode_preview, now_us
 
 __all__ = ["Captured", "Processing", "Processor", "default_processor"]
 
 log = logging.getLogger("scanner.daemon")
 
-#: ``processor(scanner, capture) -> PointCloud`` or ``(PointCloud, info dict)``
+#: ``processor(scanner, capture) -> PointCloud`` or ``(PointCloud, info dict)``; the info's
+#: ``"reconstruction"`` (a scanner.reconstruct.Reconstruction) feeds the ``preview`` topic and
+#: is not put in the stream header
 Processor = Callable[[Any, Capture], Any]
 
 
@@ -35,7 +38,8 @@ def default_processor(scanner: Any, capture: Capture) -> tuple[PointCloud, dict[
     calib = capture.calibration or scanner.calibration
     rec = scanner.reconstructor(calib, capture.sequence, capture.bit_depth).reconstruct(
         capture.left, capture.right)
-    info: dict[str, Any] = {"timings_ms": {k: round(float(v), 3) for k, v in rec.timings_ms.items()}}
+    info: dict[str, Any] = {"timings_ms": {k: round(float(v), 3) for k, v in rec.timings_ms.items()},
+                            "reconstruction": rec}
     stats = getattr(rec, "stats", None)
     if isinstance(stats, dict):
         info["stats"] = {k: v for k, v in stats.items() if isinstance(v, (int, float, str, bool))}
@@ -100,7 +104,7 @@ class Processing:
         """Make, encode and publish one cloud; any failure becomes a ``scan_failed`` event."""
         t0 = time.perf_counter()
         try:
-            cloud, frames, pms = self._encode(item, t0)
+            cloud, frames, pms, rec = self._encode(item, t0)
         except Exception as exc:
             self._rt.counters.scans_failed += 1
             code = exc.code if isinstance(exc, ScannerError) else "internal"
@@ -112,11 +116,27 @@ class Processing:
                            message=str(exc)[:500], stage="processing")
             return
         self._publish(item, cloud, frames, pms)
+        self._preview(item, rec)
 
-    def _encode(self, item: Captured, t0: float) -> tuple[PointCloud, list[Any], float]:
-        """(cloud, stream frames, processing ms since ``t0`` = ``time.perf_counter()``)."""
+    def _preview(self, item: Captured, rec: Any) -> None:
+        """Publish the scan's preview images while someone subscribes to them (daemon.preview)."""
+        pub = self._rt.publisher
+        if pub is None or not pub.wants(TOPIC_PREVIEW):
+            return
+        try:
+            images, meta = preview_images(item.capture, rec, int(self._rt.params["preview_frame"]))
+            meta.update({"session": self._rt.session, "scan_id": item.scan_id, "request": item.request})
+            pub.send(encode_preview(images, meta))
+        except Exception:  # a preview must never cost a scan
+            log.exception("scan %d: cannot make its preview", item.scan_id)
+
+    def _encode(self, item: Captured, t0: float) -> tuple[PointCloud, list[Any], float, Any]:
+        """(cloud, stream frames, processing ms since ``t0`` = ``time.perf_counter()``,
+        the processor's Reconstruction or None)."""
         out = self.processor(item.scanner, item.capture)
         cloud, info = out if isinstance(out, tuple) else (out, {})
+        info = dict(info)
+        rec = info.pop("reconstruction", None)
         if not isinstance(cloud, PointCloud):
             raise ScannerError(f"processor returned {type(cloud).__name__}, not a PointCloud",
                                code="internal")
@@ -125,7 +145,7 @@ class Processing:
         meta["processing_ms"] = round(pms, 3)
         meta["capture_ms"] = round(item.capture_ms, 3)
         meta.update({k: v for k, v in info.items() if k not in meta})
-        return cloud, encode_cloud(cloud, meta), pms
+        return cloud, encode_cloud(cloud, meta), pms, rec
 
     def _publish(self, item: Captured, cloud: PointCloud, frames: list[Any], pms: float) -> None:
         rt = self._rt

@@ -58,6 +58,9 @@ class Publisher:
         self._thread: threading.Thread | None = None
         self.messages = 0
         self.subscriptions = 0
+        #: topic prefixes someone subscribes to (XPUB reports an unsubscription only when the
+        #: last subscriber of a prefix leaves, closed connections included)
+        self._wanted: set[bytes] = set()
         self.errors = 0
 
     # -- producers -----------------------------------------------------------------------------
@@ -89,6 +92,10 @@ class Publisher:
             if not self._stop.is_set():
                 log.error("cannot queue a stream message: %s", exc)
             return False
+
+    def wants(self, topic: bytes) -> bool:
+        """True while at least one subscriber's prefix matches ``topic`` (e.g. ``b"preview"``)."""
+        return any(topic.startswith(t) for t in tuple(self._wanted))
 
     def event(self, event_type: str, **data: Any) -> bool:
         """Publish an event (topic ``event``)."""
@@ -126,7 +133,10 @@ class Publisher:
         if not msg or msg[0] not in (0, 1):
             return
         topic = msg[1:]
+        if msg[0] == 0:
+            self._wanted.discard(topic)
         if msg[0] == 1:
+            self._wanted.add(topic)
             self.subscriptions += 1
             log.debug("subscription to %r", topic)
             # answer so the new subscriber knows its subscription is active; only subscribers

@@ -86,7 +86,8 @@ class Runtime:
         self.counters = Counters()
         self.params: dict[str, Any] = {
             "rate_hz": config.rate_hz, "capture_timeout_s": config.capture_timeout_s,
-            "publish_raw": config.publish_raw, "backoff_max_s": config.backoff_max_s}
+            "publish_raw": config.publish_raw, "backoff_max_s": config.backoff_max_s,
+            "preview_frame": 0}
         self.shutdown = threading.Event()
         self.wake = threading.Event()
         self.publisher: Publisher | None = None

@@ -20,7 +20,7 @@ __all__ = ["COMMAND_MODULES", "main"]
 #: command modules, in the order ``scanner --help`` lists them
 COMMAND_MODULES = (
     "demo", "patterns", "sim", "reconstruct", "devices", "scan", "calibrate", "calibration",
-    "daemon", "keys", "record", "selftest", "doctor",
+    "daemon", "keys", "record", "selftest", "doctor", "viewer",
 )
 
 

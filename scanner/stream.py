@@ -14,6 +14,10 @@ docs/stream.md defines every frame byte for byte.  Summary:
 * **frames** message (optional raw frames), topic ``b"frames"``: frame 0 topic, frame 1 JSON
   header (schema ``sl-frames`` version 1), frame 2 left stack, frame 3 right stack, each
   uint16 little-endian (frames, height, width).
+* **preview** message, topic ``b"preview"``: frame 0 topic, frame 1 JSON header (schema
+  ``sl-preview`` version 1) listing named 2-D images (``images``: name, dtype, shape, frame),
+  then one frame per image: reduced-resolution camera frames and decode maps of one scan,
+  published only while someone subscribes to ``preview`` (the bring-up viewer).
 
 Decoding validates everything (schema, version, sizes, dtypes, frame count) and raises
 :class:`~scanner.errors.ProtocolError` naming what was wrong; it never returns half a cloud.
@@ -38,28 +42,37 @@ __all__ = [
     "EVENT_SCHEMA",
     "FRAMES_SCHEMA",
     "MAX_HEADER_BYTES",
+    "PREVIEW_SCHEMA",
     "STREAM_VERSION",
     "TOPIC_CLOUD",
     "TOPIC_EVENT",
     "TOPIC_FRAMES",
+    "TOPIC_PREVIEW",
     "CloudMessage",
     "FramesMessage",
+    "PreviewMessage",
     "decode_cloud",
     "decode_event",
     "decode_frames",
     "decode_message",
+    "decode_preview",
     "encode_cloud",
     "encode_event",
     "encode_frames",
+    "encode_preview",
     "now_us",
 ]
 
 TOPIC_CLOUD = b"cloud"
 TOPIC_EVENT = b"event"
 TOPIC_FRAMES = b"frames"
+TOPIC_PREVIEW = b"preview"
 CLOUD_SCHEMA = "sl-cloud"
 EVENT_SCHEMA = "sl-event"
 FRAMES_SCHEMA = "sl-frames"
+PREVIEW_SCHEMA = "sl-preview"
+#: at most this many images in one preview message
+MAX_PREVIEW_IMAGES = 32
 STREAM_VERSION = 1
 #: a header larger than this is refused by decoders (bytes)
 MAX_HEADER_BYTES = 1 << 20
@@ -285,9 +298,69 @@ def decode_frames(frames: list[Any]) -> FramesMessage:
     return FramesMessage(h, out[0], out[1])
 
 
+@dataclass
+class PreviewMessage:
+    """Preview images of one scan: header and name -> 2-D array (views of the frames)."""
+
+    header: dict[str, Any]
+    images: dict[str, np.ndarray]
+
+
+def encode_preview(images: dict[str, np.ndarray], meta: dict[str, Any]) -> list[Any]:
+    """The frames of one preview message: ``[b"preview", header, image...]``.
+
+    ``images``: name -> 2-D array (any wire dtype; e.g. uint16 raw camera values, float32
+    maps with NaN where undefined, uint8 flags); ``meta``: the scan keys and what the images
+    are (``stride``, ``frame_index`` ...), copied into the header.
+    """
+    if len(images) > MAX_PREVIEW_IMAGES:
+        raise ProtocolError(f"{len(images)} preview images, at most {MAX_PREVIEW_IMAGES}")
+    arrays, descr = [], []
+    for i, (name, img) in enumerate(images.items()):
+        a = _wire_array(name, img)
+        if a.ndim != 2:
+            raise ProtocolError(f"preview image {name!r} must be 2-D, not {a.shape}")
+        descr.append({"name": name, "dtype": a.dtype.str, "shape": [int(a.shape[0]), int(a.shape[1])],
+                      "frame": 2 + i})
+        arrays.append(a)
+    header = dict(meta)
+    header.update({"schema": PREVIEW_SCHEMA, "version": STREAM_VERSION, "images": descr})
+    header.setdefault("published_us", now_us())
+    return [TOPIC_PREVIEW, _json(header), *arrays]
+
+
+def decode_preview(frames: list[Any]) -> PreviewMessage:
+    """Decode a preview message; sizes and dtypes are checked against the header."""
+    _topic(frames, TOPIC_PREVIEW)
+    if len(frames) < 2:
+        raise ProtocolError(f"preview message has {len(frames)} frames, at least 2 expected")
+    h = _header(frames[1], PREVIEW_SCHEMA)
+    descr = h.get("images")
+    if not isinstance(descr, list) or len(descr) > MAX_PREVIEW_IMAGES:
+        raise ProtocolError(f"preview header 'images' must list at most {MAX_PREVIEW_IMAGES} images")
+    if len(frames) != 2 + len(descr):
+        raise ProtocolError(f"preview message has {len(frames)} frames, header describes {2 + len(descr)}")
+    images: dict[str, np.ndarray] = {}
+    for i, d in enumerate(descr):
+        try:
+            name, dt = str(d["name"]), d["dtype"]
+            shape = (int(d["shape"][0]), int(d["shape"][1]))
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise ProtocolError(f"preview image {i} is not described by name, dtype, shape ({exc})") from exc
+        if dt not in WIRE_DTYPES or min(shape) < 0 or name in images:
+            raise ProtocolError(f"preview image {name!r}: bad or repeated description {d!r}"[:200])
+        buf = _buffer(frames[2 + i])
+        want = shape[0] * shape[1] * np.dtype(dt).itemsize
+        if buf.nbytes != want:
+            raise ProtocolError(f"preview image {name!r} holds {buf.nbytes} bytes, expected {want}")
+        images[name] = np.frombuffer(buf, dtype=dt).reshape(shape)
+    return PreviewMessage(h, images)
+
+
 def decode_message(frames: list[Any]) -> tuple[str, Any]:
-    """Decode any stream message: ``("cloud", CloudMessage)``, ``("event", dict)`` or
-    ``("frames", FramesMessage)``; unknown topics raise ProtocolError."""
+    """Decode any stream message: ``("cloud", CloudMessage)``, ``("event", dict)``,
+    ``("frames", FramesMessage)`` or ``("preview", PreviewMessage)``; unknown topics raise
+    ProtocolError."""
     if not frames:
         raise ProtocolError("empty message")
     topic = bytes(_buffer(frames[0]))
@@ -297,4 +370,6 @@ def decode_message(frames: list[Any]) -> tuple[str, Any]:
         return "event", decode_event(frames)
     if topic == TOPIC_FRAMES:
         return "frames", decode_frames(frames)
+    if topic == TOPIC_PREVIEW:
+        return "preview", decode_preview(frames)
     raise ProtocolError(f"unknown stream topic {topic[:32]!r}")

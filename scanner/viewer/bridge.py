@@ -1,0 +1,197 @@
+"""The viewer's side of the daemon: stream subscription, status polling and control requests.
+
+Everything goes through the daemon's documented endpoints (:class:`scanner.client.ScannerClient`,
+docs/stream.md); nothing here touches a device.  Each thread has its own client (clients are
+not thread-safe).  What arrives is handed to ``sink(kind, payload)`` (payload: JSON text or a
+binary packet, :mod:`scanner.viewer.packets`), which must not block (the server queues it per
+browser, dropping the oldest).  The SUB socket's receive queue is bounded (ScannerClient: 8
+messages) and the daemon's XPUB drops at its high-water mark, so a slow viewer loses previews
+and clouds but never slows the daemon.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from scanner.client import ClientKeys, ScannerClient
+from scanner.errors import ParameterError, ProtocolError, ScannerError
+from scanner.stream import CloudMessage, PreviewMessage, decode_message
+from scanner.viewer.packets import cloud_packet, json_text, preview_packet
+
+__all__ = ["PAGE_COMMANDS", "Bridge"]
+
+log = logging.getLogger("scanner.viewer")
+
+#: control commands the page may send (``shutdown`` is the daemon operator's, not a page's)
+PAGE_COMMANDS = frozenset({"ping", "status", "scan", "stop", "get_calibration", "get_params",
+                           "set_params", "selftest", "device_status"})
+
+Sink = Callable[[str, "str | bytes"], None]
+
+
+def _error(exc: BaseException) -> dict[str, Any]:
+    if isinstance(exc, ScannerError):
+        return {"code": exc.code, "message": exc.message}
+    return {"code": "internal", "message": f"{type(exc).__name__}: {exc}"}
+
+
+class Bridge:
+    """Feeds ``sink`` from the daemon at ``control`` (stream endpoint asked from it if None).
+
+    ``status_period_s``: how often ``status`` is polled (s); ``health_period_s``: how often the
+    device's own figures (``device_status``, answered between scans) are asked for (s).
+    """
+
+    def __init__(self, control: str, stream: str | None, sink: Sink, *, keys: ClientKeys | None = None,
+                 status_period_s: float = 0.5, health_period_s: float = 2.0) -> None:
+        self.control = control
+        self.stream = stream
+        self.keys = keys
+        self.sink = sink
+        self.status_period_s = status_period_s
+        self.health_period_s = health_period_s
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._local = threading.local()
+        self._clients: list[ScannerClient] = []
+        self._lock = threading.Lock()
+        #: counts of what came from the stream, and scan ids missing between clouds
+        self.received: dict[str, int] = {"cloud": 0, "preview": 0, "event": 0}
+        self.dropped = 0
+        self._last_scan: dict[str, int] = {}
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def start(self) -> Bridge:
+        for name, fn in (("stream", self._stream_loop), ("status", self._status_loop),
+                         ("health", self._health_loop)):
+            t = threading.Thread(target=fn, name=f"viewer-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        with self._lock:
+            for c in self._clients:
+                c.close()
+            self._clients.clear()
+
+    def _new_client(self, timeout_s: float = 5.0) -> ScannerClient:
+        c = ScannerClient(self.control, self.stream, keys=self.keys, timeout_s=timeout_s)
+        with self._lock:
+            self._clients.append(c)
+        return c
+
+    def client(self) -> ScannerClient:
+        """This thread's control client (made on first use)."""
+        c = getattr(self._local, "client", None)
+        if c is None:
+            c = self._local.client = self._new_client()
+        return c
+
+    # -- page requests (run on the server's worker threads) ---------------------------------------
+    def request(self, cmd: str, args: dict[str, Any]) -> dict[str, Any]:
+        """``{"ok": True, "result"}`` or ``{"ok": False, "error": {code, message}}``: the daemon's words."""
+        if cmd not in PAGE_COMMANDS:
+            return {"ok": False, "error": {"code": "bad_request",
+                                           "message": f"the viewer does not forward {cmd[:40]!r}"}}
+        try:
+            timeout = 600.0 if cmd == "selftest" else 30.0 if cmd == "device_status" else None
+            return {"ok": True, "result": self.client().request(cmd, args, timeout_s=timeout)}
+        except Exception as exc:
+            return {"ok": False, "error": _error(exc)}
+
+    def record(self, folder: str, count: int, scan: bool) -> dict[str, Any]:
+        """Save ``count`` clouds to ``folder`` (``scanner record``'s layout), asking for them if ``scan``."""
+        from scanner.commands.record import record
+
+        try:
+            if not folder or not isinstance(folder, str):
+                raise ParameterError("record needs a folder")
+            if not isinstance(count, int) or isinstance(count, bool) or not 1 <= count <= 10000:
+                raise ParameterError(f"record count = {count!r} is outside [1, 10000]")
+            res = record(self.client(), Path(folder).expanduser(), count=count, duration_s=None,
+                         request="count" if scan else None, quiet=True)
+            return {"ok": True, "result": res}
+        except Exception as exc:
+            return {"ok": False, "error": _error(exc)}
+
+    # -- the stream -----------------------------------------------------------------------------
+    def _stream_loop(self) -> None:
+        client = self._new_client()
+        while not self._stop.is_set():
+            try:
+                sub = client.subscribe(events=True, preview=True, ready_timeout_s=3.0)
+            except Exception as exc:
+                self.sink("link", json_text({"type": "link", "ok": False, "where": "stream",
+                                             "error": _error(exc)}))
+                self._stop.wait(1.0)
+                continue
+            self.sink("link", json_text({"type": "link", "ok": True, "where": "stream"}))
+            try:
+                self._pump(sub.sock, sub.pending)
+            finally:
+                sub.close()
+
+    def _pump(self, sock: Any, pending: Any) -> None:
+        while not self._stop.is_set():
+            if pending:
+                raw = pending.popleft()
+            elif sock.poll(250):
+                raw = sock.recv_multipart(copy=False)
+            else:
+                continue
+            try:
+                kind, msg = decode_message(raw)
+                self._forward(kind, msg)
+            except ProtocolError as exc:
+                log.warning("skipping an undecodable stream message: %s", exc)
+            except Exception:
+                log.exception("cannot forward a stream message")
+
+    def _forward(self, kind: str, msg: Any) -> None:
+        if kind == "cloud" and isinstance(msg, CloudMessage):
+            self.received["cloud"] += 1
+            session = str(msg.header.get("session", ""))
+            last = self._last_scan.get(session)
+            if last is not None and msg.scan_id > last + 1:
+                self.dropped += msg.scan_id - last - 1
+            self._last_scan[session] = max(msg.scan_id, last or 0)
+            self.sink("cloud", cloud_packet(msg))
+        elif kind == "preview" and isinstance(msg, PreviewMessage):
+            self.received["preview"] += 1
+            self.sink("preview", preview_packet(msg))
+        elif kind == "event" and msg.get("type") != "hello":
+            self.received["event"] += 1
+            self.sink("event", json_text({"type": "event", "event": msg}))
+
+    # -- polling --------------------------------------------------------------------------------
+    def _status_loop(self) -> None:
+        client = self._new_client(timeout_s=3.0)
+        while not self._stop.is_set():
+            try:
+                st = client.status()
+                self.sink("status", json_text({"type": "status", "status": st, "viewer": {
+                    "received": dict(self.received), "dropped": self.dropped}}))
+            except Exception as exc:
+                self.sink("link", json_text({"type": "link", "ok": False, "where": "control",
+                                             "error": _error(exc)}))
+            self._stop.wait(self.status_period_s)
+
+    def _health_loop(self) -> None:
+        client = self._new_client(timeout_s=30.0)
+        while not self._stop.is_set():
+            try:
+                h = client.request("device_status")
+                self.sink("health", json_text({"type": "health", "ok": True, "health": h,
+                                               "time": time.time()}))
+            except Exception as exc:
+                self.sink("health", json_text({"type": "health", "ok": False, "error": _error(exc)}))
+            self._stop.wait(self.health_period_s)

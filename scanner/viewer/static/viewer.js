@@ -1,0 +1,409 @@
+// scanner viewer page: one WebSocket to the viewer server (packets: scanner/viewer/packets.py).
+// No external code: 2-D canvases for images, a small WebGL point renderer for the cloud.
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+// state the page keeps (also read by the browser tests)
+const viewer = window.viewer = {
+  clouds: 0, previews: 0, statuses: 0, events: [], replies: [], lastCloud: null,
+  lastPreview: null, lastError: "", connected: false,
+};
+
+// ---------------------------------------------------------------------------------------------
+// colour maps
+function turbo(x) {  // Google's Turbo, polynomial fit; x in [0, 1] -> [r, g, b] 0..255
+  x = Math.min(1, Math.max(0, x));
+  const r = 0.13572138 + x * (4.61539260 + x * (-42.66032258 + x * (132.13108234 + x * (-152.94239396 + x * 59.28637943))));
+  const g = 0.09140261 + x * (2.19418839 + x * (4.84296658 + x * (-14.18503333 + x * (4.27729857 + x * 2.82956604))));
+  const b = 0.10667330 + x * (12.64194608 + x * (-60.58204836 + x * (110.36276771 + x * (-89.90310912 + x * 27.34824973))));
+  return [255 * Math.min(1, Math.max(0, r)), 255 * Math.min(1, Math.max(0, g)), 255 * Math.min(1, Math.max(0, b))];
+}
+const TURBO = []; for (let i = 0; i < 256; i++) TURBO.push(turbo(i / 255));
+
+function drawScale() {
+  const c = $("colour-scale"), g = c.getContext("2d"), im = g.createImageData(256, 12);
+  for (let y = 0; y < 12; y++) for (let x = 0; x < 256; x++) {
+    const k = 4 * (y * 256 + x), t = TURBO[x];
+    im.data[k] = t[0]; im.data[k + 1] = t[1]; im.data[k + 2] = t[2]; im.data[k + 3] = 255;
+  }
+  g.putImageData(im, 0, 0);
+}
+
+// ---------------------------------------------------------------------------------------------
+// packets
+function parsePacket(buf) {
+  const dv = new DataView(buf), n = dv.getUint32(0, true);
+  const head = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, n)));
+  const base = 4 + n + ((4 - ((4 + n) % 4)) % 4);
+  const arrays = {};
+  for (const a of head.arrays) {
+    const off = base + a.offset;
+    if (a.dtype === "<f4") arrays[a.name] = new Float32Array(buf, off, a.nbytes / 4);
+    else if (a.dtype === "<u2") arrays[a.name] = new Uint16Array(buf, off, a.nbytes / 2);
+    else arrays[a.name] = new Uint8Array(buf, off, a.nbytes);
+    arrays[a.name].shape = a.shape;
+  }
+  return [head, arrays];
+}
+
+// ---------------------------------------------------------------------------------------------
+// cameras and maps
+function fitCanvas(c, w, h) { if (c.width !== w || c.height !== h) { c.width = w; c.height = h; } }
+
+function drawCamera(canvas, img, full, overlay) {
+  const [h, w] = img.shape; fitCanvas(canvas, w, h);
+  const g = canvas.getContext("2d"), im = g.createImageData(w, h), d = im.data;
+  const under = 0.02 * full, scale = 255 / full;
+  let sat = 0, low = 0;
+  for (let i = 0; i < w * h; i++) {
+    const v = img[i], k = 4 * i, grey = Math.min(255, v * scale);
+    if (overlay && v >= full) { d[k] = 255; d[k + 1] = 0; d[k + 2] = 0; sat++; }
+    else if (overlay && v <= under) { d[k] = 0; d[k + 1] = 60; d[k + 2] = 255; low++; }
+    else { d[k] = grey; d[k + 1] = grey; d[k + 2] = grey; if (v >= full) sat++; else if (v <= under) low++; }
+    d[k + 3] = 255;
+  }
+  g.putImageData(im, 0, 0);
+  return [sat / (w * h), low / (w * h)];
+}
+
+function drawHistogram(left, right, full) {
+  const c = $("histogram"), g = c.getContext("2d"), bins = 128;
+  g.fillStyle = "#000"; g.fillRect(0, 0, c.width, c.height);
+  const draw = (img, colour, x0, wid) => {
+    const hist = new Float64Array(bins);
+    for (let i = 0; i < img.length; i++) hist[Math.min(bins - 1, Math.floor(img[i] / (full + 1) * bins))]++;
+    let mx = 1; for (const v of hist) mx = Math.max(mx, v);
+    g.fillStyle = colour;
+    for (let b = 0; b < bins; b++) {
+      const hgt = Math.log1p(hist[b]) / Math.log1p(mx) * (c.height - 12);
+      g.fillRect(x0 + b * wid / bins, c.height - hgt, Math.max(1, wid / bins - 0.5), hgt);
+    }
+    g.fillStyle = "#999"; g.font = "10px sans-serif";
+    g.fillText("0", x0, 10); g.fillText(String(full), x0 + wid - 28, 10);
+  };
+  draw(left, "#8fb3ff", 0, c.width / 2 - 4); draw(right, "#ffb38f", c.width / 2 + 4, c.width / 2 - 4);
+}
+
+function range(a) {  // 1st..99th percentile of the finite values (on a sample)
+  const s = []; const step = Math.max(1, Math.floor(a.length / 20000));
+  for (let i = 0; i < a.length; i += step) if (Number.isFinite(a[i])) s.push(a[i]);
+  if (!s.length) return [0, 1];
+  s.sort((x, y) => x - y);
+  const lo = s[Math.floor(0.01 * (s.length - 1))], hi = s[Math.floor(0.99 * (s.length - 1))];
+  return [lo, hi > lo ? hi : lo + 1];
+}
+
+function drawMap(name, img, lo, hi, unit) {
+  const c = $("map-" + name), [h, w] = img.shape; fitCanvas(c, w, h);
+  const g = c.getContext("2d"), im = g.createImageData(w, h), d = im.data;
+  for (let i = 0; i < w * h; i++) {
+    const v = img[i], k = 4 * i;
+    if (!Number.isFinite(v)) { d[k] = d[k + 1] = d[k + 2] = 40; }
+    else { const t = TURBO[Math.max(0, Math.min(255, Math.round((v - lo) / (hi - lo) * 255)))];
+      d[k] = t[0]; d[k + 1] = t[1]; d[k + 2] = t[2]; }
+    d[k + 3] = 255;
+  }
+  g.putImageData(im, 0, 0);
+  $("cap-" + name).textContent = `${$("cap-" + name).dataset.label || name}: ${lo.toFixed(2)} .. ${hi.toFixed(2)} ${unit}`;
+}
+
+function drawFlags(img) {
+  const c = $("map-flags"), [h, w] = img.shape; fitCanvas(c, w, h);
+  const g = c.getContext("2d"), im = g.createImageData(w, h), d = im.data;
+  let valid = 0;
+  for (let i = 0; i < w * h; i++) {
+    const f = img[i], k = 4 * i;
+    // 0 valid (white), 1 shadow (dark grey), 2 low modulation (blue), 4 saturated (red)
+    const col = f === 0 ? [235, 235, 235] : (f & 4) ? [220, 40, 40] : (f & 2) ? [40, 80, 200] : [50, 50, 50];
+    if (f === 0) valid++;
+    d[k] = col[0]; d[k + 1] = col[1]; d[k + 2] = col[2]; d[k + 3] = 255;
+  }
+  g.putImageData(im, 0, 0);
+  $("cap-flags").textContent = `valid ${(100 * valid / (w * h)).toFixed(1)} % (white); shadow grey, low modulation blue, saturated red`;
+}
+
+function onPreview(head, a) {
+  viewer.previews++; viewer.lastPreview = head;
+  const full = (1 << head.bit_depth) - 1, overlay = $("overlay").checked;
+  const [sl, ll] = drawCamera($("cam-left"), a.left, full, overlay);
+  const [sr, lr] = drawCamera($("cam-right"), a.right, full, overlay);
+  drawHistogram(a.left, a.right, full);
+  $("cam-info").textContent = `scan ${head.scan_id}, frame ${head.frame_index} of ${head.frames}, ` +
+    `${head.image_width}x${head.image_height} shown 1:${head.stride}, ${head.bit_depth} bit; ` +
+    `saturated L ${(100 * sl).toFixed(2)} % R ${(100 * sr).toFixed(2)} %, ` +
+    `under-exposed L ${(100 * ll).toFixed(2)} % R ${(100 * lr).toFixed(2)} %`;
+  if (a.modulation) { const [lo, hi] = range(a.modulation); drawMap("modulation", a.modulation, 0, hi, "DN"); }
+  if (a.wrapped) drawMap("wrapped", a.wrapped, 0, 2 * Math.PI, "rad");
+  if (a.phase) { const [lo, hi] = range(a.phase); drawMap("phase", a.phase, lo, hi, "rad"); }
+  if (a.flags) drawFlags(a.flags);
+  if (a.depth) { const [lo, hi] = range(a.depth); drawMap("depth", a.depth, lo, hi, "mm"); }
+}
+
+// ---------------------------------------------------------------------------------------------
+// the cloud: WebGL points, orbit camera
+const GL = (() => {
+  const canvas = $("cloud");
+  const gl = canvas.getContext("webgl", { preserveDrawingBuffer: true, antialias: false });
+  if (!gl) { $("cloud-info").textContent = "WebGL is not available in this browser"; return null; }
+  const vs = `attribute vec3 p; attribute float v; uniform mat4 m; uniform float ps; varying float vv;
+    void main() { gl_Position = m * vec4(p, 1.0); gl_PointSize = ps; vv = v; }`;
+  const fs = `precision mediump float; varying float vv; uniform sampler2D lut;
+    void main() { gl_FragColor = vec4(texture2D(lut, vec2(clamp(vv, 0.0, 1.0), 0.5)).rgb, 1.0); }`;
+  const sh = (type, src) => { const s = gl.createShader(type); gl.shaderSource(s, src); gl.compileShader(s);
+    if (!gl.getShaderParameter(s, gl.COMPILE_STATUS)) throw new Error(gl.getShaderInfoLog(s)); return s; };
+  const prog = gl.createProgram();
+  gl.attachShader(prog, sh(gl.VERTEX_SHADER, vs)); gl.attachShader(prog, sh(gl.FRAGMENT_SHADER, fs));
+  gl.linkProgram(prog); gl.useProgram(prog);
+  const lut = new Uint8Array(256 * 4);
+  for (let i = 0; i < 256; i++) { lut[4 * i] = TURBO[i][0]; lut[4 * i + 1] = TURBO[i][1]; lut[4 * i + 2] = TURBO[i][2]; lut[4 * i + 3] = 255; }
+  const tex = gl.createTexture(); gl.bindTexture(gl.TEXTURE_2D, tex);
+  gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA, 256, 1, 0, gl.RGBA, gl.UNSIGNED_BYTE, lut);
+  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
+  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
+  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
+  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
+  return { gl, canvas, prog, pbuf: gl.createBuffer(), vbuf: gl.createBuffer(), n: 0,
+    locP: gl.getAttribLocation(prog, "p"), locV: gl.getAttribLocation(prog, "v"),
+    locM: gl.getUniformLocation(prog, "m"), locPs: gl.getUniformLocation(prog, "ps") };
+})();
+
+const view = { yaw: 0, pitch: 0, dist: 500, centre: [0, 0, 400], radius: 100, points: null, conf: null };
+
+function resetView() {
+  view.yaw = 0; view.pitch = 0; view.dist = view.radius * 2.6; render();
+}
+
+function mat4mul(a, b) { const o = new Float32Array(16);
+  for (let c = 0; c < 4; c++) for (let r = 0; r < 4; r++) {
+    let s = 0; for (let k = 0; k < 4; k++) s += a[k * 4 + r] * b[c * 4 + k]; o[c * 4 + r] = s; }
+  return o; }
+
+function matrix() {
+  const aspect = GL.canvas.width / GL.canvas.height, f = 1 / Math.tan(Math.PI / 8);
+  const near = Math.max(1, view.dist - 4 * view.radius), far = view.dist + 4 * view.radius;
+  const P = new Float32Array([f / aspect, 0, 0, 0, 0, f, 0, 0, 0, 0, (far + near) / (near - far), -1,
+    0, 0, 2 * far * near / (near - far), 0]);
+  // eye on a sphere round the centre; yaw/pitch 0 = looking along +z like the left camera
+  const cy = Math.cos(view.yaw), sy = Math.sin(view.yaw), cp = Math.cos(view.pitch), sp = Math.sin(view.pitch);
+  const fwd = [sy * cp, sp, cy * cp];  // from eye to centre, optical frame (x right, y down, z forward)
+  const eye = [view.centre[0] - fwd[0] * view.dist, view.centre[1] - fwd[1] * view.dist, view.centre[2] - fwd[2] * view.dist];
+  const up = [0, -1, 0];
+  const z = [-fwd[0], -fwd[1], -fwd[2]];
+  let x = [up[1] * z[2] - up[2] * z[1], up[2] * z[0] - up[0] * z[2], up[0] * z[1] - up[1] * z[0]];
+  const xl = Math.hypot(...x) || 1; x = x.map((v) => v / xl);
+  const y = [z[1] * x[2] - z[2] * x[1], z[2] * x[0] - z[0] * x[2], z[0] * x[1] - z[1] * x[0]];
+  const dot = (a, b) => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+  const V = new Float32Array([x[0], y[0], z[0], 0, x[1], y[1], z[1], 0, x[2], y[2], z[2], 0,
+    -dot(x, eye), -dot(y, eye), -dot(z, eye), 1]);
+  return mat4mul(P, V);
+}
+
+function colourValues() {
+  const pts = view.points, n = pts.length / 3, v = new Float32Array(n);
+  if ($("colour-by").value === "confidence" && view.conf) { v.set(view.conf); return v; }
+  const z = new Float32Array(n); for (let i = 0; i < n; i++) z[i] = pts[3 * i + 2];
+  z.shape = [n]; const [lo, hi] = range(z);
+  for (let i = 0; i < n; i++) v[i] = (z[i] - lo) / (hi - lo);
+  view.depthRange = [lo, hi];
+  return v;
+}
+
+function uploadColours() {
+  if (!GL || !view.points) return;
+  const gl = GL.gl; gl.bindBuffer(gl.ARRAY_BUFFER, GL.vbuf); gl.bufferData(gl.ARRAY_BUFFER, colourValues(), gl.STATIC_DRAW);
+}
+
+function render() {
+  if (!GL) return;
+  const gl = GL.gl;
+  gl.viewport(0, 0, GL.canvas.width, GL.canvas.height);
+  gl.clearColor(0.05, 0.05, 0.07, 1); gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
+  if (!GL.n) return;
+  gl.enable(gl.DEPTH_TEST);
+  gl.useProgram(GL.prog);
+  gl.bindBuffer(gl.ARRAY_BUFFER, GL.pbuf); gl.enableVertexAttribArray(GL.locP);
+  gl.vertexAttribPointer(GL.locP, 3, gl.FLOAT, false, 0, 0);
+  gl.bindBuffer(gl.ARRAY_BUFFER, GL.vbuf); gl.enableVertexAttribArray(GL.locV);
+  gl.vertexAttribPointer(GL.locV, 1, gl.FLOAT, false, 0, 0);
+  gl.uniformMatrix4fv(GL.locM, false, matrix()); gl.uniform1f(GL.locPs, 2.0);
+  gl.drawArrays(gl.POINTS, 0, GL.n);
+}
+
+function onCloud(head, a) {
+  viewer.clouds++;
+  const t0 = performance.now();
+  const first = !view.points;
+  view.points = a.points; view.conf = a.confidence || null;
+  const n = a.points.length / 3;
+  if (n > 0 && GL) {
+    let c = [0, 0, 0]; const s = Math.max(1, Math.floor(n / 5000)); let m = 0;
+    for (let i = 0; i < n; i += s) { c[0] += a.points[3 * i]; c[1] += a.points[3 * i + 1]; c[2] += a.points[3 * i + 2]; m++; }
+    c = c.map((v) => v / m);
+    let r = 0; for (let i = 0; i < n; i += s) r = Math.max(r, Math.hypot(a.points[3 * i] - c[0], a.points[3 * i + 1] - c[1], a.points[3 * i + 2] - c[2]));
+    view.centre = c; view.radius = Math.max(r, 1);
+    const gl = GL.gl; gl.bindBuffer(gl.ARRAY_BUFFER, GL.pbuf); gl.bufferData(gl.ARRAY_BUFFER, a.points, gl.STATIC_DRAW);
+    uploadColours();
+    if (first) resetView();
+  }
+  if (GL) GL.n = n;
+  render();
+  const drawnAt = Date.now();
+  viewer.lastCloud = { scan_id: head.scan_id, points_total: head.points_total, points_shown: n,
+    published_us: head.published_us, drawn_ms: drawnAt, draw_ms: performance.now() - t0 };
+  const tm = head.timings_ms || {};
+  const dz = view.depthRange ? `, depth ${view.depthRange[0].toFixed(1)}..${view.depthRange[1].toFixed(1)} mm` : "";
+  $("cloud-info").textContent = `scan ${head.scan_id}: ${head.points_total.toLocaleString()} points` +
+    (head.decimation > 1 ? ` (every ${head.decimation}th drawn)` : "") +
+    `; capture ${(head.capture_ms || 0).toFixed(0)} ms, processing ${(head.processing_ms || 0).toFixed(0)} ms` +
+    (tm.decode !== undefined ? ` (decode ${tm.decode.toFixed(0)}, match ${(tm.match || 0).toFixed(0)})` : "") +
+    `; drops ${viewer.dropped || 0}${dz}`;
+}
+
+if (GL) {
+  let drag = null;
+  GL.canvas.addEventListener("mousedown", (e) => { drag = [e.clientX, e.clientY]; });
+  window.addEventListener("mouseup", () => { drag = null; });
+  window.addEventListener("mousemove", (e) => {
+    if (!drag) return;
+    view.yaw += (e.clientX - drag[0]) * 0.01; view.pitch = Math.max(-1.5, Math.min(1.5, view.pitch - (e.clientY - drag[1]) * 0.01));
+    drag = [e.clientX, e.clientY]; render();
+  });
+  GL.canvas.addEventListener("wheel", (e) => { e.preventDefault(); view.dist *= Math.exp(e.deltaY * 0.001); render(); }, { passive: false });
+}
+
+// ---------------------------------------------------------------------------------------------
+// device panel
+function row(k, v) { return `<tr><td>${k}</td><td>${v}</td></tr>`; }
+function esc(s) { return String(s).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c])); }
+let health = null, lastStatus = null;
+
+function showDevice() {
+  const st = lastStatus; if (!st) return;
+  const d = st.device || {}, c = st.counters || {}, lat = c.latency_ms || {};
+  const h = health || {}, pj = h.projector || {}, bd = h.board || {};
+  let fps = "-";
+  if (viewer.cloudTimes && viewer.cloudTimes.length > 1) {
+    const t = viewer.cloudTimes; fps = ((t.length - 1) / ((t[t.length - 1] - t[0]) / 1000)).toFixed(2) + " clouds/s";
+  }
+  $("device-table").innerHTML = [
+    row("state", `<b id="dev-state">${esc(st.state)}</b> for ${st.state_for_s.toFixed(1)} s`),
+    row("device", `${esc(d.url)} (${esc(d.backend || "")}) ${d.connected ? '<span class="good">connected</span>' : '<span class="bad">not connected</span>'}`),
+    row("serial / firmware", `<span id="dev-serial">${esc(d.serial || "-")}</span> / ${esc(d.firmware || "-")}`),
+    row("calibration id", esc(st.calibration_id || "none")),
+    row("temperature", pj.temperature_c !== undefined ? `${pj.temperature_c} &deg;C` : "-"),
+    row("laser", pj.laser_current_ma !== undefined ? `${pj.laser_current_ma} mA, ${pj.laser_on ? "on" : "off"}${pj.laser_enabled ? " (enabled)" : ""}` : "-"),
+    row("interlock", pj.interlock_closed === undefined ? "-" : pj.interlock_closed ? '<span class="good">closed</span>' : '<span class="bad">open</span>'),
+    row("cloud rate (viewer)", fps),
+    row("scans", `requested ${c.scans_requested}, published ${c.scans_published}, failed ${c.scans_failed}, missed ticks ${c.ticks_missed}`),
+    row("faults / recoveries", `<span id="dev-faults">${c.faults}</span> / <span id="dev-recoveries">${c.recoveries}</span>`),
+    row("last fault", st.last_fault ? esc(`[${st.last_fault.code}] ${st.last_fault.message}`) : "none"),
+    row("daemon latency", lat.n ? `p50 ${lat.p50} ms, p95 ${lat.p95} ms (n ${lat.n})` : "-"),
+    row("board", bd.frames_sent !== undefined ? `frames sent ${bd.frames_sent}, dropped ${bd.frames_dropped}` : "-"),
+    row("params", esc(JSON.stringify(st.params))),
+  ].join("");
+}
+
+function logEvent(ev) {
+  viewer.events.push(ev);
+  if (ev.type === "timing") return;  // one per cloud: shown in the cloud panel instead
+  const li = document.createElement("li");
+  li.className = ev.type;
+  const t = new Date(ev.time_us / 1000).toISOString().slice(11, 23);
+  const rest = Object.entries(ev).filter(([k]) => !["schema", "version", "type", "time_us", "session"].includes(k))
+    .map(([k, v]) => `${k}=${typeof v === "object" ? JSON.stringify(v) : v}`).join(" ");
+  li.textContent = `${t} ${ev.type} ${rest}`;
+  const log = $("event-log"); log.insertBefore(li, log.firstChild);
+  while (log.children.length > 200) log.removeChild(log.lastChild);
+}
+
+// ---------------------------------------------------------------------------------------------
+// controls
+let ws = null, nextRid = 1;
+const pending = new Map();
+
+function send(msg, onReply) {
+  const rid = nextRid++; msg.rid = rid; if (onReply) pending.set(rid, onReply);
+  if (ws && ws.readyState === 1) ws.send(JSON.stringify(msg));
+  return rid;
+}
+function request(cmd, args, onOk) {
+  $("error").textContent = "";
+  send({ op: "request", cmd, args: args || {} }, (r) => {
+    if (r.ok) { $("reply").textContent = `${cmd}: ${JSON.stringify(r.result).slice(0, 300)}`; if (onOk) onOk(r.result); }
+    else showError(cmd, r.error);
+  });
+}
+function showError(what, err) {
+  viewer.lastError = `${what}: [${err.code}] ${err.message}`;
+  $("error").textContent = viewer.lastError;
+}
+function parseValue(s) {
+  if (s === "true") return true; if (s === "false") return false;
+  const n = Number(s); return s.trim() !== "" && Number.isFinite(n) ? n : s;
+}
+
+$("scan-once").onclick = () => request("scan", { count: 1 });
+$("scan-continuous").onclick = () => request("scan", { continuous: true, rate_hz: Number($("rate").value) });
+$("stop").onclick = () => request("stop");
+$("set-param").onclick = () => request("set_params", { [$("param-name").value]: parseValue($("param-value").value) });
+$("set-rate").onclick = () => request("set_params", { rate_hz: Number($("rate").value) });
+$("set-frame").onclick = () => request("set_params", { preview_frame: Number($("preview-frame").value) });
+$("colour-by").onchange = () => { uploadColours(); render(); };
+$("reset-view").onclick = resetView;
+$("overlay").onchange = () => {};
+$("record").onclick = () => {
+  $("error").textContent = "";
+  $("reply").textContent = "recording...";
+  send({ op: "record", folder: $("record-folder").value, count: Number($("record-count").value), scan: true }, (r) => {
+    if (r.ok) $("reply").textContent = `recorded ${r.result.saved} scan(s) to ${r.result.out}`; else showError("record", r.error);
+  });
+};
+$("selftest").onclick = () => {
+  $("selftest-result").textContent = "running (answered between scans)...";
+  send({ op: "request", cmd: "selftest", args: {} }, (r) => {
+    const out = $("selftest-result");
+    if (!r.ok) { out.textContent = `[${r.error.code}] ${r.error.message}`; return; }
+    const res = r.result, checks = res.checks || [];
+    out.innerHTML = `<b class="${res.passed ? "good" : "bad"}">${res.passed ? "PASSED" : "FAILED"}</b> ` +
+      esc(res.serial || "") + (res.report ? ` <a href="${esc(res.report)}">report</a>` : "") + "<table>" +
+      checks.map((c) => row(esc(c.name || c.id), `<span class="${c.passed ? "good" : "bad"}">${c.passed ? "pass" : "FAIL"}</span> ` +
+        esc(c.value !== undefined ? `${c.value} ${c.unit || ""}` : c.message || ""))).join("") + "</table>";
+  });
+};
+
+// ---------------------------------------------------------------------------------------------
+// the socket
+function onText(m) {
+  if (m.type === "status") {
+    viewer.statuses++; lastStatus = m.status; viewer.dropped = m.viewer.dropped;
+    $("state-badge").textContent = m.status.state; showDevice();
+    if (document.activeElement !== $("rate") && m.status.params) $("rate").value = m.status.params.rate_hz;
+  } else if (m.type === "health") { if (m.ok) { health = m.health; showDevice(); } }
+  else if (m.type === "event") {
+    logEvent(m.event);
+    if (m.event.type === "timing") { (viewer.cloudTimes = viewer.cloudTimes || []).push(Date.now()); if (viewer.cloudTimes.length > 20) viewer.cloudTimes.shift(); }
+  } else if (m.type === "reply") {
+    viewer.replies.push(m); const f = pending.get(m.rid); pending.delete(m.rid); if (f) f(m);
+  } else if (m.type === "link") {
+    $("link").textContent = m.ok ? "daemon connected" : `daemon ${m.where}: [${m.error.code}] ${m.error.message}`;
+    $("link").className = m.ok ? "good" : "bad";
+  }
+}
+
+function connect() {
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  ws = new WebSocket(`${proto}//${location.host}/ws${location.search}`);
+  ws.binaryType = "arraybuffer";
+  ws.onopen = () => { viewer.connected = true; $("link").textContent = "viewer connected"; $("link").className = "good"; };
+  ws.onclose = () => { viewer.connected = false; $("link").textContent = "viewer disconnected: reconnecting";
+    $("link").className = "bad"; setTimeout(connect, 1000); };
+  ws.onmessage = (e) => {
+    if (typeof e.data === "string") { onText(JSON.parse(e.data)); return; }
+    const [head, arrays] = parsePacket(e.data);
+    if (head.type === "cloud") onCloud(head, arrays); else if (head.type === "preview") onPreview(head, arrays);
+  };
+}
+
+drawScale();
+render();
+connect();
