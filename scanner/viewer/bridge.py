@@ -130,11 +130,11 @@ class Bridge:
             try:
                 sub = client.subscribe(events=True, preview=True, ready_timeout_s=3.0)
             except Exception as exc:
-                self.sink("link", json_text({"type": "link", "ok": False, "where": "stream",
+                self.sink("link:stream", json_text({"type": "link", "ok": False, "where": "stream",
                                              "error": _error(exc)}))
                 self._stop.wait(1.0)
                 continue
-            self.sink("link", json_text({"type": "link", "ok": True, "where": "stream"}))
+            self.sink("link:stream", json_text({"type": "link", "ok": True, "where": "stream"}))
             try:
                 self._pump(sub.sock, sub.pending)
             finally:
@@ -181,7 +181,7 @@ class Bridge:
                 self.sink("status", json_text({"type": "status", "status": st, "viewer": {
                     "received": dict(self.received), "dropped": self.dropped}}))
             except Exception as exc:
-                self.sink("link", json_text({"type": "link", "ok": False, "where": "control",
+                self.sink("link:control", json_text({"type": "link", "ok": False, "where": "control",
                                              "error": _error(exc)}))
             self._stop.wait(self.status_period_s)
 

@@ -6,7 +6,7 @@ const $ = (id) => document.getElementById(id);
 // state the page keeps (also read by the browser tests)
 const viewer = window.viewer = {
   clouds: 0, previews: 0, statuses: 0, events: [], replies: [], lastCloud: null,
-  lastPreview: null, lastError: "", connected: false,
+  lastPreview: null, lastError: "", connected: false, streamReady: false,
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -385,6 +385,7 @@ function onText(m) {
   } else if (m.type === "reply") {
     viewer.replies.push(m); const f = pending.get(m.rid); pending.delete(m.rid); if (f) f(m);
   } else if (m.type === "link") {
+    if (m.where === "stream") viewer.streamReady = m.ok;
     $("link").textContent = m.ok ? "daemon connected" : `daemon ${m.where}: [${m.error.code}] ${m.error.message}`;
     $("link").className = m.ok ? "good" : "bad";
   }
