@@ -212,3 +212,34 @@ def test_unplug_injected_into_sim_shows_fault_and_recovery(browser, tmp_path) ->
             page.close()
     finally:
         unit.scanner.close()
+
+
+def test_record_and_selftest_from_the_page(browser, tmp_path) -> None:
+    from daemon.core import Daemon
+    from tests.daemon_fakes import ipc_config
+
+    def hook(scanner, args):
+        return {"passed": False, "summary": {"pass": 1, "fail": 1}, "report_path": None, "checks": [
+            {"id": "a", "name": "laser current", "status": "pass", "passed": True, "value": 600,
+             "unit": "mA"},
+            {"id": "b", "name": "flatness", "status": "fail", "passed": False, "value": 0.4, "unit": "mm",
+             "reason": "above 0.2 mm"}]}
+
+    dev = FakeDevice(size=(64, 48))
+    with Daemon(ipc_config(tmp_path), opener=dev.opener, processor=dome_processor(100), selftest=hook) as d, \
+            ViewerServer(d.control_endpoint, d.stream_endpoint, port=0) as v:
+        page, problems = open_page(browser, v.url)
+        out = tmp_path / "rec"
+        page.fill("#record-folder", str(out))
+        page.fill("#record-count", "2")
+        page.click("#record")
+        page.wait_for_function("document.getElementById('reply').textContent.startsWith('recorded')",
+                               timeout=30000)
+        assert len(list(out.glob("scan_*.ply"))) == 2
+        page.click("#selftest")
+        page.wait_for_function("document.getElementById('selftest-result').textContent.includes('FAILED')",
+                               timeout=30000)
+        text = page.inner_text("#selftest-result")
+        assert "flatness" in text and "above 0.2 mm" in text and "600 mA" in text
+        assert problems == []
+        page.close()

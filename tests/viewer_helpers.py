@@ -27,6 +27,8 @@ def dome_processor(points: int = 5000):
     """A processor making a dome of ``points`` points 400 mm away whose height follows the
     capture's marker, and a Reconstruction-like object carrying decode maps (for previews)."""
 
+    maps: dict[tuple[int, int], Any] = {}  # per image size, made once (a real decode is per scan)
+
     def process(scanner: Any, capture: Capture) -> tuple[PointCloud, dict[str, Any]]:
         marker = float(capture.metadata.get("marker", 1))
         k = np.arange(points)
@@ -37,12 +39,14 @@ def dome_processor(points: int = 5000):
         pts = np.stack([x, y, z], 1).astype(np.float32)
         conf = (1 - r / 60.0).astype(np.float32)
         _n, h, w = capture.left.shape
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        phase = (xx * 0.3).astype(np.float32)
-        dec = types.SimpleNamespace(phase=phase, modulation=np.full((h, w), 50.0, np.float32),
-                                    flags=(xx < 2).astype(np.uint8))
-        pm = np.dstack([xx, yy, 400 + yy]).astype(np.float32)
-        rec = types.SimpleNamespace(left_decode=dec, point_map=pm, masks={})
+        rec = maps.get((h, w))
+        if rec is None:
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+            phase = (xx * 0.3).astype(np.float32)
+            dec = types.SimpleNamespace(phase=phase, modulation=np.full((h, w), 50.0, np.float32),
+                                        flags=(xx < 2).astype(np.uint8))
+            pm = np.dstack([xx, yy, 400 + yy]).astype(np.float32)
+            rec = maps[(h, w)] = types.SimpleNamespace(left_decode=dec, point_map=pm, masks={})
         return PointCloud(pts, {"confidence": conf}), {"reconstruction": rec, "marker": int(marker)}
 
     return process

@@ -240,7 +240,8 @@ class ViewerServer:
         return web.FileResponse(STATIC / "index.html")
 
     async def _ws(self, request: web.Request) -> web.StreamResponse:
-        ws = web.WebSocketResponse(heartbeat=20.0, max_msg_size=1 << 20)
+        # no permessage-deflate: compressing megabytes of float32 per cloud costs more CPU than loopback saves
+        ws = web.WebSocketResponse(heartbeat=20.0, max_msg_size=1 << 20, compress=False)
         await ws.prepare(request)
         ch = Channel(ws)
         ch.put("hello", json_text({"type": "hello", "control": self.bridge.control}))

@@ -365,9 +365,11 @@ $("selftest").onclick = () => {
     if (!r.ok) { out.textContent = `[${r.error.code}] ${r.error.message}`; return; }
     const res = r.result, checks = res.checks || [];
     out.innerHTML = `<b class="${res.passed ? "good" : "bad"}">${res.passed ? "PASSED" : "FAILED"}</b> ` +
-      esc(res.serial || "") + (res.report ? ` <a href="${esc(res.report)}">report</a>` : "") + "<table>" +
-      checks.map((c) => row(esc(c.name || c.id), `<span class="${c.passed ? "good" : "bad"}">${c.passed ? "pass" : "FAIL"}</span> ` +
-        esc(c.value !== undefined ? `${c.value} ${c.unit || ""}` : c.message || ""))).join("") + "</table>";
+      esc(res.summary ? JSON.stringify(res.summary) : "") +
+      (res.report_path ? ` report (on the daemon's host): ${esc(res.report_path)}` : "") + "<table>" +
+      checks.map((c) => row(esc(c.name || c.id), `<span class="${c.passed ? "good" : "bad"}">${esc(c.status || (c.passed ? "pass" : "fail"))}</span> ` +
+        esc(c.value !== undefined && c.value !== null ? `${typeof c.value === "object" ? JSON.stringify(c.value) : c.value} ${c.unit || ""}` : "") +
+        (c.reason ? ` - ${esc(c.reason)}` : ""))).join("") + "</table>";
   });
 };
 
