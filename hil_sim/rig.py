@@ -88,7 +88,8 @@ def rig_from_params(params: dict[str, str] | None = None) -> StereoCalibration:
         try:
             fp = float(params["proj_focal"])
         except ValueError as exc:
-            raise ParameterError(f"URL parameter proj_focal={params['proj_focal']!r} is not a number") from exc
+            raise ParameterError(f"URL parameter proj_focal={params['proj_focal']!r} is not a number") \
+                from exc
         if not (200.0 <= fp <= 5000.0):
             raise ParameterError(f"URL parameter proj_focal={fp:g} px is outside [200, 5000]")
         kw["projector_focal_px"] = fp

@@ -151,11 +151,11 @@ def reject_grazing(pts: np.ndarray, keep: np.ndarray, right_centre_mm: np.ndarra
 
 
 @njit(cache=True, nogil=True)
-def _compact_kernel(pts, keep, mod, mod_scale, resid, lr_tol, inten, vcos, cos_scale, out_pts, out_conf,
-                    out_int, out_pix):  # pragma: no cover - numba
-    H, W = keep.shape
-    m = 0
-    for y in range(H):
+def _compact_rows(pts, keep, mod, mod_scale, resid, lr_tol, inten, vcos, cos_scale, out_pts, out_conf,
+                  out_int, out_pix, m, y0, y1):  # pragma: no cover - numba
+    """Emit the kept points of rows y0..y1 from output index ``m`` on; returns the next index."""
+    W = keep.shape[1]
+    for y in range(y0, y1):
         for x in range(W):
             if not keep[y, x]:
                 pts[y, x, 0] = np.nan
@@ -176,6 +176,27 @@ def _compact_kernel(pts, keep, mod, mod_scale, resid, lr_tol, inten, vcos, cos_s
     return m
 
 
+@njit(cache=True, nogil=True, parallel=True)
+def _count_chunks(keep, counts):  # pragma: no cover - numba
+    H, W = keep.shape
+    for c in prange(NCHUNKS):
+        n = 0
+        for y in range(c * H // NCHUNKS, (c + 1) * H // NCHUNKS):
+            for x in range(W):
+                n += np.int64(keep[y, x])
+        counts[c] = n
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _compact_kernel(pts, keep, mod, mod_scale, resid, lr_tol, inten, vcos, cos_scale, starts, out_pts,
+                    out_conf, out_int, out_pix, ends):  # pragma: no cover - numba
+    H = keep.shape[0]
+    for c in prange(NCHUNKS):
+        ends[c] = _compact_rows(pts, keep, mod, mod_scale, resid, lr_tol, inten, vcos, cos_scale, out_pts,
+                                out_conf, out_int, out_pix, starts[c], c * H // NCHUNKS,
+                                (c + 1) * H // NCHUNKS)
+
+
 def compact(pts: np.ndarray, keep: np.ndarray, modulation: np.ndarray, mod_scale: float,
             resid: np.ndarray, lr_tol: float, intensity: np.ndarray, view_cos: np.ndarray,
             cos_scale: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -185,14 +206,20 @@ def compact(pts: np.ndarray, keep: np.ndarray, modulation: np.ndarray, mod_scale
     * exp(-(LR residual / lr_tol)^2).  ``pts`` is
     updated in place to NaN where not kept (so it is the cloud's per-pixel map).
     """
-    n = int(np.count_nonzero(keep))
+    counts = np.empty(NCHUNKS, np.int64)
+    _count_chunks(keep, counts)  # one pass per row band; each band then writes its own slice
+    starts = np.zeros(NCHUNKS, np.int64)
+    starts[1:] = np.cumsum(counts)[:-1]
+    n = int(counts.sum())
     P = np.empty((n, 3), np.float32)
     C = np.empty(n, np.float32)
     I = np.empty(n, np.float32)
     X = np.empty((n, 2), np.uint16)
-    m = _compact_kernel(pts, keep, modulation, float(mod_scale), resid, float(max(lr_tol, 1e-6)),
-                        intensity, view_cos, float(cos_scale), P, C, I, X)
-    assert m == n
+    ends = np.empty(NCHUNKS, np.int64)
+    _compact_kernel(pts, keep, modulation, float(mod_scale), resid, float(max(lr_tol, 1e-6)),
+                    intensity, view_cos, float(cos_scale), starts, P, C, I, X, ends)
+    if not np.array_equal(ends, starts + counts):  # pragma: no cover - kernel invariant
+        raise RuntimeError("compact: row bands wrote an unexpected number of points")
     return P, C, I, X
 
 

@@ -43,7 +43,7 @@ def _rowval(Rm, j0, t, x):  # pragma: no cover - numba
     return a + (b - a) * t
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax, edge):  # pragma: no cover - numba
     """At the edge of valid data (one of a = R[i], b = R[i+1] is NaN) extrapolate the phase
     linearly by at most ``edge`` px (default EDGE_PX) from the last two valid samples
@@ -66,7 +66,7 @@ def _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax, edge):  # pragma: no cover - numb
     return -1.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk, edge):  # pragma: no cover - numba
     """Walk from column i along the (row-interpolated) phase to the bracket holding p."""
     if i < lo:
@@ -97,7 +97,7 @@ def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk, edge):  # pragma: no cover - 
     return -1.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk, edge):  # pragma: no cover
     """Sub-pixel x in [xlo, xhi) where the (row-interpolated) phase crosses p; -1 if none.
 
@@ -154,17 +154,39 @@ def _table_kernel(Rm, p0, binw, gmax, T):  # pragma: no cover - numba
         _table_rows(Rm, p0, binw, gmax, T, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
 
 
+@njit(cache=True, nogil=True, parallel=True)
+def _finite_range(a):  # pragma: no cover - numba
+    """(min, max) of the non-NaN values of a float32 (H, W) map, one pass; (inf, -inf) if none."""
+    H = a.shape[0]
+    los = np.full(NCHUNKS, np.inf)
+    his = np.full(NCHUNKS, -np.inf)
+    for c in prange(NCHUNKS):
+        lo = np.float32(np.inf)
+        hi = np.float32(-np.inf)
+        for y in range(c * H // NCHUNKS, (c + 1) * H // NCHUNKS):
+            row = a[y]
+            for x in range(row.shape[0]):
+                v = row[x]
+                if v < lo:  # NaN compares false
+                    lo = v
+                if v > hi:
+                    hi = v
+        los[c] = lo
+        his[c] = hi
+    return los.min(), his.max()
+
+
 def phase_index(rect_phase: np.ndarray, gmax: float, binw: float) -> tuple[np.ndarray, float]:
     """Per rectified row, the first column of a monotonic bracket covering each phase bin.
 
     Returns (table int32 (rows, bins), phase of bin 0).  Lets the matcher jump straight to a
     phase instead of scanning the row (O(1) per pixel, also for pixels with no match).
     """
-    finite = rect_phase[np.isfinite(rect_phase)]
-    if finite.size == 0:
+    lo, hi = _finite_range(rect_phase)
+    if not lo <= hi:
         return np.full((rect_phase.shape[0], 1), -1, np.int32), 0.0
-    p0 = float(finite.min())
-    nb = int((float(finite.max()) - p0) / binw) + 2
+    p0 = float(lo)
+    nb = int((float(hi) - p0) / binw) + 2
     T = np.empty((rect_phase.shape[0], nb), np.int32)
     _table_kernel(rect_phase, p0, float(binw), float(gmax), T)
     return T, p0

@@ -244,39 +244,102 @@ def _sg_value(acc1, acc, m, kappa):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
+def _sg_tap(c, a, b, a1, b1, k, tau, alive, s0, s2, acc1, m, x0, x1):  # pragma: no cover - numba
+    """Tap ``k`` of the SG windows of pixels ``x0..x1`` (``c`` their values): ``a``/``b`` hold the
+    new samples on either side, ``a1``/``b1`` their inner neighbours, all indexed by the pixel's x
+    (the caller passes offset views).  A window grows while both new steps are <= tau (NaN
+    fails) and stays stopped once one fails (``alive``).  Branch-free, so the loop vectorises."""
+    kk = np.float32(k * k)
+    t = np.float32(tau)
+    zero = np.float32(0.0)
+    for x in range(x0, x1):
+        ok = alive[x] & np.int32(abs(a[x] - a1[x]) <= t) & np.int32(abs(b[x] - b1[x]) <= t)
+        alive[x] = ok
+        d = (a[x] - c[x]) + (b[x] - c[x])
+        d = d if ok != 0 else zero
+        s0[x] += d
+        s2[x] += kk * d
+        m[x] += ok
+    if k == 1:
+        for x in range(x0, x1):
+            acc1[x] = s0[x]
+
+
+@njit(cache=True, nogil=True)
+def _sg_finish(c, s0, s2, acc1, m, A, B, kappa, o, x0, x1):  # pragma: no cover - numba
+    """``o = c + SG offset`` with the kink gate (see :func:`_sg_value`) for pixels x0..x1."""
+    for x in range(x0, x1):
+        mm = m[x]
+        o[x] = c[x] + _sg_value(acc1[x], A[mm] * s0[x] - B[mm] * s2[x], mm, kappa)
+
+
+@njit(cache=True, nogil=True)
+def _valid_span(row):  # pragma: no cover - numba
+    """First and one-past-last non-NaN column of a row (x0 == x1 when none)."""
+    W = row.shape[0]
+    x0 = 0
+    while x0 < W and row[x0] != row[x0]:
+        x0 += 1
+    x1 = W
+    while x1 > x0 and row[x1 - 1] != row[x1 - 1]:
+        x1 -= 1
+    return x0, x1
+
+
+@njit(cache=True, nogil=True)
+def _sg_reset(c, alive, s0, s2, acc1, m, x0, x1):  # pragma: no cover - numba
+    for x in range(x0, x1):
+        alive[x] = np.int32(c[x] == c[x])
+        s0[x] = 0.0
+        s2[x] = 0.0
+        acc1[x] = 0.0
+        m[x] = 0
+
+
+@njit(cache=True, nogil=True)
 def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numba
     """Horizontal SG pass (see :func:`smooth_phase_sg`): the window grows one tap per side
-    while both new steps are <= tau (NaN fails); weights ``A_m - B_m k^2`` (k >= 1)."""
+    while both new steps are <= tau (NaN fails); weights ``A_m - B_m k^2`` (k >= 1).
+
+    Tap-major over row buffers (the x loops vectorise); only the span between a row's first
+    and last valid pixel is worked on, NaN outside it."""
     W = phase.shape[1]
+    alive = np.empty(W, np.int32)
+    s0 = np.empty(W, np.float32)
+    s2 = np.empty(W, np.float32)
+    acc1 = np.empty(W, np.float32)
+    m = np.empty(W, np.int32)
+    nan = np.float32(np.nan)
     for y in range(y0, y1):
         row = phase[y]
         o = out[y]
-        for x in range(W):
-            c = row[x]
-            if c != c:
-                o[x] = c
-                continue
-            m = 0
-            s0 = np.float32(0.0)
-            s2 = np.float32(0.0)
-            acc1 = np.float32(0.0)
-            while m < R and x - m - 1 >= 0 and x + m + 1 < W:
-                a = row[x - m - 1]
-                b = row[x + m + 1]
-                if not (abs(a - row[x - m]) <= tau and abs(b - row[x + m]) <= tau):
-                    break
-                m += 1
-                d = (a - c) + (b - c)
-                s0 += d
-                s2 += np.float32(m * m) * d
-                if m == 1:
-                    acc1 = d
-            o[x] = c + _sg_value(acc1, A[m] * s0 - B[m] * s2, m, kappa)
+        x0, x1 = _valid_span(row)
+        for x in range(0, x0):
+            o[x] = nan
+        for x in range(x1, W):
+            o[x] = nan
+        if x1 <= x0:
+            continue
+        _sg_reset(row, alive, s0, s2, acc1, m, x0, x1)
+        for k in range(1, R + 1):
+            for x in range(x0, min(k, x1)):  # within k px of the border: no k-tap window
+                alive[x] = 0
+            for x in range(max(W - k, x0), x1):
+                alive[x] = 0
+            lo = max(x0, k)
+            hi = min(x1, W - k)
+            if hi > lo:
+                # views offset so that index x is the pixel: a[x] = row[x - k], b[x] = row[x + k]
+                _sg_tap(row[lo:hi], row[lo - k:hi - k], row[lo + k:hi + k], row[lo - k + 1:hi - k + 1],
+                        row[lo + k - 1:hi + k - 1], k, tau, alive[lo:hi], s0[lo:hi], s2[lo:hi],
+                        acc1[lo:hi], m[lo:hi], 0, hi - lo)
+        _sg_finish(row, s0, s2, acc1, m, A, B, kappa, o, x0, x1)
 
 
 @njit(cache=True, nogil=True)
 def _sg_v_rows(hs, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numba
-    """Vertical SG pass over the horizontal result ``hs`` (same rules)."""
+    """Vertical SG pass over the horizontal result ``hs`` (same rules).  Pixel-major: the
+    tap-major form of :func:`_sg_h_rows` measured slower here (five row streams per tap)."""
     H, W = hs.shape
     for y in range(y0, y1):
         o = out[y]
