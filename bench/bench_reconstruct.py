@@ -35,21 +35,36 @@ import time
 from pathlib import Path
 
 
-def _plane_capture(distance_mm: float):
-    """A 2 x 2 m plane at ``distance_mm`` (fills the frame), rendered in a child process."""
+def _plane_capture(distance_mm: float, size: str = "1280x800", sequence: str = "default",
+                   full_frame: bool = False):
+    """A 2 x 2 m plane at ``distance_mm`` rendered in a child process (its memory not counted).
+
+    ``size``: camera ``WxH``; ``sequence``: ``default`` (white, black, 7+1 Gray, 8 phase steps:
+    18 frames) or ``12+7`` (12 phase steps + 6 Gray bits + the complementary bit, no white/black:
+    19 frames, period 20 px); ``full_frame``: a projector that floods both cameras' whole view
+    (``proj_focal`` 760 px) and auto-exposure, so 100 % of the pixels decode."""
     import subprocess
     import tempfile
 
     from scanner.capture import read_capture
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-plane-")) / "cap"
+    pset = ("PatternSet(steps=12, gray_bits=6, period_px=20.0, white_black=False)" if sequence == "12+7"
+            else "None")
+    rig_params = {"size": size, **({"proj_focal": "760"} if full_frame else {})}
     code = ("from hil_sim.render import simulate_capture, write_sim_capture; import sys; "
+            "from hil_sim.rig import rig_from_params; from scanner.patterns import PatternSet; "
+            f"rig = rig_from_params({rig_params!r}); "
             "write_sim_capture(sys.argv[1], simulate_capture('plane', distance_mm=float(sys.argv[2]), "
-            "seed=1, width_mm=2000.0, height_mm=2000.0))")
+            f"seed=1, rig=rig, pattern_set={pset}, auto_exposure={full_frame}, "
+            "width_mm=2000.0, height_mm=2000.0))")
     root = Path(__file__).resolve().parents[1]
     env = dict(os.environ, PYTHONPATH=str(root))
-    subprocess.run([sys.executable, "-c", code, str(tmp), str(distance_mm)], check=True, env=env, cwd=root)
-    return read_capture(tmp), f"hil_sim plane 2 x 2 m @ {distance_mm:g} mm (rendered for this run)"
+    subprocess.run([sys.executable, "-c", code, str(tmp), str(distance_mm), size], check=True, env=env,
+                   cwd=root)
+    what = "full-frame " if full_frame else ""
+    return read_capture(tmp), (f"hil_sim {what}plane 2 x 2 m @ {distance_mm:g} mm, {size}, "
+                               f"sequence {sequence} (rendered for this run)")
 
 
 def _masked(cap, fraction: float):
@@ -160,14 +175,18 @@ def main() -> int:
     ap.add_argument("--params", default=None,
                     help="ReconstructParams overrides as JSON, e.g. the former filter: "
                          '\'{"smooth_filter": "box", "smooth_radius": 2}\'')
-    ap.add_argument("--scene", choices=("head", "plane"), default="head",
-                    help="rendered scene when no --capture is given (plane: fills the frame)")
+    ap.add_argument("--scene", choices=("head", "plane", "fullframe"), default="head",
+                    help="rendered scene when no --capture is given (plane: a 2 x 2 m plane; fullframe: "
+                         "the same under a projector that floods the whole view, 100 %% valid)")
+    ap.add_argument("--size", default="1280x800", help="camera WxH of a rendered plane (e.g. 1280x1024)")
+    ap.add_argument("--sequence", choices=("default", "12+7"), default="default",
+                    help="pattern sequence of the rendered plane (12+7: 12 phase steps + 7 Gray, 19 frames)")
     ap.add_argument("--distance", type=float, default=350.0, help="plane distance (mm)")
     ap.add_argument("--fractions", default=None,
                     help="comma-separated valid-pixel shares in %% (e.g. 10,25,50,100): cost table")
     args = ap.parse_args()
-    if args.capture is None and args.scene == "plane":
-        cap, source = _plane_capture(args.distance)
+    if args.capture is None and args.scene in ("plane", "fullframe"):
+        cap, source = _plane_capture(args.distance, args.size, args.sequence, args.scene == "fullframe")
     else:
         cap, source = _capture(args.capture)
     if args.fractions:
@@ -210,20 +229,30 @@ def _fraction_report(cap, source: str, args: argparse.Namespace) -> int:
     fr = [float(x) / 100.0 for x in args.fractions.split(",")]
     rows = bench_fractions(cap, fr, args.runs, json.loads(args.params) if args.params else None)
     cv = bench_opencv(W, H, args.cv_runs)
+    load = os.getloadavg()
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     if args.json:
-        print(json.dumps({"source": source, "rows": rows, "opencv_graycode_decode": cv}, indent=2))
+        print(json.dumps({"source": source, "rows": rows, "opencv_graycode_decode": cv, "load_average": load,
+                          "peak_rss_mb": peak_mb}, indent=2))
         return 0
     print(f"capture: {source}, {W}x{H}, {cap.left.shape[0]} frames per camera, "
           f"{numba.get_num_threads()} numba threads on {os.cpu_count()} CPUs, warm, compute only")
+    window = "loaded" if load[0] > 0.5 * (os.cpu_count() or 1) else "quiet"
+    print(f"load average (1/5/15 min) at the end of the run: {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} "
+          f"on {os.cpu_count()} CPUs ({window} window)")
     stages = list(rows[0]["steps_median_ms"])
-    print(f"{'share':>6s}{'valid':>7s}{'total ms':>10s}" + "".join(f"{k[:9]:>10s}" for k in stages)
+    print(f"{'share':>6s}{'valid':>7s}{'med ms':>9s}{'min ms':>9s}" + "".join(f"{k[:9]:>10s}" for k in stages)
           + f"{'ns/valid':>10s}{'x OpenCV':>10s}")
     for r in rows:
         nv = max(r["valid_left"], 1)
-        print(f"{100 * r['fraction']:5.0f}%{100 * nv / r['pixels']:6.1f}%{r['median_ms']:10.1f}"
+        print(f"{100 * r['fraction']:5.0f}%{100 * nv / r['pixels']:6.1f}%"
+              f"{r['median_ms']:9.1f}{r['min_ms']:9.1f}"
               + "".join(f"{r['steps_median_ms'][k]:10.1f}" for k in stages)
               + f"{r['median_ms'] * 1e6 / nv:10.0f}{cv['median_ms'] / r['median_ms']:10.1f}")
-    print(f"OpenCV GrayCodePattern.decode (same run): {cv['median_ms']:.1f} ms median")
+    print("per stage: median ms; ns/valid: median total per valid left pixel; x OpenCV: OpenCV median / ours")
+    print(f"OpenCV GrayCodePattern.decode (same run): {cv['median_ms']:.1f} ms median, "
+          f"{cv['min_ms']:.1f} ms best")
+    print(f"peak process memory (ru_maxrss, capture in memory included): {peak_mb:.0f} MB")
     return 0
 
 
