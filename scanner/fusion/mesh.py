@@ -136,3 +136,45 @@ def write_mesh(path: str | Path, mesh: Any) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxel_mm: float = 0.5,
+                  radius_mm: float = 0.8, min_weight: float = 0.05) -> tuple[Any, dict[str, Any]]:
+    """Marching cubes (open3d VoxelBlockGrid) of the implicit moving-least-squares surface of
+    the fused oriented points (:func:`scanner.fusion.kernels.splat_sdf`): the surface only
+    exists where fused points are (no trimming needed), vertices at the zero crossing of the
+    kernel-weighted signed plane distances.  ``min_weight``: voxels whose kernel weight is below
+    this share of the median are not used."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from scanner.fusion.kernels import mesh_components, splat_sdf
+
+    keys, sdf, den = splat_sdf(points, normals, weights, voxel_mm, radius_mm)
+    res = 8
+    thr = float(min_weight * np.median(den[den > 0]))
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32), attr_channels=((1), (1)),
+        voxel_size=float(voxel_mm), block_resolution=res, block_count=len(keys) + 16,
+        device=o3c.Device("CPU:0"))
+    hm = vbg.hashmap()
+    kt = o3c.Tensor(keys)
+    hm.activate(kt)
+    buf, _ = hm.find(kt)
+    buf = buf.to(o3c.int64)
+    tsdf = vbg.attribute("tsdf")
+    wt = vbg.attribute("weight")
+    trunc = 2.0 * voxel_mm
+    tsdf[buf] = o3c.Tensor(np.clip(sdf / trunc, -1.0, 1.0).reshape(len(keys), res, res, res, 1))
+    used = np.where(den >= thr, 1.0, 0.0).astype(np.float32)
+    wt[buf] = o3c.Tensor(used.reshape(len(keys), res, res, res, 1))
+    mesh = vbg.extract_triangle_mesh(weight_threshold=0.5).to_legacy()
+    facts: dict[str, Any] = {"mesh_method": "implicit-mls", "voxel_mm": voxel_mm, "blocks": len(keys)}
+    tri_cl, areas = mesh_components(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+    if len(areas) > 1:
+        small = areas[tri_cl] < 0.01 * areas.max()
+        facts["island_triangles_removed"] = int(small.sum())
+        mesh.remove_triangles_by_mask(small)
+        mesh.remove_unreferenced_vertices()
+    mesh.compute_vertex_normals()
+    return mesh, facts

@@ -95,20 +95,31 @@ def voxel_keys(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndar
     return inv, cent
 
 
-def _nn_dist(query: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    import open3d as o3d
+def _nn_dist(query: np.ndarray, ref: np.ndarray, tol: float) -> np.ndarray:
+    from scanner.fusion.kernels import near_any
 
-    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(ref.astype(np.float32)))
-    nns.knn_index()
-    _, d2 = nns.knn_search(o3d.core.Tensor(query.astype(np.float32)), 1)
-    return np.sqrt(d2.numpy()[:, 0].astype(np.float64))
+    return near_any(query, ref, tol)
 
 
-def _clusters(cent: np.ndarray, voxel_mm: float) -> np.ndarray:
-    import open3d as o3d
+def _clusters(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(voxel index per point, voxel centroids, cluster label per voxel): voxels connected within
+    2.5 voxels."""
+    from scanner.fusion.kernels import voxel_components
 
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cent))
-    return np.asarray(pc.cluster_dbscan(eps=2.5 * voxel_mm, min_points=4, print_progress=False))
+    q = np.floor(points / voxel_mm).astype(np.int64)
+    q -= q.min(axis=0)
+    dims = q.max(axis=0) + 1
+    lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    keys, inv, counts = np.unique(lin, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    cells = np.stack([keys // (dims[1] * dims[2]), (keys // dims[2]) % dims[1], keys % dims[2]], 1)
+    cent = np.zeros((len(counts), 3))
+    for c in range(3):
+        cent[:, c] = np.bincount(inv, weights=points[:, c], minlength=len(counts)) / counts
+    lab = voxel_components(cells, 2.5)
+    sizes = np.bincount(lab)
+    lab = np.where(sizes[lab] >= 4, lab, -1)  # fewer than 4 voxels: scattered points
+    return inv, cent, lab
 
 
 def _is_far_plane(c: np.ndarray, others: list[np.ndarray]) -> bool:
@@ -126,10 +137,10 @@ def segment_views(views: list[View], cluster_voxel_mm: float = 3.0, static_tol_m
     """Set ``view.subject`` of every view (module docstring); ``view.info["segmentation"]``."""
     cents, labels, invs = [], [], []
     for v in views:
-        inv, cent = voxel_keys(v.points, cluster_voxel_mm)
+        inv, cent, lab = _clusters(v.points, cluster_voxel_mm)
         cents.append(cent)
         invs.append(inv)
-        labels.append(_clusters(cent, cluster_voxel_mm))
+        labels.append(lab)
     for i, v in enumerate(views):
         lab = labels[i]
         ids = [k for k in np.unique(lab) if k >= 0]
@@ -140,7 +151,7 @@ def segment_views(views: list[View], cluster_voxel_mm: float = 3.0, static_tol_m
         if others:
             near = np.zeros(len(cents[i]), int)
             for o in others:
-                near += _nn_dist(cents[i], o) < static_tol_mm
+                near += _nn_dist(cents[i], o, static_tol_mm) < static_tol_mm
             still = near >= max(1, int(np.ceil(0.5 * len(others))))
             for k in ids:
                 if float(still[lab == k].mean()) > static_share:

@@ -1,0 +1,303 @@
+"""numba kernels of the fusion pipeline (mm, the frame of the points given).
+
+* :func:`grid_normals` - normals of an organised cloud from its pixel grid (PCA over a
+  ``(2r+1)^2`` pixel window, neighbours farther than ``max_dist_mm`` excluded), no k-d tree;
+* :func:`voxel_components` - connected components of occupied voxels (two voxels are connected
+  when their integer offsets lie within ``radius`` voxels), union-find on sorted keys;
+* :func:`near_any` - for each query point, whether a reference point lies within ``tol`` mm
+  (a hash of ``tol``-sized cells, 27 neighbour cells searched);
+* :func:`splat_sdf` - the implicit moving-least-squares surface of oriented points
+  (``f(x) = sum_i w_i phi(|x - p_i|) n_i.(x - p_i) / sum_i w_i phi``, ``phi`` a compact
+  ``(1 - d^2/h^2)^2`` kernel) splatted onto the voxels of a block-sparse grid.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["grid_normals", "mesh_components", "near_any", "splat_sdf", "voxel_components"]
+
+
+@njit(cache=True, nogil=True)
+def _grid_cov(u: np.ndarray, v: np.ndarray, pts: np.ndarray, h: int, w: int, r: int,
+              max_d2: float) -> np.ndarray:  # pragma: no cover - numba
+    n = len(pts)
+    idx = np.full((h, w), -1, np.int64)
+    for k in range(n):
+        idx[v[k], u[k]] = k
+    cov = np.zeros((n, 3, 3))
+    for k in range(n):
+        px, py, pz = pts[k, 0], pts[k, 1], pts[k, 2]
+        s0 = 0.0
+        sx = sy = sz = 0.0
+        sxx = sxy = sxz = syy = syz = szz = 0.0
+        for dv in range(-r, r + 1):
+            yy = v[k] + dv
+            if yy < 0 or yy >= h:
+                continue
+            for du in range(-r, r + 1):
+                xx = u[k] + du
+                if xx < 0 or xx >= w:
+                    continue
+                j = idx[yy, xx]
+                if j < 0:
+                    continue
+                dx = pts[j, 0] - px
+                dy = pts[j, 1] - py
+                dz = pts[j, 2] - pz
+                if dx * dx + dy * dy + dz * dz > max_d2:
+                    continue
+                s0 += 1.0
+                sx += dx
+                sy += dy
+                sz += dz
+                sxx += dx * dx
+                sxy += dx * dy
+                sxz += dx * dz
+                syy += dy * dy
+                syz += dy * dz
+                szz += dz * dz
+        if s0 < 3:
+            continue
+        mx, my, mz = sx / s0, sy / s0, sz / s0
+        cov[k, 0, 0] = sxx / s0 - mx * mx
+        cov[k, 0, 1] = cov[k, 1, 0] = sxy / s0 - mx * my
+        cov[k, 0, 2] = cov[k, 2, 0] = sxz / s0 - mx * mz
+        cov[k, 1, 1] = syy / s0 - my * my
+        cov[k, 1, 2] = cov[k, 2, 1] = syz / s0 - my * mz
+        cov[k, 2, 2] = szz / s0 - mz * mz
+    return cov
+
+
+def grid_normals(pixels: np.ndarray, points: np.ndarray, radius_px: int = 3,
+                 max_dist_mm: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals (N, 3) towards the camera (the frame's origin) and a validity mask (N,).
+
+    ``pixels`` (N, 2) integer (u, v) of each point in its camera's image (one point per pixel)."""
+    u = np.ascontiguousarray(pixels[:, 0], np.int64)
+    v = np.ascontiguousarray(pixels[:, 1], np.int64)
+    pts = np.ascontiguousarray(points, np.float64)
+    cov = _grid_cov(u, v, pts, int(v.max()) + 1, int(u.max()) + 1, int(radius_px), float(max_dist_mm) ** 2)
+    ok = np.trace(cov, axis1=1, axis2=2) > 0
+    _, vec = np.linalg.eigh(cov)
+    n = vec[:, :, 0]
+    flip = np.einsum("ij,ij->i", n, pts) > 0  # towards the camera at the origin
+    n[flip] *= -1
+    return np.ascontiguousarray(n), ok
+
+
+@njit(cache=True, nogil=True)
+def _find(parent: np.ndarray, a: int) -> int:  # pragma: no cover - numba
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    return a
+
+
+@njit(cache=True, nogil=True)
+def _components(lin: np.ndarray, q: np.ndarray, dims: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    # pragma: no cover - numba
+    m = len(lin)
+    parent = np.arange(m)
+    for a in range(m):
+        for o in range(len(offs)):
+            x = q[a, 0] + offs[o, 0]
+            y = q[a, 1] + offs[o, 1]
+            z = q[a, 2] + offs[o, 2]
+            if x < 0 or y < 0 or z < 0 or x >= dims[0] or y >= dims[1] or z >= dims[2]:
+                continue
+            key = (x * dims[1] + y) * dims[2] + z
+            b = np.searchsorted(lin, key)
+            if b < m and lin[b] == key:
+                ra = _find(parent, a)
+                rb = _find(parent, b)
+                if ra != rb:
+                    parent[max(ra, rb)] = min(ra, rb)
+    lab = np.empty(m, np.int64)
+    for a in range(m):
+        lab[a] = _find(parent, a)
+    return lab
+
+
+def voxel_components(cells: np.ndarray, radius: float) -> np.ndarray:
+    """Component label (M,) of each occupied voxel ``cells`` (M, 3) int, unique rows; labels are
+    0..K-1 ordered by first appearance."""
+    q = cells - cells.min(axis=0)
+    dims = q.max(axis=0) + 1
+    lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    order = np.argsort(lin)
+    r = int(np.floor(radius))
+    g = np.arange(-r, r + 1)
+    offs = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    fwd = (offs[:, 0] > 0) | ((offs[:, 0] == 0) & ((offs[:, 1] > 0) | ((offs[:, 1] == 0) & (offs[:, 2] > 0))))
+    offs = offs[(np.sum(offs * offs, 1) <= radius * radius) & fwd]  # half: unions are symmetric
+    lab_sorted = _components(lin[order], q[order].astype(np.int64), dims.astype(np.int64),
+                             offs.astype(np.int64))
+    lab = np.empty(len(lin), np.int64)
+    lab[order] = lab_sorted
+    _, first, inv = np.unique(lab, return_index=True, return_inverse=True)
+    rank = np.argsort(np.argsort(first))
+    return rank[inv.ravel()]
+
+
+@njit(cache=True, nogil=True)
+def _near(query: np.ndarray, ref: np.ndarray, lin: np.ndarray, start: np.ndarray, cq: np.ndarray,
+          lo: np.ndarray, dims: np.ndarray, tol: float) -> np.ndarray:  # pragma: no cover - numba
+    out = np.zeros(len(query), np.float64)
+    t2 = tol * tol
+    for k in range(len(query)):
+        best = t2 * 4.0
+        for dx in range(-1, 2):
+            x = cq[k, 0] - lo[0] + dx
+            if x < 0 or x >= dims[0]:
+                continue
+            for dy in range(-1, 2):
+                y = cq[k, 1] - lo[1] + dy
+                if y < 0 or y >= dims[1]:
+                    continue
+                for dz in range(-1, 2):
+                    z = cq[k, 2] - lo[2] + dz
+                    if z < 0 or z >= dims[2]:
+                        continue
+                    key = (x * dims[1] + y) * dims[2] + z
+                    b = np.searchsorted(lin, key)
+                    if b >= len(lin) or lin[b] != key:
+                        continue
+                    for j in range(start[b], start[b + 1]):
+                        d0 = ref[j, 0] - query[k, 0]
+                        d1 = ref[j, 1] - query[k, 1]
+                        d2 = ref[j, 2] - query[k, 2]
+                        d = d0 * d0 + d1 * d1 + d2 * d2
+                        if d < best:
+                            best = d
+        out[k] = np.sqrt(best) if best < t2 * 4.0 else np.inf
+    return out
+
+
+def near_any(query: np.ndarray, ref: np.ndarray, tol: float) -> np.ndarray:
+    """Distance (mm) from each query point to its nearest reference point where that is below
+    ``tol`` (``inf`` otherwise; exact for every distance < ``tol``)."""
+    query = np.ascontiguousarray(query, np.float64)
+    ref = np.ascontiguousarray(ref, np.float64)
+    if len(ref) == 0 or len(query) == 0:
+        return np.full(len(query), np.inf)
+    c = np.floor(ref / tol).astype(np.int64)
+    lo = c.min(axis=0)
+    q = c - lo
+    dims = q.max(axis=0) + 1
+    lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    order = np.argsort(lin, kind="stable")
+    lin_s = lin[order]
+    keys, start = np.unique(lin_s, return_index=True)
+    start = np.append(start, len(lin_s)).astype(np.int64)
+    cq = np.floor(query / tol).astype(np.int64)
+    d = _near(query, ref[order], keys, start, cq, lo, dims, float(tol))
+    d[d >= tol] = np.inf
+    return d
+
+
+@njit(cache=True, nogil=True)
+def _mark_blocks(pts: np.ndarray, lo: np.ndarray, dims: np.ndarray, block_mm: float, h: float,
+                 occ: np.ndarray) -> None:  # pragma: no cover - numba
+    for k in range(len(pts)):
+        b0 = np.empty(3, np.int64)
+        b1 = np.empty(3, np.int64)
+        for a in range(3):
+            b0[a] = int(np.floor((pts[k, a] - h) / block_mm)) - lo[a]
+            b1[a] = int(np.floor((pts[k, a] + h) / block_mm)) - lo[a]
+        for x in range(b0[0], b1[0] + 1):
+            for y in range(b0[1], b1[1] + 1):
+                for z in range(b0[2], b1[2] + 1):
+                    occ[x, y, z] = 1
+
+
+@njit(cache=True, nogil=True)
+def _splat(pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: np.ndarray, slot: np.ndarray,
+           res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray) -> None:  # pragma: no cover
+    h2 = h * h
+    for k in range(len(pts)):
+        i0 = np.empty(3, np.int64)
+        i1 = np.empty(3, np.int64)
+        for a in range(3):
+            i0[a] = int(np.ceil((pts[k, a] - h) / vs))
+            i1[a] = int(np.floor((pts[k, a] + h) / vs))
+        for x in range(i0[0], i1[0] + 1):
+            dx = x * vs - pts[k, 0]
+            for y in range(i0[1], i1[1] + 1):
+                dy = y * vs - pts[k, 1]
+                rz2 = h2 - dx * dx - dy * dy
+                if rz2 <= 0:
+                    continue
+                rz = np.sqrt(rz2)
+                for z in range(int(np.ceil((pts[k, 2] - rz) / vs)), int(np.floor((pts[k, 2] + rz) / vs)) + 1):
+                    dz = z * vs - pts[k, 2]
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 >= h2:
+                        continue
+                    s = slot[x // res - lo[0], y // res - lo[1], z // res - lo[2]]
+                    if s < 0:
+                        continue
+                    t = 1.0 - d2 / h2
+                    wk = wts[k] * t * t
+                    li = (z % res) * res * res + (y % res) * res + (x % res)
+                    num[s, li] += wk * (nrm[k, 0] * dx + nrm[k, 1] * dy + nrm[k, 2] * dz)
+                    den[s, li] += wk
+
+
+def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxel_mm: float,
+              radius_mm: float, res: int = 8, max_blocks: int = 2_000_000
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Implicit surface of oriented points on a block-sparse voxel grid (module docstring).
+
+    Returns the block keys (K, 3) int32 (block ``b`` holds voxels ``b * res + (0..res-1)``, voxel
+    ``i`` at ``i * voxel_mm``), the signed distance (K, res^3) float32 (mm, positive on the side
+    the normals point to; voxel index ``x + res*y + res^2*z``) and the kernel weight (K, res^3)."""
+    pts = np.ascontiguousarray(points, np.float64)
+    block = voxel_mm * res
+    lo = np.floor((pts.min(axis=0) - radius_mm) / block).astype(np.int64)
+    hi = np.floor((pts.max(axis=0) + radius_mm) / block).astype(np.int64)
+    dims = hi - lo + 1
+    if int(np.prod(dims)) > 64_000_000:
+        raise ValueError(f"the fused cloud spans {np.ptp(pts, axis=0).round(0)} mm: too large a volume "
+                         f"for {voxel_mm} mm voxels")
+    occ = np.zeros(tuple(int(d) for d in dims), np.uint8)
+    _mark_blocks(pts, lo, dims, block, radius_mm, occ)
+    where = np.argwhere(occ)
+    if len(where) > max_blocks:
+        raise ValueError(f"{len(where)} voxel blocks needed (> {max_blocks})")
+    slot = np.full(occ.shape, -1, np.int64)
+    slot[tuple(where.T)] = np.arange(len(where))
+    num = np.zeros((len(where), res ** 3), np.float64)
+    den = np.zeros((len(where), res ** 3), np.float64)
+    _splat(pts, np.ascontiguousarray(normals, np.float64), np.ascontiguousarray(weights, np.float64),
+           lo, slot, res, voxel_mm, radius_mm, num, den)
+    sdf = np.where(den > 0, num / np.maximum(den, 1e-300), 0.0).astype(np.float32)
+    return (where + lo).astype(np.int32), sdf, den.astype(np.float32)
+
+
+@njit(cache=True, nogil=True)
+def _tri_components(tri: np.ndarray, nv: int) -> np.ndarray:  # pragma: no cover - numba
+    parent = np.arange(nv)
+    for t in range(len(tri)):
+        a = _find(parent, tri[t, 0])
+        for c in range(1, 3):
+            b = _find(parent, tri[t, c])
+            if a != b:
+                parent[max(a, b)] = min(a, b)
+                a = min(a, b)
+    out = np.empty(len(tri), np.int64)
+    for t in range(len(tri)):
+        out[t] = _find(parent, tri[t, 0])
+    return out
+
+
+def mesh_components(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(component label per triangle (T,), area of each component (C,), mm^2) - components
+    connected through shared vertices."""
+    tri = np.ascontiguousarray(triangles, np.int64)
+    root = _tri_components(tri, len(vertices))
+    _, lab = np.unique(root, return_inverse=True)
+    v = vertices
+    a = 0.5 * np.linalg.norm(np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]]), axis=1)
+    return lab.ravel(), np.bincount(lab.ravel(), weights=a)
