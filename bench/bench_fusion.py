@@ -78,6 +78,9 @@ def main() -> int:
     total = (time.perf_counter() - t0) * 1e3
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
+    import resource
+
+    rss_fuse = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if a.out:
         write_mesh(a.out, res.mesh)
     tm = o3d.io.read_triangle_mesh(str(ses / "truth" / "head.ply"))
@@ -128,7 +131,12 @@ def main() -> int:
     tms = {"load": round(t_load), **{k: round(v) for k, v in res.timings_ms.items()},
            "end_to_end": round(total)}
     print("timings_ms (from cloud PLYs):", tms)
-    print(f"peak Python-heap memory (tracemalloc, excludes open3d's C++ heap): {peak / 1e6:.0f} MB")
+    import resource
+
+    print(f"peak Python-heap memory (tracemalloc, excludes open3d's C++ heap): {peak / 1e6:.0f} MB; "
+          f"process peak RSS (ru_maxrss, includes the truth evaluation): "
+          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB, "
+          f"at fusion end {rss_fuse:.0f} MB")
     return 0
 
 

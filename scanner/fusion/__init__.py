@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from scanner.errors import ScannerError
-from scanner.fusion.mesh import fuse_points, mesh_from_points, write_mesh
+from scanner.fusion.mesh import fuse_points, mesh_from_points, mesh_from_sdf, view_normals, write_mesh
 from scanner.fusion.register import PairResult, RegisterParams, register_views
 from scanner.fusion.views import View, load_view, segment_views, view_from_cloud
 
@@ -51,6 +51,8 @@ class FuseParams:
     cluster_voxel_mm: float = 3.0
     static_tol_mm: float = 1.5
     fuse_voxel_mm: float = 0.4
+    mesh_voxel_mm: float = 0.5
+    mesh_radius_mm: float = 0.8
     poisson_cell_mm: float = 0.6
     trim_mm: float = 1.0
     keep_closed: bool = False
@@ -81,8 +83,14 @@ def fuse(views: list[View], params: FuseParams | None = None) -> FusionResult:
     t0 = time.perf_counter()
     segment_views(views, p.cluster_voxel_mm, p.static_tol_mm)
     t1 = time.perf_counter()
+    normals = []
+    for v in views:
+        n, ok = view_normals(v.points[v.subject], None if v.pixels is None else v.pixels[v.subject])
+        v.subject[np.flatnonzero(v.subject)[~ok]] = False  # isolated pixels: no normal, dropped
+        normals.append(n[ok])
     subjects = [v.points[v.subject] for v in views]
-    poses, pairs, treg = register_views(subjects, p.register)
+    t1n = time.perf_counter()
+    poses, pairs, treg = register_views(subjects, normals, p.register)
     t2 = time.perf_counter()
     if len(views) > 1 and all(T is None for T in poses[1:]):
         raise FusionError("no view overlaps the first one ("
@@ -103,17 +111,20 @@ def fuse(views: list[View], params: FuseParams | None = None) -> FusionResult:
         })
         if poses[k] is None:
             log.warning("%s left out: %s", v.name, rep[-1]["note"])
-    used = [(subjects[k], v.confidence[v.subject], poses[k])
+    used = [(subjects[k], normals[k], v.confidence[v.subject], poses[k])
             for k, v in enumerate(views) if poses[k] is not None]
-    fp, fn, seen = fuse_points(used, p.fuse_voxel_mm)
+    fp, fn, fw, seen = fuse_points(used, p.fuse_voxel_mm)
     t3 = time.perf_counter()
-    mesh, facts = mesh_from_points(fp, fn, p.poisson_cell_mm, p.trim_mm, p.keep_closed)
+    if p.keep_closed:
+        mesh, facts = mesh_from_points(fp, fn, p.poisson_cell_mm, p.trim_mm, True)
+    else:
+        mesh, facts = mesh_from_sdf(fp, fn, fw, p.mesh_voxel_mm, p.mesh_radius_mm)
     t4 = time.perf_counter()
     facts["area_mm2"] = round(float(mesh.get_surface_area()), 1)
     facts["fused_points"] = len(fp)
     facts["fused_points_seen_twice"] = int((seen >= 2).sum())
-    timings = {"segment": (t1 - t0) * 1e3, **treg, "fuse": (t3 - t2) * 1e3, "mesh": (t4 - t3) * 1e3,
-               "total": (t4 - t0) * 1e3}
+    timings = {"segment": (t1 - t0) * 1e3, "normals": (t1n - t1) * 1e3, **treg, "fuse": (t3 - t2) * 1e3,
+               "mesh": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
     prs = [{"views": [views[q.i].name, views[q.j].name], "fitness": round(q.fitness, 4),
             "residual_mm": round(q.rmse_mm, 4), "accepted": q.accepted, "note": q.note, **q.extra}
            for q in pairs]

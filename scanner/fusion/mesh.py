@@ -24,7 +24,7 @@ import numpy as np
 
 from scanner.errors import ParameterError
 
-__all__ = ["fuse_points", "mesh_from_points", "point_normals", "write_mesh"]
+__all__ = ["fuse_points", "mesh_from_points", "mesh_from_sdf", "point_normals", "view_normals", "write_mesh"]
 
 log = logging.getLogger("scanner.fusion.mesh")
 
@@ -39,15 +39,29 @@ def point_normals(points: np.ndarray, camera: np.ndarray | None = None, knn: int
     return np.asarray(pc.normals).copy()
 
 
-def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], voxel_mm: float
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Weighted voxel average of ``(points (N,3) in view frame, confidence (N,), pose 4x4)`` per view.
+def view_normals(points: np.ndarray, pixels: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals (N, 3) of one view's points (its camera frame) towards its camera and their
+    validity (N,): from the pixel grid when the cloud is organised (``pixels``: one point per
+    pixel; a point with fewer than 3 grid neighbours within 2 mm has none), else PCA over 20
+    neighbours (open3d k-d tree)."""
+    organised = pixels is not None and len(np.unique(pixels[:, 0].astype(np.int64) * 65536 + pixels[:, 1])) \
+        == len(pixels)
+    if organised:
+        from scanner.fusion.kernels import grid_normals
 
-    Returns fused points (M, 3) and unit normals (M, 3) in the common frame, and the number of
-    views that saw each fused point (M,)."""
+        return grid_normals(pixels, points)
+    return point_normals(points), np.ones(len(points), bool)
+
+
+def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], voxel_mm: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted voxel average of ``(points (N,3) in view frame, normals (N,3) towards that view's
+    camera, confidence (N,), pose 4x4)`` per view.
+
+    Returns fused points (M, 3), unit normals (M, 3) in the common frame, the summed weight of
+    each fused point (M,) and the number of views that saw it (M,)."""
     P, N, W, V = [], [], [], []
-    for k, (pts, conf, T) in enumerate(views):
-        n = point_normals(pts)
+    for k, (pts, n, conf, T) in enumerate(views):
         ray = -pts / np.linalg.norm(pts, axis=1, keepdims=True)
         cos = np.clip(np.einsum("ij,ij->i", n, ray), 0.0, 1.0)
         w = conf * cos**2
@@ -66,14 +80,16 @@ def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], voxel_mm
     dims = q.max(axis=0) + 1
     lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
     _, inv = np.unique(lin, return_inverse=True)
+    inv = inv.ravel()
     m = int(inv.max()) + 1
     ws = np.bincount(inv, weights=w, minlength=m)
     fp = np.stack([np.bincount(inv, weights=w * pts[:, c], minlength=m) for c in range(3)], 1) / ws[:, None]
     fn = np.stack([np.bincount(inv, weights=w * nrm[:, c], minlength=m) for c in range(3)], 1)
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-    seen = np.zeros((m, len(views)), bool)
-    seen[inv, vid] = True
-    return fp, fn, seen.sum(axis=1)
+    seen = np.zeros(m, np.int64)
+    pair = np.unique(inv * len(views) + vid)
+    np.add.at(seen, pair // len(views), 1)
+    return fp, fn, ws, seen
 
 
 def mesh_from_points(points: np.ndarray, normals: np.ndarray, cell_mm: float = 0.6, trim_mm: float = 1.0,
@@ -152,7 +168,8 @@ def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, 
 
     keys, sdf, den = splat_sdf(points, normals, weights, voxel_mm, radius_mm)
     res = 8
-    thr = float(min_weight * np.median(den[den > 0]))
+    pos = den[den > 0]
+    thr = float(min_weight * np.median(pos[:: max(1, len(pos) // 100000)]))
     vbg = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32), attr_channels=((1), (1)),
         voxel_size=float(voxel_mm), block_resolution=res, block_count=len(keys) + 16,

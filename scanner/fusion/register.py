@@ -35,14 +35,18 @@ log = logging.getLogger("scanner.fusion.register")
 class RegisterParams:
     """Registration parameters (mm).  Defaults suit faces/heads at 250-600 mm."""
 
-    coarse_voxel_mm: float = 3.0
-    fine_voxel_mm: float = 1.0
+    coarse_voxel_mm: float = 5.0
+    mid_voxel_mm: float = 1.5
     fine_dist_mm: float = 0.5
-    full_max_points: int = 60000
+    fine_source_points: int = 12000
+    fine_target_points: int = 60000
+    min_coarse_fitness: float = 0.15
     min_fitness: float = 0.3
     ambiguity_mm: float = 2.0
-    ransac_iterations: int = 20000
+    ransac_iterations: int = 5000
+    ransac_confidence: float = 0.999
     consistency_mm: float = 0.5
+    residual_ratio: float = 3.0
     seed: int = 1
 
 
@@ -63,37 +67,38 @@ class PairResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _o3d_cloud(points: np.ndarray, normals_towards: np.ndarray | None = None, radius: float = 2.0) -> Any:
+def _cloud(points: np.ndarray, normals: np.ndarray) -> Any:
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
-    pc.orient_normals_towards_camera_location(np.zeros(3) if normals_towards is None else normals_towards)
+    pc.normals = o3d.utility.Vector3dVector(normals)
     return pc
 
 
 class _Levels:
-    """The subject of one view at the registration resolutions."""
+    """The subject of one view at the registration resolutions; normals (computed once per view,
+    towards its camera) are carried down (voxel averages)."""
 
-    def __init__(self, points: np.ndarray, p: RegisterParams, rng: np.random.Generator) -> None:
+    def __init__(self, points: np.ndarray, normals: np.ndarray, p: RegisterParams,
+                 rng: np.random.Generator) -> None:
         import open3d as o3d
 
-        full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        full = _cloud(points, normals)
         self.coarse = full.voxel_down_sample(p.coarse_voxel_mm)
-        hyb = o3d.geometry.KDTreeSearchParamHybrid
-        self.coarse.estimate_normals(hyb(radius=2 * p.coarse_voxel_mm, max_nn=30))
-        self.coarse.orient_normals_towards_camera_location(np.zeros(3))
+        self.coarse.normalize_normals()
         self.fpfh = o3d.pipelines.registration.compute_fpfh_feature(
             self.coarse, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * p.coarse_voxel_mm, max_nn=100))
-        self.fine = full.voxel_down_sample(p.fine_voxel_mm)
-        self.fine.estimate_normals(hyb(radius=3 * p.fine_voxel_mm, max_nn=30))
-        self.fine.orient_normals_towards_camera_location(np.zeros(3))
-        idx = np.arange(len(points))
-        if len(idx) > p.full_max_points:
-            idx = np.sort(rng.choice(len(points), p.full_max_points, replace=False))
-        self.full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[idx]))
-        self.full.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
-        self.full.orient_normals_towards_camera_location(np.zeros(3))
+        self.fine = full.voxel_down_sample(p.mid_voxel_mm)
+        self.fine.normalize_normals()
+
+        def sub(n: int) -> Any:
+            idx = np.arange(len(points))
+            if len(idx) > n:
+                idx = np.sort(rng.choice(len(points), n, replace=False))
+            return _cloud(points[idx], normals[idx])
+
+        self.src = sub(p.fine_source_points)
+        self.full = sub(p.fine_target_points)
         self.extent = float(np.linalg.norm(np.ptp(points, axis=0)))
 
 
@@ -103,6 +108,16 @@ def _icp(src: Any, dst: Any, T: np.ndarray, dist: float, iters: int = 30) -> Any
     reg = o3d.pipelines.registration
     est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist))
     return reg.registration_icp(src, dst, dist, T, est, reg.ICPConvergenceCriteria(1e-7, 1e-7, iters))
+
+
+def _overlap(b: Any, a: Any, T: np.ndarray, dist: float) -> float:
+    """The smaller of both clouds' shares of points with a partner within ``dist`` under T."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    f1 = reg.evaluate_registration(b, a, dist, T).fitness
+    f2 = reg.evaluate_registration(a, b, dist, np.linalg.inv(T)).fitness
+    return float(min(f1, f2))
 
 
 def _rms_between(points: np.ndarray, A: np.ndarray, B: np.ndarray) -> float:
@@ -121,44 +136,39 @@ def register_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> 
         b.coarse, a.coarse, b.fpfh, a.fpfh, True, 1.5 * v,
         reg.TransformationEstimationPointToPoint(False), 3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * v)],
-        reg.RANSACConvergenceCriteria(p.ransac_iterations, 0.999))
+        reg.RANSACConvergenceCriteria(p.ransac_iterations, p.ransac_confidence))
     fgr = reg.registration_fgr_based_on_feature_matching(
         b.coarse, a.coarse, b.fpfh, a.fpfh,
         reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * v))
     cands = []
     for name, r in (("ransac", ransac), ("fgr", fgr)):
-        cands.append((name, _icp(b.coarse, a.coarse, r.transformation, 1.5 * v)))
-    cands.sort(key=lambda c: -c[1].fitness)
-    other_name, other = cands[1]
-    best_name = cands[0][0]
-    best = _icp(b.fine, a.fine, cands[0][1].transformation, 1.5 * p.fine_voxel_mm)
-    pts = np.asarray(b.fine.points)
-    disagree = _rms_between(pts, best.transformation, other.transformation)
+        icp = _icp(b.coarse, a.coarse, r.transformation, v, 20)
+        cands.append((name, icp.transformation, _overlap(b.coarse, a.coarse, icp.transformation, 0.5 * v)))
+    cands.sort(key=lambda c: -c[2])
+    (best_name, T0, f0), (other_name, T1, f1) = cands
+    pts = np.asarray(b.coarse.points)
+    disagree = _rms_between(pts, T0, T1)
+    extra: dict[str, Any] = {"coarse": best_name, "coarse_fitness": round(f0, 4),
+                             "coarse_disagreement_mm": round(disagree, 3)}
+    if f0 < p.min_coarse_fitness:  # hopeless pair: no fine stage
+        return PairResult(i, j, np.asarray(T0), f0, float("nan"), np.eye(6), False,
+                          f"coarse overlap {f0:.3f} below {p.min_coarse_fitness}", extra)
+    mid = _icp(b.fine, a.fine, T0, 2.0 * p.mid_voxel_mm, 15)
+    fit = _overlap(b.fine, a.fine, mid.transformation, p.mid_voxel_mm)
+    ambiguous = f1 > 0.8 * f0 and fit >= p.min_fitness and disagree > p.ambiguity_mm
+    if fit < p.min_fitness and not ambiguous:
+        return PairResult(i, j, np.asarray(mid.transformation), fit, float("nan"), np.eye(6), False,
+                          f"overlap {fit:.3f} below min_fitness {p.min_fitness}", extra)
+    fine = _icp(b.src, a.full, mid.transformation, p.fine_dist_mm, 30)
+    T = np.asarray(fine.transformation)
+    info = reg.get_information_matrix_from_point_clouds(b.src, a.full, p.fine_dist_mm, T)
     note = ""
-    ambiguous = (other.fitness > 0.8 * cands[0][1].fitness and best.fitness >= p.min_fitness
-                 and disagree > p.ambiguity_mm)
-    T = best.transformation
-    extra = {"coarse": best_name, "coarse_disagreement_mm": round(disagree, 3)}
-    if best.fitness < p.min_fitness:
-        return PairResult(i, j, np.asarray(T), float(best.fitness), float(best.inlier_rmse), np.eye(6), False,
-                          f"overlap {best.fitness:.3f} below min_fitness {p.min_fitness}", extra)
-    fine = _icp(b.full, a.full, T, p.fine_dist_mm, 60)
-    ev = reg.evaluate_registration(b.fine, a.fine, 1.5 * p.fine_voxel_mm, fine.transformation)
-    inv = np.linalg.inv(fine.transformation)
-    back = reg.evaluate_registration(a.fine, b.fine, 1.5 * p.fine_voxel_mm, inv)
-    ev.fitness = min(ev.fitness, back.fitness)  # both clouds must overlap (not a patch slid onto a surface)
-    info = reg.get_information_matrix_from_point_clouds(b.full, a.full, p.fine_dist_mm, fine.transformation)
-    res = reg.evaluate_registration(b.full, a.full, p.fine_dist_mm, fine.transformation)
-    accepted = ev.fitness >= p.min_fitness and not ambiguous
     if ambiguous:
         note = (f"ambiguous: {best_name} and {other_name} solutions both overlap "
-                f"({best.fitness:.2f}, {other.fitness:.2f}) but differ by {disagree:.1f} mm")
-    elif not accepted:
-        note = f"overlap {ev.fitness:.3f} below min_fitness {p.min_fitness}"
-    extra["point_rms_mm"] = round(float(res.inlier_rmse), 4)
-    p2p = _p2plane_rms(b.full, a.full, fine.transformation, p.fine_dist_mm)
-    return PairResult(i, j, np.asarray(fine.transformation), float(ev.fitness), p2p,
-                      np.asarray(info), accepted, note, extra)
+                f"({f0:.2f}, {f1:.2f}) but differ by {disagree:.1f} mm")
+    extra["point_rms_mm"] = round(float(fine.inlier_rmse), 4)
+    p2p = _p2plane_rms(b.src, a.full, T, p.fine_dist_mm)
+    return PairResult(i, j, T, fit, p2p, np.asarray(info), not ambiguous, note, extra)
 
 
 def _p2plane_rms(src: Any, dst: Any, T: np.ndarray, dist: float) -> float:
@@ -179,20 +189,33 @@ def _p2plane_rms(src: Any, dst: Any, T: np.ndarray, dist: float) -> float:
     return float(np.sqrt(np.mean(r * r)))
 
 
-def register_views(subjects: list[np.ndarray], p: RegisterParams | None = None
+def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: RegisterParams | None = None
                    ) -> tuple[list[np.ndarray | None], list[PairResult], dict[str, float]]:
-    """Poses (4x4, view k -> view 0 frame; None = left out), every pair's result and timings."""
+    """Poses (4x4, view k -> view 0 frame; None = left out), every pair's result and timings.
+
+    ``normals``: unit normals of each subject, towards its camera."""
     import time
 
     p = p or RegisterParams()
     t0 = time.perf_counter()
     rng = np.random.default_rng(p.seed)
-    levels = [_Levels(s, p, rng) for s in subjects]
+    levels = [_Levels(s, n, p, rng) for s, n in zip(subjects, normals)]
     t1 = time.perf_counter()
     n = len(subjects)
     pairs = [register_pair(levels[i], levels[j], i, j, p) for i in range(n) for j in range(i + 1, n)]
     t2 = time.perf_counter()
     good = [q for q in pairs if q.accepted]
+    if len(good) >= 3:
+        # a false match (e.g. a mirror-symmetric face slid onto its other side) overlaps but
+        # leaves residuals far above the noise of the true overlaps
+        med = float(np.median([q.rmse_mm for q in good]))
+        for q in list(good):
+            if q.rmse_mm > p.residual_ratio * med:
+                q.accepted = False
+                q.note = (f"residual {q.rmse_mm:.3f} mm is {q.rmse_mm / med:.1f} x the median of the "
+                          f"pairs ({med:.3f} mm): a false match")
+                log.warning("pair %d-%d rejected: %s", q.i, q.j, q.note)
+                good.remove(q)
     poses = _optimise(good, subjects, p)
     t3 = time.perf_counter()
     timings = {"register_prepare": (t1 - t0) * 1e3, "register_pairs": (t2 - t1) * 1e3,
@@ -201,19 +224,19 @@ def register_views(subjects: list[np.ndarray], p: RegisterParams | None = None
 
 
 def _spanning(n: int, good: list[PairResult]) -> list[np.ndarray | None]:
+    """Poses along the maximum-overlap spanning tree from view 0 (Prim: each step adds the view
+    reached by the best-overlap pair from the views placed so far)."""
     init: list[np.ndarray | None] = [None] * n
     init[0] = np.eye(4)
-    changed = True
-    while changed:
-        changed = False
-        for q in sorted(good, key=lambda q: -q.fitness):
-            if init[q.i] is not None and init[q.j] is None:
-                init[q.j] = init[q.i] @ q.T
-                changed = True
-            elif init[q.j] is not None and init[q.i] is None:
-                init[q.i] = init[q.j] @ np.linalg.inv(q.T)
-                changed = True
-    return init
+    while True:
+        cross = [q for q in good if (init[q.i] is None) != (init[q.j] is None)]
+        if not cross:
+            return init
+        q = max(cross, key=lambda q: q.fitness)
+        if init[q.j] is None:
+            init[q.j] = init[q.i] @ q.T
+        else:
+            init[q.i] = init[q.j] @ np.linalg.inv(q.T)
 
 
 def _optimise(good: list[PairResult], subjects: list[np.ndarray],
