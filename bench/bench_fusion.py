@@ -72,10 +72,12 @@ def main() -> int:
         clouds.append(c)
     tracemalloc.start()
     t0 = time.perf_counter()
+    c0 = time.process_time()
     views = [load_view(c) for c in clouds]
     t_load = (time.perf_counter() - t0) * 1e3
     res = fuse(views, FuseParams())
     total = (time.perf_counter() - t0) * 1e3
+    cpu = time.process_time() - c0
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     import resource
@@ -130,7 +132,12 @@ def main() -> int:
         print(f"backdrop: deepest mesh vertex z = {far:.1f} mm (backdrop at {bd} mm)")
     tms = {"load": round(t_load), **{k: round(v) for k, v in res.timings_ms.items()},
            "end_to_end": round(total)}
-    print("timings_ms (from cloud PLYs):", tms)
+    print("timings_ms (from cloud PLYs, wall clock):", tms)
+    import os
+
+    print(f"CPU time of the fusion (all threads, load included): {cpu:.1f} s; load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (a shared machine: the wall clock above "
+          f"is inflated by the other processes)")
     import resource
 
     print(f"peak Python-heap memory (tracemalloc, excludes open3d's C++ heap): {peak / 1e6:.0f} MB; "

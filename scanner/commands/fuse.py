@@ -57,10 +57,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("fuse", help="fuse several views into one watertight-then-trimmed mesh (mm)")
+    p = sub.add_parser("fuse", help="fuse several views into one mesh of the surface they saw (mm)")
     p.add_argument("inputs", nargs="*", metavar="INPUT",
                    help="cloud PLYs or capture folders; the first sets the frame")
     p.add_argument("--out", required=True, help="output mesh (.ply binary, .obj or .stl), mm")
-    p.add_argument("--closed", action="store_true", help="keep the closed Poisson surface (no trimming)")
+    p.add_argument("--closed", action="store_true",
+                   help="a closed (watertight) screened-Poisson surface instead (slow)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)

@@ -52,7 +52,7 @@ class FuseParams:
     static_tol_mm: float = 1.5
     fuse_voxel_mm: float = 0.4
     mesh_voxel_mm: float = 0.5
-    mesh_radius_mm: float = 0.8
+    mesh_radius_mm: float = 1.1
     poisson_cell_mm: float = 0.6
     trim_mm: float = 1.0
     keep_closed: bool = False

@@ -155,7 +155,7 @@ def write_mesh(path: str | Path, mesh: Any) -> Path:
 
 
 def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxel_mm: float = 0.5,
-                  radius_mm: float = 0.8, min_weight: float = 0.05) -> tuple[Any, dict[str, Any]]:
+                  radius_mm: float = 1.1, min_weight: float = 0.05) -> tuple[Any, dict[str, Any]]:
     """Marching cubes (open3d VoxelBlockGrid) of the implicit moving-least-squares surface of
     the fused oriented points (:func:`scanner.fusion.kernels.splat_sdf`): the surface only
     exists where fused points are (no trimming needed), vertices at the zero crossing of the

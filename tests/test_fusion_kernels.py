@@ -1,0 +1,91 @@
+"""The fusion pipeline's numba kernels and the implicit-surface mesher against exact answers:
+grid normals of an organised plane and sphere, the near-point hash against brute force, voxel
+components of separated blobs, the MLS mesh of a noisy sphere (radius, orientation, noise)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scanner.fusion.kernels import grid_normals, mesh_components, near_any, voxel_components
+from scanner.fusion.mesh import mesh_from_sdf
+
+
+def _organised_sphere(r: float = 40.0, z0: float = 300.0, f: float = 1400.0, noise: float = 0.0):
+    """A sphere seen by a pinhole camera at the origin: one point per pixel, (u, v) pixels."""
+    u, v = np.meshgrid(np.arange(-120, 121), np.arange(-120, 121))
+    d = np.stack([u / f, v / f, np.ones_like(u, float)], -1).reshape(-1, 3)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    c = np.array([0.0, 0.0, z0])
+    b = d @ c
+    disc = b * b - (c @ c - r * r)
+    ok = disc > 0
+    t = b[ok] - np.sqrt(disc[ok])
+    pts = d[ok] * t[:, None]
+    if noise:
+        pts += d[ok] * np.random.default_rng(0).normal(0, noise, len(t))[:, None]
+    pix = np.stack([u.ravel()[ok] + 120, v.ravel()[ok] + 120], 1)
+    return pts, pix, c
+
+
+def test_grid_normals_of_a_sphere_point_outwards_to_the_camera():
+    pts, pix, c = _organised_sphere()
+    n, ok = grid_normals(pix, pts)
+    assert ok.mean() > 0.99
+    true = (pts - c) / np.linalg.norm(pts - c, axis=1, keepdims=True)
+    cos = np.einsum("ij,ij->i", n[ok], true[ok])
+    assert np.percentile(np.degrees(np.arccos(np.clip(cos, -1, 1))), 95) < 1.0
+    assert np.all(np.einsum("ij,ij->i", n[ok], -pts[ok]) > 0)  # towards the camera
+
+
+def test_near_any_matches_brute_force():
+    rng = np.random.default_rng(1)
+    ref = rng.uniform(-20, 20, (3000, 3))
+    q = rng.uniform(-22, 22, (2000, 3))
+    d = near_any(q, ref, 1.5)
+    brute = np.sqrt(((q[:, None, :] - ref[None]) ** 2).sum(-1)).min(1)
+    close = brute < 1.5
+    assert np.allclose(d[close], brute[close])
+    assert np.all(np.isinf(d[~close]))
+
+
+def test_voxel_components_separate_blobs_by_gap():
+    a = np.stack(np.meshgrid(np.arange(5), np.arange(5), np.arange(2), indexing="ij"), -1).reshape(-1, 3)
+    b = a + np.array([8, 0, 0])  # gap of 4 voxels: a separate component at radius 2.5
+    c = a + np.array([0, 7, 0])  # gap of 3 voxels (7 - 4 - 1 + 1 > 2.5): separate too
+    lab = voxel_components(np.vstack([a, b, c]), 2.5)
+    assert len(np.unique(lab)) == 3
+    assert len(np.unique(lab[: len(a)])) == 1
+    lab2 = voxel_components(np.vstack([a, a + np.array([6, 0, 0])]), 2.5)  # gap 2 voxels: joined
+    assert len(np.unique(lab2)) == 1
+
+
+def test_mls_mesh_of_a_noisy_sphere_is_accurate_and_oriented():
+    rng = np.random.default_rng(0)
+    c = np.array([3.1, -2.2, 100.3])
+    r = 20.0
+    d = rng.normal(size=(150000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    pts = c + r * d + rng.normal(0, 0.03, (len(d), 1)) * d
+    mesh, _facts = mesh_from_sdf(pts, d, np.ones(len(d)), 0.5, 1.1)
+    v = np.asarray(mesh.vertices)
+    err = np.linalg.norm(v - c, axis=1) - r
+    assert np.sqrt(np.mean(err**2)) < 0.012  # mm: noise 0.03 averaged down, curvature bias h^2/8R
+    mesh.compute_triangle_normals()
+    tc = v[np.asarray(mesh.triangles)].mean(1)
+    assert np.mean(np.einsum("ij,ij->i", np.asarray(mesh.triangle_normals), tc - c) > 0) > 0.999
+    area = float(mesh.get_surface_area())
+    assert abs(area / (4 * np.pi * r * r) - 1) < 0.01
+    _lab, areas = mesh_components(v, np.asarray(mesh.triangles))
+    assert len(areas) == 1
+
+
+def test_mls_mesh_covers_only_where_points_are():
+    # a half sphere: the mesh must not close the unseen half (no surface where no view saw it)
+    rng = np.random.default_rng(2)
+    d = rng.normal(size=(80000, 3))
+    d[:, 2] = -np.abs(d[:, 2])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    c = np.array([0.0, 0.0, 200.0])
+    mesh, _ = mesh_from_sdf(c + 20.0 * d, d, np.ones(len(d)), 0.5, 1.1)
+    v = np.asarray(mesh.vertices)
+    assert v[:, 2].max() < c[2] + 1.0
