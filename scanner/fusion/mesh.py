@@ -24,7 +24,7 @@ import numpy as np
 
 from scanner.errors import ParameterError
 
-__all__ = ["fuse_points", "mesh_from_points", "point_normals", "write_mesh"]
+__all__ = ["fuse_points", "mesh_from_points", "mesh_from_sdf", "point_normals", "view_normals", "write_mesh"]
 
 log = logging.getLogger("scanner.fusion.mesh")
 
@@ -39,15 +39,29 @@ def point_normals(points: np.ndarray, camera: np.ndarray | None = None, knn: int
     return np.asarray(pc.normals).copy()
 
 
-def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], voxel_mm: float
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Weighted voxel average of ``(points (N,3) in view frame, confidence (N,), pose 4x4)`` per view.
+def view_normals(points: np.ndarray, pixels: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals (N, 3) of one view's points (its camera frame) towards its camera and their
+    validity (N,): from the pixel grid when the cloud is organised (``pixels``: one point per
+    pixel; a point with fewer than 3 grid neighbours within 2 mm has none), else PCA over 20
+    neighbours (open3d k-d tree)."""
+    organised = pixels is not None and len(np.unique(pixels[:, 0].astype(np.int64) * 65536 + pixels[:, 1])) \
+        == len(pixels)
+    if organised:
+        from scanner.fusion.kernels import grid_normals
 
-    Returns fused points (M, 3) and unit normals (M, 3) in the common frame, and the number of
-    views that saw each fused point (M,)."""
+        return grid_normals(pixels, points)
+    return point_normals(points), np.ones(len(points), bool)
+
+
+def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], voxel_mm: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted voxel average of ``(points (N,3) in view frame, normals (N,3) towards that view's
+    camera, confidence (N,), pose 4x4)`` per view.
+
+    Returns fused points (M, 3), unit normals (M, 3) in the common frame, the summed weight of
+    each fused point (M,) and the number of views that saw it (M,)."""
     P, N, W, V = [], [], [], []
-    for k, (pts, conf, T) in enumerate(views):
-        n = point_normals(pts)
+    for k, (pts, n, conf, T) in enumerate(views):
         ray = -pts / np.linalg.norm(pts, axis=1, keepdims=True)
         cos = np.clip(np.einsum("ij,ij->i", n, ray), 0.0, 1.0)
         w = conf * cos**2
@@ -66,14 +80,16 @@ def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], voxel_mm
     dims = q.max(axis=0) + 1
     lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
     _, inv = np.unique(lin, return_inverse=True)
+    inv = inv.ravel()
     m = int(inv.max()) + 1
     ws = np.bincount(inv, weights=w, minlength=m)
     fp = np.stack([np.bincount(inv, weights=w * pts[:, c], minlength=m) for c in range(3)], 1) / ws[:, None]
     fn = np.stack([np.bincount(inv, weights=w * nrm[:, c], minlength=m) for c in range(3)], 1)
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-    seen = np.zeros((m, len(views)), bool)
-    seen[inv, vid] = True
-    return fp, fn, seen.sum(axis=1)
+    seen = np.zeros(m, np.int64)
+    pair = np.unique(inv * len(views) + vid)
+    np.add.at(seen, pair // len(views), 1)
+    return fp, fn, ws, seen
 
 
 def mesh_from_points(points: np.ndarray, normals: np.ndarray, cell_mm: float = 0.6, trim_mm: float = 1.0,
@@ -136,3 +152,46 @@ def write_mesh(path: str | Path, mesh: Any) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxel_mm: float = 0.5,
+                  radius_mm: float = 1.1, min_weight: float = 0.05) -> tuple[Any, dict[str, Any]]:
+    """Marching cubes (open3d VoxelBlockGrid) of the implicit moving-least-squares surface of
+    the fused oriented points (:func:`scanner.fusion.kernels.splat_sdf`): the surface only
+    exists where fused points are (no trimming needed), vertices at the zero crossing of the
+    kernel-weighted signed plane distances.  ``min_weight``: voxels whose kernel weight is below
+    this share of the median are not used."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from scanner.fusion.kernels import mesh_components, splat_sdf
+
+    keys, sdf, den = splat_sdf(points, normals, weights, voxel_mm, radius_mm)
+    res = 8
+    pos = den[den > 0]
+    thr = float(min_weight * np.median(pos[:: max(1, len(pos) // 100000)]))
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32), attr_channels=((1), (1)),
+        voxel_size=float(voxel_mm), block_resolution=res, block_count=len(keys) + 16,
+        device=o3c.Device("CPU:0"))
+    hm = vbg.hashmap()
+    kt = o3c.Tensor(keys)
+    hm.activate(kt)
+    buf, _ = hm.find(kt)
+    buf = buf.to(o3c.int64)
+    tsdf = vbg.attribute("tsdf")
+    wt = vbg.attribute("weight")
+    trunc = 2.0 * voxel_mm
+    tsdf[buf] = o3c.Tensor(np.clip(sdf / trunc, -1.0, 1.0).reshape(len(keys), res, res, res, 1))
+    used = np.where(den >= thr, 1.0, 0.0).astype(np.float32)
+    wt[buf] = o3c.Tensor(used.reshape(len(keys), res, res, res, 1))
+    mesh = vbg.extract_triangle_mesh(weight_threshold=0.5).to_legacy()
+    facts: dict[str, Any] = {"mesh_method": "implicit-mls", "voxel_mm": voxel_mm, "blocks": len(keys)}
+    tri_cl, areas = mesh_components(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+    if len(areas) > 1:
+        small = areas[tri_cl] < 0.01 * areas.max()
+        facts["island_triangles_removed"] = int(small.sum())
+        mesh.remove_triangles_by_mask(small)
+        mesh.remove_unreferenced_vertices()
+    mesh.compute_vertex_normals()
+    return mesh, facts
