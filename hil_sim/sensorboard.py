@@ -34,9 +34,11 @@ import usb.backend
 import usb.core
 
 from hil_sim.faults import FaultInjector
+from hil_sim.usbasync import SimAsyncBulkEndpoint
 from hil_sim.usblink import UsbLink
 from scanner.framing import crc32
 from scanner.usb import protocol as U  # noqa: N812
+from scanner.usb.transfers import AsyncBulkBackend, AsyncBulkEndpoint
 
 __all__ = ["FrameSource", "SimSensorBoard", "SimUsbBackend"]
 
@@ -387,8 +389,9 @@ class _SimDev:
     link: UsbLink
 
 
-class SimUsbBackend(usb.backend.IBackend):
-    """pyusb backend exposing simulated sensor boards (one per :meth:`attach`)."""
+class SimUsbBackend(usb.backend.IBackend, AsyncBulkBackend):
+    """pyusb backend exposing simulated sensor boards (one per :meth:`attach`); also offers
+    asynchronous bulk transfers (:meth:`open_async_bulk`, :mod:`hil_sim.usbasync`)."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -571,6 +574,15 @@ class SimUsbBackend(usb.backend.IBackend):
             dev_handle.link.flush()  # the firmware flushes its FIFO and the endpoint
         board.control(bmRequestType, bRequest, wValue, wIndex, payload, len(payload))
         return len(payload)
+
+    def open_async_bulk(self, device: Any, endpoint: int) -> AsyncBulkEndpoint:
+        """The async bulk endpoint of the pyusb ``device`` (found by bus and address)."""
+        if endpoint != U.BULK_IN:
+            raise _stall()
+        d = next((d for d in self._devs if d.bus == device.bus and d.address == device.address), None)
+        if d is None or not d.board.plugged:
+            raise usb.core.USBError("No such device (it may have been disconnected)", errno=errno.ENODEV)
+        return SimAsyncBulkEndpoint(d.board, d.link)
 
     def bulk_read(self, dev_handle: _SimDev, ep: int, intf: int, buff: Any, timeout: int) -> int:
         if ep != U.BULK_IN:

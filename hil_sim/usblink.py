@@ -15,6 +15,12 @@ buffer.  :class:`UsbLink` models that and the other things the host meets on a n
 * ``speed`` (libusb speed code: 3 high speed / USB 2, 4 SuperSpeed / USB 3) and
   ``bandwidth_Bps``: bytes per second the link carries while a read is posted (wall clock;
   0 = unlimited; the copy into the host buffer, standing in for DMA, overlaps the wire time);
+* ``posted_at`` (of :meth:`UsbLink.read_into`): when the transfer was submitted, for the
+  asynchronous host controller of :mod:`hil_sim.usbasync`: a transfer queued while the one
+  before it was on the wire continues back to back (the real controller needs no CPU between
+  them), so up to ``hc_jitter_s`` of the simulating thread's own wake-up delay is not counted
+  as idle link; ``wire_idle_s`` / ``wire_busy_s`` sum the link's idle and busy time between
+  transfers of a stream (benches);
 * ``open_errno``: ``EACCES`` (no udev rule: the device node is root's) or ``EBUSY`` (another
   process claimed the interface) raised where libusb raises them;
 * ``configured``: the device's active configuration value (0 = unconfigured, as after plug-in);
@@ -66,6 +72,12 @@ class UsbLink:
     reads: int = 0
     #: optional hook called after each read with the running read count (tests)
     on_read: Callable[[int], None] | None = field(default=None, repr=False)
+    #: wake-up delay of the simulating host-controller thread not counted as idle link (s)
+    hc_jitter_s: float = 0.002
+    #: link time idle between booked runs (gaps under 50 ms: within a stream) / busy (s)
+    wire_idle_s: float = 0.0
+    wire_busy_s: float = 0.0
+    _posted_at: float | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
@@ -102,15 +114,35 @@ class UsbLink:
             self._xfers.clear()
             self._pos = 0
 
+    def _wire_now(self) -> float:
+        """When the link could start the next packet: now for a synchronous read; for a
+        transfer submitted ahead (``posted_at``) as early as its submission, less the
+        simulating thread's wake-up delay (at most ``hc_jitter_s``)."""
+        now = time.monotonic()
+        if self._posted_at is None:
+            return now
+        return max(self._posted_at, now - self.hc_jitter_s)
+
+    def _book(self, nbytes: int) -> float:
+        """Book ``nbytes`` on the wire from :meth:`_wire_now`; returns their arrival time."""
+        start = self._wire_now()
+        gap = start - self._t_free
+        if 0 < gap < 0.05 and self._t_free > 0:
+            self.wire_idle_s += gap
+        dt = nbytes / self.bandwidth_Bps
+        self.wire_busy_s += dt
+        self._t_free = max(start, self._t_free) + dt
+        return self._t_free
+
     def _wait_bandwidth(self, nbytes: int, deadline: float) -> bool:
         """Hold the caller until the link has carried ``nbytes``; False if past ``deadline``."""
         if self.bandwidth_Bps <= 0:
             return True
         now = time.monotonic()
-        t_done = max(now, self._t_free) + nbytes / self.bandwidth_Bps
+        t_done = max(self._wire_now(), self._t_free) + nbytes / self.bandwidth_Bps
         if t_done > deadline:
             return False
-        self._t_free = t_done
+        self._book(nbytes)
         if t_done - now > 200e-6:
             time.sleep(t_done - now)
         return True
@@ -119,27 +151,36 @@ class UsbLink:
         """Whole packets the link can still carry before ``deadline`` (unlimited: a large number)."""
         if self.bandwidth_Bps <= 0:
             return 1 << 30
-        start = max(time.monotonic(), self._t_free)
+        start = max(self._wire_now(), self._t_free)
         return max(0, int((deadline - start) * self.bandwidth_Bps / self.max_packet))
 
     def _reserve(self, nbytes: int) -> float:
         """Book the wire for ``nbytes`` now; the monotonic time they have arrived by."""
         if self.bandwidth_Bps <= 0:
             return 0.0
-        self._t_free = max(time.monotonic(), self._t_free) + nbytes / self.bandwidth_Bps
-        return self._t_free
+        return self._book(nbytes)
 
-    def read_into(self, mv: memoryview, next_transfer: Callable[[int], bytes], timeout_ms: int) -> int:
+    def read_into(
+        self,
+        mv: memoryview,
+        next_transfer: Callable[[int], bytes],
+        timeout_ms: int,
+        *,
+        posted_at: float | None = None,
+    ) -> int:
         """Fill ``mv`` as one synchronous libusb bulk read would; ``next_transfer(ms)`` gets the
-        firmware's next transfer (raising USBTimeoutError when none comes in time).
+        firmware's next transfer (raising USBTimeoutError when none comes in time);
+        ``posted_at``: monotonic submission time of an asynchronous transfer (module docstring).
 
         Packet by packet in effect: the read ends on a short packet, a ZLP, a full buffer, the
         timeout (partial count) or a drawn mid-transfer timeout; a packet larger than the room
         left raises EOVERFLOW.  Runs of full packets are copied (and paced) in one step."""
         with self._lock:
+            self._posted_at = posted_at
             try:
                 return self._read_into(mv, next_transfer, timeout_ms)
             finally:
+                self._posted_at = None
                 self.reads += 1
                 if self.on_read is not None:
                     self.on_read(self.reads)

@@ -1,4 +1,6 @@
-"""The sensor board's reader thread (scanner/usb/reader.py) on the packetizing fake.
+"""The sensor board's bulk readers on the packetizing fake: the pyusb reader thread
+(scanner/usb/reader.py, ``transfers_in_flight=0``) and asynchronous transfers
+(scanner/usb/transfers.py over hil_sim/usbasync.py, the default) - every test runs on both.
 
 Reads overlap the consumer's work (counted by the fake's bulk-read counter, never by time),
 the ring of buffers bounds how far the reader runs ahead, every transfer arrives once and in
@@ -15,7 +17,7 @@ import pytest
 import usb.core
 
 from hil_sim.usblink import UsbLink
-from scanner.backends.usb import READER_BUFFERS, SensorBoard, find_boards
+from scanner.backends.usb import READER_BUFFERS, TRANSFERS_IN_FLIGHT, SensorBoard, find_boards
 from scanner.errors import DeviceDisconnectedError
 from scanner.framing import crc32
 from scanner.usb import protocol as U  # noqa: N812
@@ -49,12 +51,13 @@ class _Firmware:
         return item
 
 
-@pytest.fixture
-def rig():
-    """(unit, link, board): a simulated unit on a 1024-byte-packet link, its board opened."""
+@pytest.fixture(params=[0, TRANSFERS_IN_FLIGHT], ids=["pyusb-thread", "async"])
+def rig(request):
+    """(unit, link, board): a simulated unit on a 1024-byte-packet link, its board opened
+    with the pyusb reader thread or with asynchronous transfers."""
     link = UsbLink(speed=4)
     unit = make_usb_unit(SERIAL, link=link)
-    board = SensorBoard(find_boards(unit.backend, SERIAL)[0])
+    board = SensorBoard(find_boards(unit.backend, SERIAL)[0], transfers_in_flight=request.param)
     yield unit, link, board
     board.close()
     unit.close()

@@ -61,6 +61,7 @@ from scanner.usb.bulk import (
 )
 from scanner.usb.pairing import PairRecord, pairing_offset
 from scanner.usb.reader import BulkReader, ReadResult
+from scanner.usb.transfers import AsyncBulkBackend, AsyncBulkEndpoint, AsyncBulkReader
 
 __all__ = [
     "FrameAssembler",
@@ -84,6 +85,9 @@ CAMERAS = ("left", "right")
 READER_BUFFERS = 16
 #: timeout of each read on the reader thread (s): how soon a stop takes effect
 READER_POLL_S = 0.02
+#: bulk transfers kept submitted at once on the asynchronous path (docs/protocol.md, "Reads in
+#: flight"); 0 = the pyusb reader thread (one synchronous read in flight)
+TRANSFERS_IN_FLIGHT = 8
 
 
 @dataclass
@@ -212,7 +216,9 @@ def _header_indices(frames: list[RawFrame]) -> dict[str, list[int]]:
 class SensorBoard(StereoCamera):
     """The sensor board on USB (pyusb ``usb.core.Device``)."""
 
-    def __init__(self, dev: Any, *, timeout_s: float = 1.0) -> None:
+    def __init__(
+        self, dev: Any, *, timeout_s: float = 1.0, transfers_in_flight: int = TRANSFERS_IN_FLIGHT
+    ) -> None:
         super().__init__(
             f"sensor-board@{getattr(dev, 'bus', '?')}:{getattr(dev, 'address', '?')}", timeout_s=timeout_s
         )
@@ -225,9 +231,16 @@ class SensorBoard(StereoCamera):
         self.stream = BulkStream()
         self._ready: collections.deque[bytes] = collections.deque()
         #: the reader thread of the current stream (started by the first read_transfer)
-        self._reader: BulkReader | None = None
+        self._reader: BulkReader | AsyncBulkReader | None = None
         #: the reader of the last stream, stopped (its ``stats``: reads, bytes, ring_full)
-        self.last_reader: BulkReader | None = None
+        self.last_reader: BulkReader | AsyncBulkReader | None = None
+        #: transfers submitted at once (0: synchronous reads on the pyusb reader thread)
+        self.transfers_in_flight = max(0, min(int(transfers_in_flight), READER_BUFFERS))
+        #: the asynchronous endpoint (opened by the first stream; None: not available, the
+        #: pyusb reader thread is used); ``bulk_path`` names the path taken
+        self._async_ep: AsyncBulkEndpoint | None = None
+        self._async_tried = False
+        self.bulk_path = "pyusb reader thread"
         #: libusb speed code of the link (3 USB 2 high speed, 4 USB 3 SuperSpeed; None unknown)
         self.link_speed: int | None = getattr(dev, "speed", None)
         self.identity = self._identify()
@@ -331,15 +344,65 @@ class SensorBoard(StereoCamera):
             reader.stop()
             self.last_reader = reader
 
-    def _ensure_reader(self) -> BulkReader:
-        """The reader thread, started on first use and again after it stopped on an error (so
-        each later call meets the device's state anew, as a synchronous read would)."""
+    def _async_endpoint(self) -> AsyncBulkEndpoint | None:
+        """The asynchronous bulk IN endpoint: the simulator's when the pyusb backend offers
+        one, python-libusb1's on real hardware (pyusb's libusb1 backend, ``usb1`` installed);
+        None (logged once) when neither: the pyusb reader thread then reads."""
+        if self._async_ep is not None or self._async_tried:
+            return self._async_ep
+        self._async_tried = True
+        backend = getattr(self.dev, "backend", None)
+        try:
+            if isinstance(backend, AsyncBulkBackend):
+                self._async_ep = backend.open_async_bulk(self.dev, U.BULK_IN)
+                self.bulk_path = f"{self.transfers_in_flight} async transfers (simulator)"
+            else:
+                from scanner.usb.libusb_async import open_libusb1_endpoint
+
+                self._async_ep = open_libusb1_endpoint(self.dev, U.BULK_IN)
+                if self._async_ep is not None:
+                    self.bulk_path = f"{self.transfers_in_flight} async transfers (python-libusb1)"
+        except Exception as exc:
+            raise self._translate(exc, "open asynchronous bulk endpoint") from exc
+        if self._async_ep is None:
+            log.warning(
+                "%s: no asynchronous libusb binding (pip install libusb1); reading with one "
+                "synchronous transfer in flight, which may not sustain 2 x 120 fps", self.name
+            )
+        return self._async_ep
+
+    def _ensure_reader(self) -> BulkReader | AsyncBulkReader:
+        """The reader, started on first use and again after it stopped on an error (so each
+        later call meets the device's state anew, as a synchronous read would): transfers
+        submitted asynchronously when the backend can, else the pyusb reader thread."""
         r = self._reader
         if r is not None and (r.alive or r.pending()):
             return r
         if r is not None:
             self._stop_reader()
         import usb.core
+
+        ep = self._async_endpoint() if self.transfers_in_flight > 0 else None
+        if ep is not None:
+
+            def clear(exc: BaseException) -> bool:
+                if isinstance(exc, usb.core.USBError) and exc.errno == errno.EPIPE:
+                    ep.clear_halt()  # a stall: clear it and read on
+                    return True
+                return False
+
+            self._reader = AsyncBulkReader(
+                ep,
+                buffer_size=self.read_size,
+                buffers=READER_BUFFERS,
+                depth=self.transfers_in_flight,
+                timeout_ms=int(READER_POLL_S * 1e3),
+                poll_s=READER_POLL_S,
+                recover=clear,
+                recover_what="clear_halt",
+                name=f"usb-events-{self.identity.serial}",
+            ).start()
+            return self._reader
 
         def read(buf: array.array, timeout_ms: int) -> int:
             return int(self.dev.read(U.BULK_IN, buf, timeout=timeout_ms))
@@ -366,8 +429,10 @@ class SensorBoard(StereoCamera):
         """The next whole device transfer (header + chunk), or None when none completed within
         ``timeout_s``.
 
-        A reader thread (:class:`~scanner.usb.reader.BulkReader`) keeps a read in flight into
-        a ring of whole-packet buffers while the caller works; this thread cuts the bytes into
+        ``transfers_in_flight`` asynchronous transfers (:class:`~scanner.usb.transfers.
+        AsyncBulkReader`; or, without an async binding, a reader thread with one synchronous
+        read, :class:`~scanner.usb.reader.BulkReader`) fill a ring of whole-packet buffers
+        while the caller works; this thread cuts the bytes into
         transfers with :class:`BulkStream`, so a read that holds part of a transfer (a timeout
         mid-transfer) or several (no ZLP) loses nothing.  A stall is cleared (by the reader) and
         counted here; a vanished board raises DeviceDisconnectedError; errors arrive in stream
@@ -481,6 +546,10 @@ class SensorBoard(StereoCamera):
 
     def _close(self) -> None:
         self._stop_reader()  # joined before the interface goes
+        ep, self._async_ep = self._async_ep, None
+        if ep is not None:
+            with contextlib.suppress(Exception):
+                ep.close()  # cancels and frees the transfers, releases its interface claim
         try:
             import usb.util
 
