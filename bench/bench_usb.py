@@ -3,19 +3,27 @@
     PYTHONPATH=. /work/main/.venv/bin/python bench/bench_usb.py [--frames 480] [--no-zlp] [--repeat 3]
 
 What is timed: the host side of a scan's frame collection - ``SensorBoard.read_transfer``
-(pyusb reads on the reader thread into a ring of whole-packet buffers,
+(8 asynchronous transfers in flight on the simulator's host controller, hil_sim/usbasync.py -
+the driver's default; or pyusb reads on the reader thread into a ring of whole-packet buffers;
 :class:`scanner.usb.bulk.BulkStream` reassembly) and ``FrameAssembler.feed`` (header checks,
 chunk reassembly, payload CRC-32, RAW10 unpacking) - for 1280 x 800 RAW10 frames from two
 cameras, through a ``UsbLink`` that packetizes by ``wMaxPacketSize``, once limited to ~400 MB/s
-of bulk data (USB 3 link model) and once uncapped.  Each is run with the reader thread and with
-the driver's former path (one synchronous read at a time in the consuming thread).  The
+of bulk data (USB 3 link model) and once uncapped.  Each is run with async transfers, with the
+pyusb reader thread and with the oldest path (one synchronous read at a time in the consuming
+thread).  The
 firmware side replays one prebuilt frame (headers rewritten per frame), so neither rendering
 nor packing is timed.  Target: 2 x 120 fps RAW10 = 307.2 MB/s of payload (plus 48-byte headers).
 
 "gap between reads": time with no read posted between consecutive reads (what a real link idles,
-besides the wake-up inside each read).  The fake's link only moves data while a read is posted,
-so the thread's wake-up latency after each read is idle link time, as with one URB in flight on
-real hardware; the machine is shared - the load average is printed.
+besides the wake-up inside each read; synchronous paths only).  "link idle": the link model's
+own sum of idle time between booked runs of packets within the stream, as a share of the run
+(all paths; for async transfers up to ``UsbLink.hc_jitter_s`` = 2 ms of the simulated host
+controller thread's wake-up delay is not idle time, since a real controller needs no CPU
+between two queued transfers - only an empty submission queue idles the link).  The fake's link
+only moves data while a read is posted, so with one read in flight the thread's wake-up latency
+after each read is idle link time, as with one URB in flight on real hardware.  Throughput is
+timed up to the last frame (before 2026-05 the 0.2 s timeout ending the loop was included).
+The machine is shared - the load average is printed.
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ import time
 import numpy as np
 
 from hil_sim.usblink import UsbLink, usb3_link
-from scanner.backends.usb import FrameAssembler, SensorBoard, find_boards
+from scanner.backends.usb import TRANSFERS_IN_FLIGHT, FrameAssembler, SensorBoard, find_boards
 from scanner.framing import crc32
 from scanner.usb import protocol as U  # noqa: N812
 from tests.sim_sources import make_usb_unit
@@ -118,32 +126,41 @@ def _gaps(spans: list[tuple[float, float]]) -> str:
     )
 
 
-def run(frames: int, link: UsbLink, label: str, *, threaded: bool = True) -> float:
+def run(frames: int, link: UsbLink, label: str, *, threaded: bool = True, in_flight: int = 0) -> float:
     unit = make_usb_unit("BENCH01", link=link, image_size=(W, H))
     try:
-        board = SensorBoard(find_boards(unit.backend, "BENCH01")[0])
+        board = SensorBoard(find_boards(unit.backend, "BENCH01")[0], transfers_in_flight=in_flight)
         unit.board.read_transfer, fbytes = _replayer(frames)
         read_transfer = board.read_transfer if threaded else _sync_reader(board)
         spans = _time_reads(board)
         asm = FrameAssembler()
         got = 0
-        t0 = time.perf_counter()
+        t0 = t_last = time.perf_counter()
         while True:
             t = read_transfer(0.2)
             if t is None:
                 break
             if asm.feed(t) is not None:
                 got += 1
-        dt = time.perf_counter() - t0
+                t_last = time.perf_counter()
+        # up to the last frame: the 0.2 s timeout that ends the loop is not transfer time
+        dt = t_last - t0
         board.stream_stop()  # joins the reader thread
         ring = dict(board.last_reader.stats) if board.last_reader is not None else {}
         board.close()
     finally:
         unit.close()
     mbps = got * fbytes / dt / 1e6
+    g = np.array(link.wire_gaps or [0.0]) * 1e3
+    idle = (
+        f"link idle {100 * link.wire_idle_s / dt:4.1f} % ({len(link.wire_gaps)} gaps, max {g.max():.1f} ms)"
+        if link.bandwidth_Bps > 0 else ""
+    )
     print(
-        f"{label:44s} {got}/{frames} frames in {dt:.3f} s: {mbps:6.1f} MB/s payload = "
-        f"{got / dt / 2:6.1f} fps per camera; {_gaps(spans)}"
+        f"{label:46s} {got}/{frames} frames in {dt:.3f} s: {mbps:6.1f} MB/s payload = "
+        f"{got / dt / 2:6.1f} fps per camera; "
+        + (f"{idle}; " if idle else "")
+        + (_gaps(spans) if not in_flight else f"max in flight {ring.get('max_in_flight', 0)}")
         + (f"; ring full {ring.get('ring_full', 0)}x" if threaded else "")
         + (f"; counters {dict(asm.counters)}" if asm.counters else "")
     )
@@ -163,19 +180,28 @@ def main() -> None:
         "target 2 x 120 fps = 307.2 MB/s payload"
     )
     run(16, UsbLink(zlp=zlp), "warm-up")
+    run(16, UsbLink(zlp=zlp), "warm-up", in_flight=TRANSFERS_IN_FLIGHT)
+    uncapped = lambda **kw: UsbLink(speed=4, **kw)  # noqa: E731
+    n = TRANSFERS_IN_FLIGHT
     modes = [
-        ("USB 3 link (~400 MB/s), synchronous read", usb3_link, False),
-        ("USB 3 link (~400 MB/s), reader thread", usb3_link, True),
-        ("USB 3 packets, no cap, synchronous read", lambda **kw: UsbLink(speed=4, **kw), False),
-        ("USB 3 packets, no cap, reader thread", lambda **kw: UsbLink(speed=4, **kw), True),
+        ("USB 3 link (~400 MB/s), synchronous read", usb3_link, False, 0),
+        ("USB 3 link (~400 MB/s), pyusb reader thread", usb3_link, True, 0),
+        (f"USB 3 link (~400 MB/s), {n} async transfers", usb3_link, True, n),
+        ("USB 3 packets, no cap, synchronous read", uncapped, False, 0),
+        ("USB 3 packets, no cap, pyusb reader thread", uncapped, True, 0),
+        (f"USB 3 packets, no cap, {n} async transfers", uncapped, True, n),
     ]
     best: dict[str, list[float]] = {}
     for _ in range(a.repeat):
-        for label, mk, threaded in modes:
-            best.setdefault(label, []).append(run(a.frames, mk(zlp=zlp), label, threaded=threaded))
+        for label, mk, threaded, k in modes:
+            mbps = run(a.frames, mk(zlp=zlp), label, threaded=threaded, in_flight=k)
+            best.setdefault(label, []).append(mbps)
     if a.repeat > 1:
         for label, v in best.items():
-            print(f"{label:44s} best {max(v):6.1f} MB/s of {', '.join(f'{x:.0f}' for x in v)}")
+            print(
+                f"{label:46s} best {max(v):6.1f} worst {min(v):6.1f} MB/s of "
+                f"{', '.join(f'{x:.0f}' for x in v)}"
+            )
     print(f"loadavg after {os.getloadavg()[0]:.2f}")
 
 

@@ -74,9 +74,11 @@ class UsbLink:
     on_read: Callable[[int], None] | None = field(default=None, repr=False)
     #: wake-up delay of the simulating host-controller thread not counted as idle link (s)
     hc_jitter_s: float = 0.002
-    #: link time idle between booked runs (gaps under 50 ms: within a stream) / busy (s)
+    #: link time idle between booked runs of packets within a stream (from its first packet;
+    #: flush() starts a new stream) / busy (s); ``wire_gaps``: the idle gaps (s)
     wire_idle_s: float = 0.0
     wire_busy_s: float = 0.0
+    wire_gaps: list[float] = field(default_factory=list, repr=False)
     _posted_at: float | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -113,6 +115,7 @@ class UsbLink:
         with self._lock:
             self._xfers.clear()
             self._pos = 0
+            self._t_free = 0.0  # the stream restarts: idle time before it is not counted
 
     def _wire_now(self) -> float:
         """When the link could start the next packet: now for a synchronous read; for a
@@ -127,8 +130,9 @@ class UsbLink:
         """Book ``nbytes`` on the wire from :meth:`_wire_now`; returns their arrival time."""
         start = self._wire_now()
         gap = start - self._t_free
-        if 0 < gap < 0.05 and self._t_free > 0:
+        if gap > 0 and self._t_free > 0:  # not before a stream's first packet (flush: 0)
             self.wire_idle_s += gap
+            self.wire_gaps.append(gap)
         dt = nbytes / self.bandwidth_Bps
         self.wire_busy_s += dt
         self._t_free = max(start, self._t_free) + dt
@@ -216,7 +220,9 @@ class UsbLink:
             if k > 0:
                 nb = k * mp
                 t_done = self._reserve(nb)
-                mv[n : n + nb] = cur[self._pos : self._pos + nb]  # the DMA, during the wire time
+                # the DMA, during the wire time (numpy's copy releases the GIL, as DMA needs no CPU)
+                src = cur[self._pos : self._pos + nb]
+                np.copyto(np.frombuffer(mv[n : n + nb], np.uint8), np.frombuffer(src, np.uint8))
                 self._advance(nb)
                 wait = t_done - time.monotonic()
                 if wait > 200e-6:

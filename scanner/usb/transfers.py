@@ -230,7 +230,7 @@ class AsyncBulkReader:
             idx = self._free[0]
             try:
                 self._ep.submit(idx, self._views[idx], self._timeout_ms)
-            except BaseException as exc:  # noqa: BLE001 - posted to the consumer in order
+            except BaseException as exc:
                 self._submit_error = exc
                 self._ep.interrupt()
                 return
@@ -318,7 +318,7 @@ class AsyncBulkReader:
         if self._recover is not None:
             try:
                 go_on = bool(self._recover(exc))
-            except BaseException as exc2:  # noqa: BLE001 - posted to the consumer
+            except BaseException as exc2:
                 self._post(ReadResult(error=exc2, what=self._recover_what, cause=exc))
                 return False
         self._post(ReadResult(error=exc))
