@@ -22,7 +22,8 @@ controller thread's wake-up delay is not idle time, since a real controller need
 between two queued transfers - only an empty submission queue idles the link).  The fake's link
 only moves data while a read is posted, so with one read in flight the thread's wake-up latency
 after each read is idle link time, as with one URB in flight on real hardware.  Throughput is
-timed up to the last frame (before 2026-05 the 0.2 s timeout ending the loop was included).
+timed up to the last frame (the bench's first version also counted the 0.2 s timeout that
+ends the loop).
 The machine is shared - the load average is printed.
 """
 

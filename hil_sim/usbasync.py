@@ -18,7 +18,8 @@ a board's :class:`~hil_sim.usblink.UsbLink` with libusb's semantics as the drive
 * completions are reaped by ``handle_events`` on the caller's thread, as libusb callbacks run
   inside ``libusb_handle_events``.
 
-Counters for tests: ``submitted``, ``cancelled``, ``served``, and ``threads_alive()``.
+Counters for tests: ``submitted``, ``cancelled``, ``served``, ``max_queued`` (most transfers
+waiting at once behind the one on the wire, plus it) and ``threads_alive()``.
 """
 
 from __future__ import annotations
@@ -61,6 +62,7 @@ class SimAsyncBulkEndpoint(AsyncBulkEndpoint):
     submitted: int = 0
     cancelled: int = 0
     served: int = 0
+    max_queued: int = 0
     _queue: collections.deque[_Xfer] = field(default_factory=collections.deque, repr=False)
     _done: list[Completion] = field(default_factory=list, repr=False)
     _cond: threading.Condition = field(default_factory=threading.Condition, repr=False)
@@ -89,6 +91,7 @@ class SimAsyncBulkEndpoint(AsyncBulkEndpoint):
             self._queue.append(_Xfer(tag, buffer.cast("B") if buffer.format != "B" else buffer,
                                      now + to, now))
             self.submitted += 1
+            self.max_queued = max(self.max_queued, len(self._queue) + (self._current is not None))
             self._cond.notify_all()
 
     def cancel_all(self) -> None:
