@@ -100,8 +100,11 @@ def test_ring_bounds_how_far_the_reader_runs_ahead(rig) -> None:
     assert board.read_transfer(5.0) == sent[0]
     reader = board._reader
     assert reader is not None
-    _wait_for(lambda: reader.stats["ring_full"] > 0, "the ring filled up")
-    # the first buffer came back to the ring; then READER_BUFFERS more reads filled it
+    # the first buffer came back to the ring; then READER_BUFFERS more reads filled it (async:
+    # the ring can be full for a moment before the consumer's first buffer comes back)
+    _wait_for(lambda: reader.stats["ring_full"] > 0 and link.reads >= READER_BUFFERS + 1,
+              "the ring filled up")
+    time.sleep(0.1)  # room for a read beyond the bound (which must not happen)
     assert link.reads == READER_BUFFERS + 1
     got = [board.read_transfer(5.0) for _ in range(k - 1)]
     assert got == sent[1:]
