@@ -1,4 +1,6 @@
-"""The sensor board's reader thread (scanner/usb/reader.py) on the packetizing fake.
+"""The sensor board's bulk readers on the packetizing fake: the pyusb reader thread
+(scanner/usb/reader.py, ``transfers_in_flight=0``) and asynchronous transfers
+(scanner/usb/transfers.py over hil_sim/usbasync.py, the default) - every test runs on both.
 
 Reads overlap the consumer's work (counted by the fake's bulk-read counter, never by time),
 the ring of buffers bounds how far the reader runs ahead, every transfer arrives once and in
@@ -15,7 +17,7 @@ import pytest
 import usb.core
 
 from hil_sim.usblink import UsbLink
-from scanner.backends.usb import READER_BUFFERS, SensorBoard, find_boards
+from scanner.backends.usb import READER_BUFFERS, TRANSFERS_IN_FLIGHT, SensorBoard, find_boards
 from scanner.errors import DeviceDisconnectedError
 from scanner.framing import crc32
 from scanner.usb import protocol as U  # noqa: N812
@@ -49,12 +51,13 @@ class _Firmware:
         return item
 
 
-@pytest.fixture
-def rig():
-    """(unit, link, board): a simulated unit on a 1024-byte-packet link, its board opened."""
+@pytest.fixture(params=[0, TRANSFERS_IN_FLIGHT], ids=["pyusb-thread", "async"])
+def rig(request):
+    """(unit, link, board): a simulated unit on a 1024-byte-packet link, its board opened
+    with the pyusb reader thread or with asynchronous transfers."""
     link = UsbLink(speed=4)
     unit = make_usb_unit(SERIAL, link=link)
-    board = SensorBoard(find_boards(unit.backend, SERIAL)[0])
+    board = SensorBoard(find_boards(unit.backend, SERIAL)[0], transfers_in_flight=request.param)
     yield unit, link, board
     board.close()
     unit.close()
@@ -97,8 +100,11 @@ def test_ring_bounds_how_far_the_reader_runs_ahead(rig) -> None:
     assert board.read_transfer(5.0) == sent[0]
     reader = board._reader
     assert reader is not None
-    _wait_for(lambda: reader.stats["ring_full"] > 0, "the ring filled up")
-    # the first buffer came back to the ring; then READER_BUFFERS more reads filled it
+    # the first buffer came back to the ring; then READER_BUFFERS more reads filled it (async:
+    # the ring can be full for a moment before the consumer's first buffer comes back)
+    _wait_for(lambda: reader.stats["ring_full"] > 0 and link.reads >= READER_BUFFERS + 1,
+              "the ring filled up")
+    time.sleep(0.1)  # room for a read beyond the bound (which must not happen)
     assert link.reads == READER_BUFFERS + 1
     got = [board.read_transfer(5.0) for _ in range(k - 1)]
     assert got == sent[1:]
