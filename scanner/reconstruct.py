@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from scanner import decode as _decode
+from scanner import motion as _motion
 from scanner import stereo as _stereo
 from scanner import surface as _surface
 from scanner.calib import StereoCalibration
@@ -109,6 +110,16 @@ class ReconstructParams:
     edge_tolerance_mm: float = 0.4
     surface_tolerance_mm: float = 0.0
     surface_max_px: int = 16
+    #: live subjects (scanner.motion, docs/reconstruction.md "Motion"): frame rate of the
+    #: sequence (Hz), drop pixels whose phase-fit residual / modulation exceeds
+    #: ``motion_max_residual`` (0 = keep), remove the phase drift bias, move the points to the
+    #: reference instant, flag scans above ``motion_limit_mm_s``; ``motion`` False skips it all
+    motion: bool = True
+    frame_rate_hz: float = 120.0
+    motion_max_residual: float = 0.0
+    motion_correct_phase: bool = True
+    motion_compensate: bool = True
+    motion_limit_mm_s: float = 5.0
 
     def __post_init__(self) -> None:
         def need(cond: bool, what: str) -> None:
@@ -141,6 +152,10 @@ class ReconstructParams:
         need(isinstance(self.outlier_radius, int) and 1 <= self.outlier_radius <= 5,
              f"outlier_radius={self.outlier_radius!r} must be an integer in [1, 5] px")
         need(self.outlier_max_dz_mm > 0, f"outlier_max_dz_mm={self.outlier_max_dz_mm} must be > 0")
+        need(1 <= self.frame_rate_hz <= 1e5, f"frame_rate_hz={self.frame_rate_hz} must be in [1, 1e5] Hz")
+        need(0 <= self.motion_max_residual <= 10,
+             f"motion_max_residual={self.motion_max_residual} must be in [0, 10] (0 = off)")
+        need(self.motion_limit_mm_s > 0, f"motion_limit_mm_s={self.motion_limit_mm_s} must be > 0 mm/s")
         nmax = (2 * self.outlier_radius + 1) ** 2 - 1
         need(isinstance(self.outlier_min_support, int) and 0 <= self.outlier_min_support <= nmax,
              f"outlier_min_support={self.outlier_min_support!r} must be in [0, {nmax}]")
@@ -204,6 +219,12 @@ class Reconstructor:
             self.params.projector_tolerance_px)
         #: right camera centre in the left frame (mm)
         self.right_centre = -calibration.R.T @ calibration.T
+        groups = self.codec.phase_groups(sequence) if self.params.motion else []
+        p = self.params
+        #: motion analysis (scanner.motion), None when off or the codec has no phase groups
+        self.motion = (_motion.MotionAnalyser(groups, self.plan.n_frames, p.frame_rate_hz,
+                                              p.motion_max_residual, p.motion_correct_phase)
+                       if groups else None)
         self.dmin, self.dmax = self.rect.disparity_range(self.params.z_min_mm, self.params.z_max_mm)
         log.debug("reconstructor ready in %.0f ms (period %.3g px, %d frames, rectified %s/%s)",
                   self.setup_ms, period, self.plan.n_frames, self.rect.rect_size_left,
@@ -251,6 +272,16 @@ class Reconstructor:
         dl = self.decode(left)
         dr = self.decode(right)
         lap("decode")
+        om_left = None
+        n_motion = 0
+        if self.motion is not None and self.motion.available:
+            nvl = int(np.count_nonzero(np.isfinite(dl.phase)))
+            ph, om_left, _ = self.motion.per_pixel(left, dl.phase)
+            dl = _decode.DecodeResult(ph, dl.modulation, dl.intensity, dl.flags)
+            ph, _, _ = self.motion.per_pixel(right, dr.phase)
+            dr = _decode.DecodeResult(ph, dr.modulation, dr.intensity, dr.flags)
+            n_motion = nvl - int(np.count_nonzero(np.isfinite(dl.phase)))
+            lap("motion")
         phl, phr = dl.phase, dr.phase
         if self._phase_decreasing(phr):
             phl, phr = -phl, -phr
@@ -295,6 +326,12 @@ class Reconstructor:
             keep &= ~np.isnan(pts[..., 2])
             lap("surface")
         n_fitted = int(np.count_nonzero(keep))
+        motion = None
+        if om_left is not None and self.motion is not None:
+            motion, _ = _motion.estimate_velocity(pts, keep, om_left, self.calibration, self.plan.period_px,
+                                                  p.frame_rate_hz, self.motion.dt_s)
+            if motion is not None and p.motion_compensate:
+                _motion.compensate(pts, keep, motion.velocity_mm_s, self.motion.dt_s)
         vcos = _stereo.reject_grazing(pts, keep, self.right_centre, p.min_view_cos)
         full = float((1 << self.bit_depth) - 1)
         points, conf, inten, pix = _stereo.compact(pts, keep, dl.modulation, 0.05 * full, resid,
@@ -318,6 +355,12 @@ class Reconstructor:
             "points": len(cloud),
         }
         stats["rejected_lr"] = stats["matched"] - stats["triangulated"]
+        if self.motion is not None:
+            stats["rejected_motion"] = n_motion
+        if motion is not None:  # floats / bools: the motion estimate (docs/reconstruction.md)
+            stats["motion_mm_s"] = round(motion.speed_mm_s, 3)  # type: ignore[assignment]
+            stats["motion_flag"] = bool(motion.speed_mm_s > p.motion_limit_mm_s)
+            stats["motion_velocity_mm_s"] = [round(float(v), 3) for v in motion.velocity_mm_s]  # type: ignore
         masks = {"matched": ~np.isnan(xr), "triangulated": have, "kept": keep}
         return Reconstruction(cloud, timings, stats, point_map, dl, dr, masks)
 
@@ -354,6 +397,9 @@ def reconstruct_capture(capture: Capture, params: ReconstructParams | None = Non
     """Reconstruct a :class:`scanner.capture.Capture` with its own calibration and sequence."""
     if capture.calibration is None:
         raise CalibrationError("the capture has no calibration (pass one to read_capture)")
+    fps = capture.metadata.get("fps")
+    if params is None and isinstance(fps, (int, float)) and not isinstance(fps, bool) and 1 <= fps <= 1e5:
+        params = ReconstructParams(frame_rate_hz=float(fps))  # the motion analysis needs the real rate
     rec = Reconstructor(capture.calibration, capture.sequence, bit_depth=int(capture.bit_depth),
                         params=params)
     t0 = time.perf_counter()

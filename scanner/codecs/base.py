@@ -28,6 +28,7 @@ from scanner.errors import CaptureFormatError
 
 if TYPE_CHECKING:  # pragma: no cover - typing only (scanner.patterns imports this package)
     from scanner.decode import DecodeResult
+    from scanner.motion import PhaseGroup
     from scanner.patterns import Sequence
 
 __all__ = ["Codec", "DecodePlanLike", "Fail", "check_frame_list"]
@@ -99,6 +100,11 @@ class Codec(abc.ABC):
                reject_saturated: bool = True) -> DecodeResult:
         """Decode one camera's frames (uint16 (F, H, W) raw DN) under ``plan``; thresholds in DN
         of the ``bit_depth``-bit raw values (ratio: modulation / mean level)."""
+
+    def phase_groups(self, seq: Sequence) -> list[PhaseGroup]:
+        """The sequence's phase-shifted frame groups (frame indices, shifts, period), for the
+        motion analysis of :mod:`scanner.motion`; the default (none) disables it."""
+        return []
 
     def frames(self, seq: Sequence) -> Iterator[np.ndarray]:
         """Every projector image of ``seq`` in order (see :meth:`render_frame`)."""

@@ -21,6 +21,7 @@ from scanner import decode as _decode
 from scanner.codecs import DEFAULT_CODING_TYPE, register_codec
 from scanner.codecs.base import Codec, Fail, check_frame
 from scanner.errors import CaptureFormatError
+from scanner.motion import PhaseGroup
 from scanner.patterns import FRAME_KINDS, Sequence
 
 __all__ = ["PhaseGrayCodec", "PhaseGrayCoding", "build_plan"]
@@ -201,6 +202,13 @@ class PhaseGrayCodec(Codec):
 
     def plan(self, seq: Sequence) -> _decode.DecodePlan:
         return build_plan(seq)
+
+    def phase_groups(self, seq: Sequence) -> list[PhaseGroup]:
+        steps = int(seq.coding["steps"])
+        ph = sorted((int(f["step"]), i, float(f.get("shift_rad", TWO_PI * int(f["step"]) / steps)))
+                    for i, f in enumerate(seq.frames) if f["kind"] == "phase")
+        return [PhaseGroup(tuple(i for _, i, _ in ph), tuple(d for _, _, d in ph),
+                           float(seq.coding["period_px"]))]
 
     def decode(self, frames: np.ndarray, plan: Any, *, bit_depth: int = 10, min_contrast_dn: float = 8.0,
                min_modulation_dn: float = 4.0, min_modulation_ratio: float = 0.05,

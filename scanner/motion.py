@@ -1,0 +1,313 @@
+"""Motion of the subject during one sequence: per-pixel detection, a per-scan estimate, compensation.
+
+A phase-shifting codec assumes the scene is still while its N phase frames are taken.  When it
+moves, the phase of a pixel drifts by ``omega`` rad per frame: ``I_n = A + B cos(phi + omega
+tau_n - delta_n)`` (``tau_n``: frame index of step n minus the group's mean index, ``delta_n``: the
+step's shift).  Linearised about the still solution ``(A, B cos phi, B sin phi)`` (the codec's
+least-squares fit), ``omega`` is one more least-squares unknown; its regressor ``g_n = -tau_n (B
+sin phi cos delta_n - B cos phi sin delta_n)`` projected off the still basis gives it in two extra
+dot products per pixel (:func:`phase_rate`).  From it:
+
+* **per-pixel consistency**: the fit residual left after the still + drift model, relative to
+  the modulation (``rho = ||r|| / (B sqrt(N - 4))``); a pixel whose frames do not follow a moving
+  sinusoid (a blinking lid, a fringe-order boundary crossed mid-sequence) has a large ``rho``
+  and is dropped (``ReconstructParams.motion_max_residual``);
+* **phase correction** (ripple): the still fit of a drifting phase is biased by ``-omega L g``
+  (``L`` the still least-squares rows); the spatially smoothed ``omega`` corrects it, so the
+  phase refers to the group's mean frame time;
+* **per-scan velocity** (:func:`estimate_velocity`): the phase rate of a left pixel is a rate of
+  the projector coordinate ``dx_p/dt = omega fps P / (2 pi)``; through the calibrated projector
+  it is the rate ``ds/dt`` of the distance along the pixel's ray.  A rigidly translating surface
+  with normal ``n`` gives ``(n . r) ds/dt = n . v``: a robust least-squares fit of ``v`` (mm/s,
+  left camera frame) over the scan's points; ``motion_mm_s = |v|``.  Lateral motion is seen
+  through the surface's slope, axial motion directly; a head turn reads as a large ``v``.
+* **compensation**: each point moves along its own ray by ``-(ds/dt) dt`` (``ds/dt`` from the
+  fitted ``v``, ``dt`` from the phase frames' mean time to the reference instant, the middle of
+  the sequence), so the cloud is the surface at the reference instant.
+
+Needs: the codec's phase groups (:meth:`scanner.codecs.base.Codec.phase_groups`) and, for the
+velocity and the compensation, a calibration with a projector block; without one only the
+per-pixel measures run and ``motion_mm_s`` is absent.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from scanner.calib import StereoCalibration
+from scanner.errors import ParameterError
+
+__all__ = ["MotionAnalyser", "MotionEstimate", "PhaseGroup", "compensate", "estimate_velocity", "phase_rate"]
+
+log = logging.getLogger("scanner.motion")
+
+
+@dataclass(frozen=True)
+class PhaseGroup:
+    """The phase frames of one fringe period: frame indices (projection order), shifts (rad) and
+    the period (projector px); ``finest`` marks the group whose phase the codec outputs."""
+
+    frame_idx: tuple[int, ...]
+    shifts_rad: tuple[float, ...]
+    period_px: float
+    finest: bool = True
+
+
+@dataclass(frozen=True)
+class _GroupBasis:
+    idx: np.ndarray  # (N,)
+    lsq: np.ndarray  # (3, N) still least-squares rows
+    u_perp: np.ndarray  # (N,) tau cos delta, projected off the still basis
+    w_perp: np.ndarray
+    uu: float
+    uw: float
+    ww: float
+    Lu: np.ndarray  # (3,) L @ (tau cos delta)
+    Lw: np.ndarray
+    proj: np.ndarray  # (N, N) projector off the still basis
+    mean_frame: float
+    period_px: float
+    #: (3, N) still least-squares rows of the early and the late half of the group (zero
+    #: outside), and the time between their mean frames; None when a half cannot be solved
+    halves: tuple[np.ndarray, np.ndarray, float] | None = None
+
+    @classmethod
+    def of(cls, g: PhaseGroup) -> _GroupBasis:
+        idx = np.asarray(g.frame_idx, np.int64)
+        d = np.asarray(g.shifts_rad, np.float64)
+        if len(idx) < 4:
+            raise ParameterError("motion: a phase group needs >= 4 frames to see a drift")
+        D = np.stack([np.ones_like(d), np.cos(d), np.sin(d)], 1)
+        L = np.linalg.pinv(D)
+        Q = np.eye(len(d)) - D @ L
+        tau = idx - idx.mean()
+        u, w = tau * np.cos(d), tau * np.sin(d)
+        up, wp = Q @ u, Q @ w
+        order = np.argsort(idx, kind="stable")
+        h = len(idx) // 2
+        halves = None
+        parts = []
+        for sel in (order[:h], order[len(idx) - h:]):
+            Dh = D[sel]
+            if len(sel) < 3 or np.linalg.matrix_rank(Dh) < 3:
+                break
+            rows = np.zeros((3, len(idx)))
+            rows[:, sel] = np.linalg.pinv(Dh)
+            parts.append((rows, float(idx[sel].mean())))
+        if len(parts) == 2:
+            halves = (parts[0][0], parts[1][0], parts[1][1] - parts[0][1])
+        return cls(idx, L, up, wp, float(up @ up), float(up @ wp), float(wp @ wp), L @ u, L @ w, Q,
+                   float(idx.mean()), float(g.period_px), halves)
+
+
+def phase_rate(frames: np.ndarray, group: PhaseGroup, mask: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-pixel phase drift ``omega`` (rad per frame), normalised residual ``rho`` and the
+    still-fit bias ``dphi`` (rad) that ``omega`` causes, for one camera's ``frames`` (F, H, W)
+    over ``mask`` (H, W; default all); (H, W) float32 each, NaN outside the mask."""
+    b = _GroupBasis.of(group)
+    return _phase_rate(frames, b, mask)
+
+
+def _phase_rate(frames: np.ndarray, b: _GroupBasis, mask: np.ndarray | None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    H, W = frames.shape[1:]
+    sel = np.flatnonzero(mask.ravel()) if mask is not None else np.arange(H * W)
+    I = frames[b.idx].reshape(len(b.idx), -1)[:, sel].astype(np.float32)  # (N, M)
+    A, c, s = (b.lsq.astype(np.float32) @ I)
+    U = b.u_perp.astype(np.float32) @ I
+    V = b.w_perp.astype(np.float32) @ I
+    den = s * s * b.uu - 2 * s * c * b.uw + c * c * b.ww
+    with np.errstate(divide="ignore", invalid="ignore"):
+        om = (-s * U + c * V) / den
+        # residual after the still fit and the drift term
+        g = -s[None] * b.u_perp[:, None] + c[None] * b.w_perp[:, None]
+        r = b.proj.astype(np.float32) @ I - om[None] * g
+        n = len(b.idx)
+        B = np.hypot(c, s)
+        rho = np.sqrt(np.sum(r * r, 0) / max(n - 4, 1)) / B
+        if b.halves is not None:
+            # the late half minus the early half: for 50 %-duty binary fringes both halves see
+            # the same odd-harmonic phase error (the late one sees the pattern shifted by about
+            # pi), so this rate is unbiased where the linearised one is not
+            e, l_, dt = b.halves
+            ce, se = (e[1:].astype(np.float32) @ I)
+            cl, sl = (l_[1:].astype(np.float32) @ I)
+            dph = np.arctan2(cl * se - sl * ce, cl * ce + sl * se)  # wrap(phi_late - phi_early)
+            om = (-dph / dt).astype(np.float32)
+        # still-fit bias: (A, c, s) absorbed -omega L g, g = -s u + c w
+        dc = -om * (-s * b.Lu[1] + c * b.Lw[1])
+        ds = -om * (-s * b.Lu[2] + c * b.Lw[2])
+        dphi = (c * ds - s * dc) / (B * B)
+    out = [np.full(H * W, np.nan, np.float32) for _ in range(3)]
+    for o, v in zip(out, (om, rho, dphi), strict=True):
+        o[sel] = v
+    _ = A
+    return out[0].reshape(H, W), out[1].reshape(H, W), out[2].reshape(H, W)
+
+
+def _smooth(img: np.ndarray, radius: int) -> np.ndarray:
+    """NaN-aware box mean over (2 radius + 1)^2 px."""
+    ok = np.isfinite(img)
+    v = np.where(ok, img, 0).astype(np.float32)
+    k = (2 * radius + 1, 2 * radius + 1)
+    num = cv2.blur(v, k, borderType=cv2.BORDER_CONSTANT)
+    den = cv2.blur(ok.astype(np.float32), k, borderType=cv2.BORDER_CONSTANT)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(ok & (den > 0.2), num / den, np.nan).astype(np.float32)
+
+
+@dataclass
+class MotionEstimate:
+    """Per-scan motion: translational ``velocity_mm_s`` (3,) in the left camera frame, its norm
+    ``speed_mm_s``, ``pixels`` used, RMS fit residual of the depth rates ``residual_mm_s`` and
+    ``dt_s`` (phase frames' mean time minus the reference instant)."""
+
+    velocity_mm_s: np.ndarray
+    speed_mm_s: float
+    pixels: int
+    residual_mm_s: float
+    dt_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"velocity_mm_s": [round(float(v), 4) for v in self.velocity_mm_s],
+                "speed_mm_s": round(self.speed_mm_s, 4), "pixels": self.pixels,
+                "residual_mm_s": round(self.residual_mm_s, 4), "dt_s": round(self.dt_s, 6)}
+
+
+def _normals(pts: np.ndarray) -> np.ndarray:
+    """Unit normals (H, W, 3) from central differences of the point map (NaN where undefined)."""
+    P = pts.astype(np.float64)
+    dx = np.full_like(P, np.nan)
+    dy = np.full_like(P, np.nan)
+    dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dy[1:-1] = P[2:] - P[:-2]
+    n = np.cross(dx, dy)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n /= np.linalg.norm(n, axis=2, keepdims=True)
+    return n
+
+
+def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, calib: StereoCalibration,
+                      period_px: float, fps: float, dt_s: float = 0.0, max_points: int = 40000,
+                      seed: int = 0) -> tuple[MotionEstimate | None, np.ndarray | None]:
+    """Fit the translational velocity (see module docstring) to the left camera's point map
+    ``pts`` (H, W, 3 mm), ``keep`` mask and phase rate ``omega`` (rad/frame); returns the
+    estimate and ``dsdx`` (H, W) mm of ray distance per projector px (or (None, None) without a
+    projector block or with fewer than 200 usable pixels)."""
+    P = calib.projector
+    if P is None:
+        return None, None
+    n = _normals(pts)
+    ok = keep & np.isfinite(omega) & np.isfinite(n[..., 0])
+    idx = np.flatnonzero(ok.ravel())
+    if len(idx) < 200:
+        return None, None
+    if len(idx) > max_points:
+        idx = np.sort(np.random.default_rng(seed).choice(idx, max_points, replace=False))
+    X = pts.reshape(-1, 3)[idx].astype(np.float64)
+    nn = n.reshape(-1, 3)[idx]
+    s = np.linalg.norm(X, axis=1)
+    r = X / s[:, None]
+    eps = 0.5  # mm along the ray
+    rvec, _ = cv2.Rodrigues(np.asarray(P.R, np.float64))
+    tv = np.asarray(P.T, np.float64).reshape(3, 1)
+    K, D = np.asarray(P.K, np.float64), np.asarray(P.D, np.float64)
+    a, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, tv, K, D)
+    b, _ = cv2.projectPoints((X + eps * r).reshape(-1, 1, 3), rvec, tv, K, D)
+    dxp = (b[:, 0, 0] - a[:, 0, 0]) / eps  # projector px per mm along the ray
+    om = omega.reshape(-1)[idx].astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dsdt = om * fps * period_px / (2 * math.pi) / dxp  # mm/s along the ray
+    cos_nr = np.einsum("ij,ij->i", nn, r)
+    good = np.isfinite(dsdt) & (np.abs(cos_nr) > 0.3) & (np.abs(dxp) > 1e-3)
+    y = (cos_nr * dsdt)[good]
+    A = nn[good]
+    if len(y) < 200:
+        return None, None
+    # robust fit: IRLS with Tukey-like trimming at 3 MAD
+    wts = np.ones(len(y))
+    v = np.zeros(3)
+    for _ in range(6):
+        sw = np.sqrt(wts)
+        v = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)[0]
+        res = y - A @ v
+        mad = 1.4826 * np.median(np.abs(res - np.median(res))) + 1e-9
+        wts = (np.abs(res) < 3 * mad).astype(np.float64)
+    res = (y - A @ v)[wts > 0]
+    est = MotionEstimate(v, float(np.linalg.norm(v)), int(np.count_nonzero(wts)),
+                         float(np.sqrt(np.mean(res**2))) if len(res) else float("nan"), float(dt_s))
+    return est, None
+
+
+class MotionAnalyser:
+    """Per-reconstructor motion analysis of one sequence (see module docstring).
+
+    ``groups``: the codec's phase groups; ``n_frames``: frames in the sequence; ``fps``: frame
+    rate (Hz); ``max_residual``: pixels whose normalised fit residual exceeds it are dropped (0:
+    keep all); ``correct_phase``: remove the drift bias of the still fit; ``smooth_px``: radius of
+    the box mean applied to the phase rate used for the correction (px)."""
+
+    def __init__(self, groups: list[PhaseGroup], n_frames: int, fps: float, max_residual: float,
+                 correct_phase: bool, smooth_px: int = 4) -> None:
+        fine = [g for g in groups if g.finest] or groups[:1]
+        self.group = fine[0] if fine else None
+        self.basis = _GroupBasis.of(self.group) if self.group is not None and len(self.group.frame_idx) >= 4 \
+            else None
+        self.fps = float(fps)
+        self.max_residual = float(max_residual)
+        self.correct_phase = bool(correct_phase)
+        self.smooth_px = int(smooth_px)
+        #: phase frames' mean time relative to the reference instant (middle of the sequence), s
+        mean = self.basis.mean_frame if self.basis is not None else (n_frames - 1) / 2.0
+        self.dt_s = (mean - (n_frames - 1) / 2.0) / self.fps
+
+    @property
+    def available(self) -> bool:
+        return self.basis is not None
+
+    def per_pixel(self, frames: np.ndarray, phase: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(phase', omega, rho) for one camera: ``phase`` (unwrapped, NaN invalid) with the
+        drift bias removed and untrustworthy pixels set to NaN; the smoothed phase rate
+        (rad/frame) and the residual measure."""
+        assert self.basis is not None
+        mask = np.isfinite(phase)
+        om, rho, dphi = _phase_rate(frames, self.basis, mask)
+        out = phase
+        if self.correct_phase:
+            oms = _smooth(om, self.smooth_px)
+            ratio = np.where(np.isfinite(om) & (np.abs(om) > 1e-6), dphi / np.where(om == 0, 1, om), 0)
+            corr = np.nan_to_num(oms * ratio, nan=0.0)
+            out = (phase + corr).astype(np.float32)
+            om = oms
+        if self.max_residual > 0:
+            bad = np.isfinite(rho) & (rho > self.max_residual)
+            out = np.where(bad, np.float32(np.nan), out).astype(np.float32)
+        return out, om, rho
+
+
+def compensate(pts: np.ndarray, keep: np.ndarray, velocity_mm_s: np.ndarray, dt_s: float) -> int:
+    """Move each kept point of ``pts`` (H, W, 3 mm, in place) along its own ray to where a
+    surface translating at ``velocity_mm_s`` was ``dt_s`` earlier (``ds = -(n . v) / (n . r) dt``;
+    the pixel keeps its point).  Points whose normal is undefined or grazing (|n . r| < 0.3) are
+    left; returns the number moved."""
+    if dt_s == 0 or not np.any(velocity_mm_s):
+        return 0
+    n = _normals(pts)
+    sel = keep & np.isfinite(n[..., 0])
+    X = pts[sel].astype(np.float64)
+    s = np.linalg.norm(X, axis=1)
+    r = X / s[:, None]
+    nn = n[sel]
+    cos_nr = np.einsum("ij,ij->i", nn, r)
+    ok = np.abs(cos_nr) > 0.3
+    ds = np.zeros(len(X))
+    ds[ok] = -(nn[ok] @ np.asarray(velocity_mm_s, np.float64)) / cos_nr[ok] * dt_s
+    pts[sel] = (X + ds[:, None] * r).astype(np.float32)
+    return int(np.count_nonzero(ok))
