@@ -39,6 +39,9 @@ def default_processor(scanner: Any, capture: Capture) -> tuple[PointCloud, dict[
     stats = getattr(rec, "stats", None)
     if isinstance(stats, dict):
         info["stats"] = {k: v for k, v in stats.items() if isinstance(v, (int, float, str, bool))}
+        if "motion_mm_s" in stats:  # the live-subject estimate, top level (docs/formats.md)
+            info["motion_mm_s"] = stats["motion_mm_s"]
+            info["motion_flag"] = bool(stats.get("motion_flag", False))
     return rec.cloud, info
 
 

@@ -67,8 +67,19 @@ def run_capture(args: argparse.Namespace) -> int:
 
     optics = {"exposure_scale": args.exposure} if args.exposure is not None else None
     rig = default_rig(projector_size=(int(pset.width), int(pset.height)))  # projector of that size
-    res = simulate_capture(args.scene, args.distance, args.seed, rig=rig, pattern_set=pset, noise=args.noise,
-                           progress=prog, optics=optics, auto_exposure=args.auto_exposure, **params)
+    if args.motion or args.blink:
+        from hil_sim.motion import simulate_motion_capture
+
+        if args.auto_exposure:
+            raise ParameterError("--auto-exposure is not available with --motion/--blink")
+        res = simulate_motion_capture(args.scene, args.distance, args.seed, args.motion, fps=args.fps,
+                                      rig=rig,
+                                      pattern_set=pset, noise=args.noise, optics=optics, blink=args.blink,
+                                      **params)
+    else:
+        res = simulate_capture(args.scene, args.distance, args.seed, rig=rig, pattern_set=pset,
+                               noise=args.noise, progress=prog, optics=optics,
+                               auto_exposure=args.auto_exposure, **params)
     if not args.quiet:
         print("writing capture folder...", file=sys.stderr, flush=True)
     write_sim_capture(args.out, res, overwrite=args.overwrite)
@@ -125,6 +136,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="expose the white frame's 99th percentile to 75%% of full scale")
     c.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="scene parameter, e.g. tilt_x_deg=20 or radius_mm=25 (repeatable)")
+    c.add_argument("--motion", default="", metavar="TERMS",
+                   help="a moving subject, e.g. drift:2,tremor:0.05@8hz (docs/simulator.md 'Live subjects')")
+    c.add_argument("--blink", default="", metavar="K0:K1", help="lids closed over frames K0..K1-1 (head)")
+    c.add_argument("--fps", type=float, default=120.0, help="frame rate of the sequence for --motion (Hz)")
     c.add_argument("--out", required=True, help="output capture folder")
     c.add_argument("--overwrite", action="store_true", help="replace an existing non-empty folder")
     c.add_argument("--quiet", action="store_true", help="no progress on stderr")

@@ -1,0 +1,155 @@
+"""Live subjects: the simulator's motion model and the reconstruction's motion analysis."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hil_sim.evaluate import evaluate
+from hil_sim.motion import (
+    MotionModel,
+    PosedPrimitive,
+    blink_scene,
+    frame_times,
+    parse_motion,
+    posed_scene,
+    simulate_motion_capture,
+)
+from hil_sim.render import simulate_capture
+from hil_sim.rig import default_rig, scaled_rig
+from hil_sim.scenes import Sphere, make_scene
+from scanner.errors import ParameterError
+from scanner.motion import PhaseGroup, compensate, phase_rate
+from scanner.reconstruct import ReconstructParams, reconstruct_capture
+
+
+@pytest.fixture(scope="module")
+def small_rig():
+    return scaled_rig(default_rig(), 0.5)
+
+
+def test_parse_motion_grammar() -> None:
+    m = parse_motion("drift:2,tremor:0.05@8hz", "6:14")
+    assert m.drift_mm_s == (2.0, 0.0, 0.0) and m.tremor_mm == 0.05 and m.tremor_hz == 8.0
+    assert m.blink == (6, 14) and m.moving
+    m = parse_motion("drift:1@y, axial:-3, breath:0.4@0.3hz, turn:20")
+    assert m.drift_mm_s == (0.0, 1.0, -3.0) and m.breath_hz == 0.3 and m.turn_deg_s == 20.0
+    assert parse_motion("", "").static
+    for bad, msg in [("wobble:1", "unknown"), ("drift", "NAME:VALUE"), ("drift:x", "not a number"),
+                     ("drift:1@w", "axis"), ("tremor:0.1@8", "frequency"), ("axial:1@x", "axial"),
+                     ("tremor:50", "tremor_mm")]:
+        with pytest.raises(ParameterError, match=msg):
+            parse_motion(bad)
+    with pytest.raises(ParameterError, match="K0:K1"):
+        parse_motion("", "6-14")
+    with pytest.raises(ParameterError, match="k0 < k1"):
+        parse_motion("", "9:3")
+
+
+def test_pose_is_identity_at_the_reference_instant() -> None:
+    m = parse_motion("drift:2,axial:1,tremor:0.05@8hz,breath:0.3,turn:10")
+    assert np.allclose(m.offset(0.0), 0) and np.allclose(m.rotation(0.0), np.eye(3))
+    t = frame_times(18, 120.0)
+    assert t[0] == pytest.approx(-8.5 / 120) and t.mean() == pytest.approx(0.0)
+    # drift 2 mm/s + tremor velocity 2 pi 8 0.05 on x at t = 0
+    assert m.velocity(0.0)[0] == pytest.approx(2 + 2 * math.pi * 8 * 0.05, rel=1e-5)
+    assert m.offset(0.1)[2] == pytest.approx(0.1 + 0.3 * math.sin(2 * math.pi * 0.25 * 0.1)
+                                             + 0.05 * (math.sin(2 * math.pi * 0.8 + 4 * math.pi / 3)
+                                                       - math.sin(4 * math.pi / 3)), abs=1e-9)
+
+
+def test_posed_primitive_moves_the_surface() -> None:
+    s = Sphere(np.array([0.0, 0.0, 400.0]), 20.0)
+    R = MotionModel(turn_deg_s=90).rotation(1.0)  # 90 deg about y
+    p = PosedPrimitive(s, R, np.array([5.0, 0.0, -3.0]))
+    o = np.zeros((1, 3))
+    d = np.array([[0.0, 0.0, 1.0]])
+    # the sphere's centre is now R c + t = (400 + 5, 0, -3): the axis ray misses it
+    assert not np.isfinite(p.intersect_t(o, d)[0])
+    d2 = np.array([[405.0, 0.0, -3.0 - 20.0]]) - 0.0
+    d2 = d2 / np.linalg.norm(d2)
+    t, n, _ = p.intersect(o, d2)
+    X = t[0] * d2[0]
+    assert np.linalg.norm(X - [405.0, 0.0, -3.0]) == pytest.approx(20.0, abs=1e-6)
+    assert np.allclose(n[0], (X - [405.0, 0.0, -3.0]) / 20.0, atol=1e-6)
+
+
+def test_posed_scene_and_blink_need_the_head() -> None:
+    sc = make_scene("plane", 400, 1)
+    assert posed_scene(sc, np.eye(3), np.zeros(3)) is sc
+    with pytest.raises(ParameterError, match="head"):
+        blink_scene(sc)
+
+
+def test_static_model_renders_the_static_capture(small_rig) -> None:
+    a = simulate_capture("plane", 400, seed=3, rig=small_rig)
+    b = simulate_motion_capture("plane", 400, seed=3, motion="", rig=small_rig)
+    assert np.array_equal(a.capture.left, b.capture.left) and np.array_equal(a.capture.right, b.capture.right)
+    assert b.ground_truth.info["motion"]["reference_frame"] == 8.5 and len(b.poses) == 18
+    with pytest.raises(ParameterError, match="exceed"):
+        simulate_motion_capture("head", 350, motion="", blink="10:30", rig=small_rig, resolution=256)
+
+
+def _sine_frames(phi: np.ndarray, omega: float, n: int = 8, start: int = 2, total: int = 12) -> np.ndarray:
+    """Frames of a sine fringe whose phase drifts by ``omega`` rad per frame, steps at frames
+    start..start+n-1."""
+    out = np.zeros((total, *phi.shape), np.uint16)
+    for k in range(n):
+        tau = k - (n - 1) / 2
+        out[start + k] = np.round(400 + 300 * np.cos(phi + omega * tau - 2 * math.pi * k / n)).astype(np.uint16)
+    return out
+
+
+def test_phase_rate_recovers_a_drift_and_flags_a_jump() -> None:
+    phi = np.linspace(0, 2 * math.pi, 64, endpoint=False)[None].repeat(4, 0)
+    g = PhaseGroup(tuple(range(2, 10)), tuple(2 * math.pi * k / 8 for k in range(8)), 16.0)
+    for om in (0.0, 0.02, -0.05):
+        w, rho, _ = phase_rate(_sine_frames(phi, om), g)
+        # per pixel within 10 % (+ 1e-3 rad), over a whole fringe period within 2 %
+        assert np.allclose(w, om, rtol=0.1, atol=1e-3), (om, np.abs(w - om).max())
+        assert float(np.mean(w)) == pytest.approx(om, rel=0.02, abs=2e-4)
+        assert np.nanmax(rho) < 0.05
+    # a jump of the phase in the middle frames (a lid closing): large residual
+    f = _sine_frames(phi, 0.0)
+    f2 = _sine_frames(phi + 0.8, 0.0)
+    f[5:7] = f2[5:7]
+    _, rho, _ = phase_rate(f, g)
+    assert np.nanmin(rho) > 0.1
+
+
+def test_compensate_moves_points_along_their_rays() -> None:
+    pts = np.zeros((5, 5, 3), np.float32)
+    yy, xx = np.mgrid[0:5, 0:5]
+    pts[..., 0] = (xx - 2) * 0.5
+    pts[..., 1] = (yy - 2) * 0.5
+    pts[..., 2] = 400.0
+    keep = np.ones((5, 5), bool)
+    before = pts.copy()
+    n = compensate(pts, keep, np.array([0.0, 0.0, 10.0]), 0.05)  # 0.5 mm away during dt
+    assert n == 9  # the border has no central-difference normal
+    mid = (slice(1, 4), slice(1, 4))
+    assert np.allclose(pts[mid][..., 2], 399.5, atol=1e-3)
+    ray = before[mid] / np.linalg.norm(before[mid], axis=-1, keepdims=True)
+    moved = pts[mid] - before[mid]
+    assert np.allclose(np.cross(moved, ray), 0, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_axial_drift_is_estimated_flagged_and_compensated(small_rig) -> None:
+    """Sphere (r = 40 mm) at 400 mm moving away at 4 mm/s: estimate within 20 %, compensation
+    takes the 0.17 mm bias of the late phase frames off, ``motion=False`` reports nothing."""
+    res = simulate_motion_capture("sphere", 400, 2, "axial:4", rig=small_rig, radius_mm=40.0)
+    assert res.capture.metadata["fps"] == 120.0
+    rec = reconstruct_capture(res.capture)  # frame rate from the capture's metadata
+    assert rec.stats["motion_mm_s"] == pytest.approx(4.0, rel=0.2), rec.stats
+    assert rec.stats["motion_velocity_mm_s"][2] == pytest.approx(4.0, rel=0.2)
+    assert rec.stats["motion_flag"] is False
+    raw = reconstruct_capture(res.capture, ReconstructParams(motion=False))
+    assert "motion_mm_s" not in raw.stats
+    a, b = evaluate(rec, res.ground_truth), evaluate(raw, res.ground_truth)
+    assert b.bias_mm > 0.12 and abs(a.bias_mm) < 0.04, (a.to_dict(), b.to_dict())
+    assert a.median_mm < 0.5 * b.median_mm
+    flagged = reconstruct_capture(res.capture, ReconstructParams(motion_limit_mm_s=2.0))
+    assert flagged.stats["motion_flag"] is True
