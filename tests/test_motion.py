@@ -98,7 +98,8 @@ def _sine_frames(phi: np.ndarray, omega: float, n: int = 8, start: int = 2, tota
     out = np.zeros((total, *phi.shape), np.uint16)
     for k in range(n):
         tau = k - (n - 1) / 2
-        out[start + k] = np.round(400 + 300 * np.cos(phi + omega * tau - 2 * math.pi * k / n)).astype(np.uint16)
+        arg = phi + omega * tau - 2 * math.pi * k / n
+        out[start + k] = np.round(400 + 300 * np.cos(arg)).astype(np.uint16)
     return out
 
 
@@ -153,3 +154,15 @@ def test_axial_drift_is_estimated_flagged_and_compensated(small_rig) -> None:
     assert a.median_mm < 0.5 * b.median_mm
     flagged = reconstruct_capture(res.capture, ReconstructParams(motion_limit_mm_s=2.0))
     assert flagged.stats["motion_flag"] is True
+    # the daemon's processor lifts the estimate into the stream header's top level
+    from daemon.processing import default_processor
+    from scanner.reconstruct import Reconstructor
+
+    class _Unit:
+        calibration = res.capture.calibration
+
+        def reconstructor(self, calib, seq, bit_depth):
+            return Reconstructor(calib, seq, bit_depth, ReconstructParams(motion_limit_mm_s=2.0))
+
+    _, info = default_processor(_Unit(), res.capture)
+    assert info["motion_flag"] is True and info["motion_mm_s"] == info["stats"]["motion_mm_s"]

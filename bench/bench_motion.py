@@ -1,0 +1,104 @@
+"""Benchmark: a live subject - accuracy against drift speed, tremor, a blink and a head turn.
+
+For each motion condition the synthetic head is rendered with :func:`hil_sim.motion.
+simulate_motion_capture` (geometry re-cast per frame, 18-frame default phase + Gray set at
+``--fps``) and reconstructed twice: as today's pipeline (``motion=False``) and with the motion
+analysis of :mod:`scanner.motion` (phase drift correction + compensation to the sequence's
+middle).  Accuracy is against the ground truth at the reference instant (the middle of the
+sequence): RMS / median (mm), completeness (% of the truth's valid left pixels), outliers
+(% of points > 1 mm off), plus the estimated speed ``motion_mm_s`` and the flag (limit 5 mm/s).
+For a blink, the largest error in the eye region (pixels whose surface the lids move).
+
+    PYTHONPATH=. python bench/bench_motion.py [--scale 0.5] [--resolution 512] [--only axial:5,...]
+
+Default: the half-size rig (640 x 400 px) and a 512-vertex head mesh, so a run takes minutes on a
+loaded 2-core machine; ``--scale 1 --resolution 1024`` is the full rig (about 90 s per condition
+to render).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from hil_sim.evaluate import evaluate
+from hil_sim.motion import simulate_motion_capture
+from hil_sim.rig import default_rig, scaled_rig
+from scanner.reconstruct import ReconstructParams, reconstruct_capture
+
+CONDITIONS: list[tuple[str, str, str]] = [
+    ("static", "", ""),
+    ("lateral 1 mm/s", "drift:1", ""),
+    ("lateral 2 mm/s", "drift:2", ""),
+    ("lateral 5 mm/s", "drift:5", ""),
+    ("lateral 10 mm/s", "drift:10", ""),
+    ("axial 1 mm/s", "axial:1", ""),
+    ("axial 2 mm/s", "axial:2", ""),
+    ("axial 5 mm/s", "axial:5", ""),
+    ("axial 10 mm/s", "axial:10", ""),
+    ("lateral 2 + tremor 0.05 mm @ 8 Hz", "drift:2,tremor:0.05@8hz", ""),
+    ("axial 2 + tremor 0.05 mm @ 8 Hz", "axial:2,tremor:0.05@8hz", ""),
+    ("tremor 0.05 mm @ 8 Hz", "tremor:0.05@8hz", ""),
+    ("blink frames 6:14", "", "6:14"),
+    ("blink frames 12:16 (phase frames)", "", "12:16"),
+    ("head turn 20 deg/s", "turn:20", ""),
+]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scale", type=float, default=0.5, help="rig scale (1 = 1280 x 800)")
+    ap.add_argument("--resolution", type=int, default=512, help="head mesh resolution")
+    ap.add_argument("--distance", type=float, default=350.0)
+    ap.add_argument("--fps", type=float, default=120.0)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--only", default="", help="comma-separated motion texts to run (default: all)")
+    ap.add_argument("--json", action="store_true", help="one JSON object per condition")
+    args = ap.parse_args()
+    rig = default_rig() if args.scale == 1 else scaled_rig(default_rig(), args.scale)
+    conds = CONDITIONS
+    if args.only:
+        want = set(args.only.split(";"))
+        conds = [c for c in CONDITIONS if c[1] in want or c[0] in want]
+    print(f"# head at {args.distance:g} mm, rig {rig.image_width}x{rig.image_height}, "
+          f"mesh {args.resolution}, {args.fps:g} fps, seed {args.seed}; machine shared and loaded")
+    print("| condition | today: RMS / median mm | complete % | outliers % | with motion analysis: RMS / "
+          "median mm | complete % | outliers % | motion_mm_s (flag) | eye max err mm (today / new) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, motion, blink in conds:
+        t0 = time.perf_counter()
+        res = simulate_motion_capture("head", args.distance, args.seed, motion, fps=args.fps, rig=rig,
+                                      blink=blink, resolution=args.resolution)
+        t_render = time.perf_counter() - t0
+        out = {}
+        for key, params in (("today", ReconstructParams(motion=False, frame_rate_hz=args.fps)),
+                            ("new", ReconstructParams(frame_rate_hz=args.fps))):
+            rec = reconstruct_capture(res.capture, params)
+            acc = evaluate(rec, res.ground_truth)
+            eye = None
+            if res.eye_region is not None:
+                pix = rec.cloud.fields["pixel"].astype(np.int64)
+                e = acc.error_map[pix[:, 1], pix[:, 0]]
+                m = res.eye_region[pix[:, 1], pix[:, 0]]
+                eye = float(e[m].max()) if m.any() else 0.0
+            out[key] = {**acc.to_dict(), "eye_max_mm": eye, "motion_mm_s": rec.stats.get("motion_mm_s"),
+                        "motion_flag": rec.stats.get("motion_flag"),
+                        "velocity": rec.stats.get("motion_velocity_mm_s")}
+        if args.json:
+            print(json.dumps({"condition": name, "motion": motion, "blink": blink,
+                              "render_s": round(t_render, 1), **out}))
+            continue
+        a, b = out["today"], out["new"]
+        eye = f"{a['eye_max_mm']:.2f} / {b['eye_max_mm']:.2f}" if a["eye_max_mm"] is not None else "-"
+        flag = " FLAG" if b["motion_flag"] else ""
+        print(f"| {name} | {a['rms_mm']:.3f} / {a['median_mm']:.3f} | {a['completeness_pct']:.1f} | "
+              f"{a['outliers_pct']:.3f} | {b['rms_mm']:.3f} / {b['median_mm']:.3f} | "
+              f"{b['completeness_pct']:.1f} | "
+              f"{b['outliers_pct']:.3f} | {b['motion_mm_s']}{flag} | {eye} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
