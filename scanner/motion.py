@@ -6,7 +6,11 @@ tau_n - delta_n)`` (``tau_n``: frame index of step n minus the group's mean inde
 step's shift).  Linearised about the still solution ``(A, B cos phi, B sin phi)`` (the codec's
 least-squares fit), ``omega`` is one more least-squares unknown; its regressor ``g_n = -tau_n (B
 sin phi cos delta_n - B cos phi sin delta_n)`` projected off the still basis gives it in two extra
-dot products per pixel (:func:`phase_rate`).  From it:
+dot products per pixel (:func:`phase_rate`).  That estimate is biased on binary fringes (their
+odd harmonics leak into the drift regressor: 0.0015 rad/frame, 1.4 mm/s on the still head), so
+where the group splits into two solvable halves by shift ([0, pi) and [pi, 2 pi), at least one
+frame apart in time) the rate is the wrapped phase difference of the two halves over their time
+apart instead: both halves see the same odd-harmonic error.  From it:
 
 * **per-pixel consistency**: the fit residual left after the still + drift model, relative to
   the modulation (``rho = ||r|| / (B sqrt(N - 4))``); a pixel whose frames do not follow a moving
@@ -89,18 +93,18 @@ class _GroupBasis:
         tau = idx - idx.mean()
         u, w = tau * np.cos(d), tau * np.sin(d)
         up, wp = Q @ u, Q @ w
-        order = np.argsort(idx, kind="stable")
-        h = len(idx) // 2
+        # halves by shift: [0, pi) and [pi, 2 pi) (in projection order these are the early and
+        # the late frames); used only when both are solvable and at least one frame apart
+        dm = np.mod(d, 2 * math.pi)
         halves = None
         parts = []
-        for sel in (order[:h], order[len(idx) - h:]):
-            Dh = D[sel]
-            if len(sel) < 3 or np.linalg.matrix_rank(Dh) < 3:
+        for sel in (np.flatnonzero(dm < math.pi - 1e-9), np.flatnonzero(dm >= math.pi - 1e-9)):
+            if len(sel) < 3 or np.linalg.matrix_rank(D[sel]) < 3:
                 break
             rows = np.zeros((3, len(idx)))
-            rows[:, sel] = np.linalg.pinv(Dh)
+            rows[:, sel] = np.linalg.pinv(D[sel])
             parts.append((rows, float(idx[sel].mean())))
-        if len(parts) == 2:
+        if len(parts) == 2 and abs(parts[1][1] - parts[0][1]) >= 1.0:
             halves = (parts[0][0], parts[1][0], parts[1][1] - parts[0][1])
         return cls(idx, L, up, wp, float(up @ up), float(up @ wp), float(wp @ wp), L @ u, L @ w, Q,
                    float(idx.mean()), float(g.period_px), halves)
@@ -133,9 +137,10 @@ def _phase_rate(frames: np.ndarray, b: _GroupBasis, mask: np.ndarray | None
         B = np.hypot(c, s)
         rho = np.sqrt(np.sum(r * r, 0) / max(n - 4, 1)) / B
         if b.halves is not None:
-            # the late half minus the early half: for 50 %-duty binary fringes both halves see
-            # the same odd-harmonic phase error (the late one sees the pattern shifted by about
-            # pi), so this rate is unbiased where the linearised one is not
+            # the half with shifts in [pi, 2 pi) minus the one in [0, pi), over their time
+            # apart: for 50 %-duty binary fringes both halves see the same odd-harmonic phase
+            # error (one sees the pattern shifted by pi), so this rate is unbiased where the
+            # linearised one is not (0.0015 rad/frame on the head: 1.4 mm/s)
             e, l_, dt = b.halves
             ce, se = (e[1:].astype(np.float32) @ I)
             cl, sl = (l_[1:].astype(np.float32) @ I)

@@ -110,15 +110,19 @@ class ReconstructParams:
     edge_tolerance_mm: float = 0.4
     surface_tolerance_mm: float = 0.0
     surface_max_px: int = 16
-    #: live subjects (scanner.motion, docs/reconstruction.md "Motion"): frame rate of the
-    #: sequence (Hz), drop pixels whose phase-fit residual / modulation exceeds
-    #: ``motion_max_residual`` (0 = keep), remove the phase drift bias, move the points to the
-    #: reference instant, flag scans above ``motion_limit_mm_s``; ``motion`` False skips it all
+    #: live subjects (scanner.motion, docs/reconstruction.md "Live subjects"): frame rate of the
+    #: sequence (Hz); drop pixels whose phase-fit residual / modulation exceeds
+    #: ``motion_max_residual`` (0 = keep); remove the phase drift bias of the still fit
+    #: (``motion_correct_phase``, off: no measurable gain on the bench); move the points to the
+    #: reference instant when the estimate exceeds ``motion_min_mm_s`` (below it is the
+    #: estimate's noise on a still head, 0.3-0.4 mm/s); flag scans above ``motion_limit_mm_s``;
+    #: ``motion`` False skips it all
     motion: bool = True
     frame_rate_hz: float = 120.0
     motion_max_residual: float = 0.0
-    motion_correct_phase: bool = True
+    motion_correct_phase: bool = False
     motion_compensate: bool = True
+    motion_min_mm_s: float = 0.6
     motion_limit_mm_s: float = 5.0
 
     def __post_init__(self) -> None:
@@ -156,6 +160,7 @@ class ReconstructParams:
         need(0 <= self.motion_max_residual <= 10,
              f"motion_max_residual={self.motion_max_residual} must be in [0, 10] (0 = off)")
         need(self.motion_limit_mm_s > 0, f"motion_limit_mm_s={self.motion_limit_mm_s} must be > 0 mm/s")
+        need(self.motion_min_mm_s >= 0, f"motion_min_mm_s={self.motion_min_mm_s} must be >= 0 mm/s")
         nmax = (2 * self.outlier_radius + 1) ** 2 - 1
         need(isinstance(self.outlier_min_support, int) and 0 <= self.outlier_min_support <= nmax,
              f"outlier_min_support={self.outlier_min_support!r} must be in [0, {nmax}]")
@@ -330,7 +335,7 @@ class Reconstructor:
         if om_left is not None and self.motion is not None:
             motion, _ = _motion.estimate_velocity(pts, keep, om_left, self.calibration, self.plan.period_px,
                                                   p.frame_rate_hz, self.motion.dt_s)
-            if motion is not None and p.motion_compensate:
+            if motion is not None and p.motion_compensate and motion.speed_mm_s > p.motion_min_mm_s:
                 _motion.compensate(pts, keep, motion.velocity_mm_s, self.motion.dt_s)
         vcos = _stereo.reject_grazing(pts, keep, self.right_centre, p.min_view_cos)
         full = float((1 << self.bit_depth) - 1)
