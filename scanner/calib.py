@@ -291,7 +291,7 @@ def load_calibration(path: str | os.PathLike[str]) -> StereoCalibration:
     # SystemError ("returned a result with an exception set") wrapping one
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except (cv2.error, SystemError) as exc:
+    except (cv2.error, SystemError, ValueError) as exc:
         why = getattr(exc, "err", None) or getattr(exc.__cause__, "err", None) or "parse error"
         raise CalibrationError(f"{path}: not a readable OpenCV FileStorage YAML file ({why})") from exc
     try:
@@ -299,7 +299,7 @@ def load_calibration(path: str | os.PathLike[str]) -> StereoCalibration:
             raise CalibrationError(f"{path}: not a readable OpenCV FileStorage file")
         root = fs.root()
         d = {k: _node_value(root.getNode(k)) for k in root.keys()}
-    except (cv2.error, SystemError) as exc:
+    except (cv2.error, SystemError, ValueError) as exc:  # ValueError: UnicodeDecodeError of a key
         raise CalibrationError(f"{path}: not a readable OpenCV FileStorage YAML file ({exc})"[:500]) from exc
     finally:
         fs.release()

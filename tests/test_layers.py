@@ -154,12 +154,15 @@ def test_capabilities_are_declared() -> None:
 
 
 def test_no_getattr_probing_of_device_features() -> None:
-    """Outside the backends, device features are tested with isinstance on a capability class."""
+    """Outside the backends, device features are tested with isinstance on a capability class.
+
+    scanner/usb/ is the USB backend's transport (pyusb / libusb objects, not Scanners) and is
+    left out with the backends."""
     pattern = re.compile(r"(getattr|hasattr)\(\s*(self\.)?(scanner|dev|device|sc|unit)\b")
     offenders = []
     for pkg in ("scanner", "calibration", "daemon"):
         for f in (ROOT / pkg).rglob("*.py"):
-            if "backends" in f.parts:
+            if "backends" in f.parts or (f.parent.name == "usb" and f.parent.parent.name == "scanner"):
                 continue
             for n, line in enumerate(f.read_text().splitlines(), 1):
                 if pattern.search(line):

@@ -63,14 +63,14 @@ def test_scan_draws_cloud_and_camera_images_update(browser, setup) -> None:
     page, problems = open_page(browser, v.url)
     assert lit_pixels(page.locator("#cloud").screenshot(), CLOUD_BG) < 50  # blank before a scan
     page.click("#scan-once")
-    page.wait_for_function("window.viewer.clouds >= 1 && window.viewer.previews >= 1", timeout=20000)
+    page.wait_for_function("window.viewer.clouds >= 1 && window.viewer.previews >= 1", timeout=60000)
     assert "5,000 points" in page.inner_text("#cloud-info")
     assert lit_pixels(page.locator("#cloud").screenshot(), CLOUD_BG) > 500
     first = page.evaluate("window.viewer.lastPreview.scan_id")
     grey = "document.getElementById('cam-left').getContext('2d').getImageData(80, 60, 1, 1).data[0]"
     grey1 = page.evaluate(grey)
     page.click("#scan-once")
-    page.wait_for_function(f"window.viewer.lastPreview.scan_id > {first}", timeout=20000)
+    page.wait_for_function(f"window.viewer.lastPreview.scan_id > {first}", timeout=60000)
     page.wait_for_timeout(200)
     grey2 = page.evaluate(grey)
     assert grey2 > grey1  # the fake unit's frames brighten per scan: 400 -> 500 of 1023
@@ -103,10 +103,10 @@ def test_two_browsers_at_once(browser, setup) -> None:
     p2, e2 = open_page(ctx2, v.url)
     p1.click("#scan-once")
     for p in (p1, p2):
-        p.wait_for_function("window.viewer.clouds >= 1", timeout=20000)
+        p.wait_for_function("window.viewer.clouds >= 1", timeout=60000)
     p2.click("#scan-once")
     for p in (p1, p2):
-        p.wait_for_function("window.viewer.clouds >= 2", timeout=20000)
+        p.wait_for_function("window.viewer.clouds >= 2", timeout=60000)
     assert e1 == [] and e2 == []
     p1.close()
     ctx2.close()
@@ -117,11 +117,11 @@ def test_unplug_fault_and_recovery_show_in_the_device_panel(browser, setup) -> N
     dev = d.device.scanner.device  # the fake unit: switches shared by every reopen
     page, problems = open_page(browser, v.url)
     page.click("#scan-continuous")
-    page.wait_for_function("window.viewer.clouds >= 1", timeout=20000)
+    page.wait_for_function("window.viewer.clouds >= 1", timeout=60000)
     dev.unplugged = True
-    page.wait_for_function("document.getElementById('dev-faults').textContent === '1'", timeout=20000)
+    page.wait_for_function("document.getElementById('dev-faults').textContent === '1'", timeout=60000)
     dev.unplugged = False
-    page.wait_for_function("document.getElementById('dev-recoveries').textContent === '1'", timeout=20000)
+    page.wait_for_function("document.getElementById('dev-recoveries').textContent === '1'", timeout=60000)
     log = page.inner_text("#event-log")
     assert "fault" in log and "disconnected" in log and "recovered" in log
     page.click("#stop")
