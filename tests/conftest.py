@@ -59,3 +59,20 @@ def make_daemon(tmp_path):
     yield make
     for d in reversed(started):
         d.stop()
+
+
+@pytest.fixture(scope="session")
+def pg_server():
+    """A real PostgreSQL server for the session (tests/pg_server.py: initdb in a temp folder, unix
+    socket only, run as the ``postgres`` user under root); skipped only if the binaries are missing
+    (``./run`` installs Debian's ``postgresql`` package)."""
+    from tests.pg_server import PgServer, find_pg_bin
+
+    pytest.importorskip("psycopg", reason="psycopg 3 missing: pip install -e '.[postgres]'")
+    bin_dir = find_pg_bin()
+    if bin_dir is None:
+        pytest.skip("PostgreSQL server binaries (initdb, postgres) not found under /usr/lib/postgresql/*/bin "
+                    "or on PATH: run ./run (installs Debian's postgresql) or apt-get install postgresql")
+    srv = PgServer(bin_dir).start()
+    yield srv
+    srv.stop()

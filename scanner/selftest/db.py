@@ -13,6 +13,8 @@ Tables (schema version :data:`SCHEMA_VERSION`, see docs/selftest.md):
 Several stations writing at once lose nothing: every write is one transaction, taken on SQLite
 with ``BEGIN IMMEDIATE`` (one writer at a time, WAL journal so readers never block, a busy
 timeout), and a write that still meets a lock or a unique-key race is retried with backoff.
+On PostgreSQL (tested against a real server, tests/test_db_postgres.py) migrations are
+serialised with an advisory lock, so stations opening a fresh database at once migrate it once.
 """
 
 from __future__ import annotations
@@ -144,6 +146,9 @@ MIGRATIONS: list[tuple[int, str, Callable[[Connection], None]]] = [
 ]
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
+#: PostgreSQL advisory lock key taken by every migration transaction ("SLDB" in ASCII)
+_MIGRATION_LOCK = 0x534C4442
+
 
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds")
@@ -251,6 +256,10 @@ class ResultsDB:
 
             def apply(conn: Connection, version: int = version, desc: str = desc,
                       fn: Callable[[Connection], None] = fn) -> bool:
+                if conn.dialect.name == "postgresql":
+                    # stations opening the database at once migrate one after the other (DDL is
+                    # transactional there; the lock is released at commit)
+                    conn.execute(sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": _MIGRATION_LOCK})
                 migrations_table.create(conn, checkfirst=True)
                 done = conn.execute(sa.select(migrations_table.c.version).where(
                     migrations_table.c.version == version)).first()
