@@ -22,7 +22,7 @@ __all__ = ["COMMAND_MODULES", "Terminated", "main"]
 #: command modules, in the order ``scanner --help`` lists them
 COMMAND_MODULES = (
     "demo", "patterns", "sim", "reconstruct", "devices", "scan", "calibrate", "calibration",
-    "daemon", "keys", "record", "selftest", "doctor", "fuse", "measure",
+    "daemon", "hub", "keys", "record", "selftest", "doctor", "fuse", "measure",
 )
 
 

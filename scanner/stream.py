@@ -47,11 +47,14 @@ __all__ = [
     "decode_cloud",
     "decode_event",
     "decode_frames",
+    "decode_hub_message",
     "decode_message",
     "encode_cloud",
     "encode_event",
     "encode_frames",
+    "hub_topic",
     "now_us",
+    "split_hub_topic",
 ]
 
 TOPIC_CLOUD = b"cloud"
@@ -298,3 +301,30 @@ def decode_message(frames: list[Any]) -> tuple[str, Any]:
     if topic == TOPIC_FRAMES:
         return "frames", decode_frames(frames)
     raise ProtocolError(f"unknown stream topic {topic[:32]!r}")
+
+
+# -- the stream hub's topics (daemon.hub; docs/stream.md "Hub") ------------------------------------
+def hub_topic(kind: bytes, serial: str) -> bytes:
+    """``KIND/SERIAL/`` (e.g. ``b"cloud/SN0042/"``): the hub's topic for one unit's messages.
+
+    The trailing ``/`` makes a prefix subscription exact: ``cloud/SN1/`` never matches ``SN12``.
+    A ``/`` inside a serial becomes ``_``."""
+    return kind + b"/" + serial.replace("/", "_").encode("utf-8") + b"/"
+
+
+def split_hub_topic(topic: bytes) -> tuple[str, str]:
+    """``b"cloud/SN0042/"`` -> ``("cloud", "SN0042")``; anything else raises ProtocolError."""
+    parts = bytes(topic).split(b"/")
+    if len(parts) != 3 or parts[2] != b"" or not parts[0] or not parts[1]:
+        raise ProtocolError(f"hub topic {bytes(topic)[:64]!r} is not KIND/SERIAL/")
+    return parts[0].decode("ascii", "replace"), parts[1].decode("utf-8", "replace")
+
+
+def decode_hub_message(frames: list[Any]) -> tuple[str, str, Any]:
+    """Decode a message re-published by the hub: ``(kind, serial, message)`` where ``message``
+    is what :func:`decode_message` returns for the daemon's original (same frames after the topic)."""
+    if not frames:
+        raise ProtocolError("empty message")
+    kind, serial = split_hub_topic(bytes(_buffer(frames[0])))
+    _, msg = decode_message([kind.encode("ascii"), *frames[1:]])
+    return kind, serial, msg
