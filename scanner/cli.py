@@ -1,8 +1,11 @@
 """The ``scanner`` command line: one sub-command per module in ``scanner.commands``.
 
 Each command module exposes ``register(subparsers)`` which adds its parser and sets
-``func(args) -> int``.  A :class:`~scanner.errors.ScannerError` ends a command with a one-line
-message (or a JSON error object with ``--json``) and the error's exit status, never a traceback.
+``func(args) -> int``.  Only the module of the command being run is imported: the others are
+listed from :data:`COMMAND_HELP` (so ``scanner --help`` imports no numpy, OpenCV or open3d); a
+command missing from that table is imported to be listed.  A
+:class:`~scanner.errors.ScannerError` ends a command with a one-line message (or a JSON error
+object with ``--json``) and the error's exit status, never a traceback.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import threading
 
 from scanner.errors import FileAccessError, ScannerError
 
-__all__ = ["COMMAND_MODULES", "Terminated", "main"]
+__all__ = ["COMMAND_HELP", "COMMAND_MODULES", "Terminated", "build_parser", "main"]
 
 #: command modules, in the order ``scanner --help`` lists them
 COMMAND_MODULES = (
@@ -26,14 +29,51 @@ COMMAND_MODULES = (
 )
 
 
-def build_parser() -> argparse.ArgumentParser:
+#: each command's one-line help, as its module's ``register`` gives it (tests/test_cli_lazy.py
+#: checks that they agree): what ``scanner --help`` lists without importing the modules
+COMMAND_HELP = {
+    "demo": "scan a synthetic head on the simulator and report accuracy",
+    "patterns": "write the projected pattern set (PNGs + sequence.json)",
+    "sim": "simulator tools: render captures, reveal the true calibration",
+    "reconstruct": "reconstruct capture folders into PLY point clouds",
+    "devices": "list attached units of every backend",
+    "scan": "scan once: capture folder + cloud.ply",
+    "calibrate": "ChArUco stereo calibration (live or --from-dir)",
+    "calibration": "calibration tools (check)",
+    "daemon": "run the capture daemon (ZeroMQ control API + cloud stream)",
+    "hub": "one stream endpoint for several daemons (serial in the topic)",
+    "keys": "CurveZMQ keys for the daemon and its clients",
+    "record": "save the daemon's cloud stream (PLY + header JSON per scan)",
+    "selftest": "factory self-test: metrology, device health, results database",
+    "doctor": "bring-up checks of this machine and a unit, each with its fix",
+    "fuse": "fuse several views into one watertight-then-trimmed mesh (mm)",
+    "measure": "measure a mesh: distance, angle, geodesic, area, volume (mm)",
+}
+
+
+def _command_in(argv: list[str]) -> str | None:
+    """The sub-command named in ``argv`` (the first word that is not a top-level option)."""
+    for a in argv:
+        if a == "--":
+            return None
+        if not a.startswith("-"):
+            return a
+    return None
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``argv``, only the command it names is imported (all of them with None)."""
     parser = argparse.ArgumentParser(
         prog="scanner",
         description="Structured-light face scanner: driver, simulator, reconstruction, daemon.",
     )
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    wanted = _command_in(argv) if argv is not None else None
     for name in COMMAND_MODULES:
+        if argv is not None and name != wanted and name in COMMAND_HELP:
+            sub.add_parser(name, help=COMMAND_HELP[name], add_help=False)  # listed, not imported
+            continue
         try:
             mod = importlib.import_module(f"scanner.commands.{name}")
         except ModuleNotFoundError as exc:
@@ -45,7 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.WARNING - 10 * min(args.verbose, 2),

@@ -70,8 +70,7 @@ def _summary(st: dict) -> str:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("hub", help="re-publish several daemons' streams on one endpoint "
-                       "(serial in the topic)")
+    p = sub.add_parser("hub", help="one stream endpoint for several daemons (serial in the topic)")
     p.add_argument("--upstream", nargs="+", required=True, metavar="[SERIAL=]EP",
                    help="daemon stream endpoints, e.g. SN0042=tcp://board1:5561 (serial optional: "
                         "else taken from the clouds)")
