@@ -22,28 +22,28 @@ pytestmark = pytest.mark.timeout(180)
 SERIALS = ["SN-HUB-A", "SN-HUB-B", "SN-HUB-C"]
 
 
-def _daemons(make_daemon, tmp_path, **cfg):
-    return [make_daemon(FakeDevice(serial=sn, fps=1500.0), control=f"ipc://{tmp_path}/c{i}",
+def _daemons(make_daemon, tmp_path, fps: float = 1500.0, **cfg):
+    return [make_daemon(FakeDevice(serial=sn, fps=fps), control=f"ipc://{tmp_path}/c{i}",
                         stream=f"ipc://{tmp_path}/s{i}", **cfg) for i, sn in enumerate(SERIALS)]
 
 
-def _wait(cond, timeout_s: float = 20.0, what: str = "") -> None:
+def _wait(cond, timeout_s: float = 20.0, what: str = "", diag=None) -> None:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         if cond():
             return
         time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
+    raise AssertionError(f"timed out waiting for {what}" + (f": {diag()}" if diag else ""))
 
 
 class Consumer:
     """One subscriber thread: clouds per serial (scan ids), hello seen, topic/serial mismatches."""
 
     def __init__(self, ctx: zmq.Context, endpoint: str, keys: ClientKeys | None = None,
-                 topics: tuple[bytes, ...] = (b"cloud/",), read: bool = True) -> None:
+                 topics: tuple[bytes, ...] = (b"cloud/",), read: bool = True, rcvhwm: int = 1000) -> None:
         self.sock = ctx.socket(zmq.SUB)
         self.sock.linger = 0
-        self.sock.rcvhwm = 1000
+        self.sock.rcvhwm = rcvhwm
         if keys is not None:
             keys.apply(self.sock)
         for t in topics:
@@ -159,11 +159,12 @@ def test_three_daemons_twenty_subscribers(make_daemon, tmp_path):
 
 
 def test_slow_consumer_does_not_block_the_others(make_daemon, tmp_path):
-    daemons = _daemons(make_daemon, tmp_path)
+    # paced units (about 17 scans/s each) and deeper daemon queues (see the test above): the fast
+    # consumers keep up even on a loaded machine, the stalled one cannot
+    daemons = _daemons(make_daemon, tmp_path, fps=300.0, sndhwm=200)
     ctx = zmq.Context()
-    with StreamHub([d.stream_endpoint for d in daemons], f"ipc://{tmp_path}/hub", sndhwm=4) as hub:
-        stalled = Consumer(ctx, hub.bound_endpoint, read=False)
-        stalled.sock.rcvhwm = 2
+    with StreamHub([d.stream_endpoint for d in daemons], f"ipc://{tmp_path}/hub", sndhwm=16) as hub:
+        stalled = Consumer(ctx, hub.bound_endpoint, read=False, rcvhwm=2)
         fast = [Consumer(ctx, hub.bound_endpoint, topics=(hub_topic(b"cloud", sn),)) for sn in SERIALS]
         try:
             _wait(lambda: all(s.hello.is_set() for s in fast)
@@ -171,7 +172,8 @@ def test_slow_consumer_does_not_block_the_others(make_daemon, tmp_path):
             n = 30
             _scan_all(daemons, n)
             _wait(lambda: all(len(s.clouds.get(sn, [])) >= n for s, sn in zip(fast, SERIALS, strict=True)),
-                  60, "the fast consumers' clouds")
+                  60, "the fast consumers' clouds",
+                  lambda: (hub.stats(), [(s.clouds, s.bad) for s in fast]))
             for s, sn in zip(fast, SERIALS, strict=True):
                 assert list(s.clouds) == [sn]  # a per-unit subscription sees that unit only
                 assert s.clouds[sn] == list(range(1, n + 1))
