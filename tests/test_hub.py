@@ -202,7 +202,8 @@ def test_curve_on_both_sides(make_daemon, tmp_path):
     h_allowed = tmp_path / "hub-allowed"
     h_allowed.mkdir()
     (h_allowed / "viewer.key").write_bytes(viewer[0].read_bytes())
-    daemons = _daemons(make_daemon, tmp_path, curve=True, server_secret_key=str(daemon_srv[1]),
+    daemons = _daemons(make_daemon, tmp_path, fps=300.0, sndhwm=200, curve=True,
+                       server_secret_key=str(daemon_srv[1]),
                        allowed_clients=str(d_allowed))
     ctx = zmq.Context()
     hub = StreamHub([d.stream_endpoint for d in daemons], "tcp://127.0.0.1:*",
@@ -216,7 +217,8 @@ def test_curve_on_both_sides(make_daemon, tmp_path):
             _wait(lambda: good.hello.is_set() and all(u["ready"] for u in hub.stats()["upstreams"]),
                   what="CURVE hub ready")
             _scan_all(daemons, 3, keys=ClientKeys(viewer[1], daemon_srv[0]))
-            _wait(lambda: sum(map(len, good.clouds.values())) >= 9, 30, "clouds through CURVE")
+            _wait(lambda: sum(map(len, good.clouds.values())) >= 9, 30, "clouds through CURVE",
+                  lambda: (hub.stats(), good.clouds, good.bad))
             assert {sn: v for sn, v in good.clouds.items()} == {sn: [1, 2, 3] for sn in SERIALS}
             time.sleep(0.3)
             assert not bad.hello.is_set() and bad.clouds == {}
