@@ -46,7 +46,7 @@ COMMAND_HELP = {
     "record": "save the daemon's cloud stream (PLY + header JSON per scan)",
     "selftest": "factory self-test: metrology, device health, results database",
     "doctor": "bring-up checks of this machine and a unit, each with its fix",
-    "fuse": "fuse several views into one watertight-then-trimmed mesh (mm)",
+    "fuse": "fuse several views into one mesh of the surface they saw (mm)",
     "measure": "measure a mesh: distance, angle, geodesic, area, volume (mm)",
     "viewer": "live web page: cameras, decode maps, 3-D cloud, device, controls",
 }
