@@ -118,13 +118,21 @@ def main() -> int:
     print(f"mesh: {len(mv)} vertices, {len(res.mesh.triangles)} triangles; RMS to truth "
           f"{np.sqrt(np.mean(dmesh[near] ** 2)):.4f} mm over {near.mean() * 100:.2f} % of vertices")
     allseen = np.vstack(seen_pts)
+    # area-weighted: each truth vertex stands for a third of its triangles' area; "seen" = within
+    # 0.5 mm of a subject point of a view that registered (placed by its TRUE pose); "covered" =
+    # within 0.5 mm of the mesh SURFACE (not just of a mesh vertex)
+    tt = np.asarray(tm.triangles)
+    ta = _tri_area(tm)
+    varea = np.bincount(tt.ravel(), weights=np.repeat(ta / 3, 3), minlength=len(tv))
     seen = _dist(tv, allseen) < 0.5
-    covered = _dist(tv[seen], mv) < 0.5
+    covered = _dist(tv[seen], res.mesh) < 0.5
+    cov_area = float(varea[seen][covered].sum() / varea[seen].sum())
     tri = np.asarray(res.mesh.triangles)
     area = _tri_area(res.mesh)
     cent = mv[tri].mean(axis=1)
     spur = _dist(cent, tm) > 1.0
-    print(f"coverage: {covered.mean() * 100:.2f} % of the {seen.sum()} truth vertices some view saw; "
+    print(f"coverage: {cov_area * 100:.2f} % of the truth area some view saw ({varea[seen].sum():.0f} mm2; "
+          f"{covered.mean() * 100:.2f} % of its {seen.sum()} vertices); "
           f"spurious area {area[spur].sum() / area.sum() * 100:.3f} % ({area[spur].sum():.1f} mm2)")
     bd = truth.get("backdrop_mm", 0)
     if bd:

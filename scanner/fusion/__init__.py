@@ -53,6 +53,8 @@ class FuseParams:
     fuse_voxel_mm: float = 0.4
     mesh_voxel_mm: float = 0.5
     mesh_radius_mm: float = 1.1
+    mesh_min_support: float = 0.3
+    mesh_min_weight: float = 0.005
     poisson_cell_mm: float = 0.6
     trim_mm: float = 1.0
     keep_closed: bool = False
@@ -118,7 +120,8 @@ def fuse(views: list[View], params: FuseParams | None = None) -> FusionResult:
     if p.keep_closed:
         mesh, facts = mesh_from_points(fp, fn, p.poisson_cell_mm, p.trim_mm, True)
     else:
-        mesh, facts = mesh_from_sdf(fp, fn, fw, p.mesh_voxel_mm, p.mesh_radius_mm)
+        mesh, facts = mesh_from_sdf(fp, fn, fw, p.mesh_voxel_mm, p.mesh_radius_mm, p.mesh_min_weight,
+                                    p.mesh_min_support)
     t4 = time.perf_counter()
     facts["area_mm2"] = round(float(mesh.get_surface_area()), 1)
     facts["fused_points"] = len(fp)

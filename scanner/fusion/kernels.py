@@ -214,7 +214,8 @@ def _mark_blocks(pts: np.ndarray, lo: np.ndarray, dims: np.ndarray, block_mm: fl
 
 @njit(cache=True, nogil=True)
 def _splat(pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: np.ndarray, slot: np.ndarray,
-           res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray) -> None:  # pragma: no cover
+           res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray,
+           geo: np.ndarray) -> None:  # pragma: no cover
     h2 = h * h
     for k in range(len(pts)):
         i0 = np.empty(3, np.int64)
@@ -243,16 +244,19 @@ def _splat(pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: np.ndarray, sl
                     li = (z % res) * res * res + (y % res) * res + (x % res)
                     num[s, li] += wk * (nrm[k, 0] * dx + nrm[k, 1] * dy + nrm[k, 2] * dz)
                     den[s, li] += wk
+                    geo[s, li] += t * t
 
 
 def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxel_mm: float,
               radius_mm: float, res: int = 8, max_blocks: int = 2_000_000
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Implicit surface of oriented points on a block-sparse voxel grid (module docstring).
 
     Returns the block keys (K, 3) int32 (block ``b`` holds voxels ``b * res + (0..res-1)``, voxel
     ``i`` at ``i * voxel_mm``), the signed distance (K, res^3) float32 (mm, positive on the side
-    the normals point to; voxel index ``x + res*y + res^2*z``) and the kernel weight (K, res^3)."""
+    the normals point to; voxel index ``x + res*y + res^2*z``), the weighted kernel sum
+    ``sum_i w_i phi_i`` (K, res^3) and the geometric support ``sum_i phi_i`` (K, res^3; weights
+    left out: 1 = one point's kernel at its centre), both float32."""
     pts = np.ascontiguousarray(points, np.float64)
     block = voxel_mm * res
     lo = np.floor((pts.min(axis=0) - radius_mm) / block).astype(np.int64)
@@ -270,10 +274,11 @@ def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxe
     slot[tuple(where.T)] = np.arange(len(where))
     num = np.zeros((len(where), res ** 3), np.float64)
     den = np.zeros((len(where), res ** 3), np.float64)
+    geo = np.zeros((len(where), res ** 3), np.float32)
     _splat(pts, np.ascontiguousarray(normals, np.float64), np.ascontiguousarray(weights, np.float64),
-           lo, slot, res, voxel_mm, radius_mm, num, den)
+           lo, slot, res, voxel_mm, radius_mm, num, den, geo)
     sdf = np.where(den > 0, num / np.maximum(den, 1e-300), 0.0).astype(np.float32)
-    return (where + lo).astype(np.int32), sdf, den.astype(np.float32)
+    return (where + lo).astype(np.int32), sdf, den.astype(np.float32), geo
 
 
 @njit(cache=True, nogil=True)

@@ -155,21 +155,27 @@ def write_mesh(path: str | Path, mesh: Any) -> Path:
 
 
 def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxel_mm: float = 0.5,
-                  radius_mm: float = 1.1, min_weight: float = 0.05) -> tuple[Any, dict[str, Any]]:
+                  radius_mm: float = 1.1, min_weight: float = 0.005, min_support: float = 0.3
+                  ) -> tuple[Any, dict[str, Any]]:
     """Marching cubes (open3d VoxelBlockGrid) of the implicit moving-least-squares surface of
     the fused oriented points (:func:`scanner.fusion.kernels.splat_sdf`): the surface only
     exists where fused points are (no trimming needed), vertices at the zero crossing of the
-    kernel-weighted signed plane distances.  ``min_weight``: voxels whose kernel weight is below
-    this share of the median are not used."""
+    kernel-weighted signed plane distances.  A voxel is used where both
+
+    * its geometric support ``sum_i phi_i`` (one point's kernel = 1 at its centre) is at least
+      ``min_support`` (0.3: within about 0.75 ``radius_mm`` of a point - the surface reaches as
+      far as the points do, whatever their weights), and
+    * its weighted kernel sum is at least ``min_weight`` x the median (drops only the surface
+      that nothing but very grazing or low-confidence points saw)."""
     import open3d as o3d
     import open3d.core as o3c
 
     from scanner.fusion.kernels import mesh_components, splat_sdf
 
-    keys, sdf, den = splat_sdf(points, normals, weights, voxel_mm, radius_mm)
+    keys, sdf, den, geo = splat_sdf(points, normals, weights, voxel_mm, radius_mm)
     res = 8
-    pos = den[den > 0]
-    thr = float(min_weight * np.median(pos[:: max(1, len(pos) // 100000)]))
+    pos = den[geo >= min_support]
+    thr = float(min_weight * np.median(pos[:: max(1, len(pos) // 100000)])) if len(pos) else np.inf
     vbg = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32), attr_channels=((1), (1)),
         voxel_size=float(voxel_mm), block_resolution=res, block_count=len(keys) + 16,
@@ -183,7 +189,7 @@ def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, 
     wt = vbg.attribute("weight")
     trunc = 2.0 * voxel_mm
     tsdf[buf] = o3c.Tensor(np.clip(sdf / trunc, -1.0, 1.0).reshape(len(keys), res, res, res, 1))
-    used = np.where(den >= thr, 1.0, 0.0).astype(np.float32)
+    used = ((den >= thr) & (geo >= min_support)).astype(np.float32)
     wt[buf] = o3c.Tensor(used.reshape(len(keys), res, res, res, 1))
     mesh = vbg.extract_triangle_mesh(weight_threshold=0.5).to_legacy()
     facts: dict[str, Any] = {"mesh_method": "implicit-mls", "voxel_mm": voxel_mm, "blocks": len(keys)}
