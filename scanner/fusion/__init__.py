@@ -92,7 +92,11 @@ def fuse(views: list[View], params: FuseParams | None = None) -> FusionResult:
         normals.append(n[ok])
     subjects = [v.points[v.subject] for v in views]
     t1n = time.perf_counter()
-    poses, pairs, treg = register_views(subjects, normals, p.register)
+    trust = []
+    for k, v in enumerate(views):
+        ray = -subjects[k] / np.linalg.norm(subjects[k], axis=1, keepdims=True)
+        trust.append(v.confidence[v.subject] * np.clip(np.einsum("ij,ij->i", normals[k], ray), 0, 1) ** 2)
+    poses, pairs, treg = register_views(subjects, normals, p.register, trust)
     t2 = time.perf_counter()
     if len(views) > 1 and all(T is None for T in poses[1:]):
         raise FusionError("no view overlaps the first one ("

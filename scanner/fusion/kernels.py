@@ -4,8 +4,9 @@
   ``(2r+1)^2`` pixel window, neighbours farther than ``max_dist_mm`` excluded), no k-d tree;
 * :func:`voxel_components` - connected components of occupied voxels (two voxels are connected
   when their integer offsets lie within ``radius`` voxels), union-find on sorted keys;
-* :func:`near_any` - for each query point, whether a reference point lies within ``tol`` mm
-  (a hash of ``tol``-sized cells, 27 neighbour cells searched);
+* :func:`near_any` / :func:`nearest` - for each query point, the distance to (and index of) its
+  nearest reference point within ``tol`` mm (a hash of ``tol``-sized cells, 27 neighbour cells
+  searched);
 * :func:`splat_sdf` - the implicit moving-least-squares surface of oriented points
   (``f(x) = sum_i w_i phi(|x - p_i|) n_i.(x - p_i) / sum_i w_i phi``, ``phi`` a compact
   ``(1 - d^2/h^2)^2`` kernel) splatted onto the voxels of a block-sparse grid.
@@ -16,7 +17,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["grid_normals", "mesh_components", "near_any", "splat_sdf", "voxel_components"]
+__all__ = ["PointHash", "grid_normals", "mesh_components", "near_any", "nearest", "splat_sdf",
+           "voxel_components"]
 
 
 @njit(cache=True, nogil=True)
@@ -143,8 +145,10 @@ def voxel_components(cells: np.ndarray, radius: float) -> np.ndarray:
 
 @njit(cache=True, nogil=True)
 def _near(query: np.ndarray, ref: np.ndarray, lin: np.ndarray, start: np.ndarray, cq: np.ndarray,
-          lo: np.ndarray, dims: np.ndarray, tol: float) -> np.ndarray:  # pragma: no cover - numba
+          lo: np.ndarray, dims: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    # pragma: no cover - numba
     out = np.zeros(len(query), np.float64)
+    arg = np.full(len(query), -1, np.int64)
     t2 = tol * tol
     for k in range(len(query)):
         best = t2 * 4.0
@@ -171,30 +175,54 @@ def _near(query: np.ndarray, ref: np.ndarray, lin: np.ndarray, start: np.ndarray
                         d = d0 * d0 + d1 * d1 + d2 * d2
                         if d < best:
                             best = d
+                            arg[k] = j
         out[k] = np.sqrt(best) if best < t2 * 4.0 else np.inf
-    return out
+    return out, arg
 
 
 def near_any(query: np.ndarray, ref: np.ndarray, tol: float) -> np.ndarray:
     """Distance (mm) from each query point to its nearest reference point where that is below
     ``tol`` (``inf`` otherwise; exact for every distance < ``tol``)."""
-    query = np.ascontiguousarray(query, np.float64)
-    ref = np.ascontiguousarray(ref, np.float64)
-    if len(ref) == 0 or len(query) == 0:
-        return np.full(len(query), np.inf)
-    c = np.floor(ref / tol).astype(np.int64)
-    lo = c.min(axis=0)
-    q = c - lo
-    dims = q.max(axis=0) + 1
-    lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
-    order = np.argsort(lin, kind="stable")
-    lin_s = lin[order]
-    keys, start = np.unique(lin_s, return_index=True)
-    start = np.append(start, len(lin_s)).astype(np.int64)
-    cq = np.floor(query / tol).astype(np.int64)
-    d = _near(query, ref[order], keys, start, cq, lo, dims, float(tol))
-    d[d >= tol] = np.inf
-    return d
+    return nearest(query, ref, tol)[0]
+
+
+def nearest(query: np.ndarray, ref: np.ndarray | PointHash, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """(distance (mm), index into ``ref``) of each query point's nearest reference point where
+    that is below ``tol``; (``inf``, -1) otherwise.  ``ref``: points (M, 3) or a prebuilt
+    :class:`PointHash` of cell ``tol`` (reused across queries)."""
+    h = ref if isinstance(ref, PointHash) else PointHash(ref, tol)
+    return h.query(query)
+
+
+class PointHash:
+    """Reference points hashed on ``tol``-sized cells for repeated :func:`nearest` queries."""
+
+    def __init__(self, ref: np.ndarray, tol: float) -> None:
+        self.tol = float(tol)
+        self.ref = np.ascontiguousarray(ref, np.float64)
+        if len(self.ref) == 0:
+            return
+        c = np.floor(self.ref / tol).astype(np.int64)
+        self.lo = c.min(axis=0)
+        q = c - self.lo
+        self.dims = q.max(axis=0) + 1
+        lin = (q[:, 0] * self.dims[1] + q[:, 1]) * self.dims[2] + q[:, 2]
+        self.order = np.argsort(lin, kind="stable")
+        lin_s = lin[self.order]
+        self.keys, start = np.unique(lin_s, return_index=True)
+        self.start = np.append(start, len(lin_s)).astype(np.int64)
+        self.sorted = np.ascontiguousarray(self.ref[self.order])
+
+    def query(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        query = np.ascontiguousarray(query, np.float64)
+        if len(self.ref) == 0 or len(query) == 0:
+            return np.full(len(query), np.inf), np.full(len(query), -1, np.int64)
+        cq = np.floor(query / self.tol).astype(np.int64)
+        d, arg = _near(query, self.sorted, self.keys, self.start, cq, self.lo, self.dims, self.tol)
+        far = d >= self.tol
+        d[far] = np.inf
+        idx = np.where(far | (arg < 0), -1, self.order[np.maximum(arg, 0)])
+        return d, idx
 
 
 @njit(cache=True, nogil=True)

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PairResult", "RegisterParams", "register_views"]
+__all__ = ["PairResult", "RegisterParams", "refine_joint", "register_views"]
 
 log = logging.getLogger("scanner.fusion.register")
 
@@ -47,6 +47,9 @@ class RegisterParams:
     ransac_confidence: float = 0.999
     consistency_mm: float = 0.5
     residual_ratio: float = 3.0
+    joint_iterations: int = 6
+    joint_points: int = 8000
+    joint_dist_mm: float = 0.4
     seed: int = 1
 
 
@@ -189,11 +192,13 @@ def _p2plane_rms(src: Any, dst: Any, T: np.ndarray, dist: float) -> float:
     return float(np.sqrt(np.mean(r * r)))
 
 
-def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: RegisterParams | None = None
+def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: RegisterParams | None = None,
+                   weights: list[np.ndarray] | None = None
                    ) -> tuple[list[np.ndarray | None], list[PairResult], dict[str, float]]:
     """Poses (4x4, view k -> view 0 frame; None = left out), every pair's result and timings.
 
-    ``normals``: unit normals of each subject, towards its camera."""
+    ``normals``: unit normals of each subject, towards its camera; ``weights``: per point (N,)
+    its trust in [0, 1] for the joint refinement (default 1)."""
     import time
 
     p = p or RegisterParams()
@@ -218,8 +223,11 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
                 good.remove(q)
     poses = _optimise(good, subjects, p)
     t3 = time.perf_counter()
+    edges = [(q.i, q.j) for q in good if q.accepted and poses[q.i] is not None and poses[q.j] is not None]
+    poses = refine_joint(subjects, normals, poses, edges, p, weights)
+    t4 = time.perf_counter()
     timings = {"register_prepare": (t1 - t0) * 1e3, "register_pairs": (t2 - t1) * 1e3,
-               "pose_graph": (t3 - t2) * 1e3}
+               "pose_graph": (t3 - t2) * 1e3, "joint_refine": (t4 - t3) * 1e3}
     return poses, pairs, timings
 
 
@@ -305,3 +313,91 @@ def _graph(init: list[np.ndarray | None], good: list[PairResult], p: RegisterPar
     else:
         poses[0] = np.eye(4)
     return poses
+
+
+def _exp_se3(xi: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """4x4 of the small motion ``p -> R(w) (p - c) + c + t`` for ``xi = (w, t)`` (rad, mm)."""
+    import cv2
+
+    R = cv2.Rodrigues(np.asarray(xi[:3], np.float64).reshape(3, 1))[0]
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = c - R @ c + xi[3:]
+    return T
+
+
+def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: list[np.ndarray | None],
+                 edges: list[tuple[int, int]], p: RegisterParams,
+                 weights: list[np.ndarray] | None = None) -> list[np.ndarray | None]:
+    """Multiway point-to-plane refinement of all poses at once (view 0 fixed).
+
+    Every overlapping pair (``edges``, both directions) contributes its point-to-plane
+    residuals ``n_t . (T_s x - T_t y)`` from ``joint_points`` sampled points of the source to
+    their nearest target point within ``joint_dist_mm`` (correspondences fixed per iteration,
+    Tukey weights at 4.7 x the robust residual scale, times each point's ``weights``); one
+    Gauss-Newton step on all 6 (n - 1) pose parameters per iteration, ``joint_iterations`` times.
+    Unlike pairwise ICP + pose graph, the pair constraints are not summarised into one relative
+    pose each: the residuals are minimised jointly, so the errors of a chain of views do not
+    add up.  Views with no pose are left as they are."""
+    from scanner.fusion.kernels import PointHash
+
+    n = len(poses)
+    live = [k for k in range(n) if poses[k] is not None]
+    if len(live) < 2 or not edges or p.joint_iterations <= 0:
+        return poses
+    rng = np.random.default_rng(p.seed + 17)
+    samp = {}
+    for k in live:
+        m = len(subjects[k])
+        idx = np.sort(rng.choice(m, min(m, p.joint_points), replace=False))
+        w = np.ones(len(idx)) if weights is None else np.asarray(weights[k], np.float64)[idx]
+        samp[k] = (subjects[k][idx], w)
+    slot = {k: s for s, k in enumerate(k for k in live if k != 0)}
+    T = {k: np.array(poses[k], np.float64) for k in live}
+    directed = [(a, b) for i, j in edges for a, b in ((i, j), (j, i))]
+    hashes = {k: PointHash(subjects[k], p.joint_dist_mm) for k in {t for _, t in directed}}
+    c = np.mean([T[k][:3, :3] @ subjects[k].mean(axis=0) + T[k][:3, 3] for k in live], axis=0)
+    scale = float("nan")
+    for _ in range(p.joint_iterations):
+        rows = []
+        for s_, t_ in directed:
+            x, w = samp[s_]
+            rel = np.linalg.inv(T[t_]) @ T[s_]  # source points into the target's own frame
+            _, idx = hashes[t_].query(x @ rel[:3, :3].T + rel[:3, 3])
+            ok = idx >= 0
+            if ok.sum() < 50:
+                continue
+            R, t = T[t_][:3, :3], T[t_][:3, 3]
+            ps = x[ok] @ T[s_][:3, :3].T + T[s_][:3, 3]
+            q = subjects[t_][idx[ok]] @ R.T + t
+            nt = normals[t_][idx[ok]] @ R.T
+            w = w[ok]
+            r = np.einsum("ij,ij->i", ps - q, nt)
+            rows.append((s_, t_, ps - c, q - c, nt, w, r))
+        if not rows:
+            break
+        scale = 1.4826 * float(np.median(np.abs(np.concatenate([r[-1] for r in rows])))) + 1e-6
+        m6 = 6 * len(slot)
+        H = np.zeros((m6, m6))
+        g = np.zeros(m6)
+        for s_, t_, ps, q, nt, w, r in rows:
+            k = 4.685 * scale
+            wt = w * np.where(np.abs(r) < k, (1 - (r / k) ** 2) ** 2, 0.0)
+            Js = np.hstack([np.cross(ps, nt), nt])
+            Jt = -np.hstack([np.cross(q, nt), nt])
+            blocks = [(slot[a], J) for a, J in ((s_, Js), (t_, Jt)) if a in slot]
+            for a, Ja in blocks:
+                g[6 * a:6 * a + 6] += Ja.T @ (wt * r)
+                for b, Jb in blocks:
+                    H[6 * a:6 * a + 6, 6 * b:6 * b + 6] += (Ja * wt[:, None]).T @ Jb
+        H += 1e-9 * np.trace(H) / max(m6, 1) * np.eye(m6)
+        dx = -np.linalg.solve(H, g)
+        for k, sl in slot.items():
+            T[k] = _exp_se3(dx[6 * sl:6 * sl + 6], c) @ T[k]
+        if np.abs(dx).max() < 1e-7:
+            break
+    out = list(poses)
+    for k in live:
+        out[k] = T[k]
+    log.info("joint refinement over %d pairs: residual scale %.4f mm", len(edges), scale)
+    return out
