@@ -40,6 +40,7 @@ class RegisterParams:
     fine_dist_mm: float = 0.5
     fine_source_points: int = 12000
     fine_target_points: int = 60000
+    fine_iterations: int = 0
     min_coarse_fitness: float = 0.15
     min_fitness: float = 0.3
     ambiguity_mm: float = 2.0
@@ -162,14 +163,19 @@ def register_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> 
     if fit < p.min_fitness and not ambiguous:
         return PairResult(i, j, np.asarray(mid.transformation), fit, float("nan"), np.eye(6), False,
                           f"overlap {fit:.3f} below min_fitness {p.min_fitness}", extra)
-    fine = _icp(b.src, a.full, mid.transformation, p.fine_dist_mm, 30)
-    T = np.asarray(fine.transformation)
+    if p.fine_iterations > 0:
+        fine = _icp(b.src, a.full, mid.transformation, p.fine_dist_mm, p.fine_iterations)
+        T = np.asarray(fine.transformation)
+        point_rms = float(fine.inlier_rmse)
+    else:  # the joint refinement does the fine alignment
+        T = np.asarray(mid.transformation)
+        point_rms = float(reg.evaluate_registration(b.src, a.full, p.fine_dist_mm, T).inlier_rmse)
     info = reg.get_information_matrix_from_point_clouds(b.src, a.full, p.fine_dist_mm, T)
     note = ""
     if ambiguous:
         note = (f"ambiguous: {best_name} and {other_name} solutions both overlap "
                 f"({f0:.2f}, {f1:.2f}) but differ by {disagree:.1f} mm")
-    extra["point_rms_mm"] = round(float(fine.inlier_rmse), 4)
+    extra["point_rms_mm"] = round(point_rms, 4)
     p2p = _p2plane_rms(b.src, a.full, T, p.fine_dist_mm)
     return PairResult(i, j, T, fit, p2p, np.asarray(info), not ambiguous, note, extra)
 
