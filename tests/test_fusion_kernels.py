@@ -89,3 +89,70 @@ def test_mls_mesh_covers_only_where_points_are():
     mesh, _ = mesh_from_sdf(c + 20.0 * d, d, np.ones(len(d)), 0.5, 1.1)
     v = np.asarray(mesh.vertices)
     assert v[:, 2].max() < c[2] + 1.0
+
+
+def test_nearest_index_matches_brute_force():
+    from scanner.fusion.kernels import PointHash, nearest
+
+    rng = np.random.default_rng(3)
+    ref = rng.uniform(0, 10, (3000, 3))
+    q = rng.uniform(0, 10, (500, 3))
+    d, idx = nearest(q, ref, 0.5)
+    full = np.linalg.norm(q[:, None] - ref[None], axis=2)
+    best = full.argmin(axis=1)
+    close = full.min(axis=1) < 0.5
+    assert np.array_equal(idx >= 0, close)
+    assert np.array_equal(idx[close], best[close])
+    assert np.allclose(d[close], full.min(axis=1)[close])
+    _, idx2 = PointHash(ref, 0.5).query(q)
+    assert np.array_equal(idx2, idx)
+
+
+def test_joint_refinement_recovers_known_poses_of_a_noisy_sphere_patchwork():
+    """Three overlapping noisy caps of a bumpy sphere, poses perturbed by ~0.05 mm / 0.03 deg:
+    the joint refinement brings them back to < 0.02 mm RMS (view 0 fixed; it converges to about
+    0.013 mm here, the floor of nearest-point correspondences on this 0.4 mm-spaced cloud)."""
+    import cv2
+
+    from scanner.fusion.register import RegisterParams, refine_joint
+
+    rng = np.random.default_rng(5)
+    u = rng.normal(size=(120000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    r = 40 + 1.5 * np.sin(5 * u[:, 0]) * np.cos(4 * u[:, 1]) + np.sin(3 * u[:, 2])
+    pts = u * r[:, None]
+    from scanner.fusion.mesh import point_normals
+
+    nrm = point_normals(pts)  # PCA normals (towards the centre; the sign does not matter here)
+    caps = [u[:, 2] > 0.2, u[:, 0] > 0.2, (u[:, 0] + u[:, 2]) > 0.3]
+    subjects, normals, truth = [], [], []
+    for k, cap in enumerate(caps):
+        R = cv2.Rodrigues(np.radians([0, 25.0 * k, 5.0 * k]).reshape(3, 1))[0]
+        t = np.array([3.0 * k, -2.0 * k, 300.0])
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, t  # world (= view 0 frame) -> this view's frame
+        p = pts[cap] @ R.T + t + rng.normal(0, 0.02, (int(cap.sum()), 3))
+        subjects.append(p)
+        normals.append(nrm[cap] @ R.T)
+        truth.append(np.linalg.inv(T))
+    base = truth[0]
+    truth = [np.linalg.inv(base) @ T for T in truth]  # view k -> view 0
+    start = [truth[0]]
+    for T in truth[1:]:
+        d = np.eye(4)
+        d[:3, :3] = cv2.Rodrigues(rng.normal(0, np.radians(0.03), (3, 1)))[0]
+        d[:3, 3] = rng.normal(0, 0.05, 3)
+        start.append(d @ T)
+    out = refine_joint(subjects, normals, start, [(0, 1), (0, 2), (1, 2)], RegisterParams())
+
+    def err(P):
+        e = []
+        for k in (1, 2):
+            x = subjects[k][::50]
+            d = x @ (P[k][:3, :3] - truth[k][:3, :3]).T + (P[k][:3, 3] - truth[k][:3, 3])
+            e.append(np.sqrt(np.mean(np.sum(d * d, 1))))
+        return max(e)
+
+    assert err(start) > 0.04
+    assert err(out) < 0.02 and err(out) < err(start) / 3
+    assert np.allclose(out[0], np.eye(4))
