@@ -44,6 +44,8 @@ __all__ = [
     "CAMERAS",
     "CORNERS",
     "VIEWS_FORMAT",
+    "Attempt",
+    "AttemptFn",
     "CaptureOptions",
     "Coverage",
     "Guidance",
@@ -242,6 +244,11 @@ class ViewGate:
     accepted: list[StereoView] = field(default_factory=list)
     #: the raw frames of the first accepted view (for the report's rectified pair)
     first_pair: tuple[np.ndarray, np.ndarray] | None = None
+    #: the (left, right) board detections of the last assessed candidate, before the gates
+    #: dropped inconsistent corners (None until a candidate of the right size was assessed)
+    last_detections: tuple[Detection, Detection] | None = None
+    #: the raw (left, right) frames of the last candidate grabbed
+    last_frames: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 0), np.uint16), np.zeros((0, 0), np.uint16))
 
     def check_size(self, img: np.ndarray, what: str) -> None:
         w, h = self.image_size
@@ -304,6 +311,7 @@ class ViewGate:
         self.check_size(np.asarray(left), f"view {name}: left image")
         self.check_size(np.asarray(right), f"view {name}: right image")
         dl, dr = detect(left, self.board), detect(right, self.board)
+        self.last_detections = (dl, dr)
         if dl.count == 0 or dr.count == 0:
             where = (
                 "both images"
@@ -350,6 +358,31 @@ def _bar(done: int, total: int, width: int = 30) -> str:
 OperatorFn = Callable[[Guidance], None]
 
 
+@dataclass(frozen=True)
+class Attempt:
+    """One assessed candidate view, for a live display (the bring-up viewer).
+
+    ``left`` / ``right``: the raw flood-lit frames (uint16 (H, W)); ``detections``: the board
+    corners found in each (:class:`~calibration.charuco.Detection`, image px, before the
+    consistency gate), or None; ``accepted`` / ``reason``: the gates' verdict; ``number``: the
+    attempt's number (1-based); ``views`` / ``n_views``: accepted so far / asked for;
+    ``coverage``: the coverage after this attempt; ``hints``: :meth:`Coverage.missing`."""
+
+    left: np.ndarray
+    right: np.ndarray
+    detections: tuple[Detection, Detection] | None
+    accepted: bool
+    reason: str
+    number: int
+    views: int
+    n_views: int
+    coverage: Coverage
+    hints: list[str]
+
+
+AttemptFn = Callable[[Attempt], None]
+
+
 def _reason_counts(attempts: list[dict[str, Any]]) -> str:
     reasons: dict[str, int] = {}
     for a in attempts:
@@ -369,6 +402,7 @@ def guided_capture(
     stream: TextIO | None = sys.stderr,
     max_attempts: int | None = None,
     operator: OperatorFn | None = None,
+    on_attempt: AttemptFn | None = None,
 ) -> tuple[list[StereoView], Coverage, list[dict[str, Any]]]:
     """Grab candidate views with ``grab()`` until ``n_views`` pass the gates and (with
     ``gate.options.require_corners``) every image-corner zone of both cameras holds enough
@@ -378,7 +412,9 @@ def guided_capture(
     missing: the person holding the board reads it on screen (``stream``), the simulator's
     person through this call.  Shows a progress bar with coverage and the hints on ``stream``
     (None: silent), keeps each accepted frame pair in ``save_dir`` (a view folder, see module
-    docstring) and returns (accepted views, coverage, log of every attempt).
+    docstring) and returns (accepted views, coverage, log of every attempt).  ``on_attempt``
+    (if given) receives an :class:`Attempt` after each candidate (what a live display draws); an
+    exception it raises ends the capture (a cancel).
 
     Gives up with ``CalibrationError``: ``too_few_views`` when fewer than ``n_views`` passed
     after ``max_attempts`` candidates (default ``max_attempts_factor`` x ``n_views``, plus as
@@ -403,9 +439,14 @@ def guided_capture(
         if operator is not None:
             operator(cov.guidance())
         k += 1
+        gate.last_detections = None
         view, why = _attempt(grab, gate, cov, k, attempts, frames, save_dir)
         if stream is not None:
             _show_progress(stream, gate, cov, n_views, view, why)
+        if on_attempt is not None:
+            left, right = gate.last_frames
+            on_attempt(Attempt(left, right, gate.last_detections, view is not None, why, k,
+                               len(gate.accepted), n_views, cov, cov.missing()))
     if operator is not None:
         operator(cov.guidance())  # the final state: nothing (or only hints) left to act on
     if save_dir is not None:
@@ -453,6 +494,7 @@ def _attempt(
     keep it (``gate.accepted``, coverage, ``frames``, ``save_dir``).  Returns (view or None, reason)."""
     name = f"{len(gate.accepted):03d}"
     left, right = grab()
+    gate.last_frames = (np.asarray(left), np.asarray(right))
     view, why = gate.assess(np.asarray(left), np.asarray(right), name)
     rec = {"attempt": k, "accepted": view is not None, "reason": why, "name": name if view else None}
     attempts.append(rec)

@@ -26,6 +26,7 @@ import numpy as np
 from calibration.capture import (
     CAMERAS,
     CORNERS,
+    AttemptFn,
     CaptureOptions,
     Coverage,
     OperatorFn,
@@ -248,6 +249,7 @@ def _views_live(
     board: BoardSpec | None,
     nominal: StereoCalibration | None,
     progress: ProgressFn | None,
+    on_attempt: AttemptFn | None = None,
 ) -> _Views:
     """A guided capture of ``job.views`` flood-lit views from ``dev`` (progress bar and hints to
     ``progress``, the simulator's operator following the hints); the image size from the nominal
@@ -266,6 +268,7 @@ def _views_live(
         save_dir=job.save_dir,
         stream=cast(TextIO, _ProgressStream(progress)) if progress else None,
         operator=sim_operator(dev),
+        on_attempt=on_attempt,
     )
     return _Views(views, size, board, attempts, cov, gate.first_pair, job.device or dev.url)
 
@@ -305,13 +308,19 @@ def _solve_and_write(
 
 
 def run_calibration(
-    job: CalibrationJob, progress: ProgressFn | None = None, *, device: Scanner | None = None
+    job: CalibrationJob,
+    progress: ProgressFn | None = None,
+    *,
+    device: Scanner | None = None,
+    on_attempt: AttemptFn | None = None,
 ) -> CalibrationRun:
     """Run the calibration ``job`` (see the module docstring) and return what came of it.
 
     ``progress``: receives the progress text (None: silent).  ``device``: an open device to use
     instead of opening ``job.device`` (the caller keeps it and closes it); a device this call
-    opens is closed before it returns.  Raises CalibrationError (nothing written) when the views
+    opens is closed before it returns.  ``on_attempt``: receives each live candidate view
+    with its detections and the coverage (:class:`calibration.capture.Attempt`; a live
+    display).  Raises CalibrationError (nothing written) when the views
     cannot give a trustworthy calibration, ParameterError for an inconsistent job.
     """
     job.validate(have_device=device is not None)
@@ -331,7 +340,7 @@ def run_calibration(
             got = _views_from_dir(job.from_dir, job.board, nominal, progress)
         else:
             assert dev is not None
-            got = _views_live(job, dev, job.board, nominal, progress)
+            got = _views_live(job, dev, job.board, nominal, progress, on_attempt)
         return _solve_and_write(job, got, dev, projector, meta)
     finally:
         if dev is not None and dev is not device:

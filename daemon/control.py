@@ -15,12 +15,13 @@ from typing import Any
 
 from scanner.errors import ParameterError, ScannerError
 
-__all__ = ["COMMANDS", "DEFAULT_LEASE_S", "LEASE_RANGE_S", "PARAMS", "ControlError", "Request",
-           "error_response", "ok_response", "parse_request", "validate_params", "validate_scan_args"]
+__all__ = ["COMMANDS", "DEFAULT_LEASE_S", "DEVICE_PARAMS", "LEASE_RANGE_S", "PARAMS", "ControlError",
+           "Request", "error_response", "ok_response", "parse_request", "validate_params",
+           "validate_scan_args"]
 
 #: commands the daemon answers (docs/stream.md describes each)
 COMMANDS = ("status", "scan", "stop", "get_calibration", "set_params", "get_params", "shutdown",
-            "selftest", "ping", "keepalive", "device_status")
+            "selftest", "ping", "keepalive", "device_status", "calibrate", "write_calibration")
 
 #: continuous scanning asked for over the control API stops this long (s) after the last request
 #: of the client that asked (``keepalive`` or any other request), unless ``scan`` names ``lease_s``
@@ -36,6 +37,11 @@ PARAMS: dict[str, tuple[type, float, float, str]] = {
     "backoff_max_s": (float, 0.01, 600.0, "s"),
     "preview_frame": (int, 0, 255, ""),
 }
+
+#: settable parameters of the unit itself: name -> unit.  Applied to the open device through
+#: scanner.capabilities (ExposureControl, LaserControl), which checks the range and words the
+#: error; not kept by the daemon (a reopened unit starts from its own settings)
+DEVICE_PARAMS: dict[str, str] = {"exposure_us": "us", "laser_current_ma": "mA"}
 
 
 class ControlError(ScannerError):
@@ -142,12 +148,19 @@ def validate_scan_args(args: dict[str, Any], default_rate: float) -> tuple[bool,
 
 
 def validate_params(args: dict[str, Any]) -> dict[str, Any]:
-    """Check every ``set_params`` value against :data:`PARAMS`; all or nothing."""
+    """Check every ``set_params`` value against :data:`PARAMS` (and the type of each
+    :data:`DEVICE_PARAMS` value: whole numbers; their range is the unit's to check); all or
+    nothing.  Returns the checked values, device parameters included."""
     if not args:
-        raise ParameterError(f"set_params needs at least one of {', '.join(PARAMS)}")
-    _check_keys(args, set(PARAMS), "set_params")
+        raise ParameterError(f"set_params needs at least one of {', '.join([*PARAMS, *DEVICE_PARAMS])}")
+    _check_keys(args, set(PARAMS) | set(DEVICE_PARAMS), "set_params")
     out: dict[str, Any] = {}
     for k, v in args.items():
+        if k in DEVICE_PARAMS:
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ParameterError(f"{k} must be a whole number of {DEVICE_PARAMS[k]}, not {v!r}"[:200])
+            out[k] = v
+            continue
         typ, lo, hi, unit = PARAMS[k]
         if typ is bool:
             if not isinstance(v, bool):

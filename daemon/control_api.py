@@ -3,7 +3,8 @@
 Requests are parsed and checked by daemon.control (pure); here they are answered.  Commands in
 :attr:`ControlAPI.commands` answer at once from their arguments; those in
 :attr:`ControlAPI.deferred_commands` (``selftest``) answer later from the capture thread, their
-reply queued for the control thread to send.  docs/stream.md describes each command.
+reply queued for the control thread to send (also ``calibrate``, ``write_calibration``:
+daemon.calibrate).  docs/stream.md describes each command.
 """
 
 from __future__ import annotations
@@ -16,8 +17,10 @@ from typing import TYPE_CHECKING, Any
 
 import zmq
 
+from daemon.calibrate import CalibrationService, validate_calibrate_args
 from daemon.control import (
     COMMANDS,
+    DEVICE_PARAMS,
     ControlError,
     Request,
     error_response,
@@ -26,6 +29,7 @@ from daemon.control import (
     validate_params,
     validate_scan_args,
 )
+from daemon.device_params import apply_device_params
 from daemon.selftest_guard import run_selftest_guarded
 from scanner.errors import ParameterError, ScannerError
 from scanner.stream import now_us
@@ -78,7 +82,10 @@ class ControlAPI:
             "shutdown": self.cmd_shutdown, "keepalive": self.cmd_keepalive}
         #: commands answered later: name -> handler(request, envelope) -> DEFERRED
         self.deferred_commands: dict[str, Callable[[Request, list[bytes]], Any]] = {
-            "selftest": self.cmd_selftest, "device_status": self.cmd_device_status}
+            "selftest": self.cmd_selftest, "device_status": self.cmd_device_status,
+            "calibrate": self.cmd_calibrate, "write_calibration": self.cmd_write_calibration}
+        #: guided calibration (daemon.calibrate): runs on the capture thread, holds the result
+        self.calibration = CalibrationService(daemon)
         missing = set(COMMANDS) ^ (set(self.commands) | set(self.deferred_commands))
         if missing:
             raise RuntimeError(f"control commands without a handler or not known: {sorted(missing)}")
@@ -158,6 +165,8 @@ class ControlAPI:
         self._peer = env[0]
         self._d.plan.touch(self._peer)  # any request of the client that asked renews its lease
         deferred = self.deferred_commands.get(req.cmd)
+        if req.cmd == "set_params" and set(req.args) & set(DEVICE_PARAMS):
+            deferred = self.cmd_set_device_params
         if deferred is not None:
             return deferred(req, env)
         return self.commands[req.cmd](req.args)
@@ -212,8 +221,12 @@ class ControlAPI:
 
     def cmd_stop(self, args: dict[str, Any]) -> dict[str, Any]:
         """Stop continuous mode and pending scans; with ``request``, only that continuous request."""
-        was, cancelled = self._d.plan.stop(_request_arg(args, "stop"))
-        return {"stopped_continuous": was, "cancelled_scans": cancelled}
+        rid = _request_arg(args, "stop")
+        was, cancelled = self._d.plan.stop(rid)
+        out = {"stopped_continuous": was, "cancelled_scans": cancelled}
+        if rid is None and self.calibration.cancel():
+            out["cancelled_calibration"] = True
+        return out
 
     def cmd_keepalive(self, args: dict[str, Any]) -> dict[str, Any]:
         """Renew a continuous lease: the one this peer asked for, or ``request``'s."""
@@ -240,6 +253,24 @@ class ControlAPI:
         rt.event("params", params=dict(rt.params))
         rt.wake.set()
         return dict(rt.params)
+
+    def cmd_set_device_params(self, req: Request, env: list[bytes]) -> Any:
+        """``set_params`` naming a unit parameter (:data:`daemon.control.DEVICE_PARAMS`): applied on
+        the capture thread between scans, through the device's capability classes; the daemon's
+        own parameters of the request only once the unit took its values."""
+        values = validate_params(req.args)
+        dev_values = {k: values.pop(k) for k in list(values) if k in DEVICE_PARAMS}
+        if self._d.device.scanner is None:
+            raise ScannerError("device not connected", code="not_connected")
+
+        def apply(scanner: Any) -> dict[str, Any]:
+            applied = apply_device_params(scanner, dev_values)
+            result = self.cmd_set_params(values) if values else dict(self._rt.params)
+            self._rt.event("device_params", **applied)
+            return {**result, **applied}
+
+        self._d.capture.submit(apply, self._deferred_reply(req, env, "set_params"))
+        return DEFERRED
 
     def cmd_shutdown(self, args: dict[str, Any]) -> dict[str, Any]:
         _no_args(args, "shutdown")
@@ -269,6 +300,43 @@ class ControlAPI:
 
         rt = self._rt
         self._d.capture.submit(lambda scanner: run_selftest_guarded(rt, hook, scanner, args), done)
+        return DEFERRED
+
+    def _deferred_reply(self, req: Request, env: list[bytes],
+                        what: str) -> Callable[[Any, BaseException | None], None]:
+        """The ``done`` callback of a capture-thread task: queues the reply to ``req``."""
+
+        def done(res: Any, exc: BaseException | None) -> None:
+            if exc is None:
+                body = ok_response(req.id, res)
+            elif isinstance(exc, ScannerError):
+                body = error_response(req.id, exc.code, exc.message)
+            else:
+                log.error("%s raised", what, exc_info=exc)
+                body = error_response(req.id, "internal", f"{type(exc).__name__}: {exc}")
+            self.deferred.put((env, body))
+        return done
+
+    def cmd_calibrate(self, req: Request, env: list[bytes]) -> Any:
+        """Guided ChArUco calibration on the capture thread (daemon.calibrate); replies when done."""
+        opts = validate_calibrate_args(req.args)
+        if self._d.device.scanner is None:
+            raise ScannerError("device not connected", code="not_connected")
+        if self.calibration.running:
+            raise ScannerError("a calibration is already running", code="busy")
+        svc = self.calibration
+        self._d.capture.submit(lambda scanner: svc.run(scanner, opts),
+                               self._deferred_reply(req, env, "calibrate"))
+        return DEFERRED
+
+    def cmd_write_calibration(self, req: Request, env: list[bytes]) -> Any:
+        """Write the held result of ``calibrate`` to the unit (verified), between scans."""
+        calib = self.calibration.check_write(req.args)
+        if self._d.device.scanner is None:
+            raise ScannerError("device not connected", code="not_connected")
+        svc = self.calibration
+        self._d.capture.submit(lambda scanner: svc.write(scanner, calib),
+                               self._deferred_reply(req, env, "write_calibration"))
         return DEFERRED
 
     def cmd_device_status(self, req: Request, env: list[bytes]) -> Any:

@@ -25,6 +25,7 @@ processed, so a device fault cannot produce a corrupt cloud.
 from __future__ import annotations
 
 import logging
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -52,7 +53,8 @@ def factory_selftest(scanner: Any, args: dict[str, Any]) -> dict[str, Any]:
     """The ``selftest`` hook: :func:`scanner.selftest.checks.run_selftest` on the open scanner.
 
     Control clients may pass only ``operator`` and ``station`` (strings); limits, database and
-    report locations are the daemon operator's business, not a network peer's.
+    report locations are the daemon operator's business, not a network peer's.  The HTML report
+    comes back in the result as ``report_html`` (figures inlined; ``report_path`` is None).
     """
     extra = sorted(set(args) - {"operator", "station"})
     if extra or not all(isinstance(args.get(k, ""), str) for k in ("operator", "station")):
@@ -61,8 +63,17 @@ def factory_selftest(scanner: Any, args: dict[str, Any]) -> dict[str, Any]:
         from scanner.selftest.checks import run_selftest
     except ImportError as exc:
         raise ScannerError(f"the factory self-test is not installed ({exc})", code="unsupported") from exc
-    result = run_selftest(scanner, operator=args.get("operator", ""), station=args.get("station"))
-    return result.to_dict()
+    from scanner.selftest.report import self_contained_html
+
+    with tempfile.TemporaryDirectory(prefix="scanner-selftest-") as tmp:
+        result = run_selftest(scanner, operator=args.get("operator", ""), station=args.get("station"),
+                              report_dir=tmp)
+        doc = result.to_dict()
+        # the report travels in the reply (one HTML text, figures inlined): the daemon's
+        # temporary folder is gone once it returns, and clients never read its file system
+        doc["report_html"] = self_contained_html(result.report_path) if result.report_path else None
+    doc["report_path"] = None
+    return doc
 
 
 class Daemon:

@@ -35,6 +35,7 @@ class State(enum.StrEnum):
     SCANNING = "scanning"
     PROCESSING = "processing"
     SELFTEST = "selftest"
+    CALIBRATING = "calibrating"
     FAULT = "fault"
     RECOVERING = "recovering"
     STOPPED = "stopped"

@@ -49,7 +49,7 @@ from hil_sim.sensorboard import EEPROM_SIZE, FrameSource, SimSensorBoard, SimUsb
 from scanner.backends.common import calibration_from_url, settings_from_url
 from scanner.backends.usb import UsbScanner, find_boards
 from scanner.calib import StereoCalibration
-from scanner.capabilities import GuidedOperator, InterlockTest, SceneControl, SceneRestore
+from scanner.capabilities import GroundTruth, GuidedOperator, InterlockTest, SceneControl, SceneRestore
 from scanner.eeprom import pack_calibration
 from scanner.errors import BackendUnavailableError, DeviceNotFoundError, ParameterError
 from scanner.usb.pairing import PairRecord, pairing_offset
@@ -420,7 +420,7 @@ class SimUnit:
         self.pty.close()
 
 
-class SimScanner(UsbScanner, SceneControl, SceneRestore, InterlockTest, GuidedOperator):
+class SimScanner(UsbScanner, SceneControl, SceneRestore, InterlockTest, GuidedOperator, GroundTruth):
     """The USB driver, running against a :class:`SimUnit` (``self.sim``).
 
     Beyond the USB driver's capabilities it declares scene control (the factory stage), the
@@ -470,6 +470,16 @@ class SimScanner(UsbScanner, SceneControl, SceneRestore, InterlockTest, GuidedOp
     def scene_geometry(self) -> dict[str, Any]:
         """Exact geometry of the scene in view (mm, left camera frame; ``hil_sim.scenes``)."""
         return dict(self.sim.ground_truth().geometry)
+
+    def true_points(self) -> np.ndarray | None:
+        """The renderer's true surface points per left pixel (float32 (H, W, 3) mm, left camera
+        frame, NaN where nothing is hit), or None for frame sources without ground truth."""
+        with self._lock:
+            try:
+                gt = self.sim.ground_truth()
+            except ParameterError:
+                return None
+        return np.asarray(gt.left.points, np.float32)
 
     def interlock_test(self, timeout_s: float = 0.5) -> dict[str, Any]:
         """The factory interlock test: the simulated fixture opens the cover with the laser on

@@ -19,6 +19,8 @@ capability               what it offers                              backends
 :class:`InterlockTest`   ``interlock_test(timeout_s)``               sim (or a fixture)
 :class:`GuidedOperator`  ``calibration_operator()``: who follows     sim (a simulated person)
                          the guided-capture hints
+:class:`GroundTruth`     ``true_points()``: the true surface point     sim (renderer scenes)
+                         behind each left pixel (mm)
 =======================  ==========================================  =========================
 
 :func:`capabilities` lists the names a unit declares (``scanner devices``, the daemon's
@@ -35,6 +37,7 @@ from typing import Any
 __all__ = [
     "CAPABILITIES",
     "ExposureControl",
+    "GroundTruth",
     "GuidedOperator",
     "InterlockTest",
     "LaserControl",
@@ -140,6 +143,17 @@ class GuidedOperator(abc.ABC):
         """The callable the guided capture hands its hints to, or None when nobody follows them."""
 
 
+class GroundTruth(abc.ABC):
+    """A unit that knows the true scene (the simulator): what an error colouring compares with."""
+
+    @abc.abstractmethod
+    def true_points(self) -> Any:
+        """The true surface point behind each left-camera pixel of the scene in view now:
+        float32 (H, W, 3), mm, left camera optical frame, NaN where no surface is hit; None
+        when the scene in view has no ground truth (e.g. an image-based frame source).  Call
+        it between captures (the scene may move)."""
+
+
 #: capability name -> class (the names ``capabilities()`` reports)
 CAPABILITIES: dict[str, type] = {
     "exposure": ExposureControl,
@@ -149,6 +163,7 @@ CAPABILITIES: dict[str, type] = {
     "scene_restore": SceneRestore,
     "interlock_test": InterlockTest,
     "guided_operator": GuidedOperator,
+    "ground_truth": GroundTruth,
 }
 
 

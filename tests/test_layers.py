@@ -148,7 +148,8 @@ def test_capabilities_are_declared() -> None:
     with open_test_sim() as s:
         assert isinstance(s, ExposureControl) and isinstance(s, SceneControl)
         assert isinstance(s, SensorIdentity) and s.sensor_identity().bit_depth == 10
-        assert capabilities(s) == ["exposure", "guided_operator", "interlock_test", "laser", "scene_control",
+        assert capabilities(s) == ["exposure", "ground_truth", "guided_operator", "interlock_test", "laser",
+                                   "scene_control",
                                    "scene_restore",
                                    "sensor_identity"]
 

@@ -30,7 +30,7 @@ from matplotlib.figure import Figure
 
 from scanner.selftest.result import SelftestResult
 
-__all__ = ["read_report", "write_report"]
+__all__ = ["read_report", "self_contained_html", "write_report"]
 
 log = logging.getLogger("scanner.selftest.report")
 
@@ -276,3 +276,22 @@ def read_report(path: str | os.PathLike[str]) -> dict[str, Any]:
     if m is None:
         raise ValueError(f"{p}: no embedded self-test result")
     return json.loads(m.group(1).replace("<\\/", "</"))
+
+
+def self_contained_html(index: str | os.PathLike[str]) -> str:
+    """The report page at ``index`` (``write_report``'s ``index.html``) as one HTML text, its
+    figures inlined as ``data:image/png;base64`` URIs, so it can travel over the daemon's
+    control API and be shown without access to the report folder."""
+    import base64
+
+    path = Path(index)
+    text = path.read_text()
+
+    def inline(m: re.Match[str]) -> str:
+        name = html.unescape(m.group(1))
+        f = path.parent / name
+        if "/" in name or "\\" in name or not f.is_file():
+            return m.group(0)
+        return f'src="data:image/png;base64,{base64.b64encode(f.read_bytes()).decode("ascii")}"'
+
+    return re.sub(r'src="([^":]+\.png)"', inline, text)

@@ -29,7 +29,12 @@ log = logging.getLogger("scanner.viewer")
 
 #: control commands the page may send (``shutdown`` is the daemon operator's, not a page's)
 PAGE_COMMANDS = frozenset({"ping", "status", "scan", "stop", "get_calibration", "get_params",
-                           "set_params", "selftest", "device_status"})
+                           "set_params", "selftest", "device_status", "calibrate",
+                           "write_calibration"})
+
+#: how long the page's long commands may take (s); others get the client's default
+_TIMEOUTS_S = {"selftest": 600.0, "calibrate": 1800.0, "write_calibration": 60.0, "device_status": 30.0,
+               "set_params": 30.0}
 
 Sink = Callable[[str, "str | bytes"], None]
 
@@ -103,7 +108,7 @@ class Bridge:
             return {"ok": False, "error": {"code": "bad_request",
                                            "message": f"the viewer does not forward {cmd[:40]!r}"}}
         try:
-            timeout = 600.0 if cmd == "selftest" else 30.0 if cmd == "device_status" else None
+            timeout = _TIMEOUTS_S.get(cmd)
             return {"ok": True, "result": self.client().request(cmd, args, timeout_s=timeout)}
         except Exception as exc:
             return {"ok": False, "error": _error(exc)}

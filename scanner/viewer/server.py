@@ -151,6 +151,10 @@ class ViewerServer:
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self._stopped: asyncio.Event | None = None
+        #: self-test reports the daemon returned (run id -> HTML), the newest few, served at
+        #: /report/<run id> (the page's link); the daemon's file system is never read
+        self.reports: collections.OrderedDict[str, str] = collections.OrderedDict()
+        self.max_reports = 8
 
     @property
     def url(self) -> str:
@@ -193,6 +197,7 @@ class ViewerServer:
         app = web.Application(middlewares=[self._guard])
         app.router.add_get("/", self._index)
         app.router.add_get("/ws", self._ws)
+        app.router.add_get("/report/{run_id}", self._report)
         app.router.add_static("/static/", STATIC, follow_symlinks=False)
         self._runner = web.AppRunner(app, access_log=None)
         try:
@@ -229,11 +234,35 @@ class ViewerServer:
                 return web.Response(status=403, text="scanner viewer: token missing or wrong; open the "
                                     "address that 'scanner viewer' printed (with ?token=...)\n")
         resp = await handler(request)
-        resp.headers["Content-Security-Policy"] = ("default-src 'self'; connect-src 'self'; "
-                                                   "img-src 'self' data: blob:; style-src 'self'")
+        resp.headers.setdefault("Content-Security-Policy", ("default-src 'self'; connect-src 'self'; "
+                                                   "img-src 'self' data: blob:; style-src 'self'"))
         resp.headers["Cache-Control"] = "no-store"
         if self.token is not None and request.query.get("token"):
             resp.set_cookie(_COOKIE, self.token, httponly=True, samesite="Strict")
+        return resp
+
+    def keep_report(self, result: Any) -> None:
+        """Move a ``selftest`` result's ``report_html`` into :attr:`reports`; the result gets
+        ``report_url`` (this server's address of it) instead."""
+        if not isinstance(result, dict) or not isinstance(result.get("report_html"), str):
+            return
+        run_id = str(result.get("run_id") or secrets.token_hex(8))
+        run_id = "".join(c for c in run_id if c.isalnum() or c == "-")[:64] or secrets.token_hex(8)
+        self.reports[run_id] = result.pop("report_html")
+        self.reports.move_to_end(run_id)
+        while len(self.reports) > self.max_reports:
+            self.reports.popitem(last=False)
+        result["report_url"] = f"/report/{run_id}"
+
+    async def _report(self, request: web.Request) -> web.StreamResponse:
+        text = self.reports.get(request.match_info["run_id"])
+        if text is None:
+            return web.Response(status=404, text="no such self-test report (the viewer keeps the last "
+                                f"{self.max_reports})\n")
+        resp = web.Response(text=text, content_type="text/html")
+        # the report is the daemon's page: inline styles and inlined figures, no script
+        resp.headers["Content-Security-Policy"] = ("default-src 'none'; img-src data:; "
+                                                   "style-src 'unsafe-inline'")
         return resp
 
     async def _index(self, request: web.Request) -> web.StreamResponse:
@@ -282,7 +311,15 @@ class ViewerServer:
         def done(f: Any) -> None:
             res = f.result() if not f.cancelled() else {"ok": False, "error": {"code": "cancelled",
                                                                                "message": "viewer stopping"}}
+            if m.get("cmd") == "selftest" and res.get("ok"):
+                loop.call_soon_threadsafe(self._reply_with_report, ch, rid, op, res)
+                return
             text = json_text({"type": "reply", "rid": rid, "op": op, "cmd": m.get("cmd"), **res})
             loop.call_soon_threadsafe(ch.put, "reply", text)
 
         fut.add_done_callback(done)
+
+    def _reply_with_report(self, ch: Channel, rid: Any, op: str, res: dict[str, Any]) -> None:
+        """(loop thread) keep the self-test's report, then reply with its link."""
+        self.keep_report(res.get("result"))
+        ch.put("reply", json_text({"type": "reply", "rid": rid, "op": op, "cmd": "selftest", **res}))

@@ -305,7 +305,8 @@ function showDevice() {
 
 function logEvent(ev) {
   viewer.events.push(ev);
-  if (ev.type === "timing") return;  // one per cloud: shown in the cloud panel instead
+  // one per cloud / per calibration candidate: shown in the cloud / calibration panel instead
+  if (ev.type === "timing" || (ev.type === "calibration" && ev.stage === "view")) return;
   const li = document.createElement("li");
   li.className = ev.type;
   const t = new Date(ev.time_us / 1000).toISOString().slice(11, 23);
@@ -366,10 +367,124 @@ $("selftest").onclick = () => {
     const res = r.result, checks = res.checks || [];
     out.innerHTML = `<b class="${res.passed ? "good" : "bad"}">${res.passed ? "PASSED" : "FAILED"}</b> ` +
       esc(res.summary ? JSON.stringify(res.summary) : "") +
-      (res.report_path ? ` report (on the daemon's host): ${esc(res.report_path)}` : "") + "<table>" +
+      (res.report_url ? ` <a id="selftest-report" href="${esc(res.report_url)}" target="_blank" rel="noopener">open the HTML report</a>` : " (no report)") + "<table>" +
       checks.map((c) => row(esc(c.name || c.id), `<span class="${c.passed ? "good" : "bad"}">${esc(c.status || (c.passed ? "pass" : "fail"))}</span> ` +
         esc(c.value !== undefined && c.value !== null ? `${typeof c.value === "object" ? JSON.stringify(c.value) : c.value} ${c.unit || ""}` : "") +
         (c.reason ? ` - ${esc(c.reason)}` : ""))).join("") + "</table>";
+  });
+};
+
+// ---------------------------------------------------------------------------------------------
+// calibration: the daemon's guided capture (events "calibration", previews with calibration: true)
+const cal = viewer.cal = { views: 0, attempts: 0, lastView: null, images: null, result: null, written: null, running: false };
+
+function drawCalImage(side) {
+  const im = cal.images, ev = cal.lastView, c = $("cal-" + side);
+  if (!im) return;
+  const img = im.arrays[side], full = (1 << im.head.bit_depth) - 1, s = im.head.stride;
+  drawCamera(c, img, full, false);
+  if (!ev) return;
+  const g = c.getContext("2d"), cov = ev.coverage, camCounts = cov.corner_counts[side];
+  const [zw, zh] = cov.corner_zone_px.map((v) => v / s), W = c.width, H = c.height;
+  const zones = { "top-left": [0, 0], "top-right": [W - zw, 0], "bottom-left": [0, H - zh], "bottom-right": [W - zw, H - zh] };
+  g.lineWidth = 2; g.font = "11px sans-serif";
+  for (const [name, [x, y]] of Object.entries(zones)) {
+    const n = camCounts[name], ok = n >= cov.corner_need;
+    g.strokeStyle = ok ? "#50d050" : "#ff5050"; g.strokeRect(x + 1, y + 1, zw - 2, zh - 2);
+    g.fillStyle = g.strokeStyle; g.fillText(`${n}/${cov.corner_need}`, x + 3, y + (y > 0 ? zh - 4 : 12));
+  }
+  g.fillStyle = ev.accepted ? "#40ff40" : "#ffa020";
+  for (const [x, y] of ev.detections[side]) g.fillRect(x / s - 1.5, y / s - 1.5, 3, 3);
+}
+
+function onCalPreview(head, arrays) {
+  cal.images = { head, arrays }; drawCalImage("left"); drawCalImage("right");
+}
+
+function onCalEvent(ev) {
+  if (ev.stage === "view") {
+    cal.attempts = ev.attempt; cal.views = ev.views; cal.lastView = ev; cal.running = true;
+    $("cal-status").textContent = `attempt ${ev.attempt}: ${ev.accepted ? "accepted" : "rejected: " + ev.reason}; ` +
+      `${ev.views}/${ev.n_views} views, grid coverage ${(100 * ev.coverage.cells_fraction).toFixed(0)} %, ` +
+      `image corners ${ev.coverage.corners_complete ? "complete" : "short"}; ` +
+      `corners found L ${ev.detections.left.length} R ${ev.detections.right.length}`;
+    $("cal-hints").innerHTML = ev.hints.length ? ev.hints.map((h) => `<li>still missing: ${esc(h)}</li>`).join("")
+      : "<li>coverage complete</li>";
+    drawCalImage("left"); drawCalImage("right");
+  } else if (ev.stage === "solving") {
+    $("cal-status").textContent = "solving...";
+  } else if (ev.stage === "failed") {
+    cal.running = false; $("cal-status").textContent = `failed: [${ev.code}] ${ev.message}`;
+  } else if (ev.stage === "written") {
+    cal.written = ev.calibration_id;
+  }
+}
+
+function drawErrorMap(side, dist) {
+  const c = $("cal-err-" + side), d = dist[side], [rows, cols] = dist.grid, g = c.getContext("2d");
+  g.fillStyle = "#000"; g.fillRect(0, 0, c.width, c.height);
+  const cw = c.width / cols, ch = c.height / rows;
+  let hi = 0; for (const r of d.rms_px) for (const v of r) if (v !== null) hi = Math.max(hi, v);
+  hi = Math.max(hi, 1e-6); g.font = "10px sans-serif";
+  for (let i = 0; i < rows; i++) for (let j = 0; j < cols; j++) {
+    const v = d.rms_px[i][j];
+    if (v === null) { g.fillStyle = "#282828"; g.fillRect(j * cw + 1, i * ch + 1, cw - 2, ch - 2); continue; }
+    const t = TURBO[Math.round(255 * v / hi)];
+    g.fillStyle = `rgb(${t[0]},${t[1]},${t[2]})`; g.fillRect(j * cw + 1, i * ch + 1, cw - 2, ch - 2);
+    g.fillStyle = "#000"; g.fillText(v.toFixed(3), j * cw + 3, i * ch + ch / 2 + 3);
+  }
+  $("cap-err-" + side).textContent = `${side}: RMS reprojection error per cell (px, 0 .. ${hi.toFixed(3)}); ` +
+    `all ${d.rms_all_px} px, p95 ${d.p95_px} px, max ${d.max_px} px; grey: no corner`;
+}
+
+function drawPerView(perView) {
+  const c = $("cal-perview"), g = c.getContext("2d"), n = perView.length;
+  g.fillStyle = "#000"; g.fillRect(0, 0, c.width, c.height);
+  let hi = 1e-6; for (const v of perView) for (const k of ["rms_left_px", "rms_right_px"]) if (Number.isFinite(v[k])) hi = Math.max(hi, v[k]);
+  const bw = (c.width - 40) / Math.max(1, n), H = c.height - 16;
+  g.fillStyle = "#999"; g.font = "10px sans-serif"; g.fillText(`${hi.toFixed(3)} px`, 0, 10); g.fillText("0", 0, H);
+  perView.forEach((v, i) => {
+    [["rms_left_px", "#8fb3ff", 0], ["rms_right_px", "#ffb38f", 0.5]].forEach(([k, col, off]) => {
+      const val = v[k]; if (!Number.isFinite(val)) return;
+      const h = val / hi * (H - 12);
+      g.fillStyle = v.used ? col : "#ff4040"; g.fillRect(40 + i * bw + off * bw * 0.9, H - h, bw * 0.42, h);
+    });
+  });
+  g.fillStyle = "#999"; g.fillText("per-view RMS (px): left blue, right orange, red: not used", 40, c.height - 3);
+}
+
+function onCalResult(res) {
+  cal.result = res; cal.running = false;
+  $("cal-status").textContent = `calibration ${res.calibration_id}: RMS ${res.rms_px.toFixed(4)} px, ` +
+    `epipolar RMS ${res.epipolar_rms_px.toFixed(4)} px, ${res.views_used} views used of ${res.attempts} attempts`;
+  $("cal-hints").innerHTML = "";
+  drawPerView(res.per_view || []);
+  if (res.error_distribution) { drawErrorMap("left", res.error_distribution); drawErrorMap("right", res.error_distribution); }
+  $("cal-result").innerHTML = "<table>" + [
+    row("calibration id", `<span id="cal-id">${esc(res.calibration_id)}</span>`),
+    row("RMS / epipolar RMS", `${res.rms_px.toFixed(4)} px / ${res.epipolar_rms_px.toFixed(4)} px`),
+    row("focal (L, R)", `${res.fx1.toFixed(1)}, ${res.fy1.toFixed(1)} / ${res.fx2.toFixed(1)}, ${res.fy2.toFixed(1)} px`),
+    row("baseline", `${res.baseline_mm.toFixed(3)} mm`),
+    row("coverage", `grid ${(100 * res.coverage.cells_fraction).toFixed(0)} %, image corners ${res.coverage.corners_complete ? "complete" : "incomplete"}`),
+    row("rejected candidates", String((res.rejected_candidates || []).length)),
+  ].join("") + "</table>";
+  $("cal-write").disabled = false;
+}
+
+$("cal-start").onclick = () => {
+  $("cal-write").disabled = true; $("cal-result").textContent = ""; $("cal-status").textContent = "starting (between scans)...";
+  cal.result = null; cal.running = true;
+  const args = { views: Number($("cal-views").value), min_views: Number($("cal-min-views").value),
+    allow_incomplete_coverage: $("cal-incomplete").checked };
+  request("calibrate", args, onCalResult);
+};
+$("cal-stop").onclick = () => request("stop");
+$("cal-write").onclick = () => {
+  if (!cal.result) return;
+  $("cal-write").disabled = true;
+  request("write_calibration", { calibration_id: cal.result.calibration_id }, (r) => {
+    cal.written = r.calibration_id;
+    $("cal-status").textContent = `written to the unit: calibration ${r.calibration_id} (the daemon now uses ${r.active_calibration_id})`;
   });
 };
 
@@ -383,6 +498,7 @@ function onText(m) {
   } else if (m.type === "health") { if (m.ok) { health = m.health; showDevice(); } }
   else if (m.type === "event") {
     logEvent(m.event);
+    if (m.event.type === "calibration") onCalEvent(m.event);
     if (m.event.type === "timing") { (viewer.cloudTimes = viewer.cloudTimes || []).push(Date.now()); if (viewer.cloudTimes.length > 20) viewer.cloudTimes.shift(); }
   } else if (m.type === "reply") {
     viewer.replies.push(m); const f = pending.get(m.rid); pending.delete(m.rid); if (f) f(m);
@@ -403,7 +519,9 @@ function connect() {
   ws.onmessage = (e) => {
     if (typeof e.data === "string") { onText(JSON.parse(e.data)); return; }
     const [head, arrays] = parsePacket(e.data);
-    if (head.type === "cloud") onCloud(head, arrays); else if (head.type === "preview") onPreview(head, arrays);
+    if (head.type === "cloud") onCloud(head, arrays);
+    else if (head.type === "preview" && head.calibration) onCalPreview(head, arrays);
+    else if (head.type === "preview") onPreview(head, arrays);
   };
 }
 
