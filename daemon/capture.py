@@ -22,6 +22,7 @@ import numpy as np
 from daemon.plan import ScanPlan
 from daemon.processing import Captured, Processing
 from daemon.runtime import Runtime, State
+from daemon.truth import true_points_of
 from scanner.capture import Capture
 from scanner.errors import ScannerError
 from scanner.stream import encode_frames, now_us
@@ -274,7 +275,8 @@ class CaptureLoop:
         self._rt.counters.scans_captured += 1
         cms = (time.perf_counter() - t0) * 1e3
         self._rt.counters.capture_ms.append(cms)
-        return Captured(next(self._scan_ids), request, cap, scanner, start, end, cms)
+        return Captured(next(self._scan_ids), request, cap, scanner, start, end, cms,
+                        truth=true_points_of(scanner))
 
     def _hand_over(self, item: Captured) -> None:
         """Publish the raw frames if asked to, then queue the capture for processing."""

@@ -18,6 +18,7 @@ from typing import Any
 
 from daemon.preview import preview_images
 from daemon.runtime import Runtime
+from daemon.truth import add_error_field
 from scanner.capture import Capture
 from scanner.errors import ScannerError
 from scanner.pointcloud import PointCloud
@@ -57,6 +58,8 @@ class Captured:
     start_us: int
     end_us: int
     capture_ms: float
+    #: the unit's true points per left pixel (daemon.truth), None when it has no ground truth
+    truth: Any = None
 
 
 class Processing:
@@ -140,6 +143,8 @@ class Processing:
         if not isinstance(cloud, PointCloud):
             raise ScannerError(f"processor returned {type(cloud).__name__}, not a PointCloud",
                                code="internal")
+        if item.truth is not None:
+            add_error_field(cloud, item.truth)
         meta = self._meta(item)
         pms = (time.perf_counter() - t0) * 1e3
         meta["processing_ms"] = round(pms, 3)

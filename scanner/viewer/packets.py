@@ -6,10 +6,12 @@ Binary packet layout (all little-endian)::
     L bytes UTF-8 JSON header: {"type": ..., "arrays": [{"name", "dtype", "shape", "offset",
             "nbytes"}], ...}; offsets count from the first byte after the header's padding
     0..3    zero bytes, so the arrays start on a 4-byte boundary
-    arrays  each at its offset, C order, dtype "<f4", "<u2" or "|u1" (also padded to 4 bytes)
+    arrays  each at its offset, C order, dtype "<f4", "<u2", "<i2" or "|u1" (padded to 4 bytes)
 
-``cloud`` packets carry ``points`` (float32 (N, 3), mm, left camera optical frame) and
-``confidence`` (float32 (N,), 0..1), decimated to at most :data:`MAX_VIEW_POINTS` points
+``cloud`` packets carry ``points`` (int16 (N, 3), multiples of ``points_step_mm`` = 1/16 mm,
+left camera optical frame; points beyond +-2047 mm or non-finite are left out) and
+``confidence`` (float32 (N,), 0..1) and, from units with ground truth, ``error_mm`` (float32
+(N,), mm, NaN where no truth), decimated to at most :data:`MAX_VIEW_POINTS` points
 (every k-th point; the header keeps the full ``points_total``).  ``preview`` packets carry
 the daemon's preview images unchanged (daemon/preview.py).
 """
@@ -28,9 +30,11 @@ from scanner.stream import CloudMessage, PreviewMessage
 __all__ = ["MAX_VIEW_POINTS", "cloud_packet", "json_text", "pack", "preview_packet"]
 
 #: the page draws at most this many points of a cloud (WebGL handles more, the link is the limit)
-MAX_VIEW_POINTS = 250_000
+MAX_VIEW_POINTS = 150_000
+#: cloud points cross to the page as int16 multiples of this (mm): 1/16 mm steps, +-2047 mm
+POINT_STEP_MM = 1.0 / 16.0
 
-_PAGE_DTYPES = {"<f4", "<u2", "|u1"}
+_PAGE_DTYPES = {"<f4", "<u2", "|u1", "<i2"}
 
 
 def json_text(obj: dict[str, Any]) -> str:
@@ -72,12 +76,18 @@ def cloud_packet(msg: CloudMessage, max_points: int = MAX_VIEW_POINTS) -> bytes:
     n = len(cloud)
     step = max(1, math.ceil(n / max_points)) if max_points > 0 else 1
     pts = np.asarray(cloud.points[::step], np.float32)
-    conf = cloud.fields.get("confidence")
-    arrays = {"points": pts}
-    if conf is not None:
-        arrays["confidence"] = np.asarray(conf[::step], np.float32).reshape(-1)
+    q = np.rint(pts / POINT_STEP_MM)
+    keep = np.all(np.abs(q) <= 32767, axis=1)
+    keep &= np.isfinite(pts).all(axis=1)
+    sel = slice(None) if keep.all() else keep
+    arrays = {"points": q[sel].astype("<i2")}
+    for name in ("confidence", "error_mm"):
+        f = cloud.fields.get(name)
+        if f is not None:
+            arrays[name] = np.asarray(f[::step], np.float32).reshape(-1)[sel]
     h = {k: v for k, v in msg.header.items() if k != "fields"}
-    h.update({"type": "cloud", "points_total": n, "points_shown": len(pts), "decimation": step,
+    h.update({"type": "cloud", "points_total": n, "points_shown": len(arrays["points"]),
+              "decimation": step, "points_step_mm": POINT_STEP_MM,
               "received_us": msg.received_us})
     return pack(h, arrays)
 

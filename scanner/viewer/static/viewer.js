@@ -40,6 +40,7 @@ function parsePacket(buf) {
     const off = base + a.offset;
     if (a.dtype === "<f4") arrays[a.name] = new Float32Array(buf, off, a.nbytes / 4);
     else if (a.dtype === "<u2") arrays[a.name] = new Uint16Array(buf, off, a.nbytes / 2);
+    else if (a.dtype === "<i2") arrays[a.name] = new Int16Array(buf, off, a.nbytes / 2);
     else arrays[a.name] = new Uint8Array(buf, off, a.nbytes);
     arrays[a.name].shape = a.shape;
   }
@@ -82,6 +83,12 @@ function drawHistogram(left, right, full) {
     g.fillText("0", x0, 10); g.fillText(String(full), x0 + wid - 28, 10);
   };
   draw(left, "#8fb3ff", 0, c.width / 2 - 4); draw(right, "#ffb38f", c.width / 2 + 4, c.width / 2 - 4);
+}
+
+function median(a) {  // of the finite values (on a sample)
+  const s = []; const step = Math.max(1, Math.floor(a.length / 20000));
+  for (let i = 0; i < a.length; i += step) if (Number.isFinite(a[i])) s.push(a[i]);
+  s.sort((x, y) => x - y); return s.length ? s[Math.floor(s.length / 2)] : NaN;
 }
 
 function range(a) {  // 1st..99th percentile of the finite values (on a sample)
@@ -145,8 +152,9 @@ const GL = (() => {
   const canvas = $("cloud");
   const gl = canvas.getContext("webgl", { preserveDrawingBuffer: true, antialias: false });
   if (!gl) { $("cloud-info").textContent = "WebGL is not available in this browser"; return null; }
-  const vs = `attribute vec3 p; attribute float v; uniform mat4 m; uniform float ps; varying float vv;
-    void main() { gl_Position = m * vec4(p, 1.0); gl_PointSize = ps; vv = v; }`;
+  // p: int16 multiples of the packet's points_step_mm (uniform k)
+  const vs = `attribute vec3 p; attribute float v; uniform mat4 m; uniform float ps; uniform float k; varying float vv;
+    void main() { gl_Position = m * vec4(p * k, 1.0); gl_PointSize = ps; vv = v; }`;
   const fs = `precision mediump float; varying float vv; uniform sampler2D lut;
     void main() { gl_FragColor = vec4(texture2D(lut, vec2(clamp(vv, 0.0, 1.0), 0.5)).rgb, 1.0); }`;
   const sh = (type, src) => { const s = gl.createShader(type); gl.shaderSource(s, src); gl.compileShader(s);
@@ -164,10 +172,11 @@ const GL = (() => {
   gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
   return { gl, canvas, prog, pbuf: gl.createBuffer(), vbuf: gl.createBuffer(), n: 0,
     locP: gl.getAttribLocation(prog, "p"), locV: gl.getAttribLocation(prog, "v"),
-    locM: gl.getUniformLocation(prog, "m"), locPs: gl.getUniformLocation(prog, "ps") };
+    locM: gl.getUniformLocation(prog, "m"), locPs: gl.getUniformLocation(prog, "ps"),
+    locK: gl.getUniformLocation(prog, "k") };
 })();
 
-const view = { yaw: 0, pitch: 0, dist: 500, centre: [0, 0, 400], radius: 100, points: null, conf: null };
+const view = { yaw: 0, pitch: 0, dist: 500, centre: [0, 0, 400], radius: 100, points: null, conf: null, k: 1 };
 
 function resetView() {
   view.yaw = 0; view.pitch = 0; view.dist = view.radius * 2.6; render();
@@ -201,7 +210,12 @@ function matrix() {
 function colourValues() {
   const pts = view.points, n = pts.length / 3, v = new Float32Array(n);
   if ($("colour-by").value === "confidence" && view.conf) { v.set(view.conf); return v; }
-  const z = new Float32Array(n); for (let i = 0; i < n; i++) z[i] = pts[3 * i + 2];
+  if ($("colour-by").value === "error" && view.err) {  // 0 .. 99th percentile of |error| (mm)
+    const [, hi] = range(view.err), top = Math.max(hi, 1e-3);
+    for (let i = 0; i < n; i++) v[i] = Number.isFinite(view.err[i]) ? view.err[i] / top : 0;
+    view.errRange = top; return v;
+  }
+  const z = new Float32Array(n); for (let i = 0; i < n; i++) z[i] = pts[3 * i + 2] * view.k;
   z.shape = [n]; const [lo, hi] = range(z);
   for (let i = 0; i < n; i++) v[i] = (z[i] - lo) / (hi - lo);
   view.depthRange = [lo, hi];
@@ -222,10 +236,10 @@ function render() {
   gl.enable(gl.DEPTH_TEST);
   gl.useProgram(GL.prog);
   gl.bindBuffer(gl.ARRAY_BUFFER, GL.pbuf); gl.enableVertexAttribArray(GL.locP);
-  gl.vertexAttribPointer(GL.locP, 3, gl.FLOAT, false, 0, 0);
+  gl.vertexAttribPointer(GL.locP, 3, gl.SHORT, false, 0, 0);
   gl.bindBuffer(gl.ARRAY_BUFFER, GL.vbuf); gl.enableVertexAttribArray(GL.locV);
   gl.vertexAttribPointer(GL.locV, 1, gl.FLOAT, false, 0, 0);
-  gl.uniformMatrix4fv(GL.locM, false, matrix()); gl.uniform1f(GL.locPs, 2.0);
+  gl.uniformMatrix4fv(GL.locM, false, matrix()); gl.uniform1f(GL.locPs, 2.0); gl.uniform1f(GL.locK, view.k);
   gl.drawArrays(gl.POINTS, 0, GL.n);
 }
 
@@ -233,13 +247,15 @@ function onCloud(head, a) {
   viewer.clouds++;
   const t0 = performance.now();
   const first = !view.points;
-  view.points = a.points; view.conf = a.confidence || null;
+  view.k = head.points_step_mm || 1;
+  view.points = a.points; view.conf = a.confidence || null; view.err = a.error_mm || null;
   const n = a.points.length / 3;
   if (n > 0 && GL) {
     let c = [0, 0, 0]; const s = Math.max(1, Math.floor(n / 5000)); let m = 0;
     for (let i = 0; i < n; i += s) { c[0] += a.points[3 * i]; c[1] += a.points[3 * i + 1]; c[2] += a.points[3 * i + 2]; m++; }
     c = c.map((v) => v / m);
     let r = 0; for (let i = 0; i < n; i += s) r = Math.max(r, Math.hypot(a.points[3 * i] - c[0], a.points[3 * i + 1] - c[1], a.points[3 * i + 2] - c[2]));
+    c = c.map((v) => v * view.k); r *= view.k;
     view.centre = c; view.radius = Math.max(r, 1);
     const gl = GL.gl; gl.bindBuffer(gl.ARRAY_BUFFER, GL.pbuf); gl.bufferData(gl.ARRAY_BUFFER, a.points, gl.STATIC_DRAW);
     uploadColours();
@@ -256,7 +272,9 @@ function onCloud(head, a) {
     (head.decimation > 1 ? ` (every ${head.decimation}th drawn)` : "") +
     `; capture ${(head.capture_ms || 0).toFixed(0)} ms, processing ${(head.processing_ms || 0).toFixed(0)} ms` +
     (tm.decode !== undefined ? ` (decode ${tm.decode.toFixed(0)}, match ${(tm.match || 0).toFixed(0)})` : "") +
-    `; drops ${viewer.dropped || 0}${dz}`;
+    `; drops ${viewer.dropped || 0}${dz}` +
+    (view.err ? `; error vs ground truth: median ${median(view.err).toFixed(3)} mm` +
+      ($("colour-by").value === "error" && view.errRange ? `, colour 0..${view.errRange.toFixed(2)} mm` : "") : "");
 }
 
 if (GL) {
