@@ -34,7 +34,7 @@ from tests.viewer_helpers import CHROMIUM, CHROMIUM_ARGS, dome_processor
 def daemon_rate(d: Daemon, seconds: float) -> float:
     """Clouds/s the daemon publishes while continuous (counted from status, after 2 s warm-up)."""
     with ScannerClient(d.control_endpoint) as c:
-        c.start_continuous(rate_hz=0)
+        c.start_continuous(rate_hz=0, lease_s=3600)  # the run outlasts the default 10 s lease
         time.sleep(2.0)
         n0, t0 = c.status()["counters"]["scans_published"], time.monotonic()
         time.sleep(seconds)
@@ -73,7 +73,7 @@ def main() -> None:
                     window.lat.push(c.drawn_ms - c.published_us / 1000); } }, 2); }""")
             r1_box = {}
             with ScannerClient(d.control_endpoint) as c:
-                c.start_continuous(rate_hz=0)
+                c.start_continuous(rate_hz=0, lease_s=3600)  # the run outlasts the default 10 s lease
                 time.sleep(2.0)
                 p0 = page.evaluate("window.viewer.previews")
                 page.evaluate("window.lat = []")
