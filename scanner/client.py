@@ -349,9 +349,9 @@ class Subscription:
         if not self.sock.closed:
             self.sock.close(linger=0)
 
-    def _wait(self) -> list[Any] | None:
+    def _wait(self, timeout_s: float | None) -> list[Any] | None:
         """The next raw message, or None after ``timeout_s`` of silence; keeps the lease alive."""
-        end = None if self.timeout_s is None else time.monotonic() + self.timeout_s
+        end = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             self.client._renew_lease()
             lease = self.client._lease
@@ -362,18 +362,15 @@ class Subscription:
             if end is not None and time.monotonic() >= end:
                 return None
 
-    def __next__(self) -> Any:
+    def _next(self, timeout_s: float | None) -> Any:
+        """The next message; None after ``timeout_s`` of silence (the socket stays open)."""
         while True:
-            if self.sock.closed or (self.max_messages is not None and self.count >= self.max_messages):
-                self.close()
-                raise StopIteration
             if self.pending:
                 raw = self.pending.popleft()
             else:
-                raw = self._wait()
+                raw = self._wait(timeout_s)
                 if raw is None:
-                    self.close()
-                    raise StopIteration
+                    return None
             try:
                 kind, msg = decode_message(raw)
             except ProtocolError as exc:
@@ -385,3 +382,23 @@ class Subscription:
                 continue
             self.count += 1
             return msg
+
+    def poll(self, timeout_s: float) -> Any:
+        """The next message within ``timeout_s`` (s), or None; unlike iteration, a quiet spell
+        leaves the subscription open, so nothing the daemon publishes meanwhile is missed.
+
+        Raises :class:`~scanner.errors.ScannerError` (code ``closed``) on a closed subscription.
+        """
+        if self.sock.closed:
+            raise ScannerError("subscription is closed", code="closed")
+        return self._next(max(float(timeout_s), 0.0))
+
+    def __next__(self) -> Any:
+        if self.sock.closed or (self.max_messages is not None and self.count >= self.max_messages):
+            self.close()
+            raise StopIteration
+        msg = self._next(self.timeout_s)
+        if msg is None:
+            self.close()
+            raise StopIteration
+        return msg

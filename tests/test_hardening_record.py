@@ -45,6 +45,9 @@ class _FakeSub:
             raise KeyboardInterrupt  # the user presses Ctrl-C once the stream is drained
         return self.msgs.pop(0)
 
+    def poll(self, timeout_s):
+        return next(self)
+
     def __enter__(self):
         return self
 

@@ -18,9 +18,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from scanner.errors import ParameterError, ScannerError
+import zmq
 
-__all__ = ["SESSION_RE", "record", "register", "run", "safe_stem"]
+from scanner.errors import DeviceTimeoutError, ParameterError, ScannerError
+
+__all__ = ["SESSION_RE", "ScanGaps", "record", "register", "run", "safe_stem"]
 
 log = logging.getLogger("scanner.record")
 
@@ -42,6 +44,59 @@ def safe_stem(header: dict[str, Any]) -> str | None:
     return f"scan_{session}_{sid:06d}"
 
 
+class ScanGaps:
+    """Scan ids missing from what was received, per daemon session.
+
+    The daemon numbers the clouds it publishes 1, 2, ... per session; an id between two received
+    ones that was neither received nor reported by a ``scan_failed`` event (a processing failure
+    names its scan id) was published while this recorder was not listening (or the stream's
+    high-water mark dropped it).
+    """
+
+    def __init__(self) -> None:
+        self._seen: dict[str, set[int]] = {}
+        self._failed: dict[str, set[int]] = {}
+
+    def see(self, session: Any, scan_id: int) -> None:
+        self._seen.setdefault(str(session), set()).add(int(scan_id))
+
+    def failed(self, session: Any, scan_id: Any) -> None:
+        if isinstance(scan_id, int) and not isinstance(scan_id, bool):
+            self._failed.setdefault(str(session), set()).add(scan_id)
+
+    def missing(self) -> list[int]:
+        """The missing scan ids (every session's, ascending per session)."""
+        out: list[int] = []
+        for session, ids in self._seen.items():
+            skip = ids | self._failed.get(session, set())
+            out += [i for i in range(min(ids), max(ids) + 1) if i not in skip]
+        return out
+
+
+def _ranges(ids: list[int], limit: int) -> list[str]:
+    """``[3, 4, 5, 9]`` -> ``["3-5", "9"]`` (at most ``limit`` entries, then ``"..."``)."""
+    runs: list[list[int]] = []
+    for i in ids:
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    text = [f"{a}" if a == b else f"{a}-{b}" for a, b in runs]
+    return text[:limit] + (["..."] if len(text) > limit else [])
+
+
+def _resubscribe(client: Any, end: float | None) -> Any:
+    """A new subscription after a stream failure, retried (1 s apart) until ``end``."""
+    while True:
+        try:
+            return client.subscribe(events=True, timeout_s=1.0)
+        except (DeviceTimeoutError, zmq.ZMQError) as exc:
+            if end is not None and time.monotonic() >= end:
+                raise
+            log.warning("cannot subscribe to the stream yet (%s): trying again", exc)
+            time.sleep(1.0)
+
+
 def record(client: Any, out: Path, *, count: int | None, duration_s: float | None, request: str | None,
            rate_hz: float | None = None, quiet: bool = False) -> dict[str, Any]:
     """Write clouds from ``client``'s stream into ``out``; returns a summary dict.
@@ -57,7 +112,8 @@ def record(client: Any, out: Path, *, count: int | None, duration_s: float | Non
 
     out.mkdir(parents=True, exist_ok=True)
     sweep_stale(out, ".scan_")  # temporaries of a recorder killed earlier
-    saved, failed, rejected = 0, 0, 0
+    saved, failed, rejected, reconnects = 0, 0, 0, 0
+    gaps = ScanGaps()
     interrupted = False
     started: int | None = None
     sub = client.subscribe(events=True, timeout_s=1.0)
@@ -74,11 +130,17 @@ def record(client: Any, out: Path, *, count: int | None, duration_s: float | Non
                     log.warning("continuous request %d has ended on the daemon: recording stops", started)
                     started = None
                     break
+                left = 1.0 if end is None else min(1.0, max(end - time.monotonic(), 0.0))
                 try:
-                    msg = next(sub)
-                except StopIteration:  # a quiet second: open a new one and go on
+                    msg = sub.poll(left)
+                except zmq.ZMQError as exc:  # a real failure of the stream socket: open a new one
+                    reconnects += 1
+                    log.warning("stream subscription failed (%s): subscribing again; clouds published "
+                                "meanwhile are lost and reported by scan id", exc)
                     sub.close()
-                    sub = client.subscribe(events=True, timeout_s=1.0)
+                    sub = _resubscribe(client, end)
+                    continue
+                if msg is None:  # a quiet second: the same subscription stays open
                     continue
                 if isinstance(msg, CloudMessage):
                     h = msg.header
@@ -95,12 +157,15 @@ def record(client: Any, out: Path, *, count: int | None, duration_s: float | Non
                                         f"calibration_id {h.get('calibration_id', '')}"])
                     atomic_write_text(out / f"{stem}.json", json.dumps(h, indent=2) + "\n")
                     saved += 1
+                    gaps.see(h.get("session"), msg.scan_id)
                     if not quiet:
                         print(f"scan {msg.scan_id}: {len(msg.cloud)} points -> {stem}.ply", file=sys.stderr)
                 else:
                     ev_file.write(json.dumps(msg) + "\n")
                     ev_file.flush()
-                    failed += msg.get("type") == "scan_failed"
+                    if msg.get("type") == "scan_failed":
+                        failed += 1
+                        gaps.failed(msg.get("session"), msg.get("scan_id"))
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -111,8 +176,13 @@ def record(client: Any, out: Path, *, count: int | None, duration_s: float | Non
             except (ScannerError, OSError) as exc:
                 log.warning("could not stop continuous request %d (%s): the daemon ends it when its "
                             "lease lapses", started, exc)
+    missing = gaps.missing()
+    if missing:
+        log.warning("%d scan id(s) published by the daemon were not received: %s", len(missing),
+                    _ranges(missing, 20))
     summary = {"ok": True, "saved": saved, "failed": failed, "rejected": rejected,
-               "dropped": client.dropped, "out": str(out)}
+               "dropped": client.dropped, "missing": len(missing), "missing_ids": _ranges(missing, 100),
+               "reconnects": reconnects, "out": str(out)}
     if interrupted:
         summary["interrupted"] = True
     return summary
