@@ -62,11 +62,9 @@ def record_mcap(client: Any, out: Path, *, count: int | None, duration_s: float 
         end = None if duration_s is None else time.monotonic() + duration_s
         try:
             while (count is None or saved < count) and (end is None or time.monotonic() < end):
-                try:
-                    msg = next(sub)
-                except StopIteration:  # a quiet second: open a new one and go on
-                    sub.close()
-                    sub = client.subscribe(events=True, frames=frames, timeout_s=1.0)
+                left = 1.0 if end is None else min(1.0, max(end - time.monotonic(), 0.0))
+                msg = sub.poll(left)  # a quiet second leaves the subscription open: nothing lost
+                if msg is None:
                     continue
                 if isinstance(msg, CloudMessage):
                     if rec.calibration is None and not asked_again:  # the unit is open by now
