@@ -9,7 +9,9 @@ The daemon runs as its own process (``scanner daemon`` on ipc endpoints).  Fault
 frames and comes back S seconds later).  Scan ids lost are counted per subscriber from gaps in
 the ids it received, excluding ids the daemon reported as ``scan_failed`` (a capture cut by a
 fault: never published, by design); duplicated ids are ids received twice.  RSS is the daemon's
-after a warm-up of ``--warmup`` s and at the end.
+after a warm-up of ``--warmup`` s and at the end (and every 10 s in ``rss.csv``).  The simulator
+logs its laser per unplugged span (``sim://?laser_log=``, :mod:`hil_sim.laserwatch`): the soak
+reports the laser-on time inside every span (must be 0).
 """
 
 from __future__ import annotations
@@ -46,7 +48,8 @@ def main() -> int:
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="soak-"))
     faults = f"serial_corrupt:0.01,usb_drop:0.05,unplug:{a.unplug_frames},replug:{a.replug_s:g}"
-    url = f"sim://?seed=1&faults={faults}"
+    laser_log = tmp / "laser.jsonl"
+    url = f"sim://?seed=1&faults={faults}&laser_log={laser_log}"
     ctl, stream = f"ipc://{tmp}/c", f"ipc://{tmp}/s"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     log_file = open(tmp / "daemon.log", "w")  # noqa: SIM115 (open for the daemon's lifetime)
@@ -58,22 +61,23 @@ def main() -> int:
     got: dict[str, list[int]] = {"fast": [], "slow": []}
     events: list[dict] = []
 
+    t_got: dict[int, float] = {}  # scan id -> when the fast subscriber received it (monotonic s)
+
     def reader(name: str, delay: float) -> None:
-        with ScannerClient(ctl, timeout_s=30) as c:
-            sub = c.subscribe(events=name == "fast", timeout_s=30.0)
+        # one subscription for the whole run: a quiet spell (an unplug) must not lose a cloud
+        with ScannerClient(ctl, timeout_s=30) as c, c.subscribe(events=name == "fast") as sub:
             while not stop.is_set():
-                for msg in sub:
-                    if isinstance(msg, CloudMessage):
-                        got[name].append(msg.scan_id)
-                        if delay:
-                            time.sleep(delay)
-                    else:
-                        events.append(msg)
-                    if stop.is_set():
-                        break
-                if not stop.is_set():
-                    sub = c.subscribe(events=name == "fast", timeout_s=30.0)
-            sub.close()
+                msg = sub.poll(1.0)
+                if msg is None:
+                    continue
+                if isinstance(msg, CloudMessage):
+                    got[name].append(msg.scan_id)
+                    if name == "fast":
+                        t_got.setdefault(msg.scan_id, time.monotonic())
+                    if delay:
+                        time.sleep(delay)
+                else:
+                    events.append(msg)
 
     rec = None
     try:
@@ -91,11 +95,21 @@ def main() -> int:
             proc = psutil.Process(daemon.pid)
             t0 = time.monotonic()
             rss0 = None
+            rss_log = open(tmp / "rss.csv", "w")  # noqa: SIM115 (open for the run)
+            rss_log.write("t_s,rss_mb,published,fast_clouds\n")
+            next_rss = 0.0
             while time.monotonic() - t0 < a.duration:
                 time.sleep(1.0)
-                if rss0 is None and time.monotonic() - t0 >= a.warmup:
+                el = time.monotonic() - t0
+                if rss0 is None and el >= a.warmup:
                     rss0 = proc.memory_info().rss
+                if el >= next_rss:
+                    next_rss += 10.0
+                    rss_log.write(f"{el:.0f},{proc.memory_info().rss / 2**20:.1f},"
+                                  f"{c.status()['counters']['scans_published']},{len(got['fast'])}\n")
+                    rss_log.flush()
             rss1 = proc.memory_info().rss
+            rss_log.close()
             rec.send_signal(signal.SIGTERM)
             rec_out = rec.communicate(timeout=60)[0]
             time.sleep(1.0)
@@ -114,26 +128,57 @@ def main() -> int:
             daemon.kill()
     failed = {e.get("scan_id") for e in events if e.get("type") == "scan_failed"}
     kinds = collections.Counter(e.get("type") for e in events)
+    spans, units = [], []
+    if laser_log.exists():
+        for line in laser_log.read_text().splitlines():
+            r = json.loads(line)
+            (spans if r["kind"] == "span" else units).append(r)
     print(f"soak_faults: {a.duration:.0f} s of continuous {url} on this loaded 2-core machine")
     print(f"  continuous after record's SIGTERM: {status['continuous']}")
     cnt = status["counters"]
     print(f"  daemon: published {cnt['scans_published']}, failed {cnt['scans_failed']}, "
           f"faults {cnt['faults']}, recoveries {cnt['recoveries']}; events seen: {dict(kinds)}")
+    # unplugged spans, widened to the daemon's recovery: the time a loss there is excused
+    windows = [(sp["t_cut"], sp["t_end"]) for sp in spans]
+
+    def excused(i: int, ids: list[int]) -> bool:
+        """A missing id whose neighbours' arrival brackets an unplugged span."""
+        lo = max((j for j in ids if j < i), default=None)
+        hi = min((j for j in ids if j > i), default=None)
+        if lo is None or hi is None or lo not in t_got or hi not in t_got:
+            return False
+        return any(t_got[lo] <= w1 and w0 <= t_got[hi] for w0, w1 in windows)
+
     for name, ids in got.items():
         dup = len(ids) - len(set(ids))
         s = sorted(set(ids))
         gaps = [i for lo, hi in itertools.pairwise(s) for i in range(lo + 1, hi) if i not in failed]
+        inside = [i for i in gaps if excused(i, s)] if name == "fast" else []
         print(f"  {name} subscriber: {len(ids)} clouds, ids {s[:1]}..{s[-1:]}, duplicated {dup}, "
-              f"missing (not reported failed) {len(gaps)}")
+              f"missing (not reported failed) {len(gaps)}"
+              + (f" ({len(inside)} across an unplugged span, {len(gaps) - len(inside)} outside)"
+                 if name == "fast" else " (a slow reader loses clouds at the stream's SNDHWM, by design)")
+              + (f": {gaps[:20]}" if gaps else ""))
     try:
         summ = json.loads(rec_out.strip().splitlines()[-1])
-        print(f"  record: saved {summ.get('saved')}, dropped {summ.get('dropped')}, "
-              f"rejected {summ.get('rejected')}")
+        print(f"  record: saved {summ.get('saved')}, missing {summ.get('missing')} "
+              f"{summ.get('missing_ids')}, "
+              f"reconnects {summ.get('reconnects')}, rejected {summ.get('rejected')}")
     except (ValueError, IndexError):
         print(f"  record: no summary ({rec_out[-200:]!r})")
+    lit = [sp for sp in spans if sp["laser_on_us"] or sp["pulses"]]
+    print(f"  unplugged spans (simulator's laser log): {len(spans)}, "
+          f"{sum(sp['t_end'] - sp['t_cut'] for sp in spans):.1f} s in all; laser on in {len(lit)} of them "
+          f"({sum(sp['laser_on_us'] for sp in spans)} us); laser enabled at the cut in "
+          f"{sum(sp['laser_enabled_at_cut'] for sp in spans)}; pulses while plugged "
+          f"{sum(u['pulses'] for u in units)} over {len(units)} unit lives")
+    n_rec = kinds.get("recovered", 0)
+    print(f"  recoveries: {n_rec} 'recovered' events for {cnt['faults']} faults / {len(spans)} unplugs "
+          f"(daemon counter {cnt['recoveries']}); downtimes (s) "
+          f"{[e.get('downtime_s') for e in events if e.get('type') == 'recovered'][:40]}")
     if rss0:
         print(f"  daemon RSS {rss0 / 2**20:.0f} MB after {a.warmup:.0f} s -> {rss1 / 2**20:.0f} MB "
-              f"({100 * (rss1 - rss0) / rss0:+.1f} %)")
+              f"({100 * (rss1 - rss0) / rss0:+.1f} %); every 10 s in {tmp / 'rss.csv'}")
     log_file.close()
     print(f"  logs and recording in {tmp}")
     return 0

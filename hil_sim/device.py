@@ -20,7 +20,8 @@ noise scale), ``faults`` (see
 0.2..20, 1 = a good unit; rendered scenes only) and ``dead_stripe`` (``C0:C1[,R0:R1]``:
 projector columns C0..C1-1, optionally only rows R0..R1-1, never light), plus the driver's
 ``exposure`` (us), ``current`` (mA), ``attempts``, ``retry``, ``calibration`` (file),
-``timeout`` (s).
+``timeout`` (s), and ``laser_log`` (a file: laser light per unplugged span, appended as JSON
+lines by :mod:`hil_sim.laserwatch`, for soaks).
 
 Exposure: a rendered scene's brightness follows the exposure the camera integrates (its
 shutter time, capped by the projector's on-time) relative to :data:`REFERENCE_EXPOSURE_US`,
@@ -45,6 +46,7 @@ import numpy as np
 
 from hil_sim.faults import FaultConfig, FaultInjector
 from hil_sim.firmware import ProjectorFirmware, PtyFirmware, SimClock
+from hil_sim.laserwatch import LaserWatch
 from hil_sim.sensorboard import EEPROM_SIZE, FrameSource, SimSensorBoard, SimUsbBackend
 from scanner.backends.common import calibration_from_url, settings_from_url
 from scanner.backends.usb import UsbScanner, find_boards
@@ -311,6 +313,7 @@ class SimUnit:
         image_size: tuple[int, int] = (1280, 800),
         noise: float = 1.0,
         defects: OpticalDefects | None = None,
+        laser_log: str | None = None,
     ) -> None:
         self.rig = rig
         self.serial = serial
@@ -343,6 +346,8 @@ class SimUnit:
         self.board.eeprom[off : off + len(rec)] = rec
         self.backend = SimUsbBackend()
         self.backend.attach(self.board)
+        #: the projector's trigger line, observed: laser light per unplugged span (hil_sim.laserwatch)
+        self.laser = LaserWatch(self.board, serial=serial, log_path=laser_log)
         self.firmware = self._new_firmware()
         self.pty = PtyFirmware(self.firmware)
         self._replug_timer: threading.Timer | None = None
@@ -356,7 +361,7 @@ class SimUnit:
             height=self.projector_size[1],
             clock=self.clock,
             faults=self.injector,
-            sink=self.board,
+            sink=self.laser,
         )
 
     @property
@@ -386,6 +391,7 @@ class SimUnit:
             return
         self.unplugs += 1
         self.unplugged_at = time.monotonic()  # host clock, for latency figures (bench)
+        self.laser.cut(self.firmware)
         self.board.plugged = False
         self.backend.detach(self.board)
         self.pty.unplug()
@@ -405,6 +411,7 @@ class SimUnit:
         self.firmware = self._new_firmware()
         self.pty.firmware = self.firmware
         self.pty.plug()
+        self.laser.restore("replug")
 
     def locate(self) -> tuple[str, Any]:
         if not self.board.plugged:
@@ -418,6 +425,7 @@ class SimUnit:
         if self._replug_timer is not None:
             self._replug_timer.cancel()
         self.pty.close()
+        self.laser.close()
 
 
 class SimScanner(UsbScanner, SceneControl, SceneRestore, InterlockTest, GuidedOperator):
@@ -508,6 +516,7 @@ SIM_KEYS = {
     "toe_in",
     "defocus",
     "dead_stripe",
+    "laser_log",
 }
 
 
@@ -551,6 +560,7 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
         image_size=(rig.image_width, rig.image_height),
         noise=noise,
         defects=defects,
+        laser_log=parsed.params.get("laser_log") or None,
     )
     unit.scene = (scene, distance, {})
     try:
