@@ -133,14 +133,18 @@ def main() -> int:
         for line in laser_log.read_text().splitlines():
             r = json.loads(line)
             (spans if r["kind"] == "span" else units).append(r)
+    # a span lasts until the unit is back: its own replug, or the next unit the daemon opened
+    # (the closed unit stays away until its replug time; no unit exists in between)
+    for sp in spans:
+        later = [u["t_open"] for u in units if u["t_open"] > sp["t_cut"]]
+        sp["t_back"] = sp["t_end"] if sp["end"] == "replug" or not later else min(later)
+    windows = [(sp["t_cut"], sp["t_back"]) for sp in spans]
     print(f"soak_faults: {a.duration:.0f} s of continuous {url} on this loaded 2-core machine")
     print(f"  continuous after record's SIGTERM: {status['continuous']}")
     cnt = status["counters"]
     print(f"  daemon: published {cnt['scans_published']}, failed {cnt['scans_failed']}, "
           f"faults {cnt['faults']}, recoveries {cnt['recoveries']}; events seen: {dict(kinds)}")
     # unplugged spans, widened to the daemon's recovery: the time a loss there is excused
-    windows = [(sp["t_cut"], sp["t_end"]) for sp in spans]
-
     def excused(i: int, ids: list[int]) -> bool:
         """A missing id whose neighbours' arrival brackets an unplugged span."""
         lo = max((j for j in ids if j < i), default=None)
@@ -167,8 +171,9 @@ def main() -> int:
     except (ValueError, IndexError):
         print(f"  record: no summary ({rec_out[-200:]!r})")
     lit = [sp for sp in spans if sp["laser_on_us"] or sp["pulses"]]
-    print(f"  unplugged spans (simulator's laser log): {len(spans)}, "
-          f"{sum(sp['t_end'] - sp['t_cut'] for sp in spans):.1f} s in all; laser on in {len(lit)} of them "
+    durs = [sp["t_back"] - sp["t_cut"] for sp in spans]
+    print(f"  unplugged spans (simulator's laser log): {len(spans)}, {sum(durs):.1f} s in all "
+          f"({min(durs, default=0):.2f}..{max(durs, default=0):.2f} s each); laser on in {len(lit)} of them "
           f"({sum(sp['laser_on_us'] for sp in spans)} us); laser enabled at the cut in "
           f"{sum(sp['laser_enabled_at_cut'] for sp in spans)}; pulses while plugged "
           f"{sum(u['pulses'] for u in units)} over {len(units)} unit lives")

@@ -294,6 +294,25 @@ class _UnitSource:
         return self.render(img8, frame_index)
 
 
+#: serial -> host ``time.monotonic()`` (s) when a unit that was closed while unplugged (with
+#: ``replug`` > 0) comes back: opening its URL before then finds no unit, as with hardware, so a
+#: daemon's reconnect sees the whole unplugged span rather than a fresh unit at once
+_AWAY: dict[str, float] = {}
+_AWAY_LOCK = threading.Lock()
+
+
+def _check_away(serial: str) -> None:
+    """DeviceNotFoundError while unit ``serial`` is still unplugged (see :data:`_AWAY`)."""
+    now = time.monotonic()
+    with _AWAY_LOCK:
+        back = _AWAY.get(serial)
+        if back is not None and now >= back:
+            del _AWAY[serial]
+            back = None
+    if back is not None:
+        raise DeviceNotFoundError(f"simulated unit {serial} is unplugged (back in {back - now:.1f} s)")
+
+
 class SimUnit:
     """One simulated scanner: device clock, projector firmware on a pty, sensor board on pyusb.
 
@@ -425,6 +444,9 @@ class SimUnit:
         if self._replug_timer is not None:
             self._replug_timer.cancel()
         self.pty.close()
+        if not self.board.plugged and self.unplugged_at is not None and self.faults.replug > 0:
+            with _AWAY_LOCK:
+                _AWAY[self.serial] = self.unplugged_at + float(self.faults.replug)
         self.laser.close()
 
 
@@ -538,6 +560,7 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
     serial = parsed.params.get("serial", "SIM00001")
     if not (1 <= len(serial) <= 16 and serial.isalnum()):
         raise ParameterError(f"URL parameter serial={serial!r} must be 1-16 letters/digits")
+    _check_away(serial)
     faults = kwargs.pop("faults", None) or FaultConfig.parse(parsed.params.get("faults", ""))
     settings = settings_from_url(parsed)
     timeout_s = parsed.get_float("timeout", 5.0, 0.1, 600.0, " s")

@@ -59,3 +59,24 @@ def test_sim_unplug_span_has_the_laser_off(tmp_path) -> None:
     assert spans[0]["state_at_cut"] in ("ARMED", "RUNNING") and spans[0]["laser_enabled_at_cut"]
     assert spans[0]["laser_on_us"] == 0 and spans[0]["pulses"] == 0
     assert len(units) == 1 and units[0]["pulses"] >= 10  # the laser did fire while plugged in
+
+
+def test_unit_closed_while_unplugged_stays_away_until_replug(tmp_path) -> None:
+    """A daemon closes the unit on the fault and reopens its URL: it must find no unit until
+    the replug time, so the unplugged span (laser off) is as long as the fault says."""
+    import time
+
+    from scanner.errors import DeviceNotFoundError
+
+    q = "faults=unplug:10,replug:1.5&serial=AWAY1"
+    s = open_test_sim(q)
+    try:
+        with pytest.raises(DeviceDisconnectedError):
+            s.scan(reconstruct=False)
+    finally:
+        s.close()
+    with pytest.raises(DeviceNotFoundError, match="unplugged"):
+        open_test_sim(q)
+    time.sleep(1.6)
+    with open_test_sim(q) as s2:
+        assert s2.sim.plugged
