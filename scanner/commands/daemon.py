@@ -20,7 +20,9 @@ def run(args: argparse.Namespace) -> int:
     from daemon.config import load_config
     from daemon.core import Daemon, factory_selftest
     from daemon.logs import configure_logging
+    from daemon.malloc import limit_arenas
 
+    limit_arenas()  # before any thread starts: memory that stays flat over a long run
     configure_logging(args.log_format, logging.DEBUG if args.verbose else logging.INFO)
     overrides = {"device": args.device, "control": args.control, "stream": args.stream,
                  "rate_hz": args.rate, "publish_raw": True if args.publish_raw else None,
