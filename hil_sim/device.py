@@ -20,7 +20,8 @@ noise scale), ``faults`` (see
 0.2..20, 1 = a good unit; rendered scenes only) and ``dead_stripe`` (``C0:C1[,R0:R1]``:
 projector columns C0..C1-1, optionally only rows R0..R1-1, never light), plus the driver's
 ``exposure`` (us), ``current`` (mA), ``attempts``, ``retry``, ``calibration`` (file),
-``timeout`` (s).
+``timeout`` (s), and ``laser_log`` (a file: laser light per unplugged span, appended as JSON
+lines by :mod:`hil_sim.laserwatch`, for soaks).
 
 Exposure: a rendered scene's brightness follows the exposure the camera integrates (its
 shutter time, capped by the projector's on-time) relative to :data:`REFERENCE_EXPOSURE_US`,
@@ -45,6 +46,7 @@ import numpy as np
 
 from hil_sim.faults import FaultConfig, FaultInjector
 from hil_sim.firmware import ProjectorFirmware, PtyFirmware, SimClock
+from hil_sim.laserwatch import LaserWatch
 from hil_sim.sensorboard import EEPROM_SIZE, FrameSource, SimSensorBoard, SimUsbBackend
 from scanner.backends.common import calibration_from_url, settings_from_url
 from scanner.backends.usb import UsbScanner, find_boards
@@ -292,6 +294,25 @@ class _UnitSource:
         return self.render(img8, frame_index)
 
 
+#: serial -> host ``time.monotonic()`` (s) when a unit that was closed while unplugged (with
+#: ``replug`` > 0) comes back: opening its URL before then finds no unit, as with hardware, so a
+#: daemon's reconnect sees the whole unplugged span rather than a fresh unit at once
+_AWAY: dict[str, float] = {}
+_AWAY_LOCK = threading.Lock()
+
+
+def _check_away(serial: str) -> None:
+    """DeviceNotFoundError while unit ``serial`` is still unplugged (see :data:`_AWAY`)."""
+    now = time.monotonic()
+    with _AWAY_LOCK:
+        back = _AWAY.get(serial)
+        if back is not None and now >= back:
+            del _AWAY[serial]
+            back = None
+    if back is not None:
+        raise DeviceNotFoundError(f"simulated unit {serial} is unplugged (back in {back - now:.1f} s)")
+
+
 class SimUnit:
     """One simulated scanner: device clock, projector firmware on a pty, sensor board on pyusb.
 
@@ -311,6 +332,7 @@ class SimUnit:
         image_size: tuple[int, int] = (1280, 800),
         noise: float = 1.0,
         defects: OpticalDefects | None = None,
+        laser_log: str | None = None,
     ) -> None:
         self.rig = rig
         self.serial = serial
@@ -343,6 +365,8 @@ class SimUnit:
         self.board.eeprom[off : off + len(rec)] = rec
         self.backend = SimUsbBackend()
         self.backend.attach(self.board)
+        #: the projector's trigger line, observed: laser light per unplugged span (hil_sim.laserwatch)
+        self.laser = LaserWatch(self.board, serial=serial, log_path=laser_log)
         self.firmware = self._new_firmware()
         self.pty = PtyFirmware(self.firmware)
         self._replug_timer: threading.Timer | None = None
@@ -356,7 +380,7 @@ class SimUnit:
             height=self.projector_size[1],
             clock=self.clock,
             faults=self.injector,
-            sink=self.board,
+            sink=self.laser,
         )
 
     @property
@@ -386,6 +410,7 @@ class SimUnit:
             return
         self.unplugs += 1
         self.unplugged_at = time.monotonic()  # host clock, for latency figures (bench)
+        self.laser.cut(self.firmware)
         self.board.plugged = False
         self.backend.detach(self.board)
         self.pty.unplug()
@@ -405,6 +430,7 @@ class SimUnit:
         self.firmware = self._new_firmware()
         self.pty.firmware = self.firmware
         self.pty.plug()
+        self.laser.restore("replug")
 
     def locate(self) -> tuple[str, Any]:
         if not self.board.plugged:
@@ -418,6 +444,10 @@ class SimUnit:
         if self._replug_timer is not None:
             self._replug_timer.cancel()
         self.pty.close()
+        if not self.board.plugged and self.unplugged_at is not None and self.faults.replug > 0:
+            with _AWAY_LOCK:
+                _AWAY[self.serial] = self.unplugged_at + float(self.faults.replug)
+        self.laser.close()
 
 
 class SimScanner(UsbScanner, SceneControl, SceneRestore, InterlockTest, GuidedOperator, GroundTruth):
@@ -518,6 +548,7 @@ SIM_KEYS = {
     "toe_in",
     "defocus",
     "dead_stripe",
+    "laser_log",
 }
 
 
@@ -539,6 +570,7 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
     serial = parsed.params.get("serial", "SIM00001")
     if not (1 <= len(serial) <= 16 and serial.isalnum()):
         raise ParameterError(f"URL parameter serial={serial!r} must be 1-16 letters/digits")
+    _check_away(serial)
     faults = kwargs.pop("faults", None) or FaultConfig.parse(parsed.params.get("faults", ""))
     settings = settings_from_url(parsed)
     timeout_s = parsed.get_float("timeout", 5.0, 0.1, 600.0, " s")
@@ -561,6 +593,7 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
         image_size=(rig.image_width, rig.image_height),
         noise=noise,
         defects=defects,
+        laser_log=parsed.params.get("laser_log") or None,
     )
     unit.scene = (scene, distance, {})
     try:
