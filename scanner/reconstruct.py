@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
@@ -33,6 +34,7 @@ from scanner.codecs import cached_plan
 from scanner.errors import CalibrationError, DecodeError, ParameterError
 from scanner.patterns import Sequence
 from scanner.pointcloud import PointCloud
+from scanner.stereo import fused as _fused
 
 __all__ = ["ReconstructParams", "Reconstruction", "Reconstructor", "metrology_params", "reconstruct_capture"]
 
@@ -171,6 +173,9 @@ class Reconstruction:
     right_decode: Any = None
     #: per-stage (H, W) bool masks of the left pixels: "matched", "triangulated", "kept"
     masks: dict[str, np.ndarray] = field(default_factory=dict)
+    #: CPU time per step (ms, all threads of the process: ``time.process_time``; less distorted
+    #: by a loaded machine than the wall times), same keys as ``timings_ms``
+    cpu_ms: dict[str, float] = field(default_factory=dict)
 
 
 class Reconstructor:
@@ -205,6 +210,11 @@ class Reconstructor:
         #: right camera centre in the left frame (mm)
         self.right_centre = -calibration.R.T @ calibration.T
         self.dmin, self.dmax = self.rect.disparity_range(self.params.z_min_mm, self.params.z_max_mm)
+        #: work buffers of the per-call temporaries that are not returned (filtered and
+        #: rectified phase, matches, back-matches, residuals, masks), allocated on the first
+        #: call and reused; a call that finds them in use (another thread) allocates its own
+        self._work: dict[str, np.ndarray] = {}
+        self._work_lock = threading.Lock()
         log.debug("reconstructor ready in %.0f ms (period %.3g px, %d frames, rectified %s/%s)",
                   self.setup_ms, period, self.plan.n_frames, self.rect.rect_size_left,
                   self.rect.rect_size_right)
@@ -236,17 +246,36 @@ class Reconstructor:
 
     def reconstruct(self, left: np.ndarray, right: np.ndarray) -> Reconstruction:
         """Reconstruct one capture: ``left``/``right`` uint16 (frames, H, W) raw values."""
-        p = self.params
         left = self._check_frames("left", left)
         right = self._check_frames("right", right)
+        if self._work_lock.acquire(blocking=False):
+            try:
+                return self._reconstruct(left, right, self._work)
+            finally:
+                self._work_lock.release()
+        return self._reconstruct(left, right, {})
+
+    def _reconstruct(self, left: np.ndarray, right: np.ndarray, work: dict[str, np.ndarray]) -> Reconstruction:
+        p = self.params
         timings: dict[str, float] = {}
+        cpu: dict[str, float] = {}
         t = time.perf_counter()
+        tc = time.process_time()
 
         def lap(name: str) -> None:
-            nonlocal t
+            nonlocal t, tc
             now = time.perf_counter()
+            nowc = time.process_time()
             timings[name] = (now - t) * 1e3
+            cpu[name] = (nowc - tc) * 1e3
             t = now
+            tc = nowc
+
+        def buf(name: str, shape: tuple[int, ...]) -> np.ndarray:
+            a = work.get(name)
+            if a is None or a.shape != shape:
+                a = work[name] = np.empty(shape, np.float32)
+            return a
 
         dl = self.decode(left)
         dr = self.decode(right)
@@ -256,30 +285,39 @@ class Reconstructor:
             phl, phr = -phl, -phr
         if p.smooth_radius > 0 and p.smooth_filter == "sg":
             kappa = 2.0 * math.pi * p.smooth_max_bias / self.plan.period_px
-            phl = _stereo.smooth_phase_sg(phl, p.smooth_radius, self.tau, kappa)
-            phr = _stereo.smooth_phase_sg(phr, p.smooth_radius, self.tau, kappa)
+            hw = buf("filter_work", phl.shape)
+            phl = _stereo.smooth_phase_sg(phl, p.smooth_radius, self.tau, kappa, out=buf("left_filtered", phl.shape),
+                                          work=hw)
+            phr = _stereo.smooth_phase_sg(phr, p.smooth_radius, self.tau, kappa,
+                                          out=buf("right_filtered", phr.shape), work=hw)
         elif p.smooth_radius > 0:
             kappa = 2.0 * math.pi * p.smooth_max_bias / self.plan.period_px
             phl = _stereo.smooth_phase(phl, p.smooth_radius, self.tau, kappa)
             phr = _stereo.smooth_phase(phr, p.smooth_radius, self.tau, kappa)
         lap("filter")
         r = self.rect
-        right_rect = _stereo.remap_phase(phr, r.right_map_x, r.right_map_y, 1.5 * self.gmax)
+        right_rect = _stereo.remap_phase(phr, r.right_map_x, r.right_map_y, 1.5 * self.gmax,
+                                         out=buf("right_rect", r.right_map_x.shape))
         left_rect = None
         if p.lr_tolerance_px > 0:
-            left_rect = _stereo.remap_phase(phl, r.left_map_x, r.left_map_y, 1.5 * self.gmax)
+            left_rect = _stereo.remap_phase(phl, r.left_map_x, r.left_map_y, 1.5 * self.gmax,
+                                            out=buf("left_rect", r.left_map_x.shape))
         lap("rectify")
         xr = _stereo.match_left(phl, r, right_rect, self.dmin, self.dmax, self.gmax,
-                                edge_px=p.edge_extrapolation_px)
+                                edge_px=p.edge_extrapolation_px, out=buf("xr", phl.shape))
         if left_rect is not None:
             dR = _stereo.match_rows(right_rect, left_rect, r, self.dmin, self.dmax, self.gmax,
-                                    edge_px=p.edge_extrapolation_px)
+                                    edge_px=p.edge_extrapolation_px, out=buf("dR", right_rect.shape))
         else:
             dR = np.zeros((1, 1), np.float32)
+        matched, n_matched = _fused.finite_mask(xr)
         lap("match")
         pts, resid = _stereo.triangulate(xr, r, dR, p.lr_tolerance_px, p.z_min_mm, p.z_max_mm,
-                                         phase=dl.phase, projector=self.projector_check)
+                                         phase=dl.phase, projector=self.projector_check,
+                                         resid_out=buf("resid", xr.shape))
         lap("triangulate")
+        if p.outlier_radius == 1 and p.surface_tolerance_mm <= 0:
+            return self._finish_fused(pts, resid, dl, dr, matched, n_matched, work, timings, cpu, lap)
         have = ~np.isnan(pts[..., 0])
         if p.outlier_min_support > 0:
             keep = _stereo.remove_outliers(pts, p.outlier_radius, p.outlier_max_dz_mm, p.outlier_min_support)
@@ -309,7 +347,7 @@ class Reconstructor:
             "pixels": int(left.shape[1] * left.shape[2]),
             "valid_left": n_valid_l,
             "valid_right": int(np.count_nonzero(dr.flags == 0)),
-            "matched": int(np.count_nonzero(~np.isnan(xr))),
+            "matched": n_matched,
             "triangulated": int(np.count_nonzero(have)),
             "rejected_outliers": int(np.count_nonzero(have)) - n_support,
             "rejected_edges": n_support - n_kept,
@@ -318,8 +356,49 @@ class Reconstructor:
             "points": len(cloud),
         }
         stats["rejected_lr"] = stats["matched"] - stats["triangulated"]
-        masks = {"matched": ~np.isnan(xr), "triangulated": have, "kept": keep}
-        return Reconstruction(cloud, timings, stats, point_map, dl, dr, masks)
+        masks = {"matched": matched, "triangulated": have, "kept": keep}
+        return Reconstruction(cloud, timings, stats, point_map, dl, dr, masks, cpu_ms=cpu)
+
+    def _finish_fused(self, pts: np.ndarray, resid: np.ndarray, dl: Any, dr: Any, matched: np.ndarray,
+                      n_matched: int, work: dict[str, np.ndarray], timings: dict[str, float],
+                      cpu: dict[str, float], lap: Any) -> Reconstruction:
+        """Outliers (3 x 3), flying pixels, grazing views and compaction in two fused passes
+        over the rows' valid spans (:func:`scanner.stereo.fused.fused_cleanup`); same result
+        as the stage-by-stage path."""
+        p = self.params
+        H, W = pts.shape[:2]
+        spans, _n = _fused.row_spans(dl.phase)
+        sup = work.get("support")
+        if sup is None or sup.shape != (H, W):
+            sup = work["support"] = np.empty((H, W), np.bool_)
+        vc = work.get("view_cos")
+        if vc is None or vc.shape != (H, W):
+            vc = work["view_cos"] = np.empty((H, W), np.float32)
+        have, keep, vcos, n = _fused.fused_cleanup(
+            pts, spans, p.outlier_max_dz_mm, p.outlier_min_support, p.edge_tolerance_mm,
+            self.right_centre, p.min_view_cos, support=sup, view_cos=vc)
+        full = float((1 << self.bit_depth) - 1)
+        points, conf, inten, pix = _stereo.compact(pts, keep, dl.modulation, 0.05 * full, resid,
+                                                   p.lr_tolerance_px, dl.intensity, vcos)
+        cloud = PointCloud(points, {"confidence": conf, "intensity": inten, "pixel": pix},
+                           {"units": "mm", "frame": "left_camera_optical",
+                            "calibration_id": self.calibration.calibration_id})
+        lap("outliers")
+        stats = {
+            "pixels": int(H * W),
+            "valid_left": _fused.count_zero(dl.flags),
+            "valid_right": _fused.count_zero(dr.flags),
+            "matched": n_matched,
+            "triangulated": n["triangulated"],
+            "rejected_outliers": n["triangulated"] - n["supported"],
+            "rejected_edges": n["supported"] - n["edge_kept"],
+            "rejected_surface": 0,
+            "rejected_grazing": n["edge_kept"] - len(cloud),
+            "points": len(cloud),
+        }
+        stats["rejected_lr"] = stats["matched"] - stats["triangulated"]
+        masks = {"matched": matched, "triangulated": have, "kept": keep}
+        return Reconstruction(cloud, timings, stats, pts, dl, dr, masks, cpu_ms=cpu)
 
     @staticmethod
     def _phase_decreasing(phase: np.ndarray) -> bool:

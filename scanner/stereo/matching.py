@@ -176,6 +176,12 @@ def _finite_range(a):  # pragma: no cover - numba
     return los.min(), his.max()
 
 
+def _out(buf: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
+    if buf is None or buf.shape != shape or buf.dtype != np.float32 or not buf.flags.c_contiguous:
+        return np.empty(shape, np.float32)
+    return buf
+
+
 def phase_index(rect_phase: np.ndarray, gmax: float, binw: float) -> tuple[np.ndarray, float]:
     """Per rectified row, the first column of a monotonic bracket covering each phase bin.
 
@@ -236,13 +242,14 @@ def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_
 
 def match_left(phase_left: np.ndarray, rect: Rectification, right_rect_phase: np.ndarray,
                dmin: float, dmax: float, gmax: float, max_walk: int = 6,
-               edge_px: float = EDGE_PX) -> np.ndarray:
+               edge_px: float = EDGE_PX, *, out: np.ndarray | None = None) -> np.ndarray:
     """Right rectified x (float32 (H, W), NaN where unmatched) for every left pixel.
 
-    ``edge_px``: how far (px) the phase may be extrapolated past the last valid right sample."""
+    ``edge_px``: how far (px) the phase may be extrapolated past the last valid right sample;
+    ``out``: optional float32 (H, W) array to write into (reused across calls)."""
     _check_map("phase_left", phase_left)
     _check_map("right_rect_phase", right_rect_phase)
-    out = np.empty(phase_left.shape, np.float32)
+    out = _out(out, phase_left.shape)
     binw = 0.5 * gmax
     T, p0 = phase_index(right_rect_phase, gmax, binw)
     _match_left_kernel(phase_left, rect.left_u, rect.left_v, right_rect_phase, T, p0, binw, float(dmin),
@@ -285,11 +292,13 @@ def _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge,
 
 
 def match_rows(right_rect: np.ndarray, left_rect: np.ndarray, rect: Rectification, dmin: float,
-               dmax: float, gmax: float, max_walk: int = 6, edge_px: float = EDGE_PX) -> np.ndarray:
-    """Disparity (px, float32 on the right rectified grid, NaN unmatched) right -> left."""
+               dmax: float, gmax: float, max_walk: int = 6, edge_px: float = EDGE_PX, *,
+               out: np.ndarray | None = None) -> np.ndarray:
+    """Disparity (px, float32 on the right rectified grid, NaN unmatched) right -> left
+    (``out``: optional float32 array of that shape to write into)."""
     _check_map("right_rect", right_rect)
     _check_map("left_rect", left_rect)
-    out = np.empty(right_rect.shape, np.float32)
+    out = _out(out, right_rect.shape)
     binw = 0.5 * gmax
     T, p0 = phase_index(left_rect, gmax, binw)
     _match_rows_kernel(right_rect, left_rect, T, p0, binw, float(dmin), float(dmax),

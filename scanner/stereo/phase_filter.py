@@ -200,6 +200,15 @@ def smooth_phase(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     return out
 
 
+def _buffer(buf: np.ndarray | None, like: np.ndarray) -> np.ndarray:
+    """``buf`` when it is a C-contiguous float32 array of ``like``'s shape (not ``like`` itself),
+    else a new one."""
+    if (buf is None or buf.shape != like.shape or buf.dtype != np.float32 or not buf.flags.c_contiguous
+            or np.shares_memory(buf, like)):
+        return np.empty_like(like)
+    return buf
+
+
 def sg_coefficients(max_radius: int) -> np.ndarray:
     """Quadratic (= cubic, the window being symmetric) Savitzky-Golay smoothing weights.
 
@@ -377,7 +386,8 @@ def _sg_par(phase, R, tau, kappa, A, B, hs, out, nchunks):  # pragma: no cover -
 
 
 def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
-                    kappa_rad: float = 1e9) -> np.ndarray:
+                    kappa_rad: float = 1e9, *, out: np.ndarray | None = None,
+                    work: np.ndarray | None = None) -> np.ndarray:
     """Separable quadratic Savitzky-Golay filter of unwrapped phase over clean windows.
 
     Each pass (horizontal, then vertical) fits a quadratic by least squares to the largest
@@ -390,12 +400,14 @@ def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     without its curvature bias.  Kink gate: where a (>= 5-tap) fit differs from the 3-mean by
     more than ``kappa_rad`` (a crease or a mixed-pixel strip at a silhouette, where a smooth fit
     would spread the error), the 3-mean is used.  ``phase``: float32 (H, W), NaN = invalid.
+    ``out`` / ``work``: optional float32 arrays of the phase's shape for the result and the
+    horizontal pass (a caller's buffers reused across calls; neither may be ``phase``).
     """
     _check_map("phase", phase)
     if radius <= 0:
         return phase
     A, B = _sg_ab(int(radius))
-    hs = np.empty_like(phase)
-    out = np.empty_like(phase)
+    hs = _buffer(work, phase)
+    out = _buffer(out, phase)
     _sg_par(phase, int(radius), float(tau_rad), float(kappa_rad), A, B, hs, out, NCHUNKS)
     return out

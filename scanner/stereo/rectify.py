@@ -213,15 +213,18 @@ def _remap_rows(src, mx, my, max_step, out, y0, y1):  # pragma: no cover - numba
             out[y, x] = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
 
 
-def remap_phase(phase: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, max_step_rad: float) -> np.ndarray:
+def remap_phase(phase: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, max_step_rad: float, *,
+                out: np.ndarray | None = None) -> np.ndarray:
     """Resample ``phase`` (float32 (H, W), NaN invalid) at ``(map_x, map_y)`` (float32 px).
 
     Bilinear, but only where all four neighbours are valid and span at most ``max_step_rad``;
-    elsewhere NaN (never a blend across an edge or phase jump).
+    elsewhere NaN (never a blend across an edge or phase jump).  ``out``: optional float32
+    array of the maps' shape to write into (a caller's buffer reused across calls).
     """
     _check_map("phase", phase)
     if map_x.shape != map_y.shape or map_x.dtype != np.float32 or map_y.dtype != np.float32:
         raise ParameterError("maps must be float32 arrays of one shape")
-    out = np.empty(map_x.shape, np.float32)
+    if out is None or out.shape != map_x.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+        out = np.empty(map_x.shape, np.float32)
     _remap_kernel(phase, map_x, map_y, float(max_step_rad), out)
     return out

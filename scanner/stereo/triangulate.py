@@ -153,15 +153,18 @@ class ProjectorCheck:
 
 def triangulate(xr: np.ndarray, rect: Rectification, dR: np.ndarray, lr_tolerance_px: float,
                 z_min_mm: float, z_max_mm: float, *, phase: np.ndarray | None = None,
-                projector: ProjectorCheck | None = None) -> tuple[np.ndarray, np.ndarray]:
+                projector: ProjectorCheck | None = None,
+                resid_out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Points (H, W, 3) float32 mm in the left camera frame (NaN x = none) and LR residual (px).
 
     ``projector`` (with the left camera's decoded, unfiltered ``phase``) enables the
-    trinocular check.
+    trinocular check; ``resid_out``: optional float32 (H, W) array for the residual (reused).
     """
     H, W = xr.shape
     pts = np.empty((H, W, 3), np.float32)
-    resid = np.empty((H, W), np.float32)
+    resid = resid_out
+    if resid is None or resid.shape != (H, W) or resid.dtype != np.float32 or not resid.flags.c_contiguous:
+        resid = np.empty((H, W), np.float32)
     if projector is not None and phase is not None:
         pc = projector
         args = (pc.tolerance_px, phase, pc.phase_scale, pc.phase_origin, pc.K, pc.D, pc.R, pc.T)

@@ -1,0 +1,308 @@
+"""Fused cleanup of a triangulated point map: outliers + flying pixels + grazing views in two
+passes over the row spans that hold points, with no frame-sized float temporaries.
+
+Frames and units as in :mod:`scanner.stereo.cleanup` and :mod:`scanner.stereo.edges`: ``pts``
+is the float32 (H, W, 3) point map (mm, LEFT camera optical frame, ORIGINAL left pixel grid,
+NaN = no point), masks are bool (H, W), depth tolerances in mm, view angles as cosines.
+
+The result is bit-identical to the chain :func:`~scanner.stereo.cleanup.remove_outliers`
+(3 x 3, ``radius`` 1) -> :func:`~scanner.stereo.edges.reject_edge_pixels` ->
+:func:`~scanner.stereo.cleanup.reject_grazing` (tests/test_fused_cleanup.py), which it replaces
+in :class:`scanner.reconstruct.Reconstructor` for the default ``outlier_radius`` 1:
+
+* pass A (parallel over row bands): the support test per pixel -> ``support`` mask (and the
+  ``triangulated`` mask, ``have``), counting both per band;
+* pass B (parallel over row bands): the edge rule on the depth masked by ``support`` (read on
+  the fly, not copied) and the grazing test on the survivors -> ``keep`` and the view cosine
+  (written only where kept: :func:`~scanner.stereo.cleanup.compact` reads it only there).
+
+Both passes visit only columns ``spans[y, 0] .. spans[y, 1]`` of each row (the span of the
+left phase that can hold points: :func:`row_spans`); outside it the masks are False.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from scanner.errors import ParameterError
+from scanner.stereo._common import NCHUNKS
+
+__all__ = ["count_zero", "finite_mask", "fused_cleanup", "row_spans"]
+
+log = logging.getLogger(__name__)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _spans_kernel(a, spans, counts):  # pragma: no cover - numba
+    """First and one-past-last non-NaN column of each row (0, 0 when none); non-NaN count per band."""
+    H, W = a.shape
+    for c in prange(NCHUNKS):
+        n = 0
+        for y in range(c * H // NCHUNKS, (c + 1) * H // NCHUNKS):
+            row = a[y]
+            x0 = 0
+            while x0 < W and row[x0] != row[x0]:
+                x0 += 1
+            x1 = W
+            while x1 > x0 and row[x1 - 1] != row[x1 - 1]:
+                x1 -= 1
+            if x1 <= x0:
+                x0 = 0
+                x1 = 0
+            spans[y, 0] = x0
+            spans[y, 1] = x1
+            for x in range(x0, x1):
+                n += np.int64(row[x] == row[x])
+        counts[c] = n
+
+
+def row_spans(a: np.ndarray) -> tuple[np.ndarray, int]:
+    """(spans int32 (H, 2): first and one-past-last non-NaN column per row, number of non-NaN
+    values) of a float32 (H, W) map; a row without any has the span (0, 0)."""
+    if not isinstance(a, np.ndarray) or a.ndim != 2 or a.dtype != np.float32 or not a.flags.c_contiguous:
+        raise ParameterError("row_spans needs a C-contiguous float32 (H, W) array")
+    spans = np.empty((a.shape[0], 2), np.int32)
+    counts = np.empty(NCHUNKS, np.int64)
+    _spans_kernel(a, spans, counts)
+    return spans, int(counts.sum())
+
+
+@njit(cache=True, nogil=True)
+def _support_rows(pts, spans, max_dz, min_support, have, sup, y0, y1):  # pragma: no cover - numba
+    """3 x 3 support test (as ``cleanup._outlier_rows_r1``) on rows y0..y1; returns (have, kept)."""
+    H, W = have.shape
+    nh = 0
+    ns = 0
+    for y in range(y0, y1):
+        hr = have[y]
+        sr = sup[y]
+        for x in range(W):
+            hr[x] = False
+            sr[x] = False
+        x0 = spans[y, 0]
+        x1 = spans[y, 1]
+        for x in range(x0, x1):
+            c = pts[y, x, 2]
+            if c != c:
+                continue
+            hr[x] = True
+            nh += 1
+            if min_support <= 0:  # the test is off: every point is supported
+                sr[x] = True
+                ns += 1
+                continue
+            if y < 1 or y >= H - 1 or x < 1 or x >= W - 1:
+                continue
+            n = 0
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    n += np.int32(abs(pts[y + dy, x + dx, 2] - c) <= max_dz)
+            if (n - 1) >= min_support:
+                sr[x] = True
+                ns += 1
+    return nh, ns
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _support_kernel(pts, spans, max_dz, min_support, have, sup, counts):  # pragma: no cover - numba
+    H = have.shape[0]
+    for c in prange(NCHUNKS):
+        nh, ns = _support_rows(pts, spans, max_dz, min_support, have, sup, c * H // NCHUNKS,
+                               (c + 1) * H // NCHUNKS)
+        counts[c, 0] = nh
+        counts[c, 1] = ns
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _zm(pts, sup, y, x):  # pragma: no cover - numba
+    """Depth of (y, x) where the support test kept it, else NaN (the edge rule's input)."""
+    if sup[y, x]:
+        return pts[y, x, 2]
+    return np.float32(np.nan)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _bad_along_m(pts, sup, y, x, dy, dx, jump, tol, k):  # pragma: no cover - numba
+    """``edges._bad_along`` on the support-masked depth, read on the fly."""
+    H, W = sup.shape
+    c = _zm(pts, sup, y, x)
+    for s in (1, -1):
+        ym = y - s * dy
+        xm = x - s * dx
+        if 0 <= ym < H and 0 <= xm < W and abs(_zm(pts, sup, ym, xm) - c) <= jump:
+            continue
+        y1 = y + s * dy
+        x1 = x + s * dx
+        y2 = y + 2 * s * dy
+        x2 = x + 2 * s * dx
+        if not (0 <= y2 < H and 0 <= x2 < W):
+            return True
+        z1 = _zm(pts, sup, y1, x1)
+        z2 = _zm(pts, sup, y2, x2)
+        if not (abs(c - (2.0 * z1 - z2)) <= tol + k * abs(z1 - z2)):
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _diff_m(pts, y0, x0, y1, x1, y2, x2, out):  # pragma: no cover - numba
+    """``cleanup._diff``: p(y1, x1) - p(y2, x2) with fallbacks to the centre; False if impossible."""
+    H, W = pts.shape[0], pts.shape[1]
+    a_ok = 0 <= y1 < H and 0 <= x1 < W and not math.isnan(pts[y1, x1, 2])
+    b_ok = 0 <= y2 < H and 0 <= x2 < W and not math.isnan(pts[y2, x2, 2])
+    if a_ok and b_ok:
+        for k in range(3):
+            out[k] = pts[y1, x1, k] - pts[y2, x2, k]
+    elif a_ok:
+        for k in range(3):
+            out[k] = pts[y1, x1, k] - pts[y0, x0, k]
+    elif b_ok:
+        for k in range(3):
+            out[k] = pts[y0, x0, k] - pts[y2, x2, k]
+    else:
+        return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _edge_grazing_rows(pts, spans, sup, edge_on, jump, tol, k, cr, min_cos, keep, cos_out,
+                       y0, y1):  # pragma: no cover - numba
+    """Edge rule then grazing test (as ``edges`` + ``cleanup._grazing_rows``) on rows y0..y1;
+    returns (kept after the edge rule, kept after the grazing test)."""
+    W = sup.shape[1]
+    du = np.empty(3)
+    dv = np.empty(3)
+    ne = 0
+    ng = 0
+    for y in range(y0, y1):
+        kr = keep[y]
+        for x in range(W):
+            kr[x] = False
+        for x in range(spans[y, 0], spans[y, 1]):
+            if not sup[y, x]:
+                continue
+            if edge_on and (_bad_along_m(pts, sup, y, x, 0, 1, jump, tol, k)
+                            or _bad_along_m(pts, sup, y, x, 1, 0, jump, tol, k)):
+                continue
+            ne += 1
+            cos_out[y, x] = 1.0
+            kr[x] = True
+            ng += 1
+            if not (_diff_m(pts, y, x, y, x + 1, y, x - 1, du) and _diff_m(pts, y, x, y + 1, x, y - 1, x, dv)):
+                continue
+            nx = du[1] * dv[2] - du[2] * dv[1]
+            ny = du[2] * dv[0] - du[0] * dv[2]
+            nz = du[0] * dv[1] - du[1] * dv[0]
+            nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+            if nn == 0.0:
+                continue
+            px = pts[y, x, 0]
+            py = pts[y, x, 1]
+            pz = pts[y, x, 2]
+            lp = math.sqrt(px * px + py * py + pz * pz)
+            c1 = abs(nx * px + ny * py + nz * pz) / (nn * lp)
+            qx = px - cr[0]
+            qy = py - cr[1]
+            qz = pz - cr[2]
+            lq = math.sqrt(qx * qx + qy * qy + qz * qz)
+            c2 = abs(nx * qx + ny * qy + nz * qz) / (nn * lq)
+            cc = min(c1, c2)
+            cos_out[y, x] = cc
+            if cc < min_cos:
+                kr[x] = False
+                ng -= 1
+    return ne, ng
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _edge_grazing_kernel(pts, spans, sup, edge_on, jump, tol, k, cr, min_cos, keep, cos_out,
+                         counts):  # pragma: no cover - numba
+    H = sup.shape[0]
+    for c in prange(NCHUNKS):
+        ne, ng = _edge_grazing_rows(pts, spans, sup, edge_on, jump, tol, k, cr, min_cos, keep, cos_out,
+                                    c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+        counts[c, 0] = ne
+        counts[c, 1] = ng
+
+
+def fused_cleanup(pts: np.ndarray, spans: np.ndarray, max_dz_mm: float, min_support: int,
+                  edge_tolerance_mm: float, right_centre_mm: np.ndarray, min_cos: float, *,
+                  support: np.ndarray | None = None, view_cos: np.ndarray | None = None,
+                  jump_mm: float = 3.0, slope_factor: float = 0.25,
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
+    """Outliers (3 x 3 support) + flying pixels + grazing views of a point map (module docstring).
+
+    ``spans``: int32 (H, 2) column span per row that may hold points (:func:`row_spans` of the
+    left phase); ``support`` / ``view_cos``: optional bool / float32 (H, W) work buffers (reused
+    by the caller across calls; ``view_cos`` is valid only where ``keep``).  Returns
+    ``(have, keep, view_cos, counts)`` with ``counts`` = ``triangulated``, ``supported``,
+    ``edge_kept``, ``kept``; ``edge_tolerance_mm`` <= 0 turns the edge rule off.
+    """
+    H, W = pts.shape[:2]
+    if pts.ndim != 3 or pts.shape[2] != 3 or pts.dtype != np.float32 or not pts.flags.c_contiguous:
+        raise ParameterError("fused_cleanup needs a C-contiguous float32 (H, W, 3) point map")
+    if spans.shape != (H, 2) or spans.dtype != np.int32:
+        raise ParameterError("fused_cleanup needs int32 (H, 2) row spans")
+    if support is None or support.shape != (H, W):
+        support = np.empty((H, W), np.bool_)
+    if view_cos is None or view_cos.shape != (H, W):
+        view_cos = np.empty((H, W), np.float32)
+    have = np.empty((H, W), np.bool_)
+    keep = np.empty((H, W), np.bool_)
+    ca = np.empty((NCHUNKS, 2), np.int64)
+    cb = np.empty((NCHUNKS, 2), np.int64)
+    _support_kernel(pts, spans, float(max_dz_mm), int(min_support), have, support, ca)
+    _edge_grazing_kernel(pts, spans, support, bool(edge_tolerance_mm > 0), float(jump_mm),
+                         float(edge_tolerance_mm), float(slope_factor),
+                         np.ascontiguousarray(right_centre_mm, np.float64), float(min_cos), keep, view_cos, cb)
+    sa = ca.sum(axis=0)
+    sb = cb.sum(axis=0)
+    counts = {"triangulated": int(sa[0]), "supported": int(sa[1]), "edge_kept": int(sb[0]), "kept": int(sb[1])}
+    return have, keep, view_cos, counts
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _finite_mask_kernel(a, mask, counts):  # pragma: no cover - numba
+    H, W = a.shape
+    for c in prange(NCHUNKS):
+        n = 0
+        for y in range(c * H // NCHUNKS, (c + 1) * H // NCHUNKS):
+            for x in range(W):
+                v = a[y, x] == a[y, x]
+                mask[y, x] = v
+                n += np.int64(v)
+        counts[c] = n
+
+
+def finite_mask(a: np.ndarray) -> tuple[np.ndarray, int]:
+    """(bool mask of the non-NaN values, their number) of a float32 (H, W) map, one pass."""
+    if a.ndim != 2 or a.dtype != np.float32 or not a.flags.c_contiguous:
+        raise ParameterError("finite_mask needs a C-contiguous float32 (H, W) array")
+    mask = np.empty(a.shape, np.bool_)
+    counts = np.empty(NCHUNKS, np.int64)
+    _finite_mask_kernel(a, mask, counts)
+    return mask, int(counts.sum())
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _zero_count_kernel(flags, counts):  # pragma: no cover - numba
+    H, W = flags.shape
+    for c in prange(NCHUNKS):
+        n = 0
+        for y in range(c * H // NCHUNKS, (c + 1) * H // NCHUNKS):
+            for x in range(W):
+                n += np.int64(flags[y, x] == 0)
+        counts[c] = n
+
+
+def count_zero(flags: np.ndarray) -> int:
+    """Number of zero entries of a uint8 (H, W) flag map (the valid pixels), one pass, no copy."""
+    if flags.ndim != 2 or flags.dtype != np.uint8 or not flags.flags.c_contiguous:
+        return int(np.count_nonzero(flags == 0))
+    counts = np.empty(NCHUNKS, np.int64)
+    _zero_count_kernel(flags, counts)
+    return int(counts.sum())
