@@ -90,7 +90,8 @@ def main() -> int:
     if a.json:
         print(json.dumps(out))
         return 0
-    print(f"[{a.label}] {out['capture']} {out['size']} x{out['frames']} valid {100 * out['valid_share']:.1f} % "
+    print(f"[{a.label}] {out['capture']} {out['size']} x{out['frames']} "
+          f"valid {100 * out['valid_share']:.1f} % "
           f"points {out['points']} load {out['load_average'][0]:.1f}")
     print(f"  total wall median {out['wall_median_ms']:.1f} best {out['wall_best_ms']:.1f} ms, CPU "
           f"{out['cpu_median_ms']:.1f} ms ({out['cpu_ns_per_valid']:.0f} ns/valid), minflt/call "

@@ -255,7 +255,8 @@ class Reconstructor:
                 self._work_lock.release()
         return self._reconstruct(left, right, {})
 
-    def _reconstruct(self, left: np.ndarray, right: np.ndarray, work: dict[str, np.ndarray]) -> Reconstruction:
+    def _reconstruct(self, left: np.ndarray, right: np.ndarray,
+                     work: dict[str, np.ndarray]) -> Reconstruction:
         p = self.params
         timings: dict[str, float] = {}
         cpu: dict[str, float] = {}
@@ -279,6 +280,8 @@ class Reconstructor:
 
         dl = self.decode(left)
         dr = self.decode(right)
+        #: columns of each left row that can hold a point (the filter keeps the NaN pattern)
+        spans, _n = _fused.row_spans(dl.phase)
         lap("decode")
         phl, phr = dl.phase, dr.phase
         if self._phase_decreasing(phr):
@@ -286,8 +289,8 @@ class Reconstructor:
         if p.smooth_radius > 0 and p.smooth_filter == "sg":
             kappa = 2.0 * math.pi * p.smooth_max_bias / self.plan.period_px
             hw = buf("filter_work", phl.shape)
-            phl = _stereo.smooth_phase_sg(phl, p.smooth_radius, self.tau, kappa, out=buf("left_filtered", phl.shape),
-                                          work=hw)
+            phl = _stereo.smooth_phase_sg(phl, p.smooth_radius, self.tau, kappa,
+                                          out=buf("left_filtered", phl.shape), work=hw)
             phr = _stereo.smooth_phase_sg(phr, p.smooth_radius, self.tau, kappa,
                                           out=buf("right_filtered", phr.shape), work=hw)
         elif p.smooth_radius > 0:
@@ -304,7 +307,7 @@ class Reconstructor:
                                             out=buf("left_rect", r.left_map_x.shape))
         lap("rectify")
         xr = _stereo.match_left(phl, r, right_rect, self.dmin, self.dmax, self.gmax,
-                                edge_px=p.edge_extrapolation_px, out=buf("xr", phl.shape))
+                                edge_px=p.edge_extrapolation_px, out=buf("xr", phl.shape), spans=spans)
         if left_rect is not None:
             dR = _stereo.match_rows(right_rect, left_rect, r, self.dmin, self.dmax, self.gmax,
                                     edge_px=p.edge_extrapolation_px, out=buf("dR", right_rect.shape))
@@ -314,10 +317,10 @@ class Reconstructor:
         lap("match")
         pts, resid = _stereo.triangulate(xr, r, dR, p.lr_tolerance_px, p.z_min_mm, p.z_max_mm,
                                          phase=dl.phase, projector=self.projector_check,
-                                         resid_out=buf("resid", xr.shape))
+                                         resid_out=buf("resid", xr.shape), spans=spans)
         lap("triangulate")
         if p.outlier_radius == 1 and p.surface_tolerance_mm <= 0:
-            return self._finish_fused(pts, resid, dl, dr, matched, n_matched, work, timings, cpu, lap)
+            return self._finish_fused(pts, resid, spans, dl, dr, matched, n_matched, work, timings, cpu, lap)
         have = ~np.isnan(pts[..., 0])
         if p.outlier_min_support > 0:
             keep = _stereo.remove_outliers(pts, p.outlier_radius, p.outlier_max_dz_mm, p.outlier_min_support)
@@ -359,7 +362,8 @@ class Reconstructor:
         masks = {"matched": matched, "triangulated": have, "kept": keep}
         return Reconstruction(cloud, timings, stats, point_map, dl, dr, masks, cpu_ms=cpu)
 
-    def _finish_fused(self, pts: np.ndarray, resid: np.ndarray, dl: Any, dr: Any, matched: np.ndarray,
+    def _finish_fused(self, pts: np.ndarray, resid: np.ndarray, spans: np.ndarray, dl: Any, dr: Any,
+                      matched: np.ndarray,
                       n_matched: int, work: dict[str, np.ndarray], timings: dict[str, float],
                       cpu: dict[str, float], lap: Any) -> Reconstruction:
         """Outliers (3 x 3), flying pixels, grazing views and compaction in two fused passes
@@ -367,7 +371,6 @@ class Reconstructor:
         as the stage-by-stage path."""
         p = self.params
         H, W = pts.shape[:2]
-        spans, _n = _fused.row_spans(dl.phase)
         sup = work.get("support")
         if sup is None or sup.shape != (H, W):
             sup = work["support"] = np.empty((H, W), np.bool_)
@@ -379,7 +382,8 @@ class Reconstructor:
             self.right_centre, p.min_view_cos, support=sup, view_cos=vc)
         full = float((1 << self.bit_depth) - 1)
         points, conf, inten, pix = _stereo.compact(pts, keep, dl.modulation, 0.05 * full, resid,
-                                                   p.lr_tolerance_px, dl.intensity, vcos)
+                                                   p.lr_tolerance_px, dl.intensity, vcos, spans=spans,
+                                                   band_counts=n["kept_per_band"])
         cloud = PointCloud(points, {"confidence": conf, "intensity": inten, "pixel": pix},
                            {"units": "mm", "frame": "left_camera_optical",
                             "calibration_id": self.calibration.calibration_id})

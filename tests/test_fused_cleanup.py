@@ -64,6 +64,7 @@ def test_fused_cleanup_equals_the_chain(max_dz, min_support, tol, min_cos) -> No
     np.testing.assert_array_equal(h2, have)
     np.testing.assert_array_equal(k2, keep)
     np.testing.assert_array_equal(v2[keep], vcos[keep])
+    assert int(n.pop("kept_per_band").sum()) == int(keep.sum())
     assert n == {"triangulated": int(have.sum()), "supported": n_sup, "edge_kept": n_edge,
                  "kept": int(keep.sum())}
     # the scene exercises every rule

@@ -152,11 +152,10 @@ def reject_grazing(pts: np.ndarray, keep: np.ndarray, right_centre_mm: np.ndarra
 
 @njit(cache=True, nogil=True)
 def _compact_rows(pts, keep, mod, mod_scale, resid, lr_tol, inten, vcos, cos_scale, out_pts, out_conf,
-                  out_int, out_pix, m, y0, y1):  # pragma: no cover - numba
+                  out_int, out_pix, m, spans, y0, y1):  # pragma: no cover - numba
     """Emit the kept points of rows y0..y1 from output index ``m`` on; returns the next index."""
-    W = keep.shape[1]
     for y in range(y0, y1):
-        for x in range(W):
+        for x in range(spans[y, 0], spans[y, 1]):
             if not keep[y, x]:
                 pts[y, x, 0] = np.nan
                 pts[y, x, 1] = np.nan
@@ -189,25 +188,38 @@ def _count_chunks(keep, counts):  # pragma: no cover - numba
 
 @njit(cache=True, nogil=True, parallel=True)
 def _compact_kernel(pts, keep, mod, mod_scale, resid, lr_tol, inten, vcos, cos_scale, starts, out_pts,
-                    out_conf, out_int, out_pix, ends):  # pragma: no cover - numba
+                    out_conf, out_int, out_pix, ends, spans):  # pragma: no cover - numba
     H = keep.shape[0]
     for c in prange(NCHUNKS):
         ends[c] = _compact_rows(pts, keep, mod, mod_scale, resid, lr_tol, inten, vcos, cos_scale, out_pts,
-                                out_conf, out_int, out_pix, starts[c], c * H // NCHUNKS,
+                                out_conf, out_int, out_pix, starts[c], spans, c * H // NCHUNKS,
                                 (c + 1) * H // NCHUNKS)
 
 
 def compact(pts: np.ndarray, keep: np.ndarray, modulation: np.ndarray, mod_scale: float,
             resid: np.ndarray, lr_tol: float, intensity: np.ndarray, view_cos: np.ndarray,
-            cos_scale: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            cos_scale: float = 0.5, *, spans: np.ndarray | None = None,
+            band_counts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Kept points in row-major pixel order: (points (M, 3), confidence, intensity, pixel (M, 2)).
 
     Confidence = min(1, modulation / mod_scale) * min(1, view_cos / cos_scale)
     * exp(-(LR residual / lr_tol)^2).  ``pts`` is
     updated in place to NaN where not kept (so it is the cloud's per-pixel map).
+    ``spans`` (int32 (H, 2)): only these columns of each row are visited, so ``keep`` must be
+    False and ``pts`` already NaN outside them; ``band_counts``: the number of kept pixels per
+    row band of :data:`NCHUNKS` (as :func:`scanner.stereo.fused.fused_cleanup` counts them),
+    which saves the counting pass.
     """
-    counts = np.empty(NCHUNKS, np.int64)
-    _count_chunks(keep, counts)  # one pass per row band; each band then writes its own slice
+    H, W = keep.shape
+    if spans is None:
+        spans = np.empty((H, 2), np.int32)
+        spans[:, 0] = 0
+        spans[:, 1] = W
+    if band_counts is not None and band_counts.shape == (NCHUNKS,):
+        counts = np.ascontiguousarray(band_counts, np.int64)
+    else:
+        counts = np.empty(NCHUNKS, np.int64)
+        _count_chunks(keep, counts)  # one pass per row band; each band then writes its own slice
     starts = np.zeros(NCHUNKS, np.int64)
     starts[1:] = np.cumsum(counts)[:-1]
     n = int(counts.sum())
@@ -217,7 +229,7 @@ def compact(pts: np.ndarray, keep: np.ndarray, modulation: np.ndarray, mod_scale
     X = np.empty((n, 2), np.uint16)
     ends = np.empty(NCHUNKS, np.int64)
     _compact_kernel(pts, keep, modulation, float(mod_scale), resid, float(max(lr_tol, 1e-6)),
-                    intensity, view_cos, float(cos_scale), starts, P, C, I, X, ends)
+                    intensity, view_cos, float(cos_scale), starts, P, C, I, X, ends, spans)
     if not np.array_equal(ends, starts + counts):  # pragma: no cover - kernel invariant
         raise RuntimeError("compact: row bands wrote an unexpected number of points")
     return P, C, I, X

@@ -192,7 +192,8 @@ def _edge_grazing_rows(pts, spans, sup, edge_on, jump, tol, k, cr, min_cos, keep
             cos_out[y, x] = 1.0
             kr[x] = True
             ng += 1
-            if not (_diff_m(pts, y, x, y, x + 1, y, x - 1, du) and _diff_m(pts, y, x, y + 1, x, y - 1, x, dv)):
+            if not (_diff_m(pts, y, x, y, x + 1, y, x - 1, du)
+                    and _diff_m(pts, y, x, y + 1, x, y - 1, x, dv)):
                 continue
             nx = du[1] * dv[2] - du[2] * dv[1]
             ny = du[2] * dv[0] - du[0] * dv[2]
@@ -240,7 +241,8 @@ def fused_cleanup(pts: np.ndarray, spans: np.ndarray, max_dz_mm: float, min_supp
     left phase); ``support`` / ``view_cos``: optional bool / float32 (H, W) work buffers (reused
     by the caller across calls; ``view_cos`` is valid only where ``keep``).  Returns
     ``(have, keep, view_cos, counts)`` with ``counts`` = ``triangulated``, ``supported``,
-    ``edge_kept``, ``kept``; ``edge_tolerance_mm`` <= 0 turns the edge rule off.
+    ``edge_kept``, ``kept`` (ints) and ``kept_per_band`` (int64 per row band of ``NCHUNKS``, for
+    :func:`scanner.stereo.cleanup.compact`); ``edge_tolerance_mm`` <= 0 turns the edge rule off.
     """
     H, W = pts.shape[:2]
     if pts.ndim != 3 or pts.shape[2] != 3 or pts.dtype != np.float32 or not pts.flags.c_contiguous:
@@ -258,10 +260,12 @@ def fused_cleanup(pts: np.ndarray, spans: np.ndarray, max_dz_mm: float, min_supp
     _support_kernel(pts, spans, float(max_dz_mm), int(min_support), have, support, ca)
     _edge_grazing_kernel(pts, spans, support, bool(edge_tolerance_mm > 0), float(jump_mm),
                          float(edge_tolerance_mm), float(slope_factor),
-                         np.ascontiguousarray(right_centre_mm, np.float64), float(min_cos), keep, view_cos, cb)
+                         np.ascontiguousarray(right_centre_mm, np.float64), float(min_cos), keep, view_cos,
+                         cb)
     sa = ca.sum(axis=0)
     sb = cb.sum(axis=0)
-    counts = {"triangulated": int(sa[0]), "supported": int(sa[1]), "edge_kept": int(sb[0]), "kept": int(sb[1])}
+    counts = {"triangulated": int(sa[0]), "supported": int(sa[1]), "edge_kept": int(sb[0]),
+              "kept": int(sb[1]), "kept_per_band": np.ascontiguousarray(cb[:, 1])}
     return have, keep, view_cos, counts
 
 

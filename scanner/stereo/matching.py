@@ -200,22 +200,29 @@ def phase_index(rect_phase: np.ndarray, gmax: float, binw: float) -> tuple[np.nd
 
 @njit(cache=True, nogil=True, parallel=True)
 def _match_left_kernel(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge,
-                       xr_out):  # pragma: no cover
+                       xr_out, spans):  # pragma: no cover
     H = phase.shape[0]
     for c in prange(NCHUNKS):
         _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, xr_out,
-                         c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+                         spans, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
 
 
 @njit(cache=True, nogil=True)
 def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, xr_out,
-                     y0, y1):  # pragma: no cover
+                     spans, y0, y1):  # pragma: no cover
     W = phase.shape[1]
     Hr = Rm.shape[0]
+    nan = np.float32(np.nan)
     for y in range(y0, y1):
         have = False
         dprev = 0.5 * (dmin + dmax)
-        for x in range(W):
+        s0 = spans[y, 0]
+        s1 = spans[y, 1]
+        for x in range(0, s0):
+            xr_out[y, x] = nan
+        for x in range(s1, W):
+            xr_out[y, x] = nan
+        for x in range(s0, s1):
             xr_out[y, x] = np.nan
             p = phase[y, x]
             if math.isnan(p):
@@ -242,19 +249,27 @@ def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_
 
 def match_left(phase_left: np.ndarray, rect: Rectification, right_rect_phase: np.ndarray,
                dmin: float, dmax: float, gmax: float, max_walk: int = 6,
-               edge_px: float = EDGE_PX, *, out: np.ndarray | None = None) -> np.ndarray:
+               edge_px: float = EDGE_PX, *, out: np.ndarray | None = None,
+               spans: np.ndarray | None = None) -> np.ndarray:
     """Right rectified x (float32 (H, W), NaN where unmatched) for every left pixel.
 
     ``edge_px``: how far (px) the phase may be extrapolated past the last valid right sample;
-    ``out``: optional float32 (H, W) array to write into (reused across calls)."""
+    ``out``: optional float32 (H, W) array to write into (reused across calls); ``spans``:
+    optional int32 (H, 2) column span per row outside which ``phase_left`` is all NaN
+    (:func:`scanner.stereo.fused.row_spans`): only the spans are searched."""
     _check_map("phase_left", phase_left)
     _check_map("right_rect_phase", right_rect_phase)
     out = _out(out, phase_left.shape)
     binw = 0.5 * gmax
     T, p0 = phase_index(right_rect_phase, gmax, binw)
+    H, W = phase_left.shape
+    if spans is None or spans.shape != (H, 2) or spans.dtype != np.int32:
+        spans = np.empty((H, 2), np.int32)
+        spans[:, 0] = 0
+        spans[:, 1] = W
     _match_left_kernel(phase_left, rect.left_u, rect.left_v, right_rect_phase, T, p0, binw, float(dmin),
                        float(dmax), float(rect.cx1 - rect.cx2), float(gmax), int(max_walk),
-                       float(edge_px), out)
+                       float(edge_px), out, spans)
     return out
 
 

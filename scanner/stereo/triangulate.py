@@ -48,22 +48,36 @@ def _project_x(px, py, pz, KP, DP, RP, TP):  # pragma: no cover - numba
 
 @njit(cache=True, nogil=True, parallel=True)
 def _triangulate_kernel(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmin, zmax,
-                        proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid):  # pragma: no cover
+                        proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid,
+                        spans):  # pragma: no cover
     H = xr.shape[0]
     for c in prange(NCHUNKS):
         _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmin, zmax,
-                          proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid,
+                          proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid, spans,
                           c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
 
 
 @njit(cache=True, nogil=True)
 def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmin, zmax,
-                      proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid,
+                      proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid, spans,
                       y0, y1):  # pragma: no cover
     W = xr.shape[1]
     Hr, Wr = dR.shape
+    nan = np.float32(np.nan)
     for y in range(y0, y1):
-        for x in range(W):
+        s0 = spans[y, 0]
+        s1 = spans[y, 1]
+        for x in range(0, s0):  # outside the span no match exists: no point
+            pts[y, x, 0] = nan
+            pts[y, x, 1] = nan
+            pts[y, x, 2] = nan
+            resid[y, x] = nan
+        for x in range(s1, W):
+            pts[y, x, 0] = nan
+            pts[y, x, 1] = nan
+            pts[y, x, 2] = nan
+            resid[y, x] = nan
+        for x in range(s0, s1):
             pts[y, x, 0] = np.nan
             pts[y, x, 1] = np.nan
             pts[y, x, 2] = np.nan
@@ -154,17 +168,24 @@ class ProjectorCheck:
 def triangulate(xr: np.ndarray, rect: Rectification, dR: np.ndarray, lr_tolerance_px: float,
                 z_min_mm: float, z_max_mm: float, *, phase: np.ndarray | None = None,
                 projector: ProjectorCheck | None = None,
-                resid_out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                resid_out: np.ndarray | None = None,
+                spans: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Points (H, W, 3) float32 mm in the left camera frame (NaN x = none) and LR residual (px).
 
     ``projector`` (with the left camera's decoded, unfiltered ``phase``) enables the
-    trinocular check; ``resid_out``: optional float32 (H, W) array for the residual (reused).
+    trinocular check; ``resid_out``: optional float32 (H, W) array for the residual (reused);
+    ``spans``: optional int32 (H, 2) column span per row outside which ``xr`` is all NaN
+    (:func:`scanner.stereo.fused.row_spans` of the left phase): only the spans are worked on.
     """
     H, W = xr.shape
     pts = np.empty((H, W, 3), np.float32)
     resid = resid_out
     if resid is None or resid.shape != (H, W) or resid.dtype != np.float32 or not resid.flags.c_contiguous:
         resid = np.empty((H, W), np.float32)
+    if spans is None:
+        spans = np.empty((H, 2), np.int32)
+        spans[:, 0] = 0
+        spans[:, 1] = W
     if projector is not None and phase is not None:
         pc = projector
         args = (pc.tolerance_px, phase, pc.phase_scale, pc.phase_origin, pc.K, pc.D, pc.R, pc.T)
@@ -173,5 +194,5 @@ def triangulate(xr: np.ndarray, rect: Rectification, dR: np.ndarray, lr_toleranc
         args = (0.0, xr, 1.0, 0.0, z3, np.zeros(8), z3, np.zeros(3))
     _triangulate_kernel(xr, rect.left_u, rect.left_v, dR, float(lr_tolerance_px), rect.f, rect.cx1,
                         rect.cx2, rect.cy, rect.baseline_mm, np.ascontiguousarray(rect.R1),
-                        float(z_min_mm), float(z_max_mm), *args, pts, resid)
+                        float(z_min_mm), float(z_max_mm), *args, pts, resid, spans)
     return pts, resid
