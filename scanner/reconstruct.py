@@ -212,7 +212,9 @@ class Reconstructor:
         self.dmin, self.dmax = self.rect.disparity_range(self.params.z_min_mm, self.params.z_max_mm)
         #: work buffers of the per-call temporaries that are not returned (filtered and
         #: rectified phase, matches, back-matches, residuals, masks), allocated on the first
-        #: call and reused; a call that finds them in use (another thread) allocates its own
+        #: call and reused; a buffer whose content is dead serves a later stage (the filter's
+        #: work buffer holds the matches, the filtered phases the residuals and view cosines).
+        #: A call that finds them in use (another thread) allocates its own
         self._work: dict[str, np.ndarray] = {}
         self._work_lock = threading.Lock()
         log.debug("reconstructor ready in %.0f ms (period %.3g px, %d frames, rectified %s/%s)",
@@ -307,7 +309,8 @@ class Reconstructor:
                                             out=buf("left_rect", r.left_map_x.shape))
         lap("rectify")
         xr = _stereo.match_left(phl, r, right_rect, self.dmin, self.dmax, self.gmax,
-                                edge_px=p.edge_extrapolation_px, out=buf("xr", phl.shape), spans=spans)
+                                edge_px=p.edge_extrapolation_px, out=buf("filter_work", phl.shape),
+                                spans=spans)  # the filter's work buffer is free again
         if left_rect is not None:
             dR = _stereo.match_rows(right_rect, left_rect, r, self.dmin, self.dmax, self.gmax,
                                     edge_px=p.edge_extrapolation_px, out=buf("dR", right_rect.shape))
@@ -317,7 +320,8 @@ class Reconstructor:
         lap("match")
         pts, resid = _stereo.triangulate(xr, r, dR, p.lr_tolerance_px, p.z_min_mm, p.z_max_mm,
                                          phase=dl.phase, projector=self.projector_check,
-                                         resid_out=buf("resid", xr.shape), spans=spans)
+                                         resid_out=buf("right_filtered", xr.shape),  # phr is dead
+                                         spans=spans)
         lap("triangulate")
         if p.outlier_radius == 1 and p.surface_tolerance_mm <= 0:
             return self._finish_fused(pts, resid, spans, dl, dr, matched, n_matched, work, timings, cpu, lap)
@@ -374,9 +378,9 @@ class Reconstructor:
         sup = work.get("support")
         if sup is None or sup.shape != (H, W):
             sup = work["support"] = np.empty((H, W), np.bool_)
-        vc = work.get("view_cos")
+        vc = work.get("left_filtered")  # the filtered left phase is dead once matched
         if vc is None or vc.shape != (H, W):
-            vc = work["view_cos"] = np.empty((H, W), np.float32)
+            vc = work["left_filtered"] = np.empty((H, W), np.float32)
         have, keep, vcos, n = _fused.fused_cleanup(
             pts, spans, p.outlier_max_dz_mm, p.outlier_min_support, p.edge_tolerance_mm,
             self.right_centre, p.min_view_cos, support=sup, view_cos=vc)
