@@ -8,7 +8,9 @@ group (``coding_type = "module:Class"`` in a package's metadata), like the backe
 (:mod:`scanner.registry`).  Add a codec with :func:`register_codec` (usable as a class
 decorator) or an entry point; nothing else in the scanner has to change.
 
-Shipped: ``phase-shift+gray`` (:mod:`scanner.codecs.phase_gray`, the default).
+Shipped: ``phase-shift+gray`` (:mod:`scanner.codecs.phase_gray`, the default), ``heterodyne``
+(:mod:`scanner.codecs.heterodyne`, 3-frequency temporal unwrapping) and ``stereo-phase``
+(:mod:`scanner.codecs.stereo_phase`, N phase frames, order from the stereo geometry).
 """
 
 from __future__ import annotations
@@ -24,13 +26,14 @@ from typing import TYPE_CHECKING, Any, TypeVar
 if TYPE_CHECKING:  # pragma: no cover
     from scanner.patterns import Sequence
 
-from scanner.codecs.base import Codec, DecodePlanLike, Fail, check_frame, check_frame_list
+from scanner.codecs.base import FLAG_ORDER, Codec, DecodePlanLike, Fail, check_frame, check_frame_list
 from scanner.errors import CaptureFormatError, ParameterError
 
 __all__ = [
     "CODECS",
     "DEFAULT_CODING_TYPE",
     "ENTRY_POINT_GROUP",
+    "FLAG_ORDER",
     "PLAN_CACHE_SIZE",
     "Codec",
     "DecodePlanLike",
@@ -55,6 +58,8 @@ DEFAULT_CODING_TYPE = "phase-shift+gray"
 #: built-in and run-time registered codecs: ``coding.type`` -> class or ``"module:Class"``
 CODECS: dict[str, type[Codec] | str] = {
     DEFAULT_CODING_TYPE: "scanner.codecs.phase_gray:PhaseGrayCodec",
+    "heterodyne": "scanner.codecs.heterodyne:HeterodyneCodec",
+    "stereo-phase": "scanner.codecs.stereo_phase:StereoPhaseCodec",
 }
 
 _INSTANCES: dict[type[Codec], Codec] = {}

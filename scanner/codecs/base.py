@@ -31,9 +31,13 @@ if TYPE_CHECKING:  # pragma: no cover - typing only (scanner.patterns imports th
     from scanner.motion import PhaseGroup
     from scanner.patterns import Sequence
 
-__all__ = ["Codec", "DecodePlanLike", "Fail", "check_frame_list"]
+__all__ = ["FLAG_ORDER", "Codec", "DecodePlanLike", "Fail", "check_frame_list"]
 
 log = logging.getLogger("scanner.codecs")
+
+#: decode flag (beside scanner.decode.FLAG_*) of a pixel whose fringe order is not trusted:
+#: the heterodyne orders disagree, or the stereo geometry leaves no or several candidates
+FLAG_ORDER = 8
 
 #: builds the error for a defect, prefixed with the document's source (file name or "sequence")
 Fail = Callable[[str], CaptureFormatError]
