@@ -276,6 +276,9 @@ class Reconstructor:
 
         dl = self.decode(left)
         dr = self.decode(right)
+        both = self.codec.stereo_unwrap(dl, dr, self.rect, self.calibration, self.plan)
+        if both is not None:  # the codec resolves the order from both views (scanner.codecs.base)
+            dl, dr = both
         lap("decode")
         om_left = None
         n_motion = 0

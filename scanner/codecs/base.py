@@ -105,6 +105,15 @@ class Codec(abc.ABC):
         """Decode one camera's frames (uint16 (F, H, W) raw DN) under ``plan``; thresholds in DN
         of the ``bit_depth``-bit raw values (ratio: modulation / mean level)."""
 
+    def stereo_unwrap(self, left: DecodeResult, right: DecodeResult, rect: Any, calibration: Any,
+                      plan: Any) -> tuple[DecodeResult, DecodeResult] | None:
+        """Optional two-camera step, run by :class:`scanner.reconstruct.Reconstructor` right after
+        both cameras' :meth:`decode`: a codec whose fringe order needs both views (e.g.
+        ``stereo-phase``) returns the two decodes with unwrapped phase, given the rectification
+        (:class:`scanner.stereo.Rectification`), the :class:`scanner.calib.StereoCalibration`
+        and its plan.  The default, ``None``, means :meth:`decode` already unwrapped each camera."""
+        return None
+
     def phase_groups(self, seq: Sequence) -> list[PhaseGroup]:
         """The sequence's phase-shifted frame groups (frame indices, shifts, period), for the
         motion analysis of :mod:`scanner.motion`; the default (none) disables it."""
