@@ -12,6 +12,7 @@ mask of pixels that are lit and seen by both cameras.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -114,8 +115,13 @@ def render_sphere_scene(calib: StereoCalibration, seq: Sequence, *, distance_mm:
                         radius_mm: float = 70.0, plane_offset_mm: float = 120.0, noise: float = 1.0,
                         seed: int = 0, blur_px: float = 1.5, bit_depth: int = 10,
                         signal_dn: float = 520.0, ambient_dn: float = 30.0, gain_e_per_dn: float = 9.8,
-                        size: tuple[int, int] | None = None) -> SynthResult:
-    """Render the sequence on a sphere (centre on the left optical axis) before a plane."""
+                        size: tuple[int, int] | None = None,
+                        pattern: Callable[[int, np.ndarray], np.ndarray] | None = None) -> SynthResult:
+    """Render the sequence on a sphere (centre on the left optical axis) before a plane.
+
+    ``pattern(i, x)``: the relative intensity [0, 1] of frame ``i`` at projector coordinates
+    ``x`` (px, ``column + 0.5``), for codings this module does not know (default: the
+    ``phase-shift+gray`` frame descriptions)."""
     assert calib.projector is not None
     W, H = size or calib.image_size
     rng = np.random.default_rng(seed)
@@ -148,7 +154,7 @@ def render_sphere_scene(calib: StereoCalibration, seq: Sequence, *, distance_mm:
         shade = np.where(lit, cosi * (350.0 / dist_p) ** 2, 0.0)
         frames = np.empty((len(seq), H, W), np.uint16)
         for i in range(len(seq)):
-            pat = _pattern(seq, i, xproj, blur_px)
+            pat = _pattern(seq, i, xproj, blur_px) if pattern is None else pattern(i, xproj)
             mu = ambient_dn + signal_dn * shade * pat
             if noise > 0:
                 sig = np.sqrt(mu / gain_e_per_dn + (0.4) ** 2) * noise

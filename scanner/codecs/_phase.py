@@ -35,7 +35,9 @@ def fringe_row(width: int, period_px: float, shift_rad: float, origin_px: float,
     return np.where(np.cos(arg) > 0, 255, 0).astype(np.uint8)
 
 
-def step_shifts(frames: list[dict[str, Any]], steps: int, fail: Fail, **match: Any) -> dict[int, tuple[int, float]]:
+def step_shifts(
+    frames: list[dict[str, Any]], steps: int, fail: Fail, **match: Any
+) -> dict[int, tuple[int, float]]:
     """The phase frames of ``frames`` whose keys equal ``match``: ``step -> (frame index,
     shift rad)``; each step in ``0 .. steps-1`` exactly once (``fail`` names the defect)."""
     out: dict[int, tuple[int, float]] = {}
@@ -46,7 +48,9 @@ def step_shifts(frames: list[dict[str, Any]], steps: int, fail: Fail, **match: A
         if not isinstance(n, int) or isinstance(n, bool) or not (0 <= n < steps):
             raise fail(f"frames[{i}].step {n!r} is outside 0..{steps - 1}")
         if n in out:
-            raise fail(f"frames[{i}] repeats phase step {n}" + "".join(f" of {k} {v}" for k, v in match.items()))
+            raise fail(
+                f"frames[{i}] repeats phase step {n}" + "".join(f" of {k} {v}" for k, v in match.items())
+            )
         shift = f.get("shift_rad", TWO_PI * n / steps)
         if isinstance(shift, bool) or not isinstance(shift, (int, float)) or not math.isfinite(shift):
             raise fail(f"frames[{i}].shift_rad must be a finite number")
@@ -63,8 +67,10 @@ def phase_lsq(shifts: np.ndarray) -> np.ndarray:
     :class:`CaptureFormatError` when the shifts cannot resolve the phase."""
     design = np.stack([np.ones(len(shifts)), np.cos(shifts), np.sin(shifts)], axis=1)
     if np.linalg.matrix_rank(design) < 3:
-        raise CaptureFormatError(f"sequence: phase shifts {np.round(shifts, 4).tolist()} rad cannot resolve "
-                                 "the phase (need 3 independent shifts)")
+        raise CaptureFormatError(
+            f"sequence: phase shifts {np.round(shifts, 4).tolist()} rad cannot resolve "
+            "the phase (need 3 independent shifts)"
+        )
     return np.ascontiguousarray(np.linalg.pinv(design))
 
 

@@ -20,11 +20,13 @@ The output position is the inverse-variance mean of the three ``x_i`` (weights `
 p_i)^2``), so all 3 N frames carry precision, as ``Phi = 2 pi x / p1`` (the plan's
 ``period_px`` is ``p1``).
 
-Default: periods 16 / 17 / 18 px (``L12`` 272, ``L23`` 306, ``L123`` 2448 px; beat ratios 17 and
-9), 4 steps, binary fringes: 12 frames.  Binary, because the scanner's projector throws binary
-stripes; at 16-18 px the projector defocus and the skin's subsurface blur leave the 3rd harmonic
-at about 1 % of the fundamental, and both cameras see the same residual, which the stereo
-matcher cancels.  ``fringe: "sine"`` (8-bit) is accepted for projectors that show grey levels.
+Default (:func:`heterodyne_sequence`): periods 16 / 17.4545 / 18.93 px (``L12`` 192, ``L23``
+224, ``L123`` 1347 px: beat ratios 12 and 7, balanced so that the noise amplified through either
+beat stays a third of the half-period it must not reach), 4 steps, 8-bit **sine** fringes: 12
+frames.  Sine, not the projector's binary stripes, because the periods are not whole columns: a
+binary stripe's edges then fall on whole columns, and at 4 steps its aliased 3rd harmonic broke
+the orders of a tenth of the pixels on the half-size simulated head (55 % completeness; sine:
+93 %); ``fringe: "binary"`` is accepted (5 steps alias no odd harmonic below the 9th).
 """
 
 from __future__ import annotations
@@ -44,14 +46,22 @@ from scanner.errors import CaptureFormatError
 from scanner.motion import PhaseGroup
 from scanner.patterns import Sequence
 
-__all__ = ["CODING_TYPE", "DEFAULT_PERIODS_PX", "DEFAULT_STEPS", "HeterodyneCodec", "HeterodyneCoding",
-           "HeterodynePlan", "beat_periods", "heterodyne_sequence"]
+__all__ = [
+    "CODING_TYPE",
+    "DEFAULT_PERIODS_PX",
+    "DEFAULT_STEPS",
+    "HeterodyneCodec",
+    "HeterodyneCoding",
+    "HeterodynePlan",
+    "beat_periods",
+    "heterodyne_sequence",
+]
 
 log = logging.getLogger("scanner.codecs.heterodyne")
 
 TWO_PI = 2.0 * math.pi
 CODING_TYPE = "heterodyne"
-DEFAULT_PERIODS_PX = (16.0, 17.0, 18.0)
+DEFAULT_PERIODS_PX = (16.0, 17.4545, 18.93)
 DEFAULT_STEPS = 4
 FRAME_KINDS = ("phase", "white", "black")
 
@@ -81,8 +91,11 @@ def _check_coding(doc: dict[str, Any], fail: Fail) -> HeterodyneCoding:
     if c.get("axis", "x") != "x":
         raise fail("coding.axis must be 'x' (vertical stripes along the baseline)")
     per = c.get("periods_px")
-    if (not isinstance(per, list) or len(per) != 3
-            or not all(isinstance(p, (int, float)) and not isinstance(p, bool) and math.isfinite(p) for p in per)):
+    if (
+        not isinstance(per, list)
+        or len(per) != 3
+        or not all(isinstance(p, (int, float)) and not isinstance(p, bool) and math.isfinite(p) for p in per)
+    ):
         raise fail("coding.periods_px must be a list of three numbers (projector px)")
     p1, p2, p3 = (float(p) for p in per)
     if not (2 < p1 < p2 < p3):
@@ -103,9 +116,11 @@ def _check_coding(doc: dict[str, Any], fail: Fail) -> HeterodyneCoding:
     _, _, l123 = beat_periods(p1, p2, p3)
     lo, hi = 0.5 - float(origin), width - 0.5 - float(origin)
     if lo < 0 or hi >= l123:
-        raise fail(f"coding.periods_px={per} beat to L123={l123:.1f} px, which must hold the projector "
-                   f"coordinates x = column + 0.5 - phase_origin_px in [{lo:g}, {hi:g}] "
-                   "(choose periods whose beat of beats covers the projector width)")
+        raise fail(
+            f"coding.periods_px={per} beat to L123={l123:.1f} px, which must hold the projector "
+            f"coordinates x = column + 0.5 - phase_origin_px in [{lo:g}, {hi:g}] "
+            "(choose periods whose beat of beats covers the projector width)"
+        )
     return HeterodyneCoding((p1, p2, p3), steps, float(origin), str(fringe), float(tol))
 
 
@@ -126,24 +141,43 @@ class HeterodynePlan:
     order_tolerance: float
 
 
-def heterodyne_sequence(width: int = 1280, height: int = 800, *,
-                        periods_px: tuple[float, float, float] = DEFAULT_PERIODS_PX,
-                        steps: int = DEFAULT_STEPS, fringe: str = "binary", white_black: bool = False,
-                        phase_origin_px: float = 0.0) -> Sequence:
+def heterodyne_sequence(
+    width: int = 1280,
+    height: int = 800,
+    *,
+    periods_px: tuple[float, float, float] = DEFAULT_PERIODS_PX,
+    steps: int = DEFAULT_STEPS,
+    fringe: str = "sine",
+    white_black: bool = False,
+    phase_origin_px: float = 0.0,
+) -> Sequence:
     """A validated ``heterodyne`` sequence: (white, black,) then set 0, 1, 2, each ``steps`` frames
     with shifts ``2 pi n / steps``; images ``NNN.png`` in projection order."""
     frames: list[dict[str, Any]] = []
     if white_black:
         frames += [{"kind": "white"}, {"kind": "black"}]
     for s in range(3):
-        frames += [{"kind": "phase", "set": s, "step": n, "shift_rad": TWO_PI * n / steps} for n in range(steps)]
+        frames += [
+            {"kind": "phase", "set": s, "step": n, "shift_rad": TWO_PI * n / steps} for n in range(steps)
+        ]
     for i, f in enumerate(frames):
         f["image"] = f"{i:03d}.png"
-    return Sequence.from_dict({
-        "format": "sl-sequence", "version": 1, "projector": {"width": width, "height": height},
-        "coding": {"type": CODING_TYPE, "axis": "x", "periods_px": [float(p) for p in periods_px],
-                   "steps": steps, "phase_origin_px": float(phase_origin_px), "fringe": fringe},
-        "frames": frames})
+    return Sequence.from_dict(
+        {
+            "format": "sl-sequence",
+            "version": 1,
+            "projector": {"width": width, "height": height},
+            "coding": {
+                "type": CODING_TYPE,
+                "axis": "x",
+                "periods_px": [float(p) for p in periods_px],
+                "steps": steps,
+                "phase_origin_px": float(phase_origin_px),
+                "fringe": fringe,
+            },
+            "frames": frames,
+        }
+    )
 
 
 def _plan_fail(msg: str) -> CaptureFormatError:
@@ -162,7 +196,9 @@ class HeterodyneCodec(Codec):
         frames = check_frame_list(doc, self.frame_kinds, fail)
         for i, f in enumerate(frames):
             if f["kind"] == "phase" and f.get("set") not in (0, 1, 2):
-                raise fail(f"frames[{i}].set {f.get('set')!r} must be 0, 1 or 2 (index into coding.periods_px)")
+                raise fail(
+                    f"frames[{i}].set {f.get('set')!r} must be 0, 1 or 2 (index into coding.periods_px)"
+                )
             if f["kind"] == "phase" and int(f.get("steps", coding.steps)) != coding.steps:
                 raise fail(f"frames[{i}].steps disagrees with coding.steps")
         for s in range(3):
@@ -180,8 +216,13 @@ class HeterodyneCodec(Codec):
         else:
             steps = int(c["steps"])
             shift = float(f.get("shift_rad", TWO_PI * int(f["step"]) / steps))
-            row = fringe_row(w, float(c["periods_px"][int(f["set"])]), shift, float(c.get("phase_origin_px", 0.0)),
-                             str(c.get("fringe", "binary")))
+            row = fringe_row(
+                w,
+                float(c["periods_px"][int(f["set"])]),
+                shift,
+                float(c.get("phase_origin_px", 0.0)),
+                str(c.get("fringe", "binary")),
+            )
         return np.ascontiguousarray(np.broadcast_to(row, (h, w)))
 
     def plan(self, seq: Sequence) -> HeterodynePlan:
@@ -196,22 +237,42 @@ class HeterodyneCodec(Codec):
         white = next((i for i, f in enumerate(seq.frames) if f["kind"] == "white"), -1)
         black = next((i for i, f in enumerate(seq.frames) if f["kind"] == "black"), -1)
         per = tuple(float(p) for p in c["periods_px"])
-        return HeterodynePlan(len(seq), per[0], float(c.get("phase_origin_px", 0.0)), per,  # type: ignore[arg-type]
-                              beat_periods(*per), idx, lsq, white, black, float(c.get("order_tolerance", 0.25)))
+        return HeterodynePlan(
+            len(seq),
+            per[0],
+            float(c.get("phase_origin_px", 0.0)),
+            per,  # type: ignore[arg-type]
+            beat_periods(*per),
+            idx,
+            lsq,
+            white,
+            black,
+            float(c.get("order_tolerance", 0.25)),
+        )
 
     def phase_groups(self, seq: Sequence) -> list[PhaseGroup]:
         plan = self.plan(seq)
         steps = int(seq.coding["steps"])
         out = []
         for s in range(3):
-            shifts = tuple(float(seq.frames[int(i)].get("shift_rad", TWO_PI * n / steps))
-                           for n, i in enumerate(plan.idx[s]))
+            shifts = tuple(
+                float(seq.frames[int(i)].get("shift_rad", TWO_PI * n / steps))
+                for n, i in enumerate(plan.idx[s])
+            )
             out.append(PhaseGroup(tuple(int(i) for i in plan.idx[s]), shifts, plan.periods_px[s], s == 0))
         return out
 
-    def decode(self, frames: np.ndarray, plan: Any, *, bit_depth: int = 10, min_contrast_dn: float = 8.0,
-               min_modulation_dn: float = 4.0, min_modulation_ratio: float = 0.05,
-               reject_saturated: bool = True) -> DecodeResult:
+    def decode(
+        self,
+        frames: np.ndarray,
+        plan: Any,
+        *,
+        bit_depth: int = 10,
+        min_contrast_dn: float = 8.0,
+        min_modulation_dn: float = 4.0,
+        min_modulation_ratio: float = 0.05,
+        reject_saturated: bool = True,
+    ) -> DecodeResult:
         full = float((1 << bit_depth) - 1)
         fits = [phase_fit(frames, plan.idx[s], plan.lsq[s]) for s in range(3)]
         p = np.array(plan.periods_px)
@@ -250,10 +311,12 @@ class HeterodyneCodec(Codec):
             contrast = 2.0 * B
             intensity = (A + B) / full
         flags[contrast < min_contrast_dn] |= FLAG_SHADOW
-        flags[(B < min_modulation_dn) | (B < min_modulation_ratio * A)] |= FLAG_LOW_MODULATION
+        flags[(min_modulation_dn > B) | (min_modulation_ratio * A > B)] |= FLAG_LOW_MODULATION
         if reject_saturated:
             vmax = np.maximum(np.maximum(fits[0].vmax, fits[1].vmax), fits[2].vmax)
             flags[vmax >= full] |= FLAG_SATURATED
         flags[~consistent & (flags == 0)] |= FLAG_ORDER
         phase = np.where(flags == 0, TWO_PI * x / p[0], np.nan).astype(np.float32)
-        return DecodeResult(phase, B.astype(np.float32), np.clip(intensity, 0, None).astype(np.float32), flags)
+        return DecodeResult(
+            phase, B.astype(np.float32), np.clip(intensity, 0, None).astype(np.float32), flags
+        )

@@ -57,8 +57,15 @@ from scanner.motion import PhaseGroup
 from scanner.patterns import Sequence
 from scanner.stereo.rectify import Rectification, rig_key
 
-__all__ = ["CODING_TYPE", "DEFAULT_PERIOD_PX", "DEFAULT_STEPS", "DEFAULT_Z_RANGE_MM", "StereoPhaseCodec",
-           "StereoPhasePlan", "stereo_phase_sequence"]
+__all__ = [
+    "CODING_TYPE",
+    "DEFAULT_PERIOD_PX",
+    "DEFAULT_STEPS",
+    "DEFAULT_Z_RANGE_MM",
+    "StereoPhaseCodec",
+    "StereoPhasePlan",
+    "stereo_phase_sequence",
+]
 
 log = logging.getLogger("scanner.codecs.stereo_phase")
 
@@ -93,22 +100,42 @@ class StereoPhasePlan:
     tolerance_rad: float
 
 
-def stereo_phase_sequence(width: int = 1280, height: int = 800, *, period_px: float = DEFAULT_PERIOD_PX,
-                          steps: int = DEFAULT_STEPS, fringe: str = "sine",
-                          z_range_mm: tuple[float, float] = DEFAULT_Z_RANGE_MM, white_black: bool = False,
-                          phase_origin_px: float = 0.0, tolerance_rad: float = DEFAULT_TOLERANCE_RAD) -> Sequence:
+def stereo_phase_sequence(
+    width: int = 1280,
+    height: int = 800,
+    *,
+    period_px: float = DEFAULT_PERIOD_PX,
+    steps: int = DEFAULT_STEPS,
+    fringe: str = "sine",
+    z_range_mm: tuple[float, float] = DEFAULT_Z_RANGE_MM,
+    white_black: bool = False,
+    phase_origin_px: float = 0.0,
+    tolerance_rad: float = DEFAULT_TOLERANCE_RAD,
+) -> Sequence:
     """A validated ``stereo-phase`` sequence: (white, black,) then ``steps`` phase frames with
     shifts ``2 pi n / steps``; images ``NNN.png`` in projection order."""
     frames: list[dict[str, Any]] = [{"kind": "white"}, {"kind": "black"}] if white_black else []
     frames += [{"kind": "phase", "step": n, "shift_rad": TWO_PI * n / steps} for n in range(steps)]
     for i, f in enumerate(frames):
         f["image"] = f"{i:03d}.png"
-    return Sequence.from_dict({
-        "format": "sl-sequence", "version": 1, "projector": {"width": width, "height": height},
-        "coding": {"type": CODING_TYPE, "axis": "x", "period_px": float(period_px), "steps": steps,
-                   "phase_origin_px": float(phase_origin_px), "fringe": fringe,
-                   "z_range_mm": [float(z) for z in z_range_mm], "tolerance_rad": float(tolerance_rad)},
-        "frames": frames})
+    return Sequence.from_dict(
+        {
+            "format": "sl-sequence",
+            "version": 1,
+            "projector": {"width": width, "height": height},
+            "coding": {
+                "type": CODING_TYPE,
+                "axis": "x",
+                "period_px": float(period_px),
+                "steps": steps,
+                "phase_origin_px": float(phase_origin_px),
+                "fringe": fringe,
+                "z_range_mm": [float(z) for z in z_range_mm],
+                "tolerance_rad": float(tolerance_rad),
+            },
+            "frames": frames,
+        }
+    )
 
 
 def _plan_fail(msg: str) -> CaptureFormatError:
@@ -126,14 +153,22 @@ def _right_rect_coords(calib: StereoCalibration, rect: Rectification) -> tuple[n
     W, H = calib.image_size
     uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     P = np.array([[rect.f, 0, rect.cx2], [0, rect.f, rect.cy], [0, 0, 1]], np.float64)
-    out = cv2.undistortPoints(np.stack([uu, vv], -1).reshape(-1, 1, 2), calib.K2, calib.D2, None, rect.R2, P,
-                              (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-9))
+    out = cv2.undistortPoints(
+        np.stack([uu, vv], -1).reshape(-1, 1, 2),
+        calib.K2,
+        calib.D2,
+        None,
+        rect.R2,
+        P,
+        (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-9),
+    )
     out = out.reshape(H, W, 2)
     return np.ascontiguousarray(out[..., 0]), np.ascontiguousarray(out[..., 1])
 
 
-def _tables_for(calib: StereoCalibration, rect: Rectification, z_range: tuple[float, float], cam: str
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _tables_for(
+    calib: StereoCalibration, rect: Rectification, z_range: tuple[float, float], cam: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(u_rect, v_rect, d_samples, x_proj)`` of camera ``cam``: each pixel's rectified
     position, the disparities sampled over the range (descending depth: ``N_SAMPLES``) and the
     projector coordinate ``x`` (px, ``u + 0.5``) its ray meets at each, ``(N_SAMPLES, H, W)``."""
@@ -160,8 +195,9 @@ def _tables_for(calib: StereoCalibration, rect: Rectification, z_range: tuple[fl
         xr = xl if cam == "left" else xl + d  # rectified-left x of the point
         Xr = np.stack([xr * B / d, (vs - rect.cy) * B / d, np.full_like(us, rect.f * B / d)], -1)
         Xl = Xr.reshape(-1, 3) @ rect.R1  # R1^T X (row vectors): rectified -> left camera frame
-        uv, _ = cv2.projectPoints(Xl.reshape(-1, 1, 3), rvec, np.asarray(prj.T, np.float64).reshape(3, 1),
-                                  prj.K, prj.D)
+        uv, _ = cv2.projectPoints(
+            Xl.reshape(-1, 1, 3), rvec, np.asarray(prj.T, np.float64).reshape(3, 1), prj.K, prj.D
+        )
         xp[j] = (uv.reshape(H, W, 2)[..., 0] + 0.5).astype(np.float32)
     out = (us, vs, ds, xp)
     with _tables_lock:
@@ -180,8 +216,14 @@ def _rectified_cs(d: DecodeResult, map_x: np.ndarray, map_y: np.ndarray) -> np.n
     return cv2.remap(img, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
-def _unwrap_one(src: DecodeResult, other_rect: np.ndarray, tables: tuple[np.ndarray, ...], rect: Rectification,
-                plan: StereoPhasePlan, cam: str) -> DecodeResult:
+def _unwrap_one(
+    src: DecodeResult,
+    other_rect: np.ndarray,
+    tables: tuple[np.ndarray, ...],
+    rect: Rectification,
+    plan: StereoPhasePlan,
+    cam: str,
+) -> DecodeResult:
     us, vs, ds, xp = tables
     phi = src.phase.astype(np.float64)
     ok = np.isfinite(phi)
@@ -268,8 +310,13 @@ class StereoPhaseCodec(Codec):
             row = np.zeros(w, np.uint8)
         else:
             shift = float(f.get("shift_rad", TWO_PI * int(f["step"]) / int(c["steps"])))
-            row = fringe_row(w, float(c["period_px"]), shift, float(c.get("phase_origin_px", 0.0)),
-                             str(c.get("fringe", "sine")))
+            row = fringe_row(
+                w,
+                float(c["period_px"]),
+                shift,
+                float(c.get("phase_origin_px", 0.0)),
+                str(c.get("fringe", "sine")),
+            )
         return np.ascontiguousarray(np.broadcast_to(row, (h, w)))
 
     def plan(self, seq: Sequence) -> StereoPhasePlan:
@@ -281,19 +328,37 @@ class StereoPhaseCodec(Codec):
         white = next((i for i, f in enumerate(seq.frames) if f["kind"] == "white"), -1)
         black = next((i for i, f in enumerate(seq.frames) if f["kind"] == "black"), -1)
         zr = c.get("z_range_mm", list(DEFAULT_Z_RANGE_MM))
-        return StereoPhasePlan(len(seq), float(c["period_px"]), float(c.get("phase_origin_px", 0.0)), idx, lsq,
-                               white, black, (float(zr[0]), float(zr[1])),
-                               float(c.get("tolerance_rad", DEFAULT_TOLERANCE_RAD)))
+        return StereoPhasePlan(
+            len(seq),
+            float(c["period_px"]),
+            float(c.get("phase_origin_px", 0.0)),
+            idx,
+            lsq,
+            white,
+            black,
+            (float(zr[0]), float(zr[1])),
+            float(c.get("tolerance_rad", DEFAULT_TOLERANCE_RAD)),
+        )
 
     def phase_groups(self, seq: Sequence) -> list[PhaseGroup]:
         plan = self.plan(seq)
-        shifts = tuple(float(seq.frames[int(i)].get("shift_rad", TWO_PI * n / len(plan.idx)))
-                       for n, i in enumerate(plan.idx))
+        shifts = tuple(
+            float(seq.frames[int(i)].get("shift_rad", TWO_PI * n / len(plan.idx)))
+            for n, i in enumerate(plan.idx)
+        )
         return [PhaseGroup(tuple(int(i) for i in plan.idx), shifts, plan.period_px, True)]
 
-    def decode(self, frames: np.ndarray, plan: Any, *, bit_depth: int = 10, min_contrast_dn: float = 8.0,
-               min_modulation_dn: float = 4.0, min_modulation_ratio: float = 0.05,
-               reject_saturated: bool = True) -> DecodeResult:
+    def decode(
+        self,
+        frames: np.ndarray,
+        plan: Any,
+        *,
+        bit_depth: int = 10,
+        min_contrast_dn: float = 8.0,
+        min_modulation_dn: float = 4.0,
+        min_modulation_ratio: float = 0.05,
+        reject_saturated: bool = True,
+    ) -> DecodeResult:
         """One camera's **wrapped** phase ``phi`` in [0, 2 pi) (NaN where invalid); the order
         comes from :meth:`stereo_unwrap`."""
         full = float((1 << bit_depth) - 1)
@@ -306,19 +371,29 @@ class StereoPhaseCodec(Codec):
             contrast = 2.0 * fit.B
             intensity = (fit.A + fit.B) / full
         flags[contrast < min_contrast_dn] |= FLAG_SHADOW
-        flags[(fit.B < min_modulation_dn) | (fit.B < min_modulation_ratio * fit.A)] |= FLAG_LOW_MODULATION
+        flags[(min_modulation_dn > fit.B) | (min_modulation_ratio * fit.A > fit.B)] |= FLAG_LOW_MODULATION
         if reject_saturated:
             flags[fit.vmax >= full] |= FLAG_SATURATED
         phase = np.where(flags == 0, fit.phi, np.nan).astype(np.float32)
-        return DecodeResult(phase, fit.B.astype(np.float32), np.clip(intensity, 0, None).astype(np.float32), flags)
+        return DecodeResult(
+            phase, fit.B.astype(np.float32), np.clip(intensity, 0, None).astype(np.float32), flags
+        )
 
-    def stereo_unwrap(self, left: DecodeResult, right: DecodeResult, rect: Rectification,
-                      calibration: StereoCalibration, plan: Any) -> tuple[DecodeResult, DecodeResult]:
+    def stereo_unwrap(
+        self,
+        left: DecodeResult,
+        right: DecodeResult,
+        rect: Rectification,
+        calibration: StereoCalibration,
+        plan: Any,
+    ) -> tuple[DecodeResult, DecodeResult]:
         """Unwrap both cameras' wrapped phases by the stereo geometry (module docstring);
         :class:`CalibrationError` without a projector block."""
         if calibration.projector is None:
-            raise CalibrationError("the stereo-phase coding needs a calibration with a projector block "
-                                   "(its fringe order is found through the projector model)")
+            raise CalibrationError(
+                "the stereo-phase coding needs a calibration with a projector block "
+                "(its fringe order is found through the projector model)"
+            )
         left_rect = _rectified_cs(left, rect.left_map_x, rect.left_map_y)
         right_rect = _rectified_cs(right, rect.right_map_x, rect.right_map_y)
         tl = _tables_for(calibration, rect, plan.z_range_mm, "left")
