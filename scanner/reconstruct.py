@@ -308,6 +308,9 @@ class Reconstructor:
 
         dl = self.decode(left)
         dr = self.decode(right)
+        both = self.codec.stereo_unwrap(dl, dr, self.rect, self.calibration, self.plan)
+        if both is not None:  # the codec resolves the order from both views (scanner.codecs.base)
+            dl, dr = both
         #: columns of each left row that can hold a point (the filter keeps the NaN pattern)
         spans, _n = _fused.row_spans(dl.phase)
         lap("decode")

@@ -31,9 +31,13 @@ if TYPE_CHECKING:  # pragma: no cover - typing only (scanner.patterns imports th
     from scanner.motion import PhaseGroup
     from scanner.patterns import Sequence
 
-__all__ = ["Codec", "DecodePlanLike", "Fail", "check_frame_list"]
+__all__ = ["FLAG_ORDER", "Codec", "DecodePlanLike", "Fail", "check_frame_list"]
 
 log = logging.getLogger("scanner.codecs")
+
+#: decode flag (beside scanner.decode.FLAG_*) of a pixel whose fringe order is not trusted:
+#: the heterodyne orders disagree, or the stereo geometry leaves no or several candidates
+FLAG_ORDER = 8
 
 #: builds the error for a defect, prefixed with the document's source (file name or "sequence")
 Fail = Callable[[str], CaptureFormatError]
@@ -100,6 +104,15 @@ class Codec(abc.ABC):
                reject_saturated: bool = True) -> DecodeResult:
         """Decode one camera's frames (uint16 (F, H, W) raw DN) under ``plan``; thresholds in DN
         of the ``bit_depth``-bit raw values (ratio: modulation / mean level)."""
+
+    def stereo_unwrap(self, left: DecodeResult, right: DecodeResult, rect: Any, calibration: Any,
+                      plan: Any) -> tuple[DecodeResult, DecodeResult] | None:
+        """Optional two-camera step, run by :class:`scanner.reconstruct.Reconstructor` right after
+        both cameras' :meth:`decode`: a codec whose fringe order needs both views (e.g.
+        ``stereo-phase``) returns the two decodes with unwrapped phase, given the rectification
+        (:class:`scanner.stereo.Rectification`), the :class:`scanner.calib.StereoCalibration`
+        and its plan.  The default, ``None``, means :meth:`decode` already unwrapped each camera."""
+        return None
 
     def phase_groups(self, seq: Sequence) -> list[PhaseGroup]:
         """The sequence's phase-shifted frame groups (frame indices, shifts, period), for the
