@@ -22,6 +22,14 @@ projector columns C0..C1-1, optionally only rows R0..R1-1, never light), plus th
 ``exposure`` (us), ``current`` (mA), ``attempts``, ``retry``, ``calibration`` (file),
 ``timeout`` (s).
 
+Head pose (``scene=head`` only; :mod:`hil_sim.session`): ``yaw`` and ``pitch`` (deg, about the
+head's own vertical / left-right axis through the neck), ``shift=X,Y,Z`` (mm), ``backdrop``
+(mm, the static wall behind the head; default 650 when a pose is given, 0 = none), and
+``yaws=Y0,Y1,...`` (deg): the head turns to the next yaw of the list at every capture, cycling
+(``pitch``/``shift`` apply to every pose; ``sway=MM`` adds the seeded per-pose sway and
+``pitch_jitter=DEG`` the seeded per-pose pitch of ``scanner sim session --sway/--pitch``, the
+same draws for the same ``seed``).  The backdrop stays put.
+
 Exposure: a rendered scene's brightness follows the exposure the camera integrates (its
 shutter time, capped by the projector's on-time) relative to :data:`REFERENCE_EXPOSURE_US`,
 at which the renderer's radiometry is calibrated (``OpticsParams.white_level``: skin at
@@ -348,6 +356,11 @@ class SimUnit:
         self._replug_timer: threading.Timer | None = None
         self.unplugs = 0
         self.unplugged_at: float | None = None
+        #: head poses of a ``yaws=`` URL (scene params each), the next one's index, and the
+        #: frame source of the pose built last (pose index -> source)
+        self.pose_cycle: list[dict[str, Any]] = []
+        self.pose_index = 0
+        self.pose_sources: dict[int, FrameSource] = {}
 
     def _new_firmware(self) -> ProjectorFirmware:
         return ProjectorFirmware(
@@ -431,6 +444,24 @@ class SimScanner(UsbScanner, SceneControl, SceneRestore, InterlockTest, GuidedOp
         self.sim = unit
         super().__init__(url, unit.locate, backend_name="sim", **kw)
 
+    def _capture_full(self, timeout_s: float) -> Any:
+        # ``yaws=``: the head turns to the next pose of the cycle before each capture (only
+        # while the URL's head is in view: a factory-stage scene or a self-test is left alone)
+        u = self.sim
+        if len(u.pose_cycle) > 1 and u.source in u.pose_sources.values():
+            k = u.pose_index % len(u.pose_cycle)
+            name, d, _ = u.scene or ("head", 350.0, {})
+            if k not in u.pose_sources:
+                u.pose_sources.clear()  # one posed renderer held at a time (~350 MB each), not cached
+                u.pose_sources[k] = _renderer_factory(scene=name, distance_mm=d, seed=u.seed, noise=u.noise,
+                                                      rig=u.rig, optics=u.defects.optics or None,
+                                                      **u.pose_cycle[k])
+            u.set_source(u.pose_sources[k])
+            u.scene = (name, d, dict(u.pose_cycle[k]))
+            u.pose_index += 1
+            self.log.info("head pose %d of %d: %s", k, len(u.pose_cycle), u.pose_cycle[k])
+        return super()._capture_full(timeout_s)
+
     def set_scene(self, scene: str, distance_mm: float | None = None, **params: Any) -> None:
         """Put another scene in front of the running unit (the factory stage moving artefacts).
 
@@ -508,7 +539,62 @@ SIM_KEYS = {
     "toe_in",
     "defocus",
     "dead_stripe",
+    "yaw",
+    "pitch",
+    "shift",
+    "yaws",
+    "sway",
+    "pitch_jitter",
+    "backdrop",
 }
+POSE_URL_KEYS = ("yaw", "pitch", "shift", "yaws", "sway", "pitch_jitter", "backdrop")
+
+
+def pose_cycle_from_url(parsed: Any, scene: str, seed: int) -> list[dict[str, Any]]:
+    """The head poses a ``sim://`` URL asks for (module docstring): ``[]`` when none, one dict of
+    scene parameters (``yaw``, ``pitch``, ``shift`` tuple mm, ``backdrop`` mm) per pose
+    otherwise; ParameterError naming the parameter."""
+    from hil_sim.session import parse_shift, session_poses
+
+    given = [k for k in POSE_URL_KEYS if k in parsed.params]
+    if not given:
+        return []
+    if scene != "head":
+        raise ParameterError(f"URL parameter {given[0]} needs scene=head (the head is what turns), "
+                             f"not scene={scene}")
+    yaw = parsed.get_float("yaw", 0.0, -90.0, 90.0, " deg")
+    pitch = parsed.get_float("pitch", 0.0, -30.0, 30.0, " deg")
+    sway = parsed.get_float("sway", 0.0, 0.0, 50.0, " mm")
+    jitter = parsed.get_float("pitch_jitter", 0.0, 0.0, 30.0, " deg")
+    backdrop = parsed.get_float("backdrop", 650.0, 0.0, 3000.0, " mm")
+    try:
+        shift = parse_shift(parsed.params.get("shift"))
+    except ParameterError as exc:
+        raise ParameterError(f"URL parameter {exc}") from exc
+    if "yaws" in parsed.params:
+        if "yaw" in parsed.params:
+            raise ParameterError("URL parameters yaw and yaws exclude each other (yaws is the cycle)")
+        text = parsed.params["yaws"]
+        try:
+            yaws = [float(x) for x in text.split(",") if x.strip()]
+        except ValueError as exc:
+            raise ParameterError(f"URL parameter yaws={text!r} must be comma-separated degrees") from exc
+        if not yaws or len(yaws) > 360 or not all(math.isfinite(y) and abs(y) <= 90 for y in yaws):
+            raise ParameterError(f"URL parameter yaws={text!r} must be 1..360 yaws within [-90, 90] deg")
+    else:
+        if sway or jitter:
+            raise ParameterError("URL parameters sway and pitch_jitter need yaws= (per-pose draws)")
+        yaws = [yaw]
+    poses = session_poses(yaws, sway, jitter, seed)
+    out = []
+    for p in poses:
+        pp = float(p["pitch"]) + pitch
+        if abs(pp) > 30:
+            raise ParameterError(f"URL parameters pitch + pitch_jitter reach {pp:g} deg, outside [-30, 30]")
+        sh = np.asarray(p["shift"]) + shift
+        out.append({"yaw": float(p["yaw"]), "pitch": pp, "shift": tuple(float(x) for x in sh),
+                    "backdrop": backdrop})
+    return out
 
 
 def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
@@ -539,7 +625,12 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
     given = kwargs.pop("frame_source", None)
     if given is not None and defects.optics:
         raise ParameterError("URL parameter defocus needs the simulator's renderer, not a given frame_source")
-    src = given or frame_source(scene, distance, seed, noise, rig, optics=defects.optics)
+    poses = pose_cycle_from_url(parsed, scene, seed)
+    if given is not None and poses:
+        raise ParameterError("URL head-pose parameters need the simulator's renderer, "
+                             "not a given frame_source")
+    src = given or frame_source(scene, distance, seed, noise, rig, optics=defects.optics,
+                                **(poses[0] if poses else {}))
     calib = kwargs.pop("calibration", None) or calibration_from_url(parsed)
     unit = SimUnit(
         source=src,
@@ -552,7 +643,10 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
         noise=noise,
         defects=defects,
     )
-    unit.scene = (scene, distance, {})
+    unit.scene = (scene, distance, dict(poses[0]) if poses else {})
+    if len(poses) > 1:
+        unit.pose_cycle = poses
+        unit.pose_sources = {0: src}
     try:
         return SimScanner(url, unit, settings=settings, calibration=calib, timeout_s=timeout_s, **kwargs)
     except BaseException:
