@@ -1,0 +1,380 @@
+"""Live fusion: register each cloud of a running daemon's stream as it arrives (docs/fusion.md).
+
+:class:`LiveFusion` takes views one at a time (:meth:`LiveFusion.add`) and keeps, in the FIRST
+view's left camera optical frame (mm):
+
+* the subject of each view - :func:`scanner.fusion.views.segment_views` of the new view against
+  the last two views received (the static room is what did not move between them; the first
+  view alone: the far-plane rule) - and its normals (:func:`scanner.fusion.mesh.view_normals`);
+* a pose per view: the new view is registered without a prior
+  (:func:`scanner.fusion.register.register_views` on the pair) onto the most recent registered
+  view; placed by that pair, it is then registered onto up to ``loop_pairs`` more registered
+  views whose viewing direction (camera axis in the first frame) is within ``loop_angle_deg``
+  of its own (loop closures).  A loop closure that disagrees with the chain by more than
+  ``consistency_mm`` RMS is rejected; all accepted pairs form one pose graph (open3d
+  Levenberg-Marquardt, view 0 fixed) re-solved after every view, so the solution is not a
+  drifting chain;
+* a view that does not register onto any earlier one is reported and left out (it may be
+  retried by nothing: the person is asked to turn back); a gap in scan ids (a cloud lost by a
+  slow consumer) is reported by :func:`fuse_stream`;
+* coverage: the directions the seen surface faces, as yaw sectors about the first view's
+  vertical (camera -y) axis; a sector counts once ``sector_area_mm2`` of surface (2 mm grid)
+  faces it.  Yaw 0 faces the first camera, > 0 the first frame's +x side.
+
+:meth:`LiveFusion.finish` fuses the registered views (weighted voxel average,
+:func:`scanner.fusion.mesh.fuse_points`) and meshes them (:func:`scanner.fusion.mesh.mesh_from_sdf`,
+or screened Poisson with ``keep_closed``), as ``scanner fuse`` does offline.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from scanner.errors import ScannerError
+from scanner.fusion.mesh import fuse_points, mesh_from_points, mesh_from_sdf, view_normals
+from scanner.fusion.register import PairResult, register_views
+from scanner.fusion.views import View, segment_views, view_from_cloud
+from scanner.pointcloud import PointCloud
+
+__all__ = ["LiveFusion", "LiveParams", "LiveReport", "cloud_for_fusion", "fuse_stream", "yaw_sectors"]
+
+log = logging.getLogger("scanner.fusion.live")
+
+
+@dataclass(frozen=True)
+class LiveParams:
+    """Live-fusion parameters (mm, deg) beyond :class:`scanner.fusion.FuseParams`."""
+
+    loop_pairs: int = 2
+    loop_angle_deg: float = 70.0
+    consistency_mm: float = 2.5
+    sector_deg: float = 30.0
+    sector_area_mm2: float = 400.0
+    segment_against: int = 2
+
+
+@dataclass
+class LiveReport:
+    """What one added view did: ``registered``, ``note``, coverage so far, work time (ms)."""
+
+    index: int
+    name: str
+    registered: bool
+    note: str
+    views_registered: int
+    coverage: float
+    missing: list[str]
+    work_ms: float
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    pairs: list[dict[str, Any]] = field(default_factory=list)
+
+    def line(self) -> str:
+        state = "registered" if self.registered else "NOT registered"
+        miss = ", ".join(self.missing) if self.missing else "none"
+        return (f"view {self.index} ({self.name}): {state}" + (f" ({self.note})" if self.note else "")
+                + f"; {self.views_registered} registered, coverage {100 * self.coverage:.0f} %, "
+                f"missing yaw sectors: {miss}; {self.work_ms:.0f} ms")
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"index": self.index, "input": self.name, "registered": self.registered, "note": self.note,
+                "views_registered": self.views_registered, "coverage": round(self.coverage, 4),
+                "missing_yaw_sectors": self.missing, "work_ms": round(self.work_ms, 1),
+                "timings_ms": {k: round(v, 1) for k, v in self.timings_ms.items()}, "pairs": self.pairs}
+
+
+def cloud_for_fusion(cloud: PointCloud) -> PointCloud:
+    """A stream cloud (``pixel`` (M, 2) field) with the ``pixel_0``/``pixel_1`` fields of a PLY."""
+    f = dict(cloud.fields)
+    pix = f.pop("pixel", None)
+    if pix is not None and pix.ndim == 2 and pix.shape[1] == 2:
+        f["pixel_0"], f["pixel_1"] = pix[:, 0], pix[:, 1]
+    return PointCloud(cloud.points, f, dict(cloud.metadata))
+
+
+def yaw_sectors(normals: np.ndarray, sector_deg: float) -> np.ndarray:
+    """Sector index (N,) of unit normals (first frame): yaw about the camera -y axis, 0 facing
+    the camera (normal -z), sectors of ``sector_deg`` starting at -180 deg."""
+    az = np.degrees(np.arctan2(normals[:, 0], -normals[:, 2]))
+    n = round(360.0 / sector_deg)
+    return np.minimum(((az + 180.0) / sector_deg).astype(np.int64), n - 1)
+
+
+class LiveFusion:
+    """Incremental registration and coverage of views arriving one by one (module docstring)."""
+
+    def __init__(self, params: Any = None, live: LiveParams | None = None) -> None:
+        from scanner.fusion import FuseParams
+
+        self.p = params or FuseParams()
+        self.lp = live or LiveParams()
+        self.views: list[View] = []
+        self.subjects: list[np.ndarray] = []
+        self.normals: list[np.ndarray] = []
+        self.poses: list[np.ndarray | None] = []
+        self.pairs: list[PairResult] = []
+        self.reports: list[LiveReport] = []
+        self._cells = np.zeros(0, np.int64)  # (yaw sector, 2 mm cell) keys of the seen surface
+
+    # -- progress -----------------------------------------------------------------------------
+    @property
+    def registered(self) -> int:
+        return sum(T is not None for T in self.poses)
+
+    def coverage(self) -> tuple[float, list[str]]:
+        """(share of yaw sectors seen, the missing sectors as "A..B deg")."""
+        s = self.lp.sector_deg
+        nsec = round(360.0 / s)
+        per = np.bincount(self._cells >> 48, minlength=nsec)
+        have = [int(c) * 4.0 >= self.lp.sector_area_mm2 for c in per]  # 2 mm cells: 4 mm2 each
+        missing = [f"{-180 + k * s:g}..{-180 + (k + 1) * s:g}" for k, h in enumerate(have) if not h]
+        return sum(have) / len(have), missing
+
+    def _add_coverage(self, k: int) -> None:
+        T = self.poses[k]
+        assert T is not None
+        step = max(1, len(self.subjects[k]) // 40000)  # a 2 mm grid needs no more points
+        pts = self.subjects[k][::step] @ T[:3, :3].T + T[:3, 3]
+        nrm = self.normals[k][::step] @ T[:3, :3].T
+        sec = yaw_sectors(nrm, self.lp.sector_deg)
+        q = np.floor(pts / 2.0).astype(np.int64) & 0xFFFF  # 131 m wrap: unique within a head
+        key = (((sec << 16) | q[:, 0]) << 16 | q[:, 1]) << 16 | q[:, 2]
+        self._cells = np.union1d(self._cells, key)
+
+    # -- adding views -------------------------------------------------------------------------
+    def add_cloud(self, name: str, cloud: PointCloud) -> LiveReport:
+        """Add one cloud (its own left camera frame, mm); a bad cloud is reported, not raised."""
+        try:
+            view = view_from_cloud(name, cloud_for_fusion(cloud))
+        except ScannerError as exc:
+            return self._skip(name, f"unusable cloud: {exc}")
+        return self.add(view)
+
+    def _skip(self, name: str, note: str) -> LiveReport:
+        cov, miss = self.coverage()
+        r = LiveReport(len(self.reports), name, False, note, self.registered, cov, miss, 0.0)
+        self.reports.append(r)
+        log.warning("%s skipped: %s", name, note)
+        return r
+
+    def add(self, view: View) -> LiveReport:
+        """Segment, register and account for one view (module docstring)."""
+        t0 = time.perf_counter()
+        refs = [View(v.name, v.points, v.confidence, v.pixels) for v in self.views[-self.lp.segment_against:]]
+        try:
+            segment_views([view, *refs], self.p.cluster_voxel_mm, self.p.static_tol_mm)
+        except ScannerError as exc:
+            return self._skip(view.name, f"no subject found: {exc}")
+        t1 = time.perf_counter()
+        assert view.subject is not None
+        pix = None if view.pixels is None else view.pixels[view.subject]
+        n, ok = view_normals(view.points[view.subject], pix)
+        view.subject[np.flatnonzero(view.subject)[~ok]] = False
+        k = len(self.views)
+        self.views.append(view)
+        self.subjects.append(view.points[view.subject])
+        self.normals.append(n[ok])
+        self.poses.append(None)
+        t2 = time.perf_counter()
+        note = ""
+        pair_rep: list[dict[str, Any]] = []
+        if k == 0 or self.registered == 0:
+            if len(self.subjects[k]) < 1000:
+                note = f"subject of only {len(self.subjects[k])} points"
+            else:
+                self.poses[k] = np.eye(4) if k == 0 else None
+                if k != 0:
+                    note = "the first view was not usable; this one cannot define the frame"
+        else:
+            note, pair_rep = self._register(k)
+        t3 = time.perf_counter()
+        if self.poses[k] is not None:
+            self._add_coverage(k)
+        t4 = time.perf_counter()
+        cov, miss = self.coverage()
+        r = LiveReport(k, view.name, self.poses[k] is not None, note, self.registered, cov, miss,
+                       (t4 - t0) * 1e3, {"segment": (t1 - t0) * 1e3, "normals": (t2 - t1) * 1e3,
+                                         "register": (t3 - t2) * 1e3, "coverage": (t4 - t3) * 1e3},
+                       pair_rep)
+        self.reports.append(r)
+        if not r.registered:
+            log.warning("%s left out: %s", view.name, note)
+        return r
+
+    def _pair(self, i: int, j: int) -> PairResult:
+        """Register view j onto view i (no prior); the result's ``i``/``j`` are the view indices."""
+        _poses, prs, _t = register_views([self.subjects[i], self.subjects[j]],
+                                         [self.normals[i], self.normals[j]], self.p.register)
+        q = prs[0]
+        q.i, q.j = i, j
+        return q
+
+    def _register(self, k: int) -> tuple[str, list[dict[str, Any]]]:
+        placed = [i for i in range(k) if self.poses[i] is not None]
+        tried: list[PairResult] = []
+        anchor = None
+        for i in reversed(placed):  # the most recent registered view first, then older ones
+            q = self._pair(i, k)
+            tried.append(q)
+            if q.accepted:
+                anchor = q
+                break
+            if len(tried) > self.lp.loop_pairs:
+                break
+        if anchor is None:
+            self.pairs.extend(tried)
+            notes = "; ".join(f"onto {self.views[q.i].name}: {q.note or 'not accepted'}" for q in tried)
+            return f"does not register ({notes})", [self._pair_dict(q) for q in tried]
+        T_chain = self.poses[anchor.i] @ anchor.T
+        axis = T_chain[:3, 2]
+        cands = []
+        for i in placed:
+            if i == anchor.i or any(q.i == i for q in tried):
+                continue
+            Ti = self.poses[i]
+            ang = math.degrees(math.acos(float(np.clip(Ti[:3, 2] @ axis, -1, 1))))
+            if ang <= self.lp.loop_angle_deg:
+                cands.append((ang, i))
+        good = [anchor]
+        sub = self.subjects[k][:: max(1, len(self.subjects[k]) // 5000)]
+        for _ang, i in sorted(cands)[: self.lp.loop_pairs]:
+            q = self._pair(i, k)
+            tried.append(q)
+            if not q.accepted:
+                continue
+            pred = np.linalg.inv(self.poses[i]) @ T_chain
+            d = _rms_between(sub, pred, q.T)
+            if d > self.lp.consistency_mm:
+                q.accepted = False
+                q.note = f"inconsistent with the chain ({d:.1f} mm RMS from it)"
+                continue
+            good.append(q)
+        self.pairs.extend(q for q in tried)
+        self._solve()
+        return "", [self._pair_dict(q) for q in tried]
+
+    def _pair_dict(self, q: PairResult) -> dict[str, Any]:
+        return {"views": [self.views[q.i].name, self.views[q.j].name], "fitness": round(q.fitness, 4),
+                "residual_mm": None if not math.isfinite(q.rmse_mm) else round(q.rmse_mm, 4),
+                "accepted": q.accepted, "note": q.note}
+
+    def _solve(self) -> None:
+        """Pose graph over every accepted pair so far (view 0 fixed)."""
+        import open3d as o3d
+
+        reg = o3d.pipelines.registration
+        good = [q for q in self.pairs if q.accepted]
+        # initial poses along the pairs in the order they were accepted (each places a new view)
+        init: list[np.ndarray | None] = [None] * len(self.views)
+        init[0] = np.eye(4)
+        for q in good:
+            if init[q.i] is not None and init[q.j] is None:
+                init[q.j] = init[q.i] @ q.T
+        nodes = [k for k in range(len(init)) if init[k] is not None]
+        slot = {k: s for s, k in enumerate(nodes)}
+        pg = reg.PoseGraph()
+        for k in nodes:
+            pg.nodes.append(reg.PoseGraphNode(init[k]))
+        for q in good:
+            if q.i in slot and q.j in slot:
+                pg.edges.append(reg.PoseGraphEdge(slot[q.j], slot[q.i], q.T, q.information, uncertain=False))
+        if len(pg.edges) >= 2:
+            opt = reg.GlobalOptimizationOption(max_correspondence_distance=self.p.register.fine_dist_mm,
+                                               edge_prune_threshold=0.25, reference_node=0)
+            with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+                reg.global_optimization(pg, reg.GlobalOptimizationLevenbergMarquardt(),
+                                        reg.GlobalOptimizationConvergenceCriteria(), opt)
+        ref = np.linalg.inv(np.asarray(pg.nodes[0].pose))
+        for k in nodes:
+            self.poses[k] = ref @ np.asarray(pg.nodes[slot[k]].pose)
+
+    # -- the mesh -----------------------------------------------------------------------------
+    def finish(self) -> Any:
+        """Fuse and mesh the registered views; a :class:`scanner.fusion.FusionResult`."""
+        from scanner.fusion import FusionError, FusionResult
+
+        if self.registered == 0:
+            raise FusionError("no view was registered: nothing to fuse")
+        t0 = time.perf_counter()
+        used = [(self.subjects[k], self.normals[k], v.confidence[v.subject], self.poses[k])
+                for k, v in enumerate(self.views) if self.poses[k] is not None]
+        fp, fn, fw, seen = fuse_points(used, self.p.fuse_voxel_mm)
+        t1 = time.perf_counter()
+        if self.p.keep_closed:
+            mesh, facts = mesh_from_points(fp, fn, self.p.poisson_cell_mm, self.p.trim_mm, True)
+        else:
+            mesh, facts = mesh_from_sdf(fp, fn, fw, self.p.mesh_voxel_mm, self.p.mesh_radius_mm)
+        t2 = time.perf_counter()
+        if len(mesh.triangles) == 0:
+            raise FusionError("the fused surface is empty")
+        facts["area_mm2"] = round(float(mesh.get_surface_area()), 1)
+        facts["fused_points"] = len(fp)
+        facts["fused_points_seen_twice"] = int((seen >= 2).sum())
+        cov, miss = self.coverage()
+        facts["yaw_coverage"] = round(cov, 4)
+        facts["missing_yaw_sectors"] = miss
+        views = []
+        for k, v in enumerate(self.views):
+            acc = [q for q in self.pairs if q.accepted and k in (q.i, q.j)]
+            rep = next((r for r in self.reports if r.index == k), None)
+            views.append({
+                "input": v.name, "registered": self.poses[k] is not None,
+                "fitness": round(max((q.fitness for q in acc), default=0.0), 4),
+                "residual_mm": round(min(q.rmse_mm for q in acc), 4) if acc else None,
+                "pose": None if self.poses[k] is None else np.round(self.poses[k], 6).tolist(),
+                "segmentation": v.info.get("segmentation"), "note": rep.note if rep else ""})
+        pairs = [self._pair_dict(q) for q in self.pairs]
+        work = [r.work_ms for r in self.reports if r.work_ms > 0]
+        timings = {"views_work_total": float(sum(work)), "fuse": (t1 - t0) * 1e3, "mesh": (t2 - t1) * 1e3}
+        return FusionResult(mesh, views, pairs, fp, timings, facts)
+
+
+def _rms_between(points: np.ndarray, A: np.ndarray, B: np.ndarray) -> float:
+    d = points @ (A[:3, :3] - B[:3, :3]).T + (A[:3, 3] - B[:3, 3])
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+_REPORTED_EVENTS = ("scan_failed", "fault", "recovered", "lease_expired", "end_of_stream")
+
+
+def fuse_stream(messages: Iterable[Any], fusion: LiveFusion, *, views: int | None = None,
+                until_coverage: float | None = None,
+                progress: Callable[[str, dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Feed the clouds of a stream subscription (:class:`scanner.stream.CloudMessage`; event
+    dicts are reported) into ``fusion`` until ``views`` have registered or the yaw coverage
+    reaches ``until_coverage`` (or the stream ends).  ``progress(text, record)`` is called for
+    every view, lost cloud and daemon event.  Returns ``{"lost_scans": [...], "events": [...]}``."""
+    from scanner.stream import CloudMessage
+
+    lost: list[int] = []
+    events: list[dict[str, Any]] = []
+    last: tuple[Any, int] | None = None
+    say = progress or (lambda text, rec: None)
+    for m in messages:
+        if not isinstance(m, CloudMessage):
+            if isinstance(m, dict) and m.get("type") in _REPORTED_EVENTS:
+                events.append(m)
+                say(f"daemon event {m.get('type')}: {m.get('message', '')}".rstrip(": "), {"event": m})
+                if m.get("type") == "end_of_stream":
+                    break
+            continue
+        sid, sess = m.scan_id, m.header.get("session")
+        if last is not None and last[0] == sess and sid > last[1] + 1:
+            gap = list(range(last[1] + 1, sid))
+            lost.extend(gap)
+            say(f"lost scan(s) {gap[0]}" + (f"..{gap[-1]}" if len(gap) > 1 else "")
+                + " (not received: a slow consumer or a failed scan); skipped", {"lost_scans": gap})
+        last = (sess, sid)
+        r = fusion.add_cloud(f"scan {sid}", m.cloud)
+        say(r.line(), r.as_dict())
+        if views is not None and fusion.registered >= views:
+            break
+        if until_coverage is not None and r.coverage >= until_coverage:
+            break
+    return {"lost_scans": lost, "events": events}
