@@ -635,7 +635,7 @@ def make_head(distance_mm: float, seed: int = 1, resolution: int = 1024, **param
     built are kept (their mesh and ray-casting structure are the costly part).  A pose
     (``yaw``, ``pitch``, ``shift``, ``backdrop``: :mod:`hil_sim.session`) turns the head about
     its neck in front of a static backdrop."""
-    if any(k in params for k in ("yaw", "pitch", "shift", "backdrop")):
+    if any(k in params for k in ("yaw", "pitch", "shift", "backdrop", "filler")):
         from hil_sim.session import posed_head
 
         return posed_head(distance_mm, seed, resolution, **params)

@@ -39,6 +39,7 @@ from scanner.errors import ParameterError
 __all__ = [
     "LANDMARK_NAMES",
     "POSE_KEYS",
+    "filler_bump",
     "landmarks",
     "parse_shift",
     "pose_motion",
@@ -50,7 +51,7 @@ __all__ = [
 log = logging.getLogger("hil_sim.session")
 
 #: scene parameters that select a pose (consumed by make_head)
-POSE_KEYS = ("yaw", "pitch", "shift", "backdrop")
+POSE_KEYS = ("yaw", "pitch", "shift", "backdrop", "filler")
 NECK_BELOW = 0.8  # pivot below the head centre, as a fraction of the lower half-axis
 DEFAULT_BACKDROP_MM = 650.0
 
@@ -108,10 +109,67 @@ def _backdrop(distance_mm: float) -> Rect:
     return Rect(np.array([0.0, 0.0, float(distance_mm)]), axes, (2400.0, 1800.0), 0.7)
 
 
+#: the filler bump: centre in face angles (u, v) of head_radius (the left cheek, below the
+#: zygion, beside the nose) and its support radius on the surface (mm)
+FILLER_UV = (0.42, 0.14)
+FILLER_RADIUS_MM = 15.0
+
+
+def _closed_volume(v: np.ndarray, t: np.ndarray) -> float:
+    """Signed volume (mm^3) enclosed by a closed, consistently oriented triangle mesh."""
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def filler_bump(vertices: np.ndarray, triangles: np.ndarray, normals: np.ndarray, centre: np.ndarray,
+                volume_mm3: float, radius_mm: float = FILLER_RADIUS_MM) -> tuple[np.ndarray, dict[str, Any]]:
+    """The vertices displaced along their normals by the smooth bump
+    ``h(d) = A (1 - d^2 / R^2)^3`` (d: distance to ``centre``, R = ``radius_mm``; C2 at its rim,
+    zero beyond), with the height A chosen so that the closed mesh's enclosed volume grows by
+    exactly ``volume_mm3`` (divergence theorem, to 1e-6 relative).  Returns the new vertices and
+    the facts (``height_mm``, ``volume_mm3`` as built)."""
+    d = np.linalg.norm(vertices - centre, axis=1)
+    shape = np.where(d < radius_mm, (1.0 - (d / radius_mm) ** 2) ** 3, 0.0)
+    v0 = _closed_volume(vertices, triangles)
+
+    def grown(A: float) -> float:
+        return _closed_volume(vertices + (A * shape)[:, None] * normals, triangles) - v0
+
+    A = volume_mm3 / (math.pi * radius_mm**2 / 4.0)  # the flat-surface answer
+    for _ in range(6):  # secant on the (nearly linear) volume of A
+        g = grown(A)
+        if abs(g - volume_mm3) <= 1e-6 * volume_mm3:
+            break
+        A2 = A * 1.001
+        slope = (grown(A2) - g) / (A2 - A)
+        A -= (g - volume_mm3) / slope
+    out = vertices + (A * shape)[:, None] * normals
+    return out, {"height_mm": float(A), "volume_mm3": float(_closed_volume(out, triangles) - v0),
+                 "radius_mm": float(radius_mm)}
+
+
+def _filler_centre(distance_mm: float, seed: int, **params: Any) -> np.ndarray:
+    hp, Rh, centre = _rest(distance_mm, seed, **params)
+    u, v = FILLER_UV
+    d = np.array([[np.cos(v) * np.sin(u), np.sin(v), -np.cos(v) * np.cos(u)]])
+    r, _ = head_radius(hp, d)
+    return (d[0] * r[0]) @ Rh.T + centre
+
+
 def posed_head(distance_mm: float, seed: int = 1, resolution: int = 1024, yaw: Any = 0.0,
-               pitch: Any = 0.0, shift: Any = None, backdrop: Any = None, **params: Any) -> Scene:
-    """The head of :func:`hil_sim.scenes.make_head` at a pose, in front of a static backdrop."""
+               pitch: Any = 0.0, shift: Any = None, backdrop: Any = None, filler: Any = 0.0,
+               **params: Any) -> Scene:
+    """The head of :func:`hil_sim.scenes.make_head` at a pose, in front of a static backdrop;
+    ``filler`` (ml, 0..5): a smooth bump of exactly that volume on the left cheek
+    (:func:`filler_bump`), moving with the head."""
     from hil_sim.scenes import make_head
+
+    try:
+        filler_ml = float(filler)
+    except (TypeError, ValueError) as exc:
+        raise ParameterError(f"filler={filler!r} must be a volume in ml") from exc
+    if not (math.isfinite(filler_ml) and 0.0 <= filler_ml <= 5.0):
+        raise ParameterError(f"filler={filler_ml} ml is out of range [0, 5]")
 
     bd = DEFAULT_BACKDROP_MM if backdrop is None else float(backdrop)
     if bd != 0 and not (distance_mm + 150 <= bd <= 3000):
@@ -120,18 +178,27 @@ def posed_head(distance_mm: float, seed: int = 1, resolution: int = 1024, yaw: A
     base = make_head(distance_mm, seed, resolution, **params)
     T = pose_motion(distance_mm, seed, float(yaw), float(pitch), shift, **params)
     mesh0: MeshPrimitive = base.primitives[0]  # type: ignore[assignment]
-    verts = mesh0.vertices @ T[:3, :3].T + T[:3, 3]
+    rest = mesh0.vertices
+    bump: dict[str, Any] = {}
+    if filler_ml > 0:
+        c = _filler_centre(distance_mm, seed, **params)
+        rest, bump = filler_bump(rest, mesh0.triangles, mesh0.vertex_normals, c, 1000.0 * filler_ml)
+        bump["centre_mm"] = (c @ T[:3, :3].T + T[:3, 3]).tolist()
+        bump["ml"] = filler_ml
+    verts = rest @ T[:3, :3].T + T[:3, 3]
     mesh = MeshPrimitive(verts, mesh0.triangles, mesh0.vertex_albedo, skin=True)
     prims: list[Any] = [mesh]
     geometry = dict(base.geometry)
     geometry.update({"type": "head_pose", "pose_motion": T.tolist(), "mesh": mesh.geometry()})
+    if bump:
+        geometry["filler"] = bump
     if bd:
         wall = _backdrop(bd)
         prims.append(wall)
         geometry["backdrop"] = wall.geometry()
     sh = parse_shift(shift).tolist()
     return Scene("head", prims, {**base.params, "yaw": float(yaw), "pitch": float(pitch), "shift": sh,
-                                 "backdrop": bd}, geometry)
+                                 "backdrop": bd, "filler": filler_ml}, geometry)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -200,7 +267,7 @@ def session_poses(yaws: list[float], sway_mm: float = 0.0, pitch_deg: float = 0.
 def write_session(out: str | Path, yaws: list[float], distance_mm: float = 350.0, seed: int = 1,
                   sway_mm: float = 0.0, pitch_deg: float = 0.0, noise: float = 1.0,
                   backdrop_mm: float = DEFAULT_BACKDROP_MM, overwrite: bool = False,
-                  progress: Any = None, **params: Any) -> dict[str, Any]:
+                  progress: Any = None, filler_ml: float = 0.0, **params: Any) -> dict[str, Any]:
     """Render a session (module docstring) into ``out``; returns the summary written to
     ``truth/session.json``."""
     import open3d as o3d
@@ -220,7 +287,7 @@ def write_session(out: str | Path, yaws: list[float], distance_mm: float = 350.0
         if progress is not None:
             progress(k, len(poses))
         scene = posed_head(distance_mm, seed, yaw=p["yaw"], pitch=p["pitch"], shift=p["shift"],
-                           backdrop=backdrop_mm, **params)
+                           backdrop=backdrop_mm, filler=filler_ml, **params)
         res = simulate_capture(scene, distance_mm, seed + 1000 * k, noise=noise)
         write_sim_capture(out / f"view_{k:02d}", res, overwrite=True)
         Tk0 = motions[0] @ np.linalg.inv(T)  # view k's camera-frame points -> view 0's
@@ -228,7 +295,7 @@ def write_session(out: str | Path, yaws: list[float], distance_mm: float = 350.0
                       "motion_from_first": (T @ np.linalg.inv(motions[0])).tolist(),
                       "view_to_first": Tk0.tolist()})
     base = posed_head(distance_mm, seed, yaw=poses[0]["yaw"], pitch=poses[0]["pitch"],
-                      shift=poses[0]["shift"], backdrop=0, **params)
+                      shift=poses[0]["shift"], backdrop=0, filler=filler_ml, **params)
     m = base.primitives[0]
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(m.vertices),
                                      o3d.utility.Vector3iVector(m.triangles))
@@ -238,6 +305,7 @@ def write_session(out: str | Path, yaws: list[float], distance_mm: float = 350.0
     (out / "truth" / "landmarks.json").write_text(json.dumps(lm, indent=1) + "\n")
     summary = {"scene": "head", "distance_mm": distance_mm, "seed": seed, "noise": noise,
                "backdrop_mm": backdrop_mm, "sway_mm": sway_mm, "pitch_deg": pitch_deg,
-               "frame": "left camera optical frame of view_00, mm", "views": views}
+               "frame": "left camera optical frame of view_00, mm", "views": views,
+               "filler": base.geometry.get("filler")}
     (out / "truth" / "poses.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary

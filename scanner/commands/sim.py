@@ -132,7 +132,8 @@ def run_session(args: argparse.Namespace) -> int:
                   file=sys.stderr, flush=True)
 
     summary = write_session(args.out, yaws, args.distance, args.seed, args.sway, args.pitch, args.noise,
-                            args.backdrop, overwrite=args.overwrite, progress=prog, **params)
+                            args.backdrop, overwrite=args.overwrite, progress=prog, filler_ml=args.filler,
+                            **params)
     if not args.quiet:
         print(file=sys.stderr)
     if args.json:
@@ -174,6 +175,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     se.add_argument("--pitch", type=float, default=0.0, help="random pitch per view within +-DEG")
     se.add_argument("--distance", type=float, default=350.0, help="rest pose front point distance (mm)")
     se.add_argument("--backdrop", type=float, default=650.0, help="static backdrop distance (mm, 0 = none)")
+    se.add_argument("--filler", type=float, default=0.0, metavar="ML",
+                    help="a bump of exactly this volume (ml, 0..5) on the left cheek (truth/poses.json)")
     se.add_argument("--seed", type=int, default=1, help="head, sway and noise seed")
     se.add_argument("--noise", type=float, default=1.0, help="sensor noise multiplier (1 = physical)")
     se.add_argument("--param", action="append", default=[], metavar="KEY=VALUE", help="head parameter")
