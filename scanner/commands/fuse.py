@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from scanner.errors import ParameterError
+from scanner.errors import DeviceNotFoundError, ParameterError, ScannerError
 
 __all__ = ["register", "run"]
 
@@ -41,6 +41,19 @@ def _print_result(args: argparse.Namespace, out: Path, s: dict[str, Any]) -> Non
               + (f" ({v['note']})" if v["note"] else ""))
     print(f"{s['vertices']} vertices, {s['triangles']} triangles, {s['area_mm2']:.0f} mm2 -> {out} "
           f"(poses: {s['views_file']})")
+
+
+def _wait_connected(c: Any, timeout_s: float) -> None:
+    """Wait until the daemon's device is open (a simulated unit takes a while to come up)."""
+    end = time.monotonic() + timeout_s
+    while True:
+        st = c.status()
+        if (st.get("device") or {}).get("connected"):
+            return
+        if time.monotonic() > end:
+            raise DeviceNotFoundError(f"the daemon's device is still not connected after {timeout_s:g} s "
+                                      f"(state {st.get('state')})")
+        time.sleep(0.5)
 
 
 def run_stream(args: argparse.Namespace, out: Path) -> int:
@@ -69,17 +82,23 @@ def run_stream(args: argparse.Namespace, out: Path) -> int:
             print(text, flush=True)
 
     with ScannerClient(control, args.stream) as c:
-        cal = c.get_calibration() if args.control or args.scan else None
         sub = c.subscribe(events=True, timeout_s=args.timeout)
         req = None
         try:
             if args.scan:
+                _wait_connected(c, args.timeout)
                 req = c.start_continuous(rate_hz=0)["request"]
             info = fuse_stream(sub, lf, views=args.views, until_coverage=args.until_coverage, progress=say)
         finally:
             sub.close()
             if req is not None:
                 c.stop(req)
+        cal = None
+        if args.control or args.scan:  # the views' camera, for scanner measure --view (px:U,V)
+            try:
+                cal = c.get_calibration()
+            except ScannerError as exc:
+                print(f"scanner fuse: no camera model for the views ({exc})", file=sys.stderr)
     res = lf.finish()
     write_mesh(out, res.mesh)
     cam = None
