@@ -12,9 +12,10 @@ capture folders' calibration).  Then, against the truth:
   model with distortion) in the view that sees it most frontally, and turned back into a mesh
   point by ``px:VIEW:U,V`` (the pixel's ray, moved by the fused pose, intersected with the
   mesh: :func:`scanner.fusion.viewpose.pixel_point`); 12 landmark distances are compared with
-  the same distances between the truth landmarks (RMS error, mm);
-* nose area: the region of the closed polygon nasion - endocanthion_L - subnasale -
-  endocanthion_R (pixel-snapped points on the fused mesh) against the same polygon of truth
+  the same distances between the truth landmarks (RMS error, mm); a landmark that no view
+  sees (the truth surface occludes it, or it is grazing: cos < 0.2) is reported, not used;
+* nose area: the region of the closed polygon glabella - endocanthion_L - pronasale -
+  endocanthion_R (the nasal dorsum; pixel-snapped points on the fused mesh) against the same polygon of truth
   landmarks on the truth mesh (:func:`scanner.fusion.measure.area` both);
 * filler: the volume between the fused meshes of both sessions over a 19 mm hexagon around the
   bump's true centre (:func:`scanner.fusion.measure.volume_between`: the second mesh registered
@@ -37,11 +38,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 PAIRS = [("endocanthion_L", "endocanthion_R"), ("exocanthion_L", "exocanthion_R"),
-         ("cheilion_L", "cheilion_R"), ("nasion", "pronasale"), ("pronasale", "subnasale"),
-         ("nasion", "subnasale"), ("subnasale", "labrale_superius"), ("nasion", "pogonion"),
+         ("cheilion_L", "cheilion_R"), ("nasion", "pronasale"), ("labrale_superius", "pogonion"),
+         ("tragion_L", "exocanthion_L"), ("tragion_R", "exocanthion_R"), ("nasion", "pogonion"),
          ("zygion_L", "zygion_R"), ("glabella", "pronasale"), ("exocanthion_L", "cheilion_L"),
          ("exocanthion_R", "cheilion_R")]
-NOSE = ["nasion", "endocanthion_L", "subnasale", "endocanthion_R"]
+# the subnasale (under the nose) is seen by no view of a head turning at the cameras' height:
+# the nose region is the dorsum from the glabella to the tip between the inner eye corners
+NOSE = ["glabella", "endocanthion_L", "pronasale", "endocanthion_R"]
 
 
 def _clouds(session: Path) -> list[Path]:
@@ -59,16 +62,19 @@ def _clouds(session: Path) -> list[Path]:
     return out
 
 
-def fuse_session(session: Path, work: Path, tag: str) -> tuple[Path, dict]:
+def fuse_session(session: Path, work: Path, tag: str, reuse: bool = False) -> tuple[Path, dict]:
     from scanner.fusion import fuse, load_view, write_mesh
     from scanner.fusion.viewpose import camera_of_input, write_views
 
+    mesh = work / f"{tag}.ply"
+    if reuse and mesh.exists() and (work / f"{tag}.ply.views.json").exists():
+        print(f"{tag}: reusing {mesh}")
+        return mesh, {}
     clouds = _clouds(session)
     views = [load_view(p) for p in clouds]
     t0 = time.perf_counter()
     res = fuse(views)
     dt = time.perf_counter() - t0
-    mesh = work / f"{tag}.ply"
     write_mesh(mesh, res.mesh)
     cams = [camera_of_input(session / p.name.replace("cloud_", "view_").replace(".ply", "")) for p in clouds]
     write_views(mesh, res.views, [str(p) for p in clouds], cams)
@@ -89,6 +95,7 @@ def main() -> int:
     ap.add_argument("session")
     ap.add_argument("--filler-session", default=None)
     ap.add_argument("--work", default=None, help="where the meshes go (default SESSION/bench_measure)")
+    ap.add_argument("--reuse", action="store_true", help="reuse the meshes of an earlier run in --work")
     a = ap.parse_args()
     session = Path(a.session)
     work = Path(a.work) if a.work else session / "bench_measure"
@@ -96,7 +103,7 @@ def main() -> int:
     print(f"load average at start {os.getloadavg()[0]:.1f} (2 cores, shared)")
     truth = json.loads((session / "truth" / "poses.json").read_text())
     lm = {k: np.asarray(v) for k, v in json.loads((session / "truth" / "landmarks.json").read_text()).items()}
-    mesh_path, _s = fuse_session(session, work, "session")
+    mesh_path, _s = fuse_session(session, work, "session", a.reuse)
     surf = m.load_mesh(mesh_path)
     doc = read_views(mesh_path)
     tmesh = o3d.io.read_triangle_mesh(str(session / "truth" / "head.ply"))
@@ -114,8 +121,18 @@ def main() -> int:
             Xk = T[:3, :3] @ X + T[:3, 3]
             nk = T[:3, :3] @ tnorm[name]
             cos = float(-nk @ Xk / np.linalg.norm(Xk))
+            # seen at all: the camera's ray to it must not hit the truth surface first
+            o = np.asarray(v["view_to_first"])[:3, 3]
+            dist = float(np.linalg.norm(X - o))
+            ray = np.concatenate([o, (X - o) / dist]).astype(np.float32)[None]
+            t_hit = float(tsurf.scene.cast_rays(o3d.core.Tensor(ray))["t_hit"].numpy()[0])
+            if not abs(t_hit - dist) < 0.2 or cos < 0.2:
+                continue
             if best is None or cos > best[0]:
                 best = (cos, k, Xk)
+        if best is None:
+            print(f"  {name}: seen by no view (occluded or grazing in all): not measured")
+            continue
         cos, k, Xk = best
         cam = doc["views"][k]["camera"]
         K, D = np.asarray(cam["K"]), np.asarray(cam["dist"])
@@ -148,7 +165,7 @@ def main() -> int:
     if a.filler_session:
         fs = Path(a.filler_session)
         ft = json.loads((fs / "truth" / "poses.json").read_text())["filler"]
-        mesh_b, _sb = fuse_session(fs, work, "filler")
+        mesh_b, _sb = fuse_session(fs, work, "filler", a.reuse)
         c = np.asarray(ft["centre_mm"])
         _, tri_c = surf.closest(c[None])
         n = surf.tn[tri_c[0]]
