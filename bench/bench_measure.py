@@ -174,6 +174,7 @@ def main() -> int:
         e2 = np.cross(n, e1)
         ang = np.radians(np.arange(0, 360, 60))
         poly = c + 19.0 * (np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2)
+        poly = surf.closest(poly)[0]  # onto the curved cheek
         vol, info = m.volume_between(surf, m.load_mesh(mesh_b), poly)
         print(f"filler: {vol:.2f} mm3, truth {ft['volume_mm3']:.2f} mm3 ({ft['ml']} ml), error "
               f"{100 * (vol - ft['volume_mm3']) / ft['volume_mm3']:+.2f} % - target within 2 %; {info}")

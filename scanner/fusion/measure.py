@@ -15,8 +15,11 @@ Points are 3-D coordinates snapped to the closest point of the surface (a point 
   share of 64 sample points inside);
 * :func:`volume_between` - the volume between two meshes over a polygon region, after the second
   is registered onto the first by point-to-plane ICP on the surface OUTSIDE the region (the part
-  that did not change): signed heights along the first mesh's normals, integrated over the
-  region (positive: the second surface lies outside the first).
+  that did not change): the difference of both surfaces' region patches' divergence integrals
+  (1/3 of x.n dA, origin at the region's centre; the patches meet at the region's rim when the
+  change lies inside it) - positive: the second surface lies outside the first.  The plain
+  integral of the heights along the first mesh's normals is reported too
+  (``height_integral_mm3``): it misses the growth of the shell on a curved surface.
 """
 
 from __future__ import annotations
@@ -276,7 +279,23 @@ def volume_between(a: Surface, b: Surface, polygon: Any, icp_dist_mm: float = 2.
     hp, hm = hits
     h = np.where(hp <= hm, hp, -hm)
     h[~(np.minimum(hp, hm) < 20.0)] = 0.0  # no second surface within 20 mm: no change counted
-    vol = float(np.sum(w[sel] * a.areas()[sel] * h))
+    heights = float(np.sum(w[sel] * a.areas()[sel] * h))
+    # the volume itself: divergence theorem over both surfaces' region patches (closed by the
+    # region's rim, where the surfaces meet when the change lies inside it), origin at the
+    # region's centre - exact for curved surfaces, where heights x area miss the shell's
+    # growth (h + H h^2 + K h^3 / 3 per unit area: -7 % for a 2.6 mm bump on a cheek)
+    mb = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(bv), o3d.utility.Vector3iVector(b.t))
+    sb = Surface(mb, f"{b.name} (registered)", max(a.max_snap_mm, b.max_snap_mm))
+    wb, _ = region_weights(sb, polygon)
+    origin = np.average(a.v[a.t[sel]].mean(axis=1), axis=0, weights=w[sel] * a.areas()[sel])
+
+    def flux(s: Surface, ww: np.ndarray) -> float:
+        k = np.flatnonzero(ww > 0)
+        cen = s.v[s.t[k]].mean(axis=1) - origin
+        return float(np.sum(ww[k] * s.areas()[k] * np.einsum("ij,ij->i", cen, s.tn[k])) / 3.0)
+
+    vol = flux(sb, wb) - flux(a, w)
     return vol, {"registration_fitness": round(float(res.fitness), 4),
                  "registration_rms_mm": round(float(res.inlier_rmse), 4),
-                 "region_area_mm2": round(float(np.sum(w * a.areas())), 2)}
+                 "region_area_mm2": round(float(np.sum(w * a.areas())), 2),
+                 "height_integral_mm3": round(heights, 2)}
