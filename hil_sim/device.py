@@ -25,7 +25,8 @@ projector columns C0..C1-1, optionally only rows R0..R1-1, never light), plus th
 Head pose (``scene=head`` only; :mod:`hil_sim.session`): ``yaw`` and ``pitch`` (deg, about the
 head's own vertical / left-right axis through the neck), ``shift=X,Y,Z`` (mm), ``backdrop``
 (mm, the static wall behind the head; default 650 when a pose is given, 0 = none), and
-``yaws=Y0,Y1,...`` (deg): the head turns to the next yaw of the list at every capture, cycling
+``yaws=Y0,Y1,...`` (deg): the head turns to the next yaw of the list after every completed
+capture, cycling
 (``pitch``/``shift`` apply to every pose; ``sway=MM`` adds the seeded per-pose sway and
 ``pitch_jitter=DEG`` the seeded per-pose pitch of ``scanner sim session --sway/--pitch``, the
 same draws for the same ``seed``).  The backdrop stays put.
@@ -458,8 +459,10 @@ class SimScanner(UsbScanner, SceneControl, SceneRestore, InterlockTest, GuidedOp
                                                       **u.pose_cycle[k])
             u.set_source(u.pose_sources[k])
             u.scene = (name, d, dict(u.pose_cycle[k]))
-            u.pose_index += 1
             self.log.info("head pose %d of %d: %s", k, len(u.pose_cycle), u.pose_cycle[k])
+            out = super()._capture_full(timeout_s)
+            u.pose_index += 1  # only a completed capture moves on: a failed one is retried at this pose
+            return out
         return super()._capture_full(timeout_s)
 
     def set_scene(self, scene: str, distance_mm: float | None = None, **params: Any) -> None:

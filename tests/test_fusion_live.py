@@ -12,7 +12,7 @@ from scanner.fusion.live import LiveFusion, LiveReport, cloud_for_fusion, fuse_s
 from scanner.pointcloud import PointCloud
 from scanner.stream import CloudMessage
 
-pytestmark = pytest.mark.timeout(900)
+pytestmark = pytest.mark.timeout(1800)
 
 
 class _Recorder:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 from pathlib import Path
@@ -29,6 +30,8 @@ import numpy as np
 from scanner.errors import DeviceNotFoundError, ParameterError, ScannerError
 
 __all__ = ["register", "run"]
+
+log = logging.getLogger("scanner.commands.fuse")
 
 
 def _print_result(args: argparse.Namespace, out: Path, s: dict[str, Any]) -> None:
@@ -54,6 +57,34 @@ def _wait_connected(c: Any, timeout_s: float) -> None:
             raise DeviceNotFoundError(f"the daemon's device is still not connected after {timeout_s:g} s "
                                       f"(state {st.get('state')})")
         time.sleep(0.5)
+
+
+class _LeaseKeeper:
+    """Renews the continuous request's lease from its own connection while the fusion works
+    (a view takes longer than the lease; the subscription only renews it while iterated)."""
+
+    def __init__(self, control: str, stream: str | None, request: int, period_s: float = 2.0) -> None:
+        import threading
+
+        self._stop = threading.Event()
+        self._args = (control, stream, request, period_s)
+        self._thread = threading.Thread(target=self._run, name="fuse-lease", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        from scanner.client import ScannerClient
+
+        control, stream, request, period = self._args
+        with ScannerClient(control, stream) as c:
+            while not self._stop.wait(period):
+                try:
+                    c.keepalive(request)
+                except ScannerError as exc:  # the daemon is away: the lease ends the scanning
+                    log.warning("lease keepalive failed: %s", exc)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
 
 
 def run_stream(args: argparse.Namespace, out: Path) -> int:
@@ -84,13 +115,17 @@ def run_stream(args: argparse.Namespace, out: Path) -> int:
     with ScannerClient(control, args.stream) as c:
         sub = c.subscribe(events=True, timeout_s=args.timeout)
         req = None
+        keeper: _LeaseKeeper | None = None
         try:
             if args.scan:
                 _wait_connected(c, args.timeout)
                 req = c.start_continuous(rate_hz=0)["request"]
+                keeper = _LeaseKeeper(control, args.stream, req)
             info = fuse_stream(sub, lf, views=args.views, until_coverage=args.until_coverage, progress=say)
         finally:
             sub.close()
+            if keeper is not None:
+                keeper.stop()
             if req is not None:
                 c.stop(req)
         cal = None
