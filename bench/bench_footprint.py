@@ -7,7 +7,7 @@ asks for ``--scans`` scans one after the other through the client and reads the 
 their cache); "steady" is the RSS after the last scan.  Also prints the child's ``scanner
 --help`` wall time (best of 5) for the same machine state.
 
-    python bench/bench_footprint.py [--scans 6] [--capture DIR]
+    python bench/bench_footprint.py [--scans 6] [--capture DIR] [--preload 0|1]
 """
 
 from __future__ import annotations
@@ -35,6 +35,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scans", type=int, default=6)
     ap.add_argument("--capture", default=None, help="a capture folder (default: render a head)")
+    ap.add_argument("--preload", type=int, choices=(0, 1), default=1,
+                    help="replay:// preload= (1: frames decoded once and held; 0: read per scan)")
     a = ap.parse_args()
 
     from scanner.client import ScannerClient
@@ -50,7 +52,7 @@ def main() -> None:
         print(f"rendered a head capture in {time.perf_counter() - t:.1f} s: {folder}")
     ctl, stream = f"ipc://{tmp}/c", f"ipc://{tmp}/s"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.Popen([sys.executable, "-m", "scanner.cli", "daemon", "--device", f"replay://{folder}?rate=0",
+    p = subprocess.Popen([sys.executable, "-m", "scanner.cli", "daemon", "--device", f"replay://{folder}?rate=0&preload={a.preload}",
                           "--control", ctl, "--stream", stream], cwd=ROOT, env=env,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -67,8 +69,9 @@ def main() -> None:
     finally:
         if p.poll() is None:
             p.kill()
-    print(f"bench_footprint: scanner daemon on replay:// of a 1280x800 head capture, {a.scans} scans "
-          f"back to back, {os.cpu_count()} cores shared with other jobs (loaded machine)")
+    print(f"bench_footprint: scanner daemon on replay://...?preload={a.preload} of a 1280x800 head "
+          f"capture, {a.scans} scans back to back, "
+          f"{os.cpu_count()} cores shared with other jobs (loaded machine)")
     print(f"  RSS at start (control answering, no scan yet): {start:.0f} MB")
     for i, n, dt, rss in rows:
         print(f"  scan {i}: {n} points, {dt:.2f} s, RSS {rss:.0f} MB")

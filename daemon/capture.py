@@ -145,6 +145,7 @@ class CaptureLoop:
                 self._fault(exc, request)
                 continue
             self._hand_over(item)
+            del item  # held by the queue and processing only: freed once its cloud is out
 
     # -- device lifecycle -----------------------------------------------------------------------
     def _wait(self, seconds: float) -> None:

@@ -98,6 +98,7 @@ class Processing:
             try:
                 self.process_one(item)
             finally:
+                del item  # the frames go now, not when the next capture arrives (footprint)
                 self.busy = False
                 with self._in_flight_lock:
                     self.in_flight -= 1
