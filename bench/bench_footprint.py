@@ -3,9 +3,9 @@
 Renders one simulated head capture (1280x800, the default pattern sequence, 350 mm; or takes
 ``--capture DIR``), runs ``scanner daemon --device replay://DIR?rate=0`` in a child process,
 asks for ``--scans`` scans one after the other through the client and reads the child's RSS
-(/proc VmRSS) after each.  "Warm-up" is the first scan (numba kernels compiled or loaded from
-their cache); "steady" is the RSS after the last scan.  Also prints the child's ``scanner
---help`` wall time (best of 5) for the same machine state.
+(/proc VmRSS) after each, once the daemon is idle again.  "Warm-up" is the first scan (numba
+kernels compiled or loaded from their cache); "steady" is the RSS after the last scan.  Also
+prints the child's ``scanner --help`` wall time (best of 5) for the same machine state.
 
     python bench/bench_footprint.py [--scans 6] [--capture DIR] [--preload 0|1]
 """
@@ -63,7 +63,9 @@ def main() -> None:
             for i in range(a.scans):
                 t = time.perf_counter()
                 cloud = c.scan(timeout_s=600)
-                rows.append((i + 1, len(cloud), time.perf_counter() - t, _rss_mb(p.pid)))
+                dt = time.perf_counter() - t
+                _wait_idle(c)  # the cloud is out before the processing step has let go of the scan
+                rows.append((i + 1, len(cloud), dt, _rss_mb(p.pid)))
             c.shutdown()
         p.wait(timeout=60)
     finally:
@@ -76,9 +78,17 @@ def main() -> None:
     for i, n, dt, rss in rows:
         print(f"  scan {i}: {n} points, {dt:.2f} s, RSS {rss:.0f} MB")
     peak = max(r[3] for r in rows)
-    print(f"  steady RSS after warm-up (last scan): {rows[-1][3]:.0f} MB; peak seen {peak:.0f} MB")
+    after = [r[3] for r in rows[1:]] or [rows[-1][3]]
+    print(f"  steady RSS after warm-up (last scan): {rows[-1][3]:.0f} MB; scans 2-{len(rows)}: "
+          f"{min(after):.0f}-{max(after):.0f} MB; peak seen {peak:.0f} MB (idle samples)")
     best = min(_timed([sys.executable, "-m", "scanner.cli", "--help"], env) for _ in range(5))
     print(f"  scanner --help: {best:.3f} s (best of 5, wall, this interpreter)")
+
+
+def _wait_idle(c: object, timeout_s: float = 30.0) -> None:
+    end = time.monotonic() + timeout_s
+    while c.status()["state"] != "idle" and time.monotonic() < end:  # type: ignore[attr-defined]
+        time.sleep(0.02)
 
 
 def _timed(cmd: list[str], env: dict[str, str]) -> float:
