@@ -24,9 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def _rss_mb(pid: int) -> float:
+def _rss_mb(pid: int, key: str = "VmRSS") -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(key + ":"):
             return int(line.split()[1]) / 1024.0
     return float("nan")
 
@@ -66,6 +66,7 @@ def main() -> None:
                 dt = time.perf_counter() - t
                 _wait_idle(c)  # the cloud is out before the processing step has let go of the scan
                 rows.append((i + 1, len(cloud), dt, _rss_mb(p.pid)))
+            hwm = _rss_mb(p.pid, "VmHWM")  # the high-water mark, in the middle of a scan
             c.shutdown()
         p.wait(timeout=60)
     finally:
@@ -81,6 +82,7 @@ def main() -> None:
     after = [r[3] for r in rows[1:]] or [rows[-1][3]]
     print(f"  steady RSS after warm-up (last scan): {rows[-1][3]:.0f} MB; scans 2-{len(rows)}: "
           f"{min(after):.0f}-{max(after):.0f} MB; peak seen {peak:.0f} MB (idle samples)")
+    print(f"  high-water mark (VmHWM, during a scan): {hwm:.0f} MB")
     best = min(_timed([sys.executable, "-m", "scanner.cli", "--help"], env) for _ in range(5))
     print(f"  scanner --help: {best:.3f} s (best of 5, wall, this interpreter)")
 
