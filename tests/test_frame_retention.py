@@ -65,3 +65,17 @@ def test_daemon_keeps_no_capture_after_its_cloud(tmp_path) -> None:
         # every scan's capture, its frames and its reconstruction are gone, the last one's too
         assert alive == [], f"{len(alive)} of {len(refs)} objects still referenced: " \
                             f"{sorted({type(o).__name__ for o in alive})}"
+
+
+def test_tune_malloc_leaves_what_the_environment_chose(monkeypatch) -> None:
+    import ctypes.util
+
+    from daemon.memory import ARENA_MAX, MMAP_THRESHOLD, tune_malloc
+
+    if ctypes.util.find_library("c") is None:
+        pytest.skip("no C library found")
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "4")
+    monkeypatch.delenv("MALLOC_MMAP_THRESHOLD_", raising=False)
+    assert tune_malloc() == {"MALLOC_MMAP_THRESHOLD_": MMAP_THRESHOLD}
+    monkeypatch.delenv("MALLOC_ARENA_MAX")
+    assert tune_malloc() == {"MALLOC_ARENA_MAX": ARENA_MAX, "MALLOC_MMAP_THRESHOLD_": MMAP_THRESHOLD}
