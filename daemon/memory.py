@@ -12,8 +12,9 @@ Two glibc behaviours keep freed memory in the daemon's RSS:
 :func:`tune_malloc` sets both with ``mallopt`` at start, before the daemon's threads exist,
 unless the environment already chose (``MALLOC_ARENA_MAX`` / ``MALLOC_MMAP_THRESHOLD_``, which
 glibc reads itself).  It changes where memory comes from, never a result.  Measured on the
-1280x800 18-frame head capture over replay:// (bench/bench_footprint.py, loaded 2-core machine):
-steady RSS 475 MB -> 364 MB.  Not glibc (musl, macOS): nothing is done.
+1280x800 18-frame head capture over replay:// (bench/bench_footprint.py, loaded 2-core machine,
+numba cache warm): steady RSS 461-473 MB -> 362-366 MB (docs/stream.md).  Not glibc (musl,
+macOS): nothing is done.
 """
 
 from __future__ import annotations
