@@ -55,7 +55,7 @@ def test_daemon_keeps_no_capture_after_its_cloud(tmp_path) -> None:
     cfg = ipc_config(tmp_path, device=f"replay://{a},{b}?rate=0&preload=0")
     with Daemon(cfg, processor=processor) as d, ScannerClient(d.control_endpoint, d.stream_endpoint) as c:
         for _ in range(n):
-            assert len(c.scan(timeout_s=60)) == 10
+            assert len(c.scan(timeout_s=180)) == 10  # generous: it once took > 60 s at load 17
         end = time.monotonic() + 10
         while c.status()["state"] != "idle" and time.monotonic() < end:
             time.sleep(0.02)
