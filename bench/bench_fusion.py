@@ -141,6 +141,7 @@ def main() -> int:
     tms = {"load": round(t_load), **{k: round(v) for k, v in res.timings_ms.items()},
            "end_to_end": round(total)}
     print("timings_ms (from cloud PLYs, wall clock):", tms)
+    print("CPU time per step, ms (process_time, all threads; load not included):", res.facts.get("cpu_ms"))
     import os
 
     print(f"CPU time of the fusion (all threads, load included): {cpu:.1f} s; load average "

@@ -83,8 +83,10 @@ def fuse(views: list[View], params: FuseParams | None = None) -> FusionResult:
     if len(views) < 1:
         raise FusionError("no input views")
     t0 = time.perf_counter()
+    c0 = time.process_time()
     segment_views(views, p.cluster_voxel_mm, p.static_tol_mm)
     t1 = time.perf_counter()
+    c1 = time.process_time()
     normals = []
     for v in views:
         n, ok = view_normals(v.points[v.subject], None if v.pixels is None else v.pixels[v.subject])
@@ -92,12 +94,15 @@ def fuse(views: list[View], params: FuseParams | None = None) -> FusionResult:
         normals.append(n[ok])
     subjects = [v.points[v.subject] for v in views]
     t1n = time.perf_counter()
+    c1n = time.process_time()
     trust = []
     for k, v in enumerate(views):
         ray = -subjects[k] / np.linalg.norm(subjects[k], axis=1, keepdims=True)
         trust.append(v.confidence[v.subject] * np.clip(np.einsum("ij,ij->i", normals[k], ray), 0, 1) ** 2)
     poses, pairs, treg = register_views(subjects, normals, p.register, trust)
     t2 = time.perf_counter()
+    c2 = time.process_time()
+    creg = treg.pop("cpu")
     if len(views) > 1 and all(T is None for T in poses[1:]):
         raise FusionError("no view overlaps the first one ("
                           + "; ".join(f"{views[q.j].name} -> {views[q.i].name}: {q.note}" for q in pairs)
@@ -121,17 +126,24 @@ def fuse(views: list[View], params: FuseParams | None = None) -> FusionResult:
             for k, v in enumerate(views) if poses[k] is not None]
     fp, fn, fw, seen = fuse_points(used, p.fuse_voxel_mm)
     t3 = time.perf_counter()
+    c3 = time.process_time()
     if p.keep_closed:
         mesh, facts = mesh_from_points(fp, fn, p.poisson_cell_mm, p.trim_mm, True)
     else:
         mesh, facts = mesh_from_sdf(fp, fn, fw, p.mesh_voxel_mm, p.mesh_radius_mm, p.mesh_min_weight,
                                     p.mesh_min_support)
     t4 = time.perf_counter()
+    c4 = time.process_time()
     facts["area_mm2"] = round(float(mesh.get_surface_area()), 1)
     facts["fused_points"] = len(fp)
     facts["fused_points_seen_twice"] = int((seen >= 2).sum())
     timings = {"segment": (t1 - t0) * 1e3, "normals": (t1n - t1) * 1e3, **treg, "fuse": (t3 - t2) * 1e3,
                "mesh": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
+    # CPU time of the process (all threads) per step: on a shared machine the wall clock is not
+    # a measure of the work
+    cpu = {"segment": c1 - c0, "normals": c1n - c1, **creg, "fuse": c3 - c2,
+           "mesh": c4 - c3, "total": c4 - c0}
+    facts["cpu_ms"] = {k: round(v * 1e3, 1) for k, v in cpu.items()}
     prs = [{"views": [views[q.i].name, views[q.j].name], "fitness": round(q.fitness, 4),
             "residual_mm": round(q.rmse_mm, 4), "accepted": q.accepted, "note": q.note, **q.extra}
            for q in pairs]

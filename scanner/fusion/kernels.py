@@ -22,13 +22,14 @@ __all__ = ["PointHash", "grid_normals", "mesh_components", "near_any", "nearest"
 
 
 @njit(cache=True, nogil=True)
-def _grid_cov(u: np.ndarray, v: np.ndarray, pts: np.ndarray, h: int, w: int, r: int,
-              max_d2: float) -> np.ndarray:  # pragma: no cover - numba
+def _grid_normals(u: np.ndarray, v: np.ndarray, pts: np.ndarray, h: int, w: int, r: int,
+                  max_d2: float) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - numba
     n = len(pts)
     idx = np.full((h, w), -1, np.int64)
     for k in range(n):
         idx[v[k], u[k]] = k
-    cov = np.zeros((n, 3, 3))
+    out = np.zeros((n, 3))
+    ok = np.zeros(n, np.bool_)
     for k in range(n):
         px, py, pz = pts[k, 0], pts[k, 1], pts[k, 2]
         s0 = 0.0
@@ -63,13 +64,66 @@ def _grid_cov(u: np.ndarray, v: np.ndarray, pts: np.ndarray, h: int, w: int, r: 
         if s0 < 3:
             continue
         mx, my, mz = sx / s0, sy / s0, sz / s0
-        cov[k, 0, 0] = sxx / s0 - mx * mx
-        cov[k, 0, 1] = cov[k, 1, 0] = sxy / s0 - mx * my
-        cov[k, 0, 2] = cov[k, 2, 0] = sxz / s0 - mx * mz
-        cov[k, 1, 1] = syy / s0 - my * my
-        cov[k, 1, 2] = cov[k, 2, 1] = syz / s0 - my * mz
-        cov[k, 2, 2] = szz / s0 - mz * mz
-    return cov
+        a00 = sxx / s0 - mx * mx
+        a01 = sxy / s0 - mx * my
+        a02 = sxz / s0 - mx * mz
+        a11 = syy / s0 - my * my
+        a12 = syz / s0 - my * mz
+        a22 = szz / s0 - mz * mz
+        if a00 + a11 + a22 <= 0:
+            continue
+        nx, ny, nz = _smallest_eigvec(a00, a01, a02, a11, a12, a22)
+        if nx * px + ny * py + nz * pz > 0:  # towards the camera at the origin
+            nx, ny, nz = -nx, -ny, -nz
+        out[k, 0] = nx
+        out[k, 1] = ny
+        out[k, 2] = nz
+        ok[k] = True
+    return out, ok
+
+
+@njit(cache=True, nogil=True)
+def _smallest_eigvec(a00: float, a01: float, a02: float, a11: float, a12: float,
+                     a22: float) -> tuple[float, float, float]:  # pragma: no cover - numba
+    """Unit eigenvector of the smallest eigenvalue of a symmetric 3x3 (closed-form eigenvalue,
+    vector = the largest cross product of two rows of ``A - lambda I``)."""
+    scale = max(abs(a00), abs(a01), abs(a02), abs(a11), abs(a12), abs(a22))
+    a00 /= scale
+    a01 /= scale
+    a02 /= scale
+    a11 /= scale
+    a12 /= scale
+    a22 /= scale
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p2 = (b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6.0
+    if p2 <= 1e-30:  # isotropic: any direction
+        return 0.0, 0.0, 1.0
+    pp = np.sqrt(p2)
+    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02))
+    r = det / (2.0 * pp * pp * pp)
+    r = min(1.0, max(-1.0, r))
+    phi = np.arccos(r) / 3.0
+    lam = q + 2.0 * pp * np.cos(phi + 2.0 * np.pi / 3.0)  # the smallest of the three
+    r0x, r0y, r0z = a00 - lam, a01, a02
+    r1x, r1y, r1z = a01, a11 - lam, a12
+    r2x, r2y, r2z = a02, a12, a22 - lam
+    c0x, c0y, c0z = r0y * r1z - r0z * r1y, r0z * r1x - r0x * r1z, r0x * r1y - r0y * r1x
+    c1x, c1y, c1z = r0y * r2z - r0z * r2y, r0z * r2x - r0x * r2z, r0x * r2y - r0y * r2x
+    c2x, c2y, c2z = r1y * r2z - r1z * r2y, r1z * r2x - r1x * r2z, r1x * r2y - r1y * r2x
+    d0 = c0x * c0x + c0y * c0y + c0z * c0z
+    d1 = c1x * c1x + c1y * c1y + c1z * c1z
+    d2 = c2x * c2x + c2y * c2y + c2z * c2z
+    if d0 >= d1 and d0 >= d2:
+        vx, vy, vz, d = c0x, c0y, c0z, d0
+    elif d1 >= d2:
+        vx, vy, vz, d = c1x, c1y, c1z, d1
+    else:
+        vx, vy, vz, d = c2x, c2y, c2z, d2
+    if d <= 1e-300:  # two smallest eigenvalues equal: a line-like patch, pick any normal to it
+        return 0.0, 0.0, 1.0
+    d = np.sqrt(d)
+    return vx / d, vy / d, vz / d
 
 
 def grid_normals(pixels: np.ndarray, points: np.ndarray, radius_px: int = 3,
@@ -80,13 +134,8 @@ def grid_normals(pixels: np.ndarray, points: np.ndarray, radius_px: int = 3,
     u = np.ascontiguousarray(pixels[:, 0], np.int64)
     v = np.ascontiguousarray(pixels[:, 1], np.int64)
     pts = np.ascontiguousarray(points, np.float64)
-    cov = _grid_cov(u, v, pts, int(v.max()) + 1, int(u.max()) + 1, int(radius_px), float(max_dist_mm) ** 2)
-    ok = np.trace(cov, axis1=1, axis2=2) > 0
-    _, vec = np.linalg.eigh(cov)
-    n = vec[:, :, 0]
-    flip = np.einsum("ij,ij->i", n, pts) > 0  # towards the camera at the origin
-    n[flip] *= -1
-    return np.ascontiguousarray(n), ok
+    return _grid_normals(u, v, pts, int(v.max()) + 1, int(u.max()) + 1, int(radius_px),
+                         float(max_dist_mm) ** 2)
 
 
 @njit(cache=True, nogil=True)

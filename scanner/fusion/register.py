@@ -44,7 +44,7 @@ class RegisterParams:
     min_coarse_fitness: float = 0.15
     min_fitness: float = 0.3
     ambiguity_mm: float = 2.0
-    ransac_iterations: int = 5000
+    ransac_iterations: int = 1000
     ransac_confidence: float = 0.999
     consistency_mm: float = 0.5
     residual_ratio: float = 3.0
@@ -157,6 +157,13 @@ def register_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> 
     if f0 < p.min_coarse_fitness:  # hopeless pair: no fine stage
         return PairResult(i, j, np.asarray(T0), f0, float("nan"), np.eye(6), False,
                           f"coarse overlap {f0:.3f} below {p.min_coarse_fitness}", extra)
+    # cheap pre-check on the mid level at the coarse solution: a pair that barely overlaps (views
+    # far apart) is rejected before its ICP, which is slow exactly on such pairs
+    pre = _overlap(b.fine, a.fine, T0, 2.0 * p.mid_voxel_mm)
+    extra["precheck_overlap"] = round(pre, 4)
+    if pre < 0.5 * p.min_fitness:
+        return PairResult(i, j, np.asarray(T0), pre, float("nan"), np.eye(6), False,
+                          f"overlap {pre:.3f} at the coarse solution below {0.5 * p.min_fitness:.3f}", extra)
     mid = _icp(b.fine, a.fine, T0, 2.0 * p.mid_voxel_mm, 15)
     fit = _overlap(b.fine, a.fine, mid.transformation, p.mid_voxel_mm)
     ambiguous = f1 > 0.8 * f0 and fit >= p.min_fitness and disagree > p.ambiguity_mm
@@ -200,7 +207,7 @@ def _p2plane_rms(src: Any, dst: Any, T: np.ndarray, dist: float) -> float:
 
 def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: RegisterParams | None = None,
                    weights: list[np.ndarray] | None = None
-                   ) -> tuple[list[np.ndarray | None], list[PairResult], dict[str, float]]:
+                   ) -> tuple[list[np.ndarray | None], list[PairResult], dict[str, Any]]:
     """Poses (4x4, view k -> view 0 frame; None = left out), every pair's result and timings.
 
     ``normals``: unit normals of each subject, towards its camera; ``weights``: per point (N,)
@@ -209,12 +216,15 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
 
     p = p or RegisterParams()
     t0 = time.perf_counter()
+    c0 = time.process_time()
     rng = np.random.default_rng(p.seed)
     levels = [_Levels(s, n, p, rng) for s, n in zip(subjects, normals)]
     t1 = time.perf_counter()
+    c1 = time.process_time()
     n = len(subjects)
     pairs = [register_pair(levels[i], levels[j], i, j, p) for i in range(n) for j in range(i + 1, n)]
     t2 = time.perf_counter()
+    c2 = time.process_time()
     good = [q for q in pairs if q.accepted]
     if len(good) >= 3:
         # a false match (e.g. a mirror-symmetric face slid onto its other side) overlaps but
@@ -229,11 +239,15 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
                 good.remove(q)
     poses = _optimise(good, subjects, p)
     t3 = time.perf_counter()
+    c3 = time.process_time()
     edges = [(q.i, q.j) for q in good if q.accepted and poses[q.i] is not None and poses[q.j] is not None]
     poses = refine_joint(subjects, normals, poses, edges, p, weights)
     t4 = time.perf_counter()
+    c4 = time.process_time()
     timings = {"register_prepare": (t1 - t0) * 1e3, "register_pairs": (t2 - t1) * 1e3,
-               "pose_graph": (t3 - t2) * 1e3, "joint_refine": (t4 - t3) * 1e3}
+               "pose_graph": (t3 - t2) * 1e3, "joint_refine": (t4 - t3) * 1e3,
+               "cpu": {"register_prepare": c1 - c0, "register_pairs": c2 - c1, "pose_graph": c3 - c2,
+                       "joint_refine": c4 - c3}}
     return poses, pairs, timings
 
 
