@@ -131,6 +131,12 @@ def _rms_between(points: np.ndarray, A: np.ndarray, B: np.ndarray) -> float:
 
 def register_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> PairResult:
     """Register view j (source) onto view i (target) without a prior (module docstring)."""
+    return _fine_pair(a, b, i, j, p, _coarse_pair(a, b, i, j, p))
+
+
+def _coarse_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> tuple:
+    """RANSAC and FGR, each refined by a coarse ICP: (best name, T, overlap, other name, T, overlap,
+    RMS disagreement of the two solutions over j's coarse points, mm)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -151,7 +157,19 @@ def register_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> 
     cands.sort(key=lambda c: -c[2])
     (best_name, T0, f0), (other_name, T1, f1) = cands
     pts = np.asarray(b.coarse.points)
-    disagree = _rms_between(pts, T0, T1)
+    return best_name, T0, f0, other_name, T1, f1, _rms_between(pts, T0, T1)
+
+
+def _confirmed(coarse: tuple, p: RegisterParams) -> bool:
+    """Both independent coarse solutions agree and overlap enough: a likely neighbour."""
+    return coarse[2] >= p.min_coarse_fitness and coarse[6] <= p.ambiguity_mm
+
+
+def _fine_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, coarse: tuple) -> PairResult:
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    best_name, T0, f0, other_name, _t1, f1, disagree = coarse
     extra: dict[str, Any] = {"coarse": best_name, "coarse_fitness": round(f0, 4),
                              "coarse_disagreement_mm": round(disagree, 3)}
     if f0 < p.min_coarse_fitness:  # hopeless pair: no fine stage
@@ -222,7 +240,29 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
     t1 = time.perf_counter()
     c1 = time.process_time()
     n = len(subjects)
-    pairs = [register_pair(levels[i], levels[j], i, j, p) for i in range(n) for j in range(i + 1, n)]
+    # pairs only between likely neighbours: every pair gets the cheap coarse stage; the mid ICP
+    # and the overlap / residual checks run first on the pairs whose two independent coarse
+    # solutions (RANSAC, FGR) agree, and on the others only if the confirmed pairs leave a view
+    # unconnected to view 0 (far-apart views of a symmetric face find two different wrong
+    # matches, which the fine stage would only reject, slowly)
+    ij = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    coarse = {(i, j): _coarse_pair(levels[i], levels[j], i, j, p) for i, j in ij}
+    done = {(i, j): _fine_pair(levels[i], levels[j], i, j, p, coarse[i, j]) for i, j in ij
+            if _confirmed(coarse[i, j], p)}
+    if not _connected(n, [q for q in done.values() if q.accepted]):
+        done.update({(i, j): _fine_pair(levels[i], levels[j], i, j, p, coarse[i, j]) for i, j in ij
+                     if (i, j) not in done})
+    pairs = []
+    for i, j in ij:
+        if (i, j) in done:
+            pairs.append(done[i, j])
+            continue
+        c = coarse[i, j]
+        pairs.append(PairResult(i, j, np.asarray(c[1]), c[2], float("nan"), np.eye(6), False,
+                                f"not used: its coarse solutions disagree by {c[6]:.1f} mm and the views "
+                                f"are connected through pairs whose solutions agree",
+                                {"coarse": c[0], "coarse_fitness": round(c[2], 4),
+                                 "coarse_disagreement_mm": round(c[6], 3)}))
     t2 = time.perf_counter()
     c2 = time.process_time()
     good = [q for q in pairs if q.accepted]
@@ -249,6 +289,11 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
                "cpu": {"register_prepare": c1 - c0, "register_pairs": c2 - c1, "pose_graph": c3 - c2,
                        "joint_refine": c4 - c3}}
     return poses, pairs, timings
+
+
+def _connected(n: int, good: list[PairResult]) -> bool:
+    """Every view reachable from view 0 through ``good`` pairs."""
+    return all(T is not None for T in _spanning(n, good))
 
 
 def _spanning(n: int, good: list[PairResult]) -> list[np.ndarray | None]:
