@@ -86,9 +86,10 @@ def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
     fp = np.stack([np.bincount(inv, weights=w * pts[:, c], minlength=m) for c in range(3)], 1) / ws[:, None]
     fn = np.stack([np.bincount(inv, weights=w * nrm[:, c], minlength=m) for c in range(3)], 1)
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-    seen = np.zeros(m, np.int64)
-    pair = np.unique(inv * len(views) + vid)
-    np.add.at(seen, pair // len(views), 1)
+    # views per fused point: a (voxel, view) histogram (numpy 2's hash-based np.unique of the
+    # pairs took seconds here)
+    nv = len(views)
+    seen = (np.bincount(inv * nv + vid, minlength=m * nv).reshape(m, nv) > 0).sum(axis=1).astype(np.int64)
     return fp, fn, ws, seen
 
 
