@@ -44,8 +44,10 @@ def view_normals(points: np.ndarray, pixels: np.ndarray | None) -> tuple[np.ndar
     validity (N,): from the pixel grid when the cloud is organised (``pixels``: one point per
     pixel; a point with fewer than 3 grid neighbours within 2 mm has none), else PCA over 20
     neighbours (open3d k-d tree)."""
-    organised = pixels is not None and len(np.unique(pixels[:, 0].astype(np.int64) * 65536 + pixels[:, 1])) \
-        == len(pixels)
+    organised = False
+    if pixels is not None:  # one point per pixel (a sort: numpy 2's hash-based unique is slow here)
+        key = np.sort(pixels[:, 0].astype(np.int64) * 65536 + pixels[:, 1].astype(np.int64))
+        organised = not bool(np.any(key[1:] == key[:-1]))
     if organised:
         from scanner.fusion.kernels import grid_normals
 
