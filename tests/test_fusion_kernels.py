@@ -156,3 +156,22 @@ def test_joint_refinement_recovers_known_poses_of_a_noisy_sphere_patchwork():
     assert err(start) > 0.04
     assert err(out) < 0.02 and err(out) < err(start) / 3
     assert np.allclose(out[0], np.eye(4))
+
+
+def test_closed_form_smallest_eigenvector_matches_eigh():
+    """The grid normals' closed-form 3x3 solver against numpy: random rotations, eigenvalues
+    over nine decades (flat patches: the smallest near zero), distinct smallest eigenvalue."""
+    from scanner.fusion.kernels import _smallest_eigvec
+
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for _ in range(3000):
+        R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        ev = np.sort(rng.uniform(0.1, 1.0, 3)) * rng.choice([1e-4, 1.0, 1e3])
+        ev[0] *= rng.choice([1.0, 1e-3, 1e-8])
+        ev[0] = min(ev[0], 0.5 * ev[1])
+        A = R @ np.diag(ev) @ R.T
+        n = np.array(_smallest_eigvec(A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2]))
+        assert abs(np.linalg.norm(n) - 1) < 1e-9
+        worst = max(worst, 1 - abs(float(n @ np.linalg.eigh(A)[1][:, 0])))
+    assert worst < 1e-9
