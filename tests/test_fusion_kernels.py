@@ -175,3 +175,33 @@ def test_closed_form_smallest_eigenvector_matches_eigh():
         assert abs(np.linalg.norm(n) - 1) < 1e-9
         worst = max(worst, 1 - abs(float(n @ np.linalg.eigh(A)[1][:, 0])))
     assert worst < 1e-9
+
+
+def test_pairs_whose_coarse_solutions_disagree_get_the_fine_stage_only_when_needed(monkeypatch):
+    """Likely neighbours first: a pair whose RANSAC and FGR solutions disagree is not refined
+    while the agreeing pairs connect every view, and is refined when they do not."""
+    from scanner.fusion import register as reg
+
+    def run(disagree: set[tuple[int, int]]) -> tuple[list[tuple[int, int]], list]:
+        calls = []
+        monkeypatch.setattr(reg, "_Levels", lambda s, n, p, rng: None)
+        monkeypatch.setattr(reg, "_coarse_pair", lambda a, b, i, j, p: (
+            "ransac", np.eye(4), 0.5, "fgr", np.eye(4), 0.5, 100.0 if (i, j) in disagree else 0.0))
+
+        def fine(a, b, i, j, p, c):
+            calls.append((i, j))
+            return reg.PairResult(i, j, np.eye(4), 0.5, 0.03, np.eye(6), True)
+
+        monkeypatch.setattr(reg, "_fine_pair", fine)
+        pts = [np.random.default_rng(k).normal(size=(200, 3)) for k in range(3)]
+        nrm = [np.tile([0.0, 0.0, -1.0], (200, 1)) for _ in range(3)]
+        poses, pairs, _ = reg.register_views(pts, nrm, reg.RegisterParams(joint_iterations=0))
+        assert all(T is not None for T in poses)
+        return calls, pairs
+
+    calls, pairs = run({(0, 2)})
+    assert sorted(calls) == [(0, 1), (1, 2)]
+    skipped = next(q for q in pairs if (q.i, q.j) == (0, 2))
+    assert not skipped.accepted and "not used" in skipped.note
+    calls, _ = run({(0, 1), (1, 2)})  # view 1 reachable only through disagreeing pairs
+    assert sorted(calls) == [(0, 1), (0, 2), (1, 2)]
