@@ -156,3 +156,52 @@ def test_joint_refinement_recovers_known_poses_of_a_noisy_sphere_patchwork():
     assert err(start) > 0.04
     assert err(out) < 0.02 and err(out) < err(start) / 3
     assert np.allclose(out[0], np.eye(4))
+
+
+def test_closed_form_smallest_eigenvector_matches_eigh():
+    """The grid normals' closed-form 3x3 solver against numpy: random rotations, eigenvalues
+    over nine decades (flat patches: the smallest near zero), distinct smallest eigenvalue."""
+    from scanner.fusion.kernels import _smallest_eigvec
+
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for _ in range(3000):
+        R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        ev = np.sort(rng.uniform(0.1, 1.0, 3)) * rng.choice([1e-4, 1.0, 1e3])
+        ev[0] *= rng.choice([1.0, 1e-3, 1e-8])
+        ev[0] = min(ev[0], 0.5 * ev[1])
+        A = R @ np.diag(ev) @ R.T
+        n = np.array(_smallest_eigvec(A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2]))
+        assert abs(np.linalg.norm(n) - 1) < 1e-9
+        worst = max(worst, 1 - abs(float(n @ np.linalg.eigh(A)[1][:, 0])))
+    assert worst < 1e-9
+
+
+def test_pairs_whose_coarse_solutions_disagree_get_the_fine_stage_only_when_needed(monkeypatch):
+    """Likely neighbours first: a pair whose RANSAC and FGR solutions disagree is not refined
+    while the agreeing pairs connect every view, and is refined when they do not."""
+    from scanner.fusion import register as reg
+
+    def run(disagree: set[tuple[int, int]]) -> tuple[list[tuple[int, int]], list]:
+        calls = []
+        monkeypatch.setattr(reg, "_Levels", lambda s, n, p, rng: None)
+        monkeypatch.setattr(reg, "_coarse_pair", lambda a, b, i, j, p: (
+            "ransac", np.eye(4), 0.5, "fgr", np.eye(4), 0.5, 100.0 if (i, j) in disagree else 0.0))
+
+        def fine(a, b, i, j, p, c):
+            calls.append((i, j))
+            return reg.PairResult(i, j, np.eye(4), 0.5, 0.03, np.eye(6), True)
+
+        monkeypatch.setattr(reg, "_fine_pair", fine)
+        pts = [np.random.default_rng(k).normal(size=(200, 3)) for k in range(3)]
+        nrm = [np.tile([0.0, 0.0, -1.0], (200, 1)) for _ in range(3)]
+        poses, pairs, _ = reg.register_views(pts, nrm, reg.RegisterParams(joint_iterations=0))
+        assert all(T is not None for T in poses)
+        return calls, pairs
+
+    calls, pairs = run({(0, 2)})
+    assert sorted(calls) == [(0, 1), (1, 2)]
+    skipped = next(q for q in pairs if (q.i, q.j) == (0, 2))
+    assert not skipped.accepted and "not used" in skipped.note
+    calls, _ = run({(0, 1), (1, 2)})  # view 1 reachable only through disagreeing pairs
+    assert sorted(calls) == [(0, 1), (0, 2), (1, 2)]

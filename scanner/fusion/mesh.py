@@ -44,8 +44,10 @@ def view_normals(points: np.ndarray, pixels: np.ndarray | None) -> tuple[np.ndar
     validity (N,): from the pixel grid when the cloud is organised (``pixels``: one point per
     pixel; a point with fewer than 3 grid neighbours within 2 mm has none), else PCA over 20
     neighbours (open3d k-d tree)."""
-    organised = pixels is not None and len(np.unique(pixels[:, 0].astype(np.int64) * 65536 + pixels[:, 1])) \
-        == len(pixels)
+    organised = False
+    if pixels is not None:  # one point per pixel (a sort: numpy 2's hash-based unique is slow here)
+        key = np.sort(pixels[:, 0].astype(np.int64) * 65536 + pixels[:, 1].astype(np.int64))
+        organised = not bool(np.any(key[1:] == key[:-1]))
     if organised:
         from scanner.fusion.kernels import grid_normals
 
@@ -86,9 +88,10 @@ def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
     fp = np.stack([np.bincount(inv, weights=w * pts[:, c], minlength=m) for c in range(3)], 1) / ws[:, None]
     fn = np.stack([np.bincount(inv, weights=w * nrm[:, c], minlength=m) for c in range(3)], 1)
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-    seen = np.zeros(m, np.int64)
-    pair = np.unique(inv * len(views) + vid)
-    np.add.at(seen, pair // len(views), 1)
+    # views per fused point: a (voxel, view) histogram (numpy 2's hash-based np.unique of the
+    # pairs took seconds here)
+    nv = len(views)
+    seen = (np.bincount(inv * nv + vid, minlength=m * nv).reshape(m, nv) > 0).sum(axis=1).astype(np.int64)
     return fp, fn, ws, seen
 
 
