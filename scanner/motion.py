@@ -186,21 +186,25 @@ class MotionEstimate:
                 "residual_mm_s": round(self.residual_mm_s, 4), "dt_s": round(self.dt_s, 6)}
 
 
-def _normals(pts: np.ndarray) -> np.ndarray:
-    """Unit normals (H, W, 3) from central differences of the point map (NaN where undefined)."""
-    P = pts.astype(np.float64)
-    dx = np.full_like(P, np.nan)
-    dy = np.full_like(P, np.nan)
-    dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
-    dy[1:-1] = P[2:] - P[:-2]
+def _normals_at(pts: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals at the flat pixel indices ``idx`` of the point map (central differences, as
+    :func:`_normals`, but only where asked: a velocity fit needs a sample, not every pixel);
+    returns (the indices whose normal is defined, their normals (n, 3))."""
+    H, W = pts.shape[:2]
+    y, x = np.divmod(idx, W)
+    inner = (x > 0) & (x < W - 1) & (y > 0) & (y < H - 1)
+    idx, y, x = idx[inner], y[inner], x[inner]
+    dx = pts[y, x + 1].astype(np.float64) - pts[y, x - 1]
+    dy = pts[y + 1, x].astype(np.float64) - pts[y - 1, x]
     n = np.cross(dx, dy)
     with np.errstate(invalid="ignore", divide="ignore"):
-        n /= np.linalg.norm(n, axis=2, keepdims=True)
-    return n
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+    ok = np.isfinite(n[:, 0])
+    return idx[ok], n[ok]
 
 
 def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, calib: StereoCalibration,
-                      period_px: float, fps: float, dt_s: float = 0.0, max_points: int = 40000,
+                      period_px: float, fps: float, dt_s: float = 0.0, max_points: int = 16000,
                       seed: int = 0) -> tuple[MotionEstimate | None, np.ndarray | None]:
     """Fit the translational velocity (see module docstring) to the left camera's point map
     ``pts`` (H, W, 3 mm), ``keep`` mask and phase rate ``omega`` (rad/frame); returns the
@@ -209,15 +213,13 @@ def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, cali
     P = calib.projector
     if P is None:
         return None, None
-    n = _normals(pts)
-    ok = keep & np.isfinite(omega) & np.isfinite(n[..., 0])
-    idx = np.flatnonzero(ok.ravel())
+    idx = np.flatnonzero((keep & np.isfinite(omega)).ravel())
+    if len(idx) > max_points:  # sample first, then normals at the sample only
+        idx = np.sort(np.random.default_rng(seed).choice(idx, max_points, replace=False))
+    idx, nn = _normals_at(pts, idx)
     if len(idx) < 200:
         return None, None
-    if len(idx) > max_points:
-        idx = np.sort(np.random.default_rng(seed).choice(idx, max_points, replace=False))
     X = pts.reshape(-1, 3)[idx].astype(np.float64)
-    nn = n.reshape(-1, 3)[idx]
     s = np.linalg.norm(X, axis=1)
     r = X / s[:, None]
     eps = 0.5  # mm along the ray
@@ -304,15 +306,15 @@ def compensate(pts: np.ndarray, keep: np.ndarray, velocity_mm_s: np.ndarray, dt_
     left; returns the number moved."""
     if dt_s == 0 or not np.any(velocity_mm_s):
         return 0
-    n = _normals(pts)
-    sel = keep & np.isfinite(n[..., 0])
-    X = pts[sel].astype(np.float64)
+    idx, nn = _normals_at(pts, np.flatnonzero(keep.ravel()))
+    yy, xx = np.divmod(idx, pts.shape[1])
+    X = pts[yy, xx].astype(np.float64)
     s = np.linalg.norm(X, axis=1)
     r = X / s[:, None]
-    nn = n[sel]
     cos_nr = np.einsum("ij,ij->i", nn, r)
     ok = np.abs(cos_nr) > 0.3
     ds = np.zeros(len(X))
     ds[ok] = -(nn[ok] @ np.asarray(velocity_mm_s, np.float64)) / cos_nr[ok] * dt_s
-    pts[sel] = (X + ds[:, None] * r).astype(np.float32)
+    # normals from the map before any point moved (as the whole-map version did)
+    pts[yy, xx] = (X + ds[:, None] * r).astype(np.float32)
     return int(np.count_nonzero(ok))
