@@ -16,7 +16,7 @@ Example (every key optional)::
     publish_raw = false      # also publish raw frames (topic "frames")
     capture_timeout_s = 5.0
     [stream]
-    sndhwm = 4               # messages queued per subscriber before clouds are dropped
+    sndhwm = 8               # messages queued per subscriber before its messages are dropped
     [recovery]
     backoff_initial_s = 0.2
     backoff_max_s = 5.0
@@ -86,7 +86,7 @@ class DaemonConfig:
     continuous: bool = False
     publish_raw: bool = False
     capture_timeout_s: float = 5.0
-    sndhwm: int = 4
+    sndhwm: int = 8
     backoff_initial_s: float = 0.2
     backoff_max_s: float = 5.0
     max_request_bytes: int = 65536

@@ -59,7 +59,7 @@ def bind_or_raise(sock: zmq.Socket[Any], endpoint: str, role: str) -> None:
 class Publisher:
     """Owns the stream socket; :meth:`send` is safe from any thread."""
 
-    def __init__(self, ctx: zmq.Context[Any], endpoint: str, *, sndhwm: int = 4,
+    def __init__(self, ctx: zmq.Context[Any], endpoint: str, *, sndhwm: int = 8,
                  secure: Callable[[zmq.Socket[Any]], None] | None = None, session: str | None = None) -> None:
         self.ctx = ctx
         self.endpoint = endpoint

@@ -163,18 +163,22 @@ def test_unplug_fault_recovery_no_corrupt_cloud(tmp_path) -> None:
     with Daemon(ipc_config(tmp_path), opener=dev.opener, processor=marker_processor()) as d, \
             ScannerClient(d.control_endpoint) as c:
         it = c.subscribe(events=True, timeout_s=15)
-        c.start_continuous(rate_hz=0)
+        # a realistic rate: flooding the stream (rate_hz=0) fills this reader's queue with clouds,
+        # and an event published then is dropped by design (docs/stream.md, "falls behind")
+        c.start_continuous(rate_hz=30)
         clouds: list[CloudMessage] = []
         events: list[dict] = []
         phase = "before"
         for m in it:
             if isinstance(m, dict):
                 events.append(m)
-                if m["type"] == "fault":
+                if m["type"] == "fault" and phase == "before":
                     phase = "fault"
                     dev.fail_next = 0
-                    time.sleep(0.2)  # stays unplugged a while: reconnect attempts fail
-                    dev.unplugged = False
+                    # stays unplugged a while (reconnect attempts fail); replugged from a timer so
+                    # that this reader keeps up with the stream (a reader that sleeps here lets
+                    # the events of the reconnect overflow its high-water mark, as documented)
+                    threading.Timer(0.2, setattr, (dev, "unplugged", False)).start()
                 if m["type"] == "recovered":
                     phase = "after"
                 continue
