@@ -1,12 +1,21 @@
 """Screenshots of the viewer's panels for docs/viewer.md (docs/img/viewer_*.png).
 
-The daemon runs in-process on ``sim://?scene=head`` with the default processor (the real
-reconstruction and decode); the page is Debian's headless chromium (Playwright).  One scan,
-then one PNG per panel and one of the whole page.  Run: ``python bench/viewer_screenshots.py``.
+Two daemons run in-process, each with the default processor (the real reconstruction and
+decode); the page is Debian's headless chromium (Playwright):
+
+1. ``sim://?scene=head``: one scan, then one PNG per panel (the cloud coloured by depth and,
+   ``viewer_cloud_error.png``, by error against the simulator's ground truth), the self-test
+   panel after a run, and the whole page (``viewer_page.png``).
+2. ``sim://?scene=charuco``: a guided calibration from the page (6 views, as the test), the
+   calibration panel during the capture (``viewer_calibration_live.png``) and with its result
+   (``viewer_calibration.png``).
+
+Run: ``python bench/viewer_screenshots.py [--skip-selftest] [--only head|charuco]``.
 """
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 import tempfile
@@ -20,21 +29,23 @@ from scanner.viewer.server import ViewerServer
 from tests.viewer_helpers import CHROMIUM, CHROMIUM_ARGS
 
 OUT = Path(__file__).resolve().parent.parent / "docs" / "img"
-PANELS = ("cameras", "cloud", "controls", "device", "decode", "selftest")
+PANELS = ("cameras", "cloud", "controls", "device", "decode")
+VIEWPORT = {"width": 1380, "height": 1250}
 
 
-def main() -> None:
-    from playwright.sync_api import sync_playwright
+def _open(browser, url: str):
+    page = browser.new_page(viewport=VIEWPORT, bypass_csp=True)
+    page.goto(url)
+    page.wait_for_function("window.viewer && window.viewer.streamReady && window.viewer.statuses > 0",
+                           timeout=120000)
+    return page
 
-    tmp = tempfile.mkdtemp(prefix="viewer-shots-")
-    cfg = load_config(None, device="sim://?scene=head", control=f"ipc://{tmp}/c", stream=f"ipc://{tmp}/s")
-    OUT.mkdir(parents=True, exist_ok=True)
-    with Daemon(cfg) as d, ViewerServer(d.control_endpoint, d.stream_endpoint, port=0) as v, \
-            sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        page = b.new_page(viewport={"width": 1380, "height": 1250}, bypass_csp=True)
-        page.goto(v.url)
-        page.wait_for_function("window.viewer && window.viewer.streamReady && window.viewer.statuses > 0")
+
+def head(browser, tmp: str, selftest: bool) -> None:
+    """Panels after one scan of the simulated head."""
+    cfg = load_config(None, device="sim://?scene=head", control=f"ipc://{tmp}/hc", stream=f"ipc://{tmp}/hs")
+    with Daemon(cfg) as d, ViewerServer(d.control_endpoint, d.stream_endpoint, port=0) as v:
+        page = _open(browser, v.url)
         page.fill("#preview-frame", "3")
         page.click("#set-frame")
         page.click("#scan-once")
@@ -45,8 +56,54 @@ def main() -> None:
         page.wait_for_timeout(2500)  # a device_status round
         for name in PANELS:
             page.locator(f"#panel-{name}").screenshot(path=str(OUT / f"viewer_{name}.png"))
+        page.select_option("#colour-by", "error")
+        page.wait_for_timeout(500)
+        page.locator("#panel-cloud").screenshot(path=str(OUT / "viewer_cloud_error.png"))
+        print("error colouring:", page.inner_text("#cloud-info"))
+        page.select_option("#colour-by", "depth")
+        if selftest:
+            page.click("#selftest")
+            page.wait_for_selector("#selftest-report", timeout=600000)
+            page.locator("#panel-selftest").screenshot(path=str(OUT / "viewer_selftest.png"))
         page.screenshot(path=str(OUT / "viewer_page.png"), full_page=True)
-        print(page.inner_text("#cloud-info"))
+        page.close()
+
+
+def charuco(browser, tmp: str) -> None:
+    """The calibration panel during and after a guided capture on the simulated board."""
+    cfg = load_config(None, device="sim://?scene=charuco&seed=1", control=f"ipc://{tmp}/cc",
+                      stream=f"ipc://{tmp}/cs")
+    with Daemon(cfg) as d, ViewerServer(d.control_endpoint, d.stream_endpoint, port=0) as v:
+        page = _open(browser, v.url)
+        page.fill("#cal-views", "6")
+        page.fill("#cal-min-views", "6")
+        page.check("#cal-incomplete")
+        page.click("#cal-start")
+        page.wait_for_function("window.viewer.cal.views >= 3", timeout=600000)
+        panel = page.locator("#panel-calibration")
+        panel.screenshot(path=str(OUT / "viewer_calibration_live.png"))
+        page.wait_for_function("window.viewer.cal.result !== null", timeout=900000)
+        page.wait_for_timeout(500)
+        panel.screenshot(path=str(OUT / "viewer_calibration.png"))
+        print("calibration:", page.inner_text("#cal-result"))
+        page.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--skip-selftest", action="store_true", help="keep the existing self-test PNG")
+    ap.add_argument("--only", choices=("head", "charuco"))
+    a = ap.parse_args()
+    from playwright.sync_api import sync_playwright
+
+    tmp = tempfile.mkdtemp(prefix="viewer-shots-")
+    OUT.mkdir(parents=True, exist_ok=True)
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        if a.only in (None, "head"):
+            head(b, tmp, not a.skip_selftest)
+        if a.only in (None, "charuco"):
+            charuco(b, tmp)
         b.close()
     for f in sorted(OUT.glob("viewer_*.png")):
         print(f, f.stat().st_size)

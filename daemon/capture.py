@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from daemon.frame_preview import FramePreviews
 from daemon.plan import ScanPlan
 from daemon.processing import Captured, Processing
 from daemon.runtime import Runtime, State
@@ -99,8 +100,9 @@ class CaptureLoop:
     """The capture thread (see module docstring); ``beat`` is its heartbeat (monotonic s)."""
 
     def __init__(self, runtime: Runtime, plan: ScanPlan, processing: Processing, device: DeviceLink,
-                 opener: Callable[[str], Any]) -> None:
+                 opener: Callable[[str], Any], frame_previews: FramePreviews | None = None) -> None:
         self._rt = runtime
+        self._frame_previews = frame_previews
         self._plan = plan
         self._processing = processing
         self.device = device
@@ -287,6 +289,8 @@ class CaptureLoop:
                 rt.publisher.send(encode_frames(item.capture.left, item.capture.right, meta))  # type: ignore[union-attr]
             except ScannerError as exc:
                 log.error("cannot publish raw frames of scan %d: %s", item.scan_id, exc)
+        if self._frame_previews is not None:  # never waits (daemon.frame_preview)
+            self._frame_previews.offer(item.scan_id, item.capture, item.capture_ms / 1e3)
         self._processing.add_in_flight()
         while not rt.shutdown.is_set():
             self.beat = time.monotonic()

@@ -36,6 +36,7 @@ PARAMS: dict[str, tuple[type, float, float, str]] = {
     "publish_raw": (bool, 0, 1, ""),
     "backoff_max_s": (float, 0.01, 600.0, "s"),
     "preview_frame": (int, 0, 255, ""),
+    "preview_every": (int, 0, 255, ""),
 }
 
 #: settable parameters of the unit itself: name -> unit.  Applied to the open device through

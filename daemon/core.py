@@ -37,6 +37,7 @@ from daemon.auth import CurveServer
 from daemon.capture import CaptureLoop, DeviceLink
 from daemon.config import DaemonConfig
 from daemon.control_api import ControlAPI
+from daemon.frame_preview import FramePreviews
 from daemon.notify import Watchdog
 from daemon.plan import ScanPlan
 from daemon.processing import Processing, Processor, default_processor
@@ -108,7 +109,9 @@ class Daemon:
         self.plan = ScanPlan(rt.counters, rt.wake)
         self.device = DeviceLink(rt.session)
         self.processing = Processing(rt, self.processor, self.device.meta)
-        self.capture = CaptureLoop(rt, self.plan, self.processing, self.device, opener)
+        self.frame_previews = FramePreviews(rt)
+        self.capture = CaptureLoop(rt, self.plan, self.processing, self.device, opener,
+                                   frame_previews=self.frame_previews)
         self.api = ControlAPI(self)
         self._threads: list[threading.Thread] = []
         self._started = threading.Event()
@@ -186,7 +189,8 @@ class Daemon:
             raise
         assert self.publisher is not None and self._router is not None
         self.publisher.start()
-        for name, target in (("capture", self.capture.loop), ("processing", self.processing.loop)):
+        for name, target in (("capture", self.capture.loop), ("processing", self.processing.loop),
+                             ("frame-preview", self.frame_previews.loop)):
             t = threading.Thread(target=self._guard(target, name), name=f"daemon-{name}", daemon=True)
             t.start()
             self._threads.append(t)

@@ -22,7 +22,11 @@ from daemon.config import DaemonConfig
 from daemon.notify import sd_notify
 from daemon.publisher import Publisher
 
-__all__ = ["Counters", "Runtime", "State"]
+__all__ = ["DEFAULT_PREVIEW_EVERY", "Counters", "Runtime", "State"]
+
+#: the ``preview_every`` parameter's default: every 6th frame of the sequence is also previewed
+#: (daemon.frame_preview; 3 frame previews per 18-frame scan besides the scan preview)
+DEFAULT_PREVIEW_EVERY = 6
 
 log = logging.getLogger("scanner.daemon")
 
@@ -89,7 +93,7 @@ class Runtime:
         self.params: dict[str, Any] = {
             "rate_hz": config.rate_hz, "capture_timeout_s": config.capture_timeout_s,
             "publish_raw": config.publish_raw, "backoff_max_s": config.backoff_max_s,
-            "preview_frame": 0}
+            "preview_frame": 0, "preview_every": DEFAULT_PREVIEW_EVERY}
         self.shutdown = threading.Event()
         self.wake = threading.Event()
         self.publisher: Publisher | None = None

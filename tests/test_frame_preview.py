@@ -1,0 +1,73 @@
+"""Frame previews (daemon.frame_preview): several camera frames per scan, only while subscribed."""
+
+from __future__ import annotations
+
+import time
+
+from daemon.frame_preview import MAX_PER_SCAN, frame_indices
+from scanner.client import ScannerClient
+from scanner.stream import CloudMessage, PreviewMessage
+
+
+def test_frame_indices() -> None:
+    assert frame_indices(18, 0, 6) == [6, 12]
+    assert frame_indices(18, 3, 6) == [9, 15]
+    assert frame_indices(18, 15, 6) == [3, 9]  # wraps, the chosen frame itself excluded
+    assert frame_indices(18, 99, 6) == [5, 11]  # chosen past the end: the last frame, like the scan preview
+    assert frame_indices(18, 0, 0) == [] and frame_indices(1, 0, 1) == []
+    assert frame_indices(18, 0, 1) == list(range(1, 1 + MAX_PER_SCAN))  # bounded per scan
+
+
+def _previews(d, n_scans: int) -> list[PreviewMessage]:
+    got: list[PreviewMessage] = []
+    with ScannerClient(d.control_endpoint, d.stream_endpoint, timeout_s=10) as c:
+        it = c.subscribe(preview=True, timeout_s=10)
+        c.request("scan", {"count": n_scans})
+        clouds = 0
+        for msg in it:
+            if isinstance(msg, PreviewMessage):
+                got.append(msg)
+            elif isinstance(msg, CloudMessage):
+                clouds += 1
+            scan_previews = sum(1 for m in got if not m.header.get("frame_preview"))
+            if clouds >= n_scans and scan_previews >= n_scans:
+                break
+        it.close()
+    return got
+
+
+def test_frame_previews_of_each_scan(make_daemon) -> None:
+    from tests.daemon_fakes import FakeDevice
+
+    # a deep queue: this test wants every message (each subscriber's queue holds sndhwm messages
+    # of all its topics, so at the default 4 a slow reader loses some under load)
+    d = make_daemon(FakeDevice(size=(64, 48), fps=240.0), sndhwm=256)
+    assert d.params["preview_every"] == 6
+    got = _previews(d, 2)
+    time.sleep(0.3)  # the paced frame previews of the last scan
+    frames = [m for m in got if m.header.get("frame_preview")]
+    scans = [m for m in got if not m.header.get("frame_preview")]
+    assert [m.header["frame_index"] for m in scans] == [0, 0]
+    # frame previews: camera images only, of frames 6 and 12 of the 18, for each scan id
+    assert frames, "no frame previews"
+    for m in frames:
+        assert set(m.images) == {"left", "right"} and m.header["frame_index"] in (6, 12)
+        assert m.images["left"].shape == (48, 64)
+    ids = {m.header["scan_id"] for m in scans}
+    assert {m.header["scan_id"] for m in frames} <= ids
+
+
+def test_no_frame_previews_when_off_or_unsubscribed(make_daemon) -> None:
+    from tests.daemon_fakes import FakeDevice
+
+    d = make_daemon(FakeDevice(size=(64, 48), fps=240.0), sndhwm=256)
+    with ScannerClient(d.control_endpoint) as c:
+        for _ in range(2):
+            c.scan()  # nobody subscribes to preview
+    time.sleep(0.3)
+    assert d.frame_previews.published == 0
+    with ScannerClient(d.control_endpoint) as c:
+        c.set_params(preview_every=0)
+    got = _previews(d, 2)
+    time.sleep(0.3)
+    assert [m for m in got if m.header.get("frame_preview")] == [] and d.frame_previews.published == 0
