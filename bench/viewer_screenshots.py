@@ -33,6 +33,21 @@ PANELS = ("cameras", "cloud", "controls", "device", "decode")
 VIEWPORT = {"width": 1380, "height": 1250}
 
 
+def _trim(path: Path, margin: int = 10) -> None:
+    """Crop the empty panel background below a panel's content (the grid gives every panel
+    of a row the same height), so the PNGs stay small and show what they are about."""
+    import cv2
+    import numpy as np
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    h, w = img.shape[:2]
+    bg = img[h - 4, w // 2].astype(int)
+    inner = img[:, 4:w - 4].astype(int)
+    rows = np.flatnonzero((np.abs(inner - bg).max(axis=2) > 12).any(axis=1))
+    if len(rows) and rows[-1] + margin < h - 4:
+        cv2.imwrite(str(path), img[:rows[-1] + margin])
+
+
 def _open(browser, url: str):
     page = browser.new_page(viewport=VIEWPORT, bypass_csp=True)
     page.goto(url)
@@ -56,6 +71,7 @@ def head(browser, tmp: str, selftest: bool) -> None:
         page.wait_for_timeout(2500)  # a device_status round
         for name in PANELS:
             page.locator(f"#panel-{name}").screenshot(path=str(OUT / f"viewer_{name}.png"))
+            _trim(OUT / f"viewer_{name}.png")
         page.select_option("#colour-by", "error")
         page.wait_for_timeout(500)
         page.locator("#panel-cloud").screenshot(path=str(OUT / "viewer_cloud_error.png"))
@@ -65,6 +81,7 @@ def head(browser, tmp: str, selftest: bool) -> None:
             page.click("#selftest")
             page.wait_for_selector("#selftest-report", timeout=600000)
             page.locator("#panel-selftest").screenshot(path=str(OUT / "viewer_selftest.png"))
+            _trim(OUT / "viewer_selftest.png")
         page.screenshot(path=str(OUT / "viewer_page.png"), full_page=True)
         page.close()
 
@@ -82,9 +99,11 @@ def charuco(browser, tmp: str) -> None:
         page.wait_for_function("window.viewer.cal.views >= 3", timeout=600000)
         panel = page.locator("#panel-calibration")
         panel.screenshot(path=str(OUT / "viewer_calibration_live.png"))
+        _trim(OUT / "viewer_calibration_live.png")
         page.wait_for_function("window.viewer.cal.result !== null", timeout=900000)
         page.wait_for_timeout(500)
         panel.screenshot(path=str(OUT / "viewer_calibration.png"))
+        _trim(OUT / "viewer_calibration.png")
         print("calibration:", page.inner_text("#cal-result"))
         page.close()
 
@@ -93,7 +112,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--skip-selftest", action="store_true", help="keep the existing self-test PNG")
     ap.add_argument("--only", choices=("head", "charuco"))
+    ap.add_argument("--trim-only", action="store_true", help="only crop the existing panel PNGs")
     a = ap.parse_args()
+    if a.trim_only:
+        for f in sorted(OUT.glob("viewer_*.png")):
+            if f.name != "viewer_page.png":
+                _trim(f)
+        return
     from playwright.sync_api import sync_playwright
 
     tmp = tempfile.mkdtemp(prefix="viewer-shots-")

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from scanner.stream import CloudMessage, PreviewMessage
+from scanner.stream import CloudMessage, PreviewMessage, now_us
 
 __all__ = ["MAX_VIEW_POINTS", "cloud_packet", "json_text", "pack", "preview_packet"]
 
@@ -88,7 +88,7 @@ def cloud_packet(msg: CloudMessage, max_points: int = MAX_VIEW_POINTS) -> bytes:
     h = {k: v for k, v in msg.header.items() if k != "fields"}
     h.update({"type": "cloud", "points_total": n, "points_shown": len(arrays["points"]),
               "decimation": step, "points_step_mm": POINT_STEP_MM,
-              "received_us": msg.received_us})
+              "received_us": msg.received_us, "packed_us": now_us()})
     return pack(h, arrays)
 
 

@@ -222,9 +222,16 @@ function colourValues() {
   return v;
 }
 
+// GL buffers are reused: re-allocated only when a cloud needs more room than they have
+function upload(buf, data, capKey) {
+  const gl = GL.gl; gl.bindBuffer(gl.ARRAY_BUFFER, buf);
+  if (data.byteLength <= (GL[capKey] || 0)) { gl.bufferSubData(gl.ARRAY_BUFFER, 0, data); return; }
+  gl.bufferData(gl.ARRAY_BUFFER, data, gl.DYNAMIC_DRAW); GL[capKey] = data.byteLength;
+}
+
 function uploadColours() {
   if (!GL || !view.points) return;
-  const gl = GL.gl; gl.bindBuffer(gl.ARRAY_BUFFER, GL.vbuf); gl.bufferData(gl.ARRAY_BUFFER, colourValues(), gl.STATIC_DRAW);
+  upload(GL.vbuf, colourValues(), "vcap");
 }
 
 function render() {
@@ -243,7 +250,7 @@ function render() {
   gl.drawArrays(gl.POINTS, 0, GL.n);
 }
 
-function onCloud(head, a) {
+function onCloud(head, a, recvMs, parseMs) {
   viewer.clouds++;
   const t0 = performance.now();
   const first = !view.points;
@@ -257,15 +264,21 @@ function onCloud(head, a) {
     let r = 0; for (let i = 0; i < n; i += s) r = Math.max(r, Math.hypot(a.points[3 * i] - c[0], a.points[3 * i + 1] - c[1], a.points[3 * i + 2] - c[2]));
     c = c.map((v) => v * view.k); r *= view.k;
     view.centre = c; view.radius = Math.max(r, 1);
-    const gl = GL.gl; gl.bindBuffer(gl.ARRAY_BUFFER, GL.pbuf); gl.bufferData(gl.ARRAY_BUFFER, a.points, gl.STATIC_DRAW);
+    upload(GL.pbuf, a.points, "pcap");
     uploadColours();
     if (first) resetView();
   }
+  const t1 = performance.now();
   if (GL) GL.n = n;
   render();
+  if (GL) GL.gl.finish();  // so drawn_ms is when the points are drawn, not queued
   const drawnAt = Date.now();
+  // the stages of the cloud's way, for bench/bench_viewer.py: daemon publish -> viewer received
+  // (received_us) -> packed for the page (packed_us) -> page received (recv_ms) -> drawn
   viewer.lastCloud = { scan_id: head.scan_id, points_total: head.points_total, points_shown: n,
-    published_us: head.published_us, drawn_ms: drawnAt, draw_ms: performance.now() - t0 };
+    published_us: head.published_us, received_us: head.received_us, packed_us: head.packed_us,
+    recv_ms: recvMs, parse_ms: parseMs, upload_ms: t1 - t0, render_ms: performance.now() - t1,
+    drawn_ms: drawnAt, draw_ms: performance.now() - t0 };
   const tm = head.timings_ms || {};
   const dz = view.depthRange ? `, depth ${view.depthRange[0].toFixed(1)}..${view.depthRange[1].toFixed(1)} mm` : "";
   $("cloud-info").textContent = `scan ${head.scan_id}: ${head.points_total.toLocaleString()} points` +
@@ -536,8 +549,9 @@ function connect() {
     $("link").className = "bad"; setTimeout(connect, 1000); };
   ws.onmessage = (e) => {
     if (typeof e.data === "string") { onText(JSON.parse(e.data)); return; }
+    const recv = Date.now(), t0 = performance.now();
     const [head, arrays] = parsePacket(e.data);
-    if (head.type === "cloud") onCloud(head, arrays);
+    if (head.type === "cloud") onCloud(head, arrays, recv, performance.now() - t0);
     else if (head.type === "preview" && head.calibration) onCalPreview(head, arrays);
     else if (head.type === "preview") onPreview(head, arrays);
   };
