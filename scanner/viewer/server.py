@@ -33,7 +33,7 @@ from scanner.errors import ParameterError, ScannerError
 from scanner.viewer.bridge import Bridge
 from scanner.viewer.packets import json_text
 
-__all__ = ["LATEST_ONLY", "Channel", "Hub", "ViewerServer", "is_loopback"]
+__all__ = ["LATEST_ONLY", "MAX_UNACKED", "Channel", "Hub", "ViewerServer", "is_loopback"]
 
 log = logging.getLogger("scanner.viewer")
 
@@ -53,11 +53,24 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+#: binary packets (clouds, previews) a page may have received and not yet acknowledged
+MAX_UNACKED = 2
+
+
 class Channel:
-    """What one browser is still to be sent (see module docstring); runs on the loop thread."""
+    """What one browser is still to be sent (see module docstring); runs on the loop thread.
+
+    Flow control: a browser reads its socket eagerly and queues what it has not yet handled
+    inside itself, so newest-only slots on the server alone would let a busy page fall seconds
+    behind.  The page acknowledges each binary packet once it has drawn it (``{"op": "ack"}``)
+    and the channel holds further binary packets (only the newest of each kind) while
+    :data:`MAX_UNACKED` are unacknowledged; text (events, replies, status) is not held.
+    """
 
     def __init__(self, ws: web.WebSocketResponse, max_queued: int = 256) -> None:
         self.ws = ws
+        #: binary packets sent and not yet acknowledged by the page
+        self.unacked = 0
         self.queue: collections.deque[str | bytes] = collections.deque(maxlen=max_queued)
         self.latest: dict[str, str | bytes] = {}
         self.wake = asyncio.Event()
@@ -76,6 +89,11 @@ class Channel:
             self.queue.append(payload)
         self.wake.set()
 
+    def ack(self) -> None:
+        """The page has handled one binary packet."""
+        self.unacked = max(0, self.unacked - 1)
+        self.wake.set()
+
     async def pump(self) -> None:
         """Send until the socket closes; one message at a time, newest state last."""
         while not self.ws.closed:
@@ -84,12 +102,15 @@ class Channel:
             while not self.ws.closed:
                 if self.queue:
                     item = self.queue.popleft()
-                elif self.latest:
-                    item = self.latest.pop(next(iter(self.latest)))
                 else:
-                    break
+                    kind = next((k for k, v in self.latest.items()
+                                 if not isinstance(v, bytes) or self.unacked < MAX_UNACKED), None)
+                    if kind is None:
+                        break
+                    item = self.latest.pop(kind)
                 try:
                     if isinstance(item, bytes):
+                        self.unacked += 1
                         await self.ws.send_bytes(item)
                     else:
                         await self.ws.send_str(item)
@@ -295,6 +316,9 @@ class ViewerServer:
         except (ValueError, KeyError, TypeError):
             ch.put("reply", json_text({"type": "reply", "rid": None, "ok": False, "error": {
                 "code": "bad_request", "message": "page message is not {op, rid, ...} JSON"}}))
+            return
+        if op == "ack":
+            ch.ack()
             return
         if op == "request" and isinstance(m.get("cmd"), str) and isinstance(m.get("args", {}), dict):
             fut = self.pool.submit(self.bridge.request, m["cmd"], m.get("args") or {})

@@ -550,10 +550,15 @@ function connect() {
   ws.onmessage = (e) => {
     if (typeof e.data === "string") { onText(JSON.parse(e.data)); return; }
     const recv = Date.now(), t0 = performance.now();
-    const [head, arrays] = parsePacket(e.data);
-    if (head.type === "cloud") onCloud(head, arrays, recv, performance.now() - t0);
-    else if (head.type === "preview" && head.calibration) onCalPreview(head, arrays);
-    else if (head.type === "preview") onPreview(head, arrays);
+    try {
+      const [head, arrays] = parsePacket(e.data);
+      if (head.type === "cloud") onCloud(head, arrays, recv, performance.now() - t0);
+      else if (head.type === "preview" && head.calibration) onCalPreview(head, arrays);
+      else if (head.type === "preview") onPreview(head, arrays);
+    } finally {
+      // flow control: the viewer sends the next cloud / preview once this one is drawn
+      if (e.target.readyState === 1) e.target.send('{"op":"ack"}');
+    }
   };
 }
 
