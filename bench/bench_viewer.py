@@ -77,13 +77,16 @@ def main() -> None:
                     window.lat.push(c.drawn_ms - c.published_us / 1000);
                     window.stages.push([c.received_us / 1000 - c.published_us / 1000,
                       c.packed_us / 1000 - c.received_us / 1000, c.recv_ms - c.packed_us / 1000,
-                      c.parse_ms, c.upload_ms, c.render_ms]); } }, 2); }""")
+                      c.parse_ms, c.upload_ms, c.render_ms]); }
+                  const pv = orig.lastPreview;
+                  if (pv && pv !== window._lastPv) { window._lastPv = pv;
+                    window.pv.push([pv.frame_preview ? 1 : 0, pv.draw_ms]); } }, 2); }""")
             r1_box = {}
             with ScannerClient(d.control_endpoint) as c:
                 c.start_continuous(rate_hz=0, lease_s=3600)  # the run outlasts the default 10 s lease
                 time.sleep(2.0)
                 p0 = page.evaluate("window.viewer.previews")
-                page.evaluate("window.lat = []; window.stages = []")
+                page.evaluate("window.lat = []; window.stages = []; window.pv = []")
                 la0 = os.getloadavg()[0]
                 n0, t0 = c.status()["counters"]["scans_published"], time.monotonic()
                 time.sleep(a.seconds)
@@ -91,6 +94,7 @@ def main() -> None:
                 p1 = page.evaluate("window.viewer.previews")
                 lat = np.array(page.evaluate("window.lat"), float)
                 stages = np.array(page.evaluate("window.stages"), float).reshape(-1, 6)
+                pv = np.array(page.evaluate("window.pv"), float).reshape(-1, 2)
                 la1 = os.getloadavg()[0]
                 c.stop()
                 r1_box["r"] = (n1 - n0) / (t1 - t0)
@@ -109,6 +113,13 @@ def main() -> None:
                          "page: GL upload + colours", "page: render (gl.finish)")
                 for name, col in zip(names, stages.T, strict=True):
                     print(f"  {name:46s} p50 {np.median(col):7.1f} ms, p95 {np.percentile(col, 95):7.1f} ms")
+            for flag, what in ((0, "scan previews (camera + 5 decode maps)"),
+                               (1, "frame previews (camera only)")):
+                sel = pv[pv[:, 0] == flag, 1]
+                if len(sel):
+                    print(f"  page: draw {what:38s} {len(sel) / (t1 - t0):5.2f} /s sampled, "
+                          f"p50 {np.median(sel):6.1f} ms, "
+                          f"p95 {np.percentile(sel, 95):6.1f} ms")
             print(f"load average during the viewer run: {la0:.2f} -> {la1:.2f}")
             print(f"clouds the page skipped (newest-only): {max(0, n1 - n0 - len(lat))} of {n1 - n0}")
             b.close()

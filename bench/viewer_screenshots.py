@@ -48,6 +48,25 @@ def _trim(path: Path, margin: int = 10) -> None:
         cv2.imwrite(str(path), img[:rows[-1] + margin])
 
 
+def _wait(page, condition: str, timeout_s: float) -> None:
+    """Wait for ``condition`` (JS), saying every 20 s what the page shows; the page's error
+    (the daemon's words) ends the wait with an exception."""
+    import time
+
+    end = time.monotonic() + timeout_s
+    while not page.evaluate(condition):
+        err = page.inner_text("#error")
+        if err:
+            raise RuntimeError(f"the page shows an error: {err}")
+        if time.monotonic() > end:
+            raise TimeoutError(f"{condition} not true after {timeout_s:g} s")
+        print(f"  waiting: state {page.inner_text('#state-badge')!r}, calibration "
+              f"{page.inner_text('#cal-status')[:120]!r}, "
+              f"self-test {page.inner_text('#selftest-result')[:80]!r}",
+              flush=True)
+        page.wait_for_timeout(20000)
+
+
 def _open(browser, url: str):
     page = browser.new_page(viewport=VIEWPORT, bypass_csp=True)
     page.goto(url)
@@ -61,6 +80,7 @@ def head(browser, tmp: str, selftest: bool) -> None:
     cfg = load_config(None, device="sim://?scene=head", control=f"ipc://{tmp}/hc", stream=f"ipc://{tmp}/hs")
     with Daemon(cfg) as d, ViewerServer(d.control_endpoint, d.stream_endpoint, port=0) as v:
         page = _open(browser, v.url)
+        _wait(page, "document.getElementById('dev-state').textContent === 'idle'", 300)  # the unit is open
         page.fill("#preview-frame", "3")
         page.click("#set-frame")
         page.click("#scan-once")
@@ -77,12 +97,14 @@ def head(browser, tmp: str, selftest: bool) -> None:
         page.locator("#panel-cloud").screenshot(path=str(OUT / "viewer_cloud_error.png"))
         print("error colouring:", page.inner_text("#cloud-info"))
         page.select_option("#colour-by", "depth")
+        page.screenshot(path=str(OUT / "viewer_page.png"), full_page=True)
         if selftest:
             page.click("#selftest")
-            page.wait_for_selector("#selftest-report", timeout=600000)
+            _wait(page, "document.getElementById('selftest-result').textContent !== 'not run' && "
+                  "!document.getElementById('selftest-result').textContent.startsWith('running')", 900)
             page.locator("#panel-selftest").screenshot(path=str(OUT / "viewer_selftest.png"))
             _trim(OUT / "viewer_selftest.png")
-        page.screenshot(path=str(OUT / "viewer_page.png"), full_page=True)
+            page.screenshot(path=str(OUT / "viewer_page.png"), full_page=True)
         page.close()
 
 
@@ -92,15 +114,16 @@ def charuco(browser, tmp: str) -> None:
                       stream=f"ipc://{tmp}/cs")
     with Daemon(cfg) as d, ViewerServer(d.control_endpoint, d.stream_endpoint, port=0) as v:
         page = _open(browser, v.url)
+        _wait(page, "document.getElementById('dev-state').textContent === 'idle'", 300)  # the unit is open
         page.fill("#cal-views", "6")
         page.fill("#cal-min-views", "6")
         page.check("#cal-incomplete")
         page.click("#cal-start")
-        page.wait_for_function("window.viewer.cal.views >= 3", timeout=600000)
+        _wait(page, "window.viewer.cal.views >= 3", 900)
         panel = page.locator("#panel-calibration")
         panel.screenshot(path=str(OUT / "viewer_calibration_live.png"))
         _trim(OUT / "viewer_calibration_live.png")
-        page.wait_for_function("window.viewer.cal.result !== null", timeout=900000)
+        _wait(page, "window.viewer.cal.result !== null", 900)
         page.wait_for_timeout(500)
         panel.screenshot(path=str(OUT / "viewer_calibration.png"))
         _trim(OUT / "viewer_calibration.png")

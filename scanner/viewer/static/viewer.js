@@ -130,6 +130,7 @@ function drawFlags(img) {
 }
 
 function onPreview(head, a) {
+  const t0 = performance.now();
   viewer.previews++; viewer.lastPreview = head;
   const full = (1 << head.bit_depth) - 1, overlay = $("overlay").checked;
   const [sl, ll] = drawCamera($("cam-left"), a.left, full, overlay);
@@ -144,6 +145,7 @@ function onPreview(head, a) {
   if (a.phase) { const [lo, hi] = range(a.phase); drawMap("phase", a.phase, lo, hi, "rad"); }
   if (a.flags) drawFlags(a.flags);
   if (a.depth) { const [lo, hi] = range(a.depth); drawMap("depth", a.depth, lo, hi, "mm"); }
+  head.draw_ms = performance.now() - t0;  // for bench/bench_viewer.py
 }
 
 // ---------------------------------------------------------------------------------------------
