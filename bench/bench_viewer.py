@@ -86,12 +86,14 @@ def main() -> None:
                 c.start_continuous(rate_hz=0, lease_s=3600)  # the run outlasts the default 10 s lease
                 time.sleep(2.0)
                 p0 = page.evaluate("window.viewer.previews")
+                f0 = d.frame_previews.published
                 page.evaluate("window.lat = []; window.stages = []; window.pv = []")
                 la0 = os.getloadavg()[0]
                 n0, t0 = c.status()["counters"]["scans_published"], time.monotonic()
                 time.sleep(a.seconds)
                 n1, t1 = c.status()["counters"]["scans_published"], time.monotonic()
                 p1 = page.evaluate("window.viewer.previews")
+                f1 = d.frame_previews.published
                 lat = np.array(page.evaluate("window.lat"), float)
                 stages = np.array(page.evaluate("window.stages"), float).reshape(-1, 6)
                 pv = np.array(page.evaluate("window.pv"), float).reshape(-1, 2)
@@ -101,6 +103,8 @@ def main() -> None:
             r1 = r1_box["r"]
             drop = 100 * (r1 - r0) / r0
             print(f"daemon cloud rate, viewer + 1 browser:  {r1:6.2f} clouds/s ({drop:+.1f} %)")
+            print(f"previews published by the daemon:       {(f1 - f0 + n1 - n0) / (t1 - t0):6.2f} /s "
+                  "(frame previews + one scan preview per scan)")
             print(f"camera preview drawn by the page:       {(p1 - p0) / (t1 - t0):6.2f} previews/s "
                   f"(scan previews + frame previews, preview_every {d.params['preview_every']})")
             if len(lat):

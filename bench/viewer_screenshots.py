@@ -24,7 +24,7 @@ from pathlib import Path
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from daemon.config import load_config
-from daemon.core import Daemon
+from daemon.core import Daemon, factory_selftest
 from scanner.viewer.server import ViewerServer
 from tests.viewer_helpers import CHROMIUM, CHROMIUM_ARGS
 
@@ -42,7 +42,7 @@ def _trim(path: Path, margin: int = 10) -> None:
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     h, w = img.shape[:2]
     bg = img[h - 4, w // 2].astype(int)
-    inner = img[:, 4:w - 4].astype(int)
+    inner = img[:h - 3, 4:w - 4].astype(int)  # not the panel's border
     rows = np.flatnonzero((np.abs(inner - bg).max(axis=2) > 12).any(axis=1))
     if len(rows) and rows[-1] + margin < h - 4:
         cv2.imwrite(str(path), img[:rows[-1] + margin])
@@ -78,7 +78,8 @@ def _open(browser, url: str):
 def head(browser, tmp: str, selftest: bool) -> None:
     """Panels after one scan of the simulated head."""
     cfg = load_config(None, device="sim://?scene=head", control=f"ipc://{tmp}/hc", stream=f"ipc://{tmp}/hs")
-    with Daemon(cfg) as d, ViewerServer(d.control_endpoint, d.stream_endpoint, port=0) as v:
+    with Daemon(cfg, selftest=factory_selftest) as d, \
+            ViewerServer(d.control_endpoint, d.stream_endpoint, port=0) as v:
         page = _open(browser, v.url)
         _wait(page, "document.getElementById('dev-state').textContent === 'idle'", 300)  # the unit is open
         page.fill("#preview-frame", "3")
