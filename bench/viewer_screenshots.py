@@ -48,7 +48,7 @@ def _trim(path: Path, margin: int = 10) -> None:
         cv2.imwrite(str(path), img[:rows[-1] + margin])
 
 
-def _wait(page, condition: str, timeout_s: float) -> None:
+def _wait(page, condition: str, timeout_s: float, fail_on_error: bool = True) -> None:
     """Wait for ``condition`` (JS), saying every 20 s what the page shows; the page's error
     (the daemon's words) ends the wait with an exception."""
     import time
@@ -56,7 +56,7 @@ def _wait(page, condition: str, timeout_s: float) -> None:
     end = time.monotonic() + timeout_s
     while not page.evaluate(condition):
         err = page.inner_text("#error")
-        if err:
+        if err and fail_on_error:
             raise RuntimeError(f"the page shows an error: {err}")
         if time.monotonic() > end:
             raise TimeoutError(f"{condition} not true after {timeout_s:g} s")
@@ -102,7 +102,8 @@ def head(browser, tmp: str, selftest: bool) -> None:
         if selftest:
             page.click("#selftest")
             _wait(page, "document.getElementById('selftest-result').textContent !== 'not run' && "
-                  "!document.getElementById('selftest-result').textContent.startsWith('running')", 900)
+                  "!document.getElementById('selftest-result').textContent.startsWith('running')", 900,
+                  fail_on_error=False)  # the controls panel shows the rate_hz error on purpose
             page.locator("#panel-selftest").screenshot(path=str(OUT / "viewer_selftest.png"))
             _trim(OUT / "viewer_selftest.png")
             page.screenshot(path=str(OUT / "viewer_page.png"), full_page=True)

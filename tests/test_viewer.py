@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import time
 
 import pytest
 
@@ -114,6 +115,9 @@ def test_two_browsers_at_once(browser, setup) -> None:
 
 def test_unplug_fault_and_recovery_show_in_the_device_panel(browser, setup) -> None:
     d, v = setup
+    deadline = time.monotonic() + 60
+    while d.device.scanner is None and time.monotonic() < deadline:  # opened by the capture thread
+        time.sleep(0.05)
     dev = d.device.scanner.device  # the fake unit: switches shared by every reopen
     page, problems = open_page(browser, v.url)
     page.click("#scan-continuous")
