@@ -288,15 +288,7 @@ class ControlAPI:
             raise ScannerError("device not connected", code="not_connected")
         args = req.args
 
-        def done(res: Any, exc: BaseException | None) -> None:
-            if exc is None:
-                body = ok_response(req.id, res)
-            elif isinstance(exc, ScannerError):
-                body = error_response(req.id, exc.code, exc.message)
-            else:
-                log.error("selftest raised", exc_info=exc)
-                body = error_response(req.id, "internal", f"{type(exc).__name__}: {exc}")
-            self.deferred.put((env, body))
+        done = self._deferred_reply(req, env, "selftest")
 
         rt = self._rt
         self._d.capture.submit(lambda scanner: run_selftest_guarded(rt, hook, scanner, args), done)
@@ -346,15 +338,7 @@ class ControlAPI:
         if self._d.device.scanner is None:
             raise ScannerError("device not connected", code="not_connected")
 
-        def done(res: Any, exc: BaseException | None) -> None:
-            if exc is None:
-                body = ok_response(req.id, res)
-            elif isinstance(exc, ScannerError):
-                body = error_response(req.id, exc.code, exc.message)
-            else:
-                log.error("device_status raised", exc_info=exc)
-                body = error_response(req.id, "internal", f"{type(exc).__name__}: {exc}")
-            self.deferred.put((env, body))
+        done = self._deferred_reply(req, env, "device_status")
 
         self._d.capture.submit(lambda scanner: scanner.status(), done)
         return DEFERRED
