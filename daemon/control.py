@@ -16,7 +16,8 @@ from typing import Any
 from scanner.errors import ParameterError, ScannerError
 
 __all__ = ["COMMANDS", "DEFAULT_LEASE_S", "LEASE_RANGE_S", "PARAMS", "ControlError", "Request",
-           "error_response", "ok_response", "parse_request", "validate_params", "validate_scan_args"]
+           "error_response", "ok_response", "parse_request", "validate_params", "validate_scan_args",
+           "validate_still_args"]
 
 #: commands the daemon answers (docs/stream.md describes each)
 COMMANDS = ("status", "scan", "stop", "get_calibration", "set_params", "get_params", "shutdown",
@@ -126,8 +127,9 @@ def get_number(args: dict[str, Any], key: str, default: float, lo: float, hi: fl
 
 
 def validate_scan_args(args: dict[str, Any], default_rate: float) -> tuple[bool, int, float, float]:
-    """(continuous, count, rate_hz, lease_s) from ``scan`` arguments (lease: s, continuous only)."""
-    _check_keys(args, {"count", "continuous", "rate_hz", "lease_s"}, "scan")
+    """(continuous, count, rate_hz, lease_s) from ``scan`` arguments (lease: s, continuous only);
+    ``still`` / ``still_attempts`` are checked by :func:`validate_still_args`."""
+    _check_keys(args, {"count", "continuous", "rate_hz", "lease_s", "still", "still_attempts"}, "scan")
     cont = args.get("continuous", False)
     if not isinstance(cont, bool):
         raise ParameterError(f"continuous must be true or false, not {cont!r}"[:200])
@@ -139,6 +141,25 @@ def validate_scan_args(args: dict[str, Any], default_rate: float) -> tuple[bool,
     if not cont and "lease_s" in args:
         raise ParameterError("scan: lease_s applies to continuous scanning only")
     return cont, count, rate, lease
+
+
+#: captures a still scan takes at most unless ``still_attempts`` says otherwise
+DEFAULT_STILL_ATTEMPTS = 5
+
+
+def validate_still_args(args: dict[str, Any]) -> int:
+    """Most captures of a still scan (``scan {"still": true[, "still_attempts": N]}``, N in
+    1..20, default 5), 0 for an ordinary scan; a still scan is one single scan."""
+    still = args.get("still", False)
+    if not isinstance(still, bool):
+        raise ParameterError(f"still must be true or false, not {still!r}"[:200])
+    if not still:
+        if "still_attempts" in args:
+            raise ParameterError("scan: still_attempts applies to still scans only (still: true)")
+        return 0
+    if args.get("continuous", False) or int(args.get("count", 1)) != 1:
+        raise ParameterError("scan: a still scan is one single scan (no continuous, count 1)")
+    return int(get_number(args, "still_attempts", DEFAULT_STILL_ATTEMPTS, 1, 20, "", integer=True))
 
 
 def validate_params(args: dict[str, Any]) -> dict[str, Any]:

@@ -25,6 +25,7 @@ from daemon.control import (
     parse_request,
     validate_params,
     validate_scan_args,
+    validate_still_args,
 )
 from daemon.selftest_guard import run_selftest_guarded
 from scanner.errors import ParameterError, ScannerError
@@ -204,6 +205,10 @@ class ControlAPI:
 
     def cmd_scan(self, args: dict[str, Any]) -> dict[str, Any]:
         cont, count, rate, lease = validate_scan_args(args, self._rt.params["rate_hz"])
+        still = validate_still_args(args)
+        if still:
+            rid = self._d.plan.add_scans(1, still_attempts=still)
+            return {"request": rid, "mode": "still", "count": 1, "still_attempts": still}
         if cont:
             rid = self._d.plan.start_continuous(rate, lease_s=lease, owner=self._peer)
             return {"request": rid, "mode": "continuous", "rate_hz": rate, "lease_s": lease}

@@ -97,6 +97,7 @@ class Daemon:
         self.plan = ScanPlan(rt.counters, rt.wake)
         self.device = DeviceLink(rt.session)
         self.processing = Processing(rt, self.processor, self.device.meta)
+        self.processing.plan = self.plan  # still scans are retried through the plan
         self.capture = CaptureLoop(rt, self.plan, self.processing, self.device, opener)
         self.api = ControlAPI(self)
         self._threads: list[threading.Thread] = []

@@ -8,6 +8,11 @@ peer that asked (its ZeroMQ routing id), or a ``keepalive`` naming the request, 
 it lapses the capture thread ends continuous mode (:meth:`ScanPlan.expire`) and says so, so a
 client that died cannot leave the projector pulsing.  Continuous mode started by the daemon's
 own configuration has no lease.
+
+A **still** scan (``scan {"still": true}``, :meth:`ScanPlan.add_scans` with ``still_attempts``)
+is one scan that the processing step retries while its motion flag is set: the plan keeps its
+attempt count (:meth:`ScanPlan.still_attempt`) and puts the retry at the head of the queue
+(:meth:`ScanPlan.retry_still`), at most ``still_attempts`` captures in all (docs/stream.md).
 """
 
 from __future__ import annotations
@@ -20,12 +25,14 @@ from dataclasses import dataclass
 from typing import Any
 
 from daemon.runtime import Counters
-from scanner.errors import ScannerError
+from scanner.errors import ParameterError, ScannerError
 
-__all__ = ["MAX_PENDING", "Job", "ScanPlan"]
+__all__ = ["MAX_PENDING", "MAX_STILL_ATTEMPTS", "Job", "ScanPlan"]
 
 #: most single scans that may wait at once
 MAX_PENDING = 10000
+#: most captures one still scan may take
+MAX_STILL_ATTEMPTS = 20
 
 
 @dataclass
@@ -47,6 +54,8 @@ class ScanPlan:
         self._continuous: dict[str, Any] | None = None
         self._owner: bytes | None = None
         self._renewed = 0.0
+        #: still requests: request id -> [captures so far, most captures, cancelled]
+        self._still: dict[int, list[Any]] = {}
         self._lock = threading.Lock()
 
     def start_continuous(self, rate_hz: float, *, lease_s: float | None = None,
@@ -111,8 +120,13 @@ class ScanPlan:
             self._owner = None
             return {"request": c["request"], "lease_s": c["lease_s"], "idle_s": round(now - self._renewed, 3)}
 
-    def add_scans(self, count: int) -> int:
-        """Queue ``count`` single scans as one request; returns its id (``busy`` if refused)."""
+    def add_scans(self, count: int, *, still_attempts: int = 0) -> int:
+        """Queue ``count`` single scans as one request; returns its id (``busy`` if refused).
+
+        ``still_attempts`` > 0: a still scan (``count`` must be 1) retried while moving, at most
+        that many captures."""
+        if still_attempts and (count != 1 or not 1 <= still_attempts <= MAX_STILL_ATTEMPTS):
+            raise ParameterError(f"a still scan is one scan of 1..{MAX_STILL_ATTEMPTS} attempts")
         rid = next(self._requests)
         with self._lock:
             if self._continuous is not None:
@@ -121,8 +135,34 @@ class ScanPlan:
                 raise ScannerError(f"more than {MAX_PENDING} scans pending", code="busy")
             self._jobs.append(Job(rid, count))
             self._counters.scans_requested += count
+            if still_attempts:
+                self._still[rid] = [1, int(still_attempts), False]
         self._wake.set()
         return rid
+
+    def still_attempt(self, request: int | None) -> tuple[int, int] | None:
+        """(this capture's attempt number from 1, most attempts) of a still request, else None."""
+        with self._lock:
+            st = self._still.get(request) if request is not None else None
+            return None if st is None else (int(st[0]), int(st[1]))
+
+    def retry_still(self, request: int) -> bool:
+        """Queue one more capture of still request ``request`` at the head of the queue; False
+        (and the request forgotten) when its attempts are used up or it was stopped."""
+        with self._lock:
+            st = self._still.get(request)
+            if st is None or st[2] or st[0] >= st[1] or self._continuous is not None:
+                self._still.pop(request, None)
+                return False
+            st[0] += 1
+            self._jobs.appendleft(Job(request, 1))
+        self._wake.set()
+        return True
+
+    def finish_still(self, request: int) -> None:
+        """Forget still request ``request`` (published)."""
+        with self._lock:
+            self._still.pop(request, None)
 
     def stop(self, request: int | None = None) -> tuple[bool, int]:
         """End continuous mode and cancel pending scans: (continuous was on, scans cancelled).
@@ -137,6 +177,8 @@ class ScanPlan:
             cancelled = sum(j.remaining for j in self._jobs)
             self._continuous = None
             self._jobs.clear()
+            for st in self._still.values():
+                st[2] = True  # a scan in flight is not retried
         self._wake.set()
         return was, cancelled
 
@@ -145,6 +187,7 @@ class ScanPlan:
         with self._lock:
             self._continuous = None
             self._jobs.clear()
+            self._still.clear()
 
     def set_rate(self, rate_hz: float) -> None:
         """New continuous rate (Hz), if continuous mode is on."""

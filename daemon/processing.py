@@ -4,6 +4,13 @@ The capture loop hands each completed capture over as a :class:`Captured`; the q
 so the capture of scan n+1 overlaps the processing of scan n (numba kernels release the GIL).
 A capture is processed at most once and each scan id is published at most once, as a whole
 message, or reported by a ``scan_failed`` event.
+
+A **still** scan's capture (``scan {"still": true}``, :mod:`daemon.plan`) whose ``motion_flag``
+is set is not published: a ``still_retry`` event names it and the plan captures again, up to
+``still_attempts`` captures.  Each published still scan's header carries ``still`` =
+``{ok, attempt, attempts}``; when the last attempt still moves it is published with ``ok``
+false (and ``motion_flag`` true) and a ``still_failed`` event follows; without a motion estimate
+(no ``motion_flag`` from the processor) ``ok`` is null - stillness unknown (docs/stream.md).
 """
 
 from __future__ import annotations
@@ -36,7 +43,14 @@ Processor = Callable[[Any, Capture], Any]
 def default_processor(scanner: Any, capture: Capture) -> tuple[PointCloud, dict[str, Any]]:
     """Reconstruct with the scanner's cached :class:`scanner.reconstruct.Reconstructor`."""
     calib = capture.calibration or scanner.calibration
-    rec = scanner.reconstructor(calib, capture.sequence, capture.bit_depth).reconstruct(
+    params = None
+    fps = capture.metadata.get("fps")
+    if isinstance(fps, (int, float)) and not isinstance(fps, bool) and 1 <= fps <= 1e5 and fps != 120.0:
+        from scanner.reconstruct import ReconstructParams
+
+        params = ReconstructParams(frame_rate_hz=float(fps))  # the motion estimate needs the real rate
+    kw = {"params": params} if params is not None else {}
+    rec = scanner.reconstructor(calib, capture.sequence, capture.bit_depth, **kw).reconstruct(
         capture.left, capture.right)
     info: dict[str, Any] = {"timings_ms": {k: round(float(v), 3) for k, v in rec.timings_ms.items()},
                             "reconstruction": rec}
@@ -80,6 +94,10 @@ class Processing:
         self.started = 0.0
         self.in_flight = 0
         self._in_flight_lock = threading.Lock()
+        #: the daemon's scan plan (daemon.plan.ScanPlan), for still scans; None: no retries
+        self.plan: Any = None
+        self._last_moving = False
+        self._last_speed: Any = None
 
     def add_in_flight(self) -> None:
         """Count a capture about to be put on :attr:`queue`."""
@@ -106,8 +124,10 @@ class Processing:
     def process_one(self, item: Captured) -> None:
         """Make, encode and publish one cloud; any failure becomes a ``scan_failed`` event."""
         t0 = time.perf_counter()
+        plan = self.plan
+        still = plan.still_attempt(item.request) if plan is not None else None
         try:
-            cloud, frames, pms, rec = self._encode(item, t0)
+            cloud, frames, pms, rec = self._encode(item, t0, still)
         except Exception as exc:
             self._rt.counters.scans_failed += 1
             code = exc.code if isinstance(exc, ScannerError) else "internal"
@@ -117,8 +137,29 @@ class Processing:
                 log.exception("scan %d: processing raised", item.scan_id)
             self._rt.event("scan_failed", request=item.request, scan_id=item.scan_id, code=code,
                            message=str(exc)[:500], stage="processing")
+            if still is not None and item.request is not None:
+                plan.finish_still(item.request)
             return
-        self._publish(item, cloud, frames, pms)
+        if still is not None and item.request is not None and self._last_moving:
+            attempt, attempts = still
+            if plan.retry_still(item.request):
+                self._rt.counters.scans_withheld_moving += 1
+                log.info("still scan %d (request %d) moved at %s mm/s: attempt %d of %d, retrying",
+                         item.scan_id, item.request, self._last_speed, attempt, attempts)
+                self._rt.event("still_retry", request=item.request, scan_id=item.scan_id, attempt=attempt,
+                               attempts=attempts, motion_mm_s=self._last_speed)
+                return
+            self._publish(item, cloud, frames, pms)
+            log.warning("still scan %d (request %d): still moving after %d attempt(s) (%s mm/s)",
+                        item.scan_id, item.request, attempt, self._last_speed)
+            self._rt.event("still_failed", request=item.request, scan_id=item.scan_id, attempts=attempt,
+                           motion_mm_s=self._last_speed,
+                           message=f"the subject moved in all {attempt} attempt(s); "
+                                   "the last one is published with motion_flag and still.ok false")
+        else:
+            if still is not None and item.request is not None:
+                plan.finish_still(item.request)
+            self._publish(item, cloud, frames, pms)
         self._preview(item, rec)
 
     def _preview(self, item: Captured, rec: Any) -> None:
@@ -133,9 +174,11 @@ class Processing:
         except Exception:  # a preview must never cost a scan
             log.exception("scan %d: cannot make its preview", item.scan_id)
 
-    def _encode(self, item: Captured, t0: float) -> tuple[PointCloud, list[Any], float, Any]:
+    def _encode(self, item: Captured, t0: float, still: tuple[int, int] | None = None
+                ) -> tuple[PointCloud, list[Any], float, Any]:
         """(cloud, stream frames, processing ms since ``t0`` = ``time.perf_counter()``,
-        the processor's Reconstruction or None)."""
+        the processor's Reconstruction or None); ``still``: (attempt, attempts) of a still
+        scan, whose header then gets ``still`` (see module docstring)."""
         out = self.processor(item.scanner, item.capture)
         cloud, info = out if isinstance(out, tuple) else (out, {})
         info = dict(info)
@@ -148,6 +191,12 @@ class Processing:
         meta["processing_ms"] = round(pms, 3)
         meta["capture_ms"] = round(item.capture_ms, 3)
         meta.update({k: v for k, v in info.items() if k not in meta})
+        flag = meta.get("motion_flag")
+        self._last_moving = flag is True
+        self._last_speed = meta.get("motion_mm_s")
+        if still is not None:
+            meta["still"] = {"ok": None if not isinstance(flag, bool) else not flag,
+                             "attempt": still[0], "attempts": still[1]}
         return cloud, encode_cloud(cloud, meta), pms, rec
 
     def _publish(self, item: Captured, cloud: PointCloud, frames: list[Any], pms: float) -> None:

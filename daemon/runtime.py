@@ -48,6 +48,8 @@ class Counters:
     scans_captured: int = 0
     scans_published: int = 0
     scans_failed: int = 0
+    #: captures of still scans withheld because the subject moved (a retry followed)
+    scans_withheld_moving: int = 0
     ticks_missed: int = 0
     faults: int = 0
     recoveries: int = 0

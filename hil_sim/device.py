@@ -20,7 +20,9 @@ noise scale), ``faults`` (see
 0.2..20, 1 = a good unit; rendered scenes only) and ``dead_stripe`` (``C0:C1[,R0:R1]``:
 projector columns C0..C1-1, optionally only rows R0..R1-1, never light), plus the driver's
 ``exposure`` (us), ``current`` (mA), ``attempts``, ``retry``, ``calibration`` (file),
-``timeout`` (s).
+``timeout`` (s), and a live subject: ``motion`` and ``blink`` (the grammar of
+:func:`hil_sim.motion.parse_motion`; each frame rendered at its own instant by
+:class:`hil_sim.live.LiveFrameSource`; docs/simulator.md "Live subjects on the device").
 
 Exposure: a rendered scene's brightness follows the exposure the camera integrates (its
 shutter time, capped by the projector's on-time) relative to :data:`REFERENCE_EXPOSURE_US`,
@@ -45,7 +47,7 @@ import numpy as np
 
 from hil_sim.faults import FaultConfig, FaultInjector
 from hil_sim.firmware import ProjectorFirmware, PtyFirmware, SimClock
-from hil_sim.sensorboard import EEPROM_SIZE, FrameSource, SimSensorBoard, SimUsbBackend
+from hil_sim.sensorboard import EEPROM_SIZE, FrameSource, SimSensorBoard, SimUsbBackend, TimedFrameSource
 from scanner.backends.common import calibration_from_url, settings_from_url
 from scanner.backends.usb import UsbScanner, find_boards
 from scanner.calib import StereoCalibration
@@ -273,7 +275,7 @@ class OpticalDefects:
         return {"defocus_scale": self.defocus_scale, "dead": [list(d) for d in self.dead]}
 
 
-class _UnitSource:
+class _UnitSource(TimedFrameSource):
     """What the board renders from: the scene's frame source behind the unit's projector defects."""
 
     def __init__(self, inner: FrameSource, defects: OpticalDefects) -> None:
@@ -290,6 +292,14 @@ class _UnitSource:
         if callable(fn):
             return fn(self.defects.apply(img8), frame_index, exposure_us)  # type: ignore[no-any-return]
         return self.render(img8, frame_index)
+
+    def render_timed(self, img8: np.ndarray, frame_index: int, exposure_us: int, seq_frame: int,
+                     n_frames: int, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """A live subject's frame at its instant; a still scene ignores the time."""
+        if isinstance(self.inner, TimedFrameSource):
+            return self.inner.render_timed(self.defects.apply(img8), frame_index, exposure_us, seq_frame,
+                                           n_frames, period_s)
+        return self.render_exposed(img8, frame_index, exposure_us)
 
 
 class SimUnit:
@@ -341,6 +351,8 @@ class SimUnit:
         rec = PairRecord(serial, self.projector_serial).pack()
         off = pairing_offset(EEPROM_SIZE)
         self.board.eeprom[off : off + len(rec)] = rec
+        # what a live subject's frame source needs to time each frame (hil_sim.live)
+        self.board.sequence_info = lambda: (len(self.firmware.slots), int(self.firmware.period_us))
         self.backend = SimUsbBackend()
         self.backend.attach(self.board)
         self.firmware = self._new_firmware()
@@ -508,6 +520,8 @@ SIM_KEYS = {
     "toe_in",
     "defocus",
     "dead_stripe",
+    "motion",
+    "blink",
 }
 
 
@@ -539,7 +553,21 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
     given = kwargs.pop("frame_source", None)
     if given is not None and defects.optics:
         raise ParameterError("URL parameter defocus needs the simulator's renderer, not a given frame_source")
-    src = given or frame_source(scene, distance, seed, noise, rig, optics=defects.optics)
+    from hil_sim.motion import parse_motion
+
+    try:
+        model = parse_motion(parsed.params.get("motion", ""), parsed.params.get("blink", ""))
+    except ParameterError as exc:
+        raise ParameterError(f"URL parameter motion/blink: {exc}") from exc
+    if given is not None and not model.static:
+        raise ParameterError("URL parameters motion/blink need the simulator's renderer, "
+                             "not a given frame_source")
+    if given is None and not model.static:
+        from hil_sim.live import live_frame_source
+
+        src = live_frame_source(scene, distance, seed, noise, rig, model, optics=defects.optics)
+    else:
+        src = given or frame_source(scene, distance, seed, noise, rig, optics=defects.optics)
     calib = kwargs.pop("calibration", None) or calibration_from_url(parsed)
     unit = SimUnit(
         source=src,

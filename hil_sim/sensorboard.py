@@ -40,7 +40,7 @@ from scanner.framing import crc32
 from scanner.usb import protocol as U  # noqa: N812
 from scanner.usb.transfers import AsyncBulkBackend, AsyncBulkEndpoint
 
-__all__ = ["FrameSource", "SimSensorBoard", "SimUsbBackend"]
+__all__ = ["FrameSource", "SimSensorBoard", "SimUsbBackend", "TimedFrameSource"]
 
 log = logging.getLogger("hil_sim.sensorboard")
 
@@ -56,6 +56,21 @@ class FrameSource(Protocol):
     """
 
     def render(self, img8: np.ndarray, frame_index: int) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class TimedFrameSource:
+    """A frame source whose scene changes with time (a live subject, :mod:`hil_sim.live`).
+
+    The board calls :meth:`render_timed` with the frame's sequence position ``seq_frame`` (the
+    trigger's pattern tag; -1 when it is not one), the ``n_frames`` of the sequence (patterns
+    uploaded to the projector) and the projector's period ``period_s`` (s)."""
+
+    def render(self, img8: np.ndarray, frame_index: int) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def render_timed(self, img8: np.ndarray, frame_index: int, exposure_us: int, seq_frame: int,
+                     n_frames: int, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
 
 
 @dataclass
@@ -133,6 +148,9 @@ class SimSensorBoard:
         #: payload bytes per bulk transfer (<= U.MAX_CHUNK; a multiple of 1024 minus the header
         #: makes every full transfer a whole number of packets, so the ZLP matters)
         self.chunk_size = U.MAX_CHUNK
+        #: () -> (patterns in the sequence, projector period us), set by the unit; what a
+        #: :class:`TimedFrameSource` is told about each frame's instant
+        self.sequence_info: Callable[[], tuple[int, int]] | None = None
 
     def set_source(self, source: FrameSource) -> None:
         """Point the cameras at another frame source (a new scene); takes effect at once."""
@@ -360,7 +378,11 @@ class SimSensorBoard:
             self._render_index += 1
             src = self.source
             exposed = getattr(src, "render_exposed", None)
-            if callable(exposed):
+            if isinstance(src, TimedFrameSource):
+                n, period_us = self.sequence_info() if self.sequence_info is not None else (0, 0)
+                tag = int(light.tag) if light.profile is not None and light.tag < n else -1
+                left, right = src.render_timed(img8, self._render_index, exp, tag, n, period_us / 1e6)
+            elif callable(exposed):
                 left, right = exposed(img8, self._render_index, exp)
             else:
                 left, right = src.render(img8, self._render_index)

@@ -287,12 +287,22 @@ class ScannerClient:
             self.dropped += msg.scan_id - last - 1
         self._last_scan[session] = max(msg.scan_id, last or 0)
 
-    def scan(self, timeout_s: float = 60.0) -> PointCloud:
-        """Ask for one scan and return its cloud (``cloud.metadata`` holds the stream header)."""
+    def scan(self, timeout_s: float = 60.0, *, still: bool = False, still_attempts: int | None = None
+             ) -> PointCloud:
+        """Ask for one scan and return its cloud (``cloud.metadata`` holds the stream header).
+
+        ``still``: a scan the daemon retries while the subject moves (up to ``still_attempts``
+        captures, daemon default 5); its header's ``still.ok`` says whether it was still
+        (false: it moved in every attempt; null: no motion estimate; docs/stream.md)."""
         if self._sub is None:
             self._sub = self._open_sub([TOPIC_CLOUD], min(timeout_s, self.timeout_s), self._pending)
         self._pending.clear()
-        rid = self.request("scan", {"count": 1})["request"]
+        args: dict[str, Any] = {"count": 1}
+        if still:
+            args["still"] = True
+            if still_attempts is not None:
+                args["still_attempts"] = int(still_attempts)
+        rid = self.request("scan", args)["request"]
         deadline = time.monotonic() + timeout_s
         while True:
             left = deadline - time.monotonic()

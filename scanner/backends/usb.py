@@ -1107,6 +1107,8 @@ class UsbScanner(Scanner, ExposureControl, LaserControl, SensorIdentity):
             },
             "exposure_us": self.settings.exposure_us,
             "laser_current_ma": self.settings.current_ma,
+            # the sequence's frame rate (1 / the projector period): the motion analysis needs it
+            "fps": 1e6 / int(np.ceil(1e6 / c.fps)),
             "recovered": {k: int(v) for k, v in counters.items() if v},
         }
         cap = Capture(seq, left, right, calib, int(c.board.identity.bit_depth), meta)
