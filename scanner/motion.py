@@ -29,6 +29,19 @@ apart instead: both halves see the same odd-harmonic error.  From it:
   fitted ``v``, ``dt`` from the phase frames' mean time to the reference instant, the middle of
   the sequence), so the cloud is the surface at the reference instant.
 
+* **local inconsistency** (:func:`inconsistent_pixels`; a blink, a lid or a mouth moving on a
+  still face): a part of the surface that moves unlike its surroundings during the phase frames.
+  Two measures, each smoothed over a small box (radius 4 px) minus its mean over a large one
+  (radius 18 px), so that any motion that is smooth over the face (drift, tremor, a turn)
+  cancels: (a) the phase rate ``omega`` above (a lid closing or opening between the early and
+  late halves of the group), (b) the wrapped phase difference of the group's inner and outer
+  frames in time order (equal mean times, so a drift cancels; a lid closed over the middle
+  frames only, which (a) cannot see, shows here).  Pixels where (a) exceeds
+  ``blink_rate_rad`` (rad/frame) or (b) ``blink_phase_rad`` (rad), grown by ``blink_grow_px``,
+  are dropped.  The per-pixel residual ``rho`` and the Gray-order vs phase agreement were
+  measured and do not separate the blink's bad points (they stay inside the still head's
+  spread): docs/reconstruction.md.
+
 Needs: the codec's phase groups (:meth:`scanner.codecs.base.Codec.phase_groups`) and, for the
 velocity and the compensation, a calibration with a projector block; without one only the
 per-pixel measures run and ``motion_mm_s`` is absent.
@@ -47,7 +60,8 @@ import numpy as np
 from scanner.calib import StereoCalibration
 from scanner.errors import ParameterError
 
-__all__ = ["MotionAnalyser", "MotionEstimate", "PhaseGroup", "compensate", "estimate_velocity", "phase_rate"]
+__all__ = ["MotionAnalyser", "MotionEstimate", "PhaseGroup", "compensate", "estimate_velocity",
+           "inconsistent_pixels", "phase_rate"]
 
 log = logging.getLogger("scanner.motion")
 
@@ -80,6 +94,9 @@ class _GroupBasis:
     #: (3, N) still least-squares rows of the early and the late half of the group (zero
     #: outside), and the time between their mean frames; None when a half cannot be solved
     halves: tuple[np.ndarray, np.ndarray, float] | None = None
+    #: (3, N) still least-squares rows of the inner and the outer frames in time order (zero
+    #: elsewhere); None when either set cannot be solved
+    inner_outer: tuple[np.ndarray, np.ndarray] | None = None
 
     @classmethod
     def of(cls, g: PhaseGroup) -> _GroupBasis:
@@ -106,8 +123,19 @@ class _GroupBasis:
             parts.append((rows, float(idx[sel].mean())))
         if len(parts) == 2 and abs(parts[1][1] - parts[0][1]) >= 1.0:
             halves = (parts[0][0], parts[1][0], parts[1][1] - parts[0][1])
+        io = None
+        order = np.argsort(idx)
+        q = len(idx) // 4
+        sets = (order[q:len(idx) - q], np.concatenate([order[:q], order[len(idx) - q:]]))
+        if q >= 1 and all(len(t) >= 3 and np.linalg.matrix_rank(D[t]) == 3 for t in sets):
+            rows_io = []
+            for t in sets:
+                rows = np.zeros((3, len(idx)))
+                rows[:, t] = np.linalg.pinv(D[t])
+                rows_io.append(rows)
+            io = (rows_io[0], rows_io[1])
         return cls(idx, L, up, wp, float(up @ up), float(up @ wp), float(wp @ wp), L @ u, L @ w, Q,
-                   float(idx.mean()), float(g.period_px), halves)
+                   float(idx.mean()), float(g.period_px), halves, io)
 
 
 def phase_rate(frames: np.ndarray, group: PhaseGroup, mask: np.ndarray | None = None
@@ -166,6 +194,39 @@ def _smooth(img: np.ndarray, radius: int) -> np.ndarray:
     den = cv2.blur(ok.astype(np.float32), k, borderType=cv2.BORDER_CONSTANT)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(ok & (den > 0.2), num / den, np.nan).astype(np.float32)
+
+
+def _inner_outer(frames: np.ndarray, b: _GroupBasis, mask: np.ndarray) -> np.ndarray | None:
+    """Wrapped phase difference (rad) of the inner minus the outer frames (time order), (H, W)
+    float32, NaN outside ``mask``; None when the group has no such split."""
+    if b.inner_outer is None:
+        return None
+    H, W = frames.shape[1:]
+    sel = np.flatnonzero(mask.ravel())
+    I = frames[b.idx].reshape(len(b.idx), -1)[:, sel].astype(np.float32)
+    ci, si = b.inner_outer[0][1:].astype(np.float32) @ I
+    co, so = b.inner_outer[1][1:].astype(np.float32) @ I
+    out = np.full(H * W, np.nan, np.float32)
+    out[sel] = np.arctan2(si * co - ci * so, ci * co + si * so)
+    return out.reshape(H, W)
+
+
+def inconsistent_pixels(omega: np.ndarray, inner_outer: np.ndarray | None, *, rate_rad: float,
+                        phase_rad: float, grow_px: int, small_px: int = 4, large_px: int = 18) -> np.ndarray:
+    """(H, W) bool: pixels whose surface moved unlike its surroundings (module docstring):
+    ``|box_small(x) - box_large(x)|`` of the phase rate ``omega`` (rad/frame) above
+    ``rate_rad`` or of the inner/outer phase difference (rad) above ``phase_rad``, grown by
+    ``grow_px`` (a square of 2 grow_px + 1); thresholds <= 0 switch a measure off."""
+    bad = np.zeros(omega.shape, bool)
+    for x, thr in ((omega, rate_rad), (inner_outer, phase_rad)):
+        if x is None or thr <= 0:
+            continue
+        a = np.abs(_smooth(x, small_px) - _smooth(x, large_px))
+        bad |= np.nan_to_num(a, nan=0.0) > thr
+    if grow_px > 0 and bad.any():
+        k = np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8)
+        bad = cv2.dilate(bad.astype(np.uint8), k).astype(bool)
+    return bad
 
 
 @dataclass
@@ -257,10 +318,12 @@ class MotionAnalyser:
     ``groups``: the codec's phase groups; ``n_frames``: frames in the sequence; ``fps``: frame
     rate (Hz); ``max_residual``: pixels whose normalised fit residual exceeds it are dropped (0:
     keep all); ``correct_phase``: remove the drift bias of the still fit; ``smooth_px``: radius of
-    the box mean applied to the phase rate used for the correction (px)."""
+    the box mean applied to the phase rate used for the correction (px); ``blink_rate_rad`` /
+    ``blink_phase_rad`` / ``blink_grow_px``: :func:`inconsistent_pixels` (thresholds <= 0: off)."""
 
     def __init__(self, groups: list[PhaseGroup], n_frames: int, fps: float, max_residual: float,
-                 correct_phase: bool, smooth_px: int = 4) -> None:
+                 correct_phase: bool, smooth_px: int = 4, blink_rate_rad: float = 0.0,
+                 blink_phase_rad: float = 0.0, blink_grow_px: int = 2) -> None:
         fine = [g for g in groups if g.finest] or groups[:1]
         self.group = fine[0] if fine else None
         self.basis = _GroupBasis.of(self.group) if self.group is not None and len(self.group.frame_idx) >= 4 \
@@ -269,6 +332,12 @@ class MotionAnalyser:
         self.max_residual = float(max_residual)
         self.correct_phase = bool(correct_phase)
         self.smooth_px = int(smooth_px)
+        self.blink_rate_rad = float(blink_rate_rad)
+        self.blink_phase_rad = float(blink_phase_rad)
+        self.blink_grow_px = int(blink_grow_px)
+        #: (H, W) bool of the last :meth:`per_pixel` call with ``inconsistency``: pixels that
+        #: moved unlike their surroundings (the caller drops their points), else None
+        self.last_inconsistent: np.ndarray | None = None
         #: phase frames' mean time relative to the reference instant (middle of the sequence), s
         mean = self.basis.mean_frame if self.basis is not None else (n_frames - 1) / 2.0
         self.dt_s = (mean - (n_frames - 1) / 2.0) / self.fps
@@ -277,14 +346,23 @@ class MotionAnalyser:
     def available(self) -> bool:
         return self.basis is not None
 
-    def per_pixel(self, frames: np.ndarray, phase: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def per_pixel(self, frames: np.ndarray, phase: np.ndarray, inconsistency: bool = False
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(phase', omega, rho) for one camera: ``phase`` (unwrapped, NaN invalid) with the
         drift bias removed and untrustworthy pixels set to NaN; the smoothed phase rate
-        (rad/frame) and the residual measure."""
+        (rad/frame) and the residual measure.  ``inconsistency``: also find the locally
+        inconsistent pixels (:attr:`last_inconsistent`; their phase is left as it is: dropping
+        them from the phase would open holes that the phase filter and the matching widen)."""
         assert self.basis is not None
         mask = np.isfinite(phase)
         om, rho, dphi = _phase_rate(frames, self.basis, mask)
         out = phase
+        self.last_inconsistent = None
+        if inconsistency and (self.blink_rate_rad > 0 or self.blink_phase_rad > 0):
+            io = _inner_outer(frames, self.basis, mask) if self.blink_phase_rad > 0 else None
+            self.last_inconsistent = inconsistent_pixels(
+                om, io, rate_rad=self.blink_rate_rad, phase_rad=self.blink_phase_rad,
+                grow_px=self.blink_grow_px) & mask
         if self.correct_phase:
             oms = _smooth(om, self.smooth_px)
             ratio = np.where(np.isfinite(om) & (np.abs(om) > 1e-6), dphi / np.where(om == 0, 1, om), 0)

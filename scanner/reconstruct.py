@@ -124,6 +124,12 @@ class ReconstructParams:
     motion_compensate: bool = True
     motion_min_mm_s: float = 0.6
     motion_limit_mm_s: float = 5.0
+    #: drop pixels that moved unlike their surroundings (a blink; scanner.motion.
+    #: inconsistent_pixels): phase-rate anomaly (rad/frame), inner/outer phase anomaly (rad),
+    #: grown by px; 0 switches a measure off
+    motion_blink_rate_rad: float = 0.02
+    motion_blink_phase_rad: float = 0.06
+    motion_blink_grow_px: int = 2
 
     def __post_init__(self) -> None:
         def need(cond: bool, what: str) -> None:
@@ -161,6 +167,12 @@ class ReconstructParams:
              f"motion_max_residual={self.motion_max_residual} must be in [0, 10] (0 = off)")
         need(self.motion_limit_mm_s > 0, f"motion_limit_mm_s={self.motion_limit_mm_s} must be > 0 mm/s")
         need(self.motion_min_mm_s >= 0, f"motion_min_mm_s={self.motion_min_mm_s} must be >= 0 mm/s")
+        need(0 <= self.motion_blink_rate_rad <= 1,
+             f"motion_blink_rate_rad={self.motion_blink_rate_rad} must be in [0, 1] rad/frame (0 = off)")
+        need(0 <= self.motion_blink_phase_rad <= math.pi,
+             f"motion_blink_phase_rad={self.motion_blink_phase_rad} must be in [0, pi] rad (0 = off)")
+        need(isinstance(self.motion_blink_grow_px, int) and 0 <= self.motion_blink_grow_px <= 20,
+             f"motion_blink_grow_px={self.motion_blink_grow_px} must be an integer in [0, 20]")
         nmax = (2 * self.outlier_radius + 1) ** 2 - 1
         need(isinstance(self.outlier_min_support, int) and 0 <= self.outlier_min_support <= nmax,
              f"outlier_min_support={self.outlier_min_support!r} must be in [0, {nmax}]")
@@ -228,7 +240,10 @@ class Reconstructor:
         p = self.params
         #: motion analysis (scanner.motion), None when off or the codec has no phase groups
         self.motion = (_motion.MotionAnalyser(groups, self.plan.n_frames, p.frame_rate_hz,
-                                              p.motion_max_residual, p.motion_correct_phase)
+                                              p.motion_max_residual, p.motion_correct_phase,
+                                              blink_rate_rad=p.motion_blink_rate_rad,
+                                              blink_phase_rad=p.motion_blink_phase_rad,
+                                              blink_grow_px=p.motion_blink_grow_px)
                        if groups else None)
         self.dmin, self.dmax = self.rect.disparity_range(self.params.z_min_mm, self.params.z_max_mm)
         log.debug("reconstructor ready in %.0f ms (period %.3g px, %d frames, rectified %s/%s)",
@@ -279,9 +294,11 @@ class Reconstructor:
         lap("decode")
         om_left = None
         n_motion = 0
+        inconsistent = None
         if self.motion is not None and self.motion.available:
             nvl = int(np.count_nonzero(np.isfinite(dl.phase)))
-            ph, om_left, _ = self.motion.per_pixel(left, dl.phase)
+            ph, om_left, _ = self.motion.per_pixel(left, dl.phase, inconsistency=True)
+            inconsistent = self.motion.last_inconsistent
             dl = _decode.DecodeResult(ph, dl.modulation, dl.intensity, dl.flags)
             ph, _, _ = self.motion.per_pixel(right, dr.phase)
             dr = _decode.DecodeResult(ph, dr.modulation, dr.intensity, dr.flags)
@@ -321,6 +338,10 @@ class Reconstructor:
             keep = _stereo.remove_outliers(pts, p.outlier_radius, p.outlier_max_dz_mm, p.outlier_min_support)
         else:
             keep = have.copy()
+        n_inconsistent = 0
+        if inconsistent is not None:  # moved unlike its surroundings (a blink): scanner.motion
+            n_inconsistent = int(np.count_nonzero(keep & inconsistent))
+            keep &= ~inconsistent
         n_support = int(np.count_nonzero(keep))
         keep = _stereo.reject_edge_pixels(pts, keep, p.edge_tolerance_mm)
         n_kept = int(np.count_nonzero(keep))
@@ -362,6 +383,7 @@ class Reconstructor:
         stats["rejected_lr"] = stats["matched"] - stats["triangulated"]
         if self.motion is not None:
             stats["rejected_motion"] = n_motion
+            stats["rejected_inconsistent"] = n_inconsistent  # points, counted in rejected_outliers
         if motion is not None:  # floats / bools: the motion estimate (docs/reconstruction.md)
             stats["motion_mm_s"] = round(motion.speed_mm_s, 3)  # type: ignore[assignment]
             stats["motion_flag"] = bool(motion.speed_mm_s > p.motion_limit_mm_s)

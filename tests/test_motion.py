@@ -166,3 +166,44 @@ def test_axial_drift_is_estimated_flagged_and_compensated(small_rig) -> None:
 
     _, info = default_processor(_Unit(), res.capture)
     assert info["motion_flag"] is True and info["motion_mm_s"] == info["stats"]["motion_mm_s"]
+
+
+def test_inconsistent_pixels_finds_a_local_blob_not_a_smooth_motion() -> None:
+    """A phase-rate field that is smooth over the image (a drift seen through a varying slope)
+    is left alone; a blob that moved unlike its surroundings (a lid) is found and grown."""
+    from scanner.motion import inconsistent_pixels
+
+    yy, xx = np.mgrid[0:120, 0:160].astype(np.float32)
+    om = 0.05 + 0.0004 * xx + 0.0003 * yy  # smooth: 0.05 .. 0.15 rad/frame
+    om = om + np.random.default_rng(0).normal(0, 0.02, om.shape).astype(np.float32)  # per-pixel noise
+    assert not inconsistent_pixels(om, None, rate_rad=0.02, phase_rad=0.0, grow_px=2).any()
+    blob = (xx - 80) ** 2 + (yy - 60) ** 2 < 8**2
+    om2 = np.where(blob, om + 0.06, om).astype(np.float32)
+    bad = inconsistent_pixels(om2, None, rate_rad=0.02, phase_rad=0.0, grow_px=2)
+    assert bad[blob].mean() > 0.95 and bad[~blob].mean() < 0.02
+    # the inner/outer phase measure alone finds it too; both thresholds 0: off
+    io = np.where(blob, 0.2, 0.0).astype(np.float32)
+    assert inconsistent_pixels(om, io, rate_rad=0.0, phase_rad=0.06, grow_px=0)[blob].mean() > 0.9
+    assert not inconsistent_pixels(om2, io, rate_rad=0.0, phase_rad=0.0, grow_px=2).any()
+
+
+@pytest.mark.slow
+def test_blink_points_are_dropped_and_a_still_head_keeps_its_points(small_rig) -> None:
+    """A blink over frames 6:14 (lids 2 mm): no point of the eye region more than 0.5 mm off
+    (1.3 mm without the measure); a still head loses under 0.5 points of completeness."""
+    off = ReconstructParams(motion_blink_rate_rad=0.0, motion_blink_phase_rad=0.0)
+    res = simulate_motion_capture("head", 350, 1, "", rig=small_rig, blink="6:14", resolution=384)
+    eye = res.eye_region
+    assert eye is not None and eye.sum() > 100
+
+    def eye_max(rec) -> float:
+        e = evaluate(rec, res.ground_truth).error_map
+        return float(np.nanmax(np.where(eye, e, np.nan)))
+
+    assert eye_max(reconstruct_capture(res.capture, off)) > 0.8
+    rec = reconstruct_capture(res.capture)
+    assert eye_max(rec) <= 0.5 and rec.stats["rejected_inconsistent"] > 0
+    still = simulate_motion_capture("head", 350, 1, "", rig=small_rig, resolution=384)
+    a = evaluate(reconstruct_capture(still.capture, off), still.ground_truth).completeness_pct
+    b = evaluate(reconstruct_capture(still.capture), still.ground_truth).completeness_pct
+    assert b > a - 0.5, (a, b)
