@@ -301,6 +301,10 @@ class _UnitSource(TimedFrameSource):
                                            n_frames, period_s)
         return self.render_exposed(img8, frame_index, exposure_us)
 
+    def prepare(self, n_frames: int, period_s: float) -> None:
+        if isinstance(self.inner, TimedFrameSource):
+            self.inner.prepare(n_frames, period_s)
+
 
 class SimUnit:
     """One simulated scanner: device clock, projector firmware on a pty, sensor board on pyusb.

@@ -11,7 +11,9 @@ partial retry sees the pose of its place in the sequence, and **every scan sees 
 (the subject returns to its reference pose between scans): scans are repeatable, and the
 per-frame geometry (one :class:`hil_sim.render.Renderer` per distinct pose, ~1 s at 640 x 400,
 4-5 s at 1280 x 800 on a loaded machine) is cached across scans (LRU of ``max_poses``,
-default 24: one 18-frame sequence plus flood frames).  A frame whose tag is not a sequence
+default 24: one 18-frame sequence plus flood frames), built when streaming starts
+(:meth:`LiveFrameSource.prepare`, before the projector is armed: a set-up of seconds inside a
+run would starve the host's projector heartbeat and trip the watchdog).  A frame whose tag is not a sequence
 position (a flood-lit pair, ``NO_PATTERN``) is rendered at the reference pose.
 
 Ground truth (:meth:`LiveFrameSource.ground_truth`): the surface at the reference instant (lids
@@ -118,6 +120,16 @@ class LiveFrameSource(TimedFrameSource):
                 return r.render_projector_image(img8, frame_index)
             finally:
                 r.exposure_scale = old
+
+    def prepare(self, n_frames: int, period_s: float) -> None:
+        """Build the renderer of every pose of an ``n_frames`` sequence at ``period_s`` (called
+        when streaming starts, before the projector is armed: a renderer set-up takes seconds,
+        which must not fall inside the armed projector's heartbeat watchdog)."""
+        if n_frames <= 0 or n_frames > self.max_poses:
+            return
+        for k in range(n_frames):
+            t, fi = self.frame_time(k, n_frames, period_s)
+            self._renderer(t, self.model.lids_closed(fi))
 
     def ground_truth(self) -> Any:
         """The surface at the reference instant (the middle of the last sequence rendered; lids

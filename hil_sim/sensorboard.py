@@ -72,6 +72,10 @@ class TimedFrameSource:
                      n_frames: int, period_s: float) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
+    def prepare(self, n_frames: int, period_s: float) -> None:
+        """Called when streaming starts (before the projector is armed) with the sequence about
+        to run: build whatever the frames will need (default: nothing)."""
+
 
 @dataclass
 class _Light:
@@ -269,6 +273,12 @@ class SimSensorBoard:
             self.fps = wvalue
             return b""
         if req == U.Req.STREAM_START:
+            src = self.source
+            if isinstance(src, TimedFrameSource) and self.sequence_info is not None:
+                # a live subject builds its poses now, before the projector is armed: a long
+                # build while the laser is enabled would starve the host's heartbeat
+                n, period_us = self.sequence_info()
+                src.prepare(n, period_us / 1e6)
             with self._cond:
                 self._jobs.clear()
                 self._transfers.clear()

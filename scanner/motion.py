@@ -33,7 +33,8 @@ apart instead: both halves see the same odd-harmonic error.  From it:
   still face): a part of the surface that moves unlike its surroundings during the phase frames.
   Two measures, each smoothed over a small box (radius 4 px) minus its mean over a large one
   (radius 18 px), so that any motion that is smooth over the face (drift, tremor, a turn)
-  cancels: (a) the phase rate ``omega`` above (a lid closing or opening between the early and
+  cancels (radii and growth are for a 640 px wide image and scale with the width): (a) the
+  phase rate ``omega`` above (a lid closing or opening between the early and
   late halves of the group), (b) the wrapped phase difference of the group's inner and outer
   frames in time order (equal mean times, so a drift cancels; a lid closed over the middle
   frames only, which (a) cannot see, shows here).  Pixels where (a) exceeds
@@ -360,9 +361,11 @@ class MotionAnalyser:
         self.last_inconsistent = None
         if inconsistency and (self.blink_rate_rad > 0 or self.blink_phase_rad > 0):
             io = _inner_outer(frames, self.basis, mask) if self.blink_phase_rad > 0 else None
+            k = frames.shape[2] / 640.0  # the radii are for a 640 px wide image; scale with the width
             self.last_inconsistent = inconsistent_pixels(
                 om, io, rate_rad=self.blink_rate_rad, phase_rad=self.blink_phase_rad,
-                grow_px=self.blink_grow_px) & mask
+                grow_px=max(0, round(self.blink_grow_px * k)), small_px=max(1, round(4 * k)),
+                large_px=max(2, round(18 * k))) & mask
         if self.correct_phase:
             oms = _smooth(om, self.smooth_px)
             ratio = np.where(np.isfinite(om) & (np.abs(om) > 1e-6), dphi / np.where(om == 0, 1, om), 0)

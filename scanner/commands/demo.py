@@ -3,6 +3,8 @@
 Renders a synthetic head at 350 mm through the hardware-in-the-loop renderer (default noise),
 reconstructs it with the production decoder, writes ``cloud.ply`` and ``preview.png`` (shaded
 cloud beside the signed error heatmap against ground truth) and prints the accuracy and timings.
+``--motion TERMS`` / ``--blink K0:K1`` / ``--fps HZ``: a live head (hil_sim.motion; the truth is
+the surface at the middle of the sequence), with the scan's motion estimate printed.
 """
 
 from __future__ import annotations
@@ -66,8 +68,17 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     prog = _Progress(not args.json)
     prog.step(f"rendering a synthetic head (seed {args.seed}) at {args.distance:g} mm, noise x{args.noise:g}")
-    sim = simulate_capture("head", distance_mm=args.distance, seed=args.seed, noise=args.noise,
-                           progress=prog.frames)
+    live = bool(args.motion or args.blink)
+    if live:
+        from hil_sim.motion import simulate_motion_capture
+
+        prog.step(f"live subject: motion {args.motion or '-'}, blink {args.blink or '-'}, {args.fps:g} fps "
+                  "(geometry re-cast per frame: slower)")
+        sim = simulate_motion_capture("head", args.distance, args.seed, args.motion, fps=args.fps,
+                                      noise=args.noise, blink=args.blink)
+    else:
+        sim = simulate_capture("head", distance_mm=args.distance, seed=args.seed, noise=args.noise,
+                               progress=prog.frames)
     cap = sim.capture
     write_sim_capture(out / "capture", sim, overwrite=True)
     prog.step(f"wrote the capture folder {out / 'capture'} ({len(cap.sequence)} frames per camera)")
@@ -76,7 +87,10 @@ def run(args: argparse.Namespace) -> int:
 
     prog.step("preparing the reconstructor (numba kernels load from cache after the first run)")
     t0 = time.perf_counter()
-    rec = Reconstructor(cap.calibration, cap.sequence, bit_depth=cap.bit_depth)
+    from scanner.reconstruct import ReconstructParams
+
+    rec = Reconstructor(cap.calibration, cap.sequence, bit_depth=cap.bit_depth,
+                        params=ReconstructParams(frame_rate_hz=float(args.fps)))
     result = rec.reconstruct(cap.left, cap.right)
     first_ms = (time.perf_counter() - t0) * 1e3
     # the figure users care about is the steady state: time it again now the kernels are warm
@@ -105,6 +119,10 @@ def run(args: argparse.Namespace) -> int:
                        "reconstruct_first_call": round(first_ms, 2)},
         "render_s": {k: round(v, 2) for k, v in sim.timings_s.items()},
     }
+    motion = {k: result.stats[k] for k in ("motion_mm_s", "motion_flag", "motion_velocity_mm_s",
+                                           "rejected_inconsistent") if k in result.stats}
+    if live:
+        summary["motion"] = {"model": args.motion, "blink": args.blink, "fps": args.fps, **motion}
     if args.json:
         print(json.dumps(summary))
         return 0
@@ -114,6 +132,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"  mean bias         {acc.bias_mm:>+10.4f} mm")
     print(f"  completeness      {acc.completeness_pct:>10.2f} %    of lit pixels seen by both cameras")
     print(f"  outliers > 1 mm   {acc.outliers_pct:>10.4f} %")
+    if live and "motion_mm_s" in motion:
+        print(f"  motion estimate   {motion['motion_mm_s']:>10.3f} mm/s {motion['motion_velocity_mm_s']}"
+              f"{'  FLAG (not a still scan)' if motion['motion_flag'] else ''}")
     print(f"  reconstruct       {warm_ms:>10.1f} ms   (first call {first_ms:.0f} ms)")
     for k, v in result.timings_ms.items():
         print(f"    {k:<16}{v:>10.1f} ms")
@@ -127,5 +148,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--distance", type=float, default=350.0, help="head distance in mm (default 350)")
     p.add_argument("--seed", type=int, default=1, help="head and noise seed (default 1)")
     p.add_argument("--noise", type=float, default=1.0, help="noise multiplier (default 1 = nominal)")
+    p.add_argument("--motion", default="", metavar="TERMS",
+                   help="a live head: drift:V[@x|y|z],axial:V,tremor:A[@Fhz],breath:A[@Fhz],turn:W "
+                        "(docs/simulator.md)")
+    p.add_argument("--blink", default="", metavar="K0:K1", help="lids closed over frames K0..K1-1")
+    p.add_argument("--fps", type=float, default=120.0, help="frame rate of the sequence (Hz, default 120)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.set_defaults(func=run)
