@@ -2,10 +2,11 @@
 
 For each motion condition the synthetic head is rendered with :func:`hil_sim.motion.
 simulate_motion_capture` (geometry re-cast per frame, 18-frame default phase + Gray set at
-``--fps``) and reconstructed twice: as today's pipeline (``motion=False``) and with the motion
-analysis of :mod:`scanner.motion` (phase drift correction + compensation to the sequence's
-middle).  Accuracy is against the ground truth at the reference instant (the middle of the
-sequence): RMS / median (mm), completeness (% of the truth's valid left pixels), outliers
+``--fps``) and reconstructed three times: as today's pipeline (``motion=False``) and with the
+motion analysis of :mod:`scanner.motion` without (``motion_compensate=False``: detection and
+the blink measure only) and with compensation to the sequence's middle.  Accuracy is against
+the ground truth at the reference instant (the middle of the sequence): RMS / median (mm),
+completeness (% of the truth's valid left pixels), outliers
 (% of points > 1 mm off), plus the estimated speed ``motion_mm_s`` and the flag (limit 5 mm/s).
 For a blink, the largest error in the eye region (pixels whose surface the lids move).
 
@@ -65,9 +66,10 @@ def main() -> None:
         conds = [c for c in CONDITIONS if c[1] in want or c[0] in want]
     print(f"# head at {args.distance:g} mm, rig {rig.image_width}x{rig.image_height}, "
           f"mesh {args.resolution}, {args.fps:g} fps, seed {args.seed}; machine shared and loaded")
-    print("| condition | today: RMS / median mm | complete % | outliers % | with motion analysis: RMS / "
-          "median mm | complete % | outliers % | motion_mm_s (flag) | eye max err mm (today / new) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| condition | today: RMS / median mm | complete % | outliers % | uncompensated: RMS mm | "
+          "with motion analysis: RMS / median mm | complete % | outliers % | motion_mm_s (flag) | "
+          "eye max err mm (today / new) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name, motion, blink in conds:
         t0 = time.perf_counter()
         res = simulate_motion_capture("head", args.distance, args.seed, motion, fps=args.fps, rig=rig,
@@ -75,6 +77,8 @@ def main() -> None:
         t_render = time.perf_counter() - t0
         out = {}
         for key, params in (("today", ReconstructParams(motion=False, frame_rate_hz=args.fps)),
+                            ("uncompensated", ReconstructParams(motion_compensate=False,
+                                                                frame_rate_hz=args.fps)),
                             ("new", ReconstructParams(frame_rate_hz=args.fps))):
             rec = reconstruct_capture(res.capture, params)
             acc = evaluate(rec, res.ground_truth)
@@ -86,16 +90,17 @@ def main() -> None:
                 eye = float(e[m].max()) if m.any() else 0.0
             out[key] = {**acc.to_dict(), "eye_max_mm": eye, "motion_mm_s": rec.stats.get("motion_mm_s"),
                         "motion_flag": rec.stats.get("motion_flag"),
-                        "velocity": rec.stats.get("motion_velocity_mm_s")}
+                        "velocity": rec.stats.get("motion_velocity_mm_s"),
+                        "rejected_inconsistent": rec.stats.get("rejected_inconsistent")}
         if args.json:
             print(json.dumps({"condition": name, "motion": motion, "blink": blink,
                               "render_s": round(t_render, 1), **out}))
             continue
-        a, b = out["today"], out["new"]
+        a, b, u = out["today"], out["new"], out["uncompensated"]
         eye = f"{a['eye_max_mm']:.2f} / {b['eye_max_mm']:.2f}" if a["eye_max_mm"] is not None else "-"
         flag = " FLAG" if b["motion_flag"] else ""
         print(f"| {name} | {a['rms_mm']:.3f} / {a['median_mm']:.3f} | {a['completeness_pct']:.1f} | "
-              f"{a['outliers_pct']:.3f} | {b['rms_mm']:.3f} / {b['median_mm']:.3f} | "
+              f"{a['outliers_pct']:.3f} | {u['rms_mm']:.3f} | {b['rms_mm']:.3f} / {b['median_mm']:.3f} | "
               f"{b['completeness_pct']:.1f} | "
               f"{b['outliers_pct']:.3f} | {b['motion_mm_s']}{flag} | {eye} |", flush=True)
 

@@ -39,8 +39,10 @@ apart instead: both halves see the same odd-harmonic error.  From it:
   frames in time order (equal mean times, so a drift cancels; a lid closed over the middle
   frames only, which (a) cannot see, shows here).  Pixels where (a) exceeds
   ``blink_rate_rad`` (rad/frame) or (b) ``blink_phase_rad`` (rad), grown by ``blink_grow_px``,
-  are dropped.  The per-pixel residual ``rho`` and the Gray-order vs phase agreement were
-  measured and do not separate the blink's bad points (they stay inside the still head's
+  are dropped.  (a) runs only where the group splits into two halves by shift, (b) only where
+  its inner and outer frames (a quarter of the group each side) are 3+ frames each and
+  solvable: a 4-step group gets neither.  The per-pixel residual ``rho`` and the Gray-order vs
+  phase agreement were measured and do not separate the blink's bad points (they stay inside the still head's
   spread): docs/reconstruction.md.
 
 Needs: the codec's phase groups (:meth:`scanner.codecs.base.Codec.phase_groups`) and, for the
@@ -362,8 +364,11 @@ class MotionAnalyser:
         if inconsistency and (self.blink_rate_rad > 0 or self.blink_phase_rad > 0):
             io = _inner_outer(frames, self.basis, mask) if self.blink_phase_rad > 0 else None
             k = frames.shape[2] / 640.0  # the radii are for a 640 px wide image; scale with the width
+            # (a) needs the two-halves rate: the linearised one carries the binary fringes'
+            # harmonics, a pattern that varies with the phase and reads as local motion
+            rate = self.blink_rate_rad if self.basis.halves is not None else 0.0
             self.last_inconsistent = inconsistent_pixels(
-                om, io, rate_rad=self.blink_rate_rad, phase_rad=self.blink_phase_rad,
+                om, io, rate_rad=rate, phase_rad=self.blink_phase_rad,
                 grow_px=max(0, round(self.blink_grow_px * k)), small_px=max(1, round(4 * k)),
                 large_px=max(2, round(18 * k))) & mask
         if self.correct_phase:

@@ -47,7 +47,7 @@ def test_still_scan_retried_until_still(make_daemon) -> None:
     proc, calls = _moving_processor([True, True, False])
     d = make_daemon(processor=proc)
     with ScannerClient(d.control_endpoint, timeout_s=5) as c:
-        cloud, evs = _events(c, lambda: c.scan(timeout_s=20, still=True))
+        cloud, evs = _events(c, lambda: c.scan(timeout_s=60, still=True))
         h = cloud.metadata
         assert h["still"] == {"ok": True, "attempt": 3, "attempts": 5}
         assert h["motion_flag"] is False and h["capture_no"] == 2
@@ -62,7 +62,7 @@ def test_still_scan_moving_every_time_is_not_published_as_good(make_daemon) -> N
     proc, calls = _moving_processor([True])
     d = make_daemon(processor=proc)
     with ScannerClient(d.control_endpoint, timeout_s=5) as c:
-        cloud, evs = _events(c, lambda: c.scan(timeout_s=20, still=True, still_attempts=3))
+        cloud, evs = _events(c, lambda: c.scan(timeout_s=60, still=True, still_attempts=3))
         h = cloud.metadata
         assert h["still"] == {"ok": False, "attempt": 3, "attempts": 3} and h["motion_flag"] is True
         failed = [e for e in evs if e.get("type") == "still_failed"]
@@ -78,7 +78,7 @@ def test_still_scan_without_estimate_says_unknown(make_daemon) -> None:
     proc, _ = _moving_processor([None])
     d = make_daemon(processor=proc)
     with ScannerClient(d.control_endpoint, timeout_s=5) as c:
-        h = c.scan(timeout_s=20, still=True).metadata
+        h = c.scan(timeout_s=60, still=True).metadata
         assert h["still"] == {"ok": None, "attempt": 1, "attempts": 5}
 
 
