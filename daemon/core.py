@@ -109,6 +109,7 @@ class Daemon:
         self.plan = ScanPlan(rt.counters, rt.wake)
         self.device = DeviceLink(rt.session)
         self.processing = Processing(rt, self.processor, self.device.meta)
+        self.processing.plan = self.plan  # still scans are retried through the plan
         self.frame_previews = FramePreviews(rt)
         self.capture = CaptureLoop(rt, self.plan, self.processing, self.device, opener,
                                    frame_previews=self.frame_previews)

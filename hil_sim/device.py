@@ -23,6 +23,10 @@ projector columns C0..C1-1, optionally only rows R0..R1-1, never light), plus th
 ``timeout`` (s), and ``laser_log`` (a file: laser light per unplugged span, appended as JSON
 lines by :mod:`hil_sim.laserwatch`, for soaks).
 
+A live subject: ``motion`` and ``blink`` (the grammar of :func:`hil_sim.motion.parse_motion`;
+each frame rendered at its own instant by :class:`hil_sim.live.LiveFrameSource`;
+docs/simulator.md "Live subjects on the device").
+
 Head pose (``scene=head`` only; :mod:`hil_sim.session`): ``yaw`` and ``pitch`` (deg, about the
 head's own vertical / left-right axis through the neck), ``shift=X,Y,Z`` (mm), ``backdrop``
 (mm, the static wall behind the head; default 650 when a pose is given, 0 = none), and
@@ -30,7 +34,8 @@ head's own vertical / left-right axis through the neck), ``shift=X,Y,Z`` (mm), `
 capture, cycling
 (``pitch``/``shift`` apply to every pose; ``sway=MM`` adds the seeded per-pose sway and
 ``pitch_jitter=DEG`` the seeded per-pose pitch of ``scanner sim session --sway/--pitch``, the
-same draws for the same ``seed``).  The backdrop stays put.
+same draws for the same ``seed``).  The backdrop stays put.  A live subject and a head pose
+are not combined (ParameterError).
 
 Exposure: a rendered scene's brightness follows the exposure the camera integrates (its
 shutter time, capped by the projector's on-time) relative to :data:`REFERENCE_EXPOSURE_US`,
@@ -56,7 +61,7 @@ import numpy as np
 from hil_sim.faults import FaultConfig, FaultInjector
 from hil_sim.firmware import ProjectorFirmware, PtyFirmware, SimClock
 from hil_sim.laserwatch import LaserWatch
-from hil_sim.sensorboard import EEPROM_SIZE, FrameSource, SimSensorBoard, SimUsbBackend
+from hil_sim.sensorboard import EEPROM_SIZE, FrameSource, SimSensorBoard, SimUsbBackend, TimedFrameSource
 from scanner.backends.common import calibration_from_url, settings_from_url
 from scanner.backends.usb import UsbScanner, find_boards
 from scanner.calib import StereoCalibration
@@ -284,7 +289,7 @@ class OpticalDefects:
         return {"defocus_scale": self.defocus_scale, "dead": [list(d) for d in self.dead]}
 
 
-class _UnitSource:
+class _UnitSource(TimedFrameSource):
     """What the board renders from: the scene's frame source behind the unit's projector defects."""
 
     def __init__(self, inner: FrameSource, defects: OpticalDefects) -> None:
@@ -301,6 +306,18 @@ class _UnitSource:
         if callable(fn):
             return fn(self.defects.apply(img8), frame_index, exposure_us)  # type: ignore[no-any-return]
         return self.render(img8, frame_index)
+
+    def render_timed(self, img8: np.ndarray, frame_index: int, exposure_us: int, seq_frame: int,
+                     n_frames: int, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """A live subject's frame at its instant; a still scene ignores the time."""
+        if isinstance(self.inner, TimedFrameSource):
+            return self.inner.render_timed(self.defects.apply(img8), frame_index, exposure_us, seq_frame,
+                                           n_frames, period_s)
+        return self.render_exposed(img8, frame_index, exposure_us)
+
+    def prepare(self, n_frames: int, period_s: float) -> None:
+        if isinstance(self.inner, TimedFrameSource):
+            self.inner.prepare(n_frames, period_s)
 
 
 #: serial -> host ``time.monotonic()`` (s) when a unit that was closed while unplugged (with
@@ -372,6 +389,8 @@ class SimUnit:
         rec = PairRecord(serial, self.projector_serial).pack()
         off = pairing_offset(EEPROM_SIZE)
         self.board.eeprom[off : off + len(rec)] = rec
+        # what a live subject's frame source needs to time each frame (hil_sim.live)
+        self.board.sequence_info = lambda: (len(self.firmware.slots), int(self.firmware.period_us))
         self.backend = SimUsbBackend()
         self.backend.attach(self.board)
         #: the projector's trigger line, observed: laser light per unplugged span (hil_sim.laserwatch)
@@ -590,6 +609,8 @@ SIM_KEYS = {
     "sway",
     "pitch_jitter",
     "backdrop",
+    "motion",
+    "blink",
 }
 POSE_URL_KEYS = ("yaw", "pitch", "shift", "yaws", "sway", "pitch_jitter", "backdrop")
 
@@ -670,12 +691,26 @@ def open_sim_scanner(url: str, parsed: Any, **kwargs: Any) -> SimScanner:
     given = kwargs.pop("frame_source", None)
     if given is not None and defects.optics:
         raise ParameterError("URL parameter defocus needs the simulator's renderer, not a given frame_source")
+    from hil_sim.motion import parse_motion
+
+    try:
+        model = parse_motion(parsed.params.get("motion", ""), parsed.params.get("blink", ""))
+    except ParameterError as exc:
+        raise ParameterError(f"URL parameter motion/blink: {exc}") from exc
     poses = pose_cycle_from_url(parsed, scene, seed)
-    if given is not None and poses:
-        raise ParameterError("URL head-pose parameters need the simulator's renderer, "
+    if given is not None and (poses or not model.static):
+        raise ParameterError("URL head-pose and motion/blink parameters need the simulator's renderer, "
                              "not a given frame_source")
-    src = given or frame_source(scene, distance, seed, noise, rig, optics=defects.optics,
-                                **(poses[0] if poses else {}))
+    if poses and not model.static:
+        raise ParameterError("URL parameters motion/blink and a head pose (yaw, pitch, shift, yaws ...) "
+                             "cannot be combined")
+    if given is None and not model.static:
+        from hil_sim.live import live_frame_source
+
+        src = live_frame_source(scene, distance, seed, noise, rig, model, optics=defects.optics)
+    else:
+        src = given or frame_source(scene, distance, seed, noise, rig, optics=defects.optics,
+                                    **(poses[0] if poses else {}))
     calib = kwargs.pop("calibration", None) or calibration_from_url(parsed)
     unit = SimUnit(
         source=src,

@@ -126,6 +126,12 @@ class ReconstructParams:
     motion_compensate: bool = True
     motion_min_mm_s: float = 0.6
     motion_limit_mm_s: float = 5.0
+    #: drop pixels that moved unlike their surroundings (a blink; scanner.motion.
+    #: inconsistent_pixels): phase-rate anomaly (rad/frame), inner/outer phase anomaly (rad),
+    #: grown by px; 0 switches a measure off
+    motion_blink_rate_rad: float = 0.02
+    motion_blink_phase_rad: float = 0.06
+    motion_blink_grow_px: int = 2
 
     def __post_init__(self) -> None:
         def need(cond: bool, what: str) -> None:
@@ -163,6 +169,12 @@ class ReconstructParams:
              f"motion_max_residual={self.motion_max_residual} must be in [0, 10] (0 = off)")
         need(self.motion_limit_mm_s > 0, f"motion_limit_mm_s={self.motion_limit_mm_s} must be > 0 mm/s")
         need(self.motion_min_mm_s >= 0, f"motion_min_mm_s={self.motion_min_mm_s} must be >= 0 mm/s")
+        need(0 <= self.motion_blink_rate_rad <= 1,
+             f"motion_blink_rate_rad={self.motion_blink_rate_rad} must be in [0, 1] rad/frame (0 = off)")
+        need(0 <= self.motion_blink_phase_rad <= math.pi,
+             f"motion_blink_phase_rad={self.motion_blink_phase_rad} must be in [0, pi] rad (0 = off)")
+        need(isinstance(self.motion_blink_grow_px, int) and 0 <= self.motion_blink_grow_px <= 20,
+             f"motion_blink_grow_px={self.motion_blink_grow_px} must be an integer in [0, 20]")
         nmax = (2 * self.outlier_radius + 1) ** 2 - 1
         need(isinstance(self.outlier_min_support, int) and 0 <= self.outlier_min_support <= nmax,
              f"outlier_min_support={self.outlier_min_support!r} must be in [0, {nmax}]")
@@ -233,7 +245,10 @@ class Reconstructor:
         p = self.params
         #: motion analysis (scanner.motion), None when off or the codec has no phase groups
         self.motion = (_motion.MotionAnalyser(groups, self.plan.n_frames, p.frame_rate_hz,
-                                              p.motion_max_residual, p.motion_correct_phase)
+                                              p.motion_max_residual, p.motion_correct_phase,
+                                              blink_rate_rad=p.motion_blink_rate_rad,
+                                              blink_phase_rad=p.motion_blink_phase_rad,
+                                              blink_grow_px=p.motion_blink_grow_px)
                        if groups else None)
         self.dmin, self.dmax = self.rect.disparity_range(self.params.z_min_mm, self.params.z_max_mm)
         #: work buffers of the per-call temporaries that are not returned (filtered and
@@ -316,9 +331,11 @@ class Reconstructor:
         lap("decode")
         om_left = None
         n_motion = 0
+        inconsistent = None
         if self.motion is not None and self.motion.available:
             nvl = int(np.count_nonzero(np.isfinite(dl.phase)))
-            ph, om_left, _ = self.motion.per_pixel(left, dl.phase)
+            ph, om_left, _ = self.motion.per_pixel(left, dl.phase, inconsistency=True)
+            inconsistent = self.motion.last_inconsistent
             dl = _decode.DecodeResult(ph, dl.modulation, dl.intensity, dl.flags)
             ph, _, _ = self.motion.per_pixel(right, dr.phase)
             dr = _decode.DecodeResult(ph, dr.modulation, dr.intensity, dr.flags)
@@ -364,12 +381,16 @@ class Reconstructor:
         lap("triangulate")
         if p.outlier_radius == 1 and p.surface_tolerance_mm <= 0:
             return self._finish_fused(pts, resid, spans, dl, dr, matched, n_matched, work, timings, cpu, lap,
-                                      om_left=om_left, n_motion=n_motion)
+                                      om_left=om_left, n_motion=n_motion, inconsistent=inconsistent)
         have = ~np.isnan(pts[..., 0])
         if p.outlier_min_support > 0:
             keep = _stereo.remove_outliers(pts, p.outlier_radius, p.outlier_max_dz_mm, p.outlier_min_support)
         else:
             keep = have.copy()
+        n_inconsistent = 0
+        if inconsistent is not None:  # moved unlike its surroundings (a blink): scanner.motion
+            n_inconsistent = int(np.count_nonzero(keep & inconsistent))
+            keep &= ~inconsistent
         n_support = int(np.count_nonzero(keep))
         keep = _stereo.reject_edge_pixels(pts, keep, p.edge_tolerance_mm)
         n_kept = int(np.count_nonzero(keep))
@@ -409,7 +430,7 @@ class Reconstructor:
             "points": len(cloud),
         }
         stats["rejected_lr"] = stats["matched"] - stats["triangulated"]
-        self._motion_stats(stats, n_motion, motion)
+        self._motion_stats(stats, n_motion, motion, n_inconsistent)
         masks = {"matched": matched, "triangulated": have, "kept": keep}
         return Reconstruction(cloud, timings, stats, point_map, dl, dr, masks, cpu_ms=cpu)
 
@@ -417,12 +438,13 @@ class Reconstructor:
                       matched: np.ndarray,
                       n_matched: int, work: dict[str, np.ndarray], timings: dict[str, float],
                       cpu: dict[str, float], lap: Any, om_left: np.ndarray | None = None,
-                      n_motion: int = 0) -> Reconstruction:
+                      n_motion: int = 0, inconsistent: np.ndarray | None = None) -> Reconstruction:
         """Outliers (3 x 3), flying pixels, grazing views and compaction in two fused passes
         over the rows' valid spans (:func:`scanner.stereo.fused.fused_cleanup`); same result
         as the stage-by-stage path, except that a moving subject's compensation (motion
         analysis on) comes after the grazing test here (the view cosines of the uncompensated
-        points; the compensation is a fraction of a millimetre)."""
+        points; the compensation is a fraction of a millimetre) and pixels that moved unlike their
+        surroundings (a blink) are dropped after the fused passes (counted as outliers)."""
         p = self.params
         H, W = pts.shape[:2]
         sup = work.get("support")
@@ -434,6 +456,13 @@ class Reconstructor:
         have, keep, vcos, n = _fused.fused_cleanup(
             pts, spans, p.outlier_max_dz_mm, p.outlier_min_support, p.edge_tolerance_mm,
             self.right_centre, p.min_view_cos, support=sup, view_cos=vc)
+        n_inconsistent = 0
+        band_counts = n["kept_per_band"]
+        if inconsistent is not None:  # moved unlike its surroundings (a blink): scanner.motion
+            n_inconsistent = int(np.count_nonzero(keep & inconsistent))
+            if n_inconsistent:
+                keep &= ~inconsistent
+                band_counts = None  # the fused pass's per-band counts no longer hold
         motion = None
         if om_left is not None and self.motion is not None:
             motion, _ = _motion.estimate_velocity(pts, keep, om_left, self.calibration, self.plan.period_px,
@@ -443,7 +472,7 @@ class Reconstructor:
         full = float((1 << self.bit_depth) - 1)
         points, conf, inten, pix = _stereo.compact(pts, keep, dl.modulation, 0.05 * full, resid,
                                                    p.lr_tolerance_px, dl.intensity, vcos, spans=spans,
-                                                   band_counts=n["kept_per_band"])
+                                                   band_counts=band_counts)
         cloud = PointCloud(points, {"confidence": conf, "intensity": inten, "pixel": pix},
                            {"units": "mm", "frame": "left_camera_optical",
                             "calibration_id": self.calibration.calibration_id})
@@ -454,21 +483,23 @@ class Reconstructor:
             "valid_right": _fused.count_zero(dr.flags),
             "matched": n_matched,
             "triangulated": n["triangulated"],
-            "rejected_outliers": n["triangulated"] - n["supported"],
+            "rejected_outliers": n["triangulated"] - n["supported"] + n_inconsistent,
             "rejected_edges": n["supported"] - n["edge_kept"],
             "rejected_surface": 0,
-            "rejected_grazing": n["edge_kept"] - len(cloud),
+            "rejected_grazing": n["edge_kept"] - n_inconsistent - len(cloud),
             "points": len(cloud),
         }
         stats["rejected_lr"] = stats["matched"] - stats["triangulated"]
-        self._motion_stats(stats, n_motion, motion)
+        self._motion_stats(stats, n_motion, motion, n_inconsistent)
         masks = {"matched": matched, "triangulated": have, "kept": keep}
         return Reconstruction(cloud, timings, stats, pts, dl, dr, masks, cpu_ms=cpu)
 
-    def _motion_stats(self, stats: dict[str, Any], n_motion: int, motion: Any) -> None:
+    def _motion_stats(self, stats: dict[str, Any], n_motion: int, motion: Any,
+                      n_inconsistent: int = 0) -> None:
         """The motion analysis' figures in the stats (docs/reconstruction.md "Live subjects")."""
         if self.motion is not None:
             stats["rejected_motion"] = n_motion
+            stats["rejected_inconsistent"] = n_inconsistent  # points, counted in rejected_outliers
         if motion is not None:  # floats / bools: the motion estimate
             stats["motion_mm_s"] = round(motion.speed_mm_s, 3)
             stats["motion_flag"] = bool(motion.speed_mm_s > self.params.motion_limit_mm_s)
