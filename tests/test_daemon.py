@@ -111,7 +111,7 @@ def test_three_subscribers_one_stalled(tmp_path) -> None:
     """Two readers get every cloud; the stalled one loses clouds; memory stays bounded."""
     dev = FakeDevice(fps=180.0)  # 100 ms per capture: 10 clouds/s, 30 MB/s
     n_pts = 150_000  # 150k x (12 + 4 + 4) B = 3 MB per cloud
-    cfg = ipc_config(tmp_path)  # SNDHWM 4
+    cfg = ipc_config(tmp_path)  # the default SNDHWM (8 messages per subscriber)
     proc = psutil.Process()
     with Daemon(cfg, opener=dev.opener, processor=marker_processor(points=n_pts)) as d, \
             ScannerClient(d.control_endpoint) as c1, ScannerClient(d.control_endpoint) as c2:
@@ -155,7 +155,11 @@ def test_three_subscribers_one_stalled(tmp_path) -> None:
     assert not bad
     assert stalled_got < n // 2, f"stalled subscriber got {stalled_got} of {n}: clouds were queued"
     published = n * 3e6
-    assert rss1 - rss0 < 0.3 * published, f"RSS grew {(rss1 - rss0) / 1e6:.0f} MB for 120 MB published"
+    # bounded by the stalled subscriber's queue (SNDHWM clouds, plus a few in flight and in the
+    # socket buffers), not by what was published
+    bound = (cfg.sndhwm + 6) * n_pts * 20
+    assert rss1 - rss0 < bound, (f"RSS grew {(rss1 - rss0) / 1e6:.0f} MB for {published / 1e6:.0f} MB "
+                                 f"published (bound {bound / 1e6:.0f} MB)")
 
 
 def test_unplug_fault_recovery_no_corrupt_cloud(tmp_path) -> None:
