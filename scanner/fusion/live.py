@@ -209,10 +209,14 @@ class LiveFusion:
 
     def _pair(self, i: int, j: int) -> PairResult:
         """Register view j onto view i (no prior); the result's ``i``/``j`` are the view indices."""
-        _poses, prs, _t = register_views([self.subjects[i], self.subjects[j]],
-                                         [self.normals[i], self.normals[j]], self.p.register)
+        poses, prs, _t = register_views([self.subjects[i], self.subjects[j]],
+                                        [self.normals[i], self.normals[j]], self.p.register)
         q = prs[0]
         q.i, q.j = i, j
+        if q.accepted and poses[0] is not None and poses[1] is not None:
+            # the jointly refined pose (register_views' last step), not the pair's coarser one: the
+            # per-pair fine ICP is off by default (RegisterParams.fine_iterations)
+            q.T = np.linalg.inv(poses[0]) @ poses[1]
         return q
 
     def _register(self, k: int) -> tuple[str, list[dict[str, Any]]]:
