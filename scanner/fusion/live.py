@@ -47,6 +47,9 @@ __all__ = ["LiveFusion", "LiveParams", "LiveReport", "cloud_for_fusion", "fuse_s
 
 log = logging.getLogger("scanner.fusion.live")
 
+#: ICP iterations of each live pair (offline fusion refines all views jointly instead)
+LIVE_FINE_ITERATIONS = 30
+
 
 @dataclass(frozen=True)
 class LiveParams:
@@ -112,7 +115,14 @@ class LiveFusion:
     def __init__(self, params: Any = None, live: LiveParams | None = None) -> None:
         from scanner.fusion import FuseParams
 
-        self.p = params or FuseParams()
+        params = params or FuseParams()
+        if params.register.fine_iterations == 0:
+            import dataclasses
+
+            # a pair has no other views to refine against jointly: the per-pair fine ICP stays on
+            params = dataclasses.replace(
+                params, register=dataclasses.replace(params.register, fine_iterations=LIVE_FINE_ITERATIONS))
+        self.p = params
         self.lp = live or LiveParams()
         self.views: list[View] = []
         self.subjects: list[np.ndarray] = []
