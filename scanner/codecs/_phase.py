@@ -35,6 +35,25 @@ def fringe_row(width: int, period_px: float, shift_rad: float, origin_px: float,
     return np.where(np.cos(arg) > 0, 255, 0).astype(np.uint8)
 
 
+def frame_image(seq: Any, index: int, period_px: float, default_fringe: str) -> np.ndarray:
+    """The projector image (H x W uint8) of frame ``index`` of a phase-shift codec: ``white`` /
+    ``black`` references, else an N-step fringe of ``period_px`` (its ``shift_rad``, or
+    ``2 pi step / coding.steps``), the coding's ``phase_origin_px`` and ``fringe`` (default
+    ``default_fringe``); every row alike (vertical stripes)."""
+    w, h = seq.projector_size
+    c = seq.coding
+    f = seq.frames[index]
+    if f["kind"] == "white":
+        row = np.full(w, 255, np.uint8)
+    elif f["kind"] == "black":
+        row = np.zeros(w, np.uint8)
+    else:
+        shift = float(f.get("shift_rad", 2.0 * math.pi * int(f["step"]) / int(c["steps"])))
+        row = fringe_row(w, float(period_px), shift, float(c.get("phase_origin_px", 0.0)),
+                         str(c.get("fringe", default_fringe)))
+    return np.ascontiguousarray(np.broadcast_to(row, (h, w)))
+
+
 def step_shifts(
     frames: list[dict[str, Any]], steps: int, fail: Fail, **match: Any
 ) -> dict[int, tuple[int, float]]:

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from scanner.codecs import register_codec
-from scanner.codecs._phase import FRINGES, fringe_row, phase_fit, phase_lsq, step_shifts
+from scanner.codecs._phase import FRINGES, frame_image, phase_fit, phase_lsq, step_shifts
 from scanner.codecs.base import FLAG_ORDER, Codec, Fail, check_frame_list
 from scanner.decode import FLAG_LOW_MODULATION, FLAG_SATURATED, FLAG_SHADOW, DecodeResult
 from scanner.errors import CaptureFormatError
@@ -206,24 +206,9 @@ class HeterodyneCodec(Codec):
         return coding
 
     def render_frame(self, seq: Sequence, index: int) -> np.ndarray:
-        w, h = seq.projector_size
-        c = seq.coding
         f = seq.frames[index]
-        if f["kind"] == "white":
-            row = np.full(w, 255, np.uint8)
-        elif f["kind"] == "black":
-            row = np.zeros(w, np.uint8)
-        else:
-            steps = int(c["steps"])
-            shift = float(f.get("shift_rad", TWO_PI * int(f["step"]) / steps))
-            row = fringe_row(
-                w,
-                float(c["periods_px"][int(f["set"])]),
-                shift,
-                float(c.get("phase_origin_px", 0.0)),
-                str(c.get("fringe", "binary")),
-            )
-        return np.ascontiguousarray(np.broadcast_to(row, (h, w)))
+        period = seq.coding["periods_px"][int(f["set"])] if f["kind"] == "phase" else 1.0
+        return frame_image(seq, index, float(period), "binary")
 
     def plan(self, seq: Sequence) -> HeterodynePlan:
         c = seq.coding

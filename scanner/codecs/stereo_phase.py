@@ -49,7 +49,7 @@ import numpy as np
 
 from scanner.calib import StereoCalibration
 from scanner.codecs import register_codec
-from scanner.codecs._phase import FRINGES, fringe_row, phase_fit, phase_lsq, step_shifts
+from scanner.codecs._phase import FRINGES, frame_image, phase_fit, phase_lsq, step_shifts
 from scanner.codecs.base import FLAG_ORDER, Codec, Fail, check_frame_list
 from scanner.decode import FLAG_LOW_MODULATION, FLAG_SATURATED, FLAG_SHADOW, DecodeResult
 from scanner.errors import CalibrationError, CaptureFormatError
@@ -301,23 +301,7 @@ class StereoPhaseCodec(Codec):
         return c
 
     def render_frame(self, seq: Sequence, index: int) -> np.ndarray:
-        w, h = seq.projector_size
-        c = seq.coding
-        f = seq.frames[index]
-        if f["kind"] == "white":
-            row = np.full(w, 255, np.uint8)
-        elif f["kind"] == "black":
-            row = np.zeros(w, np.uint8)
-        else:
-            shift = float(f.get("shift_rad", TWO_PI * int(f["step"]) / int(c["steps"])))
-            row = fringe_row(
-                w,
-                float(c["period_px"]),
-                shift,
-                float(c.get("phase_origin_px", 0.0)),
-                str(c.get("fringe", "sine")),
-            )
-        return np.ascontiguousarray(np.broadcast_to(row, (h, w)))
+        return frame_image(seq, index, float(seq.coding["period_px"]), "sine")
 
     def plan(self, seq: Sequence) -> StereoPhasePlan:
         c = seq.coding
