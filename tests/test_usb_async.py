@@ -169,7 +169,9 @@ def test_stream_stop_cancels_transfers_and_close_joins_every_thread() -> None:
         assert isinstance(reader, AsyncBulkReader) and isinstance(ep, SimAsyncBulkEndpoint)
         board.stream_stop()
         assert not reader.alive and board._reader is None
-        assert ep.cancelled >= 1  # transfers still submitted were cancelled, then reaped
+        # every transfer submitted was either served or cancelled and reaped (whether any was still
+        # pending at the stop is a matter of timing: each times out after 20 ms and is resubmitted)
+        assert ep.submitted == ep.served + ep.cancelled, ep
         assert not reader._inflight  # nothing left submitted
         board.close()
         assert not ep.threads_alive()
