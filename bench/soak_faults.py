@@ -8,8 +8,10 @@ The daemon runs as its own process (``scanner daemon`` on ipc endpoints).  Fault
 ``serial_corrupt:0.01,usb_drop:0.05,unplug:N,replug:S`` (the unit vanishes after N more
 frames and comes back S seconds later).  Scan ids lost are counted per subscriber from gaps in
 the ids it received, excluding ids the daemon reported as ``scan_failed`` (a capture cut by a
-fault: never published, by design); duplicated ids are ids received twice.  RSS is the daemon's
-after a warm-up of ``--warmup`` s and at the end (and every 10 s in ``rss.csv``).  The simulator
+fault: never published, by design); duplicated ids are ids received twice.  RSS is the daemon's,
+sampled every 2 s: growth is the median of the ``--window`` s after the ``--warmup`` against the
+median of the last ``--window`` s, with the least-squares trend after the warm-up (one sample
+swings with the scan in flight); every 10 s in ``rss.csv``.  The simulator
 logs its laser per unplugged span (``sim://?laser_log=``, :mod:`hil_sim.laserwatch`): the soak
 reports the laser-on time inside every span (must be 0).
 """
@@ -41,7 +43,10 @@ from scanner.stream import CloudMessage  # noqa: E402
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=1800.0, help="soak length (s)")
-    ap.add_argument("--warmup", type=float, default=30.0, help="RSS baseline after this long (s)")
+    ap.add_argument("--warmup", type=float, default=120.0, help="RSS baseline window from (s)")
+    ap.add_argument("--window", type=float, default=180.0,
+                    help="RSS is compared as the median over a window this long (s) after the warm-up "
+                         "and at the end: one sample swings by +-150 MB with the scan in flight")
     ap.add_argument("--unplug-frames", type=int, default=600, help="frames until the unit vanishes")
     ap.add_argument("--replug-s", type=float, default=5.0, help="seconds until it comes back")
     ap.add_argument("--slow-s", type=float, default=1.0, help="the slow subscriber's time per message")
@@ -94,21 +99,21 @@ def main() -> int:
                                    text=True)
             proc = psutil.Process(daemon.pid)
             t0 = time.monotonic()
-            rss0 = None
+            samples: list[tuple[float, float]] = []  # (s since start, RSS MB) every 2 s
             rss_log = open(tmp / "rss.csv", "w")  # noqa: SIM115 (open for the run)
             rss_log.write("t_s,rss_mb,published,fast_clouds\n")
             next_rss = 0.0
             while time.monotonic() - t0 < a.duration:
                 time.sleep(1.0)
                 el = time.monotonic() - t0
-                if rss0 is None and el >= a.warmup:
-                    rss0 = proc.memory_info().rss
+                rss_mb = proc.memory_info().rss / 2**20
+                if not samples or el - samples[-1][0] >= 2.0:
+                    samples.append((el, rss_mb))
                 if el >= next_rss:
                     next_rss += 10.0
-                    rss_log.write(f"{el:.0f},{proc.memory_info().rss / 2**20:.1f},"
+                    rss_log.write(f"{el:.0f},{rss_mb:.1f},"
                                   f"{c.status()['counters']['scans_published']},{len(got['fast'])}\n")
                     rss_log.flush()
-            rss1 = proc.memory_info().rss
             rss_log.close()
             rec.send_signal(signal.SIGTERM)
             rec_out = rec.communicate(timeout=60)[0]
@@ -181,12 +186,35 @@ def main() -> int:
     print(f"  recoveries: {n_rec} 'recovered' events for {cnt['faults']} faults / {len(spans)} unplugs "
           f"(daemon counter {cnt['recoveries']}); downtimes (s) "
           f"{[e.get('downtime_s') for e in events if e.get('type') == 'recovered'][:40]}")
-    if rss0:
-        print(f"  daemon RSS {rss0 / 2**20:.0f} MB after {a.warmup:.0f} s -> {rss1 / 2**20:.0f} MB "
-              f"({100 * (rss1 - rss0) / rss0:+.1f} %); every 10 s in {tmp / 'rss.csv'}")
+    _report_rss(samples, a.warmup, a.window, tmp / "rss.csv")
     log_file.close()
     print(f"  logs and recording in {tmp}")
     return 0
+
+
+def _report_rss(samples: list[tuple[float, float]], warmup: float, window: float, csv: Path) -> None:
+    """RSS growth from the window after the warm-up to the last window (medians), and the trend.
+
+    A single RSS sample depends on what is in flight (frames, a reconstruction's temporaries:
+    +-150 MB on the full-size rig), so growth is judged on window medians and on the slope of a
+    least-squares line through every sample after the warm-up, not on two samples.
+    """
+    import numpy as np
+
+    t = np.array([s[0] for s in samples])
+    m = np.array([s[1] for s in samples])
+    first = m[(t >= warmup) & (t < warmup + window)]
+    last = m[t >= t[-1] - window] if len(t) else m
+    if len(first) < 3 or len(last) < 3 or t[-1] - window < warmup + window:
+        print(f"  daemon RSS: run too short for the {warmup:.0f} s warm-up and two {window:.0f} s windows")
+        return
+    b0, b1 = float(np.median(first)), float(np.median(last))
+    after = t >= warmup
+    slope = float(np.polyfit(t[after], m[after], 1)[0]) * 3600.0
+    print(f"  daemon RSS (median of {window:.0f} s windows): {b0:.0f} MB after the {warmup:.0f} s warm-up "
+          f"-> {b1:.0f} MB at the end ({100 * (b1 - b0) / b0:+.1f} %); trend {slope:+.0f} MB/h "
+          f"({100 * slope / b0:+.1f} %/h) over {t[-1] - warmup:.0f} s; samples {m[after].min():.0f}.."
+          f"{m[after].max():.0f} MB; every 10 s in {csv}")
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from scanner.errors import CalibrationError
+from scanner.fsutil import atomic_path
 
 __all__ = [
     "CALIBRATION_FORMAT",
@@ -213,11 +213,8 @@ def save_calibration(calib: StereoCalibration, path: str | os.PathLike[str]) -> 
     import cv2
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".calib-", suffix=".yaml", dir=path.parent)
-    os.close(fd)
-    try:
-        fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
+    with atomic_path(path, suffix=".yaml") as tmp:
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
         fs.write("format", CALIBRATION_FORMAT)
         fs.write("version", CALIBRATION_VERSION)
         fs.write("image_width", int(calib.image_width))
@@ -244,10 +241,6 @@ def save_calibration(calib: StereoCalibration, path: str | os.PathLike[str]) -> 
                 fs.write(k, str(v))
             fs.endWriteStruct()
         fs.release()
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -9,19 +9,24 @@ less the process umask).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import secrets
 import shutil
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 __all__ = [
     "apply_umask",
+    "atomic_path",
     "atomic_write_bytes",
     "atomic_write_text",
     "check_writable_file",
     "current_umask",
+    "hidden_temp_path",
     "pid_alive",
     "sweep_dead_writers",
     "sweep_stale",
@@ -80,20 +85,51 @@ def check_writable_file(path: str | os.PathLike[str], what: str = "") -> Path:
     return path
 
 
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (hidden temporary, fsync, rename); umask mode."""
+def hidden_temp_path(path: str | os.PathLike[str], suffix: str = ".part") -> Path:
+    """A fresh hidden name ``.<name>.<12 hex><suffix>`` next to ``path`` (nothing is created).
+
+    Writers take the name first and create the file with ``O_EXCL`` after, inside the block
+    that removes it on failure, so no interruption can leave a temporary nobody knows of.
+    """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    return path.parent / f".{path.name}.{secrets.token_hex(6)}{suffix}"
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike[str], suffix: str = ".part") -> Iterator[Path]:
+    """A hidden temporary next to ``path`` to write; renamed over ``path`` when the block ends.
+
+    The temporary (``.<name>.<random><suffix>`` in the destination folder, so the rename is
+    atomic) exists, empty, with the mode a plain ``open()`` gives (0666 less the umask), when
+    the block starts; the block writes it by name (a library that takes a path: open3d,
+    OpenCV) or opens it.  On a normal exit it is fsync'ed and renamed over ``path``; on any
+    exception, ``KeyboardInterrupt`` and the signals turned into exceptions included, it is
+    removed and the exception goes on, so ``path`` is complete or untouched.  The name is
+    chosen before the file is created, so an interruption at any point leaves no temporary
+    behind.  The destination folder is created if missing.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = hidden_temp_path(path, suffix)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        apply_umask(tmp)
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        yield tmp
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (:func:`atomic_path`); umask mode."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
     return path
 
 

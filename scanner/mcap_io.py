@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from scanner.errors import BackendUnavailableError, CaptureFormatError, ParameterError
+from scanner.fsutil import hidden_temp_path
 
 __all__ = ["McapRecorder", "McapRecording", "mcap_captures", "read_mcap", "write_capture_mcap"]
 
@@ -146,28 +147,31 @@ class McapRecorder:
         (Writer, Compression), self._serialize = _need()
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", dir=self.path.parent)
-        from scanner.pointcloud import file_mode
-
-        os.fchmod(fd, file_mode())  # readable as any file the user writes, not mkstemp's 0o600
-        self._fh = os.fdopen(fd, "wb")
-        self._w = Writer(self._fh, compression=Compression.ZSTD if compress else Compression.NONE)
-        self._w.start(profile="ros2", library="sl-scanner")
-        self._schemas: dict[str, int] = {}
-        self._encoders: dict[str, Any] = {}
-        self._channels: dict[str, int] = {}
-        self._seq: dict[str, int] = {}
-        self.calibration = calibration
-        self._infos: tuple[dict[str, Any], dict[str, Any]] | None = None
-        self.counts = {"clouds": 0, "frames": 0, "events": 0}
-        meta = {"format": "sl-mcap", "version": "1", "units": "m", "frame": FRAME_LEFT}
-        meta.update({k: str(v) for k, v in (metadata or {}).items()})
-        self._w.add_metadata("sl-scanner", meta)
-        if calibration is not None:
-            self._attach_calibration(calibration)
-        if sequence is not None:
-            self._w.add_attachment(0, 0, "sequence.json", "application/json",
-                                   json.dumps(sequence.to_dict()).encode())
+        self._tmp = hidden_temp_path(self.path, "")
+        try:  # the name is known before the file exists: an interruption leaves nothing behind
+            self._fh = open(self._tmp, "xb")  # noqa: SIM115 (closed by close() / abort())
+            self._w = Writer(self._fh, compression=Compression.ZSTD if compress else Compression.NONE)
+            self._w.start(profile="ros2", library="sl-scanner")
+            self._schemas: dict[str, int] = {}
+            self._encoders: dict[str, Any] = {}
+            self._channels: dict[str, int] = {}
+            self._seq: dict[str, int] = {}
+            self.calibration = calibration
+            self._infos: tuple[dict[str, Any], dict[str, Any]] | None = None
+            self.counts = {"clouds": 0, "frames": 0, "events": 0}
+            meta = {"format": "sl-mcap", "version": "1", "units": "m", "frame": FRAME_LEFT}
+            meta.update({k: str(v) for k, v in (metadata or {}).items()})
+            self._w.add_metadata("sl-scanner", meta)
+            if calibration is not None:
+                self._attach_calibration(calibration)
+            if sequence is not None:
+                self._w.add_attachment(0, 0, "sequence.json", "application/json",
+                                       json.dumps(sequence.to_dict()).encode())
+        except BaseException:
+            if getattr(self, "_fh", None) is not None:
+                self._fh.close()
+            self._tmp.unlink(missing_ok=True)
+            raise
         self._closed = False
 
     def set_calibration(self, calib: Any) -> None:

@@ -16,7 +16,6 @@ records the in-memory dtype, so :func:`read_ply` gives back the same arrays; old
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from scanner.errors import CaptureFormatError, ParameterError
-from scanner.fsutil import current_umask
+from scanner.fsutil import atomic_path, current_umask
 
 __all__ = [
     "CLOUD_SUFFIXES",
@@ -139,19 +138,9 @@ def file_mode() -> int:
 
 
 def _write_atomic(path: Path, head: bytes, rec: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        os.fchmod(fd, file_mode())
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(head)
-            fh.write(rec.tobytes())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(head)
+        fh.write(rec.tobytes())
 
 
 def read_ply(path: str | os.PathLike[str]) -> PointCloud:

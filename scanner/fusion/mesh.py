@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import logging
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from scanner.errors import ParameterError
+from scanner.fsutil import atomic_path
 
 __all__ = ["fuse_points", "mesh_from_points", "mesh_from_sdf", "point_normals", "view_normals", "write_mesh"]
 
@@ -141,19 +140,12 @@ def write_mesh(path: str | Path, mesh: Any) -> Path:
         raise ParameterError(f"--out {path}: the mesh must be .ply, .obj or .stl")
     if path.is_dir():
         raise ParameterError(f"--out {path}: is a folder, expected a mesh file path")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=ext, dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=ext) as tmp:
         if ext == ".stl":
             mesh.compute_triangle_normals()
-        ok = o3d.io.write_triangle_mesh(tmp, mesh, write_ascii=False, write_vertex_normals=True)
+        ok = o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, write_vertex_normals=True)
         if not ok:
             raise OSError(f"open3d could not write {path}")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

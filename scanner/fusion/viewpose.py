@@ -23,14 +23,13 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from scanner.errors import CaptureFormatError, ParameterError
+from scanner.fsutil import atomic_write_text
 
 __all__ = ["VIEWS_FORMAT", "find_view", "pixel_point", "pixel_ray", "read_views", "views_path",
            "write_views"]
@@ -70,16 +69,7 @@ def write_views(mesh: str | Path, views: list[dict[str, Any]], inputs: list[str 
                       "registered": bool(v["registered"]), "pose": v["pose"], "camera": cam}
                      for v, path, cam in zip(views, inputs, cams)]}
     out = views_path(mesh)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f, indent=1)
-            f.write("\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(out, json.dumps(doc, indent=1) + "\n")
     return out
 
 
