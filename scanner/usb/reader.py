@@ -31,8 +31,9 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
-__all__ = ["BulkReader", "ReadResult"]
+__all__ = ["BulkReader", "ReadResult", "RingReader"]
 
 log = logging.getLogger("scanner.usb.reader")
 
@@ -54,7 +55,70 @@ class ReadResult:
     cause: BaseException | None = None
 
 
-class BulkReader:
+class RingReader:
+    """What both readers share: a ring of ``buffers`` buffers of ``buffer_size`` bytes, the
+    queue of finished reads the consumer takes with :meth:`get`, the reader's own daemon thread
+    (``name``) running :meth:`_run`, and ``stats`` (reads with data, bytes, empty timeouts,
+    ... - for benches and tests, not scan counters).  Subclasses fill the buffers."""
+
+    def __init__(self, *, buffer_size: int, buffers: int, name: str,
+                 buffer_type: Callable[[int], Any]) -> None:
+        self._bufs = [buffer_type(buffer_size) for _ in range(buffers)]
+        self._filled: queue.SimpleQueue[ReadResult] = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self.stats: collections.Counter[str] = collections.Counter()
+
+    @property
+    def buffer_size(self) -> int:
+        return len(self._bufs[0])
+
+    @property
+    def buffers(self) -> int:
+        return len(self._bufs)
+
+    @property
+    def alive(self) -> bool:
+        """True while the thread runs (it stops on :meth:`stop` or after posting a fatal error)."""
+        return self._thread.is_alive()
+
+    def _run(self) -> None:  # pragma: no cover - every subclass has its own
+        raise NotImplementedError
+
+    def _post(self, res: ReadResult) -> None:
+        self._filled.put(res)
+
+    def get(self, timeout_s: float) -> ReadResult | None:
+        """The next finished read (or an error), in order; None if none within ``timeout_s`` (s)."""
+        try:
+            return self._filled.get(timeout=max(0.0, timeout_s))
+        except queue.Empty:
+            return None
+
+    def pending(self) -> bool:
+        """Whether finished reads wait for the consumer."""
+        return not self._filled.empty()
+
+    def _interrupt(self) -> None:
+        """Make the thread notice :meth:`stop` sooner (nothing by default: it polls)."""
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop reading and join the thread (waits for the read in flight); finished reads not
+        yet taken are dropped (the caller resets its stream anyway)."""
+        self._stop.set()
+        self._interrupt()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                log.warning("%s did not stop within %.1f s", self._thread.name, timeout_s)
+        while True:
+            try:
+                self._filled.get_nowait()
+            except queue.Empty:
+                break
+
+
+class BulkReader(RingReader):
     """Reads bulk IN on its own (daemon) thread into ``buffers`` preallocated buffers.
 
     ``read``: one synchronous read (pyusb semantics: returns the count, raises
@@ -85,37 +149,18 @@ class BulkReader:
         self._recover = recover
         self._recover_what = recover_what
         self._poll_ms = max(1, int(poll_s * 1e3))
-        self._bufs = [array.array("B", bytes(buffer_size)) for _ in range(buffers)]
+        # stats: reads that returned data / bytes read / reads that timed out empty / times
+        # the ring was full (the consumer behind)
+        super().__init__(buffer_size=buffer_size, buffers=buffers, name=name,
+                         buffer_type=lambda n: array.array("B", bytes(n)))
         self._free: queue.SimpleQueue[int] = queue.SimpleQueue()
         for i in range(buffers):
             self._free.put(i)
-        self._filled: queue.SimpleQueue[ReadResult] = queue.SimpleQueue()
-        self._stop = threading.Event()
         self._read_since: float | None = None  # monotonic start of the read in flight
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        #: reads that returned data / bytes read / reads that timed out empty / times the ring
-        #: was full (the consumer behind) - for benches and tests, not scan counters
-        self.stats: collections.Counter[str] = collections.Counter()
-
-    @property
-    def buffer_size(self) -> int:
-        return len(self._bufs[0])
-
-    @property
-    def buffers(self) -> int:
-        return len(self._bufs)
-
-    @property
-    def alive(self) -> bool:
-        """True while the thread runs (it stops on :meth:`stop` or after posting a fatal error)."""
-        return self._thread.is_alive()
 
     def start(self) -> BulkReader:
         self._thread.start()
         return self
-
-    def _post(self, res: ReadResult) -> None:
-        self._filled.put(res)
 
     def _run(self) -> None:
         stats = self.stats
@@ -154,13 +199,6 @@ class BulkReader:
             stats["bytes"] += n
             self._post(ReadResult(idx, memoryview(buf)[:n]))
 
-    def get(self, timeout_s: float) -> ReadResult | None:
-        """The next finished read, in order; None if none within ``timeout_s`` (s)."""
-        try:
-            return self._filled.get(timeout=max(0.0, timeout_s))
-        except queue.Empty:
-            return None
-
     def overrunning(self) -> bool:
         """Whether the read in flight has run well past its own timeout (twice ``poll_s``).
 
@@ -170,27 +208,9 @@ class BulkReader:
         t = self._read_since
         return t is not None and time.monotonic() - t > 2 * self._poll_ms / 1e3
 
-    def pending(self) -> bool:
-        """Whether finished reads wait for the consumer."""
-        return not self._filled.empty()
-
     def release(self, res: ReadResult) -> None:
         """Give a buffer back to the ring (after its bytes were copied out)."""
         if res.index >= 0:
             res.view = None
             self._free.put(res.index)
             res.index = -1
-
-    def stop(self, timeout_s: float = 5.0) -> None:
-        """Stop reading and join the thread (waits for the read in flight: at most ``poll_s``);
-        finished reads not yet taken are dropped (the caller resets its stream anyway)."""
-        self._stop.set()
-        if self._thread.is_alive() and self._thread is not threading.current_thread():
-            self._thread.join(timeout_s)
-            if self._thread.is_alive():
-                log.warning("%s did not stop within %.1f s", self._thread.name, timeout_s)
-        while True:
-            try:
-                self._filled.get_nowait()
-            except queue.Empty:
-                break

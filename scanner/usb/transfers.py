@@ -24,14 +24,13 @@ import abc
 import collections
 import enum
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from scanner.usb.reader import ReadResult
+from scanner.usb.reader import ReadResult, RingReader
 
 __all__ = ["AsyncBulkBackend", "AsyncBulkEndpoint", "AsyncBulkReader", "Completion", "Status"]
 
@@ -103,7 +102,7 @@ class AsyncBulkBackend(abc.ABC):
 _ERRORS = (Status.ERROR, Status.STALL, Status.NO_DEVICE, Status.OVERFLOW)
 
 
-class AsyncBulkReader:
+class AsyncBulkReader(RingReader):
     """Keeps ``depth`` transfers submitted on ``endpoint`` out of a ring of ``buffers``.
 
     An event thread reaps completions and posts each buffer with data, in submission order,
@@ -137,7 +136,10 @@ class AsyncBulkReader:
         self._poll_s = poll_s
         self._recover = recover
         self._recover_what = recover_what
-        self._bufs = [bytearray(buffer_size) for _ in range(buffers)]
+        # stats: completions with data / bytes / empty timeouts / times every buffer was with
+        # the consumer (nothing submitted: the link idles) / most transfers submitted at once
+        # (the names BulkReader uses where they mean the same)
+        super().__init__(buffer_size=buffer_size, buffers=buffers, name=name, buffer_type=bytearray)
         self._views = [memoryview(b) for b in self._bufs]
         self._lock = threading.Lock()
         self._free: collections.deque[int] = collections.deque(range(buffers))
@@ -145,47 +147,18 @@ class AsyncBulkReader:
         self._done: dict[int, Completion] = {}
         self._submit_error: BaseException | None = None
         self._held = False  # no submissions while an error is being handled
-        self._filled: queue.SimpleQueue[ReadResult] = queue.SimpleQueue()
-        self._stop = threading.Event()
         self._t_progress = time.monotonic()
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        #: completions with data / bytes / empty timeouts / times every buffer was with the
-        #: consumer (nothing submitted: the link idles) / most transfers submitted at once -
-        #: for benches and tests (the names BulkReader uses where they mean the same)
-        self.stats: collections.Counter[str] = collections.Counter()
 
-    # -- the consumer interface of BulkReader -----------------------------------------------
-    @property
-    def buffer_size(self) -> int:
-        return len(self._bufs[0])
-
-    @property
-    def buffers(self) -> int:
-        return len(self._bufs)
-
+    # -- the consumer interface of BulkReader (the rest in RingReader) ----------------------
     @property
     def depth(self) -> int:
         return self._depth
-
-    @property
-    def alive(self) -> bool:
-        return self._thread.is_alive()
 
     def start(self) -> AsyncBulkReader:
         with self._lock:
             self._top_up()
         self._thread.start()
         return self
-
-    def get(self, timeout_s: float) -> ReadResult | None:
-        """The next finished transfer with data (or an error), in order; None on timeout."""
-        try:
-            return self._filled.get(timeout=max(0.0, timeout_s))
-        except queue.Empty:
-            return None
-
-    def pending(self) -> bool:
-        return not self._filled.empty()
 
     def overrunning(self) -> bool:
         """Whether transfers are submitted but none was reaped for well over their timeout
@@ -203,21 +176,10 @@ class AsyncBulkReader:
             self._free.append(idx)
             self._top_up()
 
-    def stop(self, timeout_s: float = 5.0) -> None:
-        """Cancel every transfer, reap them and join the event thread; finished transfers not
-        yet taken are dropped (the caller resets its stream)."""
-        self._stop.set()
+    def _interrupt(self) -> None:
+        """:meth:`stop`: cancel every transfer and wake the event thread, which reaps them."""
         self._ep.cancel_all()
         self._ep.interrupt()
-        if self._thread.is_alive() and self._thread is not threading.current_thread():
-            self._thread.join(timeout_s)
-            if self._thread.is_alive():
-                log.warning("%s did not stop within %.1f s", self._thread.name, timeout_s)
-        while True:
-            try:
-                self._filled.get_nowait()
-            except queue.Empty:
-                break
 
     # -- the event thread -------------------------------------------------------------------
     def _top_up(self) -> None:
@@ -237,9 +199,6 @@ class AsyncBulkReader:
             self._free.popleft()
             self._inflight.append(idx)
         self.stats["max_in_flight"] = max(self.stats["max_in_flight"], len(self._inflight))
-
-    def _post(self, res: ReadResult) -> None:
-        self._filled.put(res)
 
     def _drain(self) -> None:
         """Cancel and reap every transfer in flight (their bytes are dropped)."""
