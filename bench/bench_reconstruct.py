@@ -16,7 +16,10 @@ hil_sim in a child process (so the renderer's memory is not counted).  Usage::
     PYTHONPATH=. python bench/bench_reconstruct.py [--runs 15] [--cv-runs 3] [--params JSON]
 
 ``--scene plane --fractions 10,25,50,100`` renders a plane that fills the frame (2 x 2 m at
-``--distance`` mm) and reports cost against the share of valid pixels: outside a centred
+``--distance`` mm, under the projector that floods the whole view with auto-exposure, as
+``--scene fullframe``: the plain plane is half outside the default projector's cone and
+saturates at its centre, so only ~50 % of its pixels decode) and reports cost against the
+share of valid pixels: outside a centred
 rectangle of the given share of the frame both cameras' frames are zeroed (shadow), so the
 same surface is measured at each share; the table gives the measured valid-pixel share of the
 left camera, per-stage median ms and ns per valid left pixel.  Run it twice, in a quiet and a
@@ -126,7 +129,7 @@ def bench_ours(cap, runs: int, params: dict | None = None) -> dict:
     warm_ms = (time.perf_counter() - t0) * 1e3
     for _ in range(2):
         rec.reconstruct(cap.left, cap.right)
-    totals, cpu, steps = [], [], []
+    totals, cpu, steps, csteps = [], [], [], []
     for _ in range(runs):
         c0 = time.process_time()
         t0 = time.perf_counter()
@@ -134,10 +137,13 @@ def bench_ours(cap, runs: int, params: dict | None = None) -> dict:
         totals.append((time.perf_counter() - t0) * 1e3)
         cpu.append((time.process_time() - c0) * 1e3)
         steps.append(r.timings_ms)
+        csteps.append(r.cpu_ms)
     med_steps = {k: statistics.median(s[k] for s in steps) for k in steps[0]}
+    med_cpu = {k: statistics.median(s[k] for s in csteps) for k in csteps[0]}
     return {"median_ms": statistics.median(totals), "min_ms": min(totals),
             "valid_left": r.stats["valid_left"], "pixels": r.stats["pixels"],
-            "cpu_median_ms": statistics.median(cpu), "steps_median_ms": med_steps, "setup_ms": setup_ms,
+            "cpu_median_ms": statistics.median(cpu), "steps_median_ms": med_steps,
+            "steps_cpu_median_ms": med_cpu, "setup_ms": setup_ms,
             "first_call_ms": warm_ms, "points": len(r.cloud)}
 
 
@@ -186,7 +192,9 @@ def main() -> int:
                     help="comma-separated valid-pixel shares in %% (e.g. 10,25,50,100): cost table")
     args = ap.parse_args()
     if args.capture is None and args.scene in ("plane", "fullframe"):
-        cap, source = _plane_capture(args.distance, args.size, args.sequence, args.scene == "fullframe")
+        # a fraction table needs a frame that is full at 100 % (see the module docstring)
+        full = args.scene == "fullframe" or bool(args.fractions)
+        cap, source = _plane_capture(args.distance, args.size, args.sequence, full)
     else:
         cap, source = _capture(args.capture)
     if args.fractions:
@@ -240,16 +248,22 @@ def _fraction_report(cap, source: str, args: argparse.Namespace) -> int:
     window = "loaded" if load[0] > 0.5 * (os.cpu_count() or 1) else "quiet"
     print(f"load average (1/5/15 min) at the end of the run: {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} "
           f"on {os.cpu_count()} CPUs ({window} window)")
-    stages = list(rows[0]["steps_median_ms"])
-    print(f"{'share':>6s}{'valid':>7s}{'med ms':>9s}{'min ms':>9s}" + "".join(f"{k[:9]:>10s}" for k in stages)
-          + f"{'ns/valid':>10s}{'x OpenCV':>10s}")
+    stages = list(dict.fromkeys(k for r in rows for k in r["steps_median_ms"]))
+    print(f"{'share':>6s}{'valid':>7s}{'med ms':>9s}{'min ms':>9s}{'cpu ms':>9s}"
+          + "".join(f"{k[:9]:>10s}" for k in stages) + f"{'ns/valid':>10s}{'x OpenCV':>10s}")
     for r in rows:
         nv = max(r["valid_left"], 1)
         print(f"{100 * r['fraction']:5.0f}%{100 * nv / r['pixels']:6.1f}%"
-              f"{r['median_ms']:9.1f}{r['min_ms']:9.1f}"
-              + "".join(f"{r['steps_median_ms'][k]:10.1f}" for k in stages)
+              f"{r['median_ms']:9.1f}{r['min_ms']:9.1f}{r['cpu_median_ms']:9.1f}"
+              + "".join(f"{r['steps_median_ms'].get(k, 0.0):10.1f}" for k in stages)
               + f"{r['median_ms'] * 1e6 / nv:10.0f}{cv['median_ms'] / r['median_ms']:10.1f}")
-    print("per stage: median ms; ns/valid: median total per valid left pixel; x OpenCV: OpenCV median / ours")
+        print(f"{'cpu ms per stage':>40s}"
+              + "".join(f"{r['steps_cpu_median_ms'].get(k, 0.0):10.1f}" for k in stages))
+    print("per stage: median wall ms (and median CPU ms of all threads, time.process_time, below);"
+          " ns/valid: median total per valid left pixel; x OpenCV: OpenCV median / ours")
+    if rows[-1]["fraction"] >= 1.0 and rows[-1]["valid_left"] < 0.95 * rows[-1]["pixels"]:
+        print(f"WARNING: the 100 % row has only {100 * rows[-1]['valid_left'] / rows[-1]['pixels']:.1f} % "
+              "valid pixels: the scene does not fill the frame")
     print(f"OpenCV GrayCodePattern.decode (same run): {cv['median_ms']:.1f} ms median, "
           f"{cv['min_ms']:.1f} ms best")
     print(f"peak process memory (ru_maxrss, capture in memory included): {peak_mb:.0f} MB")

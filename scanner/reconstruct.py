@@ -465,10 +465,16 @@ class Reconstructor:
                 band_counts = None  # the fused pass's per-band counts no longer hold
         motion = None
         if om_left is not None and self.motion is not None:
+            lap("outliers")
             motion, _ = _motion.estimate_velocity(pts, keep, om_left, self.calibration, self.plan.period_px,
                                                   p.frame_rate_hz, self.motion.dt_s)
             if motion is not None and p.motion_compensate and motion.speed_mm_s > p.motion_min_mm_s:
-                _motion.compensate(pts, keep, motion.velocity_mm_s, self.motion.dt_s)
+                # scanner.motion.compensate as one kernel over the row spans (its fancy-indexed
+                # float64 copies cost ~0.45 s of CPU at a million points); the shifts go to the
+                # filter's work buffer (it held the matches, dead since the triangulation)
+                _fused.compensate_along_rays(pts, keep, spans, motion.velocity_mm_s, self.motion.dt_s,
+                                             work=work.get("filter_work"))
+            lap("motion_fit")
         full = float((1 << self.bit_depth) - 1)
         points, conf, inten, pix = _stereo.compact(pts, keep, dl.modulation, 0.05 * full, resid,
                                                    p.lr_tolerance_px, dl.intensity, vcos, spans=spans,
@@ -476,7 +482,7 @@ class Reconstructor:
         cloud = PointCloud(points, {"confidence": conf, "intensity": inten, "pixel": pix},
                            {"units": "mm", "frame": "left_camera_optical",
                             "calibration_id": self.calibration.calibration_id})
-        lap("outliers")
+        lap("compact" if "outliers" in timings else "outliers")
         stats = {
             "pixels": int(H * W),
             "valid_left": _fused.count_zero(dl.flags),

@@ -99,3 +99,28 @@ def test_spans_counts_and_masks() -> None:
         row_spans(a.astype(np.float64))
     with pytest.raises(ParameterError):
         fused_cleanup(np.zeros((4, 6), np.float32), spans, 2.5, 3, 0.4, CR, 0.1)
+
+
+@pytest.mark.parametrize("velocity", [(0.0, 0.0, 10.0), (3.0, -8.0, 1.5)])
+def test_fused_compensation_equals_motion_compensate(velocity) -> None:
+    """compensate_along_rays moves the same points as scanner.motion.compensate (normals from the
+    unmoved map, grazing and undefined normals left alone), to float32 rounding, and nothing else."""
+    from scanner.motion import compensate
+    from scanner.stereo.fused import compensate_along_rays
+
+    pts = _scene()
+    _have, keep, _vc, _n = fused_cleanup(pts, row_spans(pts[..., 2].copy())[0], 2.5, 3, 0.4, CR, 0.1)
+    spans = row_spans(np.where(keep, pts[..., 2], np.nan).astype(np.float32))[0]
+    a, b = pts.copy(), pts.copy()
+    v = np.array(velocity)
+    n_ref = compensate(a, keep, v, 0.04)
+    work = np.full(keep.shape, 7.0, np.float32)  # stale content must not leak
+    n = compensate_along_rays(b, keep, spans, v, 0.04, work=work)
+    assert n == n_ref > 0.5 * np.count_nonzero(keep)
+    assert np.array_equal(np.isnan(a), np.isnan(b))
+    assert np.allclose(a, b, atol=1e-4, rtol=0, equal_nan=True)  # 2 ulp at 400 mm
+    moved = np.any((b != pts) & ~np.isnan(pts), axis=-1)
+    assert not np.any(moved & ~keep) and np.count_nonzero(moved) > 0.5 * n
+    assert compensate_along_rays(b, keep, spans, np.zeros(3), 0.04) == 0
+    with pytest.raises(ParameterError):
+        compensate_along_rays(b[..., :2].copy(), keep, spans, v, 0.04)

@@ -31,7 +31,7 @@ from numba import njit, prange
 from scanner.errors import ParameterError
 from scanner.stereo._common import NCHUNKS
 
-__all__ = ["count_zero", "finite_mask", "fused_cleanup", "row_spans"]
+__all__ = ["compensate_along_rays", "count_zero", "finite_mask", "fused_cleanup", "row_spans"]
 
 log = logging.getLogger(__name__)
 
@@ -309,4 +309,93 @@ def count_zero(flags: np.ndarray) -> int:
         return int(np.count_nonzero(flags == 0))
     counts = np.empty(NCHUNKS, np.int64)
     _zero_count_kernel(flags, counts)
+    return int(counts.sum())
+
+
+@njit(cache=True, nogil=True)
+def _comp_ds_rows(pts, keep, spans, v, dt, ds, y0, y1):  # pragma: no cover - numba
+    """Ray shift ``ds`` (mm) of rows y0..y1 from the unmoved map (NaN: no normal, left alone);
+    returns the number with a usable (non-grazing) normal."""
+    H, W = keep.shape
+    n_ok = 0
+    for y in range(y0, y1):
+        dr = ds[y]
+        for x in range(W):
+            dr[x] = np.nan
+        if y < 1 or y >= H - 1:
+            continue
+        for x in range(max(spans[y, 0], 1), min(spans[y, 1], W - 1)):
+            if not keep[y, x]:
+                continue
+            ax = np.float64(pts[y, x + 1, 0]) - pts[y, x - 1, 0]
+            ay = np.float64(pts[y, x + 1, 1]) - pts[y, x - 1, 1]
+            az = np.float64(pts[y, x + 1, 2]) - pts[y, x - 1, 2]
+            bx = np.float64(pts[y + 1, x, 0]) - pts[y - 1, x, 0]
+            by = np.float64(pts[y + 1, x, 1]) - pts[y - 1, x, 1]
+            bz = np.float64(pts[y + 1, x, 2]) - pts[y - 1, x, 2]
+            nx = ay * bz - az * by
+            ny = az * bx - ax * bz
+            nz = ax * by - ay * bx
+            nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+            if not (nn > 0.0) or not math.isfinite(nn):
+                continue
+            nx /= nn
+            ny /= nn
+            nz /= nn
+            px = np.float64(pts[y, x, 0])
+            py = np.float64(pts[y, x, 1])
+            pz = np.float64(pts[y, x, 2])
+            s = math.sqrt(px * px + py * py + pz * pz)
+            cos_nr = (nx * px + ny * py + nz * pz) / s
+            if abs(cos_nr) > 0.3:
+                dr[x] = -(nx * v[0] + ny * v[1] + nz * v[2]) / cos_nr * dt
+                n_ok += 1
+            else:
+                dr[x] = 0.0
+    return n_ok
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _comp_kernel(pts, keep, spans, v, dt, ds, counts):  # pragma: no cover - numba
+    H = keep.shape[0]
+    for c in prange(NCHUNKS):  # pass 1: every shift from the unmoved map
+        counts[c] = _comp_ds_rows(pts, keep, spans, v, dt, ds, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+    for c in prange(NCHUNKS):  # pass 2: move
+        for y in range(c * H // NCHUNKS, (c + 1) * H // NCHUNKS):
+            for x in range(spans[y, 0], spans[y, 1]):
+                d = ds[y, x]
+                if d != d:
+                    continue
+                px = np.float64(pts[y, x, 0])
+                py = np.float64(pts[y, x, 1])
+                pz = np.float64(pts[y, x, 2])
+                s = math.sqrt(px * px + py * py + pz * pz)
+                f = 1.0 + np.float64(d) / s
+                pts[y, x, 0] = np.float32(px * f)
+                pts[y, x, 1] = np.float32(py * f)
+                pts[y, x, 2] = np.float32(pz * f)
+
+
+def compensate_along_rays(pts: np.ndarray, keep: np.ndarray, spans: np.ndarray, velocity_mm_s: np.ndarray,
+                          dt_s: float, *, work: np.ndarray | None = None) -> int:
+    """:func:`scanner.motion.compensate` as one fused kernel over the row spans: each kept point
+    of ``pts`` (float32 (H, W, 3) mm, left camera frame, in place) moves along its own ray to
+    where a surface translating at ``velocity_mm_s`` (3,) mm/s was ``dt_s`` s earlier
+    (``ds = -(n . v) / (n . r) dt``, normals by central differences of the unmoved map; a point
+    whose normal is undefined or grazing, ``|n . r| <= 0.3``, stays).  ``spans``: int32 (H, 2)
+    as :func:`row_spans` (``keep`` must be False outside them); ``work``: optional float32
+    (H, W) buffer for the shifts.  Returns the number of points moved.  Same result as
+    :func:`scanner.motion.compensate` to float32 rounding (tests/test_fused_cleanup.py)."""
+    H, W = keep.shape
+    if pts.shape != (H, W, 3) or pts.dtype != np.float32 or not pts.flags.c_contiguous:
+        raise ParameterError("compensate_along_rays needs a C-contiguous float32 (H, W, 3) point map")
+    if spans.shape != (H, 2) or spans.dtype != np.int32:
+        raise ParameterError("compensate_along_rays needs int32 (H, 2) row spans")
+    v = np.ascontiguousarray(velocity_mm_s, np.float64).reshape(3)
+    if dt_s == 0 or not np.any(v):
+        return 0
+    if work is None or work.shape != (H, W) or work.dtype != np.float32:
+        work = np.empty((H, W), np.float32)
+    counts = np.empty(NCHUNKS, np.int64)
+    _comp_kernel(pts, keep, spans, v, float(dt_s), work, counts)
     return int(counts.sum())
