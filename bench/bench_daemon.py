@@ -2,7 +2,7 @@
 
     PYTHONPATH=. .venv/bin/python bench/bench_daemon.py --device 'replay://DIR?rate=120' \
         [--duration 60] [--warmup 10] [--rate 0]
-    PYTHONPATH=. .venv/bin/python bench/bench_daemon.py --make-capture /tmp/cap14 --frames 14
+    PYTHONPATH=. .venv/bin/python bench/bench_daemon.py --make-capture DIR --frames 14 [--scene fullframe]
     PYTHONPATH=. .venv/bin/python bench/bench_daemon.py --device 'sim://?scene=head' --duration 600
 
 Starts ``scanner daemon`` as a separate process on ipc endpoints, subscribes with
@@ -30,17 +30,27 @@ from scanner.client import ScannerClient
 from scanner.stream import CloudMessage, now_us
 
 
-def make_capture(out: str, frames: int, seed: int = 1) -> None:
-    """Render a head capture with a ``frames``-frame pattern set (14: 4-step + 7+1 Gray + w/b)."""
+def make_capture(out: str, frames: int, seed: int = 1, scene: str = "head") -> None:
+    """Render a capture with a ``frames``-frame pattern set (14: 4-step + 7+1 Gray + w/b):
+    ``scene`` ``head`` (the synthetic head at 350 mm, ~17 % of the pixels valid) or
+    ``fullframe`` (a 2 x 2 m plane at 350 mm under a projector that floods the whole view,
+    auto-exposure: ~100 % valid, as bench_reconstruct's ``--scene fullframe``)."""
     from hil_sim.render import simulate_capture, write_sim_capture
     from scanner.patterns import PatternSet
 
     steps = {14: 4, 18: 8}.get(frames)
     if steps is None:
         raise SystemExit("--frames must be 14 or 18")
-    res = simulate_capture("head", 350.0, seed=seed, pattern_set=PatternSet(steps=steps))
+    if scene == "fullframe":
+        from hil_sim.rig import rig_from_params
+
+        res = simulate_capture("plane", 350.0, seed=seed, pattern_set=PatternSet(steps=steps),
+                               rig=rig_from_params({"proj_focal": "760"}), auto_exposure=True,
+                               width_mm=2000.0, height_mm=2000.0)
+    else:
+        res = simulate_capture("head", 350.0, seed=seed, pattern_set=PatternSet(steps=steps))
     write_sim_capture(out, res, overwrite=True)
-    print(f"wrote {out}: {len(res.capture.sequence)} frames")
+    print(f"wrote {out}: {len(res.capture.sequence)} frames, scene {scene}")
 
 
 def main() -> None:
@@ -52,9 +62,11 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=0.0, help="continuous rate in Hz (0 = device speed)")
     ap.add_argument("--make-capture", help="render a capture folder here and exit")
     ap.add_argument("--frames", type=int, default=14)
+    ap.add_argument("--scene", choices=("head", "fullframe"), default="head",
+                    help="scene of --make-capture (fullframe: a plane filling the frame, ~100 %% valid)")
     a = ap.parse_args()
     if a.make_capture:
-        make_capture(a.make_capture, a.frames)
+        make_capture(a.make_capture, a.frames, scene=a.scene)
         return
     if not a.device:
         raise SystemExit("--device is required")

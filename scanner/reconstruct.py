@@ -337,8 +337,11 @@ class Reconstructor:
             ph, om_left, _ = self.motion.per_pixel(left, dl.phase, inconsistency=True)
             inconsistent = self.motion.last_inconsistent
             dl = _decode.DecodeResult(ph, dl.modulation, dl.intensity, dl.flags)
-            ph, _, _ = self.motion.per_pixel(right, dr.phase)
-            dr = _decode.DecodeResult(ph, dr.modulation, dr.intensity, dr.flags)
+            if p.motion_correct_phase or p.motion_max_residual > 0:
+                # only then does the analysis change the right phase (the right camera's phase
+                # rate and residuals are not used otherwise: the default skips half the cost)
+                ph, _, _ = self.motion.per_pixel(right, dr.phase)
+                dr = _decode.DecodeResult(ph, dr.modulation, dr.intensity, dr.flags)
             n_motion = nvl - int(np.count_nonzero(np.isfinite(dl.phase)))
             lap("motion")
         phl, phr = dl.phase, dr.phase
