@@ -313,15 +313,17 @@ def count_zero(flags: np.ndarray) -> int:
 
 
 @njit(cache=True, nogil=True)
-def _comp_ds_rows(pts, keep, spans, v, dt, ds, y0, y1):  # pragma: no cover - numba
-    """Ray shift ``ds`` (mm) of rows y0..y1 from the unmoved map (NaN: no normal, left alone);
-    returns the number with a usable (non-grazing) normal."""
+def _comp_ds_rows(pts, keep, spans, v, dt, q, y0, y1):  # pragma: no cover - numba
+    """Relative ray shift ``q = ds / |X|`` of rows y0..y1 from the unmoved map (NaN: no normal,
+    left alone; 0: grazing normal); returns the number with a usable normal.  With the
+    unnormalised normal n: ``ds / |X| = -dt (n . v) / (n . X)`` and the grazing test
+    ``(n . X)^2 > 0.09 |n|^2 |X|^2``: no square root, one division per point."""
     H, W = keep.shape
     n_ok = 0
     for y in range(y0, y1):
-        dr = ds[y]
+        qr = q[y]
         for x in range(W):
-            dr[x] = np.nan
+            qr[x] = np.nan
         if y < 1 or y >= H - 1:
             continue
         for x in range(max(spans[y, 0], 1), min(spans[y, 1], W - 1)):
@@ -336,44 +338,34 @@ def _comp_ds_rows(pts, keep, spans, v, dt, ds, y0, y1):  # pragma: no cover - nu
             nx = ay * bz - az * by
             ny = az * bx - ax * bz
             nz = ax * by - ay * bx
-            nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-            if not (nn > 0.0) or not math.isfinite(nn):
+            nn2 = nx * nx + ny * ny + nz * nz
+            if not (nn2 > 0.0 and nn2 < np.inf):  # undefined (a NaN neighbour) or degenerate
                 continue
-            nx /= nn
-            ny /= nn
-            nz /= nn
             px = np.float64(pts[y, x, 0])
             py = np.float64(pts[y, x, 1])
             pz = np.float64(pts[y, x, 2])
-            s = math.sqrt(px * px + py * py + pz * pz)
-            cos_nr = (nx * px + ny * py + nz * pz) / s
-            if abs(cos_nr) > 0.3:
-                dr[x] = -(nx * v[0] + ny * v[1] + nz * v[2]) / cos_nr * dt
+            npx = nx * px + ny * py + nz * pz
+            if npx * npx > 0.09 * nn2 * (px * px + py * py + pz * pz):  # |cos(n, ray)| > 0.3
+                qr[x] = -dt * (nx * v[0] + ny * v[1] + nz * v[2]) / npx
                 n_ok += 1
             else:
-                dr[x] = 0.0
+                qr[x] = 0.0
     return n_ok
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _comp_kernel(pts, keep, spans, v, dt, ds, counts):  # pragma: no cover - numba
+def _comp_kernel(pts, keep, spans, v, dt, q, counts):  # pragma: no cover - numba
     H = keep.shape[0]
     for c in prange(NCHUNKS):  # pass 1: every shift from the unmoved map
-        counts[c] = _comp_ds_rows(pts, keep, spans, v, dt, ds, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
-    for c in prange(NCHUNKS):  # pass 2: move
+        counts[c] = _comp_ds_rows(pts, keep, spans, v, dt, q, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+    for c in prange(NCHUNKS):  # pass 2: move along the ray, X (1 + ds / |X|)
         for y in range(c * H // NCHUNKS, (c + 1) * H // NCHUNKS):
             for x in range(spans[y, 0], spans[y, 1]):
-                d = ds[y, x]
-                if d != d:
-                    continue
-                px = np.float64(pts[y, x, 0])
-                py = np.float64(pts[y, x, 1])
-                pz = np.float64(pts[y, x, 2])
-                s = math.sqrt(px * px + py * py + pz * pz)
-                f = 1.0 + np.float64(d) / s
-                pts[y, x, 0] = np.float32(px * f)
-                pts[y, x, 1] = np.float32(py * f)
-                pts[y, x, 2] = np.float32(pz * f)
+                d = q[y, x]
+                if d == d and d != 0.0:
+                    f = 1.0 + np.float64(d)
+                    for k in range(3):
+                        pts[y, x, k] = np.float32(pts[y, x, k] * f)
 
 
 def compensate_along_rays(pts: np.ndarray, keep: np.ndarray, spans: np.ndarray, velocity_mm_s: np.ndarray,
@@ -384,7 +376,7 @@ def compensate_along_rays(pts: np.ndarray, keep: np.ndarray, spans: np.ndarray, 
     (``ds = -(n . v) / (n . r) dt``, normals by central differences of the unmoved map; a point
     whose normal is undefined or grazing, ``|n . r| <= 0.3``, stays).  ``spans``: int32 (H, 2)
     as :func:`row_spans` (``keep`` must be False outside them); ``work``: optional float32
-    (H, W) buffer for the shifts.  Returns the number of points moved.  Same result as
+    (H, W) buffer for the relative shifts ``ds / |X|``.  Returns the number of points moved.  Same result as
     :func:`scanner.motion.compensate` to float32 rounding (tests/test_fused_cleanup.py)."""
     H, W = keep.shape
     if pts.shape != (H, W, 3) or pts.dtype != np.float32 or not pts.flags.c_contiguous:
