@@ -347,42 +347,45 @@ def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - n
 
 @njit(cache=True, nogil=True)
 def _sg_v_rows(hs, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numba
-    """Vertical SG pass over the horizontal result ``hs`` (same rules).  Pixel-major: the
-    tap-major form of :func:`_sg_h_rows` measured slower here (five row streams per tap)."""
+    """Vertical SG pass over the horizontal result ``hs`` (same rules), tap-major over row
+    buffers like :func:`_sg_h_rows`: tap ``k`` of output row y reads rows y -+ k and y -+ (k - 1)
+    (all within the 2R + 1 rows that stay in cache), so the x loops vectorise instead of a
+    per-pixel walk with an early exit.  ``tau`` must be exact in float32 (the caller rounds it
+    down), so the float32 step test equals the former float64 one."""
     H, W = hs.shape
+    alive = np.empty(W, np.int32)
+    s0 = np.empty(W, np.float32)
+    s2 = np.empty(W, np.float32)
+    acc1 = np.empty(W, np.float32)
+    m = np.empty(W, np.int32)
+    nan = np.float32(np.nan)
     for y in range(y0, y1):
         o = out[y]
         h = hs[y]
-        for x in range(W):
-            c = h[x]
-            if c != c:
-                o[x] = c
-                continue
-            m = 0
-            s0 = np.float32(0.0)
-            s2 = np.float32(0.0)
-            acc1 = np.float32(0.0)
-            while m < R and y - m - 1 >= 0 and y + m + 1 < H:
-                a = hs[y - m - 1, x]
-                b = hs[y + m + 1, x]
-                if not (abs(a - hs[y - m, x]) <= tau and abs(b - hs[y + m, x]) <= tau):
-                    break
-                m += 1
-                d = (a - c) + (b - c)
-                s0 += d
-                s2 += np.float32(m * m) * d
-                if m == 1:
-                    acc1 = d
-            o[x] = c + _sg_value(acc1, A[m] * s0 - B[m] * s2, m, kappa)
+        x0, x1 = _valid_span(h)
+        for x in range(0, x0):
+            o[x] = nan
+        for x in range(x1, W):
+            o[x] = nan
+        if x1 <= x0:
+            continue
+        _sg_reset(h, alive, s0, s2, acc1, m, x0, x1)
+        for k in range(1, R + 1):
+            if y - k < 0 or y + k >= H:  # no k-tap window on this row (nor a wider one)
+                break
+            _sg_tap(h[x0:x1], hs[y - k, x0:x1], hs[y + k, x0:x1], hs[y - k + 1, x0:x1],
+                    hs[y + k - 1, x0:x1], k, tau, alive[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1],
+                    m[x0:x1], 0, x1 - x0)
+        _sg_finish(h, s0, s2, acc1, m, A, B, kappa, o, x0, x1)
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _sg_par(phase, R, tau, kappa, A, B, hs, out, nchunks):  # pragma: no cover - numba
+def _sg_par(phase, R, tau, tau_v, kappa, A, B, hs, out, nchunks):  # pragma: no cover - numba
     H = phase.shape[0]
     for c in prange(nchunks):
         _sg_h_rows(phase, R, tau, kappa, A, B, hs, c * H // nchunks, (c + 1) * H // nchunks)
     for c in prange(nchunks):
-        _sg_v_rows(hs, R, tau, kappa, A, B, out, c * H // nchunks, (c + 1) * H // nchunks)
+        _sg_v_rows(hs, R, tau_v, kappa, A, B, out, c * H // nchunks, (c + 1) * H // nchunks)
 
 
 def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
@@ -409,5 +412,10 @@ def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     A, B = _sg_ab(int(radius))
     hs = _buffer(work, phase)
     out = _buffer(out, phase)
-    _sg_par(phase, int(radius), float(tau_rad), float(kappa_rad), A, B, hs, out, NCHUNKS)
+    # the vertical pass compares float32 steps against the largest float32 <= tau: the same
+    # test as against tau itself (the horizontal pass rounds tau to the nearest float32)
+    t32 = np.float32(tau_rad)
+    if float(t32) > float(tau_rad):
+        t32 = np.nextafter(t32, np.float32(-np.inf))
+    _sg_par(phase, int(radius), float(tau_rad), float(t32), float(kappa_rad), A, B, hs, out, NCHUNKS)
     return out
