@@ -135,13 +135,16 @@ def _table_rows(Rm, p0, binw, gmax, T, y0, y1):  # pragma: no cover - numba
         for k in range(nb):
             T[y, k] = -1
         row = Rm[y]
+        qb = (row[0] - p0) / binw  # bin coordinate of the bracket's right end, carried along
         for x in range(Wr - 1):
             a = row[x]
             b = row[x + 1]
+            qa = qb
+            qb = (b - p0) / binw
             if not (b > a and b - a <= gmax):  # NaN -> false
                 continue
-            k0 = max(math.ceil((a - p0) / binw), 0)
-            k1 = min(math.floor((b - p0) / binw), nb - 1)
+            k0 = max(math.ceil(qa), 0)
+            k1 = min(math.floor(qb), nb - 1)
             for k in range(k0, k1 + 1):
                 if T[y, k] < 0:
                     T[y, k] = x
