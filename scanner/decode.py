@@ -184,6 +184,7 @@ def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, blac
     code = np.empty(W, np.int32)
     prev = np.empty(W, np.int32)
     k1 = np.zeros(W, np.int32)
+    phis = np.empty(W, np.float64)
     for y in range(y0, y1):
         a[:] = 0.0
         cc[:] = 0.0
@@ -226,6 +227,8 @@ def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, blac
             if b == gray_bits - 1:
                 for x in range(W):
                     k1[x] = code[x]
+        for x in range(W):  # the wrapped phase in its own branch-free loop (it vectorises)
+            phis[x] = atan2_pos(np.float64(ss[x]), np.float64(cc[x]))
         for x in range(W):
             c = np.float64(cc[x])
             s = np.float64(ss[x])
@@ -238,26 +241,18 @@ def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, blac
             else:
                 contrast = 2.0 * B
                 inten_out[y, x] = np.float32(A + B) * inv_scale
-            f = 0
-            if contrast < min_contrast:
-                f |= 1
-            if min_mod > B or min_mod_ratio * A > B:
-                f |= 2
-            if vmax[x] >= sat_level:
-                f |= 4
+            # flags and the order as selects, not branches (noisy shadow pixels mispredict)
+            f = (np.int32(contrast < min_contrast) | (np.int32(min_mod > B or min_mod_ratio * A > B) << 1)
+                 | (np.int32(vmax[x] >= sat_level) << 2))
             mod_out[y, x] = np.float32(B)
             flags_out[y, x] = f
-            phi = atan2_pos(s, c)
+            phi = phis[x]
             if nbits == 0:
                 Phi = phi
             elif complementary:
                 k2 = (code[x] + 1) >> 1
-                if phi <= 0.5 * math.pi:
-                    Phi = phi + two_pi * k2
-                elif phi < 1.5 * math.pi:
-                    Phi = phi + two_pi * k1[x]
-                else:
-                    Phi = phi + two_pi * (k2 - 1)
+                k = k2 if phi <= 0.5 * math.pi else (k1[x] if phi < 1.5 * math.pi else k2 - 1)
+                Phi = phi + two_pi * k
             else:
                 Phi = phi + two_pi * k1[x]
             phase_out[y, x] = np.float32(Phi) if f == 0 else np.float32(np.nan)
