@@ -11,7 +11,10 @@ steps.
 Output: a :class:`Reconstruction` with ``.cloud`` (:class:`scanner.pointcloud.PointCloud`,
 points float32 mm in the left camera's optical frame, one per valid left pixel, fields
 ``confidence`` float32 [0, 1], ``intensity`` float32 [0, 1], ``pixel`` uint16 (M, 2) left (u, v)),
-``.timings_ms`` (per step) and ``.stats`` (pixel counts per stage).
+``.timings_ms`` (ms per step: ``decode``, ``motion``, ``filter``, ``rectify``, ``match``,
+``triangulate``, ``outliers``; with the motion analysis on (default cleanup), the estimate and
+compensation as ``motion_fit`` and the compaction as ``compact``) and ``.stats`` (pixel counts
+per stage).
 """
 
 from __future__ import annotations
