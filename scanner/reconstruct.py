@@ -336,7 +336,7 @@ class Reconstructor:
         n_motion = 0
         inconsistent = None
         if self.motion is not None and self.motion.available:
-            nvl = int(np.count_nonzero(np.isfinite(dl.phase)))
+            ph0 = dl.phase
             ph, om_left, _ = self.motion.per_pixel(left, dl.phase, inconsistency=True)
             inconsistent = self.motion.last_inconsistent
             dl = _decode.DecodeResult(ph, dl.modulation, dl.intensity, dl.flags)
@@ -345,7 +345,9 @@ class Reconstructor:
                 # rate and residuals are not used otherwise: the default skips half the cost)
                 ph, _, _ = self.motion.per_pixel(right, dr.phase)
                 dr = _decode.DecodeResult(ph, dr.modulation, dr.intensity, dr.flags)
-            n_motion = nvl - int(np.count_nonzero(np.isfinite(dl.phase)))
+            # the analysis returns its input when it drops nothing (the defaults): no recount
+            n_motion = (0 if dl.phase is ph0 else int(np.count_nonzero(np.isfinite(ph0)))
+                        - int(np.count_nonzero(np.isfinite(dl.phase))))
             lap("motion")
         phl, phr = dl.phase, dr.phase
         if self._phase_decreasing(phr):
