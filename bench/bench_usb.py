@@ -152,9 +152,9 @@ def run(frames: int, link: UsbLink, label: str, *, threaded: bool = True, in_fli
     finally:
         unit.close()
     mbps = got * fbytes / dt / 1e6
-    g = np.array(link.wire_gaps or [0.0]) * 1e3
     idle = (
-        f"link idle {100 * link.wire_idle_s / dt:4.1f} % ({len(link.wire_gaps)} gaps, max {g.max():.1f} ms)"
+        f"link idle {100 * link.wire_idle_s / dt:4.1f} % ({link.wire_gap_count} gaps, "
+        f"max {link.wire_gap_max_s * 1e3:.1f} ms)"
         if link.bandwidth_Bps > 0 else ""
     )
     print(

@@ -45,6 +45,8 @@ __all__ = ["LINK_SPEEDS", "UsbLink", "usb2_link", "usb3_link"]
 
 #: libusb speed code -> (name, practical bulk throughput in bytes/s): the driver's own table
 LINK_SPEEDS = USB_SPEEDS
+#: idle gaps a link keeps for benches (UsbLink.wire_gaps)
+WIRE_GAPS_KEPT = 100_000
 
 
 @dataclass
@@ -75,10 +77,16 @@ class UsbLink:
     #: wake-up delay of the simulating host-controller thread not counted as idle link (s)
     hc_jitter_s: float = 0.002
     #: link time idle between booked runs of packets within a stream (from its first packet;
-    #: flush() starts a new stream) / busy (s); ``wire_gaps``: the idle gaps (s)
+    #: flush() starts a new stream) / busy (s); ``wire_gaps``: the last WIRE_GAPS_KEPT idle
+    #: gaps (s; a bench's window - the link lives as long as the simulated unit, so an
+    #: unbounded list grew with every packet of a soak), ``wire_gap_count`` / ``wire_gap_max_s``
+    #: over the link's life
     wire_idle_s: float = 0.0
     wire_busy_s: float = 0.0
-    wire_gaps: list[float] = field(default_factory=list, repr=False)
+    wire_gaps: collections.deque[float] = field(
+        default_factory=lambda: collections.deque(maxlen=WIRE_GAPS_KEPT), repr=False)
+    wire_gap_count: int = 0
+    wire_gap_max_s: float = 0.0
     _posted_at: float | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -133,6 +141,8 @@ class UsbLink:
         if gap > 0 and self._t_free > 0:  # not before a stream's first packet (flush: 0)
             self.wire_idle_s += gap
             self.wire_gaps.append(gap)
+            self.wire_gap_count += 1
+            self.wire_gap_max_s = max(self.wire_gap_max_s, gap)
         dt = nbytes / self.bandwidth_Bps
         self.wire_busy_s += dt
         self._t_free = max(start, self._t_free) + dt

@@ -168,3 +168,18 @@ def test_stream_stop_and_close_join_the_reader(rig) -> None:
     thread = board._reader._thread  # type: ignore[union-attr]
     board.close()
     assert not thread.is_alive()
+
+
+def test_the_links_gap_log_is_bounded(monkeypatch) -> None:
+    """A simulated link lives as long as its unit (a re-plug keeps it): what it records per
+    packet must not grow with the session (a 30-min soak books millions of packets)."""
+    import hil_sim.usblink as ul
+
+    monkeypatch.setattr(ul, "WIRE_GAPS_KEPT", 16)
+    link = ul.UsbLink(speed=4, bandwidth_Bps=1e9)
+    clock = iter(range(1, 10_000))
+    monkeypatch.setattr(link, "_wire_now", lambda: float(next(clock)))
+    for _ in range(100):
+        link._book(1)
+    assert link.wire_gap_count == 99 and len(link.wire_gaps) == 16
+    assert link.wire_gap_max_s > 0.9
