@@ -1,6 +1,6 @@
 """Fusion accuracy and speed on a simulated session (docs/fusion.md).
 
-    python bench/bench_fusion.py SESSION_DIR [--clouds v0.ply v1.ply ...]
+    python bench/bench_fusion.py SESSION_DIR [--still] [--out MESH.ply]
 
 SESSION_DIR is what ``scanner sim session`` writes (view_XX/ capture folders + truth/).  The
 views are reconstructed once into SESSION_DIR/cloud_XX.ply (not timed); the fusion is timed from
@@ -9,8 +9,11 @@ truth mesh's vertices under estimated^-1 * true, mm, and the rotation angle, deg
 gauge), the mesh's RMS distance to the truth surface (mesh vertices within 1 mm of it), the
 coverage (truth area seen by some view, i.e. within 0.5 mm of a registered input point, that
 the mesh covers within 0.5 mm), the spurious area (mesh area > 1 mm from the truth) and whether
-backdrop points reached the mesh; then the stage timings.  The machine is shared and loaded
-(2 cores): timings are indicative.
+backdrop points reached the mesh; then the stage timings.  ``--still``: reconstruct the views
+without the motion compensation (SESSION_DIR/still_cloud_XX.ply): a session's head does not move
+during a capture, and a spurious velocity estimate (about 1 mm/s on the still simulated head)
+shifts a whole view by a few hundredths of a millimetre, which the pose error then shows.  The
+machine is shared and loaded (2 cores): timings are indicative.
 """
 
 from __future__ import annotations
@@ -57,20 +60,30 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("session")
     ap.add_argument("--out", default=None, help="write the mesh here")
+    ap.add_argument("--still", action="store_true", help="reconstruct without the motion compensation")
+    ap.add_argument("--tracemalloc", action="store_true",
+                    help="also trace the Python heap's peak (slows numpy's allocations: times inflated)")
     a = ap.parse_args()
     ses = Path(a.session)
     truth = json.loads((ses / "truth" / "poses.json").read_text())
     clouds = []
     for k, vw in enumerate(truth["views"]):
-        c = ses / f"cloud_{k:02d}.ply"
+        c = ses / f"{'still_' if a.still else ''}cloud_{k:02d}.ply"
         if not c.exists():
             from scanner.capture import read_capture
             from scanner.pointcloud import write_ply
-            from scanner.reconstruct import reconstruct_capture
+            from scanner.reconstruct import ReconstructParams, reconstruct_capture
 
-            write_ply(c, reconstruct_capture(read_capture(ses / vw["folder"])).cloud)
+            cap = read_capture(ses / vw["folder"])
+            rp = None
+            if a.still:
+                fps = cap.metadata.get("fps")
+                rate = {"frame_rate_hz": float(fps)} if isinstance(fps, (int, float)) else {}
+                rp = ReconstructParams(motion_compensate=False, **rate)
+            write_ply(c, reconstruct_capture(cap, rp).cloud)
         clouds.append(c)
-    tracemalloc.start()
+    if a.tracemalloc:
+        tracemalloc.start()
     t0 = time.perf_counter()
     c0 = time.process_time()
     views = [load_view(c) for c in clouds]
@@ -78,7 +91,7 @@ def main() -> int:
     res = fuse(views, FuseParams())
     total = (time.perf_counter() - t0) * 1e3
     cpu = time.process_time() - c0
-    _, peak = tracemalloc.get_traced_memory()
+    peak = tracemalloc.get_traced_memory()[1] if a.tracemalloc else None
     tracemalloc.stop()
     import resource
 
@@ -149,8 +162,9 @@ def main() -> int:
           f"is inflated by the other processes)")
     import resource
 
-    print(f"peak Python-heap memory (tracemalloc, excludes open3d's C++ heap): {peak / 1e6:.0f} MB; "
-          f"process peak RSS (ru_maxrss, includes the truth evaluation): "
+    if peak is not None:
+        print(f"peak Python-heap memory (tracemalloc, excludes open3d's C++ heap): {peak / 1e6:.0f} MB")
+    print(f"process peak RSS (ru_maxrss, includes the truth evaluation): "
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB, "
           f"at fusion end {rss_fuse:.0f} MB")
     return 0
