@@ -193,39 +193,81 @@ def voxel_components(cells: np.ndarray, radius: float) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _near(query: np.ndarray, ref: np.ndarray, lin: np.ndarray, start: np.ndarray, cq: np.ndarray,
-          lo: np.ndarray, dims: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+def _hash_slot(key: int, mask: int) -> int:  # pragma: no cover - numba
+    h = (key * 0x9E3779B1) ^ (key >> 16)
+    return h & mask
+
+
+@njit(cache=True, nogil=True)
+def _build_table(keys: np.ndarray, mask: int) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+    """Open-addressing table (linear probing) of the unique ``keys``: slot -> key, slot -> index."""
+    tk = np.full(mask + 1, -1, np.int64)
+    tv = np.full(mask + 1, -1, np.int64)
+    for b in range(len(keys)):
+        h = _hash_slot(keys[b], mask)
+        while tk[h] >= 0:
+            h = (h + 1) & mask
+        tk[h] = keys[b]
+        tv[h] = b
+    return tk, tv
+
+
+@njit(cache=True, nogil=True)
+def _near(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, start: np.ndarray,
+          lo: np.ndarray, dims: np.ndarray, cell: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
     # pragma: no cover - numba
-    out = np.zeros(len(query), np.float64)
+    """Nearest reference point within ``tol`` on cells of ``cell`` = 2 ``tol``: the ball lies in
+    the query's cell and its 7 neighbours on the query's side per axis; the own cell first, a
+    neighbour only when its box is nearer than the best distance so far (exact)."""
+    out = np.full(len(query), np.inf)
     arg = np.full(len(query), -1, np.int64)
-    t2 = tol * tol
+    mask = len(tk) - 1
+    inv = 1.0 / cell
     for k in range(len(query)):
-        best = t2 * 4.0
-        for dx in range(-1, 2):
-            x = cq[k, 0] - lo[0] + dx
-            if x < 0 or x >= dims[0]:
+        best = tol * tol
+        fx = query[k, 0] * inv
+        fy = query[k, 1] * inv
+        fz = query[k, 2] * inv
+        cx = int(np.floor(fx))
+        cy = int(np.floor(fy))
+        cz = int(np.floor(fz))
+        rx, ry, rz = fx - cx, fy - cy, fz - cz  # position in the cell, 0..1
+        sx = -1 if rx < 0.5 else 1  # the neighbour side per axis
+        sy = -1 if ry < 0.5 else 1
+        sz = -1 if rz < 0.5 else 1
+        ex = (rx if sx < 0 else 1.0 - rx) * cell  # distance (mm) to that side's face
+        ey = (ry if sy < 0 else 1.0 - ry) * cell
+        ez = (rz if sz < 0 else 1.0 - rz) * cell
+        for o in range(8):
+            ox, oy, oz = o & 1, (o >> 1) & 1, (o >> 2) & 1
+            bb = ox * ex * ex + oy * ey * ey + oz * ez * ez
+            if bb >= best:
                 continue
-            for dy in range(-1, 2):
-                y = cq[k, 1] - lo[1] + dy
-                if y < 0 or y >= dims[1]:
-                    continue
-                for dz in range(-1, 2):
-                    z = cq[k, 2] - lo[2] + dz
-                    if z < 0 or z >= dims[2]:
-                        continue
-                    key = (x * dims[1] + y) * dims[2] + z
-                    b = np.searchsorted(lin, key)
-                    if b >= len(lin) or lin[b] != key:
-                        continue
-                    for j in range(start[b], start[b + 1]):
-                        d0 = ref[j, 0] - query[k, 0]
-                        d1 = ref[j, 1] - query[k, 1]
-                        d2 = ref[j, 2] - query[k, 2]
-                        d = d0 * d0 + d1 * d1 + d2 * d2
-                        if d < best:
-                            best = d
-                            arg[k] = j
-        out[k] = np.sqrt(best) if best < t2 * 4.0 else np.inf
+            x = cx + ox * sx - lo[0]
+            y = cy + oy * sy - lo[1]
+            z = cz + oz * sz - lo[2]
+            if x < 0 or x >= dims[0] or y < 0 or y >= dims[1] or z < 0 or z >= dims[2]:
+                continue
+            key = (x * dims[1] + y) * dims[2] + z
+            h = _hash_slot(key, mask)
+            b = -1
+            while tk[h] >= 0:
+                if tk[h] == key:
+                    b = tv[h]
+                    break
+                h = (h + 1) & mask
+            if b < 0:
+                continue
+            for j in range(start[b], start[b + 1]):
+                d0 = ref[j, 0] - query[k, 0]
+                d1 = ref[j, 1] - query[k, 1]
+                d2 = ref[j, 2] - query[k, 2]
+                d = d0 * d0 + d1 * d1 + d2 * d2
+                if d < best:
+                    best = d
+                    arg[k] = j
+        if arg[k] >= 0:
+            out[k] = np.sqrt(best)
     return out, arg
 
 
@@ -244,33 +286,36 @@ def nearest(query: np.ndarray, ref: np.ndarray | PointHash, tol: float) -> tuple
 
 
 class PointHash:
-    """Reference points hashed on ``tol``-sized cells for repeated :func:`nearest` queries."""
+    """Reference points hashed on cells of 2 ``tol`` (an open-addressing table of the occupied
+    cells) for repeated :func:`nearest` queries within ``tol``."""
 
     def __init__(self, ref: np.ndarray, tol: float) -> None:
         self.tol = float(tol)
+        self.cell = 2.0 * self.tol
         self.ref = np.ascontiguousarray(ref, np.float64)
         if len(self.ref) == 0:
             return
-        c = np.floor(self.ref / tol).astype(np.int64)
+        c = np.floor(self.ref / self.cell).astype(np.int64)
         self.lo = c.min(axis=0)
         q = c - self.lo
         self.dims = q.max(axis=0) + 1
         lin = (q[:, 0] * self.dims[1] + q[:, 1]) * self.dims[2] + q[:, 2]
         self.order = np.argsort(lin, kind="stable")
         lin_s = lin[self.order]
-        self.keys, start = np.unique(lin_s, return_index=True)
-        self.start = np.append(start, len(lin_s)).astype(np.int64)
+        first = np.flatnonzero(np.diff(lin_s, prepend=-1))  # sorted: no hash-based np.unique
+        self.keys = lin_s[first]
+        self.start = np.append(first, len(lin_s)).astype(np.int64)
         self.sorted = np.ascontiguousarray(self.ref[self.order])
+        bits = max(4, int(np.ceil(np.log2(2 * len(self.keys) + 1))))
+        self.table = _build_table(self.keys, (1 << bits) - 1)
 
     def query(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         query = np.ascontiguousarray(query, np.float64)
         if len(self.ref) == 0 or len(query) == 0:
             return np.full(len(query), np.inf), np.full(len(query), -1, np.int64)
-        cq = np.floor(query / self.tol).astype(np.int64)
-        d, arg = _near(query, self.sorted, self.keys, self.start, cq, self.lo, self.dims, self.tol)
-        far = d >= self.tol
-        d[far] = np.inf
-        idx = np.where(far | (arg < 0), -1, self.order[np.maximum(arg, 0)])
+        d, arg = _near(query, self.sorted, self.table[0], self.table[1], self.start, self.lo, self.dims,
+                       self.cell, self.tol)
+        idx = np.where(arg < 0, -1, self.order[np.maximum(arg, 0)])
         return d, idx
 
 

@@ -104,6 +104,24 @@ class _Levels:
         self.src = sub(p.fine_source_points)
         self.full = sub(p.fine_target_points)
         self.extent = float(np.linalg.norm(np.ptp(points, axis=0)))
+        self._xyz: dict[str, np.ndarray] = {}
+        self._hashes: dict[tuple[str, float], Any] = {}
+
+    def xyz(self, level: str) -> np.ndarray:
+        """The points (N, 3) of a level (``coarse``, ``fine``, ``src``, ``full``), numpy, cached."""
+        if level not in self._xyz:
+            self._xyz[level] = np.asarray(getattr(self, level).points)
+        return self._xyz[level]
+
+    def hash(self, level: str, tol: float) -> Any:
+        """A :class:`scanner.fusion.kernels.PointHash` of a level's points on ``tol`` cells, built
+        once per view and distance (every pair of the view reuses it)."""
+        from scanner.fusion.kernels import PointHash
+
+        key = (level, float(tol))
+        if key not in self._hashes:
+            self._hashes[key] = PointHash(self.xyz(level), tol)
+        return self._hashes[key]
 
 
 def _icp(src: Any, dst: Any, T: np.ndarray, dist: float, iters: int = 30) -> Any:
@@ -114,14 +132,16 @@ def _icp(src: Any, dst: Any, T: np.ndarray, dist: float, iters: int = 30) -> Any
     return reg.registration_icp(src, dst, dist, T, est, reg.ICPConvergenceCriteria(1e-7, 1e-7, iters))
 
 
-def _overlap(b: Any, a: Any, T: np.ndarray, dist: float) -> float:
-    """The smaller of both clouds' shares of points with a partner within ``dist`` under T."""
-    import open3d as o3d
+def _moved(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    return points @ T[:3, :3].T + T[:3, 3]
 
-    reg = o3d.pipelines.registration
-    f1 = reg.evaluate_registration(b, a, dist, T).fitness
-    f2 = reg.evaluate_registration(a, b, dist, np.linalg.inv(T)).fitness
-    return float(min(f1, f2))
+
+def _overlap(b: _Levels, a: _Levels, level: str, T: np.ndarray, dist: float) -> float:
+    """The smaller of both clouds' shares of points (of ``level``) with a partner within
+    ``dist`` under T (b's points moved by T into a's frame)."""
+    f1 = float(np.mean(np.isfinite(a.hash(level, dist).query(_moved(b.xyz(level), T))[0])))
+    f2 = float(np.mean(np.isfinite(b.hash(level, dist).query(_moved(a.xyz(level), np.linalg.inv(T)))[0])))
+    return min(f1, f2)
 
 
 def _rms_between(points: np.ndarray, A: np.ndarray, B: np.ndarray) -> float:
@@ -153,10 +173,10 @@ def _coarse_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> t
     cands = []
     for name, r in (("ransac", ransac), ("fgr", fgr)):
         icp = _icp(b.coarse, a.coarse, r.transformation, v, 20)
-        cands.append((name, icp.transformation, _overlap(b.coarse, a.coarse, icp.transformation, 0.5 * v)))
+        cands.append((name, icp.transformation, _overlap(b, a, "coarse", icp.transformation, 0.5 * v)))
     cands.sort(key=lambda c: -c[2])
     (best_name, T0, f0), (other_name, T1, f1) = cands
-    pts = np.asarray(b.coarse.points)
+    pts = b.xyz("coarse")
     return best_name, T0, f0, other_name, T1, f1, _rms_between(pts, T0, T1)
 
 
@@ -166,9 +186,6 @@ def _confirmed(coarse: tuple, p: RegisterParams) -> bool:
 
 
 def _fine_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, coarse: tuple) -> PairResult:
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
     best_name, T0, f0, other_name, _t1, f1, disagree = coarse
     extra: dict[str, Any] = {"coarse": best_name, "coarse_fitness": round(f0, 4),
                              "coarse_disagreement_mm": round(disagree, 3)}
@@ -177,13 +194,13 @@ def _fine_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, coarse
                           f"coarse overlap {f0:.3f} below {p.min_coarse_fitness}", extra)
     # cheap pre-check on the mid level at the coarse solution: a pair that barely overlaps (views
     # far apart) is rejected before its ICP, which is slow exactly on such pairs
-    pre = _overlap(b.fine, a.fine, T0, 2.0 * p.mid_voxel_mm)
+    pre = _overlap(b, a, "fine", T0, 2.0 * p.mid_voxel_mm)
     extra["precheck_overlap"] = round(pre, 4)
     if pre < 0.5 * p.min_fitness:
         return PairResult(i, j, np.asarray(T0), pre, float("nan"), np.eye(6), False,
                           f"overlap {pre:.3f} at the coarse solution below {0.5 * p.min_fitness:.3f}", extra)
     mid = _icp(b.fine, a.fine, T0, 2.0 * p.mid_voxel_mm, 15)
-    fit = _overlap(b.fine, a.fine, mid.transformation, p.mid_voxel_mm)
+    fit = _overlap(b, a, "fine", mid.transformation, p.mid_voxel_mm)
     ambiguous = f1 > 0.8 * f0 and fit >= p.min_fitness and disagree > p.ambiguity_mm
     if fit < p.min_fitness and not ambiguous:
         return PairResult(i, j, np.asarray(mid.transformation), fit, float("nan"), np.eye(6), False,
@@ -191,36 +208,36 @@ def _fine_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, coarse
     if p.fine_iterations > 0:
         fine = _icp(b.src, a.full, mid.transformation, p.fine_dist_mm, p.fine_iterations)
         T = np.asarray(fine.transformation)
-        point_rms = float(fine.inlier_rmse)
     else:  # the joint refinement does the fine alignment
         T = np.asarray(mid.transformation)
-        point_rms = float(reg.evaluate_registration(b.src, a.full, p.fine_dist_mm, T).inlier_rmse)
-    info = reg.get_information_matrix_from_point_clouds(b.src, a.full, p.fine_dist_mm, T)
+    point_rms, p2p, info = _fine_stats(b, a, T, p.fine_dist_mm)
     note = ""
     if ambiguous:
         note = (f"ambiguous: {best_name} and {other_name} solutions both overlap "
                 f"({f0:.2f}, {f1:.2f}) but differ by {disagree:.1f} mm")
     extra["point_rms_mm"] = round(point_rms, 4)
-    p2p = _p2plane_rms(b.src, a.full, T, p.fine_dist_mm)
-    return PairResult(i, j, T, fit, p2p, np.asarray(info), not ambiguous, note, extra)
+    return PairResult(i, j, T, fit, p2p, info, not ambiguous, note, extra)
 
 
-def _p2plane_rms(src: Any, dst: Any, T: np.ndarray, dist: float) -> float:
-    """RMS point-to-plane distance (mm) of the source's points with a target partner within dist."""
-    import open3d as o3d
-
-    s = np.asarray(src.points) @ T[:3, :3].T + T[:3, 3]
-    d = np.asarray(dst.points)
-    nrm = np.asarray(dst.normals)
-    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(d.astype(np.float32)))
-    nns.knn_index()
-    idx, d2 = nns.knn_search(o3d.core.Tensor(s.astype(np.float32)), 1)
-    idx = idx.numpy()[:, 0]
-    ok = np.sqrt(d2.numpy()[:, 0]) < dist
+def _fine_stats(b: _Levels, a: _Levels, T: np.ndarray, dist: float) -> tuple[float, float, np.ndarray]:
+    """At T, from b's sampled source points and their nearest point of a's sampled target within
+    ``dist`` (one search, a's hash reused by every pair): the RMS point distance (mm), the RMS
+    point-to-plane distance (mm) and the 6 x 6 information matrix of the pair (open3d's
+    ``get_information_matrix_from_point_clouds``: rows of the target points' Jacobian)."""
+    s = _moved(b.xyz("src"), T)
+    d, idx = a.hash("full", dist).query(s)
+    ok = idx >= 0
     if not np.any(ok):
-        return float("nan")
-    r = np.einsum("ij,ij->i", s[ok] - d[idx[ok]], nrm[idx[ok]])
-    return float(np.sqrt(np.mean(r * r)))
+        return float("nan"), float("nan"), np.eye(6)
+    q = a.xyz("full")[idx[ok]]
+    nrm = np.asarray(a.full.normals)[idx[ok]]
+    r = np.einsum("ij,ij->i", s[ok] - q, nrm)
+    x, y, z = q[:, 0], q[:, 1], q[:, 2]
+    zero, one = np.zeros(len(q)), np.ones(len(q))
+    G = np.concatenate([np.stack([zero, z, -y, one, zero, zero], 1),
+                        np.stack([-z, zero, x, zero, one, zero], 1),
+                        np.stack([y, -x, zero, zero, zero, one], 1)])
+    return float(np.sqrt(np.mean(d[ok] ** 2))), float(np.sqrt(np.mean(r * r))), G.T @ G
 
 
 def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: RegisterParams | None = None,
