@@ -70,8 +70,10 @@ def test_yaw_sectors() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known regression: live pose error 0.07 mm RMS against the "
-                   "0.03 mm bar since the registration's pair rules changed (0.019 mm before)")
+@pytest.mark.xfail(strict=True, reason="known regression outside the fusion: the daemon's reconstruction "
+                   "estimates ~1 mm/s of motion on the still simulated head and its compensation shifts "
+                   "each cloud by 0.02-0.03 mm; live pose error 0.060 mm RMS from such clouds, 0.009 mm "
+                   "from the same captures reconstructed without the compensation (docs/fusion.md)")
 def test_live_fusion_from_a_daemon_on_sim_with_the_head_turning(tmp_path, capsys) -> None:
     import open3d as o3d
 

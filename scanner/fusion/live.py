@@ -39,17 +39,13 @@ import numpy as np
 
 from scanner.errors import ScannerError
 from scanner.fusion.mesh import fuse_points, mesh_from_points, mesh_from_sdf, view_normals
-from scanner.fusion.register import PairResult, register_views
+from scanner.fusion.register import PairResult, ViewLevels, register_views
 from scanner.fusion.views import View, segment_views, view_from_cloud
 from scanner.pointcloud import PointCloud
 
 __all__ = ["LiveFusion", "LiveParams", "LiveReport", "cloud_for_fusion", "fuse_stream", "yaw_sectors"]
 
 log = logging.getLogger("scanner.fusion.live")
-
-#: ICP iterations of each live pair (offline fusion refines all views jointly instead)
-LIVE_FINE_ITERATIONS = 30
-
 
 @dataclass(frozen=True)
 class LiveParams:
@@ -116,18 +112,13 @@ class LiveFusion:
         from scanner.fusion import FuseParams
 
         params = params or FuseParams()
-        if params.register.fine_iterations == 0:
-            import dataclasses
-
-            # a pair has no other views to refine against jointly: the per-pair fine ICP stays on
-            params = dataclasses.replace(
-                params, register=dataclasses.replace(params.register, fine_iterations=LIVE_FINE_ITERATIONS))
         self.p = params
         self.lp = live or LiveParams()
         self.views: list[View] = []
         self.subjects: list[np.ndarray] = []
         self.normals: list[np.ndarray] = []
         self.poses: list[np.ndarray | None] = []
+        self.levels: list[ViewLevels | None] = []
         self.pairs: list[PairResult] = []
         self.reports: list[LiveReport] = []
         self._cells = np.zeros(0, np.int64)  # (yaw sector, 2 mm cell) keys of the seen surface
@@ -176,7 +167,8 @@ class LiveFusion:
     def add(self, view: View) -> LiveReport:
         """Segment, register and account for one view (module docstring)."""
         t0 = time.perf_counter()
-        refs = [View(v.name, v.points, v.confidence, v.pixels) for v in self.views[-self.lp.segment_against:]]
+        refs = [View(v.name, v.points, v.confidence, v.pixels, cache=v.cache)
+                for v in self.views[-self.lp.segment_against:]]
         try:
             segment_views([view, *refs], self.p.cluster_voxel_mm, self.p.static_tol_mm)
         except ScannerError as exc:
@@ -191,6 +183,10 @@ class LiveFusion:
         self.subjects.append(view.points[view.subject])
         self.normals.append(n[ok])
         self.poses.append(None)
+        # registration levels (voxel grids, FPFH, samples, hashes) once per view, not per pair
+        self.levels.append(ViewLevels(self.subjects[k], self.normals[k], self.p.register,
+                                      np.random.default_rng(self.p.register.seed + k))
+                           if len(self.subjects[k]) >= 1000 else None)
         t2 = time.perf_counter()
         note = ""
         pair_rep: list[dict[str, Any]] = []
@@ -219,8 +215,10 @@ class LiveFusion:
 
     def _pair(self, i: int, j: int) -> PairResult:
         """Register view j onto view i (no prior); the result's ``i``/``j`` are the view indices."""
+        li, lj = self.levels[i], self.levels[j]
         poses, prs, _t = register_views([self.subjects[i], self.subjects[j]],
-                                        [self.normals[i], self.normals[j]], self.p.register)
+                                        [self.normals[i], self.normals[j]], self.p.register,
+                                        levels=None if li is None or lj is None else [li, lj])
         q = prs[0]
         q.i, q.j = i, j
         if q.accepted and poses[0] is not None and poses[1] is not None:

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PairResult", "RegisterParams", "refine_joint", "register_views"]
+__all__ = ["PairResult", "RegisterParams", "ViewLevels", "refine_joint", "register_views"]
 
 log = logging.getLogger("scanner.fusion.register")
 
@@ -104,11 +104,12 @@ class _Levels:
         self.src = sub(p.fine_source_points)
         self.full = sub(p.fine_target_points)
         self.extent = float(np.linalg.norm(np.ptp(points, axis=0)))
-        self._xyz: dict[str, np.ndarray] = {}
+        self._xyz: dict[str, np.ndarray] = {"subject": points}
         self._hashes: dict[tuple[str, float], Any] = {}
 
     def xyz(self, level: str) -> np.ndarray:
-        """The points (N, 3) of a level (``coarse``, ``fine``, ``src``, ``full``), numpy, cached."""
+        """The points (N, 3) of a level (``coarse``, ``fine``, ``src``, ``full``, or ``subject``:
+        all of them), numpy, cached."""
         if level not in self._xyz:
             self._xyz[level] = np.asarray(getattr(self, level).points)
         return self._xyz[level]
@@ -147,6 +148,10 @@ def _overlap(b: _Levels, a: _Levels, level: str, T: np.ndarray, dist: float) -> 
 def _rms_between(points: np.ndarray, A: np.ndarray, B: np.ndarray) -> float:
     d = points @ (A[:3, :3] - B[:3, :3]).T + (A[:3, 3] - B[:3, 3])
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+#: one view's registration levels (voxel grids, FPFH, samples, cached hashes): built once per view
+ViewLevels = _Levels
 
 
 def register_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> PairResult:
@@ -241,19 +246,22 @@ def _fine_stats(b: _Levels, a: _Levels, T: np.ndarray, dist: float) -> tuple[flo
 
 
 def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: RegisterParams | None = None,
-                   weights: list[np.ndarray] | None = None
+                   weights: list[np.ndarray] | None = None, levels: list[ViewLevels] | None = None
                    ) -> tuple[list[np.ndarray | None], list[PairResult], dict[str, Any]]:
     """Poses (4x4, view k -> view 0 frame; None = left out), every pair's result and timings.
 
     ``normals``: unit normals of each subject, towards its camera; ``weights``: per point (N,)
-    its trust in [0, 1] for the joint refinement (default 1)."""
+    its trust in [0, 1] for the joint refinement (default 1); ``levels``: each view's
+    :class:`ViewLevels` when the caller keeps them (live fusion: built once per view, not per
+    pair)."""
     import time
 
     p = p or RegisterParams()
     t0 = time.perf_counter()
     c0 = time.process_time()
     rng = np.random.default_rng(p.seed)
-    levels = [_Levels(s, n, p, rng) for s, n in zip(subjects, normals)]
+    if levels is None:
+        levels = [_Levels(s, n, p, rng) for s, n in zip(subjects, normals)]
     t1 = time.perf_counter()
     c1 = time.process_time()
     n = len(subjects)
@@ -298,7 +306,9 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
     t3 = time.perf_counter()
     c3 = time.process_time()
     edges = [(q.i, q.j) for q in good if q.accepted and poses[q.i] is not None and poses[q.j] is not None]
-    poses = refine_joint(subjects, normals, poses, edges, p, weights)
+    hashes = ({k: levels[k].hash("subject", p.joint_dist_mm) for k in {v for e in edges for v in e}}
+              if edges and p.joint_iterations > 0 else None)
+    poses = refine_joint(subjects, normals, poses, edges, p, weights, hashes)
     t4 = time.perf_counter()
     c4 = time.process_time()
     timings = {"register_prepare": (t1 - t0) * 1e3, "register_pairs": (t2 - t1) * 1e3,
@@ -410,7 +420,8 @@ def _exp_se3(xi: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: list[np.ndarray | None],
                  edges: list[tuple[int, int]], p: RegisterParams,
-                 weights: list[np.ndarray] | None = None) -> list[np.ndarray | None]:
+                 weights: list[np.ndarray] | None = None, hashes: dict[int, Any] | None = None
+                 ) -> list[np.ndarray | None]:
     """Multiway point-to-plane refinement of all poses at once (view 0 fixed).
 
     Every overlapping pair (``edges``, both directions) contributes its point-to-plane
@@ -420,7 +431,8 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
     Gauss-Newton step on all 6 (n - 1) pose parameters per iteration, ``joint_iterations`` times.
     Unlike pairwise ICP + pose graph, the pair constraints are not summarised into one relative
     pose each: the residuals are minimised jointly, so the errors of a chain of views do not
-    add up.  Views with no pose are left as they are."""
+    add up.  Views with no pose are left as they are.  ``hashes``: prebuilt
+    :class:`scanner.fusion.kernels.PointHash` of view k's subject at ``joint_dist_mm``."""
     from scanner.fusion.kernels import PointHash
 
     n = len(poses)
@@ -437,7 +449,8 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
     slot = {k: s for s, k in enumerate(k for k in live if k != 0)}
     T = {k: np.array(poses[k], np.float64) for k in live}
     directed = [(a, b) for i, j in edges for a, b in ((i, j), (j, i))]
-    hashes = {k: PointHash(subjects[k], p.joint_dist_mm) for k in {t for _, t in directed}}
+    hashes = {k: (hashes or {}).get(k) or PointHash(subjects[k], p.joint_dist_mm)
+              for k in {t for _, t in directed}}
     c = np.mean([T[k][:3, :3] @ subjects[k].mean(axis=0) + T[k][:3, 3] for k in live], axis=0)
     scale = float("nan")
     for _ in range(p.joint_iterations):

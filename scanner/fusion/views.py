@@ -44,6 +44,9 @@ class View:
     pixels: np.ndarray | None = None
     subject: np.ndarray | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    #: what :func:`segment_views` derived from the points alone (clusters, hashes), kept for
+    #: later calls on the same view (live fusion segments each new view against earlier ones)
+    cache: dict[Any, Any] = field(default_factory=dict, repr=False)
 
 
 def load_view(path: str | Path) -> View:
@@ -95,12 +98,6 @@ def voxel_keys(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndar
     return inv, cent
 
 
-def _nn_dist(query: np.ndarray, ref: np.ndarray, tol: float) -> np.ndarray:
-    from scanner.fusion.kernels import near_any
-
-    return near_any(query, ref, tol)
-
-
 def _clusters(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(voxel index per point, voxel centroids, cluster label per voxel): voxels connected within
     2.5 voxels."""
@@ -135,9 +132,14 @@ def _is_far_plane(c: np.ndarray, others: list[np.ndarray]) -> bool:
 def segment_views(views: list[View], cluster_voxel_mm: float = 3.0, static_tol_mm: float = 1.5,
                   static_share: float = 0.6) -> None:
     """Set ``view.subject`` of every view (module docstring); ``view.info["segmentation"]``."""
+    from scanner.fusion.kernels import PointHash
+
     cents, labels, invs = [], [], []
     for v in views:
-        inv, cent, lab = _clusters(v.points, cluster_voxel_mm)
+        key = ("clusters", float(cluster_voxel_mm))
+        if key not in v.cache:
+            v.cache[key] = _clusters(v.points, cluster_voxel_mm)
+        inv, cent, lab = v.cache[key]
         cents.append(cent)
         invs.append(inv)
         labels.append(lab)
@@ -150,8 +152,13 @@ def segment_views(views: list[View], cluster_voxel_mm: float = 3.0, static_tol_m
         static_ids: list[int] = []
         if others:
             near = np.zeros(len(cents[i]), int)
-            for o in others:
-                near += _nn_dist(cents[i], o, static_tol_mm) < static_tol_mm
+            for j, o in enumerate(views):
+                if j == i:
+                    continue
+                hk = ("centroid_hash", float(cluster_voxel_mm), float(static_tol_mm))
+                if hk not in o.cache:
+                    o.cache[hk] = PointHash(cents[j], static_tol_mm)
+                near += np.isfinite(o.cache[hk].query(cents[i])[0])
             still = near >= max(1, int(np.ceil(0.5 * len(others))))
             for k in ids:
                 if float(still[lab == k].mean()) > static_share:
