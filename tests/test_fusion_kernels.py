@@ -205,3 +205,27 @@ def test_pairs_whose_coarse_solutions_disagree_get_the_fine_stage_only_when_need
     assert not skipped.accepted and "not used" in skipped.note
     calls, _ = run({(0, 1), (1, 2)})  # view 1 reachable only through disagreeing pairs
     assert sorted(calls) == [(0, 1), (0, 2), (1, 2)]
+
+
+def test_voxel_average_matches_a_per_voxel_reference():
+    """Weighted mean position and unit normal, summed weight and distinct views per voxel, in
+    voxel-key order, against a plain per-voxel loop."""
+    from scanner.fusion.kernels import voxel_average
+
+    rng = np.random.default_rng(5)
+    n = 4000
+    pts = rng.uniform(-3, 3, (n, 3))
+    nrm = rng.normal(size=(n, 3))
+    w = rng.uniform(0.01, 1, n)
+    vid = rng.integers(0, 4, n)
+    lin = np.floor(pts / 1.0).astype(np.int64) @ np.array([100, 10, 1]) + 555
+    fp, fn, ws, seen = voxel_average(np.argsort(lin, kind="stable"), lin, pts, nrm, w, vid, 4)
+    keys = np.unique(lin)
+    assert len(fp) == len(keys)
+    for g, key in enumerate(keys):
+        sel = lin == key
+        assert np.isclose(ws[g], w[sel].sum())
+        assert np.allclose(fp[g], (w[sel, None] * pts[sel]).sum(0) / w[sel].sum())
+        m = (w[sel, None] * nrm[sel]).sum(0)
+        assert np.allclose(fn[g], m / np.linalg.norm(m))
+        assert seen[g] == len(np.unique(vid[sel]))

@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit
 
 __all__ = ["PointHash", "grid_normals", "mesh_components", "near_any", "nearest", "splat_sdf",
-           "voxel_components"]
+           "voxel_average", "voxel_components"]
 
 
 @njit(cache=True, nogil=True)
@@ -428,3 +428,51 @@ def mesh_components(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.nda
     v = vertices
     a = 0.5 * np.linalg.norm(np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]]), axis=1)
     return lab.ravel(), np.bincount(lab.ravel(), weights=a)
+
+
+@njit(cache=True, nogil=True)
+def _voxel_average(order: np.ndarray, lin: np.ndarray, pts: np.ndarray, nrm: np.ndarray, w: np.ndarray,
+                   vid: np.ndarray, nv: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    # pragma: no cover - numba
+    n = len(order)
+    m = 0
+    for r in range(n):
+        if r == 0 or lin[order[r]] != lin[order[r - 1]]:
+            m += 1
+    fp = np.zeros((m, 3))
+    fn = np.zeros((m, 3))
+    ws = np.zeros(m)
+    seen = np.zeros(m, np.int64)
+    mark = np.full(nv, -1, np.int64)
+    g = -1
+    for r in range(n):
+        k = order[r]
+        if r == 0 or lin[k] != lin[order[r - 1]]:
+            g += 1
+        wk = w[k]
+        ws[g] += wk
+        for c in range(3):
+            fp[g, c] += wk * pts[k, c]
+            fn[g, c] += wk * nrm[k, c]
+        if mark[vid[k]] != g:
+            mark[vid[k]] = g
+            seen[g] += 1
+    for g in range(m):
+        nn = np.sqrt(fn[g, 0] ** 2 + fn[g, 1] ** 2 + fn[g, 2] ** 2)
+        nn = max(nn, 1e-12)
+        for c in range(3):
+            fp[g, c] /= ws[g]
+            fn[g, c] /= nn
+    return fp, fn, ws, seen
+
+
+def voxel_average(order: np.ndarray, lin: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                  weights: np.ndarray, view: np.ndarray, n_views: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per occupied voxel (``lin`` (N,) voxel key per point, ``order`` a stable argsort of it), in
+    key order: the weighted mean position (M, 3), the unit weighted mean normal (M, 3), the summed
+    weight (M,) and the number of distinct ``view`` ids (M,) among its points."""
+    return _voxel_average(np.ascontiguousarray(order, np.int64), np.ascontiguousarray(lin, np.int64),
+                          np.ascontiguousarray(points, np.float64), np.ascontiguousarray(normals, np.float64),
+                          np.ascontiguousarray(weights, np.float64), np.ascontiguousarray(view, np.int64),
+                          int(n_views))

@@ -81,18 +81,11 @@ def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
     q -= q.min(axis=0)
     dims = q.max(axis=0) + 1
     lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
-    _, inv = np.unique(lin, return_inverse=True)
-    inv = inv.ravel()
-    m = int(inv.max()) + 1
-    ws = np.bincount(inv, weights=w, minlength=m)
-    fp = np.stack([np.bincount(inv, weights=w * pts[:, c], minlength=m) for c in range(3)], 1) / ws[:, None]
-    fn = np.stack([np.bincount(inv, weights=w * nrm[:, c], minlength=m) for c in range(3)], 1)
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-    # views per fused point: a (voxel, view) histogram (numpy 2's hash-based np.unique of the
-    # pairs took seconds here)
-    nv = len(views)
-    seen = (np.bincount(inv * nv + vid, minlength=m * nv).reshape(m, nv) > 0).sum(axis=1).astype(np.int64)
-    return fp, fn, ws, seen
+    from scanner.fusion.kernels import voxel_average
+
+    # one stable sort and one pass (numba) over the voxels' runs, in place of np.unique's inverse
+    # and seven bincounts; fused points in voxel-key order, sums in point order as before
+    return voxel_average(np.argsort(lin, kind="stable"), lin, pts, nrm, w, vid, len(views))
 
 
 def mesh_from_points(points: np.ndarray, normals: np.ndarray, cell_mm: float = 0.6, trim_mm: float = 1.0,
@@ -187,13 +180,15 @@ def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, 
     kt = o3c.Tensor(keys)
     hm.activate(kt)
     buf, _ = hm.find(kt)
-    buf = buf.to(o3c.int64)
-    tsdf = vbg.attribute("tsdf")
-    wt = vbg.attribute("weight")
+    buf = buf.to(o3c.int64).numpy()
+    # written through numpy views of the grid's CPU buffers (open3d's indexed tensor assignment
+    # took 0.4 s per attribute here)
+    tsdf = vbg.attribute("tsdf").numpy()
+    wt = vbg.attribute("weight").numpy()
     trunc = 2.0 * voxel_mm
-    tsdf[buf] = o3c.Tensor(np.clip(sdf / trunc, -1.0, 1.0).reshape(len(keys), res, res, res, 1))
+    tsdf[buf] = np.clip(sdf / trunc, -1.0, 1.0).reshape(len(keys), res, res, res, 1)
     used = ((den >= thr) & (geo >= min_support)).astype(np.float32)
-    wt[buf] = o3c.Tensor(used.reshape(len(keys), res, res, res, 1))
+    wt[buf] = used.reshape(len(keys), res, res, res, 1)
     mesh = vbg.extract_triangle_mesh(weight_threshold=0.5).to_legacy()
     facts: dict[str, Any] = {"mesh_method": "implicit-mls", "voxel_mm": voxel_mm, "blocks": len(keys)}
     tri_cl, areas = mesh_components(np.asarray(mesh.vertices), np.asarray(mesh.triangles))

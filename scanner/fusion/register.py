@@ -37,6 +37,7 @@ class RegisterParams:
 
     coarse_voxel_mm: float = 5.0
     mid_voxel_mm: float = 1.5
+    mid_iterations: int = 15
     fine_dist_mm: float = 0.5
     fine_source_points: int = 12000
     fine_target_points: int = 60000
@@ -204,7 +205,7 @@ def _fine_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, coarse
     if pre < 0.5 * p.min_fitness:
         return PairResult(i, j, np.asarray(T0), pre, float("nan"), np.eye(6), False,
                           f"overlap {pre:.3f} at the coarse solution below {0.5 * p.min_fitness:.3f}", extra)
-    mid = _icp(b.fine, a.fine, T0, 2.0 * p.mid_voxel_mm, 15)
+    mid = _icp(b.fine, a.fine, T0, 2.0 * p.mid_voxel_mm, p.mid_iterations)
     fit = _overlap(b, a, "fine", mid.transformation, p.mid_voxel_mm)
     ambiguous = f1 > 0.8 * f0 and fit >= p.min_fitness and disagree > p.ambiguity_mm
     if fit < p.min_fitness and not ambiguous:
