@@ -72,8 +72,8 @@ def test_yaw_sectors() -> None:
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="known regression outside the fusion: the daemon's reconstruction "
                    "estimates ~1 mm/s of motion on the still simulated head and its compensation shifts "
-                   "each cloud by 0.02-0.03 mm; live pose error 0.060 mm RMS from such clouds, 0.009 mm "
-                   "from the same captures reconstructed without the compensation (docs/fusion.md)")
+                   "each cloud by 0.02-0.03 mm: live pose error 0.070 mm RMS here; this test passes "
+                   "with the daemon's compensation switched off (docs/fusion.md)")
 def test_live_fusion_from_a_daemon_on_sim_with_the_head_turning(tmp_path, capsys) -> None:
     import open3d as o3d
 
