@@ -5,7 +5,7 @@ The unit is the tests' fake (tests.daemon_fakes.FakeDevice): full-size 1280x800 
 18-frame sequence at ``--fps`` frames/s, and a processor that makes a ``--points`` cloud and
 full-size decode maps without reconstructing (so the figures are the viewer's path, not the
 reconstruction's).  The daemon runs in this process on ipc:// endpoints; the viewer reaches it
-only through them; the page is Debian's headless chromium (Playwright), SwiftShader WebGL.
+only through them; the page is Debian's headless chromium (Playwright), software rendering.
 
 Cloud refresh latency = the page's clock when it has drawn a cloud (after gl.finish) minus the daemon's
 ``published_us`` of that cloud (same host clock).  Preview rate = previews drawn by the page
@@ -30,17 +30,69 @@ from scanner.viewer.server import ViewerServer
 from tests.daemon_fakes import FakeDevice, ipc_config
 from tests.viewer_helpers import CHROMIUM, CHROMIUM_ARGS, dome_processor
 
+_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def _cpu_s(stat_path: str) -> float:
+    """utime + stime (s) of a /proc stat file (0 when it is gone)."""
+    try:
+        with open(stat_path) as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / _TICK
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+def cpu_snapshot() -> dict[str, float]:
+    """CPU seconds so far of this process's threads (by thread name) and of chromium's
+    processes (by --type), for the breakdown the bench prints."""
+    import threading
+
+    out: dict[str, float] = {}
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    for tid in os.listdir("/proc/self/task"):
+        name = names.get(int(tid), "python (other threads)")
+        name = name.rstrip("0123456789").rstrip("-_") if name.startswith("viewer-request") else name
+        out[f"py:{name}"] = out.get(f"py:{name}", 0.0) + _cpu_s(f"/proc/self/task/{tid}/stat")
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").split()  # chromium rewrites its children's
+        except OSError:
+            continue
+        if not cmd or (not cmd[0].endswith(b"chromium") and b"/chromium/" not in cmd[0]):
+            continue
+        kind = next((c.split(b"=", 1)[1].decode() for c in cmd if c.startswith(b"--type=")), "browser")
+        if kind == "utility":
+            kind += ":" + next((c.split(b"=", 1)[1].decode().rsplit(".", 1)[-1] for c in cmd
+                                if c.startswith(b"--utility-sub-type=")), "")
+        out[f"chromium:{kind}"] = out.get(f"chromium:{kind}", 0.0) + _cpu_s(f"/proc/{pid}/stat")
+    return out
+
+
+def print_cpu(before: dict[str, float], after: dict[str, float], seconds: float) -> None:
+    """Per thread / process CPU use between two snapshots, in % of one core."""
+    rows = sorted(((after[k] - before.get(k, 0.0), k) for k in after), reverse=True)
+    total = sum(d for d, _ in rows)
+    print(f"CPU use during the run ({total / seconds * 100:.0f} % of one core in all):")
+    for d, k in rows:
+        if d / seconds >= 0.005:
+            print(f"  {k:40s} {d / seconds * 100:5.1f} %")
+
 
 def daemon_rate(d: Daemon, seconds: float) -> float:
     """Clouds/s the daemon publishes while continuous (counted from status, after 2 s warm-up)."""
     with ScannerClient(d.control_endpoint) as c:
         c.start_continuous(rate_hz=0, lease_s=3600)  # the run outlasts the default 10 s lease
         time.sleep(2.0)
-        n0, t0 = c.status()["counters"]["scans_published"], time.monotonic()
+        n0, t0, cpu0 = c.status()["counters"]["scans_published"], time.monotonic(), cpu_snapshot()
         time.sleep(seconds)
-        n1, t1 = c.status()["counters"]["scans_published"], time.monotonic()
+        n1, t1, cpu1 = c.status()["counters"]["scans_published"], time.monotonic(), cpu_snapshot()
         c.stop()
         time.sleep(0.5)
+    print_cpu(cpu0, cpu1, t1 - t0)
     return (n1 - n0) / (t1 - t0)
 
 
@@ -71,33 +123,32 @@ def main() -> None:
             page = b.new_page(viewport={"width": 1400, "height": 1300}, bypass_csp=True)
             page.goto(v.url)
             page.wait_for_function("window.viewer && window.viewer.streamReady", timeout=20000)
-            page.evaluate("""() => { window.lat = []; const orig = window.viewer;
-                setInterval(() => { const c = orig.lastCloud;
-                  if (c && c.scan_id !== window._last) { window._last = c.scan_id;
-                    window.lat.push(c.drawn_ms - c.published_us / 1000);
-                    window.stages.push([c.received_us / 1000 - c.published_us / 1000,
-                      c.packed_us / 1000 - c.received_us / 1000, c.recv_ms - c.packed_us / 1000,
-                      c.parse_ms, c.upload_ms, c.render_ms]); }
-                  const pv = orig.lastPreview;
-                  if (pv && pv !== window._lastPv) { window._lastPv = pv;
-                    window.pv.push([pv.frame_preview ? 1 : 0, pv.draw_ms]); } }, 2); }""")
             r1_box = {}
             with ScannerClient(d.control_endpoint) as c:
                 c.start_continuous(rate_hz=0, lease_s=3600)  # the run outlasts the default 10 s lease
                 time.sleep(2.0)
-                p0 = page.evaluate("window.viewer.previews")
+                p0, m0 = page.evaluate("[window.viewer.previews, window.viewer.maps]")
                 f0 = d.frame_previews.published
-                page.evaluate("window.lat = []; window.stages = []; window.pv = []")
+                page.evaluate("window.viewer.cloudLog.length = 0; window.viewer.previewLog.length = 0")
                 la0 = os.getloadavg()[0]
+                cpu0 = cpu_snapshot()
                 n0, t0 = c.status()["counters"]["scans_published"], time.monotonic()
                 time.sleep(a.seconds)
                 n1, t1 = c.status()["counters"]["scans_published"], time.monotonic()
-                p1 = page.evaluate("window.viewer.previews")
+                p1, m1 = page.evaluate("[window.viewer.previews, window.viewer.maps]")
                 f1 = d.frame_previews.published
-                lat = np.array(page.evaluate("window.lat"), float)
-                stages = np.array(page.evaluate("window.stages"), float).reshape(-1, 6)
-                pv = np.array(page.evaluate("window.pv"), float).reshape(-1, 2)
+                # the page's own log of what it drew (no polling: a 2 ms poll costs the page CPU)
+                clouds = page.evaluate("window.viewer.cloudLog")
+                lat = np.array([c["drawn_ms"] - c["published_us"] / 1000 for c in clouds], float)
+                stages = np.array([[c["received_us"] / 1000 - c["published_us"] / 1000,
+                                    c["packed_us"] / 1000 - c["received_us"] / 1000,
+                                    c["recv_ms"] - c["packed_us"] / 1000, c["parse_ms"], c["upload_ms"],
+                                    c["render_ms"]] for c in clouds], float).reshape(-1, 6)
+                pvs = page.evaluate("window.viewer.previewLog")
+                pv = np.array([[p["frame_preview"], p["draw_ms"]] for p in pvs], float).reshape(-1, 2)
+                pv_lat = np.array([p["drawn_ms"] - p["published_us"] / 1000 for p in pvs], float)
                 la1 = os.getloadavg()[0]
+                cpu1 = cpu_snapshot()
                 c.stop()
                 r1_box["r"] = (n1 - n0) / (t1 - t0)
             r1 = r1_box["r"]
@@ -107,24 +158,30 @@ def main() -> None:
                   "(frame previews + one scan preview per scan)")
             print(f"camera preview drawn by the page:       {(p1 - p0) / (t1 - t0):6.2f} previews/s "
                   f"(scan previews + frame previews, preview_every {d.params['preview_every']})")
+            print(f"decode maps drawn by the page:          {(m1 - m0) / (t1 - t0):6.2f} /s "
+                  "(at most 1 per scan, at most 2 /s)")
+            if len(pv_lat):
+                print(f"camera preview latency (publish -> drawn, {len(pv_lat)} previews): "
+                      f"p50 {np.median(pv_lat):.0f} ms, p95 {np.percentile(pv_lat, 95):.0f} ms")
             if len(lat):
-                print(f"cloud refresh latency (publish -> drawn, {len(lat)} clouds, sampled every 2 ms): "
+                print(f"cloud refresh latency (publish -> drawn, {len(lat)} clouds): "
                       f"p50 {np.median(lat):.0f} ms, p95 {np.percentile(lat, 95):.0f} ms, "
                       f"max {lat.max():.0f} ms")
             if len(stages):
                 names = ("daemon publish -> viewer decoded", "viewer decoded -> packed",
                          "packed -> page received (asyncio + WebSocket)", "page: parse packet",
-                         "page: GL upload + colours", "page: render (gl.finish)")
+                         "page: centre + colours", "page: render (2-D canvas)")
                 for name, col in zip(names, stages.T, strict=True):
                     print(f"  {name:46s} p50 {np.median(col):7.1f} ms, p95 {np.percentile(col, 95):7.1f} ms")
-            for flag, what in ((0, "scan previews (camera + 5 decode maps)"),
+            for flag, what in ((0, "scan previews (camera)"),
                                (1, "frame previews (camera only)")):
                 sel = pv[pv[:, 0] == flag, 1]
                 if len(sel):
-                    print(f"  page: draw {what:38s} {len(sel) / (t1 - t0):5.2f} /s sampled, "
+                    print(f"  page: draw {what:38s} {len(sel) / (t1 - t0):5.2f} /s, "
                           f"p50 {np.median(sel):6.1f} ms, "
                           f"p95 {np.percentile(sel, 95):6.1f} ms")
             print(f"load average during the viewer run: {la0:.2f} -> {la1:.2f}")
+            print_cpu(cpu0, cpu1, t1 - t0)
             print(f"clouds the page skipped (newest-only): {max(0, n1 - n0 - len(lat))} of {n1 - n0}")
             b.close()
     finally:

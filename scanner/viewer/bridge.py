@@ -7,6 +7,10 @@ binary packet, :mod:`scanner.viewer.packets`), which must not block (the server 
 browser, dropping the oldest).  The SUB socket's receive queue is bounded (ScannerClient: 8
 messages) and the daemon's XPUB drops at its high-water mark, so a slow viewer loses previews
 and clouds but never slows the daemon.
+
+Decode maps (``maps`` packets) go out at most every ``maps_period_s``: a scan preview's maps
+arriving sooner wait (newest only) and are packed when their turn comes, so maps the page
+would never see cost nothing.
 """
 
 from __future__ import annotations
@@ -21,7 +25,14 @@ from typing import Any
 from scanner.client import ClientKeys, ScannerClient
 from scanner.errors import ParameterError, ProtocolError, ScannerError
 from scanner.stream import CloudMessage, PreviewMessage, decode_message
-from scanner.viewer.packets import cloud_packet, json_text, preview_packet
+from scanner.viewer.packets import (
+    MAPS_PERIOD_S,
+    cloud_packet,
+    has_maps,
+    json_text,
+    maps_packet,
+    preview_packet,
+)
 
 __all__ = ["PAGE_COMMANDS", "Bridge"]
 
@@ -49,17 +60,23 @@ class Bridge:
     """Feeds ``sink`` from the daemon at ``control`` (stream endpoint asked from it if None).
 
     ``status_period_s``: how often ``status`` is polled (s); ``health_period_s``: how often the
-    device's own figures (``device_status``, answered between scans) are asked for (s).
+    device's own figures (``device_status``, answered between scans) are asked for (s);
+    ``maps_period_s``: the least time between two ``maps`` packets (s).
     """
 
     def __init__(self, control: str, stream: str | None, sink: Sink, *, keys: ClientKeys | None = None,
-                 status_period_s: float = 0.5, health_period_s: float = 2.0) -> None:
+                 status_period_s: float = 0.5, health_period_s: float = 2.0,
+                 maps_period_s: float = MAPS_PERIOD_S) -> None:
         self.control = control
         self.stream = stream
         self.keys = keys
         self.sink = sink
         self.status_period_s = status_period_s
         self.health_period_s = health_period_s
+        self.maps_period_s = maps_period_s
+        #: the newest scan preview whose maps wait for their turn, and when maps last went out
+        self._maps_waiting: PreviewMessage | None = None
+        self._maps_sent = -1e9
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._local = threading.local()
@@ -147,9 +164,16 @@ class Bridge:
 
     def _pump(self, sock: Any, pending: Any) -> None:
         while not self._stop.is_set():
+            wait_ms = 250
+            if self._maps_waiting is not None:
+                due_s = self._maps_sent + self.maps_period_s - time.monotonic()
+                if due_s <= 0:
+                    self._send_maps()
+                    continue
+                wait_ms = max(1, min(wait_ms, int(due_s * 1000) + 1))
             if pending:
                 raw = pending.popleft()
-            elif sock.poll(250):
+            elif sock.poll(wait_ms):
                 raw = sock.recv_multipart(copy=False)
             else:
                 continue
@@ -172,10 +196,25 @@ class Bridge:
             self.sink("cloud", cloud_packet(msg))
         elif kind == "preview" and isinstance(msg, PreviewMessage):
             self.received["preview"] += 1
-            self.sink("preview", preview_packet(msg))
+            camera = preview_packet(msg)
+            if camera is not None:
+                self.sink("preview", camera)
+            if has_maps(msg):
+                self._maps_waiting = msg
+                if time.monotonic() - self._maps_sent >= self.maps_period_s:
+                    self._send_maps()
         elif kind == "event" and msg.get("type") != "hello":
             self.received["event"] += 1
             self.sink("event", json_text({"type": "event", "event": msg}))
+
+    def _send_maps(self) -> None:
+        msg, self._maps_waiting = self._maps_waiting, None
+        self._maps_sent = time.monotonic()
+        if msg is not None:
+            try:
+                self.sink("maps", maps_packet(msg))
+            except Exception:
+                log.exception("cannot pack a scan preview's decode maps")
 
     # -- polling --------------------------------------------------------------------------------
     def _status_loop(self) -> None:

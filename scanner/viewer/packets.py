@@ -9,11 +9,22 @@ Binary packet layout (all little-endian)::
     arrays  each at its offset, C order, dtype "<f4", "<u2", "<i2" or "|u1" (padded to 4 bytes)
 
 ``cloud`` packets carry ``points`` (int16 (N, 3), multiples of ``points_step_mm`` = 1/16 mm,
-left camera optical frame; points beyond +-2047 mm or non-finite are left out) and
-``confidence`` (float32 (N,), 0..1) and, from units with ground truth, ``error_mm`` (float32
-(N,), mm, NaN where no truth), decimated to at most :data:`MAX_VIEW_POINTS` points
-(every k-th point; the header keeps the full ``points_total``).  ``preview`` packets carry
-the daemon's preview images unchanged (daemon/preview.py).
+left camera optical frame; points beyond +-2047 mm or non-finite are left out),
+``confidence`` (uint8 (N,), 0..1 as 0..255) and, from units with ground truth, ``error_mm``
+(float32 (N,), mm, NaN where no truth), decimated to at most :data:`MAX_VIEW_POINTS` points
+(every k-th point; the header keeps the full ``points_total``): what a 640 x 420 canvas can
+show, and what a software-rendered WebGL (SwiftShader) draws in a few milliseconds.
+
+A daemon ``preview`` becomes up to two packets: ``preview`` (:func:`preview_packet`) with
+the camera images ``left``, ``right`` as uint8 display codes (:func:`camera_codes`: 0
+under-exposed, 255 saturated, 1..254 the grey level; the histograms and the saturated and
+under-exposed shares in the header, computed from the raw values) and ``maps``
+(:func:`maps_packet`) with the decode maps of a scan preview: ``modulation``, ``phase``,
+``wrapped``, ``depth`` as uint8 0..254 over the header's ``ranges[name]`` = [lo, hi], 255
+where undefined; ``flags`` uint8 as they came.  Camera images are what refreshes fast; the
+maps change once per scan and are sent at most :data:`MAPS_PERIOD_S` apart
+(scanner.viewer.bridge), each quantised to the 256 colours the page shows anyway, so the
+page draws them with one table look-up per pixel.
 """
 
 from __future__ import annotations
@@ -27,10 +38,24 @@ import numpy as np
 
 from scanner.stream import CloudMessage, PreviewMessage, now_us
 
-__all__ = ["MAX_VIEW_POINTS", "cloud_packet", "json_text", "pack", "preview_packet"]
+__all__ = ["HIST_BINS", "MAPS_PERIOD_S", "MAP_UNDEFINED", "MAX_VIEW_POINTS", "UNDER_EXPOSED", "camera_codes",
+           "cloud_packet", "has_maps", "json_text", "map_range", "maps_packet", "pack", "preview_packet",
+           "quantise_map"]
 
-#: the page draws at most this many points of a cloud (WebGL handles more, the link is the limit)
-MAX_VIEW_POINTS = 150_000
+#: the page draws at most this many points of a cloud: a 640 x 420 canvas shows no more, and a
+#: software WebGL (SwiftShader, what a headless or GPU-less browser has) pays per point
+MAX_VIEW_POINTS = 60_000
+#: decode maps go to a page at most this often (s): they change once per scan
+MAPS_PERIOD_S = 0.5
+#: camera display codes: at or below this share of full scale a pixel is under-exposed (code 0)
+UNDER_EXPOSED = 0.02
+#: bins of the camera histograms (over 0 .. 2^bit_depth - 1)
+HIST_BINS = 128
+#: the uint8 code of a decode-map pixel with no value (NaN)
+MAP_UNDEFINED = 255
+#: decode maps whose range is the 1st..99th percentile of their finite values; the others
+#: have a fixed range (modulation 0..99th percentile, wrapped phase 0..2 pi)
+_MAP_NAMES = ("modulation", "phase", "wrapped", "depth")
 #: cloud points cross to the page as int16 multiples of this (mm): 1/16 mm steps, +-2047 mm
 POINT_STEP_MM = 1.0 / 16.0
 
@@ -71,20 +96,24 @@ def pack(header: dict[str, Any], arrays: dict[str, np.ndarray]) -> bytes:
 
 
 def cloud_packet(msg: CloudMessage, max_points: int = MAX_VIEW_POINTS) -> bytes:
-    """A ``cloud`` packet of one stream cloud (decimated, header keys kept)."""
+    """A ``cloud`` packet of one stream cloud (decimated, quantised, header keys kept)."""
     cloud = msg.cloud
     n = len(cloud)
     step = max(1, math.ceil(n / max_points)) if max_points > 0 else 1
-    pts = np.asarray(cloud.points[::step], np.float32)
-    q = np.rint(pts / POINT_STEP_MM)
-    keep = np.all(np.abs(q) <= 32767, axis=1)
-    keep &= np.isfinite(pts).all(axis=1)
+    # the decimation first (a view), then one float32 pass over the points kept
+    pts = np.asarray(cloud.points, np.float32)[::step]
+    q = np.rint(pts * np.float32(1.0 / POINT_STEP_MM))
+    with np.errstate(invalid="ignore"):
+        keep = (np.abs(q) <= 32767).all(axis=1)  # NaN compares false: left out too
     sel = slice(None) if keep.all() else keep
     arrays = {"points": q[sel].astype("<i2")}
-    for name in ("confidence", "error_mm"):
-        f = cloud.fields.get(name)
-        if f is not None:
-            arrays[name] = np.asarray(f[::step], np.float32).reshape(-1)[sel]
+    conf = cloud.fields.get("confidence")
+    if conf is not None:
+        c = np.asarray(conf, np.float32).reshape(-1)[::step][sel]
+        arrays["confidence"] = np.rint(np.clip(np.nan_to_num(c), 0, 1) * 255).astype(np.uint8)
+    err = cloud.fields.get("error_mm")
+    if err is not None:
+        arrays["error_mm"] = np.asarray(err, np.float32).reshape(-1)[::step][sel]
     h = {k: v for k, v in msg.header.items() if k != "fields"}
     h.update({"type": "cloud", "points_total": n, "points_shown": len(arrays["points"]),
               "decimation": step, "points_step_mm": POINT_STEP_MM,
@@ -92,8 +121,90 @@ def cloud_packet(msg: CloudMessage, max_points: int = MAX_VIEW_POINTS) -> bytes:
     return pack(h, arrays)
 
 
-def preview_packet(msg: PreviewMessage) -> bytes:
-    """A ``preview`` packet: the daemon's preview images as they came."""
+def map_range(name: str, img: np.ndarray) -> tuple[float, float]:
+    """The colour range [lo, hi] of a decode map (units of the map; see :data:`_MAP_NAMES`)."""
+    if name == "wrapped":
+        return 0.0, float(2 * math.pi)
+    v = img[np.isfinite(img)]
+    if v.size > 20000:  # a sample is enough for percentiles of a display range
+        v = v[:: v.size // 20000]
+    if v.size == 0:
+        return 0.0, 1.0
+    lo, hi = (float(x) for x in np.percentile(v, (1, 99)))
+    if name == "modulation":
+        lo = 0.0
+    return lo, hi if hi > lo else lo + 1.0
+
+
+def quantise_map(img: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """uint8 codes of a float map: 0..254 over [lo, hi] (clipped), :data:`MAP_UNDEFINED` where NaN."""
+    a = np.asarray(img, np.float32)
+    scale = np.float32(254.0 / (hi - lo))
+    with np.errstate(invalid="ignore"):
+        code = np.clip((a - np.float32(lo)) * scale + np.float32(0.5), 0, 254)
+    out = np.where(np.isfinite(a), code, MAP_UNDEFINED).astype(np.uint8)
+    return out
+
+
+def camera_codes(raw: np.ndarray, bit_depth: int) -> tuple[np.ndarray, dict[str, Any]]:
+    """(uint8 display codes, statistics) of one raw camera image (see module docstring).
+
+    Statistics, from the raw values: ``histogram`` (:data:`HIST_BINS` counts over
+    0 .. 2^bit_depth - 1), ``saturated`` and ``under_exposed`` (shares of the pixels at full
+    scale and at or below :data:`UNDER_EXPOSED` of it).
+    """
+    full = (1 << int(bit_depth)) - 1
+    v = np.asarray(raw)
+    grey = np.multiply(v, np.float32(255.0 / full), dtype=np.float32)
+    np.add(grey, np.float32(0.5), out=grey)
+    np.clip(grey, 1, 254, out=grey)
+    codes = grey.astype(np.uint8)
+    sat = v >= full
+    under = v <= UNDER_EXPOSED * full
+    codes[under] = 0
+    codes[sat] = 255
+    bins = np.minimum(v.reshape(-1).astype(np.uint32) * HIST_BINS // (full + 1), HIST_BINS - 1)
+    n = max(1, v.size)
+    return codes, {"histogram": np.bincount(bins, minlength=HIST_BINS).tolist(),
+                   "saturated": int(np.count_nonzero(sat)) / n,
+                   "under_exposed": int(np.count_nonzero(under)) / n}
+
+
+def preview_packet(msg: PreviewMessage) -> bytes | None:
+    """The ``preview`` packet of a daemon preview: its camera images as display codes with
+    their statistics (None when it has none); a calibration preview keeps all its images as
+    they came (``raw: true``)."""
     h = {k: v for k, v in msg.header.items() if k != "images"}
     h["type"] = "preview"
-    return pack(h, dict(msg.images))
+    if h.get("calibration"):
+        return pack({**h, "raw": True}, dict(msg.images))
+    bit_depth = int(h.get("bit_depth", 16))
+    cams, stats = {}, {}
+    for k in ("left", "right"):
+        if k in msg.images:
+            cams[k], stats[k] = camera_codes(msg.images[k], bit_depth)
+    h.update({"raw": False, "camera_stats": stats, "packed_us": now_us()})
+    return pack(h, cams) if cams else None
+
+
+def has_maps(msg: PreviewMessage) -> bool:
+    """True when a daemon preview carries decode maps (a scan preview; not a calibration one)."""
+    return not msg.header.get("calibration") and any(k not in ("left", "right") for k in msg.images)
+
+
+def maps_packet(msg: PreviewMessage) -> bytes:
+    """The ``maps`` packet of a scan preview's decode maps (see module docstring)."""
+    h = {k: v for k, v in msg.header.items() if k != "images"}
+    ranges: dict[str, list[float]] = {}
+    maps: dict[str, np.ndarray] = {}
+    for name, img in msg.images.items():
+        if name in ("left", "right"):
+            continue
+        if name in _MAP_NAMES:
+            lo, hi = map_range(name, img)
+            ranges[name] = [lo, hi]
+            maps[name] = quantise_map(img, lo, hi)
+        else:
+            maps[name] = img
+    h.update({"type": "maps", "ranges": ranges, "packed_us": now_us()})
+    return pack(h, maps)

@@ -39,7 +39,7 @@ log = logging.getLogger("scanner.viewer")
 
 STATIC = Path(__file__).with_name("static")
 #: message kinds of which a browser only needs the newest
-LATEST_ONLY = frozenset({"cloud", "preview", "status", "health", "link:stream", "link:control"})
+LATEST_ONLY = frozenset({"cloud", "preview", "maps", "status", "health", "link:stream", "link:control"})
 _COOKIE = "scanner_viewer_token"
 
 

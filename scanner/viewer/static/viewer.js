@@ -1,13 +1,17 @@
 // scanner viewer page: one WebSocket to the viewer server (packets: scanner/viewer/packets.py).
-// No external code: 2-D canvases for images, a small WebGL point renderer for the cloud.
+// No external code: 2-D canvases for images and for the cloud (a small point renderer).
 "use strict";
 
 const $ = (id) => document.getElementById(id);
 // state the page keeps (also read by the browser tests)
 const viewer = window.viewer = {
-  clouds: 0, previews: 0, statuses: 0, events: [], replies: [], lastCloud: null,
-  lastPreview: null, lastError: "", connected: false, streamReady: false,
+  clouds: 0, previews: 0, maps: 0, statuses: 0, events: [], replies: [], lastCloud: null,
+  lastPreview: null, lastMaps: null, lastError: "", connected: false, streamReady: false,
+  // the last few clouds' and previews' timings (bench/bench_viewer.py reads them)
+  cloudLog: [], previewLog: [],
 };
+const LOG_MAX = 2000;
+function keep(log, item) { log.push(item); if (log.length > LOG_MAX) log.splice(0, log.length - LOG_MAX); }
 
 // ---------------------------------------------------------------------------------------------
 // colour maps
@@ -19,6 +23,14 @@ function turbo(x) {  // Google's Turbo, polynomial fit; x in [0, 1] -> [r, g, b]
   return [255 * Math.min(1, Math.max(0, r)), 255 * Math.min(1, Math.max(0, g)), 255 * Math.min(1, Math.max(0, b))];
 }
 const TURBO = []; for (let i = 0; i < 256; i++) TURBO.push(turbo(i / 255));
+// RGBA pixels as one little-endian uint32 (ImageData viewed as Uint32Array: one store per pixel)
+const rgba32 = (r, g, b) => ((255 << 24) | (Math.round(b) << 16) | (Math.round(g) << 8) | Math.round(r)) >>> 0;
+const GREY32 = new Uint32Array(256); for (let i = 0; i < 256; i++) GREY32[i] = rgba32(i, i, i);
+// decode-map codes (scanner/viewer/packets.py): 0..254 over the map's range, 255 undefined
+const MAP32 = new Uint32Array(256);
+for (let c = 0; c < 255; c++) { const t = TURBO[Math.round(c * 255 / 254)]; MAP32[c] = rgba32(t[0], t[1], t[2]); }
+MAP32[255] = rgba32(40, 40, 40);
+const SAT32 = rgba32(255, 0, 0), LOW32 = rgba32(0, 60, 255);
 
 function drawScale() {
   const c = $("colour-scale"), g = c.getContext("2d"), im = g.createImageData(256, 12);
@@ -53,26 +65,38 @@ function fitCanvas(c, w, h) { if (c.width !== w || c.height !== h) { c.width = w
 
 function drawCamera(canvas, img, full, overlay) {
   const [h, w] = img.shape; fitCanvas(canvas, w, h);
-  const g = canvas.getContext("2d"), im = g.createImageData(w, h), d = im.data;
+  const g = canvas.getContext("2d"), im = g.createImageData(w, h), d = new Uint32Array(im.data.buffer);
   const under = 0.02 * full, scale = 255 / full;
   let sat = 0, low = 0;
   for (let i = 0; i < w * h; i++) {
-    const v = img[i], k = 4 * i, grey = Math.min(255, v * scale);
-    if (overlay && v >= full) { d[k] = 255; d[k + 1] = 0; d[k + 2] = 0; sat++; }
-    else if (overlay && v <= under) { d[k] = 0; d[k + 1] = 60; d[k + 2] = 255; low++; }
-    else { d[k] = grey; d[k + 1] = grey; d[k + 2] = grey; if (v >= full) sat++; else if (v <= under) low++; }
-    d[k + 3] = 255;
+    const v = img[i];
+    if (v >= full) { sat++; d[i] = overlay ? SAT32 : 0xffffffff; }
+    else if (v <= under) { low++; d[i] = overlay ? LOW32 : GREY32[(v * scale) | 0]; }
+    else d[i] = GREY32[(v * scale) | 0];
   }
   g.putImageData(im, 0, 0);
   return [sat / (w * h), low / (w * h)];
 }
 
-function drawHistogram(left, right, full) {
+// live camera images: uint8 display codes (scanner/viewer/packets.py camera_codes):
+// 0 under-exposed, 255 saturated, 1..254 the grey level
+const CODE32 = new Uint32Array(256), CODE32_OVERLAY = new Uint32Array(256);
+for (let i = 0; i < 256; i++) { CODE32[i] = CODE32_OVERLAY[i] = GREY32[i]; }
+CODE32_OVERLAY[0] = LOW32; CODE32_OVERLAY[255] = SAT32;
+
+function drawCodes(canvas, codes, overlay) {
+  const [h, w] = codes.shape; fitCanvas(canvas, w, h);
+  const g = canvas.getContext("2d"), im = g.createImageData(w, h), d = new Uint32Array(im.data.buffer);
+  const lut = overlay ? CODE32_OVERLAY : CODE32;
+  for (let i = 0; i < w * h; i++) d[i] = lut[codes[i]];
+  g.putImageData(im, 0, 0);
+}
+
+function drawHistogram(left, right, full) {  // left, right: 128 bin counts over 0..full
   const c = $("histogram"), g = c.getContext("2d"), bins = 128;
   g.fillStyle = "#000"; g.fillRect(0, 0, c.width, c.height);
-  const draw = (img, colour, x0, wid) => {
-    const hist = new Float64Array(bins);
-    for (let i = 0; i < img.length; i++) hist[Math.min(bins - 1, Math.floor(img[i] / (full + 1) * bins))]++;
+  const draw = (hist, colour, x0, wid) => {
+    if (!hist) return;
     let mx = 1; for (const v of hist) mx = Math.max(mx, v);
     g.fillStyle = colour;
     for (let b = 0; b < bins; b++) {
@@ -100,82 +124,68 @@ function range(a) {  // 1st..99th percentile of the finite values (on a sample)
   return [lo, hi > lo ? hi : lo + 1];
 }
 
-function drawMap(name, img, lo, hi, unit) {
-  const c = $("map-" + name), [h, w] = img.shape; fitCanvas(c, w, h);
-  const g = c.getContext("2d"), im = g.createImageData(w, h), d = im.data;
-  for (let i = 0; i < w * h; i++) {
-    const v = img[i], k = 4 * i;
-    if (!Number.isFinite(v)) { d[k] = d[k + 1] = d[k + 2] = 40; }
-    else { const t = TURBO[Math.max(0, Math.min(255, Math.round((v - lo) / (hi - lo) * 255)))];
-      d[k] = t[0]; d[k + 1] = t[1]; d[k + 2] = t[2]; }
-    d[k + 3] = 255;
-  }
+function drawMap(name, codes, lo, hi, unit) {  // codes: uint8, 0..254 over [lo, hi], 255 none
+  const c = $("map-" + name), [h, w] = codes.shape; fitCanvas(c, w, h);
+  const g = c.getContext("2d"), im = g.createImageData(w, h), d = new Uint32Array(im.data.buffer);
+  for (let i = 0; i < w * h; i++) d[i] = MAP32[codes[i]];
   g.putImageData(im, 0, 0);
   $("cap-" + name).textContent = `${$("cap-" + name).dataset.label || name}: ${lo.toFixed(2)} .. ${hi.toFixed(2)} ${unit}`;
 }
 
 function drawFlags(img) {
   const c = $("map-flags"), [h, w] = img.shape; fitCanvas(c, w, h);
-  const g = c.getContext("2d"), im = g.createImageData(w, h), d = im.data;
+  const g = c.getContext("2d"), im = g.createImageData(w, h), d = new Uint32Array(im.data.buffer);
+  // 0 valid (white), 1 shadow (dark grey), 2 low modulation (blue), 4 saturated (red)
+  const VALID = rgba32(235, 235, 235), SAT = rgba32(220, 40, 40), LOWMOD = rgba32(40, 80, 200), SHADOW = rgba32(50, 50, 50);
   let valid = 0;
   for (let i = 0; i < w * h; i++) {
-    const f = img[i], k = 4 * i;
-    // 0 valid (white), 1 shadow (dark grey), 2 low modulation (blue), 4 saturated (red)
-    const col = f === 0 ? [235, 235, 235] : (f & 4) ? [220, 40, 40] : (f & 2) ? [40, 80, 200] : [50, 50, 50];
-    if (f === 0) valid++;
-    d[k] = col[0]; d[k + 1] = col[1]; d[k + 2] = col[2]; d[k + 3] = 255;
+    const f = img[i];
+    if (f === 0) { valid++; d[i] = VALID; } else d[i] = (f & 4) ? SAT : (f & 2) ? LOWMOD : SHADOW;
   }
   g.putImageData(im, 0, 0);
   $("cap-flags").textContent = `valid ${(100 * valid / (w * h)).toFixed(1)} % (white); shadow grey, low modulation blue, saturated red`;
 }
 
-function onPreview(head, a) {
+function onPreview(head, a, recvMs) {  // camera images (a scan's chosen frame or a frame preview)
   const t0 = performance.now();
   viewer.previews++; viewer.lastPreview = head;
-  const full = (1 << head.bit_depth) - 1, overlay = $("overlay").checked;
-  const [sl, ll] = drawCamera($("cam-left"), a.left, full, overlay);
-  const [sr, lr] = drawCamera($("cam-right"), a.right, full, overlay);
-  drawHistogram(a.left, a.right, full);
+  const full = (1 << head.bit_depth) - 1, overlay = $("overlay").checked, st = head.camera_stats || {};
+  const sL = st.left || {}, sR = st.right || {};
+  if (a.left) drawCodes($("cam-left"), a.left, overlay);
+  if (a.right) drawCodes($("cam-right"), a.right, overlay);
+  drawHistogram(sL.histogram, sR.histogram, full);
+  const [sl, ll, sr, lr] = [sL.saturated, sL.under_exposed, sR.saturated, sR.under_exposed].map((x) => x || 0);
   $("cam-info").textContent = `scan ${head.scan_id}, frame ${head.frame_index} of ${head.frames}, ` +
     `${head.image_width}x${head.image_height} shown 1:${head.stride}, ${head.bit_depth} bit; ` +
     `saturated L ${(100 * sl).toFixed(2)} % R ${(100 * sr).toFixed(2)} %, ` +
     `under-exposed L ${(100 * ll).toFixed(2)} % R ${(100 * lr).toFixed(2)} %`;
-  if (a.modulation) { const [lo, hi] = range(a.modulation); drawMap("modulation", a.modulation, 0, hi, "DN"); }
-  if (a.wrapped) drawMap("wrapped", a.wrapped, 0, 2 * Math.PI, "rad");
-  if (a.phase) { const [lo, hi] = range(a.phase); drawMap("phase", a.phase, lo, hi, "rad"); }
-  if (a.flags) drawFlags(a.flags);
-  if (a.depth) { const [lo, hi] = range(a.depth); drawMap("depth", a.depth, lo, hi, "mm"); }
   head.draw_ms = performance.now() - t0;  // for bench/bench_viewer.py
+  keep(viewer.previewLog, { scan_id: head.scan_id, frame_preview: !!head.frame_preview,
+    published_us: head.published_us, recv_ms: recvMs, drawn_ms: Date.now(), draw_ms: head.draw_ms });
+}
+
+function onMaps(head, a) {  // the decode maps of a scan, quantised by the viewer (packets.py)
+  const t0 = performance.now();
+  viewer.maps++; viewer.lastMaps = head;
+  const r = head.ranges || {}, units = { modulation: "DN", wrapped: "rad", phase: "rad", depth: "mm" };
+  for (const name of ["modulation", "wrapped", "phase", "depth"]) {
+    if (a[name] && r[name]) drawMap(name, a[name], r[name][0], r[name][1], units[name]);
+  }
+  if (a.flags) drawFlags(a.flags);
+  head.draw_ms = performance.now() - t0;
 }
 
 // ---------------------------------------------------------------------------------------------
-// the cloud: WebGL points, orbit camera
-const GL = (() => {
-  const canvas = $("cloud");
-  const gl = canvas.getContext("webgl", { preserveDrawingBuffer: true, antialias: false });
-  if (!gl) { $("cloud-info").textContent = "WebGL is not available in this browser"; return null; }
-  // p: int16 multiples of the packet's points_step_mm (uniform k)
-  const vs = `attribute vec3 p; attribute float v; uniform mat4 m; uniform float ps; uniform float k; varying float vv;
-    void main() { gl_Position = m * vec4(p * k, 1.0); gl_PointSize = ps; vv = v; }`;
-  const fs = `precision mediump float; varying float vv; uniform sampler2D lut;
-    void main() { gl_FragColor = vec4(texture2D(lut, vec2(clamp(vv, 0.0, 1.0), 0.5)).rgb, 1.0); }`;
-  const sh = (type, src) => { const s = gl.createShader(type); gl.shaderSource(s, src); gl.compileShader(s);
-    if (!gl.getShaderParameter(s, gl.COMPILE_STATUS)) throw new Error(gl.getShaderInfoLog(s)); return s; };
-  const prog = gl.createProgram();
-  gl.attachShader(prog, sh(gl.VERTEX_SHADER, vs)); gl.attachShader(prog, sh(gl.FRAGMENT_SHADER, fs));
-  gl.linkProgram(prog); gl.useProgram(prog);
-  const lut = new Uint8Array(256 * 4);
-  for (let i = 0; i < 256; i++) { lut[4 * i] = TURBO[i][0]; lut[4 * i + 1] = TURBO[i][1]; lut[4 * i + 2] = TURBO[i][2]; lut[4 * i + 3] = 255; }
-  const tex = gl.createTexture(); gl.bindTexture(gl.TEXTURE_2D, tex);
-  gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA, 256, 1, 0, gl.RGBA, gl.UNSIGNED_BYTE, lut);
-  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
-  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
-  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
-  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
-  return { gl, canvas, prog, pbuf: gl.createBuffer(), vbuf: gl.createBuffer(), n: 0,
-    locP: gl.getAttribLocation(prog, "p"), locV: gl.getAttribLocation(prog, "v"),
-    locM: gl.getUniformLocation(prog, "m"), locPs: gl.getUniformLocation(prog, "ps"),
-    locK: gl.getUniformLocation(prog, "k") };
+// the cloud: points splatted (2 x 2 px, nearest wins) into a 2-D canvas, orbit camera.
+// Not WebGL: where the browser has no GPU (headless, remote desktops, bring-up PCs) WebGL is
+// SwiftShader, which spends ~1.5 us of CPU per point (measured: 60-80 ms per 50 000-point
+// frame); this loop draws the same 60 000 points in ~3 ms.
+const TURBO32 = new Uint32Array(256); for (let i = 0; i < 256; i++) TURBO32[i] = rgba32(...TURBO[i]);
+const CLOUD_BG32 = rgba32(13, 13, 18);
+const CLOUD = (() => {
+  const canvas = $("cloud"), g = canvas.getContext("2d");
+  const W = canvas.width, H = canvas.height, im = g.createImageData(W, H);
+  return { canvas, g, W, H, im, px: new Uint32Array(im.data.buffer), zb: new Float32Array(W * H), n: 0, colours: null };
 })();
 
 const view = { yaw: 0, pitch: 0, dist: 500, centre: [0, 0, 400], radius: 100, points: null, conf: null, k: 1 };
@@ -190,7 +200,7 @@ function mat4mul(a, b) { const o = new Float32Array(16);
   return o; }
 
 function matrix() {
-  const aspect = GL.canvas.width / GL.canvas.height, f = 1 / Math.tan(Math.PI / 8);
+  const aspect = CLOUD.W / CLOUD.H, f = 1 / Math.tan(Math.PI / 8);
   const near = Math.max(1, view.dist - 4 * view.radius), far = view.dist + 4 * view.radius;
   const P = new Float32Array([f / aspect, 0, 0, 0, 0, f, 0, 0, 0, 0, (far + near) / (near - far), -1,
     0, 0, 2 * far * near / (near - far), 0]);
@@ -209,47 +219,52 @@ function matrix() {
   return mat4mul(P, V);
 }
 
-function colourValues() {
-  const pts = view.points, n = pts.length / 3, v = new Float32Array(n);
-  if ($("colour-by").value === "confidence" && view.conf) { v.set(view.conf); return v; }
+function colourValues() {  // one uint8 per point, 0..255 over the colour scale
+  const pts = view.points, n = pts.length / 3;
+  if ($("colour-by").value === "confidence" && view.conf) return view.conf;  // uint8 0..1 as 0..255
+  const v = new Uint8Array(n);
   if ($("colour-by").value === "error" && view.err) {  // 0 .. 99th percentile of |error| (mm)
-    const [, hi] = range(view.err), top = Math.max(hi, 1e-3);
-    for (let i = 0; i < n; i++) v[i] = Number.isFinite(view.err[i]) ? view.err[i] / top : 0;
-    view.errRange = top; return v;
+    const [, hi] = range(view.err), s = 255 / Math.max(hi, 1e-3);
+    for (let i = 0; i < n; i++) { const e = view.err[i]; v[i] = Number.isFinite(e) ? Math.min(255, e * s + 0.5) : 0; }
+    view.errRange = Math.max(hi, 1e-3); return v;
   }
   const z = new Float32Array(n); for (let i = 0; i < n; i++) z[i] = pts[3 * i + 2] * view.k;
-  z.shape = [n]; const [lo, hi] = range(z);
-  for (let i = 0; i < n; i++) v[i] = (z[i] - lo) / (hi - lo);
+  const [lo, hi] = range(z), s = 255 / (hi - lo);
+  for (let i = 0; i < n; i++) v[i] = Math.max(0, Math.min(255, (z[i] - lo) * s + 0.5));
   view.depthRange = [lo, hi];
   return v;
 }
 
-// GL buffers are reused: re-allocated only when a cloud needs more room than they have
-function upload(buf, data, capKey) {
-  const gl = GL.gl; gl.bindBuffer(gl.ARRAY_BUFFER, buf);
-  if (data.byteLength <= (GL[capKey] || 0)) { gl.bufferSubData(gl.ARRAY_BUFFER, 0, data); return; }
-  gl.bufferData(gl.ARRAY_BUFFER, data, gl.DYNAMIC_DRAW); GL[capKey] = data.byteLength;
-}
-
 function uploadColours() {
-  if (!GL || !view.points) return;
-  upload(GL.vbuf, colourValues(), "vcap");
+  if (!view.points) return;
+  CLOUD.colours = colourValues();
 }
 
 function render() {
-  if (!GL) return;
-  const gl = GL.gl;
-  gl.viewport(0, 0, GL.canvas.width, GL.canvas.height);
-  gl.clearColor(0.05, 0.05, 0.07, 1); gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
-  if (!GL.n) return;
-  gl.enable(gl.DEPTH_TEST);
-  gl.useProgram(GL.prog);
-  gl.bindBuffer(gl.ARRAY_BUFFER, GL.pbuf); gl.enableVertexAttribArray(GL.locP);
-  gl.vertexAttribPointer(GL.locP, 3, gl.SHORT, false, 0, 0);
-  gl.bindBuffer(gl.ARRAY_BUFFER, GL.vbuf); gl.enableVertexAttribArray(GL.locV);
-  gl.vertexAttribPointer(GL.locV, 1, gl.FLOAT, false, 0, 0);
-  gl.uniformMatrix4fv(GL.locM, false, matrix()); gl.uniform1f(GL.locPs, 2.0); gl.uniform1f(GL.locK, view.k);
-  gl.drawArrays(gl.POINTS, 0, GL.n);
+  const { W, H, px, zb, g, im } = CLOUD, n = CLOUD.n, P = view.points, C = CLOUD.colours;
+  px.fill(CLOUD_BG32);
+  if (n && P && C) {
+    zb.fill(Infinity);
+    // clip = M * (p * k, 1); pixel = ((x/w + 1) W / 2, (1 - y/w) H / 2); nearest w wins
+    const m = matrix(), k = view.k;
+    const m0 = m[0] * k, m1 = m[1] * k, m3 = m[3] * k, m4 = m[4] * k, m5 = m[5] * k, m7 = m[7] * k;
+    const m8 = m[8] * k, m9 = m[9] * k, m11 = m[11] * k, m12 = m[12], m13 = m[13], m15 = m[15];
+    const hw = W / 2, hh = H / 2;
+    for (let i = 0; i < n; i++) {
+      const x = P[3 * i], y = P[3 * i + 1], z = P[3 * i + 2];
+      const w = m3 * x + m7 * y + m11 * z + m15;
+      if (!(w > 1)) continue;  // behind the near plane (1 mm)
+      const ix = ((m0 * x + m4 * y + m8 * z + m12) / w + 1) * hw | 0;
+      const iy = (1 - (m1 * x + m5 * y + m9 * z + m13) / w) * hh | 0;
+      if (ix < 0 || iy < 0 || ix >= W - 1 || iy >= H - 1) continue;
+      const o = iy * W + ix, col = TURBO32[C[i]];
+      if (w < zb[o]) { zb[o] = w; px[o] = col; }
+      if (w < zb[o + 1]) { zb[o + 1] = w; px[o + 1] = col; }
+      if (w < zb[o + W]) { zb[o + W] = w; px[o + W] = col; }
+      if (w < zb[o + W + 1]) { zb[o + W + 1] = w; px[o + W + 1] = col; }
+    }
+  }
+  g.putImageData(im, 0, 0);
 }
 
 function onCloud(head, a, recvMs, parseMs) {
@@ -259,21 +274,19 @@ function onCloud(head, a, recvMs, parseMs) {
   view.k = head.points_step_mm || 1;
   view.points = a.points; view.conf = a.confidence || null; view.err = a.error_mm || null;
   const n = a.points.length / 3;
-  if (n > 0 && GL) {
+  if (n > 0) {
     let c = [0, 0, 0]; const s = Math.max(1, Math.floor(n / 5000)); let m = 0;
     for (let i = 0; i < n; i += s) { c[0] += a.points[3 * i]; c[1] += a.points[3 * i + 1]; c[2] += a.points[3 * i + 2]; m++; }
     c = c.map((v) => v / m);
     let r = 0; for (let i = 0; i < n; i += s) r = Math.max(r, Math.hypot(a.points[3 * i] - c[0], a.points[3 * i + 1] - c[1], a.points[3 * i + 2] - c[2]));
     c = c.map((v) => v * view.k); r *= view.k;
     view.centre = c; view.radius = Math.max(r, 1);
-    upload(GL.pbuf, a.points, "pcap");
     uploadColours();
     if (first) resetView();
   }
   const t1 = performance.now();
-  if (GL) GL.n = n;
+  CLOUD.n = n;
   render();
-  if (GL) GL.gl.finish();  // so drawn_ms is when the points are drawn, not queued
   const drawnAt = Date.now();
   // the stages of the cloud's way, for bench/bench_viewer.py: daemon publish -> viewer received
   // (received_us) -> packed for the page (packed_us) -> page received (recv_ms) -> drawn
@@ -281,6 +294,7 @@ function onCloud(head, a, recvMs, parseMs) {
     published_us: head.published_us, received_us: head.received_us, packed_us: head.packed_us,
     recv_ms: recvMs, parse_ms: parseMs, upload_ms: t1 - t0, render_ms: performance.now() - t1,
     drawn_ms: drawnAt, draw_ms: performance.now() - t0 };
+  keep(viewer.cloudLog, viewer.lastCloud);
   const tm = head.timings_ms || {};
   const dz = view.depthRange ? `, depth ${view.depthRange[0].toFixed(1)}..${view.depthRange[1].toFixed(1)} mm` : "";
   $("cloud-info").textContent = `scan ${head.scan_id}: ${head.points_total.toLocaleString()} points` +
@@ -292,16 +306,16 @@ function onCloud(head, a, recvMs, parseMs) {
       ($("colour-by").value === "error" && view.errRange ? `, colour 0..${view.errRange.toFixed(2)} mm` : "") : "");
 }
 
-if (GL) {
+{
   let drag = null;
-  GL.canvas.addEventListener("mousedown", (e) => { drag = [e.clientX, e.clientY]; });
+  CLOUD.canvas.addEventListener("mousedown", (e) => { drag = [e.clientX, e.clientY]; });
   window.addEventListener("mouseup", () => { drag = null; });
   window.addEventListener("mousemove", (e) => {
     if (!drag) return;
     view.yaw += (e.clientX - drag[0]) * 0.01; view.pitch = Math.max(-1.5, Math.min(1.5, view.pitch - (e.clientY - drag[1]) * 0.01));
     drag = [e.clientX, e.clientY]; render();
   });
-  GL.canvas.addEventListener("wheel", (e) => { e.preventDefault(); view.dist *= Math.exp(e.deltaY * 0.001); render(); }, { passive: false });
+  CLOUD.canvas.addEventListener("wheel", (e) => { e.preventDefault(); view.dist *= Math.exp(e.deltaY * 0.001); render(); }, { passive: false });
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -556,7 +570,8 @@ function connect() {
       const [head, arrays] = parsePacket(e.data);
       if (head.type === "cloud") onCloud(head, arrays, recv, performance.now() - t0);
       else if (head.type === "preview" && head.calibration) onCalPreview(head, arrays);
-      else if (head.type === "preview") onPreview(head, arrays);
+      else if (head.type === "preview") onPreview(head, arrays, recv);
+      else if (head.type === "maps") onMaps(head, arrays);
     } finally {
       // flow control: the viewer sends the next cloud / preview once this one is drawn
       if (e.target.readyState === 1) e.target.send('{"op":"ack"}');
