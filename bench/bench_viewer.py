@@ -5,11 +5,20 @@ The unit is the tests' fake (tests.daemon_fakes.FakeDevice): full-size 1280x800 
 18-frame sequence at ``--fps`` frames/s, and a processor that makes a ``--points`` cloud and
 full-size decode maps without reconstructing (so the figures are the viewer's path, not the
 reconstruction's).  The daemon runs in this process on ipc:// endpoints; the viewer reaches it
-only through them; the page is Debian's headless chromium (Playwright), software rendering.
+only through them, in this process too (as ``scanner viewer --device`` runs) or, with
+``--viewer-process``, in a process of its own (as ``scanner viewer --daemon`` runs).  The page
+is Debian's headless chromium, software-rendered, driven over the DevTools protocol with
+nothing but ``Runtime.evaluate`` (Playwright, which the tests use, has the browser copy every
+WebSocket frame to it as base64: measured 9 % of a core in the browser process, plus its
+driver's; ``--playwright`` measures that way).
 
-Cloud refresh latency = the page's clock when it has drawn a cloud (after gl.finish) minus the daemon's
-``published_us`` of that cloud (same host clock).  Preview rate = previews drawn by the page
-per second.  Run: ``python bench/bench_viewer.py [--seconds 20] [--fps 120] [--points 200000]``.
+The daemon's rate without the viewer is measured before and after each viewer run
+(``--cycles`` of them, alternating), and the drop is the mean with against the mean without
+(the machine's load drifts).  Cloud refresh latency = the page's
+clock when it has drawn a cloud minus the daemon's ``published_us`` of it (same host clock);
+camera preview rate = camera previews drawn by the page per second (from the page's own log,
+``window.viewer.previewLog``).  Run: ``python bench/bench_viewer.py [--seconds 20] [--fps 120]
+[--points 200000] [--cycles 3] [--viewer-process] [--playwright]``.
 """
 
 from __future__ import annotations
@@ -43,12 +52,15 @@ def _cpu_s(stat_path: str) -> float:
         return 0.0
 
 
-def cpu_snapshot() -> dict[str, float]:
-    """CPU seconds so far of this process's threads (by thread name) and of chromium's
-    processes (by --type), for the breakdown the bench prints."""
+def cpu_snapshot(viewer_pid: int | None = None) -> dict[str, float]:
+    """CPU seconds so far of this process's threads (by thread name), of the viewer's process
+    (``viewer_pid``, when it has one), of chromium's processes (by --type) and of Playwright's
+    driver, for the breakdown the bench prints."""
     import threading
 
     out: dict[str, float] = {}
+    if viewer_pid is not None:
+        out["viewer process"] = _cpu_s(f"/proc/{viewer_pid}/stat")
     names = {t.native_id: t.name for t in threading.enumerate()}
     for tid in os.listdir("/proc/self/task"):
         name = names.get(int(tid), "python (other threads)")
@@ -61,6 +73,9 @@ def cpu_snapshot() -> dict[str, float]:
             with open(f"/proc/{pid}/cmdline", "rb") as f:
                 cmd = f.read().replace(b"\0", b" ").split()  # chromium rewrites its children's
         except OSError:
+            continue
+        if cmd and cmd[0].endswith(b"node") and any(b"playwright" in c for c in cmd):
+            out["playwright driver"] = out.get("playwright driver", 0.0) + _cpu_s(f"/proc/{pid}/stat")
             continue
         if not cmd or (not cmd[0].endswith(b"chromium") and b"/chromium/" not in cmd[0]):
             continue
@@ -82,6 +97,14 @@ def print_cpu(before: dict[str, float], after: dict[str, float], seconds: float)
             print(f"  {k:40s} {d / seconds * 100:5.1f} %")
 
 
+def stage_ms(d: Daemon, n: int) -> str:
+    """The daemon's capture and processing times (ms, p50) of its last ``n`` scans."""
+    cap, proc = list(d.counters.capture_ms)[-n:], list(d.counters.process_ms)[-n:]
+    if not cap or not proc:
+        return "no scans"
+    return f"capture p50 {np.median(cap):.0f} ms, processing p50 {np.median(proc):.0f} ms per scan"
+
+
 def daemon_rate(d: Daemon, seconds: float) -> float:
     """Clouds/s the daemon publishes while continuous (counted from status, after 2 s warm-up)."""
     with ScannerClient(d.control_endpoint) as c:
@@ -92,19 +115,228 @@ def daemon_rate(d: Daemon, seconds: float) -> float:
         n1, t1, cpu1 = c.status()["counters"]["scans_published"], time.monotonic(), cpu_snapshot()
         c.stop()
         time.sleep(0.5)
-    print_cpu(cpu0, cpu1, t1 - t0)
+    busy = sum(cpu1[k] - cpu0.get(k, 0.0) for k in cpu1 if k.startswith("py:daemon-")) / (t1 - t0)
+    print(f"  (load {os.getloadavg()[0]:.2f}; {stage_ms(d, n1 - n0)}; daemon threads "
+          f"{100 * busy:.0f} % of a core)")
     return (n1 - n0) / (t1 - t0)
+
+
+class Cdp:
+    """The page in a plain headless chromium, read over the DevTools protocol (``Runtime.evaluate`` only)."""
+
+    def __init__(self, url: str, profile: str, nice: int = 0) -> None:
+        import subprocess
+
+        self.proc = subprocess.Popen([CHROMIUM, *CHROMIUM_ARGS, f"--user-data-dir={profile}",
+                                      "--window-size=1400,1300", "--remote-debugging-port=0", url],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                     preexec_fn=(lambda: os.nice(nice)) if nice else None)
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            if line.startswith(b"DevTools listening on "):
+                self.port = int(line.split(b":")[2].split(b"/")[0])
+                break
+        else:
+            raise RuntimeError("chromium gave no DevTools address")
+        self._ws_url: str | None = None
+        self._id = 0
+
+    def evaluate(self, expression: str, timeout_s: float = 30.0) -> object:
+        import asyncio
+
+        import aiohttp
+
+        async def run() -> object:
+            async with aiohttp.ClientSession() as http:
+                if self._ws_url is None:
+                    async with http.get(f"http://127.0.0.1:{self.port}/json/list") as r:
+                        pages = [t for t in await r.json() if t.get("type") == "page"]
+                    self._ws_url = pages[0]["webSocketDebuggerUrl"]
+                async with http.ws_connect(self._ws_url, max_msg_size=0) as ws:
+                    self._id += 1
+                    await ws.send_json({"id": self._id, "method": "Runtime.evaluate", "params": {
+                        "expression": expression, "returnByValue": True, "awaitPromise": True}})
+                    async for msg in ws:
+                        m = msg.json()
+                        if m.get("id") == self._id:
+                            res = m["result"]
+                            if "exceptionDetails" in res:
+                                raise RuntimeError(str(res["exceptionDetails"])[:300])
+                            return res["result"].get("value")
+            raise RuntimeError("DevTools connection closed")
+
+        return asyncio.run(asyncio.wait_for(run(), timeout_s))
+
+    def wait_for(self, expression: str, timeout_s: float = 30.0) -> None:
+        end = time.monotonic() + timeout_s
+        while not self.evaluate(f"!!({expression})"):
+            if time.monotonic() > end:
+                raise TimeoutError(expression)
+            time.sleep(0.2)
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(10)
+
+
+class PlaywrightPage:
+    """The same page in Playwright's chromium (what the tests use; instrumented)."""
+
+    def __init__(self, url: str) -> None:
+        from playwright.sync_api import sync_playwright
+
+        self._pw = sync_playwright().start()
+        self._browser = self._pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        self._page = self._browser.new_page(viewport={"width": 1400, "height": 1300}, bypass_csp=True)
+        self._page.goto(url)
+
+    def evaluate(self, expression: str) -> object:
+        return self._page.evaluate(expression)
+
+    def wait_for(self, expression: str, timeout_s: float = 30.0) -> None:
+        self._page.wait_for_function(expression, timeout=timeout_s * 1000)
+
+    def close(self) -> None:
+        self._browser.close()
+        self._pw.stop()
+
+
+def _serve_viewer(control: str, stream: str, conn: object) -> None:
+    """(child process) a viewer for the daemon at control/stream; its URL goes back on conn."""
+    v = ViewerServer(control, stream, port=0).start()
+    conn.send(v.url)  # type: ignore[attr-defined]
+    conn.recv()  # type: ignore[attr-defined]  # told to stop
+    v.stop()
+
+
+class ViewerProcess:
+    """:class:`ViewerServer` in a process of its own (``scanner viewer --daemon``)."""
+
+    def __init__(self, control: str, stream: str) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_serve_viewer, args=(control, stream, child), daemon=True)
+        self.proc.start()
+        self.url = self._conn.recv()
+
+    def stop(self) -> None:
+        self._conn.send("stop")
+        self.proc.join(10)
+
+
+def viewer_run(d: Daemon, a: argparse.Namespace, tmp: str) -> dict[str, object]:
+    """One run with the viewer and a browser attached: the daemon's rate and what the page drew."""
+    import json
+
+    vp = ViewerProcess(d.control_endpoint, d.stream_endpoint) if a.viewer_process else None
+    v = None if vp else ViewerServer(d.control_endpoint, d.stream_endpoint, port=0).start()
+    url = vp.url if vp else v.url  # type: ignore[union-attr]
+    page = PlaywrightPage(url) if a.playwright else Cdp(url, tempfile.mkdtemp(prefix="profile-", dir=tmp),
+                                                             a.browser_nice)
+    try:
+        page.wait_for("window.viewer && window.viewer.streamReady", 30)
+        with ScannerClient(d.control_endpoint) as c:
+            c.start_continuous(rate_hz=0, lease_s=3600)  # the run outlasts the default 10 s lease
+            time.sleep(2.0)
+            f0 = d.frame_previews.published
+            la0 = os.getloadavg()[0]
+            cpu0 = cpu_snapshot(vp.proc.pid if vp else None)
+            n0, t0, w0 = c.status()["counters"]["scans_published"], time.monotonic(), time.time() * 1e3
+            time.sleep(a.seconds)
+            n1, t1, w1 = c.status()["counters"]["scans_published"], time.monotonic(), time.time() * 1e3
+            cpu1 = cpu_snapshot(vp.proc.pid if vp else None)
+            la1 = os.getloadavg()[0]
+            f1 = d.frame_previews.published
+            stages = stage_ms(d, n1 - n0)
+            c.stop()
+        # the page's own log of what it drew (no polling: a 2 ms poll costs the page CPU)
+        logs = page.evaluate("JSON.stringify([window.viewer.cloudLog, window.viewer.previewLog, "
+                             "window.viewer.mapsLog])")
+    finally:
+        page.close()
+        if vp:
+            vp.stop()
+        elif v:
+            v.stop()
+        time.sleep(0.5)
+    clouds, pvs, maps = ([e for e in log if w0 <= e["drawn_ms"] <= w1] for log in json.loads(str(logs)))
+    return {"rate": (n1 - n0) / (t1 - t0), "seconds": t1 - t0, "scans": n1 - n0,
+            "published": f1 - f0 + n1 - n0, "clouds": clouds, "previews": pvs, "maps": maps,
+            "load": (la0, la1), "cpu": (cpu0, cpu1), "stages": stages}
+
+
+def report(d: Daemon, a: argparse.Namespace, offs: list[float], ons: list[float],
+           runs: list[dict[str, object]]) -> None:
+    """The figures of all runs together."""
+    dt = sum(float(r["seconds"]) for r in runs)  # type: ignore[arg-type]
+    clouds = [e for r in runs for e in r["clouds"]]  # type: ignore[attr-defined]
+    pvs = [e for r in runs for e in r["previews"]]  # type: ignore[attr-defined]
+    maps = [e for r in runs for e in r["maps"]]  # type: ignore[attr-defined]
+    off, on = float(np.mean(offs)), float(np.mean(ons))
+    print(f"daemon cloud rate: no viewer {off:.2f} clouds/s (runs {', '.join(f'{x:.2f}' for x in offs)}), "
+          f"viewer + 1 browser {on:.2f} clouds/s (runs {', '.join(f'{x:.2f}' for x in ons)}): "
+          f"{100 * (on - off) / off:+.1f} %")
+    print(f"previews published by the daemon:       {sum(r['published'] for r in runs) / dt:6.2f} /s "  # type: ignore[misc]
+          "(frame previews + one scan preview per scan)")
+    print(f"camera preview drawn by the page:       {len(pvs) / dt:6.2f} /s "
+          f"(scan previews + frame previews, preview_every {d.params['preview_every']})")
+    print(f"decode maps drawn by the page:          {len(maps) / dt:6.2f} /s (at most one per 0.5 s)")
+    lat = np.array([e["drawn_ms"] - e["published_us"] / 1000 for e in clouds], float)
+    pv_lat = np.array([e["drawn_ms"] - e["published_us"] / 1000 for e in pvs], float)
+    if len(pv_lat):
+        print(f"camera preview latency (publish -> drawn, {len(pv_lat)} previews): "
+              f"p50 {np.median(pv_lat):.0f} ms, p95 {np.percentile(pv_lat, 95):.0f} ms")
+    if len(lat):
+        print(f"cloud refresh latency (publish -> drawn, {len(lat)} clouds): "
+              f"p50 {np.median(lat):.0f} ms, p95 {np.percentile(lat, 95):.0f} ms, max {lat.max():.0f} ms")
+        stages = np.array([[e["received_us"] / 1000 - e["published_us"] / 1000,
+                            e["packed_us"] / 1000 - e["received_us"] / 1000,
+                            e["recv_ms"] - e["packed_us"] / 1000, e["parse_ms"], e["upload_ms"],
+                            e["render_ms"]] for e in clouds], float)
+        names = ("daemon publish -> viewer decoded", "viewer decoded -> packed",
+                 "packed -> page received (asyncio + WebSocket)", "page: parse packet",
+                 "page: centre + colours", "page: render (2-D canvas)")
+        for name, col in zip(names, stages.T, strict=True):
+            print(f"  {name:46s} p50 {np.median(col):7.1f} ms, p95 {np.percentile(col, 95):7.1f} ms")
+    for flag, what in ((False, "scan previews (camera)"), (True, "frame previews (camera)")):
+        sel = np.array([e["draw_ms"] for e in pvs if e["frame_preview"] == flag], float)
+        if len(sel):
+            print(f"  page: draw {what:38s} {len(sel) / dt:5.2f} /s, p50 {np.median(sel):6.1f} ms, "
+                  f"p95 {np.percentile(sel, 95):6.1f} ms")
+    sel = np.array([e["draw_ms"] for e in maps], float)
+    if len(sel):
+        print(f"  page: draw {'decode maps':38s} {len(sel) / dt:5.2f} /s, p50 {np.median(sel):6.1f} ms, "
+              f"p95 {np.percentile(sel, 95):6.1f} ms")
+    loads = [x for r in runs for x in r["load"]]  # type: ignore[attr-defined]
+    print(f"load average during the viewer runs: {min(loads):.2f} .. {max(loads):.2f}")
+    cpu0: dict[str, float] = {}
+    cpu1: dict[str, float] = {}
+    for r in runs:  # CPU of all viewer runs together
+        b, e = r["cpu"]  # type: ignore[misc]
+        for k in e:
+            cpu1[k] = cpu1.get(k, 0.0) + e[k] - b.get(k, 0.0)
+    print_cpu(cpu0, cpu1, dt)
+    scans = sum(int(r["scans"]) for r in runs)  # type: ignore[call-overload]
+    print(f"clouds the page skipped (newest-only): {max(0, scans - len(lat))} of {scans}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--cycles", type=int, default=1,
+                    help="runs without and with the viewer, alternating (one more without at the end)")
     ap.add_argument("--fps", type=float, default=120.0, help="sensor frame rate (frames/s)")
     ap.add_argument("--points", type=int, default=200_000, help="points per cloud")
     ap.add_argument("--preview-every", type=int, default=None,
                     help="the daemon's preview_every (default its own, 6; 0: one preview per scan)")
+    ap.add_argument("--viewer-process", action="store_true",
+                    help="run the viewer in its own process (as 'scanner viewer --daemon')")
+    ap.add_argument("--playwright", action="store_true", help="drive the page with Playwright")
+    ap.add_argument("--browser-nice", type=int, default=0,
+                    help="run chromium at this niceness (a browser on the daemon's host below the daemon)")
     a = ap.parse_args()
-    from playwright.sync_api import sync_playwright
 
     tmp = tempfile.mkdtemp(prefix="bench-viewer-")
     dev = FakeDevice(size=(1280, 800), fps=a.fps)
@@ -113,77 +345,24 @@ def main() -> None:
     if a.preview_every is not None:
         d.params["preview_every"] = a.preview_every
     print(f"fake unit: 1280x800, 18 frames/scan at {a.fps:g} fps (max {a.fps / 18:.2f} scans/s), "
-          f"{a.points} points/cloud, {a.seconds:g} s per run after 2 s warm-up")
+          f"{a.points} points/cloud, {a.seconds:g} s per run after 2 s warm-up; viewer "
+          f"{'in its own process' if a.viewer_process else 'in the daemon process'}, page driven by "
+          f"{'Playwright' if a.playwright else 'DevTools Runtime.evaluate'}"
+          + (f", chromium at nice {a.browser_nice}" if a.browser_nice else ""))
     try:
         time.sleep(1.0)
-        r0 = daemon_rate(d, a.seconds)
-        print(f"daemon cloud rate, no viewer:           {r0:6.2f} clouds/s")
-        with ViewerServer(d.control_endpoint, d.stream_endpoint, port=0) as v, sync_playwright() as p:
-            b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-            page = b.new_page(viewport={"width": 1400, "height": 1300}, bypass_csp=True)
-            page.goto(v.url)
-            page.wait_for_function("window.viewer && window.viewer.streamReady", timeout=20000)
-            r1_box = {}
-            with ScannerClient(d.control_endpoint) as c:
-                c.start_continuous(rate_hz=0, lease_s=3600)  # the run outlasts the default 10 s lease
-                time.sleep(2.0)
-                p0, m0 = page.evaluate("[window.viewer.previews, window.viewer.maps]")
-                f0 = d.frame_previews.published
-                page.evaluate("window.viewer.cloudLog.length = 0; window.viewer.previewLog.length = 0")
-                la0 = os.getloadavg()[0]
-                cpu0 = cpu_snapshot()
-                n0, t0 = c.status()["counters"]["scans_published"], time.monotonic()
-                time.sleep(a.seconds)
-                n1, t1 = c.status()["counters"]["scans_published"], time.monotonic()
-                p1, m1 = page.evaluate("[window.viewer.previews, window.viewer.maps]")
-                f1 = d.frame_previews.published
-                # the page's own log of what it drew (no polling: a 2 ms poll costs the page CPU)
-                clouds = page.evaluate("window.viewer.cloudLog")
-                lat = np.array([c["drawn_ms"] - c["published_us"] / 1000 for c in clouds], float)
-                stages = np.array([[c["received_us"] / 1000 - c["published_us"] / 1000,
-                                    c["packed_us"] / 1000 - c["received_us"] / 1000,
-                                    c["recv_ms"] - c["packed_us"] / 1000, c["parse_ms"], c["upload_ms"],
-                                    c["render_ms"]] for c in clouds], float).reshape(-1, 6)
-                pvs = page.evaluate("window.viewer.previewLog")
-                pv = np.array([[p["frame_preview"], p["draw_ms"]] for p in pvs], float).reshape(-1, 2)
-                pv_lat = np.array([p["drawn_ms"] - p["published_us"] / 1000 for p in pvs], float)
-                la1 = os.getloadavg()[0]
-                cpu1 = cpu_snapshot()
-                c.stop()
-                r1_box["r"] = (n1 - n0) / (t1 - t0)
-            r1 = r1_box["r"]
-            drop = 100 * (r1 - r0) / r0
-            print(f"daemon cloud rate, viewer + 1 browser:  {r1:6.2f} clouds/s ({drop:+.1f} %)")
-            print(f"previews published by the daemon:       {(f1 - f0 + n1 - n0) / (t1 - t0):6.2f} /s "
-                  "(frame previews + one scan preview per scan)")
-            print(f"camera preview drawn by the page:       {(p1 - p0) / (t1 - t0):6.2f} previews/s "
-                  f"(scan previews + frame previews, preview_every {d.params['preview_every']})")
-            print(f"decode maps drawn by the page:          {(m1 - m0) / (t1 - t0):6.2f} /s "
-                  "(at most 1 per scan, at most 2 /s)")
-            if len(pv_lat):
-                print(f"camera preview latency (publish -> drawn, {len(pv_lat)} previews): "
-                      f"p50 {np.median(pv_lat):.0f} ms, p95 {np.percentile(pv_lat, 95):.0f} ms")
-            if len(lat):
-                print(f"cloud refresh latency (publish -> drawn, {len(lat)} clouds): "
-                      f"p50 {np.median(lat):.0f} ms, p95 {np.percentile(lat, 95):.0f} ms, "
-                      f"max {lat.max():.0f} ms")
-            if len(stages):
-                names = ("daemon publish -> viewer decoded", "viewer decoded -> packed",
-                         "packed -> page received (asyncio + WebSocket)", "page: parse packet",
-                         "page: centre + colours", "page: render (2-D canvas)")
-                for name, col in zip(names, stages.T, strict=True):
-                    print(f"  {name:46s} p50 {np.median(col):7.1f} ms, p95 {np.percentile(col, 95):7.1f} ms")
-            for flag, what in ((0, "scan previews (camera)"),
-                               (1, "frame previews (camera only)")):
-                sel = pv[pv[:, 0] == flag, 1]
-                if len(sel):
-                    print(f"  page: draw {what:38s} {len(sel) / (t1 - t0):5.2f} /s, "
-                          f"p50 {np.median(sel):6.1f} ms, "
-                          f"p95 {np.percentile(sel, 95):6.1f} ms")
-            print(f"load average during the viewer run: {la0:.2f} -> {la1:.2f}")
-            print_cpu(cpu0, cpu1, t1 - t0)
-            print(f"clouds the page skipped (newest-only): {max(0, n1 - n0 - len(lat))} of {n1 - n0}")
-            b.close()
+        offs, ons, runs = [], [], []
+        for cycle in range(a.cycles):
+            offs.append(daemon_rate(d, a.seconds))
+            print(f"[{cycle + 1}/{a.cycles}] daemon cloud rate, no viewer:  {offs[-1]:6.2f} clouds/s")
+            runs.append(viewer_run(d, a, tmp))
+            ons.append(float(runs[-1]["rate"]))  # type: ignore[arg-type]
+            lo, hi = runs[-1]["load"]  # type: ignore[misc]
+            print(f"[{cycle + 1}/{a.cycles}] daemon cloud rate, viewer + 1 browser: {ons[-1]:6.2f} clouds/s "
+                  f"(load {lo:.2f} -> {hi:.2f}; {runs[-1]['stages']})")
+        offs.append(daemon_rate(d, a.seconds))
+        print(f"[end] daemon cloud rate, no viewer:  {offs[-1]:6.2f} clouds/s")
+        report(d, a, offs, ons, runs)
     finally:
         d.stop()
 

@@ -8,7 +8,7 @@ const viewer = window.viewer = {
   clouds: 0, previews: 0, maps: 0, statuses: 0, events: [], replies: [], lastCloud: null,
   lastPreview: null, lastMaps: null, lastError: "", connected: false, streamReady: false,
   // the last few clouds' and previews' timings (bench/bench_viewer.py reads them)
-  cloudLog: [], previewLog: [],
+  cloudLog: [], previewLog: [], mapsLog: [],
 };
 const LOG_MAX = 2000;
 function keep(log, item) { log.push(item); if (log.length > LOG_MAX) log.splice(0, log.length - LOG_MAX); }
@@ -109,17 +109,20 @@ function drawHistogram(left, right, full) {  // left, right: 128 bin counts over
   draw(left, "#8fb3ff", 0, c.width / 2 - 4); draw(right, "#ffb38f", c.width / 2 + 4, c.width / 2 - 4);
 }
 
+function sample(a) {  // the finite values of a, at most ~20 000 of them, sorted (a Float32Array)
+  const step = Math.max(1, Math.floor(a.length / 20000)), s = new Float32Array(Math.ceil(a.length / step));
+  let m = 0;
+  for (let i = 0; i < a.length; i += step) { const v = a[i]; if (v === v && v !== Infinity && v !== -Infinity) s[m++] = v; }
+  return s.subarray(0, m).sort();  // typed-array sort: numeric, native
+}
+
 function median(a) {  // of the finite values (on a sample)
-  const s = []; const step = Math.max(1, Math.floor(a.length / 20000));
-  for (let i = 0; i < a.length; i += step) if (Number.isFinite(a[i])) s.push(a[i]);
-  s.sort((x, y) => x - y); return s.length ? s[Math.floor(s.length / 2)] : NaN;
+  const s = sample(a); return s.length ? s[Math.floor(s.length / 2)] : NaN;
 }
 
 function range(a) {  // 1st..99th percentile of the finite values (on a sample)
-  const s = []; const step = Math.max(1, Math.floor(a.length / 20000));
-  for (let i = 0; i < a.length; i += step) if (Number.isFinite(a[i])) s.push(a[i]);
+  const s = sample(a);
   if (!s.length) return [0, 1];
-  s.sort((x, y) => x - y);
   const lo = s[Math.floor(0.01 * (s.length - 1))], hi = s[Math.floor(0.99 * (s.length - 1))];
   return [lo, hi > lo ? hi : lo + 1];
 }
@@ -173,6 +176,8 @@ function onMaps(head, a) {  // the decode maps of a scan, quantised by the viewe
   }
   if (a.flags) drawFlags(a.flags);
   head.draw_ms = performance.now() - t0;
+  keep(viewer.mapsLog, { scan_id: head.scan_id, published_us: head.published_us, drawn_ms: Date.now(),
+    draw_ms: head.draw_ms });
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -278,7 +283,12 @@ function onCloud(head, a, recvMs, parseMs) {
     let c = [0, 0, 0]; const s = Math.max(1, Math.floor(n / 5000)); let m = 0;
     for (let i = 0; i < n; i += s) { c[0] += a.points[3 * i]; c[1] += a.points[3 * i + 1]; c[2] += a.points[3 * i + 2]; m++; }
     c = c.map((v) => v / m);
-    let r = 0; for (let i = 0; i < n; i += s) r = Math.max(r, Math.hypot(a.points[3 * i] - c[0], a.points[3 * i + 1] - c[1], a.points[3 * i + 2] - c[2]));
+    let r2 = 0;
+    for (let i = 0; i < n; i += s) {
+      const dx = a.points[3 * i] - c[0], dy = a.points[3 * i + 1] - c[1], dz = a.points[3 * i + 2] - c[2];
+      r2 = Math.max(r2, dx * dx + dy * dy + dz * dz);
+    }
+    let r = Math.sqrt(r2);
     c = c.map((v) => v * view.k); r *= view.k;
     view.centre = c; view.radius = Math.max(r, 1);
     uploadColours();
