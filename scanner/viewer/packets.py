@@ -38,9 +38,9 @@ import numpy as np
 
 from scanner.stream import CloudMessage, PreviewMessage, now_us
 
-__all__ = ["HIST_BINS", "MAPS_PERIOD_S", "MAP_UNDEFINED", "MAX_VIEW_POINTS", "UNDER_EXPOSED", "camera_codes",
-           "cloud_packet", "has_maps", "json_text", "map_range", "maps_packet", "pack", "preview_packet",
-           "quantise_map"]
+__all__ = ["HIST_BINS", "MAPS_PERIOD_S", "MAP_UNDEFINED", "MAX_VIEW_POINTS", "POINT_STEP_MM", "UNDER_EXPOSED",
+           "camera_codes", "cloud_packet", "has_maps", "json_text", "map_range", "maps_packet", "pack",
+           "preview_packet", "quantise_map"]
 
 #: the page draws at most this many points of a cloud: a 640 x 420 canvas shows no more, and a
 #: software WebGL (SwiftShader, what a headless or GPU-less browser has) pays per point
