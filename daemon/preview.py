@@ -60,11 +60,12 @@ def preview_images(capture: Capture, reconstruction: Any, frame_index: int,
     pm = getattr(reconstruction, "point_map", None)
     masks = getattr(reconstruction, "masks", None) or {}
     if pm is not None:
-        z = pm[..., 2]
+        # subsampled first: the mask is applied to the preview's pixels only, not the full image
+        z = _sub(pm[..., 2], stride)
         keep = masks.get("kept")
         if keep is not None:
-            z = np.where(keep, z, np.nan)
-        images["depth"] = _sub(z, stride).astype(np.float32, copy=False)
+            z = np.where(_sub(keep, stride), z, np.nan)  # a new array: the point map is not written
+        images["depth"] = z.astype(np.float32, copy=False)
     meta = {"stride": stride, "frame_index": k, "frames": int(n), "image_width": int(w),
             "image_height": int(h), "bit_depth": int(capture.bit_depth)}
     return images, meta

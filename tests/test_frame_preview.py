@@ -71,3 +71,27 @@ def test_no_frame_previews_when_off_or_unsubscribed(make_daemon) -> None:
     got = _previews(d, 2)
     time.sleep(0.3)
     assert [m for m in got if m.header.get("frame_preview")] == [] and d.frame_previews.published == 0
+
+
+def test_scan_preview_depth_is_the_kept_points_z_subsampled() -> None:
+    import types
+
+    import numpy as np
+
+    from daemon.preview import preview_images
+
+    h, w = 8, 640  # 640 px across: stride 2
+    frames = np.zeros((3, h, w), np.uint16)
+    cap = types.SimpleNamespace(left=frames, right=frames, bit_depth=10)
+    pm = np.random.default_rng(0).uniform(300, 500, (h, w, 3)).astype(np.float32)
+    kept = np.ones((h, w), bool)
+    kept[0, 0] = kept[2, 4] = False
+    before = pm.copy()
+    rec = types.SimpleNamespace(left_decode=None, point_map=pm, masks={"kept": kept})
+    images, meta = preview_images(cap, rec, 0)  # type: ignore[arg-type]
+    assert meta["stride"] == 2 and images["depth"].shape == (4, 320) and images["depth"].dtype == np.float32
+    want = pm[::2, ::2, 2].copy()
+    want[~kept[::2, ::2]] = np.nan
+    np.testing.assert_array_equal(images["depth"], want)
+    assert np.isnan(images["depth"][0, 0]) and np.isnan(images["depth"][1, 2])
+    np.testing.assert_array_equal(pm, before)  # the reconstruction's point map is not written
