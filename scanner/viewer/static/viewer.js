@@ -62,6 +62,14 @@ function parsePacket(buf) {
 // ---------------------------------------------------------------------------------------------
 // cameras and maps
 function fitCanvas(c, w, h) { if (c.width !== w || c.height !== h) { c.width = w; c.height = h; } }
+// one ImageData per canvas, reused while its size stays (no 256 KB allocation per frame)
+function pixels(canvas, w, h) {
+  let im = canvas._im;
+  if (!im || im.width !== w || im.height !== h) {
+    im = canvas._im = canvas.getContext("2d").createImageData(w, h); im.px = new Uint32Array(im.data.buffer);
+  }
+  return im;
+}
 
 function drawCamera(canvas, img, full, overlay) {
   const [h, w] = img.shape; fitCanvas(canvas, w, h);
@@ -86,7 +94,7 @@ CODE32_OVERLAY[0] = LOW32; CODE32_OVERLAY[255] = SAT32;
 
 function drawCodes(canvas, codes, overlay) {
   const [h, w] = codes.shape; fitCanvas(canvas, w, h);
-  const g = canvas.getContext("2d"), im = g.createImageData(w, h), d = new Uint32Array(im.data.buffer);
+  const g = canvas.getContext("2d"), im = pixels(canvas, w, h), d = im.px;
   const lut = overlay ? CODE32_OVERLAY : CODE32;
   for (let i = 0; i < w * h; i++) d[i] = lut[codes[i]];
   g.putImageData(im, 0, 0);
@@ -129,7 +137,7 @@ function range(a) {  // 1st..99th percentile of the finite values (on a sample)
 
 function drawMap(name, codes, lo, hi, unit) {  // codes: uint8, 0..254 over [lo, hi], 255 none
   const c = $("map-" + name), [h, w] = codes.shape; fitCanvas(c, w, h);
-  const g = c.getContext("2d"), im = g.createImageData(w, h), d = new Uint32Array(im.data.buffer);
+  const g = c.getContext("2d"), im = pixels(c, w, h), d = im.px;
   for (let i = 0; i < w * h; i++) d[i] = MAP32[codes[i]];
   g.putImageData(im, 0, 0);
   $("cap-" + name).textContent = `${$("cap-" + name).dataset.label || name}: ${lo.toFixed(2)} .. ${hi.toFixed(2)} ${unit}`;
@@ -137,7 +145,7 @@ function drawMap(name, codes, lo, hi, unit) {  // codes: uint8, 0..254 over [lo,
 
 function drawFlags(img) {
   const c = $("map-flags"), [h, w] = img.shape; fitCanvas(c, w, h);
-  const g = c.getContext("2d"), im = g.createImageData(w, h), d = new Uint32Array(im.data.buffer);
+  const g = c.getContext("2d"), im = pixels(c, w, h), d = im.px;
   // 0 valid (white), 1 shadow (dark grey), 2 low modulation (blue), 4 saturated (red)
   const VALID = rgba32(235, 235, 235), SAT = rgba32(220, 40, 40), LOWMOD = rgba32(40, 80, 200), SHADOW = rgba32(50, 50, 50);
   let valid = 0;
