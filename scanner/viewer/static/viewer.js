@@ -157,19 +157,31 @@ function drawFlags(img) {
   $("cap-flags").textContent = `valid ${(100 * valid / (w * h)).toFixed(1)} % (white); shadow grey, low modulation blue, saturated red`;
 }
 
-function onPreview(head, a, recvMs) {  // camera images (a scan's chosen frame or a frame preview)
-  const t0 = performance.now();
-  viewer.previews++; viewer.lastPreview = head;
-  const full = (1 << head.bit_depth) - 1, overlay = $("overlay").checked, st = head.camera_stats || {};
+// the histogram and the caption: numbers nobody reads at 15/s; redrawn at most every 250 ms,
+// the newest always shown (a trailing redraw)
+const CAPTION_PERIOD_MS = 250;
+let captionAt = 0, captionTimer = null, captionOf = null;
+function drawCaption() {
+  captionTimer = null; captionAt = performance.now();
+  const head = captionOf, full = (1 << head.bit_depth) - 1, st = head.camera_stats || {};
   const sL = st.left || {}, sR = st.right || {};
-  if (a.left) drawCodes($("cam-left"), a.left, overlay);
-  if (a.right) drawCodes($("cam-right"), a.right, overlay);
   drawHistogram(sL.histogram, sR.histogram, full);
   const [sl, ll, sr, lr] = [sL.saturated, sL.under_exposed, sR.saturated, sR.under_exposed].map((x) => x || 0);
   $("cam-info").textContent = `scan ${head.scan_id}, frame ${head.frame_index} of ${head.frames}, ` +
     `${head.image_width}x${head.image_height} shown 1:${head.stride}, ${head.bit_depth} bit; ` +
     `saturated L ${(100 * sl).toFixed(2)} % R ${(100 * sr).toFixed(2)} %, ` +
     `under-exposed L ${(100 * ll).toFixed(2)} % R ${(100 * lr).toFixed(2)} %`;
+}
+
+function onPreview(head, a, recvMs) {  // camera images (a scan's chosen frame or a frame preview)
+  const t0 = performance.now();
+  viewer.previews++; viewer.lastPreview = head;
+  const overlay = $("overlay").checked;
+  if (a.left) drawCodes($("cam-left"), a.left, overlay);
+  if (a.right) drawCodes($("cam-right"), a.right, overlay);
+  captionOf = head;
+  const wait = captionAt + CAPTION_PERIOD_MS - t0;
+  if (wait <= 0) drawCaption(); else if (captionTimer === null) captionTimer = setTimeout(drawCaption, wait);
   head.draw_ms = performance.now() - t0;  // for bench/bench_viewer.py
   keep(viewer.previewLog, { scan_id: head.scan_id, frame_preview: !!head.frame_preview,
     published_us: head.published_us, recv_ms: recvMs, drawn_ms: Date.now(), draw_ms: head.draw_ms });
