@@ -190,6 +190,7 @@ class CaptureLoop:
                 log.info("device back after %.2f s (%d attempt(s))", down, attempts)
                 rt.event("recovered", device=self.device.info.get("serial", ""), attempts=attempts,
                          downtime_s=round(down, 3), fault=self.device.last_fault)
+                rt.gc.maybe_collect(force=True)  # the fault's tracebacks hold the lost unit's frames
             rt.set_state(State.IDLE, "device connected")
             return
 

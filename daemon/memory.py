@@ -23,10 +23,13 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 import logging
 import os
+import threading
+import time
 
-__all__ = ["ARENA_MAX", "MMAP_THRESHOLD", "tune_malloc"]
+__all__ = ["ARENA_MAX", "COLLECT_INTERVAL_S", "MMAP_THRESHOLD", "CycleCollector", "tune_malloc"]
 
 log = logging.getLogger("daemon.memory")
 
@@ -34,6 +37,8 @@ log = logging.getLogger("daemon.memory")
 ARENA_MAX = 2
 #: bytes; allocations at or above go to their own mmap and back to the kernel on free
 MMAP_THRESHOLD = 128 * 1024
+#: seconds between the daemon's own full collections of reference cycles (CycleCollector)
+COLLECT_INTERVAL_S = 2.0
 
 _M_MMAP_THRESHOLD = -3  # glibc malloc.h
 _M_ARENA_MAX = -8
@@ -65,3 +70,65 @@ def tune_malloc() -> dict[str, int]:
     if done:
         log.debug("malloc tuned: %s", done)
     return done
+
+
+class CycleCollector:
+    """Frees reference cycles that hold frame-sized arrays, on the daemon's schedule.
+
+    Python frees most objects by reference count, but not cycles, and an exception raised
+    while another is handled makes one: the exception's traceback holds its frames, a frame
+    holds the exception (``except ... as exc: raise Other from exc``), and every frame on the
+    traceback - ``_run_frames`` with the capture's 36 raw frames, the reconstruction's maps -
+    stays until the cyclic collector's oldest generation runs.  That generation runs after a
+    number of *objects* survive, blind to their size: with ~165,000 long-lived objects after
+    the imports, a daemon that allocates few objects per scan went minutes between full
+    collections, and a faulty unit's retries and unplugs left 2 MB frames behind by the
+    hundred (a 30-min fault soak grew from 950 to 1360 MB, falling back at each full
+    collection).
+
+    :meth:`freeze` moves what exists after start-up (modules, classes, kernels: the bulk of
+    the objects, never garbage) out of the collector's sight, so a full collection scans only
+    what the daemon made since - a few ms; :meth:`maybe_collect` then runs one at most every
+    ``interval_s`` seconds (after each scan and each recovery).  It changes when memory is
+    freed, never a result.
+    """
+
+    def __init__(self, interval_s: float = COLLECT_INTERVAL_S) -> None:
+        self.interval_s = float(interval_s)
+        self.collections = 0
+        self.freed = 0  # unreachable objects found, over the collector's life
+        self.last_ms = 0.0
+        self._last = time.monotonic()
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def freeze() -> None:
+        """Collect once, then exclude every object alive now from later collections.
+
+        Process-wide: the ``scanner daemon`` command calls it once, after its imports and
+        before the unit is opened (objects frozen are never collected, so a unit's objects
+        must not be among them); a library user embedding :class:`daemon.Daemon` may too."""
+        gc.collect()
+        gc.freeze()
+        log.debug("gc: %d objects frozen after start-up", gc.get_freeze_count())
+
+    def maybe_collect(self, force: bool = False) -> int | None:
+        """A full collection unless one ran in the last ``interval_s`` s (``force``: now);
+        returns the unreachable objects found, or None when it was not time."""
+        now = time.monotonic()
+        if not force and now - self._last < self.interval_s:
+            return None
+        if not self._lock.acquire(blocking=False):
+            return None  # another thread is collecting right now
+        try:
+            t0 = time.perf_counter()
+            n = gc.collect()
+            self.last_ms = (time.perf_counter() - t0) * 1e3
+            self._last = time.monotonic()
+            self.collections += 1
+            self.freed += n
+        finally:
+            self._lock.release()
+        if n:
+            log.debug("gc: %d unreachable objects freed in %.1f ms", n, self.last_ms)
+        return n

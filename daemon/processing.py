@@ -124,6 +124,7 @@ class Processing:
                 with self._in_flight_lock:
                     self.in_flight -= 1
                 self._rt.wake.set()
+            self._rt.gc.maybe_collect()  # cycles holding frames (daemon.memory.CycleCollector)
 
     def process_one(self, item: Captured) -> None:
         """Make, encode and publish one cloud; any failure becomes a ``scan_failed`` event."""

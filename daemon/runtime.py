@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from daemon.config import DaemonConfig
+from daemon.memory import CycleCollector
 from daemon.notify import sd_notify
 from daemon.publisher import Publisher
 
@@ -92,6 +93,8 @@ class Runtime:
         self.notify_env = notify_env
         self.session = secrets.token_hex(8)
         self.counters = Counters()
+        #: full collections of reference cycles after scans and recoveries (daemon.memory)
+        self.gc = CycleCollector()
         self.params: dict[str, Any] = {
             "rate_hz": config.rate_hz, "capture_timeout_s": config.capture_timeout_s,
             "publish_raw": config.publish_raw, "backoff_max_s": config.backoff_max_s,

@@ -20,10 +20,11 @@ def run(args: argparse.Namespace) -> int:
     from daemon.config import load_config
     from daemon.core import Daemon, factory_selftest
     from daemon.logs import configure_logging
-    from daemon.memory import tune_malloc
+    from daemon.memory import CycleCollector, tune_malloc
 
     configure_logging(args.log_format, logging.DEBUG if args.verbose else logging.INFO)
     tune_malloc()  # before any thread starts: fewer arenas, large arrays returned on free
+    CycleCollector.freeze()  # the imports' objects out of the collector's sight (daemon.memory)
     overrides = {"device": args.device, "control": args.control, "stream": args.stream,
                  "rate_hz": args.rate, "publish_raw": True if args.publish_raw else None,
                  "continuous": True if args.continuous else None}
