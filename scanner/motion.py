@@ -45,6 +45,13 @@ apart instead: both halves see the same odd-harmonic error.  From it:
   phase agreement were measured and do not separate the blink's bad points (they stay inside the still head's
   spread): docs/reconstruction.md.
 
+Implementation: numba kernels over row bands (scanner.stereo's ``NCHUNKS``), one pass over the
+group's frames per row into row scratch (float32 sums, float64 per-pixel algebra) for the rate,
+the residual and the inner/outer difference; the box means as sliding column sums and padded
+row prefix sums, on each row's span of finite values; the compensation in two passes (ray
+shifts from the unmoved map, then the moves).  The former numpy formulation is the reference of
+tests/test_motion_kernels.py.
+
 Needs: the codec's phase groups (:meth:`scanner.codecs.base.Codec.phase_groups`) and, for the
 velocity and the compensation, a calibration with a projector block; without one only the
 per-pixel measures run and ``motion_mm_s`` is absent.
@@ -59,9 +66,12 @@ from typing import Any
 
 import cv2
 import numpy as np
+from numba import njit, prange
 
 from scanner.calib import StereoCalibration
+from scanner.decode import atan2_pos
 from scanner.errors import ParameterError
+from scanner.stereo._common import NCHUNKS
 
 __all__ = ["MotionAnalyser", "MotionEstimate", "PhaseGroup", "compensate", "estimate_velocity",
            "inconsistent_pixels", "phase_rate"]
@@ -100,6 +110,9 @@ class _GroupBasis:
     #: (3, N) still least-squares rows of the inner and the outer frames in time order (zero
     #: elsewhere); None when either set cannot be solved
     inner_outer: tuple[np.ndarray, np.ndarray] | None = None
+    #: (N,) float32 cos / sin of the shifts
+    cos_d: np.ndarray | None = None
+    sin_d: np.ndarray | None = None
 
     @classmethod
     def of(cls, g: PhaseGroup) -> _GroupBasis:
@@ -138,7 +151,31 @@ class _GroupBasis:
                 rows_io.append(rows)
             io = (rows_io[0], rows_io[1])
         return cls(idx, L, up, wp, float(up @ up), float(up @ wp), float(wp @ wp), L @ u, L @ w, Q,
-                   float(idx.mean()), float(g.period_px), halves, io)
+                   float(idx.mean()), float(g.period_px), halves, io, np.cos(d).astype(np.float32),
+                   np.sin(d).astype(np.float32))
+
+    @property
+    def scalars(self) -> np.ndarray:
+        """float64 [uu, uw, ww, Lu_c, Lu_s, Lw_c, Lw_s, halves' time apart (frames), dof] for
+        the rate kernel."""
+        dt = self.halves[2] if self.halves is not None else 1.0
+        return np.array([self.uu, self.uw, self.ww, self.Lu[1], self.Lu[2], self.Lw[1], self.Lw[2], dt,
+                         max(len(self.idx) - 4, 1)], np.float64)
+
+    def coef(self, with_io: bool) -> tuple[np.ndarray, int, int]:
+        """(K, N) float32 rows of the linear combinations of the group's frames that the rate
+        kernel accumulates: the still fit (A, c, s), the drift regressors ``u_perp``,
+        ``w_perp``, the halves' (c, s) early then late, the inner/outer frames' (c, s)
+        (``with_io``); and the first row of the halves and of inner/outer (-1: absent)."""
+        rows = [self.lsq, self.u_perp[None], self.w_perp[None]]
+        k_half = k_io = -1
+        if self.halves is not None:
+            k_half = 5
+            rows += [self.halves[0][1:], self.halves[1][1:]]
+        if with_io and self.inner_outer is not None:
+            k_io = sum(len(r) for r in rows)
+            rows += [self.inner_outer[0][1:], self.inner_outer[1][1:]]
+        return np.ascontiguousarray(np.concatenate(rows, 0), np.float32), k_half, k_io
 
 
 def phase_rate(frames: np.ndarray, group: PhaseGroup, mask: np.ndarray | None = None
@@ -147,56 +184,381 @@ def phase_rate(frames: np.ndarray, group: PhaseGroup, mask: np.ndarray | None = 
     still-fit bias ``dphi`` (rad) that ``omega`` causes, for one camera's ``frames`` (F, H, W)
     over ``mask`` (H, W; default all); (H, W) float32 each, NaN outside the mask."""
     b = _GroupBasis.of(group)
-    return _phase_rate(frames, b, mask)
-
-
-def _phase_rate(frames: np.ndarray, b: _GroupBasis, mask: np.ndarray | None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     H, W = frames.shape[1:]
-    sel = np.flatnonzero(mask.ravel()) if mask is not None else np.arange(H * W)
-    I = frames[b.idx].reshape(len(b.idx), -1)[:, sel].astype(np.float32)  # (N, M)
-    A, c, s = (b.lsq.astype(np.float32) @ I)
-    U = b.u_perp.astype(np.float32) @ I
-    V = b.w_perp.astype(np.float32) @ I
-    den = s * s * b.uu - 2 * s * c * b.uw + c * c * b.ww
-    with np.errstate(divide="ignore", invalid="ignore"):
-        om = (-s * U + c * V) / den
-        # residual after the still fit and the drift term
-        g = -s[None] * b.u_perp[:, None] + c[None] * b.w_perp[:, None]
-        r = b.proj.astype(np.float32) @ I - om[None] * g
-        n = len(b.idx)
-        B = np.hypot(c, s)
-        rho = np.sqrt(np.sum(r * r, 0) / max(n - 4, 1)) / B
-        if b.halves is not None:
-            # the half with shifts in [pi, 2 pi) minus the one in [0, pi), over their time
-            # apart: for 50 %-duty binary fringes both halves see the same odd-harmonic phase
-            # error (one sees the pattern shifted by pi), so this rate is unbiased where the
-            # linearised one is not (0.0015 rad/frame on the head: 1.4 mm/s)
-            e, l_, dt = b.halves
-            ce, se = (e[1:].astype(np.float32) @ I)
-            cl, sl = (l_[1:].astype(np.float32) @ I)
-            dph = np.arctan2(cl * se - sl * ce, cl * ce + sl * se)  # wrap(phi_late - phi_early)
-            om = (-dph / dt).astype(np.float32)
-        # still-fit bias: (A, c, s) absorbed -omega L g, g = -s u + c w
-        dc = -om * (-s * b.Lu[1] + c * b.Lw[1])
-        ds = -om * (-s * b.Lu[2] + c * b.Lw[2])
-        dphi = (c * ds - s * dc) / (B * B)
-    out = [np.full(H * W, np.nan, np.float32) for _ in range(3)]
-    for o, v in zip(out, (om, rho, dphi), strict=True):
-        o[sel] = v
-    _ = A
-    return out[0].reshape(H, W), out[1].reshape(H, W), out[2].reshape(H, W)
+    sel = np.ones((H, W), np.float32) if mask is None else np.where(mask, np.float32(0), np.float32(np.nan))
+    om, rho, dphi, _ = _rates(frames, b, sel, want_dphi=True, want_io=False)
+    return om, rho, dphi
+
+
+# --- numba kernels -------------------------------------------------------------------------------
+# Row bands are spread over numba's threads (scanner.stereo's NCHUNKS); each band allocates its
+# row scratch once.  A pixel takes part where the phase map given is finite (the codec's valid
+# pixels); every output is NaN elsewhere.  Linear combinations of the frames accumulate in
+# float32 (the frames are <= 16-bit counts, as the decoder), per-pixel algebra is float64.
+
+_INF = np.inf
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _wrap_atan2(y, x):  # pragma: no cover - numba
+    """atan2(y, x) in (-pi, pi] (scanner.decode's polynomial, error < 2e-7 rad)."""
+    a = atan2_pos(y, x)
+    return a - 2.0 * math.pi if a > math.pi else a
+
+
+#: fast-math flags of the rate kernel (as scanner.decode's): re-association and contraction, NaN
+#: and Inf semantics kept; numpy's error model (a division by zero gives Inf / NaN, no check)
+_FASTMATH = {"contract", "arcp", "reassoc", "afn", "nsz"}
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
+def _rate_rows(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, phase,
+               om_out, rho_out, dphi_out, io_out, y0, y1):  # pragma: no cover - numba
+    """Rows ``y0..y1`` of :func:`_rates` (see there); ``coef`` (K, N) float32 rows: still fit
+    (A, c, s), drift regressors (U, V), then from ``k_half`` the early/late halves' (c, s) and
+    from ``k_io`` the inner/outer frames' (c, s) (an index < 0: absent).  Each row works on the
+    span from its first to its last finite phase, through views that start at index 0 (loops
+    from 0 vectorise; a loop from a run-time start keeps numba's negative-index checks)."""
+    W = frames.shape[2]
+    N = idx.shape[0]
+    nk = coef.shape[0]
+    acc_all = np.empty((nk, W), np.float32)
+    rf_all = np.empty(W, np.float32)
+    rq_all = np.empty(W, np.float32)
+    om_all = np.empty(W, np.float64)
+    uu, uw, ww, lu1, lu2, lw1, lw2, dt, ndof = sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6], sc[7], sc[8]
+    nan = np.float32(np.nan)
+    for y in range(y0, y1):
+        ph_row = phase[y]
+        x0 = 0
+        while x0 < W and not abs(ph_row[x0]) < _INF:
+            x0 += 1
+        x1 = W
+        while x1 > x0 and not abs(ph_row[x1 - 1]) < _INF:
+            x1 -= 1
+        om_out[y, :x0] = nan
+        om_out[y, x1:] = nan
+        rho_out[y, :x0] = nan
+        rho_out[y, x1:] = nan
+        if want_dphi:
+            dphi_out[y, :x0] = nan
+            dphi_out[y, x1:] = nan
+        if k_io >= 0:
+            io_out[y, :x0] = nan
+            io_out[y, x1:] = nan
+        m = x1 - x0
+        if m <= 0:
+            continue
+        ph = ph_row[x0:x1]
+        acc = acc_all[:, x0:x1]
+        rf = rf_all[x0:x1]
+        rq = rq_all[x0:x1]
+        oml = om_all[x0:x1]
+        for k in range(nk):
+            a = acc[k]
+            for x in range(m):
+                a[x] = 0.0
+        for n in range(N):
+            row = frames[idx[n], y, x0:x1]
+            for x in range(m):
+                rf[x] = np.float32(row[x])
+            for k in range(nk):
+                ck = coef[k, n]
+                if ck == 0.0:  # the halves' and inner/outer rows are zero outside their frames
+                    continue
+                a = acc[k]
+                for x in range(m):
+                    a[x] += ck * rf[x]
+        # squared residual of the still fit, from the frames (stable in float32)
+        A = acc[0]
+        C = acc[1]
+        S = acc[2]
+        U = acc[3]
+        V = acc[4]
+        for x in range(m):
+            rq[x] = 0.0
+        for n in range(N):
+            row = frames[idx[n], y, x0:x1]
+            cd = cosd[n]
+            sd = sind[n]
+            for x in range(m):
+                e = np.float32(row[x]) - A[x] - cd * C[x] - sd * S[x]
+                rq[x] += e * e
+        # per-pixel algebra, branch-free (selects) so that the loops vectorise; NaN where the
+        # phase is not finite
+        rho_o = rho_out[y, x0:x1]
+        for x in range(m):
+            c = np.float64(C[x])
+            s = np.float64(S[x])
+            B2 = c * c + s * s
+            # den = |g|^2: the drift regressor's length; (near) zero where the group cannot see
+            # a drift at this phase (a 4-step group at some phases), the rate undefined there
+            den = s * s * uu - 2.0 * s * c * uw + c * c * ww
+            gI = -s * np.float64(U[x]) + c * np.float64(V[x])
+            ok = (abs(ph[x]) < _INF) & (den > 1e-9 * B2 * (uu + ww))
+            om = gI / den
+            # residual after the still fit and the drift term: ||Q I||^2 - (g . I)^2 / |g|^2
+            r2 = max(np.float64(rq[x]) - gI * om, 0.0)
+            rho_o[x] = np.float32(math.sqrt(r2 / (ndof * B2))) if ok else nan
+            oml[x] = om if ok else np.nan
+        if k_half >= 0:
+            Ce = acc[k_half]
+            Se = acc[k_half + 1]
+            Cl = acc[k_half + 2]
+            Sl = acc[k_half + 3]
+            for x in range(m):
+                ce = np.float64(Ce[x])
+                se = np.float64(Se[x])
+                cl = np.float64(Cl[x])
+                sl = np.float64(Sl[x])
+                om = -_wrap_atan2(cl * se - sl * ce, cl * ce + sl * se) / dt
+                oml[x] = om if oml[x] == oml[x] else np.nan
+        om_o = om_out[y, x0:x1]
+        for x in range(m):
+            om_o[x] = np.float32(oml[x])
+        if want_dphi:
+            dphi_o = dphi_out[y, x0:x1]
+            for x in range(m):
+                c = np.float64(C[x])
+                s = np.float64(S[x])
+                om = oml[x]
+                dc = -om * (-s * lu1 + c * lw1)
+                ds = -om * (-s * lu2 + c * lw2)
+                dphi_o[x] = np.float32((c * ds - s * dc) / (c * c + s * s))
+        if k_io >= 0:
+            Ci = acc[k_io]
+            Si = acc[k_io + 1]
+            Co = acc[k_io + 2]
+            So = acc[k_io + 3]
+            io_o = io_out[y, x0:x1]
+            for x in range(m):
+                ci = np.float64(Ci[x])
+                si = np.float64(Si[x])
+                co = np.float64(Co[x])
+                so = np.float64(So[x])
+                v = _wrap_atan2(si * co - ci * so, ci * co + si * so)
+                io_o[x] = np.float32(v) if abs(ph[x]) < _INF else nan
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _rate_kernel(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, phase,
+                 om_out, rho_out, dphi_out, io_out, nchunks):  # pragma: no cover - numba
+    H = frames.shape[1]
+    for c in prange(nchunks):
+        _rate_rows(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, phase,
+                   om_out, rho_out, dphi_out, io_out, c * H // nchunks, (c + 1) * H // nchunks)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _col_add(row, cv, cc, sign):  # pragma: no cover - numba
+    """Add (``sign`` 1) or remove (-1) one image row to the column sums of its finite values
+    ``cv`` and their count ``cc``."""
+    for i in range(row.shape[0]):
+        v = row[i]
+        ok = abs(v) < _INF
+        cv[i] += sign * (np.float64(v) if ok else 0.0)
+        cc[i] += sign * (1.0 if ok else 0.0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _span(row):  # pragma: no cover - numba
+    """(first, last + 1) column of the finite values of ``row``; (n, n) when there are none."""
+    W = row.shape[0]
+    x0 = 0
+    while x0 < W and not abs(row[x0]) < _INF:
+        x0 += 1
+    x1 = W
+    while x1 > x0 and not abs(row[x1 - 1]) < _INF:
+        x1 -= 1
+    return x0, x1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _row_mean(cv, cc, r, min_count, qv, qc, out, lo, hi):  # pragma: no cover - numba
+    """Box means of columns ``lo..hi`` of one row from its column sums ``cv`` / ``cc``: the
+    mean over columns ``x - r .. x + r`` (clipped to the row) where more than ``min_count``
+    values are finite, else NaN; into ``out[lo:hi]``.  ``qv``, ``qc``: scratch of >= W + 2 r + 2.
+    The prefix sums are padded by ``r`` on either side with their first and last value, so a
+    clipped window is a plain difference and the loop vectorises."""
+    W = cv.shape[0]
+    a0 = max(lo - r, 0)
+    a1 = min(hi + r, W)
+    L = a1 - a0
+    # q[k] = P(clip(k - r, 0, L)), P(j): sum of the sums of columns a0 .. a0 + j - 1
+    for k in range(r + 1):
+        qv[k] = 0.0
+        qc[k] = 0.0
+    sv = 0.0
+    sc = 0.0
+    for j in range(L):
+        sv += cv[a0 + j]
+        sc += cc[a0 + j]
+        qv[r + 1 + j] = sv
+        qc[r + 1 + j] = sc
+    for k in range(r + 1 + L, L + 2 * r + 1):
+        qv[k] = sv
+        qc[k] = sc
+    # the window of column i: q[i - a0 + 2 r + 1] - q[i - a0]
+    off = lo - a0
+    hv = qv[off + 2 * r + 1:]
+    lv = qv[off:]
+    hc = qc[off + 2 * r + 1:]
+    lc = qc[off:]
+    o = out[lo:hi]
+    for j in range(hi - lo):
+        n = hc[j] - lc[j]
+        o[j] = (hv[j] - lv[j]) / n if n > min_count else np.nan
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _col_init(img, r, y0, cv, cc):  # pragma: no cover - numba
+    """Column sums of the rows ``y0 - r .. y0 + r`` (clipped) of ``img``."""
+    H = img.shape[0]
+    for i in range(cv.shape[0]):
+        cv[i] = 0.0
+        cc[i] = 0.0
+    for yy in range(max(0, y0 - r), min(H, y0 + r + 1)):
+        _col_add(img[yy], cv, cc, 1.0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _col_slide(img, r, y, cv, cc):  # pragma: no cover - numba
+    """Move the column sums' window from rows ``y - r .. y + r`` to ``y + 1 - r .. y + 1 + r``."""
+    H = img.shape[0]
+    if y + r + 1 < H:
+        _col_add(img[y + r + 1], cv, cc, 1.0)
+    if y - r >= 0:
+        _col_add(img[y - r], cv, cc, -1.0)
+
+
+@njit(cache=True, nogil=True)
+def _smooth_rows(img, r, out, y0, y1):  # pragma: no cover - numba
+    """NaN-aware (2 r + 1)^2 box means (:func:`smooth`) of rows ``y0..y1``."""
+    W = img.shape[1]
+    cv = np.empty(W, np.float64)
+    cc = np.empty(W, np.float64)
+    qv = np.empty(W + 2 * r + 2, np.float64)
+    qc = np.empty(W + 2 * r + 2, np.float64)
+    m = np.empty(W, np.float64)
+    _col_init(img, r, y0, cv, cc)
+    min_count = 0.2 * (2 * r + 1) ** 2
+    nan = np.float32(np.nan)
+    for y in range(y0, y1):
+        row = img[y]
+        o = out[y]
+        lo, hi = _span(row)
+        o[:lo] = nan
+        o[hi:] = nan
+        if hi > lo:
+            _row_mean(cv, cc, r, min_count, qv, qc, m, lo, hi)
+            mv = m[lo:hi]
+            rv = row[lo:hi]
+            ov = o[lo:hi]
+            for i in range(hi - lo):
+                ov[i] = np.float32(mv[i]) if abs(rv[i]) < _INF else nan
+        _col_slide(img, r, y, cv, cc)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _smooth_kernel(img, r, out, nchunks):  # pragma: no cover - numba
+    H = img.shape[0]
+    for c in prange(nchunks):
+        _smooth_rows(img, r, out, c * H // nchunks, (c + 1) * H // nchunks)
+
+
+@njit(cache=True, nogil=True)
+def _local_rows(img, rs, rl, thr, bad, y0, y1):  # pragma: no cover - numba
+    """Rows ``y0..y1``: ``bad`` set to 1 where ``|box_rs(img) - box_rl(img)| > thr`` (both box
+    means defined, :func:`inconsistent_pixels`)."""
+    W = img.shape[1]
+    cvs = np.empty(W, np.float64)
+    ccs = np.empty(W, np.float64)
+    cvl = np.empty(W, np.float64)
+    ccl = np.empty(W, np.float64)
+    rq = max(rs, rl)
+    qv = np.empty(W + 2 * rq + 2, np.float64)
+    qc = np.empty(W + 2 * rq + 2, np.float64)
+    ms = np.empty(W, np.float64)
+    ml = np.empty(W, np.float64)
+    _col_init(img, rs, y0, cvs, ccs)
+    _col_init(img, rl, y0, cvl, ccl)
+    mins = 0.2 * (2 * rs + 1) ** 2
+    minl = 0.2 * (2 * rl + 1) ** 2
+    for y in range(y0, y1):
+        row = img[y]
+        lo, hi = _span(row)
+        if hi > lo:
+            _row_mean(cvs, ccs, rs, mins, qv, qc, ms, lo, hi)
+            _row_mean(cvl, ccl, rl, minl, qv, qc, ml, lo, hi)
+            b = bad[y, lo:hi]
+            rv = row[lo:hi]
+            sv = ms[lo:hi]
+            lv = ml[lo:hi]
+            for i in range(hi - lo):  # a NaN mean compares False
+                b[i] |= (abs(rv[i]) < _INF) & (abs(sv[i] - lv[i]) > thr)
+        _col_slide(img, rs, y, cvs, ccs)
+        _col_slide(img, rl, y, cvl, ccl)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _local_kernel(img, rs, rl, thr, bad, nchunks):  # pragma: no cover - numba
+    H = img.shape[0]
+    for c in prange(nchunks):
+        _local_rows(img, rs, rl, thr, bad, c * H // nchunks, (c + 1) * H // nchunks)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _finish_kernel(phase, oms, om, dphi, rho, correct, max_residual, out,
+                   nchunks):  # pragma: no cover - numba
+    """The phase out of :meth:`MotionAnalyser.per_pixel`: plus the smoothed rate ``oms`` times
+    the bias per rate ``dphi / om`` (``correct``; 0 where ``om`` is 0 or undefined), NaN where
+    ``rho > max_residual`` (``max_residual > 0``)."""
+    H, W = phase.shape
+    for c in prange(nchunks):
+        for y in range(c * H // nchunks, (c + 1) * H // nchunks):
+            for x in range(W):
+                p = phase[y, x]
+                if correct:
+                    w = om[y, x]
+                    if abs(w) < _INF and abs(w) > 1e-6:
+                        corr = oms[y, x] * (dphi[y, x] / w)
+                        if abs(corr) < _INF:
+                            p = p + corr
+                if max_residual > 0 and rho[y, x] > max_residual:
+                    p = np.nan
+                out[y, x] = p
+
+
+def _rates(frames: np.ndarray, b: _GroupBasis, phase: np.ndarray, *, want_dphi: bool, want_io: bool
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """(omega, rho, dphi, inner_outer) of one camera's ``frames`` (F, H, W) where ``phase`` (H, W)
+    is finite, each (H, W) float32, NaN elsewhere (:func:`phase_rate`, :func:`_inner_outer`);
+    dphi / inner_outer None unless asked for (inner_outer also None without the split)."""
+    H, W = frames.shape[1:]
+    if phase.shape != (H, W):
+        raise ParameterError(f"motion: phase map {phase.shape} does not match the frames {(H, W)}")
+    if frames.shape[0] <= int(b.idx.max()):
+        raise ParameterError(f"motion: {frames.shape[0]} frames, the phase group needs "
+                             f"{int(b.idx.max()) + 1}")
+    want_io = want_io and b.inner_outer is not None
+    coef, k_half, k_io = b.coef(want_io)
+    om = np.empty((H, W), np.float32)
+    rho = np.empty((H, W), np.float32)
+    dphi = np.empty((H, W), np.float32) if want_dphi else np.empty((1, 1), np.float32)
+    io = np.empty((H, W), np.float32) if want_io else np.empty((1, 1), np.float32)
+    _rate_kernel(frames, b.idx, coef, b.cos_d, b.sin_d, b.scalars, k_half, k_io, want_dphi,
+                 np.ascontiguousarray(phase, np.float32), om, rho, dphi, io, NCHUNKS)
+    return om, rho, (dphi if want_dphi else None), (io if want_io else None)
 
 
 def _smooth(img: np.ndarray, radius: int) -> np.ndarray:
-    """NaN-aware box mean over (2 radius + 1)^2 px."""
-    ok = np.isfinite(img)
-    v = np.where(ok, img, 0).astype(np.float32)
-    k = (2 * radius + 1, 2 * radius + 1)
-    num = cv2.blur(v, k, borderType=cv2.BORDER_CONSTANT)
-    den = cv2.blur(ok.astype(np.float32), k, borderType=cv2.BORDER_CONSTANT)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(ok & (den > 0.2), num / den, np.nan).astype(np.float32)
+    """NaN-aware box mean over (2 radius + 1)^2 px (zero padding outside the image): the mean of
+    the finite values of each pixel's box, NaN where the pixel is not finite or a fifth or less
+    of its box is; (H, W) float32."""
+    img = np.ascontiguousarray(img, np.float32)
+    out = np.empty_like(img)
+    _smooth_kernel(img, int(radius), out, NCHUNKS)
+    return out
 
 
 def _inner_outer(frames: np.ndarray, b: _GroupBasis, mask: np.ndarray) -> np.ndarray | None:
@@ -204,14 +566,8 @@ def _inner_outer(frames: np.ndarray, b: _GroupBasis, mask: np.ndarray) -> np.nda
     float32, NaN outside ``mask``; None when the group has no such split."""
     if b.inner_outer is None:
         return None
-    H, W = frames.shape[1:]
-    sel = np.flatnonzero(mask.ravel())
-    I = frames[b.idx].reshape(len(b.idx), -1)[:, sel].astype(np.float32)
-    ci, si = b.inner_outer[0][1:].astype(np.float32) @ I
-    co, so = b.inner_outer[1][1:].astype(np.float32) @ I
-    out = np.full(H * W, np.nan, np.float32)
-    out[sel] = np.arctan2(si * co - ci * so, ci * co + si * so)
-    return out.reshape(H, W)
+    sel = np.where(mask, np.float32(0), np.float32(np.nan))
+    return _rates(frames, b, sel, want_dphi=False, want_io=True)[3]
 
 
 def inconsistent_pixels(omega: np.ndarray, inner_outer: np.ndarray | None, *, rate_rad: float,
@@ -219,17 +575,18 @@ def inconsistent_pixels(omega: np.ndarray, inner_outer: np.ndarray | None, *, ra
     """(H, W) bool: pixels whose surface moved unlike its surroundings (module docstring):
     ``|box_small(x) - box_large(x)|`` of the phase rate ``omega`` (rad/frame) above
     ``rate_rad`` or of the inner/outer phase difference (rad) above ``phase_rad``, grown by
-    ``grow_px`` (a square of 2 grow_px + 1); thresholds <= 0 switch a measure off."""
-    bad = np.zeros(omega.shape, bool)
+    ``grow_px`` (a square of 2 grow_px + 1); thresholds <= 0 switch a measure off.  Box means
+    as :func:`_smooth` (NaN-aware; a pixel whose box mean is undefined is not flagged)."""
+    bad = np.zeros(omega.shape, np.uint8)
     for x, thr in ((omega, rate_rad), (inner_outer, phase_rad)):
         if x is None or thr <= 0:
             continue
-        a = np.abs(_smooth(x, small_px) - _smooth(x, large_px))
-        bad |= np.nan_to_num(a, nan=0.0) > thr
+        _local_kernel(np.ascontiguousarray(x, np.float32), int(small_px), int(large_px), float(thr), bad,
+                      NCHUNKS)
     if grow_px > 0 and bad.any():
         k = np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8)
-        bad = cv2.dilate(bad.astype(np.uint8), k).astype(bool)
-    return bad
+        bad = cv2.dilate(bad, k)
+    return bad.view(bool)
 
 
 @dataclass
@@ -359,48 +716,99 @@ class MotionAnalyser:
         inconsistent pixels (:attr:`last_inconsistent`; their phase is left as it is: dropping
         them from the phase would open holes that the phase filter and the matching widen)."""
         assert self.basis is not None
-        mask = np.isfinite(phase)
-        om, rho, dphi = _phase_rate(frames, self.basis, mask)
+        phase = np.ascontiguousarray(phase, np.float32)
+        incons = inconsistency and (self.blink_rate_rad > 0 or self.blink_phase_rad > 0)
+        om, rho, dphi, io = _rates(frames, self.basis, phase, want_dphi=self.correct_phase,
+                                   want_io=incons and self.blink_phase_rad > 0)
         out = phase
         self.last_inconsistent = None
-        if inconsistency and (self.blink_rate_rad > 0 or self.blink_phase_rad > 0):
-            io = _inner_outer(frames, self.basis, mask) if self.blink_phase_rad > 0 else None
+        if incons:
             k = frames.shape[2] / 640.0  # the radii are for a 640 px wide image; scale with the width
             # (a) needs the two-halves rate: the linearised one carries the binary fringes'
             # harmonics, a pattern that varies with the phase and reads as local motion
             rate = self.blink_rate_rad if self.basis.halves is not None else 0.0
-            self.last_inconsistent = inconsistent_pixels(
+            bad = inconsistent_pixels(
                 om, io, rate_rad=rate, phase_rad=self.blink_phase_rad,
                 grow_px=max(0, round(self.blink_grow_px * k)), small_px=max(1, round(4 * k)),
-                large_px=max(2, round(18 * k))) & mask
-        if self.correct_phase:
-            oms = _smooth(om, self.smooth_px)
-            ratio = np.where(np.isfinite(om) & (np.abs(om) > 1e-6), dphi / np.where(om == 0, 1, om), 0)
-            corr = np.nan_to_num(oms * ratio, nan=0.0)
-            out = (phase + corr).astype(np.float32)
+                large_px=max(2, round(18 * k)))
+            bad &= np.isfinite(phase)
+            self.last_inconsistent = bad
+        if self.correct_phase or self.max_residual > 0:
+            oms = _smooth(om, self.smooth_px) if self.correct_phase else om
+            out = np.empty_like(phase)
+            _finish_kernel(phase, oms, om, dphi if dphi is not None else om, rho, self.correct_phase,
+                           self.max_residual, out, NCHUNKS)
             om = oms
-        if self.max_residual > 0:
-            bad = np.isfinite(rho) & (rho > self.max_residual)
-            out = np.where(bad, np.float32(np.nan), out).astype(np.float32)
         return out, om, rho
+
+
+@njit(cache=True, nogil=True)
+def _ray_shift_rows(pts, keep, v, dt, ds, y0, y1):  # pragma: no cover - numba
+    """Rows ``y0..y1`` of :func:`compensate`'s first pass: ``ds`` (mm along the ray) of each kept
+    point with a defined, non-grazing normal, 0 elsewhere; returns the count."""
+    H, W = keep.shape
+    n_moved = 0
+    for y in range(y0, y1):
+        for x in range(W):
+            ds[y, x] = 0.0
+            if not keep[y, x] or x == 0 or x == W - 1 or y == 0 or y == H - 1:
+                continue
+            ax = np.float64(pts[y, x + 1, 0]) - pts[y, x - 1, 0]
+            ay = np.float64(pts[y, x + 1, 1]) - pts[y, x - 1, 1]
+            az = np.float64(pts[y, x + 1, 2]) - pts[y, x - 1, 2]
+            bx = np.float64(pts[y + 1, x, 0]) - pts[y - 1, x, 0]
+            by = np.float64(pts[y + 1, x, 1]) - pts[y - 1, x, 1]
+            bz = np.float64(pts[y + 1, x, 2]) - pts[y - 1, x, 2]
+            nx = ay * bz - az * by
+            ny = az * bx - ax * bz
+            nz = ax * by - ay * bx
+            nl = math.sqrt(nx * nx + ny * ny + nz * nz)
+            X0 = np.float64(pts[y, x, 0])
+            X1 = np.float64(pts[y, x, 1])
+            X2 = np.float64(pts[y, x, 2])
+            sl = math.sqrt(X0 * X0 + X1 * X1 + X2 * X2)
+            if not (nl > 0.0 and nl < _INF and sl > 0.0):
+                continue
+            cos_nr = (nx * X0 + ny * X1 + nz * X2) / (nl * sl)
+            if not abs(cos_nr) > 0.3:
+                continue
+            ds[y, x] = -((nx * v[0] + ny * v[1] + nz * v[2]) / nl) / cos_nr * dt
+            n_moved += 1
+    return n_moved
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _compensate_kernel(pts, keep, v, dt, ds, nchunks):  # pragma: no cover - numba
+    H, W = keep.shape
+    counts = np.zeros(nchunks, np.int64)
+    for c in prange(nchunks):
+        counts[c] = _ray_shift_rows(pts, keep, v, dt, ds, c * H // nchunks, (c + 1) * H // nchunks)
+    # second pass: every normal above came from the map before any point moved
+    for c in prange(nchunks):
+        for y in range(c * H // nchunks, (c + 1) * H // nchunks):
+            for x in range(W):
+                d = ds[y, x]
+                if d != 0.0:
+                    X0 = np.float64(pts[y, x, 0])
+                    X1 = np.float64(pts[y, x, 1])
+                    X2 = np.float64(pts[y, x, 2])
+                    f = d / math.sqrt(X0 * X0 + X1 * X1 + X2 * X2)
+                    pts[y, x, 0] = np.float32(X0 + f * X0)
+                    pts[y, x, 1] = np.float32(X1 + f * X1)
+                    pts[y, x, 2] = np.float32(X2 + f * X2)
+    return counts.sum()
 
 
 def compensate(pts: np.ndarray, keep: np.ndarray, velocity_mm_s: np.ndarray, dt_s: float) -> int:
     """Move each kept point of ``pts`` (H, W, 3 mm, in place) along its own ray to where a
     surface translating at ``velocity_mm_s`` was ``dt_s`` earlier (``ds = -(n . v) / (n . r) dt``;
-    the pixel keeps its point).  Points whose normal is undefined or grazing (|n . r| < 0.3) are
-    left; returns the number moved."""
+    the pixel keeps its point).  Normals by central differences of the map before any point
+    moved; points whose normal is undefined (a border pixel, a missing neighbour) or grazing
+    (|n . r| < 0.3) are left; returns the number moved."""
     if dt_s == 0 or not np.any(velocity_mm_s):
         return 0
-    idx, nn = _normals_at(pts, np.flatnonzero(keep.ravel()))
-    yy, xx = np.divmod(idx, pts.shape[1])
-    X = pts[yy, xx].astype(np.float64)
-    s = np.linalg.norm(X, axis=1)
-    r = X / s[:, None]
-    cos_nr = np.einsum("ij,ij->i", nn, r)
-    ok = np.abs(cos_nr) > 0.3
-    ds = np.zeros(len(X))
-    ds[ok] = -(nn[ok] @ np.asarray(velocity_mm_s, np.float64)) / cos_nr[ok] * dt_s
-    # normals from the map before any point moved (as the whole-map version did)
-    pts[yy, xx] = (X + ds[:, None] * r).astype(np.float32)
-    return int(np.count_nonzero(ok))
+    if pts.dtype != np.float32 or not pts.flags.c_contiguous or pts.shape[:2] != keep.shape:
+        raise ParameterError("compensate: pts must be a C-contiguous float32 (H, W, 3) map matching keep")
+    ds = np.empty(keep.shape, np.float32)
+    return int(_compensate_kernel(pts, np.ascontiguousarray(keep, np.bool_),
+                                  np.asarray(velocity_mm_s, np.float64), float(dt_s), ds, NCHUNKS))
