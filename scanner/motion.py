@@ -592,19 +592,27 @@ def inconsistent_pixels(omega: np.ndarray, inner_outer: np.ndarray | None, *, ra
 @dataclass
 class MotionEstimate:
     """Per-scan motion: translational ``velocity_mm_s`` (3,) in the left camera frame, its norm
-    ``speed_mm_s``, ``pixels`` used, RMS fit residual of the depth rates ``residual_mm_s`` and
-    ``dt_s`` (phase frames' mean time minus the reference instant)."""
+    ``speed_mm_s``, ``pixels`` used, RMS fit residual of the depth rates ``residual_mm_s``,
+    ``dt_s`` (phase frames' mean time minus the reference instant), the standard error of each
+    component ``stderr_mm_s`` (3,; from the fit residual, as if the residuals were independent)
+    and ``rank``: how many directions of the velocity the surface's normals resolve (a plane
+    sees only its normal component: rank 1; the other components are reported as 0)."""
 
     velocity_mm_s: np.ndarray
     speed_mm_s: float
     pixels: int
     residual_mm_s: float
     dt_s: float
+    stderr_mm_s: np.ndarray | None = None
+    rank: int = 3
 
     def to_dict(self) -> dict[str, Any]:
-        return {"velocity_mm_s": [round(float(v), 4) for v in self.velocity_mm_s],
-                "speed_mm_s": round(self.speed_mm_s, 4), "pixels": self.pixels,
-                "residual_mm_s": round(self.residual_mm_s, 4), "dt_s": round(self.dt_s, 6)}
+        d = {"velocity_mm_s": [round(float(v), 4) for v in self.velocity_mm_s],
+             "speed_mm_s": round(self.speed_mm_s, 4), "pixels": self.pixels,
+             "residual_mm_s": round(self.residual_mm_s, 4), "dt_s": round(self.dt_s, 6), "rank": self.rank}
+        if self.stderr_mm_s is not None:
+            d["stderr_mm_s"] = [round(float(v), 4) for v in self.stderr_mm_s]
+        return d
 
 
 def _normals_at(pts: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -624,16 +632,42 @@ def _normals_at(pts: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return idx[ok], n[ok]
 
 
+def _resolved_solve(M: np.ndarray, b: np.ndarray, min_rel: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Least-squares solution of the normal equations ``M v = b`` (3 x 3, symmetric) restricted
+    to the eigen-directions of ``M`` whose eigenvalue is at least ``min_rel`` times the largest
+    (the others are not resolved by the data: their component is set to 0 instead of amplified
+    noise); returns (v, the pseudo-inverse used, the number of directions kept)."""
+    lam, V = np.linalg.eigh(M)
+    ok = lam >= min_rel * max(float(lam[-1]), 1e-300)
+    Vk = V[:, ok]
+    Minv = Vk @ np.diag(1.0 / lam[ok]) @ Vk.T
+    return Minv @ b, Minv, int(np.count_nonzero(ok))
+
+
 def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, calib: StereoCalibration,
                       period_px: float, fps: float, dt_s: float = 0.0, max_points: int = 16000,
-                      seed: int = 0) -> tuple[MotionEstimate | None, np.ndarray | None]:
+                      seed: int = 0, smooth_px: int | None = None, min_rel_eig: float = 0.01
+                      ) -> tuple[MotionEstimate | None, np.ndarray | None]:
     """Fit the translational velocity (see module docstring) to the left camera's point map
     ``pts`` (H, W, 3 mm), ``keep`` mask and phase rate ``omega`` (rad/frame); returns the
     estimate and ``dsdx`` (H, W) mm of ray distance per projector px (or (None, None) without a
-    projector block or with fewer than 200 usable pixels)."""
+    projector block or with fewer than 200 usable pixels).
+
+    The rate is first averaged over a box of ``smooth_px`` (default 4 px at 640 px image width,
+    scaled with the width; 0: off): the fit then draws its ``max_points`` sample from a map whose
+    per-pixel noise is that of ~(2 r + 1)^2 pixels, so the estimate's noise is that of all the
+    surface's pixels rather than of the sample (a rigid motion's rate varies smoothly with the
+    normal; a symmetric box keeps its local mean).  Directions of the velocity that the normals
+    resolve with less than ``min_rel_eig`` of the best direction's weight (a plane's in-plane
+    components) are set to 0 (:func:`_resolved_solve`) rather than read from noise."""
     P = calib.projector
     if P is None:
         return None, None
+    W = keep.shape[1]
+    if smooth_px is None:
+        smooth_px = max(1, round(4 * W / 640.0))
+    if smooth_px > 0:
+        omega = _smooth(np.where(keep, omega, np.float32(np.nan)).astype(np.float32), int(smooth_px))
     idx = np.flatnonzero((keep & np.isfinite(omega)).ravel())
     if len(idx) > max_points:  # sample first, then normals at the sample only
         idx = np.sort(np.random.default_rng(seed).choice(idx, max_points, replace=False))
@@ -659,18 +693,25 @@ def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, cali
     A = nn[good]
     if len(y) < 200:
         return None, None
-    # robust fit: IRLS with Tukey-like trimming at 3 MAD
+    # robust fit: IRLS with trimming at 3 MAD, on the resolved directions only
     wts = np.ones(len(y))
     v = np.zeros(3)
+    Minv = np.zeros((3, 3))
+    rank = 0
     for _ in range(6):
-        sw = np.sqrt(wts)
-        v = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)[0]
+        Aw = A * wts[:, None]
+        v, Minv, rank = _resolved_solve(Aw.T @ A, Aw.T @ y, min_rel_eig)
         res = y - A @ v
         mad = 1.4826 * np.median(np.abs(res - np.median(res))) + 1e-9
         wts = (np.abs(res) < 3 * mad).astype(np.float64)
     res = (y - A @ v)[wts > 0]
-    est = MotionEstimate(v, float(np.linalg.norm(v)), int(np.count_nonzero(wts)),
-                         float(np.sqrt(np.mean(res**2))) if len(res) else float("nan"), float(dt_s))
+    n_used = int(np.count_nonzero(wts))
+    rms = float(np.sqrt(np.mean(res**2))) if len(res) else float("nan")
+    # the sample's residuals are correlated over the smoothing box: count one independent
+    # sample per box (or per pixel drawn, if fewer)
+    n_eff = max(min(n_used, int(np.count_nonzero(keep)) / max((2 * smooth_px + 1) ** 2, 1)), 1.0)
+    stderr = np.sqrt(np.maximum(np.diag(Minv), 0.0) * n_used / n_eff) * rms
+    est = MotionEstimate(v, float(np.linalg.norm(v)), n_used, rms, float(dt_s), stderr, rank)
     return est, None
 
 

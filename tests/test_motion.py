@@ -207,3 +207,65 @@ def test_blink_points_are_dropped_and_a_still_head_keeps_its_points(small_rig) -
     a = evaluate(reconstruct_capture(still.capture, off), still.ground_truth).completeness_pct
     b = evaluate(reconstruct_capture(still.capture), still.ground_truth).completeness_pct
     assert b > a - 0.5, (a, b)
+
+
+def _rate_map(calib, pts: np.ndarray, normals: np.ndarray, v: np.ndarray, period_px: float, fps: float):
+    """The phase rate (rad/frame) that a surface ``pts`` (H, W, 3) with ``normals`` translating at
+    ``v`` (mm/s) shows the left camera: ds/dt = (n . v) / (n . r) along each ray, through the
+    projector's px per mm along the ray."""
+    import cv2
+
+    P = calib.projector
+    X = pts.reshape(-1, 3).astype(np.float64)
+    r = X / np.linalg.norm(X, axis=1, keepdims=True)
+    rvec, _ = cv2.Rodrigues(np.asarray(P.R, np.float64))
+    tv = np.asarray(P.T, np.float64).reshape(3, 1)
+    K, D = np.asarray(P.K, np.float64), np.asarray(P.D, np.float64)
+    a, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, tv, K, D)
+    b, _ = cv2.projectPoints((X + 0.5 * r).reshape(-1, 1, 3), rvec, tv, K, D)
+    dxp = (b[:, 0, 0] - a[:, 0, 0]) / 0.5
+    n = normals.reshape(-1, 3)
+    dsdt = (n @ v) / np.einsum("ij,ij->i", n, r)
+    return (dsdt * dxp * 2 * math.pi / (fps * period_px)).reshape(pts.shape[:2]).astype(np.float32)
+
+
+def test_velocity_fit_resolves_only_what_the_normals_see(small_rig) -> None:
+    """A plane shows only the normal component of a translation: the fit reports that (rank 1,
+    in-plane components 0) instead of noise amplified without bound; a sphere cap resolves all
+    three components; per-pixel noise on the rate is averaged by the box before sampling."""
+    from scanner.motion import estimate_velocity
+
+    calib = small_rig
+    H, W = calib.image_height, calib.image_width
+    K = np.asarray(calib.K1, np.float64)
+    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
+    rays = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    v_true = np.array([1.5, -1.0, 2.0])
+    rng = np.random.default_rng(0)
+    # a tilted plane n . X = d
+    n = np.array([0.3, -0.2, -1.0]) / np.linalg.norm([0.3, -0.2, -1.0])
+    t = -380.0 / (rays @ n)
+    pts = (rays * t[..., None]).astype(np.float32)
+    nrm = np.broadcast_to(n, pts.shape)
+    om = _rate_map(calib, pts, nrm, v_true, 16.0, 120.0)
+    om += rng.normal(0, 0.01, om.shape).astype(np.float32)  # ~10 mm/s of per-pixel noise
+    keep = np.ones((H, W), bool)
+    est, _ = estimate_velocity(pts, keep, om, calib, 16.0, 120.0)
+    assert est is not None and est.rank == 1
+    assert np.allclose(est.velocity_mm_s, (n @ v_true) * n, atol=0.1), est.to_dict()
+    # a sphere cap (r = 80 mm, centre 450 mm away): every component
+    c = np.array([0.0, 0.0, 450.0])
+    bq = rays @ c
+    disc = bq**2 - (c @ c - 80.0**2)
+    hit = disc > 0
+    t = np.where(hit, bq - np.sqrt(np.where(hit, disc, 0)), np.nan)
+    pts = (rays * t[..., None]).astype(np.float32)
+    nrm = (pts - c) / 80.0
+    om = _rate_map(calib, pts, nrm, v_true, 16.0, 120.0)
+    om += rng.normal(0, 0.01, om.shape).astype(np.float32)
+    keep = hit & np.isfinite(om)
+    est, _ = estimate_velocity(pts, keep, om, calib, 16.0, 120.0)
+    assert est is not None and est.rank == 3
+    assert np.allclose(est.velocity_mm_s, v_true, atol=0.15), est.to_dict()
+    assert np.all(est.stderr_mm_s < 0.15) and est.to_dict()["rank"] == 3
