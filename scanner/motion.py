@@ -82,7 +82,10 @@ log = logging.getLogger("scanner.motion")
 @dataclass(frozen=True)
 class PhaseGroup:
     """The phase frames of one fringe period: frame indices (projection order), shifts (rad) and
-    the period (projector px); ``finest`` marks the group whose phase the codec outputs."""
+    the period (projector px); ``finest`` marks a group whose phase is part of the codec's output
+    phase (one group for most codecs; all three for the heterodyne codec, whose output is the
+    weighted mean of its sets' positions): the output refers to their mean frame time, and the
+    per-pixel measures run on the first of them."""
 
     frame_idx: tuple[int, ...]
     shifts_rad: tuple[float, ...]
@@ -715,6 +718,77 @@ def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, cali
     return est, None
 
 
+def _group_pair(groups: list[PhaseGroup], basis: _GroupBasis
+                ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray, float, float] | None:
+    """(frame idx, (2, N) still-fit (c, s) rows, period px) of the earliest and the latest
+    solvable group (>= 3 frames, 3 independent shifts) and their mean frames' distance, when
+    that exceeds the output group's halves' (``basis``); else None."""
+    cand = []
+    for g in groups:
+        d = np.asarray(g.shifts_rad, np.float64)
+        D = np.stack([np.ones_like(d), np.cos(d), np.sin(d)], 1)
+        if len(d) < 3 or np.linalg.matrix_rank(D) < 3:
+            continue
+        cand.append((float(np.mean(g.frame_idx)), np.asarray(g.frame_idx, np.int64),
+                     np.ascontiguousarray(np.linalg.pinv(D)[1:], np.float32), float(g.period_px)))
+    if len(cand) < 2:
+        return None
+    cand.sort(key=lambda c: c[0])
+    (te, ie, re_, pe), (tl, il, rl, pl) = cand[0], cand[-1]
+    own = basis.halves[2] if basis.halves is not None else 0.0
+    if tl - te <= max(own, 1.0):
+        return None
+    return ie, re_, pe, il, rl, pl, tl - te
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
+def _pair_rate_rows(frames, ie, re_, pe, il, rl, pl, p0, dt, phase, om_out, y0,
+                    y1):  # pragma: no cover - numba
+    """Rows ``y0..y1`` of :func:`_pair_rate_kernel`."""
+    W = frames.shape[2]
+    two_pi = 2.0 * math.pi
+    nan = np.float32(np.nan)
+    for y in range(y0, y1):
+        ph = phase[y]
+        o = om_out[y]
+        for x in range(W):
+            P = np.float64(ph[x])
+            if not abs(P) < _INF:
+                o[x] = nan
+                continue
+            X = P * p0 / two_pi  # projector px (minus the origin) of the output phase
+            c = 0.0
+            s = 0.0
+            for n in range(ie.shape[0]):
+                v = np.float64(frames[ie[n], y, x])
+                c += re_[0, n] * v
+                s += re_[1, n] * v
+            psi = atan2_pos(s, c)
+            Xe = (psi + two_pi * np.round((X * two_pi / pe - psi) / two_pi)) * pe / two_pi
+            c = 0.0
+            s = 0.0
+            for n in range(il.shape[0]):
+                v = np.float64(frames[il[n], y, x])
+                c += rl[0, n] * v
+                s += rl[1, n] * v
+            psi = atan2_pos(s, c)
+            Xl = (psi + two_pi * np.round((X * two_pi / pl - psi) / two_pi)) * pl / two_pi
+            o[x] = np.float32(two_pi * (Xl - Xe) / (dt * p0))
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _pair_rate_kernel(frames, ie, re_, pe, il, rl, pl, p0, dt, phase, om_out,
+                      nchunks):  # pragma: no cover - numba
+    """Phase rate (rad/frame of the output period ``p0``) from two groups' wrapped phases:
+    each unwrapped against the output phase ``phase`` (rad, ``2 pi x / p0``) to a projector
+    position, the positions' difference over their mean frames' distance ``dt``; NaN where the
+    phase is not finite."""
+    H = frames.shape[1]
+    for c in prange(nchunks):
+        _pair_rate_rows(frames, ie, re_, pe, il, rl, pl, p0, dt, phase, om_out, c * H // nchunks,
+                        (c + 1) * H // nchunks)
+
+
 class MotionAnalyser:
     """Per-reconstructor motion analysis of one sequence (see module docstring).
 
@@ -741,9 +815,19 @@ class MotionAnalyser:
         #: (H, W) bool of the last :meth:`per_pixel` call with ``inconsistency``: pixels that
         #: moved unlike their surroundings (the caller drops their points), else None
         self.last_inconsistent: np.ndarray | None = None
-        #: phase frames' mean time relative to the reference instant (middle of the sequence), s
-        mean = self.basis.mean_frame if self.basis is not None else (n_frames - 1) / 2.0
+        #: phase frames' mean time relative to the reference instant (middle of the sequence), s:
+        #: the mean of the output groups' mean frames (a codec whose output combines several
+        #: sets, as the heterodyne one, refers to their mean time)
+        mean = (float(np.mean([np.mean(g.frame_idx) for g in fine])) if self.basis is not None
+                else (n_frames - 1) / 2.0)
         self.dt_s = (mean - (n_frames - 1) / 2.0) / self.fps
+        #: the phase rate from the wrapped phases of the earliest and the latest phase group
+        #: (:func:`_pair_rate`) where they are further apart in time than the halves of the
+        #: output group (or it has none: a 4-step group's linearised rate reads any second
+        #: harmonic of the fringe as drift), else None
+        self.pair: tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray, float, float] | None = None
+        if self.basis is not None:
+            self.pair = _group_pair(groups, self.basis)
 
     @property
     def available(self) -> bool:
@@ -763,6 +847,12 @@ class MotionAnalyser:
                                    want_io=incons and self.blink_phase_rad > 0)
         out = phase
         self.last_inconsistent = None
+        om_pair = None
+        if self.pair is not None:
+            om_pair = np.empty_like(om)
+            ie, re_, pe, il, rl, pl, dt = self.pair
+            _pair_rate_kernel(frames, ie, re_, pe, il, rl, pl, float(self.basis.period_px), dt, phase,
+                              om_pair, NCHUNKS)
         if incons:
             k = frames.shape[2] / 640.0  # the radii are for a 640 px wide image; scale with the width
             # (a) needs the two-halves rate: the linearised one carries the binary fringes'
@@ -780,6 +870,8 @@ class MotionAnalyser:
             _finish_kernel(phase, oms, om, dphi if dphi is not None else om, rho, self.correct_phase,
                            self.max_residual, out, NCHUNKS)
             om = oms
+        if om_pair is not None:  # the per-pixel measures above keep the output group's own rate
+            om = _smooth(om_pair, self.smooth_px) if self.correct_phase else om_pair
         return out, om, rho
 
 

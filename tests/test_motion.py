@@ -269,3 +269,32 @@ def test_velocity_fit_resolves_only_what_the_normals_see(small_rig) -> None:
     assert est is not None and est.rank == 3
     assert np.allclose(est.velocity_mm_s, v_true, atol=0.15), est.to_dict()
     assert np.all(est.stderr_mm_s < 0.15) and est.to_dict()["rank"] == 3
+
+
+def test_several_output_groups_give_the_rate_from_their_positions_and_refer_to_their_mean_time() -> None:
+    """Three 4-step sets of different periods (the heterodyne layout): the rate comes from the
+    earliest and the latest set's positions (a 4-step set alone has no halves), and the output
+    (their combination) refers to the sets' mean time, not to the first set's."""
+    from scanner.motion import MotionAnalyser
+
+    periods = (16.0, 17.4545, 18.93)
+    shifts = tuple(math.pi / 2 * k for k in range(4))
+    groups = [PhaseGroup(tuple(range(4 * s, 4 * s + 4)), shifts, p, True) for s, p in enumerate(periods)]
+    ma = MotionAnalyser(groups, 12, 120.0, 0.0, False)
+    assert ma.dt_s == pytest.approx(0.0) and ma.pair is not None
+    x0 = np.linspace(40, 500, 460)[None].repeat(3, 0)  # projector px
+    rate = 0.02  # projector px per frame
+    frames = np.zeros((12, *x0.shape), np.uint16)
+    for s, p in enumerate(periods):
+        for k in range(4):
+            t = 4 * s + k - 5.5
+            frames[4 * s + k] = np.round(500 + 300 * np.cos(2 * math.pi * (x0 + rate * t) / p - shifts[k]))
+    phase = (2 * math.pi * x0 / periods[0]).astype(np.float32)
+    phase[1, 10:20] = np.nan
+    _, om, _ = ma.per_pixel(frames, phase)
+    want = 2 * math.pi * rate / periods[0]  # rad/frame of the output period
+    assert np.all(np.isnan(om[1, 10:20]))
+    assert np.nanmedian(np.abs(om - want)) < 0.05 * want and np.nanmax(np.abs(om - want)) < 0.2 * want
+    # one set only: no pair, the set's own time
+    single = MotionAnalyser(groups[:1], 12, 120.0, 0.0, False)
+    assert single.pair is None and single.dt_s == pytest.approx((1.5 - 5.5) / 120.0)

@@ -244,7 +244,9 @@ class HeterodyneCodec(Codec):
                 float(seq.frames[int(i)].get("shift_rad", TWO_PI * n / steps))
                 for n, i in enumerate(plan.idx[s])
             )
-            out.append(PhaseGroup(tuple(int(i) for i in plan.idx[s]), shifts, plan.periods_px[s], s == 0))
+            # every set is part of the output (the weighted mean of the three positions), so
+            # every set is an output group: the output refers to their mean time
+            out.append(PhaseGroup(tuple(int(i) for i in plan.idx[s]), shifts, plan.periods_px[s], True))
         return out
 
     def decode(
