@@ -554,13 +554,27 @@ def _rates(frames: np.ndarray, b: _GroupBasis, phase: np.ndarray, *, want_dphi: 
     return om, rho, (dphi if want_dphi else None), (io if want_io else None)
 
 
+def _finite_box(img: np.ndarray) -> tuple[slice, slice] | None:
+    """Row and column slices of the bounding box of ``img``'s finite values (None: none).  The
+    box means may run on it alone: outside it nothing is finite, so nothing is added to a box
+    and no output is defined."""
+    fin = np.isfinite(img)
+    rows = np.flatnonzero(fin.any(1))
+    if len(rows) == 0:
+        return None
+    cols = np.flatnonzero(fin[rows[0]:rows[-1] + 1].any(0))
+    return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
+
+
 def _smooth(img: np.ndarray, radius: int) -> np.ndarray:
     """NaN-aware box mean over (2 radius + 1)^2 px (zero padding outside the image): the mean of
     the finite values of each pixel's box, NaN where the pixel is not finite or a fifth or less
     of its box is; (H, W) float32."""
     img = np.ascontiguousarray(img, np.float32)
-    out = np.empty_like(img)
-    _smooth_kernel(img, int(radius), out, NCHUNKS)
+    out = np.full_like(img, np.nan)
+    box = _finite_box(img)
+    if box is not None:
+        _smooth_kernel(img[box], int(radius), out[box], NCHUNKS)
     return out
 
 
@@ -584,8 +598,10 @@ def inconsistent_pixels(omega: np.ndarray, inner_outer: np.ndarray | None, *, ra
     for x, thr in ((omega, rate_rad), (inner_outer, phase_rad)):
         if x is None or thr <= 0:
             continue
-        _local_kernel(np.ascontiguousarray(x, np.float32), int(small_px), int(large_px), float(thr), bad,
-                      NCHUNKS)
+        x = np.ascontiguousarray(x, np.float32)
+        box = _finite_box(x)
+        if box is not None:
+            _local_kernel(x[box], int(small_px), int(large_px), float(thr), bad[box], NCHUNKS)
     if grow_px > 0 and bad.any():
         k = np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8)
         bad = cv2.dilate(bad, k)
