@@ -70,8 +70,6 @@ def test_yaw_sectors() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known regression: live pose error 0.07 mm RMS against the "
-                   "0.03 mm bar since the registration's pair rules changed (0.019 mm before)")
 def test_live_fusion_from_a_daemon_on_sim_with_the_head_turning(tmp_path, capsys) -> None:
     import open3d as o3d
 
