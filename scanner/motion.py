@@ -26,8 +26,9 @@ apart instead: both halves see the same odd-harmonic error.  From it:
   left camera frame) over the scan's points; ``motion_mm_s = |v|``.  Lateral motion is seen
   through the surface's slope, axial motion directly; a head turn reads as a large ``v``.
 * **compensation**: each point moves along its own ray by ``-(ds/dt) dt`` (``ds/dt`` from the
-  fitted ``v``, ``dt`` from the phase frames' mean time to the reference instant, the middle of
-  the sequence), so the cloud is the surface at the reference instant.
+  fitted ``v``, ``|n . r|`` floored at 0.15 on grazing points, ``dt`` from the phase frames'
+  mean time to the reference instant, the middle of the sequence), so the cloud is the
+  surface at the reference instant.
 
 * **local inconsistency** (:func:`inconsistent_pixels`; a blink, a lid or a mouth moving on a
   still face): a part of the surface that moves unlike its surroundings during the phase frames.
@@ -892,9 +893,10 @@ class MotionAnalyser:
 
 
 @njit(cache=True, nogil=True)
-def _ray_shift_rows(pts, keep, v, dt, ds, y0, y1):  # pragma: no cover - numba
+def _ray_shift_rows(pts, keep, v, dt, min_cos, ds, y0, y1):  # pragma: no cover - numba
     """Rows ``y0..y1`` of :func:`compensate`'s first pass: ``ds`` (mm along the ray) of each kept
-    point with a defined, non-grazing normal, 0 elsewhere; returns the count."""
+    point with a defined normal (``|n . r|`` floored at ``min_cos``), 0 elsewhere; returns the
+    count."""
     H, W = keep.shape
     n_moved = 0
     for y in range(y0, y1):
@@ -919,19 +921,19 @@ def _ray_shift_rows(pts, keep, v, dt, ds, y0, y1):  # pragma: no cover - numba
             if not (nl > 0.0 and nl < _INF and sl > 0.0):
                 continue
             cos_nr = (nx * X0 + ny * X1 + nz * X2) / (nl * sl)
-            if not abs(cos_nr) > 0.3:
-                continue
+            if abs(cos_nr) < min_cos:
+                cos_nr = min_cos if cos_nr >= 0.0 else -min_cos
             ds[y, x] = -((nx * v[0] + ny * v[1] + nz * v[2]) / nl) / cos_nr * dt
             n_moved += 1
     return n_moved
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _compensate_kernel(pts, keep, v, dt, ds, nchunks):  # pragma: no cover - numba
+def _compensate_kernel(pts, keep, v, dt, min_cos, ds, nchunks):  # pragma: no cover - numba
     H, W = keep.shape
     counts = np.zeros(nchunks, np.int64)
     for c in prange(nchunks):
-        counts[c] = _ray_shift_rows(pts, keep, v, dt, ds, c * H // nchunks, (c + 1) * H // nchunks)
+        counts[c] = _ray_shift_rows(pts, keep, v, dt, min_cos, ds, c * H // nchunks, (c + 1) * H // nchunks)
     # second pass: every normal above came from the map before any point moved
     for c in prange(nchunks):
         for y in range(c * H // nchunks, (c + 1) * H // nchunks):
@@ -948,16 +950,21 @@ def _compensate_kernel(pts, keep, v, dt, ds, nchunks):  # pragma: no cover - num
     return counts.sum()
 
 
-def compensate(pts: np.ndarray, keep: np.ndarray, velocity_mm_s: np.ndarray, dt_s: float) -> int:
+def compensate(pts: np.ndarray, keep: np.ndarray, velocity_mm_s: np.ndarray, dt_s: float,
+               min_cos: float = 0.15) -> int:
     """Move each kept point of ``pts`` (H, W, 3 mm, in place) along its own ray to where a
     surface translating at ``velocity_mm_s`` was ``dt_s`` earlier (``ds = -(n . v) / (n . r) dt``;
     the pixel keeps its point).  Normals by central differences of the map before any point
-    moved; points whose normal is undefined (a border pixel, a missing neighbour) or grazing
-    (|n . r| < 0.3) are left; returns the number moved."""
+    moved; points whose normal is undefined (a border pixel, a missing neighbour) are left.  A
+    grazing point's shift is the largest (a lateral motion moves the surface far along a grazing
+    ray) and its normal the least sure, so ``|n . r|`` is floored at ``min_cos`` (sign kept):
+    leaving such points unmoved, as a cut at 0.3 did, left the head's rim 0.3-1 mm off under a
+    2 mm/s drift (two thirds of the squared error on the full rig); returns the number moved."""
     if dt_s == 0 or not np.any(velocity_mm_s):
         return 0
     if pts.dtype != np.float32 or not pts.flags.c_contiguous or pts.shape[:2] != keep.shape:
         raise ParameterError("compensate: pts must be a C-contiguous float32 (H, W, 3) map matching keep")
     ds = np.empty(keep.shape, np.float32)
     return int(_compensate_kernel(pts, np.ascontiguousarray(keep, np.bool_),
-                                  np.asarray(velocity_mm_s, np.float64), float(dt_s), ds, NCHUNKS))
+                                  np.asarray(velocity_mm_s, np.float64), float(dt_s), float(min_cos), ds,
+                                  NCHUNKS))

@@ -226,11 +226,10 @@ def _ref_compensate(pts, keep, velocity_mm_s, dt_s):
     X = pts[yy, xx].astype(np.float64)
     r = X / np.linalg.norm(X, axis=1)[:, None]
     cos_nr = np.einsum("ij,ij->i", nn, r)
-    ok = np.abs(cos_nr) > 0.3
-    ds = np.zeros(len(X))
-    ds[ok] = -(nn[ok] @ np.asarray(velocity_mm_s, np.float64)) / cos_nr[ok] * dt_s
+    cos_nr = np.where(cos_nr >= 0, 1.0, -1.0) * np.maximum(np.abs(cos_nr), 0.15)
+    ds = -(nn @ np.asarray(velocity_mm_s, np.float64)) / cos_nr * dt_s
     pts[yy, xx] = (X + ds[:, None] * r).astype(np.float32)
-    return int(np.count_nonzero(ok))
+    return len(idx)
 
 
 def test_compensate_kernel_matches_numpy_on_a_reconstruction(moving_capture) -> None:
