@@ -11,7 +11,10 @@ steps.
 Output: a :class:`Reconstruction` with ``.cloud`` (:class:`scanner.pointcloud.PointCloud`,
 points float32 mm in the left camera's optical frame, one per valid left pixel, fields
 ``confidence`` float32 [0, 1], ``intensity`` float32 [0, 1], ``pixel`` uint16 (M, 2) left (u, v)),
-``.timings_ms`` (per step) and ``.stats`` (pixel counts per stage).
+``.timings_ms`` (ms per step: ``decode``, ``motion``, ``filter``, ``rectify``, ``match``,
+``triangulate``, ``outliers``; with the motion analysis on (default cleanup), the estimate and
+compensation as ``motion_fit`` and the compaction as ``compact``) and ``.stats`` (pixel counts
+per stage).
 """
 
 from __future__ import annotations
@@ -333,13 +336,18 @@ class Reconstructor:
         n_motion = 0
         inconsistent = None
         if self.motion is not None and self.motion.available:
-            nvl = int(np.count_nonzero(np.isfinite(dl.phase)))
+            ph0 = dl.phase
             ph, om_left, _ = self.motion.per_pixel(left, dl.phase, inconsistency=True)
             inconsistent = self.motion.last_inconsistent
             dl = _decode.DecodeResult(ph, dl.modulation, dl.intensity, dl.flags)
-            ph, _, _ = self.motion.per_pixel(right, dr.phase)
-            dr = _decode.DecodeResult(ph, dr.modulation, dr.intensity, dr.flags)
-            n_motion = nvl - int(np.count_nonzero(np.isfinite(dl.phase)))
+            if p.motion_correct_phase or p.motion_max_residual > 0:
+                # only then does the analysis change the right phase (the right camera's phase
+                # rate and residuals are not used otherwise: the default skips half the cost)
+                ph, _, _ = self.motion.per_pixel(right, dr.phase)
+                dr = _decode.DecodeResult(ph, dr.modulation, dr.intensity, dr.flags)
+            # the analysis returns its input when it drops nothing (the defaults): no recount
+            n_motion = (0 if dl.phase is ph0 else int(np.count_nonzero(np.isfinite(ph0)))
+                        - int(np.count_nonzero(np.isfinite(dl.phase))))
             lap("motion")
         phl, phr = dl.phase, dr.phase
         if self._phase_decreasing(phr):
@@ -465,10 +473,16 @@ class Reconstructor:
                 band_counts = None  # the fused pass's per-band counts no longer hold
         motion = None
         if om_left is not None and self.motion is not None:
+            lap("outliers")
             motion, _ = _motion.estimate_velocity(pts, keep, om_left, self.calibration, self.plan.period_px,
                                                   p.frame_rate_hz, self.motion.dt_s)
             if motion is not None and p.motion_compensate and motion.speed_mm_s > p.motion_min_mm_s:
-                _motion.compensate(pts, keep, motion.velocity_mm_s, self.motion.dt_s)
+                # scanner.motion.compensate as one kernel over the row spans (its fancy-indexed
+                # float64 copies cost ~0.45 s of CPU at a million points); the shifts go to the
+                # filter's work buffer (it held the matches, dead since the triangulation)
+                _fused.compensate_along_rays(pts, keep, spans, motion.velocity_mm_s, self.motion.dt_s,
+                                             work=work.get("filter_work"))
+            lap("motion_fit")
         full = float((1 << self.bit_depth) - 1)
         points, conf, inten, pix = _stereo.compact(pts, keep, dl.modulation, 0.05 * full, resid,
                                                    p.lr_tolerance_px, dl.intensity, vcos, spans=spans,
@@ -476,7 +490,7 @@ class Reconstructor:
         cloud = PointCloud(points, {"confidence": conf, "intensity": inten, "pixel": pix},
                            {"units": "mm", "frame": "left_camera_optical",
                             "calibration_id": self.calibration.calibration_id})
-        lap("outliers")
+        lap("compact" if "outliers" in timings else "outliers")
         stats = {
             "pixels": int(H * W),
             "valid_left": _fused.count_zero(dl.flags),
