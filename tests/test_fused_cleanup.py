@@ -104,7 +104,8 @@ def test_spans_counts_and_masks() -> None:
 @pytest.mark.parametrize("velocity", [(0.0, 0.0, 10.0), (3.0, -8.0, 1.5)])
 def test_fused_compensation_equals_motion_compensate(velocity) -> None:
     """compensate_along_rays moves the same points as scanner.motion.compensate (normals from the
-    unmoved map, grazing and undefined normals left alone), to float32 rounding, and nothing else."""
+    unmoved map, grazing normals floored, undefined ones left alone), to float32 rounding, and
+    nothing else."""
     from scanner.motion import compensate
     from scanner.stereo.fused import compensate_along_rays
 
