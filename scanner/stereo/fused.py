@@ -313,11 +313,11 @@ def count_zero(flags: np.ndarray) -> int:
 
 
 @njit(cache=True, nogil=True)
-def _comp_ds_rows(pts, keep, spans, v, dt, q, y0, y1):  # pragma: no cover - numba
+def _comp_ds_rows(pts, keep, spans, v, dt, min_cos, q, y0, y1):  # pragma: no cover - numba
     """Relative ray shift ``q = ds / |X|`` of rows y0..y1 from the unmoved map (NaN: no normal,
-    left alone; 0: grazing normal); returns the number with a usable normal.  With the
-    unnormalised normal n: ``ds / |X| = -dt (n . v) / (n . X)`` and the grazing test
-    ``(n . X)^2 > 0.09 |n|^2 |X|^2``: no square root, one division per point."""
+    left alone); returns the number with a usable normal.  With the unnormalised normal n:
+    ``ds / |X| = -dt (n . v) / (n . X)``, ``|n . X|`` floored at ``min_cos |n| |X|`` on grazing
+    normals (as :func:`scanner.motion.compensate`); a square root only there."""
     H, W = keep.shape
     n_ok = 0
     for y in range(y0, y1):
@@ -345,19 +345,21 @@ def _comp_ds_rows(pts, keep, spans, v, dt, q, y0, y1):  # pragma: no cover - num
             py = np.float64(pts[y, x, 1])
             pz = np.float64(pts[y, x, 2])
             npx = nx * px + ny * py + nz * pz
-            if npx * npx > 0.09 * nn2 * (px * px + py * py + pz * pz):  # |cos(n, ray)| > 0.3
-                qr[x] = -dt * (nx * v[0] + ny * v[1] + nz * v[2]) / npx
-                n_ok += 1
-            else:
-                qr[x] = 0.0
+            xx2 = px * px + py * py + pz * pz
+            if not npx * npx > min_cos * min_cos * nn2 * xx2:  # |cos(n, ray)| below the floor
+                fl = min_cos * math.sqrt(nn2 * xx2)
+                npx = fl if npx >= 0.0 else -fl
+            qr[x] = -dt * (nx * v[0] + ny * v[1] + nz * v[2]) / npx
+            n_ok += 1
     return n_ok
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _comp_kernel(pts, keep, spans, v, dt, q, counts):  # pragma: no cover - numba
+def _comp_kernel(pts, keep, spans, v, dt, min_cos, q, counts):  # pragma: no cover - numba
     H = keep.shape[0]
     for c in prange(NCHUNKS):  # pass 1: every shift from the unmoved map
-        counts[c] = _comp_ds_rows(pts, keep, spans, v, dt, q, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+        counts[c] = _comp_ds_rows(pts, keep, spans, v, dt, min_cos, q, c * H // NCHUNKS,
+                                  (c + 1) * H // NCHUNKS)
     for c in prange(NCHUNKS):  # pass 2: move along the ray, X (1 + ds / |X|)
         for y in range(c * H // NCHUNKS, (c + 1) * H // NCHUNKS):
             for x in range(spans[y, 0], spans[y, 1]):
@@ -369,15 +371,16 @@ def _comp_kernel(pts, keep, spans, v, dt, q, counts):  # pragma: no cover - numb
 
 
 def compensate_along_rays(pts: np.ndarray, keep: np.ndarray, spans: np.ndarray, velocity_mm_s: np.ndarray,
-                          dt_s: float, *, work: np.ndarray | None = None) -> int:
+                          dt_s: float, *, work: np.ndarray | None = None, min_cos: float = 0.15) -> int:
     """:func:`scanner.motion.compensate` as one fused kernel over the row spans: each kept point
     of ``pts`` (float32 (H, W, 3) mm, left camera frame, in place) moves along its own ray to
     where a surface translating at ``velocity_mm_s`` (3,) mm/s was ``dt_s`` s earlier
-    (``ds = -(n . v) / (n . r) dt``, normals by central differences of the unmoved map; a point
-    whose normal is undefined or grazing, ``|n . r| <= 0.3``, stays).  ``spans``: int32 (H, 2)
-    as :func:`row_spans` (``keep`` must be False outside them); ``work``: optional float32
-    (H, W) buffer for the relative shifts ``ds / |X|``.  Returns the number of points moved.  Same result as
-    :func:`scanner.motion.compensate` to float32 rounding (tests/test_fused_cleanup.py)."""
+    (``ds = -(n . v) / (n . r) dt``, normals by central differences of the unmoved map, ``|n . r|``
+    floored at ``min_cos`` on grazing points; a point whose normal is undefined stays).
+    ``spans``: int32 (H, 2) as :func:`row_spans` (``keep`` must be False outside them);
+    ``work``: optional float32 (H, W) buffer for the relative shifts ``ds / |X|``.  Returns the
+    number of points moved.  Same result as :func:`scanner.motion.compensate` to float32
+    rounding (tests/test_fused_cleanup.py)."""
     H, W = keep.shape
     if pts.shape != (H, W, 3) or pts.dtype != np.float32 or not pts.flags.c_contiguous:
         raise ParameterError("compensate_along_rays needs a C-contiguous float32 (H, W, 3) point map")
@@ -389,5 +392,5 @@ def compensate_along_rays(pts: np.ndarray, keep: np.ndarray, spans: np.ndarray, 
     if work is None or work.shape != (H, W) or work.dtype != np.float32:
         work = np.empty((H, W), np.float32)
     counts = np.empty(NCHUNKS, np.int64)
-    _comp_kernel(pts, keep, spans, v, float(dt_s), work, counts)
+    _comp_kernel(pts, keep, spans, v, float(dt_s), float(min_cos), work, counts)
     return int(counts.sum())
