@@ -73,6 +73,7 @@ from scanner.calib import StereoCalibration
 from scanner.decode import atan2_pos
 from scanner.errors import ParameterError
 from scanner.stereo._common import NCHUNKS
+from scanner.stereo.fused import compensate_along_rays  # the one kernel (also the fused path's)
 
 __all__ = ["MotionAnalyser", "MotionEstimate", "PhaseGroup", "compensate", "estimate_velocity",
            "inconsistent_pixels", "phase_rate"]
@@ -892,64 +893,6 @@ class MotionAnalyser:
         return out, om, rho
 
 
-@njit(cache=True, nogil=True)
-def _ray_shift_rows(pts, keep, v, dt, min_cos, ds, y0, y1):  # pragma: no cover - numba
-    """Rows ``y0..y1`` of :func:`compensate`'s first pass: ``ds`` (mm along the ray) of each kept
-    point with a defined normal (``|n . r|`` floored at ``min_cos``), 0 elsewhere; returns the
-    count."""
-    H, W = keep.shape
-    n_moved = 0
-    for y in range(y0, y1):
-        for x in range(W):
-            ds[y, x] = 0.0
-            if not keep[y, x] or x == 0 or x == W - 1 or y == 0 or y == H - 1:
-                continue
-            ax = np.float64(pts[y, x + 1, 0]) - pts[y, x - 1, 0]
-            ay = np.float64(pts[y, x + 1, 1]) - pts[y, x - 1, 1]
-            az = np.float64(pts[y, x + 1, 2]) - pts[y, x - 1, 2]
-            bx = np.float64(pts[y + 1, x, 0]) - pts[y - 1, x, 0]
-            by = np.float64(pts[y + 1, x, 1]) - pts[y - 1, x, 1]
-            bz = np.float64(pts[y + 1, x, 2]) - pts[y - 1, x, 2]
-            nx = ay * bz - az * by
-            ny = az * bx - ax * bz
-            nz = ax * by - ay * bx
-            nl = math.sqrt(nx * nx + ny * ny + nz * nz)
-            X0 = np.float64(pts[y, x, 0])
-            X1 = np.float64(pts[y, x, 1])
-            X2 = np.float64(pts[y, x, 2])
-            sl = math.sqrt(X0 * X0 + X1 * X1 + X2 * X2)
-            if not (nl > 0.0 and nl < _INF and sl > 0.0):
-                continue
-            cos_nr = (nx * X0 + ny * X1 + nz * X2) / (nl * sl)
-            if abs(cos_nr) < min_cos:
-                cos_nr = min_cos if cos_nr >= 0.0 else -min_cos
-            ds[y, x] = -((nx * v[0] + ny * v[1] + nz * v[2]) / nl) / cos_nr * dt
-            n_moved += 1
-    return n_moved
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _compensate_kernel(pts, keep, v, dt, min_cos, ds, nchunks):  # pragma: no cover - numba
-    H, W = keep.shape
-    counts = np.zeros(nchunks, np.int64)
-    for c in prange(nchunks):
-        counts[c] = _ray_shift_rows(pts, keep, v, dt, min_cos, ds, c * H // nchunks, (c + 1) * H // nchunks)
-    # second pass: every normal above came from the map before any point moved
-    for c in prange(nchunks):
-        for y in range(c * H // nchunks, (c + 1) * H // nchunks):
-            for x in range(W):
-                d = ds[y, x]
-                if d != 0.0:
-                    X0 = np.float64(pts[y, x, 0])
-                    X1 = np.float64(pts[y, x, 1])
-                    X2 = np.float64(pts[y, x, 2])
-                    f = d / math.sqrt(X0 * X0 + X1 * X1 + X2 * X2)
-                    pts[y, x, 0] = np.float32(X0 + f * X0)
-                    pts[y, x, 1] = np.float32(X1 + f * X1)
-                    pts[y, x, 2] = np.float32(X2 + f * X2)
-    return counts.sum()
-
-
 def compensate(pts: np.ndarray, keep: np.ndarray, velocity_mm_s: np.ndarray, dt_s: float,
                min_cos: float = 0.15) -> int:
     """Move each kept point of ``pts`` (H, W, 3 mm, in place) along its own ray to where a
@@ -964,7 +907,8 @@ def compensate(pts: np.ndarray, keep: np.ndarray, velocity_mm_s: np.ndarray, dt_
         return 0
     if pts.dtype != np.float32 or not pts.flags.c_contiguous or pts.shape[:2] != keep.shape:
         raise ParameterError("compensate: pts must be a C-contiguous float32 (H, W, 3) map matching keep")
-    ds = np.empty(keep.shape, np.float32)
-    return int(_compensate_kernel(pts, np.ascontiguousarray(keep, np.bool_),
-                                  np.asarray(velocity_mm_s, np.float64), float(dt_s), float(min_cos), ds,
-                                  NCHUNKS))
+    H, W = keep.shape
+    spans = np.empty((H, 2), np.int32)  # every row whole: ``keep`` alone says which points move
+    spans[:, 0], spans[:, 1] = 0, W
+    return compensate_along_rays(pts, np.ascontiguousarray(keep, np.bool_), spans, velocity_mm_s, dt_s,
+                                 min_cos=min_cos)
