@@ -759,6 +759,21 @@ def _group_pair(groups: list[PhaseGroup], basis: _GroupBasis
     return ie, re_, pe, il, rl, pl, tl - te
 
 
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy", inline="always")
+def _group_px(frames, idx, r, period, X, y, x):  # pragma: no cover - numba
+    """Projector px (minus the origin) that one phase group's frames ``idx`` (rows ``r`` of its
+    pseudo-inverse: cos, sin) say pixel (y, x) sees, unwrapped to the period nearest ``X``."""
+    two_pi = 2.0 * math.pi
+    c = 0.0
+    s = 0.0
+    for n in range(idx.shape[0]):
+        v = np.float64(frames[idx[n], y, x])
+        c += r[0, n] * v
+        s += r[1, n] * v
+    psi = atan2_pos(s, c)
+    return (psi + two_pi * np.round((X * two_pi / period - psi) / two_pi)) * period / two_pi
+
+
 @njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
 def _pair_rate_rows(frames, ie, re_, pe, il, rl, pl, p0, dt, phase, om_out, y0,
                     y1):  # pragma: no cover - numba
@@ -775,22 +790,8 @@ def _pair_rate_rows(frames, ie, re_, pe, il, rl, pl, p0, dt, phase, om_out, y0,
                 o[x] = nan
                 continue
             X = P * p0 / two_pi  # projector px (minus the origin) of the output phase
-            c = 0.0
-            s = 0.0
-            for n in range(ie.shape[0]):
-                v = np.float64(frames[ie[n], y, x])
-                c += re_[0, n] * v
-                s += re_[1, n] * v
-            psi = atan2_pos(s, c)
-            Xe = (psi + two_pi * np.round((X * two_pi / pe - psi) / two_pi)) * pe / two_pi
-            c = 0.0
-            s = 0.0
-            for n in range(il.shape[0]):
-                v = np.float64(frames[il[n], y, x])
-                c += rl[0, n] * v
-                s += rl[1, n] * v
-            psi = atan2_pos(s, c)
-            Xl = (psi + two_pi * np.round((X * two_pi / pl - psi) / two_pi)) * pl / two_pi
+            Xe = _group_px(frames, ie, re_, pe, X, y, x)
+            Xl = _group_px(frames, il, rl, pl, X, y, x)
             o[x] = np.float32(two_pi * (Xl - Xe) / (dt * p0))
 
 

@@ -295,6 +295,18 @@ def _valid_span(row):  # pragma: no cover - numba
     return x0, x1
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _open_row(src, o):  # pragma: no cover - numba
+    """The valid span (x0, x1) of ``src``; ``o`` NaN outside it."""
+    x0, x1 = _valid_span(src)
+    nan = np.float32(np.nan)
+    for x in range(0, x0):
+        o[x] = nan
+    for x in range(x1, o.shape[0]):
+        o[x] = nan
+    return x0, x1
+
+
 @njit(cache=True, nogil=True)
 def _sg_reset(c, alive, s0, s2, acc1, m, x0, x1):  # pragma: no cover - numba
     for x in range(x0, x1):
@@ -318,15 +330,10 @@ def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - n
     s2 = np.empty(W, np.float32)
     acc1 = np.empty(W, np.float32)
     m = np.empty(W, np.int32)
-    nan = np.float32(np.nan)
     for y in range(y0, y1):
         row = phase[y]
         o = out[y]
-        x0, x1 = _valid_span(row)
-        for x in range(0, x0):
-            o[x] = nan
-        for x in range(x1, W):
-            o[x] = nan
+        x0, x1 = _open_row(row, o)
         if x1 <= x0:
             continue
         _sg_reset(row, alive, s0, s2, acc1, m, x0, x1)
@@ -358,15 +365,10 @@ def _sg_v_rows(hs, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numb
     s2 = np.empty(W, np.float32)
     acc1 = np.empty(W, np.float32)
     m = np.empty(W, np.int32)
-    nan = np.float32(np.nan)
     for y in range(y0, y1):
         o = out[y]
         h = hs[y]
-        x0, x1 = _valid_span(h)
-        for x in range(0, x0):
-            o[x] = nan
-        for x in range(x1, W):
-            o[x] = nan
+        x0, x1 = _open_row(h, o)
         if x1 <= x0:
             continue
         _sg_reset(h, alive, s0, s2, acc1, m, x0, x1)
