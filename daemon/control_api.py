@@ -44,6 +44,8 @@ log = logging.getLogger("scanner.daemon")
 
 #: what a deferred handler returns: its reply is sent later, from :attr:`ControlAPI.deferred`
 DEFERRED = object()
+#: s; a control-loop turn longer than this (it polls every 50 ms) means the daemon stalled
+STALL_S = 0.25
 
 
 def _no_args(args: dict[str, Any], cmd: str) -> None:
@@ -97,10 +99,16 @@ class ControlAPI:
         self._router = router
         poller = zmq.Poller()
         poller.register(router, zmq.POLLIN)
+        t_prev = time.monotonic()
         while not self._rt.shutdown.is_set():
             try:
                 ready = dict(poller.poll(50))
-                self.expire_lease()
+                now = time.monotonic()
+                # the loop itself held up (a full GC, swap, a suspended VM): the client's renewals
+                # may be waiting in the socket, so its lease is judged after they are read, on the
+                # next turn, not now - the daemon's own stall is not the client's silence
+                stalled = now - t_prev > STALL_S
+                t_prev = now
                 while True:
                     try:
                         env, body = self.deferred.get_nowait()
@@ -114,6 +122,8 @@ class ControlAPI:
                         except zmq.Again:
                             break
                         self.handle_frames(frames)
+                if not stalled:
+                    self.expire_lease()
             except zmq.ContextTerminated:
                 break
             except Exception as exc:  # never die silently

@@ -89,12 +89,16 @@ class CycleCollector:
     :meth:`freeze` moves what exists after start-up (modules, classes, kernels: the bulk of
     the objects, never garbage) out of the collector's sight, so a full collection scans only
     what the daemon made since - a few ms; :meth:`maybe_collect` then runs one at most every
-    ``interval_s`` seconds (after each scan and each recovery).  It changes when memory is
+    ``interval_s`` seconds (after each scan and each recovery), and no more than ``time_share``
+    of the time (a collection holds every thread: one in a process that froze nothing, a test
+    run or an embedding app, takes far longer).  It changes when memory is
     freed, never a result.
     """
 
-    def __init__(self, interval_s: float = COLLECT_INTERVAL_S) -> None:
+    def __init__(self, interval_s: float = COLLECT_INTERVAL_S, time_share: float = 0.01) -> None:
         self.interval_s = float(interval_s)
+        #: most of the time spent collecting (0.01: the next collection waits 100 x the last one)
+        self.time_share = float(time_share)
         self.collections = 0
         self.freed = 0  # unreachable objects found, over the collector's life
         self.last_ms = 0.0
@@ -116,7 +120,10 @@ class CycleCollector:
         """A full collection unless one ran in the last ``interval_s`` s (``force``: now);
         returns the unreachable objects found, or None when it was not time."""
         now = time.monotonic()
-        if not force and now - self._last < self.interval_s:
+        # at least interval_s apart, and at most ~1 % of the time in collections: a process that
+        # did not freeze its start-up objects (a test run, an embedding app) pays far more per
+        # collection, and a long one holds every thread (the GIL)
+        if not force and now - self._last < max(self.interval_s, self.last_ms / 1e3 / self.time_share):
             return None
         if not self._lock.acquire(blocking=False):
             return None  # another thread is collecting right now

@@ -66,7 +66,8 @@ def test_cycles_holding_frames_are_freed_after_scans_and_faults(tmp_path, no_aut
     cfg = ipc_config(tmp_path, device="fake://leaky", backoff_initial_s=0.05)
     with Daemon(cfg, opener=lambda url: _LeakyScanner(url, dev), processor=marker_processor(50)) as d, \
             ScannerClient(d.control_endpoint, d.stream_endpoint) as c:
-        d.runtime.gc.interval_s = 0.0  # collect after every scan (the default waits 2 s between)
+        # collect after every scan (the defaults wait 2 s, and 100 x the last collection's time)
+        d.runtime.gc.interval_s, d.runtime.gc.time_share = 0.0, 1e9
         with pytest.raises(DaemonError, match="vanished"):
             c.scan(timeout_s=120)
         for _ in range(3):
@@ -88,3 +89,7 @@ def test_collections_are_rate_limited() -> None:
     assert cc.maybe_collect(force=True) is not None
     assert cc.maybe_collect() is None  # too soon
     assert cc.collections == 1
+    slow = CycleCollector(interval_s=0.0, time_share=0.01)
+    slow.maybe_collect(force=True)
+    slow.last_ms = 1000.0  # a 1 s collection: the next one waits 100 s
+    assert slow.maybe_collect() is None and slow.maybe_collect(force=True) is not None

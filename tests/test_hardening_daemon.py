@@ -81,6 +81,37 @@ def test_continuous_lapses_without_a_client_and_says_so(daemon) -> None:
         ctx.destroy(linger=0)
 
 
+def test_a_stall_of_the_daemon_is_not_the_clients_silence(daemon) -> None:
+    """The control loop held up for longer than the lease (here by a slow command; a full GC
+    pause, swap or a suspended VM do the same) while the owner's keepalive waits in the
+    socket: the lease holds, because the renewal is read before the lease is judged.  (The
+    stall seen in CI was outside the loop's own work - another thread holding the interpreter
+    while the loop polled - which this test does not reproduce; the loop now skips the lease
+    check on the turn after any stall, wherever it happened.)"""
+    real_ping = daemon.api.commands["ping"]
+
+    def slow_ping(args):
+        time.sleep(0.9)  # the loop does nothing else meanwhile
+        return real_ping(args)
+
+    daemon.api.commands["ping"] = slow_ping
+    ctx = zmq.Context()
+    try:
+        owner, other = _dealer(ctx, daemon.control_endpoint), _dealer(ctx, daemon.control_endpoint)
+        rid = _ask(owner, "scan", {"continuous": True, "rate_hz": 20, "lease_s": 0.6})["result"]["request"]
+        other.send(json.dumps({"id": 1, "cmd": "ping", "args": {}}).encode())
+        time.sleep(0.4)  # the loop is inside the slow ping now
+        owner.send(json.dumps({"id": 2, "cmd": "keepalive", "args": {}}).encode())
+        assert other.poll(5000) and owner.poll(5000)
+        ka = json.loads(owner.recv())
+        assert ka["ok"] and ka["result"]["renewed"] is True, ka
+        st_ = _ask(owner, "status", rid=3)["result"]
+        assert st_["continuous"] is not None and st_["continuous"]["request"] == rid, st_["continuous"]
+        _ask(owner, "stop", rid=4)
+    finally:
+        ctx.destroy(linger=0)
+
+
 def test_lease_renewed_by_keepalive_and_by_the_owners_requests(daemon) -> None:
     ctx = zmq.Context()
     try:
