@@ -235,7 +235,12 @@ def _rate_rows(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, phase
     nan = np.float32(np.nan)
     for y in range(y0, y1):
         ph_row = phase[y]
-        x0, x1 = _span(ph_row)
+        x0 = 0
+        while x0 < W and not abs(ph_row[x0]) < _INF:
+            x0 += 1
+        x1 = W
+        while x1 > x0 and not abs(ph_row[x1 - 1]) < _INF:
+            x1 -= 1
         om_out[y, :x0] = nan
         om_out[y, x1:] = nan
         rho_out[y, :x0] = nan
