@@ -35,11 +35,25 @@ def _moving_processor(flags: list[bool | None]):
     return process, calls
 
 
-def _events(c: ScannerClient, fn) -> tuple[Any, list[dict[str, Any]]]:
-    """Run ``fn()`` with an event subscription open; (its result, events seen meanwhile)."""
-    with c.subscribe(clouds=False, events=True, timeout_s=0.5) as sub:
+def _events(c: ScannerClient, fn, want: dict[str, int] | None = None
+            ) -> tuple[Any, list[dict[str, Any]]]:
+    """Run ``fn()`` with an event subscription open; (its result, events seen meanwhile).
+
+    Events go through the daemon's publisher thread while the cloud comes back on the control
+    channel, so some may still be on their way when ``fn`` returns (a full collection in this
+    busy test process can hold them back for a while): the events are read until ``want``
+    (event type -> count) has been seen, or for 0.5 s of silence when ``want`` is None, and at
+    most 20 s - a missing event still fails the test's assertions."""
+    with c.subscribe(clouds=False, events=True, timeout_s=0.5 if want is None else 20) as sub:
         out = fn()
-        evs = [m for m in sub if isinstance(m, dict)]
+        evs: list[dict[str, Any]] = []
+        for m in sub:
+            if not isinstance(m, dict):
+                continue
+            evs.append(m)
+            if want is not None and all(
+                    sum(e.get("type") == k for e in evs) >= n for k, n in want.items()):
+                break
     return out, evs
 
 
@@ -47,7 +61,7 @@ def test_still_scan_retried_until_still(make_daemon) -> None:
     proc, calls = _moving_processor([True, True, False])
     d = make_daemon(processor=proc)
     with ScannerClient(d.control_endpoint, timeout_s=5) as c:
-        cloud, evs = _events(c, lambda: c.scan(timeout_s=60, still=True))
+        cloud, evs = _events(c, lambda: c.scan(timeout_s=60, still=True), {"still_retry": 2})
         h = cloud.metadata
         assert h["still"] == {"ok": True, "attempt": 3, "attempts": 5}
         assert h["motion_flag"] is False and h["capture_no"] == 2
@@ -62,7 +76,8 @@ def test_still_scan_moving_every_time_is_not_published_as_good(make_daemon) -> N
     proc, calls = _moving_processor([True])
     d = make_daemon(processor=proc)
     with ScannerClient(d.control_endpoint, timeout_s=5) as c:
-        cloud, evs = _events(c, lambda: c.scan(timeout_s=60, still=True, still_attempts=3))
+        cloud, evs = _events(c, lambda: c.scan(timeout_s=60, still=True, still_attempts=3),
+                            {"still_failed": 1})
         h = cloud.metadata
         assert h["still"] == {"ok": False, "attempt": 3, "attempts": 3} and h["motion_flag"] is True
         failed = [e for e in evs if e.get("type") == "still_failed"]
