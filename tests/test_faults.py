@@ -292,3 +292,24 @@ def test_stuck_interlock_and_current_error_are_visible_in_status() -> None:
         assert st["interlock_closed"] and not st["faults"]
         s.projector.set_laser_current(500)
         assert s.status()["projector"]["laser_current_ma"] == 600
+
+
+def test_a_board_slow_to_start_gets_the_whole_timeout(clean_capture) -> None:
+    """The first trigger reaches the sensor board 0.8 s late (a loaded host, a projector
+    firmware thread that was not scheduled): far past the sequence's end plus the 0.3 s
+    straggler grace, well inside the 5 s timeout - the scan waits for its frames instead of
+    failing with "no frame within 5 s"."""
+    with open_test_sim() as s:
+        board = s.sim.board
+        trigger = board.trigger
+        delayed = []
+
+        def late_first(*a, **kw):
+            if not delayed:
+                delayed.append(a)
+                time.sleep(0.8)
+            return trigger(*a, **kw)
+
+        board.trigger = late_first
+        r = s.scan(reconstruct=False)
+    assert delayed and np.array_equal(r.capture.left, clean_capture.capture.left)

@@ -7,6 +7,8 @@ distortion model and the USB link speed."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -176,3 +178,23 @@ def test_oak_usb2_link_is_refused_at_full_rate() -> None:
     with pytest.raises(ScannerError) as ei:
         check_oak_usb_speed("HIGH", 120)
     assert ei.value.code == "link_speed" and "USB 3 port" in ei.value.message and "fps=19" in ei.value.message
+
+
+def test_a_module_slow_to_start_gets_the_whole_timeout(oak) -> None:
+    """The first pulse reaches the sensors 0.8 s late (past the sequence's end plus the 0.3 s
+    straggler grace, inside the timeout): the run waits for its frames, no rescan."""
+    s, sink, _pty = oak()
+    ref = _frame_means(s.scan(reconstruct=False).capture)
+    trigger = sink.trigger
+    delayed = []
+
+    def late_first(*a):
+        if not delayed:
+            delayed.append(a)
+            time.sleep(0.8)
+        trigger(*a)
+
+    sink.trigger = late_first
+    r = s.scan(reconstruct=False)
+    assert delayed and r.counters["attempts"] == 1
+    np.testing.assert_allclose(_frame_means(r.capture), ref, atol=2.0)

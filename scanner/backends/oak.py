@@ -384,6 +384,7 @@ class OakScanner(Scanner):
             self.projector.start()
             t_end = time.monotonic() + len(slots) * period / 1e6 + s.grace_s
             last = time.monotonic()
+            any_data = False
             while len(pairs) < len(slots):
                 got = False
                 for cam, q in enumerate(self.queues):
@@ -396,7 +397,9 @@ class OakScanner(Scanner):
                 now = time.monotonic()
                 if got:
                     last = now
-                elif (now > t_end and now - last > 0.2) or now - last > timeout_s:
+                    any_data = True
+                # stragglers: 0.2 s of silence after the expected end, once anything came
+                elif (any_data and now > t_end and now - last > 0.2) or now - last > timeout_s:
                     break
                 else:
                     time.sleep(0.001)

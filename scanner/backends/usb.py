@@ -979,17 +979,22 @@ class UsbScanner(Scanner, ExposureControl, LaserControl, SensorIdentity):
             proj.start()
             t_end = time.monotonic() + len(frames) * period / 1e6 + s.grace_s
             last_data = time.monotonic()
+            any_data = False
             want = 2 * len(frames)
             while len(got) < want:
                 view = board.read_transfer(min(0.05, timeout_s))
                 now = time.monotonic()
                 if view is None:
-                    if now > t_end and now - last_data > min(0.2, timeout_s):
+                    # after the sequence's expected end, 0.2 s of silence ends the run (what
+                    # is missing is retried) - but only once the board has sent something: a
+                    # board slow to start (a loaded host, a busy simulator) gets ``timeout_s``
+                    if any_data and now > t_end and now - last_data > min(0.2, timeout_s):
                         break
                     if now - last_data > timeout_s:
                         break
                     continue
                 last_data = now
+                any_data = True
                 f = asm.feed(view)
                 if f is not None:
                     got.append(f)
