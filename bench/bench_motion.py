@@ -2,15 +2,22 @@
 
 For each motion condition the synthetic head is rendered with :func:`hil_sim.motion.
 simulate_motion_capture` (geometry re-cast per frame, 18-frame default phase + Gray set at
-``--fps``) and reconstructed three times: as today's pipeline (``motion=False``) and with the
-motion analysis of :mod:`scanner.motion` without (``motion_compensate=False``: detection and
-the blink measure only) and with compensation to the sequence's middle.  Accuracy is against
-the ground truth at the reference instant (the middle of the sequence): RMS / median (mm),
-completeness (% of the truth's valid left pixels), outliers
-(% of points > 1 mm off), plus the estimated speed ``motion_mm_s`` and the flag (limit 5 mm/s).
-For a blink, the largest error in the eye region (pixels whose surface the lids move).
+``--fps``) and reconstructed three times:
 
-    PYTHONPATH=. python bench/bench_motion.py [--scale 0.5] [--resolution 512] [--only axial:5,...]
+* ``off``: no motion analysis (``motion=False``), against the truth at the cloud's stated instant;
+* ``phase`` (the default): motion analysis (detection, blink, estimate), the cloud at the mean
+  exposure of its phase frames (frame 13.5 of 18; docs/reconstruction.md "Which instant a cloud
+  represents"), against the ground truth at that instant;
+* ``middle``: ``motion_reference="middle"``, the points moved to the middle of the sequence by the
+  velocity fit (the former default), against the truth at the middle (``truth_at``).
+
+Figures: RMS / median (mm), completeness (% of the truth's valid left pixels), outliers (% of
+points > 1 mm off), the estimated speed ``motion_mm_s`` and the flag (limit 5 mm/s); for a blink,
+the largest error in the eye region (pixels whose surface the lids move).  The cloud's stated
+instant (stats ``reference_frame``) is checked against the truth's.  Prints the load average and
+the CPU time of each condition.
+
+    PYTHONPATH=. python bench/bench_motion.py [--scale 0.5] [--resolution 512] [--only axial:5;...]
 
 Default: the half-size rig (640 x 400 px) and a 512-vertex head mesh, so a run takes minutes on a
 loaded 2-core machine; ``--scale 1 --resolution 1024`` is the full rig (about 90 s per condition
@@ -21,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -56,7 +64,7 @@ def main() -> None:
     ap.add_argument("--distance", type=float, default=350.0)
     ap.add_argument("--fps", type=float, default=120.0)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--only", default="", help="comma-separated motion texts to run (default: all)")
+    ap.add_argument("--only", default="", help="motion texts or names to run, ;-separated (default: all)")
     ap.add_argument("--json", action="store_true", help="one JSON object per condition")
     args = ap.parse_args()
     rig = default_rig() if args.scale == 1 else scaled_rig(default_rig(), args.scale)
@@ -65,44 +73,55 @@ def main() -> None:
         want = set(args.only.split(";"))
         conds = [c for c in CONDITIONS if c[1] in want or c[0] in want]
     print(f"# head at {args.distance:g} mm, rig {rig.image_width}x{rig.image_height}, "
-          f"mesh {args.resolution}, {args.fps:g} fps, seed {args.seed}; machine shared and loaded")
-    print("| condition | today: RMS / median mm | complete % | outliers % | uncompensated: RMS mm | "
-          "with motion analysis: RMS / median mm | complete % | outliers % | motion_mm_s (flag) | "
-          "eye max err mm (today / new) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          f"mesh {args.resolution}, {args.fps:g} fps, seed {args.seed}; load {os.getloadavg()[0]:.1f}")
+    if not args.json:
+        print("| condition | off: RMS / median mm | complete % | outliers % | phase instant (default): "
+              "RMS / median mm | complete % | outliers % | motion_mm_s (flag) | middle + compensation: "
+              "RMS mm | outliers % | eye max err mm (off / phase / middle) | load, CPU s |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, motion, blink in conds:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = simulate_motion_capture("head", args.distance, args.seed, motion, fps=args.fps, rig=rig,
                                       blink=blink, resolution=args.resolution)
         t_render = time.perf_counter() - t0
+        assert res.truth_at is not None
+        mid = (len(res.capture.sequence) - 1) / 2.0
         out = {}
-        for key, params in (("today", ReconstructParams(motion=False, frame_rate_hz=args.fps)),
-                            ("uncompensated", ReconstructParams(motion_compensate=False,
-                                                                frame_rate_hz=args.fps)),
-                            ("new", ReconstructParams(frame_rate_hz=args.fps))):
+        for key, params, truth in (
+                ("off", ReconstructParams(motion=False, frame_rate_hz=args.fps), res.ground_truth),
+                ("phase", ReconstructParams(frame_rate_hz=args.fps), res.ground_truth),
+                ("middle", ReconstructParams(frame_rate_hz=args.fps, motion_reference="middle"),
+                 res.truth_at(mid))):
             rec = reconstruct_capture(res.capture, params)
-            acc = evaluate(rec, res.ground_truth)
+            want = res.reference_frame if key != "middle" else mid
+            assert abs(rec.stats["reference_frame"] - want) < 1e-3, (rec.stats["reference_frame"], want)
+            acc = evaluate(rec, truth)
             eye = None
             if res.eye_region is not None:
                 pix = rec.cloud.fields["pixel"].astype(np.int64)
                 e = acc.error_map[pix[:, 1], pix[:, 0]]
                 m = res.eye_region[pix[:, 1], pix[:, 0]]
-                eye = float(e[m].max()) if m.any() else 0.0
+                eye = float(np.nanmax(e[m])) if m.any() else 0.0
             out[key] = {**acc.to_dict(), "eye_max_mm": eye, "motion_mm_s": rec.stats.get("motion_mm_s"),
                         "motion_flag": rec.stats.get("motion_flag"),
                         "velocity": rec.stats.get("motion_velocity_mm_s"),
+                        "reference_frame": rec.stats.get("reference_frame"),
                         "rejected_inconsistent": rec.stats.get("rejected_inconsistent")}
+        cpu = time.process_time() - c0
+        load = os.getloadavg()[0]
         if args.json:
             print(json.dumps({"condition": name, "motion": motion, "blink": blink,
-                              "render_s": round(t_render, 1), **out}))
+                              "render_s": round(t_render, 1), "cpu_s": round(cpu, 1), "load": round(load, 2),
+                              **out}), flush=True)
             continue
-        a, b, u = out["today"], out["new"], out["uncompensated"]
-        eye = f"{a['eye_max_mm']:.2f} / {b['eye_max_mm']:.2f}" if a["eye_max_mm"] is not None else "-"
+        a, b, c = out["off"], out["phase"], out["middle"]
+        eye = (f"{a['eye_max_mm']:.2f} / {b['eye_max_mm']:.2f} / {c['eye_max_mm']:.2f}"
+               if a["eye_max_mm"] is not None else "-")
         flag = " FLAG" if b["motion_flag"] else ""
         print(f"| {name} | {a['rms_mm']:.3f} / {a['median_mm']:.3f} | {a['completeness_pct']:.1f} | "
-              f"{a['outliers_pct']:.3f} | {u['rms_mm']:.3f} | {b['rms_mm']:.3f} / {b['median_mm']:.3f} | "
-              f"{b['completeness_pct']:.1f} | "
-              f"{b['outliers_pct']:.3f} | {b['motion_mm_s']}{flag} | {eye} |", flush=True)
+              f"{a['outliers_pct']:.3f} | {b['rms_mm']:.3f} / {b['median_mm']:.3f} | "
+              f"{b['completeness_pct']:.1f} | {b['outliers_pct']:.3f} | {b['motion_mm_s']}{flag} | "
+              f"{c['rms_mm']:.3f} | {c['outliers_pct']:.3f} | {eye} | {load:.1f}, {cpu:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -279,8 +279,10 @@ class CaptureLoop:
         self._rt.counters.scans_captured += 1
         cms = (time.perf_counter() - t0) * 1e3
         self._rt.counters.capture_ms.append(cms)
+        # the truth at the instant the default processor's cloud states (docs/reconstruction.md
+        # "Which instant a cloud represents"): the codec's reference frame
         return Captured(next(self._scan_ids), request, cap, scanner, start, end, cms,
-                        truth=true_points_of(scanner))
+                        truth=true_points_of(scanner, cap.sequence.codec.reference_frame(cap.sequence)))
 
     def _hand_over(self, item: Captured) -> None:
         """Publish the raw frames if asked to, then queue the capture for processing."""

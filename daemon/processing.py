@@ -27,6 +27,7 @@ from daemon.preview import preview_images
 from daemon.runtime import Runtime
 from daemon.truth import add_error_field
 from scanner.capture import Capture
+from scanner.codecs import reference_timestamp
 from scanner.errors import ScannerError
 from scanner.pointcloud import PointCloud
 from scanner.stream import TOPIC_PREVIEW, encode_cloud, encode_preview, now_us
@@ -58,6 +59,12 @@ def default_processor(scanner: Any, capture: Capture) -> tuple[PointCloud, dict[
     stats = getattr(rec, "stats", None)
     if isinstance(stats, dict):
         info["stats"] = {k: v for k, v in stats.items() if isinstance(v, (int, float, str, bool))}
+        if "reference_frame" in stats:  # the instant the cloud represents (docs/formats.md)
+            info["reference_frame"] = stats["reference_frame"]
+            frames = getattr(rec, "reference_frames", None)
+            info["reference_device_us"] = (
+                reference_timestamp(tuple(frames), capture.metadata.get("device_timestamps_us"))
+                if frames else None)
         if "motion_mm_s" in stats:  # the live-subject estimate, top level (docs/formats.md)
             info["motion_mm_s"] = stats["motion_mm_s"]
             info["motion_flag"] = bool(stats.get("motion_flag", False))

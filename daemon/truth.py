@@ -23,12 +23,14 @@ __all__ = ["add_error_field", "true_points_of"]
 log = logging.getLogger("scanner.daemon")
 
 
-def true_points_of(scanner: Any) -> np.ndarray | None:
-    """The unit's true points per left pixel ((H, W, 3) mm) or None (no capability, no truth)."""
+def true_points_of(scanner: Any, reference_frame: float | None = None) -> np.ndarray | None:
+    """The unit's true points per left pixel ((H, W, 3) mm) or None (no capability, no truth),
+    at fractional frame index ``reference_frame`` of the capture (a moving subject: the instant
+    its cloud states; None: the unit's default)."""
     if not isinstance(scanner, GroundTruth):
         return None
     try:
-        pts = scanner.true_points()
+        pts = scanner.true_points(reference_frame)
     except Exception as exc:  # the truth is a diagnostic: never cost a scan
         log.warning("cannot read the unit's ground truth: %s", exc)
         return None

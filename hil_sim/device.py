@@ -49,6 +49,7 @@ moving artefacts in front of it); faults, defects, counters and the stored calib
 from __future__ import annotations
 
 import collections
+import inspect
 import logging
 import math
 import threading
@@ -131,6 +132,14 @@ class _RendererSource:
 
     def ground_truth(self) -> Any:
         return self.renderer.ground_truth
+
+
+def _takes_instant(fn: Callable[..., Any]) -> bool:
+    """Whether a frame source's ``ground_truth`` takes the instant (a moving subject's does)."""
+    try:
+        return "reference_frame" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _renderer_factory(
@@ -430,12 +439,14 @@ class SimUnit:
         self.source = source
         self.board.set_source(_UnitSource(source, self.defects))
 
-    def ground_truth(self) -> Any:
-        """The frame source's ground truth (renderer scenes), or ParameterError."""
+    def ground_truth(self, reference_frame: float | None = None) -> Any:
+        """The frame source's ground truth (renderer scenes), or ParameterError; a moving
+        subject's at sequence position ``reference_frame`` (a cloud's stated instant; None: the
+        middle of the sequence), a still scene's whatever it is."""
         gt = getattr(self.source, "ground_truth", None)
         if gt is None:
             raise ParameterError("this frame source has no ground truth")
-        return gt()
+        return gt(reference_frame) if reference_frame is not None and _takes_instant(gt) else gt()
 
     def unplug(self) -> None:
         """The whole unit vanishes (USB cable pulled): board and projector port disappear."""
@@ -554,12 +565,13 @@ class SimScanner(UsbScanner, SceneControl, SceneRestore, InterlockTest, GuidedOp
         """Exact geometry of the scene in view (mm, left camera frame; ``hil_sim.scenes``)."""
         return dict(self.sim.ground_truth().geometry)
 
-    def true_points(self) -> np.ndarray | None:
+    def true_points(self, reference_frame: float | None = None) -> np.ndarray | None:
         """The renderer's true surface points per left pixel (float32 (H, W, 3) mm, left camera
-        frame, NaN where nothing is hit), or None for frame sources without ground truth."""
+        frame, NaN where nothing is hit) at sequence position ``reference_frame`` (a moving
+        subject; None: the middle of the sequence), or None for frame sources without ground truth."""
         with self._lock:
             try:
-                gt = self.sim.ground_truth()
+                gt = self.sim.ground_truth(reference_frame)
             except ParameterError:
                 return None
         return np.asarray(gt.left.points, np.float32)

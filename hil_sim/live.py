@@ -16,8 +16,10 @@ default 24: one 18-frame sequence plus flood frames), built when streaming start
 run would starve the host's projector heartbeat and trip the watchdog).  A frame whose tag is not a sequence
 position (a flood-lit pair, ``NO_PATTERN``) is rendered at the reference pose.
 
-Ground truth (:meth:`LiveFrameSource.ground_truth`): the surface at the reference instant (lids
-as they are at the middle of the sequence), as in :func:`hil_sim.motion.simulate_motion_capture`.
+Ground truth (:meth:`LiveFrameSource.ground_truth`): the surface at the instant a cloud states
+(its ``reference_frame``: by default the mean of the codec's phase frames, docs/reconstruction.md
+"Which instant a cloud represents"), as in :func:`hil_sim.motion.simulate_motion_capture`; without
+one, the middle of the sequence.
 """
 
 from __future__ import annotations
@@ -131,12 +133,19 @@ class LiveFrameSource(TimedFrameSource):
             t, fi = self.frame_time(k, n_frames, period_s)
             self._renderer(t, self.model.lids_closed(fi))
 
-    def ground_truth(self) -> Any:
-        """The surface at the reference instant (the middle of the last sequence rendered; lids
-        open when none was)."""
-        n = self.last_sequence[0] if self.last_sequence is not None else 0
-        lids = n > 0 and self.model.lids_closed((n - 1) / 2.0)
-        return self._renderer(0.0, lids).ground_truth
+    def ground_truth(self, reference_frame: float | None = None) -> Any:
+        """The surface at sequence position ``reference_frame`` (fractional frame index of the
+        last sequence rendered: the instant a cloud states, its ``reference_frame``,
+        docs/reconstruction.md "Which instant a cloud represents"); None: the middle of that
+        sequence (lids open when none was rendered)."""
+        n, period = self.last_sequence if self.last_sequence is not None else (0, 0.0)
+        if reference_frame is None or n <= 0:
+            lids = n > 0 and self.model.lids_closed((n - 1) / 2.0)
+            return self._renderer(0.0, lids).ground_truth
+        k = float(reference_frame)
+        if not (np.isfinite(k) and 0 <= k <= n - 1):
+            raise ParameterError(f"reference_frame={reference_frame} is outside the {n}-frame sequence")
+        return self._renderer((k - (n - 1) / 2.0) * period, self.model.lids_closed(k)).ground_truth
 
 
 def live_frame_source(scene: str, distance_mm: float, seed: int, noise: float, rig: StereoCalibration,

@@ -10,10 +10,17 @@ Motion model (:class:`MotionModel`), all in the LEFT camera frame, mm, seconds:
 * ``blink``: frames ``k0 <= i < k1`` of the sequence see the eyelids closed (head scene only:
   a lid of ``lid_mm`` closes over each eye opening, :func:`blink_scene`).
 
-Time: frame ``i`` of an ``F``-frame sequence at ``fps`` is taken at ``t_i = (i - (F - 1) / 2) / fps``;
-the **reference instant** ``t = 0`` is the middle of the sequence, where the pose is the identity
-and the ground truth is the static scene (with the lids as they are at t = 0).  The pose of frame
-``i`` maps the scene's points ``X`` to ``R_i (X - c) + c + d_i`` (``c``: the scene centre).
+Time (the model's clock): frame ``i`` of an ``F``-frame sequence at ``fps`` is taken at
+``t_i = (i - (F - 1) / 2) / fps``: ``t = 0`` is the middle of the sequence, where the pose is the
+identity.  The pose of frame ``i`` maps the scene's points ``X`` to ``R_i (X - c) + c + d_i``
+(``c``: the scene centre).  The **ground truth** is the surface at the instant a reconstruction
+of the capture states it represents (docs/reconstruction.md "Which instant a cloud represents"):
+by default the sequence codec's reference frame ``k_ref`` (the mean index of its output phase
+frames, :meth:`scanner.codecs.base.Codec.reference_frames`: 13.5 for the default 18-frame
+phase + Gray set, whose phase frames are 10..17), i.e. the scene posed at
+``t_ref = (k_ref - (F - 1) / 2) / fps`` with the lids as they are at frame ``k_ref``;
+:attr:`MotionResult.truth_at` gives it at any other instant (e.g. the middle, for a cloud
+reconstructed with ``ReconstructParams(motion_reference="middle")``).
 
 URL / CLI grammar (:func:`parse_motion`): ``motion=drift:2,tremor:0.05@8hz`` - comma-separated
 terms ``drift:V[@x|y|z]`` (mm/s, default axis x; repeat for several axes), ``axial:V`` (= drift
@@ -31,6 +38,7 @@ from __future__ import annotations
 import logging
 import math
 import re
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -180,7 +188,7 @@ def parse_motion(motion: str | None = "", blink: str | None = "") -> MotionModel
 
 
 def frame_times(n_frames: int, fps: float) -> np.ndarray:
-    """Time (s) of each frame relative to the reference instant (the sequence's middle)."""
+    """Time (s) of each frame on the pose clock (0 = the middle of the sequence, module docstring)."""
     if not (math.isfinite(fps) and 1 <= fps <= 100000):
         raise ParameterError(f"fps={fps} must be in [1, 100000]")
     return (np.arange(n_frames, dtype=np.float64) - (n_frames - 1) / 2.0) / float(fps)
@@ -289,6 +297,10 @@ class MotionResult(SimResult):
     motion: MotionModel = field(default_factory=MotionModel)
     fps: float = 120.0
     eye_region: np.ndarray | None = None
+    #: the instant of :attr:`ground_truth`, fractional frame index from the first frame
+    reference_frame: float = 0.0
+    #: ``truth_at(k)``: the ground truth at fractional frame index ``k`` (a fresh render)
+    truth_at: Callable[[float], GroundTruth] | None = None
 
 
 def simulate_motion_capture(scene: str | Scene = "head", distance_mm: float = 350.0, seed: int = 1,
@@ -296,11 +308,13 @@ def simulate_motion_capture(scene: str | Scene = "head", distance_mm: float = 35
                             rig: StereoCalibration | None = None,
                             pattern_set: PatternSet | Sequence | None = None, noise: float = 1.0,
                             optics: dict[str, Any] | None = None, sensor: SensorModel | None = None,
-                            blink: str | None = None, **scene_params: Any) -> MotionResult:
+                            blink: str | None = None, reference_frame: float | None = None,
+                            **scene_params: Any) -> MotionResult:
     """Render a capture of a moving ``scene`` (frame ``i`` at its own pose, see module docstring).
 
     ``motion``: a :class:`MotionModel` or its URL text (``blink`` then the blink text); the
-    ground truth is the scene at the reference instant.  Frame noise is keyed as in
+    ground truth is the scene at fractional frame index ``reference_frame`` (default: the
+    sequence codec's reference frame, the instant its clouds state).  Frame noise is keyed as in
     :class:`hil_sim.render.Renderer` (seed, frame, camera), so a static model renders the very
     frames of :func:`hil_sim.render.simulate_capture`."""
     model = motion if isinstance(motion, MotionModel) else parse_motion(motion, blink)
@@ -330,11 +344,24 @@ def simulate_motion_capture(scene: str | Scene = "head", distance_mm: float = 35
         return r
 
     mid = (n - 1) / 2.0
-    ref = renderer(0.0, model.lids_closed(mid))
+    k_ref = float(seq.codec.reference_frame(seq)) if reference_frame is None else float(reference_frame)
+    if not (math.isfinite(k_ref) and 0 <= k_ref <= n - 1):
+        raise ParameterError(f"reference_frame={reference_frame} must be within the {n}-frame sequence")
+    t_ref = (k_ref - mid) / float(fps)
+
+    def truth_at(k: float) -> GroundTruth:
+        t = (float(k) - mid) / float(fps)
+        src = closed if model.lids_closed(k) and closed is not None else base
+        return Renderer(posed_scene(src, model.rotation(t), model.offset(t)), rig, sensor, seed, noise,
+                        optics).ground_truth
+
+    ref = renderer(t_ref, model.lids_closed(k_ref))
     truth = ref.ground_truth
     eye = None
     if closed is not None:
-        other = Renderer(closed if not model.lids_closed(mid) else base, rig, sensor, seed, noise, optics)
+        other_src = closed if not model.lids_closed(k_ref) else base
+        other = Renderer(posed_scene(other_src, model.rotation(t_ref), model.offset(t_ref)), rig, sensor,
+                         seed, noise, optics)
         a, b = truth.left.points, other.ground_truth.left.points
         diff = np.linalg.norm(a - b, axis=2)
         eye = (np.nan_to_num(diff, nan=0.0) > 0.02) | (np.isfinite(a[..., 0]) != np.isfinite(b[..., 0]))
@@ -348,12 +375,13 @@ def simulate_motion_capture(scene: str | Scene = "head", distance_mm: float = 35
         poses.append({"frame": i, "t_s": float(times[i]), "R": model.rotation(float(times[i])).tolist(),
                       "d_mm": model.offset(float(times[i])).tolist(), "lids_closed": lids})
     info = dict(truth.info)
-    info["motion"] = {"model": model.to_dict(), "fps": float(fps), "reference_instant_s": 0.0,
-                      "reference_frame": mid, "poses": poses,
-                      "note": "ground truth = the surface at the reference instant (middle of the sequence)"}
+    info["motion"] = {"model": model.to_dict(), "fps": float(fps), "reference_instant_s": t_ref,
+                      "reference_frame": k_ref, "poses": poses,
+                      "note": "ground truth = the surface at reference_frame (fractional frame index; "
+                              "reference_instant_s on the pose clock, 0 = the middle of the sequence)"}
     gt = GroundTruth(truth.left, truth.right, info)
     meta = {"device_serial": rig.metadata.get("device_serial", "SIM"), "simulated": True, "fps": float(fps),
             "simulator": {"scene": base.name, "distance_mm": float(distance_mm), "seed": int(seed),
                           "noise": float(noise), "motion": model.to_dict()}}
     cap = Capture(seq, left, right, rig, ref.sensor.bit_depth, meta)
-    return MotionResult(cap, gt, {}, poses, model, float(fps), eye)
+    return MotionResult(cap, gt, {}, poses, model, float(fps), eye, k_ref, truth_at)

@@ -147,11 +147,13 @@ class GroundTruth(abc.ABC):
     """A unit that knows the true scene (the simulator): what an error colouring compares with."""
 
     @abc.abstractmethod
-    def true_points(self) -> Any:
+    def true_points(self, reference_frame: float | None = None) -> Any:
         """The true surface point behind each left-camera pixel of the scene in view now:
         float32 (H, W, 3), mm, left camera optical frame, NaN where no surface is hit; None
         when the scene in view has no ground truth (e.g. an image-based frame source).  Call
-        it between captures (the scene may move)."""
+        it between captures (the scene may move).  A moving subject's truth is at fractional
+        frame index ``reference_frame`` of the last sequence (the instant a cloud states,
+        docs/reconstruction.md "Which instant a cloud represents"; None: the sequence's middle)."""
 
 
 #: capability name -> class (the names ``capabilities()`` reports)

@@ -27,8 +27,10 @@ apart instead: both halves see the same odd-harmonic error.  From it:
   through the surface's slope, axial motion directly; a head turn reads as a large ``v``.
 * **compensation**: each point moves along its own ray by ``-(ds/dt) dt`` (``ds/dt`` from the
   fitted ``v``, ``|n . r|`` floored at 0.15 on grazing points, ``dt`` from the phase frames'
-  mean time to the reference instant, the middle of the sequence), so the cloud is the
-  surface at the reference instant.
+  mean time to a requested reference instant), so the cloud is the surface at that instant.
+  By default a cloud represents the phase frames' own mean time (docs/reconstruction.md "Which
+  instant a cloud represents"): ``dt`` is 0 and nothing moves; the compensation runs only when
+  a caller asks for the sequence's middle (``ReconstructParams.motion_reference``).
 
 * **local inconsistency** (:func:`inconsistent_pixels`; a blink, a lid or a mouth moving on a
   still face): a part of the surface that moves unlike its surroundings during the phase frames.
@@ -815,11 +817,14 @@ class MotionAnalyser:
     rate (Hz); ``max_residual``: pixels whose normalised fit residual exceeds it are dropped (0:
     keep all); ``correct_phase``: remove the drift bias of the still fit; ``smooth_px``: radius of
     the box mean applied to the phase rate used for the correction (px); ``blink_rate_rad`` /
-    ``blink_phase_rad`` / ``blink_grow_px``: :func:`inconsistent_pixels` (thresholds <= 0: off)."""
+    ``blink_phase_rad`` / ``blink_grow_px``: :func:`inconsistent_pixels` (thresholds <= 0: off);
+    ``reference_frame``: the instant (fractional frame index) the compensation moves the points
+    to (None: the middle of the sequence), see :attr:`dt_s`."""
 
     def __init__(self, groups: list[PhaseGroup], n_frames: int, fps: float, max_residual: float,
                  correct_phase: bool, smooth_px: int = 4, blink_rate_rad: float = 0.0,
-                 blink_phase_rad: float = 0.0, blink_grow_px: int = 2) -> None:
+                 blink_phase_rad: float = 0.0, blink_grow_px: int = 2,
+                 reference_frame: float | None = None) -> None:
         fine = [g for g in groups if g.finest] or groups[:1]
         self.group = fine[0] if fine else None
         self.basis = _GroupBasis.of(self.group) if self.group is not None and len(self.group.frame_idx) >= 4 \
@@ -834,12 +839,15 @@ class MotionAnalyser:
         #: (H, W) bool of the last :meth:`per_pixel` call with ``inconsistency``: pixels that
         #: moved unlike their surroundings (the caller drops their points), else None
         self.last_inconsistent: np.ndarray | None = None
-        #: phase frames' mean time relative to the reference instant (middle of the sequence), s:
-        #: the mean of the output groups' mean frames (a codec whose output combines several
-        #: sets, as the heterodyne one, refers to their mean time)
-        mean = (float(np.mean([np.mean(g.frame_idx) for g in fine])) if self.basis is not None
-                else (n_frames - 1) / 2.0)
-        self.dt_s = (mean - (n_frames - 1) / 2.0) / self.fps
+        #: phase frames' mean time relative to the reference instant ``reference_frame``
+        #: (fractional frame index; default the middle of the sequence), s: the mean index of
+        #: the output groups' frames (a codec whose output combines several sets, as the
+        #: heterodyne one, refers to their mean time).  The reconstructor's default reference
+        #: is that very mean (docs/reconstruction.md "Which instant a cloud represents"): 0
+        ref = (n_frames - 1) / 2.0 if reference_frame is None else float(reference_frame)
+        mean = (float(np.mean(sorted({int(i) for g in fine for i in g.frame_idx})))
+                if self.basis is not None else ref)
+        self.dt_s = (mean - ref) / self.fps
         #: the phase rate from the wrapped phases of the earliest and the latest phase group
         #: (:func:`_pair_rate`) where they are further apart in time than the halves of the
         #: output group (or it has none: a 4-step group's linearised rate reads any second

@@ -135,6 +135,12 @@ class ReconstructParams:
     motion_blink_rate_rad: float = 0.02
     motion_blink_phase_rad: float = 0.06
     motion_blink_grow_px: int = 2
+    #: the instant the cloud represents (docs/reconstruction.md "Which instant a cloud
+    #: represents"): ``"phase"`` (default) the mean exposure of the codec's output phase frames
+    #: (:meth:`scanner.codecs.base.Codec.reference_frames`), where the geometry was measured;
+    #: ``"middle"`` the middle of the sequence, the points moved there by the velocity fit
+    #: (``motion_compensate``; an extrapolation that misses any non-linear motion, e.g. tremor)
+    motion_reference: str = "phase"
 
     def __post_init__(self) -> None:
         def need(cond: bool, what: str) -> None:
@@ -176,6 +182,8 @@ class ReconstructParams:
              f"motion_blink_rate_rad={self.motion_blink_rate_rad} must be in [0, 1] rad/frame (0 = off)")
         need(0 <= self.motion_blink_phase_rad <= math.pi,
              f"motion_blink_phase_rad={self.motion_blink_phase_rad} must be in [0, pi] rad (0 = off)")
+        need(self.motion_reference in ("phase", "middle"),
+             f"motion_reference={self.motion_reference!r} must be 'phase' or 'middle'")
         need(isinstance(self.motion_blink_grow_px, int) and 0 <= self.motion_blink_grow_px <= 20,
              f"motion_blink_grow_px={self.motion_blink_grow_px} must be an integer in [0, 20]")
         nmax = (2 * self.outlier_radius + 1) ** 2 - 1
@@ -211,6 +219,8 @@ class Reconstruction:
     #: CPU time per step (ms, all threads of the process: ``time.process_time``; less distorted
     #: by a loaded machine than the wall times), same keys as ``timings_ms``
     cpu_ms: dict[str, float] = field(default_factory=dict)
+    #: the frames whose mean exposure instant the cloud represents (stats ``reference_frame``)
+    reference_frames: tuple[int, ...] = ()
 
 
 class Reconstructor:
@@ -244,14 +254,21 @@ class Reconstructor:
             self.params.projector_tolerance_px)
         #: right camera centre in the left frame (mm)
         self.right_centre = -calibration.R.T @ calibration.T
-        groups = self.codec.phase_groups(sequence) if self.params.motion else []
         p = self.params
+        #: the frames whose mean exposure instant the cloud represents, and that instant as a
+        #: fractional frame index from the first frame (ReconstructParams.motion_reference:
+        #: the output phase frames, or every frame for the sequence's middle; docs/reconstruction.md)
+        self.reference_frames = (self.codec.reference_frames(sequence) if p.motion_reference == "phase"
+                                 else tuple(range(self.plan.n_frames)))
+        self.reference_frame = float(np.mean(self.reference_frames))
+        groups = self.codec.phase_groups(sequence) if self.params.motion else []
         #: motion analysis (scanner.motion), None when off or the codec has no phase groups
         self.motion = (_motion.MotionAnalyser(groups, self.plan.n_frames, p.frame_rate_hz,
                                               p.motion_max_residual, p.motion_correct_phase,
                                               blink_rate_rad=p.motion_blink_rate_rad,
                                               blink_phase_rad=p.motion_blink_phase_rad,
-                                              blink_grow_px=p.motion_blink_grow_px)
+                                              blink_grow_px=p.motion_blink_grow_px,
+                                              reference_frame=self.reference_frame)
                        if groups else None)
         self.dmin, self.dmax = self.rect.disparity_range(self.params.z_min_mm, self.params.z_max_mm)
         #: work buffers of the per-call temporaries that are not returned (filtered and
@@ -413,7 +430,8 @@ class Reconstructor:
         if om_left is not None and self.motion is not None:
             motion, _ = _motion.estimate_velocity(pts, keep, om_left, self.calibration, self.plan.period_px,
                                                   p.frame_rate_hz, self.motion.dt_s)
-            if motion is not None and p.motion_compensate and motion.speed_mm_s > p.motion_min_mm_s:
+            if (motion is not None and p.motion_compensate and self.motion.dt_s != 0
+                    and motion.speed_mm_s > p.motion_min_mm_s):
                 _motion.compensate(pts, keep, motion.velocity_mm_s, self.motion.dt_s)
         vcos = _stereo.reject_grazing(pts, keep, self.right_centre, p.min_view_cos)
         full = float((1 << self.bit_depth) - 1)
@@ -440,7 +458,8 @@ class Reconstructor:
         stats["rejected_lr"] = stats["matched"] - stats["triangulated"]
         self._motion_stats(stats, n_motion, motion, n_inconsistent)
         masks = {"matched": matched, "triangulated": have, "kept": keep}
-        return Reconstruction(cloud, timings, stats, point_map, dl, dr, masks, cpu_ms=cpu)
+        return Reconstruction(cloud, timings, stats, point_map, dl, dr, masks, cpu_ms=cpu,
+                              reference_frames=self.reference_frames)
 
     def _finish_fused(self, pts: np.ndarray, resid: np.ndarray, spans: np.ndarray, dl: Any, dr: Any,
                       matched: np.ndarray,
@@ -476,7 +495,8 @@ class Reconstructor:
             lap("outliers")
             motion, _ = _motion.estimate_velocity(pts, keep, om_left, self.calibration, self.plan.period_px,
                                                   p.frame_rate_hz, self.motion.dt_s)
-            if motion is not None and p.motion_compensate and motion.speed_mm_s > p.motion_min_mm_s:
+            if (motion is not None and p.motion_compensate and self.motion.dt_s != 0
+                    and motion.speed_mm_s > p.motion_min_mm_s):
                 # scanner.motion.compensate as one kernel over the row spans (its fancy-indexed
                 # float64 copies cost ~0.45 s of CPU at a million points); the shifts go to the
                 # filter's work buffer (it held the matches, dead since the triangulation)
@@ -506,11 +526,16 @@ class Reconstructor:
         stats["rejected_lr"] = stats["matched"] - stats["triangulated"]
         self._motion_stats(stats, n_motion, motion, n_inconsistent)
         masks = {"matched": matched, "triangulated": have, "kept": keep}
-        return Reconstruction(cloud, timings, stats, pts, dl, dr, masks, cpu_ms=cpu)
+        return Reconstruction(cloud, timings, stats, pts, dl, dr, masks, cpu_ms=cpu,
+                              reference_frames=self.reference_frames)
 
     def _motion_stats(self, stats: dict[str, Any], n_motion: int, motion: Any,
                       n_inconsistent: int = 0) -> None:
-        """The motion analysis' figures in the stats (docs/reconstruction.md "Live subjects")."""
+        """The motion analysis' figures in the stats (docs/reconstruction.md "Live subjects"),
+        with the instant the cloud represents (``reference_frame``: fractional frame index from
+        the first frame; ``reference_s``: the same, s after frame 0's exposure at the frame rate)."""
+        stats["reference_frame"] = round(float(self.reference_frame), 4)
+        stats["reference_s"] = round(float(self.reference_frame) / self.params.frame_rate_hz, 6)
         if self.motion is not None:
             stats["rejected_motion"] = n_motion
             stats["rejected_inconsistent"] = n_inconsistent  # points, counted in rejected_outliers

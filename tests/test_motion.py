@@ -87,7 +87,8 @@ def test_static_model_renders_the_static_capture(small_rig) -> None:
     a = simulate_capture("plane", 400, seed=3, rig=small_rig)
     b = simulate_motion_capture("plane", 400, seed=3, motion="", rig=small_rig)
     assert np.array_equal(a.capture.left, b.capture.left) and np.array_equal(a.capture.right, b.capture.right)
-    assert b.ground_truth.info["motion"]["reference_frame"] == 8.5 and len(b.poses) == 18
+    # the truth is at the instant the cloud will state: the mean of the phase frames 10..17
+    assert b.ground_truth.info["motion"]["reference_frame"] == 13.5 == b.reference_frame and len(b.poses) == 18
     with pytest.raises(ParameterError, match="exceed"):
         simulate_motion_capture("head", 350, motion="", blink="10:30", rig=small_rig, resolution=256)
 
@@ -139,8 +140,10 @@ def test_compensate_moves_points_along_their_rays() -> None:
 
 @pytest.mark.slow
 def test_axial_drift_is_estimated_flagged_and_compensated(small_rig) -> None:
-    """Sphere (r = 40 mm) at 400 mm moving away at 4 mm/s: estimate within 20 %, compensation
-    takes the 0.17 mm bias of the late phase frames off, ``motion=False`` reports nothing."""
+    """Sphere (r = 40 mm) at 400 mm moving away at 4 mm/s: estimate within 20 %; the cloud
+    states the phase frames' mean instant (frame 13.5) and is unbiased against the truth there,
+    with or without the analysis (``motion=False`` reports no estimate); asked for the middle of
+    the sequence, the compensation takes the 0.17 mm the surface moved in 5 frames off."""
     res = simulate_motion_capture("sphere", 400, 2, "axial:4", rig=small_rig, radius_mm=40.0)
     assert res.capture.metadata["fps"] == 120.0
     rec = reconstruct_capture(res.capture)  # frame rate from the capture's metadata
@@ -149,9 +152,17 @@ def test_axial_drift_is_estimated_flagged_and_compensated(small_rig) -> None:
     assert rec.stats["motion_flag"] is False
     raw = reconstruct_capture(res.capture, ReconstructParams(motion=False))
     assert "motion_mm_s" not in raw.stats
+    assert rec.stats["reference_frame"] == raw.stats["reference_frame"] == res.reference_frame == 13.5
+    assert rec.stats["reference_s"] == pytest.approx(13.5 / 120.0)
     a, b = evaluate(rec, res.ground_truth), evaluate(raw, res.ground_truth)
-    assert b.bias_mm > 0.12 and abs(a.bias_mm) < 0.04, (a.to_dict(), b.to_dict())
-    assert a.median_mm < 0.5 * b.median_mm
+    assert abs(a.bias_mm) < 0.04 and abs(b.bias_mm) < 0.04, (a.to_dict(), b.to_dict())
+    assert res.truth_at is not None
+    mid_truth = res.truth_at(8.5)
+    mid = reconstruct_capture(res.capture, ReconstructParams(motion_reference="middle"))
+    assert mid.stats["reference_frame"] == 8.5
+    c, d = evaluate(mid, mid_truth), evaluate(rec, mid_truth)
+    assert d.bias_mm > 0.12 and abs(c.bias_mm) < 0.04, (c.to_dict(), d.to_dict())
+    assert c.median_mm < 0.5 * d.median_mm
     flagged = reconstruct_capture(res.capture, ReconstructParams(motion_limit_mm_s=2.0))
     assert flagged.stats["motion_flag"] is True
     # the daemon's processor lifts the estimate into the stream header's top level
@@ -166,6 +177,7 @@ def test_axial_drift_is_estimated_flagged_and_compensated(small_rig) -> None:
 
     _, info = default_processor(_Unit(), res.capture)
     assert info["motion_flag"] is True and info["motion_mm_s"] == info["stats"]["motion_mm_s"]
+    assert info["reference_frame"] == 13.5
 
 
 def test_inconsistent_pixels_finds_a_local_blob_not_a_smooth_motion() -> None:

@@ -26,7 +26,15 @@ from typing import TYPE_CHECKING, Any, TypeVar
 if TYPE_CHECKING:  # pragma: no cover
     from scanner.patterns import Sequence
 
-from scanner.codecs.base import FLAG_ORDER, Codec, DecodePlanLike, Fail, check_frame, check_frame_list
+from scanner.codecs.base import (
+    FLAG_ORDER,
+    Codec,
+    DecodePlanLike,
+    Fail,
+    check_frame,
+    check_frame_list,
+    reference_timestamp,
+)
 from scanner.errors import CaptureFormatError, ParameterError
 
 __all__ = [
@@ -44,6 +52,7 @@ __all__ = [
     "clear_plan_cache",
     "codec_for",
     "codec_types",
+    "reference_timestamp",
     "register_codec",
 ]
 

@@ -31,7 +31,7 @@ if TYPE_CHECKING:  # pragma: no cover - typing only (scanner.patterns imports th
     from scanner.motion import PhaseGroup
     from scanner.patterns import Sequence
 
-__all__ = ["FLAG_ORDER", "Codec", "DecodePlanLike", "Fail", "check_frame_list"]
+__all__ = ["FLAG_ORDER", "Codec", "DecodePlanLike", "Fail", "check_frame_list", "reference_timestamp"]
 
 log = logging.getLogger("scanner.codecs")
 
@@ -76,6 +76,21 @@ def check_frame(i: int, f: Any, kinds: tuple[str, ...], fail: Fail) -> None:
         raise fail(f"frames[{i}].image must be a file name")
 
 
+def reference_timestamp(frames: tuple[int, ...], timestamps: Any) -> int | None:
+    """The reference instant of a capture on its own clock: the mean (rounded to an integer) of
+    the per-frame ``timestamps`` (e.g. ``device_timestamps_us``) of the reference ``frames``
+    (:meth:`Codec.reference_frames`); None when the timestamps are missing, not one number per
+    frame of the sequence, or not finite."""
+    if not isinstance(timestamps, (list, tuple)) or not frames or max(frames) >= len(timestamps):
+        return None
+    try:
+        ts = [float(timestamps[i]) for i in frames]
+    except (TypeError, ValueError):
+        return None
+    m = float(np.mean(ts))
+    return round(m) if np.isfinite(m) else None
+
+
 class Codec(abc.ABC):
     """One pattern coding (see module docstring); subclasses set :attr:`type` and
     :attr:`frame_kinds` and implement the four abstract methods."""
@@ -118,6 +133,24 @@ class Codec(abc.ABC):
         """The sequence's phase-shifted frame groups (frame indices, shifts, period), for the
         motion analysis of :mod:`scanner.motion`; the default (none) disables it."""
         return []
+
+    def reference_frames(self, seq: Sequence) -> tuple[int, ...]:
+        """The frames whose exposures a cloud of ``seq`` represents (docs/reconstruction.md
+        "Which instant a cloud represents"): the frames of the output phase groups (those marked
+        ``finest``; the first group if none is), sorted; every frame of the sequence when the
+        codec declares no phase groups.  The geometry comes from these frames alone (other
+        frames, such as Gray codes, only pick integer fringe orders)."""
+        groups = self.phase_groups(seq)
+        fine = [g for g in groups if g.finest] or groups[:1]
+        idx = sorted({int(i) for g in fine for i in g.frame_idx})
+        return tuple(idx) if idx else tuple(range(len(seq)))
+
+    def reference_frame(self, seq: Sequence) -> float:
+        """The instant a cloud of ``seq`` represents, as a fractional frame index from the first
+        frame: the mean index of :meth:`reference_frames` (frame ``i`` is exposed ``i / fps``
+        after frame 0 at a steady rate; with per-frame timestamps the instant is the mean of
+        those frames' timestamps)."""
+        return float(np.mean(self.reference_frames(seq)))
 
     def frames(self, seq: Sequence) -> Iterator[np.ndarray]:
         """Every projector image of ``seq`` in order (see :meth:`render_frame`)."""
