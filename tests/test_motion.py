@@ -88,7 +88,8 @@ def test_static_model_renders_the_static_capture(small_rig) -> None:
     b = simulate_motion_capture("plane", 400, seed=3, motion="", rig=small_rig)
     assert np.array_equal(a.capture.left, b.capture.left) and np.array_equal(a.capture.right, b.capture.right)
     # the truth is at the instant the cloud will state: the mean of the phase frames 10..17
-    assert b.ground_truth.info["motion"]["reference_frame"] == 13.5 == b.reference_frame and len(b.poses) == 18
+    assert b.ground_truth.info["motion"]["reference_frame"] == 13.5 == b.reference_frame
+    assert len(b.poses) == 18
     with pytest.raises(ParameterError, match="exceed"):
         simulate_motion_capture("head", 350, motion="", blink="10:30", rig=small_rig, resolution=256)
 

@@ -19,7 +19,7 @@ from scanner.codecs import reference_timestamp
 from scanner.codecs.heterodyne import heterodyne_sequence
 from scanner.codecs.stereo_phase import stereo_phase_sequence
 from scanner.patterns import Sequence, default_pattern_set
-from scanner.reconstruct import ReconstructParams, Reconstructor
+from scanner.reconstruct import Reconstructor, ReconstructParams
 
 
 def _phase_first(seq: Sequence) -> Sequence:
