@@ -8,7 +8,8 @@ shipped); figures from :func:`hil_sim.evaluate.evaluate`: RMS / median / p99 (mm
 capture time at 120 fps, the still head's motion estimate (``motion_mm_s``) and the warm
 reconstruction time (second run, same reconstructor; the machine is shared - indicative only).
 
-    PYTHONPATH=. python bench/bench_codecs.py [--scale 1] [--distance 350] [--seeds 1] [--json]
+    PYTHONPATH=. python bench/bench_codecs.py [--scale 1] [--distance 350] [--seeds 1] [--only stereo]
+        [--json]
 
 The acceptance bar (issue 14): RMS <= 0.062 mm, completeness >= 97 %, outliers <= 0.1 %, the
 stereo code with at most 6 frames.
@@ -32,7 +33,7 @@ from scanner.reconstruct import Reconstructor
 CODECS: dict[str, Callable[[int, int], Sequence]] = {
     "phase-shift+gray (default, 18 frames)": lambda w, h: default_pattern_set(w, h).sequence(),
     "heterodyne 16/17.45/18.93 px x 4 steps, sine": lambda w, h: heterodyne_sequence(w, h),
-    "stereo-phase 64 px x 6 steps, sine": lambda w, h: stereo_phase_sequence(w, h),
+    "stereo-phase 64 px sine x 2 + 16 px binary x 4": lambda w, h: stereo_phase_sequence(w, h),
 }
 
 
@@ -42,6 +43,8 @@ def main() -> None:
     ap.add_argument("--distance", type=float, default=350.0, help="head distance, mm")
     ap.add_argument("--seeds", default="1", help="comma-separated head seeds")
     ap.add_argument("--json", action="store_true", help="print JSON rows instead of the table")
+    ap.add_argument("--only", default="",
+                    help="comma-separated substrings: run only the codecs whose name has one")
     args = ap.parse_args()
     rig = default_rig() if args.scale == 1 else scaled_rig(default_rig(), args.scale)
     assert rig.projector is not None
@@ -49,6 +52,8 @@ def main() -> None:
     rows = []
     for seed in (int(s) for s in args.seeds.split(",")):
         for name, make in CODECS.items():
+            if args.only and not any(o in name for o in args.only.split(",")):
+                continue
             seq = make(w, h)
             res = simulate_capture("head", args.distance, seed=seed, rig=rig, pattern_set=seq)
             rec = Reconstructor(res.capture.calibration, seq)

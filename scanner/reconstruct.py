@@ -370,7 +370,7 @@ class Reconstructor:
         if self._phase_decreasing(phr):
             phl, phr = -phl, -phr
         if p.smooth_radius > 0 and p.smooth_filter == "sg":
-            kappa = 2.0 * math.pi * p.smooth_max_bias / self.plan.period_px
+            kappa = 2.0 * math.pi * p.smooth_max_bias * self.codec.smooth_gate_scale / self.plan.period_px
             hw = buf("filter_work", phl.shape)
             phl = _stereo.smooth_phase_sg(phl, p.smooth_radius, self.tau, kappa,
                                           out=buf("left_filtered", phl.shape), work=hw)

@@ -83,6 +83,28 @@ def stereo_doc() -> dict[str, Any]:
     return _doc(coding, [{"kind": "phase", "step": n, "shift_rad": 2 * math.pi * n / 6} for n in range(6)])
 
 
+def stereo_fine_doc() -> dict[str, Any]:
+    """The shipped stereo-phase layout: 2 coarse sine frames of 64 px (shifts 0, pi/2) and 4 fine
+    binary frames of 16 px, written by hand (own shifts listed, shuffled order)."""
+    coding = {
+        "type": "stereo-phase",
+        "axis": "x",
+        "period_px": 64.0,
+        "steps": 2,
+        "fine_period_px": 16.0,
+        "fine_steps": 4,
+        "fine_fringe": "binary",
+        "phase_origin_px": 3.25,
+        "fringe": "sine",
+        "z_range_mm": [280.0, 480.0],
+        "tolerance_rad": 0.6,
+    }
+    frames = [{"kind": "phase", "step": n, "shift_rad": math.pi / 2 * n} for n in range(2)]
+    frames += [{"kind": "phase", "set": "fine", "step": n, "shift_rad": 2 * math.pi * n / 4}
+               for n in range(4)]
+    return _doc(coding, frames)
+
+
 def formula_image(doc: dict[str, Any], frame: dict[str, Any]) -> np.ndarray:
     """The 8-bit projector image of ``frame`` exactly as docs/formats.md states it."""
     c = doc["coding"]
@@ -92,9 +114,15 @@ def formula_image(doc: dict[str, Any], frame: dict[str, Any]) -> np.ndarray:
     elif frame["kind"] == "black":
         row = np.zeros(PW)
     else:
-        p = c["periods_px"][frame["set"]] if c["type"] == "heterodyne" else c["period_px"]
+        fringe = c["fringe"]
+        if c["type"] == "heterodyne":
+            p = c["periods_px"][frame["set"]]
+        elif frame.get("set") == "fine":
+            p, fringe = c["fine_period_px"], c.get("fine_fringe", c["fringe"])
+        else:
+            p = c["period_px"]
         arg = 2 * math.pi * x / p - frame["shift_rad"]
-        row = 127.5 + 127.5 * np.cos(arg) if c["fringe"] == "sine" else np.where(np.cos(arg) > 0, 255.0, 0.0)
+        row = 127.5 + 127.5 * np.cos(arg) if fringe == "sine" else np.where(np.cos(arg) > 0, 255.0, 0.0)
     return np.tile(np.clip(np.round(row), 0, 255).astype(np.uint8), (PH, 1))
 
 
@@ -152,11 +180,16 @@ def reconstruct_cli(folder: Path, tmp_path: Path) -> PointCloud:
 # -- the documentation is the codec ----------------------------------------------------------
 
 
-@pytest.mark.parametrize("make,cls", [(heterodyne_doc, HeterodyneCodec), (stereo_doc, StereoPhaseCodec)])
+@pytest.mark.parametrize(
+    "make,cls",
+    [(heterodyne_doc, HeterodyneCodec), (stereo_doc, StereoPhaseCodec), (stereo_fine_doc, StereoPhaseCodec)],
+)
 @pytest.mark.parametrize("fringe", ["sine", "binary"])
 def test_documented_image_formula_is_the_codecs(make, cls, fringe) -> None:
     doc = make()
     doc["coding"]["fringe"] = fringe
+    if "fine_fringe" in doc["coding"]:
+        doc["coding"]["fine_fringe"] = {"sine": "binary", "binary": "sine"}[fringe]
     seq = Sequence.from_dict(doc)
     assert isinstance(seq.codec, cls)
     for i, f in enumerate(doc["frames"]):
@@ -205,6 +238,35 @@ def test_stereo_phase_schema_errors_and_needs_a_projector() -> None:
     assert codec_for("phase-shift+gray").stereo_unwrap(None, None, None, None, None) is None  # type: ignore[arg-type]
 
 
+def test_stereo_phase_fine_set_schema_errors_name_the_key() -> None:
+    doc = stereo_fine_doc()
+    doc["coding"]["fine_period_px"] = 20.0  # 64 / 20 is not an integer
+    with pytest.raises(CaptureFormatError, match=r"period_px / fine_period_px = 3\.2"):
+        Sequence.from_dict(doc)
+    doc = stereo_fine_doc()
+    doc["coding"]["fine_fringe"] = "triangle"
+    with pytest.raises(CaptureFormatError, match=r"fine_fringe 'triangle' is unknown"):
+        Sequence.from_dict(doc)
+    doc = stereo_fine_doc()
+    doc["frames"] = [f for f in doc["frames"] if not (f.get("set") == "fine" and f["step"] == 2)]
+    with pytest.raises(CaptureFormatError, match=r"phase step\(s\) \[2\] of set fine have no frame"):
+        Sequence.from_dict(doc)
+    doc = stereo_fine_doc()
+    next(f for f in doc["frames"] if f.get("set") == "fine")["set"] = "coarse"
+    with pytest.raises(CaptureFormatError, match=r"frames\[\d+\]\.set 'coarse' must be absent"):
+        Sequence.from_dict(doc)
+    doc = stereo_fine_doc()
+    for f in doc["frames"]:
+        if f["kind"] == "phase" and f.get("set") is None:
+            f["shift_rad"] = 0.0  # both coarse frames alike: the coarse phase is not resolvable
+    with pytest.raises(CaptureFormatError, match="cannot resolve both phases"):
+        Sequence.from_dict(doc)
+    seq = Sequence.from_dict(stereo_fine_doc())
+    # the cloud's instant is the fine frames' mean exposure (the coarse ones only pick the order)
+    fine = [i for i, f in enumerate(seq.frames) if f.get("set") == "fine"]
+    assert seq.codec.reference_frame(seq) == pytest.approx(float(np.mean(fine)))
+
+
 # -- a capture written from docs/formats.md alone decodes ---------------------------------------
 
 
@@ -229,6 +291,20 @@ def test_stereo_phase_capture_from_the_docs_decodes(tmp_path) -> None:
     # 4 x the position noise of a 16 px one); a wrong order would be tens of mm off
     assert acc.completeness_pct > 90.0, d
     assert acc.median_mm < 0.2 and acc.outliers_pct < 0.5, d
+
+
+def test_stereo_phase_fine_capture_from_the_docs_decodes(tmp_path) -> None:
+    """The shipped layout (coarse sine order carrier + fine binary set), written from the docs."""
+    folder, truth = write_from_docs(tmp_path, stereo_fine_doc(), 380.0, 80.0)
+    cap = read_capture(folder)
+    assert len(cap.sequence) == 6 and cap.sequence.coding["fine_period_px"] == 16.0
+    acc = evaluate(reconstruct_cli(folder, tmp_path), truth)
+    d = acc.to_dict()
+    # measured: 97.5 % complete, median 0.021 mm, 0.0006 % > 1 mm (the 6-frame 64 px layout
+    # above: 0.092 mm); a wrong fine order is a whole 16 px period off, a wrong coarse one 64 px:
+    # millimetres, in the outliers
+    assert acc.completeness_pct > 95.0, d
+    assert acc.median_mm < 0.04 and acc.outliers_pct < 0.1, d
 
 
 def test_stereo_phase_drops_a_surface_seen_by_one_camera_only(tmp_path) -> None:
@@ -269,9 +345,10 @@ def test_static_head_accuracy(codec) -> None:
     else:
         assert len(seq) <= 6
     # issue 14's bar: RMS <= 0.062 mm, completeness >= 97 %, outliers <= 0.1 %.  Measured
-    # (bench/bench_codecs.py, docs/reconstruction.md "Shorter codes"): heterodyne 0.055 mm /
-    # 96.15 % / 0.005 % (RMS and outliers met, completeness not); stereo-phase 0.148 mm / 96.03 % /
-    # 0.035 % (outliers met, RMS and completeness not).  The limits below guard those figures.
-    assert acc.completeness_pct >= 95.5, d
+    # (bench/bench_codecs.py, docs/reconstruction.md "Shorter codes"): heterodyne 0.051 mm /
+    # 97.01 % / 0.013 % (96.15 % before the neighbours' second chance of its orders);
+    # stereo-phase 0.060 mm / 97.17 % / 0.016 % (6 frames).  Both meet the bar; the heterodyne
+    # completeness by 0.01 point, so it is guarded at 96.9 %.
+    assert acc.completeness_pct >= (96.9 if codec == "heterodyne" else 97.0), d
     assert acc.outliers_pct <= 0.1, d
-    assert acc.rms_mm <= (0.062 if codec == "heterodyne" else 0.17), d
+    assert acc.rms_mm <= 0.062, d

@@ -99,6 +99,11 @@ class Codec(abc.ABC):
     type: ClassVar[str] = ""
     #: the frame kinds its sequences may hold
     frame_kinds: ClassVar[tuple[str, ...]] = ()
+    #: the phase filter's kink gate (``ReconstructParams.smooth_max_bias``) is multiplied by this
+    #: for the codec's output phase: a codec whose phase is noisier per pixel than the default
+    #: 8-step set's widens it, else the noise of the 3-mean the gate compares with reads as a
+    #: kink and the filter falls back to the 3-mean over much of the surface
+    smooth_gate_scale: ClassVar[float] = 1.0
 
     @abc.abstractmethod
     def validate(self, doc: dict[str, Any], fail: Fail) -> Any:

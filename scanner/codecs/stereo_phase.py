@@ -30,9 +30,23 @@ range is aliased into it by whole periods unless the other camera's check reject
 only where the rig is not symmetric, or where the views differ), so keep the background out of
 the working volume.  On an asymmetric rig the check also resolves candidates inside the range.
 
-Default: 6 steps of 8-bit **sine** fringes: at a 64 px period the projector defocus leaves a
-binary stripe far from a sinusoid (its 5th and 7th harmonics, which 6 steps alias onto the
-fundamental, reach about 12 % of it); ``fringe: "binary"`` is accepted.
+**Fine set** (``coding.fine_period_px``, the shipped default): the order period ``P`` (64 px)
+is only a carrier of the order; the precision comes from ``fine_steps`` frames of a fine period
+``P_f`` (16 px, ``P / P_f`` an integer).  One least-squares fit of all phase frames with one
+mean level gives the coarse position ``x_c`` (2 frames of ``P`` at shifts 0 and pi / 2 suffice
+with the shared mean) and the fine one ``x_f``; the fine period holding ``x_c`` is taken,
+``x = x_f + P_f m``, ``m = round((x_c - x_f) / P_f) mod (P / P_f)``, and the pixel is dropped
+(FLAG_ORDER) where ``x_c`` lies more than ``fine_tolerance`` fine periods from ``x``.  The
+stereo check above then runs on ``2 pi x / P``, and the output phase is ``2 pi x / P_f`` (plus
+the order).  Shipped: 2 coarse **sine** frames (a binary stripe of 64 px keeps strong odd
+harmonics through the projector's defocus, which 2 frames cannot separate) around 4 fine
+**binary** frames (``fine_fringe``: at 16 px the defocus leaves the stripe near a sinusoid, and
+its fundamental is 4 / pi of a sine's), 6 frames in all, the fine ones in the middle.
+
+Without a fine set: ``steps`` (>= 3) frames of ``P``, sine by default (at 64 px a binary
+stripe's 5th and 7th harmonics, which 6 steps alias onto the fundamental, reach about 12 % of
+it); ``fringe: "binary"`` is accepted.  Its precision is that of a 64 px period (4 x the
+default's position noise).
 """
 
 from __future__ import annotations
@@ -49,7 +63,15 @@ import numpy as np
 
 from scanner.calib import StereoCalibration
 from scanner.codecs import register_codec
-from scanner.codecs._phase import FRINGES, frame_image, phase_fit, phase_lsq, step_shifts
+from scanner.codecs._phase import (
+    FRINGES,
+    PhaseFit,
+    frame_image,
+    fringe_row,
+    phase_fit,
+    phase_lsq,
+    step_shifts,
+)
 from scanner.codecs.base import FLAG_ORDER, Codec, Fail, check_frame_list
 from scanner.decode import FLAG_LOW_MODULATION, FLAG_SATURATED, FLAG_SHADOW, DecodeResult
 from scanner.errors import CalibrationError, CaptureFormatError
@@ -59,6 +81,8 @@ from scanner.stereo.rectify import Rectification, rig_key
 
 __all__ = [
     "CODING_TYPE",
+    "DEFAULT_FINE_PERIOD_PX",
+    "DEFAULT_FINE_STEPS",
     "DEFAULT_PERIOD_PX",
     "DEFAULT_STEPS",
     "DEFAULT_Z_RANGE_MM",
@@ -72,12 +96,19 @@ log = logging.getLogger("scanner.codecs.stereo_phase")
 TWO_PI = 2.0 * math.pi
 CODING_TYPE = "stereo-phase"
 DEFAULT_PERIOD_PX = 64.0
-DEFAULT_STEPS = 6
+DEFAULT_STEPS = 2
+DEFAULT_FINE_PERIOD_PX = 16.0
+DEFAULT_FINE_STEPS = 4
 DEFAULT_Z_RANGE_MM = (280.0, 480.0)
 DEFAULT_TOLERANCE_RAD = 0.6
 FRAME_KINDS = ("phase", "white", "black")
 #: depth samples per ray of the projector-coordinate table (piecewise linear in disparity)
 N_SAMPLES = 9
+#: least validity of the other camera's bilinear sample for a candidate to count (1: all four
+#: neighbouring pixels valid).  The check compares wrapped phases (scale-free), so a partial
+#: sample next to the other camera's silhouette checks as well as a whole one; 0.99 dropped a
+#: ring of 1.4 % of the head's pixels along every edge (completeness 96.3 %), 0.6 keeps them
+MIN_OTHER_VALID = 0.6
 
 
 def _num(v: Any) -> bool:
@@ -98,6 +129,33 @@ class StereoPhasePlan:
     black_idx: int
     z_range_mm: tuple[float, float]
     tolerance_rad: float
+    #: the period whose order the stereo geometry resolves (px): ``coding.period_px``; the
+    #: output phase is at ``period_px``, which is the fine period when a fine set exists
+    order_period_px: float = 0.0
+    #: fine set (``coding.fine_period_px``): its frame indices; the joint fit's rows (5, N
+    #: over ``idx_all``: A, Bc cos, Bc sin, Bf cos, Bf sin); a fine order further than
+    #: ``fine_tolerance`` fine periods from the coarse position is FLAG_ORDER
+    fine_idx: np.ndarray | None = None
+    idx_all: np.ndarray | None = None
+    lsq_all: np.ndarray | None = None
+    fine_tolerance: float = 0.25
+
+
+def _joint_lsq(coarse: np.ndarray, fine: np.ndarray) -> np.ndarray:
+    """(5, Nc + Nf) least-squares rows of ``(A, Bc cos phic, Bc sin phic, Bf cos phif, Bf sin
+    phif)`` from the coarse frames (shifts ``coarse``) then the fine ones (``fine``), one mean
+    level ``A`` shared (the same fringe amplitude, any period); CaptureFormatError when the
+    shifts cannot resolve both phases."""
+    rows = [[1.0, math.cos(d), math.sin(d), 0.0, 0.0] for d in coarse]
+    rows += [[1.0, 0.0, 0.0, math.cos(d), math.sin(d)] for d in fine]
+    design = np.asarray(rows, np.float64)
+    if np.linalg.matrix_rank(design) < 5:
+        raise CaptureFormatError(
+            f"sequence: phase shifts {np.round(coarse, 4).tolist()} (coarse) and "
+            f"{np.round(fine, 4).tolist()} (fine) rad cannot resolve both phases "
+            "(need 2 independent shifts in each set)"
+        )
+    return np.ascontiguousarray(np.linalg.pinv(design))
 
 
 def stereo_phase_sequence(
@@ -111,28 +169,48 @@ def stereo_phase_sequence(
     white_black: bool = False,
     phase_origin_px: float = 0.0,
     tolerance_rad: float = DEFAULT_TOLERANCE_RAD,
+    fine_period_px: float | None = DEFAULT_FINE_PERIOD_PX,
+    fine_steps: int = DEFAULT_FINE_STEPS,
+    fine_fringe: str = "binary",
 ) -> Sequence:
-    """A validated ``stereo-phase`` sequence: (white, black,) then ``steps`` phase frames with
-    shifts ``2 pi n / steps``; images ``NNN.png`` in projection order."""
+    """A validated ``stereo-phase`` sequence: (white, black,) then the phase frames; images
+    ``NNN.png`` in projection order.  Without a fine set (``fine_period_px`` None): ``steps``
+    frames of ``period_px`` with shifts ``2 pi n / steps``.  With one (the default: 2 coarse
+    sine frames of 64 px, 4 fine binary frames of 16 px, ``fine_fringe``): the first coarse
+    frame, the ``fine_steps`` fine frames (shifts ``2 pi n / fine_steps``), then the other
+    coarse frames (shifts ``pi n / 2`` for 2 steps, else ``2 pi n / steps``), so the fine
+    frames, whose mean instant the cloud states, sit in the middle of the sequence."""
     frames: list[dict[str, Any]] = [{"kind": "white"}, {"kind": "black"}] if white_black else []
-    frames += [{"kind": "phase", "step": n, "shift_rad": TWO_PI * n / steps} for n in range(steps)]
+    if fine_period_px is None:
+        frames += [{"kind": "phase", "step": n, "shift_rad": TWO_PI * n / steps} for n in range(steps)]
+    else:
+        cs = [(math.pi / 2 if steps == 2 else TWO_PI / steps) * n for n in range(steps)]
+        coarse = [{"kind": "phase", "step": n, "shift_rad": cs[n]} for n in range(steps)]
+        fine = [{"kind": "phase", "set": "fine", "step": n, "steps": fine_steps,
+                 "shift_rad": TWO_PI * n / fine_steps} for n in range(fine_steps)]
+        frames += [coarse[0], *fine, *coarse[1:]]
     for i, f in enumerate(frames):
         f["image"] = f"{i:03d}.png"
+    coding: dict[str, Any] = {
+        "type": CODING_TYPE,
+        "axis": "x",
+        "period_px": float(period_px),
+        "steps": steps,
+        "phase_origin_px": float(phase_origin_px),
+        "fringe": fringe,
+        "z_range_mm": [float(z) for z in z_range_mm],
+        "tolerance_rad": float(tolerance_rad),
+    }
+    if fine_period_px is not None:
+        coding["fine_period_px"] = float(fine_period_px)
+        coding["fine_steps"] = int(fine_steps)
+        coding["fine_fringe"] = fine_fringe
     return Sequence.from_dict(
         {
             "format": "sl-sequence",
             "version": 1,
             "projector": {"width": width, "height": height},
-            "coding": {
-                "type": CODING_TYPE,
-                "axis": "x",
-                "period_px": float(period_px),
-                "steps": steps,
-                "phase_origin_px": float(phase_origin_px),
-                "fringe": fringe,
-                "z_range_mm": [float(z) for z in z_range_mm],
-                "tolerance_rad": float(tolerance_rad),
-            },
+            "coding": coding,
             "frames": frames,
         }
     )
@@ -227,7 +305,7 @@ def _unwrap_one(
     us, vs, ds, xp = tables
     phi = src.phase.astype(np.float64)
     ok = np.isfinite(phi)
-    P, origin = plan.period_px, plan.phase_origin_px
+    P, origin = plan.order_period_px, plan.phase_origin_px
     xmin = np.min(xp, axis=0).astype(np.float64)
     xmax = np.max(xp, axis=0).astype(np.float64)
     base = np.where(ok, phi, 0.0) / TWO_PI
@@ -257,19 +335,55 @@ def _unwrap_one(
         c, s, val = smp[..., 0], smp[..., 1], smp[..., 2]
         cp, sp = np.cos(phi), np.sin(phi)
         resid = np.abs(np.arctan2(s * cp - c * sp, c * cp + s * sp))
-        hit = good & (val > 0.99) & (resid < plan.tolerance_rad)
+        hit = good & (val > MIN_OTHER_VALID) & (resid < plan.tolerance_rad)
         n_ok += hit
         k_ok = np.where(hit, k, k_ok)
     unique = ok & (n_ok == 1)
     flags = src.flags.copy()
     flags[ok & ~unique] |= FLAG_ORDER
-    phase = np.where(unique, phi + TWO_PI * k_ok, np.nan).astype(np.float32)
+    # the output phase is at the output period (the fine one, when the sequence has a fine set)
+    phase = np.where(unique, (phi + TWO_PI * k_ok) * (P / plan.period_px), np.nan).astype(np.float32)
     return DecodeResult(phase, src.modulation, src.intensity, flags)
+
+
+def _fine_fit(frames: np.ndarray, plan: StereoPhasePlan) -> tuple[PhaseFit, np.ndarray]:
+    """The joint fit of the coarse and fine frames (one mean level): the fine position ``xf``
+    in [0, Pf) placed in the coarse period by the coarse position ``xc``, ``x = xf + Pf m`` with
+    ``m = round((xc - xf) / Pf) mod (P / Pf)``, as a wrapped phase ``2 pi x / P``; modulation
+    the smaller of the two sets' (the fine one's sets the precision, the coarse one's the order).
+    Returns the fit and the pixels whose coarse position is further than ``fine_tolerance`` fine
+    periods from ``x`` (the order is not trusted: FLAG_ORDER)."""
+    assert plan.idx_all is not None and plan.lsq_all is not None
+    H, W = frames.shape[1:]
+    acc = np.zeros((5, H, W), np.float32)
+    vmax = np.zeros((H, W), frames.dtype)
+    for j, fi in enumerate(plan.idx_all):
+        img = frames[int(fi)]
+        f32 = img.astype(np.float32)
+        for r in range(5):
+            acc[r] += np.float32(plan.lsq_all[r, j]) * f32
+        np.maximum(vmax, img, out=vmax)
+    P, Pf = plan.order_period_px, plan.period_px
+    xc = np.mod(np.arctan2(acc[2], acc[1]), TWO_PI) * np.float32(P / TWO_PI)
+    xf = np.mod(np.arctan2(acc[4], acc[3]), TWO_PI) * np.float32(Pf / TWO_PI)
+    ratio = round(P / Pf)
+    m = np.mod(np.round((xc - xf) / np.float32(Pf)), ratio)
+    x = xf + np.float32(Pf) * m
+    d = np.abs(np.mod(xc - x + P / 2, P) - P / 2)
+    phi = np.mod(x * np.float32(TWO_PI / P), np.float32(TWO_PI)).astype(np.float32)
+    phi[phi >= np.float32(TWO_PI)] = 0.0
+    B = np.minimum(np.hypot(acc[1], acc[2]), np.hypot(acc[3], acc[4]))
+    return PhaseFit(phi, B, acc[0], vmax), d > plan.fine_tolerance * Pf
 
 
 @register_codec
 class StereoPhaseCodec(Codec):
     """N-step phase shifting whose order the stereo geometry resolves (see the module docstring)."""
+
+    #: the 4-step fine phase is ~1.6 x noisier per pixel than the default 8-step set's: at the
+    #: default gate (0.04 px) the phase filter fell back to its 3-mean over much of the face
+    #: (head at 350 mm: RMS 0.065 mm, median 0.026; at 2 x: 0.058, 0.021)
+    smooth_gate_scale = 2.0
 
     type = CODING_TYPE
     frame_kinds = FRAME_KINDS
@@ -280,9 +394,26 @@ class StereoPhaseCodec(Codec):
             raise fail("coding.axis must be 'x' (vertical stripes along the baseline)")
         if not (_num(c.get("period_px")) and c["period_px"] > 2):
             raise fail(f"coding.period_px={c.get('period_px')!r} must be a number > 2")
+        fine = c.get("fine_period_px")
         steps = c.get("steps")
-        if not isinstance(steps, int) or isinstance(steps, bool) or not (3 <= steps <= 64):
-            raise fail(f"coding.steps={steps!r} must be an integer in [3, 64]")
+        lo = 2 if fine is not None else 3
+        if not isinstance(steps, int) or isinstance(steps, bool) or not (lo <= steps <= 64):
+            raise fail(f"coding.steps={steps!r} must be an integer in [{lo}, 64]")
+        if fine is not None:
+            if not (_num(fine) and fine > 2):
+                raise fail(f"coding.fine_period_px={fine!r} must be a number > 2")
+            ratio = float(c["period_px"]) / float(fine)
+            if not (ratio >= 2 and abs(ratio - round(ratio)) < 1e-9):
+                raise fail(f"coding.period_px / fine_period_px = {ratio:g} must be an integer >= 2")
+            fs = c.get("fine_steps")
+            if not isinstance(fs, int) or isinstance(fs, bool) or not (2 <= fs <= 64):
+                raise fail(f"coding.fine_steps={fs!r} must be an integer in [2, 64]")
+            if c.get("fine_fringe", c.get("fringe", "sine")) not in FRINGES:
+                raise fail(f"coding.fine_fringe {c.get('fine_fringe')!r} is unknown "
+                           f"(known: {', '.join(FRINGES)})")
+            ft = c.get("fine_tolerance", 0.25)
+            if not (_num(ft) and 0 < ft < 0.5):
+                raise fail(f"coding.fine_tolerance={ft!r} must be in (0, 0.5) fine periods")
         if not _num(c.get("phase_origin_px", 0.0)):
             raise fail("coding.phase_origin_px must be a finite number")
         if c.get("fringe", "sine") not in FRINGES:
@@ -295,34 +426,65 @@ class StereoPhaseCodec(Codec):
             raise fail(f"coding.tolerance_rad={tol!r} must be in (0, pi)")
         frames = check_frame_list(doc, self.frame_kinds, fail)
         for i, f in enumerate(frames):
-            if f["kind"] == "phase" and int(f.get("steps", steps)) != steps:
-                raise fail(f"frames[{i}].steps disagrees with coding.steps")
-        step_shifts(frames, steps, fail)
+            if f["kind"] != "phase":
+                continue
+            s = f.get("set")
+            if s not in (None, "fine") or (s == "fine" and fine is None):
+                raise fail(f"frames[{i}].set {s!r} must be absent (coarse) or 'fine' "
+                           "(with coding.fine_period_px)")
+            want = c.get("fine_steps") if s == "fine" else steps
+            if int(f.get("steps", want)) != want:
+                raise fail(f"frames[{i}].steps disagrees with coding.{'fine_steps' if s else 'steps'}")
+        if fine is None:
+            step_shifts(frames, steps, fail)
+        else:
+            cs = step_shifts(frames, steps, fail, set=None)
+            fs_ = step_shifts(frames, int(c["fine_steps"]), fail, set="fine")
+            try:
+                _joint_lsq(np.array([cs[n][1] for n in range(steps)]),
+                           np.array([fs_[n][1] for n in range(int(c["fine_steps"]))]))
+            except CaptureFormatError as exc:
+                raise fail(str(exc).removeprefix("sequence: ")) from None
         return c
 
     def render_frame(self, seq: Sequence, index: int) -> np.ndarray:
+        f = seq.frames[index]
+        c = seq.coding
+        if f.get("kind") == "phase" and f.get("set") == "fine":
+            w, h = seq.projector_size
+            shift = float(f.get("shift_rad", TWO_PI * int(f["step"]) / int(c["fine_steps"])))
+            row = fringe_row(w, float(c["fine_period_px"]), shift, float(c.get("phase_origin_px", 0.0)),
+                             str(c.get("fine_fringe", c.get("fringe", "sine"))))
+            return np.ascontiguousarray(np.broadcast_to(row, (h, w)))
         return frame_image(seq, index, float(seq.coding["period_px"]), "sine")
 
     def plan(self, seq: Sequence) -> StereoPhasePlan:
         c = seq.coding
         steps = int(c["steps"])
-        st = step_shifts(seq.frames, steps, _plan_fail)
-        idx = np.array([st[n][0] for n in range(steps)], np.int64)
-        lsq = phase_lsq(np.array([st[n][1] for n in range(steps)]))
+        fine = c.get("fine_period_px")
         white = next((i for i, f in enumerate(seq.frames) if f["kind"] == "white"), -1)
         black = next((i for i, f in enumerate(seq.frames) if f["kind"] == "black"), -1)
         zr = c.get("z_range_mm", list(DEFAULT_Z_RANGE_MM))
-        return StereoPhasePlan(
-            len(seq),
-            float(c["period_px"]),
-            float(c.get("phase_origin_px", 0.0)),
-            idx,
-            lsq,
-            white,
-            black,
-            (float(zr[0]), float(zr[1])),
-            float(c.get("tolerance_rad", DEFAULT_TOLERANCE_RAD)),
-        )
+        common = dict(white_idx=white, black_idx=black, z_range_mm=(float(zr[0]), float(zr[1])),
+                      tolerance_rad=float(c.get("tolerance_rad", DEFAULT_TOLERANCE_RAD)),
+                      order_period_px=float(c["period_px"]), n_frames=len(seq),
+                      phase_origin_px=float(c.get("phase_origin_px", 0.0)))
+        if fine is None:
+            st = step_shifts(seq.frames, steps, _plan_fail)
+            idx = np.array([st[n][0] for n in range(steps)], np.int64)
+            lsq = phase_lsq(np.array([st[n][1] for n in range(steps)]))
+            return StereoPhasePlan(period_px=float(c["period_px"]), idx=idx, lsq=lsq, **common)
+        nf = int(c["fine_steps"])
+        st = step_shifts(seq.frames, steps, _plan_fail, set=None)
+        sf = step_shifts(seq.frames, nf, _plan_fail, set="fine")
+        idx = np.array([st[n][0] for n in range(steps)], np.int64)
+        fidx = np.array([sf[n][0] for n in range(nf)], np.int64)
+        shifts_c = np.array([st[n][1] for n in range(steps)])
+        shifts_f = np.array([sf[n][1] for n in range(nf)])
+        lsq_all = _joint_lsq(shifts_c, shifts_f)
+        return StereoPhasePlan(period_px=float(fine), idx=idx, lsq=lsq_all[:3, :steps], fine_idx=fidx,
+                               idx_all=np.concatenate([idx, fidx]), lsq_all=lsq_all,
+                               fine_tolerance=float(c.get("fine_tolerance", 0.25)), **common)
 
     def phase_groups(self, seq: Sequence) -> list[PhaseGroup]:
         plan = self.plan(seq)
@@ -330,7 +492,15 @@ class StereoPhaseCodec(Codec):
             float(seq.frames[int(i)].get("shift_rad", TWO_PI * n / len(plan.idx)))
             for n, i in enumerate(plan.idx)
         )
-        return [PhaseGroup(tuple(int(i) for i in plan.idx), shifts, plan.period_px, True)]
+        coarse = PhaseGroup(tuple(int(i) for i in plan.idx), shifts, plan.order_period_px,
+                            plan.fine_idx is None)
+        if plan.fine_idx is None:
+            return [coarse]
+        nf = len(plan.fine_idx)
+        fshifts = tuple(float(seq.frames[int(i)].get("shift_rad", TWO_PI * n / nf))
+                        for n, i in enumerate(plan.fine_idx))
+        # the output is the fine set's position (the coarse frames only pick its order)
+        return [coarse, PhaseGroup(tuple(int(i) for i in plan.fine_idx), fshifts, plan.period_px, True)]
 
     def decode(
         self,
@@ -343,10 +513,14 @@ class StereoPhaseCodec(Codec):
         min_modulation_ratio: float = 0.05,
         reject_saturated: bool = True,
     ) -> DecodeResult:
-        """One camera's **wrapped** phase ``phi`` in [0, 2 pi) (NaN where invalid); the order
-        comes from :meth:`stereo_unwrap`."""
+        """One camera's **wrapped** phase ``phi`` in [0, 2 pi) of the order period
+        (``coding.period_px``; NaN where invalid); the order comes from :meth:`stereo_unwrap`.
+        With a fine set, ``phi`` carries the fine set's position (:func:`_fine_fit`)."""
         full = float((1 << bit_depth) - 1)
-        fit = phase_fit(frames, plan.idx, plan.lsq)
+        if plan.fine_idx is not None:
+            fit, order_bad = _fine_fit(frames, plan)
+        else:
+            fit, order_bad = phase_fit(frames, plan.idx, plan.lsq), None
         flags = np.zeros(frames.shape[1:], np.uint8)
         if plan.white_idx >= 0 and plan.black_idx >= 0:
             contrast = frames[plan.white_idx].astype(np.float32) - frames[plan.black_idx].astype(np.float32)
@@ -358,6 +532,8 @@ class StereoPhaseCodec(Codec):
         flags[(min_modulation_dn > fit.B) | (min_modulation_ratio * fit.A > fit.B)] |= FLAG_LOW_MODULATION
         if reject_saturated:
             flags[fit.vmax >= full] |= FLAG_SATURATED
+        if order_bad is not None:
+            flags[order_bad] |= FLAG_ORDER
         phase = np.where(flags == 0, fit.phi, np.nan).astype(np.float32)
         return DecodeResult(
             phase, fit.B.astype(np.float32), np.clip(intensity, 0, None).astype(np.float32), flags
