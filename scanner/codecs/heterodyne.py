@@ -15,7 +15,11 @@ Unwrapping is hierarchical: ``Phi12 = phi12 + 2 pi round((phi123 L123 / L12 - ph
 ``phi123`` and ``Phi2``, ``Phi3`` from ``Phi23``.  **Consistency check:** the three unwrapped
 positions ``x_i = Phi_i p_i / 2 pi`` must agree within ``coding.order_tolerance`` x ``p1``; a
 pixel where any order was wrong (noise amplified through the beats, motion between the sets, a
-blur edge) disagrees by about a period and is flagged :data:`~scanner.codecs.base.FLAG_ORDER`.
+blur edge) disagrees by about a period.  Such a pixel gets a second chance: each set's phase is
+unwrapped to the period nearest the mean position of its consistent neighbours (3 x 3), and the
+three positions must agree within the same tolerance with one another and with that mean (a
+set's own order needs its phase within half its period, not the beats' amplified noise within
+half theirs); the rest are flagged :data:`~scanner.codecs.base.FLAG_ORDER`.
 The output position is the inverse-variance mean of the three ``x_i`` (weights ``(B_i /
 p_i)^2``), so all 3 N frames carry precision, as ``Phi = 2 pi x / p1`` (the plan's
 ``period_px`` is ``p1``).
@@ -36,6 +40,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 
 from scanner.codecs import register_codec
@@ -184,6 +189,60 @@ def _plan_fail(msg: str) -> CaptureFormatError:
     return CaptureFormatError(f"sequence: {msg}")
 
 
+#: second chance for a pixel whose beat orders disagree (noise amplified through the beats, a
+#: blur edge): the orders nearest its consistent neighbours' position (:func:`_neighbour_orders`);
+#: passes (0: off; a pixel fixed in one pass is a neighbour in the next)
+NEIGHBOUR_PASSES = 1
+#: neighbourhood of that position (px, square side) and the least consistent neighbours in it.
+#: Head at 350 mm, full rig: order flags 548 -> 104 of the valid left pixels, completeness 96.15
+#: -> 97.01 %, RMS 0.046 -> 0.051 mm; a 5 px square left 111 flagged (96.92 %: at a silhouette
+#: the wider mean is further from the pixel's position), 7 and 9 px more
+NEIGHBOUR_BOX_PX = 3
+NEIGHBOUR_MIN = 2
+
+
+def _neighbour_orders(
+    x: np.ndarray,
+    phis: tuple[np.ndarray, np.ndarray, np.ndarray],
+    p: np.ndarray,
+    good: np.ndarray,
+    bad: np.ndarray,
+    tol: float,
+    wts: list[np.ndarray],
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels of ``bad`` whose three wrapped phases, each unwrapped to the period nearest
+    the mean position ``X`` of the ``good`` pixels of their ``NEIGHBOUR_BOX_PX`` square (at
+    least ``NEIGHBOUR_MIN`` of them), agree within ``tol`` px with one another and lie within
+    ``tol`` of ``X``: ``(x with their weighted mean position, the mask of those pixels)``.  The
+    beats' orders fail where the noise of a difference of phases, amplified by the beat ratios
+    (12 and 7 for the default), passes half a period; each set's own order needs only its phase
+    within half its period of the neighbours'."""
+    k = (NEIGHBOUR_BOX_PX, NEIGHBOUR_BOX_PX)
+    g = good.astype(np.float32)
+    num = cv2.boxFilter(np.where(good, x, 0.0).astype(np.float32), -1, k, normalize=False,
+                        borderType=cv2.BORDER_CONSTANT)
+    den = cv2.boxFilter(g, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    cand = bad & (den >= NEIGHBOUR_MIN)
+    if not cand.any():
+        return x, cand
+    X = num[cand].astype(np.float64) / den[cand]
+    ys = []
+    for phi, pi in zip(phis, p):
+        ph = phi[cand]
+        ys.append((ph + TWO_PI * np.round((X * TWO_PI / pi - ph) / TWO_PI)) * pi / TWO_PI)
+    y1, y2, y3 = ys
+    ok = (np.abs(y1 - y2) < tol) & (np.abs(y1 - y3) < tol) & (np.abs(y2 - y3) < tol) & (np.abs(y1 - X) < tol)
+    w = [wi[cand] for wi in wts]
+    ws = w[0] + w[1] + w[2]
+    xm = (w[0] * y1 + w[1] * y2 + w[2] * y3) / np.where(ws > 0, ws, 1.0)
+    fixed = np.zeros_like(bad)
+    idx = np.flatnonzero(cand.ravel())[ok]
+    fixed.ravel()[idx] = True
+    x = x.copy()
+    x.ravel()[idx] = xm[ok]
+    return x, fixed
+
+
 @register_codec
 class HeterodyneCodec(Codec):
     """Three-frequency heterodyne phase shifting (see the module docstring)."""
@@ -302,7 +361,15 @@ class HeterodyneCodec(Codec):
         if reject_saturated:
             vmax = np.maximum(np.maximum(fits[0].vmax, fits[1].vmax), fits[2].vmax)
             flags[vmax >= full] |= FLAG_SATURATED
-        flags[~consistent & (flags == 0)] |= FLAG_ORDER
+        bad = ~consistent & (flags == 0)
+        good = consistent & (flags == 0)
+        for _ in range(NEIGHBOUR_PASSES if bad.any() else 0):
+            x, fixed = _neighbour_orders(x, (f1, f2, f3), p, good, bad, tol, wts)
+            if not fixed.any():
+                break
+            bad &= ~fixed
+            good |= fixed
+        flags[bad] |= FLAG_ORDER
         phase = np.where(flags == 0, TWO_PI * x / p[0], np.nan).astype(np.float32)
         return DecodeResult(
             phase, B.astype(np.float32), np.clip(intensity, 0, None).astype(np.float32), flags
