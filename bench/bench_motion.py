@@ -18,6 +18,10 @@ instant (stats ``reference_frame``) is checked against the truth's.  Prints the 
 the CPU time of each condition.
 
     PYTHONPATH=. python bench/bench_motion.py [--scale 0.5] [--resolution 512] [--only axial:5;...]
+        [--codec phase-shift+gray|heterodyne|stereo-phase]
+
+``--codec`` renders each condition under that codec's shipped sequence instead of the default
+(a blink that does not fit in its frames is skipped).
 
 Default: the half-size rig (640 x 400 px) and a 512-vertex head mesh, so a run takes minutes on a
 loaded 2-core machine; ``--scale 1 --resolution 1024`` is the full rig (about 90 s per condition
@@ -36,7 +40,16 @@ import numpy as np
 from hil_sim.evaluate import evaluate
 from hil_sim.motion import simulate_motion_capture
 from hil_sim.rig import default_rig, scaled_rig
+from scanner.codecs.heterodyne import heterodyne_sequence
+from scanner.codecs.stereo_phase import stereo_phase_sequence
+from scanner.patterns import Sequence, default_pattern_set
 from scanner.reconstruct import ReconstructParams, reconstruct_capture
+
+SEQUENCES = {
+    "phase-shift+gray": lambda w, h: default_pattern_set(w, h).sequence(),
+    "heterodyne": heterodyne_sequence,
+    "stereo-phase": stereo_phase_sequence,
+}
 
 CONDITIONS: list[tuple[str, str, str]] = [
     ("static", "", ""),
@@ -66,23 +79,31 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--only", default="", help="motion texts or names to run, ;-separated (default: all)")
     ap.add_argument("--json", action="store_true", help="one JSON object per condition")
+    ap.add_argument("--codec", default="phase-shift+gray", choices=sorted(SEQUENCES),
+                    help="the shipped sequence to render (default: the 18-frame phase + Gray set)")
     args = ap.parse_args()
     rig = default_rig() if args.scale == 1 else scaled_rig(default_rig(), args.scale)
     conds = CONDITIONS
     if args.only:
         want = set(args.only.split(";"))
         conds = [c for c in CONDITIONS if c[1] in want or c[0] in want]
+    assert rig.projector is not None
+    seq: Sequence = SEQUENCES[args.codec](rig.projector.width, rig.projector.height)
     print(f"# head at {args.distance:g} mm, rig {rig.image_width}x{rig.image_height}, "
-          f"mesh {args.resolution}, {args.fps:g} fps, seed {args.seed}; load {os.getloadavg()[0]:.1f}")
+          f"mesh {args.resolution}, {args.fps:g} fps, seed {args.seed}, codec {args.codec} "
+          f"({len(seq)} frames); load {os.getloadavg()[0]:.1f}")
     if not args.json:
         print("| condition | off: RMS / median mm | complete % | outliers % | phase instant (default): "
               "RMS / median mm | complete % | outliers % | motion_mm_s (flag) | middle + compensation: "
               "RMS mm | outliers % | eye max err mm (off / phase / middle) | load, CPU s |")
         print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, motion, blink in conds:
+        if blink and int(blink.split(":")[1]) > len(seq):
+            print(f"# {name}: skipped (the blink does not fit in {len(seq)} frames)")
+            continue
         t0, c0 = time.perf_counter(), time.process_time()
         res = simulate_motion_capture("head", args.distance, args.seed, motion, fps=args.fps, rig=rig,
-                                      blink=blink, resolution=args.resolution)
+                                      pattern_set=seq, blink=blink, resolution=args.resolution)
         t_render = time.perf_counter() - t0
         assert res.truth_at is not None
         mid = (len(res.capture.sequence) - 1) / 2.0
