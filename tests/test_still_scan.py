@@ -59,7 +59,7 @@ def _events(c: ScannerClient, fn, want: dict[str, int] | None = None
 
 def test_still_scan_retried_until_still(make_daemon) -> None:
     proc, calls = _moving_processor([True, True, False])
-    d = make_daemon(processor=proc)
+    d = make_daemon(processor=proc, sndhwm=64)  # see the next test
     with ScannerClient(d.control_endpoint, timeout_s=5) as c:
         cloud, evs = _events(c, lambda: c.scan(timeout_s=60, still=True), {"still_retry": 2})
         h = cloud.metadata
@@ -74,7 +74,10 @@ def test_still_scan_retried_until_still(make_daemon) -> None:
 
 def test_still_scan_moving_every_time_is_not_published_as_good(make_daemon) -> None:
     proc, calls = _moving_processor([True])
-    d = make_daemon(processor=proc)
+    # a still scan that fails three times sends 10 events in about a second (6 state changes,
+    # 2 still_retry, timing, still_failed): more than the default per-subscriber queue of 8, which
+    # a starved test process (CI, load 15) did not drain in time and so lost still_failed
+    d = make_daemon(processor=proc, sndhwm=64)
     with ScannerClient(d.control_endpoint, timeout_s=5) as c:
         cloud, evs = _events(c, lambda: c.scan(timeout_s=60, still=True, still_attempts=3),
                             {"still_failed": 1})
