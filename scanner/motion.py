@@ -49,9 +49,11 @@ apart instead: both halves see the same odd-harmonic error.  From it:
 Implementation: numba kernels over row bands (scanner.stereo's ``NCHUNKS``), one pass over the
 group's frames per row into row scratch (float32 sums, float64 per-pixel algebra) for the rate,
 the residual and the inner/outer difference; the box means as sliding column sums and padded
-row prefix sums, on each row's span of finite values; the compensation in two passes (ray
-shifts from the unmoved map, then the moves).  The former numpy formulation is the reference of
-tests/test_motion_kernels.py.
+row prefix sums, on each row's span of finite values; the velocity fit's sample (a regular
+grid of at most 16k kept pixels: box-mean rate, normal, projector px per mm along the ray) in
+one kernel that visits only the grid rows' boxes, so its cost is that of the sample, not of the
+frame; the compensation in two passes (ray shifts from the unmoved map, then the moves).  The
+former numpy formulation is the reference of tests/test_motion_kernels.py.
 
 Needs: the codec's phase groups (:meth:`scanner.codecs.base.Codec.phase_groups`) and, for the
 velocity and the compensation, a calibration with a projector block; without one only the
@@ -69,11 +71,12 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
-from scanner.calib import StereoCalibration
+from scanner.calib import ProjectorModel, StereoCalibration
 from scanner.decode import atan2_pos
 from scanner.errors import ParameterError
 from scanner.stereo._common import NCHUNKS
 from scanner.stereo.fused import compensate_along_rays  # the one kernel (also the fused path's)
+from scanner.stereo.triangulate import _project_x  # the projector model of the trinocular check
 
 __all__ = ["MotionAnalyser", "MotionEstimate", "PhaseGroup", "compensate", "estimate_velocity",
            "inconsistent_pixels", "phase_rate"]
@@ -217,14 +220,17 @@ _FASTMATH = {"contract", "arcp", "reassoc", "afn", "nsz"}
 
 
 @njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
-def _rate_rows(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, phase,
+def _rate_rows(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, want_rho, phase,
                om_out, rho_out, dphi_out, io_out, y0, y1):  # pragma: no cover - numba
     """Rows ``y0..y1`` of :func:`_rates` (see there); ``coef`` (K, N) float32 rows: still fit
     (A, c, s), drift regressors (U, V), then from ``k_half`` the early/late halves' (c, s) and
     from ``k_io`` the inner/outer frames' (c, s) (an index < 0: absent).  Each row works on the
     span from its first to its last finite phase, through views that start at index 0 (loops
-    from 0 vectorise; a loop from a run-time start keeps numba's negative-index checks)."""
+    from 0 vectorise; a loop from a run-time start keeps numba's negative-index checks).
+    Without ``want_rho`` the residual pass over the frames is skipped, and so are the drift
+    regressors where the halves give the rate (they then serve only the residual)."""
     W = frames.shape[2]
+    skip_uv = (not want_rho) and k_half >= 0
     N = idx.shape[0]
     nk = coef.shape[0]
     acc_all = np.empty((nk, W), np.float32)
@@ -243,8 +249,9 @@ def _rate_rows(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, phase
             x1 -= 1
         om_out[y, :x0] = nan
         om_out[y, x1:] = nan
-        rho_out[y, :x0] = nan
-        rho_out[y, x1:] = nan
+        if want_rho:
+            rho_out[y, :x0] = nan
+            rho_out[y, x1:] = nan
         if want_dphi:
             dphi_out[y, :x0] = nan
             dphi_out[y, x1:] = nan
@@ -269,8 +276,8 @@ def _rate_rows(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, phase
                 rf[x] = np.float32(row[x])
             for k in range(nk):
                 ck = coef[k, n]
-                if ck == 0.0:  # the halves' and inner/outer rows are zero outside their frames
-                    continue
+                if ck == 0.0 or (skip_uv and (k == 3 or k == 4)):
+                    continue  # the halves' and inner/outer rows are zero outside their frames
                 a = acc[k]
                 for x in range(m):
                     a[x] += ck * rf[x]
@@ -280,19 +287,32 @@ def _rate_rows(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, phase
         S = acc[2]
         U = acc[3]
         V = acc[4]
-        for x in range(m):
-            rq[x] = 0.0
-        for n in range(N):
-            row = frames[idx[n], y, x0:x1]
-            cd = cosd[n]
-            sd = sind[n]
+        if want_rho:
             for x in range(m):
-                e = np.float32(row[x]) - A[x] - cd * C[x] - sd * S[x]
-                rq[x] += e * e
+                rq[x] = 0.0
+            for n in range(N):
+                row = frames[idx[n], y, x0:x1]
+                cd = cosd[n]
+                sd = sind[n]
+                for x in range(m):
+                    e = np.float32(row[x]) - A[x] - cd * C[x] - sd * S[x]
+                    rq[x] += e * e
         # per-pixel algebra, branch-free (selects) so that the loops vectorise; NaN where the
         # phase is not finite
-        rho_o = rho_out[y, x0:x1]
-        for x in range(m):
+        if not want_rho:
+            for x in range(m):
+                c = np.float64(C[x])
+                s = np.float64(S[x])
+                B2 = c * c + s * s
+                den = s * s * uu - 2.0 * s * c * uw + c * c * ww
+                ok = (abs(ph[x]) < _INF) & (den > 1e-9 * B2 * (uu + ww))
+                if skip_uv:
+                    oml[x] = 0.0 if ok else np.nan  # the halves' rate replaces it below
+                else:
+                    om = (-s * np.float64(U[x]) + c * np.float64(V[x])) / den
+                    oml[x] = om if ok else np.nan
+        rho_o = rho_out[y, x0:x1] if want_rho else rho_out[0, 0:0]
+        for x in range(m if want_rho else 0):
             c = np.float64(C[x])
             s = np.float64(S[x])
             B2 = c * c + s * s
@@ -346,11 +366,11 @@ def _rate_rows(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, phase
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _rate_kernel(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, phase,
+def _rate_kernel(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, want_rho, phase,
                  om_out, rho_out, dphi_out, io_out, nchunks):  # pragma: no cover - numba
     H = frames.shape[1]
     for c in prange(nchunks):
-        _rate_rows(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, phase,
+        _rate_rows(frames, idx, coef, cosd, sind, sc, k_half, k_io, want_dphi, want_rho, phase,
                    om_out, rho_out, dphi_out, io_out, c * H // nchunks, (c + 1) * H // nchunks)
 
 
@@ -534,11 +554,13 @@ def _finish_kernel(phase, oms, om, dphi, rho, correct, max_residual, out,
                 out[y, x] = p
 
 
-def _rates(frames: np.ndarray, b: _GroupBasis, phase: np.ndarray, *, want_dphi: bool, want_io: bool
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+def _rates(frames: np.ndarray, b: _GroupBasis, phase: np.ndarray, *, want_dphi: bool, want_io: bool,
+           want_rho: bool = True
+           ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
     """(omega, rho, dphi, inner_outer) of one camera's ``frames`` (F, H, W) where ``phase`` (H, W)
     is finite, each (H, W) float32, NaN elsewhere (:func:`phase_rate`, :func:`_inner_outer`);
-    dphi / inner_outer None unless asked for (inner_outer also None without the split)."""
+    rho / dphi / inner_outer None unless asked for (inner_outer also None without the split;
+    without rho the kernel skips its pass over the frames)."""
     H, W = frames.shape[1:]
     if phase.shape != (H, W):
         raise ParameterError(f"motion: phase map {phase.shape} does not match the frames {(H, W)}")
@@ -548,12 +570,12 @@ def _rates(frames: np.ndarray, b: _GroupBasis, phase: np.ndarray, *, want_dphi: 
     want_io = want_io and b.inner_outer is not None
     coef, k_half, k_io = b.coef(want_io)
     om = np.empty((H, W), np.float32)
-    rho = np.empty((H, W), np.float32)
+    rho = np.empty((H, W), np.float32) if want_rho else np.empty((1, 1), np.float32)
     dphi = np.empty((H, W), np.float32) if want_dphi else np.empty((1, 1), np.float32)
     io = np.empty((H, W), np.float32) if want_io else np.empty((1, 1), np.float32)
-    _rate_kernel(frames, b.idx, coef, b.cos_d, b.sin_d, b.scalars, k_half, k_io, want_dphi,
+    _rate_kernel(frames, b.idx, coef, b.cos_d, b.sin_d, b.scalars, k_half, k_io, want_dphi, want_rho,
                  np.ascontiguousarray(phase, np.float32), om, rho, dphi, io, NCHUNKS)
-    return om, rho, (dphi if want_dphi else None), (io if want_io else None)
+    return om, (rho if want_rho else None), (dphi if want_dphi else None), (io if want_io else None)
 
 
 def _finite_box(img: np.ndarray) -> tuple[slice, slice] | None:
@@ -636,21 +658,127 @@ class MotionEstimate:
         return d
 
 
-def _normals_at(pts: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals at the flat pixel indices ``idx`` of the point map (central differences, as
-    :func:`_normals`, but only where asked: a velocity fit needs a sample, not every pixel);
-    returns (the indices whose normal is defined, their normals (n, 3))."""
-    H, W = pts.shape[:2]
-    y, x = np.divmod(idx, W)
-    inner = (x > 0) & (x < W - 1) & (y > 0) & (y < H - 1)
-    idx, y, x = idx[inner], y[inner], x[inner]
-    dx = pts[y, x + 1].astype(np.float64) - pts[y, x - 1]
-    dy = pts[y + 1, x].astype(np.float64) - pts[y - 1, x]
-    n = np.cross(dx, dy)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
-    ok = np.isfinite(n[:, 0])
-    return idx[ok], n[ok]
+@njit(cache=True, nogil=True)
+def _sample_rows(pts, keep, omega, r, step, off, min_count, KP, DP, RP, TP, eps, om_out, x_out, n_out,
+                 dxp_out, g0, g1):  # pragma: no cover - numba
+    """Grid rows ``g0..g1`` of :func:`_velocity_sample` (see there)."""
+    H, W = keep.shape
+    nx = om_out.shape[1]
+    cv = np.empty(W, np.float64)
+    cc = np.empty(W, np.float64)
+    qv = np.empty(W + 1, np.float64)
+    qc = np.empty(W + 1, np.float64)
+    nan = np.nan
+    for g in range(g0, g1):
+        y = off + g * step
+        for j in range(nx):
+            om_out[g, j] = nan
+        # column sums of the kept finite rates of rows y - r .. y + r (clipped), then their
+        # prefix sums along the row: each grid pixel's box is a difference of two
+        for i in range(W):
+            cv[i] = 0.0
+            cc[i] = 0.0
+        for yy in range(max(0, y - r), min(H, y + r + 1)):
+            orow = omega[yy]
+            krow = keep[yy]
+            for i in range(W):
+                v = orow[i]
+                ok = krow[i] & (abs(v) < _INF)
+                cv[i] += np.float64(v) if ok else 0.0
+                cc[i] += 1.0 if ok else 0.0
+        qv[0] = 0.0
+        qc[0] = 0.0
+        for i in range(W):
+            qv[i + 1] = qv[i] + cv[i]
+            qc[i + 1] = qc[i] + cc[i]
+        if y < 1 or y > H - 2:
+            continue  # no central-difference normal on the first and the last row
+        for j in range(nx):
+            x = off + j * step
+            if x < 1 or x > W - 2 or not (keep[y, x] and abs(omega[y, x]) < _INF):
+                continue
+            a = max(0, x - r)
+            b = min(W, x + r + 1)
+            n = qc[b] - qc[a]
+            if not n > min_count:
+                continue
+            # normal by central differences (as scanner.motion.compensate's); NaN neighbours or
+            # a zero cross product leave the sample out
+            dx0 = np.float64(pts[y, x + 1, 0]) - pts[y, x - 1, 0]
+            dx1 = np.float64(pts[y, x + 1, 1]) - pts[y, x - 1, 1]
+            dx2 = np.float64(pts[y, x + 1, 2]) - pts[y, x - 1, 2]
+            dy0 = np.float64(pts[y + 1, x, 0]) - pts[y - 1, x, 0]
+            dy1 = np.float64(pts[y + 1, x, 1]) - pts[y - 1, x, 1]
+            dy2 = np.float64(pts[y + 1, x, 2]) - pts[y - 1, x, 2]
+            c0 = dx1 * dy2 - dx2 * dy1
+            c1 = dx2 * dy0 - dx0 * dy2
+            c2 = dx0 * dy1 - dx1 * dy0
+            nn = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+            if not (nn > 0.0 and nn < _INF):
+                continue
+            X0 = np.float64(pts[y, x, 0])
+            X1 = np.float64(pts[y, x, 1])
+            X2 = np.float64(pts[y, x, 2])
+            if not (abs(X0) < _INF and abs(X1) < _INF and abs(X2) < _INF):
+                continue
+            # projector px per mm along the ray (the projector model of the trinocular check)
+            s = math.sqrt(X0 * X0 + X1 * X1 + X2 * X2)
+            e = eps / s
+            xa = _project_x(X0, X1, X2, KP, DP, RP, TP)
+            xb = _project_x(X0 + e * X0, X1 + e * X1, X2 + e * X2, KP, DP, RP, TP)
+            if xa == -1e9 or xb == -1e9:
+                continue  # behind the projector
+            dxp_out[g, j] = (xb - xa) / eps
+            om_out[g, j] = (qv[b] - qv[a]) / n
+            x_out[g, j, 0] = X0
+            x_out[g, j, 1] = X1
+            x_out[g, j, 2] = X2
+            n_out[g, j, 0] = c0 / nn
+            n_out[g, j, 1] = c1 / nn
+            n_out[g, j, 2] = c2 / nn
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _sample_kernel(pts, keep, omega, r, step, off, min_count, KP, DP, RP, TP, eps, om_out, x_out, n_out,
+                   dxp_out, nchunks):  # pragma: no cover - numba
+    ny = om_out.shape[0]
+    for c in prange(nchunks):
+        _sample_rows(pts, keep, omega, r, step, off, min_count, KP, DP, RP, TP, eps, om_out, x_out, n_out,
+                     dxp_out, c * ny // nchunks, (c + 1) * ny // nchunks)
+
+
+def _velocity_sample(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, radius: int, step: int,
+                     projector: ProjectorModel, eps_mm: float = 0.5
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The velocity fit's sample: the pixels of a regular grid (every ``step`` px in both
+    directions, from ``step // 2``) that are kept, have a finite rate and a central-difference
+    normal (not on the image border, finite neighbours), and whose (2 radius + 1)^2 box (clipped
+    to the image) holds more than a fifth of its pixels kept with a finite rate.  Returns, per
+    sample, the rate averaged over those pixels of its box (rad/frame, float64 (n,); the box
+    mean of :func:`_smooth` of the kept rates, at the sample only), its point (n, 3) mm, unit
+    normal (n, 3) and the rate of the ``projector``'s x coordinate along the pixel's ray
+    (projector px per mm, a difference over ``eps_mm``; OpenCV's model with up to 8 distortion
+    terms, as :class:`scanner.stereo.ProjectorCheck`).  One pass over ``2 radius + 1`` rows per
+    grid row: the cost is that of the sample's rows, not of the frame."""
+    H, W = keep.shape
+    off = step // 2
+    ny = max(0, (H - 1 - off) // step + 1)
+    nx = max(0, (W - 1 - off) // step + 1)
+    om = np.empty((ny, nx), np.float64)
+    X = np.empty((ny, nx, 3), np.float64)
+    nn = np.empty((ny, nx, 3), np.float64)
+    dxp = np.empty((ny, nx), np.float64)
+    if ny and nx:
+        D = np.zeros(8)
+        D[:projector.D.size] = np.ravel(projector.D)
+        _sample_kernel(np.ascontiguousarray(pts, np.float32), np.ascontiguousarray(keep, np.bool_),
+                       np.ascontiguousarray(omega, np.float32), int(radius), int(step), int(off),
+                       0.2 * (2 * radius + 1) ** 2, np.ascontiguousarray(projector.K, np.float64), D,
+                       np.ascontiguousarray(projector.R, np.float64),
+                       np.ascontiguousarray(np.ravel(projector.T), np.float64), float(eps_mm),
+                       om, X, nn, dxp, min(NCHUNKS, ny))
+    ok = np.isfinite(om).ravel()
+    return om.ravel()[ok], X.reshape(-1, 3)[ok], nn.reshape(-1, 3)[ok], dxp.ravel()[ok]
 
 
 def _resolved_solve(M: np.ndarray, b: np.ndarray, min_rel: float) -> tuple[np.ndarray, np.ndarray, int]:
@@ -667,45 +795,37 @@ def _resolved_solve(M: np.ndarray, b: np.ndarray, min_rel: float) -> tuple[np.nd
 
 def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, calib: StereoCalibration,
                       period_px: float, fps: float, dt_s: float = 0.0, max_points: int = 16000,
-                      seed: int = 0, smooth_px: int | None = None, min_rel_eig: float = 0.01
+                      smooth_px: int | None = None, min_rel_eig: float = 0.01
                       ) -> tuple[MotionEstimate | None, np.ndarray | None]:
     """Fit the translational velocity (see module docstring) to the left camera's point map
     ``pts`` (H, W, 3 mm), ``keep`` mask and phase rate ``omega`` (rad/frame); returns the
     estimate and ``dsdx`` (H, W) mm of ray distance per projector px (or (None, None) without a
     projector block or with fewer than 200 usable pixels).
 
-    The rate is first averaged over a box of ``smooth_px`` (default 4 px at 640 px image width,
-    scaled with the width; 0: off): the fit then draws its ``max_points`` sample from a map whose
-    per-pixel noise is that of ~(2 r + 1)^2 pixels, so the estimate's noise is that of all the
-    surface's pixels rather than of the sample (a rigid motion's rate varies smoothly with the
-    normal; a symmetric box keeps its local mean).  Directions of the velocity that the normals
-    resolve with less than ``min_rel_eig`` of the best direction's weight (a plane's in-plane
-    components) are set to 0 (:func:`_resolved_solve`) rather than read from noise."""
+    The fit runs on a regular grid of at most ``max_points`` of the kept pixels (every pixel when
+    there are no more; :func:`_velocity_sample`), each carrying the rate averaged over its box of
+    radius ``smooth_px`` (default 4 px at 640 px image width, scaled with the width; 0: the
+    pixel's own rate): the sample's per-pixel noise is that of ~(2 r + 1)^2 pixels, so the
+    estimate's noise is that of all the surface's pixels rather than of the sample (a rigid
+    motion's rate varies smoothly with the normal; a symmetric box keeps its local mean), and
+    the cost is that of the sample, not of the frame.  Directions of the velocity that the
+    normals resolve with less than ``min_rel_eig`` of the best direction's weight (a plane's
+    in-plane components) are set to 0 (:func:`_resolved_solve`) rather than read from noise."""
     P = calib.projector
     if P is None:
         return None, None
     W = keep.shape[1]
     if smooth_px is None:
         smooth_px = max(1, round(4 * W / 640.0))
-    if smooth_px > 0:
-        omega = _smooth(np.where(keep, omega, np.float32(np.nan)).astype(np.float32), int(smooth_px))
-    idx = np.flatnonzero((keep & np.isfinite(omega)).ravel())
-    if len(idx) > max_points:  # sample first, then normals at the sample only
-        idx = np.sort(np.random.default_rng(seed).choice(idx, max_points, replace=False))
-    idx, nn = _normals_at(pts, idx)
-    if len(idx) < 200:
+    smooth_px = max(int(smooth_px), 0)
+    n_keep = int(np.count_nonzero(keep))
+    step = max(1, math.ceil(math.sqrt(n_keep / max(max_points, 1))))
+    if np.size(P.D) > 8:
+        raise ParameterError("motion: the projector model has more than 8 distortion terms")
+    om, X, nn, dxp = _velocity_sample(pts, keep, omega, smooth_px, step, P)
+    if len(om) < 200:
         return None, None
-    X = pts.reshape(-1, 3)[idx].astype(np.float64)
-    s = np.linalg.norm(X, axis=1)
-    r = X / s[:, None]
-    eps = 0.5  # mm along the ray
-    rvec, _ = cv2.Rodrigues(np.asarray(P.R, np.float64))
-    tv = np.asarray(P.T, np.float64).reshape(3, 1)
-    K, D = np.asarray(P.K, np.float64), np.asarray(P.D, np.float64)
-    a, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, tv, K, D)
-    b, _ = cv2.projectPoints((X + eps * r).reshape(-1, 1, 3), rvec, tv, K, D)
-    dxp = (b[:, 0, 0] - a[:, 0, 0]) / eps  # projector px per mm along the ray
-    om = omega.reshape(-1)[idx].astype(np.float64)
+    r = X / np.linalg.norm(X, axis=1)[:, None]
     with np.errstate(divide="ignore", invalid="ignore"):
         dsdt = om * fps * period_px / (2 * math.pi) / dxp  # mm/s along the ray
     cos_nr = np.einsum("ij,ij->i", nn, r)
@@ -730,7 +850,7 @@ def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, cali
     rms = float(np.sqrt(np.mean(res**2))) if len(res) else float("nan")
     # the sample's residuals are correlated over the smoothing box: count one independent
     # sample per box (or per pixel drawn, if fewer)
-    n_eff = max(min(n_used, int(np.count_nonzero(keep)) / max((2 * smooth_px + 1) ** 2, 1)), 1.0)
+    n_eff = max(min(n_used, n_keep / max((2 * smooth_px + 1) ** 2, 1)), 1.0)
     stderr = np.sqrt(np.maximum(np.diag(Minv), 0.0) * n_used / n_eff) * rms
     est = MotionEstimate(v, float(np.linalg.norm(v)), n_used, rms, float(dt_s), stderr, rank)
     return est, None
@@ -852,18 +972,21 @@ class MotionAnalyser:
     def available(self) -> bool:
         return self.basis is not None
 
-    def per_pixel(self, frames: np.ndarray, phase: np.ndarray, inconsistency: bool = False
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def per_pixel(self, frames: np.ndarray, phase: np.ndarray, inconsistency: bool = False,
+                  residual: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """(phase', omega, rho) for one camera: ``phase`` (unwrapped, NaN invalid) with the
         drift bias removed and untrustworthy pixels set to NaN; the smoothed phase rate
         (rad/frame) and the residual measure.  ``inconsistency``: also find the locally
         inconsistent pixels (:attr:`last_inconsistent`; their phase is left as it is: dropping
-        them from the phase would open holes that the phase filter and the matching widen)."""
+        them from the phase would open holes that the phase filter and the matching widen).
+        ``residual`` False: rho is not returned (None) unless the residual cut needs it, which
+        spares a pass over the frames (the reconstruction does not use it otherwise)."""
         assert self.basis is not None
         phase = np.ascontiguousarray(phase, np.float32)
         incons = inconsistency and (self.blink_rate_rad > 0 or self.blink_phase_rad > 0)
         om, rho, dphi, io = _rates(frames, self.basis, phase, want_dphi=self.correct_phase,
-                                   want_io=incons and self.blink_phase_rad > 0)
+                                   want_io=incons and self.blink_phase_rad > 0,
+                                   want_rho=residual or self.max_residual > 0)
         out = phase
         self.last_inconsistent = None
         om_pair = None
@@ -886,7 +1009,8 @@ class MotionAnalyser:
         if self.correct_phase or self.max_residual > 0:
             oms = _smooth(om, self.smooth_px) if self.correct_phase else om
             out = np.empty_like(phase)
-            _finish_kernel(phase, oms, om, dphi if dphi is not None else om, rho, self.correct_phase,
+            _finish_kernel(phase, oms, om, dphi if dphi is not None else om, rho if rho is not None else om,
+                           self.correct_phase,
                            self.max_residual, out, NCHUNKS)
             om = oms
         if om_pair is not None:  # the per-pixel measures above keep the output group's own rate

@@ -337,7 +337,7 @@ class Reconstructor:
         inconsistent = None
         if self.motion is not None and self.motion.available:
             ph0 = dl.phase
-            ph, om_left, _ = self.motion.per_pixel(left, dl.phase, inconsistency=True)
+            ph, om_left, _ = self.motion.per_pixel(left, dl.phase, inconsistency=True, residual=False)
             inconsistent = self.motion.last_inconsistent
             dl = _decode.DecodeResult(ph, dl.modulation, dl.intensity, dl.flags)
             if p.motion_correct_phase or p.motion_max_residual > 0:

@@ -220,8 +220,22 @@ def test_a_4_step_group_has_neither_split() -> None:
         assert np.all(np.isnan(a[~mask]))
 
 
+def _ref_normals_at(pts, idx):
+    H, W = pts.shape[:2]
+    y, x = np.divmod(idx, W)
+    inner = (x > 0) & (x < W - 1) & (y > 0) & (y < H - 1)
+    idx, y, x = idx[inner], y[inner], x[inner]
+    dx = pts[y, x + 1].astype(np.float64) - pts[y, x - 1]
+    dy = pts[y + 1, x].astype(np.float64) - pts[y - 1, x]
+    n = np.cross(dx, dy)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+    ok = np.isfinite(n[:, 0])
+    return idx[ok], n[ok]
+
+
 def _ref_compensate(pts, keep, velocity_mm_s, dt_s):
-    idx, nn = M._normals_at(pts, np.flatnonzero(keep.ravel()))
+    idx, nn = _ref_normals_at(pts, np.flatnonzero(keep.ravel()))
     yy, xx = np.divmod(idx, pts.shape[1])
     X = pts[yy, xx].astype(np.float64)
     r = X / np.linalg.norm(X, axis=1)[:, None]
@@ -245,3 +259,60 @@ def test_compensate_kernel_matches_numpy_on_a_reconstruction(moving_capture) -> 
     assert np.allclose(a, b, atol=1e-5, equal_nan=True)
     moved = np.linalg.norm(a - pts, axis=-1)[keep]
     assert np.nanmax(moved) > 0.05  # it did move them
+
+
+@pytest.mark.parametrize("step", [1, 3, 8])
+def test_velocity_sample_matches_numpy_on_a_reconstruction(moving_capture, step) -> None:
+    """The velocity fit's sample kernel: on a regular grid, the box mean of the kept rates (the
+    former full-frame smoothing, at the grid only), the central-difference normal and the
+    projector's px per mm along the ray (the former cv2.projectPoints difference)."""
+    from scanner.reconstruct import reconstruct_capture
+
+    rec = reconstruct_capture(moving_capture, ReconstructParams(frame_rate_hz=120.0, motion_compensate=False))
+    pts, keep = rec.point_map, rec.masks["kept"]
+    calib = moving_capture.calibration
+    rng = np.random.default_rng(3)
+    omega = rng.normal(0, 0.01, keep.shape).astype(np.float32)
+    omega[rng.random(keep.shape) < 0.05] = np.nan
+    r = 4
+    om, X, nn, dxp = M._velocity_sample(pts, keep, omega, r, step, calib.projector)
+    H, W = keep.shape
+    gy, gx = np.meshgrid(np.arange(step // 2, H, step), np.arange(step // 2, W, step), indexing="ij")
+    sm = _ref_smooth(np.where(keep, omega, np.float32(np.nan)), r)
+    grid = (gy * W + gx).ravel()
+    cand = grid[np.isfinite(sm.ravel()[grid])]
+    idx, rn = _ref_normals_at(pts, cand)
+    fin = np.isfinite(pts.reshape(-1, 3)[idx]).all(1)
+    idx, rn = idx[fin], rn[fin]
+    assert len(idx) > 200 and len(om) == len(idx)
+    rX = pts.reshape(-1, 3)[idx].astype(np.float64)
+    assert np.array_equal(X, rX)
+    assert np.allclose(nn, rn, atol=1e-9)
+    assert np.allclose(om, sm.ravel()[idx], atol=1e-6, rtol=1e-4)
+    P = calib.projector
+    rv, _ = cv2.Rodrigues(np.asarray(P.R, np.float64))
+    ray = rX / np.linalg.norm(rX, axis=1)[:, None]
+    a, _ = cv2.projectPoints(rX.reshape(-1, 1, 3), rv, np.asarray(P.T, np.float64), P.K, P.D)
+    b, _ = cv2.projectPoints((rX + 0.5 * ray).reshape(-1, 1, 3), rv, np.asarray(P.T, np.float64), P.K, P.D)
+    assert np.allclose(dxp, (b[:, 0, 0] - a[:, 0, 0]) / 0.5, rtol=1e-6, atol=1e-7)
+
+
+def test_rates_without_the_residual_are_the_same(decoded) -> None:
+    """Skipping the residual (rho unused by the default reconstruction) skips a pass over the
+    frames and, where the halves give the rate, the drift regressors: the rate, the phase bias
+    and the inner/outer difference are bit-identical."""
+    cap, rec, dl, _ = decoded
+    b = rec.motion.basis
+    assert b.halves is not None
+    full = M._rates(cap.left, b, dl.phase, want_dphi=True, want_io=True)
+    lean = M._rates(cap.left, b, dl.phase, want_dphi=True, want_io=True, want_rho=False)
+    assert lean[1] is None and full[1] is not None
+    for a, ref in ((lean[0], full[0]), (lean[2], full[2]), (lean[3], full[3])):
+        assert np.array_equal(a, ref, equal_nan=True)
+    # a 4-step group has no halves: its rate is the linearised one, still without the residual
+    g = M.PhaseGroup((0, 1, 2, 3), tuple(math.pi / 2 * k for k in range(4)), 16.0)
+    b4 = M._GroupBasis.of(g)
+    ph = np.where(np.isfinite(dl.phase[:, :]), np.float32(0), np.float32(np.nan))
+    f4 = M._rates(cap.left, b4, ph, want_dphi=False, want_io=False)
+    l4 = M._rates(cap.left, b4, ph, want_dphi=False, want_io=False, want_rho=False)
+    assert np.array_equal(f4[0], l4[0], equal_nan=True) and np.isfinite(f4[0]).any()
