@@ -51,7 +51,6 @@ def _plane_capture(distance_mm: float, size: str = "1280x800", sequence: str = "
 
     from scanner.capture import read_capture
 
-    tmp = Path(tempfile.mkdtemp(prefix="bench-plane-")) / "cap"
     pset = ("PatternSet(steps=12, gray_bits=6, period_px=20.0, white_black=False)" if sequence == "12+7"
             else "None")
     rig_params = {"size": size, **({"proj_focal": "760"} if full_frame else {})}
@@ -63,11 +62,15 @@ def _plane_capture(distance_mm: float, size: str = "1280x800", sequence: str = "
             "width_mm=2000.0, height_mm=2000.0))")
     root = Path(__file__).resolve().parents[1]
     env = dict(os.environ, PYTHONPATH=str(root))
-    subprocess.run([sys.executable, "-c", code, str(tmp), str(distance_mm), size], check=True, env=env,
-                   cwd=root)
+    # the capture is read into memory: its folder goes as soon as it is read
+    with tempfile.TemporaryDirectory(prefix="bench-plane-") as d:
+        tmp = Path(d) / "cap"
+        subprocess.run([sys.executable, "-c", code, str(tmp), str(distance_mm), size], check=True, env=env,
+                       cwd=root)
+        cap = read_capture(tmp)
     what = "full-frame " if full_frame else ""
-    return read_capture(tmp), (f"hil_sim {what}plane 2 x 2 m @ {distance_mm:g} mm, {size}, "
-                               f"sequence {sequence} (rendered for this run)")
+    return cap, (f"hil_sim {what}plane 2 x 2 m @ {distance_mm:g} mm, {size}, "
+                 f"sequence {sequence} (rendered for this run)")
 
 
 def _masked(cap, fraction: float):
@@ -108,13 +111,15 @@ def _capture(path: str | None):
 
     if path:
         return read_capture(path), path
-    tmp = Path(tempfile.mkdtemp(prefix="bench-capture-")) / "cap"
     code = ("from hil_sim.render import simulate_capture, write_sim_capture; import sys; "
             "write_sim_capture(sys.argv[1], simulate_capture('head', distance_mm=350.0, seed=1))")
     root = Path(__file__).resolve().parents[1]
     env = dict(os.environ, PYTHONPATH=str(root))
-    subprocess.run([sys.executable, "-c", code, str(tmp)], check=True, env=env, cwd=root)
-    return read_capture(tmp), "hil_sim head @ 350 mm (rendered for this run)"
+    with tempfile.TemporaryDirectory(prefix="bench-capture-") as d:  # removed once read
+        tmp = Path(d) / "cap"
+        subprocess.run([sys.executable, "-c", code, str(tmp)], check=True, env=env, cwd=root)
+        cap = read_capture(tmp)
+    return cap, "hil_sim head @ 350 mm (rendered for this run)"
 
 
 def bench_ours(cap, runs: int, params: dict | None = None) -> dict:
