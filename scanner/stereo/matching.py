@@ -34,99 +34,6 @@ log = logging.getLogger(__name__)
 EDGE_PX = 1.0
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _rowval(Rm, j0, t, x):  # pragma: no cover - numba
-    a = Rm[j0, x]
-    if t == 0.0:
-        return a
-    b = Rm[j0 + 1, x]
-    return a + (b - a) * t
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax, edge):  # pragma: no cover - numba
-    """At the edge of valid data (one of a = R[i], b = R[i+1] is NaN) extrapolate the phase
-    linearly by at most ``edge`` px (default EDGE_PX) from the last two valid samples
-    (silhouettes: the outermost right pixels are lost to the 2 x 2 remap, and a grazing strip
-    of the left image maps there)."""
-    if not math.isnan(a) and math.isnan(b) and p > a and i - 1 >= lo:
-        a0 = _rowval(Rm, j0, t, i - 1)
-        g = a - a0
-        if g > 0.0 and g <= gmax:
-            f = (p - a) / g
-            if f <= edge:
-                return i + f
-    elif math.isnan(a) and not math.isnan(b) and p < b and i + 2 <= hi:
-        b1 = _rowval(Rm, j0, t, i + 2)
-        g = b1 - b
-        if g > 0.0 and g <= gmax:
-            f = (b - p) / g
-            if f <= edge:
-                return i + 1 - f
-    return -1.0
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _walk(Rm, j0, t, p, i, lo, hi, gmax, max_walk, edge):  # pragma: no cover - numba
-    """Walk from column i along the (row-interpolated) phase to the bracket holding p."""
-    if i < lo:
-        i = lo
-    if i >= hi:
-        i = hi - 1
-    a = _rowval(Rm, j0, t, i)
-    b = _rowval(Rm, j0, t, i + 1)
-    for _ in range(max_walk):
-        if math.isnan(a) or math.isnan(b):
-            return _edge(Rm, j0, t, p, i, a, b, lo, hi, gmax, edge)
-        if a <= p and p <= b:
-            if b - a <= gmax and b > a:
-                return i + (p - a) / (b - a)
-            return -1.0
-        if p < a:
-            if i <= lo:
-                return -1.0
-            i -= 1
-            b = a
-            a = _rowval(Rm, j0, t, i)
-        else:
-            if i + 1 >= hi:
-                return -1.0
-            i += 1
-            a = b
-            b = _rowval(Rm, j0, t, i + 1)
-    return -1.0
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk, edge):  # pragma: no cover
-    """Sub-pixel x in [xlo, xhi) where the (row-interpolated) phase crosses p; -1 if none.
-
-    First a short walk from the guess ``xg`` (the neighbour's disparity; skipped when
-    ``max_walk`` is 0), then a walk from the row's phase index ``T`` (first column of a
-    monotonic bracket covering each phase bin of width ``binw`` above ``p0``)."""
-    Wr = Rm.shape[1]
-    lo = max(xlo, 0)
-    hi = min(xhi, Wr - 1)
-    if hi <= lo:
-        return -1.0
-    if max_walk > 0:
-        xs = _walk(Rm, j0, t, p, math.floor(xg), lo, hi, gmax, max_walk, edge)
-        if xs >= 0.0:
-            return xs
-    nb = T.shape[1]
-    kb = int((p - p0) / binw)
-    if kb < 0 or kb >= nb:
-        return -1.0
-    start = T[j0, kb]
-    if start < 0 and kb + 1 < nb:
-        start = T[j0, kb + 1]
-    if start < 0:
-        return -1.0
-    if start < lo or start >= hi:
-        return -1.0
-    return _walk(Rm, j0, t, p, start, lo, hi, gmax, 12, edge)
-
-
 @njit(cache=True, nogil=True)
 def _table_rows(Rm, p0, binw, gmax, T, y0, y1):  # pragma: no cover - numba
     Wr = Rm.shape[1]
@@ -201,53 +108,156 @@ def phase_index(rect_phase: np.ndarray, gmax: float, binw: float) -> tuple[np.nd
     return T, p0
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def _match_left_kernel(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge,
-                       xr_out, spans):  # pragma: no cover
-    H = phase.shape[0]
-    for c in prange(NCHUNKS):
-        _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, xr_out,
-                         spans, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+@njit(cache=True, nogil=True, inline="always")
+def _lerp(a, b, t, interp):  # pragma: no cover - numba
+    """The phase between rows, ``a`` + (``b`` - ``a``) ``t`` (the difference in float32, as the
+    samples); ``a`` itself when ``interp`` is False (``t`` 0: a NaN ``b`` must not leak in)."""
+    if not interp:
+        return np.float64(a)
+    return a + (b - a) * t
 
 
 @njit(cache=True, nogil=True)
-def _match_left_rows(phase, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, xr_out,
-                     spans, y0, y1):  # pragma: no cover
-    W = phase.shape[1]
+def _match_rows_any(left, src, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, out,
+                    spans, y0, y1):  # pragma: no cover - numba
+    """Rows ``y0..y1`` of both matchers, one loop so that the walk is written once.
+
+    ``left`` True (:func:`match_left`): the phase ``src`` of the original left grid at the
+    rectified position (``lu``, ``lv``) is found on the right rectified phase ``Rm`` (bilinear
+    between its rows), ``out`` = the right rectified x; False (:func:`match_rows`): the right
+    rectified phase ``src`` is found on the same row of the left rectified phase ``Rm``, ``out``
+    = the disparity.  Each pixel first walks at most ``max_walk`` px from its neighbour's
+    disparity (phase is monotonic along a row on smooth surfaces), then from the row's phase
+    index ``T`` (the first column of a monotonic bracket covering each phase bin of width
+    ``binw`` above ``p0``), at most 12 px; a bracket ``a <= p <= b`` with ``0 < b - a <= gmax``
+    gives the sub-pixel crossing; at the edge of valid data (one of ``a``, ``b`` NaN) the phase
+    is extrapolated linearly by at most ``edge`` px from the last two valid samples
+    (silhouettes: the outermost right pixels are lost to the 2 x 2 remap, and a grazing strip of
+    the left image maps there).
+
+    The walk is written out here rather than in inlined helpers: numba's inlining of a helper
+    that loops over an array argument leaves a reference-count increment and decrement of the
+    array per call, which cost more than the whole walk."""
+    W = src.shape[1]
     Hr = Rm.shape[0]
+    Wr = Rm.shape[1]
+    nb = T.shape[1]
     nan = np.float32(np.nan)
     for y in range(y0, y1):
         have = False
-        dprev = 0.5 * (dmin + dmax)
+        dprev = 0.5 * (dmin + dmax) if left else 0.0
         s0 = spans[y, 0]
         s1 = spans[y, 1]
         for x in range(0, s0):
-            xr_out[y, x] = nan
+            out[y, x] = nan
         for x in range(s1, W):
-            xr_out[y, x] = nan
+            out[y, x] = nan
         for x in range(s0, s1):
-            xr_out[y, x] = np.nan
-            p = phase[y, x]
+            out[y, x] = nan
+            p = src[y, x]
             if math.isnan(p):
                 continue
-            ur = lu[y, x]
-            vr = lv[y, x]
-            j0 = math.floor(vr)
-            t = vr - j0
-            if j0 < 0 or j0 + 1 >= Hr:
-                continue
-            # right x = ur - cxo - d, cxo = cx1 - cx2
-            base = ur - cxo
-            xlo = math.floor(base - dmax)
-            xhi = math.ceil(base - dmin) + 1
-            xg = base - dprev
-            xs = _find_crossing(Rm, T, p0, binw, j0, t, p, xg, xlo, xhi, gmax, max_walk if have else 0, edge)
+            if left:
+                vr = lv[y, x]
+                j0 = math.floor(vr)
+                t = vr - j0
+                if j0 < 0 or j0 + 1 >= Hr:
+                    continue
+                base = lu[y, x] - cxo  # right x = ur - cxo - d, cxo = cx1 - cx2
+                xlo = math.floor(base - dmax)
+                xhi = math.ceil(base - dmin) + 1
+                xg = base - dprev
+            else:
+                j0 = y
+                t = 0.0
+                base = x + cxo  # left rectified x = x + cxo + d
+                xlo = math.floor(base + dmin)
+                xhi = math.ceil(base + dmax) + 1
+                xg = base + dprev
+            lo = max(xlo, 0)
+            hi = min(xhi, Wr - 1)
+            interp = t != 0.0
+            j1 = j0 + 1 if interp else j0
+            xs = -1.0
+            for attempt in range(2 if hi > lo else 0):
+                if attempt == 0:  # from the neighbour's disparity
+                    if not have or max_walk <= 0:
+                        continue
+                    i = math.floor(xg)
+                    nsteps = max_walk
+                else:  # from the row's phase index
+                    kb = int((p - p0) / binw)
+                    if kb < 0 or kb >= nb:
+                        break
+                    i = T[j0, kb]
+                    if i < 0 and kb + 1 < nb:
+                        i = T[j0, kb + 1]
+                    if i < 0 or i < lo or i >= hi:
+                        break
+                    nsteps = 12
+                if i < lo:
+                    i = lo
+                if i >= hi:
+                    i = hi - 1
+                a = _lerp(Rm[j0, i], Rm[j1, i], t, interp)
+                b = _lerp(Rm[j0, i + 1], Rm[j1, i + 1], t, interp)
+                found = -1.0
+                for _ in range(nsteps):
+                    if math.isnan(a) or math.isnan(b):  # the edge of valid data
+                        if not math.isnan(a) and math.isnan(b) and p > a and i - 1 >= lo:
+                            a0 = _lerp(Rm[j0, i - 1], Rm[j1, i - 1], t, interp)
+                            g = a - a0
+                            if g > 0.0 and g <= gmax:
+                                f = (p - a) / g
+                                if f <= edge:
+                                    found = i + f
+                        elif math.isnan(a) and not math.isnan(b) and p < b and i + 2 <= hi:
+                            b1 = _lerp(Rm[j0, i + 2], Rm[j1, i + 2], t, interp)
+                            g = b1 - b
+                            if g > 0.0 and g <= gmax:
+                                f = (b - p) / g
+                                if f <= edge:
+                                    found = i + 1 - f
+                        break
+                    if a <= p and p <= b:
+                        if b - a <= gmax and b > a:
+                            found = i + (p - a) / (b - a)
+                        break
+                    if p < a:
+                        if i <= lo:
+                            break
+                        i -= 1
+                        b = a
+                        a = _lerp(Rm[j0, i], Rm[j1, i], t, interp)
+                    else:
+                        if i + 1 >= hi:
+                            break
+                        i += 1
+                        a = b
+                        b = _lerp(Rm[j0, i + 1], Rm[j1, i + 1], t, interp)
+                if found >= 0.0:
+                    xs = found
+                    break
             if xs < 0.0:
                 have = False
                 continue
-            xr_out[y, x] = xs
-            dprev = base - xs
+            if left:
+                out[y, x] = xs
+                dprev = base - xs
+            else:
+                out[y, x] = xs - base
+                dprev = xs - base
             have = True
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _match_kernel(left, src, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, out,
+                  spans):  # pragma: no cover - numba
+    H = src.shape[0]
+    for c in prange(NCHUNKS):
+        _match_rows_any(left, src, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, out,
+                        spans, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
 
 
 def match_left(phase_left: np.ndarray, rect: Rectification, right_rect_phase: np.ndarray,
@@ -270,43 +280,10 @@ def match_left(phase_left: np.ndarray, rect: Rectification, right_rect_phase: np
         spans = np.empty((H, 2), np.int32)
         spans[:, 0] = 0
         spans[:, 1] = W
-    _match_left_kernel(phase_left, rect.left_u, rect.left_v, right_rect_phase, T, p0, binw, float(dmin),
-                       float(dmax), float(rect.cx1 - rect.cx2), float(gmax), int(max_walk),
-                       float(edge_px), out, spans)
+    _match_kernel(True, phase_left, rect.left_u, rect.left_v, right_rect_phase, T, p0, binw, float(dmin),
+                  float(dmax), float(rect.cx1 - rect.cx2), float(gmax), int(max_walk),
+                  float(edge_px), out, spans)
     return out
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _match_rows_kernel(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, d_out):  # pragma: no cover
-    Hr = Rm.shape[0]
-    for c in prange(NCHUNKS):
-        _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, d_out,
-                         c * Hr // NCHUNKS, (c + 1) * Hr // NCHUNKS)
-
-
-@njit(cache=True, nogil=True)
-def _match_rows_rows(Rm, Lm, T, p0, binw, dmin, dmax, cxo, gmax, max_walk, edge, d_out, y0,
-                     y1):  # pragma: no cover
-    Wr = Rm.shape[1]
-    for y in range(y0, y1):
-        have = False
-        dprev = 0.0
-        for x in range(Wr):
-            d_out[y, x] = np.nan
-            p = Rm[y, x]
-            if math.isnan(p):
-                continue
-            base = x + cxo  # left rectified x = x + cxo + d
-            xlo = math.floor(base + dmin)
-            xhi = math.ceil(base + dmax) + 1
-            xg = base + dprev
-            xs = _find_crossing(Lm, T, p0, binw, y, 0.0, p, xg, xlo, xhi, gmax, max_walk if have else 0, edge)
-            if xs < 0.0:
-                have = False
-                continue
-            d_out[y, x] = xs - base
-            dprev = xs - base
-            have = True
 
 
 def match_rows(right_rect: np.ndarray, left_rect: np.ndarray, rect: Rectification, dmin: float,
@@ -319,7 +296,11 @@ def match_rows(right_rect: np.ndarray, left_rect: np.ndarray, rect: Rectificatio
     out = _out(out, right_rect.shape)
     binw = 0.5 * gmax
     T, p0 = phase_index(left_rect, gmax, binw)
-    _match_rows_kernel(right_rect, left_rect, T, p0, binw, float(dmin), float(dmax),
-                       float(rect.cx1 - rect.cx2),
-                       float(gmax), int(max_walk), float(edge_px), out)
+    H, W = right_rect.shape
+    spans = np.empty((H, 2), np.int32)
+    spans[:, 0] = 0
+    spans[:, 1] = W
+    no_map = np.empty((1, 1), np.float64)
+    _match_kernel(False, right_rect, no_map, no_map, left_rect, T, p0, binw, float(dmin), float(dmax),
+                  float(rect.cx1 - rect.cx2), float(gmax), int(max_walk), float(edge_px), out, spans)
     return out
