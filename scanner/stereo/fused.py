@@ -118,54 +118,15 @@ def _support_kernel(pts, spans, max_dz, min_support, have, sup, counts):  # prag
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _zm(pts, sup, y, x):  # pragma: no cover - numba
-    """Depth of (y, x) where the support test kept it, else NaN (the edge rule's input)."""
-    if sup[y, x]:
-        return pts[y, x, 2]
-    return np.float32(np.nan)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _bad_along_m(pts, sup, y, x, dy, dx, jump, tol, k):  # pragma: no cover - numba
-    """``edges._bad_along`` on the support-masked depth, read on the fly."""
-    H, W = sup.shape
-    c = _zm(pts, sup, y, x)
-    for s in (1, -1):
-        ym = y - s * dy
-        xm = x - s * dx
-        if 0 <= ym < H and 0 <= xm < W and abs(_zm(pts, sup, ym, xm) - c) <= jump:
-            continue
-        y1 = y + s * dy
-        x1 = x + s * dx
-        y2 = y + 2 * s * dy
-        x2 = x + 2 * s * dx
-        if not (0 <= y2 < H and 0 <= x2 < W):
-            return True
-        z1 = _zm(pts, sup, y1, x1)
-        z2 = _zm(pts, sup, y2, x2)
-        if not (abs(c - (2.0 * z1 - z2)) <= tol + k * abs(z1 - z2)):
-            return True
-    return False
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _diff_m(pts, y0, x0, y1, x1, y2, x2, out):  # pragma: no cover - numba
-    """``cleanup._diff``: p(y1, x1) - p(y2, x2) with fallbacks to the centre; False if impossible."""
-    H, W = pts.shape[0], pts.shape[1]
-    a_ok = 0 <= y1 < H and 0 <= x1 < W and not math.isnan(pts[y1, x1, 2])
-    b_ok = 0 <= y2 < H and 0 <= x2 < W and not math.isnan(pts[y2, x2, 2])
-    if a_ok and b_ok:
-        for k in range(3):
-            out[k] = pts[y1, x1, k] - pts[y2, x2, k]
-    elif a_ok:
-        for k in range(3):
-            out[k] = pts[y1, x1, k] - pts[y0, x0, k]
-    elif b_ok:
-        for k in range(3):
-            out[k] = pts[y0, x0, k] - pts[y2, x2, k]
-    else:
+def _bad_side(c, zn, ok2, z1, z2, jump, tol, k):  # pragma: no cover - numba
+    """One side of ``edges._bad_along`` from the support-masked depths (NaN where not kept or
+    outside the image): ``c`` the pixel's, ``zn`` its neighbour's on the other side, ``z1``,
+    ``z2`` the next two on this side, ``ok2`` whether the second is inside the image."""
+    if abs(zn - c) <= jump:
         return False
-    return True
+    if not ok2:
+        return True
+    return not (abs(c - (2.0 * z1 - z2)) <= tol + k * abs(z1 - z2))
 
 
 @njit(cache=True, nogil=True)
@@ -173,9 +134,8 @@ def _edge_grazing_rows(pts, spans, sup, edge_on, jump, tol, k, cr, min_cos, keep
                        y0, y1):  # pragma: no cover - numba
     """Edge rule then grazing test (as ``edges`` + ``cleanup._grazing_rows``) on rows y0..y1;
     returns (kept after the edge rule, kept after the grazing test)."""
-    W = sup.shape[1]
-    du = np.empty(3)
-    dv = np.empty(3)
+    H, W = sup.shape
+    nan = np.float32(np.nan)
     ne = 0
     ng = 0
     for y in range(y0, y1):
@@ -185,19 +145,62 @@ def _edge_grazing_rows(pts, spans, sup, edge_on, jump, tol, k, cr, min_cos, keep
         for x in range(spans[y, 0], spans[y, 1]):
             if not sup[y, x]:
                 continue
-            if edge_on and (_bad_along_m(pts, sup, y, x, 0, 1, jump, tol, k)
-                            or _bad_along_m(pts, sup, y, x, 1, 0, jump, tol, k)):
+            # the edge rule (edges._bad_along on the support-masked depth, read on the fly),
+            # along the row, then along the column; written out here rather than in helpers
+            # that take the arrays: numba's inlining of such a helper can leave a
+            # reference-count increment and decrement of the array per call, which cost more
+            # than the test
+            c = pts[y, x, 2]
+            bad = False
+            for d in range(2 if edge_on else 0):
+                dy = d
+                dx = 1 - d
+                ya = y - dy
+                xa = x - dx
+                zm1 = pts[ya, xa, 2] if (ya >= 0 and xa >= 0 and sup[ya, xa]) else nan
+                ya = y + dy
+                xa = x + dx
+                zp1 = pts[ya, xa, 2] if (ya < H and xa < W and sup[ya, xa]) else nan
+                ya = y - 2 * dy
+                xa = x - 2 * dx
+                okm2 = ya >= 0 and xa >= 0
+                zm2 = pts[ya, xa, 2] if (okm2 and sup[ya, xa]) else nan
+                ya = y + 2 * dy
+                xa = x + 2 * dx
+                okp2 = ya < H and xa < W
+                zp2 = pts[ya, xa, 2] if (okp2 and sup[ya, xa]) else nan
+                if (_bad_side(c, zm1, okp2, zp1, zp2, jump, tol, k)
+                        or _bad_side(c, zp1, okm2, zm1, zm2, jump, tol, k)):
+                    bad = True
+                    break
+            if bad:
                 continue
             ne += 1
             cos_out[y, x] = 1.0
             kr[x] = True
             ng += 1
-            if not (_diff_m(pts, y, x, y, x + 1, y, x - 1, du)
-                    and _diff_m(pts, y, x, y + 1, x, y - 1, x, dv)):
+            # tangents by central differences with fallbacks to the centre (cleanup._diff)
+            a_ok = x + 1 < W and not math.isnan(pts[y, x + 1, 2])
+            b_ok = x >= 1 and not math.isnan(pts[y, x - 1, 2])
+            if not (a_ok or b_ok):
                 continue
-            nx = du[1] * dv[2] - du[2] * dv[1]
-            ny = du[2] * dv[0] - du[0] * dv[2]
-            nz = du[0] * dv[1] - du[1] * dv[0]
+            xa = x + 1 if a_ok else x
+            xb = x - 1 if b_ok else x
+            du0 = np.float64(pts[y, xa, 0] - pts[y, xb, 0])
+            du1 = np.float64(pts[y, xa, 1] - pts[y, xb, 1])
+            du2 = np.float64(pts[y, xa, 2] - pts[y, xb, 2])
+            a_ok = y + 1 < H and not math.isnan(pts[y + 1, x, 2])
+            b_ok = y >= 1 and not math.isnan(pts[y - 1, x, 2])
+            if not (a_ok or b_ok):
+                continue
+            ya = y + 1 if a_ok else y
+            yb = y - 1 if b_ok else y
+            dv0 = np.float64(pts[ya, x, 0] - pts[yb, x, 0])
+            dv1 = np.float64(pts[ya, x, 1] - pts[yb, x, 1])
+            dv2 = np.float64(pts[ya, x, 2] - pts[yb, x, 2])
+            nx = du1 * dv2 - du2 * dv1
+            ny = du2 * dv0 - du0 * dv2
+            nz = du0 * dv1 - du1 * dv0
             nn = math.sqrt(nx * nx + ny * ny + nz * nz)
             if nn == 0.0:
                 continue
