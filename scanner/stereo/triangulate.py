@@ -46,6 +46,27 @@ def _project_x(px, py, pz, KP, DP, RP, TP):  # pragma: no cover - numba
     return KP[0, 0] * xd + KP[0, 1] * yd + KP[0, 2] + 0.5
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _project_x_sel(px, py, pz, k00, k01, k02, d0, d1, d2, d3, d4, d5, d6, d7, r00, r01, r02, r10, r11,
+                   r12, r20, r21, r22, t0, t1, t2):  # pragma: no cover - numba
+    """:func:`_project_x` from scalars, the same operations in the same order, with the point
+    behind the projector as a select (-1e9) instead of a branch, so that a loop over a row of
+    points vectorises."""
+    qx = r00 * px + r01 * py + r02 * pz + t0
+    qy = r10 * px + r11 * py + r12 * pz + t1
+    qz = r20 * px + r21 * py + r22 * pz + t2
+    a = qx / qz
+    b = qy / qz
+    r2 = a * a + b * b
+    num = 1.0 + r2 * (d0 + r2 * (d1 + r2 * d4))
+    den = 1.0 + r2 * (d5 + r2 * (d6 + r2 * d7))
+    rad = num / den
+    xd = a * rad + 2.0 * d2 * a * b + d3 * (r2 + 2.0 * a * a)
+    yd = b * rad + d2 * (r2 + 2.0 * b * b) + 2.0 * d3 * a * b
+    x = k00 * xd + k01 * yd + k02 + 0.5
+    return x if qz > 0.0 else -1e9
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def _triangulate_kernel(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmin, zmax,
                         proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid,
@@ -57,13 +78,26 @@ def _triangulate_kernel(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, z
                           c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
 
 
-@njit(cache=True, nogil=True)
+# numpy's error model: no zero-division checks (every division that matters is guarded; the
+# checks would keep the projector check's loop from vectorising)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmin, zmax,
                       proj_tol, phase, pscale, porigin, KP, DP, RP, TP, pts, resid, spans,
                       y0, y1):  # pragma: no cover
     W = xr.shape[1]
     Hr, Wr = dR.shape
     nan = np.float32(np.nan)
+    # the points of a row (float64, NaN: none) before the projector check, which then runs over
+    # the row in a branch-free loop (it vectorises; per point it is a chain of three divisions)
+    bx = np.empty(W, np.float64)
+    by = np.empty(W, np.float64)
+    bz = np.empty(W, np.float64)
+    k00, k01, k02 = KP[0, 0], KP[0, 1], KP[0, 2]
+    d0, d1, d2, d3, d4, d5, d6, d7 = DP[0], DP[1], DP[2], DP[3], DP[4], DP[5], DP[6], DP[7]
+    r00, r01, r02 = RP[0, 0], RP[0, 1], RP[0, 2]
+    r10, r11, r12 = RP[1, 0], RP[1, 1], RP[1, 2]
+    r20, r21, r22 = RP[2, 0], RP[2, 1], RP[2, 2]
+    t0, t1, t2 = TP[0], TP[1], TP[2]
     for y in range(y0, y1):
         s0 = spans[y, 0]
         s1 = spans[y, 1]
@@ -78,9 +112,9 @@ def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmi
             pts[y, x, 2] = nan
             resid[y, x] = nan
         for x in range(s0, s1):
-            pts[y, x, 0] = np.nan
-            pts[y, x, 1] = np.nan
-            pts[y, x, 2] = np.nan
+            bx[x] = np.nan
+            by[x] = 0.0  # defined values for the projector check of a pixel without a point
+            bz[x] = 0.0
             resid[y, x] = np.nan
             xs = xr[y, x]
             if math.isnan(xs):
@@ -125,15 +159,29 @@ def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmi
             px = R1[0, 0] * X + R1[1, 0] * Y + R1[2, 0] * Z
             py = R1[0, 1] * X + R1[1, 1] * Y + R1[2, 1] * Z
             pz = R1[0, 2] * X + R1[1, 2] * Y + R1[2, 2] * Z
-            if proj_tol > 0.0:
-                # trinocular check: the point must lie on the projector stripe its phase names
-                xe = _project_x(px, py, pz, KP, DP, RP, TP)
-                xd = phase[y, x] * pscale + porigin
-                if not (abs(xe - xd) <= proj_tol):
-                    continue
-            pts[y, x, 0] = px
-            pts[y, x, 1] = py
-            pts[y, x, 2] = pz
+            bx[x] = px
+            by[x] = py
+            bz[x] = pz
+        if proj_tol > 0.0:
+            # trinocular check: the point must lie on the projector stripe its phase names
+            # views from index 0: a loop from a run-time start keeps numba's negative-index
+            # checks, which stop the vectorisation
+            ph = phase[y, s0:s1]
+            vx = bx[s0:s1]
+            vy = by[s0:s1]
+            vz = bz[s0:s1]
+            for i in range(s1 - s0):
+                px = vx[i]
+                xe = _project_x_sel(px, vy[i], vz[i], k00, k01, k02, d0, d1, d2, d3, d4, d5, d6, d7, r00,
+                                    r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2)
+                xd = ph[i] * pscale + porigin
+                vx[i] = px if abs(xe - xd) <= proj_tol else np.nan  # a NaN point fails too
+        for x in range(s0, s1):
+            px = bx[x]
+            ok = px == px
+            pts[y, x, 0] = np.float32(px) if ok else nan
+            pts[y, x, 1] = np.float32(by[x]) if ok else nan
+            pts[y, x, 2] = np.float32(bz[x]) if ok else nan
 
 
 @dataclass(frozen=True)
