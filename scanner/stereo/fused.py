@@ -129,13 +129,29 @@ def _bad_side(c, zn, ok2, z1, z2, jump, tol, k):  # pragma: no cover - numba
     return not (abs(c - (2.0 * z1 - z2)) <= tol + k * abs(z1 - z2))
 
 
-@njit(cache=True, nogil=True)
+# numpy's error model: no zero-division checks (a pixel without a normal divides by 0 and is
+# not used; the checks would keep the grazing loop from vectorising)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _edge_grazing_rows(pts, spans, sup, edge_on, jump, tol, k, cr, min_cos, keep, cos_out,
                        y0, y1):  # pragma: no cover - numba
     """Edge rule then grazing test (as ``edges`` + ``cleanup._grazing_rows``) on rows y0..y1;
     returns (kept after the edge rule, kept after the grazing test)."""
     H, W = sup.shape
     nan = np.float32(np.nan)
+    # row buffers of the grazing test: the pixels that take it, their tangents and points
+    use = np.zeros(W, np.bool_)
+    u0 = np.zeros(W)
+    u1 = np.zeros(W)
+    u2 = np.zeros(W)
+    v0 = np.zeros(W)
+    v1 = np.zeros(W)
+    v2 = np.zeros(W)
+    q0 = np.zeros(W, np.float32)
+    q1 = np.zeros(W, np.float32)
+    q2 = np.zeros(W, np.float32)
+    cx = cr[0]
+    cy = cr[1]
+    cz = cr[2]
     ne = 0
     ng = 0
     for y in range(y0, y1):
@@ -179,46 +195,73 @@ def _edge_grazing_rows(pts, spans, sup, edge_on, jump, tol, k, cr, min_cos, keep
             cos_out[y, x] = 1.0
             kr[x] = True
             ng += 1
-            # tangents by central differences with fallbacks to the centre (cleanup._diff)
+            # tangents by central differences with fallbacks to the centre (cleanup._diff); the
+            # view test itself runs over the row below
             a_ok = x + 1 < W and not math.isnan(pts[y, x + 1, 2])
             b_ok = x >= 1 and not math.isnan(pts[y, x - 1, 2])
             if not (a_ok or b_ok):
                 continue
             xa = x + 1 if a_ok else x
             xb = x - 1 if b_ok else x
-            du0 = np.float64(pts[y, xa, 0] - pts[y, xb, 0])
-            du1 = np.float64(pts[y, xa, 1] - pts[y, xb, 1])
-            du2 = np.float64(pts[y, xa, 2] - pts[y, xb, 2])
             a_ok = y + 1 < H and not math.isnan(pts[y + 1, x, 2])
             b_ok = y >= 1 and not math.isnan(pts[y - 1, x, 2])
             if not (a_ok or b_ok):
                 continue
             ya = y + 1 if a_ok else y
             yb = y - 1 if b_ok else y
-            dv0 = np.float64(pts[ya, x, 0] - pts[yb, x, 0])
-            dv1 = np.float64(pts[ya, x, 1] - pts[yb, x, 1])
-            dv2 = np.float64(pts[ya, x, 2] - pts[yb, x, 2])
-            nx = du1 * dv2 - du2 * dv1
-            ny = du2 * dv0 - du0 * dv2
-            nz = du0 * dv1 - du1 * dv0
+            use[x] = True
+            u0[x] = np.float64(pts[y, xa, 0] - pts[y, xb, 0])
+            u1[x] = np.float64(pts[y, xa, 1] - pts[y, xb, 1])
+            u2[x] = np.float64(pts[y, xa, 2] - pts[y, xb, 2])
+            v0[x] = np.float64(pts[ya, x, 0] - pts[yb, x, 0])
+            v1[x] = np.float64(pts[ya, x, 1] - pts[yb, x, 1])
+            v2[x] = np.float64(pts[ya, x, 2] - pts[yb, x, 2])
+            q0[x] = pts[y, x, 0]
+            q1[x] = pts[y, x, 1]
+            q2[x] = pts[y, x, 2]
+        # the grazing test (cleanup._grazing_rows) of the pixels with both tangents, branch-free
+        # over the row so that it vectorises (per pixel a chain of three square roots and two
+        # divisions); views from index 0: a loop from a run-time start keeps numba's
+        # negative-index checks, which stop the vectorisation
+        s0 = spans[y, 0]
+        s1 = spans[y, 1]
+        m = s1 - s0 if s1 > s0 else 0
+        us = use[s0:s0 + m]
+        a0 = u0[s0:s0 + m]
+        a1 = u1[s0:s0 + m]
+        a2 = u2[s0:s0 + m]
+        b0 = v0[s0:s0 + m]
+        b1 = v1[s0:s0 + m]
+        b2 = v2[s0:s0 + m]
+        p0 = q0[s0:s0 + m]
+        p1 = q1[s0:s0 + m]
+        p2 = q2[s0:s0 + m]
+        ko = kr[s0:s0 + m]
+        co = cos_out[y, s0:s0 + m]
+        nd = 0
+        for i in range(m):
+            nx = a1[i] * b2[i] - a2[i] * b1[i]
+            ny = a2[i] * b0[i] - a0[i] * b2[i]
+            nz = a0[i] * b1[i] - a1[i] * b0[i]
             nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-            if nn == 0.0:
-                continue
-            px = pts[y, x, 0]
-            py = pts[y, x, 1]
-            pz = pts[y, x, 2]
+            px = p0[i]
+            py = p1[i]
+            pz = p2[i]
             lp = math.sqrt(px * px + py * py + pz * pz)
             c1 = abs(nx * px + ny * py + nz * pz) / (nn * lp)
-            qx = px - cr[0]
-            qy = py - cr[1]
-            qz = pz - cr[2]
+            qx = px - cx
+            qy = py - cy
+            qz = pz - cz
             lq = math.sqrt(qx * qx + qy * qy + qz * qz)
             c2 = abs(nx * qx + ny * qy + nz * qz) / (nn * lq)
             cc = min(c1, c2)
-            cos_out[y, x] = cc
-            if cc < min_cos:
-                kr[x] = False
-                ng -= 1
+            ok = us[i] & (nn != 0.0)
+            co[i] = np.float32(cc) if ok else co[i]
+            drop = ok & (cc < min_cos)
+            ko[i] = ko[i] & (not drop)
+            nd += np.int64(drop)
+            us[i] = False
+        ng -= nd
     return ne, ng
 
 
