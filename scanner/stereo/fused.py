@@ -118,64 +118,40 @@ def _support_kernel(pts, spans, max_dz, min_support, have, sup, counts):  # prag
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _zm(pts, sup, y, x):  # pragma: no cover - numba
-    """Depth of (y, x) where the support test kept it, else NaN (the edge rule's input)."""
-    if sup[y, x]:
-        return pts[y, x, 2]
-    return np.float32(np.nan)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _bad_along_m(pts, sup, y, x, dy, dx, jump, tol, k):  # pragma: no cover - numba
-    """``edges._bad_along`` on the support-masked depth, read on the fly."""
-    H, W = sup.shape
-    c = _zm(pts, sup, y, x)
-    for s in (1, -1):
-        ym = y - s * dy
-        xm = x - s * dx
-        if 0 <= ym < H and 0 <= xm < W and abs(_zm(pts, sup, ym, xm) - c) <= jump:
-            continue
-        y1 = y + s * dy
-        x1 = x + s * dx
-        y2 = y + 2 * s * dy
-        x2 = x + 2 * s * dx
-        if not (0 <= y2 < H and 0 <= x2 < W):
-            return True
-        z1 = _zm(pts, sup, y1, x1)
-        z2 = _zm(pts, sup, y2, x2)
-        if not (abs(c - (2.0 * z1 - z2)) <= tol + k * abs(z1 - z2)):
-            return True
-    return False
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _diff_m(pts, y0, x0, y1, x1, y2, x2, out):  # pragma: no cover - numba
-    """``cleanup._diff``: p(y1, x1) - p(y2, x2) with fallbacks to the centre; False if impossible."""
-    H, W = pts.shape[0], pts.shape[1]
-    a_ok = 0 <= y1 < H and 0 <= x1 < W and not math.isnan(pts[y1, x1, 2])
-    b_ok = 0 <= y2 < H and 0 <= x2 < W and not math.isnan(pts[y2, x2, 2])
-    if a_ok and b_ok:
-        for k in range(3):
-            out[k] = pts[y1, x1, k] - pts[y2, x2, k]
-    elif a_ok:
-        for k in range(3):
-            out[k] = pts[y1, x1, k] - pts[y0, x0, k]
-    elif b_ok:
-        for k in range(3):
-            out[k] = pts[y0, x0, k] - pts[y2, x2, k]
-    else:
+def _bad_side(c, zn, ok2, z1, z2, jump, tol, k):  # pragma: no cover - numba
+    """One side of ``edges._bad_along`` from the support-masked depths (NaN where not kept or
+    outside the image): ``c`` the pixel's, ``zn`` its neighbour's on the other side, ``z1``,
+    ``z2`` the next two on this side, ``ok2`` whether the second is inside the image."""
+    if abs(zn - c) <= jump:
         return False
-    return True
+    if not ok2:
+        return True
+    return not (abs(c - (2.0 * z1 - z2)) <= tol + k * abs(z1 - z2))
 
 
-@njit(cache=True, nogil=True)
+# numpy's error model: no zero-division checks (a pixel without a normal divides by 0 and is
+# not used; the checks would keep the grazing loop from vectorising)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _edge_grazing_rows(pts, spans, sup, edge_on, jump, tol, k, cr, min_cos, keep, cos_out,
                        y0, y1):  # pragma: no cover - numba
     """Edge rule then grazing test (as ``edges`` + ``cleanup._grazing_rows``) on rows y0..y1;
     returns (kept after the edge rule, kept after the grazing test)."""
-    W = sup.shape[1]
-    du = np.empty(3)
-    dv = np.empty(3)
+    H, W = sup.shape
+    nan = np.float32(np.nan)
+    # row buffers of the grazing test: the pixels that take it, their tangents and points
+    use = np.zeros(W, np.bool_)
+    u0 = np.zeros(W)
+    u1 = np.zeros(W)
+    u2 = np.zeros(W)
+    v0 = np.zeros(W)
+    v1 = np.zeros(W)
+    v2 = np.zeros(W)
+    q0 = np.zeros(W, np.float32)
+    q1 = np.zeros(W, np.float32)
+    q2 = np.zeros(W, np.float32)
+    cx = cr[0]
+    cy = cr[1]
+    cz = cr[2]
     ne = 0
     ng = 0
     for y in range(y0, y1):
@@ -185,37 +161,107 @@ def _edge_grazing_rows(pts, spans, sup, edge_on, jump, tol, k, cr, min_cos, keep
         for x in range(spans[y, 0], spans[y, 1]):
             if not sup[y, x]:
                 continue
-            if edge_on and (_bad_along_m(pts, sup, y, x, 0, 1, jump, tol, k)
-                            or _bad_along_m(pts, sup, y, x, 1, 0, jump, tol, k)):
+            # the edge rule (edges._bad_along on the support-masked depth, read on the fly),
+            # along the row, then along the column; written out here rather than in helpers
+            # that take the arrays: numba's inlining of such a helper can leave a
+            # reference-count increment and decrement of the array per call, which cost more
+            # than the test
+            c = pts[y, x, 2]
+            bad = False
+            for d in range(2 if edge_on else 0):
+                dy = d
+                dx = 1 - d
+                ya = y - dy
+                xa = x - dx
+                zm1 = pts[ya, xa, 2] if (ya >= 0 and xa >= 0 and sup[ya, xa]) else nan
+                ya = y + dy
+                xa = x + dx
+                zp1 = pts[ya, xa, 2] if (ya < H and xa < W and sup[ya, xa]) else nan
+                ya = y - 2 * dy
+                xa = x - 2 * dx
+                okm2 = ya >= 0 and xa >= 0
+                zm2 = pts[ya, xa, 2] if (okm2 and sup[ya, xa]) else nan
+                ya = y + 2 * dy
+                xa = x + 2 * dx
+                okp2 = ya < H and xa < W
+                zp2 = pts[ya, xa, 2] if (okp2 and sup[ya, xa]) else nan
+                if (_bad_side(c, zm1, okp2, zp1, zp2, jump, tol, k)
+                        or _bad_side(c, zp1, okm2, zm1, zm2, jump, tol, k)):
+                    bad = True
+                    break
+            if bad:
                 continue
             ne += 1
             cos_out[y, x] = 1.0
             kr[x] = True
             ng += 1
-            if not (_diff_m(pts, y, x, y, x + 1, y, x - 1, du)
-                    and _diff_m(pts, y, x, y + 1, x, y - 1, x, dv)):
+            # tangents by central differences with fallbacks to the centre (cleanup._diff); the
+            # view test itself runs over the row below
+            a_ok = x + 1 < W and not math.isnan(pts[y, x + 1, 2])
+            b_ok = x >= 1 and not math.isnan(pts[y, x - 1, 2])
+            if not (a_ok or b_ok):
                 continue
-            nx = du[1] * dv[2] - du[2] * dv[1]
-            ny = du[2] * dv[0] - du[0] * dv[2]
-            nz = du[0] * dv[1] - du[1] * dv[0]
+            xa = x + 1 if a_ok else x
+            xb = x - 1 if b_ok else x
+            a_ok = y + 1 < H and not math.isnan(pts[y + 1, x, 2])
+            b_ok = y >= 1 and not math.isnan(pts[y - 1, x, 2])
+            if not (a_ok or b_ok):
+                continue
+            ya = y + 1 if a_ok else y
+            yb = y - 1 if b_ok else y
+            use[x] = True
+            u0[x] = np.float64(pts[y, xa, 0] - pts[y, xb, 0])
+            u1[x] = np.float64(pts[y, xa, 1] - pts[y, xb, 1])
+            u2[x] = np.float64(pts[y, xa, 2] - pts[y, xb, 2])
+            v0[x] = np.float64(pts[ya, x, 0] - pts[yb, x, 0])
+            v1[x] = np.float64(pts[ya, x, 1] - pts[yb, x, 1])
+            v2[x] = np.float64(pts[ya, x, 2] - pts[yb, x, 2])
+            q0[x] = pts[y, x, 0]
+            q1[x] = pts[y, x, 1]
+            q2[x] = pts[y, x, 2]
+        # the grazing test (cleanup._grazing_rows) of the pixels with both tangents, branch-free
+        # over the row so that it vectorises (per pixel a chain of three square roots and two
+        # divisions); views from index 0: a loop from a run-time start keeps numba's
+        # negative-index checks, which stop the vectorisation
+        s0 = spans[y, 0]
+        s1 = spans[y, 1]
+        m = s1 - s0 if s1 > s0 else 0
+        us = use[s0:s0 + m]
+        a0 = u0[s0:s0 + m]
+        a1 = u1[s0:s0 + m]
+        a2 = u2[s0:s0 + m]
+        b0 = v0[s0:s0 + m]
+        b1 = v1[s0:s0 + m]
+        b2 = v2[s0:s0 + m]
+        p0 = q0[s0:s0 + m]
+        p1 = q1[s0:s0 + m]
+        p2 = q2[s0:s0 + m]
+        ko = kr[s0:s0 + m]
+        co = cos_out[y, s0:s0 + m]
+        nd = 0
+        for i in range(m):
+            nx = a1[i] * b2[i] - a2[i] * b1[i]
+            ny = a2[i] * b0[i] - a0[i] * b2[i]
+            nz = a0[i] * b1[i] - a1[i] * b0[i]
             nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-            if nn == 0.0:
-                continue
-            px = pts[y, x, 0]
-            py = pts[y, x, 1]
-            pz = pts[y, x, 2]
+            px = p0[i]
+            py = p1[i]
+            pz = p2[i]
             lp = math.sqrt(px * px + py * py + pz * pz)
             c1 = abs(nx * px + ny * py + nz * pz) / (nn * lp)
-            qx = px - cr[0]
-            qy = py - cr[1]
-            qz = pz - cr[2]
+            qx = px - cx
+            qy = py - cy
+            qz = pz - cz
             lq = math.sqrt(qx * qx + qy * qy + qz * qz)
             c2 = abs(nx * qx + ny * qy + nz * qz) / (nn * lq)
             cc = min(c1, c2)
-            cos_out[y, x] = cc
-            if cc < min_cos:
-                kr[x] = False
-                ng -= 1
+            ok = us[i] & (nn != 0.0)
+            co[i] = np.float32(cc) if ok else co[i]
+            drop = ok & (cc < min_cos)
+            ko[i] = ko[i] & (not drop)
+            nd += np.int64(drop)
+            us[i] = False
+        ng -= nd
     return ne, ng
 
 
