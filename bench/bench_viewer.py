@@ -63,7 +63,14 @@ def cpu_snapshot(viewer_pid: int | None = None) -> dict[str, float]:
         out["viewer process"] = _cpu_s(f"/proc/{viewer_pid}/stat")
     names = {t.native_id: t.name for t in threading.enumerate()}
     for tid in os.listdir("/proc/self/task"):
-        name = names.get(int(tid), "python (other threads)")
+        name = names.get(int(tid))
+        if name is None:  # a thread Python did not start: libzmq's I/O threads, the main thread
+            try:
+                with open(f"/proc/self/task/{tid}/comm") as f:
+                    name = "native " + f.read().strip()
+            except OSError:
+                name = "native"
+            name = "native zmq I/O" if "ZMQ" in name else name
         name = name.rstrip("0123456789").rstrip("-_") if name.startswith("viewer-request") else name
         out[f"py:{name}"] = out.get(f"py:{name}", 0.0) + _cpu_s(f"/proc/self/task/{tid}/stat")
     for pid in os.listdir("/proc"):
@@ -87,14 +94,65 @@ def cpu_snapshot(viewer_pid: int | None = None) -> dict[str, float]:
     return out
 
 
-def print_cpu(before: dict[str, float], after: dict[str, float], seconds: float) -> None:
-    """Per thread / process CPU use between two snapshots, in % of one core."""
-    rows = sorted(((after[k] - before.get(k, 0.0), k) for k in after), reverse=True)
-    total = sum(d for d, _ in rows)
-    print(f"CPU use during the run ({total / seconds * 100:.0f} % of one core in all):")
-    for d, k in rows:
-        if d / seconds >= 0.005:
-            print(f"  {k:40s} {d / seconds * 100:5.1f} %")
+def group(key: str) -> str:
+    """Which of daemon / viewer / chromium / other a cpu_snapshot key belongs to."""
+    if key.startswith("py:daemon-"):
+        return "daemon"
+    if key.startswith(("py:viewer-", "viewer process")):
+        return "viewer"
+    if key.startswith("chromium:"):
+        return "chromium"
+    return "other"
+
+
+def cpu_delta(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:
+    return {k: after[k] - before.get(k, 0.0) for k in after}
+
+
+def group_delta(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:
+    out = {"daemon": 0.0, "viewer": 0.0, "chromium": 0.0, "other": 0.0}
+    for k, d in cpu_delta(before, after).items():
+        out[group(k)] += d
+    return out
+
+
+def sample_cpu(seconds: float, viewer_pid: int | None = None) -> tuple[dict[str, float], dict[str, float],
+                                                                       list[dict[str, float]]]:
+    """Sleep ``seconds`` while taking a CPU snapshot every second: (first, last, per-second
+    group use in % of a core)."""
+    first = prev = cpu_snapshot(viewer_pid)
+    t_prev, end, series = time.monotonic(), time.monotonic() + seconds, []
+    while (left := end - time.monotonic()) > 0:
+        time.sleep(min(1.0, left))
+        cur, t = cpu_snapshot(viewer_pid), time.monotonic()
+        series.append({k: 100 * v / (t - t_prev) for k, v in group_delta(prev, cur).items()})
+        prev, t_prev = cur, t
+    return first, prev, series
+
+
+def print_cpu(delta: dict[str, float], seconds: float, scans: int, series: list[dict[str, float]],
+              off_daemon_ms_per_scan: float | None = None) -> None:
+    """Per process / thread CPU use (% of one core, and ms of CPU per published cloud), grouped
+    into daemon, viewer, chromium and the rest, with the spread of the per-second samples."""
+    total = sum(delta.values())
+    print(f"CPU use during the viewer runs ({total / seconds * 100:.0f} % of one core in all; "
+          f"{seconds:.0f} s, {scans} clouds):")
+    for g in ("daemon", "viewer", "chromium", "other"):
+        rows = sorted(((d, k) for k, d in delta.items() if group(k) == g), reverse=True)
+        gs = sum(d for d, _ in rows)
+        per_s = [x[g] for x in series]
+        spread = (f"; per second {min(per_s):.0f} / {np.median(per_s):.0f} / {max(per_s):.0f} % "
+                  "min / median / max") if per_s else ""
+        extra = ""
+        if g == "daemon" and off_daemon_ms_per_scan is not None and scans:
+            more = 1e3 * gs / scans - off_daemon_ms_per_scan
+            extra = (f"; without the viewer {off_daemon_ms_per_scan:.1f} ms/cloud, so the viewer's "
+                     f"subscription costs the daemon {more:+.1f} ms/cloud")
+        print(f"  {g:9s} {gs / seconds * 100:5.1f} % of a core, {1e3 * gs / max(scans, 1):6.1f} ms/cloud"
+              f"{spread}{extra}")
+        for d, k in rows:
+            if d / seconds >= 0.002:
+                print(f"    {k:40s} {d / seconds * 100:5.1f} %  {1e3 * d / max(scans, 1):6.1f} ms/cloud")
 
 
 def stage_ms(d: Daemon, n: int) -> str:
@@ -105,29 +163,33 @@ def stage_ms(d: Daemon, n: int) -> str:
     return f"capture p50 {np.median(cap):.0f} ms, processing p50 {np.median(proc):.0f} ms per scan"
 
 
-def daemon_rate(d: Daemon, seconds: float) -> float:
-    """Clouds/s the daemon publishes while continuous (counted from status, after 2 s warm-up)."""
+def daemon_rate(d: Daemon, seconds: float) -> tuple[float, float, tuple[float, float]]:
+    """(clouds/s the daemon publishes while continuous, counted from status after 2 s warm-up;
+    CPU ms of the daemon's threads per cloud; load average at start and end)."""
     with ScannerClient(d.control_endpoint) as c:
         c.start_continuous(rate_hz=0, lease_s=3600)  # the run outlasts the default 10 s lease
         time.sleep(2.0)
+        la0 = os.getloadavg()[0]
         n0, t0, cpu0 = c.status()["counters"]["scans_published"], time.monotonic(), cpu_snapshot()
         time.sleep(seconds)
         n1, t1, cpu1 = c.status()["counters"]["scans_published"], time.monotonic(), cpu_snapshot()
+        la1 = os.getloadavg()[0]
         c.stop()
         time.sleep(0.5)
-    busy = sum(cpu1[k] - cpu0.get(k, 0.0) for k in cpu1 if k.startswith("py:daemon-")) / (t1 - t0)
-    print(f"  (load {os.getloadavg()[0]:.2f}; {stage_ms(d, n1 - n0)}; daemon threads "
-          f"{100 * busy:.0f} % of a core)")
-    return (n1 - n0) / (t1 - t0)
+    busy = group_delta(cpu0, cpu1)["daemon"]
+    ms_per_scan = 1e3 * busy / max(1, n1 - n0)
+    print(f"  (load {la0:.2f} -> {la1:.2f}; {stage_ms(d, n1 - n0)}; daemon threads "
+          f"{100 * busy / (t1 - t0):.0f} % of a core, {ms_per_scan:.1f} ms/cloud)")
+    return (n1 - n0) / (t1 - t0), ms_per_scan, (la0, la1)
 
 
 class Cdp:
     """The page in a plain headless chromium, read over the DevTools protocol (``Runtime.evaluate`` only)."""
 
-    def __init__(self, url: str, profile: str, nice: int = 0) -> None:
+    def __init__(self, url: str, profile: str, nice: int = 0, extra: list[str] | None = None) -> None:
         import subprocess
 
-        self.proc = subprocess.Popen([CHROMIUM, *CHROMIUM_ARGS, f"--user-data-dir={profile}",
+        self.proc = subprocess.Popen([CHROMIUM, *CHROMIUM_ARGS, *(extra or []), f"--user-data-dir={profile}",
                                       "--window-size=1400,1300", "--remote-debugging-port=0", url],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                      preexec_fn=(lambda: os.nice(nice)) if nice else None)
@@ -234,7 +296,7 @@ def viewer_run(d: Daemon, a: argparse.Namespace, tmp: str) -> dict[str, object]:
     v = None if vp else ViewerServer(d.control_endpoint, d.stream_endpoint, port=0).start()
     url = vp.url if vp else v.url  # type: ignore[union-attr]
     page = PlaywrightPage(url) if a.playwright else Cdp(url, tempfile.mkdtemp(prefix="profile-", dir=tmp),
-                                                             a.browser_nice)
+                                                             a.browser_nice, a.chromium_flag)
     try:
         page.wait_for("window.viewer && window.viewer.streamReady", 30)
         with ScannerClient(d.control_endpoint) as c:
@@ -242,11 +304,11 @@ def viewer_run(d: Daemon, a: argparse.Namespace, tmp: str) -> dict[str, object]:
             time.sleep(2.0)
             f0 = d.frame_previews.published
             la0 = os.getloadavg()[0]
-            cpu0 = cpu_snapshot(vp.proc.pid if vp else None)
+            bcpu0 = dict(getattr(v.bridge, "cpu_s", {})) if v else {}
             n0, t0, w0 = c.status()["counters"]["scans_published"], time.monotonic(), time.time() * 1e3
-            time.sleep(a.seconds)
+            cpu0, cpu1, series = sample_cpu(a.seconds, vp.proc.pid if vp else None)
             n1, t1, w1 = c.status()["counters"]["scans_published"], time.monotonic(), time.time() * 1e3
-            cpu1 = cpu_snapshot(vp.proc.pid if vp else None)
+            bcpu = {k: x - bcpu0.get(k, 0.0) for k, x in getattr(v.bridge, "cpu_s", {}).items()} if v else {}
             la1 = os.getloadavg()[0]
             f1 = d.frame_previews.published
             stages = stage_ms(d, n1 - n0)
@@ -264,11 +326,11 @@ def viewer_run(d: Daemon, a: argparse.Namespace, tmp: str) -> dict[str, object]:
     clouds, pvs, maps = ([e for e in log if w0 <= e["drawn_ms"] <= w1] for log in json.loads(str(logs)))
     return {"rate": (n1 - n0) / (t1 - t0), "seconds": t1 - t0, "scans": n1 - n0,
             "published": f1 - f0 + n1 - n0, "clouds": clouds, "previews": pvs, "maps": maps,
-            "load": (la0, la1), "cpu": (cpu0, cpu1), "stages": stages}
+            "load": (la0, la1), "cpu": (cpu0, cpu1), "stages": stages, "series": series, "bridge_cpu": bcpu}
 
 
 def report(d: Daemon, a: argparse.Namespace, offs: list[float], ons: list[float],
-           runs: list[dict[str, object]]) -> None:
+           runs: list[dict[str, object]], off_ms: list[float], off_loads: list[tuple[float, float]]) -> None:
     """The figures of all runs together."""
     dt = sum(float(r["seconds"]) for r in runs)  # type: ignore[arg-type]
     clouds = [e for r in runs for e in r["clouds"]]  # type: ignore[attr-defined]
@@ -278,6 +340,15 @@ def report(d: Daemon, a: argparse.Namespace, offs: list[float], ons: list[float]
     print(f"daemon cloud rate: no viewer {off:.2f} clouds/s (runs {', '.join(f'{x:.2f}' for x in offs)}), "
           f"viewer + 1 browser {on:.2f} clouds/s (runs {', '.join(f'{x:.2f}' for x in ons)}): "
           f"{100 * (on - off) / off:+.1f} %")
+    # per cycle: the viewer run against the mean of the runs without it just before and after
+    drops = [100 * (ons[i] / ((offs[i] + offs[i + 1]) / 2) - 1) for i in range(len(ons))]
+    for i, x in enumerate(drops):
+        lo, hi = runs[i]["load"]  # type: ignore[misc]
+        la_lo, la_hi = min(off_loads[i][0], lo), max(off_loads[i + 1][1], hi)
+        print(f"  cycle {i + 1}: {offs[i]:.2f} / {ons[i]:.2f} / {offs[i + 1]:.2f} clouds/s (before / with / "
+              f"after): {x:+.1f} %, load {la_lo:.2f} .. {la_hi:.2f}")
+    print(f"rate change with the viewer, per cycle: median {np.median(drops):+.1f} %, "
+          f"spread {min(drops):+.1f} .. {max(drops):+.1f} % ({len(drops)} cycles)")
     print(f"previews published by the daemon:       {sum(r['published'] for r in runs) / dt:6.2f} /s "  # type: ignore[misc]
           "(frame previews + one scan preview per scan)")
     print(f"camera preview drawn by the page:       {len(pvs) / dt:6.2f} /s "
@@ -311,14 +382,22 @@ def report(d: Daemon, a: argparse.Namespace, offs: list[float], ons: list[float]
               f"p95 {np.percentile(sel, 95):6.1f} ms")
     loads = [x for r in runs for x in r["load"]]  # type: ignore[attr-defined]
     print(f"load average during the viewer runs: {min(loads):.2f} .. {max(loads):.2f}")
-    cpu0: dict[str, float] = {}
-    cpu1: dict[str, float] = {}
+    delta: dict[str, float] = {}
     for r in runs:  # CPU of all viewer runs together
         b, e = r["cpu"]  # type: ignore[misc]
-        for k in e:
-            cpu1[k] = cpu1.get(k, 0.0) + e[k] - b.get(k, 0.0)
-    print_cpu(cpu0, cpu1, dt)
+        for k, x in cpu_delta(b, e).items():
+            delta[k] = delta.get(k, 0.0) + x
     scans = sum(int(r["scans"]) for r in runs)  # type: ignore[call-overload]
+    print_cpu(delta, dt, scans, [x for r in runs for x in r["series"]],  # type: ignore[attr-defined]
+              float(np.mean(off_ms)))
+    bcpu: dict[str, float] = {}
+    for r in runs:
+        for k, x in r["bridge_cpu"].items():  # type: ignore[attr-defined]
+            bcpu[k] = bcpu.get(k, 0.0) + x
+    if bcpu:
+        print("  viewer stream thread by step (% of a core): " + ", ".join(
+            f"{k} {100 * x / dt:.1f}" for k, x in bcpu.items()) + " (decode: stream messages; cloud / "
+            "preview / maps: packing for the page); the rest of viewer-stream is receiving")
     print(f"clouds the page skipped (newest-only): {max(0, scans - len(lat))} of {scans}")
 
 
@@ -336,6 +415,8 @@ def main() -> None:
     ap.add_argument("--playwright", action="store_true", help="drive the page with Playwright")
     ap.add_argument("--browser-nice", type=int, default=0,
                     help="run chromium at this niceness (a browser on the daemon's host below the daemon)")
+    ap.add_argument("--chromium-flag", action="append", default=[],
+                    help="a further chromium command-line flag (repeatable; DevTools page only)")
     a = ap.parse_args()
 
     tmp = tempfile.mkdtemp(prefix="bench-viewer-")
@@ -351,18 +432,25 @@ def main() -> None:
           + (f", chromium at nice {a.browser_nice}" if a.browser_nice else ""))
     try:
         time.sleep(1.0)
-        offs, ons, runs = [], [], []
+        offs, ons, runs, off_ms, off_loads = [], [], [], [], []
+
+        def off_run() -> float:
+            rate, ms, loads = daemon_rate(d, a.seconds)
+            off_ms.append(ms)
+            off_loads.append(loads)
+            return rate
+
         for cycle in range(a.cycles):
-            offs.append(daemon_rate(d, a.seconds))
+            offs.append(off_run())
             print(f"[{cycle + 1}/{a.cycles}] daemon cloud rate, no viewer:  {offs[-1]:6.2f} clouds/s")
             runs.append(viewer_run(d, a, tmp))
             ons.append(float(runs[-1]["rate"]))  # type: ignore[arg-type]
             lo, hi = runs[-1]["load"]  # type: ignore[misc]
             print(f"[{cycle + 1}/{a.cycles}] daemon cloud rate, viewer + 1 browser: {ons[-1]:6.2f} clouds/s "
                   f"(load {lo:.2f} -> {hi:.2f}; {runs[-1]['stages']})")
-        offs.append(daemon_rate(d, a.seconds))
+        offs.append(off_run())
         print(f"[end] daemon cloud rate, no viewer:  {offs[-1]:6.2f} clouds/s")
-        report(d, a, offs, ons, runs)
+        report(d, a, offs, ons, runs, off_ms, off_loads)
     finally:
         d.stop()
 

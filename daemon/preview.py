@@ -12,6 +12,11 @@ saturation and invalid pixels stay exact):
   camera, from the reconstruction's own decode (scanner.decode / the sequence's codec);
 * ``depth``: z (mm, left camera optical frame) of the kept points on the left grid, NaN where none.
 
+The ``view`` topic (published by the processing thread right after the scan's cloud, only
+while someone subscribes to ``view``) is that cloud decimated for a live display: every k-th
+point, at most :data:`VIEW_MAX_POINTS` (scanner.stream.encode_view), so a viewer receives
+and decodes what its canvas draws, not the full cloud.
+
 Decode maps are present only when the processor returned its
 :class:`scanner.reconstruct.Reconstruction` (the default processor does).
 """
@@ -25,10 +30,13 @@ import numpy as np
 
 from scanner.capture import Capture
 
-__all__ = ["PREVIEW_MAX_WIDTH", "preview_images"]
+__all__ = ["PREVIEW_MAX_WIDTH", "VIEW_MAX_POINTS", "preview_images"]
 
 #: previews are subsampled to at most this many pixels across (px)
 PREVIEW_MAX_WIDTH = 320
+#: ``view`` clouds have at most this many points: a 640 x 420 canvas drawn with 2 x 2 px
+#: splats is covered by fewer (the bring-up viewer's cloud panel)
+VIEW_MAX_POINTS = 30_000
 
 
 def _sub(a: np.ndarray, stride: int) -> np.ndarray:

@@ -23,13 +23,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from daemon.preview import preview_images
+from daemon.preview import VIEW_MAX_POINTS, preview_images
 from daemon.runtime import Runtime
 from daemon.truth import add_error_field
 from scanner.capture import Capture
 from scanner.errors import ScannerError
 from scanner.pointcloud import PointCloud
-from scanner.stream import TOPIC_PREVIEW, encode_cloud, encode_preview, now_us
+from scanner.stream import TOPIC_PREVIEW, TOPIC_VIEW, encode_cloud, encode_preview, encode_view, now_us
 
 __all__ = ["Captured", "Processing", "Processor", "default_processor"]
 
@@ -220,6 +220,11 @@ class Processing:
             rt.event("scan_failed", request=item.request, scan_id=item.scan_id, code="publish",
                      message="publisher queue full", stage="publish")
             return
+        if rt.publisher.wants(TOPIC_VIEW):  # a live display's cloud (daemon.preview)
+            try:
+                rt.publisher.send(encode_view(cloud, bytes(frames[1]), VIEW_MAX_POINTS))
+            except Exception:  # a display's cloud must never cost a scan
+                log.exception("scan %d: cannot publish its view cloud", item.scan_id)
         rt.event("timing", scan_id=item.scan_id, request=item.request, points=len(cloud),
                  capture_ms=round(item.capture_ms, 3), processing_ms=round(pms, 3),
                  daemon_latency_ms=round(lat, 3))

@@ -34,6 +34,7 @@ from scanner.stream import (
     TOPIC_EVENT,
     TOPIC_FRAMES,
     TOPIC_PREVIEW,
+    TOPIC_VIEW,
     CloudMessage,
     decode_message,
 )
@@ -317,19 +318,21 @@ class ScannerClient:
                                   code=str(msg.get("code", "scan_failed")))
 
     def subscribe(self, *, clouds: bool = True, events: bool = False, frames: bool = False,
-                  preview: bool = False, timeout_s: float | None = None, max_messages: int | None = None,
-                  ready_timeout_s: float | None = None) -> Subscription:
+                  preview: bool = False, view: bool = False, timeout_s: float | None = None,
+                  max_messages: int | None = None, ready_timeout_s: float | None = None) -> Subscription:
         """Subscribe to the stream; returns once the daemon has acknowledged the subscription.
 
         The returned :class:`Subscription` iterates over :class:`~scanner.stream.CloudMessage`
         for clouds, ``dict`` for events (if ``events``) and
         :class:`~scanner.stream.FramesMessage` (if ``frames``) and
-        :class:`~scanner.stream.PreviewMessage` (if ``preview``).  ``timeout_s``: the iteration
+        :class:`~scanner.stream.PreviewMessage` (if ``preview``); ``view``: the decimated
+        display clouds (topic ``view``, also :class:`~scanner.stream.CloudMessage`; the
+        daemon makes them only while someone subscribes).  ``timeout_s``: the iteration
         ends after this long without a message (None = wait for ever); ``max_messages``: it
         ends after this many messages.  Gaps in scan ids are counted in :attr:`dropped`.
         """
         topics = ([TOPIC_CLOUD] if clouds else []) + ([TOPIC_FRAMES] if frames else []) \
-            + ([TOPIC_PREVIEW] if preview else [])
+            + ([TOPIC_PREVIEW] if preview else []) + ([TOPIC_VIEW] if view else [])
         pending: collections.deque[list[Any]] = collections.deque()
         sock = self._open_sub(topics, ready_timeout_s or self.timeout_s, pending)
         return Subscription(self, sock, pending, events=events, timeout_s=timeout_s,

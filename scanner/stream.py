@@ -18,6 +18,9 @@ docs/stream.md defines every frame byte for byte.  Summary:
   ``sl-preview`` version 1) listing named 2-D images (``images``: name, dtype, shape, frame),
   then one frame per image: reduced-resolution camera frames and decode maps of one scan,
   published only while someone subscribes to ``preview`` (the bring-up viewer).
+* **view** message, topic ``b"view"``: a cloud message (schema ``sl-cloud``) of every k-th
+  point of the scan's cloud, what a live display draws (header ``points_total``,
+  ``decimation``), published only while someone subscribes to ``view``.
 
 Decoding validates everything (schema, version, sizes, dtypes, frame count) and raises
 :class:`~scanner.errors.ProtocolError` naming what was wrong; it never returns half a cloud.
@@ -48,6 +51,7 @@ __all__ = [
     "TOPIC_EVENT",
     "TOPIC_FRAMES",
     "TOPIC_PREVIEW",
+    "TOPIC_VIEW",
     "CloudMessage",
     "FramesMessage",
     "PreviewMessage",
@@ -61,6 +65,7 @@ __all__ = [
     "encode_event",
     "encode_frames",
     "encode_preview",
+    "encode_view",
     "hub_topic",
     "now_us",
     "split_hub_topic",
@@ -70,6 +75,8 @@ TOPIC_CLOUD = b"cloud"
 TOPIC_EVENT = b"event"
 TOPIC_FRAMES = b"frames"
 TOPIC_PREVIEW = b"preview"
+#: decimated clouds for live displays; not a prefix of (nor prefixed by) another topic
+TOPIC_VIEW = b"view"
 CLOUD_SCHEMA = "sl-cloud"
 EVENT_SCHEMA = "sl-event"
 FRAMES_SCHEMA = "sl-frames"
@@ -146,6 +153,25 @@ def encode_cloud(cloud: PointCloud, meta: dict[str, Any]) -> list[Any]:
     return [TOPIC_CLOUD, _json(header), *(a for _, a in cols)]
 
 
+def encode_view(cloud: PointCloud, header_json: bytes, max_points: int) -> list[Any]:
+    """The frames of one ``view`` message: every k-th point of ``cloud`` (k = ceil(n /
+    ``max_points``), all fields alike) as a cloud message on topic ``b"view"``.
+
+    ``header_json`` is frame 1 of the scan's own cloud message (its scan keys are kept, its
+    layout keys remade); the header adds ``points_total`` (the scan's point count) and
+    ``decimation`` (k).  The kept points are strided views of the cloud made contiguous:
+    ``max_points`` x (12 + field) bytes copied, nothing recomputed.
+    """
+    n = len(cloud)
+    step = max(1, -(-n // max_points)) if max_points > 0 else 1
+    view = PointCloud(cloud.points[::step], {k: v[::step] for k, v in cloud.fields.items()})
+    meta = {k: v for k, v in json.loads(header_json).items() if k != "fields"}
+    meta.update({"points_total": n, "decimation": step})
+    frames = encode_cloud(view, meta)
+    frames[0] = TOPIC_VIEW
+    return frames
+
+
 def _buffer(frame: Any) -> memoryview:
     if isinstance(frame, (bytes, bytearray, memoryview)):
         return memoryview(frame)
@@ -198,9 +224,10 @@ class CloudMessage:
         return int(sum(f["nbytes"] for f in self.header["fields"]))
 
 
-def decode_cloud(frames: list[Any]) -> CloudMessage:
-    """Decode a cloud message (``recv_multipart(copy=False)`` frames or bytes)."""
-    _topic(frames, TOPIC_CLOUD)
+def decode_cloud(frames: list[Any], topic: bytes = TOPIC_CLOUD) -> CloudMessage:
+    """Decode a cloud message (``recv_multipart(copy=False)`` frames or bytes); ``topic``
+    :data:`TOPIC_VIEW` for a ``view`` message (the same layout)."""
+    _topic(frames, topic)
     if len(frames) < 3:
         raise ProtocolError(f"cloud message has {len(frames)} frames, at least 3 expected")
     header = _header(frames[1], CLOUD_SCHEMA)
@@ -362,8 +389,8 @@ def decode_preview(frames: list[Any]) -> PreviewMessage:
 
 def decode_message(frames: list[Any]) -> tuple[str, Any]:
     """Decode any stream message: ``("cloud", CloudMessage)``, ``("event", dict)``,
-    ``("frames", FramesMessage)`` or ``("preview", PreviewMessage)``; unknown topics raise
-    ProtocolError."""
+    ``("frames", FramesMessage)``, ``("preview", PreviewMessage)`` or ``("view",
+    CloudMessage)``; unknown topics raise ProtocolError."""
     if not frames:
         raise ProtocolError("empty message")
     topic = bytes(_buffer(frames[0]))
@@ -375,6 +402,8 @@ def decode_message(frames: list[Any]) -> tuple[str, Any]:
         return "frames", decode_frames(frames)
     if topic == TOPIC_PREVIEW:
         return "preview", decode_preview(frames)
+    if topic == TOPIC_VIEW:
+        return "view", decode_cloud(frames, TOPIC_VIEW)
     raise ProtocolError(f"unknown stream topic {topic[:32]!r}")
 
 

@@ -95,3 +95,46 @@ def test_scan_preview_depth_is_the_kept_points_z_subsampled() -> None:
     np.testing.assert_array_equal(images["depth"], want)
     assert np.isnan(images["depth"][0, 0]) and np.isnan(images["depth"][1, 2])
     np.testing.assert_array_equal(pm, before)  # the reconstruction's point map is not written
+
+
+def test_view_clouds_are_the_scans_cloud_decimated_only_while_subscribed(make_daemon) -> None:
+    import numpy as np
+
+    from daemon.preview import VIEW_MAX_POINTS
+    from tests.daemon_fakes import FakeDevice
+    from tests.viewer_helpers import dome_processor
+
+    n = 2 * VIEW_MAX_POINTS + 7  # every 3rd point
+    d = make_daemon(FakeDevice(size=(64, 48), fps=240.0), processor=dome_processor(n), sndhwm=256)
+    clouds: dict[int, CloudMessage] = {}
+    views: dict[int, CloudMessage] = {}
+    with ScannerClient(d.control_endpoint, d.stream_endpoint, timeout_s=10) as c:
+        # two subscribers: one to the full clouds, one to the view clouds only
+        full = c.subscribe(timeout_s=10)
+        with ScannerClient(d.control_endpoint, d.stream_endpoint, timeout_s=10) as c2:
+            view = c2.subscribe(clouds=False, view=True, timeout_s=10)
+            c.request("scan", {"count": 2})
+            for msg in full:
+                clouds[msg.scan_id] = msg
+                if len(clouds) == 2:
+                    break
+            for msg in view:
+                views[msg.scan_id] = msg
+                if len(views) == 2:
+                    break
+            view.close()
+        full.close()
+    assert set(views) == set(clouds)
+    for sid, v in views.items():
+        cl = clouds[sid]
+        assert v.header["points_total"] == n == len(cl.cloud) and v.header["decimation"] == 3
+        assert len(v.cloud) == len(cl.cloud.points[::3]) <= VIEW_MAX_POINTS
+        np.testing.assert_array_equal(v.cloud.points, cl.cloud.points[::3])
+        np.testing.assert_array_equal(v.cloud.fields["confidence"], cl.cloud.fields["confidence"][::3])
+        assert v.header["published_us"] == cl.header["published_us"]  # the scan's own header keys
+    # nobody subscribes to view now: the daemon makes none (a full-cloud subscriber gets no view)
+    with ScannerClient(d.control_endpoint, d.stream_endpoint, timeout_s=10) as c:
+        it = c.subscribe(events=False, timeout_s=1.0)
+        c.request("scan", {"count": 1})
+        kinds = {type(m).__name__ + str(m.header.get("decimation")) for m in it}
+    assert kinds == {"CloudMessageNone"}

@@ -86,6 +86,10 @@ class Bridge:
         self.received: dict[str, int] = {"cloud": 0, "preview": 0, "event": 0}
         self.dropped = 0
         self._last_scan: dict[str, int] = {}
+        #: CPU seconds (this thread's, time.thread_time) the stream thread spent per step:
+        #: ``decode`` (stream messages), ``cloud`` / ``preview`` / ``maps`` (packing them for
+        #: the page); bench/bench_viewer.py prints them
+        self.cpu_s: dict[str, float] = {"decode": 0.0, "cloud": 0.0, "preview": 0.0, "maps": 0.0}
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> Bridge:
@@ -150,7 +154,10 @@ class Bridge:
         client = self._new_client()
         while not self._stop.is_set():
             try:
-                sub = client.subscribe(events=True, preview=True, ready_timeout_s=3.0)
+                # the daemon's display clouds (topic view: every k-th point, at most what the
+                # canvas draws), not its full clouds: a tenth of the bytes to move and decode
+                sub = client.subscribe(clouds=False, view=True, events=True, preview=True,
+                                       ready_timeout_s=3.0)
             except Exception as exc:
                 self.sink("link:stream", json_text({"type": "link", "ok": False, "where": "stream",
                                              "error": _error(exc)}))
@@ -178,7 +185,9 @@ class Bridge:
             else:
                 continue
             try:
+                t0 = time.thread_time()
                 kind, msg = decode_message(raw)
+                self.cpu_s["decode"] += time.thread_time() - t0
                 self._forward(kind, msg)
             except ProtocolError as exc:
                 log.warning("skipping an undecodable stream message: %s", exc)
@@ -186,17 +195,22 @@ class Bridge:
                 log.exception("cannot forward a stream message")
 
     def _forward(self, kind: str, msg: Any) -> None:
-        if kind == "cloud" and isinstance(msg, CloudMessage):
+        if kind in ("cloud", "view") and isinstance(msg, CloudMessage):
             self.received["cloud"] += 1
             session = str(msg.header.get("session", ""))
             last = self._last_scan.get(session)
             if last is not None and msg.scan_id > last + 1:
                 self.dropped += msg.scan_id - last - 1
             self._last_scan[session] = max(msg.scan_id, last or 0)
-            self.sink("cloud", cloud_packet(msg))
+            t0 = time.thread_time()
+            packet = cloud_packet(msg)
+            self.cpu_s["cloud"] += time.thread_time() - t0
+            self.sink("cloud", packet)
         elif kind == "preview" and isinstance(msg, PreviewMessage):
             self.received["preview"] += 1
+            t0 = time.thread_time()
             camera = preview_packet(msg)
+            self.cpu_s["preview"] += time.thread_time() - t0
             if camera is not None:
                 self.sink("preview", camera)
             if has_maps(msg):
@@ -212,7 +226,10 @@ class Bridge:
         self._maps_sent = time.monotonic()
         if msg is not None:
             try:
-                self.sink("maps", maps_packet(msg))
+                t0 = time.thread_time()
+                packet = maps_packet(msg)
+                self.cpu_s["maps"] += time.thread_time() - t0
+                self.sink("maps", packet)
             except Exception:
                 log.exception("cannot pack a scan preview's decode maps")
 

@@ -12,8 +12,8 @@ Binary packet layout (all little-endian)::
 left camera optical frame; points beyond +-2047 mm or non-finite are left out),
 ``confidence`` (uint8 (N,), 0..1 as 0..255) and, from units with ground truth, ``error_mm``
 (float32 (N,), mm, NaN where no truth), decimated to at most :data:`MAX_VIEW_POINTS` points
-(every k-th point; the header keeps the full ``points_total``): what a 640 x 420 canvas can
-show, and what a software-rendered WebGL (SwiftShader) draws in a few milliseconds.
+(every k-th point; the header keeps the scan's ``points_total`` and the overall ``decimation``;
+the viewer receives the daemon's ``view`` clouds, already decimated to that bound).
 
 A daemon ``preview`` becomes up to two packets: ``preview`` (:func:`preview_packet`) with
 the camera images ``left``, ``right`` as uint8 display codes (:func:`camera_codes`: 0
@@ -42,9 +42,10 @@ __all__ = ["HIST_BINS", "MAPS_PERIOD_S", "MAP_UNDEFINED", "MAX_VIEW_POINTS", "PO
            "camera_codes", "cloud_packet", "has_maps", "json_text", "map_range", "maps_packet", "pack",
            "preview_packet", "quantise_map"]
 
-#: the page draws at most this many points of a cloud: a 640 x 420 canvas shows no more, and a
-#: software WebGL (SwiftShader, what a headless or GPU-less browser has) pays per point
-MAX_VIEW_POINTS = 60_000
+#: the page draws at most this many points of a cloud: 2 x 2 px splats of them cover what a
+#: 640 x 420 canvas shows of a face, and the page's point loop pays per point (the daemon's
+#: ``view`` clouds have the same bound, daemon.preview.VIEW_MAX_POINTS)
+MAX_VIEW_POINTS = 30_000
 #: decode maps go to a page at most this often (s): they change once per scan
 MAPS_PERIOD_S = 0.5
 #: camera display codes: at or below this share of full scale a pixel is under-exposed (code 0)
@@ -115,8 +116,10 @@ def cloud_packet(msg: CloudMessage, max_points: int = MAX_VIEW_POINTS) -> bytes:
     if err is not None:
         arrays["error_mm"] = np.asarray(err, np.float32).reshape(-1)[::step][sel]
     h = {k: v for k, v in msg.header.items() if k != "fields"}
-    h.update({"type": "cloud", "points_total": n, "points_shown": len(arrays["points"]),
-              "decimation": step, "points_step_mm": POINT_STEP_MM,
+    # a daemon view cloud (topic view) is already decimated: its header has the scan's count
+    total, k0 = int(h.get("points_total", n)), int(h.get("decimation", 1))
+    h.update({"type": "cloud", "points_total": total, "points_shown": len(arrays["points"]),
+              "decimation": step * k0, "points_step_mm": POINT_STEP_MM,
               "received_us": msg.received_us, "packed_us": now_us()})
     return pack(h, arrays)
 

@@ -216,7 +216,7 @@ const CLOUD = (() => {
 const view = { yaw: 0, pitch: 0, dist: 500, centre: [0, 0, 400], radius: 100, points: null, conf: null, k: 1 };
 
 function resetView() {
-  view.yaw = 0; view.pitch = 0; view.dist = view.radius * 2.6; render();
+  view.yaw = 0; view.pitch = 0; view.dist = view.radius * 2.6;
 }
 
 function mat4mul(a, b) { const o = new Float32Array(16);
@@ -268,6 +268,9 @@ function uploadColours() {
 function render() {
   const { W, H, px, zb, g, im } = CLOUD, n = CLOUD.n, P = view.points, C = CLOUD.colours;
   px.fill(CLOUD_BG32);
+  // the box of the pixels drawn: only it and the last one's are put (the rest stays background),
+  // so the canvas update and the compositor's damage are the cloud's size, not the canvas's
+  let x0 = W, y0 = H, x1 = -1, y1 = -1;
   if (n && P && C) {
     zb.fill(Infinity);
     // clip = M * (p * k, 1); pixel = ((x/w + 1) W / 2, (1 - y/w) H / 2); nearest w wins
@@ -282,6 +285,7 @@ function render() {
       const ix = ((m0 * x + m4 * y + m8 * z + m12) / w + 1) * hw | 0;
       const iy = (1 - (m1 * x + m5 * y + m9 * z + m13) / w) * hh | 0;
       if (ix < 0 || iy < 0 || ix >= W - 1 || iy >= H - 1) continue;
+      if (ix < x0) x0 = ix; if (ix > x1) x1 = ix; if (iy < y0) y0 = iy; if (iy > y1) y1 = iy;
       const o = iy * W + ix, col = TURBO32[C[i]];
       if (w < zb[o]) { zb[o] = w; px[o] = col; }
       if (w < zb[o + 1]) { zb[o + 1] = w; px[o + 1] = col; }
@@ -289,7 +293,48 @@ function render() {
       if (w < zb[o + W + 1]) { zb[o + W + 1] = w; px[o + W + 1] = col; }
     }
   }
-  g.putImageData(im, 0, 0);
+  const box = x1 < 0 ? null : [x0, y0, x1 + 2, y1 + 2], last = CLOUD.box;
+  CLOUD.box = box;
+  if (last === undefined) { g.putImageData(im, 0, 0); return; }  // the first frame: all of it
+  const u = [box, last].filter((b) => b);
+  if (!u.length) return;  // nothing drawn now nor before: the canvas is background already
+  const ux0 = Math.min(...u.map((b) => b[0])), uy0 = Math.min(...u.map((b) => b[1]));
+  const ux1 = Math.max(...u.map((b) => b[2])), uy1 = Math.max(...u.map((b) => b[3]));
+  g.putImageData(im, 0, 0, ux0, uy0, ux1 - ux0, uy1 - uy0);
+}
+
+// ---------------------------------------------------------------------------------------------
+// drawing paced to the display: packets wait (newest of each kind) for the next animation
+// frame, at most one frame per FRAME_MIN_MS; a hidden tab gets no animation frames, so it
+// draws nothing and acknowledges nothing, and the server sends it no further packets
+const FRAME_MIN_MS = 40;
+const toDraw = new Map();  // kind -> [head, arrays, recvMs, parseMs]
+let frameAsked = false, frameAt = -1e9, viewChanged = false;
+function ack() { if (ws && ws.readyState === 1) ws.send('{"op":"ack"}'); }
+function askFrame() {
+  if (frameAsked) return;
+  frameAsked = true;
+  const wait = frameAt + FRAME_MIN_MS - performance.now();
+  if (wait > 0) setTimeout(() => requestAnimationFrame(drawFrame), wait);
+  else requestAnimationFrame(drawFrame);
+}
+function requestRender() { viewChanged = true; askFrame(); }
+function drawFrame() {
+  frameAsked = false; frameAt = performance.now();
+  const items = [...toDraw.entries()]; toDraw.clear();
+  let drewCloud = false;
+  for (const [kind, [head, arrays, recv, parseMs]] of items) {
+    try {
+      if (kind === "cloud") { onCloud(head, arrays, recv, parseMs); drewCloud = true; }
+      else if (kind === "calibration") onCalPreview(head, arrays);
+      else if (kind === "preview") onPreview(head, arrays, recv);
+      else if (kind === "maps") onMaps(head, arrays);
+    } finally {
+      ack();  // flow control: the viewer sends the next packet once this one is drawn
+    }
+  }
+  if (viewChanged && !drewCloud) render();
+  viewChanged = false;
 }
 
 function onCloud(head, a, recvMs, parseMs) {
@@ -343,9 +388,9 @@ function onCloud(head, a, recvMs, parseMs) {
   window.addEventListener("mousemove", (e) => {
     if (!drag) return;
     view.yaw += (e.clientX - drag[0]) * 0.01; view.pitch = Math.max(-1.5, Math.min(1.5, view.pitch - (e.clientY - drag[1]) * 0.01));
-    drag = [e.clientX, e.clientY]; render();
+    drag = [e.clientX, e.clientY]; requestRender();
   });
-  CLOUD.canvas.addEventListener("wheel", (e) => { e.preventDefault(); view.dist *= Math.exp(e.deltaY * 0.001); render(); }, { passive: false });
+  CLOUD.canvas.addEventListener("wheel", (e) => { e.preventDefault(); view.dist *= Math.exp(e.deltaY * 0.001); requestRender(); }, { passive: false });
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -426,8 +471,8 @@ $("stop").onclick = () => request("stop");
 $("set-param").onclick = () => request("set_params", { [$("param-name").value]: parseValue($("param-value").value) });
 $("set-rate").onclick = () => request("set_params", { rate_hz: Number($("rate").value) });
 $("set-frame").onclick = () => request("set_params", { preview_frame: Number($("preview-frame").value) });
-$("colour-by").onchange = () => { uploadColours(); render(); };
-$("reset-view").onclick = resetView;
+$("colour-by").onchange = () => { uploadColours(); requestRender(); };
+$("reset-view").onclick = () => { resetView(); requestRender(); };
 $("overlay").onchange = () => {};
 $("record").onclick = () => {
   $("error").textContent = "";
@@ -596,15 +641,17 @@ function connect() {
   ws.onmessage = (e) => {
     if (typeof e.data === "string") { onText(JSON.parse(e.data)); return; }
     const recv = Date.now(), t0 = performance.now();
+    let kind = null, item = null;
     try {
       const [head, arrays] = parsePacket(e.data);
-      if (head.type === "cloud") onCloud(head, arrays, recv, performance.now() - t0);
-      else if (head.type === "preview" && head.calibration) onCalPreview(head, arrays);
-      else if (head.type === "preview") onPreview(head, arrays, recv);
-      else if (head.type === "maps") onMaps(head, arrays);
+      kind = head.type === "preview" && head.calibration ? "calibration" : head.type;
+      item = [head, arrays, recv, performance.now() - t0];
     } finally {
-      // flow control: the viewer sends the next cloud / preview once this one is drawn
-      if (e.target.readyState === 1) e.target.send('{"op":"ack"}');
+      if (!["cloud", "calibration", "preview", "maps"].includes(kind)) ack();  // nothing to draw
+      else {
+        if (toDraw.has(kind)) ack();  // the older one of its kind is never drawn: done with
+        toDraw.set(kind, item); askFrame();
+      }
     }
   };
 }
