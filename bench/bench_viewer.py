@@ -96,7 +96,7 @@ def cpu_snapshot(viewer_pid: int | None = None) -> dict[str, float]:
 
 def group(key: str) -> str:
     """Which of daemon / viewer / chromium / other a cpu_snapshot key belongs to."""
-    if key.startswith("py:daemon-"):
+    if key.startswith(("py:daemon-", "py:stream-publisher")):
         return "daemon"
     if key.startswith(("py:viewer-", "viewer process")):
         return "viewer"

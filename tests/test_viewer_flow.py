@@ -45,3 +45,24 @@ def test_binary_packets_wait_for_the_pages_ack_text_does_not() -> None:
     # after two acks: the newest cloud and preview, the ones in between never sent
     assert [m for m in after if isinstance(m, bytes)][2:] == [b"cloud4", b"preview4"] or \
         [m for m in after if isinstance(m, bytes)][2:] == [b"preview4", b"cloud4"]
+
+
+def test_one_ack_message_can_acknowledge_a_frames_packets() -> None:
+    async def run() -> tuple[int, list[bytes | str]]:
+        ws = _FakeSocket()
+        ch = Channel(ws)  # type: ignore[arg-type]
+        pump = asyncio.create_task(ch.pump())
+        ch.put("cloud", b"c0")
+        ch.put("preview", b"p0")
+        await asyncio.sleep(0.01)
+        ch.put("cloud", b"c1")
+        ch.put("preview", b"p1")
+        await asyncio.sleep(0.01)
+        held = len(ws.sent)
+        ch.ack(2)  # the page drew both in one frame
+        await asyncio.sleep(0.01)
+        pump.cancel()
+        return held, list(ws.sent)
+
+    held, sent = asyncio.run(run())
+    assert held == 2 and sorted(sent[2:]) == [b"c1", b"p1"]

@@ -89,9 +89,9 @@ class Channel:
             self.queue.append(payload)
         self.wake.set()
 
-    def ack(self) -> None:
-        """The page has handled one binary packet."""
-        self.unacked = max(0, self.unacked - 1)
+    def ack(self, n: int = 1) -> None:
+        """The page has handled ``n`` binary packets (it acknowledges a frame's worth at once)."""
+        self.unacked = max(0, self.unacked - n)
         self.wake.set()
 
     async def pump(self) -> None:
@@ -318,7 +318,8 @@ class ViewerServer:
                 "code": "bad_request", "message": "page message is not {op, rid, ...} JSON"}}))
             return
         if op == "ack":
-            ch.ack()
+            n = m.get("n", 1)
+            ch.ack(n if isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 1000 else 1)
             return
         if op == "request" and isinstance(m.get("cmd"), str) and isinstance(m.get("args", {}), dict):
             fut = self.pool.submit(self.bridge.request, m["cmd"], m.get("args") or {})

@@ -305,17 +305,28 @@ function render() {
 
 // ---------------------------------------------------------------------------------------------
 // drawing paced to the display: packets wait (newest of each kind) for the next animation
-// frame, at most one frame per FRAME_MIN_MS; a hidden tab gets no animation frames, so it
-// draws nothing and acknowledges nothing, and the server sends it no further packets
-const FRAME_MIN_MS = 40;
+// frame; camera images and maps at most one frame per FRAME_MIN_MS (15/s), a cloud (or an
+// orbit) at the next frame, taking the waiting images with it, so that cloud and camera share
+// frames. Every frame costs the browser style, paint, compositing and a copy to the display
+// compositor whatever it draws. A hidden tab gets no animation frames: it draws nothing,
+// acknowledges nothing, and the server sends it nothing further (MAX_UNACKED).
+const FRAME_MIN_MS = 66;
 const toDraw = new Map();  // kind -> [head, arrays, recvMs, parseMs]
-let frameAsked = false, frameAt = -1e9, viewChanged = false;
-function ack() { if (ws && ws.readyState === 1) ws.send('{"op":"ack"}'); }
+let frameAsked = false, frameTimer = null, frameAt = -1e9, viewChanged = false;
+// acknowledgements owed to the server, sent as one message per frame ({"op": "ack", "n": k})
+let acksOwed = 0;
+function ack(n = 1) {
+  acksOwed += n;
+  if (acksOwed > 0 && ws && ws.readyState === 1) ws.send(`{"op":"ack","n":${acksOwed}}`);
+  acksOwed = 0;
+}
 function askFrame() {
+  const urgent = toDraw.has("cloud") || toDraw.has("calibration") || viewChanged;
+  if (frameTimer !== null && urgent) { clearTimeout(frameTimer); frameTimer = null; frameAsked = false; }
   if (frameAsked) return;
   frameAsked = true;
-  const wait = frameAt + FRAME_MIN_MS - performance.now();
-  if (wait > 0) setTimeout(() => requestAnimationFrame(drawFrame), wait);
+  const wait = urgent ? 0 : frameAt + FRAME_MIN_MS - performance.now();
+  if (wait > 0) frameTimer = setTimeout(() => { frameTimer = null; requestAnimationFrame(drawFrame); }, wait);
   else requestAnimationFrame(drawFrame);
 }
 function requestRender() { viewChanged = true; askFrame(); }
@@ -323,18 +334,22 @@ function drawFrame() {
   frameAsked = false; frameAt = performance.now();
   const items = [...toDraw.entries()]; toDraw.clear();
   let drewCloud = false;
-  for (const [kind, [head, arrays, recv, parseMs]] of items) {
-    try {
-      if (kind === "cloud") { onCloud(head, arrays, recv, parseMs); drewCloud = true; }
-      else if (kind === "calibration") onCalPreview(head, arrays);
-      else if (kind === "preview") onPreview(head, arrays, recv);
-      else if (kind === "maps") onMaps(head, arrays);
-    } finally {
-      ack();  // flow control: the viewer sends the next packet once this one is drawn
+  try {
+    for (const [kind, [head, arrays, recv, parseMs]] of items) {
+      try {
+        if (kind === "cloud") { onCloud(head, arrays, recv, parseMs); drewCloud = true; }
+        else if (kind === "calibration") onCalPreview(head, arrays);
+        else if (kind === "preview") onPreview(head, arrays, recv);
+        else if (kind === "maps") onMaps(head, arrays);
+      } finally {
+        acksOwed++;  // flow control: the viewer sends the next packet once this one is drawn
+      }
     }
+    if (viewChanged && !drewCloud) render();
+    viewChanged = false;
+  } finally {
+    ack(0);
   }
-  if (viewChanged && !drewCloud) render();
-  viewChanged = false;
 }
 
 function onCloud(head, a, recvMs, parseMs) {
@@ -407,8 +422,8 @@ function showDevice() {
   if (viewer.cloudTimes && viewer.cloudTimes.length > 1) {
     const t = viewer.cloudTimes; fps = ((t.length - 1) / ((t[t.length - 1] - t[0]) / 1000)).toFixed(2) + " clouds/s";
   }
-  $("device-table").innerHTML = [
-    row("state", `<b id="dev-state">${esc(st.state)}</b> for ${st.state_for_s.toFixed(1)} s`),
+  setRows($("device-table"), [
+    row("state", `<b id="dev-state">${esc(st.state)}</b> for ${st.state_for_s.toFixed(0)} s`),
     row("device", `${esc(d.url)} (${esc(d.backend || "")}) ${d.connected ? '<span class="good">connected</span>' : '<span class="bad">not connected</span>'}`),
     row("serial / firmware", `<span id="dev-serial">${esc(d.serial || "-")}</span> / ${esc(d.firmware || "-")}`),
     row("calibration id", esc(st.calibration_id || "none")),
@@ -422,7 +437,20 @@ function showDevice() {
     row("daemon latency", lat.n ? `p50 ${lat.p50} ms, p95 ${lat.p95} ms (n ${lat.n})` : "-"),
     row("board", bd.frames_sent !== undefined ? `frames sent ${bd.frames_sent}, dropped ${bd.frames_dropped}` : "-"),
     row("params", esc(JSON.stringify(st.params))),
-  ].join("");
+  ]);
+}
+
+// DOM writes only where the text changed: a status twice a second otherwise re-lays out and
+// repaints its panel even when nothing in it changed (measured: 3.4 % of a core for an idle page)
+function setText(el, text) { if (el.textContent !== text) el.textContent = text; }
+function setRows(table, rows) {
+  const have = table._rows || (table._rows = []);
+  rows.forEach((html, i) => {
+    if (have[i] === html) return;
+    have[i] = html;
+    if (i < table.rows.length) table.rows[i].outerHTML = html;  // that row only
+    else table.insertAdjacentHTML("beforeend", html);
+  });
 }
 
 function logEvent(ev) {
@@ -615,8 +643,9 @@ $("cal-write").onclick = () => {
 function onText(m) {
   if (m.type === "status") {
     viewer.statuses++; lastStatus = m.status; viewer.dropped = m.viewer.dropped;
-    $("state-badge").textContent = m.status.state; showDevice();
-    if (document.activeElement !== $("rate") && m.status.params) $("rate").value = m.status.params.rate_hz;
+    setText($("state-badge"), m.status.state); showDevice();
+    const rate = m.status.params && String(m.status.params.rate_hz);
+    if (document.activeElement !== $("rate") && rate !== undefined && $("rate").value !== rate) $("rate").value = rate;
   } else if (m.type === "health") { if (m.ok) { health = m.health; showDevice(); } }
   else if (m.type === "event") {
     logEvent(m.event);
@@ -649,7 +678,7 @@ function connect() {
     } finally {
       if (!["cloud", "calibration", "preview", "maps"].includes(kind)) ack();  // nothing to draw
       else {
-        if (toDraw.has(kind)) ack();  // the older one of its kind is never drawn: done with
+        if (toDraw.has(kind)) acksOwed++;  // the older one of its kind is never drawn: done with
         toDraw.set(kind, item); askFrame();
       }
     }
