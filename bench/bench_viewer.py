@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -401,6 +402,37 @@ def report(d: Daemon, a: argparse.Namespace, offs: list[float], ons: list[float]
     print(f"clouds the page skipped (newest-only): {max(0, scans - len(lat))} of {scans}")
 
 
+def bench(d: Daemon, a: argparse.Namespace, tmp: str) -> None:
+    """The alternating runs without and with the viewer, then their report."""
+    print(f"load average {os.getloadavg()[0]:.2f} (2-core machine shared with other jobs)")
+    if a.preview_every is not None:
+        d.params["preview_every"] = a.preview_every
+    print(f"fake unit: 1280x800, 18 frames/scan at {a.fps:g} fps (max {a.fps / 18:.2f} scans/s), "
+          f"{a.points} points/cloud, {a.seconds:g} s per run after 2 s warm-up; viewer "
+          f"{'in its own process' if a.viewer_process else 'in the daemon process'}, page driven by "
+          f"{'Playwright' if a.playwright else 'DevTools Runtime.evaluate'}"
+          + (f", chromium at nice {a.browser_nice}" if a.browser_nice else ""))
+    time.sleep(1.0)
+    offs, ons, runs, off_ms, off_loads = [], [], [], [], []
+
+    def off_run() -> float:
+        rate, ms, loads = daemon_rate(d, a.seconds)
+        off_ms.append(ms)
+        off_loads.append(loads)
+        return rate
+
+    for cycle in range(a.cycles):
+        offs.append(off_run())
+        print(f"[{cycle + 1}/{a.cycles}] daemon cloud rate, no viewer:  {offs[-1]:6.2f} clouds/s")
+        runs.append(viewer_run(d, a, tmp))
+        ons.append(float(runs[-1]["rate"]))  # type: ignore[arg-type]
+        lo, hi = runs[-1]["load"]  # type: ignore[misc]
+        print(f"[{cycle + 1}/{a.cycles}] daemon cloud rate, viewer + 1 browser: {ons[-1]:6.2f} clouds/s "
+              f"(load {lo:.2f} -> {hi:.2f}; {runs[-1]['stages']})")
+    offs.append(off_run())
+    print(f"[end] daemon cloud rate, no viewer:  {offs[-1]:6.2f} clouds/s")
+    report(d, a, offs, ons, runs, off_ms, off_loads)
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
@@ -419,40 +451,17 @@ def main() -> None:
                     help="a further chromium command-line flag (repeatable; DevTools page only)")
     a = ap.parse_args()
 
+    # the daemon's ipc endpoints and the browser profiles; removed at the end, whatever happens
     tmp = tempfile.mkdtemp(prefix="bench-viewer-")
-    dev = FakeDevice(size=(1280, 800), fps=a.fps)
-    d = Daemon(ipc_config(tmp), opener=dev.opener, processor=dome_processor(a.points)).start()
-    print(f"load average {os.getloadavg()[0]:.2f} (2-core machine shared with other jobs)")
-    if a.preview_every is not None:
-        d.params["preview_every"] = a.preview_every
-    print(f"fake unit: 1280x800, 18 frames/scan at {a.fps:g} fps (max {a.fps / 18:.2f} scans/s), "
-          f"{a.points} points/cloud, {a.seconds:g} s per run after 2 s warm-up; viewer "
-          f"{'in its own process' if a.viewer_process else 'in the daemon process'}, page driven by "
-          f"{'Playwright' if a.playwright else 'DevTools Runtime.evaluate'}"
-          + (f", chromium at nice {a.browser_nice}" if a.browser_nice else ""))
     try:
-        time.sleep(1.0)
-        offs, ons, runs, off_ms, off_loads = [], [], [], [], []
-
-        def off_run() -> float:
-            rate, ms, loads = daemon_rate(d, a.seconds)
-            off_ms.append(ms)
-            off_loads.append(loads)
-            return rate
-
-        for cycle in range(a.cycles):
-            offs.append(off_run())
-            print(f"[{cycle + 1}/{a.cycles}] daemon cloud rate, no viewer:  {offs[-1]:6.2f} clouds/s")
-            runs.append(viewer_run(d, a, tmp))
-            ons.append(float(runs[-1]["rate"]))  # type: ignore[arg-type]
-            lo, hi = runs[-1]["load"]  # type: ignore[misc]
-            print(f"[{cycle + 1}/{a.cycles}] daemon cloud rate, viewer + 1 browser: {ons[-1]:6.2f} clouds/s "
-                  f"(load {lo:.2f} -> {hi:.2f}; {runs[-1]['stages']})")
-        offs.append(off_run())
-        print(f"[end] daemon cloud rate, no viewer:  {offs[-1]:6.2f} clouds/s")
-        report(d, a, offs, ons, runs, off_ms, off_loads)
+        dev = FakeDevice(size=(1280, 800), fps=a.fps)
+        d = Daemon(ipc_config(tmp), opener=dev.opener, processor=dome_processor(a.points)).start()
+        try:
+            bench(d, a, tmp)
+        finally:
+            d.stop()
     finally:
-        d.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -146,9 +146,9 @@ def main() -> None:
         return
     from playwright.sync_api import sync_playwright
 
-    tmp = tempfile.mkdtemp(prefix="viewer-shots-")
     OUT.mkdir(parents=True, exist_ok=True)
-    with sync_playwright() as p:
+    # the daemons' ipc endpoints, removed at the end
+    with tempfile.TemporaryDirectory(prefix="viewer-shots-") as tmp, sync_playwright() as p:
         b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         if a.only in (None, "head"):
             head(b, tmp, not a.skip_selftest)

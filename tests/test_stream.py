@@ -126,3 +126,35 @@ def test_zero_copy_over_ipc(tmp_path) -> None:
         assert isinstance(base, memoryview)
     finally:
         ctx.destroy(linger=0)
+
+
+@pytest.mark.parametrize(("n", "max_points", "k"), [(0, 30, 1), (30, 30, 1), (31, 30, 2), (95, 30, 4)])
+def test_view_message_read_from_the_documented_layout(n: int, max_points: int, k: int) -> None:
+    """A consumer written from docs/formats.md (`view`) alone: the frames of a view message
+    read as a cloud message, kept point i is point i * k of the scan's cloud, header keys
+    kept from the cloud's, plus points_total and decimation."""
+    from scanner.stream import TOPIC_VIEW, encode_view
+
+    c = _cloud(n, seed=n)
+    cloud_frames = _bytes(encode_cloud(c, {"scan_id": 9, "session": "ab" * 8, "published_us": 123}))
+    frames = _bytes(encode_view(c, cloud_frames[1], max_points))
+    assert frames[0] == b"view" == TOPIC_VIEW
+    head, cloud_head = json.loads(frames[1]), json.loads(cloud_frames[1])
+    m = len(range(0, n, k))
+    assert head["points_total"] == n and head["decimation"] == k and head["points"] == m <= max(1, max_points)
+    assert head["schema"] == "sl-cloud" and head["version"] == 1 and head["point_step"] == 12 + 4 + 4
+    for key, value in cloud_head.items():  # the scan's keys (published_us too), layout remade
+        if key not in ("points", "fields", "is_dense"):
+            assert head[key] == value, key
+    assert [f["name"] for f in head["fields"]] == ["points", "confidence", "pixel"]
+    assert len(frames) == 2 + len(head["fields"])
+    for f in head["fields"]:
+        raw = frames[f["frame"]]
+        assert len(raw) == f["nbytes"] == m * f["count"] * f["itemsize"]
+        got = np.frombuffer(raw, f["dtype"]).reshape(m, f["count"])
+        full = c.points if f["name"] == "points" else c.fields[f["name"]]
+        np.testing.assert_array_equal(got, np.asarray(full).reshape(n, f["count"])[::k])
+    kind, msg = decode_message(frames)
+    assert kind == "view" and len(msg.cloud) == m and msg.scan_id == 9
+    with pytest.raises(ProtocolError):
+        decode_cloud(frames)  # a view message is not on the cloud topic
