@@ -43,6 +43,19 @@ def _sub(a: np.ndarray, stride: int) -> np.ndarray:
     return np.ascontiguousarray(a[::stride, ::stride])
 
 
+def _wrap(phase: np.ndarray) -> np.ndarray:
+    """``phase`` mod 2 pi in [0, 2 pi] (float32, NaN kept): phase - 2 pi floor(phase / 2 pi),
+    within float32 rounding of ``np.mod`` and ~30x cheaper (np.mod's float path took 0.8 ms of
+    the daemon's processing thread per scan preview)."""
+    two_pi = np.float32(2 * math.pi)
+    with np.errstate(invalid="ignore"):
+        q = np.multiply(phase, np.float32(1 / (2 * math.pi)), dtype=np.float32)
+        np.floor(q, out=q)
+        q *= two_pi
+        np.subtract(phase, q, out=q)
+        return np.clip(q, np.float32(0), two_pi, out=q)
+
+
 def preview_images(capture: Capture, reconstruction: Any, frame_index: int,
                    max_width: int = PREVIEW_MAX_WIDTH) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """(images, header keys) of one scan's preview (see module docstring).
@@ -62,8 +75,7 @@ def preview_images(capture: Capture, reconstruction: Any, frame_index: int,
         phase = _sub(dl.phase, stride).astype(np.float32, copy=False)
         images["modulation"] = _sub(dl.modulation, stride).astype(np.float32, copy=False)
         images["phase"] = phase
-        with np.errstate(invalid="ignore"):
-            images["wrapped"] = np.mod(phase, np.float32(2 * math.pi)).astype(np.float32)
+        images["wrapped"] = _wrap(phase)
         images["flags"] = _sub(dl.flags, stride).astype(np.uint8, copy=False)
     pm = getattr(reconstruction, "point_map", None)
     masks = getattr(reconstruction, "masks", None) or {}

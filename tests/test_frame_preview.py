@@ -97,6 +97,31 @@ def test_scan_preview_depth_is_the_kept_points_z_subsampled() -> None:
     np.testing.assert_array_equal(pm, before)  # the reconstruction's point map is not written
 
 
+def test_scan_preview_wrapped_phase_is_the_phase_mod_2_pi() -> None:
+    import types
+
+    import numpy as np
+
+    from daemon.preview import preview_images
+
+    h, w = 6, 320
+    frames = np.zeros((2, h, w), np.uint16)
+    cap = types.SimpleNamespace(left=frames, right=frames, bit_depth=10)
+    phase = np.random.default_rng(1).uniform(-20, 400, (h, w)).astype(np.float32)
+    phase[0, :4] = [np.nan, 0.0, 2 * np.pi, -1e-6]
+    dec = types.SimpleNamespace(phase=phase, modulation=np.ones((h, w), np.float32),
+                                flags=np.zeros((h, w), np.uint8))
+    images, _ = preview_images(cap, types.SimpleNamespace(left_decode=dec), 0)  # type: ignore[arg-type]
+    got = images["wrapped"]
+    assert got.dtype == np.float32 and np.isnan(got[0, 0]) and np.isfinite(got.reshape(-1)[1:]).all()
+    assert np.nanmin(got) >= 0 and np.nanmax(got) <= np.float32(2 * np.pi)
+    want = np.mod(phase.astype(np.float64), 2 * np.pi)
+    # within float32 rounding of the phase (|phase| <= 400 rad: ulp 3e-5), or at the 0 / 2 pi seam
+    err = np.abs(got.astype(np.float64) - want).reshape(-1)[1:]
+    assert (np.minimum(err, 2 * np.pi - err) <= 1e-4).all()
+    np.testing.assert_array_equal(images["phase"], phase)  # the phase itself as it came
+
+
 def test_view_clouds_are_the_scans_cloud_decimated_only_while_subscribed(make_daemon) -> None:
     import numpy as np
 

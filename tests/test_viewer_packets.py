@@ -58,6 +58,20 @@ def test_camera_codes_keep_the_raw_classes_and_histogram() -> None:
     assert st["under_exposed"] == pytest.approx(np.mean(raw <= 20.46))
 
 
+@pytest.mark.parametrize("bit_depth", [8, 10, 12, 16])
+def test_camera_codes_tables_give_the_arithmetics_codes_and_counts(bit_depth: int) -> None:
+    """uint16 images go through look-up tables; other dtypes through the arithmetic: the same
+    codes, histogram and shares, values above full scale included."""
+    rng = np.random.default_rng(bit_depth)
+    raw = rng.integers(0, min(1 << 16, 2 << bit_depth), (50, 70)).astype(np.uint16)
+    raw[0, :2] = [(1 << bit_depth) - 1, 0]  # full scale, zero
+    codes, st = camera_codes(raw, bit_depth)
+    codes_i32, st_i32 = camera_codes(raw.astype(np.int32), bit_depth)  # the arithmetic path
+    np.testing.assert_array_equal(codes, codes_i32)
+    assert st == st_i32 and sum(st["histogram"]) == raw.size
+    assert st["saturated"] == np.mean(raw >= (1 << bit_depth) - 1) > 0
+
+
 def test_preview_packet_carries_codes_and_calibration_previews_stay_raw() -> None:
     raw = np.full((20, 32), 512, np.uint16)
     msg = PreviewMessage({"scan_id": 7, "bit_depth": 10, "stride": 4, "images": []},

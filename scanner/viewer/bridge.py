@@ -155,7 +155,7 @@ class Bridge:
         while not self._stop.is_set():
             try:
                 # the daemon's display clouds (topic view: every k-th point, at most what the
-                # canvas draws), not its full clouds: a tenth of the bytes to move and decode
+                # canvas draws), not its full clouds: a seventh of a 200 000-point cloud's bytes
                 sub = client.subscribe(clouds=False, view=True, events=True, preview=True,
                                        ready_timeout_s=3.0)
             except Exception as exc:

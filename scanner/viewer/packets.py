@@ -29,6 +29,7 @@ page draws them with one table look-up per pixel.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import struct
@@ -149,15 +150,38 @@ def quantise_map(img: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return out
 
 
+@functools.lru_cache(maxsize=4)
+def _camera_tables(bit_depth: int) -> tuple[np.ndarray, np.ndarray]:
+    """(display code, histogram bin) of every uint16 value, for :func:`camera_codes`."""
+    codes, _ = _camera_codes(np.arange(1 << 16, dtype=np.uint16), bit_depth, stats=False)
+    full = (1 << int(bit_depth)) - 1
+    bins = np.minimum(np.arange(1 << 16, dtype=np.uint32) * HIST_BINS // (full + 1), HIST_BINS - 1)
+    return codes, bins.astype(np.uint8)
+
+
 def camera_codes(raw: np.ndarray, bit_depth: int) -> tuple[np.ndarray, dict[str, Any]]:
     """(uint8 display codes, statistics) of one raw camera image (see module docstring).
 
     Statistics, from the raw values: ``histogram`` (:data:`HIST_BINS` counts over
     0 .. 2^bit_depth - 1), ``saturated`` and ``under_exposed`` (shares of the pixels at full
-    scale and at or below :data:`UNDER_EXPOSED` of it).
+    scale and at or below :data:`UNDER_EXPOSED` of it).  uint16 images (what the daemon's
+    previews carry) go through two look-up tables of all 65 536 values, the same codes and
+    counts as the arithmetic at half its CPU (every camera preview passes here, 10-20 a second).
     """
-    full = (1 << int(bit_depth)) - 1
     v = np.asarray(raw)
+    if v.dtype != np.uint16 or not 1 <= int(bit_depth) <= 16:
+        return _camera_codes(v, bit_depth)
+    code_of, bin_of = _camera_tables(int(bit_depth))
+    codes = code_of[v]
+    classes = np.bincount(codes.reshape(-1), minlength=256)  # code 0: under-exposed, 255: saturated
+    n = max(1, v.size)
+    return codes, {"histogram": np.bincount(bin_of[v].reshape(-1), minlength=HIST_BINS).tolist(),
+                   "saturated": int(classes[255]) / n, "under_exposed": int(classes[0]) / n}
+
+
+def _camera_codes(v: np.ndarray, bit_depth: int, stats: bool = True) -> tuple[np.ndarray, dict[str, Any]]:
+    """:func:`camera_codes` by arithmetic on the values (any integer dtype)."""
+    full = (1 << int(bit_depth)) - 1
     grey = np.multiply(v, np.float32(255.0 / full), dtype=np.float32)
     np.add(grey, np.float32(0.5), out=grey)
     np.clip(grey, 1, 254, out=grey)
@@ -166,6 +190,8 @@ def camera_codes(raw: np.ndarray, bit_depth: int) -> tuple[np.ndarray, dict[str,
     under = v <= UNDER_EXPOSED * full
     codes[under] = 0
     codes[sat] = 255
+    if not stats:
+        return codes, {}
     bins = np.minimum(v.reshape(-1).astype(np.uint32) * HIST_BINS // (full + 1), HIST_BINS - 1)
     n = max(1, v.size)
     return codes, {"histogram": np.bincount(bins, minlength=HIST_BINS).tolist(),
