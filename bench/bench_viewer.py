@@ -10,7 +10,9 @@ only through them, in this process too (as ``scanner viewer --device`` runs) or,
 is Debian's headless chromium, software-rendered, driven over the DevTools protocol with
 nothing but ``Runtime.evaluate`` (Playwright, which the tests use, has the browser copy every
 WebSocket frame to it as base64: measured 9 % of a core in the browser process, plus its
-driver's; ``--playwright`` measures that way).
+driver's; ``--playwright`` measures that way).  The browser runs in a session of its own, as
+a user's browser does (``--browser-session bench`` puts it in the bench's: where the kernel
+shares CPU between sessions (autogroup), it then takes its CPU from the daemon's share).
 
 The daemon's rate without the viewer is measured before and after each viewer run
 (``--cycles`` of them, alternating), and the drop is the mean with against the mean without
@@ -132,9 +134,10 @@ def sample_cpu(seconds: float, viewer_pid: int | None = None) -> tuple[dict[str,
 
 
 def print_cpu(delta: dict[str, float], seconds: float, scans: int, series: list[dict[str, float]],
-              off_daemon_ms_per_scan: float | None = None) -> None:
+              off_daemon: dict[str, float] | None = None) -> None:
     """Per process / thread CPU use (% of one core, and ms of CPU per published cloud), grouped
-    into daemon, viewer, chromium and the rest, with the spread of the per-second samples."""
+    into daemon, viewer, chromium and the rest, with the spread of the per-second samples;
+    ``off_daemon``: the daemon threads' ms of CPU per cloud in the runs without the viewer."""
     total = sum(delta.values())
     print(f"CPU use during the viewer runs ({total / seconds * 100:.0f} % of one core in all; "
           f"{seconds:.0f} s, {scans} clouds):")
@@ -145,15 +148,27 @@ def print_cpu(delta: dict[str, float], seconds: float, scans: int, series: list[
         spread = (f"; per second {min(per_s):.0f} / {np.median(per_s):.0f} / {max(per_s):.0f} % "
                   "min / median / max") if per_s else ""
         extra = ""
-        if g == "daemon" and off_daemon_ms_per_scan is not None and scans:
-            more = 1e3 * gs / scans - off_daemon_ms_per_scan
-            extra = (f"; without the viewer {off_daemon_ms_per_scan:.1f} ms/cloud, so the viewer's "
+        if g == "daemon" and off_daemon is not None and scans:
+            off_total = sum(off_daemon.values())
+            more = 1e3 * gs / scans - off_total
+            extra = (f"; without the viewer {off_total:.1f} ms/cloud, so the viewer's "
                      f"subscription costs the daemon {more:+.1f} ms/cloud")
         print(f"  {g:9s} {gs / seconds * 100:5.1f} % of a core, {1e3 * gs / max(scans, 1):6.1f} ms/cloud"
               f"{spread}{extra}")
         for d, k in rows:
             if d / seconds >= 0.002:
-                print(f"    {k:40s} {d / seconds * 100:5.1f} %  {1e3 * d / max(scans, 1):6.1f} ms/cloud")
+                was = (f" (without the viewer {off_daemon.get(k, 0.0):5.1f})"
+                       if g == "daemon" and off_daemon is not None else "")
+                print(f"    {k:40s} {d / seconds * 100:5.1f} %  {1e3 * d / max(scans, 1):6.1f} ms/cloud{was}")
+
+
+def _autogroup() -> str:
+    """Whether the kernel groups processes by session for CPU fairness ("on", "off", "unknown")."""
+    try:
+        with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
+            return "on" if f.read().strip() == "1" else "off"
+    except OSError:
+        return "unknown"
 
 
 def stage_ms(d: Daemon, n: int) -> str:
@@ -164,9 +179,9 @@ def stage_ms(d: Daemon, n: int) -> str:
     return f"capture p50 {np.median(cap):.0f} ms, processing p50 {np.median(proc):.0f} ms per scan"
 
 
-def daemon_rate(d: Daemon, seconds: float) -> tuple[float, float, tuple[float, float]]:
+def daemon_rate(d: Daemon, seconds: float) -> tuple[float, dict[str, float], tuple[float, float]]:
     """(clouds/s the daemon publishes while continuous, counted from status after 2 s warm-up;
-    CPU ms of the daemon's threads per cloud; load average at start and end)."""
+    CPU ms per cloud of each of the daemon's threads; load average at start and end)."""
     with ScannerClient(d.control_endpoint) as c:
         c.start_continuous(rate_hz=0, lease_s=3600)  # the run outlasts the default 10 s lease
         time.sleep(2.0)
@@ -177,23 +192,30 @@ def daemon_rate(d: Daemon, seconds: float) -> tuple[float, float, tuple[float, f
         la1 = os.getloadavg()[0]
         c.stop()
         time.sleep(0.5)
+    per_thread = {k: 1e3 * x / max(1, n1 - n0) for k, x in cpu_delta(cpu0, cpu1).items()
+                  if group(k) == "daemon"}
     busy = group_delta(cpu0, cpu1)["daemon"]
-    ms_per_scan = 1e3 * busy / max(1, n1 - n0)
     print(f"  (load {la0:.2f} -> {la1:.2f}; {stage_ms(d, n1 - n0)}; daemon threads "
-          f"{100 * busy / (t1 - t0):.0f} % of a core, {ms_per_scan:.1f} ms/cloud)")
-    return (n1 - n0) / (t1 - t0), ms_per_scan, (la0, la1)
+          f"{100 * busy / (t1 - t0):.0f} % of a core, {sum(per_thread.values()):.1f} ms/cloud)")
+    return (n1 - n0) / (t1 - t0), per_thread, (la0, la1)
 
 
 class Cdp:
     """The page in a plain headless chromium, read over the DevTools protocol (``Runtime.evaluate`` only)."""
 
-    def __init__(self, url: str, profile: str, nice: int = 0, extra: list[str] | None = None) -> None:
+    def __init__(self, url: str, profile: str, nice: int = 0, extra: list[str] | None = None,
+                 own_session: bool = True) -> None:
         import subprocess
 
+        # own_session: the browser in a session of its own, as a user's browser is (started from
+        # the desktop, not by the daemon); where the kernel groups processes by session for CPU
+        # fairness (autogroup), a browser in the bench's session takes its CPU from the daemon's
+        # group share instead of competing as a process of its own
         self.proc = subprocess.Popen([CHROMIUM, *CHROMIUM_ARGS, *(extra or []), f"--user-data-dir={profile}",
                                       "--window-size=1400,1300", "--remote-debugging-port=0", url],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                     preexec_fn=(lambda: os.nice(nice)) if nice else None)
+                                     preexec_fn=(lambda: os.nice(nice)) if nice else None,
+                                     start_new_session=own_session)
         assert self.proc.stderr is not None
         for line in self.proc.stderr:
             if line.startswith(b"DevTools listening on "):
@@ -265,7 +287,10 @@ class PlaywrightPage:
 
 
 def _serve_viewer(control: str, stream: str, conn: object) -> None:
-    """(child process) a viewer for the daemon at control/stream; its URL goes back on conn."""
+    """(child process) a viewer for the daemon at control/stream; its URL goes back on conn.
+    In a session of its own, as ``scanner viewer --daemon`` started from a terminal is (not the
+    daemon's, a service's), for the reason :class:`Cdp` gives."""
+    os.setsid()
     v = ViewerServer(control, stream, port=0).start()
     conn.send(v.url)  # type: ignore[attr-defined]
     conn.recv()  # type: ignore[attr-defined]  # told to stop
@@ -297,7 +322,8 @@ def viewer_run(d: Daemon, a: argparse.Namespace, tmp: str) -> dict[str, object]:
     v = None if vp else ViewerServer(d.control_endpoint, d.stream_endpoint, port=0).start()
     url = vp.url if vp else v.url  # type: ignore[union-attr]
     page = PlaywrightPage(url) if a.playwright else Cdp(url, tempfile.mkdtemp(prefix="profile-", dir=tmp),
-                                                             a.browser_nice, a.chromium_flag)
+                                                             a.browser_nice, a.chromium_flag,
+                                                             a.browser_session == "own")
     try:
         page.wait_for("window.viewer && window.viewer.streamReady", 30)
         with ScannerClient(d.control_endpoint) as c:
@@ -331,7 +357,8 @@ def viewer_run(d: Daemon, a: argparse.Namespace, tmp: str) -> dict[str, object]:
 
 
 def report(d: Daemon, a: argparse.Namespace, offs: list[float], ons: list[float],
-           runs: list[dict[str, object]], off_ms: list[float], off_loads: list[tuple[float, float]]) -> None:
+           runs: list[dict[str, object]], off_ms: list[dict[str, float]],
+           off_loads: list[tuple[float, float]]) -> None:
     """The figures of all runs together."""
     dt = sum(float(r["seconds"]) for r in runs)  # type: ignore[arg-type]
     clouds = [e for r in runs for e in r["clouds"]]  # type: ignore[attr-defined]
@@ -390,7 +417,7 @@ def report(d: Daemon, a: argparse.Namespace, offs: list[float], ons: list[float]
             delta[k] = delta.get(k, 0.0) + x
     scans = sum(int(r["scans"]) for r in runs)  # type: ignore[call-overload]
     print_cpu(delta, dt, scans, [x for r in runs for x in r["series"]],  # type: ignore[attr-defined]
-              float(np.mean(off_ms)))
+              {k: float(np.mean([m.get(k, 0.0) for m in off_ms])) for k in {k for m in off_ms for k in m}})
     bcpu: dict[str, float] = {}
     for r in runs:
         for k, x in r["bridge_cpu"].items():  # type: ignore[attr-defined]
@@ -411,9 +438,15 @@ def bench(d: Daemon, a: argparse.Namespace, tmp: str) -> None:
           f"{a.points} points/cloud, {a.seconds:g} s per run after 2 s warm-up; viewer "
           f"{'in its own process' if a.viewer_process else 'in the daemon process'}, page driven by "
           f"{'Playwright' if a.playwright else 'DevTools Runtime.evaluate'}"
-          + (f", chromium at nice {a.browser_nice}" if a.browser_nice else ""))
+          + (f", chromium at nice {a.browser_nice}" if a.browser_nice else "")
+          + f"; chromium in {'a session of its own' if a.browser_session == 'own' else 'the bench session'}"
+          + f" (autogroup {_autogroup()})")
     time.sleep(1.0)
-    offs, ons, runs, off_ms, off_loads = [], [], [], [], []
+    offs: list[float] = []
+    ons: list[float] = []
+    runs: list[dict[str, object]] = []
+    off_ms: list[dict[str, float]] = []
+    off_loads: list[tuple[float, float]] = []
 
     def off_run() -> float:
         rate, ms, loads = daemon_rate(d, a.seconds)
@@ -445,6 +478,9 @@ def main() -> None:
     ap.add_argument("--viewer-process", action="store_true",
                     help="run the viewer in its own process (as 'scanner viewer --daemon')")
     ap.add_argument("--playwright", action="store_true", help="drive the page with Playwright")
+    ap.add_argument("--browser-session", choices=("own", "bench"), default="own",
+                    help="chromium in a session of its own (as a user's browser; default) or in the "
+                         "bench's (where autogroup is on, it then shares the daemon's CPU share)")
     ap.add_argument("--browser-nice", type=int, default=0,
                     help="run chromium at this niceness (a browser on the daemon's host below the daemon)")
     ap.add_argument("--chromium-flag", action="append", default=[],
