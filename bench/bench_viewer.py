@@ -20,7 +20,7 @@ The daemon's rate without the viewer is measured before and after each viewer ru
 clock when it has drawn a cloud minus the daemon's ``published_us`` of it (same host clock);
 camera preview rate = camera previews drawn by the page per second (from the page's own log,
 ``window.viewer.previewLog``).  Run: ``python bench/bench_viewer.py [--seconds 20] [--fps 120]
-[--points 200000] [--cycles 3] [--viewer-process] [--playwright]``.
+[--points 200000] [--cycles 3] [--viewer-process] [--browser-session own|bench] [--playwright]``.
 """
 
 from __future__ import annotations
@@ -55,10 +55,31 @@ def _cpu_s(stat_path: str) -> float:
         return 0.0
 
 
+def _descendants(root: int) -> list[int]:
+    """The processes below ``root`` (children, theirs, ...), from /proc/*/stat's parent ids."""
+    children: dict[int, list[int]] = {}
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(pid))
+    out, todo = [], list(children.get(root, []))
+    while todo:
+        pid = todo.pop()
+        out.append(pid)
+        todo.extend(children.get(pid, []))
+    return out
+
+
 def cpu_snapshot(viewer_pid: int | None = None) -> dict[str, float]:
     """CPU seconds so far of this process's threads (by thread name), of the viewer's process
     (``viewer_pid``, when it has one), of chromium's processes (by --type) and of Playwright's
-    driver, for the breakdown the bench prints."""
+    driver, for the breakdown the bench prints: those this bench started (a shared machine
+    runs other jobs' browsers too)."""
     import threading
 
     out: dict[str, float] = {}
@@ -76,9 +97,7 @@ def cpu_snapshot(viewer_pid: int | None = None) -> dict[str, float]:
             name = "native zmq I/O" if "ZMQ" in name else name
         name = name.rstrip("0123456789").rstrip("-_") if name.startswith("viewer-request") else name
         out[f"py:{name}"] = out.get(f"py:{name}", 0.0) + _cpu_s(f"/proc/self/task/{tid}/stat")
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
+    for pid in _descendants(os.getpid()):  # this bench's browsers only, not another job's
         try:
             with open(f"/proc/{pid}/cmdline", "rb") as f:
                 cmd = f.read().replace(b"\0", b" ").split()  # chromium rewrites its children's

@@ -122,13 +122,18 @@ def test_scan_preview_wrapped_phase_is_the_phase_mod_2_pi() -> None:
     np.testing.assert_array_equal(images["phase"], phase)  # the phase itself as it came
 
 
-def test_view_clouds_are_the_scans_cloud_decimated_only_while_subscribed(make_daemon) -> None:
+def test_view_clouds_are_the_scans_cloud_decimated_only_while_subscribed(make_daemon, monkeypatch) -> None:
     import numpy as np
 
+    import daemon.processing
     from daemon.preview import VIEW_MAX_POINTS
     from tests.daemon_fakes import FakeDevice
     from tests.viewer_helpers import dome_processor
 
+    made: list[int] = []  # view clouds the daemon encoded
+    real_encode_view = daemon.processing.encode_view
+    monkeypatch.setattr(daemon.processing, "encode_view",
+                        lambda *a, **k: made.append(1) or real_encode_view(*a, **k))
     n = 2 * VIEW_MAX_POINTS + 7  # every 3rd point
     d = make_daemon(FakeDevice(size=(64, 48), fps=240.0), processor=dome_processor(n), sndhwm=256)
     clouds: dict[int, CloudMessage] = {}
@@ -157,9 +162,16 @@ def test_view_clouds_are_the_scans_cloud_decimated_only_while_subscribed(make_da
         np.testing.assert_array_equal(v.cloud.points, cl.cloud.points[::3])
         np.testing.assert_array_equal(v.cloud.fields["confidence"], cl.cloud.fields["confidence"][::3])
         assert v.header["published_us"] == cl.header["published_us"]  # the scan's own header keys
-    # nobody subscribes to view now: the daemon makes none (a full-cloud subscriber gets no view)
+    assert len(made) >= 2
+    # nobody subscribes to view now (once the daemon has seen the unsubscription): the daemon
+    # makes none, and a full-cloud subscriber gets no view
+    deadline = time.monotonic() + 10
+    while d.publisher.wants(b"view") and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not d.publisher.wants(b"view")
+    before = len(made)
     with ScannerClient(d.control_endpoint, d.stream_endpoint, timeout_s=10) as c:
         it = c.subscribe(events=False, timeout_s=1.0)
         c.request("scan", {"count": 1})
         kinds = {type(m).__name__ + str(m.header.get("decimation")) for m in it}
-    assert kinds == {"CloudMessageNone"}
+    assert kinds == {"CloudMessageNone"} and len(made) == before
