@@ -12,6 +12,11 @@ saturation and invalid pixels stay exact):
   camera, from the reconstruction's own decode (scanner.decode / the sequence's codec);
 * ``depth``: z (mm, left camera optical frame) of the kept points on the left grid, NaN where none.
 
+The ``view`` topic (published by the processing thread right after the scan's cloud, only
+while someone subscribes to ``view``) is that cloud decimated for a live display: every k-th
+point, at most :data:`VIEW_MAX_POINTS` (scanner.stream.encode_view), so a viewer receives
+and decodes what its canvas draws, not the full cloud.
+
 Decode maps are present only when the processor returned its
 :class:`scanner.reconstruct.Reconstruction` (the default processor does).
 """
@@ -25,14 +30,30 @@ import numpy as np
 
 from scanner.capture import Capture
 
-__all__ = ["PREVIEW_MAX_WIDTH", "preview_images"]
+__all__ = ["PREVIEW_MAX_WIDTH", "VIEW_MAX_POINTS", "preview_images"]
 
 #: previews are subsampled to at most this many pixels across (px)
 PREVIEW_MAX_WIDTH = 320
+#: ``view`` clouds have at most this many points: a 640 x 420 canvas drawn with 2 x 2 px
+#: splats is covered by fewer (the bring-up viewer's cloud panel)
+VIEW_MAX_POINTS = 30_000
 
 
 def _sub(a: np.ndarray, stride: int) -> np.ndarray:
     return np.ascontiguousarray(a[::stride, ::stride])
+
+
+def _wrap(phase: np.ndarray) -> np.ndarray:
+    """``phase`` mod 2 pi in [0, 2 pi] (float32, NaN kept): phase - 2 pi floor(phase / 2 pi),
+    within float32 rounding of ``np.mod`` and ~30x cheaper (np.mod's float path took 0.8 ms of
+    the daemon's processing thread per scan preview)."""
+    two_pi = np.float32(2 * math.pi)
+    with np.errstate(invalid="ignore"):
+        q = np.multiply(phase, np.float32(1 / (2 * math.pi)), dtype=np.float32)
+        np.floor(q, out=q)
+        q *= two_pi
+        np.subtract(phase, q, out=q)
+        return np.clip(q, np.float32(0), two_pi, out=q)
 
 
 def preview_images(capture: Capture, reconstruction: Any, frame_index: int,
@@ -54,8 +75,7 @@ def preview_images(capture: Capture, reconstruction: Any, frame_index: int,
         phase = _sub(dl.phase, stride).astype(np.float32, copy=False)
         images["modulation"] = _sub(dl.modulation, stride).astype(np.float32, copy=False)
         images["phase"] = phase
-        with np.errstate(invalid="ignore"):
-            images["wrapped"] = np.mod(phase, np.float32(2 * math.pi)).astype(np.float32)
+        images["wrapped"] = _wrap(phase)
         images["flags"] = _sub(dl.flags, stride).astype(np.uint8, copy=False)
     pm = getattr(reconstruction, "point_map", None)
     masks = getattr(reconstruction, "masks", None) or {}

@@ -95,3 +95,83 @@ def test_scan_preview_depth_is_the_kept_points_z_subsampled() -> None:
     np.testing.assert_array_equal(images["depth"], want)
     assert np.isnan(images["depth"][0, 0]) and np.isnan(images["depth"][1, 2])
     np.testing.assert_array_equal(pm, before)  # the reconstruction's point map is not written
+
+
+def test_scan_preview_wrapped_phase_is_the_phase_mod_2_pi() -> None:
+    import types
+
+    import numpy as np
+
+    from daemon.preview import preview_images
+
+    h, w = 6, 320
+    frames = np.zeros((2, h, w), np.uint16)
+    cap = types.SimpleNamespace(left=frames, right=frames, bit_depth=10)
+    phase = np.random.default_rng(1).uniform(-20, 400, (h, w)).astype(np.float32)
+    phase[0, :4] = [np.nan, 0.0, 2 * np.pi, -1e-6]
+    dec = types.SimpleNamespace(phase=phase, modulation=np.ones((h, w), np.float32),
+                                flags=np.zeros((h, w), np.uint8))
+    images, _ = preview_images(cap, types.SimpleNamespace(left_decode=dec), 0)  # type: ignore[arg-type]
+    got = images["wrapped"]
+    assert got.dtype == np.float32 and np.isnan(got[0, 0]) and np.isfinite(got.reshape(-1)[1:]).all()
+    assert np.nanmin(got) >= 0 and np.nanmax(got) <= np.float32(2 * np.pi)
+    want = np.mod(phase.astype(np.float64), 2 * np.pi)
+    # within float32 rounding of the phase (|phase| <= 400 rad: ulp 3e-5), or at the 0 / 2 pi seam
+    err = np.abs(got.astype(np.float64) - want).reshape(-1)[1:]
+    assert (np.minimum(err, 2 * np.pi - err) <= 1e-4).all()
+    np.testing.assert_array_equal(images["phase"], phase)  # the phase itself as it came
+
+
+def test_view_clouds_are_the_scans_cloud_decimated_only_while_subscribed(make_daemon, monkeypatch) -> None:
+    import numpy as np
+
+    import daemon.processing
+    from daemon.preview import VIEW_MAX_POINTS
+    from tests.daemon_fakes import FakeDevice
+    from tests.viewer_helpers import dome_processor
+
+    made: list[int] = []  # view clouds the daemon encoded
+    real_encode_view = daemon.processing.encode_view
+    monkeypatch.setattr(daemon.processing, "encode_view",
+                        lambda *a, **k: made.append(1) or real_encode_view(*a, **k))
+    n = 2 * VIEW_MAX_POINTS + 7  # every 3rd point
+    d = make_daemon(FakeDevice(size=(64, 48), fps=240.0), processor=dome_processor(n), sndhwm=256)
+    clouds: dict[int, CloudMessage] = {}
+    views: dict[int, CloudMessage] = {}
+    with ScannerClient(d.control_endpoint, d.stream_endpoint, timeout_s=10) as c:
+        # two subscribers: one to the full clouds, one to the view clouds only
+        full = c.subscribe(timeout_s=10)
+        with ScannerClient(d.control_endpoint, d.stream_endpoint, timeout_s=10) as c2:
+            view = c2.subscribe(clouds=False, view=True, timeout_s=10)
+            c.request("scan", {"count": 2})
+            for msg in full:
+                clouds[msg.scan_id] = msg
+                if len(clouds) == 2:
+                    break
+            for msg in view:
+                views[msg.scan_id] = msg
+                if len(views) == 2:
+                    break
+            view.close()
+        full.close()
+    assert set(views) == set(clouds)
+    for sid, v in views.items():
+        cl = clouds[sid]
+        assert v.header["points_total"] == n == len(cl.cloud) and v.header["decimation"] == 3
+        assert len(v.cloud) == len(cl.cloud.points[::3]) <= VIEW_MAX_POINTS
+        np.testing.assert_array_equal(v.cloud.points, cl.cloud.points[::3])
+        np.testing.assert_array_equal(v.cloud.fields["confidence"], cl.cloud.fields["confidence"][::3])
+        assert v.header["published_us"] == cl.header["published_us"]  # the scan's own header keys
+    assert len(made) >= 2
+    # nobody subscribes to view now (once the daemon has seen the unsubscription): the daemon
+    # makes none, and a full-cloud subscriber gets no view
+    deadline = time.monotonic() + 10
+    while d.publisher.wants(b"view") and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not d.publisher.wants(b"view")
+    before = len(made)
+    with ScannerClient(d.control_endpoint, d.stream_endpoint, timeout_s=10) as c:
+        it = c.subscribe(events=False, timeout_s=1.0)
+        c.request("scan", {"count": 1})
+        kinds = {type(m).__name__ + str(m.header.get("decimation")) for m in it}
+    assert kinds == {"CloudMessageNone"} and len(made) == before

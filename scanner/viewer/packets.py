@@ -12,8 +12,8 @@ Binary packet layout (all little-endian)::
 left camera optical frame; points beyond +-2047 mm or non-finite are left out),
 ``confidence`` (uint8 (N,), 0..1 as 0..255) and, from units with ground truth, ``error_mm``
 (float32 (N,), mm, NaN where no truth), decimated to at most :data:`MAX_VIEW_POINTS` points
-(every k-th point; the header keeps the full ``points_total``): what a 640 x 420 canvas can
-show, and what a software-rendered WebGL (SwiftShader) draws in a few milliseconds.
+(every k-th point; the header keeps the scan's ``points_total`` and the overall ``decimation``;
+the viewer receives the daemon's ``view`` clouds, already decimated to that bound).
 
 A daemon ``preview`` becomes up to two packets: ``preview`` (:func:`preview_packet`) with
 the camera images ``left``, ``right`` as uint8 display codes (:func:`camera_codes`: 0
@@ -29,6 +29,7 @@ page draws them with one table look-up per pixel.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import struct
@@ -42,9 +43,10 @@ __all__ = ["HIST_BINS", "MAPS_PERIOD_S", "MAP_UNDEFINED", "MAX_VIEW_POINTS", "PO
            "camera_codes", "cloud_packet", "has_maps", "json_text", "map_range", "maps_packet", "pack",
            "preview_packet", "quantise_map"]
 
-#: the page draws at most this many points of a cloud: a 640 x 420 canvas shows no more, and a
-#: software WebGL (SwiftShader, what a headless or GPU-less browser has) pays per point
-MAX_VIEW_POINTS = 60_000
+#: the page draws at most this many points of a cloud: 2 x 2 px splats of them cover what a
+#: 640 x 420 canvas shows of a face, and the page's point loop pays per point (the daemon's
+#: ``view`` clouds have the same bound, daemon.preview.VIEW_MAX_POINTS)
+MAX_VIEW_POINTS = 30_000
 #: decode maps go to a page at most this often (s): they change once per scan
 MAPS_PERIOD_S = 0.5
 #: camera display codes: at or below this share of full scale a pixel is under-exposed (code 0)
@@ -115,8 +117,10 @@ def cloud_packet(msg: CloudMessage, max_points: int = MAX_VIEW_POINTS) -> bytes:
     if err is not None:
         arrays["error_mm"] = np.asarray(err, np.float32).reshape(-1)[::step][sel]
     h = {k: v for k, v in msg.header.items() if k != "fields"}
-    h.update({"type": "cloud", "points_total": n, "points_shown": len(arrays["points"]),
-              "decimation": step, "points_step_mm": POINT_STEP_MM,
+    # a daemon view cloud (topic view) is already decimated: its header has the scan's count
+    total, k0 = int(h.get("points_total", n)), int(h.get("decimation", 1))
+    h.update({"type": "cloud", "points_total": total, "points_shown": len(arrays["points"]),
+              "decimation": step * k0, "points_step_mm": POINT_STEP_MM,
               "received_us": msg.received_us, "packed_us": now_us()})
     return pack(h, arrays)
 
@@ -146,15 +150,38 @@ def quantise_map(img: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return out
 
 
+@functools.lru_cache(maxsize=4)
+def _camera_tables(bit_depth: int) -> tuple[np.ndarray, np.ndarray]:
+    """(display code, histogram bin) of every uint16 value, for :func:`camera_codes`."""
+    codes, _ = _camera_codes(np.arange(1 << 16, dtype=np.uint16), bit_depth, stats=False)
+    full = (1 << int(bit_depth)) - 1
+    bins = np.minimum(np.arange(1 << 16, dtype=np.uint32) * HIST_BINS // (full + 1), HIST_BINS - 1)
+    return codes, bins.astype(np.uint8)
+
+
 def camera_codes(raw: np.ndarray, bit_depth: int) -> tuple[np.ndarray, dict[str, Any]]:
     """(uint8 display codes, statistics) of one raw camera image (see module docstring).
 
     Statistics, from the raw values: ``histogram`` (:data:`HIST_BINS` counts over
     0 .. 2^bit_depth - 1), ``saturated`` and ``under_exposed`` (shares of the pixels at full
-    scale and at or below :data:`UNDER_EXPOSED` of it).
+    scale and at or below :data:`UNDER_EXPOSED` of it).  uint16 images (what the daemon's
+    previews carry) go through two look-up tables of all 65 536 values, the same codes and
+    counts as the arithmetic at half its CPU (every camera preview passes here, 10-20 a second).
     """
-    full = (1 << int(bit_depth)) - 1
     v = np.asarray(raw)
+    if v.dtype != np.uint16 or not 1 <= int(bit_depth) <= 16:
+        return _camera_codes(v, bit_depth)
+    code_of, bin_of = _camera_tables(int(bit_depth))
+    codes = code_of[v]
+    classes = np.bincount(codes.reshape(-1), minlength=256)  # code 0: under-exposed, 255: saturated
+    n = max(1, v.size)
+    return codes, {"histogram": np.bincount(bin_of[v].reshape(-1), minlength=HIST_BINS).tolist(),
+                   "saturated": int(classes[255]) / n, "under_exposed": int(classes[0]) / n}
+
+
+def _camera_codes(v: np.ndarray, bit_depth: int, stats: bool = True) -> tuple[np.ndarray, dict[str, Any]]:
+    """:func:`camera_codes` by arithmetic on the values (any integer dtype)."""
+    full = (1 << int(bit_depth)) - 1
     grey = np.multiply(v, np.float32(255.0 / full), dtype=np.float32)
     np.add(grey, np.float32(0.5), out=grey)
     np.clip(grey, 1, 254, out=grey)
@@ -163,6 +190,8 @@ def camera_codes(raw: np.ndarray, bit_depth: int) -> tuple[np.ndarray, dict[str,
     under = v <= UNDER_EXPOSED * full
     codes[under] = 0
     codes[sat] = 255
+    if not stats:
+        return codes, {}
     bins = np.minimum(v.reshape(-1).astype(np.uint32) * HIST_BINS // (full + 1), HIST_BINS - 1)
     n = max(1, v.size)
     return codes, {"histogram": np.bincount(bins, minlength=HIST_BINS).tolist(),
