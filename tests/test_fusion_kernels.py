@@ -177,34 +177,49 @@ def test_closed_form_smallest_eigenvector_matches_eigh():
     assert worst < 1e-9
 
 
-def test_pairs_whose_coarse_solutions_disagree_get_the_fine_stage_only_when_needed(monkeypatch):
-    """Likely neighbours first: a pair whose RANSAC and FGR solutions disagree is not refined
-    while the agreeing pairs connect every view, and is refined when they do not."""
+def test_neighbours_in_input_order_get_the_global_registration_the_rest_the_composed_pose(monkeypatch):
+    """Likely neighbours first: the pairs of consecutive inputs get the global (coarse) stage; when
+    their agreeing solutions connect every view, every other pair is verified from the pose
+    composed along them (no global registration).  When they do not, every pair gets the coarse
+    stage, and a pair whose RANSAC and FGR solutions disagree is refined only if the agreeing
+    pairs leave a view unconnected."""
     from scanner.fusion import register as reg
 
-    def run(disagree: set[tuple[int, int]]) -> tuple[list[tuple[int, int]], list]:
-        calls = []
+    def run(disagree: set[tuple[int, int]]) -> tuple[list, list, list, list]:
+        coarse, fine, composed = [], [], []
         monkeypatch.setattr(reg, "_Levels", lambda s, n, p, rng: None)
-        monkeypatch.setattr(reg, "_coarse_pair", lambda a, b, i, j, p: (
-            "ransac", np.eye(4), 0.5, "fgr", np.eye(4), 0.5, 100.0 if (i, j) in disagree else 0.0))
 
-        def fine(a, b, i, j, p, c):
-            calls.append((i, j))
+        def crs(a, b, i, j, p):
+            coarse.append((i, j))
+            return "ransac", np.eye(4), 0.5, "fgr", np.eye(4), 0.5, 100.0 if (i, j) in disagree else 0.0
+
+        def fn(a, b, i, j, p, c):
+            fine.append((i, j))
             return reg.PairResult(i, j, np.eye(4), 0.5, 0.03, np.eye(6), True)
 
-        monkeypatch.setattr(reg, "_fine_pair", fine)
+        def cmp(a, b, i, j, p, T0):
+            composed.append((i, j))
+            return reg.PairResult(i, j, np.asarray(T0), 0.4, 0.03, np.eye(6), True)
+
+        monkeypatch.setattr(reg, "_coarse_pair", crs)
+        monkeypatch.setattr(reg, "_fine_pair", fn)
+        monkeypatch.setattr(reg, "_composed_pair", cmp)
         pts = [np.random.default_rng(k).normal(size=(200, 3)) for k in range(3)]
         nrm = [np.tile([0.0, 0.0, -1.0], (200, 1)) for _ in range(3)]
         poses, pairs, _ = reg.register_views(pts, nrm, reg.RegisterParams(joint_iterations=0))
         assert all(T is not None for T in poses)
-        return calls, pairs
+        return sorted(coarse), sorted(fine), sorted(composed), pairs
 
-    calls, pairs = run({(0, 2)})
-    assert sorted(calls) == [(0, 1), (1, 2)]
-    skipped = next(q for q in pairs if (q.i, q.j) == (0, 2))
+    coarse, fine, composed, pairs = run(set())
+    assert coarse == fine == [(0, 1), (1, 2)] and composed == [(0, 2)]
+    assert next(q for q in pairs if (q.i, q.j) == (0, 2)).accepted
+    # a neighbour pair disagrees: all pairs get the coarse stage; (0, 2) agrees and connects view 2
+    coarse, fine, composed, pairs = run({(1, 2)})
+    assert coarse == [(0, 1), (0, 2), (1, 2)] and fine == [(0, 1), (0, 2)] and composed == []
+    skipped = next(q for q in pairs if (q.i, q.j) == (1, 2))
     assert not skipped.accepted and "not used" in skipped.note
-    calls, _ = run({(0, 1), (1, 2)})  # view 1 reachable only through disagreeing pairs
-    assert sorted(calls) == [(0, 1), (0, 2), (1, 2)]
+    coarse, fine, composed, _ = run({(0, 1), (0, 2)})  # view 0 reachable only through disagreeing pairs
+    assert fine == [(0, 1), (0, 2), (1, 2)] and composed == []
 
 
 def test_voxel_average_matches_a_per_voxel_reference():

@@ -115,6 +115,13 @@ class _Levels:
             self._xyz[level] = np.asarray(getattr(self, level).points)
         return self._xyz[level]
 
+    def normals(self, level: str) -> np.ndarray:
+        """The unit normals (N, 3) of a level (not ``subject``), numpy, cached."""
+        key = level + ":normals"
+        if key not in self._xyz:
+            self._xyz[key] = np.asarray(getattr(self, level).normals)
+        return self._xyz[key]
+
     def hash(self, level: str, tol: float) -> Any:
         """A :class:`scanner.fusion.kernels.PointHash` of a level's points on ``tol`` cells, built
         once per view and distance (every pair of the view reuses it)."""
@@ -126,12 +133,42 @@ class _Levels:
         return self._hashes[key]
 
 
-def _icp(src: Any, dst: Any, T: np.ndarray, dist: float, iters: int = 30) -> Any:
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist))
-    return reg.registration_icp(src, dst, dist, T, est, reg.ICPConvergenceCriteria(1e-7, 1e-7, iters))
+def _icp(b: _Levels, a: _Levels, level: str, T: np.ndarray, dist: float, iters: int = 30,
+         target: str | None = None) -> np.ndarray:
+    """Point-to-plane ICP (Tukey kernel at ``dist``) of b's ``level`` points onto a's ``target``
+    level (default the same) from ``T`` (b's frame -> a's); correspondences are the nearest target
+    point within ``dist`` from a's cached :class:`~scanner.fusion.kernels.PointHash` (open3d's
+    ICP rebuilt the target's k-d tree at every call).  Gauss-Newton on the linearised rotation and
+    translation, up to ``iters`` iterations; stops when the update is below 1e-7 rad / 1e-6 mm.
+    Returns the 4x4 pose."""
+    target = target or level
+    src = b.xyz(level)
+    h = a.hash(target, dist)
+    q_all = a.xyz(target)
+    n_all = a.normals(target)
+    T = np.array(T, np.float64)
+    for _ in range(iters):
+        ps = src @ T[:3, :3].T + T[:3, 3]
+        _, idx = h.query(ps)
+        ok = idx >= 0
+        if ok.sum() < 6:
+            break
+        ps = ps[ok]
+        nq = n_all[idx[ok]]
+        r = np.einsum("ij,ij->i", ps - q_all[idx[ok]], nq)
+        w = np.where(np.abs(r) < dist, (1.0 - (r / dist) ** 2) ** 2, 0.0)
+        J = np.hstack([np.cross(ps, nq), nq])
+        Jw = J * w[:, None]
+        H = Jw.T @ J
+        g = Jw.T @ r
+        try:
+            dx = -np.linalg.solve(H + 1e-12 * np.trace(H) * np.eye(6), g)
+        except np.linalg.LinAlgError:
+            break
+        T = _exp_se3(dx, np.zeros(3)) @ T
+        if np.abs(dx[:3]).max() < 1e-7 and np.abs(dx[3:]).max() < 1e-6:
+            break
+    return T
 
 
 def _moved(points: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -178,8 +215,8 @@ def _coarse_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> t
         reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * v))
     cands = []
     for name, r in (("ransac", ransac), ("fgr", fgr)):
-        icp = _icp(b.coarse, a.coarse, r.transformation, v, 20)
-        cands.append((name, icp.transformation, _overlap(b, a, "coarse", icp.transformation, 0.5 * v)))
+        Ti = _icp(b, a, "coarse", r.transformation, v, 20)
+        cands.append((name, Ti, _overlap(b, a, "coarse", Ti, 0.5 * v)))
     cands.sort(key=lambda c: -c[2])
     (best_name, T0, f0), (other_name, T1, f1) = cands
     pts = b.xyz("coarse")
@@ -198,27 +235,42 @@ def _fine_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, coarse
     if f0 < p.min_coarse_fitness:  # hopeless pair: no fine stage
         return PairResult(i, j, np.asarray(T0), f0, float("nan"), np.eye(6), False,
                           f"coarse overlap {f0:.3f} below {p.min_coarse_fitness}", extra)
-    # cheap pre-check on the mid level at the coarse solution: a pair that barely overlaps (views
-    # far apart) is rejected before its ICP, which is slow exactly on such pairs
+    return _mid_stage(a, b, i, j, p, T0, extra, (f1 > 0.8 * f0, disagree, best_name, other_name, f0, f1))
+
+
+def _composed_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T0: np.ndarray) -> PairResult:
+    """The pair's fine stage (overlap pre-check, mid ICP, overlap test) from ``T0``, the relative
+    pose composed along other, globally registered pairs, instead of a global registration."""
+    return _mid_stage(a, b, i, j, p, np.asarray(T0), {"coarse": "composed"}, None)
+
+
+def _mid_stage(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T0: np.ndarray,
+               extra: dict[str, Any], amb: tuple | None) -> PairResult:
+    """Pre-check, mid ICP and acceptance from the start pose ``T0``; ``amb``: (second coarse
+    solution overlaps nearly as well, their disagreement mm, names, overlaps) or None."""
+    # cheap pre-check on the mid level at the start pose: a pair that barely overlaps (views far
+    # apart) is rejected before its ICP, which is slow exactly on such pairs
     pre = _overlap(b, a, "fine", T0, 2.0 * p.mid_voxel_mm)
     extra["precheck_overlap"] = round(pre, 4)
     if pre < 0.5 * p.min_fitness:
         return PairResult(i, j, np.asarray(T0), pre, float("nan"), np.eye(6), False,
-                          f"overlap {pre:.3f} at the coarse solution below {0.5 * p.min_fitness:.3f}", extra)
-    mid = _icp(b.fine, a.fine, T0, 2.0 * p.mid_voxel_mm, p.mid_iterations)
-    fit = _overlap(b, a, "fine", mid.transformation, p.mid_voxel_mm)
-    ambiguous = f1 > 0.8 * f0 and fit >= p.min_fitness and disagree > p.ambiguity_mm
+                          f"overlap {pre:.3f} at the {'composed' if amb is None else 'coarse'} solution "
+                          f"below {0.5 * p.min_fitness:.3f}", extra)
+    Tm = _icp(b, a, "fine", T0, 2.0 * p.mid_voxel_mm, p.mid_iterations)
+    fit = _overlap(b, a, "fine", Tm, p.mid_voxel_mm)
+    ambiguous = amb is not None and amb[0] and fit >= p.min_fitness and amb[1] > p.ambiguity_mm
     if fit < p.min_fitness and not ambiguous:
-        return PairResult(i, j, np.asarray(mid.transformation), fit, float("nan"), np.eye(6), False,
+        return PairResult(i, j, Tm, fit, float("nan"), np.eye(6), False,
                           f"overlap {fit:.3f} below min_fitness {p.min_fitness}", extra)
     if p.fine_iterations > 0:
-        fine = _icp(b.src, a.full, mid.transformation, p.fine_dist_mm, p.fine_iterations)
-        T = np.asarray(fine.transformation)
+        T = _icp(b, a, "src", Tm, p.fine_dist_mm, p.fine_iterations, target="full")
     else:  # the joint refinement does the fine alignment
-        T = np.asarray(mid.transformation)
+        T = Tm
     point_rms, p2p, info = _fine_stats(b, a, T, p.fine_dist_mm)
     note = ""
     if ambiguous:
+        assert amb is not None
+        _a, disagree, best_name, other_name, f0, f1 = amb
         note = (f"ambiguous: {best_name} and {other_name} solutions both overlap "
                 f"({f0:.2f}, {f1:.2f}) but differ by {disagree:.1f} mm")
     extra["point_rms_mm"] = round(point_rms, 4)
@@ -266,18 +318,42 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
     t1 = time.perf_counter()
     c1 = time.process_time()
     n = len(subjects)
-    # pairs only between likely neighbours: every pair gets the cheap coarse stage; the mid ICP
-    # and the overlap / residual checks run first on the pairs whose two independent coarse
-    # solutions (RANSAC, FGR) agree, and on the others only if the confirmed pairs leave a view
-    # unconnected to view 0 (far-apart views of a symmetric face find two different wrong
-    # matches, which the fine stage would only reject, slowly)
     ij = [(i, j) for i in range(n) for j in range(i + 1, n)]
-    coarse = {(i, j): _coarse_pair(levels[i], levels[j], i, j, p) for i, j in ij}
-    done = {(i, j): _fine_pair(levels[i], levels[j], i, j, p, coarse[i, j]) for i, j in ij
-            if _confirmed(coarse[i, j], p)}
-    if not _connected(n, [q for q in done.values() if q.accepted]):
+    coarse: dict[tuple[int, int], tuple] = {}
+    done: dict[tuple[int, int], PairResult] = {}
+    # 1. neighbours in input order (a session's capture order: the likely overlaps) get the global
+    #    registration; 2. if their agreeing, accepted pairs connect every view (and survive the
+    #    false-match residual test), every other pair starts from the pose composed along them and
+    #    is verified by the mid ICP and the overlap test: no global registration for the pairs
+    #    far apart, whose RANSAC runs all its iterations only to find a wrong match
+    seq = [(k - 1, k) for k in range(1, n)]
+    for i, j in seq:
+        coarse[i, j] = _coarse_pair(levels[i], levels[j], i, j, p)
+        if _confirmed(coarse[i, j], p):
+            done[i, j] = _fine_pair(levels[i], levels[j], i, j, p, coarse[i, j])
+    chained = False
+    if _connected(n, _plausible([q for q in done.values() if q.accepted], p)):
+        tree = _spanning(n, _plausible([q for q in done.values() if q.accepted], p))
+        comp = {(i, j): _composed_pair(levels[i], levels[j], i, j, p, np.linalg.inv(tree[i]) @ tree[j])
+                for i, j in ij if (i, j) not in done}
+        both = [*done.values(), *comp.values()]
+        if _connected(n, _plausible([q for q in both if q.accepted], p)):
+            done.update(comp)
+            chained = True
+    if not chained:
+        # pairs only between likely neighbours: every pair gets the cheap coarse stage; the mid
+        # ICP and the overlap / residual checks run first on the pairs whose two independent
+        # coarse solutions (RANSAC, FGR) agree, and on the others only if the confirmed pairs
+        # leave a view unconnected to view 0 (far-apart views of a symmetric face find two
+        # different wrong matches, which the fine stage would only reject, slowly)
+        done = {k: q for k, q in done.items() if k in coarse}
+        coarse.update({(i, j): _coarse_pair(levels[i], levels[j], i, j, p) for i, j in ij
+                       if (i, j) not in coarse})
         done.update({(i, j): _fine_pair(levels[i], levels[j], i, j, p, coarse[i, j]) for i, j in ij
-                     if (i, j) not in done})
+                     if (i, j) not in done and _confirmed(coarse[i, j], p)})
+        if not _connected(n, [q for q in done.values() if q.accepted]):
+            done.update({(i, j): _fine_pair(levels[i], levels[j], i, j, p, coarse[i, j]) for i, j in ij
+                         if (i, j) not in done})
     pairs = []
     for i, j in ij:
         if (i, j) in done:
@@ -291,18 +367,7 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
                                  "coarse_disagreement_mm": round(c[6], 3)}))
     t2 = time.perf_counter()
     c2 = time.process_time()
-    good = [q for q in pairs if q.accepted]
-    if len(good) >= 3:
-        # a false match (e.g. a mirror-symmetric face slid onto its other side) overlaps but
-        # leaves residuals far above the noise of the true overlaps
-        med = float(np.median([q.rmse_mm for q in good]))
-        for q in list(good):
-            if q.rmse_mm > p.residual_ratio * med:
-                q.accepted = False
-                q.note = (f"residual {q.rmse_mm:.3f} mm is {q.rmse_mm / med:.1f} x the median of the "
-                          f"pairs ({med:.3f} mm): a false match")
-                log.warning("pair %d-%d rejected: %s", q.i, q.j, q.note)
-                good.remove(q)
+    good = _plausible([q for q in pairs if q.accepted], p, mark=True)
     poses = _optimise(good, subjects, p)
     t3 = time.perf_counter()
     c3 = time.process_time()
@@ -317,6 +382,27 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
                "cpu": {"register_prepare": c1 - c0, "register_pairs": c2 - c1, "pose_graph": c3 - c2,
                        "joint_refine": c4 - c3}}
     return poses, pairs, timings
+
+
+def _plausible(good: list[PairResult], p: RegisterParams, mark: bool = False) -> list[PairResult]:
+    """The accepted pairs less the false matches: with 3 or more pairs, a pair whose residual is
+    more than ``residual_ratio`` x the median of the pairs (a mirror-symmetric face slid onto its
+    other side overlaps but leaves residuals far above the noise of the true overlaps).
+    ``mark``: set those pairs' ``accepted`` to False and say why."""
+    if len(good) < 3:
+        return list(good)
+    med = float(np.median([q.rmse_mm for q in good]))
+    out = []
+    for q in good:
+        if q.rmse_mm > p.residual_ratio * med:
+            if mark:
+                q.accepted = False
+                q.note = (f"residual {q.rmse_mm:.3f} mm is {q.rmse_mm / med:.1f} x the median of the "
+                          f"pairs ({med:.3f} mm): a false match")
+                log.warning("pair %d-%d rejected: %s", q.i, q.j, q.note)
+            continue
+        out.append(q)
+    return out
 
 
 def _connected(n: int, good: list[PairResult]) -> bool:
