@@ -15,13 +15,13 @@
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
-__all__ = ["PointHash", "grid_normals", "mesh_components", "near_any", "nearest", "splat_sdf",
-           "voxel_average", "voxel_components"]
+__all__ = ["PointHash", "block_used", "grid_normals", "grid_values", "mesh_components", "near_any",
+           "nearest", "splat_sdf", "voxel_average", "voxel_components"]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _grid_normals(u: np.ndarray, v: np.ndarray, pts: np.ndarray, h: int, w: int, r: int,
                   max_d2: float) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - numba
     n = len(pts)
@@ -30,7 +30,7 @@ def _grid_normals(u: np.ndarray, v: np.ndarray, pts: np.ndarray, h: int, w: int,
         idx[v[k], u[k]] = k
     out = np.zeros((n, 3))
     ok = np.zeros(n, np.bool_)
-    for k in range(n):
+    for k in prange(n):  # each point writes its own row: no conflicts
         px, py, pz = pts[k, 0], pts[k, 1], pts[k, 2]
         s0 = 0.0
         sx = sy = sz = 0.0
@@ -212,7 +212,7 @@ def _build_table(keys: np.ndarray, mask: int) -> tuple[np.ndarray, np.ndarray]: 
     return tk, tv
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _near(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, start: np.ndarray,
           lo: np.ndarray, dims: np.ndarray, cell: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
     # pragma: no cover - numba
@@ -223,7 +223,7 @@ def _near(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, st
     arg = np.full(len(query), -1, np.int64)
     mask = len(tk) - 1
     inv = 1.0 / cell
-    for k in range(len(query)):
+    for k in prange(len(query)):  # each query writes its own entries: no conflicts
         best = tol * tol
         fx = query[k, 0] * inv
         fy = query[k, 1] * inv
@@ -335,38 +335,93 @@ def _mark_blocks(pts: np.ndarray, lo: np.ndarray, dims: np.ndarray, block_mm: fl
 
 
 @njit(cache=True, nogil=True)
-def _splat(pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: np.ndarray, slot: np.ndarray,
-           res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray,
-           geo: np.ndarray) -> None:  # pragma: no cover
+def _splat_point(k: int, pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: np.ndarray,
+                 slot: np.ndarray, res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray,
+                 geo: np.ndarray) -> None:  # pragma: no cover - numba
     h2 = h * h
-    for k in range(len(pts)):
-        i0 = np.empty(3, np.int64)
-        i1 = np.empty(3, np.int64)
-        for a in range(3):
-            i0[a] = int(np.ceil((pts[k, a] - h) / vs))
-            i1[a] = int(np.floor((pts[k, a] + h) / vs))
-        for x in range(i0[0], i1[0] + 1):
-            dx = x * vs - pts[k, 0]
-            for y in range(i0[1], i1[1] + 1):
-                dy = y * vs - pts[k, 1]
-                rz2 = h2 - dx * dx - dy * dy
-                if rz2 <= 0:
+    x0 = int(np.ceil((pts[k, 0] - h) / vs))
+    x1 = int(np.floor((pts[k, 0] + h) / vs))
+    y0 = int(np.ceil((pts[k, 1] - h) / vs))
+    y1 = int(np.floor((pts[k, 1] + h) / vs))
+    for x in range(x0, x1 + 1):
+        dx = x * vs - pts[k, 0]
+        for y in range(y0, y1 + 1):
+            dy = y * vs - pts[k, 1]
+            rz2 = h2 - dx * dx - dy * dy
+            if rz2 <= 0:
+                continue
+            rz = np.sqrt(rz2)
+            for z in range(int(np.ceil((pts[k, 2] - rz) / vs)), int(np.floor((pts[k, 2] + rz) / vs)) + 1):
+                dz = z * vs - pts[k, 2]
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 >= h2:
                     continue
-                rz = np.sqrt(rz2)
-                for z in range(int(np.ceil((pts[k, 2] - rz) / vs)), int(np.floor((pts[k, 2] + rz) / vs)) + 1):
-                    dz = z * vs - pts[k, 2]
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if d2 >= h2:
-                        continue
-                    s = slot[x // res - lo[0], y // res - lo[1], z // res - lo[2]]
-                    if s < 0:
-                        continue
-                    t = 1.0 - d2 / h2
-                    wk = wts[k] * t * t
-                    li = (z % res) * res * res + (y % res) * res + (x % res)
-                    num[s, li] += wk * (nrm[k, 0] * dx + nrm[k, 1] * dy + nrm[k, 2] * dz)
-                    den[s, li] += wk
-                    geo[s, li] += t * t
+                s = slot[x // res - lo[0], y // res - lo[1], z // res - lo[2]]
+                if s < 0:
+                    continue
+                t = 1.0 - d2 / h2
+                wk = wts[k] * t * t
+                li = (z % res) * res * res + (y % res) * res + (x % res)
+                num[s, li] += wk * (nrm[k, 0] * dx + nrm[k, 1] * dy + nrm[k, 2] * dz)
+                den[s, li] += wk
+                geo[s, li] += t * t
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _splat(pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, start: np.ndarray, lo: np.ndarray,
+           slot: np.ndarray, res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray,
+           geo: np.ndarray) -> None:  # pragma: no cover
+    """Points sorted by x slab (``start``: slab s holds points start[s]..start[s+1]); a point's
+    kernel reaches the slabs next to its own only, so slabs 3 apart are splatted in parallel
+    (three phases) without two threads writing the same voxel."""
+    ns = len(start) - 1
+    for ph in range(3):
+        for t in prange((ns - ph + 2) // 3):
+            sl = ph + 3 * t
+            for k in range(start[sl], start[sl + 1]):
+                _splat_point(k, pts, nrm, wts, lo, slot, res, vs, h, num, den, geo)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _ratio(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+    sdf = np.zeros(num.shape, np.float32)
+    d32 = np.empty(num.shape, np.float32)
+    for b in prange(num.shape[0]):
+        for i in range(num.shape[1]):
+            d = den[b, i]
+            d32[b, i] = d
+            if d > 0:
+                sdf[b, i] = num[b, i] / d
+    return sdf, d32
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def block_used(den: np.ndarray, geo: np.ndarray, min_weight: float,
+               min_support: float) -> np.ndarray:  # pragma: no cover - numba
+    """Per block (K,): whether any of its voxels is used (``den >= min_weight`` and ``geo >=
+    min_support``)."""
+    out = np.zeros(den.shape[0], np.bool_)
+    for k in prange(den.shape[0]):
+        for i in range(den.shape[1]):
+            if den[k, i] >= min_weight and geo[k, i] >= min_support:
+                out[k] = True
+                break
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def grid_values(sdf: np.ndarray, den: np.ndarray, geo: np.ndarray, rows: np.ndarray, buf: np.ndarray,
+                min_weight: float, min_support: float, trunc: float, tsdf: np.ndarray, weight: np.ndarray
+                ) -> None:  # pragma: no cover - numba
+    """Write block ``rows[k]``'s voxels into rows ``buf[k]`` of a voxel-block grid's (B, res^3)
+    buffers: ``tsdf`` = the signed distance / ``trunc`` clipped to [-1, 1], ``weight`` = 1 where
+    the voxel is used (``den >= min_weight`` and ``geo >= min_support``), else 0."""
+    for k in prange(len(rows)):
+        r = buf[k]
+        b = rows[k]
+        for i in range(sdf.shape[1]):
+            tsdf[r, i] = min(1.0, max(-1.0, sdf[b, i] / trunc))
+            weight[r, i] = 1.0 if (den[b, i] >= min_weight and geo[b, i] >= min_support) else 0.0
 
 
 def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxel_mm: float,
@@ -397,10 +452,16 @@ def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxe
     num = np.zeros((len(where), res ** 3), np.float64)
     den = np.zeros((len(where), res ** 3), np.float64)
     geo = np.zeros((len(where), res ** 3), np.float32)
-    _splat(pts, np.ascontiguousarray(normals, np.float64), np.ascontiguousarray(weights, np.float64),
-           lo, slot, res, voxel_mm, radius_mm, num, den, geo)
-    sdf = np.where(den > 0, num / np.maximum(den, 1e-300), 0.0).astype(np.float32)
-    return (where + lo).astype(np.int32), sdf, den.astype(np.float32), geo
+    # x slabs at least the kernel radius wide, the points sorted by slab (parallel splat)
+    width = block * max(1, int(np.ceil(radius_mm / block)))
+    sl = np.floor((pts[:, 0] - lo[0] * block) / width).astype(np.int64)
+    order = np.argsort(sl, kind="stable")
+    start = np.searchsorted(sl[order], np.arange(int(sl.max()) + 2)).astype(np.int64)
+    _splat(np.ascontiguousarray(pts[order]), np.ascontiguousarray(np.asarray(normals, np.float64)[order]),
+           np.ascontiguousarray(np.asarray(weights, np.float64)[order]), start, lo, slot, res, voxel_mm,
+           radius_mm, num, den, geo)
+    sdf, den32 = _ratio(num, den)
+    return (where + lo).astype(np.int32), sdf, den32, geo
 
 
 @njit(cache=True, nogil=True)
@@ -419,15 +480,37 @@ def _tri_components(tri: np.ndarray, nv: int) -> np.ndarray:  # pragma: no cover
     return out
 
 
+@njit(cache=True, nogil=True)
+def _label_areas(root: np.ndarray, tri: np.ndarray, v: np.ndarray, nv: int
+                 ) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - numba
+    """Compact labels 0..C-1 in increasing root order (as ``np.unique``) and component areas."""
+    used = np.zeros(nv, np.bool_)
+    for t in range(len(root)):
+        used[root[t]] = True
+    rank = np.full(nv, -1, np.int64)
+    c = 0
+    for a in range(nv):
+        if used[a]:
+            rank[a] = c
+            c += 1
+    lab = np.empty(len(root), np.int64)
+    area = np.zeros(c)
+    for t in range(len(root)):
+        lab[t] = rank[root[t]]
+        i0, i1, i2 = tri[t, 0], tri[t, 1], tri[t, 2]
+        ax, ay, az = v[i1, 0] - v[i0, 0], v[i1, 1] - v[i0, 1], v[i1, 2] - v[i0, 2]
+        bx, by, bz = v[i2, 0] - v[i0, 0], v[i2, 1] - v[i0, 1], v[i2, 2] - v[i0, 2]
+        cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+        area[lab[t]] += 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz)
+    return lab, area
+
+
 def mesh_components(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(component label per triangle (T,), area of each component (C,), mm^2) - components
     connected through shared vertices."""
     tri = np.ascontiguousarray(triangles, np.int64)
     root = _tri_components(tri, len(vertices))
-    _, lab = np.unique(root, return_inverse=True)
-    v = vertices
-    a = 0.5 * np.linalg.norm(np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]]), axis=1)
-    return lab.ravel(), np.bincount(lab.ravel(), weights=a)
+    return _label_areas(root, tri, np.ascontiguousarray(vertices, np.float64), len(vertices))
 
 
 @njit(cache=True, nogil=True)

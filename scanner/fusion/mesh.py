@@ -158,18 +158,21 @@ def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, 
     import open3d as o3d
     import open3d.core as o3c
 
-    from scanner.fusion.kernels import mesh_components, splat_sdf
+    from scanner.fusion.kernels import block_used, grid_values, mesh_components, splat_sdf
 
     keys, sdf, den, geo = splat_sdf(points, normals, weights, voxel_mm, radius_mm)
     res = 8
     pos = den[geo >= min_support]
     thr = float(min_weight * np.median(pos[:: max(1, len(pos) // 100000)])) if len(pos) else np.inf
+    # only the blocks with a used voxel go to the marching cubes (a cell with a corner of weight
+    # 0 makes no triangle, so the others add nothing but work: about a quarter of them)
+    rows = np.flatnonzero(block_used(den, geo, thr, float(min_support)))
     vbg = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32), attr_channels=((1), (1)),
-        voxel_size=float(voxel_mm), block_resolution=res, block_count=len(keys) + 16,
+        voxel_size=float(voxel_mm), block_resolution=res, block_count=len(rows) + 16,
         device=o3c.Device("CPU:0"))
     hm = vbg.hashmap()
-    kt = o3c.Tensor(keys)
+    kt = o3c.Tensor(np.ascontiguousarray(keys[rows]))
     hm.activate(kt)
     buf, _ = hm.find(kt)
     buf = buf.to(o3c.int64).numpy()
@@ -177,12 +180,13 @@ def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, 
     # took 0.4 s per attribute here)
     tsdf = vbg.attribute("tsdf").numpy()
     wt = vbg.attribute("weight").numpy()
-    trunc = 2.0 * voxel_mm
-    tsdf[buf] = np.clip(sdf / trunc, -1.0, 1.0).reshape(len(keys), res, res, res, 1)
-    used = ((den >= thr) & (geo >= min_support)).astype(np.float32)
-    wt[buf] = used.reshape(len(keys), res, res, res, 1)
+    t2, w2 = tsdf.reshape(len(tsdf), -1), wt.reshape(len(wt), -1)
+    if not (np.shares_memory(t2, tsdf) and np.shares_memory(w2, wt)):  # must write the grid itself
+        raise RuntimeError("open3d's voxel block buffers are not contiguous")
+    grid_values(sdf, den, geo, rows, buf.ravel(), thr, float(min_support), 2.0 * voxel_mm, t2, w2)
     mesh = vbg.extract_triangle_mesh(weight_threshold=0.5).to_legacy()
-    facts: dict[str, Any] = {"mesh_method": "implicit-mls", "voxel_mm": voxel_mm, "blocks": len(keys)}
+    facts: dict[str, Any] = {"mesh_method": "implicit-mls", "voxel_mm": voxel_mm, "blocks": len(keys),
+                             "blocks_meshed": len(rows)}
     tri_cl, areas = mesh_components(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
     if len(areas) > 1:
         small = areas[tri_cl] < 0.01 * areas.max()
