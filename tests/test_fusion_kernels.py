@@ -244,3 +244,44 @@ def test_voxel_average_matches_a_per_voxel_reference():
         m = (w[sel, None] * nrm[sel]).sum(0)
         assert np.allclose(fn[g], m / np.linalg.norm(m))
         assert seen[g] == len(np.unique(vid[sel]))
+
+
+def test_fuse_points_matches_a_numpy_reference():
+    """The fused cloud of posed views (weights ``confidence x cos^2`` of the viewing angle, points
+    under 1e-3 dropped, 0.4 mm voxel average) equals a plain numpy computation of the same."""
+    from scanner.fusion.mesh import fuse_points
+    from scanner.fusion.register import _exp_se3
+
+    rng = np.random.default_rng(11)
+    views = []
+    for k in range(3):
+        pts = rng.uniform(-6, 6, (3000, 3)) + np.array([0.0, 0.0, 300.0])
+        nrm = rng.normal(size=(3000, 3))
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        conf = rng.uniform(0, 1, 3000)
+        T = _exp_se3(rng.normal(scale=[0.01, 0.01, 0.01, 1, 1, 1]), np.zeros(3)) if k else np.eye(4)
+        views.append((pts, nrm, conf, T))
+    fp, fn, fw, seen = fuse_points(views, 0.4)
+    P, N, W, V = [], [], [], []
+    for k, (pts, nrm, conf, T) in enumerate(views):
+        cos = np.clip(np.einsum("ij,ij->i", nrm, -pts / np.linalg.norm(pts, axis=1, keepdims=True)), 0, 1)
+        w = conf * cos**2
+        ok = w > 1e-3
+        P.append(pts[ok] @ T[:3, :3].T + T[:3, 3])
+        N.append(nrm[ok] @ T[:3, :3].T)
+        W.append(w[ok])
+        V.append(np.full(int(ok.sum()), k))
+    P, N, W, V = np.vstack(P), np.vstack(N), np.concatenate(W), np.concatenate(V)
+    q = np.floor(P / 0.4).astype(np.int64)
+    q -= q.min(axis=0)
+    d = q.max(axis=0) + 1
+    lin = (q[:, 0] * d[1] + q[:, 1]) * d[2] + q[:, 2]
+    keys, inv = np.unique(lin, return_inverse=True)
+    assert len(fp) == len(keys) and 0 < (seen >= 2).sum() < len(keys)
+    ws = np.bincount(inv, weights=W)
+    assert np.allclose(fw, ws)
+    ref = np.stack([np.bincount(inv, weights=W * P[:, c]) for c in range(3)], 1) / ws[:, None]
+    assert np.allclose(fp, ref, atol=1e-9)
+    nref = np.stack([np.bincount(inv, weights=W * N[:, c]) for c in range(3)], 1)
+    assert np.allclose(fn, nref / np.linalg.norm(nref, axis=1, keepdims=True), atol=1e-9)
+    assert np.array_equal(seen, [len(np.unique(V[inv == g])) for g in range(len(keys))])

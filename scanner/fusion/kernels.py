@@ -513,6 +513,76 @@ def mesh_components(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.nda
     return _label_areas(root, tri, np.ascontiguousarray(vertices, np.float64), len(vertices))
 
 
+@njit(cache=True, nogil=True, parallel=True)
+def _view_weights(pts: np.ndarray, nrm: np.ndarray, conf: np.ndarray) -> np.ndarray:  # pragma: no cover
+    w = np.empty(len(pts))
+    for k in prange(len(pts)):
+        r = np.sqrt(pts[k, 0] ** 2 + pts[k, 1] ** 2 + pts[k, 2] ** 2)
+        c = -(nrm[k, 0] * pts[k, 0] + nrm[k, 1] * pts[k, 1] + nrm[k, 2] * pts[k, 2]) / max(r, 1e-300)
+        c = min(1.0, max(0.0, c))
+        w[k] = conf[k] * c * c
+    return w
+
+
+def view_weights(points: np.ndarray, normals: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+    """Fusion weight (N,) of a view's points (its camera frame, the camera at the origin):
+    ``confidence x cos^2`` of the angle between the normal and the ray to the camera (0 if > 90 deg)."""
+    return _view_weights(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(normals, np.float64),
+                         np.ascontiguousarray(confidence, np.float64))
+
+
+@njit(cache=True, nogil=True)
+def _weighted_place(pts: np.ndarray, nrm: np.ndarray, w: np.ndarray, T: np.ndarray, view: int,
+                    out_p: np.ndarray, out_n: np.ndarray, out_w: np.ndarray, out_v: np.ndarray,
+                    off: int) -> int:  # pragma: no cover - numba
+    j = off
+    for k in range(len(pts)):
+        if w[k] <= 1e-3:
+            continue
+        for a in range(3):
+            out_p[j, a] = T[a, 0] * pts[k, 0] + T[a, 1] * pts[k, 1] + T[a, 2] * pts[k, 2] + T[a, 3]
+            out_n[j, a] = T[a, 0] * nrm[k, 0] + T[a, 1] * nrm[k, 1] + T[a, 2] * nrm[k, 2]
+        out_w[j] = w[k]
+        out_v[j] = view
+        j += 1
+    return j
+
+
+def weighted_place(points: np.ndarray, normals: np.ndarray, w: np.ndarray, T: np.ndarray, view: int,
+                   out_p: np.ndarray, out_n: np.ndarray, out_w: np.ndarray, out_v: np.ndarray,
+                   off: int) -> int:
+    """Append the points of weight > 1e-3, moved by the 4x4 ``T`` (and their normals rotated), their
+    weight and ``view`` to the output arrays from row ``off``; returns the next free row."""
+    return int(_weighted_place(np.ascontiguousarray(points, np.float64),
+                               np.ascontiguousarray(normals, np.float64), np.ascontiguousarray(w, np.float64),
+                               T, int(view), out_p, out_n, out_w, out_v, int(off)))
+
+
+@njit(cache=True, nogil=True)
+def _voxel_keys_of(pts: np.ndarray, voxel: float) -> np.ndarray:  # pragma: no cover - numba
+    lo = np.full(3, np.iinfo(np.int64).max)
+    hi = np.full(3, np.iinfo(np.int64).min)
+    n = len(pts)
+    q = np.empty((n, 3), np.int64)
+    for k in range(n):
+        for a in range(3):
+            c = int(np.floor(pts[k, a] / voxel))
+            q[k, a] = c
+            lo[a] = min(lo[a], c)
+            hi[a] = max(hi[a], c)
+    d1 = hi[1] - lo[1] + 1
+    d2 = hi[2] - lo[2] + 1
+    lin = np.empty(n, np.int64)
+    for k in range(n):
+        lin[k] = ((q[k, 0] - lo[0]) * d1 + (q[k, 1] - lo[1])) * d2 + (q[k, 2] - lo[2])
+    return lin
+
+
+def voxel_keys_of(points: np.ndarray, voxel_mm: float) -> np.ndarray:
+    """Linear key (N,) of each point's ``voxel_mm`` voxel (row-major over the occupied box)."""
+    return _voxel_keys_of(np.ascontiguousarray(points, np.float64), float(voxel_mm))
+
+
 @njit(cache=True, nogil=True)
 def _voxel_average(order: np.ndarray, lin: np.ndarray, pts: np.ndarray, nrm: np.ndarray, w: np.ndarray,
                    vid: np.ndarray, nv: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

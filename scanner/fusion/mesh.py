@@ -61,26 +61,18 @@ def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
 
     Returns fused points (M, 3), unit normals (M, 3) in the common frame, the summed weight of
     each fused point (M,) and the number of views that saw it (M,)."""
-    P, N, W, V = [], [], [], []
-    for k, (pts, n, conf, T) in enumerate(views):
-        ray = -pts / np.linalg.norm(pts, axis=1, keepdims=True)
-        cos = np.clip(np.einsum("ij,ij->i", n, ray), 0.0, 1.0)
-        w = conf * cos**2
-        ok = w > 1e-3
-        R, t = T[:3, :3], T[:3, 3]
-        P.append(pts[ok] @ R.T + t)
-        N.append(n[ok] @ R.T)
-        W.append(w[ok])
-        V.append(np.full(int(ok.sum()), k))
-    pts = np.vstack(P)
-    nrm = np.vstack(N)
-    w = np.concatenate(W)
-    vid = np.concatenate(V)
-    q = np.floor(pts / voxel_mm).astype(np.int64)
-    q -= q.min(axis=0)
-    dims = q.max(axis=0) + 1
-    lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
-    from scanner.fusion.kernels import voxel_average
+    from scanner.fusion.kernels import view_weights, voxel_average, voxel_keys_of, weighted_place
+
+    ws = [view_weights(pts, n, conf) for pts, n, conf, _T in views]  # confidence x cos^2
+    m = sum(int((w > 1e-3).sum()) for w in ws)
+    pts = np.empty((m, 3))
+    nrm = np.empty((m, 3))
+    w = np.empty(m)
+    vid = np.empty(m, np.int64)
+    off = 0
+    for k, ((p_k, n_k, _c, T), w_k) in enumerate(zip(views, ws)):
+        off = weighted_place(p_k, n_k, w_k, np.ascontiguousarray(T, np.float64), k, pts, nrm, w, vid, off)
+    lin = voxel_keys_of(pts, float(voxel_mm))
 
     # one stable sort and one pass (numba) over the voxels' runs, in place of np.unique's inverse
     # and seven bincounts; fused points in voxel-key order, sums in point order as before
