@@ -285,3 +285,33 @@ def test_fuse_points_matches_a_numpy_reference():
     nref = np.stack([np.bincount(inv, weights=W * N[:, c]) for c in range(3)], 1)
     assert np.allclose(fn, nref / np.linalg.norm(nref, axis=1, keepdims=True), atol=1e-9)
     assert np.array_equal(seen, [len(np.unique(V[inv == g])) for g in range(len(keys))])
+
+
+def test_point_to_plane_system_matches_numpy(monkeypatch):
+    """The ICP's normal equations from one numba pass equal the numpy computation (nearest target
+    point within tol, residual along its normal, Tukey weight, small-motion Jacobian); the
+    parallel query path gives the serial one's answers."""
+    from scanner.fusion import kernels
+    from scanner.fusion.register import _exp_se3
+
+    rng = np.random.default_rng(8)
+    tgt = rng.uniform(-10, 10, (5000, 3)) * [1, 1, 0.05] + [0, 0, 300]
+    nrm = rng.normal(size=(5000, 3)) * [0.1, 0.1, 1]
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    src = tgt[rng.choice(5000, 2000)] + rng.normal(0, 0.3, (2000, 3))
+    T = _exp_se3(np.array([0.002, -0.001, 0.003, 0.2, -0.1, 0.3]), np.zeros(3))
+    h = kernels.PointHash(tgt, 1.0)
+    H, g, m = kernels.point_to_plane_system(h, nrm, src, T)
+    ps = src @ T[:3, :3].T + T[:3, 3]
+    _, idx = h.query(ps)
+    ok = idx >= 0
+    assert m == ok.sum() and 0 < m < len(src)
+    ps, nq = ps[ok], nrm[idx[ok]]
+    r = np.einsum("ij,ij->i", ps - tgt[idx[ok]], nq)
+    w = np.where(np.abs(r) < 1.0, (1 - r**2) ** 2, 0.0)
+    J = np.hstack([np.cross(ps, nq), nq])
+    assert np.allclose(H, (J * w[:, None]).T @ J, rtol=1e-9, atol=1e-9)
+    assert np.allclose(g, (J * w[:, None]).T @ r, rtol=1e-9, atol=1e-9)
+    monkeypatch.setattr(kernels, "_PARALLEL_QUERIES", 1)
+    _d2, idx2 = h.query(ps)
+    assert np.array_equal(idx2, idx[ok])

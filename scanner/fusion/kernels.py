@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit, prange
 
 __all__ = ["PointHash", "block_used", "grid_normals", "grid_values", "mesh_components", "near_any",
-           "nearest", "splat_sdf", "voxel_average", "voxel_components"]
+           "nearest", "point_to_plane_system", "splat_sdf", "voxel_average", "voxel_components"]
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -212,18 +212,16 @@ def _build_table(keys: np.ndarray, mask: int) -> tuple[np.ndarray, np.ndarray]: 
     return tk, tv
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def _near(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, start: np.ndarray,
-          lo: np.ndarray, dims: np.ndarray, cell: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    # pragma: no cover - numba
-    """Nearest reference point within ``tol`` on cells of ``cell`` = 2 ``tol``: the ball lies in
-    the query's cell and its 7 neighbours on the query's side per axis; the own cell first, a
-    neighbour only when its box is nearer than the best distance so far (exact)."""
-    out = np.full(len(query), np.inf)
-    arg = np.full(len(query), -1, np.int64)
+@njit(cache=True, nogil=True)
+def _near_range(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, start: np.ndarray,
+                lo: np.ndarray, dims: np.ndarray, cell: float, tol: float, k0: int, k1: int,
+                out: np.ndarray, arg: np.ndarray) -> None:  # pragma: no cover - numba
+    """Queries ``k0..k1-1``: nearest reference point within ``tol`` on cells of ``cell`` = 2 ``tol``:
+    the ball lies in the query's cell and its 7 neighbours on the query's side per axis; the own
+    cell first, a neighbour only when its box is nearer than the best distance so far (exact)."""
     mask = len(tk) - 1
     inv = 1.0 / cell
-    for k in prange(len(query)):  # each query writes its own entries: no conflicts
+    for k in range(k0, k1):
         best = tol * tol
         fx = query[k, 0] * inv
         fy = query[k, 1] * inv
@@ -268,7 +266,22 @@ def _near(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, st
                     arg[k] = j
         if arg[k] >= 0:
             out[k] = np.sqrt(best)
-    return out, arg
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _near_par(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, start: np.ndarray,
+              lo: np.ndarray, dims: np.ndarray, cell: float, tol: float, out: np.ndarray,
+              arg: np.ndarray) -> None:  # pragma: no cover - numba
+    n = len(query)
+    step = 4096
+    for c in prange((n + step - 1) // step):  # each chunk writes its own entries: no conflicts
+        k1 = min(n, (c + 1) * step)
+        _near_range(query, ref, tk, tv, start, lo, dims, cell, tol, c * step, k1, out, arg)
+
+
+#: below this many queries one thread answers them: a parallel region costs more than it saves on
+#: the per-iteration queries of an ICP (25k points: 8.8 ms CPU with 2 threads, 4.9 ms with one)
+_PARALLEL_QUERIES = 60000
 
 
 def near_any(query: np.ndarray, ref: np.ndarray, tol: float) -> np.ndarray:
@@ -313,10 +326,79 @@ class PointHash:
         query = np.ascontiguousarray(query, np.float64)
         if len(self.ref) == 0 or len(query) == 0:
             return np.full(len(query), np.inf), np.full(len(query), -1, np.int64)
-        d, arg = _near(query, self.sorted, self.table[0], self.table[1], self.start, self.lo, self.dims,
-                       self.cell, self.tol)
+        d = np.full(len(query), np.inf)
+        arg = np.full(len(query), -1, np.int64)
+        args = (query, self.sorted, self.table[0], self.table[1], self.start, self.lo, self.dims, self.cell,
+                self.tol)
+        if len(query) >= _PARALLEL_QUERIES:
+            _near_par(*args, d, arg)
+        else:
+            _near_range(*args, 0, len(query), d, arg)
         idx = np.where(arg < 0, -1, self.order[np.maximum(arg, 0)])
         return d, idx
+
+
+@njit(cache=True, nogil=True)
+def _p2p_system(src: np.ndarray, T: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray,
+                start: np.ndarray, lo: np.ndarray, dims: np.ndarray, cell: float, tol: float,
+                order: np.ndarray, tgt: np.ndarray, tnrm: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, int]:  # pragma: no cover - numba
+    n = len(src)
+    ps = np.empty((n, 3))
+    for k in range(n):
+        for a in range(3):
+            ps[k, a] = T[a, 0] * src[k, 0] + T[a, 1] * src[k, 1] + T[a, 2] * src[k, 2] + T[a, 3]
+    d = np.full(n, np.inf)
+    arg = np.full(n, -1, np.int64)
+    _near_range(ps, ref, tk, tv, start, lo, dims, cell, tol, 0, n, d, arg)
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    J = np.empty(6)
+    m = 0
+    for k in range(n):
+        if arg[k] < 0:
+            continue
+        m += 1
+        j = order[arg[k]]
+        nx, ny, nz = tnrm[j, 0], tnrm[j, 1], tnrm[j, 2]
+        px, py, pz = ps[k, 0], ps[k, 1], ps[k, 2]
+        r = (px - tgt[j, 0]) * nx + (py - tgt[j, 1]) * ny + (pz - tgt[j, 2]) * nz
+        if abs(r) >= tol:
+            continue
+        u = 1.0 - (r / tol) ** 2
+        w = u * u
+        J[0] = py * nz - pz * ny
+        J[1] = pz * nx - px * nz
+        J[2] = px * ny - py * nx
+        J[3] = nx
+        J[4] = ny
+        J[5] = nz
+        for a in range(6):
+            wa = w * J[a]
+            g[a] += wa * r
+            for b in range(a, 6):
+                H[a, b] += wa * J[b]
+    for a in range(6):
+        for b in range(a):
+            H[a, b] = H[b, a]
+    return H, g, m
+
+
+def point_to_plane_system(target: PointHash, target_normals: np.ndarray, source: np.ndarray,
+                          T: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """One point-to-plane ICP linearisation: ``source`` (N, 3) moved by the 4x4 ``T``, each point's
+    nearest target point within ``target.tol`` (the hash's points, ``target_normals`` their unit
+    normals), residual ``r = n.(T x - y)`` with the Tukey weight ``(1 - (r/tol)^2)^2`` (0 beyond
+    ``tol``) and the Jacobian ``(T x  cross  n, n)`` of the small motion (rotation, translation).
+    Returns ``H = sum w J J^T`` (6, 6), ``g = sum w J r`` (6,) and the number of points that found a
+    partner."""
+    if len(target.ref) == 0 or len(source) == 0:
+        return np.zeros((6, 6)), np.zeros(6), 0
+    H, g, m = _p2p_system(np.ascontiguousarray(source, np.float64), np.ascontiguousarray(T, np.float64),
+                          target.sorted, target.table[0], target.table[1], target.start, target.lo,
+                          target.dims, target.cell, target.tol, target.order,
+                          target.ref, np.ascontiguousarray(target_normals, np.float64))
+    return H, g, int(m)
 
 
 @njit(cache=True, nogil=True)

@@ -141,26 +141,17 @@ def _icp(b: _Levels, a: _Levels, level: str, T: np.ndarray, dist: float, iters: 
     ICP rebuilt the target's k-d tree at every call).  Gauss-Newton on the linearised rotation and
     translation, up to ``iters`` iterations; stops when the update is below 1e-7 rad / 1e-6 mm.
     Returns the 4x4 pose."""
+    from scanner.fusion.kernels import point_to_plane_system
+
     target = target or level
     src = b.xyz(level)
     h = a.hash(target, dist)
-    q_all = a.xyz(target)
     n_all = a.normals(target)
     T = np.array(T, np.float64)
     for _ in range(iters):
-        ps = src @ T[:3, :3].T + T[:3, 3]
-        _, idx = h.query(ps)
-        ok = idx >= 0
-        if ok.sum() < 6:
+        H, g, found = point_to_plane_system(h, n_all, src, T)  # one numba pass: no temporaries
+        if found < 6:
             break
-        ps = ps[ok]
-        nq = n_all[idx[ok]]
-        r = np.einsum("ij,ij->i", ps - q_all[idx[ok]], nq)
-        w = np.where(np.abs(r) < dist, (1.0 - (r / dist) ** 2) ** 2, 0.0)
-        J = np.hstack([np.cross(ps, nq), nq])
-        Jw = J * w[:, None]
-        H = Jw.T @ J
-        g = Jw.T @ r
         try:
             dx = -np.linalg.solve(H + 1e-12 * np.trace(H) * np.eye(6), g)
         except np.linalg.LinAlgError:
