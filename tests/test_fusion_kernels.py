@@ -203,7 +203,7 @@ def test_neighbours_in_input_order_get_the_global_registration_the_rest_the_comp
 
         monkeypatch.setattr(reg, "_coarse_pair", crs)
         monkeypatch.setattr(reg, "_fine_pair", fn)
-        monkeypatch.setattr(reg, "_composed_pair", cmp)
+        monkeypatch.setattr(reg, "composed_pair", cmp)
         pts = [np.random.default_rng(k).normal(size=(200, 3)) for k in range(3)]
         nrm = [np.tile([0.0, 0.0, -1.0], (200, 1)) for _ in range(3)]
         poses, pairs, _ = reg.register_views(pts, nrm, reg.RegisterParams(joint_iterations=0))

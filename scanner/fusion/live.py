@@ -10,7 +10,8 @@ view's left camera optical frame (mm):
   (:func:`scanner.fusion.register.register_views` on the pair) onto the most recent registered
   view; placed by that pair, it is then registered onto up to ``loop_pairs`` more registered
   views whose viewing direction (camera axis in the first frame) is within ``loop_angle_deg``
-  of its own (loop closures).  A loop closure that disagrees with the chain by more than
+  of its own (loop closures: from the pose the chain gives, verified by the mid ICP and the
+  overlap test, no global registration).  A loop closure that disagrees with the chain by more than
   ``consistency_mm`` RMS is rejected; all accepted pairs form one pose graph (open3d
   Levenberg-Marquardt, view 0 fixed) re-solved after every view, so the solution is not a
   drifting chain;
@@ -39,7 +40,7 @@ import numpy as np
 
 from scanner.errors import ScannerError
 from scanner.fusion.mesh import fuse_points, mesh_from_points, mesh_from_sdf, view_normals
-from scanner.fusion.register import PairResult, ViewLevels, register_views
+from scanner.fusion.register import PairResult, ViewLevels, composed_pair, refine_joint, register_views
 from scanner.fusion.views import View, segment_views, view_from_cloud
 from scanner.pointcloud import PointCloud
 
@@ -227,6 +228,22 @@ class LiveFusion:
             q.T = np.linalg.inv(poses[0]) @ poses[1]
         return q
 
+    def _loop_pair(self, i: int, j: int, T0: np.ndarray) -> PairResult:
+        """A loop closure: view j onto view i from ``T0``, the pose the chain gives, verified by the
+        mid ICP and the overlap test as offline (no global registration: the chain placed the view
+        already), then refined jointly on the pair like :meth:`_pair`."""
+        li, lj = self.levels[i], self.levels[j]
+        if li is None or lj is None:
+            return self._pair(i, j)
+        p = self.p.register
+        q = composed_pair(li, lj, i, j, p, T0)
+        if q.accepted and p.joint_iterations > 0:
+            hashes = {0: li.hash("subject", p.joint_dist_mm), 1: lj.hash("subject", p.joint_dist_mm)}
+            poses = refine_joint([self.subjects[i], self.subjects[j]], [self.normals[i], self.normals[j]],
+                                 [np.eye(4), q.T], [(0, 1)], p, None, hashes)
+            q.T = np.linalg.inv(poses[0]) @ poses[1]
+        return q
+
     def _register(self, k: int) -> tuple[str, list[dict[str, Any]]]:
         placed = [i for i in range(k) if self.poses[i] is not None]
         tried: list[PairResult] = []
@@ -256,7 +273,7 @@ class LiveFusion:
         good = [anchor]
         sub = self.subjects[k][:: max(1, len(self.subjects[k]) // 5000)]
         for _ang, i in sorted(cands)[: self.lp.loop_pairs]:
-            q = self._pair(i, k)
+            q = self._loop_pair(i, k, np.linalg.inv(self.poses[i]) @ T_chain)
             tried.append(q)
             if not q.accepted:
                 continue

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PairResult", "RegisterParams", "ViewLevels", "refine_joint", "register_views"]
+__all__ = ["PairResult", "RegisterParams", "ViewLevels", "composed_pair", "refine_joint", "register_views"]
 
 log = logging.getLogger("scanner.fusion.register")
 
@@ -229,7 +229,7 @@ def _fine_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, coarse
     return _mid_stage(a, b, i, j, p, T0, extra, (f1 > 0.8 * f0, disagree, best_name, other_name, f0, f1))
 
 
-def _composed_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T0: np.ndarray) -> PairResult:
+def composed_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T0: np.ndarray) -> PairResult:
     """The pair's fine stage (overlap pre-check, mid ICP, overlap test) from ``T0``, the relative
     pose composed along other, globally registered pairs, instead of a global registration."""
     return _mid_stage(a, b, i, j, p, np.asarray(T0), {"coarse": "composed"}, None)
@@ -325,7 +325,7 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
     chained = False
     if _connected(n, _plausible([q for q in done.values() if q.accepted], p)):
         tree = _spanning(n, _plausible([q for q in done.values() if q.accepted], p))
-        comp = {(i, j): _composed_pair(levels[i], levels[j], i, j, p, np.linalg.inv(tree[i]) @ tree[j])
+        comp = {(i, j): composed_pair(levels[i], levels[j], i, j, p, np.linalg.inv(tree[i]) @ tree[j])
                 for i, j in ij if (i, j) not in done}
         both = [*done.values(), *comp.values()]
         if _connected(n, _plausible([q for q in both if q.accepted], p)):
