@@ -315,3 +315,20 @@ def test_point_to_plane_system_matches_numpy(monkeypatch):
     monkeypatch.setattr(kernels, "_PARALLEL_QUERIES", 1)
     _d2, idx2 = h.query(ps)
     assert np.array_equal(idx2, idx[ok])
+
+
+def test_voxel_runs_match_numpy_unique():
+    """Occupied voxels in key order, each point's voxel and the voxel centroids as np.unique and
+    bincount give them (points in runs and scattered, negative coordinates)."""
+    from scanner.fusion.kernels import voxel_runs
+
+    rng = np.random.default_rng(2)
+    pts = np.vstack([np.repeat(rng.uniform(-50, 50, (300, 3)), 4, axis=0), rng.uniform(-50, 50, (3000, 3))])
+    cells, inv, cent, dims = voxel_runs(pts, 3.0)
+    q = np.floor(pts / 3.0).astype(np.int64)
+    q -= q.min(axis=0)
+    assert np.array_equal(dims, q.max(axis=0) + 1)
+    uq, uinv = np.unique(q, axis=0, return_inverse=True)
+    assert np.array_equal(cells, uq) and np.array_equal(inv, uinv.ravel())
+    ref = np.stack([np.bincount(inv, weights=pts[:, c]) for c in range(3)], 1) / np.bincount(inv)[:, None]
+    assert np.allclose(cent, ref, rtol=0, atol=1e-9)

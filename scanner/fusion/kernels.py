@@ -147,9 +147,10 @@ def _find(parent: np.ndarray, a: int) -> int:  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _components(lin: np.ndarray, q: np.ndarray, dims: np.ndarray, offs: np.ndarray) -> np.ndarray:
-    # pragma: no cover - numba
+def _components(lin: np.ndarray, q: np.ndarray, dims: np.ndarray, offs: np.ndarray, tk: np.ndarray,
+                tv: np.ndarray) -> np.ndarray:  # pragma: no cover - numba
     m = len(lin)
+    mask = len(tk) - 1
     parent = np.arange(m)
     for a in range(m):
         for o in range(len(offs)):
@@ -159,8 +160,14 @@ def _components(lin: np.ndarray, q: np.ndarray, dims: np.ndarray, offs: np.ndarr
             if x < 0 or y < 0 or z < 0 or x >= dims[0] or y >= dims[1] or z >= dims[2]:
                 continue
             key = (x * dims[1] + y) * dims[2] + z
-            b = np.searchsorted(lin, key)
-            if b < m and lin[b] == key:
+            h = _hash_slot(key, mask)
+            b = -1
+            while tk[h] >= 0:
+                if tk[h] == key:
+                    b = tv[h]
+                    break
+                h = (h + 1) & mask
+            if b >= 0:
                 ra = _find(parent, a)
                 rb = _find(parent, b)
                 if ra != rb:
@@ -183,8 +190,11 @@ def voxel_components(cells: np.ndarray, radius: float) -> np.ndarray:
     offs = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
     fwd = (offs[:, 0] > 0) | ((offs[:, 0] == 0) & ((offs[:, 1] > 0) | ((offs[:, 1] == 0) & (offs[:, 2] > 0))))
     offs = offs[(np.sum(offs * offs, 1) <= radius * radius) & fwd]  # half: unions are symmetric
-    lab_sorted = _components(lin[order], q[order].astype(np.int64), dims.astype(np.int64),
-                             offs.astype(np.int64))
+    lin_s = np.ascontiguousarray(lin[order], np.int64)
+    bits = max(4, int(np.ceil(np.log2(2 * len(lin_s) + 1))))
+    tk, tv = _build_table(lin_s, (1 << bits) - 1)  # key -> sorted index (no binary searches)
+    lab_sorted = _components(lin_s, q[order].astype(np.int64), dims.astype(np.int64),
+                             offs.astype(np.int64), tk, tv)
     lab = np.empty(len(lin), np.int64)
     lab[order] = lab_sorted
     _, first, inv = np.unique(lab, return_index=True, return_inverse=True)
@@ -663,6 +673,78 @@ def _voxel_keys_of(pts: np.ndarray, voxel: float) -> np.ndarray:  # pragma: no c
 def voxel_keys_of(points: np.ndarray, voxel_mm: float) -> np.ndarray:
     """Linear key (N,) of each point's ``voxel_mm`` voxel (row-major over the occupied box)."""
     return _voxel_keys_of(np.ascontiguousarray(points, np.float64), float(voxel_mm))
+
+
+@njit(cache=True, nogil=True)
+def _voxel_runs(pts: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    # pragma: no cover - numba
+    n = len(pts)
+    q = np.empty((n, 3), np.int64)
+    lo = np.full(3, np.iinfo(np.int64).max)
+    hi = np.full(3, np.iinfo(np.int64).min)
+    for k in range(n):
+        for a in range(3):
+            c = int(np.floor(pts[k, a] / voxel))
+            q[k, a] = c
+            lo[a] = min(lo[a], c)
+            hi[a] = max(hi[a], c)
+    dims = hi - lo + 1
+    # group the points by voxel in one pass (a hash of the voxel keys; consecutive points of an
+    # organised cloud mostly share one, so the previous point's voxel is tried first), then sort
+    # only the occupied voxels' keys
+    bits = 4
+    while (1 << bits) < 2 * n + 1:
+        bits += 1
+    mask = (1 << bits) - 1
+    tk = np.full(mask + 1, -1, np.int64)
+    tv = np.full(mask + 1, -1, np.int64)
+    grp = np.empty(n, np.int64)
+    keys = np.empty(n, np.int64)
+    m = 0
+    prev = -1
+    for k in range(n):
+        key = ((q[k, 0] - lo[0]) * dims[1] + (q[k, 1] - lo[1])) * dims[2] + (q[k, 2] - lo[2])
+        if k > 0 and key == prev:
+            grp[k] = grp[k - 1]
+            continue
+        prev = key
+        h = _hash_slot(key, mask)
+        while tk[h] >= 0 and tk[h] != key:
+            h = (h + 1) & mask
+        if tk[h] < 0:
+            tk[h] = key
+            tv[h] = m
+            keys[m] = key
+            m += 1
+        grp[k] = tv[h]
+    keys = keys[:m]
+    order = np.argsort(keys)
+    rank = np.empty(m, np.int64)
+    for r in range(m):
+        rank[order[r]] = r
+    cent = np.zeros((m, 3))
+    cnt = np.zeros(m)
+    inv = np.empty(n, np.int64)
+    for k in range(n):
+        g = rank[grp[k]]
+        inv[k] = g
+        cnt[g] += 1.0
+        for c in range(3):
+            cent[g, c] += pts[k, c]
+    for g in range(m):
+        for c in range(3):
+            cent[g, c] /= cnt[g]
+    return keys[order], inv, cent, dims
+
+
+def voxel_runs(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The occupied ``voxel_mm`` voxels of ``points``: their integer cells (M, 3) relative to the
+    lowest occupied cell per axis, in increasing linear-key order, the voxel of each point (N,),
+    each voxel's centroid (M, 3) and the cell box's dims (3,) - what ``np.unique`` with its inverse
+    and a ``bincount`` per axis give, without sorting the points."""
+    keys, inv, cent, dims = _voxel_runs(np.ascontiguousarray(points, np.float64), float(voxel_mm))
+    cells = np.stack([keys // (dims[1] * dims[2]), (keys // dims[2]) % dims[1], keys % dims[2]], 1)
+    return cells, inv, cent, dims
 
 
 @njit(cache=True, nogil=True)

@@ -101,18 +101,9 @@ def voxel_keys(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndar
 def _clusters(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(voxel index per point, voxel centroids, cluster label per voxel): voxels connected within
     2.5 voxels."""
-    from scanner.fusion.kernels import voxel_components
+    from scanner.fusion.kernels import voxel_components, voxel_runs
 
-    q = np.floor(points / voxel_mm).astype(np.int64)
-    q -= q.min(axis=0)
-    dims = q.max(axis=0) + 1
-    lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
-    keys, inv, counts = np.unique(lin, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    cells = np.stack([keys // (dims[1] * dims[2]), (keys // dims[2]) % dims[1], keys % dims[2]], 1)
-    cent = np.zeros((len(counts), 3))
-    for c in range(3):
-        cent[:, c] = np.bincount(inv, weights=points[:, c], minlength=len(counts)) / counts
+    cells, inv, cent, _dims = voxel_runs(points, voxel_mm)
     lab = voxel_components(cells, 2.5)
     sizes = np.bincount(lab)
     lab = np.where(sizes[lab] >= 4, lab, -1)  # fewer than 4 voxels: scattered points
