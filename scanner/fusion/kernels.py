@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit, prange
 
 __all__ = ["PointHash", "block_used", "grid_normals", "grid_values", "mesh_components", "near_any",
-           "nearest", "point_to_plane_system", "splat_sdf", "voxel_average", "voxel_components"]
+           "nearest", "pair_rows", "point_to_plane_system", "splat_sdf", "voxel_average", "voxel_components"]
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -392,6 +392,73 @@ def _p2p_system(src: np.ndarray, T: np.ndarray, ref: np.ndarray, tk: np.ndarray,
         for b in range(a):
             H[a, b] = H[b, a]
     return H, g, m
+
+
+@njit(cache=True, nogil=True)
+def _pair_rows(x: np.ndarray, Ts: np.ndarray, Tt: np.ndarray, c: np.ndarray, ref: np.ndarray, tk: np.ndarray,
+               tv: np.ndarray, start: np.ndarray, lo: np.ndarray, dims: np.ndarray, cell: float, tol: float,
+               order: np.ndarray, tgt: np.ndarray, tnrm: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
+    n = len(x)
+    # source points into the target's own frame: inv(Tt) @ Ts (rigid: the inverse is R^T, -R^T t)
+    M = np.empty((3, 4))
+    for a in range(3):
+        for b in range(4):
+            acc = 0.0
+            for e in range(3):
+                acc += Tt[e, a] * (Ts[e, b] - (Tt[e, 3] if b == 3 else 0.0))
+            M[a, b] = acc
+    xt = np.empty((n, 3))
+    for k in range(n):
+        for a in range(3):
+            xt[k, a] = M[a, 0] * x[k, 0] + M[a, 1] * x[k, 1] + M[a, 2] * x[k, 2] + M[a, 3]
+    d = np.full(n, np.inf)
+    arg = np.full(n, -1, np.int64)
+    _near_range(xt, ref, tk, tv, start, lo, dims, cell, tol, 0, n, d, arg)
+    m = 0
+    for k in range(n):
+        if arg[k] >= 0:
+            m += 1
+    ps = np.empty((m, 3))
+    q = np.empty((m, 3))
+    nt = np.empty((m, 3))
+    r = np.empty(m)
+    sel = np.empty(m, np.int64)
+    i = 0
+    for k in range(n):
+        if arg[k] < 0:
+            continue
+        j = order[arg[k]]
+        rr = 0.0
+        for a in range(3):
+            ps[i, a] = Ts[a, 0] * x[k, 0] + Ts[a, 1] * x[k, 1] + Ts[a, 2] * x[k, 2] + Ts[a, 3] - c[a]
+            q[i, a] = Tt[a, 0] * tgt[j, 0] + Tt[a, 1] * tgt[j, 1] + Tt[a, 2] * tgt[j, 2] + Tt[a, 3] - c[a]
+            nt[i, a] = Tt[a, 0] * tnrm[j, 0] + Tt[a, 1] * tnrm[j, 1] + Tt[a, 2] * tnrm[j, 2]
+        for a in range(3):
+            rr += (ps[i, a] - q[i, a]) * nt[i, a]
+        r[i] = rr
+        sel[i] = k
+        i += 1
+    return ps, q, nt, r, sel
+
+
+def pair_rows(target: PointHash, target_normals: np.ndarray, source: np.ndarray, Ts: np.ndarray,
+              Tt: np.ndarray, centre: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The point-to-plane rows of a directed pair of posed views: ``source`` (N, 3, its own
+    frame, pose ``Ts``) matched to the nearest target point within ``target.tol`` (the hash's
+    points in the target's own frame, pose ``Tt``, ``target_normals`` their unit normals).
+    Returns, for the M source points with a partner, in the common frame less ``centre``: the
+    source points (M, 3), their partners (M, 3), the partners' normals (M, 3), the residuals
+    ``n.(p - q)`` (M,) and the source rows' indices (M,)."""
+    c = np.ascontiguousarray(centre, np.float64)
+    if len(target.ref) == 0 or len(source) == 0:
+        e = np.zeros((0, 3))
+        return e, e, e, np.zeros(0), np.zeros(0, np.int64)
+    return _pair_rows(np.ascontiguousarray(source, np.float64), np.ascontiguousarray(Ts, np.float64),
+                      np.ascontiguousarray(Tt, np.float64), c, target.sorted, target.table[0],
+                      target.table[1], target.start, target.lo, target.dims, target.cell, target.tol,
+                      target.order, target.ref, np.ascontiguousarray(target_normals, np.float64))
 
 
 def point_to_plane_system(target: PointHash, target_normals: np.ndarray, source: np.ndarray,

@@ -511,7 +511,7 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
     pose each: the residuals are minimised jointly, so the errors of a chain of views do not
     add up.  Views with no pose are left as they are.  ``hashes``: prebuilt
     :class:`scanner.fusion.kernels.PointHash` of view k's subject at ``joint_dist_mm``."""
-    from scanner.fusion.kernels import PointHash
+    from scanner.fusion.kernels import PointHash, pair_rows
 
     n = len(poses)
     live = [k for k in range(n) if poses[k] is not None]
@@ -535,18 +535,12 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
         rows = []
         for s_, t_ in directed:
             x, w = samp[s_]
-            rel = np.linalg.inv(T[t_]) @ T[s_]  # source points into the target's own frame
-            _, idx = hashes[t_].query(x @ rel[:3, :3].T + rel[:3, 3])
-            ok = idx >= 0
-            if ok.sum() < 50:
+            # one numba pass: the source moved into the target's frame, its nearest target points,
+            # both in the common frame (less c), the target normals and the residuals
+            ps, q, nt, r, sel = pair_rows(hashes[t_], normals[t_], x, T[s_], T[t_], c)
+            if len(sel) < 50:
                 continue
-            R, t = T[t_][:3, :3], T[t_][:3, 3]
-            ps = x[ok] @ T[s_][:3, :3].T + T[s_][:3, 3]
-            q = subjects[t_][idx[ok]] @ R.T + t
-            nt = normals[t_][idx[ok]] @ R.T
-            w = w[ok]
-            r = np.einsum("ij,ij->i", ps - q, nt)
-            rows.append((s_, t_, ps - c, q - c, nt, w, r))
+            rows.append((s_, t_, ps, q, nt, w[sel], r))
         if not rows:
             break
         scale = 1.4826 * float(np.median(np.abs(np.concatenate([r[-1] for r in rows])))) + 1e-6
