@@ -497,33 +497,46 @@ def _mark_blocks(pts: np.ndarray, lo: np.ndarray, dims: np.ndarray, block_mm: fl
 def _splat_point(k: int, pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: np.ndarray,
                  slot: np.ndarray, res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray,
                  geo: np.ndarray) -> None:  # pragma: no cover - numba
+    """One point's kernel onto the voxels within ``h``; the accumulators are z-fastest per block
+    (``z + res*y + res^2*x``) so that a column of the kernel writes one cache line, not one per
+    voxel."""
     h2 = h * h
-    x0 = int(np.ceil((pts[k, 0] - h) / vs))
-    x1 = int(np.floor((pts[k, 0] + h) / vs))
-    y0 = int(np.ceil((pts[k, 1] - h) / vs))
-    y1 = int(np.floor((pts[k, 1] + h) / vs))
+    px, py, pz = pts[k, 0], pts[k, 1], pts[k, 2]
+    nx, ny, nz = nrm[k, 0], nrm[k, 1], nrm[k, 2]
+    wk0 = wts[k]
+    x0 = int(np.ceil((px - h) / vs))
+    x1 = int(np.floor((px + h) / vs))
+    y0 = int(np.ceil((py - h) / vs))
+    y1 = int(np.floor((py + h) / vs))
     for x in range(x0, x1 + 1):
-        dx = x * vs - pts[k, 0]
+        dx = x * vs - px
+        bx = x // res - lo[0]
+        lx = (x % res) * res * res
         for y in range(y0, y1 + 1):
-            dy = y * vs - pts[k, 1]
+            dy = y * vs - py
             rz2 = h2 - dx * dx - dy * dy
             if rz2 <= 0:
                 continue
             rz = np.sqrt(rz2)
-            for z in range(int(np.ceil((pts[k, 2] - rz) / vs)), int(np.floor((pts[k, 2] + rz) / vs)) + 1):
-                dz = z * vs - pts[k, 2]
-                d2 = dx * dx + dy * dy + dz * dz
+            by = y // res - lo[1]
+            lxy = lx + (y % res) * res
+            pxy = nx * dx + ny * dy
+            dxy2 = dx * dx + dy * dy
+            for z in range(int(np.ceil((pz - rz) / vs)), int(np.floor((pz + rz) / vs)) + 1):
+                dz = z * vs - pz
+                d2 = dxy2 + dz * dz
                 if d2 >= h2:
                     continue
-                s = slot[x // res - lo[0], y // res - lo[1], z // res - lo[2]]
+                s = slot[bx, by, z // res - lo[2]]
                 if s < 0:
                     continue
                 t = 1.0 - d2 / h2
-                wk = wts[k] * t * t
-                li = (z % res) * res * res + (y % res) * res + (x % res)
-                num[s, li] += wk * (nrm[k, 0] * dx + nrm[k, 1] * dy + nrm[k, 2] * dz)
+                tt = t * t
+                wk = wk0 * t * t  # (w t) t: the rounding of the earlier version
+                li = lxy + (z % res)
+                num[s, li] += wk * (pxy + nz * dz)
                 den[s, li] += wk
-                geo[s, li] += t * t
+                geo[s, li] += tt
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -542,16 +555,25 @@ def _splat(pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, start: np.ndarray,
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _ratio(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+def _ratio(num: np.ndarray, den: np.ndarray, geo: np.ndarray, res: int
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
+    """The signed distance num / den, den and geo as float32, from the splat's z-fastest voxel order
+    to the grid's x-fastest one (``x + res*y + res^2*z``)."""
     sdf = np.zeros(num.shape, np.float32)
     d32 = np.empty(num.shape, np.float32)
+    g32 = np.empty(num.shape, np.float32)
     for b in prange(num.shape[0]):
-        for i in range(num.shape[1]):
-            d = den[b, i]
-            d32[b, i] = d
-            if d > 0:
-                sdf[b, i] = num[b, i] / d
-    return sdf, d32
+        for z in range(res):
+            for y in range(res):
+                for x in range(res):
+                    i = x + res * (y + res * z)
+                    j = z + res * (y + res * x)
+                    d = den[b, j]
+                    d32[b, i] = d
+                    g32[b, i] = geo[b, j]
+                    if d > 0:
+                        sdf[b, i] = num[b, j] / d
+    return sdf, d32, g32
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -619,8 +641,8 @@ def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxe
     _splat(np.ascontiguousarray(pts[order]), np.ascontiguousarray(np.asarray(normals, np.float64)[order]),
            np.ascontiguousarray(np.asarray(weights, np.float64)[order]), start, lo, slot, res, voxel_mm,
            radius_mm, num, den, geo)
-    sdf, den32 = _ratio(num, den)
-    return (where + lo).astype(np.int32), sdf, den32, geo
+    sdf, den32, geo32 = _ratio(num, den, geo, res)
+    return (where + lo).astype(np.int32), sdf, den32, geo32
 
 
 @njit(cache=True, nogil=True)
