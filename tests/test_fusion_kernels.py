@@ -177,34 +177,49 @@ def test_closed_form_smallest_eigenvector_matches_eigh():
     assert worst < 1e-9
 
 
-def test_pairs_whose_coarse_solutions_disagree_get_the_fine_stage_only_when_needed(monkeypatch):
-    """Likely neighbours first: a pair whose RANSAC and FGR solutions disagree is not refined
-    while the agreeing pairs connect every view, and is refined when they do not."""
+def test_neighbours_in_input_order_get_the_global_registration_the_rest_the_composed_pose(monkeypatch):
+    """Likely neighbours first: the pairs of consecutive inputs get the global (coarse) stage; when
+    their agreeing solutions connect every view, every other pair is verified from the pose
+    composed along them (no global registration).  When they do not, every pair gets the coarse
+    stage, and a pair whose RANSAC and FGR solutions disagree is refined only if the agreeing
+    pairs leave a view unconnected."""
     from scanner.fusion import register as reg
 
-    def run(disagree: set[tuple[int, int]]) -> tuple[list[tuple[int, int]], list]:
-        calls = []
+    def run(disagree: set[tuple[int, int]]) -> tuple[list, list, list, list]:
+        coarse, fine, composed = [], [], []
         monkeypatch.setattr(reg, "_Levels", lambda s, n, p, rng: None)
-        monkeypatch.setattr(reg, "_coarse_pair", lambda a, b, i, j, p: (
-            "ransac", np.eye(4), 0.5, "fgr", np.eye(4), 0.5, 100.0 if (i, j) in disagree else 0.0))
 
-        def fine(a, b, i, j, p, c):
-            calls.append((i, j))
+        def crs(a, b, i, j, p):
+            coarse.append((i, j))
+            return "ransac", np.eye(4), 0.5, "fgr", np.eye(4), 0.5, 100.0 if (i, j) in disagree else 0.0
+
+        def fn(a, b, i, j, p, c):
+            fine.append((i, j))
             return reg.PairResult(i, j, np.eye(4), 0.5, 0.03, np.eye(6), True)
 
-        monkeypatch.setattr(reg, "_fine_pair", fine)
+        def cmp(a, b, i, j, p, T0):
+            composed.append((i, j))
+            return reg.PairResult(i, j, np.asarray(T0), 0.4, 0.03, np.eye(6), True)
+
+        monkeypatch.setattr(reg, "_coarse_pair", crs)
+        monkeypatch.setattr(reg, "_fine_pair", fn)
+        monkeypatch.setattr(reg, "composed_pair", cmp)
         pts = [np.random.default_rng(k).normal(size=(200, 3)) for k in range(3)]
         nrm = [np.tile([0.0, 0.0, -1.0], (200, 1)) for _ in range(3)]
         poses, pairs, _ = reg.register_views(pts, nrm, reg.RegisterParams(joint_iterations=0))
         assert all(T is not None for T in poses)
-        return calls, pairs
+        return sorted(coarse), sorted(fine), sorted(composed), pairs
 
-    calls, pairs = run({(0, 2)})
-    assert sorted(calls) == [(0, 1), (1, 2)]
-    skipped = next(q for q in pairs if (q.i, q.j) == (0, 2))
+    coarse, fine, composed, pairs = run(set())
+    assert coarse == fine == [(0, 1), (1, 2)] and composed == [(0, 2)]
+    assert next(q for q in pairs if (q.i, q.j) == (0, 2)).accepted
+    # a neighbour pair disagrees: all pairs get the coarse stage; (0, 2) agrees and connects view 2
+    coarse, fine, composed, pairs = run({(1, 2)})
+    assert coarse == [(0, 1), (0, 2), (1, 2)] and fine == [(0, 1), (0, 2)] and composed == []
+    skipped = next(q for q in pairs if (q.i, q.j) == (1, 2))
     assert not skipped.accepted and "not used" in skipped.note
-    calls, _ = run({(0, 1), (1, 2)})  # view 1 reachable only through disagreeing pairs
-    assert sorted(calls) == [(0, 1), (0, 2), (1, 2)]
+    coarse, fine, composed, _ = run({(0, 1), (0, 2)})  # view 0 reachable only through disagreeing pairs
+    assert fine == [(0, 1), (0, 2), (1, 2)] and composed == []
 
 
 def test_voxel_average_matches_a_per_voxel_reference():
@@ -229,3 +244,91 @@ def test_voxel_average_matches_a_per_voxel_reference():
         m = (w[sel, None] * nrm[sel]).sum(0)
         assert np.allclose(fn[g], m / np.linalg.norm(m))
         assert seen[g] == len(np.unique(vid[sel]))
+
+
+def test_fuse_points_matches_a_numpy_reference():
+    """The fused cloud of posed views (weights ``confidence x cos^2`` of the viewing angle, points
+    under 1e-3 dropped, 0.4 mm voxel average) equals a plain numpy computation of the same."""
+    from scanner.fusion.mesh import fuse_points
+    from scanner.fusion.register import _exp_se3
+
+    rng = np.random.default_rng(11)
+    views = []
+    for k in range(3):
+        pts = rng.uniform(-6, 6, (3000, 3)) + np.array([0.0, 0.0, 300.0])
+        nrm = rng.normal(size=(3000, 3))
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        conf = rng.uniform(0, 1, 3000)
+        T = _exp_se3(rng.normal(scale=[0.01, 0.01, 0.01, 1, 1, 1]), np.zeros(3)) if k else np.eye(4)
+        views.append((pts, nrm, conf, T))
+    fp, fn, fw, seen = fuse_points(views, 0.4)
+    P, N, W, V = [], [], [], []
+    for k, (pts, nrm, conf, T) in enumerate(views):
+        cos = np.clip(np.einsum("ij,ij->i", nrm, -pts / np.linalg.norm(pts, axis=1, keepdims=True)), 0, 1)
+        w = conf * cos**2
+        ok = w > 1e-3
+        P.append(pts[ok] @ T[:3, :3].T + T[:3, 3])
+        N.append(nrm[ok] @ T[:3, :3].T)
+        W.append(w[ok])
+        V.append(np.full(int(ok.sum()), k))
+    P, N, W, V = np.vstack(P), np.vstack(N), np.concatenate(W), np.concatenate(V)
+    q = np.floor(P / 0.4).astype(np.int64)
+    q -= q.min(axis=0)
+    d = q.max(axis=0) + 1
+    lin = (q[:, 0] * d[1] + q[:, 1]) * d[2] + q[:, 2]
+    keys, inv = np.unique(lin, return_inverse=True)
+    assert len(fp) == len(keys) and 0 < (seen >= 2).sum() < len(keys)
+    ws = np.bincount(inv, weights=W)
+    assert np.allclose(fw, ws)
+    ref = np.stack([np.bincount(inv, weights=W * P[:, c]) for c in range(3)], 1) / ws[:, None]
+    assert np.allclose(fp, ref, atol=1e-9)
+    nref = np.stack([np.bincount(inv, weights=W * N[:, c]) for c in range(3)], 1)
+    assert np.allclose(fn, nref / np.linalg.norm(nref, axis=1, keepdims=True), atol=1e-9)
+    assert np.array_equal(seen, [len(np.unique(V[inv == g])) for g in range(len(keys))])
+
+
+def test_point_to_plane_system_matches_numpy(monkeypatch):
+    """The ICP's normal equations from one numba pass equal the numpy computation (nearest target
+    point within tol, residual along its normal, Tukey weight, small-motion Jacobian); the
+    parallel query path gives the serial one's answers."""
+    from scanner.fusion import kernels
+    from scanner.fusion.register import _exp_se3
+
+    rng = np.random.default_rng(8)
+    tgt = rng.uniform(-10, 10, (5000, 3)) * [1, 1, 0.05] + [0, 0, 300]
+    nrm = rng.normal(size=(5000, 3)) * [0.1, 0.1, 1]
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    src = tgt[rng.choice(5000, 2000)] + rng.normal(0, 0.3, (2000, 3))
+    T = _exp_se3(np.array([0.002, -0.001, 0.003, 0.2, -0.1, 0.3]), np.zeros(3))
+    h = kernels.PointHash(tgt, 1.0)
+    H, g, m = kernels.point_to_plane_system(h, nrm, src, T)
+    ps = src @ T[:3, :3].T + T[:3, 3]
+    _, idx = h.query(ps)
+    ok = idx >= 0
+    assert m == ok.sum() and 0 < m < len(src)
+    ps, nq = ps[ok], nrm[idx[ok]]
+    r = np.einsum("ij,ij->i", ps - tgt[idx[ok]], nq)
+    w = np.where(np.abs(r) < 1.0, (1 - r**2) ** 2, 0.0)
+    J = np.hstack([np.cross(ps, nq), nq])
+    assert np.allclose(H, (J * w[:, None]).T @ J, rtol=1e-9, atol=1e-9)
+    assert np.allclose(g, (J * w[:, None]).T @ r, rtol=1e-9, atol=1e-9)
+    monkeypatch.setattr(kernels, "_PARALLEL_QUERIES", 1)
+    _d2, idx2 = h.query(ps)
+    assert np.array_equal(idx2, idx[ok])
+
+
+def test_voxel_runs_match_numpy_unique():
+    """Occupied voxels in key order, each point's voxel and the voxel centroids as np.unique and
+    bincount give them (points in runs and scattered, negative coordinates)."""
+    from scanner.fusion.kernels import voxel_runs
+
+    rng = np.random.default_rng(2)
+    pts = np.vstack([np.repeat(rng.uniform(-50, 50, (300, 3)), 4, axis=0), rng.uniform(-50, 50, (3000, 3))])
+    cells, inv, cent, dims = voxel_runs(pts, 3.0)
+    q = np.floor(pts / 3.0).astype(np.int64)
+    q -= q.min(axis=0)
+    assert np.array_equal(dims, q.max(axis=0) + 1)
+    uq, uinv = np.unique(q, axis=0, return_inverse=True)
+    assert np.array_equal(cells, uq) and np.array_equal(inv, uinv.ravel())
+    ref = np.stack([np.bincount(inv, weights=pts[:, c]) for c in range(3)], 1) / np.bincount(inv)[:, None]
+    assert np.allclose(cent, ref, rtol=0, atol=1e-9)

@@ -15,13 +15,13 @@
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
-__all__ = ["PointHash", "grid_normals", "mesh_components", "near_any", "nearest", "splat_sdf",
-           "voxel_average", "voxel_components"]
+__all__ = ["PointHash", "block_used", "grid_normals", "grid_values", "mesh_components", "near_any",
+           "nearest", "pair_rows", "point_to_plane_system", "splat_sdf", "voxel_average", "voxel_components"]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _grid_normals(u: np.ndarray, v: np.ndarray, pts: np.ndarray, h: int, w: int, r: int,
                   max_d2: float) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - numba
     n = len(pts)
@@ -30,7 +30,7 @@ def _grid_normals(u: np.ndarray, v: np.ndarray, pts: np.ndarray, h: int, w: int,
         idx[v[k], u[k]] = k
     out = np.zeros((n, 3))
     ok = np.zeros(n, np.bool_)
-    for k in range(n):
+    for k in prange(n):  # each point writes its own row: no conflicts
         px, py, pz = pts[k, 0], pts[k, 1], pts[k, 2]
         s0 = 0.0
         sx = sy = sz = 0.0
@@ -147,9 +147,10 @@ def _find(parent: np.ndarray, a: int) -> int:  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _components(lin: np.ndarray, q: np.ndarray, dims: np.ndarray, offs: np.ndarray) -> np.ndarray:
-    # pragma: no cover - numba
+def _components(lin: np.ndarray, q: np.ndarray, dims: np.ndarray, offs: np.ndarray, tk: np.ndarray,
+                tv: np.ndarray) -> np.ndarray:  # pragma: no cover - numba
     m = len(lin)
+    mask = len(tk) - 1
     parent = np.arange(m)
     for a in range(m):
         for o in range(len(offs)):
@@ -159,8 +160,14 @@ def _components(lin: np.ndarray, q: np.ndarray, dims: np.ndarray, offs: np.ndarr
             if x < 0 or y < 0 or z < 0 or x >= dims[0] or y >= dims[1] or z >= dims[2]:
                 continue
             key = (x * dims[1] + y) * dims[2] + z
-            b = np.searchsorted(lin, key)
-            if b < m and lin[b] == key:
+            h = _hash_slot(key, mask)
+            b = -1
+            while tk[h] >= 0:
+                if tk[h] == key:
+                    b = tv[h]
+                    break
+                h = (h + 1) & mask
+            if b >= 0:
                 ra = _find(parent, a)
                 rb = _find(parent, b)
                 if ra != rb:
@@ -183,8 +190,11 @@ def voxel_components(cells: np.ndarray, radius: float) -> np.ndarray:
     offs = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
     fwd = (offs[:, 0] > 0) | ((offs[:, 0] == 0) & ((offs[:, 1] > 0) | ((offs[:, 1] == 0) & (offs[:, 2] > 0))))
     offs = offs[(np.sum(offs * offs, 1) <= radius * radius) & fwd]  # half: unions are symmetric
-    lab_sorted = _components(lin[order], q[order].astype(np.int64), dims.astype(np.int64),
-                             offs.astype(np.int64))
+    lin_s = np.ascontiguousarray(lin[order], np.int64)
+    bits = max(4, int(np.ceil(np.log2(2 * len(lin_s) + 1))))
+    tk, tv = _build_table(lin_s, (1 << bits) - 1)  # key -> sorted index (no binary searches)
+    lab_sorted = _components(lin_s, q[order].astype(np.int64), dims.astype(np.int64),
+                             offs.astype(np.int64), tk, tv)
     lab = np.empty(len(lin), np.int64)
     lab[order] = lab_sorted
     _, first, inv = np.unique(lab, return_index=True, return_inverse=True)
@@ -213,17 +223,15 @@ def _build_table(keys: np.ndarray, mask: int) -> tuple[np.ndarray, np.ndarray]: 
 
 
 @njit(cache=True, nogil=True)
-def _near(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, start: np.ndarray,
-          lo: np.ndarray, dims: np.ndarray, cell: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    # pragma: no cover - numba
-    """Nearest reference point within ``tol`` on cells of ``cell`` = 2 ``tol``: the ball lies in
-    the query's cell and its 7 neighbours on the query's side per axis; the own cell first, a
-    neighbour only when its box is nearer than the best distance so far (exact)."""
-    out = np.full(len(query), np.inf)
-    arg = np.full(len(query), -1, np.int64)
+def _near_range(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, start: np.ndarray,
+                lo: np.ndarray, dims: np.ndarray, cell: float, tol: float, k0: int, k1: int,
+                out: np.ndarray, arg: np.ndarray) -> None:  # pragma: no cover - numba
+    """Queries ``k0..k1-1``: nearest reference point within ``tol`` on cells of ``cell`` = 2 ``tol``:
+    the ball lies in the query's cell and its 7 neighbours on the query's side per axis; the own
+    cell first, a neighbour only when its box is nearer than the best distance so far (exact)."""
     mask = len(tk) - 1
     inv = 1.0 / cell
-    for k in range(len(query)):
+    for k in range(k0, k1):
         best = tol * tol
         fx = query[k, 0] * inv
         fy = query[k, 1] * inv
@@ -268,7 +276,22 @@ def _near(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, st
                     arg[k] = j
         if arg[k] >= 0:
             out[k] = np.sqrt(best)
-    return out, arg
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _near_par(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, start: np.ndarray,
+              lo: np.ndarray, dims: np.ndarray, cell: float, tol: float, out: np.ndarray,
+              arg: np.ndarray) -> None:  # pragma: no cover - numba
+    n = len(query)
+    step = 4096
+    for c in prange((n + step - 1) // step):  # each chunk writes its own entries: no conflicts
+        k1 = min(n, (c + 1) * step)
+        _near_range(query, ref, tk, tv, start, lo, dims, cell, tol, c * step, k1, out, arg)
+
+
+#: below this many queries one thread answers them: a parallel region costs more than it saves on
+#: the per-iteration queries of an ICP (25k points: 8.8 ms CPU with 2 threads, 4.9 ms with one)
+_PARALLEL_QUERIES = 60000
 
 
 def near_any(query: np.ndarray, ref: np.ndarray, tol: float) -> np.ndarray:
@@ -313,10 +336,146 @@ class PointHash:
         query = np.ascontiguousarray(query, np.float64)
         if len(self.ref) == 0 or len(query) == 0:
             return np.full(len(query), np.inf), np.full(len(query), -1, np.int64)
-        d, arg = _near(query, self.sorted, self.table[0], self.table[1], self.start, self.lo, self.dims,
-                       self.cell, self.tol)
+        d = np.full(len(query), np.inf)
+        arg = np.full(len(query), -1, np.int64)
+        args = (query, self.sorted, self.table[0], self.table[1], self.start, self.lo, self.dims, self.cell,
+                self.tol)
+        if len(query) >= _PARALLEL_QUERIES:
+            _near_par(*args, d, arg)
+        else:
+            _near_range(*args, 0, len(query), d, arg)
         idx = np.where(arg < 0, -1, self.order[np.maximum(arg, 0)])
         return d, idx
+
+
+@njit(cache=True, nogil=True)
+def _p2p_system(src: np.ndarray, T: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray,
+                start: np.ndarray, lo: np.ndarray, dims: np.ndarray, cell: float, tol: float,
+                order: np.ndarray, tgt: np.ndarray, tnrm: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, int]:  # pragma: no cover - numba
+    n = len(src)
+    ps = np.empty((n, 3))
+    for k in range(n):
+        for a in range(3):
+            ps[k, a] = T[a, 0] * src[k, 0] + T[a, 1] * src[k, 1] + T[a, 2] * src[k, 2] + T[a, 3]
+    d = np.full(n, np.inf)
+    arg = np.full(n, -1, np.int64)
+    _near_range(ps, ref, tk, tv, start, lo, dims, cell, tol, 0, n, d, arg)
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    J = np.empty(6)
+    m = 0
+    for k in range(n):
+        if arg[k] < 0:
+            continue
+        m += 1
+        j = order[arg[k]]
+        nx, ny, nz = tnrm[j, 0], tnrm[j, 1], tnrm[j, 2]
+        px, py, pz = ps[k, 0], ps[k, 1], ps[k, 2]
+        r = (px - tgt[j, 0]) * nx + (py - tgt[j, 1]) * ny + (pz - tgt[j, 2]) * nz
+        if abs(r) >= tol:
+            continue
+        u = 1.0 - (r / tol) ** 2
+        w = u * u
+        J[0] = py * nz - pz * ny
+        J[1] = pz * nx - px * nz
+        J[2] = px * ny - py * nx
+        J[3] = nx
+        J[4] = ny
+        J[5] = nz
+        for a in range(6):
+            wa = w * J[a]
+            g[a] += wa * r
+            for b in range(a, 6):
+                H[a, b] += wa * J[b]
+    for a in range(6):
+        for b in range(a):
+            H[a, b] = H[b, a]
+    return H, g, m
+
+
+@njit(cache=True, nogil=True)
+def _pair_rows(x: np.ndarray, Ts: np.ndarray, Tt: np.ndarray, c: np.ndarray, ref: np.ndarray, tk: np.ndarray,
+               tv: np.ndarray, start: np.ndarray, lo: np.ndarray, dims: np.ndarray, cell: float, tol: float,
+               order: np.ndarray, tgt: np.ndarray, tnrm: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
+    n = len(x)
+    # source points into the target's own frame: inv(Tt) @ Ts (rigid: the inverse is R^T, -R^T t)
+    M = np.empty((3, 4))
+    for a in range(3):
+        for b in range(4):
+            acc = 0.0
+            for e in range(3):
+                acc += Tt[e, a] * (Ts[e, b] - (Tt[e, 3] if b == 3 else 0.0))
+            M[a, b] = acc
+    xt = np.empty((n, 3))
+    for k in range(n):
+        for a in range(3):
+            xt[k, a] = M[a, 0] * x[k, 0] + M[a, 1] * x[k, 1] + M[a, 2] * x[k, 2] + M[a, 3]
+    d = np.full(n, np.inf)
+    arg = np.full(n, -1, np.int64)
+    _near_range(xt, ref, tk, tv, start, lo, dims, cell, tol, 0, n, d, arg)
+    m = 0
+    for k in range(n):
+        if arg[k] >= 0:
+            m += 1
+    ps = np.empty((m, 3))
+    q = np.empty((m, 3))
+    nt = np.empty((m, 3))
+    r = np.empty(m)
+    sel = np.empty(m, np.int64)
+    i = 0
+    for k in range(n):
+        if arg[k] < 0:
+            continue
+        j = order[arg[k]]
+        rr = 0.0
+        for a in range(3):
+            ps[i, a] = Ts[a, 0] * x[k, 0] + Ts[a, 1] * x[k, 1] + Ts[a, 2] * x[k, 2] + Ts[a, 3] - c[a]
+            q[i, a] = Tt[a, 0] * tgt[j, 0] + Tt[a, 1] * tgt[j, 1] + Tt[a, 2] * tgt[j, 2] + Tt[a, 3] - c[a]
+            nt[i, a] = Tt[a, 0] * tnrm[j, 0] + Tt[a, 1] * tnrm[j, 1] + Tt[a, 2] * tnrm[j, 2]
+        for a in range(3):
+            rr += (ps[i, a] - q[i, a]) * nt[i, a]
+        r[i] = rr
+        sel[i] = k
+        i += 1
+    return ps, q, nt, r, sel
+
+
+def pair_rows(target: PointHash, target_normals: np.ndarray, source: np.ndarray, Ts: np.ndarray,
+              Tt: np.ndarray, centre: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The point-to-plane rows of a directed pair of posed views: ``source`` (N, 3, its own
+    frame, pose ``Ts``) matched to the nearest target point within ``target.tol`` (the hash's
+    points in the target's own frame, pose ``Tt``, ``target_normals`` their unit normals).
+    Returns, for the M source points with a partner, in the common frame less ``centre``: the
+    source points (M, 3), their partners (M, 3), the partners' normals (M, 3), the residuals
+    ``n.(p - q)`` (M,) and the source rows' indices (M,)."""
+    c = np.ascontiguousarray(centre, np.float64)
+    if len(target.ref) == 0 or len(source) == 0:
+        e = np.zeros((0, 3))
+        return e, e, e, np.zeros(0), np.zeros(0, np.int64)
+    return _pair_rows(np.ascontiguousarray(source, np.float64), np.ascontiguousarray(Ts, np.float64),
+                      np.ascontiguousarray(Tt, np.float64), c, target.sorted, target.table[0],
+                      target.table[1], target.start, target.lo, target.dims, target.cell, target.tol,
+                      target.order, target.ref, np.ascontiguousarray(target_normals, np.float64))
+
+
+def point_to_plane_system(target: PointHash, target_normals: np.ndarray, source: np.ndarray,
+                          T: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """One point-to-plane ICP linearisation: ``source`` (N, 3) moved by the 4x4 ``T``, each point's
+    nearest target point within ``target.tol`` (the hash's points, ``target_normals`` their unit
+    normals), residual ``r = n.(T x - y)`` with the Tukey weight ``(1 - (r/tol)^2)^2`` (0 beyond
+    ``tol``) and the Jacobian ``(T x  cross  n, n)`` of the small motion (rotation, translation).
+    Returns ``H = sum w J J^T`` (6, 6), ``g = sum w J r`` (6,) and the number of points that found a
+    partner."""
+    if len(target.ref) == 0 or len(source) == 0:
+        return np.zeros((6, 6)), np.zeros(6), 0
+    H, g, m = _p2p_system(np.ascontiguousarray(source, np.float64), np.ascontiguousarray(T, np.float64),
+                          target.sorted, target.table[0], target.table[1], target.start, target.lo,
+                          target.dims, target.cell, target.tol, target.order,
+                          target.ref, np.ascontiguousarray(target_normals, np.float64))
+    return H, g, int(m)
 
 
 @njit(cache=True, nogil=True)
@@ -335,38 +494,115 @@ def _mark_blocks(pts: np.ndarray, lo: np.ndarray, dims: np.ndarray, block_mm: fl
 
 
 @njit(cache=True, nogil=True)
-def _splat(pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: np.ndarray, slot: np.ndarray,
-           res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray,
-           geo: np.ndarray) -> None:  # pragma: no cover
+def _splat_point(k: int, pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: np.ndarray,
+                 slot: np.ndarray, res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray,
+                 geo: np.ndarray) -> None:  # pragma: no cover - numba
+    """One point's kernel onto the voxels within ``h``; the accumulators are z-fastest per block
+    (``z + res*y + res^2*x``) so that a column of the kernel writes one cache line, not one per
+    voxel."""
     h2 = h * h
-    for k in range(len(pts)):
-        i0 = np.empty(3, np.int64)
-        i1 = np.empty(3, np.int64)
-        for a in range(3):
-            i0[a] = int(np.ceil((pts[k, a] - h) / vs))
-            i1[a] = int(np.floor((pts[k, a] + h) / vs))
-        for x in range(i0[0], i1[0] + 1):
-            dx = x * vs - pts[k, 0]
-            for y in range(i0[1], i1[1] + 1):
-                dy = y * vs - pts[k, 1]
-                rz2 = h2 - dx * dx - dy * dy
-                if rz2 <= 0:
+    px, py, pz = pts[k, 0], pts[k, 1], pts[k, 2]
+    nx, ny, nz = nrm[k, 0], nrm[k, 1], nrm[k, 2]
+    wk0 = wts[k]
+    x0 = int(np.ceil((px - h) / vs))
+    x1 = int(np.floor((px + h) / vs))
+    y0 = int(np.ceil((py - h) / vs))
+    y1 = int(np.floor((py + h) / vs))
+    for x in range(x0, x1 + 1):
+        dx = x * vs - px
+        bx = x // res - lo[0]
+        lx = (x % res) * res * res
+        for y in range(y0, y1 + 1):
+            dy = y * vs - py
+            rz2 = h2 - dx * dx - dy * dy
+            if rz2 <= 0:
+                continue
+            rz = np.sqrt(rz2)
+            by = y // res - lo[1]
+            lxy = lx + (y % res) * res
+            pxy = nx * dx + ny * dy
+            dxy2 = dx * dx + dy * dy
+            for z in range(int(np.ceil((pz - rz) / vs)), int(np.floor((pz + rz) / vs)) + 1):
+                dz = z * vs - pz
+                d2 = dxy2 + dz * dz
+                if d2 >= h2:
                     continue
-                rz = np.sqrt(rz2)
-                for z in range(int(np.ceil((pts[k, 2] - rz) / vs)), int(np.floor((pts[k, 2] + rz) / vs)) + 1):
-                    dz = z * vs - pts[k, 2]
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if d2 >= h2:
-                        continue
-                    s = slot[x // res - lo[0], y // res - lo[1], z // res - lo[2]]
-                    if s < 0:
-                        continue
-                    t = 1.0 - d2 / h2
-                    wk = wts[k] * t * t
-                    li = (z % res) * res * res + (y % res) * res + (x % res)
-                    num[s, li] += wk * (nrm[k, 0] * dx + nrm[k, 1] * dy + nrm[k, 2] * dz)
-                    den[s, li] += wk
-                    geo[s, li] += t * t
+                s = slot[bx, by, z // res - lo[2]]
+                if s < 0:
+                    continue
+                t = 1.0 - d2 / h2
+                tt = t * t
+                wk = wk0 * t * t  # (w t) t: the rounding of the earlier version
+                li = lxy + (z % res)
+                num[s, li] += wk * (pxy + nz * dz)
+                den[s, li] += wk
+                geo[s, li] += tt
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _splat(pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, start: np.ndarray, lo: np.ndarray,
+           slot: np.ndarray, res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray,
+           geo: np.ndarray) -> None:  # pragma: no cover
+    """Points sorted by x slab (``start``: slab s holds points start[s]..start[s+1]); a point's
+    kernel reaches the slabs next to its own only, so slabs 3 apart are splatted in parallel
+    (three phases) without two threads writing the same voxel."""
+    ns = len(start) - 1
+    for ph in range(3):
+        for t in prange((ns - ph + 2) // 3):
+            sl = ph + 3 * t
+            for k in range(start[sl], start[sl + 1]):
+                _splat_point(k, pts, nrm, wts, lo, slot, res, vs, h, num, den, geo)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _ratio(num: np.ndarray, den: np.ndarray, geo: np.ndarray, res: int
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
+    """The signed distance num / den, den and geo as float32, from the splat's z-fastest voxel order
+    to the grid's x-fastest one (``x + res*y + res^2*z``)."""
+    sdf = np.zeros(num.shape, np.float32)
+    d32 = np.empty(num.shape, np.float32)
+    g32 = np.empty(num.shape, np.float32)
+    for b in prange(num.shape[0]):
+        for z in range(res):
+            for y in range(res):
+                for x in range(res):
+                    i = x + res * (y + res * z)
+                    j = z + res * (y + res * x)
+                    d = den[b, j]
+                    d32[b, i] = d
+                    g32[b, i] = geo[b, j]
+                    if d > 0:
+                        sdf[b, i] = num[b, j] / d
+    return sdf, d32, g32
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def block_used(den: np.ndarray, geo: np.ndarray, min_weight: float,
+               min_support: float) -> np.ndarray:  # pragma: no cover - numba
+    """Per block (K,): whether any of its voxels is used (``den >= min_weight`` and ``geo >=
+    min_support``)."""
+    out = np.zeros(den.shape[0], np.bool_)
+    for k in prange(den.shape[0]):
+        for i in range(den.shape[1]):
+            if den[k, i] >= min_weight and geo[k, i] >= min_support:
+                out[k] = True
+                break
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def grid_values(sdf: np.ndarray, den: np.ndarray, geo: np.ndarray, rows: np.ndarray, buf: np.ndarray,
+                min_weight: float, min_support: float, trunc: float, tsdf: np.ndarray, weight: np.ndarray
+                ) -> None:  # pragma: no cover - numba
+    """Write block ``rows[k]``'s voxels into rows ``buf[k]`` of a voxel-block grid's (B, res^3)
+    buffers: ``tsdf`` = the signed distance / ``trunc`` clipped to [-1, 1], ``weight`` = 1 where
+    the voxel is used (``den >= min_weight`` and ``geo >= min_support``), else 0."""
+    for k in prange(len(rows)):
+        r = buf[k]
+        b = rows[k]
+        for i in range(sdf.shape[1]):
+            tsdf[r, i] = min(1.0, max(-1.0, sdf[b, i] / trunc))
+            weight[r, i] = 1.0 if (den[b, i] >= min_weight and geo[b, i] >= min_support) else 0.0
 
 
 def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxel_mm: float,
@@ -397,10 +633,16 @@ def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxe
     num = np.zeros((len(where), res ** 3), np.float64)
     den = np.zeros((len(where), res ** 3), np.float64)
     geo = np.zeros((len(where), res ** 3), np.float32)
-    _splat(pts, np.ascontiguousarray(normals, np.float64), np.ascontiguousarray(weights, np.float64),
-           lo, slot, res, voxel_mm, radius_mm, num, den, geo)
-    sdf = np.where(den > 0, num / np.maximum(den, 1e-300), 0.0).astype(np.float32)
-    return (where + lo).astype(np.int32), sdf, den.astype(np.float32), geo
+    # x slabs at least the kernel radius wide, the points sorted by slab (parallel splat)
+    width = block * max(1, int(np.ceil(radius_mm / block)))
+    sl = np.floor((pts[:, 0] - lo[0] * block) / width).astype(np.int64)
+    order = np.argsort(sl, kind="stable")
+    start = np.searchsorted(sl[order], np.arange(int(sl.max()) + 2)).astype(np.int64)
+    _splat(np.ascontiguousarray(pts[order]), np.ascontiguousarray(np.asarray(normals, np.float64)[order]),
+           np.ascontiguousarray(np.asarray(weights, np.float64)[order]), start, lo, slot, res, voxel_mm,
+           radius_mm, num, den, geo)
+    sdf, den32, geo32 = _ratio(num, den, geo, res)
+    return (where + lo).astype(np.int32), sdf, den32, geo32
 
 
 @njit(cache=True, nogil=True)
@@ -419,15 +661,179 @@ def _tri_components(tri: np.ndarray, nv: int) -> np.ndarray:  # pragma: no cover
     return out
 
 
+@njit(cache=True, nogil=True)
+def _label_areas(root: np.ndarray, tri: np.ndarray, v: np.ndarray, nv: int
+                 ) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - numba
+    """Compact labels 0..C-1 in increasing root order (as ``np.unique``) and component areas."""
+    used = np.zeros(nv, np.bool_)
+    for t in range(len(root)):
+        used[root[t]] = True
+    rank = np.full(nv, -1, np.int64)
+    c = 0
+    for a in range(nv):
+        if used[a]:
+            rank[a] = c
+            c += 1
+    lab = np.empty(len(root), np.int64)
+    area = np.zeros(c)
+    for t in range(len(root)):
+        lab[t] = rank[root[t]]
+        i0, i1, i2 = tri[t, 0], tri[t, 1], tri[t, 2]
+        ax, ay, az = v[i1, 0] - v[i0, 0], v[i1, 1] - v[i0, 1], v[i1, 2] - v[i0, 2]
+        bx, by, bz = v[i2, 0] - v[i0, 0], v[i2, 1] - v[i0, 1], v[i2, 2] - v[i0, 2]
+        cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+        area[lab[t]] += 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz)
+    return lab, area
+
+
 def mesh_components(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(component label per triangle (T,), area of each component (C,), mm^2) - components
     connected through shared vertices."""
     tri = np.ascontiguousarray(triangles, np.int64)
     root = _tri_components(tri, len(vertices))
-    _, lab = np.unique(root, return_inverse=True)
-    v = vertices
-    a = 0.5 * np.linalg.norm(np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]]), axis=1)
-    return lab.ravel(), np.bincount(lab.ravel(), weights=a)
+    return _label_areas(root, tri, np.ascontiguousarray(vertices, np.float64), len(vertices))
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _view_weights(pts: np.ndarray, nrm: np.ndarray, conf: np.ndarray) -> np.ndarray:  # pragma: no cover
+    w = np.empty(len(pts))
+    for k in prange(len(pts)):
+        r = np.sqrt(pts[k, 0] ** 2 + pts[k, 1] ** 2 + pts[k, 2] ** 2)
+        c = -(nrm[k, 0] * pts[k, 0] + nrm[k, 1] * pts[k, 1] + nrm[k, 2] * pts[k, 2]) / max(r, 1e-300)
+        c = min(1.0, max(0.0, c))
+        w[k] = conf[k] * c * c
+    return w
+
+
+def view_weights(points: np.ndarray, normals: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+    """Fusion weight (N,) of a view's points (its camera frame, the camera at the origin):
+    ``confidence x cos^2`` of the angle between the normal and the ray to the camera (0 if > 90 deg)."""
+    return _view_weights(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(normals, np.float64),
+                         np.ascontiguousarray(confidence, np.float64))
+
+
+@njit(cache=True, nogil=True)
+def _weighted_place(pts: np.ndarray, nrm: np.ndarray, w: np.ndarray, T: np.ndarray, view: int,
+                    out_p: np.ndarray, out_n: np.ndarray, out_w: np.ndarray, out_v: np.ndarray,
+                    off: int) -> int:  # pragma: no cover - numba
+    j = off
+    for k in range(len(pts)):
+        if w[k] <= 1e-3:
+            continue
+        for a in range(3):
+            out_p[j, a] = T[a, 0] * pts[k, 0] + T[a, 1] * pts[k, 1] + T[a, 2] * pts[k, 2] + T[a, 3]
+            out_n[j, a] = T[a, 0] * nrm[k, 0] + T[a, 1] * nrm[k, 1] + T[a, 2] * nrm[k, 2]
+        out_w[j] = w[k]
+        out_v[j] = view
+        j += 1
+    return j
+
+
+def weighted_place(points: np.ndarray, normals: np.ndarray, w: np.ndarray, T: np.ndarray, view: int,
+                   out_p: np.ndarray, out_n: np.ndarray, out_w: np.ndarray, out_v: np.ndarray,
+                   off: int) -> int:
+    """Append the points of weight > 1e-3, moved by the 4x4 ``T`` (and their normals rotated), their
+    weight and ``view`` to the output arrays from row ``off``; returns the next free row."""
+    return int(_weighted_place(np.ascontiguousarray(points, np.float64),
+                               np.ascontiguousarray(normals, np.float64), np.ascontiguousarray(w, np.float64),
+                               T, int(view), out_p, out_n, out_w, out_v, int(off)))
+
+
+@njit(cache=True, nogil=True)
+def _voxel_keys_of(pts: np.ndarray, voxel: float) -> np.ndarray:  # pragma: no cover - numba
+    lo = np.full(3, np.iinfo(np.int64).max)
+    hi = np.full(3, np.iinfo(np.int64).min)
+    n = len(pts)
+    q = np.empty((n, 3), np.int64)
+    for k in range(n):
+        for a in range(3):
+            c = int(np.floor(pts[k, a] / voxel))
+            q[k, a] = c
+            lo[a] = min(lo[a], c)
+            hi[a] = max(hi[a], c)
+    d1 = hi[1] - lo[1] + 1
+    d2 = hi[2] - lo[2] + 1
+    lin = np.empty(n, np.int64)
+    for k in range(n):
+        lin[k] = ((q[k, 0] - lo[0]) * d1 + (q[k, 1] - lo[1])) * d2 + (q[k, 2] - lo[2])
+    return lin
+
+
+def voxel_keys_of(points: np.ndarray, voxel_mm: float) -> np.ndarray:
+    """Linear key (N,) of each point's ``voxel_mm`` voxel (row-major over the occupied box)."""
+    return _voxel_keys_of(np.ascontiguousarray(points, np.float64), float(voxel_mm))
+
+
+@njit(cache=True, nogil=True)
+def _voxel_runs(pts: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    # pragma: no cover - numba
+    n = len(pts)
+    q = np.empty((n, 3), np.int64)
+    lo = np.full(3, np.iinfo(np.int64).max)
+    hi = np.full(3, np.iinfo(np.int64).min)
+    for k in range(n):
+        for a in range(3):
+            c = int(np.floor(pts[k, a] / voxel))
+            q[k, a] = c
+            lo[a] = min(lo[a], c)
+            hi[a] = max(hi[a], c)
+    dims = hi - lo + 1
+    # group the points by voxel in one pass (a hash of the voxel keys; consecutive points of an
+    # organised cloud mostly share one, so the previous point's voxel is tried first), then sort
+    # only the occupied voxels' keys
+    bits = 4
+    while (1 << bits) < 2 * n + 1:
+        bits += 1
+    mask = (1 << bits) - 1
+    tk = np.full(mask + 1, -1, np.int64)
+    tv = np.full(mask + 1, -1, np.int64)
+    grp = np.empty(n, np.int64)
+    keys = np.empty(n, np.int64)
+    m = 0
+    prev = -1
+    for k in range(n):
+        key = ((q[k, 0] - lo[0]) * dims[1] + (q[k, 1] - lo[1])) * dims[2] + (q[k, 2] - lo[2])
+        if k > 0 and key == prev:
+            grp[k] = grp[k - 1]
+            continue
+        prev = key
+        h = _hash_slot(key, mask)
+        while tk[h] >= 0 and tk[h] != key:
+            h = (h + 1) & mask
+        if tk[h] < 0:
+            tk[h] = key
+            tv[h] = m
+            keys[m] = key
+            m += 1
+        grp[k] = tv[h]
+    keys = keys[:m]
+    order = np.argsort(keys)
+    rank = np.empty(m, np.int64)
+    for r in range(m):
+        rank[order[r]] = r
+    cent = np.zeros((m, 3))
+    cnt = np.zeros(m)
+    inv = np.empty(n, np.int64)
+    for k in range(n):
+        g = rank[grp[k]]
+        inv[k] = g
+        cnt[g] += 1.0
+        for c in range(3):
+            cent[g, c] += pts[k, c]
+    for g in range(m):
+        for c in range(3):
+            cent[g, c] /= cnt[g]
+    return keys[order], inv, cent, dims
+
+
+def voxel_runs(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The occupied ``voxel_mm`` voxels of ``points``: their integer cells (M, 3) relative to the
+    lowest occupied cell per axis, in increasing linear-key order, the voxel of each point (N,),
+    each voxel's centroid (M, 3) and the cell box's dims (3,) - what ``np.unique`` with its inverse
+    and a ``bincount`` per axis give, without sorting the points."""
+    keys, inv, cent, dims = _voxel_runs(np.ascontiguousarray(points, np.float64), float(voxel_mm))
+    cells = np.stack([keys // (dims[1] * dims[2]), (keys // dims[2]) % dims[1], keys % dims[2]], 1)
+    return cells, inv, cent, dims
 
 
 @njit(cache=True, nogil=True)
