@@ -25,6 +25,10 @@ apart instead: both halves see the same odd-harmonic error.  From it:
   with normal ``n`` gives ``(n . r) ds/dt = n . v``: a robust least-squares fit of ``v`` (mm/s,
   left camera frame) over the scan's points; ``motion_mm_s = |v|``.  Lateral motion is seen
   through the surface's slope, axial motion directly; a head turn reads as a large ``v``.
+  Where the output group has no halves, the rate comes from two groups' positions
+  (:func:`_group_pair`, the heterodyne code) or from the frames of a group not in the output
+  that lie further out in time (:meth:`MotionAnalyser.anchor_rate`, the stereo-phase code's
+  two coarse frames around its 4-step fine set).
 * **compensation**: each point moves along its own ray by ``-(ds/dt) dt`` (``ds/dt`` from the
   fitted ``v``, ``|n . r|`` floored at 0.15 on grazing points, ``dt`` from the phase frames'
   mean time to a requested reference instant), so the cloud is the surface at that instant.
@@ -930,6 +934,103 @@ def _pair_rate_kernel(frames, ie, re_, pe, il, rl, pl, p0, dt, phase, om_out,
                         (c + 1) * H // nchunks)
 
 
+def _anchor_frames(groups: list[PhaseGroup], basis: _GroupBasis, output: PhaseGroup
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+    """The anchor frames of :func:`_anchor_kernel`: the frames of the groups that are not
+    part of the output phase (``finest`` False), when they lie further in time from the output
+    group's mean frame than its own frames (RMS) and the output group has no halves (a group
+    with halves has a rate of its own); (frame idx, shifts rad, times from the output group's
+    mean frame (frames), their period px) or None (also when they are not of one period)."""
+    if basis.halves is not None:
+        return None
+    others = [g for g in groups if not g.finest and g is not output]
+    if not others or len({float(g.period_px) for g in others}) != 1:
+        return None
+    idx = np.concatenate([np.asarray(g.frame_idx, np.int64) for g in others])
+    shifts = np.concatenate([np.asarray(g.shifts_rad, np.float64) for g in others])
+    tau = idx.astype(np.float64) - basis.mean_frame
+    own = float(np.sqrt(np.mean((basis.idx - basis.mean_frame) ** 2)))
+    if len(idx) < 2 or float(np.sqrt(np.mean(tau**2))) <= own:
+        return None
+    return idx, shifts, tau, float(others[0].period_px)
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
+def _anchor_rows(frames, aidx, ashift, atau, pa, fidx, flsq, p0, min_det, ratio, phase, out, y0,
+                 y1):  # pragma: no cover - numba
+    """Rows ``y0..y1`` of :func:`_anchor_kernel`."""
+    W = frames.shape[2]
+    nan = np.float32(np.nan)
+    na = aidx.shape[0]
+    first = ratio.shape[0] == 0
+    for y in range(y0, y1):
+        ph = phase[y]
+        o = out[y]
+        for x in range(W):
+            P = np.float64(ph[x])
+            if not abs(P) < _INF:
+                o[x] = nan
+                continue
+            A = 0.0
+            c = 0.0
+            s = 0.0
+            for n in range(fidx.shape[0]):
+                v = np.float64(frames[fidx[n], y, x])
+                A += flsq[0, n] * v
+                c += flsq[1, n] * v
+                s += flsq[2, n] * v
+            bf = math.sqrt(c * c + s * s)  # the output group's modulation
+            th = P * p0 / pa  # the anchor period's phase of the output position
+            m00 = 0.0
+            m01 = 0.0
+            m11 = 0.0
+            b0 = 0.0
+            b1 = 0.0
+            for j in range(na):
+                r = np.float64(frames[aidx[j], y, x]) - A
+                cj = math.cos(th - ashift[j])
+                sj = -atau[j] * math.sin(th - ashift[j])
+                m00 += cj * cj
+                m01 += cj * sj
+                m11 += sj * sj
+                b0 += cj * r
+                b1 += sj * r
+            if first:  # the anchor modulation Bc with the rate free, over the output group's
+                det = m00 * m11 - m01 * m01
+                bc = (m11 * b0 - m01 * b1) / det
+                ok = (det > min_det * m00 * m11) & (bc > 0) & (bf > 0)
+                o[x] = np.float32(bc / bf) if ok else nan
+                continue
+            bc = np.float64(ratio[y, x]) * bf
+            # (Bc known) rate: b1 - m01 Bc is the slope term's projection, m11 its weight
+            o[x] = np.float32((b1 - m01 * bc) / (m11 * bc) * pa / p0) if (bc > 0) & (m11 > 0) else nan
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _anchor_kernel(frames, aidx, ashift, atau, pa, fidx, flsq, p0, min_det, ratio, phase, out,
+                   nchunks):  # pragma: no cover - numba
+    """The anchor rate's two passes (:meth:`MotionAnalyser.anchor_rate`), per pixel where
+    ``phase`` (the output phase, rad of period ``p0``) is finite, NaN elsewhere.  Each anchor
+    frame ``j`` (shift ``ashift``, ``atau`` frames from the output group's mean frame, period
+    ``pa``) is ``A + Bc cos(theta - delta_j + kappa v tau_j)``: ``theta`` the anchor period's
+    phase of the output position, ``A`` the output group's mean level (rows ``flsq`` of its
+    still fit over its frames ``fidx``), ``kappa = 2 pi / pa``, ``v`` px/frame; linear in
+    ``(Bc, Bc kappa v)``.  ``ratio`` empty: ``out`` is ``Bc`` over the output group's
+    modulation ``Bf``, from the 2 x 2 least-squares problem (NaN where its determinant is below
+    ``min_det`` times the product of its diagonal: two frames at shifts 0 and pi / 2 cannot tell
+    a modulation change from a shift near ``cos 2 theta = 0``); else ``Bc = ratio Bf`` is given
+    and ``out`` is the rate (rad/frame of ``p0``) from the one unknown left."""
+    H = frames.shape[1]
+    for c in prange(nchunks):
+        _anchor_rows(frames, aidx, ashift, atau, pa, fidx, flsq, p0, min_det, ratio, phase, out,
+                     c * H // nchunks, (c + 1) * H // nchunks)
+
+
+#: least normalised determinant of the anchor modulation's 2 x 2 problem (:func:`_anchor_kernel`):
+#: ``|cos 2 theta| >= 0.5`` for two frames at shifts 0 and pi / 2
+ANCHOR_MIN_DET = 0.25
+
+
 class MotionAnalyser:
     """Per-reconstructor motion analysis of one sequence (see module docstring).
 
@@ -973,12 +1074,44 @@ class MotionAnalyser:
         #: output group (or it has none: a 4-step group's linearised rate reads any second
         #: harmonic of the fringe as drift), else None
         self.pair: tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray, float, float] | None = None
+        #: the anchor frames (:func:`_anchor_frames`: the stereo-phase code's two coarse
+        #: frames around its 4-step fine set) whose rate against the output phase
+        #: (:meth:`anchor_rate`) replaces the output group's own where there is no pair, else None
+        self.anchor: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
         if self.basis is not None:
             self.pair = _group_pair(groups, self.basis)
+            if self.pair is None and self.group is not None:
+                self.anchor = _anchor_frames(groups, self.basis, self.group)
 
     @property
     def available(self) -> bool:
         return self.basis is not None
+
+    def anchor_rate(self, frames: np.ndarray, phase: np.ndarray) -> np.ndarray:
+        """Phase rate (rad/frame of the output period; (H, W) float32, NaN where ``phase`` is
+        not finite) from the anchor frames (:attr:`anchor`) against the output ``phase``
+        (:func:`_anchor_kernel`), in two passes: (1) the anchor modulation ``Bc`` relative to
+        the output group's ``Bf`` with the rate free (2 unknowns from 2 frames: noisy, and
+        undefined near some phases), averaged over a box of radius 16 px at 1280 px width (the
+        ratio of two fringes' modulations varies only with the projector's defocus, not with
+        the albedo); (2) the rate from each pixel's frames with ``Bc = ratio Bf`` known.  Taking
+        the ratio of pass (1)'s two unknowns per pixel instead (its rate ``beta / Bc``) is
+        biased: their noise is correlated, with a sign that alternates with the fringe phase,
+        and the still head read 1.0 mm/s; averaging ``Bc`` itself over the box, or solving it
+        with the rate set to 0, let the rate leak into ``Bc`` and read a 5 mm/s drift as 4."""
+        assert self.anchor is not None and self.basis is not None
+        aidx, ashift, atau, pa = self.anchor
+        phase = np.ascontiguousarray(phase, np.float32)
+        flsq = np.ascontiguousarray(self.basis.lsq, np.float64)
+        p0 = float(self.basis.period_px)
+        ratio = np.empty_like(phase)
+        _anchor_kernel(frames, aidx, ashift, atau, pa, self.basis.idx, flsq, p0, ANCHOR_MIN_DET,
+                       np.empty((0, 0), np.float32), phase, ratio, NCHUNKS)
+        ratio = _smooth(ratio, max(1, round(16 * frames.shape[2] / 1280.0)))
+        out = np.empty_like(phase)
+        _anchor_kernel(frames, aidx, ashift, atau, pa, self.basis.idx, flsq, p0, ANCHOR_MIN_DET, ratio,
+                       phase, out, NCHUNKS)
+        return out
 
     def per_pixel(self, frames: np.ndarray, phase: np.ndarray, inconsistency: bool = False,
                   residual: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -1003,6 +1136,8 @@ class MotionAnalyser:
             ie, re_, pe, il, rl, pl, dt = self.pair
             _pair_rate_kernel(frames, ie, re_, pe, il, rl, pl, float(self.basis.period_px), dt, phase,
                               om_pair, NCHUNKS)
+        elif self.anchor is not None:
+            om_pair = self.anchor_rate(frames, phase)
         if incons:
             k = frames.shape[2] / 640.0  # the radii are for a 640 px wide image; scale with the width
             # (a) needs the two-halves rate: the linearised one carries the binary fringes'

@@ -311,3 +311,35 @@ def test_several_output_groups_give_the_rate_from_their_positions_and_refer_to_t
     # one set only: no pair, the set's own time
     single = MotionAnalyser(groups[:1], 12, 120.0, 0.0, False)
     assert single.pair is None and single.dt_s == pytest.approx((1.5 - 5.5) / 120.0)
+
+
+def test_two_coarse_frames_around_a_4_step_set_give_the_rate_against_its_position() -> None:
+    """The stereo-phase layout (coarse 64 px frame, 4 fine 16 px frames, coarse frame): the fine
+    set alone has no halves and no pair, so the rate comes from the two coarse frames against
+    the fine position (MotionAnalyser.anchor_rate), also where the coarse fringe's modulation
+    differs from the fine one's; a still scene reads no rate."""
+    from scanner.codecs.stereo_phase import StereoPhaseCodec, stereo_phase_sequence
+    from scanner.motion import MotionAnalyser
+
+    seq = stereo_phase_sequence(640, 400)
+    groups = StereoPhaseCodec().phase_groups(seq)
+    ma = MotionAnalyser(groups, len(seq), 120.0, 0.0, False)
+    assert ma.pair is None and ma.anchor is not None and ma.dt_s == pytest.approx(0.0)
+    x0 = np.linspace(40, 600, 560)[None].repeat(40, 0)  # projector px at the fine set's mean time
+    shift = {int(i): d for g in groups for i, d in zip(g.frame_idx, g.shifts_rad)}
+    period = {int(i): g.period_px for g in groups for i in g.frame_idx}
+    for rate in (0.0, 0.03):  # projector px per frame
+        frames = np.zeros((6, *x0.shape), np.float32)
+        for i in range(6):
+            amp = 300.0 if period[i] == 64.0 else 180.0
+            frames[i] = 500 + amp * np.cos(2 * math.pi * (x0 + rate * (i - 2.5)) / period[i] - shift[i])
+        phase = (2 * math.pi * x0 / 16.0).astype(np.float32)
+        phase[5, 100:120] = np.nan
+        _, om, _ = ma.per_pixel(frames, phase, residual=False)
+        want = 2 * math.pi * rate / 16.0  # rad/frame of the output (fine) period
+        assert np.all(np.isnan(om[5, 100:120]))
+        assert np.count_nonzero(np.isfinite(om)) > 0.5 * om.size
+        assert abs(float(np.nanmedian(om)) - want) < 0.03 * 2 * math.pi * 0.03 / 16.0
+        if rate:  # per pixel the fine fit's modulation carries the drift (a pattern of the
+            # fringe phase, +-50 % here); over the phases it averages out
+            assert abs(float(np.nanmean(om)) - want) < 0.05 * want
