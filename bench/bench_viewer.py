@@ -234,7 +234,11 @@ class Cdp:
                                       "--window-size=1400,1300", "--remote-debugging-port=0", url],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                      preexec_fn=(lambda: os.nice(nice)) if nice else None,
-                                     start_new_session=own_session)
+                                     start_new_session=own_session,
+                                     # chromium's own temp folder (org.chromium.Chromium.*) inside
+                                     # the profile, which the bench removes: a terminated browser
+                                     # leaves it behind
+                                     env={**os.environ, "TMPDIR": profile})
         assert self.proc.stderr is not None
         for line in self.proc.stderr:
             if line.startswith(b"DevTools listening on "):
