@@ -1,6 +1,8 @@
 """USB bulk throughput of the driver through the packetizing fake (hil_sim.usblink).
 
-    PYTHONPATH=. /work/main/.venv/bin/python bench/bench_usb.py [--frames 480] [--no-zlp] [--repeat 3]
+    python bench/bench_usb.py [--frames 480] [--no-zlp] [--repeat 3]
+
+(in the project environment: ``. .venv/bin/activate``)
 
 What is timed: the host side of a scan's frame collection - ``SensorBoard.read_transfer``
 (8 asynchronous transfers in flight on the simulator's host controller, hil_sim/usbasync.py -
