@@ -9,7 +9,13 @@ Starts ``scanner daemon`` as a separate process on ipc endpoints, subscribes wit
 ScannerClient, scans continuously and prints: clouds/s, scan ids lost or duplicated at the
 client, latency from the capture's last frame (``capture_end_us``) to the cloud decoded at the
 client (p50/p95/p99/max, ms), the daemon's CPU use (% of one core, and of the machine), and
-its resident memory after warm-up and at the end (growth %, acceptance <= 5 %).
+its resident memory after warm-up and at the end (growth %, acceptance <= 5 %); from the
+clouds' headers, the daemon's reconstruction stages (p50 ms), its processing outside them, and
+the interval between consecutive captures' ends (the pipeline's period: with processing shorter
+than the capture, the capture's own duration).
+
+``MALLOC_MMAP_THRESHOLD_=131072`` in the environment runs the daemon as before
+daemon.memory.HeapKeeper (every large array its own mapping, also while scanning), for an A/B.
 """
 
 from __future__ import annotations
@@ -94,6 +100,10 @@ def main() -> None:
             t_start = None
             measuring = False
             lat, over, ids, faults, failed = [], [], [], 0, 0
+            stages: dict[str, list[float]] = {}
+            outside: list[float] = []  # processing_ms minus the reconstruction stages' sum
+            gaps: list[float] = []  # capture end of scan n+1 - capture end of scan n (ms)
+            last_end = None
             rss_warm = rss_peak = 0
             cpu0 = None
             t_meas = 0.0
@@ -117,10 +127,18 @@ def main() -> None:
                         over.append((m.received_us - m.header["capture_end_us"]) / 1e3
                                     - float(m.header.get("processing_ms", 0.0)))
                         ids.append(m.scan_id)
+                        h = m.header
+                        tm = h.get("timings_ms") or {}
+                        for k, v in tm.items():
+                            stages.setdefault(k, []).append(float(v))
+                        outside.append(float(h.get("processing_ms", 0.0)) - sum(map(float, tm.values())))
+                        if last_end is not None:
+                            gaps.append((h["capture_end_us"] - last_end) / 1e3)
                         if len(ids) % 10 == 0:
                             rss = pp.memory_info().rss
                             rss_samples.append(rss)
                             rss_peak = max(rss_peak, rss)
+                    last_end = m.header["capture_end_us"]
                 elif isinstance(m, dict):
                     faults += m["type"] == "fault"
                     failed += m["type"] == "scan_failed"
@@ -153,6 +171,15 @@ def main() -> None:
     print(f"daemon CPU {cpu:.0f} % of one core ({cpu / psutil.cpu_count():.0f} % of {psutil.cpu_count()} "
           f"cores); daemon-side p50 capture {st['counters']['capture_ms'].get('p50')} ms, "
           f"processing {st['counters']['process_ms'].get('p50')} ms")
+    if stages:
+        med = {k: float(np.median(v)) for k, v in stages.items()}
+        print("daemon-side reconstruction stages, p50 ms: "
+              + ", ".join(f"{k} {v:.1f}" for k, v in med.items()) + f"; sum {sum(med.values()):.1f}")
+        print(f"  processing outside those stages (processor call, error field, header): p50 "
+              f"{np.median(outside):.1f} ms")
+    if gaps:
+        print(f"interval between consecutive capture ends p50 {np.median(gaps):.1f} ms "
+              f"(the capture alone: {st['counters']['capture_ms'].get('p50')} ms)")
     growth = (rss_end - rss_warm) / rss_warm * 100
     print(f"daemon RSS after warm-up {rss_warm / 1e6:.0f} MB, end {rss_end / 1e6:.0f} MB "
           f"(growth {growth:+.1f} %), peak {rss_peak / 1e6:.0f} MB")

@@ -131,11 +131,14 @@ class CaptureLoop:
             request, wait = self._plan.next_job()
             if request is None:
                 busy = self._processing.in_flight > 0
+                if not busy and wait <= 0:  # idle, no continuous tick due: the scans' heap
+                    rt.heap.release()         # goes back to the kernel (daemon.memory)
                 rt.set_state(State.PROCESSING if busy else State.IDLE,
                              "processing" if busy else "waiting for requests")
                 self._wait(wait if wait > 0 else 0.25)
                 continue
             self._pace_pipeline()
+            rt.heap.hold()  # scanning: the reconstructions reuse one heap (daemon.memory)
             rt.set_state(State.SCANNING, f"request {request}")
             try:
                 item = self._capture_one(request)

@@ -17,6 +17,16 @@ glibc reads itself).  It changes where memory comes from, never a result.  Measu
 1280x800 18-frame head capture over replay:// (bench/bench_footprint.py, loaded 2-core machine,
 numba cache warm): steady RSS 461-473 MB -> 362-366 MB (docs/stream.md).  Not glibc (musl,
 macOS): nothing is done.
+
+The fixed 128 KiB threshold has a price while scanning: every frame-sized temporary of every
+reconstruction is a fresh mapping, page-faulted in (zeroed by the kernel) and unmapped again
+(a TLB shootdown on every core running the scan's threads) - about 15,900 page faults and
+60 ms of a full-frame scan's 300 ms CPU.  :class:`HeapKeeper` therefore lets a scanning daemon
+keep its heap: from the first scan on, large arrays come from the heap and are reused by the
+next scan (no faults), and once the daemon is idle again (no scan asked for, none in flight)
+the threshold goes back to 128 KiB and ``malloc_trim(0)`` returns every free page, so the idle
+RSS is what it was with the fixed threshold alone.  The peak inside a scan is about the same
+either way (the scan's temporaries are resident while it runs).
 """
 
 from __future__ import annotations
@@ -29,7 +39,8 @@ import os
 import threading
 import time
 
-__all__ = ["ARENA_MAX", "COLLECT_INTERVAL_S", "MMAP_THRESHOLD", "CycleCollector", "tune_malloc"]
+__all__ = ["ARENA_MAX", "COLLECT_INTERVAL_S", "HOLD_MMAP_THRESHOLD", "MMAP_THRESHOLD", "CycleCollector",
+           "HeapKeeper", "tune_malloc"]
 
 log = logging.getLogger("daemon.memory")
 
@@ -37,11 +48,34 @@ log = logging.getLogger("daemon.memory")
 ARENA_MAX = 2
 #: bytes; allocations at or above go to their own mmap and back to the kernel on free
 MMAP_THRESHOLD = 128 * 1024
+#: bytes; the mmap threshold while the daemon scans (glibc's largest, 32 MiB on 64-bit: below it a
+#: reconstruction's temporaries come from the heap and the next scan reuses them)
+HOLD_MMAP_THRESHOLD = 32 * 1024 * 1024
+#: bytes; free memory at the heap's top that glibc keeps while scanning (default 128 KiB)
+HOLD_TRIM_THRESHOLD = 1 << 30
+DEFAULT_TRIM_THRESHOLD = 128 * 1024
 #: seconds between the daemon's own full collections of reference cycles (CycleCollector)
 COLLECT_INTERVAL_S = 2.0
 
-_M_MMAP_THRESHOLD = -3  # glibc malloc.h
+_M_TRIM_THRESHOLD = -1  # glibc malloc.h
+_M_MMAP_THRESHOLD = -3
 _M_ARENA_MAX = -8
+
+#: glibc's libc once :func:`tune_malloc` fixed the mmap threshold (HeapKeeper acts only then)
+_tuned_libc: ctypes.CDLL | None = None
+
+
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name or "libc.so.6")
+        libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+        libc.mallopt.restype = ctypes.c_int
+        libc.malloc_trim.argtypes = [ctypes.c_size_t]
+        libc.malloc_trim.restype = ctypes.c_int
+    except (OSError, AttributeError):
+        return None
+    return libc
 
 
 def tune_malloc() -> dict[str, int]:
@@ -49,15 +83,12 @@ def tune_malloc() -> dict[str, int]:
 
     Returns the settings applied (``{}`` when not on glibc or the environment set both).
     """
-    name = ctypes.util.find_library("c")
-    try:
-        libc = ctypes.CDLL(name or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
+    global _tuned_libc
+    libc = _libc()
+    if libc is None:
         log.debug("no glibc mallopt: malloc left as it is")
         return {}
-    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
-    mallopt.restype = ctypes.c_int
+    mallopt = libc.mallopt
     done: dict[str, int] = {}
     for env, param, value in (("MALLOC_ARENA_MAX", _M_ARENA_MAX, ARENA_MAX),
                               ("MALLOC_MMAP_THRESHOLD_", _M_MMAP_THRESHOLD, MMAP_THRESHOLD)):
@@ -69,7 +100,59 @@ def tune_malloc() -> dict[str, int]:
             log.warning("mallopt(%d, %d) failed: %s left at glibc's default", param, value, env)
     if done:
         log.debug("malloc tuned: %s", done)
+    if "MALLOC_MMAP_THRESHOLD_" in done and "MALLOC_TRIM_THRESHOLD_" not in os.environ:
+        _tuned_libc = libc
     return done
+
+
+class HeapKeeper:
+    """Keeps the reconstruction's large arrays in the heap while the daemon scans (see the
+    module docstring); a no-op unless :func:`tune_malloc` fixed the mmap threshold (an embedding
+    app, a test, or an operator's ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_``).
+
+    :meth:`hold` before a scan, :meth:`release` once idle; both are cheap when there is nothing
+    to change, and safe from any thread (glibc's ``mallopt`` and ``malloc_trim`` lock the arenas).
+    It changes where memory comes from and when it is returned, never a result.
+    """
+
+    def __init__(self) -> None:
+        self.held = False
+        self.releases = 0
+        #: ms the last release took (``malloc_trim`` walks every free chunk)
+        self.last_release_ms = 0.0
+        self._lock = threading.Lock()
+
+    def hold(self) -> bool:
+        """Large arrays from the heap, the heap's top kept; True if this call changed it."""
+        libc = _tuned_libc
+        if libc is None or self.held:
+            return False
+        with self._lock:
+            if self.held:
+                return False
+            libc.mallopt(_M_TRIM_THRESHOLD, HOLD_TRIM_THRESHOLD)
+            libc.mallopt(_M_MMAP_THRESHOLD, HOLD_MMAP_THRESHOLD)
+            self.held = True
+        return True
+
+    def release(self) -> bool:
+        """Back to the fixed 128 KiB threshold, every free heap page returned to the kernel;
+        True if this call changed it."""
+        libc = _tuned_libc
+        if libc is None or not self.held:
+            return False
+        with self._lock:
+            if not self.held:
+                return False
+            t0 = time.perf_counter()
+            libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)
+            libc.mallopt(_M_TRIM_THRESHOLD, DEFAULT_TRIM_THRESHOLD)
+            libc.malloc_trim(0)
+            self.held = False
+            self.releases += 1
+            self.last_release_ms = (time.perf_counter() - t0) * 1e3
+        log.debug("heap released to the kernel in %.1f ms", self.last_release_ms)
+        return True
 
 
 class CycleCollector:

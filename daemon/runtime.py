@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from daemon.config import DaemonConfig
-from daemon.memory import CycleCollector
+from daemon.memory import CycleCollector, HeapKeeper
 from daemon.notify import sd_notify
 from daemon.publisher import Publisher
 
@@ -95,6 +95,8 @@ class Runtime:
         self.counters = Counters()
         #: full collections of reference cycles after scans and recoveries (daemon.memory)
         self.gc = CycleCollector()
+        #: the heap kept while scanning, returned once idle (daemon.memory)
+        self.heap = HeapKeeper()
         self.params: dict[str, Any] = {
             "rate_hz": config.rate_hz, "capture_timeout_s": config.capture_timeout_s,
             "publish_raw": config.publish_raw, "backoff_max_s": config.backoff_max_s,

@@ -70,10 +70,12 @@ def test_daemon_keeps_no_capture_after_its_cloud(tmp_path) -> None:
 def test_tune_malloc_leaves_what_the_environment_chose(monkeypatch) -> None:
     import ctypes.util
 
+    from daemon import memory
     from daemon.memory import ARENA_MAX, MMAP_THRESHOLD, tune_malloc
 
     if ctypes.util.find_library("c") is None:
         pytest.skip("no C library found")
+    monkeypatch.setattr(memory, "_tuned_libc", memory._tuned_libc)  # restored afterwards
     monkeypatch.setenv("MALLOC_ARENA_MAX", "4")
     monkeypatch.delenv("MALLOC_MMAP_THRESHOLD_", raising=False)
     assert tune_malloc() == {"MALLOC_MMAP_THRESHOLD_": MMAP_THRESHOLD}

@@ -1,0 +1,134 @@
+"""daemon.memory.HeapKeeper: the heap kept while the daemon scans, returned once it is idle."""
+
+from __future__ import annotations
+
+import ctypes.util
+import resource
+import time
+
+import numpy as np
+import pytest
+
+from daemon import memory
+from daemon.memory import (
+    DEFAULT_TRIM_THRESHOLD,
+    HOLD_MMAP_THRESHOLD,
+    HOLD_TRIM_THRESHOLD,
+    MMAP_THRESHOLD,
+    HeapKeeper,
+)
+from scanner.client import ScannerClient
+from tests.daemon_fakes import FakeDevice
+
+pytestmark = pytest.mark.timeout(120)
+
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+
+
+class _FakeLibc:
+    """Records mallopt / malloc_trim calls instead of changing this process's malloc."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+
+    def mallopt(self, param: int, value: int) -> int:
+        self.calls.append(("mallopt", param, value))
+        return 1
+
+    def malloc_trim(self, pad: int) -> int:
+        self.calls.append(("malloc_trim", pad))
+        return 1
+
+
+def test_heap_keeper_does_nothing_unless_tune_malloc_fixed_the_threshold(monkeypatch) -> None:
+    monkeypatch.setattr(memory, "_tuned_libc", None)  # an embedding app, or the operator's env
+    k = HeapKeeper()
+    assert not k.hold() and not k.held
+    assert not k.release() and k.releases == 0
+
+
+def test_tune_malloc_with_the_operators_trim_threshold_leaves_the_heap_alone(monkeypatch) -> None:
+    if ctypes.util.find_library("c") is None:
+        pytest.skip("no C library found")
+    monkeypatch.setattr(memory, "_tuned_libc", None)
+    monkeypatch.delenv("MALLOC_MMAP_THRESHOLD_", raising=False)
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", str(64 << 20))
+    memory.tune_malloc()
+    assert not HeapKeeper().hold()
+
+
+def test_hold_and_release_set_and_restore_the_thresholds(monkeypatch) -> None:
+    libc = _FakeLibc()
+    monkeypatch.setattr(memory, "_tuned_libc", libc)
+    k = HeapKeeper()
+    assert k.hold() and k.held
+    assert not k.hold()  # already held: nothing more
+    assert libc.calls == [("mallopt", M_TRIM_THRESHOLD, HOLD_TRIM_THRESHOLD),
+                          ("mallopt", M_MMAP_THRESHOLD, HOLD_MMAP_THRESHOLD)]
+    libc.calls.clear()
+    assert k.release() and not k.held and k.releases == 1
+    assert not k.release()
+    assert libc.calls == [("mallopt", M_MMAP_THRESHOLD, MMAP_THRESHOLD),
+                          ("mallopt", M_TRIM_THRESHOLD, DEFAULT_TRIM_THRESHOLD),
+                          ("malloc_trim", 0)]
+
+
+def _faults_of_a_fresh_array(nbytes: int) -> int:
+    """Minor page faults of this thread while one array of ``nbytes`` is made and filled."""
+    r0 = resource.getrusage(resource.RUSAGE_THREAD).ru_minflt
+    a = np.empty(nbytes, np.uint8)
+    a.fill(1)
+    r1 = resource.getrusage(resource.RUSAGE_THREAD).ru_minflt
+    del a
+    return r1 - r0
+
+
+def test_a_held_heap_reuses_large_arrays_and_release_returns_them(monkeypatch) -> None:
+    """With glibc: while held, a freed 8 MB array's pages serve the next one (no page faults);
+    released, every new array is a fresh mapping again (a fault per page, or per folio of a
+    few pages where the kernel maps anonymous memory in larger folios)."""
+    if ctypes.util.find_library("c") is None or not hasattr(resource, "RUSAGE_THREAD"):
+        pytest.skip("needs glibc on Linux")
+    monkeypatch.setattr(memory, "_tuned_libc", None)
+    for env in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_ARENA_MAX"):
+        monkeypatch.delenv(env, raising=False)
+    if "MALLOC_MMAP_THRESHOLD_" not in memory.tune_malloc():
+        pytest.skip("not glibc: mallopt unavailable")
+    pages = (8 << 20) // 4096
+    k = HeapKeeper()
+    try:
+        assert _faults_of_a_fresh_array(8 << 20) > pages // 16  # the fixed threshold: a mapping
+        assert k.hold()
+        _faults_of_a_fresh_array(8 << 20)  # the heap grows once
+        assert _faults_of_a_fresh_array(8 << 20) < pages // 100  # then serves the next scan's
+    finally:
+        k.release()
+    assert _faults_of_a_fresh_array(8 << 20) > pages // 16  # back to a mapping per array
+
+
+def _wait_for(pred, timeout_s: float = 10.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_daemon_holds_the_heap_while_scanning_and_releases_it_when_idle(make_daemon, monkeypatch) -> None:
+    libc = _FakeLibc()
+    monkeypatch.setattr(memory, "_tuned_libc", libc)
+    d = make_daemon(FakeDevice(fps=600.0))
+    heap = d.runtime.heap
+    assert not heap.held
+    with ScannerClient(d.control_endpoint, timeout_s=5) as c:
+        it = c.subscribe(max_messages=6, timeout_s=10)
+        c.start_continuous(rate_hz=0)
+        msgs = list(it)
+        assert heap.held and heap.releases == 0  # back-to-back scans: never returned between them
+        c.stop()
+        assert _wait_for(lambda: c.status()["state"] == "idle" and not heap.held)
+        assert heap.releases == 1 and ("malloc_trim", 0) in libc.calls
+        c.scan(timeout_s=10)  # a single scan holds it for its time, then it goes back
+        assert _wait_for(lambda: heap.releases == 2 and not heap.held)
+    assert len(msgs) == 6
