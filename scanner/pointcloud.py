@@ -113,9 +113,6 @@ def write_ply(path: str | os.PathLike[str], cloud: PointCloud, *, comments: list
             raise ValueError(f"field {name!r} has dtype {arr.dtype}, which PLY cannot hold")
     store = [(n, _PLY_STORE[a.dtype]) for n, a in cols]
     dtype = np.dtype([(n, d.newbyteorder("<")) for n, d in store])
-    rec = np.empty(len(cloud), dtype)
-    for n, a in cols:
-        rec[n] = a
     head = ["ply", "format binary_little_endian 1.0"]
     head += [f"comment {_one_line(c)}" for c in (comments or [])]
     head += ["comment units mm", "comment frame left_camera_optical"]
@@ -123,7 +120,7 @@ def write_ply(path: str | os.PathLike[str], cloud: PointCloud, *, comments: list
     head.append(f"element vertex {len(cloud)}")
     head += [f"property {_PLY_TYPES[d]} {n}" for n, d in store]
     head.append("end_header")
-    _write_atomic(path, ("\n".join(head) + "\n").encode("ascii"), rec)
+    _write_atomic(path, ("\n".join(head) + "\n").encode("ascii"), cols, dtype)
     return path
 
 
@@ -137,10 +134,22 @@ def file_mode() -> int:
     return 0o666 & ~current_umask()
 
 
-def _write_atomic(path: Path, head: bytes, rec: np.ndarray) -> None:
+#: points interleaved per block written (a block of 24-byte points is 1.5 MB)
+_WRITE_BLOCK = 1 << 16
+
+
+def _write_atomic(path: Path, head: bytes, cols: list[tuple[str, np.ndarray]], dtype: np.dtype) -> None:
+    """``head``, then the columns interleaved as ``dtype`` records, a block at a time: a 1.3M-point
+    cloud no longer needs two whole interleaved copies (62 MB) on top of itself."""
+    n = len(cols[0][1]) if cols else 0
+    rec = np.empty(min(n, _WRITE_BLOCK), dtype)
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         fh.write(head)
-        fh.write(rec.tobytes())
+        for i in range(0, n, _WRITE_BLOCK):
+            block = rec[:min(_WRITE_BLOCK, n - i)]
+            for name, a in cols:
+                block[name] = a[i:i + len(block)]
+            fh.write(block.data)
 
 
 def read_ply(path: str | os.PathLike[str]) -> PointCloud:
@@ -201,9 +210,6 @@ def write_pcd(path: str | os.PathLike[str], cloud: PointCloud, *, comments: list
         if arr.dtype not in _PCD_TYPES:
             raise ValueError(f"field {name!r} has dtype {arr.dtype}, which PCD cannot hold")
     dtype = np.dtype([(n, a.dtype.newbyteorder("<")) for n, a in cols])
-    rec = np.empty(len(cloud), dtype)
-    for n, a in cols:
-        rec[n] = a
     head = [f"# {_one_line(c)}" for c in (comments or [])]
     head += ["# units mm, frame left_camera_optical", "VERSION 0.7",
              "FIELDS " + " ".join(n for n, _ in cols),
@@ -212,7 +218,7 @@ def write_pcd(path: str | os.PathLike[str], cloud: PointCloud, *, comments: list
              "COUNT " + " ".join("1" for _ in cols),
              f"WIDTH {len(cloud)}", "HEIGHT 1", "VIEWPOINT 0 0 0 1 0 0 0", f"POINTS {len(cloud)}",
              "DATA binary"]
-    _write_atomic(path, ("\n".join(head) + "\n").encode("ascii"), rec)
+    _write_atomic(path, ("\n".join(head) + "\n").encode("ascii"), cols, dtype)
     return path
 
 

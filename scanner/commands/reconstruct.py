@@ -123,24 +123,27 @@ def _one(args: argparse.Namespace, capture: str, out: Path, params) -> None:
     rec = reconstruct_capture(cap, params)
     t1 = time.perf_counter()
     cid = cap.calibration.calibration_id if cap.calibration else ""
+    cloud, rec_timings, rec_stats = rec.cloud, rec.timings_ms, rec.stats
+    del rec  # its decode and point maps (~60 MB at 1280x1024) are not written
     try:
         if out.suffix.lower() == ".mcap":
             from scanner.mcap_io import write_capture_mcap
 
-            write_capture_mcap(out, rec.cloud, cap, source=Path(capture).name)
+            write_capture_mcap(out, cloud, cap, source=Path(capture).name)
         else:
-            write_cloud(out, rec.cloud, comments=[f"source {Path(capture).name}", f"calibration_id {cid}"])
+            del cap  # nor are the frames (100 MB for 19 frames at 1280x1024): the peak is not the write's
+            write_cloud(out, cloud, comments=[f"source {Path(capture).name}", f"calibration_id {cid}"])
     except OSError as exc:  # full disk, quota, the medium gone since the check
         raise FileAccessError.from_os_error(exc, f"--out {out}") from exc
     t_write = (time.perf_counter() - t1) * 1e3
-    timings = {"read": round(t_read, 2), **{k: round(v, 2) for k, v in rec.timings_ms.items()},
+    timings = {"read": round(t_read, 2), **{k: round(v, 2) for k, v in rec_timings.items()},
                "write": round(t_write, 2)}
     if args.json:
-        print(json.dumps({"ok": True, "capture": str(capture), "points": len(rec.cloud), "out": str(out),
-                          "timings_ms": timings, "stats": rec.stats}), flush=True)
+        print(json.dumps({"ok": True, "capture": str(capture), "points": len(cloud), "out": str(out),
+                          "timings_ms": timings, "stats": rec_stats}), flush=True)
     else:
-        total = sum(v for k, v in rec.timings_ms.items() if k != "setup")
-        print(f"{len(rec.cloud)} points -> {out} (reconstruction {total:.1f} ms, read {t_read:.0f} ms)",
+        total = sum(v for k, v in rec_timings.items() if k != "setup")
+        print(f"{len(cloud)} points -> {out} (reconstruction {total:.1f} ms, read {t_read:.0f} ms)",
               flush=True)
 
 
