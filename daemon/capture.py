@@ -13,11 +13,10 @@ from __future__ import annotations
 import itertools
 import logging
 import queue
+import statistics
 import time
 from collections.abc import Callable
 from typing import Any
-
-import numpy as np
 
 from daemon.frame_preview import FramePreviews
 from daemon.plan import ScanPlan
@@ -94,6 +93,11 @@ class DeviceLink:
             "frames": int(cap.left.shape[0]), "image_width": cap.image_size[0],
             "image_height": cap.image_size[1], "bit_depth": int(cap.bit_depth),
         }
+
+
+def _recent_median(values: Any, n: int = 8) -> float:
+    """Median of the last ``n`` entries of a deque (without copying the whole deque)."""
+    return float(statistics.median(itertools.islice(reversed(values), n)))
 
 
 class CaptureLoop:
@@ -235,7 +239,9 @@ class CaptureLoop:
 
         Capturing earlier would only make the capture wait in the queue (latency) without
         raising the rate; starting later would leave the processor idle.  With nothing in
-        flight, or no timing history yet, the capture starts at once.
+        flight, or no timing history yet, the capture starts at once.  The wait is one sleep
+        until the planned start, cut short when a processing ends (``Processing.finished``),
+        not a poll: the capture thread takes no CPU (and no GIL) from the processing meanwhile.
         """
         counters, proc = self._rt.counters, self._processing
         while not self._rt.shutdown.is_set():
@@ -248,16 +254,20 @@ class CaptureLoop:
             if n == 1 and not history:
                 return  # no timing history yet: overlap fully
             if n == 1:
-                p_est = float(np.median(list(counters.process_ms)[-8:])) / 1e3
-                c_est = float(np.median(list(counters.capture_ms)[-8:])) / 1e3
+                p_est = _recent_median(counters.process_ms) / 1e3
+                c_est = _recent_median(counters.capture_ms) / 1e3
                 # a scan handed over but not yet picked up starts processing now at the earliest
                 started = proc.started if proc.busy else now
                 left = started + 0.9 * p_est - c_est - now
                 if left <= 0:
                     return
-                time.sleep(min(left, 0.005))
+                # woken when this processing ends (then in_flight is 0: start at once); a scan
+                # handed over but not picked up yet is looked at again after 5 ms
+                wait = min(left, 0.25) if proc.busy else min(left, 0.005)
             else:
-                time.sleep(0.002)
+                wait = 0.25
+            if proc.finished.wait(wait):
+                proc.finished.clear()
 
     def _drain_processing(self, timeout_s: float = 60.0) -> None:
         end = time.monotonic() + timeout_s

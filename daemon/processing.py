@@ -104,6 +104,8 @@ class Processing:
         self.started = 0.0
         self.in_flight = 0
         self._in_flight_lock = threading.Lock()
+        #: set each time a capture's processing ends (the capture loop's pacing waits on it)
+        self.finished = threading.Event()
         #: the daemon's scan plan (daemon.plan.ScanPlan), for still scans; None: no retries
         self.plan: Any = None
         self._last_moving = False
@@ -130,6 +132,7 @@ class Processing:
                 self.busy = False
                 with self._in_flight_lock:
                     self.in_flight -= 1
+                self.finished.set()
                 self._rt.wake.set()
             self._rt.gc.maybe_collect()  # cycles holding frames (daemon.memory.CycleCollector)
 

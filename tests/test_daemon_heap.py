@@ -100,7 +100,9 @@ def test_a_held_heap_reuses_large_arrays_and_release_returns_them(monkeypatch) -
         assert _faults_of_a_fresh_array(8 << 20) > pages // 16  # the fixed threshold: a mapping
         assert k.hold()
         _faults_of_a_fresh_array(8 << 20)  # the heap grows once
-        assert _faults_of_a_fresh_array(8 << 20) < pages // 100  # then serves the next scan's
+        # then serves the next scan's (the best of 3: another test's thread may take the freed
+        # block in between)
+        assert min(_faults_of_a_fresh_array(8 << 20) for _ in range(3)) < pages // 100
     finally:
         k.release()
     assert _faults_of_a_fresh_array(8 << 20) > pages // 16  # back to a mapping per array
