@@ -107,8 +107,9 @@ def tune_malloc() -> dict[str, int]:
 
 class HeapKeeper:
     """Keeps the reconstruction's large arrays in the heap while the daemon scans (see the
-    module docstring); a no-op unless :func:`tune_malloc` fixed the mmap threshold (an embedding
-    app, a test, or an operator's ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_``).
+    module docstring); a no-op unless :func:`tune_malloc` fixed the mmap threshold - so not in
+    an embedding app or a test that did not call it, nor when the operator's environment set
+    ``MALLOC_MMAP_THRESHOLD_`` or ``MALLOC_TRIM_THRESHOLD_``.
 
     :meth:`hold` before a scan, :meth:`release` once idle; both are cheap when there is nothing
     to change, and safe from any thread (glibc's ``mallopt`` and ``malloc_trim`` lock the arenas).
