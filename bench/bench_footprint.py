@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -72,6 +73,7 @@ def main() -> None:
     finally:
         if p.poll() is None:
             p.kill()
+        shutil.rmtree(tmp, ignore_errors=True)  # the rendered capture (18 MB) and the sockets
     print(f"bench_footprint: scanner daemon on replay://...?preload={a.preload} of a 1280x800 head "
           f"capture, {a.scans} scans back to back, "
           f"{os.cpu_count()} cores shared with other jobs (loaded machine)")
