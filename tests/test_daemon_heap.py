@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import ctypes.util
-import resource
+import os
 import time
 
 import numpy as np
@@ -73,39 +73,42 @@ def test_hold_and_release_set_and_restore_the_thresholds(monkeypatch) -> None:
                           ("malloc_trim", 0)]
 
 
-def _faults_of_a_fresh_array(nbytes: int) -> int:
-    """Minor page faults of this thread while one array of ``nbytes`` is made and filled."""
-    r0 = resource.getrusage(resource.RUSAGE_THREAD).ru_minflt
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+def _touched_then_freed(nbytes: int) -> tuple[float, float]:
+    """(RSS MB with an array of ``nbytes`` filled, RSS MB once it is freed)."""
     a = np.empty(nbytes, np.uint8)
     a.fill(1)
-    r1 = resource.getrusage(resource.RUSAGE_THREAD).ru_minflt
+    full = _rss_mb()
     del a
-    return r1 - r0
+    return full, _rss_mb()
 
 
-def test_a_held_heap_reuses_large_arrays_and_release_returns_them(monkeypatch) -> None:
-    """With glibc: while held, a freed 8 MB array's pages serve the next one (no page faults);
-    released, every new array is a fresh mapping again (a fault per page, or per folio of a
-    few pages where the kernel maps anonymous memory in larger folios)."""
-    if ctypes.util.find_library("c") is None or not hasattr(resource, "RUSAGE_THREAD"):
+def test_a_held_heap_keeps_freed_arrays_and_release_returns_them(monkeypatch) -> None:
+    """With glibc: while held, a freed 24 MB array stays resident (the next scan's arrays reuse
+    its pages instead of faulting new ones in); released, it goes back to the kernel; then, with
+    the fixed threshold, every large array goes back as soon as it is freed."""
+    if ctypes.util.find_library("c") is None or not os.path.exists("/proc/self/statm"):
         pytest.skip("needs glibc on Linux")
     monkeypatch.setattr(memory, "_tuned_libc", None)
     for env in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_ARENA_MAX"):
         monkeypatch.delenv(env, raising=False)
     if "MALLOC_MMAP_THRESHOLD_" not in memory.tune_malloc():
         pytest.skip("not glibc: mallopt unavailable")
-    pages = (8 << 20) // 4096
+    mb = 24
     k = HeapKeeper()
     try:
-        assert _faults_of_a_fresh_array(8 << 20) > pages // 16  # the fixed threshold: a mapping
         assert k.hold()
-        _faults_of_a_fresh_array(8 << 20)  # the heap grows once
-        # then serves the next scan's (the best of 3: another test's thread may take the freed
-        # block in between)
-        assert min(_faults_of_a_fresh_array(8 << 20) for _ in range(3)) < pages // 100
+        full, freed = _touched_then_freed(mb << 20)
+        assert full - freed < 0.25 * mb, (full, freed)  # kept in the heap
     finally:
-        k.release()
-    assert _faults_of_a_fresh_array(8 << 20) > pages // 16  # back to a mapping per array
+        assert k.release()
+    assert freed - _rss_mb() > 0.75 * mb  # returned by the release
+    full, freed = _touched_then_freed(mb << 20)
+    assert full - freed > 0.75 * mb, (full, freed)  # the fixed threshold: back at once
 
 
 def _wait_for(pred, timeout_s: float = 10.0) -> bool:
