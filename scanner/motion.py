@@ -26,9 +26,9 @@ apart instead: both halves see the same odd-harmonic error.  From it:
   left camera frame) over the scan's points; ``motion_mm_s = |v|``.  Lateral motion is seen
   through the surface's slope, axial motion directly; a head turn reads as a large ``v``.
   Where the output group has no halves, the rate comes from two groups' positions
-  (:func:`_group_pair`, the heterodyne code) or from the frames of a group not in the output
-  that lie further out in time (:meth:`MotionAnalyser.anchor_rate`, the stereo-phase code's
-  two coarse frames around its 4-step fine set).
+  (:func:`_group_pair`, the heterodyne code) or, with neither (a 4-step set alone: the
+  stereo-phase code's fine set), from the group's own linearised drift solved by least squares
+  over a box of pixels instead of per pixel (:meth:`MotionAnalyser.regression_rate`).
 * **compensation**: each point moves along its own ray by ``-(ds/dt) dt`` (``ds/dt`` from the
   fitted ``v``, ``|n . r|`` floored at 0.15 on grazing points, ``dt`` from the phase frames'
   mean time to a requested reference instant), so the cloud is the surface at that instant.
@@ -801,7 +801,8 @@ def _resolved_solve(M: np.ndarray, b: np.ndarray, min_rel: float) -> tuple[np.nd
 
 def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, calib: StereoCalibration,
                       period_px: float, fps: float, dt_s: float = 0.0, max_points: int = 16000,
-                      smooth_px: int | None = None, min_rel_eig: float = 0.01
+                      smooth_px: int | None = None, min_rel_eig: float = 0.01,
+                      omega_right: np.ndarray | None = None
                       ) -> tuple[MotionEstimate | None, np.ndarray | None]:
     """Fit the translational velocity (see module docstring) to the left camera's point map
     ``pts`` (H, W, 3 mm), ``keep`` mask and phase rate ``omega`` (rad/frame); returns the
@@ -816,7 +817,11 @@ def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, cali
     motion's rate varies smoothly with the normal; a symmetric box keeps its local mean), and
     the cost is that of the sample, not of the frame.  Directions of the velocity that the
     normals resolve with less than ``min_rel_eig`` of the best direction's weight (a plane's
-    in-plane components) are set to 0 (:func:`_resolved_solve`) rather than read from noise."""
+    in-plane components) are set to 0 (:func:`_resolved_solve`) rather than read from noise.
+
+    ``omega_right``: the right camera's phase rate (rad/frame, its own image), when given, adds
+    one equation per sample point (:func:`_right_rows`): the point seen by the right camera,
+    through the right pixel's ray; its sensor noise is independent of the left one's."""
     P = calib.projector
     if P is None:
         return None, None
@@ -838,6 +843,11 @@ def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, cali
     good = np.isfinite(dsdt) & (np.abs(cos_nr) > 0.3) & (np.abs(dxp) > 1e-3)
     y = (cos_nr * dsdt)[good]
     A = nn[good]
+    n_views = 1
+    if omega_right is not None:
+        yr, Ar = _right_rows(X[good], A, omega_right, calib, period_px, fps, smooth_px)
+        if len(yr) >= 200:
+            y, A, n_views = np.concatenate([y, yr]), np.concatenate([A, Ar]), 2
     if len(y) < 200:
         return None, None
     # robust fit: IRLS with trimming at 3 MAD, on the resolved directions only
@@ -855,11 +865,56 @@ def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, cali
     n_used = int(np.count_nonzero(wts))
     rms = float(np.sqrt(np.mean(res**2))) if len(res) else float("nan")
     # the sample's residuals are correlated over the smoothing box: count one independent
-    # sample per box (or per pixel drawn, if fewer)
-    n_eff = max(min(n_used, n_keep / max((2 * smooth_px + 1) ** 2, 1)), 1.0)
+    # sample per box and view (or per pixel drawn, if fewer)
+    n_eff = max(min(n_used, n_views * n_keep / max((2 * smooth_px + 1) ** 2, 1)), 1.0)
     stderr = np.sqrt(np.maximum(np.diag(Minv), 0.0) * n_used / n_eff) * rms
     est = MotionEstimate(v, float(np.linalg.norm(v)), n_used, rms, float(dt_s), stderr, rank)
     return est, None
+
+
+def _right_rows(X: np.ndarray, nn: np.ndarray, omega_right: np.ndarray, calib: StereoCalibration,
+                period_px: float, fps: float, smooth_px: int, eps_mm: float = 0.5
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The right camera's equations of the velocity fit at the sample points ``X`` (n, 3 mm,
+    left camera frame) with unit normals ``nn``: each point's right pixel (the calibrated right
+    camera), the right rate there (the box mean of radius ``smooth_px`` of ``omega_right``,
+    bilinear; NaN near the right camera's invalid pixels), the projector px per mm along the
+    right pixel's ray (its centre to the point), and ``(n . r_R) ds_R/dt = n . v`` as for the
+    left ray; returns (y (m,), rows (m, 3)) of the points whose right rate is defined and
+    whose normal is within 72.5 deg of the right ray (as the left rows).  A point the right
+    camera does not see (occluded) reads another surface's rate there: the fit's trimming
+    drops such rows."""
+    P = calib.projector
+    assert P is not None
+    H, W = omega_right.shape
+    R = np.asarray(calib.R, np.float64)
+    T = np.asarray(calib.T, np.float64).reshape(3)
+    uv, _ = cv2.projectPoints(X.reshape(-1, 1, 3), cv2.Rodrigues(R)[0], T, calib.K2, calib.D2)
+    uv = uv.reshape(-1, 2)
+    om_s = _smooth(omega_right, smooth_px) if smooth_px > 0 else np.asarray(omega_right, np.float32)
+    x0 = np.floor(uv[:, 0])
+    y0 = np.floor(uv[:, 1])
+    inside = (x0 >= 0) & (y0 >= 0) & (x0 < W - 1) & (y0 < H - 1)
+    xi = np.where(inside, x0, 0).astype(np.int64)
+    yi = np.where(inside, y0, 0).astype(np.int64)
+    fx = uv[:, 0] - x0
+    fy = uv[:, 1] - y0
+    om = ((1 - fy) * ((1 - fx) * om_s[yi, xi] + fx * om_s[yi, xi + 1])
+          + fy * ((1 - fx) * om_s[yi + 1, xi] + fx * om_s[yi + 1, xi + 1]))
+    om = np.where(inside, om, np.nan)
+    c_r = -R.T @ T  # right camera centre in the left frame
+    ray = X - c_r
+    ray /= np.linalg.norm(ray, axis=1)[:, None]
+    prv = cv2.Rodrigues(np.asarray(P.R, np.float64))[0]
+    pt = np.asarray(P.T, np.float64).reshape(3)
+    xa = cv2.projectPoints(X.reshape(-1, 1, 3), prv, pt, P.K, P.D)[0].reshape(-1, 2)[:, 0]
+    xb = cv2.projectPoints((X + eps_mm * ray).reshape(-1, 1, 3), prv, pt, P.K, P.D)[0].reshape(-1, 2)[:, 0]
+    dxp = (xb - xa) / eps_mm
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dsdt = om * fps * period_px / (2 * math.pi) / dxp
+    cos_nr = np.einsum("ij,ij->i", nn, ray)
+    good = np.isfinite(dsdt) & (np.abs(cos_nr) > 0.3) & (np.abs(dxp) > 1e-3)
+    return (cos_nr * dsdt)[good], nn[good]
 
 
 def _group_pair(groups: list[PhaseGroup], basis: _GroupBasis
@@ -934,101 +989,55 @@ def _pair_rate_kernel(frames, ie, re_, pe, il, rl, pl, p0, dt, phase, om_out,
                         (c + 1) * H // nchunks)
 
 
-def _anchor_frames(groups: list[PhaseGroup], basis: _GroupBasis, output: PhaseGroup
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
-    """The anchor frames of :func:`_anchor_kernel`: the frames of the groups that are not
-    part of the output phase (``finest`` False), when they lie further in time from the output
-    group's mean frame than its own frames (RMS) and the output group has no halves (a group
-    with halves has a rate of its own); (frame idx, shifts rad, times from the output group's
-    mean frame (frames), their period px) or None (also when they are not of one period)."""
-    if basis.halves is not None:
-        return None
-    others = [g for g in groups if not g.finest and g is not output]
-    if not others or len({float(g.period_px) for g in others}) != 1:
-        return None
-    idx = np.concatenate([np.asarray(g.frame_idx, np.int64) for g in others])
-    shifts = np.concatenate([np.asarray(g.shifts_rad, np.float64) for g in others])
-    tau = idx.astype(np.float64) - basis.mean_frame
-    own = float(np.sqrt(np.mean((basis.idx - basis.mean_frame) ** 2)))
-    if len(idx) < 2 or float(np.sqrt(np.mean(tau**2))) <= own:
-        return None
-    return idx, shifts, tau, float(others[0].period_px)
-
-
 @njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
-def _anchor_rows(frames, aidx, ashift, atau, pa, fidx, flsq, p0, min_det, ratio, phase, out, y0,
-                 y1):  # pragma: no cover - numba
-    """Rows ``y0..y1`` of :func:`_anchor_kernel`."""
+def _drift_normal_rows(frames, idx, coef, uu, uw, ww, phase, gi_out, den_out, y0,
+                       y1):  # pragma: no cover - numba
+    """Rows ``y0..y1`` of :func:`_drift_normal_kernel`."""
     W = frames.shape[2]
+    N = idx.shape[0]
     nan = np.float32(np.nan)
-    na = aidx.shape[0]
-    first = ratio.shape[0] == 0
+    acc = np.empty((4, W), np.float32)
     for y in range(y0, y1):
+        for k in range(4):
+            for x in range(W):
+                acc[k, x] = 0.0
+        for n in range(N):
+            row = frames[idx[n], y]
+            c0 = coef[0, n]
+            c1 = coef[1, n]
+            c2 = coef[2, n]
+            c3 = coef[3, n]
+            for x in range(W):
+                v = np.float32(row[x])
+                acc[0, x] += c0 * v
+                acc[1, x] += c1 * v
+                acc[2, x] += c2 * v
+                acc[3, x] += c3 * v
         ph = phase[y]
-        o = out[y]
+        g = gi_out[y]
+        d = den_out[y]
         for x in range(W):
-            P = np.float64(ph[x])
-            if not abs(P) < _INF:
-                o[x] = nan
-                continue
-            A = 0.0
-            c = 0.0
-            s = 0.0
-            for n in range(fidx.shape[0]):
-                v = np.float64(frames[fidx[n], y, x])
-                A += flsq[0, n] * v
-                c += flsq[1, n] * v
-                s += flsq[2, n] * v
-            bf = math.sqrt(c * c + s * s)  # the output group's modulation
-            th = P * p0 / pa  # the anchor period's phase of the output position
-            m00 = 0.0
-            m01 = 0.0
-            m11 = 0.0
-            b0 = 0.0
-            b1 = 0.0
-            for j in range(na):
-                r = np.float64(frames[aidx[j], y, x]) - A
-                cj = math.cos(th - ashift[j])
-                sj = -atau[j] * math.sin(th - ashift[j])
-                m00 += cj * cj
-                m01 += cj * sj
-                m11 += sj * sj
-                b0 += cj * r
-                b1 += sj * r
-            if first:  # the anchor modulation Bc with the rate free, over the output group's
-                det = m00 * m11 - m01 * m01
-                bc = (m11 * b0 - m01 * b1) / det
-                ok = (det > min_det * m00 * m11) & (bc > 0) & (bf > 0)
-                o[x] = np.float32(bc / bf) if ok else nan
-                continue
-            bc = np.float64(ratio[y, x]) * bf
-            # (Bc known) rate: b1 - m01 Bc is the slope term's projection, m11 its weight
-            o[x] = np.float32((b1 - m01 * bc) / (m11 * bc) * pa / p0) if (bc > 0) & (m11 > 0) else nan
+            c = np.float64(acc[0, x])
+            s = np.float64(acc[1, x])
+            ok = abs(ph[x]) < _INF
+            g[x] = np.float32(-s * np.float64(acc[2, x]) + c * np.float64(acc[3, x])) if ok else nan
+            d[x] = np.float32(s * s * uu - 2.0 * s * c * uw + c * c * ww) if ok else nan
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _anchor_kernel(frames, aidx, ashift, atau, pa, fidx, flsq, p0, min_det, ratio, phase, out,
-                   nchunks):  # pragma: no cover - numba
-    """The anchor rate's two passes (:meth:`MotionAnalyser.anchor_rate`), per pixel where
-    ``phase`` (the output phase, rad of period ``p0``) is finite, NaN elsewhere.  Each anchor
-    frame ``j`` (shift ``ashift``, ``atau`` frames from the output group's mean frame, period
-    ``pa``) is ``A + Bc cos(theta - delta_j + kappa v tau_j)``: ``theta`` the anchor period's
-    phase of the output position, ``A`` the output group's mean level (rows ``flsq`` of its
-    still fit over its frames ``fidx``), ``kappa = 2 pi / pa``, ``v`` px/frame; linear in
-    ``(Bc, Bc kappa v)``.  ``ratio`` empty: ``out`` is ``Bc`` over the output group's
-    modulation ``Bf``, from the 2 x 2 least-squares problem (NaN where its determinant is below
-    ``min_det`` times the product of its diagonal: two frames at shifts 0 and pi / 2 cannot tell
-    a modulation change from a shift near ``cos 2 theta = 0``); else ``Bc = ratio Bf`` is given
-    and ``out`` is the rate (rad/frame of ``p0``) from the one unknown left."""
+def _drift_normal_kernel(frames, idx, coef, uu, uw, ww, phase, gi_out, den_out,
+                         nchunks):  # pragma: no cover - numba
+    """Per pixel where ``phase`` is finite (NaN elsewhere), the two terms of the linearised
+    drift's least-squares normal equation of one phase group (module docstring): ``g . I``
+    (``gi_out``) and ``|g|^2`` (``den_out``), with ``g = -(B sin phi) u_perp + (B cos phi)
+    w_perp`` the drift regressor projected off the still basis; ``coef`` (4, N) float32 rows:
+    the still fit's cos and sin, ``u_perp``, ``w_perp``; ``uu``, ``uw``, ``ww`` their inner
+    products.  The pixel's own rate is their ratio; summed over a box first, the ratio is the
+    box's least-squares rate (:meth:`MotionAnalyser.regression_rate`)."""
     H = frames.shape[1]
     for c in prange(nchunks):
-        _anchor_rows(frames, aidx, ashift, atau, pa, fidx, flsq, p0, min_det, ratio, phase, out,
-                     c * H // nchunks, (c + 1) * H // nchunks)
-
-
-#: least normalised determinant of the anchor modulation's 2 x 2 problem (:func:`_anchor_kernel`):
-#: ``|cos 2 theta| >= 0.5`` for two frames at shifts 0 and pi / 2
-ANCHOR_MIN_DET = 0.25
+        _drift_normal_rows(frames, idx, coef, uu, uw, ww, phase, gi_out, den_out, c * H // nchunks,
+                           (c + 1) * H // nchunks)
 
 
 class MotionAnalyser:
@@ -1074,44 +1083,40 @@ class MotionAnalyser:
         #: output group (or it has none: a 4-step group's linearised rate reads any second
         #: harmonic of the fringe as drift), else None
         self.pair: tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray, float, float] | None = None
-        #: the anchor frames (:func:`_anchor_frames`: the stereo-phase code's two coarse
-        #: frames around its 4-step fine set) whose rate against the output phase
-        #: (:meth:`anchor_rate`) replaces the output group's own where there is no pair, else None
-        self.anchor: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
+        #: the output group's rate is its linearised drift solved by least squares over a box
+        #: of pixels (:meth:`regression_rate`) where it has neither halves nor a pair (a 4-step
+        #: set alone: the stereo-phase code's fine set); else False
+        self.regress = False
         if self.basis is not None:
             self.pair = _group_pair(groups, self.basis)
-            if self.pair is None and self.group is not None:
-                self.anchor = _anchor_frames(groups, self.basis, self.group)
+            self.regress = self.pair is None and self.basis.halves is None
 
     @property
     def available(self) -> bool:
         return self.basis is not None
 
-    def anchor_rate(self, frames: np.ndarray, phase: np.ndarray) -> np.ndarray:
+    def regression_rate(self, frames: np.ndarray, phase: np.ndarray) -> np.ndarray:
         """Phase rate (rad/frame of the output period; (H, W) float32, NaN where ``phase`` is
-        not finite) from the anchor frames (:attr:`anchor`) against the output ``phase``
-        (:func:`_anchor_kernel`), in two passes: (1) the anchor modulation ``Bc`` relative to
-        the output group's ``Bf`` with the rate free (2 unknowns from 2 frames: noisy, and
-        undefined near some phases), averaged over a box of radius 16 px at 1280 px width (the
-        ratio of two fringes' modulations varies only with the projector's defocus, not with
-        the albedo); (2) the rate from each pixel's frames with ``Bc = ratio Bf`` known.  Taking
-        the ratio of pass (1)'s two unknowns per pixel instead (its rate ``beta / Bc``) is
-        biased: their noise is correlated, with a sign that alternates with the fringe phase,
-        and the still head read 1.0 mm/s; averaging ``Bc`` itself over the box, or solving it
-        with the rate set to 0, let the rate leak into ``Bc`` and read a 5 mm/s drift as 4."""
-        assert self.anchor is not None and self.basis is not None
-        aidx, ashift, atau, pa = self.anchor
+        not finite) of the output group's linearised drift (module docstring), solved by least
+        squares over a box of radius 4 px at 640 px width (scaled with the width) rather than
+        per pixel: ``sum g . I / sum |g|^2`` over the box's pixels (:func:`_drift_normal_kernel`).
+        A 4-step set has one degree of freedom left after its still fit, so a pixel's own rate
+        ``g . I / |g|^2`` divides by a drift sensitivity that vanishes at some fringe phases
+        (``|g|^2 ~ sin^2(phi + pi / 4)``): heavy-tailed noise that a box mean of the per-pixel
+        rates keeps.  The box's regression weighs each pixel by its sensitivity, and a fringe
+        harmonic that leaks into the drift regressor (a pattern of the phase) averages out over
+        the fringe periods the box spans."""
+        assert self.basis is not None
+        b = self.basis
         phase = np.ascontiguousarray(phase, np.float32)
-        flsq = np.ascontiguousarray(self.basis.lsq, np.float64)
-        p0 = float(self.basis.period_px)
-        ratio = np.empty_like(phase)
-        _anchor_kernel(frames, aidx, ashift, atau, pa, self.basis.idx, flsq, p0, ANCHOR_MIN_DET,
-                       np.empty((0, 0), np.float32), phase, ratio, NCHUNKS)
-        ratio = _smooth(ratio, max(1, round(16 * frames.shape[2] / 1280.0)))
-        out = np.empty_like(phase)
-        _anchor_kernel(frames, aidx, ashift, atau, pa, self.basis.idx, flsq, p0, ANCHOR_MIN_DET, ratio,
-                       phase, out, NCHUNKS)
-        return out
+        coef = np.ascontiguousarray(np.stack([b.lsq[1], b.lsq[2], b.u_perp, b.w_perp]), np.float32)
+        gi = np.empty_like(phase)
+        den = np.empty_like(phase)
+        _drift_normal_kernel(frames, b.idx, coef, b.uu, b.uw, b.ww, phase, gi, den, NCHUNKS)
+        r = max(1, round(4 * frames.shape[2] / 640.0))
+        gm, dm = _smooth(gi, r), _smooth(den, r)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(dm > 0, gm / dm, np.float32(np.nan)).astype(np.float32)
 
     def per_pixel(self, frames: np.ndarray, phase: np.ndarray, inconsistency: bool = False,
                   residual: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -1136,8 +1141,8 @@ class MotionAnalyser:
             ie, re_, pe, il, rl, pl, dt = self.pair
             _pair_rate_kernel(frames, ie, re_, pe, il, rl, pl, float(self.basis.period_px), dt, phase,
                               om_pair, NCHUNKS)
-        elif self.anchor is not None:
-            om_pair = self.anchor_rate(frames, phase)
+        elif self.regress:
+            om_pair = self.regression_rate(frames, phase)
         if incons:
             k = frames.shape[2] / 640.0  # the radii are for a 640 px wide image; scale with the width
             # (a) needs the two-halves rate: the linearised one carries the binary fringes'

@@ -349,10 +349,12 @@ class Reconstructor:
         #: columns of each left row that can hold a point (the filter keeps the NaN pattern)
         spans, _n = _fused.row_spans(dl.phase)
         lap("decode")
-        om_left = None
+        om_left = om_right = None
         n_motion = 0
         inconsistent = None
         if self.motion is not None and self.motion.available:
+            if self.motion.regress:  # the velocity fit takes the right camera's rate too
+                om_right = self.motion.regression_rate(right, dr.phase)
             ph0 = dl.phase
             ph, om_left, _ = self.motion.per_pixel(left, dl.phase, inconsistency=True, residual=False)
             inconsistent = self.motion.last_inconsistent
@@ -406,7 +408,8 @@ class Reconstructor:
         lap("triangulate")
         if p.outlier_radius == 1 and p.surface_tolerance_mm <= 0:
             return self._finish_fused(pts, resid, spans, dl, dr, matched, n_matched, work, timings, cpu, lap,
-                                      om_left=om_left, n_motion=n_motion, inconsistent=inconsistent)
+                                      om_left=om_left, n_motion=n_motion, inconsistent=inconsistent,
+                                      om_right=om_right)
         have = ~np.isnan(pts[..., 0])
         if p.outlier_min_support > 0:
             keep = _stereo.remove_outliers(pts, p.outlier_radius, p.outlier_max_dz_mm, p.outlier_min_support)
@@ -429,7 +432,7 @@ class Reconstructor:
         motion = None
         if om_left is not None and self.motion is not None:
             motion, _ = _motion.estimate_velocity(pts, keep, om_left, self.calibration, self.plan.period_px,
-                                                  p.frame_rate_hz, self.motion.dt_s)
+                                                  p.frame_rate_hz, self.motion.dt_s, omega_right=om_right)
             if (motion is not None and p.motion_compensate and self.motion.dt_s != 0
                     and motion.speed_mm_s > p.motion_min_mm_s):
                 _motion.compensate(pts, keep, motion.velocity_mm_s, self.motion.dt_s)
@@ -465,7 +468,8 @@ class Reconstructor:
                       matched: np.ndarray,
                       n_matched: int, work: dict[str, np.ndarray], timings: dict[str, float],
                       cpu: dict[str, float], lap: Any, om_left: np.ndarray | None = None,
-                      n_motion: int = 0, inconsistent: np.ndarray | None = None) -> Reconstruction:
+                      n_motion: int = 0, inconsistent: np.ndarray | None = None,
+                      om_right: np.ndarray | None = None) -> Reconstruction:
         """Outliers (3 x 3), flying pixels, grazing views and compaction in two fused passes
         over the rows' valid spans (:func:`scanner.stereo.fused.fused_cleanup`); same result
         as the stage-by-stage path, except that a moving subject's compensation (motion
@@ -494,7 +498,7 @@ class Reconstructor:
         if om_left is not None and self.motion is not None:
             lap("outliers")
             motion, _ = _motion.estimate_velocity(pts, keep, om_left, self.calibration, self.plan.period_px,
-                                                  p.frame_rate_hz, self.motion.dt_s)
+                                                  p.frame_rate_hz, self.motion.dt_s, omega_right=om_right)
             if (motion is not None and p.motion_compensate and self.motion.dt_s != 0
                     and motion.speed_mm_s > p.motion_min_mm_s):
                 # scanner.motion.compensate as one kernel over the row spans (its fancy-indexed

@@ -313,33 +313,135 @@ def test_several_output_groups_give_the_rate_from_their_positions_and_refer_to_t
     assert single.pair is None and single.dt_s == pytest.approx((1.5 - 5.5) / 120.0)
 
 
-def test_two_coarse_frames_around_a_4_step_set_give_the_rate_against_its_position() -> None:
+def test_a_4_step_set_alone_gives_its_rate_by_least_squares_over_a_box() -> None:
     """The stereo-phase layout (coarse 64 px frame, 4 fine 16 px frames, coarse frame): the fine
-    set alone has no halves and no pair, so the rate comes from the two coarse frames against
-    the fine position (MotionAnalyser.anchor_rate), also where the coarse fringe's modulation
-    differs from the fine one's; a still scene reads no rate."""
+    set has no halves and no pair, so its linearised drift is solved by least squares over a
+    box of pixels (MotionAnalyser.regression_rate), also with a third harmonic in the fine
+    fringe (6 % of the fundamental: the rate reads (1 - 3 r^2) / (1 + r^2) of the truth, 1.5 %
+    low here; the simulated 16 px binary fringe has r ~ 1.5 %) and sensor noise; a still
+    scene reads no rate.  A pixel's own rate (the drift term over its sensitivity, which
+    vanishes at some fringe phases) is far noisier."""
     from scanner.codecs.stereo_phase import StereoPhaseCodec, stereo_phase_sequence
-    from scanner.motion import MotionAnalyser
+    from scanner.motion import MotionAnalyser, _rates
 
     seq = stereo_phase_sequence(640, 400)
     groups = StereoPhaseCodec().phase_groups(seq)
     ma = MotionAnalyser(groups, len(seq), 120.0, 0.0, False)
-    assert ma.pair is None and ma.anchor is not None and ma.dt_s == pytest.approx(0.0)
+    assert ma.pair is None and ma.regress and ma.dt_s == pytest.approx(0.0)
     x0 = np.linspace(40, 600, 560)[None].repeat(40, 0)  # projector px at the fine set's mean time
+    x0 = x0 + 0.3 * np.arange(40)[:, None]  # the rows see the fringe at other phases
     shift = {int(i): d for g in groups for i, d in zip(g.frame_idx, g.shifts_rad)}
     period = {int(i): g.period_px for g in groups for i in g.frame_idx}
+    rng = np.random.default_rng(3)
     for rate in (0.0, 0.03):  # projector px per frame
         frames = np.zeros((6, *x0.shape), np.float32)
         for i in range(6):
-            amp = 300.0 if period[i] == 64.0 else 180.0
-            frames[i] = 500 + amp * np.cos(2 * math.pi * (x0 + rate * (i - 2.5)) / period[i] - shift[i])
+            arg = 2 * math.pi * (x0 + rate * (i - 2.5)) / period[i] - shift[i]
+            fine = period[i] == 16.0
+            frames[i] = 500 + 250 * np.cos(arg) + (15 * np.cos(3 * arg) if fine else 0)
+            frames[i] += rng.normal(0, 6.0, x0.shape)
         phase = (2 * math.pi * x0 / 16.0).astype(np.float32)
         phase[5, 100:120] = np.nan
         _, om, _ = ma.per_pixel(frames, phase, residual=False)
         want = 2 * math.pi * rate / 16.0  # rad/frame of the output (fine) period
         assert np.all(np.isnan(om[5, 100:120]))
-        assert np.count_nonzero(np.isfinite(om)) > 0.5 * om.size
-        assert abs(float(np.nanmedian(om)) - want) < 0.03 * 2 * math.pi * 0.03 / 16.0
-        if rate:  # per pixel the fine fit's modulation carries the drift (a pattern of the
-            # fringe phase, +-50 % here); over the phases it averages out
-            assert abs(float(np.nanmean(om)) - want) < 0.05 * want
+        assert np.count_nonzero(np.isfinite(om)) > 0.9 * np.count_nonzero(np.isfinite(phase))
+        tol = 0.05 * 2 * math.pi * 0.03 / 16.0
+        assert abs(float(np.nanmean(om)) - want) < tol
+        own = _rates(frames, ma.basis, phase, want_dphi=False, want_io=False, want_rho=False)[0]
+        spread = np.nanpercentile(om, 90) - np.nanpercentile(om, 10)
+        assert spread < 0.5 * (np.nanpercentile(own, 90) - np.nanpercentile(own, 10))
+
+
+def _right_sphere_rate(calib, c: np.ndarray, radius: float, v: np.ndarray, period_px: float, fps: float):
+    """The phase rate (rad/frame) that the right camera sees on a sphere (centre ``c``, left
+    frame, mm) translating at ``v``: each right pixel's ray (from the right camera's centre)
+    meets the sphere; ds/dt along that ray, through the projector's px per mm along it."""
+    import cv2
+
+    H, W = calib.image_height, calib.image_width
+    R, T = np.asarray(calib.R, np.float64), np.asarray(calib.T, np.float64).reshape(3)
+    uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    und = cv2.undistortPoints(np.stack([uu, vv], -1).reshape(-1, 1, 2), calib.K2, calib.D2).reshape(-1, 2)
+    rays = np.concatenate([und, np.ones((len(und), 1))], 1) @ R  # right frame -> left frame (R^T d)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    o = -R.T @ T
+    oc = o - c
+    bq = rays @ oc
+    disc = bq**2 - (oc @ oc - radius**2)
+    hit = disc > 0
+    t = np.where(hit, -bq - np.sqrt(np.where(hit, disc, 0)), np.nan)
+    X = o + rays * t[:, None]
+    n = (X - c) / radius
+    P = calib.projector
+    rvec, _ = cv2.Rodrigues(np.asarray(P.R, np.float64))
+    tv = np.asarray(P.T, np.float64).reshape(3, 1)
+    Xs = np.where(hit[:, None], X, c)
+    a, _ = cv2.projectPoints(Xs.reshape(-1, 1, 3), rvec, tv, P.K, P.D)
+    b, _ = cv2.projectPoints((Xs + 0.5 * rays).reshape(-1, 1, 3), rvec, tv, P.K, P.D)
+    dxp = (b[:, 0, 0] - a[:, 0, 0]) / 0.5
+    dsdt = (n @ v) / np.einsum("ij,ij->i", n, rays)
+    om = np.where(hit, dsdt * dxp * 2 * math.pi / (fps * period_px), np.nan)
+    return om.reshape(H, W).astype(np.float32)
+
+
+def test_velocity_fit_takes_the_right_cameras_rate(small_rig) -> None:
+    """The right camera's rate (its own pixels, its own sensor noise) adds one equation per
+    sample point through the right pixel's ray: consistent rates give the velocity with a
+    smaller standard error than the left camera's alone; a right camera that reads no motion
+    pulls the estimate (the rows are used, at their own scale)."""
+    from scanner.motion import estimate_velocity
+
+    calib = small_rig
+    H, W = calib.image_height, calib.image_width
+    K = np.asarray(calib.K1, np.float64)
+    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
+    rays = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    v_true = np.array([1.5, -1.0, 2.0])
+    rng = np.random.default_rng(1)
+    c = np.array([0.0, 0.0, 450.0])
+    bq = rays @ c
+    disc = bq**2 - (c @ c - 80.0**2)
+    hit = disc > 0
+    t = np.where(hit, bq - np.sqrt(np.where(hit, disc, 0)), np.nan)
+    pts = (rays * t[..., None]).astype(np.float32)
+    om = _rate_map(calib, pts, (pts - c) / 80.0, v_true, 16.0, 120.0)
+    om += rng.normal(0, 0.01, om.shape).astype(np.float32)
+    keep = hit & np.isfinite(om)
+    om_r = _right_sphere_rate(calib, c, 80.0, v_true, 16.0, 120.0)
+    noisy_r = om_r + rng.normal(0, 0.01, om_r.shape).astype(np.float32)
+    left, _ = estimate_velocity(pts, keep, om, calib, 16.0, 120.0)
+    both, _ = estimate_velocity(pts, keep, om, calib, 16.0, 120.0, omega_right=noisy_r)
+    assert left is not None and both is not None
+    assert np.allclose(both.velocity_mm_s, v_true, atol=0.12), both.to_dict()
+    assert both.pixels > 1.8 * left.pixels
+    assert np.all(both.stderr_mm_s < 0.85 * left.stderr_mm_s), (both.to_dict(), left.to_dict())
+    exact, _ = estimate_velocity(pts, keep, _rate_map(calib, pts, (pts - c) / 80.0, v_true, 16.0, 120.0),
+                                 calib, 16.0, 120.0, omega_right=om_r)
+    assert exact is not None and np.allclose(exact.velocity_mm_s, v_true, atol=0.03), exact.to_dict()
+    still_r = np.where(np.isfinite(om_r), 0.0, np.nan).astype(np.float32)
+    pulled, _ = estimate_velocity(pts, keep, om, calib, 16.0, 120.0, omega_right=still_r)
+    assert pulled is not None and pulled.speed_mm_s < 0.8 * float(np.linalg.norm(v_true))
+
+
+@pytest.mark.slow
+def test_stereo_phase_motion_estimate_on_a_second_head() -> None:
+    """The 6-frame stereo-phase code's per-scan estimate on head seed 2 (full rig, 350 mm): a
+    still head reads well under the flag limit, an axial 1 mm/s drift within 20 % (the coarse
+    frames' anchor rate read 0.59 mm/s here; the fine set's box regression with both cameras
+    reads 0.98, docs/reconstruction.md "Live subjects")."""
+    from scanner.codecs.stereo_phase import stereo_phase_sequence
+
+    rig = default_rig()
+    assert rig.projector is not None
+    seq = stereo_phase_sequence(rig.projector.width, rig.projector.height)
+    params = ReconstructParams(frame_rate_hz=120.0)
+    still = reconstruct_capture(simulate_capture("head", 350.0, seed=2, rig=rig, pattern_set=seq).capture,
+                                params)
+    assert still.stats["motion_mm_s"] < 0.35 and not still.stats["motion_flag"], still.stats
+    res = simulate_motion_capture("head", 350.0, 2, "axial:1", fps=120.0, rig=rig, pattern_set=seq)
+    rec = reconstruct_capture(res.capture, params)
+    v = np.asarray(rec.stats["motion_velocity_mm_s"])
+    assert abs(rec.stats["motion_mm_s"] - 1.0) <= 0.2, rec.stats
+    assert abs(v[2] - 1.0) <= 0.2 and np.all(np.abs(v[:2]) < 0.25), rec.stats
