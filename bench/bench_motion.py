@@ -18,10 +18,13 @@ instant (stats ``reference_frame``) is checked against the truth's.  Prints the 
 the CPU time of each condition.
 
     PYTHONPATH=. python bench/bench_motion.py [--scale 0.5] [--resolution 512] [--only axial:5;...]
-        [--codec phase-shift+gray|heterodyne|stereo-phase]
+        [--codec phase-shift+gray|heterodyne|stereo-phase] [--seed 1[,2,3]]
 
 ``--codec`` renders each condition under that codec's shipped sequence instead of the default
-(a blink that does not fit in its frames is skipped).
+(a blink that does not fit in its frames is skipped); ``--seed`` takes a comma-separated list
+of head seeds (each seed is another head shape and another sensor noise), one row per seed and
+condition.  The estimate's column shows ``motion_mm_s`` (flag), the velocity (x, y, z mm/s, left
+camera frame) and its standard error per axis.
 
 Default: the half-size rig (640 x 400 px) and a 512-vertex head mesh, so a run takes minutes on a
 loaded 2-core machine; ``--scale 1 --resolution 1024`` is the full rig (about 90 s per condition
@@ -34,16 +37,20 @@ import argparse
 import json
 import os
 import time
+from typing import Any
 
 import numpy as np
 
 from hil_sim.evaluate import evaluate
 from hil_sim.motion import simulate_motion_capture
 from hil_sim.rig import default_rig, scaled_rig
+from scanner import motion as motion_analysis
+from scanner.capture import Capture
 from scanner.codecs.heterodyne import heterodyne_sequence
 from scanner.codecs.stereo_phase import stereo_phase_sequence
+from scanner.motion import MotionEstimate
 from scanner.patterns import Sequence, default_pattern_set
-from scanner.reconstruct import ReconstructParams, reconstruct_capture
+from scanner.reconstruct import Reconstruction, ReconstructParams, reconstruct_capture
 
 SEQUENCES = {
     "phase-shift+gray": lambda w, h: default_pattern_set(w, h).sequence(),
@@ -70,13 +77,31 @@ CONDITIONS: list[tuple[str, str, str]] = [
 ]
 
 
+def _reconstruct(capture: Capture, params: ReconstructParams, est: dict[str, MotionEstimate | None]
+                 ) -> Reconstruction:
+    """reconstruct_capture, keeping the velocity fit's estimate (its standard error is not in
+    the stats) in ``est["e"]``."""
+    fit = motion_analysis.estimate_velocity
+
+    def keep(*a: Any, **k: Any) -> Any:
+        out = fit(*a, **k)
+        est["e"] = out[0]
+        return out
+
+    motion_analysis.estimate_velocity = keep
+    try:
+        return reconstruct_capture(capture, params)
+    finally:
+        motion_analysis.estimate_velocity = fit
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scale", type=float, default=0.5, help="rig scale (1 = 1280 x 800)")
     ap.add_argument("--resolution", type=int, default=512, help="head mesh resolution")
     ap.add_argument("--distance", type=float, default=350.0)
     ap.add_argument("--fps", type=float, default=120.0)
-    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seed", default="1", help="head seed(s), comma-separated")
     ap.add_argument("--only", default="", help="motion texts or names to run, ;-separated (default: all)")
     ap.add_argument("--json", action="store_true", help="one JSON object per condition")
     ap.add_argument("--codec", default="phase-shift+gray", choices=sorted(SEQUENCES),
@@ -89,20 +114,22 @@ def main() -> None:
         conds = [c for c in CONDITIONS if c[1] in want or c[0] in want]
     assert rig.projector is not None
     seq: Sequence = SEQUENCES[args.codec](rig.projector.width, rig.projector.height)
+    seeds = [int(v) for v in str(args.seed).split(",")]
     print(f"# head at {args.distance:g} mm, rig {rig.image_width}x{rig.image_height}, "
           f"mesh {args.resolution}, {args.fps:g} fps, seed {args.seed}, codec {args.codec} "
           f"({len(seq)} frames); load {os.getloadavg()[0]:.1f}")
     if not args.json:
-        print("| condition | off: RMS / median mm | complete % | outliers % | phase instant (default): "
-              "RMS / median mm | complete % | outliers % | motion_mm_s (flag) | middle + compensation: "
-              "RMS mm | outliers % | eye max err mm (off / phase / middle) | load, CPU s |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for name, motion, blink in conds:
+        print("| condition | seed | off: RMS / median mm | complete % | outliers % | phase instant "
+              "(default): RMS / median mm | complete % | outliers % | motion_mm_s (flag), velocity, "
+              "stderr mm/s | middle + compensation: RMS mm | outliers % | eye max err mm (off / phase / "
+              "middle) | load, CPU s |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for seed, (name, motion, blink) in ((s_, c_) for s_ in seeds for c_ in conds):
         if blink and int(blink.split(":")[1]) > len(seq):
             print(f"# {name}: skipped (the blink does not fit in {len(seq)} frames)")
             continue
         t0, c0 = time.perf_counter(), time.process_time()
-        res = simulate_motion_capture("head", args.distance, args.seed, motion, fps=args.fps, rig=rig,
+        res = simulate_motion_capture("head", args.distance, seed, motion, fps=args.fps, rig=rig,
                                       pattern_set=seq, blink=blink, resolution=args.resolution)
         t_render = time.perf_counter() - t0
         assert res.truth_at is not None
@@ -113,7 +140,8 @@ def main() -> None:
                 ("phase", ReconstructParams(frame_rate_hz=args.fps), res.ground_truth),
                 ("middle", ReconstructParams(frame_rate_hz=args.fps, motion_reference="middle"),
                  res.truth_at(mid))):
-            rec = reconstruct_capture(res.capture, params)
+            est: dict[str, MotionEstimate | None] = {}
+            rec = _reconstruct(res.capture, params, est)
             want = res.reference_frame if key != "middle" else mid
             assert abs(rec.stats["reference_frame"] - want) < 1e-3, (rec.stats["reference_frame"], want)
             acc = evaluate(rec, truth)
@@ -125,13 +153,15 @@ def main() -> None:
                 eye = float(np.nanmax(e[m])) if m.any() else 0.0
             out[key] = {**acc.to_dict(), "eye_max_mm": eye, "motion_mm_s": rec.stats.get("motion_mm_s"),
                         "motion_flag": rec.stats.get("motion_flag"),
+                        "stderr": (None if est.get("e") is None
+                                   else [round(float(v), 3) for v in est["e"].stderr_mm_s]),
                         "velocity": rec.stats.get("motion_velocity_mm_s"),
                         "reference_frame": rec.stats.get("reference_frame"),
                         "rejected_inconsistent": rec.stats.get("rejected_inconsistent")}
         cpu = time.process_time() - c0
         load = os.getloadavg()[0]
         if args.json:
-            print(json.dumps({"condition": name, "motion": motion, "blink": blink,
+            print(json.dumps({"condition": name, "seed": seed, "motion": motion, "blink": blink,
                               "render_s": round(t_render, 1), "cpu_s": round(cpu, 1), "load": round(load, 2),
                               **out}), flush=True)
             continue
@@ -139,9 +169,14 @@ def main() -> None:
         eye = (f"{a['eye_max_mm']:.2f} / {b['eye_max_mm']:.2f} / {c['eye_max_mm']:.2f}"
                if a["eye_max_mm"] is not None else "-")
         flag = " FLAG" if b["motion_flag"] else ""
-        print(f"| {name} | {a['rms_mm']:.3f} / {a['median_mm']:.3f} | {a['completeness_pct']:.1f} | "
+        vel = ""
+        if b["velocity"] is not None:
+            vel = " (" + ", ".join(f"{v:.2f}" for v in b["velocity"]) + ")"
+        if b["stderr"] is not None:
+            vel += " +- (" + ", ".join(f"{v:.2f}" for v in b["stderr"]) + ")"
+        print(f"| {name} | {seed} | {a['rms_mm']:.3f} / {a['median_mm']:.3f} | {a['completeness_pct']:.1f} | "
               f"{a['outliers_pct']:.3f} | {b['rms_mm']:.3f} / {b['median_mm']:.3f} | "
-              f"{b['completeness_pct']:.1f} | {b['outliers_pct']:.3f} | {b['motion_mm_s']}{flag} | "
+              f"{b['completeness_pct']:.1f} | {b['outliers_pct']:.3f} | {b['motion_mm_s']}{flag}{vel} | "
               f"{c['rms_mm']:.3f} | {c['outliers_pct']:.3f} | {eye} | {load:.1f}, {cpu:.0f} |", flush=True)
 
 
