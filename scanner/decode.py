@@ -185,6 +185,8 @@ def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, blac
     prev = np.empty(W, np.int32)
     k1 = np.zeros(W, np.int32)
     phis = np.empty(W, np.float64)
+    fl = np.empty(W, np.int32)
+    nan32 = np.float32(np.nan)
     for y in range(y0, y1):
         a[:] = 0.0
         cc[:] = 0.0
@@ -229,33 +231,59 @@ def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, blac
                     k1[x] = code[x]
         for x in range(W):  # the wrapped phase in its own branch-free loop (it vectorises)
             phis[x] = atan2_pos(np.float64(ss[x]), np.float64(cc[x]))
-        for x in range(W):
-            c = np.float64(cc[x])
-            s = np.float64(ss[x])
-            B = math.sqrt(c * c + s * s)
-            A = np.float64(a[x])
-            if have_wb:
-                wv = np.float64(frames[white_idx, y, x])
-                contrast = wv - np.float64(frames[black_idx, y, x])
-                inten_out[y, x] = np.float32(wv) * inv_scale
-            else:
+        # modulation, intensity and flags: one branch-free loop per variant, over row views, so
+        # that it vectorises (the per-pixel `if have_wb` and short-circuit `or` kept it scalar;
+        # the noisy shadow pixels of a head scene then mispredicted)
+        mrow = mod_out[y]
+        irow = inten_out[y]
+        frow = flags_out[y]
+        prow = phase_out[y]
+        if have_wb:
+            wr = frames[white_idx, y]
+            br = frames[black_idx, y]
+            for x in range(W):
+                c = np.float64(cc[x])
+                s = np.float64(ss[x])
+                B = math.sqrt(c * c + s * s)
+                A = np.float64(a[x])
+                contrast = np.float64(wr[x]) - np.float64(br[x])
+                irow[x] = np.float32(wr[x]) * inv_scale
+                f = (np.int32(contrast < min_contrast)
+                     | ((np.int32(min_mod > B) | np.int32(min_mod_ratio * A > B)) << 1)
+                     | (np.int32(vmax[x] >= sat_level) << 2))
+                mrow[x] = np.float32(B)
+                fl[x] = f
+                frow[x] = np.uint8(f)
+        else:
+            for x in range(W):
+                c = np.float64(cc[x])
+                s = np.float64(ss[x])
+                B = math.sqrt(c * c + s * s)
+                A = np.float64(a[x])
                 contrast = 2.0 * B
-                inten_out[y, x] = np.float32(A + B) * inv_scale
-            # flags and the order as selects, not branches (noisy shadow pixels mispredict)
-            f = (np.int32(contrast < min_contrast) | (np.int32(min_mod > B or min_mod_ratio * A > B) << 1)
-                 | (np.int32(vmax[x] >= sat_level) << 2))
-            mod_out[y, x] = np.float32(B)
-            flags_out[y, x] = f
-            phi = phis[x]
-            if nbits == 0:
-                Phi = phi
-            elif complementary:
+                irow[x] = np.float32(A + B) * inv_scale
+                f = (np.int32(contrast < min_contrast)
+                     | ((np.int32(min_mod > B) | np.int32(min_mod_ratio * A > B)) << 1)
+                     | (np.int32(vmax[x] >= sat_level) << 2))
+                mrow[x] = np.float32(B)
+                fl[x] = f
+                frow[x] = np.uint8(f)
+        # the unwrapped phase (the order as integer arithmetic, not selects of branches)
+        if nbits == 0:
+            for x in range(W):
+                prow[x] = np.float32(phis[x]) if fl[x] == 0 else nan32
+        elif complementary:
+            for x in range(W):
+                phi = phis[x]
                 k2 = (code[x] + 1) >> 1
-                k = k2 if phi <= 0.5 * math.pi else (k1[x] if phi < 1.5 * math.pi else k2 - 1)
+                mid = np.int32(phi > 0.5 * math.pi) & np.int32(phi < 1.5 * math.pi)
+                k = mid * k1[x] + (1 - mid) * (k2 - np.int32(phi >= 1.5 * math.pi))
                 Phi = phi + two_pi * k
-            else:
-                Phi = phi + two_pi * k1[x]
-            phase_out[y, x] = np.float32(Phi) if f == 0 else np.float32(np.nan)
+                prow[x] = np.float32(Phi) if fl[x] == 0 else nan32
+        else:
+            for x in range(W):
+                Phi = phis[x] + two_pi * k1[x]
+                prow[x] = np.float32(Phi) if fl[x] == 0 else nan32
 
 
 @njit(cache=True, nogil=True, parallel=True)
