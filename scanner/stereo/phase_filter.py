@@ -253,15 +253,18 @@ def _sg_value(acc1, acc, m, kappa):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _sg_tap(c, a, b, a1, b1, k, tau, alive, s0, s2, acc1, m, x0, x1):  # pragma: no cover - numba
-    """Tap ``k`` of the SG windows of pixels ``x0..x1`` (``c`` their values): ``a``/``b`` hold the
-    new samples on either side, ``a1``/``b1`` their inner neighbours, all indexed by the pixel's x
-    (the caller passes offset views).  A window grows while both new steps are <= tau (NaN
-    fails) and stays stopped once one fails (``alive``).  Branch-free, so the loop vectorises."""
+def _sg_tap(c, a, b, a1, b1, k, tau, alive, s0, s2, acc1, m):  # pragma: no cover - numba
+    """Tap ``k`` of the SG windows of the pixels of ``c`` (their values): ``a``/``b`` hold the
+    new samples on either side, ``a1``/``b1`` their inner neighbours, all indexed by the pixel
+    (the caller passes offset views of one length).  A window grows while both new steps are <=
+    tau (NaN fails) and stays stopped once one fails (``alive``).  Branch-free and indexed from
+    0 (numba's negative-index wraparound on an index of unknown sign made the addresses
+    non-affine and kept LLVM from vectorising it), so the loop vectorises."""
     kk = np.float32(k * k)
     t = np.float32(tau)
     zero = np.float32(0.0)
-    for x in range(x0, x1):
+    n = c.shape[0]
+    for x in range(n):
         ok = alive[x] & np.int32(abs(a[x] - a1[x]) <= t) & np.int32(abs(b[x] - b1[x]) <= t)
         alive[x] = ok
         d = (a[x] - c[x]) + (b[x] - c[x])
@@ -270,14 +273,15 @@ def _sg_tap(c, a, b, a1, b1, k, tau, alive, s0, s2, acc1, m, x0, x1):  # pragma:
         s2[x] += kk * d
         m[x] += ok
     if k == 1:
-        for x in range(x0, x1):
+        for x in range(n):
             acc1[x] = s0[x]
 
 
 @njit(cache=True, nogil=True)
-def _sg_finish(c, s0, s2, acc1, m, A, B, kappa, o, x0, x1):  # pragma: no cover - numba
-    """``o = c + SG offset`` with the kink gate (see :func:`_sg_value`) for pixels x0..x1."""
-    for x in range(x0, x1):
+def _sg_finish(c, s0, s2, acc1, m, A, B, kappa, o):  # pragma: no cover - numba
+    """``o = c + SG offset`` with the kink gate (see :func:`_sg_value`) for the pixels of ``c``
+    (views of one length, from index 0)."""
+    for x in range(c.shape[0]):
         mm = m[x]
         o[x] = c[x] + _sg_value(acc1[x], A[mm] * s0[x] - B[mm] * s2[x], mm, kappa)
 
@@ -308,8 +312,8 @@ def _open_row(src, o):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _sg_reset(c, alive, s0, s2, acc1, m, x0, x1):  # pragma: no cover - numba
-    for x in range(x0, x1):
+def _sg_reset(c, alive, s0, s2, acc1, m):  # pragma: no cover - numba
+    for x in range(c.shape[0]):
         alive[x] = np.int32(c[x] == c[x])
         s0[x] = 0.0
         s2[x] = 0.0
@@ -336,7 +340,7 @@ def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - n
         x0, x1 = _open_row(row, o)
         if x1 <= x0:
             continue
-        _sg_reset(row, alive, s0, s2, acc1, m, x0, x1)
+        _sg_reset(row[x0:x1], alive[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1])
         for k in range(1, R + 1):
             for x in range(x0, min(k, x1)):  # within k px of the border: no k-tap window
                 alive[x] = 0
@@ -348,8 +352,8 @@ def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - n
                 # views offset so that index x is the pixel: a[x] = row[x - k], b[x] = row[x + k]
                 _sg_tap(row[lo:hi], row[lo - k:hi - k], row[lo + k:hi + k], row[lo - k + 1:hi - k + 1],
                         row[lo + k - 1:hi + k - 1], k, tau, alive[lo:hi], s0[lo:hi], s2[lo:hi],
-                        acc1[lo:hi], m[lo:hi], 0, hi - lo)
-        _sg_finish(row, s0, s2, acc1, m, A, B, kappa, o, x0, x1)
+                        acc1[lo:hi], m[lo:hi])
+        _sg_finish(row[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, o[x0:x1])
 
 
 @njit(cache=True, nogil=True)
@@ -371,14 +375,14 @@ def _sg_v_rows(hs, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numb
         x0, x1 = _open_row(h, o)
         if x1 <= x0:
             continue
-        _sg_reset(h, alive, s0, s2, acc1, m, x0, x1)
+        _sg_reset(h[x0:x1], alive[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1])
         for k in range(1, R + 1):
             if y - k < 0 or y + k >= H:  # no k-tap window on this row (nor a wider one)
                 break
             _sg_tap(h[x0:x1], hs[y - k, x0:x1], hs[y + k, x0:x1], hs[y - k + 1, x0:x1],
                     hs[y + k - 1, x0:x1], k, tau, alive[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1],
-                    m[x0:x1], 0, x1 - x0)
-        _sg_finish(h, s0, s2, acc1, m, A, B, kappa, o, x0, x1)
+                    m[x0:x1])
+        _sg_finish(h[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, o[x0:x1])
 
 
 @njit(cache=True, nogil=True, parallel=True)
