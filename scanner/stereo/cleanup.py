@@ -150,12 +150,71 @@ def reject_grazing(pts: np.ndarray, keep: np.ndarray, right_centre_mm: np.ndarra
     return cos_out
 
 
+#: exp(x) for x in [_EXP_XMIN, 0] by :func:`_exp_small`: -1.5 ln 2, so that the range
+#: reduction needs one step of ln 2 (n in {-1, 0}); kept points have x = -(resid / lr_tol)^2 >= -1
+_LN2 = math.log(2.0)
+_EXP_XMIN = -1.5 * _LN2
+#: 1 / k!, k = 0..13 (Taylor series of exp: the truncation error on |r| <= ln 2 / 2 is 4e-18)
+_EXP_C = tuple(1.0 / math.factorial(k) for k in range(14))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _exp_small(x):  # pragma: no cover - numba
+    """exp(x) for x in [_EXP_XMIN, 0] (float64, within about 1 ulp of libm's: branch-free, so
+    the confidence loop vectorises where the libm call kept it scalar).  x + ln 2 is exact
+    there (Sterbenz: x in [-2 ln 2, -ln 2 / 2]), and the scale by 1/2 too."""
+    lo = x < -0.5 * _LN2
+    r = x + _LN2 if lo else x
+    p = _EXP_C[13]
+    p = p * r + _EXP_C[12]
+    p = p * r + _EXP_C[11]
+    p = p * r + _EXP_C[10]
+    p = p * r + _EXP_C[9]
+    p = p * r + _EXP_C[8]
+    p = p * r + _EXP_C[7]
+    p = p * r + _EXP_C[6]
+    p = p * r + _EXP_C[5]
+    p = p * r + _EXP_C[4]
+    p = p * r + _EXP_C[3]
+    p = p * r + _EXP_C[2]
+    p = p * r + _EXP_C[1]
+    p = p * r + _EXP_C[0]
+    return p * 0.5 if lo else p
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _confidence_row(mv, rv, cv, mod_scale, lr_tol, cos_scale, conf, fast):  # pragma: no cover - numba
+    """Confidence (see :func:`compact`) of every pixel of a row span (views from index 0),
+    branch-free so that it vectorises; ``fast[i]`` False where the exponent is outside
+    :func:`_exp_small`'s range (or NaN): the caller then uses ``math.exp``.  ``min(v, 1.0)``
+    as the select ``1.0 if v > 1.0 else v`` (numba's builtin min: the same, NaN kept)."""
+    for i in range(mv.shape[0]):
+        q = mv[i] / mod_scale
+        q = 1.0 if q > 1.0 else q
+        rr = rv[i] / lr_tol
+        g = cv[i] / cos_scale
+        g = 1.0 if g > 1.0 else g
+        xx = -rr * rr
+        ok = xx >= _EXP_XMIN
+        conf[i] = np.float32(q * g * _exp_small(xx if ok else 0.0))
+        fast[i] = ok
+
+
 @njit(cache=True, nogil=True)
 def _compact_rows(pts, keep, mod, mod_scale, resid, lr_tol, inten, vcos, cos_scale, out_pts, out_conf,
                   out_int, out_pix, m, spans, y0, y1):  # pragma: no cover - numba
-    """Emit the kept points of rows y0..y1 from output index ``m`` on; returns the next index."""
+    """Emit the kept points of rows y0..y1 from output index ``m`` on; returns the next index.
+    The confidences of a row's span come first from :func:`_confidence_row`."""
+    W = keep.shape[1]
+    conf = np.empty(W, np.float32)
+    fast = np.empty(W, np.bool_)
     for y in range(y0, y1):
-        for x in range(spans[y, 0], spans[y, 1]):
+        s0 = spans[y, 0]
+        s1 = spans[y, 1]
+        if s1 > s0:
+            _confidence_row(mod[y, s0:s1], resid[y, s0:s1], vcos[y, s0:s1], mod_scale, lr_tol, cos_scale,
+                            conf, fast)
+        for x in range(s0, s1):
             if not keep[y, x]:
                 pts[y, x, 0] = np.nan
                 pts[y, x, 1] = np.nan
@@ -164,10 +223,13 @@ def _compact_rows(pts, keep, mod, mod_scale, resid, lr_tol, inten, vcos, cos_sca
             out_pts[m, 0] = pts[y, x, 0]
             out_pts[m, 1] = pts[y, x, 1]
             out_pts[m, 2] = pts[y, x, 2]
-            q = min(mod[y, x] / mod_scale, 1.0)
-            rr = resid[y, x] / lr_tol
-            g = min(vcos[y, x] / cos_scale, 1.0)
-            out_conf[m] = q * g * math.exp(-rr * rr)
+            if fast[x - s0]:
+                out_conf[m] = conf[x - s0]
+            else:  # outside _exp_small's range: the libm exp
+                q = min(mod[y, x] / mod_scale, 1.0)
+                rr = resid[y, x] / lr_tol
+                g = min(vcos[y, x] / cos_scale, 1.0)
+                out_conf[m] = q * g * math.exp(-rr * rr)
             out_int[m] = min(max(inten[y, x], 0.0), 1.0)
             out_pix[m, 0] = x
             out_pix[m, 1] = y
