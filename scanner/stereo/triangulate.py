@@ -92,6 +92,10 @@ def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmi
     bx = np.empty(W, np.float64)
     by = np.empty(W, np.float64)
     bz = np.empty(W, np.float64)
+    bm = np.empty(W, np.float64)
+    q00, q01, q02 = R1[0, 0], R1[0, 1], R1[0, 2]
+    q10, q11, q12 = R1[1, 0], R1[1, 1], R1[1, 2]
+    q20, q21, q22 = R1[2, 0], R1[2, 1], R1[2, 2]
     k00, k01, k02 = KP[0, 0], KP[0, 1], KP[0, 2]
     d0, d1, d2, d3, d4, d5, d6, d7 = DP[0], DP[1], DP[2], DP[3], DP[4], DP[5], DP[6], DP[7]
     r00, r01, r02 = RP[0, 0], RP[0, 1], RP[0, 2]
@@ -111,57 +115,64 @@ def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmi
             pts[y, x, 1] = nan
             pts[y, x, 2] = nan
             resid[y, x] = nan
+        # (a) the back-match at each pixel's right position (a gather: scalar), NaN where there
+        # is none: no match, outside the right image, too little valid weight
         for x in range(s0, s1):
-            bx[x] = np.nan
-            by[x] = 0.0  # defined values for the projector check of a pixel without a point
-            bz[x] = 0.0
-            resid[y, x] = np.nan
+            bm[x] = np.nan
             xs = xr[y, x]
-            if math.isnan(xs):
+            if math.isnan(xs) or lr_tol <= 0.0:
                 continue
-            ur = lu[y, x]
             vr = lv[y, x]
+            j0 = math.floor(vr)
+            i0 = math.floor(xs)
+            if j0 < 0 or j0 + 1 >= Hr or i0 < 0 or i0 + 1 >= Wr:
+                continue
+            fy = vr - j0
+            fx = xs - i0
+            sw = 0.0
+            sd = 0.0
+            for jj in range(2):
+                wy = fy if jj == 1 else 1.0 - fy
+                for ii in range(2):
+                    wx = fx if ii == 1 else 1.0 - fx
+                    q = dR[j0 + jj, i0 + ii]
+                    if not math.isnan(q) and wx * wy > 0.0:
+                        sw += wx * wy
+                        sd += wx * wy * q
+            if sw >= 0.5:
+                bm[x] = sd / sw
+        # (b) the residual and the point, branch-free over views from index 0 (it vectorises:
+        # per point three divisions); the same tests as selects
+        n = s1 - s0
+        xv = xr[y, s0:s1]
+        uv = lu[y, s0:s1]
+        vv = lv[y, s0:s1]
+        rv = resid[y, s0:s1]
+        bmv = bm[s0:s1]
+        vx = bx[s0:s1]
+        vy = by[s0:s1]
+        vz = bz[s0:s1]
+        lr_on = lr_tol > 0.0
+        for i in range(n):
+            xs = xv[i]
+            ur = uv[i]
+            vr = vv[i]
             d = (ur - cx1) - (xs - cx2)
-            if lr_tol > 0.0:
-                # back-match at the right position: bilinear-ish, nearest row pair
-                j0 = math.floor(vr)
-                i0 = math.floor(xs)
-                if j0 < 0 or j0 + 1 >= Hr or i0 < 0 or i0 + 1 >= Wr:
-                    continue
-                fy = vr - j0
-                fx = xs - i0
-                sw = 0.0
-                sd = 0.0
-                for jj in range(2):
-                    wy = fy if jj == 1 else 1.0 - fy
-                    for ii in range(2):
-                        wx = fx if ii == 1 else 1.0 - fx
-                        q = dR[j0 + jj, i0 + ii]
-                        if not math.isnan(q) and wx * wy > 0.0:
-                            sw += wx * wy
-                            sd += wx * wy * q
-                if sw < 0.5:
-                    continue
-                r = abs(sd / sw - d)
-                if r > lr_tol:
-                    continue
-                resid[y, x] = r
-            else:
-                resid[y, x] = 0.0
-            if d <= 0.0:
-                continue
+            bk = bmv[i]
+            r = abs(bk - d)
+            okb = ((bk == bk) & (r <= lr_tol)) if lr_on else (xs == xs)
+            rv[i] = (np.float32(r) if lr_on else np.float32(0.0)) if okb else nan
             Z = f * baseline / d
-            if zmin > Z or zmax < Z:
-                continue
             X = (ur - cx1) * Z / f
             Y = (vr - cy) * Z / f
             # left frame = R1^T * rectified
-            px = R1[0, 0] * X + R1[1, 0] * Y + R1[2, 0] * Z
-            py = R1[0, 1] * X + R1[1, 1] * Y + R1[2, 1] * Z
-            pz = R1[0, 2] * X + R1[1, 2] * Y + R1[2, 2] * Z
-            bx[x] = px
-            by[x] = py
-            bz[x] = pz
+            px = q00 * X + q10 * Y + q20 * Z
+            py = q01 * X + q11 * Y + q21 * Z
+            pz = q02 * X + q12 * Y + q22 * Z
+            okp = okb & (d > 0.0) & (zmin <= Z) & (zmax >= Z)
+            vx[i] = px if okp else np.nan
+            vy[i] = py if okp else 0.0  # defined values for the projector check of a pixel
+            vz[i] = pz if okp else 0.0  # without a point
         if proj_tol > 0.0:
             # trinocular check: the point must lie on the projector stripe its phase names
             # views from index 0: a loop from a run-time start keeps numba's negative-index
