@@ -72,38 +72,96 @@ def row_spans(a: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 @njit(cache=True, nogil=True)
+def _nan_fill(v):  # pragma: no cover - numba
+    nan = np.float32(np.nan)
+    for i in range(v.shape[0]):
+        v[i] = nan
+
+
+@njit(cache=True, nogil=True)
+def _row_span(spans, r, H):  # pragma: no cover - numba
+    """Row ``r``'s span, (0, 0) outside the image."""
+    if r < 0 or r >= H or spans[r, 1] <= spans[r, 0]:
+        return 0, 0
+    return spans[r, 0], spans[r, 1]
+
+
+@njit(cache=True, nogil=True)
+def _fill_depth(pts, spans, r, H, W, dst):  # pragma: no cover - numba
+    """``dst[1 + x]`` = the depth of row ``r``, NaN outside its span and the image (1 NaN
+    column of padding per side; outside its span a row holds no point)."""
+    x0, x1 = _row_span(spans, r, H)
+    _nan_fill(dst[0:1 + x0])
+    _nan_fill(dst[1 + x1:W + 2])
+    v = dst[1 + x0:1 + x1]
+    for i in range(x1 - x0):
+        v[i] = pts[r, x0 + i, 2]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _support_rows(pts, spans, max_dz, min_support, have, sup, y0, y1):  # pragma: no cover - numba
-    """3 x 3 support test (as ``cleanup._outlier_rows_r1``) on rows y0..y1; returns (have, kept)."""
+    """3 x 3 support test (as ``cleanup._outlier_rows_r1``) on rows y0..y1; returns (have, kept).
+    Branch-free over each row's span (it vectorises), on a ring of the depth rows y - 1 .. y + 1
+    (contiguous, NaN beyond the image; a NaN neighbour fails the test as before)."""
     H, W = have.shape
+    zr = np.empty((3, W + 2), np.float32)
     nh = 0
     ns = 0
+    for r in range(y0 - 1, y0 + 1):
+        _fill_depth(pts, spans, r, H, W, zr[(r + 3) % 3])
+    off = min_support <= 0  # the test is off: every point is supported
     for y in range(y0, y1):
         hr = have[y]
         sr = sup[y]
         for x in range(W):
             hr[x] = False
             sr[x] = False
+        _fill_depth(pts, spans, y + 1, H, W, zr[(y + 1) % 3])
         x0 = spans[y, 0]
         x1 = spans[y, 1]
-        for x in range(x0, x1):
-            c = pts[y, x, 2]
-            if c != c:
-                continue
-            hr[x] = True
-            nh += 1
-            if min_support <= 0:  # the test is off: every point is supported
-                sr[x] = True
-                ns += 1
-                continue
-            if y < 1 or y >= H - 1 or x < 1 or x >= W - 1:
-                continue
-            n = 0
-            for dy in range(-1, 2):
-                for dx in range(-1, 2):
-                    n += np.int32(abs(pts[y + dy, x + dx, 2] - c) <= max_dz)
-            if (n - 1) >= min_support:
-                sr[x] = True
-                ns += 1
+        b = zr[y % 3]
+        # the span narrowed to the row's first and last point (the branch-free loop does every
+        # pixel of it)
+        while x0 < x1 and b[x0 + 1] != b[x0 + 1]:
+            x0 += 1
+        while x1 > x0 and b[x1] != b[x1]:
+            x1 -= 1
+        m = x1 - x0 if x1 > x0 else 0
+        if m == 0:
+            continue
+        row_in = (y >= 1) & (y < H - 1)
+        a = zr[(y + 2) % 3]
+        d = zr[(y + 1) % 3]
+        a0 = a[x0:x0 + m]
+        a1 = a[x0 + 1:x0 + 1 + m]
+        a2 = a[x0 + 2:x0 + 2 + m]
+        b0 = b[x0:x0 + m]
+        b1 = b[x0 + 1:x0 + 1 + m]
+        b2 = b[x0 + 2:x0 + 2 + m]
+        d0 = d[x0:x0 + m]
+        d1 = d[x0 + 1:x0 + 1 + m]
+        d2 = d[x0 + 2:x0 + 2 + m]
+        hv = hr[x0:x0 + m]
+        sv = sr[x0:x0 + m]
+        nh_row = 0
+        ns_row = 0
+        for i in range(m):
+            x = x0 + i
+            c = b1[i]
+            h = c == c
+            n = (np.int32(abs(a0[i] - c) <= max_dz) + np.int32(abs(a1[i] - c) <= max_dz)
+                 + np.int32(abs(a2[i] - c) <= max_dz) + np.int32(abs(b0[i] - c) <= max_dz)
+                 + np.int32(abs(c - c) <= max_dz) + np.int32(abs(b2[i] - c) <= max_dz)
+                 + np.int32(abs(d0[i] - c) <= max_dz) + np.int32(abs(d1[i] - c) <= max_dz)
+                 + np.int32(abs(d2[i] - c) <= max_dz))
+            inner = row_in & (x >= 1) & (x < W - 1)
+            ok = h & (off | (inner & ((n - 1) >= min_support)))
+            hv[i] = h
+            sv[i] = ok
+            nh_row += np.int64(h)
+            ns_row += np.int64(ok)
+        nh += nh_row
+        ns += ns_row
     return nh, ns
 
 
@@ -118,135 +176,176 @@ def _support_kernel(pts, spans, max_dz, min_support, have, sup, counts):  # prag
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _bad_side(c, zn, ok2, z1, z2, jump, tol, k):  # pragma: no cover - numba
+def _bad_side_sel(c, zn, ok2, z1, z2, jump, tol, k):  # pragma: no cover - numba
     """One side of ``edges._bad_along`` from the support-masked depths (NaN where not kept or
-    outside the image): ``c`` the pixel's, ``zn`` its neighbour's on the other side, ``z1``,
-    ``z2`` the next two on this side, ``ok2`` whether the second is inside the image."""
-    if abs(zn - c) <= jump:
-        return False
-    if not ok2:
-        return True
-    return not (abs(c - (2.0 * z1 - z2)) <= tol + k * abs(z1 - z2))
+    outside the image), as one boolean expression for the branch-free row loop: ``c`` the
+    pixel's, ``zn`` its neighbour's on the other side, ``z1``, ``z2`` the next two on this side,
+    ``ok2`` whether the second is inside the image.  Bad when ``zn`` is more than ``jump`` off
+    and this side does not continue the surface (or has no second sample)."""
+    far = not (abs(zn - c) <= jump)
+    return far & ((not ok2) | (not (abs(c - (2.0 * z1 - z2)) <= tol + k * abs(z1 - z2))))
+
+
+@njit(cache=True, nogil=True)
+def _fill_masked(pts, spans, sup, r, H, W, dst):  # pragma: no cover - numba
+    """``dst[2 + x]`` = the support-masked depth of row ``r`` (NaN where not supported: outside
+    its span and the image too); ``dst`` has 2 NaN columns of padding per side."""
+    nan = np.float32(np.nan)
+    x0, x1 = _row_span(spans, r, H)
+    _nan_fill(dst[0:2 + x0])
+    _nan_fill(dst[2 + x1:W + 4])
+    v = dst[2 + x0:2 + x1]
+    for i in range(x1 - x0):
+        v[i] = pts[r, x0 + i, 2] if sup[r, x0 + i] else nan
+
+
+@njit(cache=True, nogil=True)
+def _fill_raw(pts, spans, r, H, W, dx, dy, dz):  # pragma: no cover - numba
+    """``d?[1 + x]`` = the point of row ``r``, NaN outside its span and the image (1 NaN
+    column of padding per side; outside its span a row holds no point)."""
+    x0, x1 = _row_span(spans, r, H)
+    for d in (dx, dy, dz):
+        _nan_fill(d[0:1 + x0])
+        _nan_fill(d[1 + x1:W + 2])
+    vx = dx[1 + x0:1 + x1]
+    vy = dy[1 + x0:1 + x1]
+    vz = dz[1 + x0:1 + x1]
+    for i in range(x1 - x0):
+        vx[i] = pts[r, x0 + i, 0]
+        vy[i] = pts[r, x0 + i, 1]
+        vz[i] = pts[r, x0 + i, 2]
 
 
 # numpy's error model: no zero-division checks (a pixel without a normal divides by 0 and is
-# not used; the checks would keep the grazing loop from vectorising)
+# not used; the checks would keep the loop from vectorising)
 @njit(cache=True, nogil=True, error_model="numpy")
 def _edge_grazing_rows(pts, spans, sup, edge_on, jump, tol, k, cr, min_cos, keep, cos_out,
                        y0, y1):  # pragma: no cover - numba
     """Edge rule then grazing test (as ``edges`` + ``cleanup._grazing_rows``) on rows y0..y1;
-    returns (kept after the edge rule, kept after the grazing test)."""
+    returns (kept after the edge rule, kept after the grazing test).
+
+    One branch-free loop per row over its span (it vectorises), on row buffers: rings of the
+    support-masked depth of rows y - 2 .. y + 2 and of the points of rows y - 1 .. y + 1,
+    de-interleaved and padded with NaN beyond the image, each row filled once per band.  The
+    edge rule's early exits and the tangents' fallbacks become selects of the same values."""
     H, W = sup.shape
-    nan = np.float32(np.nan)
-    # row buffers of the grazing test: the pixels that take it, their tangents and points
-    use = np.zeros(W, np.bool_)
-    u0 = np.zeros(W)
-    u1 = np.zeros(W)
-    u2 = np.zeros(W)
-    v0 = np.zeros(W)
-    v1 = np.zeros(W)
-    v2 = np.zeros(W)
-    q0 = np.zeros(W, np.float32)
-    q1 = np.zeros(W, np.float32)
-    q2 = np.zeros(W, np.float32)
+    zs = np.empty((5, W + 4), np.float32)
+    rx = np.empty((3, W + 2), np.float32)
+    ry = np.empty((3, W + 2), np.float32)
+    rz = np.empty((3, W + 2), np.float32)
     cx = cr[0]
     cy = cr[1]
     cz = cr[2]
     ne = 0
     ng = 0
+    for r in range(y0 - 2, y0 + 2):
+        _fill_masked(pts, spans, sup, r, H, W, zs[(r + 5) % 5])
+    for r in range(y0 - 1, y0 + 1):
+        s = (r + 3) % 3
+        _fill_raw(pts, spans, r, H, W, rx[s], ry[s], rz[s])
     for y in range(y0, y1):
         kr = keep[y]
         for x in range(W):
             kr[x] = False
-        for x in range(spans[y, 0], spans[y, 1]):
-            if not sup[y, x]:
-                continue
-            # the edge rule (edges._bad_along on the support-masked depth, read on the fly),
-            # along the row, then along the column; written out here rather than in helpers
-            # that take the arrays: numba's inlining of such a helper can leave a
-            # reference-count increment and decrement of the array per call, which cost more
-            # than the test
-            c = pts[y, x, 2]
-            bad = False
-            for d in range(2 if edge_on else 0):
-                dy = d
-                dx = 1 - d
-                ya = y - dy
-                xa = x - dx
-                zm1 = pts[ya, xa, 2] if (ya >= 0 and xa >= 0 and sup[ya, xa]) else nan
-                ya = y + dy
-                xa = x + dx
-                zp1 = pts[ya, xa, 2] if (ya < H and xa < W and sup[ya, xa]) else nan
-                ya = y - 2 * dy
-                xa = x - 2 * dx
-                okm2 = ya >= 0 and xa >= 0
-                zm2 = pts[ya, xa, 2] if (okm2 and sup[ya, xa]) else nan
-                ya = y + 2 * dy
-                xa = x + 2 * dx
-                okp2 = ya < H and xa < W
-                zp2 = pts[ya, xa, 2] if (okp2 and sup[ya, xa]) else nan
-                if (_bad_side(c, zm1, okp2, zp1, zp2, jump, tol, k)
-                        or _bad_side(c, zp1, okm2, zm1, zm2, jump, tol, k)):
-                    bad = True
-                    break
-            if bad:
-                continue
-            ne += 1
-            cos_out[y, x] = 1.0
-            kr[x] = True
-            ng += 1
-            # tangents by central differences with fallbacks to the centre (cleanup._diff); the
-            # view test itself runs over the row below
-            a_ok = x + 1 < W and not math.isnan(pts[y, x + 1, 2])
-            b_ok = x >= 1 and not math.isnan(pts[y, x - 1, 2])
-            if not (a_ok or b_ok):
-                continue
-            xa = x + 1 if a_ok else x
-            xb = x - 1 if b_ok else x
-            a_ok = y + 1 < H and not math.isnan(pts[y + 1, x, 2])
-            b_ok = y >= 1 and not math.isnan(pts[y - 1, x, 2])
-            if not (a_ok or b_ok):
-                continue
-            ya = y + 1 if a_ok else y
-            yb = y - 1 if b_ok else y
-            use[x] = True
-            u0[x] = np.float64(pts[y, xa, 0] - pts[y, xb, 0])
-            u1[x] = np.float64(pts[y, xa, 1] - pts[y, xb, 1])
-            u2[x] = np.float64(pts[y, xa, 2] - pts[y, xb, 2])
-            v0[x] = np.float64(pts[ya, x, 0] - pts[yb, x, 0])
-            v1[x] = np.float64(pts[ya, x, 1] - pts[yb, x, 1])
-            v2[x] = np.float64(pts[ya, x, 2] - pts[yb, x, 2])
-            q0[x] = pts[y, x, 0]
-            q1[x] = pts[y, x, 1]
-            q2[x] = pts[y, x, 2]
-        # the grazing test (cleanup._grazing_rows) of the pixels with both tangents, branch-free
-        # over the row so that it vectorises (per pixel a chain of three square roots and two
-        # divisions); views from index 0: a loop from a run-time start keeps numba's
-        # negative-index checks, which stop the vectorisation
+        _fill_masked(pts, spans, sup, y + 2, H, W, zs[(y + 2) % 5])
+        s = (y + 1) % 3
+        _fill_raw(pts, spans, y + 1, H, W, rx[s], ry[s], rz[s])
         s0 = spans[y, 0]
         s1 = spans[y, 1]
+        # the span narrowed to the row's first and last supported point (the branch-free loop
+        # does every pixel of it; outside, nothing is kept and no cosine is written)
+        while s0 < s1 and not sup[y, s0]:
+            s0 += 1
+        while s1 > s0 and not sup[y, s1 - 1]:
+            s1 -= 1
         m = s1 - s0 if s1 > s0 else 0
-        us = use[s0:s0 + m]
-        a0 = u0[s0:s0 + m]
-        a1 = u1[s0:s0 + m]
-        a2 = u2[s0:s0 + m]
-        b0 = v0[s0:s0 + m]
-        b1 = v1[s0:s0 + m]
-        b2 = v2[s0:s0 + m]
-        p0 = q0[s0:s0 + m]
-        p1 = q1[s0:s0 + m]
-        p2 = q2[s0:s0 + m]
+        if m == 0:
+            continue
+        okm2c = y - 2 >= 0
+        okp2c = y + 2 < H
+        rok1 = y + 1 < H  # the column neighbours' image bounds
+        rok0 = y >= 1
+        # masked depth: this row at x - 2 .. x + 2 and the column at y - 2 .. y + 2 (index i = x - s0)
+        zc = zs[y % 5]
+        z_l2 = zc[s0:s0 + m]
+        z_l1 = zc[s0 + 1:s0 + 1 + m]
+        z_c = zc[s0 + 2:s0 + 2 + m]
+        z_r1 = zc[s0 + 3:s0 + 3 + m]
+        z_r2 = zc[s0 + 4:s0 + 4 + m]
+        z_u2 = zs[(y + 3) % 5, s0 + 2:s0 + 2 + m]
+        z_u1 = zs[(y + 4) % 5, s0 + 2:s0 + 2 + m]
+        z_d1 = zs[(y + 1) % 5, s0 + 2:s0 + 2 + m]
+        z_d2 = zs[(y + 2) % 5, s0 + 2:s0 + 2 + m]
+        # points: this row at x - 1, x, x + 1 and the rows above and below at x
+        sc = y % 3
+        su = (y + 2) % 3
+        sd = (y + 1) % 3
+        xl = rx[sc, s0:s0 + m]
+        xc = rx[sc, s0 + 1:s0 + 1 + m]
+        xr = rx[sc, s0 + 2:s0 + 2 + m]
+        yl = ry[sc, s0:s0 + m]
+        yc = ry[sc, s0 + 1:s0 + 1 + m]
+        yr = ry[sc, s0 + 2:s0 + 2 + m]
+        zl = rz[sc, s0:s0 + m]
+        zcc = rz[sc, s0 + 1:s0 + 1 + m]
+        zr = rz[sc, s0 + 2:s0 + 2 + m]
+        xu = rx[su, s0 + 1:s0 + 1 + m]
+        yu = ry[su, s0 + 1:s0 + 1 + m]
+        zu = rz[su, s0 + 1:s0 + 1 + m]
+        xd = rx[sd, s0 + 1:s0 + 1 + m]
+        yd = ry[sd, s0 + 1:s0 + 1 + m]
+        zd = rz[sd, s0 + 1:s0 + 1 + m]
         ko = kr[s0:s0 + m]
         co = cos_out[y, s0:s0 + m]
+        sp = sup[y, s0:s0 + m]
+        ne_row = 0
         nd = 0
         for i in range(m):
-            nx = a1[i] * b2[i] - a2[i] * b1[i]
-            ny = a2[i] * b0[i] - a0[i] * b2[i]
-            nz = a0[i] * b1[i] - a1[i] * b0[i]
+            x = s0 + i
+            c = z_c[i]
+            # the edge rule (edges._bad_along on the support-masked depth), along the row, then
+            # along the column; image bounds of the second neighbours as in the former loop
+            okm2 = x - 2 >= 0
+            okp2 = x + 2 < W
+            bad_r = (_bad_side_sel(c, z_l1[i], okp2, z_r1[i], z_r2[i], jump, tol, k)
+                     | _bad_side_sel(c, z_r1[i], okm2, z_l1[i], z_l2[i], jump, tol, k))
+            bad_c = (_bad_side_sel(c, z_u1[i], okp2c, z_d1[i], z_d2[i], jump, tol, k)
+                     | _bad_side_sel(c, z_d1[i], okm2c, z_u1[i], z_u2[i], jump, tol, k))
+            ke = sp[i] & (not (edge_on & (bad_r | bad_c)))
+            # tangents by central differences with fallbacks to the centre (cleanup._diff)
+            a_ok = (x + 1 < W) & (zr[i] == zr[i])
+            b_ok = (x >= 1) & (zl[i] == zl[i])
+            use = a_ok | b_ok
+            ax = xr[i] if a_ok else xc[i]
+            ay = yr[i] if a_ok else yc[i]
+            az = zr[i] if a_ok else zcc[i]
+            bx = xl[i] if b_ok else xc[i]
+            by = yl[i] if b_ok else yc[i]
+            bz = zl[i] if b_ok else zcc[i]
+            a_ok = rok1 & (zd[i] == zd[i])
+            b_ok = rok0 & (zu[i] == zu[i])
+            use = use & (a_ok | b_ok)
+            cxa = xd[i] if a_ok else xc[i]
+            cya = yd[i] if a_ok else yc[i]
+            cza = zd[i] if a_ok else zcc[i]
+            cxb = xu[i] if b_ok else xc[i]
+            cyb = yu[i] if b_ok else yc[i]
+            czb = zu[i] if b_ok else zcc[i]
+            a0 = np.float64(ax - bx)
+            a1 = np.float64(ay - by)
+            a2 = np.float64(az - bz)
+            b0 = np.float64(cxa - cxb)
+            b1 = np.float64(cya - cyb)
+            b2 = np.float64(cza - czb)
+            # the grazing test (cleanup._grazing_rows): a chain of three square roots and two
+            # divisions per pixel
+            nx = a1 * b2 - a2 * b1
+            ny = a2 * b0 - a0 * b2
+            nz = a0 * b1 - a1 * b0
             nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-            px = p0[i]
-            py = p1[i]
-            pz = p2[i]
+            px = xc[i]
+            py = yc[i]
+            pz = zcc[i]
             lp = math.sqrt(px * px + py * py + pz * pz)
             c1 = abs(nx * px + ny * py + nz * pz) / (nn * lp)
             qx = px - cx
@@ -254,14 +353,15 @@ def _edge_grazing_rows(pts, spans, sup, edge_on, jump, tol, k, cr, min_cos, keep
             qz = pz - cz
             lq = math.sqrt(qx * qx + qy * qy + qz * qz)
             c2 = abs(nx * qx + ny * qy + nz * qz) / (nn * lq)
-            cc = min(c1, c2)
-            ok = us[i] & (nn != 0.0)
-            co[i] = np.float32(cc) if ok else co[i]
+            cc = c1 if c1 < c2 else c2
+            ok = ke & use & (nn != 0.0)
+            co[i] = np.float32(cc) if ok else (np.float32(1.0) if ke else co[i])
             drop = ok & (cc < min_cos)
-            ko[i] = ko[i] & (not drop)
+            ko[i] = ke & (not drop)
+            ne_row += np.int64(ke)
             nd += np.int64(drop)
-            us[i] = False
-        ng -= nd
+        ne += ne_row
+        ng += ne_row - nd
     return ne, ng
 
 
@@ -284,7 +384,8 @@ def fused_cleanup(pts: np.ndarray, spans: np.ndarray, max_dz_mm: float, min_supp
     """Outliers (3 x 3 support) + flying pixels + grazing views of a point map (module docstring).
 
     ``spans``: int32 (H, 2) column span per row that may hold points (:func:`row_spans` of the
-    left phase); ``support`` / ``view_cos``: optional bool / float32 (H, W) work buffers (reused
+    left phase; outside its span a row of ``pts`` must be NaN, as the triangulation writes it);
+    ``support`` / ``view_cos``: optional bool / float32 (H, W) work buffers (reused
     by the caller across calls; ``view_cos`` is valid only where ``keep``).  Returns
     ``(have, keep, view_cos, counts)`` with ``counts`` = ``triangulated``, ``supported``,
     ``edge_kept``, ``kept`` (ints) and ``kept_per_band`` (int64 per row band of ``NCHUNKS``, for
