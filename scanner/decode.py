@@ -182,7 +182,7 @@ def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, blac
     vmax = np.empty(W, np.uint16)
     thr = np.empty(W, np.float32)
     code = np.empty(W, np.int32)
-    prev = np.empty(W, np.int32)
+    tsum = np.empty(W, np.int32)
     k1 = np.zeros(W, np.int32)
     phis = np.empty(W, np.float64)
     fl = np.empty(W, np.int32)
@@ -193,7 +193,6 @@ def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, blac
         ss[:] = 0.0
         vmax[:] = 0
         code[:] = 0
-        prev[:] = 0
         for n in range(N):
             row = frames[phase_idx[n], y]
             l0 = np.float32(lsq[0, n])
@@ -206,11 +205,14 @@ def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, blac
                 cc[x] += l1 * fv
                 ss[x] += l2 * fv
                 vmax[x] = max(vmax[x], v)
+        # the Gray bits accumulate as the Gray code itself (one load and store per bit), turned
+        # into the binary order once at the end; with white and black frames the threshold test
+        # row > (white + black) / 2 in float32 is exactly the integer test 2 row > white + black
         if have_wb:
             wr = frames[white_idx, y]
             br = frames[black_idx, y]
             for x in range(W):
-                thr[x] = np.float32(0.5) * (np.float32(wr[x]) + np.float32(br[x]))
+                tsum[x] = np.int32(wr[x]) + np.int32(br[x])
         else:
             for x in range(W):
                 thr[x] = a[x]
@@ -220,15 +222,27 @@ def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, blac
             if inv >= 0:
                 irow = frames[inv, y]
                 for x in range(W):
-                    prev[x] = prev[x] ^ np.int32(row[x] > irow[x])
-                    code[x] = code[x] * 2 + prev[x]
+                    code[x] = code[x] * 2 + np.int32(row[x] > irow[x])
+            elif have_wb:
+                for x in range(W):
+                    code[x] = code[x] * 2 + np.int32(np.int32(row[x]) * 2 > tsum[x])
             else:
                 for x in range(W):
-                    prev[x] = prev[x] ^ np.int32(np.float32(row[x]) > thr[x])
-                    code[x] = code[x] * 2 + prev[x]
-            if b == gray_bits - 1:
-                for x in range(W):
-                    k1[x] = code[x]
+                    code[x] = code[x] * 2 + np.int32(np.float32(row[x]) > thr[x])
+        for x in range(W):  # Gray -> binary (nbits <= 17: prefix XOR over 32 bits)
+            g = code[x]
+            g ^= g >> 1
+            g ^= g >> 2
+            g ^= g >> 4
+            g ^= g >> 8
+            g ^= g >> 16
+            code[x] = g
+        if nbits > gray_bits:  # the complementary bit: the order of the first gray_bits bits
+            for x in range(W):
+                k1[x] = code[x] >> 1
+        else:
+            for x in range(W):
+                k1[x] = code[x]
         for x in range(W):  # the wrapped phase in its own branch-free loop (it vectorises)
             phis[x] = atan2_pos(np.float64(ss[x]), np.float64(cc[x]))
         # modulation, intensity and flags: one branch-free loop per variant, over row views, so
