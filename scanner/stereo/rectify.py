@@ -185,32 +185,72 @@ def _remap_kernel(src, mx, my, max_step, out):  # pragma: no cover - numba
         _remap_rows(src, mx, my, max_step, out, c * Hr // NCHUNKS, (c + 1) * Hr // NCHUNKS)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _remap_rows(src, mx, my, max_step, out, y0, y1):  # pragma: no cover - numba
+    """Rows ``y0..y1`` of :func:`remap_phase` in three loops per row, so that two of them
+    vectorise: (1) each pixel's source index and weights, branch-free (a position outside the
+    image or not finite reads the clamped pixel 0 and is rejected in (3)); (2) the gather of
+    the four samples into row buffers (scalar: LLVM does not vectorise a gather next to stores
+    it cannot tell apart); (3) the blend and the tests as selects.  The same value as the
+    former per-pixel tests: a NaN sample makes the blend NaN, and NaN out is ``np.nan``."""
     H, W = src.shape
     Wr = mx.shape[1]
+    flat = src.reshape(H * W)
+    wm1 = np.float32(W - 1)
+    hm1 = np.float32(H - 1)
+    zero = np.float32(0.0)
+    nan = np.float32(np.nan)
+    wm2 = np.int32(W - 2)
+    hm2 = np.int32(H - 2)
+    idx = np.empty(Wr, np.int64)
+    fxs = np.empty(Wr, np.float64)
+    fys = np.empty(Wr, np.float64)
+    inb = np.empty(Wr, np.bool_)
+    ga = np.empty(Wr, np.float32)
+    gb = np.empty(Wr, np.float32)
+    gc = np.empty(Wr, np.float32)
+    gd = np.empty(Wr, np.float32)
     for y in range(y0, y1):
+        mxr = mx[y]
+        myr = my[y]
+        o = out[y]
         for x in range(Wr):
-            sx = mx[y, x]
-            sy = my[y, x]
-            out[y, x] = np.nan
-            if not (sx >= 0.0 and sy >= 0.0 and sx <= W - 1 and sy <= H - 1):
-                continue
-            x0 = min(int(sx), W - 2)
-            y0 = min(int(sy), H - 2)
-            fx = sx - x0
-            fy = sy - y0
-            a = src[y0, x0]
-            b = src[y0, x0 + 1]
-            c = src[y0 + 1, x0]
-            d = src[y0 + 1, x0 + 1]
-            if math.isnan(a) or math.isnan(b) or math.isnan(c) or math.isnan(d):
-                continue
-            lo = min(min(a, b), min(c, d))
-            hi = max(max(a, b), max(c, d))
-            if hi - lo > max_step:
-                continue
-            out[y, x] = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+            sx = mxr[x]
+            sy = myr[x]
+            ok = (sx >= zero) & (sy >= zero) & (sx <= wm1) & (sy <= hm1)  # NaN -> False
+            sx = sx if ok else zero
+            sy = sy if ok else zero
+            # float32 -> int32 (AVX2 has it in vectors; -> int64 it has not), then clamped
+            x0 = np.int32(sx)
+            x0 = x0 if x0 < wm2 else wm2
+            y0_ = np.int32(sy)
+            y0_ = y0_ if y0_ < hm2 else hm2
+            fxs[x] = np.float64(sx) - np.float64(x0)
+            fys[x] = np.float64(sy) - np.float64(y0_)
+            idx[x] = np.int64(y0_) * W + np.int64(x0)
+            inb[x] = ok
+        for x in range(Wr):
+            i = idx[x]
+            ga[x] = flat[i]
+            gb[x] = flat[i + 1]
+            gc[x] = flat[i + W]
+            gd[x] = flat[i + W + 1]
+        for x in range(Wr):
+            a = ga[x]
+            b = gb[x]
+            c = gc[x]
+            d = gd[x]
+            fx = fxs[x]
+            fy = fys[x]
+            lab = a if a < b else b
+            lcd = c if c < d else d
+            hab = a if a > b else b
+            hcd = c if c > d else d
+            lo = lab if lab < lcd else lcd
+            hi = hab if hab > hcd else hcd
+            v = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+            ok = inb[x] & (hi - lo <= max_step) & (v == v)
+            o[x] = np.float32(v) if ok else nan
 
 
 def remap_phase(phase: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, max_step_rad: float, *,
