@@ -383,11 +383,13 @@ class Reconstructor:
         lap("filter")
         r = self.rect
         right_rect = _stereo.remap_phase(phr, r.right_map_x, r.right_map_y, 1.5 * self.gmax,
-                                         out=buf("right_rect", r.right_map_x.shape))
+                                         out=buf("right_rect", r.right_map_x.shape),
+                                         rows=r.source_rows("right"))
         left_rect = None
         if p.lr_tolerance_px > 0:
             left_rect = _stereo.remap_phase(phl, r.left_map_x, r.left_map_y, 1.5 * self.gmax,
-                                            out=buf("left_rect", r.left_map_x.shape))
+                                            out=buf("left_rect", r.left_map_x.shape),
+                                            rows=r.source_rows("left"))
         lap("rectify")
         xr = _stereo.match_left(phl, r, right_rect, self.dmin, self.dmax, self.gmax,
                                 edge_px=p.edge_extrapolation_px, out=buf("filter_work", phl.shape),

@@ -18,7 +18,7 @@ import logging
 import math
 import threading
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit, prange
@@ -27,7 +27,7 @@ from scanner.calib import StereoCalibration
 from scanner.errors import CalibrationError, ParameterError
 from scanner.stereo._common import NCHUNKS, _check_map
 
-__all__ = ["RECTIFICATION_CACHE_SIZE", "Rectification", "remap_phase", "rig_key"]
+__all__ = ["RECTIFICATION_CACHE_SIZE", "Rectification", "remap_phase", "rig_key", "source_rows"]
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +91,17 @@ class Rectification:
     left_map_y: np.ndarray
     right_map_x: np.ndarray
     right_map_y: np.ndarray
+    #: :meth:`source_rows` per side, computed on first use
+    _rows: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+
+    def source_rows(self, side: str) -> np.ndarray:
+        """:func:`source_rows` of the ``"left"`` or ``"right"`` map (for :func:`remap_phase`),
+        computed once per rectification."""
+        rows = self._rows.get(side)
+        if rows is None:
+            my = self.right_map_y if side == "right" else self.left_map_y
+            rows = self._rows[side] = source_rows(my, self.image_size[1])
+        return rows
 
     @classmethod
     def cached(cls, calib: StereoCalibration) -> Rectification:
@@ -179,14 +190,25 @@ class Rectification:
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _remap_kernel(src, mx, my, max_step, out):  # pragma: no cover - numba
+def _remap_kernel(src, mx, my, max_step, out, rows):  # pragma: no cover - numba
+    H, W = src.shape
     Hr = mx.shape[0]
+    # which source rows hold any valid sample: a rectified row whose source rows (``rows``, from
+    # Rectification.source_rows; (0, H - 1) for all) hold none is NaN without a look at its pixels
+    row_any = np.empty(H, np.bool_)
     for c in prange(NCHUNKS):
-        _remap_rows(src, mx, my, max_step, out, c * Hr // NCHUNKS, (c + 1) * Hr // NCHUNKS)
+        for y in range(c * H // NCHUNKS, (c + 1) * H // NCHUNKS):
+            row = src[y]
+            x = 0
+            while x < W and row[x] != row[x]:
+                x += 1
+            row_any[y] = x < W
+    for c in prange(NCHUNKS):
+        _remap_rows(src, mx, my, max_step, out, row_any, rows, c * Hr // NCHUNKS, (c + 1) * Hr // NCHUNKS)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _remap_rows(src, mx, my, max_step, out, y0, y1):  # pragma: no cover - numba
+def _remap_rows(src, mx, my, max_step, out, row_any, rows, y0, y1):  # pragma: no cover - numba
     """Rows ``y0..y1`` of :func:`remap_phase` in three loops per row, so that two of them
     vectorise: (1) each pixel's source index and weights, branch-free (a position outside the
     image or not finite reads the clamped pixel 0 and is rejected in (3)); (2) the gather of
@@ -214,6 +236,13 @@ def _remap_rows(src, mx, my, max_step, out, y0, y1):  # pragma: no cover - numba
         mxr = mx[y]
         myr = my[y]
         o = out[y]
+        anyv = False
+        for r in range(rows[y, 0], rows[y, 1] + 1):
+            anyv = anyv or row_any[r]
+        if not anyv:
+            for x in range(Wr):
+                o[x] = nan
+            continue
         for x in range(Wr):
             sx = mxr[x]
             sy = myr[x]
@@ -253,18 +282,42 @@ def _remap_rows(src, mx, my, max_step, out, y0, y1):  # pragma: no cover - numba
             o[x] = np.float32(v) if ok else nan
 
 
+def source_rows(map_y: np.ndarray, height: int) -> np.ndarray:
+    """int32 (rows, 2): for each row of a rectification map, the first and last row of the
+    ``height``-row source image that :func:`remap_phase` can read there (a superset: the
+    bilinear pair of rows of its smallest and largest position, clamped to the image)."""
+    if height < 2:
+        return np.tile(np.array([[0, max(height - 1, 0)]], np.int32), (map_y.shape[0], 1))
+    v = np.clip(np.where(np.isfinite(map_y), map_y, np.nan), 0.0, height - 1.0)
+    with np.errstate(all="ignore"):
+        lo = np.nanmin(np.where(np.isnan(v), height - 1.0, v), axis=1)
+        hi = np.nanmax(np.where(np.isnan(v), 0.0, v), axis=1)
+    r0 = np.minimum(lo.astype(np.int64), height - 2)
+    r1 = np.minimum(hi.astype(np.int64), height - 2) + 1
+    return np.ascontiguousarray(np.stack([r0, np.maximum(r1, r0)], 1).astype(np.int32))
+
+
 def remap_phase(phase: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, max_step_rad: float, *,
-                out: np.ndarray | None = None) -> np.ndarray:
+                out: np.ndarray | None = None, rows: np.ndarray | None = None) -> np.ndarray:
     """Resample ``phase`` (float32 (H, W), NaN invalid) at ``(map_x, map_y)`` (float32 px).
 
     Bilinear, but only where all four neighbours are valid and span at most ``max_step_rad``;
     elsewhere NaN (never a blend across an edge or phase jump).  ``out``: optional float32
-    array of the maps' shape to write into (a caller's buffer reused across calls).
+    array of the maps' shape to write into (a caller's buffer reused across calls); ``rows``:
+    optional :func:`source_rows` of ``map_y`` (:meth:`Rectification.source_rows` caches it), so
+    that a rectified row whose source rows hold no valid phase is NaN at once.
     """
     _check_map("phase", phase)
     if map_x.shape != map_y.shape or map_x.dtype != np.float32 or map_y.dtype != np.float32:
         raise ParameterError("maps must be float32 arrays of one shape")
     if out is None or out.shape != map_x.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
         out = np.empty(map_x.shape, np.float32)
-    _remap_kernel(phase, map_x, map_y, float(max_step_rad), out)
+    H = phase.shape[0]
+    if rows is None or rows.shape != (map_x.shape[0], 2) or rows.dtype != np.int32:
+        rows = np.empty((map_x.shape[0], 2), np.int32)
+        rows[:, 0] = 0
+        rows[:, 1] = H - 1
+    elif rows.size and (int(rows.min()) < 0 or int(rows.max()) >= H):
+        raise ParameterError("rows: source rows outside the phase map")
+    _remap_kernel(phase, map_x, map_y, float(max_step_rad), out, rows)
     return out
