@@ -125,3 +125,38 @@ def test_fused_compensation_equals_motion_compensate(velocity) -> None:
     assert compensate_along_rays(b, keep, spans, np.zeros(3), 0.04) == 0
     with pytest.raises(ParameterError):
         compensate_along_rays(b[..., :2].copy(), keep, spans, v, 0.04)
+
+
+def test_compact_confidence_matches_the_formula_with_libm_exp() -> None:
+    """compact's confidences (a polynomial exp within the LR tolerance, libm's beyond it) equal
+    min(1, mod / scale) * min(1, cos / 0.5) * exp(-(resid / tol)^2) in float64 rounded to
+    float32, to at most 1 float32 ulp; the exp itself is within 1 float64 ulp of libm's."""
+    import math
+
+    from scanner.stereo import compact
+    from scanner.stereo.cleanup import _EXP_XMIN, _exp_small
+
+    xs = np.concatenate([np.linspace(_EXP_XMIN, 0.0, 20001), [-0.5 * math.log(2.0), -0.0]])
+    ulp = np.array([abs(np.float64(_exp_small(float(x))).view(np.int64)
+                        - np.float64(math.exp(x)).view(np.int64)) for x in xs])
+    assert ulp.max() <= 1
+    rng = np.random.default_rng(4)
+    H, W = 64, 96
+    pts = rng.normal(0, 1, (H, W, 3)).astype(np.float32)
+    keep = rng.random((H, W)) < 0.9
+    mod = rng.uniform(0, 80, (H, W)).astype(np.float32)
+    resid = rng.uniform(0, 0.45, (H, W)).astype(np.float32)  # beyond tol 0.3 too: libm's path
+    resid[rng.random((H, W)) < 0.01] = np.nan
+    inten = rng.uniform(-0.1, 1.1, (H, W)).astype(np.float32)
+    vcos = rng.uniform(0, 1, (H, W)).astype(np.float32)
+    _P, C, I, X = compact(pts.copy(), keep, mod, 51.15, resid, 0.3, inten, vcos)
+    u, v = X[:, 0].astype(int), X[:, 1].astype(int)
+    q = np.minimum(mod[v, u].astype(np.float64) / 51.15, 1.0)  # float64, as the kernel
+    g = np.minimum(vcos[v, u].astype(np.float64) / 0.5, 1.0)
+    rr = resid[v, u].astype(np.float64) / 0.3
+    ref = (q * g * np.exp(-rr * rr)).astype(np.float32)
+    assert len(C) == int(keep.sum()) and np.array_equal(np.isnan(C), np.isnan(ref))
+    fin = np.isfinite(ref)
+    d = np.abs(C[fin].view(np.int32).astype(np.int64) - ref[fin].view(np.int32).astype(np.int64))
+    assert d.max() <= 1
+    np.testing.assert_array_equal(I, np.clip(inten[v, u], 0.0, 1.0))

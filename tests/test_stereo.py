@@ -17,6 +17,7 @@ from scanner.stereo import (
     smooth_phase,
     smooth_phase_sg,
 )
+from scanner.stereo.rectify import source_rows
 from tests.synth import small_rig
 
 
@@ -78,6 +79,33 @@ def test_remap_is_bilinear_and_never_blends_across_jumps() -> None:
     assert not np.isnan(out[10, 26])
     with pytest.raises(ParameterError):
         remap_phase(ph.astype(np.float64), mx, my, 1.0)
+
+
+def test_remap_skips_only_rows_whose_source_rows_are_empty() -> None:
+    """With the source-row ranges (Rectification.source_rows), a rectified row is set NaN
+    without a look at its pixels when its source rows hold no valid phase: the result equals
+    the full per-pixel remap, also for maps with NaN / inf / out-of-image positions."""
+    rs = np.random.RandomState(9)
+    H, W, Hr, Wr = 60, 80, 47, 90
+    skipped = 0
+    for _ in range(40):
+        ph = (np.arange(W)[None, :] * 0.4 + rs.normal(0, 0.01, (H, W))).astype(np.float32)
+        ph[rs.rand(H) < 0.6] = np.nan  # empty source rows
+        ph[rs.rand(H, W) < 0.2] = np.nan
+        my = (rs.uniform(-5, H + 5) + rs.uniform(-3, 3) * np.linspace(-1, 1, Wr)[None, :]
+              + np.arange(Hr)[:, None] * rs.uniform(0.5, 1.5)).astype(np.float32)
+        mx = rs.uniform(-5, W + 5, (Hr, Wr)).astype(np.float32)
+        my[rs.rand(Hr, Wr) < 0.05] = np.nan
+        my[rs.rand(Hr, Wr) < 0.02] = np.inf
+        rows = source_rows(my, H)
+        assert rows.dtype == np.int32 and rows.min() >= 0 and rows.max() <= H - 1
+        full = remap_phase(ph, mx, my, 1.0)
+        np.testing.assert_array_equal(remap_phase(ph, mx, my, 1.0, rows=rows), full)
+        empty = ~np.isfinite(ph).any(1)
+        skipped += sum(bool(empty[r0:r1 + 1].all()) for r0, r1 in rows)
+    assert skipped > 0  # the skip was exercised
+    with pytest.raises(ParameterError):
+        remap_phase(ph, mx, my, 1.0, rows=rows + H)
 
 
 def test_smoothing_is_unbiased_on_ramps_and_cuts_noise() -> None:
