@@ -264,14 +264,18 @@ def _sg_tap(c, a, b, a1, b1, k, tau, alive, s0, s2, acc1, m):  # pragma: no cove
     t = np.float32(tau)
     zero = np.float32(0.0)
     n = c.shape[0]
+    one = np.int32(1)
     for x in range(n):
-        ok = alive[x] & np.int32(abs(a[x] - a1[x]) <= t) & np.int32(abs(b[x] - b1[x]) <= t)
+        # the tests as booleans (int32 & int32 is int64 in numba's typing: the vector code
+        # widened every lane to 64 bits and packed it back)
+        okb = (alive[x] != 0) & (abs(a[x] - a1[x]) <= t) & (abs(b[x] - b1[x]) <= t)
+        ok = one if okb else np.int32(0)
         alive[x] = ok
         d = (a[x] - c[x]) + (b[x] - c[x])
-        d = d if ok != 0 else zero
+        d = d if okb else zero
         s0[x] += d
         s2[x] += kk * d
-        m[x] += ok
+        m[x] = np.int32(m[x] + ok)
     if k == 1:
         for x in range(n):
             acc1[x] = s0[x]
