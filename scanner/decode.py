@@ -204,7 +204,7 @@ def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, blac
                 a[x] += l0 * fv
                 cc[x] += l1 * fv
                 ss[x] += l2 * fv
-                vmax[x] = max(vmax[x], v)
+                vmax[x] = v if v > vmax[x] else vmax[x]  # a select: the builtin max is a call
         # the Gray bits accumulate as the Gray code itself (one load and store per bit), turned
         # into the binary order once at the end; with white and black frames the threshold test
         # row > (white + black) / 2 in float32 is exactly the integer test 2 row > white + black
@@ -289,9 +289,11 @@ def _decode_rows(frames, phase_idx, lsq, gray_idx, gray_inv_idx, white_idx, blac
         elif complementary:
             for x in range(W):
                 phi = phis[x]
-                k2 = (code[x] + 1) >> 1
-                mid = np.int32(phi > 0.5 * math.pi) & np.int32(phi < 1.5 * math.pi)
-                k = mid * k1[x] + (1 - mid) * (k2 - np.int32(phi >= 1.5 * math.pi))
+                # the order in float64 (exact small integers; the int64 form did not vectorise)
+                k2 = np.float64((code[x] + 1) >> 1)
+                mid = (phi > 0.5 * math.pi) & (phi < 1.5 * math.pi)
+                hi = phi >= 1.5 * math.pi
+                k = np.float64(k1[x]) if mid else (k2 - 1.0 if hi else k2)
                 Phi = phi + two_pi * k
                 prow[x] = np.float32(Phi) if fl[x] == 0 else nan32
         else:
