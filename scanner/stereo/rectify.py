@@ -18,7 +18,7 @@ import logging
 import math
 import threading
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit, prange
@@ -27,7 +27,7 @@ from scanner.calib import StereoCalibration
 from scanner.errors import CalibrationError, ParameterError
 from scanner.stereo._common import NCHUNKS, _check_map
 
-__all__ = ["RECTIFICATION_CACHE_SIZE", "Rectification", "remap_phase", "rig_key"]
+__all__ = ["RECTIFICATION_CACHE_SIZE", "Rectification", "remap_phase", "rig_key", "source_rows"]
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +91,17 @@ class Rectification:
     left_map_y: np.ndarray
     right_map_x: np.ndarray
     right_map_y: np.ndarray
+    #: :meth:`source_rows` per side, computed on first use
+    _rows: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+
+    def source_rows(self, side: str) -> np.ndarray:
+        """:func:`source_rows` of the ``"left"`` or ``"right"`` map (for :func:`remap_phase`),
+        computed once per rectification."""
+        rows = self._rows.get(side)
+        if rows is None:
+            my = self.right_map_y if side == "right" else self.left_map_y
+            rows = self._rows[side] = source_rows(my, self.image_size[1])
+        return rows
 
     @classmethod
     def cached(cls, calib: StereoCalibration) -> Rectification:
@@ -179,52 +190,134 @@ class Rectification:
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _remap_kernel(src, mx, my, max_step, out):  # pragma: no cover - numba
+def _remap_kernel(src, mx, my, max_step, out, rows):  # pragma: no cover - numba
+    H, W = src.shape
     Hr = mx.shape[0]
+    # which source rows hold any valid sample: a rectified row whose source rows (``rows``, from
+    # Rectification.source_rows; (0, H - 1) for all) hold none is NaN without a look at its pixels
+    row_any = np.empty(H, np.bool_)
     for c in prange(NCHUNKS):
-        _remap_rows(src, mx, my, max_step, out, c * Hr // NCHUNKS, (c + 1) * Hr // NCHUNKS)
+        for y in range(c * H // NCHUNKS, (c + 1) * H // NCHUNKS):
+            row = src[y]
+            x = 0
+            while x < W and row[x] != row[x]:
+                x += 1
+            row_any[y] = x < W
+    for c in prange(NCHUNKS):
+        _remap_rows(src, mx, my, max_step, out, row_any, rows, c * Hr // NCHUNKS, (c + 1) * Hr // NCHUNKS)
 
 
-@njit(cache=True, nogil=True)
-def _remap_rows(src, mx, my, max_step, out, y0, y1):  # pragma: no cover - numba
+@njit(cache=True, nogil=True, error_model="numpy")
+def _remap_rows(src, mx, my, max_step, out, row_any, rows, y0, y1):  # pragma: no cover - numba
+    """Rows ``y0..y1`` of :func:`remap_phase` in three loops per row, so that two of them
+    vectorise: (1) each pixel's source index and weights, branch-free (a position outside the
+    image or not finite reads the clamped pixel 0 and is rejected in (3)); (2) the gather of
+    the four samples into row buffers (scalar: LLVM does not vectorise a gather next to stores
+    it cannot tell apart); (3) the blend and the tests as selects.  The same value as the
+    former per-pixel tests: a NaN sample makes the blend NaN, and NaN out is ``np.nan``."""
     H, W = src.shape
     Wr = mx.shape[1]
+    flat = src.reshape(H * W)
+    wm1 = np.float32(W - 1)
+    hm1 = np.float32(H - 1)
+    zero = np.float32(0.0)
+    nan = np.float32(np.nan)
+    wm2 = np.int32(W - 2)
+    hm2 = np.int32(H - 2)
+    idx = np.empty(Wr, np.int64)
+    fxs = np.empty(Wr, np.float64)
+    fys = np.empty(Wr, np.float64)
+    inb = np.empty(Wr, np.bool_)
+    ga = np.empty(Wr, np.float32)
+    gb = np.empty(Wr, np.float32)
+    gc = np.empty(Wr, np.float32)
+    gd = np.empty(Wr, np.float32)
     for y in range(y0, y1):
+        mxr = mx[y]
+        myr = my[y]
+        o = out[y]
+        anyv = False
+        for r in range(rows[y, 0], rows[y, 1] + 1):
+            anyv = anyv or row_any[r]
+        if not anyv:
+            for x in range(Wr):
+                o[x] = nan
+            continue
         for x in range(Wr):
-            sx = mx[y, x]
-            sy = my[y, x]
-            out[y, x] = np.nan
-            if not (sx >= 0.0 and sy >= 0.0 and sx <= W - 1 and sy <= H - 1):
-                continue
-            x0 = min(int(sx), W - 2)
-            y0 = min(int(sy), H - 2)
-            fx = sx - x0
-            fy = sy - y0
-            a = src[y0, x0]
-            b = src[y0, x0 + 1]
-            c = src[y0 + 1, x0]
-            d = src[y0 + 1, x0 + 1]
-            if math.isnan(a) or math.isnan(b) or math.isnan(c) or math.isnan(d):
-                continue
-            lo = min(min(a, b), min(c, d))
-            hi = max(max(a, b), max(c, d))
-            if hi - lo > max_step:
-                continue
-            out[y, x] = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+            sx = mxr[x]
+            sy = myr[x]
+            ok = (sx >= zero) & (sy >= zero) & (sx <= wm1) & (sy <= hm1)  # NaN -> False
+            sx = sx if ok else zero
+            sy = sy if ok else zero
+            # float32 -> int32 (AVX2 has it in vectors; -> int64 it has not), then clamped
+            x0 = np.int32(sx)
+            x0 = x0 if x0 < wm2 else wm2
+            y0_ = np.int32(sy)
+            y0_ = y0_ if y0_ < hm2 else hm2
+            fxs[x] = np.float64(sx) - np.float64(x0)
+            fys[x] = np.float64(sy) - np.float64(y0_)
+            idx[x] = np.int64(y0_) * W + np.int64(x0)
+            inb[x] = ok
+        for x in range(Wr):
+            i = idx[x]
+            ga[x] = flat[i]
+            gb[x] = flat[i + 1]
+            gc[x] = flat[i + W]
+            gd[x] = flat[i + W + 1]
+        for x in range(Wr):
+            a = ga[x]
+            b = gb[x]
+            c = gc[x]
+            d = gd[x]
+            fx = fxs[x]
+            fy = fys[x]
+            lab = a if a < b else b
+            lcd = c if c < d else d
+            hab = a if a > b else b
+            hcd = c if c > d else d
+            lo = lab if lab < lcd else lcd
+            hi = hab if hab > hcd else hcd
+            v = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+            ok = inb[x] & (hi - lo <= max_step) & (v == v)
+            o[x] = np.float32(v) if ok else nan
+
+
+def source_rows(map_y: np.ndarray, height: int) -> np.ndarray:
+    """int32 (rows, 2): for each row of a rectification map, the first and last row of the
+    ``height``-row source image that :func:`remap_phase` can read there (a superset: the
+    bilinear pair of rows of its smallest and largest position, clamped to the image)."""
+    if height < 2:
+        return np.tile(np.array([[0, max(height - 1, 0)]], np.int32), (map_y.shape[0], 1))
+    v = np.clip(np.where(np.isfinite(map_y), map_y, np.nan), 0.0, height - 1.0)
+    with np.errstate(all="ignore"):
+        lo = np.nanmin(np.where(np.isnan(v), height - 1.0, v), axis=1)
+        hi = np.nanmax(np.where(np.isnan(v), 0.0, v), axis=1)
+    r0 = np.minimum(lo.astype(np.int64), height - 2)
+    r1 = np.minimum(hi.astype(np.int64), height - 2) + 1
+    return np.ascontiguousarray(np.stack([r0, np.maximum(r1, r0)], 1).astype(np.int32))
 
 
 def remap_phase(phase: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, max_step_rad: float, *,
-                out: np.ndarray | None = None) -> np.ndarray:
+                out: np.ndarray | None = None, rows: np.ndarray | None = None) -> np.ndarray:
     """Resample ``phase`` (float32 (H, W), NaN invalid) at ``(map_x, map_y)`` (float32 px).
 
     Bilinear, but only where all four neighbours are valid and span at most ``max_step_rad``;
     elsewhere NaN (never a blend across an edge or phase jump).  ``out``: optional float32
-    array of the maps' shape to write into (a caller's buffer reused across calls).
+    array of the maps' shape to write into (a caller's buffer reused across calls); ``rows``:
+    optional :func:`source_rows` of ``map_y`` (:meth:`Rectification.source_rows` caches it), so
+    that a rectified row whose source rows hold no valid phase is NaN at once.
     """
     _check_map("phase", phase)
     if map_x.shape != map_y.shape or map_x.dtype != np.float32 or map_y.dtype != np.float32:
         raise ParameterError("maps must be float32 arrays of one shape")
     if out is None or out.shape != map_x.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
         out = np.empty(map_x.shape, np.float32)
-    _remap_kernel(phase, map_x, map_y, float(max_step_rad), out)
+    H = phase.shape[0]
+    if rows is None or rows.shape != (map_x.shape[0], 2) or rows.dtype != np.int32:
+        rows = np.empty((map_x.shape[0], 2), np.int32)
+        rows[:, 0] = 0
+        rows[:, 1] = H - 1
+    elif rows.size and (int(rows.min()) < 0 or int(rows.max()) >= H):
+        raise ParameterError("rows: source rows outside the phase map")
+    _remap_kernel(phase, map_x, map_y, float(max_step_rad), out, rows)
     return out
