@@ -174,10 +174,10 @@ def read_ply(path: str | os.PathLike[str]) -> PointCloud:
     if count is None:
         raise CaptureFormatError(f"{path}: no vertex element")
     dtype = np.dtype(props)
-    body = data[end + len(b"end_header\n"):]
-    if len(body) < count * dtype.itemsize:
-        raise CaptureFormatError(f"{path}: truncated ({len(body)} bytes for {count} vertices)")
-    rec = np.frombuffer(body, dtype, count)
+    start = end + len(b"end_header\n")
+    if len(data) - start < count * dtype.itemsize:
+        raise CaptureFormatError(f"{path}: truncated ({len(data) - start} bytes for {count} vertices)")
+    rec = np.frombuffer(data, dtype, count, offset=start)  # no copy of the body
     pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float32)
     fields = {n: np.array(rec[n]).astype(restore.get(n, rec.dtype[n].newbyteorder("=")))
               for n, _ in props if n not in ("x", "y", "z")}
