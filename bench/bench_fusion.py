@@ -49,6 +49,23 @@ def _tri_area(mesh) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1)
 
 
+def _raw_subject(v, raw_pts: np.ndarray, raw_pix: np.ndarray | None) -> np.ndarray:
+    """The raw points of a view's subject: a binned view's subject blocks mapped back to their
+    raw pixels (views.bin_view)."""
+    b = (v.info.get("pixel_bin") or {}).get("factor", 1)
+    if b == 1 or raw_pix is None:
+        return v.points[v.subject]
+    w = int(v.pixels[:, 0].max()) + 1
+    blk = np.zeros((int(v.pixels[:, 1].max()) + 1) * w, bool)
+    blk[v.pixels[v.subject, 1].astype(np.int64) * w + v.pixels[v.subject, 0].astype(np.int64)] = True
+    bu = raw_pix[:, 0].astype(np.int64) // b
+    bv = raw_pix[:, 1].astype(np.int64) // b
+    ok = (bu < w) & (bv * w + bu < len(blk))
+    keep = np.zeros(len(raw_pts), bool)
+    keep[ok] = blk[bv[ok] * w + bu[ok]]
+    return raw_pts[keep]
+
+
 def main() -> int:
     import open3d as o3d
 
@@ -88,6 +105,8 @@ def main() -> int:
     c0 = time.process_time()
     views = [load_view(c) for c in clouds]
     t_load = (time.perf_counter() - t0) * 1e3
+    # the raw points and pixels: the truth's "seen" set is counted on them, not on binned views
+    raw = [(v.points, v.pixels) for v in views]
     res = fuse(views, FuseParams())
     total = (time.perf_counter() - t0) * 1e3
     cpu = time.process_time() - c0
@@ -100,8 +119,9 @@ def main() -> int:
         write_mesh(a.out, res.mesh)
     tm = o3d.io.read_triangle_mesh(str(ses / "truth" / "head.ply"))
     tv = np.asarray(tm.vertices)
-    print(f"views: {len(views)}, points per view: {[len(v.points) for v in views]}, "
-          f"subject points: {[int(v.subject.sum()) for v in views]}")
+    print(f"views: {len(views)}, points per view: {[len(r[0]) for r in raw]}, "
+          f"subject points: {[int(v.subject.sum()) for v in views]}, pixel bins: "
+          f"{[v.info.get('pixel_bin') for v in views]}")
     perr, aerr = [], []
     seen_pts = []
     for k, (vw, rv) in enumerate(zip(truth["views"], res.views)):
@@ -119,7 +139,7 @@ def main() -> int:
             perr.append(rms)
             aerr.append(ang)
         v = views[k]
-        seen_pts.append(v.points[v.subject] @ Tt[:3, :3].T + Tt[:3, 3])
+        seen_pts.append(_raw_subject(v, *raw[k]) @ Tt[:3, :3].T + Tt[:3, 3])
         print(f"  view {k}: fitness {rv['fitness']:.3f} residual {rv['residual_mm']} mm, "
               f"pose error {rms:.4f} mm / {ang:.4f} deg")
     if perr:

@@ -332,3 +332,63 @@ def test_voxel_runs_match_numpy_unique():
     assert np.array_equal(cells, uq) and np.array_equal(inv, uinv.ravel())
     ref = np.stack([np.bincount(inv, weights=pts[:, c]) for c in range(3)], 1) / np.bincount(inv)[:, None]
     assert np.allclose(cent, ref, rtol=0, atol=1e-9)
+
+
+def test_pixel_bins_average_blocks_and_keep_occluding_edges_apart():
+    from scanner.fusion.kernels import pixel_bins
+
+    # a plane z = 300 + 0.1 x, one point per pixel, and a 25 mm step at u >= 100 (an occluding edge
+    # that cuts the 3 x 3 blocks of columns 99..101)
+    u, v = np.meshgrid(np.arange(0, 201), np.arange(0, 61))
+    u, v = u.ravel(), v.ravel()
+    x, y = (u - 100) * 0.2, (v - 30) * 0.2
+    z = 300 + 0.1 * x + np.where(u >= 100, 25.0, 0.0)
+    noisy = np.stack([x, y, z + np.random.default_rng(3).normal(0, 0.03, len(z))], 1)
+    p, c, n, pix, par = pixel_bins(np.stack([u, v], 1), noisy, np.ones(len(z)), 3, 0.6, 1.5)
+    blocks = par < 0
+    assert blocks.sum() == 67 * 21 and np.all(c == 1.0)
+    assert np.all(par[~blocks] < blocks.sum())  # kept points come after the block points
+    assert np.all(np.isin(n[blocks], (1, 2, 3, 6, 9))) and n.sum() <= len(z)
+    # each point lies on one of the two surfaces, never between them
+    front = 300 + 0.1 * p[:, 0]
+    e0, e1 = p[:, 2] - front, p[:, 2] - front - 25
+    err = np.where(np.abs(e0) < np.abs(e1), e0, e1)
+    assert np.abs(err).max() < 0.1
+    assert np.any(np.abs(e1) < 0.1) and np.any(np.abs(e0) < 0.1)
+    full = n == 9  # noise averaged over the 9 raw points of a whole block
+    assert np.std(err[full]) < 0.03 / 2.5
+    assert np.array_equal(np.unique(pix[blocks, 0]), np.arange(67))
+    assert np.array_equal(np.unique(pix[blocks, 1]), np.arange(21))
+    # a steep slope (the block spans 0.2 x 3 mm): its points are kept as they are, none averaged
+    # across the slope, each with its block point as parent
+    steep = np.stack([x, y, 300 + 3.0 * (u % 3) + 0.1 * x], 1)
+    p, c, n, pix, par = pixel_bins(np.stack([u, v], 1), steep, np.ones(len(z)), 3, 0.6, 10.0)
+    kept = par >= 0
+    assert n[~kept].sum() + kept.sum() == len(z)  # nothing left out (all within 10 mm)
+    assert np.all(np.isin(n[~kept], (1, 3)))  # only the block point's own column averaged
+    dz = np.abs(p[kept, 2] - p[par[kept], 2])
+    assert np.all((dz > 2.9) & (dz < 3.1))
+
+
+def test_bin_view_bins_only_fine_pixels_and_keeps_the_raw_count():
+    from scanner.fusion.views import View, bin_view, pixel_footprint, subject_normals
+
+    pts, pix, _c = _organised_sphere(r=40.0, z0=150.0, f=1400.0, noise=0.01)  # ~0.08 mm pixels
+    order = np.lexsort((pix[:, 0], pix[:, 1]))  # raster order, as reconstruct writes clouds
+    pts, pix = pts[order], pix[order]
+    v = View("s", pts.copy(), np.full(len(pts), 0.5), pix.copy())
+    fp = pixel_footprint(v)
+    assert 0.05 < fp < 0.12
+    b = bin_view(v, 0.3)
+    assert b == round(0.3 / fp) and v.count is not None and v.parent is not None
+    assert len(v.points) < len(pts) / 4
+    assert int(v.count.sum()) >= 0.995 * len(pts)  # one surface: (nearly) every raw point counted
+    assert np.allclose(v.weight(), 0.5 * v.count)
+    r = np.linalg.norm(v.points - np.array([0.0, 0.0, 150.0]), axis=1)
+    assert np.abs(r - 40.0).max() < 0.05
+    v.subject = np.ones(len(v.points), bool)
+    n, ok = subject_normals(v)
+    true = (v.points - np.array([0.0, 0.0, 150.0])) / r[:, None]
+    assert ok.mean() > 0.99 and np.percentile(np.einsum("ij,ij->i", n[ok], true[ok]), 5) > 0.99
+    coarse = View("c", pts.copy(), np.ones(len(pts)), pix.copy())
+    assert bin_view(coarse, 0.1) == 1 and coarse.count is None and len(coarse.points) == len(pts)

@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 
 from scanner.errors import ScannerError
-from scanner.fusion.mesh import fuse_points, mesh_from_points, mesh_from_sdf, view_normals, write_mesh
+from scanner.fusion.mesh import fuse_points, mesh_from_points, mesh_from_sdf, write_mesh
 from scanner.fusion.register import PairResult, RegisterParams, register_views
-from scanner.fusion.views import View, load_view, segment_views, view_from_cloud
+from scanner.fusion.views import View, bin_view, load_view, segment_views, subject_normals, view_from_cloud
 
 __all__ = [
     "FuseParams",
@@ -48,6 +48,9 @@ class FuseParams:
     """Fusion parameters (mm); see docs/fusion.md for the defaults' reasons."""
 
     register: RegisterParams = field(default_factory=RegisterParams)
+    #: an organised view whose pixels are finer than this on the surface is binned to about it
+    #: (views.bin_view; 0: never)
+    pixel_bin_mm: float = 0.5
     cluster_voxel_mm: float = 3.0
     static_tol_mm: float = 1.5
     fuse_voxel_mm: float = 0.4
@@ -84,12 +87,16 @@ def fuse(views: list[View], params: FuseParams | None = None) -> FusionResult:
         raise FusionError("no input views")
     t0 = time.perf_counter()
     c0 = time.process_time()
+    for v in views:
+        bin_view(v, p.pixel_bin_mm)
+    t0b = time.perf_counter()
+    c0b = time.process_time()
     segment_views(views, p.cluster_voxel_mm, p.static_tol_mm)
     t1 = time.perf_counter()
     c1 = time.process_time()
     normals = []
     for v in views:
-        n, ok = view_normals(v.points[v.subject], None if v.pixels is None else v.pixels[v.subject])
+        n, ok = subject_normals(v)
         v.subject[np.flatnonzero(v.subject)[~ok]] = False  # isolated pixels: no normal, dropped
         normals.append(n[ok])
     subjects = [v.points[v.subject] for v in views]
@@ -98,7 +105,7 @@ def fuse(views: list[View], params: FuseParams | None = None) -> FusionResult:
     trust = []
     for k, v in enumerate(views):
         ray = -subjects[k] / np.linalg.norm(subjects[k], axis=1, keepdims=True)
-        trust.append(v.confidence[v.subject] * np.clip(np.einsum("ij,ij->i", normals[k], ray), 0, 1) ** 2)
+        trust.append(v.weight()[v.subject] * np.clip(np.einsum("ij,ij->i", normals[k], ray), 0, 1) ** 2)
     poses, pairs, treg = register_views(subjects, normals, p.register, trust)
     t2 = time.perf_counter()
     c2 = time.process_time()
@@ -122,7 +129,7 @@ def fuse(views: list[View], params: FuseParams | None = None) -> FusionResult:
         })
         if poses[k] is None:
             log.warning("%s left out: %s", v.name, rep[-1]["note"])
-    used = [(subjects[k], normals[k], v.confidence[v.subject], poses[k])
+    used = [(subjects[k], normals[k], v.weight()[v.subject], poses[k])
             for k, v in enumerate(views) if poses[k] is not None]
     fp, fn, fw, seen = fuse_points(used, p.fuse_voxel_mm)
     t3 = time.perf_counter()
@@ -137,11 +144,12 @@ def fuse(views: list[View], params: FuseParams | None = None) -> FusionResult:
     facts["area_mm2"] = round(float(mesh.get_surface_area()), 1)
     facts["fused_points"] = len(fp)
     facts["fused_points_seen_twice"] = int((seen >= 2).sum())
-    timings = {"segment": (t1 - t0) * 1e3, "normals": (t1n - t1) * 1e3, **treg, "fuse": (t3 - t2) * 1e3,
+    timings = {"bin": (t0b - t0) * 1e3, "segment": (t1 - t0b) * 1e3, "normals": (t1n - t1) * 1e3, **treg,
+               "fuse": (t3 - t2) * 1e3,
                "mesh": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
     # CPU time of the process (all threads) per step: on a shared machine the wall clock is not
     # a measure of the work
-    cpu = {"segment": c1 - c0, "normals": c1n - c1, **creg, "fuse": c3 - c2,
+    cpu = {"bin": c0b - c0, "segment": c1 - c0b, "normals": c1n - c1, **creg, "fuse": c3 - c2,
            "mesh": c4 - c3, "total": c4 - c0}
     facts["cpu_ms"] = {k: round(v * 1e3, 1) for k, v in cpu.items()}
     prs = [{"views": [views[q.i].name, views[q.j].name], "fitness": round(q.fitness, 4),

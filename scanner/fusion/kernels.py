@@ -882,3 +882,113 @@ def voxel_average(order: np.ndarray, lin: np.ndarray, points: np.ndarray, normal
                           np.ascontiguousarray(points, np.float64), np.ascontiguousarray(normals, np.float64),
                           np.ascontiguousarray(weights, np.float64), np.ascontiguousarray(view, np.int64),
                           int(n_views))
+
+
+@njit(cache=True, nogil=True)
+def _pixel_bins(u: np.ndarray, v: np.ndarray, pts: np.ndarray, conf: np.ndarray, b: int, bw: int, nb: int,
+                join2: float, tol2: float) -> tuple:  # pragma: no cover - numba
+    n = len(pts)
+    cnt = np.zeros(nb + 1, np.int64)
+    blk = np.empty(n, np.int64)
+    for k in range(n):
+        blk[k] = (v[k] // b) * bw + u[k] // b
+        cnt[blk[k] + 1] += 1
+    for i in range(nb):
+        cnt[i + 1] += cnt[i]
+    fill = cnt[:-1].copy()
+    members = np.empty(n, np.int64)
+    for k in range(n):
+        members[fill[blk[k]]] = k
+        fill[blk[k]] += 1
+    m = 0
+    for i in range(nb):
+        if cnt[i + 1] > cnt[i]:
+            m += 1
+    out_p = np.empty((n, 3))
+    out_c = np.empty(n)
+    out_n = np.empty(n)
+    out_u = np.empty(n, np.int64)
+    out_v = np.empty(n, np.int64)
+    parent = np.full(n, -1, np.int64)
+    zs = np.empty(b * b)
+    ks = np.empty(b * b, np.int64)
+    j = 0  # the block points: rows 0..m-1, in block order
+    e = m  # the kept points not joined to their block's point: rows m.., after them
+    for i in range(nb):
+        c0, c1 = cnt[i], cnt[i + 1]
+        if c1 == c0:
+            continue
+        # the block's reference: the point of median depth (insertion sort of at most b^2 depths)
+        q0 = 0
+        for r in range(c0, c1):
+            k = members[r]
+            z = pts[k, 2]
+            q = q0
+            while q > 0 and zs[q - 1] > z:
+                zs[q] = zs[q - 1]
+                ks[q] = ks[q - 1]
+                q -= 1
+            zs[q] = z
+            ks[q] = k
+            q0 += 1
+        ref = ks[q0 // 2]
+        sx = sy = sz = sw = sc = 0.0
+        cn = 0
+        for r in range(c0, c1):
+            k = members[r]
+            dx = pts[k, 0] - pts[ref, 0]
+            dy = pts[k, 1] - pts[ref, 1]
+            dz = pts[k, 2] - pts[ref, 2]
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 > join2:
+                if d2 <= tol2:  # the same surface, but the block is not compact there (grazing)
+                    out_p[e, 0] = pts[k, 0]
+                    out_p[e, 1] = pts[k, 1]
+                    out_p[e, 2] = pts[k, 2]
+                    out_c[e] = conf[k]
+                    out_n[e] = 1.0
+                    out_u[e] = i % bw
+                    out_v[e] = i // bw
+                    parent[e] = j
+                    e += 1
+                continue  # beyond tol2: another surface (an occluding edge), left out
+            w = max(conf[k], 1e-6)
+            sx += w * pts[k, 0]
+            sy += w * pts[k, 1]
+            sz += w * pts[k, 2]
+            sw += w
+            sc += conf[k]
+            cn += 1
+        out_p[j, 0] = sx / sw
+        out_p[j, 1] = sy / sw
+        out_p[j, 2] = sz / sw
+        out_c[j] = sc / cn
+        out_n[j] = cn
+        out_u[j] = i % bw
+        out_v[j] = i // bw
+        j += 1
+    return out_p[:e], out_c[:e], out_n[:e], out_u[:e], out_v[:e], parent[:e]
+
+
+def pixel_bins(pixels: np.ndarray, points: np.ndarray, confidence: np.ndarray, factor: int,
+               join_mm: float, tol_mm: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """An organised cloud (one point per pixel) binned on ``factor`` x ``factor`` pixel blocks.
+
+    Per occupied block one *block point*: the confidence-weighted mean of its points within
+    ``join_mm`` of the block's median-depth point, their mean confidence and count, the block's
+    integer pixel (column, row) on the binned grid.  A point farther than ``join_mm`` but within
+    ``tol_mm`` (the same surface where the block is not compact: a grazing slope) is kept as it
+    is, after all block points, with its block's pixel and ``parent`` = its block point's row; one
+    beyond ``tol_mm`` (another surface behind or in front: an occluding edge) is left out.
+    Returns points (M, 3), confidence (M,), count (M,), pixels (M, 2), parent (M,) (-1 for the
+    block points)."""
+    u = np.ascontiguousarray(pixels[:, 0], np.int64)
+    v = np.ascontiguousarray(pixels[:, 1], np.int64)
+    b = int(factor)
+    bw = int(u.max()) // b + 1
+    nb = (int(v.max()) // b + 1) * bw
+    pts = np.ascontiguousarray(points, np.float64)
+    conf = np.ascontiguousarray(confidence, np.float64)
+    p, c, n, bu, bv, par = _pixel_bins(u, v, pts, conf, b, bw, nb, float(join_mm) ** 2, float(tol_mm) ** 2)
+    return p, c, n, np.stack([bu, bv], 1), par

@@ -39,9 +39,9 @@ from typing import Any
 import numpy as np
 
 from scanner.errors import ScannerError
-from scanner.fusion.mesh import fuse_points, mesh_from_points, mesh_from_sdf, view_normals
+from scanner.fusion.mesh import fuse_points, mesh_from_points, mesh_from_sdf
 from scanner.fusion.register import PairResult, ViewLevels, composed_pair, refine_joint, register_views
-from scanner.fusion.views import View, segment_views, view_from_cloud
+from scanner.fusion.views import View, bin_view, segment_views, subject_normals, view_from_cloud
 from scanner.pointcloud import PointCloud
 
 __all__ = ["LiveFusion", "LiveParams", "LiveReport", "cloud_for_fusion", "fuse_stream", "yaw_sectors"]
@@ -168,7 +168,9 @@ class LiveFusion:
     def add(self, view: View) -> LiveReport:
         """Segment, register and account for one view (module docstring)."""
         t0 = time.perf_counter()
-        refs = [View(v.name, v.points, v.confidence, v.pixels, cache=v.cache)
+        bin_view(view, getattr(self.p, "pixel_bin_mm", 0.0))
+        refs = [View(v.name, v.points, v.confidence, v.pixels, cache=v.cache, count=v.count,
+                     parent=v.parent)
                 for v in self.views[-self.lp.segment_against:]]
         try:
             segment_views([view, *refs], self.p.cluster_voxel_mm, self.p.static_tol_mm)
@@ -176,8 +178,7 @@ class LiveFusion:
             return self._skip(view.name, f"no subject found: {exc}")
         t1 = time.perf_counter()
         assert view.subject is not None
-        pix = None if view.pixels is None else view.pixels[view.subject]
-        n, ok = view_normals(view.points[view.subject], pix)
+        n, ok = subject_normals(view)
         view.subject[np.flatnonzero(view.subject)[~ok]] = False
         k = len(self.views)
         self.views.append(view)
@@ -331,7 +332,7 @@ class LiveFusion:
         if self.registered == 0:
             raise FusionError("no view was registered: nothing to fuse")
         t0 = time.perf_counter()
-        used = [(self.subjects[k], self.normals[k], v.confidence[v.subject], self.poses[k])
+        used = [(self.subjects[k], self.normals[k], v.weight()[v.subject], self.poses[k])
                 for k, v in enumerate(self.views) if self.poses[k] is not None]
         fp, fn, fw, seen = fuse_points(used, self.p.fuse_voxel_mm)
         t1 = time.perf_counter()

@@ -38,11 +38,13 @@ def point_normals(points: np.ndarray, camera: np.ndarray | None = None, knn: int
     return np.asarray(pc.normals).copy()
 
 
-def view_normals(points: np.ndarray, pixels: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+def view_normals(points: np.ndarray, pixels: np.ndarray | None, pixel_scale: int = 1
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals (N, 3) of one view's points (its camera frame) towards its camera and their
     validity (N,): from the pixel grid when the cloud is organised (``pixels``: one point per
-    pixel; a point with fewer than 3 grid neighbours within 2 mm has none), else PCA over 20
-    neighbours (open3d k-d tree)."""
+    pixel; a point with fewer than 3 grid neighbours within 2 mm x ``pixel_scale`` - the pixel
+    bin factor of a binned view, whose grid neighbours are that much farther apart - has none),
+    else PCA over 20 neighbours (open3d k-d tree)."""
     organised = False
     if pixels is not None:  # one point per pixel (a sort: numpy 2's hash-based unique is slow here)
         key = np.sort(pixels[:, 0].astype(np.int64) * 65536 + pixels[:, 1].astype(np.int64))
@@ -50,7 +52,7 @@ def view_normals(points: np.ndarray, pixels: np.ndarray | None) -> tuple[np.ndar
     if organised:
         from scanner.fusion.kernels import grid_normals
 
-        return grid_normals(pixels, points)
+        return grid_normals(pixels, points, max_dist_mm=2.0 * max(1, int(pixel_scale)))
     return point_normals(points), np.ones(len(points), bool)
 
 

@@ -28,7 +28,8 @@ import numpy as np
 from scanner.errors import CaptureFormatError, ParameterError
 from scanner.pointcloud import PointCloud, read_ply
 
-__all__ = ["View", "load_view", "segment_views", "voxel_keys"]
+__all__ = ["View", "bin_view", "load_view", "pixel_footprint", "segment_views", "subject_normals",
+           "voxel_keys"]
 
 log = logging.getLogger("scanner.fusion.views")
 
@@ -47,6 +48,19 @@ class View:
     #: what :func:`segment_views` derived from the points alone (clusters, hashes), kept for
     #: later calls on the same view (live fusion segments each new view against earlier ones)
     cache: dict[Any, Any] = field(default_factory=dict, repr=False)
+    #: how many raw points each point stands for (N,) after :func:`bin_view`; None: one each
+    count: np.ndarray | None = None
+    #: after :func:`bin_view`: -1 for a block point (the organised binned grid), else the row of
+    #: the block point a kept, not averaged point belongs to (it takes that point's normal)
+    parent: np.ndarray | None = None
+
+    def pixel_scale(self) -> int:
+        """The pixel bin factor of :func:`bin_view` (1: not binned)."""
+        return int((self.info.get("pixel_bin") or {}).get("factor", 1))
+
+    def weight(self) -> np.ndarray:
+        """Per point its confidence times the raw points it stands for (N,)."""
+        return self.confidence if self.count is None else self.confidence * self.count
 
 
 def load_view(path: str | Path) -> View:
@@ -71,18 +85,94 @@ def load_view(path: str | Path) -> View:
 
 
 def view_from_cloud(name: str, cloud: PointCloud) -> View:
-    pts = np.asarray(cloud.points, np.float64)
-    ok = np.all(np.isfinite(pts), axis=1)
-    if not np.any(ok):
+    raw = np.asarray(cloud.points)
+    # finiteness on the stored (float32) values; no masked copies when every point is finite
+    ok = np.isfinite(raw).all(axis=1) if raw.ndim == 2 and len(raw) else np.zeros(len(raw), bool)
+    n_ok = int(np.count_nonzero(ok))
+    if n_ok == 0:
         raise CaptureFormatError(f"{name}: the cloud is empty (no finite points)")
+    sel = slice(None) if n_ok == len(raw) else ok
+    pts = np.asarray(raw[sel], np.float64)
     conf = cloud.fields.get("confidence")
-    conf = np.ones(len(pts)) if conf is None else np.clip(np.asarray(conf, np.float64), 0, 1)
+    conf = np.ones(n_ok) if conf is None else np.clip(np.asarray(conf[sel], np.float64), 0, 1)
     pix = None
     if "pixel_0" in cloud.fields and "pixel_1" in cloud.fields:
-        pix = np.stack([cloud.fields["pixel_0"], cloud.fields["pixel_1"]], 1)[ok]
-    if ok.sum() < 1000:
-        raise CaptureFormatError(f"{name}: only {int(ok.sum())} points, too few to register (>= 1000)")
-    return View(name, pts[ok], conf[ok], pix)
+        pix = np.stack([cloud.fields["pixel_0"][sel], cloud.fields["pixel_1"][sel]], 1)
+    if n_ok < 1000:
+        raise CaptureFormatError(f"{name}: only {n_ok} points, too few to register (>= 1000)")
+    return View(name, pts, conf, pix)
+
+
+def pixel_footprint(view: View) -> float:
+    """Median distance (mm) between horizontally adjacent pixels' points of an organised view (the
+    points in raster order, as ``scanner reconstruct`` writes them; pairs over 2 mm apart, depth
+    jumps, left out); nan when the view has no pixels or too few such pairs."""
+    if view.pixels is None or len(view.points) < 2:
+        return float("nan")
+    u = view.pixels[:, 0].astype(np.int64)
+    v = view.pixels[:, 1].astype(np.int64)
+    step = max(1, len(u) // 200000)  # a sample of rows of pairs is plenty for a median
+    nb = np.flatnonzero((u[1:] == u[:-1] + 1) & (v[1:] == v[:-1]))[::step]
+    if len(nb) < 1000:
+        return float("nan")
+    d = np.linalg.norm(view.points[nb + 1] - view.points[nb], axis=1)
+    d = d[d < 2.0]
+    return float(np.median(d)) if len(d) >= 1000 else float("nan")
+
+
+def bin_view(view: View, target_mm: float, tol_mm: float = 1.5) -> int:
+    """Bin an organised view whose pixels are finer than ``target_mm`` on the surface: blocks of
+    b x b pixels, b = round(``target_mm`` / :func:`pixel_footprint`).  A block's points within
+    ``target_mm`` of its median-depth point are averaged into one point (confidence-weighted)
+    that carries their count (:attr:`View.count`: the fusion's weights and its noise averaging
+    are as before); its other points within ``tol_mm`` (a grazing slope, where the block spans
+    more than ``target_mm``) are kept as they are, so the surface keeps its sampling there
+    (:attr:`View.parent`: they take their block point's normal); points beyond ``tol_mm`` (another
+    surface: an occluding edge) are left out, not blended.  Work that scales with the points
+    (segmentation, normals, registration, fusion) then runs on about b^2 fewer.  Returns b (1:
+    nothing done)."""
+    if target_mm <= 0 or view.pixels is None or view.count is not None:
+        return 1
+    fp = pixel_footprint(view)
+    if not np.isfinite(fp) or fp <= 0:
+        return 1
+    b = int(min(4, max(1, round(target_mm / fp))))
+    if b == 1:
+        return 1
+    from scanner.fusion.kernels import pixel_bins
+
+    raw = len(view.points)
+    pts, conf, cnt, pix, par = pixel_bins(view.pixels, view.points, view.confidence, b, target_mm, tol_mm)
+    view.points, view.confidence, view.count, view.pixels, view.parent = pts, conf, cnt, pix, par
+    view.cache.clear()
+    view.info["pixel_bin"] = {"factor": b, "footprint_mm": round(fp, 4), "raw_points": raw,
+                              "block_points": int(np.count_nonzero(par < 0)),
+                              "kept_points": int(np.count_nonzero(par >= 0))}
+    return b
+
+
+def subject_normals(view: View) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals towards the camera (S, 3) of the view's subject points and their validity
+    (S,): :func:`scanner.fusion.mesh.view_normals` on the organised grid; after :func:`bin_view`,
+    on the block points' grid, each kept point taking its block point's normal."""
+    from scanner.fusion.mesh import view_normals
+
+    assert view.subject is not None
+    sub = view.subject
+    if view.parent is None:
+        return view_normals(view.points[sub], None if view.pixels is None else view.pixels[sub])
+    assert view.pixels is not None
+    grid = sub & (view.parent < 0)
+    n_g, ok_g = view_normals(view.points[grid], view.pixels[grid], view.pixel_scale())
+    nrm = np.zeros((len(view.points), 3))
+    ok = np.zeros(len(view.points), bool)
+    nrm[grid] = n_g
+    ok[grid] = ok_g
+    kept = np.flatnonzero(sub & (view.parent >= 0))
+    par = view.parent[kept]
+    nrm[kept] = nrm[par]
+    ok[kept] = ok[par]  # False too when the block point is not in the subject
+    return nrm[sub], ok[sub]
 
 
 def voxel_keys(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:
