@@ -1,6 +1,6 @@
 """Fusion accuracy and speed on a simulated session (docs/fusion.md).
 
-    python bench/bench_fusion.py SESSION_DIR [--still] [--out MESH.ply]
+    python bench/bench_fusion.py SESSION_DIR [--still] [--out MESH.ply] [--param KEY=VALUE ...]
 
 SESSION_DIR is what ``scanner sim session`` writes (view_XX/ capture folders + truth/).  The
 views are reconstructed once into SESSION_DIR/cloud_XX.ply (not timed); the fusion is timed from
@@ -66,22 +66,47 @@ def _raw_subject(v, raw_pts: np.ndarray, raw_pix: np.ndarray | None) -> np.ndarr
     return raw_pts[keep]
 
 
+def _params(pairs: list[str]):
+    import dataclasses
+
+    from scanner.fusion import FuseParams, RegisterParams
+
+    top: dict = {}
+    reg: dict = {}
+    fields = {f.name: f for f in dataclasses.fields(FuseParams)}
+    rfields = {f.name: f for f in dataclasses.fields(RegisterParams)}
+    for kv in pairs:
+        k, _, v = kv.partition("=")
+        if k in fields and k != "register":
+            top[k] = type(getattr(FuseParams(), k))(v)
+        elif k in rfields:
+            reg[k] = type(getattr(RegisterParams(), k))(v)
+        else:
+            raise SystemExit(f"--param {kv}: no such FuseParams / RegisterParams field")
+    if pairs:
+        print("parameters other than the defaults:", {**top, **reg})
+    return FuseParams(register=RegisterParams(**reg), **top)
+
+
 def main() -> int:
     import open3d as o3d
 
     global cv2
     import cv2
 
-    from scanner.fusion import FuseParams, fuse, load_view, write_mesh
+    from scanner.fusion import fuse, load_view, write_mesh
 
     ap = argparse.ArgumentParser()
     ap.add_argument("session")
     ap.add_argument("--out", default=None, help="write the mesh here")
     ap.add_argument("--still", action="store_true", help="reconstruct without the motion compensation")
+    ap.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                    help="a FuseParams or RegisterParams field other than its default (trade-off runs)")
     ap.add_argument("--tracemalloc", action="store_true",
                     help="also trace the Python heap's peak (slows numpy's allocations: times inflated)")
     a = ap.parse_args()
     ses = Path(a.session)
+    params = _params(a.param)
     truth = json.loads((ses / "truth" / "poses.json").read_text())
     clouds = []
     for k, vw in enumerate(truth["views"]):
@@ -107,7 +132,7 @@ def main() -> int:
     t_load = (time.perf_counter() - t0) * 1e3
     # the raw points and pixels: the truth's "seen" set is counted on them, not on binned views
     raw = [(v.points, v.pixels) for v in views]
-    res = fuse(views, FuseParams())
+    res = fuse(views, params)
     total = (time.perf_counter() - t0) * 1e3
     cpu = time.process_time() - c0
     peak = tracemalloc.get_traced_memory()[1] if a.tracemalloc else None

@@ -52,6 +52,7 @@ class RegisterParams:
     joint_iterations: int = 6
     joint_points: int = 8000
     joint_dist_mm: float = 0.4
+    joint_tol_mm: float = 0.001
     seed: int = 1
 
 
@@ -506,7 +507,9 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
     residuals ``n_t . (T_s x - T_t y)`` from ``joint_points`` sampled points of the source to
     their nearest target point within ``joint_dist_mm`` (correspondences fixed per iteration,
     Tukey weights at 4.7 x the robust residual scale, times each point's ``weights``); one
-    Gauss-Newton step on all 6 (n - 1) pose parameters per iteration, ``joint_iterations`` times.
+    Gauss-Newton step on all 6 (n - 1) pose parameters per iteration, at most ``joint_iterations``
+    times: it stops once an update moves no point within 100 mm of the views' centre by more than
+    ``joint_tol_mm``.
     Unlike pairwise ICP + pose graph, the pair constraints are not summarised into one relative
     pose each: the residuals are minimised jointly, so the errors of a chain of views do not
     add up.  Views with no pose are left as they are.  ``hashes``: prebuilt
@@ -561,7 +564,10 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
         dx = -np.linalg.solve(H, g)
         for k, sl in slot.items():
             T[k] = _exp_se3(dx[6 * sl:6 * sl + 6], c) @ T[k]
-        if np.abs(dx).max() < 1e-7:
+        # converged: the last update moves no point within 100 mm of the centre by joint_tol_mm
+        # (the updates shrink about 4x per iteration: what is left is about a third of it)
+        d6 = np.abs(dx).reshape(-1, 6)
+        if float(d6[:, 3:].max()) + 100.0 * float(d6[:, :3].max()) < p.joint_tol_mm:
             break
     out = list(poses)
     for k in live:

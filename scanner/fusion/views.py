@@ -109,10 +109,11 @@ def pixel_footprint(view: View) -> float:
     jumps, left out); nan when the view has no pixels or too few such pairs."""
     if view.pixels is None or len(view.points) < 2:
         return float("nan")
-    u = view.pixels[:, 0].astype(np.int64)
-    v = view.pixels[:, 1].astype(np.int64)
-    step = max(1, len(u) // 200000)  # a sample of rows of pairs is plenty for a median
-    nb = np.flatnonzero((u[1:] == u[:-1] + 1) & (v[1:] == v[:-1]))[::step]
+    step = max(1, len(view.points) // 50000)  # a sample of consecutive pairs is plenty for a median
+    k = np.arange(0, len(view.points) - 1, step)
+    a = view.pixels[k].astype(np.int64)
+    b = view.pixels[k + 1].astype(np.int64)
+    nb = k[(b[:, 0] == a[:, 0] + 1) & (b[:, 1] == a[:, 1])]
     if len(nb) < 1000:
         return float("nan")
     d = np.linalg.norm(view.points[nb + 1] - view.points[nb], axis=1)
