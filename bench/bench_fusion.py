@@ -88,6 +88,52 @@ def _params(pairs: list[str]):
     return FuseParams(register=RegisterParams(**reg), **top)
 
 
+def _pose_error(Te: np.ndarray, Tt: np.ndarray, tv: np.ndarray) -> tuple[float, float]:
+    """(RMS displacement of the truth vertices, mm; rotation angle, deg) of estimated^-1 * true."""
+    import cv2
+
+    E = np.linalg.inv(Te) @ Tt
+    src = tv @ np.linalg.inv(Tt)[:3, :3].T + np.linalg.inv(Tt)[:3, 3]  # truth in view k's frame
+    d = src @ E[:3, :3].T + E[:3, 3] - src
+    return (float(np.sqrt(np.mean(np.sum(d * d, 1)))),
+            float(np.degrees(np.linalg.norm(cv2.Rodrigues(E[:3, :3])[0]))))
+
+
+def _live(clouds: list[Path], truth: dict, params) -> int:
+    import os
+
+    import open3d as o3d
+
+    from scanner.fusion.live import LiveFusion
+    from scanner.pointcloud import read_ply
+
+    truth_mesh = o3d.io.read_triangle_mesh(str(Path(clouds[0]).parent / "truth" / "head.ply"))
+    tv = np.asarray(truth_mesh.vertices)
+    for run in range(2):
+        live = LiveFusion(params)
+        for k, c in enumerate(clouds):
+            cloud = read_ply(c)  # not timed: the stream delivers a decoded cloud
+            c0 = time.process_time()
+            r = live.add_cloud(c.name, cloud)
+            cpu = (time.process_time() - c0) * 1e3
+            err = ""
+            if r.registered and k:
+                e = _pose_error(live.poses[k], np.array(truth["views"][k]["view_to_first"]), tv)
+                err = f", pose error {e[0]:.4f} mm / {e[1]:.4f} deg"
+            steps = {n: round(v) for n, v in r.timings_ms.items()}
+            print(f"pass {run} view {k}: {'registered' if r.registered else 'NOT registered'}, work "
+                  f"{r.work_ms:.0f} ms wall, {cpu:.0f} ms CPU {steps}{err}; load average "
+                  f"{os.getloadavg()[0]:.1f}")
+        errs = [_pose_error(live.poses[k], np.array(truth["views"][k]["view_to_first"]), tv)
+                for k in range(1, len(clouds)) if live.poses[k] is not None]
+        if errs:
+            rms_mm = np.sqrt(np.mean([e[0] ** 2 for e in errs]))
+            rms_deg = np.sqrt(np.mean([e[1] ** 2 for e in errs]))
+            print(f"pass {run}: pose error RMS (views 1..) {rms_mm:.4f} mm, {rms_deg:.4f} deg; yaw coverage "
+                  f"{live.coverage()[0]:.2f}")
+    return 0
+
+
 def main() -> int:
     import open3d as o3d
 
@@ -102,6 +148,9 @@ def main() -> int:
     ap.add_argument("--still", action="store_true", help="reconstruct without the motion compensation")
     ap.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                     help="a FuseParams or RegisterParams field other than its default (trade-off runs)")
+    ap.add_argument("--live", action="store_true",
+                    help="instead: feed the views one at a time to LiveFusion (twice in one process: "
+                         "the second pass has the numba kernels loaded); each view's work and pose error")
     ap.add_argument("--tracemalloc", action="store_true",
                     help="also trace the Python heap's peak (slows numpy's allocations: times inflated)")
     a = ap.parse_args()
@@ -124,6 +173,8 @@ def main() -> int:
                 rp = ReconstructParams(motion_compensate=False, **rate)
             write_ply(c, reconstruct_capture(cap, rp).cloud)
         clouds.append(c)
+    if a.live:
+        return _live(clouds, truth, params)
     if a.tracemalloc:
         tracemalloc.start()
     t0 = time.perf_counter()

@@ -514,6 +514,9 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
     pose each: the residuals are minimised jointly, so the errors of a chain of views do not
     add up.  Views with no pose are left as they are.  ``hashes``: prebuilt
     :class:`scanner.fusion.kernels.PointHash` of view k's subject at ``joint_dist_mm``."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
     from scanner.fusion.kernels import PointHash, pair_rows
 
     n = len(poses)
@@ -534,41 +537,50 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
               for k in {t for _, t in directed}}
     c = np.mean([T[k][:3, :3] @ subjects[k].mean(axis=0) + T[k][:3, 3] for k in live], axis=0)
     scale = float("nan")
-    for _ in range(p.joint_iterations):
-        rows = []
-        for s_, t_ in directed:
-            x, w = samp[s_]
-            # one numba pass: the source moved into the target's frame, its nearest target points,
-            # both in the common frame (less c), the target normals and the residuals
-            ps, q, nt, r, sel = pair_rows(hashes[t_], normals[t_], x, T[s_], T[t_], c)
-            if len(sel) < 50:
-                continue
-            rows.append((s_, t_, ps, q, nt, w[sel], r))
-        if not rows:
-            break
-        scale = 1.4826 * float(np.median(np.abs(np.concatenate([r[-1] for r in rows])))) + 1e-6
-        m6 = 6 * len(slot)
-        H = np.zeros((m6, m6))
-        g = np.zeros(m6)
-        for s_, t_, ps, q, nt, w, r in rows:
-            k = 4.685 * scale
-            wt = w * np.where(np.abs(r) < k, (1 - (r / k) ** 2) ** 2, 0.0)
-            Js = np.hstack([np.cross(ps, nt), nt])
-            Jt = -np.hstack([np.cross(q, nt), nt])
-            blocks = [(slot[a], J) for a, J in ((s_, Js), (t_, Jt)) if a in slot]
-            for a, Ja in blocks:
-                g[6 * a:6 * a + 6] += Ja.T @ (wt * r)
-                for b, Jb in blocks:
-                    H[6 * a:6 * a + 6, 6 * b:6 * b + 6] += (Ja * wt[:, None]).T @ Jb
-        H += 1e-9 * np.trace(H) / max(m6, 1) * np.eye(m6)
-        dx = -np.linalg.solve(H, g)
-        for k, sl in slot.items():
-            T[k] = _exp_se3(dx[6 * sl:6 * sl + 6], c) @ T[k]
-        # converged: the last update moves no point within 100 mm of the centre by joint_tol_mm
-        # (the updates shrink about 4x per iteration: what is left is about a third of it)
-        d6 = np.abs(dx).reshape(-1, 6)
-        if float(d6[:, 3:].max()) + 100.0 * float(d6[:, :3].max()) < p.joint_tol_mm:
-            break
+
+    def rows_of(st: tuple[int, int]) -> tuple | None:
+        s_, t_ = st
+        x, w = samp[s_]
+        # one numba pass: the source moved into the target's frame, its nearest target points,
+        # both in the common frame (less c), the target normals and the residuals
+        ps, q, nt, r, sel = pair_rows(hashes[t_], normals[t_], x, T[s_], T[t_], c)
+        return None if len(sel) < 50 else (s_, t_, ps, q, nt, w[sel], r)
+
+    # the directed pairs' rows on two threads (the kernel releases the GIL); the sums below run
+    # in pair order, so the result does not depend on the threads
+    pool = ThreadPoolExecutor(min(2, os.cpu_count() or 1)) if len(directed) > 1 else None
+    try:
+        for _ in range(p.joint_iterations):
+            rows = [r for r in (pool.map(rows_of, directed) if pool else map(rows_of, directed))
+                    if r is not None]
+            if not rows:
+                break
+            scale = 1.4826 * float(np.median(np.abs(np.concatenate([r[-1] for r in rows])))) + 1e-6
+            m6 = 6 * len(slot)
+            H = np.zeros((m6, m6))
+            g = np.zeros(m6)
+            for s_, t_, ps, q, nt, w, r in rows:
+                k = 4.685 * scale
+                wt = w * np.where(np.abs(r) < k, (1 - (r / k) ** 2) ** 2, 0.0)
+                Js = np.hstack([np.cross(ps, nt), nt])
+                Jt = -np.hstack([np.cross(q, nt), nt])
+                blocks = [(slot[a], J) for a, J in ((s_, Js), (t_, Jt)) if a in slot]
+                for a, Ja in blocks:
+                    g[6 * a:6 * a + 6] += Ja.T @ (wt * r)
+                    for b, Jb in blocks:
+                        H[6 * a:6 * a + 6, 6 * b:6 * b + 6] += (Ja * wt[:, None]).T @ Jb
+            H += 1e-9 * np.trace(H) / max(m6, 1) * np.eye(m6)
+            dx = -np.linalg.solve(H, g)
+            for k, sl in slot.items():
+                T[k] = _exp_se3(dx[6 * sl:6 * sl + 6], c) @ T[k]
+            # converged: the last update moves no point within 100 mm of the centre by joint_tol_mm
+            # (the updates shrink about 4x per iteration: what is left is about a third of it)
+            d6 = np.abs(dx).reshape(-1, 6)
+            if float(d6[:, 3:].max()) + 100.0 * float(d6[:, :3].max()) < p.joint_tol_mm:
+                break
+    finally:
+        if pool is not None:
+            pool.shutdown()
     out = list(poses)
     for k in live:
         out[k] = T[k]

@@ -109,7 +109,7 @@ def pixel_footprint(view: View) -> float:
     jumps, left out); nan when the view has no pixels or too few such pairs."""
     if view.pixels is None or len(view.points) < 2:
         return float("nan")
-    step = max(1, len(view.points) // 50000)  # a sample of consecutive pairs is plenty for a median
+    step = max(1, len(view.points) // 20000)  # a sample of consecutive pairs is plenty for a median
     k = np.arange(0, len(view.points) - 1, step)
     a = view.pixels[k].astype(np.int64)
     b = view.pixels[k + 1].astype(np.int64)
