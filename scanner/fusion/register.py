@@ -21,6 +21,7 @@ accepted pairs are left out and reported.
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -326,8 +327,22 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
     chained = False
     if _connected(n, _plausible([q for q in done.values() if q.accepted], p)):
         tree = _spanning(n, _plausible([q for q in done.values() if q.accepted], p))
-        comp = {(i, j): composed_pair(levels[i], levels[j], i, j, p, np.linalg.inv(tree[i]) @ tree[j])
-                for i, j in ij if (i, j) not in done}
+        todo = [(i, j) for i, j in ij if (i, j) not in done]
+
+        def verify(ij_: tuple[int, int]) -> PairResult:
+            i, j = ij_
+            return composed_pair(levels[i], levels[j], i, j, p, np.linalg.inv(tree[i]) @ tree[j])
+
+        # the composed pairs are independent: two threads (their ICPs' and overlaps' numba passes
+        # release the GIL; a level's lazily built hash is deterministic, so two threads building
+        # the same one at once only repeat work)
+        if len(todo) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(min(2, os.cpu_count() or 1)) as pool:
+                comp = dict(zip(todo, pool.map(verify, todo)))
+        else:
+            comp = {k: verify(k) for k in todo}
         both = [*done.values(), *comp.values()]
         if _connected(n, _plausible([q for q in both if q.accepted], p)):
             done.update(comp)
@@ -514,7 +529,6 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
     pose each: the residuals are minimised jointly, so the errors of a chain of views do not
     add up.  Views with no pose are left as they are.  ``hashes``: prebuilt
     :class:`scanner.fusion.kernels.PointHash` of view k's subject at ``joint_dist_mm``."""
-    import os
     from concurrent.futures import ThreadPoolExecutor
 
     from scanner.fusion.kernels import PointHash, pair_rows
