@@ -217,8 +217,16 @@ def segment_views(views: list[View], cluster_voxel_mm: float = 3.0, static_tol_m
     from scanner.fusion.kernels import PointHash
 
     cents, labels, invs = [], [], []
+    key = ("clusters", float(cluster_voxel_mm))
+    todo = [v for v in views if key not in v.cache]
+    if len(todo) > 1:  # per view and independent: two threads (the numba passes release the GIL)
+        import os
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(2, os.cpu_count() or 1)) as pool:
+            for v, c in zip(todo, pool.map(lambda v: _clusters(v.points, cluster_voxel_mm), todo)):
+                v.cache[key] = c
     for v in views:
-        key = ("clusters", float(cluster_voxel_mm))
         if key not in v.cache:
             v.cache[key] = _clusters(v.points, cluster_voxel_mm)
         inv, cent, lab = v.cache[key]
