@@ -320,29 +320,16 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
     #    is verified by the mid ICP and the overlap test: no global registration for the pairs
     #    far apart, whose RANSAC runs all its iterations only to find a wrong match
     seq = [(k - 1, k) for k in range(1, n)]
-    for i, j in seq:
+    for i, j in seq:  # one after the other: RANSAC draws from open3d's global, seeded generator
         coarse[i, j] = _coarse_pair(levels[i], levels[j], i, j, p)
-        if _confirmed(coarse[i, j], p):
-            done[i, j] = _fine_pair(levels[i], levels[j], i, j, p, coarse[i, j])
+    done.update(_each([(i, j) for i, j in seq if _confirmed(coarse[i, j], p)],
+                      lambda ij_: _fine_pair(levels[ij_[0]], levels[ij_[1]], ij_[0], ij_[1], p, coarse[ij_])))
     chained = False
     if _connected(n, _plausible([q for q in done.values() if q.accepted], p)):
         tree = _spanning(n, _plausible([q for q in done.values() if q.accepted], p))
-        todo = [(i, j) for i, j in ij if (i, j) not in done]
-
-        def verify(ij_: tuple[int, int]) -> PairResult:
-            i, j = ij_
-            return composed_pair(levels[i], levels[j], i, j, p, np.linalg.inv(tree[i]) @ tree[j])
-
-        # the composed pairs are independent: two threads (their ICPs' and overlaps' numba passes
-        # release the GIL; a level's lazily built hash is deterministic, so two threads building
-        # the same one at once only repeat work)
-        if len(todo) > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
-            with ThreadPoolExecutor(min(2, os.cpu_count() or 1)) as pool:
-                comp = dict(zip(todo, pool.map(verify, todo)))
-        else:
-            comp = {k: verify(k) for k in todo}
+        comp = _each([(i, j) for i, j in ij if (i, j) not in done],
+                     lambda ij_: composed_pair(levels[ij_[0]], levels[ij_[1]], ij_[0], ij_[1], p,
+                                               np.linalg.inv(tree[ij_[0]]) @ tree[ij_[1]]))
         both = [*done.values(), *comp.values()]
         if _connected(n, _plausible([q for q in both if q.accepted], p)):
             done.update(comp)
@@ -389,6 +376,19 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
                "cpu": {"register_prepare": c1 - c0, "register_pairs": c2 - c1, "pose_graph": c3 - c2,
                        "joint_refine": c4 - c3}}
     return poses, pairs, timings
+
+
+def _each(pairs: list[tuple[int, int]], fn: Any) -> dict[tuple[int, int], PairResult]:
+    """``{pair: fn(pair)}`` for independent fine stages, on two threads: their ICPs' and overlaps'
+    numba passes release the GIL (open3d's calls do not, so the global registrations are not
+    threaded); a level's lazily built hash is deterministic, so two threads building the same
+    one at once only repeat work, and no stage draws random numbers."""
+    if len(pairs) < 2:
+        return {k: fn(k) for k in pairs}
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(min(2, os.cpu_count() or 1)) as pool:
+        return dict(zip(pairs, pool.map(fn, pairs)))
 
 
 def _plausible(good: list[PairResult], p: RegisterParams, mark: bool = False) -> list[PairResult]:
