@@ -140,7 +140,7 @@ def main() -> int:
     global cv2
     import cv2
 
-    from scanner.fusion import fuse, load_view, write_mesh
+    from scanner.fusion import fuse, load_views, write_mesh
 
     ap = argparse.ArgumentParser()
     ap.add_argument("session")
@@ -179,7 +179,7 @@ def main() -> int:
         tracemalloc.start()
     t0 = time.perf_counter()
     c0 = time.process_time()
-    views = [load_view(c) for c in clouds]
+    views = load_views(clouds)  # as scanner fuse loads them
     t_load = (time.perf_counter() - t0) * 1e3
     # the raw points and pixels: the truth's "seen" set is counted on them, not on binned views
     raw = [(v.points, v.pixels) for v in views]

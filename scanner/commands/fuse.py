@@ -153,7 +153,7 @@ def run_stream(args: argparse.Namespace, out: Path) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from scanner.fusion import FuseParams, FusionError, fuse, load_view, write_mesh
+    from scanner.fusion import FuseParams, FusionError, fuse, load_views, write_mesh
     from scanner.fusion.viewpose import camera_of_input, write_views
 
     out = Path(args.out)
@@ -166,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.inputs:
         raise ParameterError("no INPUT given (cloud PLYs or capture folders)")
     t0 = time.perf_counter()
-    views = [load_view(p) for p in args.inputs]
+    views = load_views(list(args.inputs))
     t_load = (time.perf_counter() - t0) * 1e3
     res = fuse(views, FuseParams(keep_closed=args.closed))
     if len(res.mesh.triangles) == 0:

@@ -19,7 +19,15 @@ import numpy as np
 from scanner.errors import ScannerError
 from scanner.fusion.mesh import fuse_points, mesh_from_points, mesh_from_sdf, write_mesh
 from scanner.fusion.register import PairResult, RegisterParams, register_views
-from scanner.fusion.views import View, bin_view, load_view, segment_views, subject_normals, view_from_cloud
+from scanner.fusion.views import (
+    View,
+    bin_view,
+    load_view,
+    load_views,
+    segment_views,
+    subject_normals,
+    view_from_cloud,
+)
 
 __all__ = [
     "FuseParams",
@@ -30,6 +38,7 @@ __all__ = [
     "View",
     "fuse",
     "load_view",
+    "load_views",
     "view_from_cloud",
     "write_mesh",
 ]

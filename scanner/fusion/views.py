@@ -28,8 +28,8 @@ import numpy as np
 from scanner.errors import CaptureFormatError, ParameterError
 from scanner.pointcloud import PointCloud, read_ply
 
-__all__ = ["View", "bin_view", "load_view", "pixel_footprint", "segment_views", "subject_normals",
-           "voxel_keys"]
+__all__ = ["View", "bin_view", "load_view", "load_views", "pixel_footprint", "segment_views",
+           "subject_normals", "voxel_keys"]
 
 log = logging.getLogger("scanner.fusion.views")
 
@@ -82,6 +82,20 @@ def load_view(path: str | Path) -> View:
     else:
         raise ParameterError(f"{p}: no such cloud PLY or capture folder")
     return view_from_cloud(p.name if p.is_file() else str(p), cloud)
+
+
+def load_views(paths: list[str | Path]) -> list[View]:
+    """:func:`load_view` of each input, in order; cloud PLYs on two threads (reading a file and
+    numpy's copies release the GIL), capture folders one after the other (a reconstruction uses
+    both cores itself).  The first input that fails raises, as :func:`load_view` would."""
+    ps = [Path(x) for x in paths]
+    if len(ps) < 2 or not all(p.is_file() for p in ps):
+        return [load_view(p) for p in ps]
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(min(2, os.cpu_count() or 1)) as pool:
+        return list(pool.map(load_view, ps))
 
 
 def view_from_cloud(name: str, cloud: PointCloud) -> View:
