@@ -14,6 +14,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 from numba import njit, prange
 
@@ -340,7 +342,11 @@ class PointHash:
         arg = np.full(len(query), -1, np.int64)
         args = (query, self.sorted, self.table[0], self.table[1], self.start, self.lo, self.dims, self.cell,
                 self.tol)
-        if len(query) >= _PARALLEL_QUERIES:
+        # the parallel kernel only from the main thread: the fusion's own worker threads (two
+        # pairs at once) run the serial one, which releases the GIL, so no two threads launch a
+        # parallel region at once (numba's workqueue threading layer, where it is the only one,
+        # does not allow that)
+        if len(query) >= _PARALLEL_QUERIES and threading.current_thread() is threading.main_thread():
             _near_par(*args, d, arg)
         else:
             _near_range(*args, 0, len(query), d, arg)
