@@ -1,6 +1,6 @@
 """Fusion accuracy and speed on a simulated session (docs/fusion.md).
 
-    python bench/bench_fusion.py SESSION_DIR [--still] [--out MESH.ply]
+    python bench/bench_fusion.py SESSION_DIR [--still] [--out MESH.ply] [--param KEY=VALUE ...]
 
 SESSION_DIR is what ``scanner sim session`` writes (view_XX/ capture folders + truth/).  The
 views are reconstructed once into SESSION_DIR/cloud_XX.ply (not timed); the fusion is timed from
@@ -49,22 +49,113 @@ def _tri_area(mesh) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1)
 
 
+def _raw_subject(v, raw_pts: np.ndarray, raw_pix: np.ndarray | None) -> np.ndarray:
+    """The raw points of a view's subject: a binned view's subject blocks mapped back to their
+    raw pixels (views.bin_view)."""
+    b = (v.info.get("pixel_bin") or {}).get("factor", 1)
+    if b == 1 or raw_pix is None:
+        return v.points[v.subject]
+    w = int(v.pixels[:, 0].max()) + 1
+    blk = np.zeros((int(v.pixels[:, 1].max()) + 1) * w, bool)
+    blk[v.pixels[v.subject, 1].astype(np.int64) * w + v.pixels[v.subject, 0].astype(np.int64)] = True
+    bu = raw_pix[:, 0].astype(np.int64) // b
+    bv = raw_pix[:, 1].astype(np.int64) // b
+    ok = (bu < w) & (bv * w + bu < len(blk))
+    keep = np.zeros(len(raw_pts), bool)
+    keep[ok] = blk[bv[ok] * w + bu[ok]]
+    return raw_pts[keep]
+
+
+def _params(pairs: list[str]):
+    import dataclasses
+
+    from scanner.fusion import FuseParams, RegisterParams
+
+    top: dict = {}
+    reg: dict = {}
+    fields = {f.name: f for f in dataclasses.fields(FuseParams)}
+    rfields = {f.name: f for f in dataclasses.fields(RegisterParams)}
+    for kv in pairs:
+        k, _, v = kv.partition("=")
+        if k in fields and k != "register":
+            top[k] = type(getattr(FuseParams(), k))(v)
+        elif k in rfields:
+            reg[k] = type(getattr(RegisterParams(), k))(v)
+        else:
+            raise SystemExit(f"--param {kv}: no such FuseParams / RegisterParams field")
+    if pairs:
+        print("parameters other than the defaults:", {**top, **reg})
+    return FuseParams(register=RegisterParams(**reg), **top)
+
+
+def _pose_error(Te: np.ndarray, Tt: np.ndarray, tv: np.ndarray) -> tuple[float, float]:
+    """(RMS displacement of the truth vertices, mm; rotation angle, deg) of estimated^-1 * true."""
+    import cv2
+
+    E = np.linalg.inv(Te) @ Tt
+    src = tv @ np.linalg.inv(Tt)[:3, :3].T + np.linalg.inv(Tt)[:3, 3]  # truth in view k's frame
+    d = src @ E[:3, :3].T + E[:3, 3] - src
+    return (float(np.sqrt(np.mean(np.sum(d * d, 1)))),
+            float(np.degrees(np.linalg.norm(cv2.Rodrigues(E[:3, :3])[0]))))
+
+
+def _live(clouds: list[Path], truth: dict, params) -> int:
+    import os
+
+    import open3d as o3d
+
+    from scanner.fusion.live import LiveFusion
+    from scanner.pointcloud import read_ply
+
+    truth_mesh = o3d.io.read_triangle_mesh(str(Path(clouds[0]).parent / "truth" / "head.ply"))
+    tv = np.asarray(truth_mesh.vertices)
+    for run in range(2):
+        live = LiveFusion(params)
+        for k, c in enumerate(clouds):
+            cloud = read_ply(c)  # not timed: the stream delivers a decoded cloud
+            c0 = time.process_time()
+            r = live.add_cloud(c.name, cloud)
+            cpu = (time.process_time() - c0) * 1e3
+            err = ""
+            if r.registered and k:
+                e = _pose_error(live.poses[k], np.array(truth["views"][k]["view_to_first"]), tv)
+                err = f", pose error {e[0]:.4f} mm / {e[1]:.4f} deg"
+            steps = {n: round(v) for n, v in r.timings_ms.items()}
+            print(f"pass {run} view {k}: {'registered' if r.registered else 'NOT registered'}, work "
+                  f"{r.work_ms:.0f} ms wall, {cpu:.0f} ms CPU {steps}{err}; load average "
+                  f"{os.getloadavg()[0]:.1f}")
+        errs = [_pose_error(live.poses[k], np.array(truth["views"][k]["view_to_first"]), tv)
+                for k in range(1, len(clouds)) if live.poses[k] is not None]
+        if errs:
+            rms_mm = np.sqrt(np.mean([e[0] ** 2 for e in errs]))
+            rms_deg = np.sqrt(np.mean([e[1] ** 2 for e in errs]))
+            print(f"pass {run}: pose error RMS (views 1..) {rms_mm:.4f} mm, {rms_deg:.4f} deg; yaw coverage "
+                  f"{live.coverage()[0]:.2f}")
+    return 0
+
+
 def main() -> int:
     import open3d as o3d
 
     global cv2
     import cv2
 
-    from scanner.fusion import FuseParams, fuse, load_view, write_mesh
+    from scanner.fusion import fuse, load_views, write_mesh
 
     ap = argparse.ArgumentParser()
     ap.add_argument("session")
     ap.add_argument("--out", default=None, help="write the mesh here")
     ap.add_argument("--still", action="store_true", help="reconstruct without the motion compensation")
+    ap.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                    help="a FuseParams or RegisterParams field other than its default (trade-off runs)")
+    ap.add_argument("--live", action="store_true",
+                    help="instead: feed the views one at a time to LiveFusion (twice in one process: "
+                         "the second pass has the numba kernels loaded); each view's work and pose error")
     ap.add_argument("--tracemalloc", action="store_true",
                     help="also trace the Python heap's peak (slows numpy's allocations: times inflated)")
     a = ap.parse_args()
     ses = Path(a.session)
+    params = _params(a.param)
     truth = json.loads((ses / "truth" / "poses.json").read_text())
     clouds = []
     for k, vw in enumerate(truth["views"]):
@@ -82,13 +173,17 @@ def main() -> int:
                 rp = ReconstructParams(motion_compensate=False, **rate)
             write_ply(c, reconstruct_capture(cap, rp).cloud)
         clouds.append(c)
+    if a.live:
+        return _live(clouds, truth, params)
     if a.tracemalloc:
         tracemalloc.start()
     t0 = time.perf_counter()
     c0 = time.process_time()
-    views = [load_view(c) for c in clouds]
+    views = load_views(clouds)  # as scanner fuse loads them
     t_load = (time.perf_counter() - t0) * 1e3
-    res = fuse(views, FuseParams())
+    # the raw points and pixels: the truth's "seen" set is counted on them, not on binned views
+    raw = [(v.points, v.pixels) for v in views]
+    res = fuse(views, params)
     total = (time.perf_counter() - t0) * 1e3
     cpu = time.process_time() - c0
     peak = tracemalloc.get_traced_memory()[1] if a.tracemalloc else None
@@ -100,8 +195,9 @@ def main() -> int:
         write_mesh(a.out, res.mesh)
     tm = o3d.io.read_triangle_mesh(str(ses / "truth" / "head.ply"))
     tv = np.asarray(tm.vertices)
-    print(f"views: {len(views)}, points per view: {[len(v.points) for v in views]}, "
-          f"subject points: {[int(v.subject.sum()) for v in views]}")
+    print(f"views: {len(views)}, points per view: {[len(r[0]) for r in raw]}, "
+          f"subject points: {[int(v.subject.sum()) for v in views]}, pixel bins: "
+          f"{[v.info.get('pixel_bin') for v in views]}")
     perr, aerr = [], []
     seen_pts = []
     for k, (vw, rv) in enumerate(zip(truth["views"], res.views)):
@@ -119,7 +215,7 @@ def main() -> int:
             perr.append(rms)
             aerr.append(ang)
         v = views[k]
-        seen_pts.append(v.points[v.subject] @ Tt[:3, :3].T + Tt[:3, 3])
+        seen_pts.append(_raw_subject(v, *raw[k]) @ Tt[:3, :3].T + Tt[:3, 3])
         print(f"  view {k}: fitness {rv['fitness']:.3f} residual {rv['residual_mm']} mm, "
               f"pose error {rms:.4f} mm / {ang:.4f} deg")
     if perr:

@@ -21,6 +21,7 @@ accepted pairs are left out and reported.
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -52,6 +53,7 @@ class RegisterParams:
     joint_iterations: int = 6
     joint_points: int = 8000
     joint_dist_mm: float = 0.4
+    joint_tol_mm: float = 0.001
     seed: int = 1
 
 
@@ -318,15 +320,16 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
     #    is verified by the mid ICP and the overlap test: no global registration for the pairs
     #    far apart, whose RANSAC runs all its iterations only to find a wrong match
     seq = [(k - 1, k) for k in range(1, n)]
-    for i, j in seq:
+    for i, j in seq:  # one after the other: RANSAC draws from open3d's global, seeded generator
         coarse[i, j] = _coarse_pair(levels[i], levels[j], i, j, p)
-        if _confirmed(coarse[i, j], p):
-            done[i, j] = _fine_pair(levels[i], levels[j], i, j, p, coarse[i, j])
+    done.update(_each([(i, j) for i, j in seq if _confirmed(coarse[i, j], p)],
+                      lambda ij_: _fine_pair(levels[ij_[0]], levels[ij_[1]], ij_[0], ij_[1], p, coarse[ij_])))
     chained = False
     if _connected(n, _plausible([q for q in done.values() if q.accepted], p)):
         tree = _spanning(n, _plausible([q for q in done.values() if q.accepted], p))
-        comp = {(i, j): composed_pair(levels[i], levels[j], i, j, p, np.linalg.inv(tree[i]) @ tree[j])
-                for i, j in ij if (i, j) not in done}
+        comp = _each([(i, j) for i, j in ij if (i, j) not in done],
+                     lambda ij_: composed_pair(levels[ij_[0]], levels[ij_[1]], ij_[0], ij_[1], p,
+                                               np.linalg.inv(tree[ij_[0]]) @ tree[ij_[1]]))
         both = [*done.values(), *comp.values()]
         if _connected(n, _plausible([q for q in both if q.accepted], p)):
             done.update(comp)
@@ -373,6 +376,19 @@ def register_views(subjects: list[np.ndarray], normals: list[np.ndarray], p: Reg
                "cpu": {"register_prepare": c1 - c0, "register_pairs": c2 - c1, "pose_graph": c3 - c2,
                        "joint_refine": c4 - c3}}
     return poses, pairs, timings
+
+
+def _each(pairs: list[tuple[int, int]], fn: Any) -> dict[tuple[int, int], PairResult]:
+    """``{pair: fn(pair)}`` for independent fine stages, on two threads: their ICPs' and overlaps'
+    numba passes release the GIL (open3d's calls do not, so the global registrations are not
+    threaded); a level's lazily built hash is deterministic, so two threads building the same
+    one at once only repeat work, and no stage draws random numbers."""
+    if len(pairs) < 2:
+        return {k: fn(k) for k in pairs}
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(min(2, os.cpu_count() or 1)) as pool:
+        return dict(zip(pairs, pool.map(fn, pairs)))
 
 
 def _plausible(good: list[PairResult], p: RegisterParams, mark: bool = False) -> list[PairResult]:
@@ -506,11 +522,15 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
     residuals ``n_t . (T_s x - T_t y)`` from ``joint_points`` sampled points of the source to
     their nearest target point within ``joint_dist_mm`` (correspondences fixed per iteration,
     Tukey weights at 4.7 x the robust residual scale, times each point's ``weights``); one
-    Gauss-Newton step on all 6 (n - 1) pose parameters per iteration, ``joint_iterations`` times.
+    Gauss-Newton step on all 6 (n - 1) pose parameters per iteration, at most ``joint_iterations``
+    times: it stops once an update moves no point within 100 mm of the views' centre by more than
+    ``joint_tol_mm``.
     Unlike pairwise ICP + pose graph, the pair constraints are not summarised into one relative
     pose each: the residuals are minimised jointly, so the errors of a chain of views do not
     add up.  Views with no pose are left as they are.  ``hashes``: prebuilt
     :class:`scanner.fusion.kernels.PointHash` of view k's subject at ``joint_dist_mm``."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from scanner.fusion.kernels import PointHash, pair_rows
 
     n = len(poses)
@@ -531,38 +551,50 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
               for k in {t for _, t in directed}}
     c = np.mean([T[k][:3, :3] @ subjects[k].mean(axis=0) + T[k][:3, 3] for k in live], axis=0)
     scale = float("nan")
-    for _ in range(p.joint_iterations):
-        rows = []
-        for s_, t_ in directed:
-            x, w = samp[s_]
-            # one numba pass: the source moved into the target's frame, its nearest target points,
-            # both in the common frame (less c), the target normals and the residuals
-            ps, q, nt, r, sel = pair_rows(hashes[t_], normals[t_], x, T[s_], T[t_], c)
-            if len(sel) < 50:
-                continue
-            rows.append((s_, t_, ps, q, nt, w[sel], r))
-        if not rows:
-            break
-        scale = 1.4826 * float(np.median(np.abs(np.concatenate([r[-1] for r in rows])))) + 1e-6
-        m6 = 6 * len(slot)
-        H = np.zeros((m6, m6))
-        g = np.zeros(m6)
-        for s_, t_, ps, q, nt, w, r in rows:
-            k = 4.685 * scale
-            wt = w * np.where(np.abs(r) < k, (1 - (r / k) ** 2) ** 2, 0.0)
-            Js = np.hstack([np.cross(ps, nt), nt])
-            Jt = -np.hstack([np.cross(q, nt), nt])
-            blocks = [(slot[a], J) for a, J in ((s_, Js), (t_, Jt)) if a in slot]
-            for a, Ja in blocks:
-                g[6 * a:6 * a + 6] += Ja.T @ (wt * r)
-                for b, Jb in blocks:
-                    H[6 * a:6 * a + 6, 6 * b:6 * b + 6] += (Ja * wt[:, None]).T @ Jb
-        H += 1e-9 * np.trace(H) / max(m6, 1) * np.eye(m6)
-        dx = -np.linalg.solve(H, g)
-        for k, sl in slot.items():
-            T[k] = _exp_se3(dx[6 * sl:6 * sl + 6], c) @ T[k]
-        if np.abs(dx).max() < 1e-7:
-            break
+
+    def rows_of(st: tuple[int, int]) -> tuple | None:
+        s_, t_ = st
+        x, w = samp[s_]
+        # one numba pass: the source moved into the target's frame, its nearest target points,
+        # both in the common frame (less c), the target normals and the residuals
+        ps, q, nt, r, sel = pair_rows(hashes[t_], normals[t_], x, T[s_], T[t_], c)
+        return None if len(sel) < 50 else (s_, t_, ps, q, nt, w[sel], r)
+
+    # the directed pairs' rows on two threads (the kernel releases the GIL); the sums below run
+    # in pair order, so the result does not depend on the threads
+    pool = ThreadPoolExecutor(min(2, os.cpu_count() or 1)) if len(directed) > 1 else None
+    try:
+        for _ in range(p.joint_iterations):
+            rows = [r for r in (pool.map(rows_of, directed) if pool else map(rows_of, directed))
+                    if r is not None]
+            if not rows:
+                break
+            scale = 1.4826 * float(np.median(np.abs(np.concatenate([r[-1] for r in rows])))) + 1e-6
+            m6 = 6 * len(slot)
+            H = np.zeros((m6, m6))
+            g = np.zeros(m6)
+            for s_, t_, ps, q, nt, w, r in rows:
+                k = 4.685 * scale
+                wt = w * np.where(np.abs(r) < k, (1 - (r / k) ** 2) ** 2, 0.0)
+                Js = np.hstack([np.cross(ps, nt), nt])
+                Jt = -np.hstack([np.cross(q, nt), nt])
+                blocks = [(slot[a], J) for a, J in ((s_, Js), (t_, Jt)) if a in slot]
+                for a, Ja in blocks:
+                    g[6 * a:6 * a + 6] += Ja.T @ (wt * r)
+                    for b, Jb in blocks:
+                        H[6 * a:6 * a + 6, 6 * b:6 * b + 6] += (Ja * wt[:, None]).T @ Jb
+            H += 1e-9 * np.trace(H) / max(m6, 1) * np.eye(m6)
+            dx = -np.linalg.solve(H, g)
+            for k, sl in slot.items():
+                T[k] = _exp_se3(dx[6 * sl:6 * sl + 6], c) @ T[k]
+            # converged: the last update moves no point within 100 mm of the centre by joint_tol_mm
+            # (the updates shrink about 4x per iteration: what is left is about a third of it)
+            d6 = np.abs(dx).reshape(-1, 6)
+            if float(d6[:, 3:].max()) + 100.0 * float(d6[:, :3].max()) < p.joint_tol_mm:
+                break
+    finally:
+        if pool is not None:
+            pool.shutdown()
     out = list(poses)
     for k in live:
         out[k] = T[k]
