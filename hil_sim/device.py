@@ -454,10 +454,13 @@ class SimUnit:
             return
         self.unplugs += 1
         self.unplugged_at = time.monotonic()  # host clock, for latency figures (bench)
+        # power is gone first: the projector's firmware thread is stopped (joined) before the
+        # unplugged span opens, so a trigger its last tick was already emitting counts as light
+        # while plugged, not as light in the span (under load that tick could land after the cut)
+        self.pty.unplug()
         self.laser.cut(self.firmware)
         self.board.plugged = False
         self.backend.detach(self.board)
-        self.pty.unplug()
         delay = float(self.faults.replug)
         if delay > 0:
             self._replug_timer = threading.Timer(delay, self.plug)

@@ -75,7 +75,8 @@ class LaserWatch(TriggerSink):
 
     # -- plugged state ------------------------------------------------------------------------
     def cut(self, firmware: Any) -> None:
-        """The unit vanished (call before anything else of the unplug happens)."""
+        """The unit vanished: call once the firmware has stopped (the unit's power is gone) and
+        before the board and its port disappear."""
         state = getattr(firmware, "state", None)
         with self._lock:
             if self._span is not None:

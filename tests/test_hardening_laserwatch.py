@@ -80,3 +80,32 @@ def test_unit_closed_while_unplugged_stays_away_until_replug(tmp_path) -> None:
     time.sleep(1.6)
     with open_test_sim(q) as s2:
         assert s2.sim.plugged
+
+
+def test_the_span_opens_once_the_projector_is_stopped(tmp_path) -> None:
+    """The unplug's own order: the board's frame count pulls the plug while the projector still
+    has triggers of the running sequence to fire, and the firmware thread is slow to stop (a
+    loaded host).  The unit's power is gone only once that thread has stopped, so the unplugged
+    span opens after it and holds no light; CI once saw a 4000 us pulse in the span when the
+    span opened before the firmware was stopped."""
+    import time
+
+    log = tmp_path / "laser.jsonl"
+    # 10 fps: the sequence's next trigger is 100 ms after the frame that pulls the plug
+    with open_test_sim(f"fps=10&faults=unplug:2&laser_log={log}") as s:
+        pty = s.sim.pty
+        stop = pty.unplug
+
+        def slow_stop() -> None:
+            time.sleep(0.25)  # the firmware thread keeps ticking: two or three more triggers
+            stop()
+
+        pty.unplug = slow_stop
+        with pytest.raises(DeviceDisconnectedError):
+            s.scan(reconstruct=False)
+        pty.unplug = stop
+        s.sim.plug()
+    recs = [json.loads(x) for x in log.read_text().splitlines()]
+    spans = [r for r in recs if r["kind"] == "span"]
+    assert len(spans) == 1 and spans[0]["end"] == "replug"
+    assert spans[0]["laser_on_us"] == 0 and spans[0]["pulses"] == 0, spans[0]
