@@ -147,6 +147,8 @@ def _match_rows_any(left, src, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, m
     for y in range(y0, y1):
         have = False
         dprev = 0.5 * (dmin + dmax) if left else 0.0
+        iprev = 0  # the bracket's column of the last match (while ``have``)
+        bprev = 0.0  # and that pixel's ``base``
         s0 = spans[y, 0]
         s1 = spans[y, 1]
         for x in range(0, s0):
@@ -180,74 +182,92 @@ def _match_rows_any(left, src, lu, lv, Rm, T, p0, binw, dmin, dmax, cxo, gmax, m
             interp = t != 0.0
             j1 = j0 + 1 if interp else j0
             xs = -1.0
-            for attempt in range(2 if hi > lo else 0):
-                if attempt == 0:  # from the neighbour's disparity
-                    if not have or max_walk <= 0:
-                        continue
-                    i = math.floor(xg)
-                    nsteps = max_walk
-                else:  # from the row's phase index
-                    kb = int((p - p0) / binw)
-                    if kb < 0 or kb >= nb:
-                        break
-                    i = T[j0, kb]
-                    if i < 0 and kb + 1 < nb:
-                        i = T[j0, kb + 1]
-                    if i < 0 or i < lo or i >= hi:
-                        break
-                    nsteps = 12
-                if i < lo:
-                    i = lo
-                if i >= hi:
-                    i = hi - 1
-                a = _lerp(Rm[j0, i], Rm[j1, i], t, interp)
-                b = _lerp(Rm[j0, i + 1], Rm[j1, i + 1], t, interp)
-                found = -1.0
-                for _ in range(nsteps):
-                    if math.isnan(a) or math.isnan(b):  # the edge of valid data
-                        if not math.isnan(a) and math.isnan(b) and p > a and i - 1 >= lo:
-                            a0 = _lerp(Rm[j0, i - 1], Rm[j1, i - 1], t, interp)
-                            g = a - a0
-                            if g > 0.0 and g <= gmax:
-                                f = (p - a) / g
-                                if f <= edge:
-                                    found = i + f
-                        elif math.isnan(a) and not math.isnan(b) and p < b and i + 2 <= hi:
-                            b1 = _lerp(Rm[j0, i + 2], Rm[j1, i + 2], t, interp)
-                            g = b1 - b
-                            if g > 0.0 and g <= gmax:
-                                f = (b - p) / g
-                                if f <= edge:
-                                    found = i + 1 - f
-                        break
-                    if a <= p and p <= b:
-                        if b - a <= gmax and b > a:
-                            found = i + (p - a) / (b - a)
-                        break
-                    if p < a:
-                        if i <= lo:
+            inext = 0
+            # The common case, the neighbour's bracket moved by the step in ``base``: guessed
+            # from the last bracket's column, not from ``dprev``, so that this pixel's loads and
+            # division need not wait for the last one's (``dprev`` -> ``xg`` -> column was a
+            # chain of some 60 cycles through every pixel of the row).  Taken only where the
+            # walk below would start at the guessed column and stop there at once: the result
+            # is the walk's.
+            ig = iprev + math.floor(base - bprev + 0.5)
+            if have and max_walk > 0 and ig >= lo and ig < hi:
+                a = _lerp(Rm[j0, ig], Rm[j1, ig], t, interp)
+                b = _lerp(Rm[j0, ig + 1], Rm[j1, ig + 1], t, interp)
+                if a <= p and p <= b and b - a <= gmax and b > a and math.floor(xg) == ig:
+                    xs = ig + (p - a) / (b - a)
+                    inext = ig
+            if xs < 0.0:  # the walk
+                for attempt in range(2 if hi > lo else 0):
+                    if attempt == 0:  # from the neighbour's disparity
+                        if not have or max_walk <= 0:
+                            continue
+                        i = math.floor(xg)
+                        nsteps = max_walk
+                    else:  # from the row's phase index
+                        kb = int((p - p0) / binw)
+                        if kb < 0 or kb >= nb:
                             break
-                        i -= 1
-                        b = a
-                        a = _lerp(Rm[j0, i], Rm[j1, i], t, interp)
-                    else:
-                        if i + 1 >= hi:
+                        i = T[j0, kb]
+                        if i < 0 and kb + 1 < nb:
+                            i = T[j0, kb + 1]
+                        if i < 0 or i < lo or i >= hi:
                             break
-                        i += 1
-                        a = b
-                        b = _lerp(Rm[j0, i + 1], Rm[j1, i + 1], t, interp)
-                if found >= 0.0:
-                    xs = found
-                    break
-            if xs < 0.0:
-                have = False
-                continue
+                        nsteps = 12
+                    if i < lo:
+                        i = lo
+                    if i >= hi:
+                        i = hi - 1
+                    a = _lerp(Rm[j0, i], Rm[j1, i], t, interp)
+                    b = _lerp(Rm[j0, i + 1], Rm[j1, i + 1], t, interp)
+                    found = -1.0
+                    for _ in range(nsteps):
+                        if math.isnan(a) or math.isnan(b):  # the edge of valid data
+                            if not math.isnan(a) and math.isnan(b) and p > a and i - 1 >= lo:
+                                a0 = _lerp(Rm[j0, i - 1], Rm[j1, i - 1], t, interp)
+                                g = a - a0
+                                if g > 0.0 and g <= gmax:
+                                    f = (p - a) / g
+                                    if f <= edge:
+                                        found = i + f
+                            elif math.isnan(a) and not math.isnan(b) and p < b and i + 2 <= hi:
+                                b1 = _lerp(Rm[j0, i + 2], Rm[j1, i + 2], t, interp)
+                                g = b1 - b
+                                if g > 0.0 and g <= gmax:
+                                    f = (b - p) / g
+                                    if f <= edge:
+                                        found = i + 1 - f
+                            break
+                        if a <= p and p <= b:
+                            if b - a <= gmax and b > a:
+                                found = i + (p - a) / (b - a)
+                            break
+                        if p < a:
+                            if i <= lo:
+                                break
+                            i -= 1
+                            b = a
+                            a = _lerp(Rm[j0, i], Rm[j1, i], t, interp)
+                        else:
+                            if i + 1 >= hi:
+                                break
+                            i += 1
+                            a = b
+                            b = _lerp(Rm[j0, i + 1], Rm[j1, i + 1], t, interp)
+                    if found >= 0.0:
+                        xs = found
+                        break
+                if xs < 0.0:
+                    have = False
+                    continue
+                inext = math.floor(xs)
             if left:
                 out[y, x] = xs
                 dprev = base - xs
             else:
                 out[y, x] = xs - base
                 dprev = xs - base
+            iprev = inext  # on the fast path not ``floor(xs)``, which would wait for the division
+            bprev = base
             have = True
 
 
