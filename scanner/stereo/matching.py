@@ -38,18 +38,22 @@ EDGE_PX = 1.0
 def _table_rows(Rm, p0, binw, gmax, T, y0, y1):  # pragma: no cover - numba
     Wr = Rm.shape[1]
     nb = T.shape[1]
+    q = np.empty(Wr, np.float64)
     for y in range(y0, y1):
         for k in range(nb):
             T[y, k] = -1
         row = Rm[y]
-        qb = (row[0] - p0) / binw  # bin coordinate of the bracket's right end, carried along
+        # the bin coordinates of the row in a loop of their own, which vectorises (the scan
+        # below branches on the data, and scalar divisions bounded it)
+        for x in range(Wr):
+            q[x] = (row[x] - p0) / binw
         for x in range(Wr - 1):
             a = row[x]
             b = row[x + 1]
-            qa = qb
-            qb = (b - p0) / binw
             if not (b > a and b - a <= gmax):  # NaN -> false
                 continue
+            qa = q[x]
+            qb = q[x + 1]
             k0 = max(math.ceil(qa), 0)
             k1 = min(math.floor(qb), nb - 1)
             for k in range(k0, k1 + 1):
