@@ -1,12 +1,13 @@
 """The fusion pipeline's numba kernels and the implicit-surface mesher against exact answers:
 grid normals of an organised plane and sphere, the near-point hash against brute force, voxel
-components of separated blobs, the MLS mesh of a noisy sphere (radius, orientation, noise)."""
+components of separated blobs, the MLS mesh of a noisy sphere (radius, orientation, noise), the
+block-grid marching cubes (closed, consistently wound, open3d's vertices)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from scanner.fusion.kernels import grid_normals, mesh_components, near_any, voxel_components
+from scanner.fusion.kernels import grid_normals, marching_cubes, mesh_components, near_any, voxel_components
 from scanner.fusion.mesh import mesh_from_sdf
 
 
@@ -392,3 +393,73 @@ def test_bin_view_bins_only_fine_pixels_and_keeps_the_raw_count():
     assert ok.mean() > 0.99 and np.percentile(np.einsum("ij,ij->i", n[ok], true[ok]), 5) > 0.99
     coarse = View("c", pts.copy(), np.ones(len(pts)), pix.copy())
     assert bin_view(coarse, 0.1) == 1 and coarse.count is None and len(coarse.points) == len(pts)
+
+
+def _block_field(fn, lo_mm: float, hi_mm: float, vs: float = 0.5, res: int = 8):
+    """Every block of res^3 voxels between lo_mm and hi_mm (each axis), in a shuffled order, and
+    fn(x, y, z) at the voxels (voxel index x + res*y + res^2*z)."""
+    b = np.arange(int(np.floor(lo_mm / (vs * res))), int(np.floor(hi_mm / (vs * res))) + 1)
+    keys = np.stack(np.meshgrid(b, b, b, indexing="ij"), -1).reshape(-1, 3)
+    keys = keys[np.random.default_rng(5).permutation(len(keys))]
+    i = np.arange(res ** 3)
+    loc = np.stack([i % res, (i // res) % res, i // (res * res)], -1)
+    x = (keys[:, None, :] * res + loc[None]) * vs
+    return keys.astype(np.int32), fn(x[..., 0], x[..., 1], x[..., 2]).astype(np.float32)
+
+
+def _closed_and_wound(tri: np.ndarray) -> bool:
+    """Every directed edge once, and its reverse once: closed, consistently oriented."""
+    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]).astype(np.int64)
+    key = e[:, 0] * (tri.max() + 1) + e[:, 1]
+    rev = e[:, 1] * (tri.max() + 1) + e[:, 0]
+    return len(np.unique(key)) == len(key) and bool(np.all(np.isin(rev, key)))
+
+
+def test_marching_cubes_closed_oriented_and_as_open3d():
+    c, r = np.array([0.37, -0.21, 0.13]), 6.0
+
+    def bumpy(x, y, z):  # a sphere with ripples of about a voxel: ambiguous cells occur
+        d = np.sqrt((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2)
+        return d - r + 0.35 * np.sin(3.1 * x) * np.sin(2.7 * y) * np.sin(2.9 * z)
+
+    for fn, tol in ((lambda x, y, z: np.sqrt((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2) - r, 0.02),
+                    (bumpy, None)):
+        keys, f = _block_field(fn, -9.0, 9.0)
+        v, tri = marching_cubes(keys, f, np.ones(f.shape, bool), 0.5)
+        assert len(tri) > 1000 and _closed_and_wound(tri)
+        assert np.unique(tri).size == len(v)  # no unused vertices
+        n = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
+        if tol is not None:  # a sphere: vertices on it, normals outwards
+            assert np.abs(np.linalg.norm(v - c, axis=1) - r).max() < tol
+            assert np.all(np.einsum("ij,ij->i", n, v[tri].mean(1) - c) > 0)
+        # the vertices of open3d's block-grid extraction of the same field (its tsdf: f / 1 mm)
+        import open3d as o3d
+        import open3d.core as o3c
+
+        vbg = o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight"), (o3c.float32, o3c.float32), ((1), (1)),
+                                            0.5, 8, len(keys) + 16, o3c.Device("CPU:0"))
+        kt = o3c.Tensor(np.ascontiguousarray(keys))
+        vbg.hashmap().activate(kt)
+        buf = vbg.hashmap().find(kt)[0].to(o3c.int64).numpy()
+        vbg.attribute("tsdf").numpy().reshape(-1, 512)[buf] = np.clip(f, -1, 1)
+        vbg.attribute("weight").numpy().reshape(-1, 512)[buf] = 1.0
+        ref = np.asarray(vbg.extract_triangle_mesh(weight_threshold=0.5).to_legacy().vertices)
+        assert len(ref) == len(v)
+        a = np.lexsort(np.round(ref, 3).T)
+        b = np.lexsort(np.round(v, 3).T)
+        assert np.abs(ref[a] - v[b]).max() < 1e-4
+
+
+def test_marching_cubes_stops_at_unused_voxels():
+    # a plane z = 0.3 through the grid; the voxels with x < 0 unused: no triangle there, and the
+    # mesh's boundary (edges of one triangle) lies at the first cells whose corners are all used
+    keys, f = _block_field(lambda x, y, z: z - 0.3, -6.0, 6.0)
+    i = np.arange(512)
+    x = (keys[:, None, 0] * 8 + (i % 8)[None]) * 0.5
+    v, tri = marching_cubes(keys, f, x >= 0, 0.5)
+    assert len(tri) > 0 and v[:, 0].min() >= 0.0
+    assert np.allclose(v[:, 2], 0.3, atol=1e-6)
+    n = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
+    assert np.all(n[:, 2] > 0)  # towards the positive side
+    area = 0.5 * np.linalg.norm(n, axis=1).sum()
+    assert abs(area - (v[:, 0].max() - v[:, 0].min()) * np.ptp(v[:, 1])) < 1e-6

@@ -9,7 +9,9 @@
   searched);
 * :func:`splat_sdf` - the implicit moving-least-squares surface of oriented points
   (``f(x) = sum_i w_i phi(|x - p_i|) n_i.(x - p_i) / sum_i w_i phi``, ``phi`` a compact
-  ``(1 - d^2/h^2)^2`` kernel) splatted onto the voxels of a block-sparse grid.
+  ``(1 - d^2/h^2)^2`` kernel) splatted onto the voxels of a block-sparse grid;
+* :func:`marching_cubes` - the zero level of such a grid as a triangle mesh (case table built
+  here from the cube's faces, vertices shared between cells and blocks).
 """
 
 from __future__ import annotations
@@ -19,8 +21,8 @@ import threading
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["PointHash", "block_used", "grid_normals", "grid_values", "mesh_components", "near_any",
-           "nearest", "pair_rows", "point_to_plane_system", "splat_sdf", "voxel_average", "voxel_components"]
+__all__ = ["PointHash", "grid_normals", "marching_cubes", "mesh_components", "near_any", "nearest",
+           "pair_rows", "point_to_plane_system", "splat_sdf", "voxel_average", "voxel_components"]
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -582,35 +584,6 @@ def _ratio(num: np.ndarray, den: np.ndarray, geo: np.ndarray, res: int
     return sdf, d32, g32
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def block_used(den: np.ndarray, geo: np.ndarray, min_weight: float,
-               min_support: float) -> np.ndarray:  # pragma: no cover - numba
-    """Per block (K,): whether any of its voxels is used (``den >= min_weight`` and ``geo >=
-    min_support``)."""
-    out = np.zeros(den.shape[0], np.bool_)
-    for k in prange(den.shape[0]):
-        for i in range(den.shape[1]):
-            if den[k, i] >= min_weight and geo[k, i] >= min_support:
-                out[k] = True
-                break
-    return out
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def grid_values(sdf: np.ndarray, den: np.ndarray, geo: np.ndarray, rows: np.ndarray, buf: np.ndarray,
-                min_weight: float, min_support: float, trunc: float, tsdf: np.ndarray, weight: np.ndarray
-                ) -> None:  # pragma: no cover - numba
-    """Write block ``rows[k]``'s voxels into rows ``buf[k]`` of a voxel-block grid's (B, res^3)
-    buffers: ``tsdf`` = the signed distance / ``trunc`` clipped to [-1, 1], ``weight`` = 1 where
-    the voxel is used (``den >= min_weight`` and ``geo >= min_support``), else 0."""
-    for k in prange(len(rows)):
-        r = buf[k]
-        b = rows[k]
-        for i in range(sdf.shape[1]):
-            tsdf[r, i] = min(1.0, max(-1.0, sdf[b, i] / trunc))
-            weight[r, i] = 1.0 if (den[b, i] >= min_weight and geo[b, i] >= min_support) else 0.0
-
-
 def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxel_mm: float,
               radius_mm: float, res: int = 8, max_blocks: int = 2_000_000
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -998,3 +971,232 @@ def pixel_bins(pixels: np.ndarray, points: np.ndarray, confidence: np.ndarray, f
     conf = np.ascontiguousarray(confidence, np.float64)
     p, c, n, bu, bv, par = _pixel_bins(u, v, pts, conf, b, bw, nb, float(join_mm) ** 2, float(tol_mm) ** 2)
     return p, c, n, np.stack([bu, bv], 1), par
+
+
+# --- marching cubes on the block-sparse grid ----------------------------------------------------
+# A cell's corner c sits at offset (c & 1, (c >> 1) & 1, (c >> 2) & 1); corner c is inside when
+# its value is < 0 (bit c of the cell's case).  The case table is built here, not copied: on each
+# of the cube's six faces the crossing points are joined so that every inside corner of a face is
+# cut off on its own (the face's two diagonal inside corners stay apart), which depends only on
+# the face's corner signs, so the two cells sharing a face cut it alike (no cracks); the face
+# segments chain into closed loops, each fanned into triangles wound with their normal towards
+# the outside (value > 0).
+
+def _mc_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    off = [(c & 1, (c >> 1) & 1, (c >> 2) & 1) for c in range(8)]
+    edges = [(a, a | (1 << ax)) for ax in range(3) for a in range(8) if not a & (1 << ax)]
+    eid = {e: k for k, e in enumerate(edges)}
+    faces = []
+    for ax in range(3):
+        u, w = (ax + 1) % 3, (ax + 2) % 3
+        for side in (0, 1):
+            cyc = []  # counter-clockwise seen from outside the cube
+            for pu, pw in ((0, 0), (1, 0), (1, 1), (0, 1)):
+                o = [0, 0, 0]
+                o[ax], o[u], o[w] = side, pu, pw
+                cyc.append(o[0] + 2 * o[1] + 4 * o[2])
+            faces.append(cyc if side == 1 else cyc[::-1])
+    tris = np.full((256, 16), -1, np.int64)
+    ntri = np.zeros(256, np.int64)
+    for case in range(1, 255):
+        inside = [(case >> c) & 1 for c in range(8)]
+        nxt = {}
+        for cyc in faces:
+            fe = [eid[tuple(sorted((cyc[i], cyc[(i + 1) % 4])))] for i in range(4)]
+            # walking the cycle, entry at edge i (out -> in), exit at edge j (in -> out): the
+            # segment runs from the exit to the entry
+            for i in range(4):
+                if not inside[cyc[i]] and inside[cyc[(i + 1) % 4]]:
+                    j = (i + 1) % 4
+                    while inside[cyc[(j + 1) % 4]]:
+                        j = (j + 1) % 4
+                    nxt[fe[j]] = fe[i]
+        out = []
+        while nxt:
+            e0 = min(nxt)
+            loop = [e0]
+            while nxt[loop[-1]] != e0:
+                loop.append(nxt.pop(loop[-1]))
+            nxt.pop(loop[-1])
+            out += [(loop[0], loop[k + 1], loop[k]) for k in range(1, len(loop) - 1)]
+        ntri[case] = len(out)
+        tris[case, : 3 * len(out)] = np.array(out, np.int64).ravel()
+    # winding check on the one-corner cases: the normal points away from the inside corner
+    for c in range(8):
+        case = 1 << c
+        t = tris[case, :3]
+        mid = [np.add(off[edges[e][0]], off[edges[e][1]]) / 2.0 for e in t]
+        nrm = np.cross(mid[1] - mid[0], mid[2] - mid[0])
+        if float(np.dot(nrm, np.mean(mid, axis=0) - np.array(off[c], float))) <= 0:  # pragma: no cover
+            raise AssertionError("marching cubes table wound inwards")
+    e_a = np.array([a for a, _b in edges], np.int64)
+    e_ax = np.array([(b ^ a).bit_length() - 1 for a, b in edges], np.int64)
+    return tris, ntri, e_a, e_ax
+
+
+_MC_TRIS, _MC_NTRI, _MC_EDGE_CORNER, _MC_EDGE_AXIS = _mc_tables()
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _mc_cases(rows: np.ndarray, keys: np.ndarray, lut: np.ndarray, klo: np.ndarray, res: int, f: np.ndarray,
+              used: np.ndarray, ntri: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                           np.ndarray]:  # pragma: no cover - numba
+    """Per row block: its 8 neighbour blocks (offsets (d & 1, (d >> 1) & 1, (d >> 2) & 1), -1:
+    none), per voxel the grid edges along +x, +y, +z that carry a vertex (bits 0-2: both ends used,
+    a sign change) and the case of the cell it is the origin of (0: no triangles; all 8 corners
+    must be used), and the vertex and triangle counts of the row."""
+    nr = len(rows)
+    nbr = np.full((nr, 8), -1, np.int64)
+    edge = np.zeros((nr, res ** 3), np.uint8)
+    case = np.zeros((nr, res ** 3), np.uint8)
+    nv = np.zeros(nr, np.int64)
+    nt = np.zeros(nr, np.int64)
+    for r in prange(nr):
+        b = rows[r]
+        for d in range(8):
+            ix = keys[b, 0] + (d & 1) - klo[0]
+            iy = keys[b, 1] + ((d >> 1) & 1) - klo[1]
+            iz = keys[b, 2] + ((d >> 2) & 1) - klo[2]
+            if ix < lut.shape[0] and iy < lut.shape[1] and iz < lut.shape[2]:
+                nbr[r, d] = lut[ix, iy, iz]
+        cv = 0
+        ct = 0
+        for z in range(res):
+            for y in range(res):
+                for x in range(res):
+                    i = x + res * (y + res * z)
+                    if not used[b, i]:
+                        continue
+                    neg0 = f[b, i] < 0
+                    cs = 1 if neg0 else 0
+                    ok = True
+                    for c in range(1, 8):
+                        xx, yy, zz = x + (c & 1), y + ((c >> 1) & 1), z + ((c >> 2) & 1)
+                        d = 0
+                        if xx >= res:
+                            xx -= res
+                            d |= 1
+                        if yy >= res:
+                            yy -= res
+                            d |= 2
+                        if zz >= res:
+                            zz -= res
+                            d |= 4
+                        nb = nbr[r, d]
+                        if nb < 0:
+                            ok = False
+                            continue
+                        j = xx + res * (yy + res * zz)
+                        if not used[nb, j]:
+                            ok = False
+                            continue
+                        neg = f[nb, j] < 0
+                        if neg:
+                            cs |= 1 << c
+                        if (c == 1 or c == 2 or c == 4) and neg != neg0:  # the edges from voxel i
+                            edge[r, i] |= 1 if c == 1 else (2 if c == 2 else 4)
+                            cv += 1
+                    if ok and ntri[cs] > 0:
+                        case[r, i] = cs
+                        ct += ntri[cs]
+        nv[r] = cv
+        nt[r] = ct
+    return nbr, edge, case, nv, nt
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _mc_write(rows: np.ndarray, keys: np.ndarray, nbr: np.ndarray, rowof: np.ndarray, res: int, f: np.ndarray,
+              edge: np.ndarray, case: np.ndarray, vs: float, vstart: np.ndarray, tstart: np.ndarray,
+              tris: np.ndarray, ntri: np.ndarray, e_corner: np.ndarray, e_axis: np.ndarray, vidx: np.ndarray,
+              verts: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - numba
+    """The vertices (index vidx[row, voxel, axis]), then the triangles, of _mc_cases' edges and
+    cases, each row from its start on."""
+    for r in prange(len(rows)):
+        b = rows[r]
+        n = vstart[r]
+        for i in range(res ** 3):
+            if edge[r, i] == 0:
+                continue
+            x, y, z = i % res, (i // res) % res, i // (res * res)
+            f0 = f[b, i]
+            for ax in range(3):
+                if not edge[r, i] & (1 << ax):
+                    continue
+                xx, yy, zz = x + (ax == 0), y + (ax == 1), z + (ax == 2)
+                d = 0
+                if xx >= res:
+                    xx -= res
+                    d |= 1
+                if yy >= res:
+                    yy -= res
+                    d |= 2
+                if zz >= res:
+                    zz -= res
+                    d |= 4
+                t = f0 / (f0 - f[nbr[r, d], xx + res * (yy + res * zz)])
+                verts[n, 0] = (keys[b, 0] * res + x + (t if ax == 0 else 0.0)) * vs
+                verts[n, 1] = (keys[b, 1] * res + y + (t if ax == 1 else 0.0)) * vs
+                verts[n, 2] = (keys[b, 2] * res + z + (t if ax == 2 else 0.0)) * vs
+                vidx[r, i, ax] = n
+                n += 1
+    for r in prange(len(rows)):
+        n = tstart[r]
+        for i in range(res ** 3):
+            cs = case[r, i]
+            if cs == 0:
+                continue
+            x, y, z = i % res, (i // res) % res, i // (res * res)
+            for k in range(3 * ntri[cs]):
+                e = tris[cs, k]
+                c = e_corner[e]
+                xx, yy, zz = x + (c & 1), y + ((c >> 1) & 1), z + ((c >> 2) & 1)
+                d = 0
+                if xx >= res:
+                    xx -= res
+                    d |= 1
+                if yy >= res:
+                    yy -= res
+                    d |= 2
+                if zz >= res:
+                    zz -= res
+                    d |= 4
+                out[n + k // 3, k % 3] = vidx[rowof[nbr[r, d]], xx + res * (yy + res * zz), e_axis[e]]
+            n += ntri[cs]
+
+
+def marching_cubes(keys: np.ndarray, values: np.ndarray, used: np.ndarray, voxel_mm: float, res: int = 8
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Triangle mesh of the zero level of a block-sparse grid (``keys`` (K, 3): block b holds
+    voxels ``keys[b] * res + (0..res-1)``, voxel i at ``i * voxel_mm``; ``values`` and ``used``
+    (K, res^3), voxel index ``x + res*y + res^2*z``): a cell makes triangles when its 8 corners
+    are used; vertices on the cell edges by linear interpolation, shared between the cells
+    (each grid edge one vertex), only those a triangle uses kept; triangles wound with their
+    normal towards the positive side.  Returns vertices (V, 3) float64 and triangles (T, 3)
+    int32."""
+    keys = np.ascontiguousarray(keys, np.int64)
+    f = np.ascontiguousarray(values, np.float32)
+    used = np.ascontiguousarray(used, np.bool_)
+    empty = (np.zeros((0, 3)), np.zeros((0, 3), np.int32))
+    rows = np.flatnonzero(used.any(axis=1)).astype(np.int64)
+    if len(rows) == 0:
+        return empty
+    klo = keys.min(axis=0)
+    dims = keys.max(axis=0) - klo + 1
+    lut = np.full(tuple(int(d) for d in dims), -1, np.int64)
+    lut[tuple((keys - klo).T)] = np.arange(len(keys))
+    rowof = np.full(len(keys), -1, np.int64)
+    rowof[rows] = np.arange(len(rows))
+    nbr, edge, case, nv, nt = _mc_cases(rows, keys, lut, klo, res, f, used, _MC_NTRI)
+    vstart = np.concatenate(([0], np.cumsum(nv)[:-1])).astype(np.int64)
+    tstart = np.concatenate(([0], np.cumsum(nt)[:-1])).astype(np.int64)
+    verts = np.empty((int(nv.sum()), 3))
+    tri = np.empty((int(nt.sum()), 3), np.int64)
+    vidx = np.full((len(rows), res ** 3, 3), -1, np.int32)
+    _mc_write(rows, keys, nbr, rowof, res, f, edge, case, float(voxel_mm), vstart, tstart, _MC_TRIS, _MC_NTRI,
+              _MC_EDGE_CORNER, _MC_EDGE_AXIS, vidx, verts, tri)
+    if len(tri) == 0:
+        return empty
+    keep = np.zeros(len(verts), np.bool_)
+    keep[tri.ravel()] = True
+    remap = np.cumsum(keep) - 1
+    return verts[keep], remap[tri].astype(np.int32)

@@ -139,10 +139,11 @@ def write_mesh(path: str | Path, mesh: Any) -> Path:
 def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxel_mm: float = 0.5,
                   radius_mm: float = 1.1, min_weight: float = 0.005, min_support: float = 0.3
                   ) -> tuple[Any, dict[str, Any]]:
-    """Marching cubes (open3d VoxelBlockGrid) of the implicit moving-least-squares surface of
-    the fused oriented points (:func:`scanner.fusion.kernels.splat_sdf`): the surface only
-    exists where fused points are (no trimming needed), vertices at the zero crossing of the
-    kernel-weighted signed plane distances.  A voxel is used where both
+    """Marching cubes (numba, :func:`scanner.fusion.kernels.marching_cubes`) of the implicit
+    moving-least-squares surface of the fused oriented points
+    (:func:`scanner.fusion.kernels.splat_sdf`): the surface only exists where fused points are
+    (no trimming needed), vertices at the zero crossing of the kernel-weighted signed plane
+    distances.  A voxel is used where both
 
     * its geometric support ``sum_i phi_i`` (one point's kernel = 1 at its centre) is at least
       ``min_support`` (0.3: within about 0.75 ``radius_mm`` of a point - the surface reaches as
@@ -150,38 +151,21 @@ def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, 
     * its weighted kernel sum is at least ``min_weight`` x the median (drops only the surface
       that nothing but very grazing or low-confidence points saw)."""
     import open3d as o3d
-    import open3d.core as o3c
 
-    from scanner.fusion.kernels import block_used, grid_values, mesh_components, splat_sdf
+    from scanner.fusion.kernels import marching_cubes, mesh_components, splat_sdf
 
     keys, sdf, den, geo = splat_sdf(points, normals, weights, voxel_mm, radius_mm)
-    res = 8
     pos = den[geo >= min_support]
     thr = float(min_weight * np.median(pos[:: max(1, len(pos) // 100000)])) if len(pos) else np.inf
-    # only the blocks with a used voxel go to the marching cubes (a cell with a corner of weight
-    # 0 makes no triangle, so the others add nothing but work: about a quarter of them)
-    rows = np.flatnonzero(block_used(den, geo, thr, float(min_support)))
-    vbg = o3d.t.geometry.VoxelBlockGrid(
-        attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32), attr_channels=((1), (1)),
-        voxel_size=float(voxel_mm), block_resolution=res, block_count=len(rows) + 16,
-        device=o3c.Device("CPU:0"))
-    hm = vbg.hashmap()
-    kt = o3c.Tensor(np.ascontiguousarray(keys[rows]))
-    hm.activate(kt)
-    buf, _ = hm.find(kt)
-    buf = buf.to(o3c.int64).numpy()
-    # written through numpy views of the grid's CPU buffers (open3d's indexed tensor assignment
-    # took 0.4 s per attribute here)
-    tsdf = vbg.attribute("tsdf").numpy()
-    wt = vbg.attribute("weight").numpy()
-    t2, w2 = tsdf.reshape(len(tsdf), -1), wt.reshape(len(wt), -1)
-    if not (np.shares_memory(t2, tsdf) and np.shares_memory(w2, wt)):  # must write the grid itself
-        raise RuntimeError("open3d's voxel block buffers are not contiguous")
-    grid_values(sdf, den, geo, rows, buf.ravel(), thr, float(min_support), 2.0 * voxel_mm, t2, w2)
-    mesh = vbg.extract_triangle_mesh(weight_threshold=0.5).to_legacy()
+    used = (den >= thr) & (geo >= min_support)
+    # marching cubes over the blocks with a used voxel only (numba, parallel over the blocks; a
+    # cell makes triangles when its 8 corners are used), on the signed distance in units of two
+    # voxels clipped to [-1, 1] as the TSDF grid open3d's extraction read before
+    verts, tri = marching_cubes(keys, np.clip(sdf / np.float32(2.0 * voxel_mm), -1.0, 1.0), used, voxel_mm)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts), o3d.utility.Vector3iVector(tri))
     facts: dict[str, Any] = {"mesh_method": "implicit-mls", "voxel_mm": voxel_mm, "blocks": len(keys),
-                             "blocks_meshed": len(rows)}
-    tri_cl, areas = mesh_components(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+                             "blocks_meshed": int(used.any(axis=1).sum())}
+    tri_cl, areas = mesh_components(verts, tri)
     if len(areas) > 1:
         small = areas[tri_cl] < 0.01 * areas.max()
         facts["island_triangles_removed"] = int(small.sum())
