@@ -1182,8 +1182,8 @@ def marching_cubes(keys: np.ndarray, values: np.ndarray, used: np.ndarray, voxel
         return empty
     klo = keys.min(axis=0)
     dims = keys.max(axis=0) - klo + 1
-    lut = np.full(tuple(int(d) for d in dims), -1, np.int64)
-    lut[tuple((keys - klo).T)] = np.arange(len(keys))
+    lut = np.full(tuple(int(d) for d in dims), -1, np.int32)  # block index by key (dense, as the splat's)
+    lut[tuple((keys - klo).T)] = np.arange(len(keys), dtype=np.int32)
     rowof = np.full(len(keys), -1, np.int64)
     rowof[rows] = np.arange(len(rows))
     nbr, edge, case, nv, nt = _mc_cases(rows, keys, lut, klo, res, f, used, _MC_NTRI)
