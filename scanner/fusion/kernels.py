@@ -1037,6 +1037,25 @@ def _mc_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 _MC_TRIS, _MC_NTRI, _MC_EDGE_CORNER, _MC_EDGE_AXIS = _mc_tables()
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _corner_voxel(x: int, y: int, z: int, c: int, res: int) -> tuple[int, int, int, int]:  # pragma: no cover
+    """Corner ``c`` (bits x, y, z) of the cell at voxel (x, y, z) of a res^3 block: its voxel
+    in the block it falls in and that block's neighbour code ``d`` (bit set: one block further
+    on that axis).  Scalars only, so inlining costs no reference counting."""
+    xx, yy, zz = x + (c & 1), y + ((c >> 1) & 1), z + ((c >> 2) & 1)
+    d = 0
+    if xx >= res:
+        xx -= res
+        d |= 1
+    if yy >= res:
+        yy -= res
+        d |= 2
+    if zz >= res:
+        zz -= res
+        d |= 4
+    return xx, yy, zz, d
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def _mc_cases(rows: np.ndarray, keys: np.ndarray, lut: np.ndarray, klo: np.ndarray, res: int, f: np.ndarray,
               used: np.ndarray, ntri: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
@@ -1071,17 +1090,7 @@ def _mc_cases(rows: np.ndarray, keys: np.ndarray, lut: np.ndarray, klo: np.ndarr
                     cs = 1 if neg0 else 0
                     ok = True
                     for c in range(1, 8):
-                        xx, yy, zz = x + (c & 1), y + ((c >> 1) & 1), z + ((c >> 2) & 1)
-                        d = 0
-                        if xx >= res:
-                            xx -= res
-                            d |= 1
-                        if yy >= res:
-                            yy -= res
-                            d |= 2
-                        if zz >= res:
-                            zz -= res
-                            d |= 4
+                        xx, yy, zz, d = _corner_voxel(x, y, z, c, res)
                         nb = nbr[r, d]
                         if nb < 0:
                             ok = False
@@ -1148,18 +1157,7 @@ def _mc_write(rows: np.ndarray, keys: np.ndarray, nbr: np.ndarray, rowof: np.nda
             x, y, z = i % res, (i // res) % res, i // (res * res)
             for k in range(3 * ntri[cs]):
                 e = tris[cs, k]
-                c = e_corner[e]
-                xx, yy, zz = x + (c & 1), y + ((c >> 1) & 1), z + ((c >> 2) & 1)
-                d = 0
-                if xx >= res:
-                    xx -= res
-                    d |= 1
-                if yy >= res:
-                    yy -= res
-                    d |= 2
-                if zz >= res:
-                    zz -= res
-                    d |= 4
+                xx, yy, zz, d = _corner_voxel(x, y, z, e_corner[e], res)
                 out[n + k // 3, k % 3] = vidx[rowof[nbr[r, d]], xx + res * (yy + res * zz), e_axis[e]]
             n += ntri[cs]
 
