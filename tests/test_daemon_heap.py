@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import ctypes.util
+import json
 import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
-import numpy as np
 import pytest
 
 from daemon import memory
@@ -73,42 +76,58 @@ def test_hold_and_release_set_and_restore_the_thresholds(monkeypatch) -> None:
                           ("malloc_trim", 0)]
 
 
-def _rss_mb() -> float:
+_HEAP_PROBE = r"""
+import json, os, sys
+import numpy as np
+from daemon import memory
+
+def rss_mb():
     with open("/proc/self/statm") as fh:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
 
-
-def _touched_then_freed(nbytes: int) -> tuple[float, float]:
-    """(RSS MB with an array of ``nbytes`` filled, RSS MB once it is freed)."""
+def touched_then_freed(nbytes):
     a = np.empty(nbytes, np.uint8)
     a.fill(1)
-    full = _rss_mb()
+    full = rss_mb()
     del a
-    return full, _rss_mb()
+    return full, rss_mb()
+
+if "MALLOC_MMAP_THRESHOLD_" not in memory.tune_malloc():
+    print(json.dumps({"skip": "mallopt unavailable"}))
+    sys.exit(0)
+nbytes = int(sys.argv[1])
+k = memory.HeapKeeper()
+out = {"hold": k.hold()}
+out["held_full"], out["held_freed"] = touched_then_freed(nbytes)
+out["release"] = k.release()
+out["released"] = rss_mb()
+out["fixed_full"], out["fixed_freed"] = touched_then_freed(nbytes)
+print(json.dumps(out))
+"""
 
 
-def test_a_held_heap_keeps_freed_arrays_and_release_returns_them(monkeypatch) -> None:
+def test_a_held_heap_keeps_freed_arrays_and_release_returns_them() -> None:
     """With glibc: while held, a freed 24 MB array stays resident (the next scan's arrays reuse
     its pages instead of faulting new ones in); released, it goes back to the kernel; then, with
-    the fixed threshold, every large array goes back as soon as it is freed."""
+    the fixed threshold, every large array goes back as soon as it is freed.  Run in a fresh
+    interpreter: the test suite's own process has other threads allocating (its RSS moves under
+    the test) and must not keep this test's malloc settings."""
     if ctypes.util.find_library("c") is None or not os.path.exists("/proc/self/statm"):
         pytest.skip("needs glibc on Linux")
-    monkeypatch.setattr(memory, "_tuned_libc", None)
-    for env in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_ARENA_MAX"):
-        monkeypatch.delenv(env, raising=False)
-    if "MALLOC_MMAP_THRESHOLD_" not in memory.tune_malloc():
-        pytest.skip("not glibc: mallopt unavailable")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_ARENA_MAX")}
+    env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).resolve().parents[1]), env.get("PYTHONPATH", "")])
     mb = 24
-    k = HeapKeeper()
-    try:
-        assert k.hold()
-        full, freed = _touched_then_freed(mb << 20)
-        assert full - freed < 0.25 * mb, (full, freed)  # kept in the heap
-    finally:
-        assert k.release()
-    assert freed - _rss_mb() > 0.75 * mb  # returned by the release
-    full, freed = _touched_then_freed(mb << 20)
-    assert full - freed > 0.75 * mb, (full, freed)  # the fixed threshold: back at once
+    run = subprocess.run([sys.executable, "-c", _HEAP_PROBE, str(mb << 20)], env=env, capture_output=True,
+                         text=True, timeout=60, check=False)
+    assert run.returncode == 0, run.stderr
+    r = json.loads(run.stdout.strip().splitlines()[-1])
+    if "skip" in r:
+        pytest.skip(r["skip"])
+    assert r["hold"] and r["release"], r
+    assert r["held_full"] - r["held_freed"] < 0.25 * mb, r  # kept in the heap
+    assert r["held_freed"] - r["released"] > 0.75 * mb, r  # returned by the release
+    assert r["fixed_full"] - r["fixed_freed"] > 0.75 * mb, r  # the fixed threshold: back at once
 
 
 def _wait_for(pred, timeout_s: float = 10.0) -> bool:
