@@ -116,10 +116,12 @@ def test_lease_renewed_by_keepalive_and_by_the_owners_requests(daemon) -> None:
     ctx = zmq.Context()
     try:
         owner = _dealer(ctx, daemon.control_endpoint)
-        rid = _ask(owner, "scan", {"continuous": True, "rate_hz": 20, "lease_s": 0.5})["result"]["request"]
-        end = time.monotonic() + 2.0
+        # a 1.5 s lease renewed every ~0.15 s: a loaded CI host once held this client thread off
+        # for 0.7 s, which a 0.5 s lease (rightly) did not survive
+        rid = _ask(owner, "scan", {"continuous": True, "rate_hz": 20, "lease_s": 1.5})["result"]["request"]
+        end = time.monotonic() + 3.3
         i = 0
-        while time.monotonic() < end:  # 4 leases long, renewed alternately
+        while time.monotonic() < end:  # over 2 leases long, renewed alternately
             i += 1
             if i % 2:
                 ka = _ask(owner, "keepalive", {}, rid=i)
@@ -129,7 +131,7 @@ def test_lease_renewed_by_keepalive_and_by_the_owners_requests(daemon) -> None:
                 assert _ask(owner, "status", rid=i)["result"]["continuous"]["request"] == rid
             time.sleep(0.15)
         st_ = _ask(owner, "status", rid=999)["result"]
-        assert st_["continuous"]["request"] == rid and 0 < st_["continuous"]["lease_left_s"] <= 0.5
+        assert st_["continuous"]["request"] == rid and 0 < st_["continuous"]["lease_left_s"] <= 1.5
         # a new connection renews by naming the request (a client whose socket was re-made)
         other = _dealer(ctx, daemon.control_endpoint)
         assert _ask(other, "keepalive", {"request": rid})["result"]["renewed"] is True
