@@ -1131,17 +1131,7 @@ def _mc_write(rows: np.ndarray, keys: np.ndarray, nbr: np.ndarray, rowof: np.nda
             for ax in range(3):
                 if not edge[r, i] & (1 << ax):
                     continue
-                xx, yy, zz = x + (ax == 0), y + (ax == 1), z + (ax == 2)
-                d = 0
-                if xx >= res:
-                    xx -= res
-                    d |= 1
-                if yy >= res:
-                    yy -= res
-                    d |= 2
-                if zz >= res:
-                    zz -= res
-                    d |= 4
+                xx, yy, zz, d = _corner_voxel(x, y, z, 1 << ax, res)
                 t = f0 / (f0 - f[nbr[r, d], xx + res * (yy + res * zz)])
                 verts[n, 0] = (keys[b, 0] * res + x + (t if ax == 0 else 0.0)) * vs
                 verts[n, 1] = (keys[b, 1] * res + y + (t if ax == 1 else 0.0)) * vs
