@@ -88,6 +88,10 @@ class ReconstructParams:
     continue the surface on its other side within this (mm, plus a quarter of the local depth
     step); 0.4: 0.091 % -> 0.048 % of points > 1 mm off on a sphere before a plane, 0.1 % of the
     head's pixels lost (0 disables);
+    ``repair_orders``: give a pixel whose phase is a whole number of periods off its 3 x 3
+    neighbours' consensus their fringe order, in both cameras before matching
+    (:func:`scanner.stereo.repair_orders`: wrong orders the codec did not flag; heterodyne's
+    beat errors, none on the default code) (True);
     ``surface_tolerance_mm``: > 0 fits the surface in 3D after triangulation
     (:func:`scanner.surface.fit_surface`, curvature-adaptive local quadrics, windows up to
     ``surface_max_px`` px; each point moves along its own ray): unbiased on small curved
@@ -113,6 +117,7 @@ class ReconstructParams:
     outlier_max_dz_mm: float = 2.5
     outlier_min_support: int = 3
     edge_tolerance_mm: float = 0.4
+    repair_orders: bool = True
     surface_tolerance_mm: float = 0.0
     surface_max_px: int = 16
     #: live subjects (scanner.motion, docs/reconstruction.md "Live subjects"): frame rate of the
@@ -307,6 +312,10 @@ class Reconstructor:
             min_modulation_dn=p.min_modulation * full, min_modulation_ratio=p.min_modulation_ratio,
             reject_saturated=p.reject_saturated)
 
+    def _repair_orders(self, d: _decode.DecodeResult) -> tuple[_decode.DecodeResult, int]:
+        ph, n = _stereo.repair_orders(d.phase, self.gmax)
+        return (d if n == 0 else _decode.DecodeResult(ph, d.modulation, d.intensity, d.flags)), n
+
     def reconstruct(self, left: np.ndarray, right: np.ndarray) -> Reconstruction:
         """Reconstruct one capture: ``left``/``right`` uint16 (frames, H, W) raw values."""
         left = self._check_frames("left", left)
@@ -346,6 +355,11 @@ class Reconstructor:
         both = self.codec.stereo_unwrap(dl, dr, self.rect, self.calibration, self.plan)
         if both is not None:  # the codec resolves the order from both views (scanner.codecs.base)
             dl, dr = both
+        n_orders = 0
+        if p.repair_orders:  # isolated wrong fringe orders the codec did not flag
+            dl, nl = self._repair_orders(dl)
+            dr, nr = self._repair_orders(dr)
+            n_orders = nl + nr
         #: columns of each left row that can hold a point (the filter keeps the NaN pattern)
         spans, _n = _fused.row_spans(dl.phase)
         lap("decode")
@@ -411,7 +425,7 @@ class Reconstructor:
         if p.outlier_radius == 1 and p.surface_tolerance_mm <= 0:
             return self._finish_fused(pts, resid, spans, dl, dr, matched, n_matched, work, timings, cpu, lap,
                                       om_left=om_left, n_motion=n_motion, inconsistent=inconsistent,
-                                      om_right=om_right)
+                                      om_right=om_right, n_orders=n_orders)
         have = ~np.isnan(pts[..., 0])
         if p.outlier_min_support > 0:
             keep = _stereo.remove_outliers(pts, p.outlier_radius, p.outlier_max_dz_mm, p.outlier_min_support)
@@ -461,6 +475,7 @@ class Reconstructor:
             "points": len(cloud),
         }
         stats["rejected_lr"] = stats["matched"] - stats["triangulated"]
+        stats["repaired_orders"] = n_orders
         self._motion_stats(stats, n_motion, motion, n_inconsistent)
         masks = {"matched": matched, "triangulated": have, "kept": keep}
         return Reconstruction(cloud, timings, stats, point_map, dl, dr, masks, cpu_ms=cpu,
@@ -471,7 +486,7 @@ class Reconstructor:
                       n_matched: int, work: dict[str, np.ndarray], timings: dict[str, float],
                       cpu: dict[str, float], lap: Any, om_left: np.ndarray | None = None,
                       n_motion: int = 0, inconsistent: np.ndarray | None = None,
-                      om_right: np.ndarray | None = None) -> Reconstruction:
+                      om_right: np.ndarray | None = None, n_orders: int = 0) -> Reconstruction:
         """Outliers (3 x 3), flying pixels, grazing views and compaction in two fused passes
         over the rows' valid spans (:func:`scanner.stereo.fused.fused_cleanup`); same result
         as the stage-by-stage path, except that a moving subject's compensation (motion
@@ -530,6 +545,7 @@ class Reconstructor:
             "points": len(cloud),
         }
         stats["rejected_lr"] = stats["matched"] - stats["triangulated"]
+        stats["repaired_orders"] = n_orders
         self._motion_stats(stats, n_motion, motion, n_inconsistent)
         masks = {"matched": matched, "triangulated": have, "kept": keep}
         return Reconstruction(cloud, timings, stats, pts, dl, dr, masks, cpu_ms=cpu,

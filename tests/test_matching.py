@@ -175,3 +175,44 @@ def test_match_rows_equals_the_walk_pixel_by_pixel(seed) -> None:
     assert np.array_equal(np.isnan(got), np.isnan(ref))
     assert np.isfinite(ref).mean() > 0.7
     np.testing.assert_allclose(got[np.isfinite(ref)], ref[np.isfinite(ref)], rtol=0, atol=2e-5)
+
+
+def _ramp(h: int = 40, w: int = 60, slope: float = 0.9, seed: int = 0) -> np.ndarray:
+    """An unwrapped phase ramp (rad) along x with a gentle term along y and sensor-like noise."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w]
+    return (slope * x + 0.05 * y + 0.03 * rng.standard_normal((h, w))).astype(np.float32)
+
+
+@pytest.mark.parametrize("slope", [0.3, 2.2])  # nominal and near the matcher's step limit
+def test_repair_orders_gives_isolated_wrong_orders_their_neighbours_order(slope) -> None:
+    from scanner.stereo import repair_orders
+
+    ph = _ramp(slope=slope)
+    truth = ph.copy()
+    bad = [(5, 7, 13), (20, 30, -13), (33, 44, 1), (34, 45, -2), (12, 1, 3)]  # (y, x, periods)
+    for y, x, k in bad:
+        ph[y, x] += np.float32(2 * math.pi * k)
+    out, n = repair_orders(ph, 2.356)
+    assert n == len(bad)
+    np.testing.assert_allclose(out, truth, atol=1e-4)
+    assert ph[5, 7] != truth[5, 7]  # the input is not modified
+
+
+def test_repair_orders_leaves_clean_phase_steps_and_odd_outliers_alone() -> None:
+    from scanner.stereo import repair_orders
+
+    ph = _ramp()
+    same, n = repair_orders(ph, 2.356)
+    assert n == 0 and same is ph  # nothing to correct: the input itself, no copy
+    # a silhouette / occlusion: a jump of exactly two periods between two half-planes, holes,
+    # and a spike that is no whole number of periods (a mixed pixel) are not order errors
+    ph[:, 30:] += np.float32(4 * math.pi)
+    ph[10:14, 10:14] = np.nan
+    ph[25, 15] += np.float32(math.pi * 1.3)
+    out, n = repair_orders(ph, 2.356)
+    assert n == 0 and out is ph
+    # a lone pixel inside a hole has no three neighbour pairs: undecidable, kept as it is
+    ph[10:13, 40:43] = np.nan
+    ph[11, 41] = ph[11, 39] + np.float32(2 * math.pi)
+    assert repair_orders(ph, 2.356)[1] == 0

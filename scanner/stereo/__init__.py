@@ -37,7 +37,7 @@ from __future__ import annotations
 
 from scanner.stereo.cleanup import compact, reject_grazing, remove_outliers
 from scanner.stereo.edges import reject_edge_pixels
-from scanner.stereo.matching import EDGE_PX, match_left, match_rows, phase_index
+from scanner.stereo.matching import EDGE_PX, match_left, match_rows, phase_index, repair_orders
 from scanner.stereo.phase_filter import sg_coefficients, smooth_phase, smooth_phase_sg
 from scanner.stereo.rectify import Rectification, remap_phase
 from scanner.stereo.triangulate import ProjectorCheck, triangulate
@@ -54,6 +54,7 @@ __all__ = [
     "reject_grazing",
     "remap_phase",
     "remove_outliers",
+    "repair_orders",
     "sg_coefficients",
     "smooth_phase",
     "smooth_phase_sg",

@@ -13,6 +13,13 @@ walking from the neighbour's disparity (phase is monotonic along a row on smooth
 failing that, through the row's phase index (:func:`phase_index`).  :func:`match_rows` - the
 right rectified pixels matched back into the left rectified phase (disparity per right pixel),
 for the left-right consistency check in :func:`scanner.stereo.triangulate.triangulate`.
+
+:func:`repair_orders` - before matching, on the unwrapped phase of either camera (original
+grid): a pixel whose phase is a whole number of fringe periods (2 pi k, k != 0) off the
+consensus of its 3 x 3 neighbours, and within ``tol`` rad of it once shifted by those periods,
+has a wrong fringe order that the codec did not flag (heterodyne: a beat order wrong in all
+three sets alike); it is given its neighbours' order.  Such a pixel is a hole in the rectified
+phase (the remap's 2 x 2 step gate) that costs the matcher several left pixels around it.
 """
 
 from __future__ import annotations
@@ -26,12 +33,151 @@ from numba import njit, prange
 from scanner.stereo._common import NCHUNKS, _check_map
 from scanner.stereo.rectify import Rectification
 
-__all__ = ["EDGE_PX", "match_left", "match_rows", "phase_index"]
+__all__ = ["EDGE_PX", "ORDER_TOL_RAD", "match_left", "match_rows", "phase_index", "repair_orders"]
 
 log = logging.getLogger(__name__)
 
 #: how far (px) the matcher may extrapolate the phase past the last valid sample of a row
 EDGE_PX = 1.0
+#: :func:`repair_orders`: how close (rad) the neighbours' predictions must agree with one another
+#: and a shifted pixel with their consensus (a twelfth of a period; sensor noise on a valid pixel
+#: is a few hundredths of a radian, an order error 2 pi)
+ORDER_TOL_RAD = 0.5
+
+_TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True, nogil=True)
+def _order_shift(ph, y, x, max_pair, tol):  # pragma: no cover - numba
+    """The number of periods k by which pixel (y, x) is off its 3 x 3 neighbours' consensus (0:
+    none, or not decidable).  The consensus is the median of the means of the four pairs of
+    opposite neighbours (exact on a linear ramp, so steep slopes are not mistaken for jumps),
+    each pair valid and at most ``max_pair`` apart; it needs three such pairs within ``tol`` of
+    the median (a pair with a wrong neighbour of its own is outvoted), and the pixel shifted by
+    k periods within ``tol`` of it."""
+    H, W = ph.shape
+    p = np.float64(ph[y, x])
+    m = np.empty(4, np.float64)
+    n = 0
+    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        ya = y - dy
+        xa = x - dx
+        yb = y + dy
+        xb = x + dx
+        if ya < 0 or yb >= H or xa < 0 or xa >= W or xb < 0 or xb >= W:
+            continue
+        a = np.float64(ph[ya, xa])
+        b = np.float64(ph[yb, xb])
+        if abs(a - b) <= max_pair:  # NaN -> false
+            v = 0.5 * (a + b)
+            i = n
+            while i > 0 and m[i - 1] > v:  # insertion sort
+                m[i] = m[i - 1]
+                i -= 1
+            m[i] = v
+            n += 1
+    if n < 3:
+        return 0
+    c = m[1] if n == 3 else 0.5 * (m[1] + m[2])
+    agree = 0
+    for i in range(n):
+        agree += abs(m[i] - c) <= tol
+    if agree < 3:
+        return 0
+    d = p - c
+    k = math.floor(d / _TWO_PI + 0.5)
+    if k == 0 or abs(d - k * _TWO_PI) > tol:
+        return 0
+    return k
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _order_at(ph, y, x, max_pair, tol):  # pragma: no cover - numba
+    """:func:`_order_shift` of pixel (y, x); 0 at once for NaN and for a pixel within pi of the
+    mean of its row neighbours (no order error: the common case)."""
+    p = ph[y, x]
+    if p != p:
+        return 0
+    if 0 < x < ph.shape[1] - 1:
+        m = np.float32(0.5) * (ph[y, x - 1] + ph[y, x + 1])
+        if abs(p - m) <= np.float32(math.pi):  # NaN -> false: the full test
+            return 0
+    return _order_shift(ph, y, x, max_pair, tol)
+
+
+@njit(cache=True, nogil=True)
+def _order_rows(ph, max_pair, tol, rows, y0, y1):  # pragma: no cover - numba
+    """Rows y0..y1: ``rows[y]`` = the number of pixels of row y with an order shift."""
+    W = ph.shape[1]
+    pi2 = np.float32(math.pi * math.pi)
+    half = np.float32(0.5)
+    for y in range(y0, y1):
+        rows[y] = 0
+        if W < 3:
+            continue
+        # branch-free first (it vectorises): does the row hold a valid pixel that is not
+        # within pi of the mean of its row neighbours (NaN neighbours included)?
+        r = ph[y]
+        c = r[1:W - 1]
+        a = r[0:W - 2]
+        b = r[2:W]
+        sus = 0
+        for i in range(W - 2):
+            p = c[i]
+            d = p - half * (a[i] + b[i])
+            sus += np.int32(p == p) - np.int32(d * d <= pi2)  # 1: valid and not within pi
+        n = _order_at(ph, y, 0, max_pair, tol) != 0
+        n += _order_at(ph, y, W - 1, max_pair, tol) != 0
+        if sus > 0:
+            for i in range(W - 2):
+                p = c[i]
+                d = p - half * (a[i] + b[i])
+                if p == p and not (d * d <= pi2):
+                    n += _order_shift(ph, y, i + 1, max_pair, tol) != 0
+        rows[y] = n
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _order_kernel(ph, max_pair, tol, rows):  # pragma: no cover - numba
+    H = ph.shape[0]
+    for c in prange(NCHUNKS):
+        _order_rows(ph, max_pair, tol, rows, c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
+
+
+@njit(cache=True, nogil=True)
+def _order_apply(ph, out, max_pair, tol, rows):  # pragma: no cover - numba
+    """``out`` (a copy of ``ph``) shifted where :func:`_order_shift` says so, on the rows that
+    :func:`_order_kernel` counted any (the detection reads ``ph`` only)."""
+    H, W = ph.shape
+    for y in range(H):
+        if rows[y] == 0:
+            continue
+        for x in range(W):
+            k = _order_at(ph, y, x, max_pair, tol)
+            if k != 0:
+                out[y, x] = np.float32(ph[y, x] - k * _TWO_PI)
+
+
+def repair_orders(phase: np.ndarray, max_step_rad: float,
+                  tol_rad: float = ORDER_TOL_RAD) -> tuple[np.ndarray, int]:
+    """``phase`` with isolated fringe-order errors corrected (module docstring), and their count.
+
+    ``phase``: unwrapped phase (rad, float32 (H, W), NaN invalid); ``max_step_rad``: the largest
+    phase step between neighbouring pixels of one surface (the matcher's ``gmax``): a pair of
+    opposite neighbours more than twice that apart is no ramp and gives no prediction.  Returns
+    ``phase`` itself (not a copy) when nothing is corrected; otherwise a new array.  Detection
+    reads only ``phase``, so the result does not depend on the order of the rows.
+    """
+    _check_map("phase", phase)
+    rows = np.empty(phase.shape[0], np.int32)
+    max_pair = 2.0 * float(max_step_rad)
+    _order_kernel(phase, max_pair, float(tol_rad), rows)
+    n = int(rows.sum())
+    if n == 0:
+        return phase, 0
+    out = phase.copy()
+    _order_apply(phase, out, max_pair, float(tol_rad), rows)
+    return out, n
 
 
 @njit(cache=True, nogil=True)
