@@ -5,7 +5,8 @@ For each codec the head (seed 1 unless ``--seeds``) is rendered at ``--distance`
 with the default :class:`scanner.reconstruct.ReconstructParams` (motion analysis on, as
 shipped); figures from :func:`hil_sim.evaluate.evaluate`: RMS / median / p99 (mm), completeness
 (% of the truth's valid left pixels), outliers (% of points > 1 mm off), plus frames, the
-capture time at 120 fps, the still head's motion estimate (``motion_mm_s``) and the warm
+capture time at 120 fps, the still head's motion estimate (``motion_mm_s``), the wrong fringe
+orders the shared stage repaired (``repaired_orders``, both cameras) and the warm
 reconstruction time (second run, same reconstructor; the machine is shared - indicative only).
 
     PYTHONPATH=. python bench/bench_codecs.py [--scale 1] [--distance 350] [--seeds 1] [--only stereo]
@@ -74,6 +75,7 @@ def main() -> None:
                     "completeness_pct": a.completeness_pct,
                     "outliers_pct": a.outliers_pct,
                     "motion_mm_s": out.stats.get("motion_mm_s"),
+                    "repaired_orders": out.stats.get("repaired_orders"),
                     "reconstruct_ms": ms,
                 }
             )
@@ -87,15 +89,16 @@ def main() -> None:
         )
         print(
             "| codec | seed | frames | ms @120 fps | RMS mm | median mm | p99 mm | complete % | > 1 mm % "
-            "| motion_mm_s (still) | reconstruct ms (warm, loaded machine) |"
+            "| motion_mm_s (still) | orders repaired | reconstruct ms (warm, loaded machine) |"
         )
-        print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for r in rows:
             print(
                 f"| {r['codec']} | {r['seed']} | {r['frames']} | {r['capture_ms_120fps']:.0f} "
                 f"| {r['rms_mm']:.3f} "
                 f"| {r['median_mm']:.3f} | {r['p99_mm']:.3f} | {r['completeness_pct']:.2f} "
-                f"| {r['outliers_pct']:.3f} | {r['motion_mm_s']} | {r['reconstruct_ms']:.0f} |"
+                f"| {r['outliers_pct']:.3f} | {r['motion_mm_s']} | {r['repaired_orders']} "
+                f"| {r['reconstruct_ms']:.0f} |"
             )
 
 
