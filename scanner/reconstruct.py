@@ -91,7 +91,7 @@ class ReconstructParams:
     ``repair_orders``: give a pixel whose phase is a whole number of periods off its 3 x 3
     neighbours' consensus their fringe order, in both cameras before matching
     (:func:`scanner.stereo.repair_orders`: wrong orders the codec did not flag; heterodyne's
-    beat errors, none on the default code) (True);
+    208 px alias, none on the default code) (True);
     ``surface_tolerance_mm``: > 0 fits the surface in 3D after triangulation
     (:func:`scanner.surface.fit_surface`, curvature-adaptive local quadrics, windows up to
     ``surface_max_px`` px; each point moves along its own ray): unbiased on small curved

@@ -17,9 +17,10 @@ for the left-right consistency check in :func:`scanner.stereo.triangulate.triang
 :func:`repair_orders` - before matching, on the unwrapped phase of either camera (original
 grid): a pixel whose phase is a whole number of fringe periods (2 pi k, k != 0) off the
 consensus of its 3 x 3 neighbours, and within ``tol`` rad of it once shifted by those periods,
-has a wrong fringe order that the codec did not flag (heterodyne: a beat order wrong in all
-three sets alike); it is given its neighbours' order.  Such a pixel is a hole in the rectified
-phase (the remap's 2 x 2 step gate) that costs the matcher several left pixels around it.
+has a wrong fringe order that the codec did not flag (heterodyne: its three sets agree again
+208 px away, an alias no per-pixel check sees); it is given its neighbours' order.  Such a
+pixel is a hole in the rectified phase (the remap's 2 x 2 step gate) that costs the matcher
+several left pixels around it.
 """
 
 from __future__ import annotations
