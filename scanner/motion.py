@@ -860,7 +860,10 @@ def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, cali
         v, Minv, rank = _resolved_solve(Aw.T @ A, Aw.T @ y, min_rel_eig)
         res = y - A @ v
         mad = 1.4826 * np.median(np.abs(res - np.median(res))) + 1e-9
-        wts = (np.abs(res) < 3 * mad).astype(np.float64)
+        new = (np.abs(res) < 3 * mad).astype(np.float64)
+        if np.array_equal(new, wts):
+            break  # converged: the same weights give the same solution (the later rounds repeat it)
+        wts = new
     res = (y - A @ v)[wts > 0]
     n_used = int(np.count_nonzero(wts))
     rms = float(np.sqrt(np.mean(res**2))) if len(res) else float("nan")
@@ -870,6 +873,44 @@ def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, cali
     stderr = np.sqrt(np.maximum(np.diag(Minv), 0.0) * n_used / n_eff) * rms
     est = MotionEstimate(v, float(np.linalg.norm(v)), n_used, rms, float(dt_s), stderr, rank)
     return est, None
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _project_uv(px, py, pz, K, D, R, T):  # pragma: no cover - numba
+    """Pixel (u, v) of a point through a camera at ``R``, ``T`` (OpenCV model as
+    :func:`scanner.stereo.triangulate._project_x`: radial k1 k2 k3 [k4 k5 k6 rational],
+    tangential p1 p2, ``D`` padded to 8); NaN behind the camera."""
+    qx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + T[0]
+    qy = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + T[1]
+    qz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + T[2]
+    if qz <= 0.0:
+        return np.nan, np.nan
+    a = qx / qz
+    b = qy / qz
+    r2 = a * a + b * b
+    rad = (1.0 + r2 * (D[0] + r2 * (D[1] + r2 * D[4]))) / (1.0 + r2 * (D[5] + r2 * (D[6] + r2 * D[7])))
+    xd = a * rad + 2.0 * D[2] * a * b + D[3] * (r2 + 2.0 * a * a)
+    yd = b * rad + D[2] * (r2 + 2.0 * b * b) + 2.0 * D[3] * a * b
+    return K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]
+
+
+@njit(cache=True, nogil=True)
+def _right_project_kernel(X, ray, R, T, K2, D2, KP, DP, RP, TP, eps, uv_out,
+                          dxp_out):  # pragma: no cover - numba
+    """Per point ``X[i]`` (left frame, mm): its right camera pixel ``uv_out[i]`` and the rate of
+    the projector's x along the right ray ``ray[i]`` (projector px per mm, a difference over
+    ``eps`` mm; NaN behind the projector) - cv2.projectPoints' model, without its Python and
+    Jacobian overhead (three calls cost ~9 ms at 16k points)."""
+    for i in range(X.shape[0]):
+        x0 = X[i, 0]
+        x1 = X[i, 1]
+        x2 = X[i, 2]
+        u, v = _project_uv(x0, x1, x2, K2, D2, R, T)
+        uv_out[i, 0] = u
+        uv_out[i, 1] = v
+        xa = _project_x(x0, x1, x2, KP, DP, RP, TP)
+        xb = _project_x(x0 + eps * ray[i, 0], x1 + eps * ray[i, 1], x2 + eps * ray[i, 2], KP, DP, RP, TP)
+        dxp_out[i] = np.nan if (xa == -1e9 or xb == -1e9) else (xb - xa) / eps
 
 
 def _right_rows(X: np.ndarray, nn: np.ndarray, omega_right: np.ndarray, calib: StereoCalibration,
@@ -889,8 +930,30 @@ def _right_rows(X: np.ndarray, nn: np.ndarray, omega_right: np.ndarray, calib: S
     H, W = omega_right.shape
     R = np.asarray(calib.R, np.float64)
     T = np.asarray(calib.T, np.float64).reshape(3)
-    uv, _ = cv2.projectPoints(X.reshape(-1, 1, 3), cv2.Rodrigues(R)[0], T, calib.K2, calib.D2)
-    uv = uv.reshape(-1, 2)
+    c_r = -R.T @ T  # right camera centre in the left frame
+    ray = X - c_r
+    ray /= np.linalg.norm(ray, axis=1)[:, None]
+    if np.size(calib.D2) <= 8:  # OpenCV's model without the thin-prism / tilt terms: one kernel
+        D2 = np.zeros(8)
+        D2[:np.size(calib.D2)] = np.ravel(calib.D2)
+        DP = np.zeros(8)
+        DP[:np.size(P.D)] = np.ravel(P.D)
+        X = np.ascontiguousarray(X, np.float64)
+        uv = np.empty((len(X), 2), np.float64)
+        dxp = np.empty(len(X), np.float64)
+        f64 = np.float64
+        _right_project_kernel(X, np.ascontiguousarray(ray), R, T, np.ascontiguousarray(calib.K2, f64), D2,
+                              np.ascontiguousarray(P.K, f64), DP, np.ascontiguousarray(P.R, f64),
+                              np.ascontiguousarray(np.ravel(P.T), f64), float(eps_mm), uv, dxp)
+    else:
+        uv = cv2.projectPoints(X.reshape(-1, 1, 3), cv2.Rodrigues(R)[0], T, calib.K2,
+                               calib.D2)[0].reshape(-1, 2)
+        prv = cv2.Rodrigues(np.asarray(P.R, np.float64))[0]
+        pt = np.asarray(P.T, np.float64).reshape(3)
+        xa = cv2.projectPoints(X.reshape(-1, 1, 3), prv, pt, P.K, P.D)[0].reshape(-1, 2)[:, 0]
+        Xb = (X + eps_mm * ray).reshape(-1, 1, 3)
+        xb = cv2.projectPoints(Xb, prv, pt, P.K, P.D)[0].reshape(-1, 2)[:, 0]
+        dxp = (xb - xa) / eps_mm
     om_s = _smooth(omega_right, smooth_px) if smooth_px > 0 else np.asarray(omega_right, np.float32)
     x0 = np.floor(uv[:, 0])
     y0 = np.floor(uv[:, 1])
@@ -902,14 +965,6 @@ def _right_rows(X: np.ndarray, nn: np.ndarray, omega_right: np.ndarray, calib: S
     om = ((1 - fy) * ((1 - fx) * om_s[yi, xi] + fx * om_s[yi, xi + 1])
           + fy * ((1 - fx) * om_s[yi + 1, xi] + fx * om_s[yi + 1, xi + 1]))
     om = np.where(inside, om, np.nan)
-    c_r = -R.T @ T  # right camera centre in the left frame
-    ray = X - c_r
-    ray /= np.linalg.norm(ray, axis=1)[:, None]
-    prv = cv2.Rodrigues(np.asarray(P.R, np.float64))[0]
-    pt = np.asarray(P.T, np.float64).reshape(3)
-    xa = cv2.projectPoints(X.reshape(-1, 1, 3), prv, pt, P.K, P.D)[0].reshape(-1, 2)[:, 0]
-    xb = cv2.projectPoints((X + eps_mm * ray).reshape(-1, 1, 3), prv, pt, P.K, P.D)[0].reshape(-1, 2)[:, 0]
-    dxp = (xb - xa) / eps_mm
     with np.errstate(divide="ignore", invalid="ignore"):
         dsdt = om * fps * period_px / (2 * math.pi) / dxp
     cos_nr = np.einsum("ij,ij->i", nn, ray)

@@ -316,3 +316,40 @@ def test_rates_without_the_residual_are_the_same(decoded) -> None:
     f4 = M._rates(cap.left, b4, ph, want_dphi=False, want_io=False)
     l4 = M._rates(cap.left, b4, ph, want_dphi=False, want_io=False, want_rho=False)
     assert np.array_equal(f4[0], l4[0], equal_nan=True) and np.isfinite(f4[0]).any()
+
+
+@pytest.mark.parametrize("distorted", [False, True])
+def test_right_rows_kernel_matches_opencv(distorted) -> None:
+    """The velocity fit's right-camera rows: the numba projection (right pixel, projector px per
+    mm along the right ray) gives the rows that cv2.projectPoints gives (the path a 12- or
+    14-coefficient right model still takes) - the same points, values to rounding."""
+    import dataclasses
+
+    from scanner.calib import ProjectorModel
+
+    calib = default_rig()
+    assert calib.projector is not None
+    if distorted:  # radial, tangential and rational terms on both models
+        P = calib.projector
+        calib = dataclasses.replace(
+            calib, D2=np.array([-0.12, 0.05, 1e-3, -8e-4, 0.01, 0.02, -0.01, 0.003]),
+            projector=ProjectorModel(P.width, P.height, P.K, np.array([0.08, -0.03, -5e-4, 7e-4, 0.004]),
+                                     P.R, P.T))
+    d2 = np.zeros(12)
+    d2[:np.size(calib.D2)] = np.ravel(calib.D2)
+    prism = dataclasses.replace(calib, D2=d2)  # thin-prism terms 0: the same model, through OpenCV
+    rng = np.random.default_rng(4)
+    n = 4000
+    X = np.stack([rng.uniform(-120, 120, n), rng.uniform(-90, 90, n), rng.uniform(280, 450, n)], 1)
+    nn = rng.normal(size=(n, 3))
+    nn[:, 2] = -np.abs(nn[:, 2]) - 1.0
+    nn /= np.linalg.norm(nn, axis=1)[:, None]
+    H, W = calib.image_size[1], calib.image_size[0]
+    yy, xx = np.mgrid[:H, :W]
+    om = (1e-3 * np.sin(xx / 37.0) + 5e-4 * np.cos(yy / 23.0)).astype(np.float32)
+    om[rng.random((H, W)) < 0.02] = np.nan
+    y_k, a_k = M._right_rows(X, nn, om, calib, 16.0, 120.0, 4)
+    y_cv, a_cv = M._right_rows(X, nn, om, prism, 16.0, 120.0, 4)
+    assert len(y_k) > n // 2 and len(y_k) == len(y_cv)
+    assert np.array_equal(a_k, a_cv)
+    assert np.allclose(y_k, y_cv, rtol=1e-7, atol=1e-9)
