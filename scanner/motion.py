@@ -498,6 +498,93 @@ def _smooth_kernel(img, r, out, nchunks):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
+def _ratio_rows(num, den, r, out, y0, y1):  # pragma: no cover - numba
+    """Rows ``y0..y1`` of :func:`_ratio_kernel`: the box means of ``num`` and ``den`` as
+    :func:`_smooth_rows` (the same sliding column sums and padded prefix sums, both maps'
+    chains in one loop), cast to float32, and their float32 ratio where the denominator's mean
+    is > 0 (NaN elsewhere)."""
+    W = num.shape[1]
+    cvn = np.empty(W, np.float64)
+    ccn = np.empty(W, np.float64)
+    cvd = np.empty(W, np.float64)
+    ccd = np.empty(W, np.float64)
+    qvn = np.empty(W + 2 * r + 2, np.float64)
+    qcn = np.empty(W + 2 * r + 2, np.float64)
+    qvd = np.empty(W + 2 * r + 2, np.float64)
+    qcd = np.empty(W + 2 * r + 2, np.float64)
+    _col_init(num, r, y0, cvn, ccn)
+    _col_init(den, r, y0, cvd, ccd)
+    min_count = 0.2 * (2 * r + 1) ** 2
+    nan = np.float32(np.nan)
+    for y in range(y0, y1):
+        rn = num[y]
+        rd = den[y]
+        o = out[y]
+        lo, hi = _span(rn)
+        o[:lo] = nan
+        o[hi:] = nan
+        if hi > lo:
+            a0 = max(lo - r, 0)
+            a1 = min(hi + r, W)
+            L = a1 - a0
+            for k in range(r + 1):
+                qvn[k] = 0.0
+                qcn[k] = 0.0
+                qvd[k] = 0.0
+                qcd[k] = 0.0
+            svn = 0.0
+            scn = 0.0
+            svd = 0.0
+            scd = 0.0
+            for j in range(L):
+                svn += cvn[a0 + j]
+                scn += ccn[a0 + j]
+                svd += cvd[a0 + j]
+                scd += ccd[a0 + j]
+                qvn[r + 1 + j] = svn
+                qcn[r + 1 + j] = scn
+                qvd[r + 1 + j] = svd
+                qcd[r + 1 + j] = scd
+            for k in range(r + 1 + L, L + 2 * r + 1):
+                qvn[k] = svn
+                qcn[k] = scn
+                qvd[k] = svd
+                qcd[k] = scd
+            off = lo - a0
+            hvn = qvn[off + 2 * r + 1:]
+            lvn = qvn[off:]
+            hcn = qcn[off + 2 * r + 1:]
+            lcn = qcn[off:]
+            hvd = qvd[off + 2 * r + 1:]
+            lvd = qvd[off:]
+            hcd = qcd[off + 2 * r + 1:]
+            lcd = qcd[off:]
+            ov = o[lo:hi]
+            vn = rn[lo:hi]
+            vd = rd[lo:hi]
+            for j in range(hi - lo):
+                nn = hcn[j] - lcn[j]
+                nd = hcd[j] - lcd[j]
+                mn = (hvn[j] - lvn[j]) / nn if nn > min_count else np.nan
+                md = (hvd[j] - lvd[j]) / nd if nd > min_count else np.nan
+                gm = np.float32(mn) if abs(vn[j]) < _INF else nan
+                dm = np.float32(md) if abs(vd[j]) < _INF else nan
+                ov[j] = gm / dm if dm > 0 else nan
+        _col_slide(num, r, y, cvn, ccn)
+        _col_slide(den, r, y, cvd, ccd)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _ratio_kernel(num, den, r, out, nchunks):  # pragma: no cover - numba
+    """``_smooth(num, r) / _smooth(den, r)`` (float32, NaN where the denominator's mean is not
+    > 0) in one pass, for two maps with the same finite pixels (the band rows are those of
+    ``num``'s finite box, which must be ``den``'s)."""
+    H = num.shape[0]
+    for c in prange(nchunks):
+        _ratio_rows(num, den, r, out, c * H // nchunks, (c + 1) * H // nchunks)
+
+
+@njit(cache=True, nogil=True)
 def _local_rows(img, rs, rl, thr, bad, y0, y1):  # pragma: no cover - numba
     """Rows ``y0..y1``: ``bad`` set to 1 where ``|box_rs(img) - box_rl(img)| > thr`` (both box
     means defined, :func:`inconsistent_pixels`)."""
@@ -1169,9 +1256,22 @@ class MotionAnalyser:
         den = np.empty_like(phase)
         _drift_normal_kernel(frames, b.idx, coef, b.uu, b.uw, b.ww, phase, gi, den, NCHUNKS)
         r = max(1, round(4 * frames.shape[2] / 640.0))
-        gm, dm = _smooth(gi, r), _smooth(den, r)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(dm > 0, gm / dm, np.float32(np.nan)).astype(np.float32)
+        # _smooth(gi, r) / _smooth(den, r) where the latter is > 0, in one pass over the two
+        # maps (the kernel writes both under the same test: the same finite pixels and box)
+        out = np.full_like(phase, np.nan)
+        box = _finite_box(gi)
+        if box is not None:
+            _ratio_kernel(gi[box], den[box], r, out[box], NCHUNKS)
+        return out
+
+    def _pair_rate(self, frames: np.ndarray, phase: np.ndarray) -> np.ndarray:
+        """The phase rate from the earliest and the latest group (:func:`_pair_rate_kernel`)."""
+        assert self.pair is not None and self.basis is not None
+        om = np.empty(phase.shape, np.float32)
+        ie, re_, pe, il, rl, pl, dt = self.pair
+        _pair_rate_kernel(frames, ie, re_, pe, il, rl, pl, float(self.basis.period_px), dt, phase, om,
+                          NCHUNKS)
+        return om
 
     def per_pixel(self, frames: np.ndarray, phase: np.ndarray, inconsistency: bool = False,
                   residual: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -1185,17 +1285,25 @@ class MotionAnalyser:
         assert self.basis is not None
         phase = np.ascontiguousarray(phase, np.float32)
         incons = inconsistency and (self.blink_rate_rad > 0 or self.blink_phase_rad > 0)
+        b = self.basis
+        want_rho = residual or self.max_residual > 0
+        measures = incons and ((b.halves is not None and self.blink_rate_rad > 0)
+                               or (b.inner_outer is not None and self.blink_phase_rad > 0))
+        if (self.pair is not None or self.regress) and not (self.correct_phase or want_rho or measures):
+            # the output group's own rate would serve nothing: the rate is the pair's or the
+            # box regression's, and no per-pixel measure can run on this group (a 4-step set)
+            om_pair = (self.regression_rate(frames, phase) if self.pair is None
+                       else self._pair_rate(frames, phase))
+            self.last_inconsistent = np.zeros(phase.shape, np.bool_) if incons else None
+            return phase, om_pair, None
         om, rho, dphi, io = _rates(frames, self.basis, phase, want_dphi=self.correct_phase,
                                    want_io=incons and self.blink_phase_rad > 0,
-                                   want_rho=residual or self.max_residual > 0)
+                                   want_rho=want_rho)
         out = phase
         self.last_inconsistent = None
         om_pair = None
         if self.pair is not None:
-            om_pair = np.empty_like(om)
-            ie, re_, pe, il, rl, pl, dt = self.pair
-            _pair_rate_kernel(frames, ie, re_, pe, il, rl, pl, float(self.basis.period_px), dt, phase,
-                              om_pair, NCHUNKS)
+            om_pair = self._pair_rate(frames, phase)
         elif self.regress:
             om_pair = self.regression_rate(frames, phase)
         if incons:

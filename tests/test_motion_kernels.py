@@ -353,3 +353,41 @@ def test_right_rows_kernel_matches_opencv(distorted) -> None:
     assert len(y_k) > n // 2 and len(y_k) == len(y_cv)
     assert np.array_equal(a_k, a_cv)
     assert np.allclose(y_k, y_cv, rtol=1e-7, atol=1e-9)
+
+
+def test_box_regression_and_the_4_step_shortcut_are_the_former_formulation() -> None:
+    """A 4-step set alone (the stereo-phase code's fine set): the box regression's one-pass
+    ratio kernel is bit for bit the former ``_smooth(g . I) / _smooth(|g|^2)``, and per_pixel,
+    which skips the group's own rate there (nothing uses it), returns what the full path did."""
+    g = M.PhaseGroup((2, 3, 4, 5), tuple(math.pi / 2 * k for k in range(4)), 16.0)
+    ma = M.MotionAnalyser([g], 8, 120.0, 0.0, False, blink_rate_rad=0.02, blink_phase_rad=0.06)
+    assert ma.regress and ma.pair is None
+    H, W = 90, 160
+    yy, xx = np.mgrid[0:H, 0:W]
+    phi = 2 * math.pi * xx / 16.0 + 0.05 * yy
+    rng = np.random.default_rng(2)
+    frames = np.zeros((8, H, W), np.uint16)
+    for k in range(4):
+        frames[2 + k] = np.round(500 + 300 * np.cos(phi + 0.02 * (k - 1.5) * (1 + yy / H) - math.pi / 2 * k)
+                                 + rng.normal(0, 3, (H, W)))
+    phase = phi.astype(np.float32)
+    phase[20:35, 40:70] = np.nan
+    phase[:, :7] = np.nan
+    phase[rng.random((H, W)) < 0.03] = np.nan
+    b = ma.basis
+    coef = np.ascontiguousarray(np.stack([b.lsq[1], b.lsq[2], b.u_perp, b.w_perp]), np.float32)
+    gi, den = np.empty_like(phase), np.empty_like(phase)
+    M._drift_normal_kernel(frames, b.idx, coef, b.uu, b.uw, b.ww, phase, gi, den, 8)
+    r = max(1, round(4 * W / 640.0))
+    gm, dm = M._smooth(gi, r), M._smooth(den, r)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ref = np.where(dm > 0, gm / dm, np.float32(np.nan)).astype(np.float32)
+    got = ma.regression_rate(frames, phase)
+    assert np.isfinite(got).sum() > 0.8 * H * W
+    assert got.tobytes() == ref.tobytes()
+    out, om, rho = ma.per_pixel(frames, phase, inconsistency=True, residual=False)
+    assert out is phase and rho is None and om.tobytes() == ref.tobytes()
+    assert ma.last_inconsistent is not None and not ma.last_inconsistent.any()
+    # the full path (the residual asked for) gives the same phase and rate
+    out2, om2, rho2 = ma.per_pixel(frames, phase, inconsistency=True, residual=True)
+    assert rho2 is not None and out2.tobytes() == out.tobytes() and om2.tobytes() == om.tobytes()
