@@ -199,3 +199,62 @@ def test_rectification_rejects_vertical_rigs() -> None:
     R = cv2.Rodrigues(np.array([0.0, 0.0, math.pi / 2]))[0] @ calib.R
     with pytest.raises(Exception, match=r"right|baseline"):
         Rectification.from_calibration(replace(calib, R=R, T=np.array([0.0, -60.0, 0.0])))
+
+
+def _ref_sg_pass(img: np.ndarray, R: int, tau: np.float32, kappa: float, A: np.ndarray,
+                 B: np.ndarray) -> np.ndarray:
+    """One pass (along axis 1) of the growing-window SG rule, tap by tap in float32 numpy: the
+    window of a pixel grows while both new steps are <= tau and stays stopped after."""
+    H, W = img.shape
+    x = np.arange(W)
+    pad = np.full((H, W + 2 * R + 2), np.nan, np.float32)
+    pad[:, R + 1:R + 1 + W] = img
+
+    def at(off: int) -> np.ndarray:
+        return pad[:, R + 1 + off:R + 1 + off + W]
+
+    c = img
+    alive = np.isfinite(c)
+    s0 = np.zeros_like(c)
+    s2 = np.zeros_like(c)
+    acc1 = np.zeros_like(c)
+    m = np.zeros(c.shape, np.int64)
+    zero = np.float32(0)
+    for k in range(1, R + 1):
+        a, b, a1, b1 = at(-k), at(k), at(-k + 1), at(k - 1)
+        with np.errstate(invalid="ignore"):
+            alive &= (x >= k) & (x < W - k) & (np.abs(a - a1) <= tau) & (np.abs(b - b1) <= tau)
+        d = np.where(alive, (a - c) + (b - c), zero)
+        s0 = s0 + d
+        s2 = s2 + np.float32(k * k) * d
+        m += alive
+        if k == 1:
+            acc1 = s0.copy()
+    acc = A[m] * s0 - B[m] * s2
+    m3 = acc1 * np.float32(1.0 / 3.0)
+    kink = (m >= 2) & (np.abs(acc - m3).astype(np.float64) > kappa)
+    return c + np.where(kink, m3, acc)
+
+
+@pytest.mark.parametrize("radius", [3, 4, 8, 9])
+def test_sg_filter_is_the_growing_window_rule_bit_for_bit(radius) -> None:
+    """The kernel (four taps per pass over a row where the window allows, single taps near the
+    borders) equals the rule evaluated tap by tap in numpy, on phase with holes, a jump, NaN
+    borders and noise, rows and columns near the image edge included."""
+    from scanner.stereo.phase_filter import _sg_ab
+
+    rng = np.random.default_rng(7)
+    H, W = 47, 83
+    yy, xx = np.mgrid[0:H, 0:W]
+    f = (0.3 * xx + 0.1 * yy + 0.002 * (xx - 40) ** 2 + rng.normal(0, 0.02, (H, W))).astype(np.float32)
+    f[10:16, 30:41] = np.nan
+    f[:, :3] = np.nan
+    f[30:, 60:] += 2.5  # a jump > tau
+    f[rng.random((H, W)) < 0.02] = np.nan
+    A, B = _sg_ab(radius)
+    for kappa in (1e9, 0.03):
+        got = smooth_phase_sg(f, radius, 1.0, kappa)
+        h = _ref_sg_pass(f, radius, np.float32(1.0), kappa, A, B)
+        ref = _ref_sg_pass(np.ascontiguousarray(h.T), radius, np.float32(1.0), kappa, A, B).T
+        assert np.isfinite(got).sum() > 0.8 * H * W
+        assert got.tobytes() == np.ascontiguousarray(ref).tobytes()

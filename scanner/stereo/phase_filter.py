@@ -281,6 +281,47 @@ def _sg_tap(c, a, b, a1, b1, k, tau, alive, s0, s2, acc1, m):  # pragma: no cove
             acc1[x] = s0[x]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _sg_step(ok, a, b, a1, b1, c, t, kk, s0, s2, m):  # pragma: no cover - numba
+    """One tap of :func:`_sg_tap` on one pixel's window state held in registers."""
+    okb = ok & (abs(a - a1) <= t) & (abs(b - b1) <= t)
+    d = (a - c) + (b - c)
+    d = d if okb else np.float32(0.0)
+    return okb, s0 + d, s2 + kk * d, np.int32(m + (np.int32(1) if okb else np.int32(0)))
+
+
+@njit(cache=True, nogil=True)
+def _sg_tap4(c, am, a0, a1, a2, a3, bm, b0, b1, b2, b3, k, tau, alive, s0, s2, acc1,
+             m):  # pragma: no cover - numba
+    """Taps ``k .. k + 3`` of :func:`_sg_tap` in one loop: ``a0..a3`` / ``b0..b3`` the samples
+    at distance ``k .. k + 3`` on either side, ``am`` / ``bm`` those at ``k - 1``.  Each pixel's
+    window state stays in registers over the four taps instead of four loads and stores of
+    alive, s0, s2 and m (the tap loop is bound by its memory operations); the same operations in
+    the same order per pixel, so bit for bit the four single taps."""
+    t = np.float32(tau)
+    k0 = np.float32(k * k)
+    k1 = np.float32((k + 1) * (k + 1))
+    k2 = np.float32((k + 2) * (k + 2))
+    k3 = np.float32((k + 3) * (k + 3))
+    first = k == 1
+    for x in range(c.shape[0]):
+        cx = c[x]
+        ok = alive[x] != 0
+        S0 = s0[x]
+        S2 = s2[x]
+        M = m[x]
+        ok, S0, S2, M = _sg_step(ok, a0[x], b0[x], am[x], bm[x], cx, t, k0, S0, S2, M)
+        if first:
+            acc1[x] = S0
+        ok, S0, S2, M = _sg_step(ok, a1[x], b1[x], a0[x], b0[x], cx, t, k1, S0, S2, M)
+        ok, S0, S2, M = _sg_step(ok, a2[x], b2[x], a1[x], b1[x], cx, t, k2, S0, S2, M)
+        ok, S0, S2, M = _sg_step(ok, a3[x], b3[x], a2[x], b2[x], cx, t, k3, S0, S2, M)
+        alive[x] = np.int32(1) if ok else np.int32(0)
+        s0[x] = S0
+        s2[x] = S2
+        m[x] = M
+
+
 @njit(cache=True, nogil=True)
 def _sg_finish(c, s0, s2, acc1, m, A, B, kappa, o):  # pragma: no cover - numba
     """``o = c + SG offset`` with the kink gate (see :func:`_sg_value`) for the pixels of ``c``
@@ -345,18 +386,34 @@ def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - n
         if x1 <= x0:
             continue
         _sg_reset(row[x0:x1], alive[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1])
-        for k in range(1, R + 1):
-            for x in range(x0, min(k, x1)):  # within k px of the border: no k-tap window
-                alive[x] = 0
-            for x in range(max(W - k, x0), x1):
-                alive[x] = 0
-            lo = max(x0, k)
-            hi = min(x1, W - k)
-            if hi > lo:
-                # views offset so that index x is the pixel: a[x] = row[x - k], b[x] = row[x + k]
-                _sg_tap(row[lo:hi], row[lo - k:hi - k], row[lo + k:hi + k], row[lo - k + 1:hi - k + 1],
-                        row[lo + k - 1:hi + k - 1], k, tau, alive[lo:hi], s0[lo:hi], s2[lo:hi],
-                        acc1[lo:hi], m[lo:hi])
+        k = 1
+        while k <= R:
+            # four taps at once on the pixels at least k + 3 px from the border (_sg_tap4), the
+            # pixels nearer it (and a remainder of fewer than four taps) one tap at a time
+            four = k + 3 <= R
+            lo4 = max(x0, k + 3) if four else x1
+            hi4 = min(x1, W - k - 3) if four else x1
+            if hi4 <= lo4:
+                lo4 = hi4 = x1
+            for kk in range(k, k + 4 if four else k + 1):
+                for x in range(x0, min(kk, x1)):  # within kk px of the border: no kk-tap window
+                    alive[x] = 0
+                for x in range(max(W - kk, x0), x1):
+                    alive[x] = 0
+                for lo, hi in ((max(x0, kk), min(lo4, W - kk)), (max(hi4, kk), min(x1, W - kk))):
+                    if hi > lo:
+                        # views offset so that index x is the pixel: a[x] = row[x - kk], b[x] = row[x + kk]
+                        _sg_tap(row[lo:hi], row[lo - kk:hi - kk], row[lo + kk:hi + kk],
+                                row[lo - kk + 1:hi - kk + 1], row[lo + kk - 1:hi + kk - 1], kk, tau,
+                                alive[lo:hi], s0[lo:hi], s2[lo:hi], acc1[lo:hi], m[lo:hi])
+            if hi4 > lo4:
+                lo, hi = lo4, hi4
+                _sg_tap4(row[lo:hi], row[lo - k + 1:hi - k + 1], row[lo - k:hi - k],
+                         row[lo - k - 1:hi - k - 1], row[lo - k - 2:hi - k - 2], row[lo - k - 3:hi - k - 3],
+                         row[lo + k - 1:hi + k - 1], row[lo + k:hi + k], row[lo + k + 1:hi + k + 1],
+                         row[lo + k + 2:hi + k + 2], row[lo + k + 3:hi + k + 3], k, tau, alive[lo:hi],
+                         s0[lo:hi], s2[lo:hi], acc1[lo:hi], m[lo:hi])
+            k += 4 if four else 1
         _sg_finish(row[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, o[x0:x1])
 
 
@@ -380,12 +437,21 @@ def _sg_v_rows(hs, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numb
         if x1 <= x0:
             continue
         _sg_reset(h[x0:x1], alive[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1])
-        for k in range(1, R + 1):
+        k = 1
+        while k <= R:
             if y - k < 0 or y + k >= H:  # no k-tap window on this row (nor a wider one)
                 break
+            if k + 3 <= R and y - k - 3 >= 0 and y + k + 3 < H:  # four taps at once (_sg_tap4)
+                _sg_tap4(h[x0:x1], hs[y - k + 1, x0:x1], hs[y - k, x0:x1], hs[y - k - 1, x0:x1],
+                         hs[y - k - 2, x0:x1], hs[y - k - 3, x0:x1], hs[y + k - 1, x0:x1], hs[y + k, x0:x1],
+                         hs[y + k + 1, x0:x1], hs[y + k + 2, x0:x1], hs[y + k + 3, x0:x1], k, tau,
+                         alive[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1])
+                k += 4
+                continue
             _sg_tap(h[x0:x1], hs[y - k, x0:x1], hs[y + k, x0:x1], hs[y - k + 1, x0:x1],
                     hs[y + k - 1, x0:x1], k, tau, alive[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1],
                     m[x0:x1])
+            k += 1
         _sg_finish(h[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, o[x0:x1])
 
 
