@@ -7,9 +7,10 @@ the tree under test).
 Prints, per stage: median and best wall ms and median CPU ms (``time.process_time`` over all
 threads; less distorted by load than wall time), total wall median / best, total CPU median,
 ns of CPU per valid left pixel, minor page faults per call (``ru_minflt``: frame-sized
-allocations that the allocator returned to the kernel and touched again), the load average and
-memory: ``ru_maxrss`` of the process, and its RSS before the first reconstruction (imports +
-capture in memory), so the reconstruction's own share is the difference.  Stage CPU times come
+allocations that the allocator returned to the kernel and touched again), the load average,
+the numba thread count (``NUMBA_NUM_THREADS``) and memory: ``ru_maxrss`` of the process, and
+its RSS before the first reconstruction (imports + capture in memory), so the reconstruction's
+own share is the difference.  Stage CPU times come
 from ``Reconstruction.cpu_ms`` where the tree has it.  Frames are in memory; warm (kernels
 loaded, two calls before measuring), compute only.
 """
@@ -38,6 +39,7 @@ def main() -> int:
     ap.add_argument("--label", default="")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
+    import numba
     import numpy as np
 
     import scanner
@@ -84,7 +86,7 @@ def main() -> int:
         "stages_wall_best_ms": {k: min(s.get(k, 0.0) for s in steps) for k in steps[0]},
         "stages_cpu_median_ms": ({k: statistics.median(s.get(k, 0.0) for s in csteps) for k in csteps[0]}
                                  if csteps[0] else {}),
-        "load_average": os.getloadavg(), "rss_before_mb": rss_before,
+        "load_average": os.getloadavg(), "threads": numba.get_num_threads(), "rss_before_mb": rss_before,
         "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
     if a.json:
@@ -92,7 +94,7 @@ def main() -> int:
         return 0
     print(f"[{a.label}] {out['capture']} {out['size']} x{out['frames']} "
           f"valid {100 * out['valid_share']:.1f} % "
-          f"points {out['points']} load {out['load_average'][0]:.1f}")
+          f"points {out['points']} load {out['load_average'][0]:.1f}, {out['threads']} numba threads")
     print(f"  total wall median {out['wall_median_ms']:.1f} best {out['wall_best_ms']:.1f} ms, CPU "
           f"{out['cpu_median_ms']:.1f} ms ({out['cpu_ns_per_valid']:.0f} ns/valid), minflt/call "
           f"{out['minflt_per_call']:.0f}")
