@@ -405,12 +405,9 @@ def _span(row):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _row_mean(cv, cc, r, min_count, qv, qc, out, lo, hi):  # pragma: no cover - numba
-    """Box means of columns ``lo..hi`` of one row from its column sums ``cv`` / ``cc``: the
-    mean over columns ``x - r .. x + r`` (clipped to the row) where more than ``min_count``
-    values are finite, else NaN; into ``out[lo:hi]``.  ``qv``, ``qc``: scratch of >= W + 2 r + 2.
-    The prefix sums are padded by ``r`` on either side with their first and last value, so a
-    clipped window is a plain difference and the loop vectorises."""
+def _row_prefix(cv, cc, r, qv, qc, lo, hi):  # pragma: no cover - numba
+    """The padded prefix sums of :func:`_row_mean` (into ``qv``, ``qc``); returns ``a0``, the
+    first column they sum from."""
     W = cv.shape[0]
     a0 = max(lo - r, 0)
     a1 = min(hi + r, W)
@@ -429,6 +426,17 @@ def _row_mean(cv, cc, r, min_count, qv, qc, out, lo, hi):  # pragma: no cover - 
     for k in range(r + 1 + L, L + 2 * r + 1):
         qv[k] = sv
         qc[k] = sc
+    return a0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _row_mean(cv, cc, r, min_count, qv, qc, out, lo, hi):  # pragma: no cover - numba
+    """Box means of columns ``lo..hi`` of one row from its column sums ``cv`` / ``cc``: the
+    mean over columns ``x - r .. x + r`` (clipped to the row) where more than ``min_count``
+    values are finite, else NaN; into ``out[lo:hi]``.  ``qv``, ``qc``: scratch of >= W + 2 r + 2.
+    The prefix sums are padded by ``r`` on either side with their first and last value, so a
+    clipped window is a plain difference and the loop vectorises."""
+    a0 = _row_prefix(cv, cc, r, qv, qc, lo, hi)
     # the window of column i: q[i - a0 + 2 r + 1] - q[i - a0]
     off = lo - a0
     hv = qv[off + 2 * r + 1:]
@@ -584,20 +592,30 @@ def _ratio_kernel(num, den, r, out, nchunks):  # pragma: no cover - numba
         _ratio_rows(num, den, r, out, c * H // nchunks, (c + 1) * H // nchunks)
 
 
-@njit(cache=True, nogil=True)
+#: relative margin of :func:`_local_rows`' division-free test: within it of the threshold the
+#: decision is taken from the two means themselves (the former formulation's divisions)
+_TIE = 1e-12
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _local_rows(img, rs, rl, thr, bad, y0, y1):  # pragma: no cover - numba
     """Rows ``y0..y1``: ``bad`` set to 1 where ``|box_rs(img) - box_rl(img)| > thr`` (both box
-    means defined, :func:`inconsistent_pixels`)."""
+    means defined, :func:`inconsistent_pixels`).  The test on the means ``S / n`` and ``L / m``
+    (box sums and counts, ``n``, ``m`` > 0) is made as ``|S m - L n| > thr n m``, without the
+    divisions that bounded the loop; where the two sides lie within ``_TIE`` (relative) of
+    each other, the means are divided out and compared as before, so every decision is the
+    former one (the products' rounding is far inside that margin)."""
     W = img.shape[1]
     cvs = np.empty(W, np.float64)
     ccs = np.empty(W, np.float64)
     cvl = np.empty(W, np.float64)
     ccl = np.empty(W, np.float64)
     rq = max(rs, rl)
-    qv = np.empty(W + 2 * rq + 2, np.float64)
-    qc = np.empty(W + 2 * rq + 2, np.float64)
-    ms = np.empty(W, np.float64)
-    ml = np.empty(W, np.float64)
+    qvs = np.empty(W + 2 * rq + 2, np.float64)
+    qcs = np.empty(W + 2 * rq + 2, np.float64)
+    qvl = np.empty(W + 2 * rq + 2, np.float64)
+    qcl = np.empty(W + 2 * rq + 2, np.float64)
+    tie = np.empty(W, np.bool_)
     _col_init(img, rs, y0, cvs, ccs)
     _col_init(img, rl, y0, cvl, ccl)
     mins = 0.2 * (2 * rs + 1) ** 2
@@ -606,14 +624,40 @@ def _local_rows(img, rs, rl, thr, bad, y0, y1):  # pragma: no cover - numba
         row = img[y]
         lo, hi = _span(row)
         if hi > lo:
-            _row_mean(cvs, ccs, rs, mins, qv, qc, ms, lo, hi)
-            _row_mean(cvl, ccl, rl, minl, qv, qc, ml, lo, hi)
+            a0s = _row_prefix(cvs, ccs, rs, qvs, qcs, lo, hi)
+            a0l = _row_prefix(cvl, ccl, rl, qvl, qcl, lo, hi)
+            os_ = lo - a0s
+            ol = lo - a0l
+            hvs = qvs[os_ + 2 * rs + 1:]
+            lvs = qvs[os_:]
+            hcs = qcs[os_ + 2 * rs + 1:]
+            lcs = qcs[os_:]
+            hvl = qvl[ol + 2 * rl + 1:]
+            lvl = qvl[ol:]
+            hcl = qcl[ol + 2 * rl + 1:]
+            lcl = qcl[ol:]
             b = bad[y, lo:hi]
             rv = row[lo:hi]
-            sv = ms[lo:hi]
-            lv = ml[lo:hi]
-            for i in range(hi - lo):  # a NaN mean compares False
-                b[i] |= (abs(rv[i]) < _INF) & (abs(sv[i] - lv[i]) > thr)
+            tv = tie[lo:hi]
+            nt = 0
+            for i in range(hi - lo):
+                n = hcs[i] - lcs[i]
+                m = hcl[i] - lcl[i]
+                p = (hvs[i] - lvs[i]) * m
+                q = (hvl[i] - lvl[i]) * n
+                t = thr * n * m
+                d = abs(p - q)
+                ok = (abs(rv[i]) < _INF) & (n > mins) & (m > minl)
+                close = abs(d - t) <= _TIE * (abs(p) + abs(q) + t)
+                b[i] |= ok & (d > t) & (not close)
+                tv[i] = ok & close
+                nt += 1 if ok & close else 0
+            if nt:
+                for i in range(hi - lo):
+                    if tv[i]:
+                        ms = (hvs[i] - lvs[i]) / (hcs[i] - lcs[i])
+                        ml = (hvl[i] - lvl[i]) / (hcl[i] - lcl[i])
+                        b[i] |= abs(ms - ml) > thr
         _col_slide(img, rs, y, cvs, ccs)
         _col_slide(img, rl, y, cvl, ccl)
 

@@ -391,3 +391,52 @@ def test_box_regression_and_the_4_step_shortcut_are_the_former_formulation() -> 
     # the full path (the residual asked for) gives the same phase and rate
     out2, om2, rho2 = ma.per_pixel(frames, phase, inconsistency=True, residual=True)
     assert rho2 is not None and out2.tobytes() == out.tobytes() and om2.tobytes() == om.tobytes()
+
+
+def test_local_measure_decides_ties_as_the_divided_means() -> None:
+    """inconsistent_pixels' division-free test ``|S m - L n| > thr n m`` takes every decision
+    that the former ``|S / n - L / m| > thr`` took, at thresholds set exactly on (and one
+    float64 step either side of) the measure of some pixels: there the products cannot tell
+    and the kernel divides.  The former measure comes from the module's own sliding sums."""
+    from numba import njit
+
+    @njit(cache=False)
+    def measure(img, rs, rl, out, y0, y1):  # the former _local_rows, keeping |ms - ml|
+        W = img.shape[1]
+        cvs, ccs = np.empty(W), np.empty(W)
+        cvl, ccl = np.empty(W), np.empty(W)
+        q = max(rs, rl)
+        qv, qc = np.empty(W + 2 * q + 2), np.empty(W + 2 * q + 2)
+        ms, ml = np.empty(W), np.empty(W)
+        M._col_init(img, rs, y0, cvs, ccs)
+        M._col_init(img, rl, y0, cvl, ccl)
+        for y in range(y0, y1):
+            lo, hi = M._span(img[y])
+            if hi > lo:
+                M._row_mean(cvs, ccs, rs, 0.2 * (2 * rs + 1) ** 2, qv, qc, ms, lo, hi)
+                M._row_mean(cvl, ccl, rl, 0.2 * (2 * rl + 1) ** 2, qv, qc, ml, lo, hi)
+                for i in range(lo, hi):
+                    out[y, i] = abs(ms[i] - ml[i]) if abs(img[y, i]) < np.inf else np.nan
+            M._col_slide(img, rs, y, cvs, ccs)
+            M._col_slide(img, rl, y, cvl, ccl)
+
+    rng = np.random.default_rng(11)
+    H, W = 64, 96
+    img = np.round(rng.normal(0, 8, (H, W))).astype(np.float32) / np.float32(16)  # dyadic values
+    img[rng.random((H, W)) < 0.1] = np.nan
+    img[20:30, 40:60] = np.float32(0.25)
+    a = np.full((H, W), np.nan)
+    n = 8  # the kernel's row bands (NCHUNKS): each restarts its column sums
+    for c in range(n):
+        measure(img, 4, 18, a, c * H // n, (c + 1) * H // n)
+    vals = np.unique(a[np.isfinite(a) & (a > 0)])
+    picks = np.concatenate([vals[:: max(1, len(vals) // 12)], vals[-1:]])
+    checked = 0
+    for v in picks:
+        for thr in (np.nextafter(v, 0), v, np.nextafter(v, np.inf)):
+            ref = np.nan_to_num(a, nan=0.0) > thr
+            bad = np.zeros((H, W), np.uint8)
+            M._local_kernel(img, 4, 18, float(thr), bad, n)
+            assert np.array_equal(bad.view(bool), ref), thr
+            checked += int(np.count_nonzero(np.isclose(a, thr, rtol=1e-12, atol=0)))
+    assert checked > 0  # pixels sat exactly on a threshold
