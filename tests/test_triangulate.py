@@ -58,3 +58,50 @@ def test_the_projector_check_keeps_the_points_on_their_stripe() -> None:
     assert np.all(np.isnan(pts[~kept]))
     assert np.all(resid[have] == 0.0) and np.all(np.isnan(resid[~have]))
     assert math.isclose(float(np.nanmax(np.abs(err[kept[have]]))), pc.tolerance_px, abs_tol=0.05)
+
+
+def test_the_lr_residual_is_the_nan_aware_bilinear_back_match_bit_for_bit() -> None:
+    """The LR check's back-match: the right-to-left disparity map ``dR`` read bilinearly at each
+    pixel's right position (rectified v from the left pixel), a NaN sample or a zero weight left
+    out, none where the weight that counts is under 0.5 or the cell leaves the image; the
+    residual is |back-match - disparity| within the tolerance.  A numpy reference in the same
+    order of float64 operations gives the kernel's residuals bit for bit."""
+    calib = small_rig()
+    rect = Rectification.from_calibration(calib)
+    H, W = rect.left_u.shape
+    rng = np.random.default_rng(9)
+    d = rng.uniform(60.0, 140.0, (H, W))
+    xr = (rect.left_u - (rect.cx1 - rect.cx2) - d).astype(np.float32)
+    xr[rng.random((H, W)) < 0.05] = np.nan
+    xr[3, :10] = -4.0  # left of the right image
+    xr[5, -10:] = 1e6  # right of it
+    Wr, Hr = rect.rect_size_right
+    dR = (rng.uniform(60.0, 140.0, (Hr, Wr))).astype(np.float32)
+    dR[rng.random((Hr, Wr)) < 0.15] = np.nan
+    dR[::13] = np.nan  # whole rows: cells whose valid weight falls under 0.5
+    tol = 30.0
+    _, resid = triangulate(xr, rect, dR, tol, 1.0, 1e5)
+    # reference
+    xs = xr.astype(np.float64)
+    vr = rect.left_v
+    with np.errstate(invalid="ignore"):
+        fi, fj = np.floor(xs), np.floor(vr)
+        ok = (fi >= 0) & (fi + 1 < Wr) & (fj >= 0) & (fj + 1 < Hr)
+    i0 = np.where(ok, fi, 0).astype(np.int64)
+    j0 = np.where(ok, fj, 0).astype(np.int64)
+    fx, fy = xs - i0, vr - j0
+    sw = np.zeros((H, W))
+    sd = np.zeros((H, W))
+    for jj, ii in ((0, 0), (0, 1), (1, 0), (1, 1)):
+        w = (fx if ii else 1.0 - fx) * (fy if jj else 1.0 - fy)
+        q = dR[j0 + jj, i0 + ii].astype(np.float64)
+        use = ok & ~np.isnan(q) & (w > 0)
+        sw = sw + np.where(use, w, 0.0)
+        sd = sd + np.where(use, w * q, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        bm = np.where(ok & (sw >= 0.5), sd / sw, np.nan)
+        disp = (rect.left_u - rect.cx1) - (xs - rect.cx2)
+        r = np.abs(bm - disp)
+        ref = np.where(r <= tol, r.astype(np.float32), np.float32(np.nan))
+    assert np.isfinite(ref).mean() > 0.3 and np.isnan(ref).mean() > 0.1
+    assert resid.tobytes() == ref.astype(np.float32).tobytes()

@@ -93,6 +93,19 @@ def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmi
     by = np.empty(W, np.float64)
     bz = np.empty(W, np.float64)
     bm = np.empty(W, np.float64)
+    # the back-match's row buffers: cell index, weights, in-image flag, the cell's four samples
+    cidx = np.empty(W, np.int64)
+    cwx = np.empty(W, np.float64)
+    cwy = np.empty(W, np.float64)
+    cin = np.empty(W, np.bool_)
+    q00b = np.empty(W, np.float32)
+    q01b = np.empty(W, np.float32)
+    q10b = np.empty(W, np.float32)
+    q11b = np.empty(W, np.float32)
+    dRf = dR.reshape(Hr * Wr)
+    wr1 = np.float64(Wr)
+    hr1 = np.float64(Hr)
+    lr_on = lr_tol > 0.0
     q00, q01, q02 = R1[0, 0], R1[0, 1], R1[0, 2]
     q10, q11, q12 = R1[1, 0], R1[1, 1], R1[1, 2]
     q20, q21, q22 = R1[2, 0], R1[2, 1], R1[2, 2]
@@ -115,32 +128,69 @@ def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmi
             pts[y, x, 1] = nan
             pts[y, x, 2] = nan
             resid[y, x] = nan
-        # (a) the back-match at each pixel's right position (a gather: scalar), NaN where there
-        # is none: no match, outside the right image, too little valid weight
-        for x in range(s0, s1):
-            bm[x] = np.nan
-            xs = xr[y, x]
-            if math.isnan(xs) or lr_tol <= 0.0:
-                continue
-            vr = lv[y, x]
-            j0 = math.floor(vr)
-            i0 = math.floor(xs)
-            if j0 < 0 or j0 + 1 >= Hr or i0 < 0 or i0 + 1 >= Wr:
-                continue
-            fy = vr - j0
-            fx = xs - i0
-            sw = 0.0
-            sd = 0.0
-            for jj in range(2):
-                wy = fy if jj == 1 else 1.0 - fy
-                for ii in range(2):
-                    wx = fx if ii == 1 else 1.0 - fx
-                    q = dR[j0 + jj, i0 + ii]
-                    if not math.isnan(q) and wx * wy > 0.0:
-                        sw += wx * wy
-                        sd += wx * wy * q
-            if sw >= 0.5:
-                bm[x] = sd / sw
+        # (a) the back-match at each pixel's right position, NaN where there is none: no match,
+        # outside the right image, too little valid weight.  Three loops over views from index
+        # 0, as scanner.stereo.rectify's remap: the cell and weights (branch-free: it
+        # vectorises; a pixel without a cell reads cell 0 and is rejected in the blend), the
+        # gather of the cell's four samples (scalar), the NaN-aware bilinear blend as selects
+        # (vectorises).  The same sums in the same order as the former per-pixel loop (a
+        # sample that does not count adds exactly 0.0), so the same values.
+        n = s1 - s0
+        xv = xr[y, s0:s1]
+        vv = lv[y, s0:s1]
+        cix = cidx[s0:s1]
+        cfx = cwx[s0:s1]
+        cfy = cwy[s0:s1]
+        cok = cin[s0:s1]
+        for i in range(n):
+            xs = np.float64(xv[i])
+            vr = vv[i]
+            fi = np.floor(xs)
+            fj = np.floor(vr)
+            ok = lr_on & (fi >= 0.0) & (fi + 1.0 < wr1) & (fj >= 0.0) & (fj + 1.0 < hr1)  # NaN: False
+            fi = fi if ok else 0.0
+            fj = fj if ok else 0.0
+            cix[i] = np.int64(fj) * Wr + np.int64(fi)
+            cfx[i] = xs - fi if ok else 0.0
+            cfy[i] = vr - fj if ok else 0.0
+            cok[i] = ok
+        g0 = q00b[s0:s1]
+        g1 = q01b[s0:s1]
+        g2 = q10b[s0:s1]
+        g3 = q11b[s0:s1]
+        for i in range(n):
+            k = cix[i]
+            g0[i] = dRf[k]
+            g1[i] = dRf[k + 1]
+            g2[i] = dRf[k + Wr]
+            g3[i] = dRf[k + Wr + 1]
+        bmv = bm[s0:s1]
+        for i in range(n):
+            fx = cfx[i]
+            fy = cfy[i]
+            wy0 = 1.0 - fy
+            wx0 = 1.0 - fx
+            a00 = g0[i]
+            a01 = g1[i]
+            a10 = g2[i]
+            a11 = g3[i]
+            w = wx0 * wy0
+            ok0 = (a00 == a00) & (w > 0.0)
+            sw = 0.0 + (w if ok0 else 0.0)
+            sd = 0.0 + (w * a00 if ok0 else 0.0)
+            w = fx * wy0
+            ok1 = (a01 == a01) & (w > 0.0)
+            sw += w if ok1 else 0.0
+            sd += w * a01 if ok1 else 0.0
+            w = wx0 * fy
+            ok2 = (a10 == a10) & (w > 0.0)
+            sw += w if ok2 else 0.0
+            sd += w * a10 if ok2 else 0.0
+            w = fx * fy
+            ok3 = (a11 == a11) & (w > 0.0)
+            sw += w if ok3 else 0.0
+            sd += w * a11 if ok3 else 0.0
+            bmv[i] = sd / sw if cok[i] & (sw >= 0.5) else np.nan
         # (b) the residual and the point, branch-free over views from index 0 (it vectorises:
         # per point three divisions); the same tests as selects
         n = s1 - s0
@@ -251,7 +301,7 @@ def triangulate(xr: np.ndarray, rect: Rectification, dR: np.ndarray, lr_toleranc
     else:
         z3 = np.zeros((3, 3))
         args = (0.0, xr, 1.0, 0.0, z3, np.zeros(8), z3, np.zeros(3))
-    _triangulate_kernel(xr, rect.left_u, rect.left_v, dR, float(lr_tolerance_px), rect.f, rect.cx1,
-                        rect.cx2, rect.cy, rect.baseline_mm, np.ascontiguousarray(rect.R1),
+    _triangulate_kernel(xr, rect.left_u, rect.left_v, np.ascontiguousarray(dR), float(lr_tolerance_px),
+                        rect.f, rect.cx1, rect.cx2, rect.cy, rect.baseline_mm, np.ascontiguousarray(rect.R1),
                         float(z_min_mm), float(z_max_mm), *args, pts, resid, spans)
     return pts, resid
