@@ -8,6 +8,7 @@ import math
 
 import cv2
 import numpy as np
+import pytest
 
 from scanner.stereo import Rectification
 from scanner.stereo.triangulate import ProjectorCheck, triangulate
@@ -60,7 +61,8 @@ def test_the_projector_check_keeps_the_points_on_their_stripe() -> None:
     assert math.isclose(float(np.nanmax(np.abs(err[kept[have]]))), pc.tolerance_px, abs_tol=0.05)
 
 
-def test_the_lr_residual_is_the_nan_aware_bilinear_back_match_bit_for_bit() -> None:
+@pytest.mark.parametrize("unmatched", [0.05, 0.7])  # the dense rows' kernel, the sparse rows' one
+def test_the_lr_residual_is_the_nan_aware_bilinear_back_match_bit_for_bit(unmatched) -> None:
     """The LR check's back-match: the right-to-left disparity map ``dR`` read bilinearly at each
     pixel's right position (rectified v from the left pixel), a NaN sample or a zero weight left
     out, none where the weight that counts is under 0.5 or the cell leaves the image; the
@@ -72,7 +74,7 @@ def test_the_lr_residual_is_the_nan_aware_bilinear_back_match_bit_for_bit() -> N
     rng = np.random.default_rng(9)
     d = rng.uniform(60.0, 140.0, (H, W))
     xr = (rect.left_u - (rect.cx1 - rect.cx2) - d).astype(np.float32)
-    xr[rng.random((H, W)) < 0.05] = np.nan
+    xr[rng.random((H, W)) < unmatched] = np.nan
     xr[3, :10] = -4.0  # left of the right image
     xr[5, -10:] = 1e6  # right of it
     Wr, Hr = rect.rect_size_right
@@ -103,5 +105,5 @@ def test_the_lr_residual_is_the_nan_aware_bilinear_back_match_bit_for_bit() -> N
         disp = (rect.left_u - rect.cx1) - (xs - rect.cx2)
         r = np.abs(bm - disp)
         ref = np.where(r <= tol, r.astype(np.float32), np.float32(np.nan))
-    assert np.isfinite(ref).mean() > 0.3 and np.isnan(ref).mean() > 0.1
+    assert np.isfinite(ref).mean() > 0.3 * (1 - unmatched) and np.isnan(ref).mean() > 0.1
     assert resid.tobytes() == ref.astype(np.float32).tobytes()

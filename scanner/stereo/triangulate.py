@@ -78,6 +78,92 @@ def _triangulate_kernel(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, z
                           c * H // NCHUNKS, (c + 1) * H // NCHUNKS)
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _back_match_dense(xv, vv, dRf, Hr, Wr, lr_on, cix, cfx, cfy, cok, g0, g1, g2, g3,
+                      bmv):  # pragma: no cover - numba
+    """The back-match of one row's span (:func:`_triangulate_rows` (a)) in three loops: the
+    cell and weights (branch-free: it vectorises; a pixel without a cell reads cell 0 and is
+    rejected in the blend), the gather of the cell's four samples (scalar), the NaN-aware
+    bilinear blend as selects (vectorises).  The same sums in the same order as
+    :func:`_back_match_sparse` (a sample that does not count adds exactly 0.0)."""
+    wr1 = np.float64(Wr)
+    hr1 = np.float64(Hr)
+    for i in range(xv.shape[0]):
+        xs = np.float64(xv[i])
+        vr = vv[i]
+        fi = np.floor(xs)
+        fj = np.floor(vr)
+        ok = lr_on & (fi >= 0.0) & (fi + 1.0 < wr1) & (fj >= 0.0) & (fj + 1.0 < hr1)  # NaN: False
+        fi = fi if ok else 0.0
+        fj = fj if ok else 0.0
+        cix[i] = np.int64(fj) * Wr + np.int64(fi)
+        cfx[i] = xs - fi if ok else 0.0
+        cfy[i] = vr - fj if ok else 0.0
+        cok[i] = ok
+    for i in range(xv.shape[0]):
+        k = cix[i]
+        g0[i] = dRf[k]
+        g1[i] = dRf[k + 1]
+        g2[i] = dRf[k + Wr]
+        g3[i] = dRf[k + Wr + 1]
+    for i in range(xv.shape[0]):
+        fx = cfx[i]
+        fy = cfy[i]
+        wy0 = 1.0 - fy
+        wx0 = 1.0 - fx
+        a00 = g0[i]
+        a01 = g1[i]
+        a10 = g2[i]
+        a11 = g3[i]
+        w = wx0 * wy0
+        ok0 = (a00 == a00) & (w > 0.0)
+        sw = 0.0 + (w if ok0 else 0.0)
+        sd = 0.0 + (w * a00 if ok0 else 0.0)
+        w = fx * wy0
+        ok1 = (a01 == a01) & (w > 0.0)
+        sw += w if ok1 else 0.0
+        sd += w * a01 if ok1 else 0.0
+        w = wx0 * fy
+        ok2 = (a10 == a10) & (w > 0.0)
+        sw += w if ok2 else 0.0
+        sd += w * a10 if ok2 else 0.0
+        w = fx * fy
+        ok3 = (a11 == a11) & (w > 0.0)
+        sw += w if ok3 else 0.0
+        sd += w * a11 if ok3 else 0.0
+        bmv[i] = sd / sw if cok[i] & (sw >= 0.5) else np.nan
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _back_match_sparse(xv, vv, dR, bmv):  # pragma: no cover - numba
+    """The back-match of one row's span pixel by pixel, passing over the unmatched pixels."""
+    Hr, Wr = dR.shape
+    for x in range(xv.shape[0]):
+        bmv[x] = np.nan
+        xs = xv[x]
+        if math.isnan(xs):
+            continue
+        vr = vv[x]
+        j0 = math.floor(vr)
+        i0 = math.floor(xs)
+        if j0 < 0 or j0 + 1 >= Hr or i0 < 0 or i0 + 1 >= Wr:
+            continue
+        fy = vr - j0
+        fx = xs - i0
+        sw = 0.0
+        sd = 0.0
+        for jj in range(2):
+            wy = fy if jj == 1 else 1.0 - fy
+            for ii in range(2):
+                wx = fx if ii == 1 else 1.0 - fx
+                q = dR[j0 + jj, i0 + ii]
+                if not math.isnan(q) and wx * wy > 0.0:
+                    sw += wx * wy
+                    sd += wx * wy * q
+        if sw >= 0.5:
+            bmv[x] = sd / sw
+
+
 # numpy's error model: no zero-division checks (every division that matters is guarded; the
 # checks would keep the projector check's loop from vectorising)
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -103,8 +189,6 @@ def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmi
     q10b = np.empty(W, np.float32)
     q11b = np.empty(W, np.float32)
     dRf = dR.reshape(Hr * Wr)
-    wr1 = np.float64(Wr)
-    hr1 = np.float64(Hr)
     lr_on = lr_tol > 0.0
     q00, q01, q02 = R1[0, 0], R1[0, 1], R1[0, 2]
     q10, q11, q12 = R1[1, 0], R1[1, 1], R1[1, 2]
@@ -129,68 +213,23 @@ def _triangulate_rows(xr, lu, lv, dR, lr_tol, f, cx1, cx2, cy, baseline, R1, zmi
             pts[y, x, 2] = nan
             resid[y, x] = nan
         # (a) the back-match at each pixel's right position, NaN where there is none: no match,
-        # outside the right image, too little valid weight.  Three loops over views from index
-        # 0, as scanner.stereo.rectify's remap: the cell and weights (branch-free: it
-        # vectorises; a pixel without a cell reads cell 0 and is rejected in the blend), the
-        # gather of the cell's four samples (scalar), the NaN-aware bilinear blend as selects
-        # (vectorises).  The same sums in the same order as the former per-pixel loop (a
-        # sample that does not count adds exactly 0.0), so the same values.
+        # outside the right image, too little valid weight.  Where most of the span is
+        # matched, in three loops as scanner.stereo.rectify's remap (_back_match_dense: two of
+        # them vectorise); on a sparse row pixel by pixel, skipping the unmatched ones; both
+        # give the same values
         n = s1 - s0
         xv = xr[y, s0:s1]
         vv = lv[y, s0:s1]
-        cix = cidx[s0:s1]
-        cfx = cwx[s0:s1]
-        cfy = cwy[s0:s1]
-        cok = cin[s0:s1]
+        nm = 0
         for i in range(n):
-            xs = np.float64(xv[i])
-            vr = vv[i]
-            fi = np.floor(xs)
-            fj = np.floor(vr)
-            ok = lr_on & (fi >= 0.0) & (fi + 1.0 < wr1) & (fj >= 0.0) & (fj + 1.0 < hr1)  # NaN: False
-            fi = fi if ok else 0.0
-            fj = fj if ok else 0.0
-            cix[i] = np.int64(fj) * Wr + np.int64(fi)
-            cfx[i] = xs - fi if ok else 0.0
-            cfy[i] = vr - fj if ok else 0.0
-            cok[i] = ok
-        g0 = q00b[s0:s1]
-        g1 = q01b[s0:s1]
-        g2 = q10b[s0:s1]
-        g3 = q11b[s0:s1]
-        for i in range(n):
-            k = cix[i]
-            g0[i] = dRf[k]
-            g1[i] = dRf[k + 1]
-            g2[i] = dRf[k + Wr]
-            g3[i] = dRf[k + Wr + 1]
-        bmv = bm[s0:s1]
-        for i in range(n):
-            fx = cfx[i]
-            fy = cfy[i]
-            wy0 = 1.0 - fy
-            wx0 = 1.0 - fx
-            a00 = g0[i]
-            a01 = g1[i]
-            a10 = g2[i]
-            a11 = g3[i]
-            w = wx0 * wy0
-            ok0 = (a00 == a00) & (w > 0.0)
-            sw = 0.0 + (w if ok0 else 0.0)
-            sd = 0.0 + (w * a00 if ok0 else 0.0)
-            w = fx * wy0
-            ok1 = (a01 == a01) & (w > 0.0)
-            sw += w if ok1 else 0.0
-            sd += w * a01 if ok1 else 0.0
-            w = wx0 * fy
-            ok2 = (a10 == a10) & (w > 0.0)
-            sw += w if ok2 else 0.0
-            sd += w * a10 if ok2 else 0.0
-            w = fx * fy
-            ok3 = (a11 == a11) & (w > 0.0)
-            sw += w if ok3 else 0.0
-            sd += w * a11 if ok3 else 0.0
-            bmv[i] = sd / sw if cok[i] & (sw >= 0.5) else np.nan
+            nm += 1 if xv[i] == xv[i] else 0
+        if lr_on and 2 * nm < n:
+            # a sparse row (under half its span matched: a head's silhouette rows): the
+            # per-pixel loop, which passes over the unmatched pixels, costs less
+            _back_match_sparse(xv, vv, dR, bm[s0:s1])
+        else:
+            _back_match_dense(xv, vv, dRf, Hr, Wr, lr_on, cidx[s0:s1], cwx[s0:s1], cwy[s0:s1], cin[s0:s1],
+                              q00b[s0:s1], q01b[s0:s1], q10b[s0:s1], q11b[s0:s1], bm[s0:s1])
         # (b) the residual and the point, branch-free over views from index 0 (it vectorises:
         # per point three divisions); the same tests as selects
         n = s1 - s0
