@@ -405,12 +405,9 @@ def _span(row):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _row_mean(cv, cc, r, min_count, qv, qc, out, lo, hi):  # pragma: no cover - numba
-    """Box means of columns ``lo..hi`` of one row from its column sums ``cv`` / ``cc``: the
-    mean over columns ``x - r .. x + r`` (clipped to the row) where more than ``min_count``
-    values are finite, else NaN; into ``out[lo:hi]``.  ``qv``, ``qc``: scratch of >= W + 2 r + 2.
-    The prefix sums are padded by ``r`` on either side with their first and last value, so a
-    clipped window is a plain difference and the loop vectorises."""
+def _row_prefix(cv, cc, r, qv, qc, lo, hi):  # pragma: no cover - numba
+    """The padded prefix sums of :func:`_row_mean` (into ``qv``, ``qc``); returns ``a0``, the
+    first column they sum from."""
     W = cv.shape[0]
     a0 = max(lo - r, 0)
     a1 = min(hi + r, W)
@@ -429,6 +426,17 @@ def _row_mean(cv, cc, r, min_count, qv, qc, out, lo, hi):  # pragma: no cover - 
     for k in range(r + 1 + L, L + 2 * r + 1):
         qv[k] = sv
         qc[k] = sc
+    return a0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _row_mean(cv, cc, r, min_count, qv, qc, out, lo, hi):  # pragma: no cover - numba
+    """Box means of columns ``lo..hi`` of one row from its column sums ``cv`` / ``cc``: the
+    mean over columns ``x - r .. x + r`` (clipped to the row) where more than ``min_count``
+    values are finite, else NaN; into ``out[lo:hi]``.  ``qv``, ``qc``: scratch of >= W + 2 r + 2.
+    The prefix sums are padded by ``r`` on either side with their first and last value, so a
+    clipped window is a plain difference and the loop vectorises."""
+    a0 = _row_prefix(cv, cc, r, qv, qc, lo, hi)
     # the window of column i: q[i - a0 + 2 r + 1] - q[i - a0]
     off = lo - a0
     hv = qv[off + 2 * r + 1:]
@@ -498,19 +506,116 @@ def _smooth_kernel(img, r, out, nchunks):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
+def _ratio_rows(num, den, r, out, y0, y1):  # pragma: no cover - numba
+    """Rows ``y0..y1`` of :func:`_ratio_kernel`: the box means of ``num`` and ``den`` as
+    :func:`_smooth_rows` (the same sliding column sums and padded prefix sums, both maps'
+    chains in one loop), cast to float32, and their float32 ratio where the denominator's mean
+    is > 0 (NaN elsewhere)."""
+    W = num.shape[1]
+    cvn = np.empty(W, np.float64)
+    ccn = np.empty(W, np.float64)
+    cvd = np.empty(W, np.float64)
+    ccd = np.empty(W, np.float64)
+    qvn = np.empty(W + 2 * r + 2, np.float64)
+    qcn = np.empty(W + 2 * r + 2, np.float64)
+    qvd = np.empty(W + 2 * r + 2, np.float64)
+    qcd = np.empty(W + 2 * r + 2, np.float64)
+    _col_init(num, r, y0, cvn, ccn)
+    _col_init(den, r, y0, cvd, ccd)
+    min_count = 0.2 * (2 * r + 1) ** 2
+    nan = np.float32(np.nan)
+    for y in range(y0, y1):
+        rn = num[y]
+        rd = den[y]
+        o = out[y]
+        lo, hi = _span(rn)
+        o[:lo] = nan
+        o[hi:] = nan
+        if hi > lo:
+            a0 = max(lo - r, 0)
+            a1 = min(hi + r, W)
+            L = a1 - a0
+            for k in range(r + 1):
+                qvn[k] = 0.0
+                qcn[k] = 0.0
+                qvd[k] = 0.0
+                qcd[k] = 0.0
+            svn = 0.0
+            scn = 0.0
+            svd = 0.0
+            scd = 0.0
+            for j in range(L):
+                svn += cvn[a0 + j]
+                scn += ccn[a0 + j]
+                svd += cvd[a0 + j]
+                scd += ccd[a0 + j]
+                qvn[r + 1 + j] = svn
+                qcn[r + 1 + j] = scn
+                qvd[r + 1 + j] = svd
+                qcd[r + 1 + j] = scd
+            for k in range(r + 1 + L, L + 2 * r + 1):
+                qvn[k] = svn
+                qcn[k] = scn
+                qvd[k] = svd
+                qcd[k] = scd
+            off = lo - a0
+            hvn = qvn[off + 2 * r + 1:]
+            lvn = qvn[off:]
+            hcn = qcn[off + 2 * r + 1:]
+            lcn = qcn[off:]
+            hvd = qvd[off + 2 * r + 1:]
+            lvd = qvd[off:]
+            hcd = qcd[off + 2 * r + 1:]
+            lcd = qcd[off:]
+            ov = o[lo:hi]
+            vn = rn[lo:hi]
+            vd = rd[lo:hi]
+            for j in range(hi - lo):
+                nn = hcn[j] - lcn[j]
+                nd = hcd[j] - lcd[j]
+                mn = (hvn[j] - lvn[j]) / nn if nn > min_count else np.nan
+                md = (hvd[j] - lvd[j]) / nd if nd > min_count else np.nan
+                gm = np.float32(mn) if abs(vn[j]) < _INF else nan
+                dm = np.float32(md) if abs(vd[j]) < _INF else nan
+                ov[j] = gm / dm if dm > 0 else nan
+        _col_slide(num, r, y, cvn, ccn)
+        _col_slide(den, r, y, cvd, ccd)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _ratio_kernel(num, den, r, out, nchunks):  # pragma: no cover - numba
+    """``_smooth(num, r) / _smooth(den, r)`` (float32, NaN where the denominator's mean is not
+    > 0) in one pass, for two maps with the same finite pixels (the band rows are those of
+    ``num``'s finite box, which must be ``den``'s)."""
+    H = num.shape[0]
+    for c in prange(nchunks):
+        _ratio_rows(num, den, r, out, c * H // nchunks, (c + 1) * H // nchunks)
+
+
+#: relative margin of :func:`_local_rows`' division-free test: within it of the threshold the
+#: decision is taken from the two means themselves (the former formulation's divisions)
+_TIE = 1e-12
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _local_rows(img, rs, rl, thr, bad, y0, y1):  # pragma: no cover - numba
     """Rows ``y0..y1``: ``bad`` set to 1 where ``|box_rs(img) - box_rl(img)| > thr`` (both box
-    means defined, :func:`inconsistent_pixels`)."""
+    means defined, :func:`inconsistent_pixels`).  The test on the means ``S / n`` and ``L / m``
+    (box sums and counts, ``n``, ``m`` > 0) is made as ``|S m - L n| > thr n m``, without the
+    divisions that bounded the loop; where the two sides lie within ``_TIE`` (relative) of
+    each other, the means are divided out and compared as before, so every decision is the
+    former one (the products' rounding is far inside that margin)."""
     W = img.shape[1]
     cvs = np.empty(W, np.float64)
     ccs = np.empty(W, np.float64)
     cvl = np.empty(W, np.float64)
     ccl = np.empty(W, np.float64)
     rq = max(rs, rl)
-    qv = np.empty(W + 2 * rq + 2, np.float64)
-    qc = np.empty(W + 2 * rq + 2, np.float64)
-    ms = np.empty(W, np.float64)
-    ml = np.empty(W, np.float64)
+    qvs = np.empty(W + 2 * rq + 2, np.float64)
+    qcs = np.empty(W + 2 * rq + 2, np.float64)
+    qvl = np.empty(W + 2 * rq + 2, np.float64)
+    qcl = np.empty(W + 2 * rq + 2, np.float64)
+    tie = np.empty(W, np.bool_)
     _col_init(img, rs, y0, cvs, ccs)
     _col_init(img, rl, y0, cvl, ccl)
     mins = 0.2 * (2 * rs + 1) ** 2
@@ -519,14 +624,40 @@ def _local_rows(img, rs, rl, thr, bad, y0, y1):  # pragma: no cover - numba
         row = img[y]
         lo, hi = _span(row)
         if hi > lo:
-            _row_mean(cvs, ccs, rs, mins, qv, qc, ms, lo, hi)
-            _row_mean(cvl, ccl, rl, minl, qv, qc, ml, lo, hi)
+            a0s = _row_prefix(cvs, ccs, rs, qvs, qcs, lo, hi)
+            a0l = _row_prefix(cvl, ccl, rl, qvl, qcl, lo, hi)
+            os_ = lo - a0s
+            ol = lo - a0l
+            hvs = qvs[os_ + 2 * rs + 1:]
+            lvs = qvs[os_:]
+            hcs = qcs[os_ + 2 * rs + 1:]
+            lcs = qcs[os_:]
+            hvl = qvl[ol + 2 * rl + 1:]
+            lvl = qvl[ol:]
+            hcl = qcl[ol + 2 * rl + 1:]
+            lcl = qcl[ol:]
             b = bad[y, lo:hi]
             rv = row[lo:hi]
-            sv = ms[lo:hi]
-            lv = ml[lo:hi]
-            for i in range(hi - lo):  # a NaN mean compares False
-                b[i] |= (abs(rv[i]) < _INF) & (abs(sv[i] - lv[i]) > thr)
+            tv = tie[lo:hi]
+            nt = 0
+            for i in range(hi - lo):
+                n = hcs[i] - lcs[i]
+                m = hcl[i] - lcl[i]
+                p = (hvs[i] - lvs[i]) * m
+                q = (hvl[i] - lvl[i]) * n
+                t = thr * n * m
+                d = abs(p - q)
+                ok = (abs(rv[i]) < _INF) & (n > mins) & (m > minl)
+                close = abs(d - t) <= _TIE * (abs(p) + abs(q) + t)
+                b[i] |= ok & (d > t) & (not close)
+                tv[i] = ok & close
+                nt += 1 if ok & close else 0
+            if nt:
+                for i in range(hi - lo):
+                    if tv[i]:
+                        ms = (hvs[i] - lvs[i]) / (hcs[i] - lcs[i])
+                        ml = (hvl[i] - lvl[i]) / (hcl[i] - lcl[i])
+                        b[i] |= abs(ms - ml) > thr
         _col_slide(img, rs, y, cvs, ccs)
         _col_slide(img, rl, y, cvl, ccl)
 
@@ -860,7 +991,10 @@ def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, cali
         v, Minv, rank = _resolved_solve(Aw.T @ A, Aw.T @ y, min_rel_eig)
         res = y - A @ v
         mad = 1.4826 * np.median(np.abs(res - np.median(res))) + 1e-9
-        wts = (np.abs(res) < 3 * mad).astype(np.float64)
+        new = (np.abs(res) < 3 * mad).astype(np.float64)
+        if np.array_equal(new, wts):
+            break  # converged: the same weights give the same solution (the later rounds repeat it)
+        wts = new
     res = (y - A @ v)[wts > 0]
     n_used = int(np.count_nonzero(wts))
     rms = float(np.sqrt(np.mean(res**2))) if len(res) else float("nan")
@@ -870,6 +1004,44 @@ def estimate_velocity(pts: np.ndarray, keep: np.ndarray, omega: np.ndarray, cali
     stderr = np.sqrt(np.maximum(np.diag(Minv), 0.0) * n_used / n_eff) * rms
     est = MotionEstimate(v, float(np.linalg.norm(v)), n_used, rms, float(dt_s), stderr, rank)
     return est, None
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _project_uv(px, py, pz, K, D, R, T):  # pragma: no cover - numba
+    """Pixel (u, v) of a point through a camera at ``R``, ``T`` (OpenCV model as
+    :func:`scanner.stereo.triangulate._project_x`: radial k1 k2 k3 [k4 k5 k6 rational],
+    tangential p1 p2, ``D`` padded to 8); NaN behind the camera."""
+    qx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + T[0]
+    qy = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + T[1]
+    qz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + T[2]
+    if qz <= 0.0:
+        return np.nan, np.nan
+    a = qx / qz
+    b = qy / qz
+    r2 = a * a + b * b
+    rad = (1.0 + r2 * (D[0] + r2 * (D[1] + r2 * D[4]))) / (1.0 + r2 * (D[5] + r2 * (D[6] + r2 * D[7])))
+    xd = a * rad + 2.0 * D[2] * a * b + D[3] * (r2 + 2.0 * a * a)
+    yd = b * rad + D[2] * (r2 + 2.0 * b * b) + 2.0 * D[3] * a * b
+    return K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]
+
+
+@njit(cache=True, nogil=True)
+def _right_project_kernel(X, ray, R, T, K2, D2, KP, DP, RP, TP, eps, uv_out,
+                          dxp_out):  # pragma: no cover - numba
+    """Per point ``X[i]`` (left frame, mm): its right camera pixel ``uv_out[i]`` and the rate of
+    the projector's x along the right ray ``ray[i]`` (projector px per mm, a difference over
+    ``eps`` mm; NaN behind the projector) - cv2.projectPoints' model, without its Python and
+    Jacobian overhead (three calls cost ~9 ms at 16k points)."""
+    for i in range(X.shape[0]):
+        x0 = X[i, 0]
+        x1 = X[i, 1]
+        x2 = X[i, 2]
+        u, v = _project_uv(x0, x1, x2, K2, D2, R, T)
+        uv_out[i, 0] = u
+        uv_out[i, 1] = v
+        xa = _project_x(x0, x1, x2, KP, DP, RP, TP)
+        xb = _project_x(x0 + eps * ray[i, 0], x1 + eps * ray[i, 1], x2 + eps * ray[i, 2], KP, DP, RP, TP)
+        dxp_out[i] = np.nan if (xa == -1e9 or xb == -1e9) else (xb - xa) / eps
 
 
 def _right_rows(X: np.ndarray, nn: np.ndarray, omega_right: np.ndarray, calib: StereoCalibration,
@@ -889,8 +1061,30 @@ def _right_rows(X: np.ndarray, nn: np.ndarray, omega_right: np.ndarray, calib: S
     H, W = omega_right.shape
     R = np.asarray(calib.R, np.float64)
     T = np.asarray(calib.T, np.float64).reshape(3)
-    uv, _ = cv2.projectPoints(X.reshape(-1, 1, 3), cv2.Rodrigues(R)[0], T, calib.K2, calib.D2)
-    uv = uv.reshape(-1, 2)
+    c_r = -R.T @ T  # right camera centre in the left frame
+    ray = X - c_r
+    ray /= np.linalg.norm(ray, axis=1)[:, None]
+    if np.size(calib.D2) <= 8:  # OpenCV's model without the thin-prism / tilt terms: one kernel
+        D2 = np.zeros(8)
+        D2[:np.size(calib.D2)] = np.ravel(calib.D2)
+        DP = np.zeros(8)
+        DP[:np.size(P.D)] = np.ravel(P.D)
+        X = np.ascontiguousarray(X, np.float64)
+        uv = np.empty((len(X), 2), np.float64)
+        dxp = np.empty(len(X), np.float64)
+        f64 = np.float64
+        _right_project_kernel(X, np.ascontiguousarray(ray), R, T, np.ascontiguousarray(calib.K2, f64), D2,
+                              np.ascontiguousarray(P.K, f64), DP, np.ascontiguousarray(P.R, f64),
+                              np.ascontiguousarray(np.ravel(P.T), f64), float(eps_mm), uv, dxp)
+    else:
+        uv = cv2.projectPoints(X.reshape(-1, 1, 3), cv2.Rodrigues(R)[0], T, calib.K2,
+                               calib.D2)[0].reshape(-1, 2)
+        prv = cv2.Rodrigues(np.asarray(P.R, np.float64))[0]
+        pt = np.asarray(P.T, np.float64).reshape(3)
+        xa = cv2.projectPoints(X.reshape(-1, 1, 3), prv, pt, P.K, P.D)[0].reshape(-1, 2)[:, 0]
+        Xb = (X + eps_mm * ray).reshape(-1, 1, 3)
+        xb = cv2.projectPoints(Xb, prv, pt, P.K, P.D)[0].reshape(-1, 2)[:, 0]
+        dxp = (xb - xa) / eps_mm
     om_s = _smooth(omega_right, smooth_px) if smooth_px > 0 else np.asarray(omega_right, np.float32)
     x0 = np.floor(uv[:, 0])
     y0 = np.floor(uv[:, 1])
@@ -902,14 +1096,6 @@ def _right_rows(X: np.ndarray, nn: np.ndarray, omega_right: np.ndarray, calib: S
     om = ((1 - fy) * ((1 - fx) * om_s[yi, xi] + fx * om_s[yi, xi + 1])
           + fy * ((1 - fx) * om_s[yi + 1, xi] + fx * om_s[yi + 1, xi + 1]))
     om = np.where(inside, om, np.nan)
-    c_r = -R.T @ T  # right camera centre in the left frame
-    ray = X - c_r
-    ray /= np.linalg.norm(ray, axis=1)[:, None]
-    prv = cv2.Rodrigues(np.asarray(P.R, np.float64))[0]
-    pt = np.asarray(P.T, np.float64).reshape(3)
-    xa = cv2.projectPoints(X.reshape(-1, 1, 3), prv, pt, P.K, P.D)[0].reshape(-1, 2)[:, 0]
-    xb = cv2.projectPoints((X + eps_mm * ray).reshape(-1, 1, 3), prv, pt, P.K, P.D)[0].reshape(-1, 2)[:, 0]
-    dxp = (xb - xa) / eps_mm
     with np.errstate(divide="ignore", invalid="ignore"):
         dsdt = om * fps * period_px / (2 * math.pi) / dxp
     cos_nr = np.einsum("ij,ij->i", nn, ray)
@@ -1114,9 +1300,22 @@ class MotionAnalyser:
         den = np.empty_like(phase)
         _drift_normal_kernel(frames, b.idx, coef, b.uu, b.uw, b.ww, phase, gi, den, NCHUNKS)
         r = max(1, round(4 * frames.shape[2] / 640.0))
-        gm, dm = _smooth(gi, r), _smooth(den, r)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(dm > 0, gm / dm, np.float32(np.nan)).astype(np.float32)
+        # _smooth(gi, r) / _smooth(den, r) where the latter is > 0, in one pass over the two
+        # maps (the kernel writes both under the same test: the same finite pixels and box)
+        out = np.full_like(phase, np.nan)
+        box = _finite_box(gi)
+        if box is not None:
+            _ratio_kernel(gi[box], den[box], r, out[box], NCHUNKS)
+        return out
+
+    def _pair_rate(self, frames: np.ndarray, phase: np.ndarray) -> np.ndarray:
+        """The phase rate from the earliest and the latest group (:func:`_pair_rate_kernel`)."""
+        assert self.pair is not None and self.basis is not None
+        om = np.empty(phase.shape, np.float32)
+        ie, re_, pe, il, rl, pl, dt = self.pair
+        _pair_rate_kernel(frames, ie, re_, pe, il, rl, pl, float(self.basis.period_px), dt, phase, om,
+                          NCHUNKS)
+        return om
 
     def per_pixel(self, frames: np.ndarray, phase: np.ndarray, inconsistency: bool = False,
                   residual: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -1130,17 +1329,25 @@ class MotionAnalyser:
         assert self.basis is not None
         phase = np.ascontiguousarray(phase, np.float32)
         incons = inconsistency and (self.blink_rate_rad > 0 or self.blink_phase_rad > 0)
+        b = self.basis
+        want_rho = residual or self.max_residual > 0
+        measures = incons and ((b.halves is not None and self.blink_rate_rad > 0)
+                               or (b.inner_outer is not None and self.blink_phase_rad > 0))
+        if (self.pair is not None or self.regress) and not (self.correct_phase or want_rho or measures):
+            # the output group's own rate would serve nothing: the rate is the pair's or the
+            # box regression's, and no per-pixel measure can run on this group (a 4-step set)
+            om_pair = (self.regression_rate(frames, phase) if self.pair is None
+                       else self._pair_rate(frames, phase))
+            self.last_inconsistent = np.zeros(phase.shape, np.bool_) if incons else None
+            return phase, om_pair, None
         om, rho, dphi, io = _rates(frames, self.basis, phase, want_dphi=self.correct_phase,
                                    want_io=incons and self.blink_phase_rad > 0,
-                                   want_rho=residual or self.max_residual > 0)
+                                   want_rho=want_rho)
         out = phase
         self.last_inconsistent = None
         om_pair = None
         if self.pair is not None:
-            om_pair = np.empty_like(om)
-            ie, re_, pe, il, rl, pl, dt = self.pair
-            _pair_rate_kernel(frames, ie, re_, pe, il, rl, pl, float(self.basis.period_px), dt, phase,
-                              om_pair, NCHUNKS)
+            om_pair = self._pair_rate(frames, phase)
         elif self.regress:
             om_pair = self.regression_rate(frames, phase)
         if incons:

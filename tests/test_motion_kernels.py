@@ -316,3 +316,127 @@ def test_rates_without_the_residual_are_the_same(decoded) -> None:
     f4 = M._rates(cap.left, b4, ph, want_dphi=False, want_io=False)
     l4 = M._rates(cap.left, b4, ph, want_dphi=False, want_io=False, want_rho=False)
     assert np.array_equal(f4[0], l4[0], equal_nan=True) and np.isfinite(f4[0]).any()
+
+
+@pytest.mark.parametrize("distorted", [False, True])
+def test_right_rows_kernel_matches_opencv(distorted) -> None:
+    """The velocity fit's right-camera rows: the numba projection (right pixel, projector px per
+    mm along the right ray) gives the rows that cv2.projectPoints gives (the path a 12- or
+    14-coefficient right model still takes) - the same points, values to rounding."""
+    import dataclasses
+
+    from scanner.calib import ProjectorModel
+
+    calib = default_rig()
+    assert calib.projector is not None
+    if distorted:  # radial, tangential and rational terms on both models
+        P = calib.projector
+        calib = dataclasses.replace(
+            calib, D2=np.array([-0.12, 0.05, 1e-3, -8e-4, 0.01, 0.02, -0.01, 0.003]),
+            projector=ProjectorModel(P.width, P.height, P.K, np.array([0.08, -0.03, -5e-4, 7e-4, 0.004]),
+                                     P.R, P.T))
+    d2 = np.zeros(12)
+    d2[:np.size(calib.D2)] = np.ravel(calib.D2)
+    prism = dataclasses.replace(calib, D2=d2)  # thin-prism terms 0: the same model, through OpenCV
+    rng = np.random.default_rng(4)
+    n = 4000
+    X = np.stack([rng.uniform(-120, 120, n), rng.uniform(-90, 90, n), rng.uniform(280, 450, n)], 1)
+    nn = rng.normal(size=(n, 3))
+    nn[:, 2] = -np.abs(nn[:, 2]) - 1.0
+    nn /= np.linalg.norm(nn, axis=1)[:, None]
+    H, W = calib.image_size[1], calib.image_size[0]
+    yy, xx = np.mgrid[:H, :W]
+    om = (1e-3 * np.sin(xx / 37.0) + 5e-4 * np.cos(yy / 23.0)).astype(np.float32)
+    om[rng.random((H, W)) < 0.02] = np.nan
+    y_k, a_k = M._right_rows(X, nn, om, calib, 16.0, 120.0, 4)
+    y_cv, a_cv = M._right_rows(X, nn, om, prism, 16.0, 120.0, 4)
+    assert len(y_k) > n // 2 and len(y_k) == len(y_cv)
+    assert np.array_equal(a_k, a_cv)
+    assert np.allclose(y_k, y_cv, rtol=1e-7, atol=1e-9)
+
+
+def test_box_regression_and_the_4_step_shortcut_are_the_former_formulation() -> None:
+    """A 4-step set alone (the stereo-phase code's fine set): the box regression's one-pass
+    ratio kernel is bit for bit the former ``_smooth(g . I) / _smooth(|g|^2)``, and per_pixel,
+    which skips the group's own rate there (nothing uses it), returns what the full path did."""
+    g = M.PhaseGroup((2, 3, 4, 5), tuple(math.pi / 2 * k for k in range(4)), 16.0)
+    ma = M.MotionAnalyser([g], 8, 120.0, 0.0, False, blink_rate_rad=0.02, blink_phase_rad=0.06)
+    assert ma.regress and ma.pair is None
+    H, W = 90, 160
+    yy, xx = np.mgrid[0:H, 0:W]
+    phi = 2 * math.pi * xx / 16.0 + 0.05 * yy
+    rng = np.random.default_rng(2)
+    frames = np.zeros((8, H, W), np.uint16)
+    for k in range(4):
+        frames[2 + k] = np.round(500 + 300 * np.cos(phi + 0.02 * (k - 1.5) * (1 + yy / H) - math.pi / 2 * k)
+                                 + rng.normal(0, 3, (H, W)))
+    phase = phi.astype(np.float32)
+    phase[20:35, 40:70] = np.nan
+    phase[:, :7] = np.nan
+    phase[rng.random((H, W)) < 0.03] = np.nan
+    b = ma.basis
+    coef = np.ascontiguousarray(np.stack([b.lsq[1], b.lsq[2], b.u_perp, b.w_perp]), np.float32)
+    gi, den = np.empty_like(phase), np.empty_like(phase)
+    M._drift_normal_kernel(frames, b.idx, coef, b.uu, b.uw, b.ww, phase, gi, den, 8)
+    r = max(1, round(4 * W / 640.0))
+    gm, dm = M._smooth(gi, r), M._smooth(den, r)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ref = np.where(dm > 0, gm / dm, np.float32(np.nan)).astype(np.float32)
+    got = ma.regression_rate(frames, phase)
+    assert np.isfinite(got).sum() > 0.8 * H * W
+    assert got.tobytes() == ref.tobytes()
+    out, om, rho = ma.per_pixel(frames, phase, inconsistency=True, residual=False)
+    assert out is phase and rho is None and om.tobytes() == ref.tobytes()
+    assert ma.last_inconsistent is not None and not ma.last_inconsistent.any()
+    # the full path (the residual asked for) gives the same phase and rate
+    out2, om2, rho2 = ma.per_pixel(frames, phase, inconsistency=True, residual=True)
+    assert rho2 is not None and out2.tobytes() == out.tobytes() and om2.tobytes() == om.tobytes()
+
+
+def test_local_measure_decides_ties_as_the_divided_means() -> None:
+    """inconsistent_pixels' division-free test ``|S m - L n| > thr n m`` takes every decision
+    that the former ``|S / n - L / m| > thr`` took, at thresholds set exactly on (and one
+    float64 step either side of) the measure of some pixels: there the products cannot tell
+    and the kernel divides.  The former measure comes from the module's own sliding sums."""
+    from numba import njit
+
+    @njit(cache=False)
+    def measure(img, rs, rl, out, y0, y1):  # the former _local_rows, keeping |ms - ml|
+        W = img.shape[1]
+        cvs, ccs = np.empty(W), np.empty(W)
+        cvl, ccl = np.empty(W), np.empty(W)
+        q = max(rs, rl)
+        qv, qc = np.empty(W + 2 * q + 2), np.empty(W + 2 * q + 2)
+        ms, ml = np.empty(W), np.empty(W)
+        M._col_init(img, rs, y0, cvs, ccs)
+        M._col_init(img, rl, y0, cvl, ccl)
+        for y in range(y0, y1):
+            lo, hi = M._span(img[y])
+            if hi > lo:
+                M._row_mean(cvs, ccs, rs, 0.2 * (2 * rs + 1) ** 2, qv, qc, ms, lo, hi)
+                M._row_mean(cvl, ccl, rl, 0.2 * (2 * rl + 1) ** 2, qv, qc, ml, lo, hi)
+                for i in range(lo, hi):
+                    out[y, i] = abs(ms[i] - ml[i]) if abs(img[y, i]) < np.inf else np.nan
+            M._col_slide(img, rs, y, cvs, ccs)
+            M._col_slide(img, rl, y, cvl, ccl)
+
+    rng = np.random.default_rng(11)
+    H, W = 64, 96
+    img = np.round(rng.normal(0, 8, (H, W))).astype(np.float32) / np.float32(16)  # dyadic values
+    img[rng.random((H, W)) < 0.1] = np.nan
+    img[20:30, 40:60] = np.float32(0.25)
+    a = np.full((H, W), np.nan)
+    n = 8  # the kernel's row bands (NCHUNKS): each restarts its column sums
+    for c in range(n):
+        measure(img, 4, 18, a, c * H // n, (c + 1) * H // n)
+    vals = np.unique(a[np.isfinite(a) & (a > 0)])
+    picks = np.concatenate([vals[:: max(1, len(vals) // 12)], vals[-1:]])
+    checked = 0
+    for v in picks:
+        for thr in (np.nextafter(v, 0), v, np.nextafter(v, np.inf)):
+            ref = np.nan_to_num(a, nan=0.0) > thr
+            bad = np.zeros((H, W), np.uint8)
+            M._local_kernel(img, 4, 18, float(thr), bad, n)
+            assert np.array_equal(bad.view(bool), ref), thr
+            checked += int(np.count_nonzero(np.isclose(a, thr, rtol=1e-12, atol=0)))
+    assert checked > 0  # pixels sat exactly on a threshold
