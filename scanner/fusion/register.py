@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PairResult", "RegisterParams", "ViewLevels", "composed_pair", "refine_joint", "register_views"]
+__all__ = ["PairResult", "RegisterParams", "ViewLevels", "checked_pair", "composed_pair", "prior_pair",
+           "refine_joint", "register_views"]
 
 log = logging.getLogger("scanner.fusion.register")
 
@@ -88,13 +89,11 @@ class _Levels:
 
     def __init__(self, points: np.ndarray, normals: np.ndarray, p: RegisterParams,
                  rng: np.random.Generator) -> None:
-        import open3d as o3d
-
         full = _cloud(points, normals)
         self.coarse = full.voxel_down_sample(p.coarse_voxel_mm)
         self.coarse.normalize_normals()
-        self.fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-            self.coarse, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * p.coarse_voxel_mm, max_nn=100))
+        self._fpfh: Any = None
+        self._fpfh_radius = 5 * p.coarse_voxel_mm
         self.fine = full.voxel_down_sample(p.mid_voxel_mm)
         self.fine.normalize_normals()
 
@@ -109,6 +108,17 @@ class _Levels:
         self.extent = float(np.linalg.norm(np.ptp(points, axis=0)))
         self._xyz: dict[str, np.ndarray] = {"subject": points}
         self._hashes: dict[tuple[str, float], Any] = {}
+
+    @property
+    def fpfh(self) -> Any:
+        """The coarse level's FPFH features, computed when a global registration first needs them
+        (live fusion registers most views from a pose prior, without features)."""
+        if self._fpfh is None:
+            import open3d as o3d
+
+            self._fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+                self.coarse, o3d.geometry.KDTreeSearchParamHybrid(radius=self._fpfh_radius, max_nn=100))
+        return self._fpfh
 
     def xyz(self, level: str) -> np.ndarray:
         """The points (N, 3) of a level (``coarse``, ``fine``, ``src``, ``full``, or ``subject``:
@@ -136,12 +146,12 @@ class _Levels:
 
 
 def _icp(b: _Levels, a: _Levels, level: str, T: np.ndarray, dist: float, iters: int = 30,
-         target: str | None = None) -> np.ndarray:
+         target: str | None = None, tol: tuple[float, float] = (1e-7, 1e-6)) -> np.ndarray:
     """Point-to-plane ICP (Tukey kernel at ``dist``) of b's ``level`` points onto a's ``target``
     level (default the same) from ``T`` (b's frame -> a's); correspondences are the nearest target
     point within ``dist`` from a's cached :class:`~scanner.fusion.kernels.PointHash` (open3d's
     ICP rebuilt the target's k-d tree at every call).  Gauss-Newton on the linearised rotation and
-    translation, up to ``iters`` iterations; stops when the update is below 1e-7 rad / 1e-6 mm.
+    translation, up to ``iters`` iterations; stops when the update is below ``tol`` (rad, mm).
     Returns the 4x4 pose."""
     from scanner.fusion.kernels import point_to_plane_system
 
@@ -159,7 +169,7 @@ def _icp(b: _Levels, a: _Levels, level: str, T: np.ndarray, dist: float, iters: 
         except np.linalg.LinAlgError:
             break
         T = _exp_se3(dx, np.zeros(3)) @ T
-        if np.abs(dx[:3]).max() < 1e-7 and np.abs(dx[3:]).max() < 1e-6:
+        if np.abs(dx[:3]).max() < tol[0] and np.abs(dx[3:]).max() < tol[1]:
             break
     return T
 
@@ -237,8 +247,46 @@ def composed_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T0:
     return _mid_stage(a, b, i, j, p, np.asarray(T0), {"coarse": "composed"}, None)
 
 
+def prior_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T0: np.ndarray) -> PairResult:
+    """View j onto view i from a pose prior ``T0`` (j's frame -> i's; live fusion: the pose the
+    previous views predict) instead of a global registration: point-to-plane ICP on the coarse
+    level with correspondences within 4, 2 and 1 ``coarse_voxel_mm`` (a prior some millimetres and
+    degrees off converges; FPFH, RANSAC and FGR are not needed), then the fine stage of
+    :func:`composed_pair` (overlap pre-check, mid ICP, overlap test).  A prior that is too far off
+    fails that test like a pair that does not overlap: the caller then registers globally."""
+    v = p.coarse_voxel_mm
+    T = np.asarray(T0, np.float64)
+    for dist, iters in ((4.0 * v, 10), (2.0 * v, 10), (v, 20)):
+        T = _icp(b, a, "coarse", T, dist, iters, tol=_PRIOR_TOL)
+    q = _mid_stage(a, b, i, j, p, T, {"coarse": "prior"}, None, _PRIOR_TOL)
+    q.note = q.note.replace("composed solution", "solution from the prior")
+    return q
+
+
+#: the ICPs of :func:`prior_pair` stop once an update is below 2e-5 rad and 2 um (2 um at 100 mm):
+#: the joint refinement does the fine alignment
+_PRIOR_TOL = (2e-5, 2e-3)
+
+
+def checked_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T: np.ndarray) -> PairResult:
+    """View j onto view i at ``T`` as it is (live fusion's loop closures: the pose the registered
+    chain gives), checked like the end of the fine stage: accepted when the overlap at
+    ``mid_voxel_mm`` is at least ``min_fitness``; its residual and information matrix as there.
+    No ICP: the joint refinement over every pair aligns it."""
+    T = np.asarray(T, np.float64)
+    fit = _overlap(b, a, "fine", T, p.mid_voxel_mm)
+    extra: dict[str, Any] = {"coarse": "chain"}
+    if fit < p.min_fitness:
+        return PairResult(i, j, T, fit, float("nan"), np.eye(6), False,
+                          f"overlap {fit:.3f} at the chain's pose below min_fitness {p.min_fitness}", extra)
+    point_rms, p2p, info = _fine_stats(b, a, T, p.fine_dist_mm)
+    extra["point_rms_mm"] = round(point_rms, 4)
+    return PairResult(i, j, T, fit, p2p, info, True, "", extra)
+
+
 def _mid_stage(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T0: np.ndarray,
-               extra: dict[str, Any], amb: tuple | None) -> PairResult:
+               extra: dict[str, Any], amb: tuple | None, tol: tuple[float, float] = (1e-7, 1e-6)
+               ) -> PairResult:
     """Pre-check, mid ICP and acceptance from the start pose ``T0``; ``amb``: (second coarse
     solution overlaps nearly as well, their disagreement mm, names, overlaps) or None."""
     # cheap pre-check on the mid level at the start pose: a pair that barely overlaps (views far
@@ -249,7 +297,7 @@ def _mid_stage(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T0: np
         return PairResult(i, j, np.asarray(T0), pre, float("nan"), np.eye(6), False,
                           f"overlap {pre:.3f} at the {'composed' if amb is None else 'coarse'} solution "
                           f"below {0.5 * p.min_fitness:.3f}", extra)
-    Tm = _icp(b, a, "fine", T0, 2.0 * p.mid_voxel_mm, p.mid_iterations)
+    Tm = _icp(b, a, "fine", T0, 2.0 * p.mid_voxel_mm, p.mid_iterations, tol=tol)
     fit = _overlap(b, a, "fine", Tm, p.mid_voxel_mm)
     ambiguous = amb is not None and amb[0] and fit >= p.min_fitness and amb[1] > p.ambiguity_mm
     if fit < p.min_fitness and not ambiguous:
