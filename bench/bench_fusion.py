@@ -70,22 +70,41 @@ def _params(pairs: list[str]):
     import dataclasses
 
     from scanner.fusion import FuseParams, RegisterParams
+    from scanner.fusion.live import LiveParams
 
     top: dict = {}
     reg: dict = {}
     fields = {f.name: f for f in dataclasses.fields(FuseParams)}
     rfields = {f.name: f for f in dataclasses.fields(RegisterParams)}
+    lfields = {f.name for f in dataclasses.fields(LiveParams)}
     for kv in pairs:
         k, _, v = kv.partition("=")
+        if k in lfields:
+            continue  # _live_params
         if k in fields and k != "register":
             top[k] = type(getattr(FuseParams(), k))(v)
         elif k in rfields:
             reg[k] = type(getattr(RegisterParams(), k))(v)
         else:
-            raise SystemExit(f"--param {kv}: no such FuseParams / RegisterParams field")
+            raise SystemExit(f"--param {kv}: no such FuseParams / RegisterParams / LiveParams field")
     if pairs:
         print("parameters other than the defaults:", {**top, **reg})
     return FuseParams(register=RegisterParams(**reg), **top)
+
+
+def _live_params(pairs: list[str]):
+    import dataclasses
+
+    from scanner.fusion.live import LiveParams
+
+    d = LiveParams()
+    kw = {}
+    for kv in pairs:
+        k, _, v = kv.partition("=")
+        if k in {f.name for f in dataclasses.fields(LiveParams)}:
+            t = type(getattr(d, k))
+            kw[k] = (v.lower() in ("1", "true", "yes")) if t is bool else t(v)
+    return LiveParams(**kw)
 
 
 def _pose_error(Te: np.ndarray, Tt: np.ndarray, tv: np.ndarray) -> tuple[float, float]:
@@ -99,18 +118,19 @@ def _pose_error(Te: np.ndarray, Tt: np.ndarray, tv: np.ndarray) -> tuple[float, 
             float(np.degrees(np.linalg.norm(cv2.Rodrigues(E[:3, :3])[0]))))
 
 
-def _live(clouds: list[Path], truth: dict, params) -> int:
+def _live(clouds: list[Path], truth: dict, params, lparams) -> int:
     import os
 
     import open3d as o3d
 
     from scanner.fusion.live import LiveFusion
+    from scanner.fusion.views import view_from_cloud
     from scanner.pointcloud import read_ply
 
     truth_mesh = o3d.io.read_triangle_mesh(str(Path(clouds[0]).parent / "truth" / "head.ply"))
     tv = np.asarray(truth_mesh.vertices)
     for run in range(2):
-        live = LiveFusion(params)
+        live = LiveFusion(params, lparams)
         for k, c in enumerate(clouds):
             cloud = read_ply(c)  # not timed: the stream delivers a decoded cloud
             c0 = time.process_time()
@@ -121,17 +141,73 @@ def _live(clouds: list[Path], truth: dict, params) -> int:
                 e = _pose_error(live.poses[k], np.array(truth["views"][k]["view_to_first"]), tv)
                 err = f", pose error {e[0]:.4f} mm / {e[1]:.4f} deg"
             steps = {n: round(v) for n, v in r.timings_ms.items()}
+            starts = ", ".join(f"{q['views'][0]}: {q['start']}{'' if q['accepted'] else ' (rejected)'}"
+                               for q in r.pairs)
             print(f"pass {run} view {k}: {'registered' if r.registered else 'NOT registered'}, work "
                   f"{r.work_ms:.0f} ms wall, {cpu:.0f} ms CPU {steps}{err}; load average "
-                  f"{os.getloadavg()[0]:.1f}")
-        errs = [_pose_error(live.poses[k], np.array(truth["views"][k]["view_to_first"]), tv)
-                for k in range(1, len(clouds)) if live.poses[k] is not None]
-        if errs:
-            rms_mm = np.sqrt(np.mean([e[0] ** 2 for e in errs]))
-            rms_deg = np.sqrt(np.mean([e[1] ** 2 for e in errs]))
-            print(f"pass {run}: pose error RMS (views 1..) {rms_mm:.4f} mm, {rms_deg:.4f} deg; yaw coverage "
-                  f"{live.coverage()[0]:.2f}")
+                  f"{os.getloadavg()[0]:.1f}; pairs onto {starts or '-'}" + (f"; {r.note}" if r.note else ""))
+        _live_pose_rms(live, truth, tv, f"pass {run}", "after the last view")
+        if run == 0:
+            continue
+        # the end of a live session: every pose refined at once, then fused and meshed (finish)
+        t0, c0 = time.perf_counter(), time.process_time()
+        res = live.finish()
+        wall, cpu = 1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)
+        steps = {k: round(v) for k, v in res.timings_ms.items()}
+        print(f"pass {run}: finish (joint refinement of every pose, fuse, mesh) {wall:.0f} ms wall, "
+              f"{cpu:.0f} ms CPU {steps}")
+        _live_pose_rms(live, truth, tv, f"pass {run}", "after finish")
+        raw = [(r.points, r.pixels) for r in (view_from_cloud(c.name, read_ply(c)) for c in clouds)]
+        _evaluate(res, live.views, raw, truth, truth_mesh,
+                  [None if T is None else T.tolist() for T in live.poses])
     return 0
+
+
+def _live_pose_rms(live, truth: dict, tv: np.ndarray, label: str, what: str) -> None:
+    errs = [_pose_error(live.poses[k], np.array(truth["views"][k]["view_to_first"]), tv)
+            for k in range(1, len(live.poses)) if live.poses[k] is not None]
+    if errs:
+        rms_mm = np.sqrt(np.mean([e[0] ** 2 for e in errs]))
+        rms_deg = np.sqrt(np.mean([e[1] ** 2 for e in errs]))
+        print(f"{label}: pose error RMS (views 1..) {what} {rms_mm:.4f} mm, {rms_deg:.4f} deg (per view "
+              f"{', '.join(f'{e[0]:.4f}' for e in errs)} mm); yaw coverage {live.coverage()[0]:.2f}")
+
+
+def _evaluate(res, views, raw, truth, tm, poses) -> None:
+    """Mesh RMS to the truth, coverage of the truth area some view saw, spurious area, backdrop."""
+    tv = np.asarray(tm.vertices)
+    seen_pts = []
+    for k, (vw, T) in enumerate(zip(truth["views"], poses)):
+        if T is None:
+            continue
+        Tt = np.array(vw["view_to_first"])
+        seen_pts.append(_raw_subject(views[k], *raw[k]) @ Tt[:3, :3].T + Tt[:3, 3])
+    mv = np.asarray(res.mesh.vertices)
+    dmesh = _dist(mv, tm)
+    near = dmesh < 1.0
+    print(f"mesh: {len(mv)} vertices, {len(res.mesh.triangles)} triangles; RMS to truth "
+          f"{np.sqrt(np.mean(dmesh[near] ** 2)):.4f} mm over {near.mean() * 100:.2f} % of vertices")
+    allseen = np.vstack(seen_pts)
+    # area-weighted: each truth vertex stands for a third of its triangles' area; "seen" = within
+    # 0.5 mm of a subject point of a view that registered (placed by its TRUE pose); "covered" =
+    # within 0.5 mm of the mesh SURFACE (not just of a mesh vertex)
+    tt = np.asarray(tm.triangles)
+    ta = _tri_area(tm)
+    varea = np.bincount(tt.ravel(), weights=np.repeat(ta / 3, 3), minlength=len(tv))
+    seen = _dist(tv, allseen) < 0.5
+    covered = _dist(tv[seen], res.mesh) < 0.5
+    cov_area = float(varea[seen][covered].sum() / varea[seen].sum())
+    tri = np.asarray(res.mesh.triangles)
+    area = _tri_area(res.mesh)
+    cent = mv[tri].mean(axis=1)
+    spur = _dist(cent, tm) > 1.0
+    print(f"coverage: {cov_area * 100:.2f} % of the truth area some view saw ({varea[seen].sum():.0f} mm2; "
+          f"{covered.mean() * 100:.2f} % of its {seen.sum()} vertices); "
+          f"spurious area {area[spur].sum() / area.sum() * 100:.3f} % ({area[spur].sum():.1f} mm2)")
+    bd = truth.get("backdrop_mm", 0)
+    if bd:
+        far = float(mv[:, 2].max())
+        print(f"backdrop: deepest mesh vertex z = {far:.1f} mm (backdrop at {bd} mm)")
 
 
 def main() -> int:
@@ -174,7 +250,7 @@ def main() -> int:
             write_ply(c, reconstruct_capture(cap, rp).cloud)
         clouds.append(c)
     if a.live:
-        return _live(clouds, truth, params)
+        return _live(clouds, truth, params, _live_params(a.param))
     if a.tracemalloc:
         tracemalloc.start()
     t0 = time.perf_counter()
@@ -199,7 +275,6 @@ def main() -> int:
           f"subject points: {[int(v.subject.sum()) for v in views]}, pixel bins: "
           f"{[v.info.get('pixel_bin') for v in views]}")
     perr, aerr = [], []
-    seen_pts = []
     for k, (vw, rv) in enumerate(zip(truth["views"], res.views)):
         Tt = np.array(vw["view_to_first"])
         if rv["pose"] is None:
@@ -214,39 +289,12 @@ def main() -> int:
         if k:
             perr.append(rms)
             aerr.append(ang)
-        v = views[k]
-        seen_pts.append(_raw_subject(v, *raw[k]) @ Tt[:3, :3].T + Tt[:3, 3])
         print(f"  view {k}: fitness {rv['fitness']:.3f} residual {rv['residual_mm']} mm, "
               f"pose error {rms:.4f} mm / {ang:.4f} deg")
     if perr:
         print(f"pose error RMS (views 1..): {np.sqrt(np.mean(np.square(perr))):.4f} mm, "
               f"{np.sqrt(np.mean(np.square(aerr))):.4f} deg")
-    mv = np.asarray(res.mesh.vertices)
-    dmesh = _dist(mv, tm)
-    near = dmesh < 1.0
-    print(f"mesh: {len(mv)} vertices, {len(res.mesh.triangles)} triangles; RMS to truth "
-          f"{np.sqrt(np.mean(dmesh[near] ** 2)):.4f} mm over {near.mean() * 100:.2f} % of vertices")
-    allseen = np.vstack(seen_pts)
-    # area-weighted: each truth vertex stands for a third of its triangles' area; "seen" = within
-    # 0.5 mm of a subject point of a view that registered (placed by its TRUE pose); "covered" =
-    # within 0.5 mm of the mesh SURFACE (not just of a mesh vertex)
-    tt = np.asarray(tm.triangles)
-    ta = _tri_area(tm)
-    varea = np.bincount(tt.ravel(), weights=np.repeat(ta / 3, 3), minlength=len(tv))
-    seen = _dist(tv, allseen) < 0.5
-    covered = _dist(tv[seen], res.mesh) < 0.5
-    cov_area = float(varea[seen][covered].sum() / varea[seen].sum())
-    tri = np.asarray(res.mesh.triangles)
-    area = _tri_area(res.mesh)
-    cent = mv[tri].mean(axis=1)
-    spur = _dist(cent, tm) > 1.0
-    print(f"coverage: {cov_area * 100:.2f} % of the truth area some view saw ({varea[seen].sum():.0f} mm2; "
-          f"{covered.mean() * 100:.2f} % of its {seen.sum()} vertices); "
-          f"spurious area {area[spur].sum() / area.sum() * 100:.3f} % ({area[spur].sum():.1f} mm2)")
-    bd = truth.get("backdrop_mm", 0)
-    if bd:
-        far = float(mv[:, 2].max())
-        print(f"backdrop: deepest mesh vertex z = {far:.1f} mm (backdrop at {bd} mm)")
+    _evaluate(res, views, raw, truth, tm, [rv["pose"] for rv in res.views])
     tms = {"load": round(t_load), **{k: round(v) for k, v in res.timings_ms.items()},
            "end_to_end": round(total)}
     print("timings_ms (from cloud PLYs, wall clock):", tms)

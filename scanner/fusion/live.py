@@ -40,7 +40,15 @@ import numpy as np
 
 from scanner.errors import ScannerError
 from scanner.fusion.mesh import fuse_points, mesh_from_points, mesh_from_sdf
-from scanner.fusion.register import PairResult, ViewLevels, composed_pair, refine_joint, register_views
+from scanner.fusion.register import (
+    PairResult,
+    ViewLevels,
+    checked_pair,
+    composed_pair,
+    prior_pair,
+    refine_joint,
+    register_views,
+)
 from scanner.fusion.views import View, bin_view, segment_views, subject_normals, view_from_cloud
 from scanner.pointcloud import PointCloud
 
@@ -58,6 +66,12 @@ class LiveParams:
     sector_deg: float = 30.0
     sector_area_mm2: float = 400.0
     segment_against: int = 2
+    #: register a view from a pose prior first (:meth:`LiveFusion._priors`), globally only when that
+    #: fails
+    use_priors: bool = True
+    #: refine each new pair jointly before the pose graph (the final :meth:`LiveFusion.refine`
+    #: refines every pose at the end either way)
+    refine_pairs: bool = False
 
 
 @dataclass
@@ -169,11 +183,9 @@ class LiveFusion:
         """Segment, register and account for one view (module docstring)."""
         t0 = time.perf_counter()
         bin_view(view, getattr(self.p, "pixel_bin_mm", 0.0))
-        refs = [View(v.name, v.points, v.confidence, v.pixels, cache=v.cache, count=v.count,
-                     parent=v.parent)
-                for v in self.views[-self.lp.segment_against:]]
+        refs = self.views[-self.lp.segment_against:]
         try:
-            segment_views([view, *refs], self.p.cluster_voxel_mm, self.p.static_tol_mm)
+            segment_views([view, *refs], self.p.cluster_voxel_mm, self.p.static_tol_mm, only=0)
         except ScannerError as exc:
             return self._skip(view.name, f"no subject found: {exc}")
         t1 = time.perf_counter()
@@ -237,19 +249,82 @@ class LiveFusion:
         if li is None or lj is None:
             return self._pair(i, j)
         p = self.p.register
+        if not self.lp.refine_pairs:
+            # the chain's pose checked as it is (overlap, residual): the final refinement over
+            # every pair (refine) aligns it; a mid ICP here would only move it within the noise
+            q = checked_pair(li, lj, i, j, p, T0)
+            good = [x.rmse_mm for x in self.pairs if x.accepted and math.isfinite(x.rmse_mm)]
+            if q.accepted and good and q.rmse_mm > p.residual_ratio * float(np.median(good)):
+                q.accepted = False
+                q.note = (f"residual {q.rmse_mm:.3f} mm over {p.residual_ratio:g} x the pairs' median "
+                          f"{float(np.median(good)):.3f} mm")
+            return q
         q = composed_pair(li, lj, i, j, p, T0)
-        if q.accepted and p.joint_iterations > 0:
-            hashes = {0: li.hash("subject", p.joint_dist_mm), 1: lj.hash("subject", p.joint_dist_mm)}
-            poses = refine_joint([self.subjects[i], self.subjects[j]], [self.normals[i], self.normals[j]],
-                                 [np.eye(4), q.T], [(0, 1)], p, None, hashes)
-            q.T = np.linalg.inv(poses[0]) @ poses[1]
+        if q.accepted:
+            self._refine_pair(q)
         return q
+
+    def _priors(self, k: int, placed: list[int]) -> list[tuple[str, int, np.ndarray]]:
+        """Pose priors for view k onto the most recent registered view i: (name, i, k's frame ->
+        i's).  Consecutive views of a turning subject are close in pose: the motion between the
+        last two registered views repeated (constant velocity, when they are as many views apart
+        as i and k), then i's own pose (no motion)."""
+        i = placed[-1]
+        out: list[tuple[str, int, np.ndarray]] = []
+        if len(placed) >= 2 and k - i == i - placed[-2]:
+            Ph, Pi = self.poses[placed[-2]], self.poses[i]
+            assert Ph is not None and Pi is not None
+            out.append(("constant velocity", i, np.linalg.inv(Ph) @ Pi))
+        out.append(("previous pose", i, np.eye(4)))
+        return out
+
+    def _prior_anchor(self, k: int, placed: list[int]) -> tuple[PairResult | None, str]:
+        """View k registered onto the most recent registered view from a pose prior
+        (:meth:`_priors`, :func:`scanner.fusion.register.prior_pair`), then refined jointly on the
+        pair like :meth:`_pair`; None when no prior passes the overlap test and a residual no
+        worse than ``residual_ratio`` x the median of the pairs accepted so far (the offline
+        false-match rule; without an accepted pair to compare with, no prior is trusted)."""
+        p = self.p.register
+        good = [q.rmse_mm for q in self.pairs if q.accepted and math.isfinite(q.rmse_mm)]
+        if not good or not self.lp.use_priors:
+            return None, ""
+        ref = float(np.median(good))
+        why = []
+        for name, i, T0 in self._priors(k, placed):
+            li, lk = self.levels[i], self.levels[k]
+            if li is None or lk is None:
+                break
+            q = prior_pair(li, lk, i, k, p, T0)
+            if q.accepted and q.rmse_mm > p.residual_ratio * ref:
+                q.accepted = False
+                q.note = (f"residual {q.rmse_mm:.3f} mm over {p.residual_ratio:g} x the pairs' median "
+                          f"{ref:.3f} mm")
+            if q.accepted:
+                q.extra["prior"] = name
+                self._refine_pair(q)
+                return q, ""
+            why.append(f"{name}: {q.note or 'not accepted'}")
+        return None, "; ".join(why)
+
+    def _refine_pair(self, q: PairResult) -> None:
+        """The pair's joint refinement (register_views' last step) from its accepted pose."""
+        p = self.p.register
+        if p.joint_iterations <= 0 or not self.lp.refine_pairs:
+            return
+        li, lj = self.levels[q.i], self.levels[q.j]
+        assert li is not None and lj is not None
+        hashes = {0: li.hash("subject", p.joint_dist_mm), 1: lj.hash("subject", p.joint_dist_mm)}
+        poses = refine_joint([self.subjects[q.i], self.subjects[q.j]], [self.normals[q.i], self.normals[q.j]],
+                             [np.eye(4), q.T], [(0, 1)], p, None, hashes)
+        q.T = np.linalg.inv(poses[0]) @ poses[1]
 
     def _register(self, k: int) -> tuple[str, list[dict[str, Any]]]:
         placed = [i for i in range(k) if self.poses[i] is not None]
         tried: list[PairResult] = []
-        anchor = None
-        for i in reversed(placed):  # the most recent registered view first, then older ones
+        anchor, prior_note = self._prior_anchor(k, placed)
+        if anchor is not None:
+            tried.append(anchor)
+        for i in reversed(placed if anchor is None else []):  # the most recent first, then older ones
             q = self._pair(i, k)
             tried.append(q)
             if q.accepted:
@@ -287,12 +362,14 @@ class LiveFusion:
             good.append(q)
         self.pairs.extend(q for q in tried)
         self._solve()
-        return "", [self._pair_dict(q) for q in tried]
+        note = "" if not prior_note else f"registered globally (the pose priors failed: {prior_note})"
+        return note, [self._pair_dict(q) for q in tried]
 
     def _pair_dict(self, q: PairResult) -> dict[str, Any]:
         return {"views": [self.views[q.i].name, self.views[q.j].name], "fitness": round(q.fitness, 4),
                 "residual_mm": None if not math.isfinite(q.rmse_mm) else round(q.rmse_mm, 4),
-                "accepted": q.accepted, "note": q.note}
+                "accepted": q.accepted, "note": q.note,
+                "start": q.extra.get("prior") or q.extra.get("coarse")}
 
     def _solve(self) -> None:
         """Pose graph over every accepted pair so far (view 0 fixed)."""
@@ -324,6 +401,28 @@ class LiveFusion:
         for k in nodes:
             self.poses[k] = ref @ np.asarray(pg.nodes[slot[k]].pose)
 
+    def refine(self) -> None:
+        """All registered poses refined at once over every accepted pair (view 0 fixed):
+        :func:`scanner.fusion.register.refine_joint`, as ``scanner fuse`` does offline after its
+        pose graph; each view's per-point trust ``confidence x cos^2`` weights its residuals."""
+        p = self.p.register
+        edges = [(q.i, q.j) for q in self.pairs
+                 if q.accepted and self.poses[q.i] is not None and self.poses[q.j] is not None]
+        if not edges or p.joint_iterations <= 0:
+            return
+        trust = []
+        for k, v in enumerate(self.views):
+            s = self.subjects[k]
+            ray = -s / np.maximum(np.linalg.norm(s, axis=1, keepdims=True), 1e-9)
+            cos = np.clip(np.einsum("ij,ij->i", self.normals[k], ray), 0, 1)
+            trust.append(v.weight()[v.subject] * cos**2)
+        hashes = {}
+        for k in {e for ij in edges for e in ij}:
+            lv = self.levels[k]
+            if lv is not None:
+                hashes[k] = lv.hash("subject", p.joint_dist_mm)
+        self.poses = refine_joint(self.subjects, self.normals, self.poses, edges, p, trust, hashes)
+
     # -- the mesh -----------------------------------------------------------------------------
     def finish(self) -> Any:
         """Fuse and mesh the registered views; a :class:`scanner.fusion.FusionResult`."""
@@ -332,6 +431,8 @@ class LiveFusion:
         if self.registered == 0:
             raise FusionError("no view was registered: nothing to fuse")
         t0 = time.perf_counter()
+        self.refine()
+        tr = time.perf_counter()
         used = [(self.subjects[k], self.normals[k], v.weight()[v.subject], self.poses[k])
                 for k, v in enumerate(self.views) if self.poses[k] is not None]
         fp, fn, fw, seen = fuse_points(used, self.p.fuse_voxel_mm)
@@ -361,7 +462,8 @@ class LiveFusion:
                 "segmentation": v.info.get("segmentation"), "note": rep.note if rep else ""})
         pairs = [self._pair_dict(q) for q in self.pairs]
         work = [r.work_ms for r in self.reports if r.work_ms > 0]
-        timings = {"views_work_total": float(sum(work)), "fuse": (t1 - t0) * 1e3, "mesh": (t2 - t1) * 1e3}
+        timings = {"views_work_total": float(sum(work)), "joint_refine": (tr - t0) * 1e3,
+                   "fuse": (t1 - tr) * 1e3, "mesh": (t2 - t1) * 1e3}
         return FusionResult(mesh, views, pairs, fp, timings, facts)
 
 

@@ -226,8 +226,10 @@ def _is_far_plane(c: np.ndarray, others: list[np.ndarray]) -> bool:
 
 
 def segment_views(views: list[View], cluster_voxel_mm: float = 3.0, static_tol_mm: float = 1.5,
-                  static_share: float = 0.6) -> None:
-    """Set ``view.subject`` of every view (module docstring); ``view.info["segmentation"]``."""
+                  static_share: float = 0.6, only: int | None = None) -> None:
+    """Set ``view.subject`` of every view (module docstring); ``view.info["segmentation"]``.
+    ``only``: segment that view alone, the others serving as references (live fusion: the new
+    view against the last ones received)."""
     from scanner.fusion.kernels import PointHash
 
     cents, labels, invs = [], [], []
@@ -248,6 +250,8 @@ def segment_views(views: list[View], cluster_voxel_mm: float = 3.0, static_tol_m
         invs.append(inv)
         labels.append(lab)
     for i, v in enumerate(views):
+        if only is not None and i != only:
+            continue
         lab = labels[i]
         ids = [k for k in np.unique(lab) if k >= 0]
         if not ids:
