@@ -440,7 +440,8 @@ class LiveFusion:
         if self.p.keep_closed:
             mesh, facts = mesh_from_points(fp, fn, self.p.poisson_cell_mm, self.p.trim_mm, True)
         else:
-            mesh, facts = mesh_from_sdf(fp, fn, fw, self.p.mesh_voxel_mm, self.p.mesh_radius_mm)
+            mesh, facts = mesh_from_sdf(fp, fn, fw, self.p.mesh_voxel_mm, self.p.mesh_radius_mm,
+                                        self.p.mesh_min_weight, self.p.mesh_min_support)
         t2 = time.perf_counter()
         if len(mesh.triangles) == 0:
             raise FusionError("the fused surface is empty")
