@@ -108,3 +108,48 @@ def test_live_fusion_from_a_daemon_on_sim_with_the_head_turning(tmp_path, capsys
     mesh = o3d.io.read_triangle_mesh(str(out))
     assert len(mesh.triangles) > 10000
     assert float(np.asarray(mesh.vertices)[:, 2].max()) < 600  # no backdrop (wall at 650 mm)
+
+
+def test_views_register_from_the_pose_prior_and_a_foreign_view_is_skipped() -> None:
+    """Consecutive views of a turning head register from the previous views' motion (no global
+    registration); a view of another object fails the prior and the global registration, is
+    reported and left out, and the next head view still registers (from the last pose); after
+    ``refine`` the poses match the truth."""
+    from hil_sim.scenes import make_plane
+    from hil_sim.session import pose_motion, posed_head
+    from tests.test_fusion import _cast_view
+
+    yaws = [-20.0, 0.0, 20.0, 40.0]
+    shifts = [(0, 0, 0), (1, -1, 1), (-1, 1, -1), (0, 1, 1)]
+    clouds, motions = [], []
+    for k, (y, s) in enumerate(zip(yaws, shifts)):
+        clouds.append(_cast_view(posed_head(350.0, 3, resolution=512, yaw=y, pitch=0.5 * k, shift=s,
+                                            backdrop=600), seed=k))
+        motions.append(pose_motion(350.0, 3, y, 0.5 * k, s, resolution=512))
+    plane = _cast_view(make_plane(400.0, tilt_x_deg=20, width_mm=150, height_mm=150), seed=9)
+    lf = LiveFusion()
+    reps = [lf.add_cloud(f"v{k}", c) for k, c in enumerate(clouds[:3])]
+    foreign = lf.add_cloud("plane", plane)
+    reps.append(lf.add_cloud("v3", clouds[3]))
+    assert [r.registered for r in reps] == [True] * 4
+    assert not foreign.registered and "does not register" in foreign.note
+    assert lf.poses[3] is None and lf.registered == 4
+    # view 1 registered globally (no prior to trust yet); views 2 and v3 from the priors
+    assert reps[1].pairs[0]["start"] in ("ransac", "fgr")
+    assert reps[2].pairs[0]["start"] == "constant velocity"
+    assert reps[3].pairs[0]["start"] in ("constant velocity", "previous pose"), reps[3].pairs
+    lf.refine()
+    # the same poses as the offline pipeline on the four head views (a faceted 512-mesh and 0.6 mm
+    # ray spacing: 0.09-0.28 mm from the truth either way; the accuracy is the bench's)
+    from scanner.fusion import fuse, view_from_cloud
+
+    batch = fuse([view_from_cloud(f"v{k}", c) for k, c in enumerate(clouds)])
+    for k, idx in ((1, 1), (2, 2), (3, 4)):
+        true = motions[0] @ np.linalg.inv(motions[k])  # view k -> view 0
+        pts = clouds[k].points[::50].astype(np.float64)
+        errs = []
+        for P in (lf.poses[idx], np.array(batch.views[k]["pose"])):
+            E = np.linalg.inv(P) @ true
+            d = pts @ E[:3, :3].T + E[:3, 3] - pts
+            errs.append(float(np.sqrt(np.mean(np.sum(d**2, 1)))))
+        assert errs[0] < 0.35 and abs(errs[0] - errs[1]) < 0.01, errs  # mm
