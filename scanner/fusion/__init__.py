@@ -66,7 +66,11 @@ class FuseParams:
     mesh_voxel_mm: float = 0.5
     mesh_radius_mm: float = 1.1
     mesh_min_support: float = 0.3
-    mesh_min_weight: float = 0.005
+    #: the weighted kernel sum's floor, x its median (0: off; the rule before mesh_min_mean_weight)
+    mesh_min_weight: float = 0.0
+    #: fused points whose neighbourhood's mean weight per raw measurement (confidence x cos^2) is
+    #: below this x its median are left out of the mesh (mesh.mean_weight_keep)
+    mesh_min_mean_weight: float = 0.01
     poisson_cell_mm: float = 0.6
     trim_mm: float = 1.0
     keep_closed: bool = False
@@ -140,14 +144,16 @@ def fuse(views: list[View], params: FuseParams | None = None) -> FusionResult:
             log.warning("%s left out: %s", v.name, rep[-1]["note"])
     used = [(subjects[k], normals[k], v.weight()[v.subject], poses[k])
             for k, v in enumerate(views) if poses[k] is not None]
-    fp, fn, fw, seen = fuse_points(used, p.fuse_voxel_mm)
+    raw: list = [None if v.count is None else v.count[v.subject] for k, v in enumerate(views)
+                 if poses[k] is not None]
+    fp, fn, fw, seen = fuse_points(used, p.fuse_voxel_mm, raw)
     t3 = time.perf_counter()
     c3 = time.process_time()
     if p.keep_closed:
         mesh, facts = mesh_from_points(fp, fn, p.poisson_cell_mm, p.trim_mm, True)
     else:
         mesh, facts = mesh_from_sdf(fp, fn, fw, p.mesh_voxel_mm, p.mesh_radius_mm, p.mesh_min_weight,
-                                    p.mesh_min_support)
+                                    p.mesh_min_support, p.mesh_min_mean_weight, raw[0])
     t4 = time.perf_counter()
     c4 = time.process_time()
     facts["area_mm2"] = round(float(mesh.get_surface_area()), 1)

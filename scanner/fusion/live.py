@@ -435,13 +435,16 @@ class LiveFusion:
         tr = time.perf_counter()
         used = [(self.subjects[k], self.normals[k], v.weight()[v.subject], self.poses[k])
                 for k, v in enumerate(self.views) if self.poses[k] is not None]
-        fp, fn, fw, seen = fuse_points(used, self.p.fuse_voxel_mm)
+        raw: list = [None if v.count is None else v.count[v.subject] for k, v in enumerate(self.views)
+                     if self.poses[k] is not None]
+        fp, fn, fw, seen = fuse_points(used, self.p.fuse_voxel_mm, raw)
         t1 = time.perf_counter()
         if self.p.keep_closed:
             mesh, facts = mesh_from_points(fp, fn, self.p.poisson_cell_mm, self.p.trim_mm, True)
         else:
             mesh, facts = mesh_from_sdf(fp, fn, fw, self.p.mesh_voxel_mm, self.p.mesh_radius_mm,
-                                        self.p.mesh_min_weight, self.p.mesh_min_support)
+                                        self.p.mesh_min_weight, self.p.mesh_min_support,
+                                        self.p.mesh_min_mean_weight, raw[0])
         t2 = time.perf_counter()
         if len(mesh.triangles) == 0:
             raise FusionError("the fused surface is empty")

@@ -23,7 +23,8 @@ import numpy as np
 from scanner.errors import ParameterError
 from scanner.fsutil import atomic_path
 
-__all__ = ["fuse_points", "mesh_from_points", "mesh_from_sdf", "point_normals", "view_normals", "write_mesh"]
+__all__ = ["fuse_points", "mean_weight_keep", "mesh_from_points", "mesh_from_sdf", "point_normals",
+           "view_normals", "write_mesh"]
 
 log = logging.getLogger("scanner.fusion.mesh")
 
@@ -56,13 +57,15 @@ def view_normals(points: np.ndarray, pixels: np.ndarray | None, pixel_scale: int
     return point_normals(points), np.ones(len(points), bool)
 
 
-def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], voxel_mm: float
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], voxel_mm: float,
+                counts: list[Any] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Weighted voxel average of ``(points (N,3) in view frame, normals (N,3) towards that view's
     camera, confidence (N,), pose 4x4)`` per view.
 
     Returns fused points (M, 3), unit normals (M, 3) in the common frame, the summed weight of
-    each fused point (M,) and the number of views that saw it (M,)."""
+    each fused point (M,) and the number of views that saw it (M,).  ``counts``: per view the raw
+    points each point stands for (N,) or None (one each); the list is replaced by one array, the
+    raw points of each fused point (M,), for :func:`mean_weight_keep`."""
     from scanner.fusion.kernels import view_weights, voxel_average, voxel_keys_of, weighted_place
 
     ws = [view_weights(pts, n, conf) for pts, n, conf, _T in views]  # confidence x cos^2
@@ -78,7 +81,37 @@ def fuse_points(views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
 
     # one stable sort and one pass (numba) over the voxels' runs, in place of np.unique's inverse
     # and seven bincounts; fused points in voxel-key order, sums in point order as before
-    return voxel_average(np.argsort(lin, kind="stable"), lin, pts, nrm, w, vid, len(views))
+    order = np.argsort(lin, kind="stable")
+    out = voxel_average(order, lin, pts, nrm, w, vid, len(views))
+    if counts is not None:
+        # the raw points each fused point stands for: each view's counts in placement order (the
+        # points weighted_place kept), summed over the runs of the sorted voxel keys
+        c = np.concatenate([np.ones(int((w_k > 1e-3).sum())) if c_k is None else
+                            np.asarray(c_k, np.float64)[w_k > 1e-3] for c_k, w_k in zip(counts, ws)])
+        ls = lin[order]
+        counts.clear()
+        counts.append(np.add.reduceat(c[order], np.flatnonzero(np.diff(ls, prepend=ls[0] - 1)))
+                      if len(ls) else np.zeros(0))
+    return out
+
+
+def mean_weight_keep(points: np.ndarray, weights: np.ndarray, raw: np.ndarray | None, cell_mm: float,
+                     min_mean_weight: float) -> np.ndarray:
+    """Which fused points (M,) are kept for the surface: those whose neighbourhood (cells of
+    ``cell_mm``) has a mean weight per raw measurement, ``sum w / sum raw`` (``confidence x cos^2``
+    of the raw points there), of at least ``min_mean_weight`` x its median over the fused points.
+    A quality test, not a quantity test: it does not depend on how finely the views sample the
+    surface or on how many views overlap elsewhere (``raw``: the raw points per fused point,
+    :func:`fuse_points` ``counts``; None: one each)."""
+    if min_mean_weight <= 0 or len(points) == 0:
+        return np.ones(len(points), bool)
+    from scanner.fusion.kernels import voxel_keys_of
+
+    n = np.ones(len(points)) if raw is None else np.asarray(raw, np.float64)
+    lin = voxel_keys_of(np.asarray(points, np.float64), float(cell_mm))
+    _u, inv = np.unique(lin, return_inverse=True)
+    mean = (np.bincount(inv, weights) / np.maximum(np.bincount(inv, n), 1e-12))[inv]
+    return mean >= min_mean_weight * float(np.median(mean))
 
 
 def mesh_from_points(points: np.ndarray, normals: np.ndarray, cell_mm: float = 0.6, trim_mm: float = 1.0,
@@ -137,7 +170,8 @@ def write_mesh(path: str | Path, mesh: Any) -> Path:
 
 
 def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxel_mm: float = 0.5,
-                  radius_mm: float = 1.1, min_weight: float = 0.005, min_support: float = 0.3
+                  radius_mm: float = 1.1, min_weight: float = 0.0, min_support: float = 0.3,
+                  min_mean_weight: float = 0.01, raw: np.ndarray | None = None
                   ) -> tuple[Any, dict[str, Any]]:
     """Marching cubes (numba, :func:`scanner.fusion.kernels.marching_cubes`) of the implicit
     moving-least-squares surface of the fused oriented points
@@ -148,12 +182,20 @@ def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, 
     * its geometric support ``sum_i phi_i`` (one point's kernel = 1 at its centre) is at least
       ``min_support`` (0.3: within about 0.75 ``radius_mm`` of a point - the surface reaches as
       far as the points do, whatever their weights), and
-    * its weighted kernel sum is at least ``min_weight`` x the median (drops only the surface
-      that nothing but very grazing or low-confidence points saw)."""
+    * its weighted kernel sum is at least ``min_weight`` x the median (0: off, the default).
+
+    Before the splat, the fused points whose neighbourhood's mean weight per raw measurement is
+    below ``min_mean_weight`` x the median are left out (:func:`mean_weight_keep`, cells of
+    ``radius_mm``; ``raw``: raw points per fused point): only the surface that nothing but very
+    grazing or low-confidence measurements saw is dropped, whatever the sampling density."""
     import open3d as o3d
 
     from scanner.fusion.kernels import marching_cubes, mesh_components, splat_sdf
 
+    keep = mean_weight_keep(points, weights, raw, radius_mm, min_mean_weight)
+    dropped = int(len(keep) - np.count_nonzero(keep))
+    if dropped:
+        points, normals, weights = points[keep], normals[keep], weights[keep]
     keys, sdf, den, geo = splat_sdf(points, normals, weights, voxel_mm, radius_mm)
     pos = den[geo >= min_support]
     thr = float(min_weight * np.median(pos[:: max(1, len(pos) // 100000)])) if len(pos) else np.inf
@@ -164,7 +206,8 @@ def mesh_from_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, 
     verts, tri = marching_cubes(keys, np.clip(sdf / np.float32(2.0 * voxel_mm), -1.0, 1.0), used, voxel_mm)
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts), o3d.utility.Vector3iVector(tri))
     facts: dict[str, Any] = {"mesh_method": "implicit-mls", "voxel_mm": voxel_mm, "blocks": len(keys),
-                             "blocks_meshed": int(used.any(axis=1).sum())}
+                             "blocks_meshed": int(used.any(axis=1).sum()),
+                             "low_weight_points_dropped": dropped}
     tri_cl, areas = mesh_components(verts, tri)
     if len(areas) > 1:
         small = areas[tri_cl] < 0.01 * areas.max()
