@@ -6,15 +6,17 @@ view's left camera optical frame (mm):
 * the subject of each view - :func:`scanner.fusion.views.segment_views` of the new view against
   the last two views received (the static room is what did not move between them; the first
   view alone: the far-plane rule) - and its normals (:func:`scanner.fusion.mesh.view_normals`);
-* a pose per view: the new view is registered without a prior
-  (:func:`scanner.fusion.register.register_views` on the pair) onto the most recent registered
-  view; placed by that pair, it is then registered onto up to ``loop_pairs`` more registered
+* a pose per view: the new view is registered onto the most recent registered view from a pose
+  prior first (:meth:`LiveFusion._priors`: the last motion repeated, then no motion;
+  :func:`scanner.fusion.register.prior_pair`, accepted only with a residual within
+  ``residual_ratio`` x the median of the pairs so far), and without a prior
+  (:func:`scanner.fusion.register.register_views` on the pair) only when that fails; placed by
+  that pair, it is checked at the chain's pose against up to ``loop_pairs`` more registered
   views whose viewing direction (camera axis in the first frame) is within ``loop_angle_deg``
-  of its own (loop closures: from the pose the chain gives, verified by the mid ICP and the
-  overlap test, no global registration).  A loop closure that disagrees with the chain by more than
-  ``consistency_mm`` RMS is rejected; all accepted pairs form one pose graph (open3d
-  Levenberg-Marquardt, view 0 fixed) re-solved after every view, so the solution is not a
-  drifting chain;
+  of its own (loop closures, :func:`scanner.fusion.register.checked_pair`).  All accepted pairs
+  form one pose graph (open3d Levenberg-Marquardt, view 0 fixed) re-solved after every view,
+  and :meth:`LiveFusion.refine` (called by :meth:`LiveFusion.finish`) refines every pose at
+  once over every pair, as the offline pipeline does;
 * a view that does not register onto any earlier one is reported and left out (it may be
   retried by nothing: the person is asked to turn back); a gap in scan ids (a cloud lost by a
   slow consumer) is reported by :func:`fuse_stream`;
