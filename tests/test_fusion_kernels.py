@@ -263,11 +263,12 @@ def test_fuse_points_matches_a_numpy_reference():
         T = _exp_se3(rng.normal(scale=[0.01, 0.01, 0.01, 1, 1, 1]), np.zeros(3)) if k else np.eye(4)
         views.append((pts, nrm, conf, T))
     fp, fn, fw, seen = fuse_points(views, 0.4)
-    P, N, W, V = [], [], [], []
+    P, N, W, V, OK = [], [], [], [], []
     for k, (pts, nrm, conf, T) in enumerate(views):
         cos = np.clip(np.einsum("ij,ij->i", nrm, -pts / np.linalg.norm(pts, axis=1, keepdims=True)), 0, 1)
         w = conf * cos**2
         ok = w > 1e-3
+        OK.append(ok)
         P.append(pts[ok] @ T[:3, :3].T + T[:3, 3])
         N.append(nrm[ok] @ T[:3, :3].T)
         W.append(w[ok])
@@ -286,6 +287,29 @@ def test_fuse_points_matches_a_numpy_reference():
     nref = np.stack([np.bincount(inv, weights=W * N[:, c]) for c in range(3)], 1)
     assert np.allclose(fn, nref / np.linalg.norm(nref, axis=1, keepdims=True), atol=1e-9)
     assert np.array_equal(seen, [len(np.unique(V[inv == g])) for g in range(len(keys))])
+    # the raw points each fused point stands for (a binned view's counts; None: one each)
+    cnts = [rng.integers(1, 5, 3000).astype(float), None, rng.integers(1, 3, 3000).astype(float)]
+    raw: list = list(cnts)
+    fuse_points(views, 0.4, raw)
+    C = np.concatenate([(np.ones(3000) if c is None else c)[OK[k]] for k, c in enumerate(cnts)])
+    assert len(raw) == 1 and np.allclose(raw[0], np.bincount(inv, weights=C))
+
+
+def test_mean_weight_cut_is_a_quality_test_not_a_quantity_test():
+    """mesh.mean_weight_keep drops the surface whose raw measurements are all very grazing (mean
+    ``confidence x cos^2`` per measurement under 1 % of the median), however finely it is
+    sampled; the weighted sum per fused point alone would keep a finely sampled grazing strip."""
+    from scanner.fusion.mesh import mean_weight_keep
+
+    x, y = np.meshgrid(np.arange(0, 60, 0.4), np.arange(0, 20, 0.4))
+    p = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1)
+    grazing = p[:, 0] >= 50  # seen only at about 87 deg (cos^2 0.002), 8 raw points per fused one
+    raw = np.where(grazing, 8.0, np.where(p[:, 0] < 25, 4.0, 1.0))
+    w = raw * np.where(grazing, 0.002, 0.5)
+    keep = mean_weight_keep(p, w, raw, 1.1, 0.01)
+    assert keep[p[:, 0] < 49].all() and not keep[p[:, 0] > 51].any()
+    # counted per fused point instead (no raw counts), the dense grazing strip would be kept
+    assert mean_weight_keep(p, w, None, 1.1, 0.01)[p[:, 0] > 51].all()
 
 
 def test_point_to_plane_system_matches_numpy(monkeypatch):
