@@ -282,8 +282,8 @@ class LiveFusion:
 
     def _prior_anchor(self, k: int, placed: list[int]) -> tuple[PairResult | None, str]:
         """View k registered onto the most recent registered view from a pose prior
-        (:meth:`_priors`, :func:`scanner.fusion.register.prior_pair`), then refined jointly on the
-        pair like :meth:`_pair`; None when no prior passes the overlap test and a residual no
+        (:meth:`_priors`, :func:`scanner.fusion.register.prior_pair`; refined jointly on the pair
+        with ``refine_pairs``); None when no prior passes the overlap test and a residual no
         worse than ``residual_ratio`` x the median of the pairs accepted so far (the offline
         false-match rule; without an accepted pair to compare with, no prior is trusted)."""
         p = self.p.register
