@@ -134,8 +134,9 @@ def test_views_register_from_the_pose_prior_and_a_foreign_view_is_skipped() -> N
     assert [r.registered for r in reps] == [True] * 4
     assert not foreign.registered and "does not register" in foreign.note
     assert lf.poses[3] is None and lf.registered == 4
-    # view 1 registered globally (no prior to trust yet); views 2 and v3 from the priors
-    assert reps[1].pairs[0]["start"] in ("ransac", "fgr")
+    # view 1 from the no-motion prior (checked against the views' own noise), view 2 from the
+    # constant velocity, v3 (after the foreign view) from either
+    assert reps[1].pairs[0]["start"] == "previous pose"
     assert reps[2].pairs[0]["start"] == "constant velocity"
     assert reps[3].pairs[0]["start"] in ("constant velocity", "previous pose"), reps[3].pairs
     lf.refine()
@@ -153,3 +154,32 @@ def test_views_register_from_the_pose_prior_and_a_foreign_view_is_skipped() -> N
             d = pts @ E[:3, :3].T + E[:3, 3] - pts
             errs.append(float(np.sqrt(np.mean(np.sum(d**2, 1)))))
         assert errs[0] < 0.35 and abs(errs[0] - errs[1]) < 0.01, errs  # mm
+
+
+def test_a_mirror_side_first_pair_is_not_taken_from_the_prior() -> None:
+    """Two views of a face turned -45 and +45 deg: from the no-motion prior the ICP slides one
+    onto the other's mirror side and overlaps, but its residual is many times the views' own
+    noise, so the prior's pair is refused; the global registration decides (a wrong pose from
+    the prior would be accepted silently otherwise)."""
+    from hil_sim.session import pose_motion, posed_head
+    from scanner.fusion.register import prior_pair, self_residual
+    from tests.test_fusion import _cast_view
+
+    clouds, motions = [], []
+    for k, y in enumerate((-45.0, 45.0)):
+        clouds.append(_cast_view(posed_head(350.0, 3, resolution=512, yaw=y, backdrop=600), seed=k))
+        motions.append(pose_motion(350.0, 3, y, 0.0, (0, 0, 0), resolution=512))
+    lf = LiveFusion()
+    lf.add_cloud("a", clouds[0])
+    r = lf.add_cloud("b", clouds[1])
+    assert r.pairs and r.pairs[0]["start"] != "previous pose", r.pairs
+    if r.registered:  # globally: then it must be right
+        E = np.linalg.inv(lf.poses[1]) @ (motions[0] @ np.linalg.inv(motions[1]))
+        pts = clouds[1].points[::50].astype(np.float64)
+        assert np.sqrt(np.mean(np.sum((pts @ E[:3, :3].T + E[:3, 3] - pts) ** 2, 1))) < 1.0
+    # the prior's own result: overlapping, with a residual far above the views' noise
+    p = lf.p.register
+    assert lf.levels[0] is not None and lf.levels[1] is not None
+    q = prior_pair(lf.levels[0], lf.levels[1], 0, 1, p, np.eye(4))
+    noise = float(np.hypot(self_residual(lf.levels[0], p), self_residual(lf.levels[1], p)))
+    assert not q.accepted or q.rmse_mm > p.residual_ratio * noise, (q.fitness, q.rmse_mm, noise)

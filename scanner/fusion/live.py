@@ -50,6 +50,7 @@ from scanner.fusion.register import (
     prior_pair,
     refine_joint,
     register_views,
+    self_residual,
 )
 from scanner.fusion.views import View, bin_view, segment_views, subject_normals, view_from_cloud
 from scanner.pointcloud import PointCloud
@@ -255,11 +256,7 @@ class LiveFusion:
             # the chain's pose checked as it is (overlap, residual): the final refinement over
             # every pair (refine) aligns it; a mid ICP here would only move it within the noise
             q = checked_pair(li, lj, i, j, p, T0)
-            good = [x.rmse_mm for x in self.pairs if x.accepted and math.isfinite(x.rmse_mm)]
-            if q.accepted and good and q.rmse_mm > p.residual_ratio * float(np.median(good)):
-                q.accepted = False
-                q.note = (f"residual {q.rmse_mm:.3f} mm over {p.residual_ratio:g} x the pairs' median "
-                          f"{float(np.median(good)):.3f} mm")
+            self._plausible(q)
             return q
         q = composed_pair(li, lj, i, j, p, T0)
         if q.accepted:
@@ -280,28 +277,47 @@ class LiveFusion:
         out.append(("previous pose", i, np.eye(4)))
         return out
 
+    def _plausible(self, q: PairResult) -> bool:
+        """The offline false-match rule on one accepted pair: its residual at most
+        ``residual_ratio`` x the median of the pairs accepted so far, or, for the first pair, x the
+        residual the two views' own noise gives (:func:`scanner.fusion.register.self_residual` of
+        each, added in quadrature: a face slid onto its mirror side overlaps but leaves about 10 x
+        that).  A pair that fails is marked not accepted, with the reason."""
+        if not q.accepted:
+            return False
+        p = self.p.register
+        good = [x.rmse_mm for x in self.pairs if x.accepted and math.isfinite(x.rmse_mm)]
+        if good:
+            ref, what = float(np.median(good)), "the pairs' median"
+        else:
+            li, lj = self.levels[q.i], self.levels[q.j]
+            if li is None or lj is None:
+                return True
+            ref, what = math.hypot(self_residual(li, p), self_residual(lj, p)), "the views' own noise"
+            if not math.isfinite(ref):
+                return True
+        if math.isfinite(q.rmse_mm) and q.rmse_mm <= p.residual_ratio * ref:
+            return True
+        q.accepted = False
+        q.note = (f"residual {q.rmse_mm:.3f} mm over {p.residual_ratio:g} x {what} ({ref:.3f} mm): "
+                  "a false match")
+        return False
+
     def _prior_anchor(self, k: int, placed: list[int]) -> tuple[PairResult | None, str]:
         """View k registered onto the most recent registered view from a pose prior
         (:meth:`_priors`, :func:`scanner.fusion.register.prior_pair`; refined jointly on the pair
-        with ``refine_pairs``); None when no prior passes the overlap test and a residual no
-        worse than ``residual_ratio`` x the median of the pairs accepted so far (the offline
-        false-match rule; without an accepted pair to compare with, no prior is trusted)."""
+        with ``refine_pairs``); None when no prior's pair passes the overlap test and
+        :meth:`_plausible`."""
         p = self.p.register
-        good = [q.rmse_mm for q in self.pairs if q.accepted and math.isfinite(q.rmse_mm)]
-        if not good or not self.lp.use_priors:
+        if not self.lp.use_priors:
             return None, ""
-        ref = float(np.median(good))
         why = []
         for name, i, T0 in self._priors(k, placed):
             li, lk = self.levels[i], self.levels[k]
             if li is None or lk is None:
                 break
             q = prior_pair(li, lk, i, k, p, T0)
-            if q.accepted and q.rmse_mm > p.residual_ratio * ref:
-                q.accepted = False
-                q.note = (f"residual {q.rmse_mm:.3f} mm over {p.residual_ratio:g} x the pairs' median "
-                          f"{ref:.3f} mm")
-            if q.accepted:
+            if self._plausible(q):
                 q.extra["prior"] = name
                 self._refine_pair(q)
                 return q, ""
@@ -329,7 +345,7 @@ class LiveFusion:
         for i in reversed(placed if anchor is None else []):  # the most recent first, then older ones
             q = self._pair(i, k)
             tried.append(q)
-            if q.accepted:
+            if self._plausible(q):
                 anchor = q
                 break
             if len(tried) > self.lp.loop_pairs:

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["PairResult", "RegisterParams", "ViewLevels", "checked_pair", "composed_pair", "prior_pair",
-           "refine_joint", "register_views"]
+           "refine_joint", "register_views", "self_residual"]
 
 log = logging.getLogger("scanner.fusion.register")
 
@@ -316,6 +316,31 @@ def _mid_stage(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T0: np
                 f"({f0:.2f}, {f1:.2f}) but differ by {disagree:.1f} mm")
     extra["point_rms_mm"] = round(point_rms, 4)
     return PairResult(i, j, T, fit, p2p, info, not ambiguous, note, extra)
+
+
+def self_residual(a: _Levels, p: RegisterParams) -> float:
+    """The residual a perfect registration of a view onto a copy of its own surface would leave:
+    the RMS point-to-plane distance of its sampled source points to their nearest OTHER point of
+    its sampled target within 2 ``fine_dist_mm`` (the target sample may hold every point, as far
+    apart as the pixels), as :func:`_fine_stats` counts a pair's.  Two noisy samples of one
+    surface, like a true pair's: a scale for a pair's residual when no other pair is there to
+    compare (live fusion's first pair)."""
+    import open3d as o3d
+
+    s, full = a.xyz("src"), a.xyz("full")
+    if len(full) < 3:
+        return float("nan")
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(full))
+    nns.knn_index()
+    idx, d2 = nns.knn_search(o3d.core.Tensor(s), 2)  # the point itself may be the first
+    idx, d2 = idx.numpy(), d2.numpy()
+    other = np.where(d2[:, 0] > 1e-18, 0, 1)
+    j = idx[np.arange(len(s)), other]
+    ok = d2[np.arange(len(s)), other] < (2.0 * p.fine_dist_mm) ** 2  # a sample as sparse as the pixels
+    if int(np.count_nonzero(ok)) < 100:
+        return float("nan")
+    r = np.einsum("ij,ij->i", s[ok] - full[j[ok]], a.normals("full")[j[ok]])
+    return float(np.sqrt(np.mean(r * r)))
 
 
 def _fine_stats(b: _Levels, a: _Levels, T: np.ndarray, dist: float) -> tuple[float, float, np.ndarray]:
