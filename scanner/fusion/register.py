@@ -97,14 +97,19 @@ class _Levels:
         self.fine = full.voxel_down_sample(p.mid_voxel_mm)
         self.fine.normalize_normals()
 
+        picked: list[np.ndarray] = []
+
         def sub(n: int) -> Any:
             idx = np.arange(len(points))
             if len(idx) > n:
                 idx = np.sort(rng.choice(len(points), n, replace=False))
+            picked.append(idx)
             return _cloud(points[idx], normals[idx])
 
         self.src = sub(p.fine_source_points)
         self.full = sub(p.fine_target_points)
+        #: the subject rows of the ``src`` and ``full`` samples (sorted)
+        self.sample_rows = (picked[0], picked[1])
         self.extent = float(np.linalg.norm(np.ptp(points, axis=0)))
         self._xyz: dict[str, np.ndarray] = {"subject": points}
         self._hashes: dict[tuple[str, float], Any] = {}
@@ -320,26 +325,22 @@ def _mid_stage(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T0: np
 
 def self_residual(a: _Levels, p: RegisterParams) -> float:
     """The residual a perfect registration of a view onto a copy of its own surface would leave:
-    the RMS point-to-plane distance of its sampled source points to their nearest OTHER point of
-    its sampled target within 2 ``fine_dist_mm`` (the target sample may hold every point, as far
-    apart as the pixels), as :func:`_fine_stats` counts a pair's.  Two noisy samples of one
+    the RMS point-to-plane distance of its sampled source points to their nearest point of its
+    sampled target that is not in the source sample, within 2 ``fine_dist_mm`` (the target
+    sample may hold every point, as far apart as the pixels), as :func:`_fine_stats` counts a
+    pair's.  Two noisy samples of one
     surface, like a true pair's: a scale for a pair's residual when no other pair is there to
     compare (live fusion's first pair)."""
-    import open3d as o3d
+    from scanner.fusion.kernels import PointHash
 
-    s, full = a.xyz("src"), a.xyz("full")
-    if len(full) < 3:
-        return float("nan")
-    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(full))
-    nns.knn_index()
-    idx, d2 = nns.knn_search(o3d.core.Tensor(s), 2)  # the point itself may be the first
-    idx, d2 = idx.numpy(), d2.numpy()
-    other = np.where(d2[:, 0] > 1e-18, 0, 1)
-    j = idx[np.arange(len(s)), other]
-    ok = d2[np.arange(len(s)), other] < (2.0 * p.fine_dist_mm) ** 2  # a sample as sparse as the pixels
+    s_rows, f_rows = a.sample_rows
+    other = ~np.isin(f_rows, s_rows, assume_unique=True)  # the target's points not in the source
+    full, nrm = a.xyz("full")[other], a.normals("full")[other]
+    _d, j = PointHash(full, 2.0 * p.fine_dist_mm).query(a.xyz("src"))  # as sparse as the pixels
+    ok = j >= 0
     if int(np.count_nonzero(ok)) < 100:
         return float("nan")
-    r = np.einsum("ij,ij->i", s[ok] - full[j[ok]], a.normals("full")[j[ok]])
+    r = np.einsum("ij,ij->i", a.xyz("src")[ok] - full[j[ok]], nrm[j[ok]])
     return float(np.sqrt(np.mean(r * r)))
 
 
