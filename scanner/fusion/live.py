@@ -6,15 +6,17 @@ view's left camera optical frame (mm):
 * the subject of each view - :func:`scanner.fusion.views.segment_views` of the new view against
   the last two views received (the static room is what did not move between them; the first
   view alone: the far-plane rule) - and its normals (:func:`scanner.fusion.mesh.view_normals`);
-* a pose per view: the new view is registered without a prior
-  (:func:`scanner.fusion.register.register_views` on the pair) onto the most recent registered
-  view; placed by that pair, it is then registered onto up to ``loop_pairs`` more registered
+* a pose per view: the new view is registered onto the most recent registered view from a pose
+  prior first (:meth:`LiveFusion._priors`: the last motion repeated, then no motion;
+  :func:`scanner.fusion.register.prior_pair`, accepted only with a residual within
+  ``residual_ratio`` x the median of the pairs so far), and without a prior
+  (:func:`scanner.fusion.register.register_views` on the pair) only when that fails; placed by
+  that pair, it is checked at the chain's pose against up to ``loop_pairs`` more registered
   views whose viewing direction (camera axis in the first frame) is within ``loop_angle_deg``
-  of its own (loop closures: from the pose the chain gives, verified by the mid ICP and the
-  overlap test, no global registration).  A loop closure that disagrees with the chain by more than
-  ``consistency_mm`` RMS is rejected; all accepted pairs form one pose graph (open3d
-  Levenberg-Marquardt, view 0 fixed) re-solved after every view, so the solution is not a
-  drifting chain;
+  of its own (loop closures, :func:`scanner.fusion.register.checked_pair`).  All accepted pairs
+  form one pose graph (open3d Levenberg-Marquardt, view 0 fixed) re-solved after every view,
+  and :meth:`LiveFusion.refine` (called by :meth:`LiveFusion.finish`) refines every pose at
+  once over every pair, as the offline pipeline does;
 * a view that does not register onto any earlier one is reported and left out (it may be
   retried by nothing: the person is asked to turn back); a gap in scan ids (a cloud lost by a
   slow consumer) is reported by :func:`fuse_stream`;
@@ -40,7 +42,16 @@ import numpy as np
 
 from scanner.errors import ScannerError
 from scanner.fusion.mesh import fuse_points, mesh_from_points, mesh_from_sdf
-from scanner.fusion.register import PairResult, ViewLevels, composed_pair, refine_joint, register_views
+from scanner.fusion.register import (
+    PairResult,
+    ViewLevels,
+    checked_pair,
+    composed_pair,
+    prior_pair,
+    refine_joint,
+    register_views,
+    self_residual,
+)
 from scanner.fusion.views import View, bin_view, segment_views, subject_normals, view_from_cloud
 from scanner.pointcloud import PointCloud
 
@@ -58,6 +69,12 @@ class LiveParams:
     sector_deg: float = 30.0
     sector_area_mm2: float = 400.0
     segment_against: int = 2
+    #: register a view from a pose prior first (:meth:`LiveFusion._priors`), globally only when that
+    #: fails
+    use_priors: bool = True
+    #: refine each new pair jointly before the pose graph (the final :meth:`LiveFusion.refine`
+    #: refines every pose at the end either way)
+    refine_pairs: bool = False
 
 
 @dataclass
@@ -169,11 +186,9 @@ class LiveFusion:
         """Segment, register and account for one view (module docstring)."""
         t0 = time.perf_counter()
         bin_view(view, getattr(self.p, "pixel_bin_mm", 0.0))
-        refs = [View(v.name, v.points, v.confidence, v.pixels, cache=v.cache, count=v.count,
-                     parent=v.parent)
-                for v in self.views[-self.lp.segment_against:]]
+        refs = self.views[-self.lp.segment_against:]
         try:
-            segment_views([view, *refs], self.p.cluster_voxel_mm, self.p.static_tol_mm)
+            segment_views([view, *refs], self.p.cluster_voxel_mm, self.p.static_tol_mm, only=0)
         except ScannerError as exc:
             return self._skip(view.name, f"no subject found: {exc}")
         t1 = time.perf_counter()
@@ -237,22 +252,100 @@ class LiveFusion:
         if li is None or lj is None:
             return self._pair(i, j)
         p = self.p.register
+        if not self.lp.refine_pairs:
+            # the chain's pose checked as it is (overlap, residual): the final refinement over
+            # every pair (refine) aligns it; a mid ICP here would only move it within the noise
+            q = checked_pair(li, lj, i, j, p, T0)
+            self._plausible(q)
+            return q
         q = composed_pair(li, lj, i, j, p, T0)
-        if q.accepted and p.joint_iterations > 0:
-            hashes = {0: li.hash("subject", p.joint_dist_mm), 1: lj.hash("subject", p.joint_dist_mm)}
-            poses = refine_joint([self.subjects[i], self.subjects[j]], [self.normals[i], self.normals[j]],
-                                 [np.eye(4), q.T], [(0, 1)], p, None, hashes)
-            q.T = np.linalg.inv(poses[0]) @ poses[1]
+        if q.accepted:
+            self._refine_pair(q)
         return q
+
+    def _priors(self, k: int, placed: list[int]) -> list[tuple[str, int, np.ndarray]]:
+        """Pose priors for view k onto the most recent registered view i: (name, i, k's frame ->
+        i's).  Consecutive views of a turning subject are close in pose: the motion between the
+        last two registered views repeated (constant velocity, when they are as many views apart
+        as i and k), then i's own pose (no motion)."""
+        i = placed[-1]
+        out: list[tuple[str, int, np.ndarray]] = []
+        if len(placed) >= 2 and k - i == i - placed[-2]:
+            Ph, Pi = self.poses[placed[-2]], self.poses[i]
+            assert Ph is not None and Pi is not None
+            out.append(("constant velocity", i, np.linalg.inv(Ph) @ Pi))
+        out.append(("previous pose", i, np.eye(4)))
+        return out
+
+    def _plausible(self, q: PairResult) -> bool:
+        """The offline false-match rule on one accepted pair: its residual at most
+        ``residual_ratio`` x the median of the pairs accepted so far, or, for the first pair, x the
+        residual the two views' own noise gives (:func:`scanner.fusion.register.self_residual` of
+        each, added in quadrature: a face slid onto its mirror side overlaps but leaves about 10 x
+        that).  A pair that fails is marked not accepted, with the reason."""
+        if not q.accepted:
+            return False
+        p = self.p.register
+        good = [x.rmse_mm for x in self.pairs if x.accepted and math.isfinite(x.rmse_mm)]
+        if good:
+            ref, what = float(np.median(good)), "the pairs' median"
+        else:
+            li, lj = self.levels[q.i], self.levels[q.j]
+            if li is None or lj is None:
+                return True
+            ref, what = math.hypot(self_residual(li, p), self_residual(lj, p)), "the views' own noise"
+            if not math.isfinite(ref):
+                return True
+        if math.isfinite(q.rmse_mm) and q.rmse_mm <= p.residual_ratio * ref:
+            return True
+        q.accepted = False
+        q.note = (f"residual {q.rmse_mm:.3f} mm over {p.residual_ratio:g} x {what} ({ref:.3f} mm): "
+                  "a false match")
+        return False
+
+    def _prior_anchor(self, k: int, placed: list[int]) -> tuple[PairResult | None, str]:
+        """View k registered onto the most recent registered view from a pose prior
+        (:meth:`_priors`, :func:`scanner.fusion.register.prior_pair`; refined jointly on the pair
+        with ``refine_pairs``); None when no prior's pair passes the overlap test and
+        :meth:`_plausible`."""
+        p = self.p.register
+        if not self.lp.use_priors:
+            return None, ""
+        why = []
+        for name, i, T0 in self._priors(k, placed):
+            li, lk = self.levels[i], self.levels[k]
+            if li is None or lk is None:
+                break
+            q = prior_pair(li, lk, i, k, p, T0)
+            if self._plausible(q):
+                q.extra["prior"] = name
+                self._refine_pair(q)
+                return q, ""
+            why.append(f"{name}: {q.note or 'not accepted'}")
+        return None, "; ".join(why)
+
+    def _refine_pair(self, q: PairResult) -> None:
+        """The pair's joint refinement (register_views' last step) from its accepted pose."""
+        p = self.p.register
+        if p.joint_iterations <= 0 or not self.lp.refine_pairs:
+            return
+        li, lj = self.levels[q.i], self.levels[q.j]
+        assert li is not None and lj is not None
+        hashes = {0: li.hash("subject", p.joint_dist_mm), 1: lj.hash("subject", p.joint_dist_mm)}
+        poses = refine_joint([self.subjects[q.i], self.subjects[q.j]], [self.normals[q.i], self.normals[q.j]],
+                             [np.eye(4), q.T], [(0, 1)], p, None, hashes)
+        q.T = np.linalg.inv(poses[0]) @ poses[1]
 
     def _register(self, k: int) -> tuple[str, list[dict[str, Any]]]:
         placed = [i for i in range(k) if self.poses[i] is not None]
         tried: list[PairResult] = []
-        anchor = None
-        for i in reversed(placed):  # the most recent registered view first, then older ones
+        anchor, prior_note = self._prior_anchor(k, placed)
+        if anchor is not None:
+            tried.append(anchor)
+        for i in reversed(placed if anchor is None else []):  # the most recent first, then older ones
             q = self._pair(i, k)
             tried.append(q)
-            if q.accepted:
+            if self._plausible(q):
                 anchor = q
                 break
             if len(tried) > self.lp.loop_pairs:
@@ -287,12 +380,14 @@ class LiveFusion:
             good.append(q)
         self.pairs.extend(q for q in tried)
         self._solve()
-        return "", [self._pair_dict(q) for q in tried]
+        note = "" if not prior_note else f"registered globally (the pose priors failed: {prior_note})"
+        return note, [self._pair_dict(q) for q in tried]
 
     def _pair_dict(self, q: PairResult) -> dict[str, Any]:
         return {"views": [self.views[q.i].name, self.views[q.j].name], "fitness": round(q.fitness, 4),
                 "residual_mm": None if not math.isfinite(q.rmse_mm) else round(q.rmse_mm, 4),
-                "accepted": q.accepted, "note": q.note}
+                "accepted": q.accepted, "note": q.note,
+                "start": q.extra.get("prior") or q.extra.get("coarse")}
 
     def _solve(self) -> None:
         """Pose graph over every accepted pair so far (view 0 fixed)."""
@@ -324,6 +419,28 @@ class LiveFusion:
         for k in nodes:
             self.poses[k] = ref @ np.asarray(pg.nodes[slot[k]].pose)
 
+    def refine(self) -> None:
+        """All registered poses refined at once over every accepted pair (view 0 fixed):
+        :func:`scanner.fusion.register.refine_joint`, as ``scanner fuse`` does offline after its
+        pose graph; each view's per-point trust ``confidence x cos^2`` weights its residuals."""
+        p = self.p.register
+        edges = [(q.i, q.j) for q in self.pairs
+                 if q.accepted and self.poses[q.i] is not None and self.poses[q.j] is not None]
+        if not edges or p.joint_iterations <= 0:
+            return
+        trust = []
+        for k, v in enumerate(self.views):
+            s = self.subjects[k]
+            ray = -s / np.maximum(np.linalg.norm(s, axis=1, keepdims=True), 1e-9)
+            cos = np.clip(np.einsum("ij,ij->i", self.normals[k], ray), 0, 1)
+            trust.append(v.weight()[v.subject] * cos**2)
+        hashes = {}
+        for k in {e for ij in edges for e in ij}:
+            lv = self.levels[k]
+            if lv is not None:
+                hashes[k] = lv.hash("subject", p.joint_dist_mm)
+        self.poses = refine_joint(self.subjects, self.normals, self.poses, edges, p, trust, hashes)
+
     # -- the mesh -----------------------------------------------------------------------------
     def finish(self) -> Any:
         """Fuse and mesh the registered views; a :class:`scanner.fusion.FusionResult`."""
@@ -332,14 +449,20 @@ class LiveFusion:
         if self.registered == 0:
             raise FusionError("no view was registered: nothing to fuse")
         t0 = time.perf_counter()
+        self.refine()
+        tr = time.perf_counter()
         used = [(self.subjects[k], self.normals[k], v.weight()[v.subject], self.poses[k])
                 for k, v in enumerate(self.views) if self.poses[k] is not None]
-        fp, fn, fw, seen = fuse_points(used, self.p.fuse_voxel_mm)
+        raw: list = [None if v.count is None else v.count[v.subject] for k, v in enumerate(self.views)
+                     if self.poses[k] is not None]
+        fp, fn, fw, seen = fuse_points(used, self.p.fuse_voxel_mm, raw)
         t1 = time.perf_counter()
         if self.p.keep_closed:
             mesh, facts = mesh_from_points(fp, fn, self.p.poisson_cell_mm, self.p.trim_mm, True)
         else:
-            mesh, facts = mesh_from_sdf(fp, fn, fw, self.p.mesh_voxel_mm, self.p.mesh_radius_mm)
+            mesh, facts = mesh_from_sdf(fp, fn, fw, self.p.mesh_voxel_mm, self.p.mesh_radius_mm,
+                                        self.p.mesh_min_weight, self.p.mesh_min_support,
+                                        self.p.mesh_min_mean_weight, raw[0])
         t2 = time.perf_counter()
         if len(mesh.triangles) == 0:
             raise FusionError("the fused surface is empty")
@@ -361,7 +484,8 @@ class LiveFusion:
                 "segmentation": v.info.get("segmentation"), "note": rep.note if rep else ""})
         pairs = [self._pair_dict(q) for q in self.pairs]
         work = [r.work_ms for r in self.reports if r.work_ms > 0]
-        timings = {"views_work_total": float(sum(work)), "fuse": (t1 - t0) * 1e3, "mesh": (t2 - t1) * 1e3}
+        timings = {"views_work_total": float(sum(work)), "joint_refine": (tr - t0) * 1e3,
+                   "fuse": (t1 - tr) * 1e3, "mesh": (t2 - t1) * 1e3}
         return FusionResult(mesh, views, pairs, fp, timings, facts)
 
 
