@@ -463,3 +463,27 @@ def test_marching_cubes_stops_at_unused_voxels():
     assert np.all(n[:, 2] > 0)  # towards the positive side
     area = 0.5 * np.linalg.norm(n, axis=1).sum()
     assert abs(area - (v[:, 0].max() - v[:, 0].min()) * np.ptp(v[:, 1])) < 1e-6
+
+
+def test_fpfh_matches_open3d():
+    """The numba FPFH gives open3d's compute_fpfh_feature (hybrid search) on a bumpy surface: points
+    with more than max_nn neighbours in the radius, isolated points with none, normals both ways."""
+    import open3d as o3d
+
+    from scanner.fusion.kernels import fpfh
+
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(-60, 60, (2500, 2))
+    z = 8 * np.sin(xy[:, 0] / 9) * np.cos(xy[:, 1] / 13) + rng.normal(0, 0.3, len(xy))
+    pts = np.vstack([np.column_stack([xy, z]), [[500.0, 500.0, 500.0], [900.0, 0.0, 0.0]]])
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(15))
+    nrm = np.asarray(pc.normals) * rng.choice([-1.0, 1.0], (len(pts), 1))
+    pc.normals = o3d.utility.Vector3dVector(nrm)
+    for radius, max_nn in ((12.0, 100), (12.0, 30), (5.0, 100)):
+        ref = np.asarray(o3d.pipelines.registration.compute_fpfh_feature(
+            pc, o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn)).data)
+        mine = fpfh(pts, nrm, radius, max_nn)
+        assert mine.shape == ref.shape == (33, len(pts))
+        assert np.abs(mine - ref).max() < 1e-9
+        assert not mine[:, -2:].any()  # no neighbours: no histogram

@@ -93,8 +93,13 @@ class _Levels:
         full = _cloud(points, normals)
         self.coarse = full.voxel_down_sample(p.coarse_voxel_mm)
         self.coarse.normalize_normals()
-        self.fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-            self.coarse, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * p.coarse_voxel_mm, max_nn=100))
+        # the features open3d's compute_fpfh_feature (hybrid search, radius 5 voxels, 100
+        # neighbours) gives, from a numba pass on one thread (open3d's took 10x the CPU)
+        from scanner.fusion.kernels import fpfh
+
+        self.fpfh = o3d.pipelines.registration.Feature()
+        self.fpfh.data = fpfh(np.asarray(self.coarse.points), np.asarray(self.coarse.normals),
+                              5 * p.coarse_voxel_mm, 100)
         self.fine = full.voxel_down_sample(p.mid_voxel_mm)
         self.fine.normalize_normals()
 
