@@ -25,6 +25,17 @@ __all__ = ["PointHash", "grid_normals", "marching_cubes", "mesh_components", "ne
            "pair_rows", "point_to_plane_system", "splat_sdf", "voxel_average", "voxel_components"]
 
 
+
+def col_min(a: np.ndarray) -> np.ndarray:
+    """Per-column minimum of an (N, k) array, a column at a time: numpy's ``a.min(axis=0)`` of a
+    C-ordered (N, 3) array is about 10x slower (7 ms against 0.6 ms for 200k points)."""
+    return np.array([a[:, c].min() for c in range(a.shape[1])], a.dtype)
+
+
+def col_max(a: np.ndarray) -> np.ndarray:
+    """Per-column maximum (see :func:`col_min`)."""
+    return np.array([a[:, c].max() for c in range(a.shape[1])], a.dtype)
+
 @njit(cache=True, nogil=True, parallel=True)
 def _grid_normals(u: np.ndarray, v: np.ndarray, pts: np.ndarray, h: int, w: int, r: int,
                   max_d2: float) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - numba
@@ -185,8 +196,8 @@ def _components(lin: np.ndarray, q: np.ndarray, dims: np.ndarray, offs: np.ndarr
 def voxel_components(cells: np.ndarray, radius: float) -> np.ndarray:
     """Component label (M,) of each occupied voxel ``cells`` (M, 3) int, unique rows; labels are
     0..K-1 ordered by first appearance."""
-    q = cells - cells.min(axis=0)
-    dims = q.max(axis=0) + 1
+    q = cells - col_min(cells)
+    dims = col_max(q) + 1
     lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
     order = np.argsort(lin)
     r = int(np.floor(radius))
@@ -323,9 +334,9 @@ class PointHash:
         if len(self.ref) == 0:
             return
         c = np.floor(self.ref / self.cell).astype(np.int64)
-        self.lo = c.min(axis=0)
+        self.lo = col_min(c)
         q = c - self.lo
-        self.dims = q.max(axis=0) + 1
+        self.dims = col_max(q) + 1
         lin = (q[:, 0] * self.dims[1] + q[:, 1]) * self.dims[2] + q[:, 2]
         self.order = np.argsort(lin, kind="stable")
         lin_s = lin[self.order]
@@ -596,8 +607,8 @@ def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxe
     left out: 1 = one point's kernel at its centre), both float32."""
     pts = np.ascontiguousarray(points, np.float64)
     block = voxel_mm * res
-    lo = np.floor((pts.min(axis=0) - radius_mm) / block).astype(np.int64)
-    hi = np.floor((pts.max(axis=0) + radius_mm) / block).astype(np.int64)
+    lo = np.floor((col_min(pts) - radius_mm) / block).astype(np.int64)
+    hi = np.floor((col_max(pts) + radius_mm) / block).astype(np.int64)
     dims = hi - lo + 1
     if int(np.prod(dims)) > 64_000_000:
         raise ValueError(f"the fused cloud spans {np.ptp(pts, axis=0).round(0)} mm: too large a volume "
@@ -1186,8 +1197,8 @@ def marching_cubes(keys: np.ndarray, values: np.ndarray, used: np.ndarray, voxel
     rows = np.flatnonzero(used.any(axis=1)).astype(np.int64)
     if len(rows) == 0:
         return empty
-    klo = keys.min(axis=0)
-    dims = keys.max(axis=0) - klo + 1
+    klo = col_min(keys)
+    dims = col_max(keys) - klo + 1
     lut = np.full(tuple(int(d) for d in dims), -1, np.int32)  # block index by key (dense, as the splat's)
     lut[tuple((keys - klo).T)] = np.arange(len(keys), dtype=np.int32)
     rowof = np.full(len(keys), -1, np.int64)

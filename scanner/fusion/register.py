@@ -111,7 +111,6 @@ class _Levels:
 
         self.src = sub(p.fine_source_points)
         self.full = sub(p.fine_target_points)
-        self.extent = float(np.linalg.norm(np.ptp(points, axis=0)))
         self._xyz: dict[str, np.ndarray] = {"subject": points}
         self._hashes: dict[tuple[str, float], Any] = {}
 
@@ -203,14 +202,24 @@ def _coarse_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> t
     reg = o3d.pipelines.registration
     v = p.coarse_voxel_mm
     o3d.utility.random.seed(p.seed + 7919 * i + j)
-    ransac = reg.registration_ransac_based_on_feature_matching(
-        b.coarse, a.coarse, b.fpfh, a.fpfh, True, 1.5 * v,
+    # the mutual nearest feature matches, searched once for both global registrations (each of
+    # open3d's feature-matching variants searched them itself): what RANSAC's mutual filter keeps
+    # (with its fallback to all matches when fewer than 10 % are mutual) and, in the larger
+    # cloud's index order, the cross-checked matches FGR starts from - the same results
+    corres = np.asarray(reg.correspondences_from_features(b.fpfh, a.fpfh, True, 0.1))
+    ransac = reg.registration_ransac_based_on_correspondence(
+        b.coarse, a.coarse, o3d.utility.Vector2iVector(corres), 1.5 * v,
         reg.TransformationEstimationPointToPoint(False), 3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * v)],
         reg.RANSACConvergenceCriteria(p.ransac_iterations, p.ransac_confidence))
-    fgr = reg.registration_fgr_based_on_feature_matching(
-        b.coarse, a.coarse, b.fpfh, a.fpfh,
-        reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * v))
+    opt = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * v)
+    if len(corres) == len(b.coarse.points):  # RANSAC's fallback (or all mutual): FGR matches itself
+        fgr = reg.registration_fgr_based_on_feature_matching(b.coarse, a.coarse, b.fpfh, a.fpfh, opt)
+    else:
+        if len(b.coarse.points) < len(a.coarse.points):
+            corres = corres[np.argsort(corres[:, 1], kind="stable")]
+        fgr = reg.registration_fgr_based_on_correspondence(
+            b.coarse, a.coarse, o3d.utility.Vector2iVector(np.ascontiguousarray(corres, np.int32)), opt)
     cands = []
     for name, r in (("ransac", ransac), ("fgr", fgr)):
         Ti = _icp(b, a, "coarse", r.transformation, v, 20)
@@ -554,7 +563,9 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
     directed = [(a, b) for i, j in edges for a, b in ((i, j), (j, i))]
     hashes = {k: (hashes or {}).get(k) or PointHash(subjects[k], p.joint_dist_mm)
               for k in {t for _, t in directed}}
-    c = np.mean([T[k][:3, :3] @ subjects[k].mean(axis=0) + T[k][:3, 3] for k in live], axis=0)
+    # per-column means: numpy reduces an (N, 3) array along axis 0 about 10x slower
+    c = np.mean([T[k][:3, :3] @ np.array([subjects[k][:, a].mean() for a in range(3)]) + T[k][:3, 3]
+                 for k in live], axis=0)
     scale = float("nan")
 
     def rows_of(st: tuple[int, int]) -> tuple | None:
