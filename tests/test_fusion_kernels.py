@@ -487,3 +487,19 @@ def test_fpfh_matches_open3d():
         assert mine.shape == ref.shape == (33, len(pts))
         assert np.abs(mine - ref).max() < 1e-9
         assert not mine[:, -2:].any()  # no neighbours: no histogram
+
+
+def test_count_near_counts_the_queries_with_a_partner():
+    """count_near (first partner found, no nearest search) counts exactly the queries whose
+    nearest-point query finds a point within tol, against brute force too."""
+    from scanner.fusion.kernels import PointHash, count_near
+
+    rng = np.random.default_rng(7)
+    ref = rng.uniform(-20, 20, (4000, 3))
+    q = np.vstack([ref[:500] + rng.normal(0, 0.6, (500, 3)), rng.uniform(-30, 30, (3000, 3))])
+    for tol in (0.3, 1.0, 2.5):
+        h = PointHash(ref, tol)
+        brute = int((np.sqrt(((q[:, None, :] - ref[None, :, :]) ** 2).sum(-1)).min(1) < tol).sum())
+        assert count_near(h, q) == int(np.isfinite(h.query(q)[0]).sum()) == brute
+        assert 0 < brute < len(q)
+    assert count_near(PointHash(ref, 1.0), np.zeros((0, 3))) == 0

@@ -1368,3 +1368,70 @@ def fpfh(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: int = 1
     if len(pts) == 0:
         return np.zeros((33, 0))
     return _fpfh(pts, np.ascontiguousarray(normals, np.float64), float(radius), int(max_nn))
+
+
+@njit(cache=True, nogil=True)
+def _count_near(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, start: np.ndarray,
+                lo: np.ndarray, dims: np.ndarray, cell: float, tol: float) -> int:  # pragma: no cover
+    """How many queries have a reference point within ``tol`` (the cells of :func:`_near_range`;
+    a query stops at its first such point instead of looking for the nearest)."""
+    mask = len(tk) - 1
+    inv = 1.0 / cell
+    t2 = tol * tol
+    hits = 0
+    for k in range(len(query)):
+        fx = query[k, 0] * inv
+        fy = query[k, 1] * inv
+        fz = query[k, 2] * inv
+        cx = int(np.floor(fx))
+        cy = int(np.floor(fy))
+        cz = int(np.floor(fz))
+        rx, ry, rz = fx - cx, fy - cy, fz - cz
+        sx = -1 if rx < 0.5 else 1
+        sy = -1 if ry < 0.5 else 1
+        sz = -1 if rz < 0.5 else 1
+        ex = (rx if sx < 0 else 1.0 - rx) * cell
+        ey = (ry if sy < 0 else 1.0 - ry) * cell
+        ez = (rz if sz < 0 else 1.0 - rz) * cell
+        found = False
+        for o in range(8):
+            ox, oy, oz = o & 1, (o >> 1) & 1, (o >> 2) & 1
+            if ox * ex * ex + oy * ey * ey + oz * ez * ez >= t2:
+                continue
+            x = cx + ox * sx - lo[0]
+            y = cy + oy * sy - lo[1]
+            z = cz + oz * sz - lo[2]
+            if x < 0 or x >= dims[0] or y < 0 or y >= dims[1] or z < 0 or z >= dims[2]:
+                continue
+            key = (x * dims[1] + y) * dims[2] + z
+            h = _hash_slot(key, mask)
+            b = -1
+            while tk[h] >= 0:
+                if tk[h] == key:
+                    b = tv[h]
+                    break
+                h = (h + 1) & mask
+            if b < 0:
+                continue
+            for j in range(start[b], start[b + 1]):
+                d0 = ref[j, 0] - query[k, 0]
+                d1 = ref[j, 1] - query[k, 1]
+                d2 = ref[j, 2] - query[k, 2]
+                if d0 * d0 + d1 * d1 + d2 * d2 < t2:
+                    found = True
+                    break
+            if found:
+                break
+        if found:
+            hits += 1
+    return hits
+
+
+def count_near(target: PointHash, query: np.ndarray) -> int:
+    """How many ``query`` points have a point of ``target`` within its ``tol`` - the count of
+    finite distances ``target.query`` gives, without finding the nearest."""
+    query = np.ascontiguousarray(query, np.float64)
+    if len(target.ref) == 0 or len(query) == 0:
+        return 0
+    return int(_count_near(query, target.sorted, target.table[0], target.table[1], target.start, target.lo,
+                           target.dims, target.cell, target.tol))

@@ -39,6 +39,9 @@ class RegisterParams:
     coarse_voxel_mm: float = 5.0
     mid_voxel_mm: float = 1.5
     mid_iterations: int = 15
+    #: the mid ICP stops once an update is below this (mm) and this / 1000 mm (rad): it moves no
+    #: point within 1 m of the camera by more than about twice this
+    mid_stop_mm: float = 0.001
     fine_dist_mm: float = 0.5
     fine_source_points: int = 12000
     fine_target_points: int = 60000
@@ -140,13 +143,13 @@ class _Levels:
 
 
 def _icp(b: _Levels, a: _Levels, level: str, T: np.ndarray, dist: float, iters: int = 30,
-         target: str | None = None) -> np.ndarray:
+         target: str | None = None, stop_mm: float = 1e-6, stop_rad: float = 1e-7) -> np.ndarray:
     """Point-to-plane ICP (Tukey kernel at ``dist``) of b's ``level`` points onto a's ``target``
     level (default the same) from ``T`` (b's frame -> a's); correspondences are the nearest target
     point within ``dist`` from a's cached :class:`~scanner.fusion.kernels.PointHash` (open3d's
     ICP rebuilt the target's k-d tree at every call).  Gauss-Newton on the linearised rotation and
-    translation, up to ``iters`` iterations; stops when the update is below 1e-7 rad / 1e-6 mm.
-    Returns the 4x4 pose."""
+    translation, up to ``iters`` iterations; stops when the update is below ``stop_rad`` and
+    ``stop_mm``.  Returns the 4x4 pose."""
     from scanner.fusion.kernels import point_to_plane_system
 
     target = target or level
@@ -163,7 +166,7 @@ def _icp(b: _Levels, a: _Levels, level: str, T: np.ndarray, dist: float, iters: 
         except np.linalg.LinAlgError:
             break
         T = _exp_se3(dx, np.zeros(3)) @ T
-        if np.abs(dx[:3]).max() < 1e-7 and np.abs(dx[3:]).max() < 1e-6:
+        if np.abs(dx[:3]).max() < stop_rad and np.abs(dx[3:]).max() < stop_mm:
             break
     return T
 
@@ -175,8 +178,13 @@ def _moved(points: np.ndarray, T: np.ndarray) -> np.ndarray:
 def _overlap(b: _Levels, a: _Levels, level: str, T: np.ndarray, dist: float) -> float:
     """The smaller of both clouds' shares of points (of ``level``) with a partner within
     ``dist`` under T (b's points moved by T into a's frame)."""
-    f1 = float(np.mean(np.isfinite(a.hash(level, dist).query(_moved(b.xyz(level), T))[0])))
-    f2 = float(np.mean(np.isfinite(b.hash(level, dist).query(_moved(a.xyz(level), np.linalg.inv(T)))[0])))
+    from scanner.fusion.kernels import count_near
+
+    pb, pa = b.xyz(level), a.xyz(level)
+    # counts only (a query stops at its first partner): the same shares as the nearest-point
+    # queries gave
+    f1 = count_near(a.hash(level, dist), _moved(pb, T)) / max(1, len(pb))
+    f2 = count_near(b.hash(level, dist), _moved(pa, np.linalg.inv(T))) / max(1, len(pa))
     return min(f1, f2)
 
 
@@ -263,7 +271,11 @@ def _mid_stage(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T0: np
         return PairResult(i, j, np.asarray(T0), pre, float("nan"), np.eye(6), False,
                           f"overlap {pre:.3f} at the {'composed' if amb is None else 'coarse'} solution "
                           f"below {0.5 * p.min_fitness:.3f}", extra)
-    Tm = _icp(b, a, "fine", T0, 2.0 * p.mid_voxel_mm, p.mid_iterations)
+    # to about 1 um (p.mid_stop_mm): the joint refinement does the fine alignment from here; a tighter
+    # stop only added iterations, and on some pairs a cycle of correspondences at the Tukey
+    # kernel's edge (0.3 um steps) ran all of them
+    Tm = _icp(b, a, "fine", T0, 2.0 * p.mid_voxel_mm, p.mid_iterations, stop_mm=p.mid_stop_mm,
+              stop_rad=p.mid_stop_mm / 1000.0)
     fit = _overlap(b, a, "fine", Tm, p.mid_voxel_mm)
     ambiguous = amb is not None and amb[0] and fit >= p.min_fitness and amb[1] > p.ambiguity_mm
     if fit < p.min_fitness and not ambiguous:
