@@ -514,12 +514,21 @@ def _mark_blocks(pts: np.ndarray, lo: np.ndarray, dims: np.ndarray, block_mm: fl
 
 @njit(cache=True, nogil=True)
 def _splat_point(k: int, pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: np.ndarray,
-                 slot: np.ndarray, res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray,
-                 geo: np.ndarray) -> None:  # pragma: no cover - numba
+                 slot: np.ndarray, res: int, vs: float, h: float, acc: np.ndarray
+                 ) -> None:  # pragma: no cover - numba
     """One point's kernel onto the voxels within ``h``; the accumulators are z-fastest per block
     (``z + res*y + res^2*x``) so that a column of the kernel writes one cache line, not one per
-    voxel."""
+    voxel, and a voxel's three sums (weighted signed distance, weight, geometric support) are
+    adjacent (``acc[block, 3 * voxel + 0..2]``): one line and one page per voxel, not three (the
+    separate arrays' page misses were most of the splat's time).  The support is rounded to
+    float32 at each addition, as its float32 array was.  ``res`` is a power of two: block and
+    in-block indices by shift and mask (a run-time ``//`` and ``%`` by ``res`` are integer
+    divisions, once per voxel)."""
     h2 = h * h
+    sh = 0
+    while (1 << sh) < res:
+        sh += 1
+    rm = res - 1
     px, py, pz = pts[k, 0], pts[k, 1], pts[k, 2]
     nx, ny, nz = nrm[k, 0], nrm[k, 1], nrm[k, 2]
     wk0 = wts[k]
@@ -529,16 +538,16 @@ def _splat_point(k: int, pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: 
     y1 = int(np.floor((py + h) / vs))
     for x in range(x0, x1 + 1):
         dx = x * vs - px
-        bx = x // res - lo[0]
-        lx = (x % res) * res * res
+        bx = (x >> sh) - lo[0]
+        lx = (x & rm) << (2 * sh)
         for y in range(y0, y1 + 1):
             dy = y * vs - py
             rz2 = h2 - dx * dx - dy * dy
             if rz2 <= 0:
                 continue
             rz = np.sqrt(rz2)
-            by = y // res - lo[1]
-            lxy = lx + (y % res) * res
+            by = (y >> sh) - lo[1]
+            lxy = lx + ((y & rm) << sh)
             pxy = nx * dx + ny * dy
             dxy2 = dx * dx + dy * dy
             for z in range(int(np.ceil((pz - rz) / vs)), int(np.floor((pz + rz) / vs)) + 1):
@@ -546,22 +555,21 @@ def _splat_point(k: int, pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: 
                 d2 = dxy2 + dz * dz
                 if d2 >= h2:
                     continue
-                s = slot[bx, by, z // res - lo[2]]
+                s = slot[bx, by, (z >> sh) - lo[2]]
                 if s < 0:
                     continue
                 t = 1.0 - d2 / h2
                 tt = t * t
                 wk = wk0 * t * t  # (w t) t: the rounding of the earlier version
-                li = lxy + (z % res)
-                num[s, li] += wk * (pxy + nz * dz)
-                den[s, li] += wk
-                geo[s, li] += tt
+                li = 3 * (lxy + (z & rm))
+                acc[s, li] += wk * (pxy + nz * dz)
+                acc[s, li + 1] += wk
+                acc[s, li + 2] = np.float32(acc[s, li + 2] + tt)
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def _splat(pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, start: np.ndarray, lo: np.ndarray,
-           slot: np.ndarray, res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray,
-           geo: np.ndarray) -> None:  # pragma: no cover
+           slot: np.ndarray, res: int, vs: float, h: float, acc: np.ndarray) -> None:  # pragma: no cover
     """Points sorted by x slab (``start``: slab s holds points start[s]..start[s+1]); a point's
     kernel reaches the slabs next to its own only, so slabs 3 apart are splatted in parallel
     (three phases) without two threads writing the same voxel."""
@@ -570,28 +578,28 @@ def _splat(pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, start: np.ndarray,
         for t in prange((ns - ph + 2) // 3):
             sl = ph + 3 * t
             for k in range(start[sl], start[sl + 1]):
-                _splat_point(k, pts, nrm, wts, lo, slot, res, vs, h, num, den, geo)
+                _splat_point(k, pts, nrm, wts, lo, slot, res, vs, h, acc)
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _ratio(num: np.ndarray, den: np.ndarray, geo: np.ndarray, res: int
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
+def _ratio(acc: np.ndarray, res: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
     """The signed distance num / den, den and geo as float32, from the splat's z-fastest voxel order
     to the grid's x-fastest one (``x + res*y + res^2*z``)."""
-    sdf = np.zeros(num.shape, np.float32)
-    d32 = np.empty(num.shape, np.float32)
-    g32 = np.empty(num.shape, np.float32)
-    for b in prange(num.shape[0]):
+    shape = (acc.shape[0], res ** 3)
+    sdf = np.zeros(shape, np.float32)
+    d32 = np.empty(shape, np.float32)
+    g32 = np.empty(shape, np.float32)
+    for b in prange(acc.shape[0]):
         for z in range(res):
             for y in range(res):
                 for x in range(res):
                     i = x + res * (y + res * z)
-                    j = z + res * (y + res * x)
-                    d = den[b, j]
+                    j = 3 * (z + res * (y + res * x))
+                    d = acc[b, j + 1]
                     d32[b, i] = d
-                    g32[b, i] = geo[b, j]
+                    g32[b, i] = acc[b, j + 2]
                     if d > 0:
-                        sdf[b, i] = num[b, j] / d
+                        sdf[b, i] = acc[b, j] / d
     return sdf, d32, g32
 
 
@@ -605,6 +613,8 @@ def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxe
     the normals point to; voxel index ``x + res*y + res^2*z``), the weighted kernel sum
     ``sum_i w_i phi_i`` (K, res^3) and the geometric support ``sum_i phi_i`` (K, res^3; weights
     left out: 1 = one point's kernel at its centre), both float32."""
+    if res < 1 or res & (res - 1):
+        raise ValueError(f"res {res}: the block size must be a power of two")
     pts = np.ascontiguousarray(points, np.float64)
     block = voxel_mm * res
     lo = np.floor((col_min(pts) - radius_mm) / block).astype(np.int64)
@@ -620,9 +630,7 @@ def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxe
         raise ValueError(f"{len(where)} voxel blocks needed (> {max_blocks})")
     slot = np.full(occ.shape, -1, np.int64)
     slot[tuple(where.T)] = np.arange(len(where))
-    num = np.zeros((len(where), res ** 3), np.float64)
-    den = np.zeros((len(where), res ** 3), np.float64)
-    geo = np.zeros((len(where), res ** 3), np.float32)
+    acc = np.zeros((len(where), 3 * res ** 3), np.float64)
     # x slabs at least the kernel radius wide, the points sorted by slab (parallel splat)
     width = block * max(1, int(np.ceil(radius_mm / block)))
     sl = np.floor((pts[:, 0] - lo[0] * block) / width).astype(np.int64)
@@ -630,8 +638,8 @@ def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxe
     start = np.searchsorted(sl[order], np.arange(int(sl.max()) + 2)).astype(np.int64)
     _splat(np.ascontiguousarray(pts[order]), np.ascontiguousarray(np.asarray(normals, np.float64)[order]),
            np.ascontiguousarray(np.asarray(weights, np.float64)[order]), start, lo, slot, res, voxel_mm,
-           radius_mm, num, den, geo)
-    sdf, den32, geo32 = _ratio(num, den, geo, res)
+           radius_mm, acc)
+    sdf, den32, geo32 = _ratio(acc, res)
     return (where + lo).astype(np.int32), sdf, den32, geo32
 
 

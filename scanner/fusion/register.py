@@ -51,6 +51,11 @@ class RegisterParams:
     ambiguity_mm: float = 2.0
     ransac_iterations: int = 1000
     ransac_confidence: float = 0.999
+    #: FGR's iterations (open3d's default 64): on unit-scaled clouds its kernel width stays at
+    #: 1 (it only shrinks while above the 1.5-voxel correspondence distance), so the reweighted
+    #: least squares converges early; 32 gave the 64 iterations' transformation on every pair of
+    #: both bench sessions, in half the time
+    fgr_iterations: int = 32
     consistency_mm: float = 0.5
     residual_ratio: float = 3.0
     joint_iterations: int = 6
@@ -220,7 +225,8 @@ def _coarse_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> t
         reg.TransformationEstimationPointToPoint(False), 3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * v)],
         reg.RANSACConvergenceCriteria(p.ransac_iterations, p.ransac_confidence))
-    opt = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * v)
+    opt = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * v,
+                                           iteration_number=p.fgr_iterations)
     if len(corres) == len(b.coarse.points):  # RANSAC's fallback (or all mutual): FGR matches itself
         fgr = reg.registration_fgr_based_on_feature_matching(b.coarse, a.coarse, b.fpfh, a.fpfh, opt)
     else:
