@@ -503,3 +503,30 @@ def test_count_near_counts_the_queries_with_a_partner():
         assert count_near(h, q) == int(np.isfinite(h.query(q)[0]).sum()) == brute
         assert 0 < brute < len(q)
     assert count_near(PointHash(ref, 1.0), np.zeros((0, 3))) == 0
+
+
+def test_joint_blocks_match_the_dense_normal_equations():
+    """joint_blocks gives the blocks of J^T W J and J^T W r of the stacked (source, target)
+    Jacobians with Tukey weights, rows beyond the kernel left out."""
+    from scanner.fusion.kernels import joint_blocks
+
+    rng = np.random.default_rng(3)
+    m = 500
+    ps = rng.normal(0, 40, (m, 3))
+    q = ps + rng.normal(0, 0.1, (m, 3))
+    nt = rng.normal(size=(m, 3))
+    nt /= np.linalg.norm(nt, axis=1, keepdims=True)
+    r = rng.normal(0, 0.05, m)
+    r[:20] = 0.5  # beyond the kernel: no weight
+    w = rng.uniform(0.2, 1.0, m)
+    k = 0.2
+    Hss, Hst, Htt, gs, gt = joint_blocks(ps, q, nt, w, r, k)
+    wt = w * np.where(np.abs(r) < k, (1 - (r / k) ** 2) ** 2, 0.0)
+    J = np.hstack([np.cross(ps, nt), nt, -np.cross(q, nt), -nt])
+    H = (J * wt[:, None]).T @ J
+    g = J.T @ (wt * r)
+    assert np.allclose(Hss, H[:6, :6], rtol=1e-10, atol=1e-9)
+    assert np.allclose(Hst, H[:6, 6:], rtol=1e-10, atol=1e-9)
+    assert np.allclose(Htt, H[6:, 6:], rtol=1e-10, atol=1e-9)
+    assert np.allclose(gs, g[:6], rtol=1e-10, atol=1e-12) and np.allclose(gt, g[6:], rtol=1e-10, atol=1e-12)
+    assert not np.allclose(joint_blocks(ps, q, nt, w, r, 1.0)[0], Hss)  # the far rows count at k = 1

@@ -1443,3 +1443,57 @@ def count_near(target: PointHash, query: np.ndarray) -> int:
         return 0
     return int(_count_near(query, target.sorted, target.table[0], target.table[1], target.start, target.lo,
                            target.dims, target.cell, target.tol))
+
+
+@njit(cache=True, nogil=True)
+def _joint_blocks(ps: np.ndarray, q: np.ndarray, nt: np.ndarray, w: np.ndarray, r: np.ndarray,
+                  k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    # pragma: no cover - numba
+    Hss = np.zeros((6, 6))
+    Hst = np.zeros((6, 6))
+    Htt = np.zeros((6, 6))
+    gs = np.zeros(6)
+    gt = np.zeros(6)
+    Js = np.empty(6)
+    Jt = np.empty(6)
+    for i in range(len(r)):
+        ri = r[i]
+        if abs(ri) >= k:
+            continue
+        u = 1.0 - (ri / k) ** 2
+        wt = w[i] * u * u
+        nx, ny, nz = nt[i, 0], nt[i, 1], nt[i, 2]
+        Js[0] = ps[i, 1] * nz - ps[i, 2] * ny
+        Js[1] = ps[i, 2] * nx - ps[i, 0] * nz
+        Js[2] = ps[i, 0] * ny - ps[i, 1] * nx
+        Js[3] = nx
+        Js[4] = ny
+        Js[5] = nz
+        Jt[0] = -(q[i, 1] * nz - q[i, 2] * ny)
+        Jt[1] = -(q[i, 2] * nx - q[i, 0] * nz)
+        Jt[2] = -(q[i, 0] * ny - q[i, 1] * nx)
+        Jt[3] = -nx
+        Jt[4] = -ny
+        Jt[5] = -nz
+        for a in range(6):
+            sa = wt * Js[a]
+            ta = wt * Jt[a]
+            gs[a] += sa * ri
+            gt[a] += ta * ri
+            for b in range(6):
+                Hss[a, b] += sa * Js[b]
+                Hst[a, b] += sa * Jt[b]
+                Htt[a, b] += ta * Jt[b]
+    return Hss, Hst, Htt, gs, gt
+
+
+def joint_blocks(ps: np.ndarray, q: np.ndarray, nt: np.ndarray, w: np.ndarray, r: np.ndarray, k: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The normal-equation blocks of one directed pair's point-to-plane rows (:func:`pair_rows`:
+    source points ``ps``, partners ``q``, partner normals ``nt``, residuals ``r``, all less the
+    centre) with weights ``w`` times the Tukey weight at ``k``: Jacobians ``Js = (ps x n, n)`` of
+    the source pose and ``Jt = -(q x n, n)`` of the target pose; returns ``Js^T W Js``,
+    ``Js^T W Jt``, ``Jt^T W Jt`` (6, 6) and ``Js^T W r``, ``Jt^T W r`` (6,) in one pass."""
+    return _joint_blocks(np.ascontiguousarray(ps, np.float64), np.ascontiguousarray(q, np.float64),
+                         np.ascontiguousarray(nt, np.float64), np.ascontiguousarray(w, np.float64),
+                         np.ascontiguousarray(r, np.float64), float(k))

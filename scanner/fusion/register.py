@@ -563,7 +563,7 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
     :class:`scanner.fusion.kernels.PointHash` of view k's subject at ``joint_dist_mm``."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from scanner.fusion.kernels import PointHash, pair_rows
+    from scanner.fusion.kernels import PointHash, joint_blocks, pair_rows
 
     n = len(poses)
     live = [k for k in range(n) if poses[k] is not None]
@@ -608,15 +608,19 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
             H = np.zeros((m6, m6))
             g = np.zeros(m6)
             for s_, t_, ps, q, nt, w, r in rows:
-                k = 4.685 * scale
-                wt = w * np.where(np.abs(r) < k, (1 - (r / k) ** 2) ** 2, 0.0)
-                Js = np.hstack([np.cross(ps, nt), nt])
-                Jt = -np.hstack([np.cross(q, nt), nt])
-                blocks = [(slot[a], J) for a, J in ((s_, Js), (t_, Jt)) if a in slot]
-                for a, Ja in blocks:
-                    g[6 * a:6 * a + 6] += Ja.T @ (wt * r)
-                    for b, Jb in blocks:
-                        H[6 * a:6 * a + 6, 6 * b:6 * b + 6] += (Ja * wt[:, None]).T @ Jb
+                # one numba pass per pair: Tukey weights, both poses' Jacobians and their blocks
+                Hss, Hst, Htt, gs, gt = joint_blocks(ps, q, nt, w, r, 4.685 * scale)
+                if s_ in slot:
+                    a = 6 * slot[s_]
+                    g[a:a + 6] += gs
+                    H[a:a + 6, a:a + 6] += Hss
+                if t_ in slot:
+                    b = 6 * slot[t_]
+                    g[b:b + 6] += gt
+                    H[b:b + 6, b:b + 6] += Htt
+                if s_ in slot and t_ in slot:
+                    H[a:a + 6, b:b + 6] += Hst
+                    H[b:b + 6, a:a + 6] += Hst.T
             H += 1e-9 * np.trace(H) / max(m6, 1) * np.eye(m6)
             dx = -np.linalg.solve(H, g)
             for k, sl in slot.items():
