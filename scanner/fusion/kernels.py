@@ -519,11 +519,10 @@ def _splat_point(k: int, pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: 
     """One point's kernel onto the voxels within ``h``; the accumulators are z-fastest per block
     (``z + res*y + res^2*x``) so that a column of the kernel writes one cache line, not one per
     voxel, and a voxel's three sums (weighted signed distance, weight, geometric support) are
-    adjacent (``acc[block, 3 * voxel + 0..2]``): one line and one page per voxel, not three (the
-    separate arrays' page misses were most of the splat's time).  The support is rounded to
-    float32 at each addition, as its float32 array was.  ``res`` is a power of two: block and
-    in-block indices by shift and mask (a run-time ``//`` and ``%`` by ``res`` are integer
-    divisions, once per voxel)."""
+    adjacent (``acc[block, 3 * voxel + 0..2]``: one cache line per voxel, not three).  The
+    support is rounded to float32 at each addition, as its float32 array was.  ``res`` is a
+    power of two: block and in-block indices by shift and mask (a run-time ``//`` and ``%`` by
+    ``res`` are integer divisions, once per voxel)."""
     h2 = h * h
     sh = 0
     while (1 << sh) < res:
@@ -536,6 +535,11 @@ def _splat_point(k: int, pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: 
     x1 = int(np.floor((px + h) / vs))
     y0 = int(np.ceil((py - h) / vs))
     y1 = int(np.floor((py + h) / vs))
+    # one z range for every column (the distance test below bounds each column's run): a
+    # column's own bounds cost a square root, two divisions and a ceil and floor per column,
+    # about as much as its voxels
+    z0 = int(np.ceil((pz - h) / vs))
+    z1 = int(np.floor((pz + h) / vs))
     for x in range(x0, x1 + 1):
         dx = x * vs - px
         bx = (x >> sh) - lo[0]
@@ -545,12 +549,11 @@ def _splat_point(k: int, pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: 
             rz2 = h2 - dx * dx - dy * dy
             if rz2 <= 0:
                 continue
-            rz = np.sqrt(rz2)
             by = (y >> sh) - lo[1]
             lxy = lx + ((y & rm) << sh)
             pxy = nx * dx + ny * dy
             dxy2 = dx * dx + dy * dy
-            for z in range(int(np.ceil((pz - rz) / vs)), int(np.floor((pz + rz) / vs)) + 1):
+            for z in range(z0, z1 + 1):
                 dz = z * vs - pz
                 d2 = dxy2 + dz * dz
                 if d2 >= h2:
