@@ -530,3 +530,12 @@ def test_joint_blocks_match_the_dense_normal_equations():
     assert np.allclose(Htt, H[6:, 6:], rtol=1e-10, atol=1e-9)
     assert np.allclose(gs, g[:6], rtol=1e-10, atol=1e-12) and np.allclose(gt, g[6:], rtol=1e-10, atol=1e-12)
     assert not np.allclose(joint_blocks(ps, q, nt, w, r, 1.0)[0], Hss)  # the far rows count at k = 1
+
+
+def test_one_per_pixel_finds_a_repeated_pixel():
+    from scanner.fusion.kernels import one_per_pixel
+
+    pix = np.stack(np.meshgrid(np.arange(30), np.arange(20)), -1).reshape(-1, 2)
+    assert one_per_pixel(pix) and one_per_pixel(pix[::-1]) and one_per_pixel(pix[:0])
+    assert not one_per_pixel(np.vstack([pix, pix[123:124]]))
+    assert not one_per_pixel(np.vstack([pix, [[-1, 0]]]))

@@ -1500,3 +1500,27 @@ def joint_blocks(ps: np.ndarray, q: np.ndarray, nt: np.ndarray, w: np.ndarray, r
     return _joint_blocks(np.ascontiguousarray(ps, np.float64), np.ascontiguousarray(q, np.float64),
                          np.ascontiguousarray(nt, np.float64), np.ascontiguousarray(w, np.float64),
                          np.ascontiguousarray(r, np.float64), float(k))
+
+
+@njit(cache=True, nogil=True)
+def _one_per_pixel(u: np.ndarray, v: np.ndarray) -> bool:  # pragma: no cover - numba
+    if len(u) == 0:
+        return True
+    w = u.max() + 1
+    h = v.max() + 1
+    if u.min() < 0 or v.min() < 0:
+        return False
+    seen = np.zeros(h * w, np.uint8)
+    for k in range(len(u)):
+        c = v[k] * w + u[k]
+        if seen[c]:
+            return False
+        seen[c] = 1
+    return True
+
+
+def one_per_pixel(pixels: np.ndarray) -> bool:
+    """Whether no two rows of ``pixels`` (N, 2) integer (u, v), none negative, are the same pixel
+    (an organised cloud): a pass over a pixel mask instead of sorting the keys."""
+    return bool(_one_per_pixel(np.ascontiguousarray(pixels[:, 0], np.int64),
+                               np.ascontiguousarray(pixels[:, 1], np.int64)))

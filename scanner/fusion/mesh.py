@@ -46,9 +46,10 @@ def view_normals(points: np.ndarray, pixels: np.ndarray | None, pixel_scale: int
     bin factor of a binned view, whose grid neighbours are that much farther apart - has none),
     else PCA over 20 neighbours (open3d k-d tree)."""
     organised = False
-    if pixels is not None:  # one point per pixel (a sort: numpy 2's hash-based unique is slow here)
-        key = np.sort(pixels[:, 0].astype(np.int64) * 65536 + pixels[:, 1].astype(np.int64))
-        organised = not bool(np.any(key[1:] == key[:-1]))
+    if pixels is not None:  # one point per pixel (a pixel mask: sorting the keys cost 15 ms a view)
+        from scanner.fusion.kernels import one_per_pixel
+
+        organised = one_per_pixel(pixels)
     if organised:
         from scanner.fusion.kernels import grid_normals
 
