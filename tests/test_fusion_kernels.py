@@ -539,3 +539,22 @@ def test_one_per_pixel_finds_a_repeated_pixel():
     assert one_per_pixel(pix) and one_per_pixel(pix[::-1]) and one_per_pixel(pix[:0])
     assert not one_per_pixel(np.vstack([pix, pix[123:124]]))
     assert not one_per_pixel(np.vstack([pix, [[-1, 0]]]))
+
+
+def test_point_hash_cells_are_a_stable_sort_of_the_cell_keys():
+    """PointHash's numba cell sort gives what a stable argsort of the linear cell keys gives
+    (points in runs and scattered, negative coordinates, more cells than its first table)."""
+    from scanner.fusion.kernels import PointHash
+
+    rng = np.random.default_rng(5)
+    ref = np.vstack([np.repeat(rng.uniform(-40, 40, (2000, 3)), 3, axis=0), rng.uniform(-60, 10, (9000, 3))])
+    h = PointHash(ref, 0.7)
+    c = np.floor(ref / 1.4).astype(np.int64)
+    q = c - c.min(axis=0)
+    dims = q.max(axis=0) + 1
+    lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    order = np.argsort(lin, kind="stable")
+    first = np.flatnonzero(np.diff(lin[order], prepend=-1))
+    assert np.array_equal(h.order, order) and np.array_equal(h.dims, dims)
+    assert np.array_equal(h.lo, c.min(axis=0)) and np.array_equal(h.keys, lin[order][first])
+    assert np.array_equal(h.start, np.append(first, len(ref)))

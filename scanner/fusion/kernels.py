@@ -333,16 +333,9 @@ class PointHash:
         self.ref = np.ascontiguousarray(ref, np.float64)
         if len(self.ref) == 0:
             return
-        c = np.floor(self.ref / self.cell).astype(np.int64)
-        self.lo = col_min(c)
-        q = c - self.lo
-        self.dims = col_max(q) + 1
-        lin = (q[:, 0] * self.dims[1] + q[:, 1]) * self.dims[2] + q[:, 2]
-        self.order = np.argsort(lin, kind="stable")
-        lin_s = lin[self.order]
-        first = np.flatnonzero(np.diff(lin_s, prepend=-1))  # sorted: no hash-based np.unique
-        self.keys = lin_s[first]
-        self.start = np.append(first, len(lin_s)).astype(np.int64)
+        # one numba pass (cells hashed, then a counting sort): the order a stable argsort of
+        # the cell keys gave, at about half its cost
+        self.order, self.keys, self.start, self.lo, self.dims = _cell_sort(self.ref, self.cell)
         self.sorted = np.ascontiguousarray(self.ref[self.order])
         bits = max(4, int(np.ceil(np.log2(2 * len(self.keys) + 1))))
         self.table = _build_table(self.keys, (1 << bits) - 1)
@@ -1524,3 +1517,86 @@ def one_per_pixel(pixels: np.ndarray) -> bool:
     (an organised cloud): a pass over a pixel mask instead of sorting the keys."""
     return bool(_one_per_pixel(np.ascontiguousarray(pixels[:, 0], np.int64),
                                np.ascontiguousarray(pixels[:, 1], np.int64)))
+
+
+@njit(cache=True, nogil=True)
+def _cell_sort(ref: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                      np.ndarray]:  # pragma: no cover - numba
+    """A :class:`PointHash`'s cells: the points' order by cell (stable), the occupied cells' keys
+    in increasing order, each cell's first row in that order (and the end), the lowest cell
+    and the cell box's dims - what a stable argsort of the keys gives, from a hash of the
+    occupied cells (as :func:`_voxel_runs`) and a counting sort over them."""
+    n = len(ref)
+    lo = np.empty(3, np.int64)
+    hi = np.empty(3, np.int64)
+    for a in range(3):
+        lo[a] = np.iinfo(np.int64).max
+        hi[a] = np.iinfo(np.int64).min
+    for k in range(n):
+        for a in range(3):
+            c = int(np.floor(ref[k, a] / cell))
+            if c < lo[a]:
+                lo[a] = c
+            if c > hi[a]:
+                hi[a] = c
+    dims = hi - lo + 1
+    bits = 12
+    mask = (1 << bits) - 1
+    tk = np.full(mask + 1, -1, np.int64)
+    tv = np.full(mask + 1, -1, np.int64)
+    grp = np.empty(n, np.int64)
+    keys = np.empty(1024, np.int64)
+    m = 0
+    prev = -1
+    for k in range(n):
+        cx = int(np.floor(ref[k, 0] / cell)) - lo[0]
+        cy = int(np.floor(ref[k, 1] / cell)) - lo[1]
+        key = (cx * dims[1] + cy) * dims[2] + (int(np.floor(ref[k, 2] / cell)) - lo[2])
+        if k > 0 and key == prev:
+            grp[k] = grp[k - 1]
+            continue
+        prev = key
+        h = _hash_slot(key, mask)
+        while tk[h] >= 0 and tk[h] != key:
+            h = (h + 1) & mask
+        if tk[h] < 0:
+            if 2 * (m + 1) > mask + 1:
+                bits += 1
+                mask = (1 << bits) - 1
+                tk = np.full(mask + 1, -1, np.int64)
+                tv = np.full(mask + 1, -1, np.int64)
+                for g in range(m):
+                    h2 = _hash_slot(keys[g], mask)
+                    while tk[h2] >= 0:
+                        h2 = (h2 + 1) & mask
+                    tk[h2] = keys[g]
+                    tv[h2] = g
+                h = _hash_slot(key, mask)
+                while tk[h] >= 0:
+                    h = (h + 1) & mask
+            if m == len(keys):
+                more = np.empty(2 * len(keys), np.int64)
+                more[:m] = keys[:m]
+                keys = more
+            tk[h] = key
+            tv[h] = m
+            keys[m] = key
+            m += 1
+        grp[k] = tv[h]
+    keys = keys[:m]
+    korder = np.argsort(keys)
+    rank = np.empty(m, np.int64)
+    for r in range(m):
+        rank[korder[r]] = r
+    start = np.zeros(m + 1, np.int64)
+    for k in range(n):
+        start[rank[grp[k]] + 1] += 1
+    for r in range(m):
+        start[r + 1] += start[r]
+    fill = start[:m].copy()
+    order = np.empty(n, np.int64)
+    for k in range(n):  # stable: a cell's points in input order
+        r = rank[grp[k]]
+        order[fill[r]] = k
+        fill[r] += 1
+    return order, keys[korder], start, lo, dims
