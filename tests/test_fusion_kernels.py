@@ -492,7 +492,7 @@ def test_fpfh_matches_open3d():
 def test_count_near_counts_the_queries_with_a_partner():
     """count_near (first partner found, no nearest search) counts exactly the queries whose
     nearest-point query finds a point within tol, against brute force too."""
-    from scanner.fusion.kernels import PointHash, count_near
+    from scanner.fusion.kernels import PointHash, count_near, near_mask
 
     rng = np.random.default_rng(7)
     ref = rng.uniform(-20, 20, (4000, 3))
@@ -501,6 +501,7 @@ def test_count_near_counts_the_queries_with_a_partner():
         h = PointHash(ref, tol)
         brute = int((np.sqrt(((q[:, None, :] - ref[None, :, :]) ** 2).sum(-1)).min(1) < tol).sum())
         assert count_near(h, q) == int(np.isfinite(h.query(q)[0]).sum()) == brute
+        assert np.array_equal(near_mask(h, q), np.isfinite(h.query(q)[0]))
         assert 0 < brute < len(q)
     assert count_near(PointHash(ref, 1.0), np.zeros((0, 3))) == 0
 

@@ -36,6 +36,7 @@ def col_max(a: np.ndarray) -> np.ndarray:
     """Per-column maximum (see :func:`col_min`)."""
     return np.array([a[:, c].max() for c in range(a.shape[1])], a.dtype)
 
+
 @njit(cache=True, nogil=True, parallel=True)
 def _grid_normals(u: np.ndarray, v: np.ndarray, pts: np.ndarray, h: int, w: int, r: int,
                   max_d2: float) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - numba
@@ -1375,14 +1376,14 @@ def fpfh(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: int = 1
 
 
 @njit(cache=True, nogil=True)
-def _count_near(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, start: np.ndarray,
-                lo: np.ndarray, dims: np.ndarray, cell: float, tol: float) -> int:  # pragma: no cover
-    """How many queries have a reference point within ``tol`` (the cells of :func:`_near_range`;
+def _near_mask(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, start: np.ndarray,
+               lo: np.ndarray, dims: np.ndarray, cell: float, tol: float) -> np.ndarray:  # pragma: no cover
+    """Which queries have a reference point within ``tol`` (the cells of :func:`_near_range`;
     a query stops at its first such point instead of looking for the nearest)."""
     mask = len(tk) - 1
     inv = 1.0 / cell
     t2 = tol * tol
-    hits = 0
+    hits = np.zeros(len(query), np.bool_)
     for k in range(len(query)):
         fx = query[k, 0] * inv
         fy = query[k, 1] * inv
@@ -1426,19 +1427,23 @@ def _count_near(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarr
                     break
             if found:
                 break
-        if found:
-            hits += 1
+        hits[k] = found
     return hits
 
 
-def count_near(target: PointHash, query: np.ndarray) -> int:
-    """How many ``query`` points have a point of ``target`` within its ``tol`` - the count of
-    finite distances ``target.query`` gives, without finding the nearest."""
+def near_mask(target: PointHash, query: np.ndarray) -> np.ndarray:
+    """Which ``query`` points (N,) have a point of ``target`` within its ``tol`` - where
+    ``target.query`` gives a finite distance, without finding the nearest."""
     query = np.ascontiguousarray(query, np.float64)
     if len(target.ref) == 0 or len(query) == 0:
-        return 0
-    return int(_count_near(query, target.sorted, target.table[0], target.table[1], target.start, target.lo,
-                           target.dims, target.cell, target.tol))
+        return np.zeros(len(query), np.bool_)
+    return _near_mask(query, target.sorted, target.table[0], target.table[1], target.start, target.lo,
+                      target.dims, target.cell, target.tol)
+
+
+def count_near(target: PointHash, query: np.ndarray) -> int:
+    """How many ``query`` points have a point of ``target`` within its ``tol`` (:func:`near_mask`)."""
+    return int(np.count_nonzero(near_mask(target, query)))
 
 
 @njit(cache=True, nogil=True)

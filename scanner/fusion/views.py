@@ -228,7 +228,7 @@ def _is_far_plane(c: np.ndarray, others: list[np.ndarray]) -> bool:
 def segment_views(views: list[View], cluster_voxel_mm: float = 3.0, static_tol_mm: float = 1.5,
                   static_share: float = 0.6) -> None:
     """Set ``view.subject`` of every view (module docstring); ``view.info["segmentation"]``."""
-    from scanner.fusion.kernels import PointHash
+    from scanner.fusion.kernels import PointHash, near_mask
 
     cents, labels, invs = [], [], []
     key = ("clusters", float(cluster_voxel_mm))
@@ -262,7 +262,7 @@ def segment_views(views: list[View], cluster_voxel_mm: float = 3.0, static_tol_m
                 hk = ("centroid_hash", float(cluster_voxel_mm), float(static_tol_mm))
                 if hk not in o.cache:
                     o.cache[hk] = PointHash(cents[j], static_tol_mm)
-                near += np.isfinite(o.cache[hk].query(cents[i])[0])
+                near += near_mask(o.cache[hk], cents[i])  # a partner within the tolerance
             still = near >= max(1, int(np.ceil(0.5 * len(others))))
             for k in ids:
                 if float(still[lab == k].mean()) > static_share:
