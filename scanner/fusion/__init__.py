@@ -111,10 +111,10 @@ def fuse(views: list[View], params: FuseParams | None = None) -> FusionResult:
     subjects = [v.points[v.subject] for v in views]
     t1n = time.perf_counter()
     c1n = time.process_time()
-    trust = []
-    for k, v in enumerate(views):
-        ray = -subjects[k] / np.linalg.norm(subjects[k], axis=1, keepdims=True)
-        trust.append(v.weight()[v.subject] * np.clip(np.einsum("ij,ij->i", normals[k], ray), 0, 1) ** 2)
+    from scanner.fusion.kernels import view_weights
+
+    # confidence x count x cos^2 of the viewing angle (the fusion's weights), one numba pass a view
+    trust = [view_weights(subjects[k], normals[k], v.weight()[v.subject]) for k, v in enumerate(views)]
     poses, pairs, treg = register_views(subjects, normals, p.register, trust)
     t2 = time.perf_counter()
     c2 = time.process_time()

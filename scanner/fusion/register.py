@@ -313,7 +313,7 @@ def _fine_stats(b: _Levels, a: _Levels, T: np.ndarray, dist: float) -> tuple[flo
     if not np.any(ok):
         return float("nan"), float("nan"), np.eye(6)
     q = a.xyz("full")[idx[ok]]
-    nrm = np.asarray(a.full.normals)[idx[ok]]
+    nrm = a.normals("full")[idx[ok]]
     r = np.einsum("ij,ij->i", s[ok] - q, nrm)
     x, y, z = q[:, 0], q[:, 1], q[:, 2]
     zero, one = np.zeros(len(q)), np.ones(len(q))
