@@ -487,3 +487,99 @@ def test_marching_cubes_stops_at_unused_voxels():
     assert np.all(n[:, 2] > 0)  # towards the positive side
     area = 0.5 * np.linalg.norm(n, axis=1).sum()
     assert abs(area - (v[:, 0].max() - v[:, 0].min()) * np.ptp(v[:, 1])) < 1e-6
+
+
+def test_fpfh_matches_open3d():
+    """The numba FPFH gives open3d's compute_fpfh_feature (hybrid search) on a bumpy surface: points
+    with more than max_nn neighbours in the radius, isolated points with none, normals both ways."""
+    import open3d as o3d
+
+    from scanner.fusion.kernels import fpfh
+
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(-60, 60, (2500, 2))
+    z = 8 * np.sin(xy[:, 0] / 9) * np.cos(xy[:, 1] / 13) + rng.normal(0, 0.3, len(xy))
+    pts = np.vstack([np.column_stack([xy, z]), [[500.0, 500.0, 500.0], [900.0, 0.0, 0.0]]])
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(15))
+    nrm = np.asarray(pc.normals) * rng.choice([-1.0, 1.0], (len(pts), 1))
+    pc.normals = o3d.utility.Vector3dVector(nrm)
+    for radius, max_nn in ((12.0, 100), (12.0, 30), (5.0, 100)):
+        ref = np.asarray(o3d.pipelines.registration.compute_fpfh_feature(
+            pc, o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn)).data)
+        mine = fpfh(pts, nrm, radius, max_nn)
+        assert mine.shape == ref.shape == (33, len(pts))
+        assert np.abs(mine - ref).max() < 1e-9
+        assert not mine[:, -2:].any()  # no neighbours: no histogram
+
+
+def test_count_near_counts_the_queries_with_a_partner():
+    """count_near (first partner found, no nearest search) counts exactly the queries whose
+    nearest-point query finds a point within tol, against brute force too."""
+    from scanner.fusion.kernels import PointHash, count_near, near_mask
+
+    rng = np.random.default_rng(7)
+    ref = rng.uniform(-20, 20, (4000, 3))
+    q = np.vstack([ref[:500] + rng.normal(0, 0.6, (500, 3)), rng.uniform(-30, 30, (3000, 3))])
+    for tol in (0.3, 1.0, 2.5):
+        h = PointHash(ref, tol)
+        brute = int((np.sqrt(((q[:, None, :] - ref[None, :, :]) ** 2).sum(-1)).min(1) < tol).sum())
+        assert count_near(h, q) == int(np.isfinite(h.query(q)[0]).sum()) == brute
+        assert np.array_equal(near_mask(h, q), np.isfinite(h.query(q)[0]))
+        assert 0 < brute < len(q)
+    assert count_near(PointHash(ref, 1.0), np.zeros((0, 3))) == 0
+
+
+def test_joint_blocks_match_the_dense_normal_equations():
+    """joint_blocks gives the blocks of J^T W J and J^T W r of the stacked (source, target)
+    Jacobians with Tukey weights, rows beyond the kernel left out."""
+    from scanner.fusion.kernels import joint_blocks
+
+    rng = np.random.default_rng(3)
+    m = 500
+    ps = rng.normal(0, 40, (m, 3))
+    q = ps + rng.normal(0, 0.1, (m, 3))
+    nt = rng.normal(size=(m, 3))
+    nt /= np.linalg.norm(nt, axis=1, keepdims=True)
+    r = rng.normal(0, 0.05, m)
+    r[:20] = 0.5  # beyond the kernel: no weight
+    w = rng.uniform(0.2, 1.0, m)
+    k = 0.2
+    Hss, Hst, Htt, gs, gt = joint_blocks(ps, q, nt, w, r, k)
+    wt = w * np.where(np.abs(r) < k, (1 - (r / k) ** 2) ** 2, 0.0)
+    J = np.hstack([np.cross(ps, nt), nt, -np.cross(q, nt), -nt])
+    H = (J * wt[:, None]).T @ J
+    g = J.T @ (wt * r)
+    assert np.allclose(Hss, H[:6, :6], rtol=1e-10, atol=1e-9)
+    assert np.allclose(Hst, H[:6, 6:], rtol=1e-10, atol=1e-9)
+    assert np.allclose(Htt, H[6:, 6:], rtol=1e-10, atol=1e-9)
+    assert np.allclose(gs, g[:6], rtol=1e-10, atol=1e-12) and np.allclose(gt, g[6:], rtol=1e-10, atol=1e-12)
+    assert not np.allclose(joint_blocks(ps, q, nt, w, r, 1.0)[0], Hss)  # the far rows count at k = 1
+
+
+def test_one_per_pixel_finds_a_repeated_pixel():
+    from scanner.fusion.kernels import one_per_pixel
+
+    pix = np.stack(np.meshgrid(np.arange(30), np.arange(20)), -1).reshape(-1, 2)
+    assert one_per_pixel(pix) and one_per_pixel(pix[::-1]) and one_per_pixel(pix[:0])
+    assert not one_per_pixel(np.vstack([pix, pix[123:124]]))
+    assert not one_per_pixel(np.vstack([pix, [[-1, 0]]]))
+
+
+def test_point_hash_cells_are_a_stable_sort_of_the_cell_keys():
+    """PointHash's numba cell sort gives what a stable argsort of the linear cell keys gives
+    (points in runs and scattered, negative coordinates, more cells than its first table)."""
+    from scanner.fusion.kernels import PointHash
+
+    rng = np.random.default_rng(5)
+    ref = np.vstack([np.repeat(rng.uniform(-40, 40, (2000, 3)), 3, axis=0), rng.uniform(-60, 10, (9000, 3))])
+    h = PointHash(ref, 0.7)
+    c = np.floor(ref / 1.4).astype(np.int64)
+    q = c - c.min(axis=0)
+    dims = q.max(axis=0) + 1
+    lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    order = np.argsort(lin, kind="stable")
+    first = np.flatnonzero(np.diff(lin[order], prepend=-1))
+    assert np.array_equal(h.order, order) and np.array_equal(h.dims, dims)
+    assert np.array_equal(h.lo, c.min(axis=0)) and np.array_equal(h.keys, lin[order][first])
+    assert np.array_equal(h.start, np.append(first, len(ref)))

@@ -25,6 +25,18 @@ __all__ = ["PointHash", "grid_normals", "marching_cubes", "mesh_components", "ne
            "pair_rows", "point_to_plane_system", "splat_sdf", "voxel_average", "voxel_components"]
 
 
+
+def col_min(a: np.ndarray) -> np.ndarray:
+    """Per-column minimum of an (N, k) array, a column at a time: numpy's ``a.min(axis=0)`` of a
+    C-ordered (N, 3) array is about 10x slower (7 ms against 0.6 ms for 200k points)."""
+    return np.array([a[:, c].min() for c in range(a.shape[1])], a.dtype)
+
+
+def col_max(a: np.ndarray) -> np.ndarray:
+    """Per-column maximum (see :func:`col_min`)."""
+    return np.array([a[:, c].max() for c in range(a.shape[1])], a.dtype)
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def _grid_normals(u: np.ndarray, v: np.ndarray, pts: np.ndarray, h: int, w: int, r: int,
                   max_d2: float) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - numba
@@ -185,8 +197,8 @@ def _components(lin: np.ndarray, q: np.ndarray, dims: np.ndarray, offs: np.ndarr
 def voxel_components(cells: np.ndarray, radius: float) -> np.ndarray:
     """Component label (M,) of each occupied voxel ``cells`` (M, 3) int, unique rows; labels are
     0..K-1 ordered by first appearance."""
-    q = cells - cells.min(axis=0)
-    dims = q.max(axis=0) + 1
+    q = cells - col_min(cells)
+    dims = col_max(q) + 1
     lin = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
     order = np.argsort(lin)
     r = int(np.floor(radius))
@@ -322,16 +334,9 @@ class PointHash:
         self.ref = np.ascontiguousarray(ref, np.float64)
         if len(self.ref) == 0:
             return
-        c = np.floor(self.ref / self.cell).astype(np.int64)
-        self.lo = c.min(axis=0)
-        q = c - self.lo
-        self.dims = q.max(axis=0) + 1
-        lin = (q[:, 0] * self.dims[1] + q[:, 1]) * self.dims[2] + q[:, 2]
-        self.order = np.argsort(lin, kind="stable")
-        lin_s = lin[self.order]
-        first = np.flatnonzero(np.diff(lin_s, prepend=-1))  # sorted: no hash-based np.unique
-        self.keys = lin_s[first]
-        self.start = np.append(first, len(lin_s)).astype(np.int64)
+        # one numba pass (cells hashed, then a counting sort): the order a stable argsort of
+        # the cell keys gave, at about half its cost
+        self.order, self.keys, self.start, self.lo, self.dims = _cell_sort(self.ref, self.cell)
         self.sorted = np.ascontiguousarray(self.ref[self.order])
         bits = max(4, int(np.ceil(np.log2(2 * len(self.keys) + 1))))
         self.table = _build_table(self.keys, (1 << bits) - 1)
@@ -503,12 +508,20 @@ def _mark_blocks(pts: np.ndarray, lo: np.ndarray, dims: np.ndarray, block_mm: fl
 
 @njit(cache=True, nogil=True)
 def _splat_point(k: int, pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: np.ndarray,
-                 slot: np.ndarray, res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray,
-                 geo: np.ndarray) -> None:  # pragma: no cover - numba
+                 slot: np.ndarray, res: int, vs: float, h: float, acc: np.ndarray
+                 ) -> None:  # pragma: no cover - numba
     """One point's kernel onto the voxels within ``h``; the accumulators are z-fastest per block
     (``z + res*y + res^2*x``) so that a column of the kernel writes one cache line, not one per
-    voxel."""
+    voxel, and a voxel's three sums (weighted signed distance, weight, geometric support) are
+    adjacent (``acc[block, 3 * voxel + 0..2]``: one cache line per voxel, not three).  The
+    support is rounded to float32 at each addition, as its float32 array was.  ``res`` is a
+    power of two: block and in-block indices by shift and mask (a run-time ``//`` and ``%`` by
+    ``res`` are integer divisions, once per voxel)."""
     h2 = h * h
+    sh = 0
+    while (1 << sh) < res:
+        sh += 1
+    rm = res - 1
     px, py, pz = pts[k, 0], pts[k, 1], pts[k, 2]
     nx, ny, nz = nrm[k, 0], nrm[k, 1], nrm[k, 2]
     wk0 = wts[k]
@@ -516,41 +529,44 @@ def _splat_point(k: int, pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, lo: 
     x1 = int(np.floor((px + h) / vs))
     y0 = int(np.ceil((py - h) / vs))
     y1 = int(np.floor((py + h) / vs))
+    # one z range for every column (the distance test below bounds each column's run): a
+    # column's own bounds cost a square root, two divisions and a ceil and floor per column,
+    # about as much as its voxels
+    z0 = int(np.ceil((pz - h) / vs))
+    z1 = int(np.floor((pz + h) / vs))
     for x in range(x0, x1 + 1):
         dx = x * vs - px
-        bx = x // res - lo[0]
-        lx = (x % res) * res * res
+        bx = (x >> sh) - lo[0]
+        lx = (x & rm) << (2 * sh)
         for y in range(y0, y1 + 1):
             dy = y * vs - py
             rz2 = h2 - dx * dx - dy * dy
             if rz2 <= 0:
                 continue
-            rz = np.sqrt(rz2)
-            by = y // res - lo[1]
-            lxy = lx + (y % res) * res
+            by = (y >> sh) - lo[1]
+            lxy = lx + ((y & rm) << sh)
             pxy = nx * dx + ny * dy
             dxy2 = dx * dx + dy * dy
-            for z in range(int(np.ceil((pz - rz) / vs)), int(np.floor((pz + rz) / vs)) + 1):
+            for z in range(z0, z1 + 1):
                 dz = z * vs - pz
                 d2 = dxy2 + dz * dz
                 if d2 >= h2:
                     continue
-                s = slot[bx, by, z // res - lo[2]]
+                s = slot[bx, by, (z >> sh) - lo[2]]
                 if s < 0:
                     continue
                 t = 1.0 - d2 / h2
                 tt = t * t
                 wk = wk0 * t * t  # (w t) t: the rounding of the earlier version
-                li = lxy + (z % res)
-                num[s, li] += wk * (pxy + nz * dz)
-                den[s, li] += wk
-                geo[s, li] += tt
+                li = 3 * (lxy + (z & rm))
+                acc[s, li] += wk * (pxy + nz * dz)
+                acc[s, li + 1] += wk
+                acc[s, li + 2] = np.float32(acc[s, li + 2] + tt)
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def _splat(pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, start: np.ndarray, lo: np.ndarray,
-           slot: np.ndarray, res: int, vs: float, h: float, num: np.ndarray, den: np.ndarray,
-           geo: np.ndarray) -> None:  # pragma: no cover
+           slot: np.ndarray, res: int, vs: float, h: float, acc: np.ndarray) -> None:  # pragma: no cover
     """Points sorted by x slab (``start``: slab s holds points start[s]..start[s+1]); a point's
     kernel reaches the slabs next to its own only, so slabs 3 apart are splatted in parallel
     (three phases) without two threads writing the same voxel."""
@@ -559,28 +575,28 @@ def _splat(pts: np.ndarray, nrm: np.ndarray, wts: np.ndarray, start: np.ndarray,
         for t in prange((ns - ph + 2) // 3):
             sl = ph + 3 * t
             for k in range(start[sl], start[sl + 1]):
-                _splat_point(k, pts, nrm, wts, lo, slot, res, vs, h, num, den, geo)
+                _splat_point(k, pts, nrm, wts, lo, slot, res, vs, h, acc)
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _ratio(num: np.ndarray, den: np.ndarray, geo: np.ndarray, res: int
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
+def _ratio(acc: np.ndarray, res: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
     """The signed distance num / den, den and geo as float32, from the splat's z-fastest voxel order
     to the grid's x-fastest one (``x + res*y + res^2*z``)."""
-    sdf = np.zeros(num.shape, np.float32)
-    d32 = np.empty(num.shape, np.float32)
-    g32 = np.empty(num.shape, np.float32)
-    for b in prange(num.shape[0]):
+    shape = (acc.shape[0], res ** 3)
+    sdf = np.zeros(shape, np.float32)
+    d32 = np.empty(shape, np.float32)
+    g32 = np.empty(shape, np.float32)
+    for b in prange(acc.shape[0]):
         for z in range(res):
             for y in range(res):
                 for x in range(res):
                     i = x + res * (y + res * z)
-                    j = z + res * (y + res * x)
-                    d = den[b, j]
+                    j = 3 * (z + res * (y + res * x))
+                    d = acc[b, j + 1]
                     d32[b, i] = d
-                    g32[b, i] = geo[b, j]
+                    g32[b, i] = acc[b, j + 2]
                     if d > 0:
-                        sdf[b, i] = num[b, j] / d
+                        sdf[b, i] = acc[b, j] / d
     return sdf, d32, g32
 
 
@@ -594,10 +610,12 @@ def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxe
     the normals point to; voxel index ``x + res*y + res^2*z``), the weighted kernel sum
     ``sum_i w_i phi_i`` (K, res^3) and the geometric support ``sum_i phi_i`` (K, res^3; weights
     left out: 1 = one point's kernel at its centre), both float32."""
+    if res < 1 or res & (res - 1):
+        raise ValueError(f"res {res}: the block size must be a power of two")
     pts = np.ascontiguousarray(points, np.float64)
     block = voxel_mm * res
-    lo = np.floor((pts.min(axis=0) - radius_mm) / block).astype(np.int64)
-    hi = np.floor((pts.max(axis=0) + radius_mm) / block).astype(np.int64)
+    lo = np.floor((col_min(pts) - radius_mm) / block).astype(np.int64)
+    hi = np.floor((col_max(pts) + radius_mm) / block).astype(np.int64)
     dims = hi - lo + 1
     if int(np.prod(dims)) > 64_000_000:
         raise ValueError(f"the fused cloud spans {np.ptp(pts, axis=0).round(0)} mm: too large a volume "
@@ -609,9 +627,7 @@ def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxe
         raise ValueError(f"{len(where)} voxel blocks needed (> {max_blocks})")
     slot = np.full(occ.shape, -1, np.int64)
     slot[tuple(where.T)] = np.arange(len(where))
-    num = np.zeros((len(where), res ** 3), np.float64)
-    den = np.zeros((len(where), res ** 3), np.float64)
-    geo = np.zeros((len(where), res ** 3), np.float32)
+    acc = np.zeros((len(where), 3 * res ** 3), np.float64)
     # x slabs at least the kernel radius wide, the points sorted by slab (parallel splat)
     width = block * max(1, int(np.ceil(radius_mm / block)))
     sl = np.floor((pts[:, 0] - lo[0] * block) / width).astype(np.int64)
@@ -619,8 +635,8 @@ def splat_sdf(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, voxe
     start = np.searchsorted(sl[order], np.arange(int(sl.max()) + 2)).astype(np.int64)
     _splat(np.ascontiguousarray(pts[order]), np.ascontiguousarray(np.asarray(normals, np.float64)[order]),
            np.ascontiguousarray(np.asarray(weights, np.float64)[order]), start, lo, slot, res, voxel_mm,
-           radius_mm, num, den, geo)
-    sdf, den32, geo32 = _ratio(num, den, geo, res)
+           radius_mm, acc)
+    sdf, den32, geo32 = _ratio(acc, res)
     return (where + lo).astype(np.int32), sdf, den32, geo32
 
 
@@ -747,31 +763,31 @@ def voxel_keys_of(points: np.ndarray, voxel_mm: float) -> np.ndarray:
 def _voxel_runs(pts: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     # pragma: no cover - numba
     n = len(pts)
-    q = np.empty((n, 3), np.int64)
     lo = np.full(3, np.iinfo(np.int64).max)
     hi = np.full(3, np.iinfo(np.int64).min)
     for k in range(n):
         for a in range(3):
             c = int(np.floor(pts[k, a] / voxel))
-            q[k, a] = c
             lo[a] = min(lo[a], c)
             hi[a] = max(hi[a], c)
     dims = hi - lo + 1
     # group the points by voxel in one pass (a hash of the voxel keys; consecutive points of an
     # organised cloud mostly share one, so the previous point's voxel is tried first), then sort
-    # only the occupied voxels' keys
-    bits = 4
-    while (1 << bits) < 2 * n + 1:
-        bits += 1
+    # only the occupied voxels' keys.  The table is sized to the occupied voxels, not to the
+    # points (it doubles when half full): a cloud has 20-30x fewer voxels than points, and a
+    # table that stays in cache was the pass's cost (2 x 16 MB for 640k points)
+    bits = 12
     mask = (1 << bits) - 1
     tk = np.full(mask + 1, -1, np.int64)
     tv = np.full(mask + 1, -1, np.int64)
     grp = np.empty(n, np.int64)
-    keys = np.empty(n, np.int64)
+    keys = np.empty(1024, np.int64)
     m = 0
     prev = -1
     for k in range(n):
-        key = ((q[k, 0] - lo[0]) * dims[1] + (q[k, 1] - lo[1])) * dims[2] + (q[k, 2] - lo[2])
+        cx = int(np.floor(pts[k, 0] / voxel)) - lo[0]
+        cy = int(np.floor(pts[k, 1] / voxel)) - lo[1]
+        key = (cx * dims[1] + cy) * dims[2] + (int(np.floor(pts[k, 2] / voxel)) - lo[2])
         if k > 0 and key == prev:
             grp[k] = grp[k - 1]
             continue
@@ -780,6 +796,24 @@ def _voxel_runs(pts: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, 
         while tk[h] >= 0 and tk[h] != key:
             h = (h + 1) & mask
         if tk[h] < 0:
+            if 2 * (m + 1) > mask + 1:  # grow: rehash the keys so far into a table twice the size
+                bits += 1
+                mask = (1 << bits) - 1
+                tk = np.full(mask + 1, -1, np.int64)
+                tv = np.full(mask + 1, -1, np.int64)
+                for g in range(m):
+                    h2 = _hash_slot(keys[g], mask)
+                    while tk[h2] >= 0:
+                        h2 = (h2 + 1) & mask
+                    tk[h2] = keys[g]
+                    tv[h2] = g
+                h = _hash_slot(key, mask)
+                while tk[h] >= 0:
+                    h = (h + 1) & mask
+            if m == len(keys):
+                more = np.empty(2 * len(keys), np.int64)
+                more[:m] = keys[:m]
+                keys = more
             tk[h] = key
             tv[h] = m
             keys[m] = key
@@ -1168,8 +1202,8 @@ def marching_cubes(keys: np.ndarray, values: np.ndarray, used: np.ndarray, voxel
     rows = np.flatnonzero(used.any(axis=1)).astype(np.int64)
     if len(rows) == 0:
         return empty
-    klo = keys.min(axis=0)
-    dims = keys.max(axis=0) - klo + 1
+    klo = col_min(keys)
+    dims = col_max(keys) - klo + 1
     lut = np.full(tuple(int(d) for d in dims), -1, np.int32)  # block index by key (dense, as the splat's)
     lut[tuple((keys - klo).T)] = np.arange(len(keys), dtype=np.int32)
     rowof = np.full(len(keys), -1, np.int64)
@@ -1188,3 +1222,386 @@ def marching_cubes(keys: np.ndarray, values: np.ndarray, used: np.ndarray, voxel
     keep[tri.ravel()] = True
     remap = np.cumsum(keep) - 1
     return verts[keep], remap[tri].astype(np.int32)
+
+
+@njit(cache=True, nogil=True)
+def _fpfh(pts: np.ndarray, nrm: np.ndarray, radius: float, max_nn: int) -> np.ndarray:  # pragma: no cover
+    """FPFH (33, N) as open3d's ``compute_fpfh_feature`` with a hybrid search defines it (see
+    :func:`fpfh`)."""
+    n = len(pts)
+    r2 = radius * radius
+    lo = np.empty(3)
+    for a in range(3):
+        lo[a] = pts[:, a].min()
+    dims = np.empty(3, np.int64)
+    cell = np.empty((n, 3), np.int64)
+    for a in range(3):
+        dims[a] = int(np.floor((pts[:, a].max() - lo[a]) / radius)) + 1
+    key = np.empty(n, np.int64)
+    for k in range(n):
+        for a in range(3):
+            cell[k, a] = int(np.floor((pts[k, a] - lo[a]) / radius))
+        key[k] = (cell[k, 0] * dims[1] + cell[k, 1]) * dims[2] + cell[k, 2]
+    order = np.argsort(key)
+    ncell = dims[0] * dims[1] * dims[2]
+    start = np.zeros(ncell + 1, np.int64)
+    for k in range(n):
+        start[key[k] + 1] += 1
+    for c in range(ncell):
+        start[c + 1] += start[c]
+    # neighbours: the max_nn nearest within the radius, the point itself included (it is the
+    # nearest), then itself left out - what a hybrid k-d tree search returns
+    nb = np.empty((n, max_nn), np.int64)
+    nd = np.empty((n, max_nn))
+    cnt = np.zeros(n, np.int64)
+    cand = np.empty(n, np.int64)
+    cd = np.empty(n)
+    for k in range(n):
+        m = 0
+        for x in range(max(0, cell[k, 0] - 1), min(dims[0], cell[k, 0] + 2)):
+            for y in range(max(0, cell[k, 1] - 1), min(dims[1], cell[k, 1] + 2)):
+                for z in range(max(0, cell[k, 2] - 1), min(dims[2], cell[k, 2] + 2)):
+                    c = (x * dims[1] + y) * dims[2] + z
+                    for s in range(start[c], start[c + 1]):
+                        j = order[s]
+                        d0 = pts[j, 0] - pts[k, 0]
+                        d1 = pts[j, 1] - pts[k, 1]
+                        d2 = pts[j, 2] - pts[k, 2]
+                        d = d0 * d0 + d1 * d1 + d2 * d2
+                        if d <= r2:
+                            cand[m] = j
+                            cd[m] = d
+                            m += 1
+        while m > max_nn:  # keep the max_nn nearest: drop the farthest (a few dozen at most)
+            f = 0
+            for t in range(1, m):
+                if cd[t] > cd[f]:
+                    f = t
+            m -= 1
+            cand[f] = cand[m]
+            cd[f] = cd[m]
+        c2 = 0
+        for t in range(m):
+            if cand[t] != k:
+                nb[k, c2] = cand[t]
+                nd[k, c2] = cd[t]
+                c2 += 1
+        if c2 == m:  # the point itself fell outside the max_nn (duplicates at distance 0): drop one
+            c2 -= 1
+        cnt[k] = c2
+    spfh = np.zeros((n, 33))
+    for k in range(n):
+        if cnt[k] < 1:
+            continue
+        inc = 100.0 / cnt[k]
+        for t in range(cnt[k]):
+            j = nb[k, t]
+            dx = pts[j, 0] - pts[k, 0]
+            dy = pts[j, 1] - pts[k, 1]
+            dz = pts[j, 2] - pts[k, 2]
+            dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if dist == 0.0:
+                f0 = f1 = f2 = 0.0
+            else:
+                ax, ay, az = nrm[k, 0], nrm[k, 1], nrm[k, 2]
+                bx, by, bz = nrm[j, 0], nrm[j, 1], nrm[j, 2]
+                c1 = (ax * dx + ay * dy + az * dz) / dist
+                c2_ = (bx * dx + by * dy + bz * dz) / dist
+                if abs(c1) < abs(c2_):  # the frame at the end whose normal is nearer the line
+                    ax, ay, az, bx, by, bz = bx, by, bz, ax, ay, az
+                    dx, dy, dz = -dx, -dy, -dz
+                    f2 = -c2_
+                else:
+                    f2 = c1
+                vx = dy * az - dz * ay  # v = d x n_source
+                vy = dz * ax - dx * az
+                vz = dx * ay - dy * ax
+                vn = np.sqrt(vx * vx + vy * vy + vz * vz)
+                if vn == 0.0:
+                    f0 = f1 = f2 = 0.0
+                else:
+                    vx /= vn
+                    vy /= vn
+                    vz /= vn
+                    wx = ay * vz - az * vy  # w = n_source x v
+                    wy = az * vx - ax * vz
+                    wz = ax * vy - ay * vx
+                    f1 = vx * bx + vy * by + vz * bz
+                    f0 = np.arctan2(wx * bx + wy * by + wz * bz, ax * bx + ay * by + az * bz)
+            h = int(np.floor(11.0 * (f0 + np.pi) / (2.0 * np.pi)))
+            spfh[k, min(10, max(0, h))] += inc
+            h = int(np.floor(11.0 * (f1 + 1.0) * 0.5))
+            spfh[k, 11 + min(10, max(0, h))] += inc
+            h = int(np.floor(11.0 * (f2 + 1.0) * 0.5))
+            spfh[k, 22 + min(10, max(0, h))] += inc
+    out = np.zeros((33, n))
+    acc = np.empty(33)
+    for k in range(n):
+        if cnt[k] < 1:
+            continue
+        acc[:] = 0.0
+        for t in range(cnt[k]):
+            d = nd[k, t]
+            if d == 0.0:
+                continue
+            j = nb[k, t]
+            wd = 1.0 / d
+            for b in range(33):
+                acc[b] += spfh[j, b] * wd
+        s0 = s1 = s2 = 0.0
+        for b in range(11):
+            s0 += acc[b]
+            s1 += acc[11 + b]
+            s2 += acc[22 + b]
+        s0 = 100.0 / s0 if s0 != 0.0 else 0.0
+        s1 = 100.0 / s1 if s1 != 0.0 else 0.0
+        s2 = 100.0 / s2 if s2 != 0.0 else 0.0
+        for b in range(11):
+            out[b, k] = acc[b] * s0 + spfh[k, b]
+            out[11 + b, k] = acc[11 + b] * s1 + spfh[k, 11 + b]
+            out[22 + b, k] = acc[22 + b] * s2 + spfh[k, 22 + b]
+    return out
+
+
+def fpfh(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: int = 100) -> np.ndarray:
+    """Fast point feature histograms (33, N) of oriented points, the features open3d's
+    ``compute_fpfh_feature(cloud, KDTreeSearchParamHybrid(radius, max_nn))`` gives (its pair
+    features, 11 bins each, the neighbours' histograms weighted by 1 / squared distance), from a
+    cell grid of ``radius`` instead of a k-d tree, on one thread (about 10x less CPU than
+    open3d's on a face's 5 mm grid)."""
+    pts = np.ascontiguousarray(points, np.float64)
+    if len(pts) == 0:
+        return np.zeros((33, 0))
+    return _fpfh(pts, np.ascontiguousarray(normals, np.float64), float(radius), int(max_nn))
+
+
+@njit(cache=True, nogil=True)
+def _near_mask(query: np.ndarray, ref: np.ndarray, tk: np.ndarray, tv: np.ndarray, start: np.ndarray,
+               lo: np.ndarray, dims: np.ndarray, cell: float, tol: float) -> np.ndarray:  # pragma: no cover
+    """Which queries have a reference point within ``tol`` (the cells of :func:`_near_range`;
+    a query stops at its first such point instead of looking for the nearest)."""
+    mask = len(tk) - 1
+    inv = 1.0 / cell
+    t2 = tol * tol
+    hits = np.zeros(len(query), np.bool_)
+    for k in range(len(query)):
+        fx = query[k, 0] * inv
+        fy = query[k, 1] * inv
+        fz = query[k, 2] * inv
+        cx = int(np.floor(fx))
+        cy = int(np.floor(fy))
+        cz = int(np.floor(fz))
+        rx, ry, rz = fx - cx, fy - cy, fz - cz
+        sx = -1 if rx < 0.5 else 1
+        sy = -1 if ry < 0.5 else 1
+        sz = -1 if rz < 0.5 else 1
+        ex = (rx if sx < 0 else 1.0 - rx) * cell
+        ey = (ry if sy < 0 else 1.0 - ry) * cell
+        ez = (rz if sz < 0 else 1.0 - rz) * cell
+        found = False
+        for o in range(8):
+            ox, oy, oz = o & 1, (o >> 1) & 1, (o >> 2) & 1
+            if ox * ex * ex + oy * ey * ey + oz * ez * ez >= t2:
+                continue
+            x = cx + ox * sx - lo[0]
+            y = cy + oy * sy - lo[1]
+            z = cz + oz * sz - lo[2]
+            if x < 0 or x >= dims[0] or y < 0 or y >= dims[1] or z < 0 or z >= dims[2]:
+                continue
+            key = (x * dims[1] + y) * dims[2] + z
+            h = _hash_slot(key, mask)
+            b = -1
+            while tk[h] >= 0:
+                if tk[h] == key:
+                    b = tv[h]
+                    break
+                h = (h + 1) & mask
+            if b < 0:
+                continue
+            for j in range(start[b], start[b + 1]):
+                d0 = ref[j, 0] - query[k, 0]
+                d1 = ref[j, 1] - query[k, 1]
+                d2 = ref[j, 2] - query[k, 2]
+                if d0 * d0 + d1 * d1 + d2 * d2 < t2:
+                    found = True
+                    break
+            if found:
+                break
+        hits[k] = found
+    return hits
+
+
+def near_mask(target: PointHash, query: np.ndarray) -> np.ndarray:
+    """Which ``query`` points (N,) have a point of ``target`` within its ``tol`` - where
+    ``target.query`` gives a finite distance, without finding the nearest."""
+    query = np.ascontiguousarray(query, np.float64)
+    if len(target.ref) == 0 or len(query) == 0:
+        return np.zeros(len(query), np.bool_)
+    return _near_mask(query, target.sorted, target.table[0], target.table[1], target.start, target.lo,
+                      target.dims, target.cell, target.tol)
+
+
+def count_near(target: PointHash, query: np.ndarray) -> int:
+    """How many ``query`` points have a point of ``target`` within its ``tol`` (:func:`near_mask`)."""
+    return int(np.count_nonzero(near_mask(target, query)))
+
+
+@njit(cache=True, nogil=True)
+def _joint_blocks(ps: np.ndarray, q: np.ndarray, nt: np.ndarray, w: np.ndarray, r: np.ndarray,
+                  k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    # pragma: no cover - numba
+    Hss = np.zeros((6, 6))
+    Hst = np.zeros((6, 6))
+    Htt = np.zeros((6, 6))
+    gs = np.zeros(6)
+    gt = np.zeros(6)
+    Js = np.empty(6)
+    Jt = np.empty(6)
+    for i in range(len(r)):
+        ri = r[i]
+        if abs(ri) >= k:
+            continue
+        u = 1.0 - (ri / k) ** 2
+        wt = w[i] * u * u
+        nx, ny, nz = nt[i, 0], nt[i, 1], nt[i, 2]
+        Js[0] = ps[i, 1] * nz - ps[i, 2] * ny
+        Js[1] = ps[i, 2] * nx - ps[i, 0] * nz
+        Js[2] = ps[i, 0] * ny - ps[i, 1] * nx
+        Js[3] = nx
+        Js[4] = ny
+        Js[5] = nz
+        Jt[0] = -(q[i, 1] * nz - q[i, 2] * ny)
+        Jt[1] = -(q[i, 2] * nx - q[i, 0] * nz)
+        Jt[2] = -(q[i, 0] * ny - q[i, 1] * nx)
+        Jt[3] = -nx
+        Jt[4] = -ny
+        Jt[5] = -nz
+        for a in range(6):
+            sa = wt * Js[a]
+            ta = wt * Jt[a]
+            gs[a] += sa * ri
+            gt[a] += ta * ri
+            for b in range(6):
+                Hss[a, b] += sa * Js[b]
+                Hst[a, b] += sa * Jt[b]
+                Htt[a, b] += ta * Jt[b]
+    return Hss, Hst, Htt, gs, gt
+
+
+def joint_blocks(ps: np.ndarray, q: np.ndarray, nt: np.ndarray, w: np.ndarray, r: np.ndarray, k: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The normal-equation blocks of one directed pair's point-to-plane rows (:func:`pair_rows`:
+    source points ``ps``, partners ``q``, partner normals ``nt``, residuals ``r``, all less the
+    centre) with weights ``w`` times the Tukey weight at ``k``: Jacobians ``Js = (ps x n, n)`` of
+    the source pose and ``Jt = -(q x n, n)`` of the target pose; returns ``Js^T W Js``,
+    ``Js^T W Jt``, ``Jt^T W Jt`` (6, 6) and ``Js^T W r``, ``Jt^T W r`` (6,) in one pass."""
+    return _joint_blocks(np.ascontiguousarray(ps, np.float64), np.ascontiguousarray(q, np.float64),
+                         np.ascontiguousarray(nt, np.float64), np.ascontiguousarray(w, np.float64),
+                         np.ascontiguousarray(r, np.float64), float(k))
+
+
+@njit(cache=True, nogil=True)
+def _one_per_pixel(u: np.ndarray, v: np.ndarray) -> bool:  # pragma: no cover - numba
+    if len(u) == 0:
+        return True
+    w = u.max() + 1
+    h = v.max() + 1
+    if u.min() < 0 or v.min() < 0:
+        return False
+    seen = np.zeros(h * w, np.uint8)
+    for k in range(len(u)):
+        c = v[k] * w + u[k]
+        if seen[c]:
+            return False
+        seen[c] = 1
+    return True
+
+
+def one_per_pixel(pixels: np.ndarray) -> bool:
+    """Whether no two rows of ``pixels`` (N, 2) integer (u, v), none negative, are the same pixel
+    (an organised cloud): a pass over a pixel mask instead of sorting the keys."""
+    return bool(_one_per_pixel(np.ascontiguousarray(pixels[:, 0], np.int64),
+                               np.ascontiguousarray(pixels[:, 1], np.int64)))
+
+
+@njit(cache=True, nogil=True)
+def _cell_sort(ref: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                      np.ndarray]:  # pragma: no cover - numba
+    """A :class:`PointHash`'s cells: the points' order by cell (stable), the occupied cells' keys
+    in increasing order, each cell's first row in that order (and the end), the lowest cell
+    and the cell box's dims - what a stable argsort of the keys gives, from a hash of the
+    occupied cells (as :func:`_voxel_runs`) and a counting sort over them."""
+    n = len(ref)
+    lo = np.empty(3, np.int64)
+    hi = np.empty(3, np.int64)
+    for a in range(3):
+        lo[a] = np.iinfo(np.int64).max
+        hi[a] = np.iinfo(np.int64).min
+    for k in range(n):
+        for a in range(3):
+            c = int(np.floor(ref[k, a] / cell))
+            if c < lo[a]:
+                lo[a] = c
+            if c > hi[a]:
+                hi[a] = c
+    dims = hi - lo + 1
+    bits = 12
+    mask = (1 << bits) - 1
+    tk = np.full(mask + 1, -1, np.int64)
+    tv = np.full(mask + 1, -1, np.int64)
+    grp = np.empty(n, np.int64)
+    keys = np.empty(1024, np.int64)
+    m = 0
+    prev = -1
+    for k in range(n):
+        cx = int(np.floor(ref[k, 0] / cell)) - lo[0]
+        cy = int(np.floor(ref[k, 1] / cell)) - lo[1]
+        key = (cx * dims[1] + cy) * dims[2] + (int(np.floor(ref[k, 2] / cell)) - lo[2])
+        if k > 0 and key == prev:
+            grp[k] = grp[k - 1]
+            continue
+        prev = key
+        h = _hash_slot(key, mask)
+        while tk[h] >= 0 and tk[h] != key:
+            h = (h + 1) & mask
+        if tk[h] < 0:
+            if 2 * (m + 1) > mask + 1:
+                bits += 1
+                mask = (1 << bits) - 1
+                tk = np.full(mask + 1, -1, np.int64)
+                tv = np.full(mask + 1, -1, np.int64)
+                for g in range(m):
+                    h2 = _hash_slot(keys[g], mask)
+                    while tk[h2] >= 0:
+                        h2 = (h2 + 1) & mask
+                    tk[h2] = keys[g]
+                    tv[h2] = g
+                h = _hash_slot(key, mask)
+                while tk[h] >= 0:
+                    h = (h + 1) & mask
+            if m == len(keys):
+                more = np.empty(2 * len(keys), np.int64)
+                more[:m] = keys[:m]
+                keys = more
+            tk[h] = key
+            tv[h] = m
+            keys[m] = key
+            m += 1
+        grp[k] = tv[h]
+    keys = keys[:m]
+    korder = np.argsort(keys)
+    rank = np.empty(m, np.int64)
+    for r in range(m):
+        rank[korder[r]] = r
+    start = np.zeros(m + 1, np.int64)
+    for k in range(n):
+        start[rank[grp[k]] + 1] += 1
+    for r in range(m):
+        start[r + 1] += start[r]
+    fill = start[:m].copy()
+    order = np.empty(n, np.int64)
+    for k in range(n):  # stable: a cell's points in input order
+        r = rank[grp[k]]
+        order[fill[r]] = k
+        fill[r] += 1
+    return order, keys[korder], start, lo, dims

@@ -40,6 +40,9 @@ class RegisterParams:
     coarse_voxel_mm: float = 5.0
     mid_voxel_mm: float = 1.5
     mid_iterations: int = 15
+    #: the mid ICP stops once an update is below this (mm) and this / 1000 mm (rad): it moves no
+    #: point within 1 m of the camera by more than about twice this
+    mid_stop_mm: float = 0.001
     fine_dist_mm: float = 0.5
     fine_source_points: int = 12000
     fine_target_points: int = 60000
@@ -49,6 +52,11 @@ class RegisterParams:
     ambiguity_mm: float = 2.0
     ransac_iterations: int = 1000
     ransac_confidence: float = 0.999
+    #: FGR's iterations (open3d's default 64): on unit-scaled clouds its kernel width stays at
+    #: 1 (it only shrinks while above the 1.5-voxel correspondence distance), so the reweighted
+    #: least squares converges early; 32 gave the 64 iterations' transformation on every pair of
+    #: both bench sessions, in half the time
+    fgr_iterations: int = 32
     consistency_mm: float = 0.5
     residual_ratio: float = 3.0
     joint_iterations: int = 6
@@ -110,7 +118,6 @@ class _Levels:
         self.full = sub(p.fine_target_points)
         #: the subject rows of the ``src`` and ``full`` samples (sorted)
         self.sample_rows = (picked[0], picked[1])
-        self.extent = float(np.linalg.norm(np.ptp(points, axis=0)))
         self._xyz: dict[str, np.ndarray] = {"subject": points}
         self._hashes: dict[tuple[str, float], Any] = {}
 
@@ -121,8 +128,13 @@ class _Levels:
         if self._fpfh is None:
             import open3d as o3d
 
-            self._fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-                self.coarse, o3d.geometry.KDTreeSearchParamHybrid(radius=self._fpfh_radius, max_nn=100))
+            from scanner.fusion.kernels import fpfh
+
+            # the features open3d's compute_fpfh_feature (hybrid search, radius 5 voxels, 100
+            # neighbours) gives, from a numba pass on one thread (open3d's took 10x the CPU)
+            self._fpfh = o3d.pipelines.registration.Feature()
+            self._fpfh.data = fpfh(np.asarray(self.coarse.points), np.asarray(self.coarse.normals),
+                                   self._fpfh_radius, 100)
         return self._fpfh
 
     def xyz(self, level: str) -> np.ndarray:
@@ -186,8 +198,13 @@ def _moved(points: np.ndarray, T: np.ndarray) -> np.ndarray:
 def _overlap(b: _Levels, a: _Levels, level: str, T: np.ndarray, dist: float) -> float:
     """The smaller of both clouds' shares of points (of ``level``) with a partner within
     ``dist`` under T (b's points moved by T into a's frame)."""
-    f1 = float(np.mean(np.isfinite(a.hash(level, dist).query(_moved(b.xyz(level), T))[0])))
-    f2 = float(np.mean(np.isfinite(b.hash(level, dist).query(_moved(a.xyz(level), np.linalg.inv(T)))[0])))
+    from scanner.fusion.kernels import count_near
+
+    pb, pa = b.xyz(level), a.xyz(level)
+    # counts only (a query stops at its first partner): the same shares as the nearest-point
+    # queries gave
+    f1 = count_near(a.hash(level, dist), _moved(pb, T)) / max(1, len(pb))
+    f2 = count_near(b.hash(level, dist), _moved(pa, np.linalg.inv(T))) / max(1, len(pa))
     return min(f1, f2)
 
 
@@ -213,14 +230,25 @@ def _coarse_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams) -> t
     reg = o3d.pipelines.registration
     v = p.coarse_voxel_mm
     o3d.utility.random.seed(p.seed + 7919 * i + j)
-    ransac = reg.registration_ransac_based_on_feature_matching(
-        b.coarse, a.coarse, b.fpfh, a.fpfh, True, 1.5 * v,
+    # the mutual nearest feature matches, searched once for both global registrations (each of
+    # open3d's feature-matching variants searched them itself): what RANSAC's mutual filter keeps
+    # (with its fallback to all matches when fewer than 10 % are mutual) and, in the larger
+    # cloud's index order, the cross-checked matches FGR starts from - the same results
+    corres = np.asarray(reg.correspondences_from_features(b.fpfh, a.fpfh, True, 0.1))
+    ransac = reg.registration_ransac_based_on_correspondence(
+        b.coarse, a.coarse, o3d.utility.Vector2iVector(corres), 1.5 * v,
         reg.TransformationEstimationPointToPoint(False), 3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * v)],
         reg.RANSACConvergenceCriteria(p.ransac_iterations, p.ransac_confidence))
-    fgr = reg.registration_fgr_based_on_feature_matching(
-        b.coarse, a.coarse, b.fpfh, a.fpfh,
-        reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * v))
+    opt = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * v,
+                                           iteration_number=p.fgr_iterations)
+    if len(corres) == len(b.coarse.points):  # RANSAC's fallback (or all mutual): FGR matches itself
+        fgr = reg.registration_fgr_based_on_feature_matching(b.coarse, a.coarse, b.fpfh, a.fpfh, opt)
+    else:
+        if len(b.coarse.points) < len(a.coarse.points):
+            corres = corres[np.argsort(corres[:, 1], kind="stable")]
+        fgr = reg.registration_fgr_based_on_correspondence(
+            b.coarse, a.coarse, o3d.utility.Vector2iVector(np.ascontiguousarray(corres, np.int32)), opt)
     cands = []
     for name, r in (("ransac", ransac), ("fgr", fgr)):
         Ti = _icp(b, a, "coarse", r.transformation, v, 20)
@@ -290,7 +318,7 @@ def checked_pair(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T: n
 
 
 def _mid_stage(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T0: np.ndarray,
-               extra: dict[str, Any], amb: tuple | None, tol: tuple[float, float] = (1e-7, 1e-6)
+               extra: dict[str, Any], amb: tuple | None, tol: tuple[float, float] | None = None
                ) -> PairResult:
     """Pre-check, mid ICP and acceptance from the start pose ``T0``; ``amb``: (second coarse
     solution overlaps nearly as well, their disagreement mm, names, overlaps) or None."""
@@ -302,7 +330,11 @@ def _mid_stage(a: _Levels, b: _Levels, i: int, j: int, p: RegisterParams, T0: np
         return PairResult(i, j, np.asarray(T0), pre, float("nan"), np.eye(6), False,
                           f"overlap {pre:.3f} at the {'composed' if amb is None else 'coarse'} solution "
                           f"below {0.5 * p.min_fitness:.3f}", extra)
-    Tm = _icp(b, a, "fine", T0, 2.0 * p.mid_voxel_mm, p.mid_iterations, tol=tol)
+    # to about 1 um (p.mid_stop_mm): the joint refinement does the fine alignment from here; a tighter
+    # stop only added iterations, and on some pairs a cycle of correspondences at the Tukey
+    # kernel's edge (0.3 um steps) ran all of them
+    Tm = _icp(b, a, "fine", T0, 2.0 * p.mid_voxel_mm, p.mid_iterations,
+              tol=tol or (p.mid_stop_mm / 1000.0, p.mid_stop_mm))
     fit = _overlap(b, a, "fine", Tm, p.mid_voxel_mm)
     ambiguous = amb is not None and amb[0] and fit >= p.min_fitness and amb[1] > p.ambiguity_mm
     if fit < p.min_fitness and not ambiguous:
@@ -355,7 +387,7 @@ def _fine_stats(b: _Levels, a: _Levels, T: np.ndarray, dist: float) -> tuple[flo
     if not np.any(ok):
         return float("nan"), float("nan"), np.eye(6)
     q = a.xyz("full")[idx[ok]]
-    nrm = np.asarray(a.full.normals)[idx[ok]]
+    nrm = a.normals("full")[idx[ok]]
     r = np.einsum("ij,ij->i", s[ok] - q, nrm)
     x, y, z = q[:, 0], q[:, 1], q[:, 2]
     zero, one = np.zeros(len(q)), np.ones(len(q))
@@ -605,7 +637,7 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
     :class:`scanner.fusion.kernels.PointHash` of view k's subject at ``joint_dist_mm``."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from scanner.fusion.kernels import PointHash, pair_rows
+    from scanner.fusion.kernels import PointHash, joint_blocks, pair_rows
 
     n = len(poses)
     live = [k for k in range(n) if poses[k] is not None]
@@ -623,7 +655,9 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
     directed = [(a, b) for i, j in edges for a, b in ((i, j), (j, i))]
     hashes = {k: (hashes or {}).get(k) or PointHash(subjects[k], p.joint_dist_mm)
               for k in {t for _, t in directed}}
-    c = np.mean([T[k][:3, :3] @ subjects[k].mean(axis=0) + T[k][:3, 3] for k in live], axis=0)
+    # per-column means: numpy reduces an (N, 3) array along axis 0 about 10x slower
+    c = np.mean([T[k][:3, :3] @ np.array([subjects[k][:, a].mean() for a in range(3)]) + T[k][:3, 3]
+                 for k in live], axis=0)
     scale = float("nan")
 
     def rows_of(st: tuple[int, int]) -> tuple | None:
@@ -648,15 +682,19 @@ def refine_joint(subjects: list[np.ndarray], normals: list[np.ndarray], poses: l
             H = np.zeros((m6, m6))
             g = np.zeros(m6)
             for s_, t_, ps, q, nt, w, r in rows:
-                k = 4.685 * scale
-                wt = w * np.where(np.abs(r) < k, (1 - (r / k) ** 2) ** 2, 0.0)
-                Js = np.hstack([np.cross(ps, nt), nt])
-                Jt = -np.hstack([np.cross(q, nt), nt])
-                blocks = [(slot[a], J) for a, J in ((s_, Js), (t_, Jt)) if a in slot]
-                for a, Ja in blocks:
-                    g[6 * a:6 * a + 6] += Ja.T @ (wt * r)
-                    for b, Jb in blocks:
-                        H[6 * a:6 * a + 6, 6 * b:6 * b + 6] += (Ja * wt[:, None]).T @ Jb
+                # one numba pass per pair: Tukey weights, both poses' Jacobians and their blocks
+                Hss, Hst, Htt, gs, gt = joint_blocks(ps, q, nt, w, r, 4.685 * scale)
+                if s_ in slot:
+                    a = 6 * slot[s_]
+                    g[a:a + 6] += gs
+                    H[a:a + 6, a:a + 6] += Hss
+                if t_ in slot:
+                    b = 6 * slot[t_]
+                    g[b:b + 6] += gt
+                    H[b:b + 6, b:b + 6] += Htt
+                if s_ in slot and t_ in slot:
+                    H[a:a + 6, b:b + 6] += Hst
+                    H[b:b + 6, a:a + 6] += Hst.T
             H += 1e-9 * np.trace(H) / max(m6, 1) * np.eye(m6)
             dx = -np.linalg.solve(H, g)
             for k, sl in slot.items():
