@@ -760,8 +760,12 @@ def voxel_keys_of(points: np.ndarray, voxel_mm: float) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _voxel_runs(pts: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _cell_groups(pts: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                          np.ndarray, np.ndarray]:
     # pragma: no cover - numba
+    """The occupied ``voxel`` cells of ``pts`` (N, 3) grouped in one pass, without sorting the
+    points: each point's group (N,), the groups' linear keys (M,) in first-seen order, the
+    order that sorts them, each group's rank in it, the lowest cell and the cell box's dims."""
     n = len(pts)
     lo = np.full(3, np.iinfo(np.int64).max)
     hi = np.full(3, np.iinfo(np.int64).min)
@@ -824,6 +828,15 @@ def _voxel_runs(pts: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, 
     rank = np.empty(m, np.int64)
     for r in range(m):
         rank[order[r]] = r
+    return grp, keys, order, rank, lo, dims
+
+
+@njit(cache=True, nogil=True)
+def _voxel_runs(pts: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    # pragma: no cover - numba
+    n = len(pts)
+    grp, keys, order, rank, _lo, dims = _cell_groups(pts, voxel)
+    m = len(keys)
     cent = np.zeros((m, 3))
     cnt = np.zeros(m)
     inv = np.empty(n, np.int64)
@@ -1532,67 +1545,8 @@ def _cell_sort(ref: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np
     and the cell box's dims - what a stable argsort of the keys gives, from a hash of the
     occupied cells (as :func:`_voxel_runs`) and a counting sort over them."""
     n = len(ref)
-    lo = np.empty(3, np.int64)
-    hi = np.empty(3, np.int64)
-    for a in range(3):
-        lo[a] = np.iinfo(np.int64).max
-        hi[a] = np.iinfo(np.int64).min
-    for k in range(n):
-        for a in range(3):
-            c = int(np.floor(ref[k, a] / cell))
-            if c < lo[a]:
-                lo[a] = c
-            if c > hi[a]:
-                hi[a] = c
-    dims = hi - lo + 1
-    bits = 12
-    mask = (1 << bits) - 1
-    tk = np.full(mask + 1, -1, np.int64)
-    tv = np.full(mask + 1, -1, np.int64)
-    grp = np.empty(n, np.int64)
-    keys = np.empty(1024, np.int64)
-    m = 0
-    prev = -1
-    for k in range(n):
-        cx = int(np.floor(ref[k, 0] / cell)) - lo[0]
-        cy = int(np.floor(ref[k, 1] / cell)) - lo[1]
-        key = (cx * dims[1] + cy) * dims[2] + (int(np.floor(ref[k, 2] / cell)) - lo[2])
-        if k > 0 and key == prev:
-            grp[k] = grp[k - 1]
-            continue
-        prev = key
-        h = _hash_slot(key, mask)
-        while tk[h] >= 0 and tk[h] != key:
-            h = (h + 1) & mask
-        if tk[h] < 0:
-            if 2 * (m + 1) > mask + 1:
-                bits += 1
-                mask = (1 << bits) - 1
-                tk = np.full(mask + 1, -1, np.int64)
-                tv = np.full(mask + 1, -1, np.int64)
-                for g in range(m):
-                    h2 = _hash_slot(keys[g], mask)
-                    while tk[h2] >= 0:
-                        h2 = (h2 + 1) & mask
-                    tk[h2] = keys[g]
-                    tv[h2] = g
-                h = _hash_slot(key, mask)
-                while tk[h] >= 0:
-                    h = (h + 1) & mask
-            if m == len(keys):
-                more = np.empty(2 * len(keys), np.int64)
-                more[:m] = keys[:m]
-                keys = more
-            tk[h] = key
-            tv[h] = m
-            keys[m] = key
-            m += 1
-        grp[k] = tv[h]
-    keys = keys[:m]
-    korder = np.argsort(keys)
-    rank = np.empty(m, np.int64)
-    for r in range(m):
-        rank[korder[r]] = r
+    grp, keys, korder, rank, lo, dims = _cell_groups(ref, cell)
+    m = len(keys)
     start = np.zeros(m + 1, np.int64)
     for k in range(n):
         start[rank[grp[k]] + 1] += 1
