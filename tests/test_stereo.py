@@ -173,6 +173,20 @@ def test_sg_filter_never_blends_across_jumps_or_kinks() -> None:
     gated = smooth_phase_sg(kink, 8, 5.0, kappa_rad=0.01)
     assert np.abs(free - kink)[:, 55:65].max() > 0.1
     assert np.abs(gated - kink)[:, 52:68].max() <= 0.6 / 3 + 1e-4  # 3-mean at the corner only
+    # a step between two rows under tau (a fold seen steeply, as under a lip or a chin): the
+    # vertical pass keeps the rows at the step (the 3-mean would be off by a third of the step)
+    # and, with the step gate off, takes the 3-mean there as before
+    fold = np.tile(0.3 * x[:60], (40, 1)).astype(np.float32)
+    fold[20:] += 0.5
+    kept = smooth_phase_sg(fold, 8, 1.0, kappa_rad=0.01)
+    np.testing.assert_allclose(kept[18:22], fold[18:22], atol=1e-4)
+    mixed = smooth_phase_sg(fold, 8, 1.0, kappa_rad=0.01, step_gate=np.inf)
+    np.testing.assert_allclose(np.abs(mixed - fold)[19:21], 0.5 / 3, atol=1e-4)
+    # on smooth (noisy) phase the step gate changes nothing
+    rng = np.random.default_rng(5)
+    smooth = (fold[:20] + rng.normal(0, 0.01, fold[:20].shape)).astype(np.float32)
+    np.testing.assert_array_equal(smooth_phase_sg(smooth, 8, 1.0, kappa_rad=0.05),
+                                  smooth_phase_sg(smooth, 8, 1.0, kappa_rad=0.05, step_gate=np.inf))
     # NaN stays NaN and invalid neighbours shrink the window instead of poisoning it
     holes = ramp.copy()
     holes[10, 30] = np.nan

@@ -20,11 +20,16 @@ import logging
 import numpy as np
 from numba import njit, prange
 
+from scanner.errors import ParameterError
 from scanner.stereo._common import NCHUNKS, _check_map
 
 __all__ = ["sg_coefficients", "smooth_phase", "smooth_phase_sg"]
 
 log = logging.getLogger(__name__)
+
+#: :func:`smooth_phase_sg`'s step gate, in units of its kink gate ``kappa_rad`` (the vertical
+#: pass keeps a pixel's centre value where the 3-mean's offset exceeds it)
+STEP_GATE = 3.0
 
 @njit(cache=True, nogil=True)
 def _smooth_h_rows(phase, r, tau, kappa, out, y0, y1):  # pragma: no cover - numba
@@ -243,11 +248,15 @@ def _sg_ab(max_radius: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _sg_value(acc1, acc, m, kappa):  # pragma: no cover - numba
+def _sg_value(acc1, acc, m, kappa, kappa_step):  # pragma: no cover - numba
     """The SG offset ``acc`` unless the window is >= 5 taps and it differs from the 3-mean
-    offset ``acc1 / 3`` by more than ``kappa`` (a kink, not a smooth curve), then the 3-mean."""
+    offset ``acc1 / 3`` by more than ``kappa`` (a kink, not a smooth curve), then the 3-mean;
+    or, when the 3-mean's own offset exceeds ``kappa_step`` too (the pixel sits on a step, and
+    its two neighbours lie on different surfaces), no offset: the centre value."""
     m3 = acc1 * np.float32(1.0 / 3.0)
     if m >= 2 and abs(acc - m3) > kappa:
+        if abs(m3) > kappa_step:
+            return np.float32(0.0)
         return m3
     return acc
 
@@ -282,12 +291,13 @@ def _sg_tap(c, a, b, a1, b1, k, tau, alive, s0, s2, acc1, m):  # pragma: no cove
 
 
 @njit(cache=True, nogil=True)
-def _sg_finish(c, s0, s2, acc1, m, A, B, kappa, o):  # pragma: no cover - numba
-    """``o = c + SG offset`` with the kink gate (see :func:`_sg_value`) for the pixels of ``c``
-    (views of one length, from index 0)."""
+def _sg_finish(c, s0, s2, acc1, m, A, B, kappa, kappa_step, o):  # pragma: no cover - numba
+    """``o = c + SG offset`` with the kink and step gates (see :func:`_sg_value`) for the
+    pixels of ``c`` (views of one length, from index 0)."""
+    ks = np.float32(kappa_step)
     for x in range(c.shape[0]):
         mm = m[x]
-        o[x] = c[x] + _sg_value(acc1[x], A[mm] * s0[x] - B[mm] * s2[x], mm, kappa)
+        o[x] = c[x] + _sg_value(acc1[x], A[mm] * s0[x] - B[mm] * s2[x], mm, kappa, ks)
 
 
 @njit(cache=True, nogil=True)
@@ -357,16 +367,18 @@ def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - n
                 _sg_tap(row[lo:hi], row[lo - k:hi - k], row[lo + k:hi + k], row[lo - k + 1:hi - k + 1],
                         row[lo + k - 1:hi + k - 1], k, tau, alive[lo:hi], s0[lo:hi], s2[lo:hi],
                         acc1[lo:hi], m[lo:hi])
-        _sg_finish(row[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, o[x0:x1])
+        _sg_finish(row[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, np.inf,
+                   o[x0:x1])
 
 
 @njit(cache=True, nogil=True)
-def _sg_v_rows(hs, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numba
+def _sg_v_rows(hs, R, tau, kappa, kappa_step, A, B, out, y0, y1):  # pragma: no cover - numba
     """Vertical SG pass over the horizontal result ``hs`` (same rules), tap-major over row
     buffers like :func:`_sg_h_rows`: tap ``k`` of output row y reads rows y -+ k and y -+ (k - 1)
     (all within the 2R + 1 rows that stay in cache), so the x loops vectorise instead of a
     per-pixel walk with an early exit.  ``tau`` must be exact in float32 (the caller rounds it
-    down), so the float32 step test equals the former float64 one."""
+    down), so the float32 step test equals the former float64 one.  Unlike the horizontal
+    pass it has the step gate ``kappa_step`` (see :func:`smooth_phase_sg`)."""
     H, W = hs.shape
     alive = np.empty(W, np.int32)
     s0 = np.empty(W, np.float32)
@@ -386,21 +398,22 @@ def _sg_v_rows(hs, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numb
             _sg_tap(h[x0:x1], hs[y - k, x0:x1], hs[y + k, x0:x1], hs[y - k + 1, x0:x1],
                     hs[y + k - 1, x0:x1], k, tau, alive[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1],
                     m[x0:x1])
-        _sg_finish(h[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, o[x0:x1])
+        _sg_finish(h[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, kappa_step,
+                   o[x0:x1])
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _sg_par(phase, R, tau, tau_v, kappa, A, B, hs, out, nchunks):  # pragma: no cover - numba
+def _sg_par(phase, R, tau, tau_v, kappa, kappa_step, A, B, hs, out, nchunks):  # pragma: no cover - numba
     H = phase.shape[0]
     for c in prange(nchunks):
         _sg_h_rows(phase, R, tau, kappa, A, B, hs, c * H // nchunks, (c + 1) * H // nchunks)
     for c in prange(nchunks):
-        _sg_v_rows(hs, R, tau_v, kappa, A, B, out, c * H // nchunks, (c + 1) * H // nchunks)
+        _sg_v_rows(hs, R, tau_v, kappa, kappa_step, A, B, out, c * H // nchunks, (c + 1) * H // nchunks)
 
 
 def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
-                    kappa_rad: float = 1e9, *, out: np.ndarray | None = None,
-                    work: np.ndarray | None = None) -> np.ndarray:
+                    kappa_rad: float = 1e9, *, step_gate: float = STEP_GATE,
+                    out: np.ndarray | None = None, work: np.ndarray | None = None) -> np.ndarray:
     """Separable quadratic Savitzky-Golay filter of unwrapped phase over clean windows.
 
     Each pass (horizontal, then vertical) fits a quadratic by least squares to the largest
@@ -412,7 +425,14 @@ def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     noise (a 5-tap box 0.45), 17 taps 0.36, so 17 x 17 is 1.5x quieter than the 5 x 5 box
     without its curvature bias.  Kink gate: where a (>= 5-tap) fit differs from the 3-mean by
     more than ``kappa_rad`` (a crease or a mixed-pixel strip at a silhouette, where a smooth fit
-    would spread the error), the 3-mean is used.  ``phase``: float32 (H, W), NaN = invalid.
+    would spread the error), the 3-mean is used.  Step gate (vertical pass only): where the
+    kink gate trips and the 3-mean's own offset exceeds ``step_gate * kappa_rad`` too, the
+    pixel keeps its horizontally filtered value.  Across a row-wise depth step that stays under
+    ``tau_rad`` (a crease or a fold the left camera sees steeply, under the lip or the chin)
+    the 3-mean mixes the two surfaces as the fit would; the horizontal pass has already
+    smoothed the pixel along its own surface, so the centre value is the unbiased one there.
+    The horizontal pass keeps the 3-mean (its centre value is the raw, noisy phase).
+    ``step_gate``: ``inf`` turns the gate off.  ``phase``: float32 (H, W), NaN = invalid.
     ``out`` / ``work``: optional float32 arrays of the phase's shape for the result and the
     horizontal pass (a caller's buffers reused across calls; neither may be ``phase``).
     """
@@ -427,5 +447,8 @@ def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     t32 = np.float32(tau_rad)
     if float(t32) > float(tau_rad):
         t32 = np.nextafter(t32, np.float32(-np.inf))
-    _sg_par(phase, int(radius), float(tau_rad), float(t32), float(kappa_rad), A, B, hs, out, NCHUNKS)
+    if not step_gate > 0:
+        raise ParameterError(f"step_gate={step_gate!r} must be > 0 (inf: off)")
+    _sg_par(phase, int(radius), float(tau_rad), float(t32), float(kappa_rad),
+            float(step_gate) * float(kappa_rad), A, B, hs, out, NCHUNKS)
     return out
