@@ -180,13 +180,20 @@ def test_sg_filter_never_blends_across_jumps_or_kinks() -> None:
     fold[20:] += 0.5
     kept = smooth_phase_sg(fold, 8, 1.0, kappa_rad=0.01)
     np.testing.assert_allclose(kept[18:22], fold[18:22], atol=1e-4)
-    mixed = smooth_phase_sg(fold, 8, 1.0, kappa_rad=0.01, step_gate=np.inf)
+    mixed = smooth_phase_sg(fold, 8, 1.0, kappa_rad=0.01, step_gate_v=np.inf)
     np.testing.assert_allclose(np.abs(mixed - fold)[19:21], 0.5 / 3, atol=1e-4)
-    # on smooth (noisy) phase the step gate changes nothing
+    # the same along a row (a step in x under tau): the horizontal pass's gate keeps it
+    xfold = np.tile(0.3 * x[:120] + np.where(x[:120] >= 60, 0.5, 0.0), (20, 1)).astype(np.float32)
+    np.testing.assert_allclose(smooth_phase_sg(xfold, 8, 1.0, kappa_rad=0.01)[:, 58:62], xfold[:, 58:62],
+                               atol=1e-4)
+    xmixed = smooth_phase_sg(xfold, 8, 1.0, kappa_rad=0.01, step_gate_h=np.inf)
+    np.testing.assert_allclose(np.abs(xmixed - xfold)[:, 59:61], 0.5 / 3, atol=1e-4)
+    # on smooth (noisy) phase the step gates change nothing
     rng = np.random.default_rng(5)
     smooth = (fold[:20] + rng.normal(0, 0.01, fold[:20].shape)).astype(np.float32)
     np.testing.assert_array_equal(smooth_phase_sg(smooth, 8, 1.0, kappa_rad=0.05),
-                                  smooth_phase_sg(smooth, 8, 1.0, kappa_rad=0.05, step_gate=np.inf))
+                                  smooth_phase_sg(smooth, 8, 1.0, kappa_rad=0.05, step_gate_h=np.inf,
+                                                  step_gate_v=np.inf))
     # NaN stays NaN and invalid neighbours shrink the window instead of poisoning it
     holes = ramp.copy()
     holes[10, 30] = np.nan

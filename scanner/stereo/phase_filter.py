@@ -27,9 +27,11 @@ __all__ = ["sg_coefficients", "smooth_phase", "smooth_phase_sg"]
 
 log = logging.getLogger(__name__)
 
-#: :func:`smooth_phase_sg`'s step gate, in units of its kink gate ``kappa_rad`` (the vertical
-#: pass keeps a pixel's centre value where the 3-mean's offset exceeds it)
-STEP_GATE = 3.0
+#: :func:`smooth_phase_sg`'s step gates of the horizontal and the vertical pass, in units of its
+#: kink gate ``kappa_rad`` (a pass keeps a pixel's centre value where the kink gate trips and the
+#: 3-mean's offset exceeds this too)
+STEP_GATE_H = 12.0
+STEP_GATE_V = 3.0
 
 @njit(cache=True, nogil=True)
 def _smooth_h_rows(phase, r, tau, kappa, out, y0, y1):  # pragma: no cover - numba
@@ -336,7 +338,7 @@ def _sg_reset(c, alive, s0, s2, acc1, m):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numba
+def _sg_h_rows(phase, R, tau, kappa, kappa_step, A, B, out, y0, y1):  # pragma: no cover - numba
     """Horizontal SG pass (see :func:`smooth_phase_sg`): the window grows one tap per side
     while both new steps are <= tau (NaN fails); weights ``A_m - B_m k^2`` (k >= 1).
 
@@ -367,7 +369,7 @@ def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - n
                 _sg_tap(row[lo:hi], row[lo - k:hi - k], row[lo + k:hi + k], row[lo - k + 1:hi - k + 1],
                         row[lo + k - 1:hi + k - 1], k, tau, alive[lo:hi], s0[lo:hi], s2[lo:hi],
                         acc1[lo:hi], m[lo:hi])
-        _sg_finish(row[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, np.inf,
+        _sg_finish(row[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, kappa_step,
                    o[x0:x1])
 
 
@@ -377,8 +379,7 @@ def _sg_v_rows(hs, R, tau, kappa, kappa_step, A, B, out, y0, y1):  # pragma: no 
     buffers like :func:`_sg_h_rows`: tap ``k`` of output row y reads rows y -+ k and y -+ (k - 1)
     (all within the 2R + 1 rows that stay in cache), so the x loops vectorise instead of a
     per-pixel walk with an early exit.  ``tau`` must be exact in float32 (the caller rounds it
-    down), so the float32 step test equals the former float64 one.  Unlike the horizontal
-    pass it has the step gate ``kappa_step`` (see :func:`smooth_phase_sg`)."""
+    down), so the float32 step test equals the former float64 one."""
     H, W = hs.shape
     alive = np.empty(W, np.int32)
     s0 = np.empty(W, np.float32)
@@ -403,17 +404,18 @@ def _sg_v_rows(hs, R, tau, kappa, kappa_step, A, B, out, y0, y1):  # pragma: no 
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _sg_par(phase, R, tau, tau_v, kappa, kappa_step, A, B, hs, out, nchunks):  # pragma: no cover - numba
+def _sg_par(phase, R, tau, tau_v, kappa, ks_h, ks_v, A, B, hs, out, nchunks):  # pragma: no cover - numba
     H = phase.shape[0]
     for c in prange(nchunks):
-        _sg_h_rows(phase, R, tau, kappa, A, B, hs, c * H // nchunks, (c + 1) * H // nchunks)
+        _sg_h_rows(phase, R, tau, kappa, ks_h, A, B, hs, c * H // nchunks, (c + 1) * H // nchunks)
     for c in prange(nchunks):
-        _sg_v_rows(hs, R, tau_v, kappa, kappa_step, A, B, out, c * H // nchunks, (c + 1) * H // nchunks)
+        _sg_v_rows(hs, R, tau_v, kappa, ks_v, A, B, out, c * H // nchunks, (c + 1) * H // nchunks)
 
 
 def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
-                    kappa_rad: float = 1e9, *, step_gate: float = STEP_GATE,
-                    out: np.ndarray | None = None, work: np.ndarray | None = None) -> np.ndarray:
+                    kappa_rad: float = 1e9, *, step_gate_h: float = STEP_GATE_H,
+                    step_gate_v: float = STEP_GATE_V, out: np.ndarray | None = None,
+                    work: np.ndarray | None = None) -> np.ndarray:
     """Separable quadratic Savitzky-Golay filter of unwrapped phase over clean windows.
 
     Each pass (horizontal, then vertical) fits a quadratic by least squares to the largest
@@ -425,14 +427,14 @@ def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     noise (a 5-tap box 0.45), 17 taps 0.36, so 17 x 17 is 1.5x quieter than the 5 x 5 box
     without its curvature bias.  Kink gate: where a (>= 5-tap) fit differs from the 3-mean by
     more than ``kappa_rad`` (a crease or a mixed-pixel strip at a silhouette, where a smooth fit
-    would spread the error), the 3-mean is used.  Step gate (vertical pass only): where the
-    kink gate trips and the 3-mean's own offset exceeds ``step_gate * kappa_rad`` too, the
-    pixel keeps its horizontally filtered value.  Across a row-wise depth step that stays under
-    ``tau_rad`` (a crease or a fold the left camera sees steeply, under the lip or the chin)
-    the 3-mean mixes the two surfaces as the fit would; the horizontal pass has already
-    smoothed the pixel along its own surface, so the centre value is the unbiased one there.
-    The horizontal pass keeps the 3-mean (its centre value is the raw, noisy phase).
-    ``step_gate``: ``inf`` turns the gate off.  ``phase``: float32 (H, W), NaN = invalid.
+    would spread the error), the 3-mean is used.  Step gates: where the kink gate trips and the
+    3-mean's own offset exceeds ``step_gate_h * kappa_rad`` (horizontal pass) or ``step_gate_v
+    * kappa_rad`` (vertical pass) too, the pixel keeps its centre value.  Across a depth step
+    that stays under ``tau_rad`` (a crease or a fold the camera sees steeply, under the lip or
+    the chin) the 3-mean mixes the two surfaces as the fit would.  In the vertical pass the
+    centre value has been smoothed along its own row already, so a low gate (3) pays; in the
+    horizontal pass it is the raw, noisy phase on the fringes' steep slope, so only a clear
+    step (12) takes it.  ``inf`` turns a gate off.  ``phase``: float32 (H, W), NaN = invalid.
     ``out`` / ``work``: optional float32 arrays of the phase's shape for the result and the
     horizontal pass (a caller's buffers reused across calls; neither may be ``phase``).
     """
@@ -447,8 +449,9 @@ def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     t32 = np.float32(tau_rad)
     if float(t32) > float(tau_rad):
         t32 = np.nextafter(t32, np.float32(-np.inf))
-    if not step_gate > 0:
-        raise ParameterError(f"step_gate={step_gate!r} must be > 0 (inf: off)")
+    if not (step_gate_h > 0 and step_gate_v > 0):
+        raise ParameterError(f"step gates {step_gate_h!r}, {step_gate_v!r} must be > 0 (inf: off)")
     _sg_par(phase, int(radius), float(tau_rad), float(t32), float(kappa_rad),
-            float(step_gate) * float(kappa_rad), A, B, hs, out, NCHUNKS)
+            float(step_gate_h) * float(kappa_rad), float(step_gate_v) * float(kappa_rad), A, B, hs,
+            out, NCHUNKS)
     return out
