@@ -183,11 +183,16 @@ def test_sg_filter_never_blends_across_jumps_or_kinks() -> None:
     mixed = smooth_phase_sg(fold, 8, 1.0, kappa_rad=0.01, step_gate_v=np.inf)
     np.testing.assert_allclose(np.abs(mixed - fold)[19:21], 0.5 / 3, atol=1e-4)
     # the same along a row (a step in x under tau): the horizontal pass's gate keeps it
-    xfold = np.tile(0.3 * x[:120] + np.where(x[:120] >= 60, 0.5, 0.0), (20, 1)).astype(np.float32)
-    np.testing.assert_allclose(smooth_phase_sg(xfold, 8, 1.0, kappa_rad=0.01)[:, 58:62], xfold[:, 58:62],
+    xfold = np.tile(0.3 * x[:120] + np.where(x[:120] >= 60, 0.8, 0.0), (20, 1)).astype(np.float32)
+    np.testing.assert_allclose(smooth_phase_sg(xfold, 8, 1.5, kappa_rad=0.01)[:, 58:62], xfold[:, 58:62],
                                atol=1e-4)
-    xmixed = smooth_phase_sg(xfold, 8, 1.0, kappa_rad=0.01, step_gate_h=np.inf)
-    np.testing.assert_allclose(np.abs(xmixed - xfold)[:, 59:61], 0.5 / 3, atol=1e-4)
+    xmixed = smooth_phase_sg(xfold, 8, 1.5, kappa_rad=0.01, step_gate_h=np.inf)
+    np.testing.assert_allclose(np.abs(xmixed - xfold)[:, 59:61], 0.8 / 3, atol=1e-4)
+    # a step under the gates' floor (rad) is left to the 3-mean, however small the kink gate
+    small = np.tile(0.3 * x[:60], (40, 1)).astype(np.float32)
+    small[20:] += 0.1  # 3-mean off by 0.033 rad < STEP_FLOOR_V_RAD
+    np.testing.assert_allclose(np.abs(smooth_phase_sg(small, 8, 1.0, kappa_rad=0.001) - small)[19:21],
+                               0.1 / 3, atol=1e-4)
     # on smooth (noisy) phase the step gates change nothing
     rng = np.random.default_rng(5)
     smooth = (fold[:20] + rng.normal(0, 0.01, fold[:20].shape)).astype(np.float32)

@@ -32,6 +32,11 @@ log = logging.getLogger(__name__)
 #: 3-mean's offset exceeds this too)
 STEP_GATE_H = 12.0
 STEP_GATE_V = 3.0
+#: ... and the least they may be, rad (the default code's gates: its kink gate is 0.0157 rad).
+#: The phase noise is in rad whatever the period, while the kink gate shrinks with a longer
+#: period (64 px: 0.0039 rad): without a floor the noise would trip them there.
+STEP_FLOOR_H_RAD = 0.188
+STEP_FLOOR_V_RAD = 0.047
 
 @njit(cache=True, nogil=True)
 def _smooth_h_rows(phase, r, tau, kappa, out, y0, y1):  # pragma: no cover - numba
@@ -429,7 +434,8 @@ def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     more than ``kappa_rad`` (a crease or a mixed-pixel strip at a silhouette, where a smooth fit
     would spread the error), the 3-mean is used.  Step gates: where the kink gate trips and the
     3-mean's own offset exceeds ``step_gate_h * kappa_rad`` (horizontal pass) or ``step_gate_v
-    * kappa_rad`` (vertical pass) too, the pixel keeps its centre value.  Across a depth step
+    * kappa_rad`` (vertical pass), but at least ``STEP_FLOOR_H_RAD`` / ``STEP_FLOOR_V_RAD``,
+    too, the pixel keeps its centre value.  Across a depth step
     that stays under ``tau_rad`` (a crease or a fold the camera sees steeply, under the lip or
     the chin) the 3-mean mixes the two surfaces as the fit would.  In the vertical pass the
     centre value has been smoothed along its own row already, so a low gate (3) pays; in the
@@ -452,6 +458,6 @@ def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     if not (step_gate_h > 0 and step_gate_v > 0):
         raise ParameterError(f"step gates {step_gate_h!r}, {step_gate_v!r} must be > 0 (inf: off)")
     _sg_par(phase, int(radius), float(tau_rad), float(t32), float(kappa_rad),
-            float(step_gate_h) * float(kappa_rad), float(step_gate_v) * float(kappa_rad), A, B, hs,
-            out, NCHUNKS)
+            max(float(step_gate_h) * float(kappa_rad), STEP_FLOOR_H_RAD),
+            max(float(step_gate_v) * float(kappa_rad), STEP_FLOOR_V_RAD), A, B, hs, out, NCHUNKS)
     return out
