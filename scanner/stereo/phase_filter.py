@@ -20,11 +20,23 @@ import logging
 import numpy as np
 from numba import njit, prange
 
+from scanner.errors import ParameterError
 from scanner.stereo._common import NCHUNKS, _check_map
 
 __all__ = ["sg_coefficients", "smooth_phase", "smooth_phase_sg"]
 
 log = logging.getLogger(__name__)
+
+#: :func:`smooth_phase_sg`'s step gates of the horizontal and the vertical pass, in units of its
+#: kink gate ``kappa_rad`` (a pass keeps a pixel's centre value where the kink gate trips and the
+#: 3-mean's offset exceeds this too)
+STEP_GATE_H = 12.0
+STEP_GATE_V = 3.0
+#: ... and the least they may be, rad (the default code's gates: its kink gate is 0.0157 rad).
+#: The phase noise is in rad whatever the period, while the kink gate shrinks with a longer
+#: period (64 px: 0.0039 rad): without a floor the noise would trip them there.
+STEP_FLOOR_H_RAD = 0.188
+STEP_FLOOR_V_RAD = 0.047
 
 @njit(cache=True, nogil=True)
 def _smooth_h_rows(phase, r, tau, kappa, out, y0, y1):  # pragma: no cover - numba
@@ -243,11 +255,15 @@ def _sg_ab(max_radius: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _sg_value(acc1, acc, m, kappa):  # pragma: no cover - numba
+def _sg_value(acc1, acc, m, kappa, kappa_step):  # pragma: no cover - numba
     """The SG offset ``acc`` unless the window is >= 5 taps and it differs from the 3-mean
-    offset ``acc1 / 3`` by more than ``kappa`` (a kink, not a smooth curve), then the 3-mean."""
+    offset ``acc1 / 3`` by more than ``kappa`` (a kink, not a smooth curve), then the 3-mean;
+    or, when the 3-mean's own offset exceeds ``kappa_step`` too (the pixel sits on a step, and
+    its two neighbours lie on different surfaces), no offset: the centre value."""
     m3 = acc1 * np.float32(1.0 / 3.0)
     if m >= 2 and abs(acc - m3) > kappa:
+        if abs(m3) > kappa_step:
+            return np.float32(0.0)
         return m3
     return acc
 
@@ -323,12 +339,13 @@ def _sg_tap4(c, am, a0, a1, a2, a3, bm, b0, b1, b2, b3, k, tau, alive, s0, s2, a
 
 
 @njit(cache=True, nogil=True)
-def _sg_finish(c, s0, s2, acc1, m, A, B, kappa, o):  # pragma: no cover - numba
-    """``o = c + SG offset`` with the kink gate (see :func:`_sg_value`) for the pixels of ``c``
-    (views of one length, from index 0)."""
+def _sg_finish(c, s0, s2, acc1, m, A, B, kappa, kappa_step, o):  # pragma: no cover - numba
+    """``o = c + SG offset`` with the kink and step gates (see :func:`_sg_value`) for the
+    pixels of ``c`` (views of one length, from index 0)."""
+    ks = np.float32(kappa_step)
     for x in range(c.shape[0]):
         mm = m[x]
-        o[x] = c[x] + _sg_value(acc1[x], A[mm] * s0[x] - B[mm] * s2[x], mm, kappa)
+        o[x] = c[x] + _sg_value(acc1[x], A[mm] * s0[x] - B[mm] * s2[x], mm, kappa, ks)
 
 
 @njit(cache=True, nogil=True)
@@ -367,7 +384,7 @@ def _sg_reset(c, alive, s0, s2, acc1, m):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numba
+def _sg_h_rows(phase, R, tau, kappa, kappa_step, A, B, out, y0, y1):  # pragma: no cover - numba
     """Horizontal SG pass (see :func:`smooth_phase_sg`): the window grows one tap per side
     while both new steps are <= tau (NaN fails); weights ``A_m - B_m k^2`` (k >= 1).
 
@@ -414,11 +431,12 @@ def _sg_h_rows(phase, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - n
                          row[lo + k + 2:hi + k + 2], row[lo + k + 3:hi + k + 3], k, tau, alive[lo:hi],
                          s0[lo:hi], s2[lo:hi], acc1[lo:hi], m[lo:hi])
             k += 4 if four else 1
-        _sg_finish(row[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, o[x0:x1])
+        _sg_finish(row[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, kappa_step,
+                   o[x0:x1])
 
 
 @njit(cache=True, nogil=True)
-def _sg_v_rows(hs, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numba
+def _sg_v_rows(hs, R, tau, kappa, kappa_step, A, B, out, y0, y1):  # pragma: no cover - numba
     """Vertical SG pass over the horizontal result ``hs`` (same rules), tap-major over row
     buffers like :func:`_sg_h_rows`: tap ``k`` of output row y reads rows y -+ k and y -+ (k - 1)
     (all within the 2R + 1 rows that stay in cache), so the x loops vectorise instead of a
@@ -452,20 +470,22 @@ def _sg_v_rows(hs, R, tau, kappa, A, B, out, y0, y1):  # pragma: no cover - numb
                     hs[y + k - 1, x0:x1], k, tau, alive[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1],
                     m[x0:x1])
             k += 1
-        _sg_finish(h[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, o[x0:x1])
+        _sg_finish(h[x0:x1], s0[x0:x1], s2[x0:x1], acc1[x0:x1], m[x0:x1], A, B, kappa, kappa_step,
+                   o[x0:x1])
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _sg_par(phase, R, tau, tau_v, kappa, A, B, hs, out, nchunks):  # pragma: no cover - numba
+def _sg_par(phase, R, tau, tau_v, kappa, ks_h, ks_v, A, B, hs, out, nchunks):  # pragma: no cover - numba
     H = phase.shape[0]
     for c in prange(nchunks):
-        _sg_h_rows(phase, R, tau, kappa, A, B, hs, c * H // nchunks, (c + 1) * H // nchunks)
+        _sg_h_rows(phase, R, tau, kappa, ks_h, A, B, hs, c * H // nchunks, (c + 1) * H // nchunks)
     for c in prange(nchunks):
-        _sg_v_rows(hs, R, tau_v, kappa, A, B, out, c * H // nchunks, (c + 1) * H // nchunks)
+        _sg_v_rows(hs, R, tau_v, kappa, ks_v, A, B, out, c * H // nchunks, (c + 1) * H // nchunks)
 
 
 def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
-                    kappa_rad: float = 1e9, *, out: np.ndarray | None = None,
+                    kappa_rad: float = 1e9, *, step_gate_h: float = STEP_GATE_H,
+                    step_gate_v: float = STEP_GATE_V, out: np.ndarray | None = None,
                     work: np.ndarray | None = None) -> np.ndarray:
     """Separable quadratic Savitzky-Golay filter of unwrapped phase over clean windows.
 
@@ -478,7 +498,15 @@ def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     noise (a 5-tap box 0.45), 17 taps 0.36, so 17 x 17 is 1.5x quieter than the 5 x 5 box
     without its curvature bias.  Kink gate: where a (>= 5-tap) fit differs from the 3-mean by
     more than ``kappa_rad`` (a crease or a mixed-pixel strip at a silhouette, where a smooth fit
-    would spread the error), the 3-mean is used.  ``phase``: float32 (H, W), NaN = invalid.
+    would spread the error), the 3-mean is used.  Step gates: where the kink gate trips and the
+    3-mean's own offset exceeds ``step_gate_h * kappa_rad`` (horizontal pass) or ``step_gate_v
+    * kappa_rad`` (vertical pass), but at least ``STEP_FLOOR_H_RAD`` / ``STEP_FLOOR_V_RAD``,
+    too, the pixel keeps its centre value.  Across a depth step
+    that stays under ``tau_rad`` (a crease or a fold the camera sees steeply, under the lip or
+    the chin) the 3-mean mixes the two surfaces as the fit would.  In the vertical pass the
+    centre value has been smoothed along its own row already, so a low gate (3) pays; in the
+    horizontal pass it is the raw, noisy phase on the fringes' steep slope, so only a clear
+    step (12) takes it.  ``inf`` turns a gate off.  ``phase``: float32 (H, W), NaN = invalid.
     ``out`` / ``work``: optional float32 arrays of the phase's shape for the result and the
     horizontal pass (a caller's buffers reused across calls; neither may be ``phase``).
     """
@@ -493,5 +521,9 @@ def smooth_phase_sg(phase: np.ndarray, radius: int, tau_rad: float = 1.5,
     t32 = np.float32(tau_rad)
     if float(t32) > float(tau_rad):
         t32 = np.nextafter(t32, np.float32(-np.inf))
-    _sg_par(phase, int(radius), float(tau_rad), float(t32), float(kappa_rad), A, B, hs, out, NCHUNKS)
+    if not (step_gate_h > 0 and step_gate_v > 0):
+        raise ParameterError(f"step gates {step_gate_h!r}, {step_gate_v!r} must be > 0 (inf: off)")
+    _sg_par(phase, int(radius), float(tau_rad), float(t32), float(kappa_rad),
+            max(float(step_gate_h) * float(kappa_rad), STEP_FLOOR_H_RAD),
+            max(float(step_gate_v) * float(kappa_rad), STEP_FLOOR_V_RAD), A, B, hs, out, NCHUNKS)
     return out
