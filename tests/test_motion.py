@@ -242,8 +242,10 @@ def _rate_map(calib, pts: np.ndarray, normals: np.ndarray, v: np.ndarray, period
     return (dsdt * dxp * 2 * math.pi / (fps * period_px)).reshape(pts.shape[:2]).astype(np.float32)
 
 
-def _unit_rays(K: np.ndarray, H: int, W: int) -> np.ndarray:
-    """(H, W, 3) unit rays of the left camera's pixels (pinhole K, no distortion)."""
+def _left_rays(calib) -> np.ndarray:
+    """(H, W, 3) unit rays of ``calib``'s left camera pixels (pinhole K1, no distortion)."""
+    H, W = calib.image_height, calib.image_width
+    K = np.asarray(calib.K1, np.float64)
     uu, vv = np.meshgrid(np.arange(W), np.arange(H))
     rays = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
     return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
@@ -256,9 +258,8 @@ def test_velocity_fit_resolves_only_what_the_normals_see(small_rig) -> None:
     from scanner.motion import estimate_velocity
 
     calib = small_rig
-    H, W = calib.image_height, calib.image_width
-    K = np.asarray(calib.K1, np.float64)
-    rays = _unit_rays(K, H, W)
+    rays = _left_rays(calib)
+    H, W = rays.shape[:2]
     v_true = np.array([1.5, -1.0, 2.0])
     rng = np.random.default_rng(0)
     # a tilted plane n . X = d
@@ -398,9 +399,7 @@ def test_velocity_fit_takes_the_right_cameras_rate(small_rig) -> None:
     from scanner.motion import estimate_velocity
 
     calib = small_rig
-    H, W = calib.image_height, calib.image_width
-    K = np.asarray(calib.K1, np.float64)
-    rays = _unit_rays(K, H, W)
+    rays = _left_rays(calib)
     v_true = np.array([1.5, -1.0, 2.0])
     rng = np.random.default_rng(1)
     c = np.array([0.0, 0.0, 450.0])
